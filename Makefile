@@ -1,0 +1,27 @@
+# Quickstart: `make reproduce` (the laptop reproduction) and `make test`.
+# Both create .venv from requirements.txt when it is missing or stale.
+PY      := .venv/bin/python
+PRESET  ?= quick
+OUT     ?= .
+
+.PHONY: reproduce smoke test bench clean-venv
+
+.venv/stamp: requirements.txt
+	python3 -m venv .venv
+	.venv/bin/pip install --quiet -r requirements.txt
+	touch .venv/stamp
+
+reproduce: .venv/stamp
+	$(PY) reproduce.py --preset $(PRESET)
+
+smoke: .venv/stamp
+	$(PY) reproduce.py --preset smoke --root runs/smoke
+
+test: .venv/stamp
+	$(PY) -m pytest -q tests
+
+bench: .venv/stamp
+	$(PY) bench.py collect
+
+clean-venv:
+	rm -rf .venv

@@ -1,0 +1,105 @@
+"""Small shared helpers: atomic file writes, JSON, and a progress bar.
+
+Kept dependency-free (no tqdm): the bar writes to stderr so that it never
+mixes with a script's stdout summary or PyBullet's own prints.
+"""
+import json
+import os
+import sys
+import tempfile
+import time
+
+
+def atomic_write_bytes(path, data):
+    """Write `data` to `path` via a temp file in the same folder and a rename."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix='.' + os.path.basename(path) + '.', suffix='.tmp')
+    try:
+        with os.fdopen(fd, 'wb') as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_writer(path, write_fn):
+    """Call write_fn(tmp_path) and rename the result onto `path` atomically."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix='.' + os.path.basename(path) + '.',
+                               suffix=os.path.splitext(path)[1] or '.tmp')
+    os.close(fd)
+    try:
+        write_fn(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path, obj):
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + '\n').encode())
+
+
+def read_json(path):
+    with open(path) as f:
+        return json.load(f)
+
+
+def _fmt_time(s):
+    s = int(max(s, 0))
+    return f'{s // 3600:d}:{s % 3600 // 60:02d}:{s % 60:02d}' if s >= 3600 else f'{s // 60:02d}:{s % 60:02d}'
+
+
+class Progress:
+    """A one-line progress bar on stderr: count, rate, elapsed and ETA.
+
+    `unit` names what is counted; `update(n, **info)` adds n and shows info
+    (e.g. loss=0.31). On a non-terminal stderr it prints a line every ~10 s.
+    """
+
+    def __init__(self, total, desc='', unit='it', start=0, stream=None):
+        self.total, self.desc, self.unit = total, desc, unit
+        self.n = self.start = start
+        self.t0 = self.t_last = time.time()
+        self.stream = stream or sys.stderr
+        self.tty = self.stream.isatty()
+        self.info = ''
+        self._draw(force=True)
+
+    def update(self, n=1, **info):
+        self.n += n
+        if info:
+            self.info = ' '.join(f'{k}={v:.4g}' if isinstance(v, float) else f'{k}={v}' for k, v in info.items())
+        self._draw()
+
+    def _draw(self, force=False, end=''):
+        now = time.time()
+        if not force and now - self.t_last < (0.2 if self.tty else 10.0):
+            return
+        self.t_last = now
+        el = now - self.t0
+        rate = (self.n - self.start) / el if el > 0 else 0.0
+        eta = (self.total - self.n) / rate if rate > 0 else float('nan')
+        frac = self.n / self.total if self.total else 1.0
+        bar = '#' * int(20 * frac) + '.' * (20 - int(20 * frac))
+        eta_s = _fmt_time(eta) if eta == eta else '--:--'
+        line = (f'{self.desc} [{bar}] {self.n}/{self.total} {rate:.1f} {self.unit}/s '
+                f'elapsed {_fmt_time(el)} eta {eta_s} {self.info}').rstrip()
+        self.stream.write(('\r\x1b[2K' + line + end) if self.tty else (line + '\n'))
+        self.stream.flush()
+
+    def close(self):
+        self._draw(force=True, end='\n' if self.tty else '')
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
