@@ -1,0 +1,330 @@
+"""Random self-supervised pick and place in the cell (Sec. IV, data collection).
+
+One episode: drop 6 random textured boxes into the grasp bin; then, until the
+grasp bin is empty, save I_grasp, grasp a uniformly random visible object pixel
+(x, y)_g, save I_wrist (suction point = centre pixel (x, y)_w), place the object
+so the grasped point lands on a random point of the place bin, let it settle,
+save I_place and the projection (x, y)_p of the same physical point. Placed
+objects accumulate in the place bin within an episode.
+
+Samples are written in shards; shard k is collected from seeds derived only
+from (split, --seed, k), so the bytes do not depend on --workers, and a killed
+run resumes where it stopped when the same command is run again.
+
+    python collect.py --out data/train10 --split train --textures 10 --seed 0 --workers 2
+"""
+import argparse
+import dataclasses
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+import dataset
+import sim
+import textures
+from util import Progress, read_json, write_json
+
+SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')
+SPLIT_CODES = {s: i + 1 for i, s in enumerate(SPLITS)}
+PRESETS = {
+    # name: (train grasps, val grasps, bin image long edge px, wrist px, texture px)
+    'quick': dict(train_grasps=5000, val_grasps=500, image_size=128, wrist_size=64, texture_size=128),
+    'paper': dict(train_grasps=40000, val_grasps=500, image_size=512, wrist_size=128, texture_size=256),
+}
+PLACE_TRIES = 3          # places of one object before its sample is discarded (hidden place point)
+LANDING_CANDIDATES = 8   # random place points tried for a flat landing spot
+FLAT_TOL = 0.012         # metres: max height spread under the footprint for a "flat" landing
+
+
+@dataclass
+class Config:
+    """Resolved collection config; stored in DIR/config.json."""
+    split: str
+    textures: int
+    grasps: int
+    seed: int
+    shard_size: int
+    image_size: int
+    wrist_size: int
+    texture_size: int
+    preset: str
+    texture_pool: list
+    texture_dir: str = None
+    format_version: int = dataset.FORMAT_VERSION
+
+
+def episode_seed(split, seed, shard, episode):
+    """An injective map (split, seed, shard, episode) -> int: seeds never collide
+    across splits, datasets seeds or shards."""
+    assert 0 <= seed < 10**6 and 0 <= shard < 10**5 and 0 <= episode < 10**4
+    return ((SPLIT_CODES[split] * 10**6 + seed) * 10**5 + shard) * 10**4 + episode
+
+
+# ----------------------------------------------------------------------------- the method's data loop
+def collect_episode(cell, ep_seed, n_textures, max_samples, stats):
+    """Run one episode from its seed; returns the list of sample dicts (<= max_samples)."""
+    rng = np.random.default_rng(ep_seed)
+    cell.reset()
+    specs = [sim.random_object_spec(rng, n_textures) for _ in range(sim.OBJECTS_PER_DROP)]
+    _, _ = cell.drop_objects(specs, rng, 'grasp')
+    stats['escaped_objects'] += sim.OBJECTS_PER_DROP - len(cell.objects)
+    samples, step = [], 0
+    while len(samples) < max_samples and cell.objects_in('grasp'):
+        I_grasp = cell.render_bin('grasp', rng)
+        ys, xs = np.nonzero(I_grasp.seg >= 0)                 # visible object pixels
+        if len(xs) == 0:
+            break
+        k = rng.integers(len(xs))
+        grasp_px = (int(xs[k]), int(ys[k]))
+        oid = int(I_grasp.seg[grasp_px[1], grasp_px[0]])
+        grasp_point = cell.pixel_to_world('grasp', I_grasp, grasp_px)   # depth back-projection
+        held = cell.grasp(oid, grasp_point)
+        I_wrist = cell.render_wrist(held, rng)
+        wrist_ok = I_wrist.seg[cell.wrist_px[1], cell.wrist_px[0]] == oid
+        visible, tries = False, 0
+        while not visible and tries < PLACE_TRIES and oid in cell.objects:
+            tries += 1
+            cands = [cell.random_place_xy(rng) for _ in range(LANDING_CANDIDATES)]
+            spreads = np.ptp(cell.footprint(held, cands)[0], axis=1)
+            flat = [i for i, s in enumerate(spreads) if s < FLAT_TOL]
+            xy = cands[flat[0] if flat else int(np.argmin(spreads))]   # first flat spot, else flattest
+            cell.place(held, xy)
+            stats['escaped_objects'] += len(cell.remove_escaped())
+            if oid not in cell.objects or not cell.in_bin(oid, 'place'):
+                break
+            I_place = cell.render_bin('place', rng)
+            place_point = cell.to_world(oid, held.local_point)
+            place_px, visible = cell.point_visible('place', I_place, oid, place_point)
+        if not wrist_ok:
+            stats['rejected_wrist'] += 1
+        elif not visible:
+            # Note: a place point that stays hidden after PLACE_TRIES places (or an
+            # object that fell out of the bin) discards the sample; the object stays.
+            stats['rejected_hidden'] += 1
+        else:
+            samples.append(dict(
+                grasp_rgb=I_grasp.rgb, grasp_seg=I_grasp.seg, place_rgb=I_place.rgb, place_seg=I_place.seg,
+                wrist_rgb=I_wrist.rgb, wrist_seg=I_wrist.seg,
+                grasp_px=np.array(grasp_px, np.int16), place_px=np.array(place_px, np.int16),
+                wrist_px=np.array(cell.wrist_px, np.int16), object_id=np.int8(oid),
+                episode_seed=np.int64(ep_seed), step=np.int16(step),
+                light=np.stack([I_grasp.light, I_wrist.light, I_place.light]),
+                grasp_point=np.asarray(grasp_point, np.float32), place_point=np.asarray(place_point, np.float32),
+                object_dims=np.array(cell.specs[oid].dims, np.float32),
+                object_texture=np.int16(cell.specs[oid].texture), place_tries=np.int8(tries)))
+        step += 1
+    return samples
+
+
+def collect_shard(cell, cfg, k, size, counter=None):
+    """Collect shard k: fresh episodes from seeds (split, seed, k, e) until `size` samples."""
+    stats = dict.fromkeys(dataset.SHARD_STATS, 0)
+    cell.rebuild()                 # a shard never depends on what its worker ran before
+    samples, e = [], 0
+    while len(samples) < size:
+        new = collect_episode(cell, episode_seed(cfg.split, cfg.seed, k, e), len(cfg.texture_pool),
+                              size - len(samples), stats)
+        samples += new
+        e += 1
+        if counter is not None:
+            with counter.get_lock():
+                counter.value += len(new)
+    stats['episodes'] = e
+    arrays = {key: np.stack([s[key] for s in samples]) for key in dataset.SAMPLE_KEYS}
+    arrays.update({key: np.array([v], np.int64) for key, v in stats.items()})
+    return arrays
+
+
+# ----------------------------------------------------------------------------- workers
+_worker = {}
+
+
+def _init_worker(cfg_dict, counter):
+    # PyBullet prints to fd 1 without newlines; keep it away from the progress bar.
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    cfg = Config(**cfg_dict)
+    images = [textures.load_texture(textures.TextureRef(*r), cfg.texture_size, cfg.texture_dir)
+              for r in cfg.texture_pool]
+    _worker.update(cfg=cfg, counter=counter, cell=sim.Cell(images, cfg.image_size, cfg.wrist_size))
+
+
+def _run_shard(job):
+    k, size, root = job
+    arrays = collect_shard(_worker['cell'], _worker['cfg'], k, size, _worker['counter'])
+    dataset.write_npz(dataset.shard_path(root, k), arrays)
+    return k
+
+
+def resolve_config(args):
+    preset = PRESETS[args.preset]
+    train_like = args.split in ('train', 'val_train')
+    n_textures = args.textures
+    pool = textures.pool_from_args(args, args.split, n_textures)
+    grasps = args.grasps if args.grasps is not None else \
+        preset['train_grasps' if args.split == 'train' else 'val_grasps']
+    if grasps <= 0:
+        raise SystemExit(f'collect.py: --grasps must be positive, got {grasps}')
+    return Config(split=args.split, textures=n_textures if train_like else len(pool), grasps=grasps,
+                  seed=args.seed, shard_size=args.shard_size,
+                  image_size=args.image_size or preset['image_size'],
+                  wrist_size=args.wrist_size or preset['wrist_size'],
+                  texture_size=preset['texture_size'], preset=args.preset,
+                  texture_pool=[list(r) for r in pool], texture_dir=args.texture_dir)
+
+
+def collect(cfg, root, workers=1, quiet=False):
+    """Collect (or finish collecting) the dataset `cfg` into `root`. Returns seconds spent."""
+    cfg_path = os.path.join(root, dataset.CONFIG_NAME)
+    want = dataclasses.asdict(cfg)
+    if os.path.exists(cfg_path):
+        have = read_json(cfg_path)
+        diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+        if diff:
+            raise SystemExit(f'collect.py: {root} already holds a dataset made with another config '
+                             f'(differs in: {", ".join(diff)}). Use another --out, or delete the folder.')
+    else:
+        os.makedirs(root, exist_ok=True)
+        write_json(cfg_path, want)
+    for f in os.listdir(root):                       # temp files of a killed run
+        if f.startswith('.') and f.endswith('.npz'):
+            os.unlink(os.path.join(root, f))
+    sizes = dataset.shard_sizes(cfg.grasps, cfg.shard_size)
+    todo = [(k, n, root) for k, n in enumerate(sizes) if not os.path.exists(dataset.shard_path(root, k))]
+    done = sum(sizes) - sum(n for _, n, _ in todo)
+    t0 = time.time()
+    if todo:
+        counter = mp.Value('q', 0)
+        bar = Progress(sum(sizes), desc=f'collect {cfg.split}', unit='samples', start=done,
+                       stream=open(os.devnull, 'w') if quiet else None)
+        ctx = mp.get_context('fork')
+        with ctx.Pool(min(workers, len(todo)), _init_worker, (want, counter)) as pool:
+            pending = pool.imap_unordered(_run_shard, todo)
+            finished = 0
+            while finished < len(todo):
+                try:
+                    pending.next(timeout=0.25)
+                    finished += 1
+                except mp.TimeoutError:
+                    pass
+                bar.n = done + counter.value
+                bar.update(0)
+        bar.n = sum(sizes)
+        bar.close()
+    secs = time.time() - t0
+    if not os.path.exists(os.path.join(root, 'contact_sheet.png')):
+        contact_sheet(dataset.GraspDataset(root), os.path.join(root, 'contact_sheet.png'))
+    return secs
+
+
+def contact_sheet(ds, path, n=4):
+    """A few samples: I_grasp with (x, y)_g, I_wrist with its centre, I_place with (x, y)_p."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    from util import atomic_writer
+    n = min(n, len(ds))
+    fig, axes = plt.subplots(n, 3, figsize=(9, 2.4 * n), squeeze=False)
+    for r in range(n):
+        s = ds[r * (len(ds) // n)]
+        for c, (img, px, title) in enumerate([(s['grasp_rgb'], s['grasp_px'], 'I_grasp, (x,y)_g'),
+                                              (s['wrist_rgb'], s['wrist_px'], 'I_wrist, (x,y)_w'),
+                                              (s['place_rgb'], s['place_px'], 'I_place, (x,y)_p')]):
+            ax = axes[r, c]
+            ax.imshow(img)
+            ax.plot(px[0], px[1], 'o', ms=9, mfc='none', mec='red', mew=2)
+            ax.plot(px[0], px[1], '+', ms=6, color='red')
+            ax.set_title(f'{title}  ep {s["episode_seed"]} step {s["step"]}' if c == 0 else title, fontsize=7)
+            ax.axis('off')
+    fig.tight_layout()
+    atomic_writer(path, lambda tmp: fig.savefig(tmp, dpi=110, format='png'))
+    plt.close(fig)
+
+
+def build_parser():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument('--out', required=True, help='dataset folder to create or finish (required)')
+    ap.add_argument('--split', required=True, choices=SPLITS,
+                    help='which split: its texture pool and its seed space (required)')
+    ap.add_argument('--textures', type=int, default=50,
+                    help='training texture pool size N (N/5 per training class); used by train and '
+                         'val_train, ignored by val_seen/val_unseen (default: 50)')
+    ap.add_argument('--grasps', type=int, default=None,
+                    help='samples to collect (default: the preset\'s: quick 5000 train / 500 val, '
+                         'paper 40000 / 500)')
+    ap.add_argument('--seed', type=int, default=0, help='dataset seed, 0 <= S < 1e6 (default: 0)')
+    ap.add_argument('--workers', type=int, default=max(1, os.cpu_count() or 1),
+                    help='worker processes; the output bytes do not depend on it (default: CPU count)')
+    ap.add_argument('--shard-size', type=int, default=100, help='samples per shard file (default: 100)')
+    ap.add_argument('--image-size', type=int, default=None,
+                    help='bin image long edge in px, 4:3 aspect (default: preset, quick 128, paper 512)')
+    ap.add_argument('--wrist-size', type=int, default=None,
+                    help='wrist image size in px, square (default: preset, quick 64, paper 128)')
+    ap.add_argument('--preset', choices=sorted(PRESETS), default='quick',
+                    help='quick: laptop sizes; paper: 40000 grasps, 512 px bins (default: quick)')
+    ap.add_argument('--quiet', action='store_true', help='no progress bar (default: off)')
+    textures.add_texture_args(ap)
+    return ap
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = resolve_config(args)
+    except ValueError as e:
+        raise SystemExit(f'collect.py: {e}')
+    secs = collect(cfg, args.out, args.workers, args.quiet)
+    ds = dataset.GraspDataset(args.out)
+    st = ds.stats()
+    print(f'{args.out}: {len(ds)} samples ({cfg.split}, {len(cfg.texture_pool)} textures) in {secs:.1f} s; '
+          f'discarded: {st["rejected_hidden"]} hidden place points, {st["rejected_wrist"]} wrist misses; '
+          f'{st["episodes"]} episodes')
+
+
+# ----------------------------------------------------------------------------- benchmark
+def benchmark(argv):
+    """`python bench.py collect`: ms per sample, share of time in getCameraImage,
+    and the speed-up of 2 workers over 1."""
+    import cProfile
+    import pstats
+    import tempfile
+    ap = argparse.ArgumentParser(prog='bench.py collect', description=benchmark.__doc__)
+    ap.add_argument('--grasps', type=int, default=300, help='samples per timing (default: 300)')
+    ap.add_argument('--image-size', type=int, default=128, help='bin image px (default: 128)')
+    ap.add_argument('--wrist-size', type=int, default=64, help='wrist image px (default: 64)')
+    a = ap.parse_args(argv)
+    base = ['--split', 'train', '--textures', '10', '--grasps', str(a.grasps), '--shard-size', '50',
+            '--image-size', str(a.image_size), '--wrist-size', str(a.wrist_size), '--seed', '7']
+    cfg = resolve_config(build_parser().parse_args(['--out', 'x'] + base))
+    # In-process profile of one shard: where does the time go?
+    images = [textures.load_texture(textures.TextureRef(*r), cfg.texture_size) for r in cfg.texture_pool]
+    cell = sim.Cell(images, cfg.image_size, cfg.wrist_size)
+    prof = cProfile.Profile()
+    t0 = time.perf_counter()
+    prof.enable()
+    collect_shard(cell, cfg, 0, a.grasps)
+    prof.disable()
+    total = time.perf_counter() - t0
+    cell.close()
+    st = pstats.Stats(prof)
+    render = sum(v[3] for k, v in st.stats.items() if k[2] == 'getCameraImage' or 'getCameraImage' in k[2])
+    step = sum(v[3] for k, v in st.stats.items() if 'stepSimulation' in k[2])
+    print(f'collect, {a.image_size} px bins, {a.wrist_size} px wrist, 1 process:')
+    print(f'  {1000 * total / a.grasps:.1f} ms/sample; getCameraImage {render / total:.2f} of the time, '
+          f'stepSimulation {step / total:.2f}, other {1 - (render + step) / total:.2f}')
+    times = {}
+    for w in (1, 2):
+        with tempfile.TemporaryDirectory() as d:
+            c = resolve_config(build_parser().parse_args(['--out', d] + base))
+            times[w] = collect(c, d, workers=w, quiet=True)
+    print(f'  end to end (incl. writing): 1 worker {1000 * times[1] / a.grasps:.1f} ms/sample, '
+          f'2 workers {1000 * times[2] / a.grasps:.1f} ms/sample: speed-up {times[1] / times[2]:.2f}x '
+          f'on {os.cpu_count()} cores')
+
+
+if __name__ == '__main__':
+    main()

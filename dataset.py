@@ -1,0 +1,152 @@
+"""The on-disk grasp dataset: writer (used by collect.py) and reader.
+
+A dataset folder holds
+    config.json         the collection config and seeds (written first; a rerun
+                        with another config is refused)
+    shard_00000.npz     `shard_size` samples each (the last one: the remainder),
+    shard_00001.npz     one zip of .npy arrays, DEFLATE-compressed, readable with
+    ...                 np.load(path, allow_pickle=False)
+    contact_sheet.png   a few samples drawn with their pixels (written last)
+
+Every array in a shard has the sample axis first (N, ...); see SAMPLE_KEYS.
+Zip entries carry a fixed timestamp so the same samples give the same bytes.
+
+    ds = GraspDataset(DIR); len(ds); s = ds[i]; ds.meta; ds.arrays(['grasp_px'])
+"""
+import io
+import json
+import os
+import zipfile
+
+import numpy as np
+
+from util import atomic_writer, read_json
+
+CONFIG_NAME = 'config.json'
+FORMAT_VERSION = 1
+
+# Per-sample arrays of a shard: name -> meaning. Pixels are int (x, y) = (column, row).
+SAMPLE_KEYS = {
+    'grasp_rgb': 'I_grasp, (H, W, 3) uint8, grasp bin before the grasp',
+    'grasp_seg': '(H, W) int8 object id per pixel, -1 background/bins',
+    'place_rgb': 'I_place, (H, W, 3) uint8, place bin after the place settled',
+    'place_seg': '(H, W) int8',
+    'wrist_rgb': 'I_wrist, (h, w, 3) uint8, wrist camera with the object held',
+    'wrist_seg': '(h, w) int8',
+    'grasp_px': '(2,) int16 (x, y)_g in I_grasp',
+    'place_px': '(2,) int16 (x, y)_p in I_place: projection of the grasped point after settling',
+    'wrist_px': '(2,) int16 (x, y)_w, the centre pixel of I_wrist',
+    'object_id': '() int8 the moved object id in all three seg maps',
+    'episode_seed': '() int64 seed that replays the episode this sample came from',
+    'step': '() int16 index of the grasp within its episode',
+    'light': '(3, 9) float32 light of I_grasp, I_wrist, I_place (sim.random_light)',
+    'grasp_point': '(3,) float32 world grasp point, metres',
+    'place_point': '(3,) float32 world position of the same object point after settling, metres',
+    'object_dims': '(3,) float32 box edge lengths, metres',
+    'object_texture': '() int16 index of the object texture in config["texture_pool"]',
+    'place_tries': '() int8 how many places it took to get a visible place point (1 = first)',
+}
+# Per-shard counters (shape (1,)): samples discarded while collecting the shard.
+SHARD_STATS = ('rejected_wrist', 'rejected_hidden', 'escaped_objects', 'episodes')
+
+
+class DatasetError(RuntimeError):
+    """A dataset folder or file that cannot be read; the message names it."""
+
+
+def write_npz(path, arrays):
+    """Atomically write a dict of arrays as a deterministic compressed .npz."""
+    def write(tmp):
+        with zipfile.ZipFile(tmp, 'w', compression=zipfile.ZIP_DEFLATED, compresslevel=6) as zf:
+            for name in sorted(arrays):
+                info = zipfile.ZipInfo(name + '.npy', date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+                zf.writestr(info, buf.getvalue())
+    atomic_writer(path, write)
+
+
+def read_npz(path):
+    """Read every array of an .npz; a truncated or corrupt file raises DatasetError naming it."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise DatasetError(f'{path}: missing. Rerun the collect.py command that made this folder '
+                           f'to finish it.') from None
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, zipfile.LargeZipFile) as e:
+        raise DatasetError(f'{path}: truncated or corrupt ({type(e).__name__}: {e}). Delete this file '
+                           f'and rerun the same collect.py command to regenerate it.') from None
+
+
+def shard_path(root, k):
+    return os.path.join(root, f'shard_{k:05d}.npz')
+
+
+def shard_sizes(grasps, shard_size):
+    return [min(shard_size, grasps - s) for s in range(0, grasps, shard_size)]
+
+
+class GraspDataset:
+    """Reader of a collected dataset; usable as a torch Dataset (map-style).
+
+    `max_cached_shards` bounds memory: decompressed shards are kept in an LRU
+    cache (default: all of them).
+    """
+
+    def __init__(self, root, max_cached_shards=None):
+        self.root = root
+        cfg_path = os.path.join(root, CONFIG_NAME)
+        if not os.path.isfile(cfg_path):
+            raise DatasetError(f'{root}: not a dataset folder (no {CONFIG_NAME}). Make one with collect.py.')
+        try:
+            self.meta = read_json(cfg_path)
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise DatasetError(f'{cfg_path}: unreadable ({e}).') from None
+        self.sizes = shard_sizes(self.meta['grasps'], self.meta['shard_size'])
+        missing = [shard_path(root, k) for k in range(len(self.sizes)) if not os.path.isfile(shard_path(root, k))]
+        if missing:
+            raise DatasetError(f'{root}: incomplete, {len(missing)} of {len(self.sizes)} shards missing '
+                               f'(first: {os.path.basename(missing[0])}). Rerun the same collect.py '
+                               f'command to finish it.')
+        self.starts = np.cumsum([0] + self.sizes)
+        self.max_cached = max_cached_shards or len(self.sizes)
+        self._cache = {}
+
+    def __len__(self):
+        return int(self.starts[-1])
+
+    def shard(self, k):
+        """All arrays of shard k (decompressed, cached)."""
+        if k in self._cache:
+            self._cache[k] = self._cache.pop(k)            # most recently used last
+            return self._cache[k]
+        path = shard_path(self.root, k)
+        arrays = read_npz(path)
+        bad = [key for key in SAMPLE_KEYS if key not in arrays or len(arrays[key]) != self.sizes[k]]
+        if bad:
+            raise DatasetError(f'{path}: wrong contents (array {bad[0]!r} missing or of the wrong '
+                               f'length). Delete it and rerun the same collect.py command.')
+        while len(self._cache) >= self.max_cached:
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[k] = arrays
+        return arrays
+
+    def __getitem__(self, i):
+        if not -len(self) <= i < len(self):
+            raise IndexError(f'sample {i} out of range for {len(self)} samples in {self.root}')
+        i %= len(self)
+        k = int(np.searchsorted(self.starts, i, side='right') - 1)
+        arrays = self.shard(k)
+        return {key: arrays[key][i - self.starts[k]] for key in SAMPLE_KEYS}
+
+    def arrays(self, keys=tuple(SAMPLE_KEYS)):
+        """Stack `keys` over the whole dataset: dict of (N, ...) numpy arrays."""
+        parts = [self.shard(k) for k in range(len(self.sizes))]
+        return {key: np.concatenate([a[key] for a in parts]) for key in keys}
+
+    def stats(self):
+        """Totals of the per-shard collection counters (SHARD_STATS)."""
+        parts = [self.shard(k) for k in range(len(self.sizes))]
+        return {key: int(sum(a[key].sum() for a in parts)) for key in SHARD_STATS}

@@ -1,0 +1,456 @@
+"""The simulated pick-and-place cell of Sec. II / Fig. 1, in PyBullet.
+
+Two bins side by side (grasp bin on -x, place bin on +x), a fixed overhead
+camera above each, and a suction tool with a wrist camera looking along the
+suction axis. Grasp dynamics are not simulated (Sec. IV: "all surfaces of the
+objects are considered graspable"): a grasp attaches the object rigidly to the
+tool at the grasp point. There is no arm model.
+
+Frames and pixels (see also README "Conventions"):
+- world: metres, z up; the bin floors are at z = 0.
+- image pixels: (x, y) = (column, row), row 0 at the top; integer coordinates
+  are pixel centres. Overhead cameras look straight down with image x along
+  world +x and image y along world -y.
+- segmentation: per-episode object id (0, 1, ...), -1 for floor, bins, sky.
+
+Headless (p.DIRECT, TinyRenderer on the CPU) by default; `python sim.py --gui`
+opens a window and plays a few random grasps.
+"""
+import argparse
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+from PIL import Image
+
+# ----------------------------------------------------------------------------- constants
+BIN_INNER = (0.40, 0.30)           # metres, inner floor size (x, y); 4:3 like the images
+BIN_WALL_H = 0.08                  # metres
+BIN_WALL_T = 0.01                  # metres
+BIN_CENTRES = {'grasp': (-0.30, 0.0), 'place': (0.30, 0.0)}   # metres, world (x, y)
+BIN_COLOUR = (0.55, 0.55, 0.58, 1.0)
+
+CAM_HEIGHT = 0.75                  # metres above the bin floor
+CAM_VIEW = (0.44, 0.33)            # metres seen at the floor (x, y): bin plus a 2 cm rim
+CAM_NEAR, CAM_FAR = 0.3, 1.0       # metres
+
+WRIST_STAGING = (0.0, 0.60, 0.60)  # metres: where the held object is shown to the wrist camera
+WRIST_DIST = 0.20                  # metres from the camera to the suction point
+WRIST_FOV = 45.0                   # degrees
+WRIST_NEAR, WRIST_FAR = 0.05, WRIST_DIST + 0.15   # far plane cuts off the floor: sky behind
+
+# Note: the paper gives no object sizes; these are box edge lengths in metres.
+OBJ_DIMS_RANGE = ((0.04, 0.11), (0.04, 0.11), (0.02, 0.06))
+OBJ_MASS_RANGE = (0.05, 0.3)       # kg
+OBJ_FRICTION = 0.8
+OBJECTS_PER_DROP = 6               # Sec. IV
+
+SIM_DT = 1.0 / 120                 # seconds per physics step
+SOLVER_ITERATIONS = 30
+SETTLE_MAX_STEPS = 200             # steps of SIM_DT
+SETTLE_MIN_STEPS = 3
+SETTLE_CHECK_EVERY = 3
+REST_LIN, REST_ANG = 0.02, 0.3     # m/s, rad/s: "at rest" thresholds
+WORLD_REBUILD_EVERY = 50           # episodes between full rebuilds of the PyBullet world
+PLACE_CLEARANCE = 0.004            # metres between the object's bottom and the landing surface
+VISIBLE_DEPTH_TOL = 0.004          # metres of *linear* depth for the occlusion test
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """A textured box: edge lengths (metres), mass (kg), texture index into the pool."""
+    dims: tuple
+    mass: float
+    texture: int
+
+
+def random_object_spec(rng, n_textures):
+    dims = tuple(float(rng.uniform(lo, hi)) for lo, hi in OBJ_DIMS_RANGE)
+    return ObjectSpec(dims, float(rng.uniform(*OBJ_MASS_RANGE)), int(rng.integers(n_textures)))
+
+
+def random_light(rng):
+    """Light direction, colour and brightness, randomised for every image (Sec. IV).
+
+    Returns 9 floats: direction (3, unit, from the scene towards the light),
+    colour (3, RGB in [0.5, 1]), ambient, diffuse, specular coefficients.
+    """
+    az = rng.uniform(0, 2 * math.pi)
+    el = rng.uniform(math.radians(35), math.radians(90))
+    d = [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
+    colour = rng.uniform(0.5, 1.0, size=3)
+    amb, dif, spec = rng.uniform(0.35, 0.65), rng.uniform(0.25, 0.6), rng.uniform(0.0, 0.2)
+    return np.array(d + list(colour) + [amb, dif, spec], np.float32)
+
+
+@dataclass
+class View:
+    """One rendered image: rgb (H, W, 3) uint8, seg (H, W) int (object id or -1),
+    depth (H, W) float32 linear depth along the optical axis in metres,
+    light (9,) float32 as from random_light."""
+    rgb: np.ndarray
+    seg: np.ndarray
+    depth: np.ndarray
+    light: np.ndarray
+
+
+@dataclass
+class Held:
+    """An object attached to the tool: id, grasp point in the object frame
+    (metres), and the orientation it is held in (grasped face up)."""
+    oid: int
+    local_point: np.ndarray
+    orn: tuple
+
+
+def _quat_from_two_vectors(a, b):
+    """Smallest rotation (x, y, z, w) taking unit vector a onto unit vector b."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    c = np.cross(a, b)
+    d = float(np.dot(a, b))
+    if d < -1 + 1e-9:                        # opposite: rotate pi about any perpendicular axis
+        axis = np.cross(a, [1, 0, 0]) if abs(a[0]) < 0.9 else np.cross(a, [0, 1, 0])
+        axis /= np.linalg.norm(axis)
+        return (axis[0], axis[1], axis[2], 0.0)
+    q = np.array([c[0], c[1], c[2], 1 + d])
+    return tuple(q / np.linalg.norm(q))
+
+
+_BOX_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)  # (8, 3)
+_FOOTPRINT_GRID = np.array([[u, v] for v in (0, 0.5, 1) for u in (0, 0.5, 1)])                # (9, 2)
+
+
+class Camera:
+    """A pinhole camera with PyBullet view/projection matrices and exact
+    pixel <-> world conversions (column-major matrices as OpenGL)."""
+
+    def __init__(self, eye, target, up, fov_y, width, height, near, far, centre_on_pixel=False):
+        self.W, self.H, self.near, self.far = width, height, near, far
+        self.eye = np.asarray(eye, float)
+        self.view = p.computeViewMatrix(eye, target, up)
+        proj = np.array(p.computeProjectionMatrixFOV(fov_y, width / height, near, far)).reshape(4, 4).T
+        if centre_on_pixel:
+            # Shift the principal point by half a pixel so that the optical axis
+            # passes through the centre of pixel (W // 2, H // 2) for even sizes.
+            proj[0, 2] = -1.0 / width if width % 2 == 0 else 0.0
+            proj[1, 2] = 1.0 / height if height % 2 == 0 else 0.0
+        self.proj = tuple(proj.T.reshape(-1))
+        self.PV = proj @ np.array(self.view).reshape(4, 4).T          # (4, 4) world -> clip
+        self.PV_inv = np.linalg.inv(self.PV)
+
+    def render(self, light):
+        _, _, rgba, zbuf, seg = p.getCameraImage(
+            self.W, self.H, self.view, self.proj, renderer=p.ER_TINY_RENDERER, shadow=0,
+            lightDirection=light[0:3].tolist(), lightColor=light[3:6].tolist(),
+            lightAmbientCoeff=float(light[6]), lightDiffuseCoeff=float(light[7]),
+            lightSpecularCoeff=float(light[8]))
+        rgb = np.asarray(rgba, np.uint8).reshape(self.H, self.W, 4)[..., :3].copy()
+        zbuf = np.asarray(zbuf, np.float32).reshape(self.H, self.W)
+        depth = self.far * self.near / (self.far - (self.far - self.near) * zbuf)   # metres, linear
+        return rgb, np.asarray(seg, np.int64).reshape(self.H, self.W), depth.astype(np.float32)
+
+    def project(self, pts):
+        """World points (..., 3) -> pixel coords (..., 2) float (x, y) and linear depth (...)."""
+        pts = np.asarray(pts, float)
+        h = np.concatenate([pts, np.ones(pts.shape[:-1] + (1,))], -1) @ self.PV.T   # (..., 4)
+        ndc = h[..., :3] / h[..., 3:4]
+        x = (ndc[..., 0] + 1) / 2 * self.W - 0.5
+        y = (1 - ndc[..., 1]) / 2 * self.H - 0.5
+        return np.stack([x, y], -1), h[..., 3]          # clip w = linear depth for a perspective camera
+
+    def back_project(self, xy, depth):
+        """Pixel (x, y) (..., 2) with linear depth (...) in metres -> world points (..., 3)."""
+        xy, depth = np.asarray(xy, float), np.asarray(depth, float)
+        zbuf = (self.far - self.far * self.near / depth) / (self.far - self.near)
+        ndc = np.stack([2 * (xy[..., 0] + 0.5) / self.W - 1, 1 - 2 * (xy[..., 1] + 0.5) / self.H,
+                        2 * zbuf - 1, np.ones_like(depth)], -1)
+        w = ndc @ self.PV_inv.T
+        return w[..., :3] / w[..., 3:4]
+
+
+def bin_image_shape(image_size):
+    """(W, H) of a bin image whose long edge is image_size px (4:3, like the bins)."""
+    return image_size, int(round(image_size * CAM_VIEW[1] / CAM_VIEW[0]))
+
+
+class Cell:
+    """The cell: bins, cameras, objects, and the suction tool's operations.
+
+    `textures` is a list of (S, S, 3) uint8 images (the split's pool); an
+    ObjectSpec's `texture` indexes it.
+    """
+
+    def __init__(self, textures, image_size=128, wrist_size=64, gui=False):
+        self.client = p.connect(p.GUI if gui else p.DIRECT)
+        self.gui = gui
+        self.textures = list(textures)
+        self._tex_dir = tempfile.mkdtemp(prefix='cell_textures_')
+        self._tex_files = []
+        for i, img in enumerate(self.textures):
+            path = os.path.join(self._tex_dir, f'{i}.png')
+            Image.fromarray(np.asarray(img, np.uint8)).save(path)
+            self._tex_files.append(path)
+        W, H = bin_image_shape(image_size)
+        fov_y = math.degrees(2 * math.atan(CAM_VIEW[1] / 2 / CAM_HEIGHT))
+        self.cams = {}
+        for name, (cx, cy) in BIN_CENTRES.items():
+            self.cams[name] = Camera((cx, cy, CAM_HEIGHT), (cx, cy, 0.0), (0, 1, 0), fov_y, W, H,
+                                     CAM_NEAR, CAM_FAR)
+        sx, sy, sz = WRIST_STAGING
+        self.wrist_cam = Camera((sx, sy, sz + WRIST_DIST), (sx, sy, sz), (0, 1, 0), WRIST_FOV,
+                                wrist_size, wrist_size, WRIST_NEAR, WRIST_FAR, centre_on_pixel=True)
+        self.wrist_px = (wrist_size // 2, wrist_size // 2)     # the suction point (x, y)_w
+        self.rebuild()
+
+    # ------------------------------------------------------------------ world
+    def rebuild(self):
+        """Floor, the two bins and every texture of the pool (once per Cell)."""
+        p.resetSimulation(physicsClientId=self.client)
+        p.setGravity(0, 0, -9.81)
+        p.setPhysicsEngineParameter(fixedTimeStep=SIM_DT, numSolverIterations=SOLVER_ITERATIONS)
+        self.static_uids = []
+        # The floor has no visual: each bin's slab covers its camera's whole view,
+        # which saves TinyRenderer a full-image pass per image.
+        self.static_uids.append(p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE), -1, [0, 0, -0.03]))
+        bx, by = BIN_INNER[0] / 2, BIN_INNER[1] / 2
+        t, h = BIN_WALL_T, BIN_WALL_H
+        sx, sy = CAM_VIEW[0] / 2 + 0.03, CAM_VIEW[1] / 2 + 0.03
+        for cx, cy in BIN_CENTRES.values():
+            parts = [((sx, sy, 0.015), (0, 0, -0.015)),                          # floor slab, top at z = 0
+                     ((t / 2, by + t, h / 2), (-bx - t / 2, 0, h / 2)),          # walls
+                     ((t / 2, by + t, h / 2), (bx + t / 2, 0, h / 2)),
+                     ((bx, t / 2, h / 2), (0, -by - t / 2, h / 2)),
+                     ((bx, t / 2, h / 2), (0, by + t / 2, h / 2))]
+            for half, off in parts:
+                c = p.createCollisionShape(p.GEOM_BOX, halfExtents=half)
+                v = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=BIN_COLOUR)
+                uid = p.createMultiBody(0, c, v, [cx + off[0], cy + off[1], off[2]])
+                p.changeDynamics(uid, -1, lateralFriction=OBJ_FRICTION)
+                self.static_uids.append(uid)
+        self._tex_ids = [p.loadTexture(f) for f in self._tex_files]
+        self.objects, self.specs, self._lut, self._episodes = {}, {}, None, 0
+
+    def reset(self):
+        """Start an episode: empty bins, object ids restart at 0. The world is
+        rebuilt from scratch every WORLD_REBUILD_EVERY resets, so that whatever
+        PyBullet keeps of removed bodies cannot pile up."""
+        for oid in list(self.objects):
+            self.remove_object(oid)
+        self.specs, self._lut = {}, None
+        self._episodes += 1
+        if self._episodes > WORLD_REBUILD_EVERY:
+            self.rebuild()
+            self._episodes = 1
+
+    def add_object(self, spec, pos, orn=(0, 0, 0, 1)):
+        """Spawn a textured box; returns its per-episode object id."""
+        half = [d / 2 for d in spec.dims]
+        c = p.createCollisionShape(p.GEOM_BOX, halfExtents=half)
+        v = p.createVisualShape(p.GEOM_BOX, halfExtents=half)
+        uid = p.createMultiBody(spec.mass, c, v, pos, orn)
+        p.changeDynamics(uid, -1, lateralFriction=OBJ_FRICTION)
+        p.changeVisualShape(uid, -1, textureUniqueId=self._tex_ids[spec.texture], rgbaColor=[1, 1, 1, 1])
+        oid = len(self.specs)
+        self.objects[oid], self.specs[oid] = uid, spec
+        self._lut = None
+        return oid
+
+    def remove_object(self, oid):
+        p.removeBody(self.objects.pop(oid))
+        self._lut = None
+
+    def pose(self, oid):
+        pos, orn = p.getBasePositionAndOrientation(self.objects[oid])
+        return np.array(pos), orn
+
+    def set_pose(self, oid, pos, orn):
+        uid = self.objects[oid]
+        p.resetBasePositionAndOrientation(uid, list(pos), list(orn))
+        p.resetBaseVelocity(uid, [0, 0, 0], [0, 0, 0])
+
+    def to_world(self, oid, local_point):
+        pos, orn = self.pose(oid)
+        R = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        return pos + R @ np.asarray(local_point)
+
+    def in_bin(self, oid, which):
+        """Is the object's centre over the inner floor of `which` bin?"""
+        pos, _ = self.pose(oid)
+        cx, cy = BIN_CENTRES[which]
+        return (abs(pos[0] - cx) < BIN_INNER[0] / 2 and abs(pos[1] - cy) < BIN_INNER[1] / 2
+                and -0.01 < pos[2] < 0.5)
+
+    def objects_in(self, which):
+        return [oid for oid in self.objects if self.in_bin(oid, which)]
+
+    def remove_escaped(self):
+        """Remove objects that are in neither bin (fell out). Leftover bodies
+        make physics grow without bound over many episodes. Returns their ids."""
+        gone = [oid for oid in self.objects if not (self.in_bin(oid, 'grasp') or self.in_bin(oid, 'place'))]
+        for oid in gone:
+            self.remove_object(oid)
+        return gone
+
+    def settle(self, max_steps=SETTLE_MAX_STEPS):
+        """Step physics until every object is at rest (or max_steps). Returns steps taken."""
+        uids = list(self.objects.values())
+        for step in range(1, max_steps + 1):
+            p.stepSimulation()
+            if step >= SETTLE_MIN_STEPS and step % SETTLE_CHECK_EVERY == 0:
+                if all(math.hypot(*lin) < REST_LIN and math.hypot(*ang) < REST_ANG
+                       for lin, ang in (p.getBaseVelocity(u) for u in uids)):
+                    return step
+        return max_steps
+
+    def drop_objects(self, specs, rng, which='grasp'):
+        """Drop boxes at random poses into a bin and let them settle (Sec. IV)."""
+        cx, cy = BIN_CENTRES[which]
+        ids = []
+        for i, spec in enumerate(specs):
+            pos = [cx + rng.uniform(-0.13, 0.13), cy + rng.uniform(-0.08, 0.08), 0.07 + 0.09 * i]
+            q = rng.normal(size=4)
+            ids.append(self.add_object(spec, pos, tuple(q / np.linalg.norm(q))))
+        steps = self.settle()
+        self.remove_escaped()
+        return [i for i in ids if i in self.objects], steps
+
+    # ------------------------------------------------------------------ cameras
+    def _seg_to_ids(self, seg):
+        if self._lut is None:
+            n = max([0] + list(self.objects.values()) + self.static_uids) + 2
+            self._lut = np.full(n, -1, np.int64)
+            for oid, uid in self.objects.items():
+                self._lut[uid] = oid
+        out = np.full(seg.shape, -1, np.int8)
+        ok = (seg >= 0) & (seg < len(self._lut))
+        out[ok] = self._lut[seg[ok]]
+        return out
+
+    def _render(self, cam, rng):
+        light = random_light(rng)
+        rgb, seg, depth = cam.render(light)
+        return View(rgb, self._seg_to_ids(seg), depth, light)
+
+    def render_bin(self, which, rng):
+        """Overhead image of a bin: I_grasp or I_place."""
+        return self._render(self.cams[which], rng)
+
+    def pixel_to_world(self, which, view, xy):
+        """The 3D surface point seen at integer pixel (x, y) of a bin view."""
+        x, y = int(xy[0]), int(xy[1])
+        return self.cams[which].back_project(np.array([x, y], float), view.depth[y, x])
+
+    def point_visible(self, which, view, oid, world_point):
+        """Project a world point into a bin view. Returns (pixel (x, y) int, visible):
+        visible iff inside the image, the segmentation there is `oid`, and the
+        linear depth there matches the point's within VISIBLE_DEPTH_TOL."""
+        xy, d = self.cams[which].project(world_point)
+        px = (int(round(xy[0])), int(round(xy[1])))
+        cam = self.cams[which]
+        if not (0 <= px[0] < cam.W and 0 <= px[1] < cam.H):
+            return px, False
+        ok = view.seg[px[1], px[0]] == oid and abs(view.depth[px[1], px[0]] - d) < VISIBLE_DEPTH_TOL
+        return px, bool(ok)
+
+    # ------------------------------------------------------------------ tool
+    def grasp(self, oid, world_point, seen_from='grasp'):
+        """Suction at a surface point: the tool approaches along the face normal,
+        and the object is held with that face up (normal along +z, the tool axis).
+        The face is the one the point lies on among those facing the camera of
+        bin `seen_from` (this resolves points on an edge)."""
+        pos, orn = self.pose(oid)
+        R = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        local = R.T @ (np.asarray(world_point) - pos)
+        half = np.array(self.specs[oid].dims) / 2
+        to_eye = R.T @ (self.cams[seen_from].eye - np.asarray(world_point))   # object frame
+        faces = np.concatenate([np.eye(3), -np.eye(3)])            # (6, 3) outward normals
+        score = faces @ (local / half) - 10.0 * (faces @ to_eye <= 0)  # on the face, and facing the eye
+        n_local = faces[int(np.argmax(score))]
+        align = _quat_from_two_vectors(R @ n_local, [0, 0, 1])
+        _, held_orn = p.multiplyTransforms([0, 0, 0], align, [0, 0, 0], orn)
+        return Held(oid, local, tuple(held_orn))
+
+    def _pos_for(self, held, world_point):
+        """Object position that puts the held grasp point at `world_point`."""
+        R = np.array(p.getMatrixFromQuaternion(held.orn)).reshape(3, 3)
+        return np.asarray(world_point, float) - R @ held.local_point
+
+    def render_wrist(self, held, rng):
+        """Move the held object clear of the bins and take I_wrist; the suction
+        point is the centre pixel (x, y)_w."""
+        self.set_pose(held.oid, self._pos_for(held, WRIST_STAGING), held.orn)
+        return self._render(self.wrist_cam, rng)
+
+    def footprint(self, held, xys):
+        """Surface heights (metres) under the held object's footprint if its grasp
+        point were above each world (x, y) of `xys` (C, 2): a 3x3 grid of downward
+        ray tests per candidate, all in one batch. Returns heights (C, 9) and the
+        height of the object's lowest corner relative to its grasp point."""
+        R = np.array(p.getMatrixFromQuaternion(held.orn)).reshape(3, 3)
+        half = np.array(self.specs[held.oid].dims) / 2
+        rel = (_BOX_CORNERS * half - held.local_point) @ R.T   # (8, 3) corners relative to the grasp point
+        lo, hi = rel[:, :2].min(0) * 0.85, rel[:, :2].max(0) * 0.85
+        grid = lo + _FOOTPRINT_GRID * (hi - lo)                 # (9, 2) metres, relative
+        pts = (np.asarray(xys, float)[:, None, :] + grid).reshape(-1, 2)    # (C * 9, 2)
+        top, bottom = 0.6, -0.02
+        hits = p.rayTestBatch(np.c_[pts, np.full(len(pts), top)].tolist(),
+                              np.c_[pts, np.full(len(pts), bottom)].tolist())
+        frac = np.array([h[2] if h[0] >= 0 else 1.0 for h in hits])
+        heights = np.maximum(top - (top - bottom) * frac, 0.0)  # no hit: the floor level
+        return heights.reshape(len(xys), 9), rel[:, 2].min()
+
+    def place(self, held, xy, settle=True):
+        """Lower the held object so its grasp point lands over world (x, y), just
+        clear of the highest surface under it, release, and let it settle."""
+        heights, bottom = self.footprint(held, [xy])
+        z = heights.max() + PLACE_CLEARANCE - bottom
+        self.set_pose(held.oid, self._pos_for(held, [xy[0], xy[1], z]), held.orn)
+        return self.settle() if settle else 0
+
+    def random_place_xy(self, rng, which='place', margin=0.03):
+        cx, cy = BIN_CENTRES[which]
+        return (cx + rng.uniform(-BIN_INNER[0] / 2 + margin, BIN_INNER[0] / 2 - margin),
+                cy + rng.uniform(-BIN_INNER[1] / 2 + margin, BIN_INNER[1] / 2 - margin))
+
+    def close(self):
+        if p.isConnected(self.client):
+            p.disconnect(self.client)
+        shutil.rmtree(self._tex_dir, ignore_errors=True)
+
+
+def main():
+    ap = argparse.ArgumentParser(description='Watch the cell: drop boxes and move them with random grasps.')
+    ap.add_argument('--gui', action='store_true', help='open a PyBullet window (default: headless, p.DIRECT)')
+    ap.add_argument('--seed', type=int, default=0, help='episode seed (default: 0)')
+    ap.add_argument('--image-size', type=int, default=256, help='bin image long edge in px (default: 256)')
+    ap.add_argument('--out', default='cell.png', help='headless: write the views here (default: cell.png)')
+    args = ap.parse_args()
+    import textures
+    pool = textures.texture_pool('train', 10)
+    cell = Cell([textures.load_texture(r) for r in pool], args.image_size, 128, gui=args.gui)
+    rng = np.random.default_rng(args.seed)
+    cell.drop_objects([random_object_spec(rng, len(pool)) for _ in range(OBJECTS_PER_DROP)], rng)
+    views = [cell.render_bin('grasp', rng).rgb]
+    for oid in list(cell.objects_in('grasp'))[:3]:
+        pos, _ = cell.pose(oid)
+        held = cell.grasp(oid, pos)
+        views.append(cell.render_wrist(held, rng).rgb)
+        cell.place(held, cell.random_place_xy(rng))
+        if args.gui:
+            import time
+            time.sleep(1.0)
+    views.append(cell.render_bin('place', rng).rgb)
+    if not args.gui:
+        h = max(v.shape[0] for v in views)
+        sheet = np.concatenate([np.pad(v, ((0, h - v.shape[0]), (0, 4), (0, 0))) for v in views], 1)
+        Image.fromarray(sheet).save(args.out)
+        print(f'wrote {args.out}')
+    cell.close()
+
+
+if __name__ == '__main__':
+    main()
