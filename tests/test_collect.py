@@ -1,0 +1,160 @@
+"""The cell and its data: invariants of collected samples, determinism across
+worker counts, resume after SIGKILL, and clear errors on bad files."""
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import collect
+import dataset
+from dataset import DatasetError, GraspDataset
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SMALL = ['--image-size', '64', '--wrist-size', '32', '--shard-size', '10', '--quiet']
+
+
+def run_collect(out, split, grasps, seed=0, workers=1, extra=()):
+    args = ['--out', str(out), '--split', split, '--textures', '10', '--grasps', str(grasps),
+            '--seed', str(seed), '--workers', str(workers)] + SMALL + list(extra)
+    collect.main(args)
+    return GraspDataset(str(out))
+
+
+def digest(folder):
+    names = sorted(f for f in os.listdir(folder) if f.startswith('shard_'))
+    return {n: hashlib.sha256(open(os.path.join(folder, n), 'rb').read()).hexdigest() for n in names}
+
+
+@pytest.fixture(scope='module')
+def splits(tmp_path_factory):
+    base = tmp_path_factory.mktemp('splits')
+    return {s: run_collect(base / s, s, 24, seed=3) for s in collect.SPLITS}
+
+
+@pytest.mark.parametrize('split', collect.SPLITS)
+def test_pixels_land_on_the_moved_object(splits, split):
+    ds = splits[split]
+    assert len(ds) == 24
+    H, W = ds[0]['grasp_seg'].shape
+    for i in range(len(ds)):
+        s = ds[i]
+        oid = int(s['object_id'])
+        (gx, gy), (px, py), (wx, wy) = s['grasp_px'], s['place_px'], s['wrist_px']
+        assert s['grasp_seg'][gy, gx] == oid
+        assert s['place_seg'][py, px] == oid
+        assert s['wrist_seg'][wy, wx] == oid
+        h, w = s['wrist_seg'].shape
+        assert (wx, wy) == (w // 2, h // 2)
+        assert s['grasp_rgb'].shape == (H, W, 3) and s['grasp_rgb'].dtype == np.uint8
+        assert s['wrist_rgb'].shape == (32, 32, 3)
+        assert (s['grasp_seg'] == -1).any() and s['light'].shape == (3, 9)
+    assert ds.meta['split'] == split and ds.meta['image_size'] == 64
+
+
+def test_samples_move_objects_between_bins(splits):
+    """The moved object is gone from the next I_grasp of its episode, and placed
+    objects accumulate in the place bin within an episode."""
+    ds = splits['train']
+    pairs = [(ds[i], ds[i + 1]) for i in range(len(ds) - 1)
+             if ds[i]['episode_seed'] == ds[i + 1]['episode_seed'] and ds[i + 1]['step'] == ds[i]['step'] + 1]
+    assert len(pairs) >= 5
+    for a, b in pairs:
+        assert not (b['grasp_seg'] == a['object_id']).any()
+    crowded = [len(set(np.unique(b['place_seg'])) - {-1}) >= 2 for _, b in pairs]
+    assert np.mean(crowded) > 0.8
+
+
+def test_texture_pools_per_split(splits):
+    train, seen, unseen = (splits[s].meta['texture_pool'] for s in ('train', 'val_seen', 'val_unseen'))
+    assert splits['val_train'].meta['texture_pool'] == train
+    assert not {tuple(r) for r in train} & {tuple(r) for r in seen + unseen}
+    import textures
+    assert {r[0] for r in unseen} <= set(textures.HELDOUT_CLASSES)
+    assert {r[0] for r in seen} <= set(textures.TRAIN_CLASSES)
+
+
+def test_episode_seeds_never_collide_across_splits(splits):
+    seeds = {s: set(splits[s].arrays(['episode_seed'])['episode_seed'].tolist()) for s in collect.SPLITS}
+    for a in collect.SPLITS:
+        for b in collect.SPLITS:
+            if a < b:
+                assert not seeds[a] & seeds[b]
+    # the encoding itself is injective over its documented ranges
+    assert len({collect.episode_seed(s, seed, k, e) for s in collect.SPLITS for seed in (0, 1, 999999)
+                for k in (0, 1, 99999) for e in (0, 1, 9999)}) == 4 * 3 * 3 * 3
+
+
+def test_one_and_two_workers_write_identical_bytes(tmp_path):
+    run_collect(tmp_path / 'w1', 'train', 30, seed=5, workers=1)
+    run_collect(tmp_path / 'w2', 'train', 30, seed=5, workers=2)
+    d1, d2 = digest(tmp_path / 'w1'), digest(tmp_path / 'w2')
+    assert len(d1) == 3 and d1 == d2
+
+
+def test_sigkill_then_rerun_equals_uninterrupted(tmp_path):
+    cmd = [sys.executable, os.path.join(ROOT, 'collect.py'), '--split', 'val_seen', '--grasps', '60',
+           '--seed', '9', '--workers', '1'] + SMALL
+    ref = tmp_path / 'ref'
+    subprocess.run(cmd + ['--out', str(ref)], check=True, cwd=ROOT, capture_output=True)
+    out = tmp_path / 'killed'
+    proc = subprocess.Popen(cmd + ['--out', str(out)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / 'shard_00001.npz').exists():
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)                  # the worker too
+    proc.wait()
+    n_before = len([f for f in os.listdir(out) if f.startswith('shard_')])
+    assert 2 <= n_before < 6, 'the kill should land mid-run'
+    subprocess.run(cmd + ['--out', str(out)], check=True, cwd=ROOT, capture_output=True)
+    assert digest(out) == digest(ref)
+    assert not [f for f in os.listdir(out) if f.startswith('.')], 'temp files left behind'
+    assert len(GraspDataset(str(out))) == 60
+
+
+def test_rerun_with_another_config_is_refused(tmp_path):
+    run_collect(tmp_path / 'd', 'train', 10, seed=1)
+    with pytest.raises(SystemExit, match='another config.*seed'):
+        run_collect(tmp_path / 'd', 'train', 10, seed=2)
+
+
+def test_truncated_file_is_reported_by_name(tmp_path):
+    run_collect(tmp_path / 'd', 'train', 20, seed=1)
+    path = dataset.shard_path(str(tmp_path / 'd'), 1)
+    data = open(path, 'rb').read()
+    open(path, 'wb').write(data[:len(data) // 2])
+    ds = GraspDataset(str(tmp_path / 'd'))
+    ds[0]                                               # shard 0 is fine
+    with pytest.raises(DatasetError, match='shard_00001.npz'):
+        ds[15]
+    os.unlink(path)
+    with pytest.raises(DatasetError, match='incomplete.*shard_00001.npz'):
+        GraspDataset(str(tmp_path / 'd'))
+
+
+def test_format_reads_without_pickle_and_works_with_a_dataloader(splits):
+    ds = splits['val_unseen']
+    with np.load(dataset.shard_path(ds.root, 0), allow_pickle=False) as z:
+        assert set(dataset.SAMPLE_KEYS) <= set(z.files)
+    import torch
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))
+    assert batch['grasp_rgb'].shape == (4, 48, 64, 3)
+
+
+def test_texture_dir_collects_with_a_fake_dtd(tmp_path):
+    from PIL import Image
+    import textures
+    rng = np.random.default_rng(0)
+    for cls in textures.TRAIN_CLASSES + textures.HELDOUT_CLASSES:
+        d = tmp_path / 'dtd' / 'images' / cls
+        d.mkdir(parents=True)
+        for k in range(14):
+            Image.fromarray(rng.integers(0, 255, (40, 50, 3), dtype=np.uint8)).save(d / f'{cls}_{k:04d}.jpg')
+    ds = run_collect(tmp_path / 'd', 'train', 10, extra=['--texture-dir', str(tmp_path / 'dtd')])
+    assert all(r[0] in textures.TRAIN_CLASSES and str(r[1]).endswith('.jpg') for r in ds.meta['texture_pool'])
+    assert len(ds) == 10
