@@ -50,7 +50,7 @@ OBJ_FRICTION = 0.8
 OBJECTS_PER_DROP = 6               # Sec. IV
 
 SIM_DT = 1.0 / 120                 # seconds per physics step
-SOLVER_ITERATIONS = 30
+SOLVER_ITERATIONS = 10
 SETTLE_MAX_STEPS = 200             # steps of SIM_DT
 SETTLE_MIN_STEPS = 3
 SETTLE_CHECK_EVERY = 3
