@@ -2,19 +2,25 @@
 
 Stages, each resumable (a rerun skips what is finished):
   1. collect the six datasets of Table 1 (train and val_train for 10 and 50
-     textures, val_seen, val_unseen)
-  2. train the 12 variants of Table 1
-  3. offline evaluation, Table 1 and its figures
-  4. the kitting demo and its figure
+     textures, val_seen, val_unseen)                        -> ROOT/data/<name>
+  2. train the 12 variants of Table 1 (the full method over more seeds)
+                                                            -> ROOT/runs/tex<T>_<variant>_s<seed>
+  3. offline evaluation (Sec. IV-A), Table 1 and its figures -> ROOT/results/table1.*
+  4. the kitting demo and its figure                         -> ROOT/results/kitting
 
 Stages whose scripts have not landed yet are reported as such, never faked.
+Training and evaluation run as subprocesses (--jobs at a time, their logs in
+ROOT/logs/); a killed run is continued with train.py --resume.
 """
 import argparse
 import os
+import shutil
+import subprocess
 import sys
 import time
 
 import collect
+import table1
 
 # Datasets of Table 1: name -> (split, training textures, seed). Seeds differ per dataset.
 DATASETS = {
@@ -30,6 +36,21 @@ SIZES = {
     'paper': (collect.PRESETS['paper']['train_grasps'], collect.PRESETS['paper']['val_grasps'],
               collect.PRESETS['paper']['image_size'], collect.PRESETS['paper']['wrist_size']),
 }
+# Per-preset training of the 12 runs. steps: optimiser steps per run (None: train.py's preset);
+# seeds: seeds of every row; full_seeds: seeds of the full method's rows (Full + Gamma + G:P);
+# jobs: runs at a time; precision: train.py --precision (None: train.py's default).
+# Note: on this laptop's CPU (AMD EPYC, AVX2, no AVX512-BF16/AMX) bf16 autocast measured 4.6x
+# slower than fp32 for a 3x3 conv and 8x slower for a training step of the quick model, so the
+# CPU presets train in fp32; the paper preset (a GPU) keeps train.py's bf16.
+# Note: two 1-thread processes instead of one 2-thread process: on 2 shared cores a 2-thread
+# step of the tiny model measured 25x slower than a 1-thread one (OpenMP threads waiting on
+# each other), and the runs are independent.
+TRAIN = {
+    'smoke': dict(steps=8, seeds=1, full_seeds=2, jobs=2, precision='fp32', episodes=1),
+    'quick': dict(steps=600, seeds=1, full_seeds=3, jobs=2, precision='fp32', episodes=None),
+    'paper': dict(steps=None, seeds=1, full_seeds=3, jobs=1, precision=None, episodes=None),
+}
+PY = sys.executable
 
 
 def stage_collect(args, root):
@@ -42,6 +63,141 @@ def stage_collect(args, root):
                       '--preset', 'paper' if args.preset == 'paper' else 'quick'])
 
 
+# ----------------------------------------------------------------------------- subprocess jobs
+
+def run_jobs(jobs, parallel, label):
+    """Run jobs [(name, argv, log path)] with up to `parallel` at a time; one progress line per job.
+
+    Every job runs to its end; a failed one is reported with its log's tail and
+    the stage stops with an error after the others finished.
+    """
+    todo, running, failed, done, t0 = list(jobs), {}, [], 0, time.time()
+    while todo or running:
+        while todo and len(running) < parallel:
+            name, argv, log = todo.pop(0)
+            os.makedirs(os.path.dirname(log), exist_ok=True)
+            f = open(log, 'w')
+            running[name] = (subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT), f, log, time.time())
+        time.sleep(0.2)
+        for name in [n for n, (proc, *_) in running.items() if proc.poll() is not None]:
+            proc, f, log, ts = running.pop(name)
+            f.close()
+            done += 1
+            ok = proc.returncode == 0
+            print(f'   [{label} {done}/{len(jobs)}] {name} {"done" if ok else "FAILED"} in {time.time() - ts:.0f} s '
+                  f'(stage {(time.time() - t0) / 60:.1f} min)', flush=True)
+            if not ok:
+                failed.append(name)
+                print(''.join(open(log).readlines()[-15:]), file=sys.stderr)
+    if failed:
+        raise SystemExit(f'{label}: {len(failed)} job(s) failed: {failed} (logs in {os.path.dirname(jobs[0][2])})')
+
+
+def ckpt_step(run_dir):
+    """Step of a run's checkpoint, or None when it has none."""
+    path = os.path.join(run_dir, 'ckpt.pt')
+    if not os.path.exists(path):
+        return None
+    import torch
+    return int(torch.load(path, map_location='cpu', weights_only=True)['step'])
+
+
+def planned_runs(preset, seeds=None, full_seeds=None):
+    """[(textures, variant, seed)] of Table 1: every row over `seeds`, the full method over `full_seeds`."""
+    t = TRAIN[preset]
+    seeds = t['seeds'] if seeds is None else seeds
+    full_seeds = max(seeds, t['full_seeds'] if full_seeds is None else full_seeds)
+    return [(T, v, s) for T in table1.TEXTURES for v in table1.VARIANTS
+            for s in range(full_seeds if v == table1.FULL_METHOD else seeds)]
+
+
+def train_steps(args):
+    """Steps each run trains for: --steps, else the preset's, else train.py's own preset default."""
+    if args.steps:
+        return args.steps
+    if TRAIN[args.preset]['steps']:
+        return TRAIN[args.preset]['steps']
+    import train
+    return train.PRESETS[args.preset]['steps']
+
+
+def stage_train(args, root, runs):
+    t = TRAIN[args.preset]
+    steps = train_steps(args)
+    threads = max(1, (os.cpu_count() or 1) // args.jobs)
+    jobs, n_done = [], 0
+    for T, v, seed in runs:
+        name = table1.run_name(T, v, seed)
+        out = os.path.join(root, 'runs', name)
+        step = ckpt_step(out)
+        if step is not None and step >= steps:
+            n_done += 1
+            continue
+        argv = [PY, 'train.py', '--data', os.path.join(root, 'data', f'train{T}'), '--out', out,
+                '--preset', args.preset, '--steps', str(steps), '--seed', str(seed),
+                '--negatives', table1.negatives_flag(v),
+                '--grasp-place' if table1.VARIANTS[v][2] else '--no-grasp-place',
+                '--threads', str(threads), '--quiet']
+        if t['precision']:
+            argv += ['--precision', t['precision']]
+        if step is not None:
+            argv.append('--resume')
+        jobs.append((name, argv, os.path.join(root, 'logs', name + '.train.log')))
+    print(f'   {len(runs)} runs of {steps} steps: {n_done} finished, {len(jobs)} to train, {args.jobs} at a time',
+          flush=True)
+    if jobs:
+        run_jobs(jobs, args.jobs, 'train')
+
+
+def eval_current(run_dir):
+    """True when the run's offline_eval.json is of its current checkpoint."""
+    path = os.path.join(run_dir, 'offline_eval.json')
+    return os.path.exists(path) and os.path.getmtime(path) >= os.path.getmtime(os.path.join(run_dir, 'ckpt.pt'))
+
+
+def stage_eval(args, root, runs):
+    data = os.path.join(root, 'data')
+    results = os.path.join(root, 'results')
+    threads = max(1, (os.cpu_count() or 1) // args.jobs)
+    jobs, n_done = [], 0
+    for T, v, seed in runs:
+        name = table1.run_name(T, v, seed)
+        out = os.path.join(root, 'runs', name)
+        if eval_current(out):
+            n_done += 1
+            continue
+        argv = [PY, 'offline_eval.py', '--run', out, '--data', data, '--threads', str(threads)]
+        # figures only for seed 0 of each row: they are diagnostics, and the seeds' plots look alike
+        if seed:
+            argv.append('--no-figures')
+        jobs.append((name, argv, os.path.join(root, 'logs', name + '.eval.log')))
+    print(f'   {len(runs)} runs: {n_done} evaluated, {len(jobs)} to evaluate', flush=True)
+    if jobs:
+        run_jobs(jobs, args.jobs, 'eval')
+    rows, chance = table1.build(os.path.join(root, 'runs'), results)
+    for T in table1.TEXTURES:   # the full method's diagnostics, next to the table
+        best = os.path.join(root, 'runs', table1.run_name(T, table1.FULL_METHOD, 0))
+        for src, dst in ((f'heatmaps_val_unseen.png', f'heatmaps_tex{T}_val_unseen.png'), ('pca.png', f'pca_tex{T}.png')):
+            if os.path.exists(os.path.join(best, src)):
+                shutil.copyfile(os.path.join(best, src), os.path.join(results, dst))
+    print(table1.to_markdown(rows, chance), flush=True)
+
+
+def stage_kitting(args, root):
+    run = os.path.join(root, 'runs', table1.run_name(50, table1.FULL_METHOD, 0))
+    out = os.path.join(root, 'results', 'kitting')
+    done = os.path.join(out, 'kitting.json')
+    if os.path.exists(done) and os.path.getmtime(done) >= os.path.getmtime(os.path.join(run, 'ckpt.pt')):
+        print(f'   {done} is up to date; skipped', flush=True)
+        return
+    argv = [PY, 'kitting_demo.py', '--run', run, '--out', out, '--quiet']
+    if TRAIN[args.preset]['episodes']:
+        argv += ['--episodes', str(TRAIN[args.preset]['episodes'])]
+    run_jobs([('kitting', argv, os.path.join(root, 'logs', 'kitting.log'))], 1, 'kitting')
+
+
+# ----------------------------------------------------------------------------- main
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--preset', choices=sorted(SIZES), default='quick',
@@ -50,19 +206,44 @@ def main(argv=None):
     ap.add_argument('--root', default=None, help='where data/, runs/ and results/ go (default: runs/<preset>)')
     ap.add_argument('--workers', type=int, default=os.cpu_count() or 1,
                     help='collection worker processes (default: CPU count)')
+    ap.add_argument('--seeds', type=int, default=None,
+                    help='seeds of every row of Table 1 (default: smoke 1, quick 1, paper 1)')
+    ap.add_argument('--full-seeds', type=int, default=None,
+                    help='seeds of the full method\'s rows, at least --seeds (default: smoke 2, quick 3, paper 3)')
+    ap.add_argument('--steps', type=int, default=None,
+                    help='training steps per run (default: smoke 8, quick 600, paper: train.py\'s 40000)')
+    ap.add_argument('--jobs', type=int, default=None,
+                    help='training / evaluation processes at a time (default: smoke 2, quick 2, paper 1)')
     args = ap.parse_args(argv)
+    args.jobs = args.jobs or TRAIN[args.preset]['jobs']
     root = args.root or os.path.join('runs', args.preset)
-    times = {}
-    t0 = time.time()
-    print(f'== 1/4 collect the six datasets of Table 1 into {root}/data', flush=True)
-    stage_collect(args, root)
-    times['collect'] = time.time() - t0
-    missing = [s for s in ('train.py', 'offline_eval.py', 'kitting_demo.py') if not os.path.exists(s)]
-    for script in missing:
-        print(f'== {script}: not built yet; its stage is skipped (no result is produced for it)')
+    runs = planned_runs(args.preset, args.seeds, args.full_seeds)
+    times, t_all = {}, time.time()
+
+    def stage(key, title, fn):
+        t = time.time()
+        print(f'== {title}', flush=True)
+        fn()
+        times[key] = time.time() - t
+        print(f'== {key}: {times[key] / 60:.1f} min', flush=True)
+
+    stage('collect', f'1/4 collect the six datasets of Table 1 into {root}/data', lambda: stage_collect(args, root))
+    stage('train', f'2/4 train the 12 variants of Table 1 into {root}/runs', lambda: stage_train(args, root, runs))
+    stage('eval', f'3/4 offline evaluation and Table 1 into {root}/results', lambda: stage_eval(args, root, runs))
+    if os.path.exists('kitting_demo.py'):
+        stage('kitting', f'4/4 kitting demo into {root}/results/kitting', lambda: stage_kitting(args, root))
+    else:
+        print('== 4/4 kitting_demo.py: not built yet; its stage is skipped (no result is produced for it)')
+    total = time.time() - t_all
     print('\nstage times: ' + ', '.join(f'{k} {v / 60:.1f} min' for k, v in times.items())
-          + f'; total {(time.time() - t0) / 60:.1f} min')
-    print(f'datasets: {root}/data/*  (contact sheets: {root}/data/*/contact_sheet.png)')
+          + f'; total {total / 60:.1f} min')
+    print(f'datasets:  {root}/data/*  (contact sheets: {root}/data/*/contact_sheet.png)')
+    print(f'runs:      {root}/runs/tex<T>_<variant>_s<seed>/  (config.json, metrics.jsonl, loss.png, ckpt.pt, '
+          f'offline_eval.json, heatmaps_<split>.png, pca.png); logs in {root}/logs/')
+    print(f'Table 1:   {root}/results/table1.md, table1.csv, table1.tex, table1.png; '
+          f'heatmaps_tex<T>_val_unseen.png, pca_tex<T>.png')
+    if 'kitting' in times:
+        print(f'kitting:   {root}/results/kitting/  (kitting.json, kitting.md, fig2_*.png)')
 
 
 if __name__ == '__main__':

@@ -207,8 +207,12 @@ class Cell:
         self.rebuild()
 
     # ------------------------------------------------------------------ world
-    def rebuild(self):
-        """Floor, the two bins and every texture of the pool (once per Cell)."""
+    def rebuild(self, texture_ids=None):
+        """Floor, the two bins and every texture of the pool (once per Cell).
+
+        `texture_ids` (added for kitting_demo.py): load only these pool textures
+        (default None: all). A history-free world for one episode then costs a few
+        tens of ms instead of ~7 ms per pool texture; objects may use only these."""
         p.resetSimulation(physicsClientId=self.client)
         p.setGravity(0, 0, -9.81)
         p.setPhysicsEngineParameter(fixedTimeStep=SIM_DT, numSolverIterations=SOLVER_ITERATIONS)
@@ -231,7 +235,8 @@ class Cell:
                 uid = p.createMultiBody(0, c, v, [cx + off[0], cy + off[1], off[2]])
                 p.changeDynamics(uid, -1, lateralFriction=OBJ_FRICTION)
                 self.static_uids.append(uid)
-        self._tex_ids = [p.loadTexture(f) for f in self._tex_files]
+        keep = range(len(self._tex_files)) if texture_ids is None else set(texture_ids)
+        self._tex_ids = [p.loadTexture(f) if i in keep else None for i, f in enumerate(self._tex_files)]
         self.objects, self.specs, self._lut, self._episodes = {}, {}, None, 0
 
     def reset(self):
@@ -248,6 +253,8 @@ class Cell:
 
     def add_object(self, spec, pos, orn=(0, 0, 0, 1)):
         """Spawn a textured box; returns its per-episode object id."""
+        if self._tex_ids[spec.texture] is None:
+            raise ValueError(f'texture {spec.texture} was not loaded by the last rebuild(texture_ids)')
         half = [d / 2 for d in spec.dims]
         c = p.createCollisionShape(p.GEOM_BOX, halfExtents=half)
         v = p.createVisualShape(p.GEOM_BOX, halfExtents=half)
