@@ -1,0 +1,424 @@
+"""Pixel-wise object embeddings of Devin et al., "Self-Supervised Goal-Conditioned
+Pick and Place", Sec. II, and the map operations that use them (Sec. III, IV-A).
+
+Symbols (paper -> code):
+  Phi_B, Phi_W        bin and wrist encoders            PixelEmbedder.phi_B / .phi_W
+  phi_grasp^{(x,y)}   Phi_B(I_grasp) at cell (x, y)     phi_grasp (B, D, h, w) map
+  phi_place^{(x,y)}   Phi_B(I_place) at cell (x, y)     phi_place (B, D, h, w) map
+  phi_w               Phi_W(I_wrist) at the end effector phi_w (B, D)
+  v_{g,1:K}, v_{p,1:K} negative embeddings              negatives (B, K, D)
+  alpha, beta         Gamma shape and scale (Sec. II-B) GAMMA_ALPHA, beta = w / 8
+
+Pixel conventions: (x, y) = (column, row) everywhere. Names ending in `_px` are
+image pixels, `_cell` are cells of an embedding map with output stride s;
+px_to_cell / cell_to_px are the only conversion between the two.
+"""
+import math
+from dataclasses import dataclass, fields
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+GAMMA_ALPHA = 4.0      # shape alpha of the Gamma distance distribution (Sec. II-B)
+GAMMA_BETA_DIV = 8.0   # beta = w / GAMMA_BETA_DIV, w the map width (Sec. II-B)
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+# ----------------------------------------------------------------------------- config
+
+@dataclass
+class ModelConfig:
+    """One encoder architecture (Phi_B and Phi_W share it) and the image sizes it was built for."""
+    image_size: tuple = (128, 96)   # (W, H) of bin images, image px
+    wrist_size: tuple = (64, 64)    # (w, h) of wrist images, image px
+    stem: int = 32                  # stem channels
+    stem_pool: bool = False         # ResNet stem (7x7/2 conv + 3x3/2 max-pool) instead of one 3x3/2 conv
+    widths: tuple = (64, 128)       # channels of each trunk stage
+    blocks: tuple = (1, 1)          # basic blocks per stage
+    strides: tuple = (2, 2)         # stride of each stage's first block
+    out_stride: int = 4             # s: image px per embedding cell (paper: 8)
+    D: int = 64                     # Note: embedding size, not given by the paper; 64 as in the prototype
+
+    def __post_init__(self):  # JSON / checkpoints give lists back
+        for f in ('image_size', 'wrist_size', 'widths', 'blocks', 'strides'):
+            setattr(self, f, tuple(getattr(self, f)))
+
+    @property
+    def stage_strides(self):
+        """Cumulative stride (image px per cell) at the output of each stage."""
+        s, out = (4 if self.stem_pool else 2), []
+        for st in self.strides:
+            s *= st
+            out.append(s)
+        return out
+
+
+def model_config(preset='quick', **overrides):
+    """Named configs: 'quick' (laptop, 128x96 bins), 'paper' (512x384 bins), 'tiny' (tests)."""
+    presets = {
+        # Slim ResNet: 3x3/2 stem, stages at stride 4 and 8, one top-down level back to 4.
+        # Note: the paper uses stride 8; at 128 px that is a 16x12 map, too coarse for
+        # small objects, so the laptop preset decodes back to stride 4 (32x24 cells).
+        'quick': dict(),
+        # Note: "ResNet35" is not a standard depth. We take ResNet-34 (basic blocks
+        # [3, 4, 6, 3], 7x7 stem + max-pool, 33 conv layers) with a top-down decoder
+        # from stride 32 back to the paper's stride 8 (two 3x3 convs) and a 1x1 head.
+        'paper': dict(image_size=(512, 384), wrist_size=(128, 128), stem=64, stem_pool=True,
+                      widths=(64, 128, 256, 512), blocks=(3, 4, 6, 3), strides=(1, 2, 2, 2),
+                      out_stride=8, D=64),
+        'tiny': dict(image_size=(32, 24), wrist_size=(16, 16), stem=8, widths=(8, 16),
+                     blocks=(1, 1), strides=(2, 2), out_stride=4, D=8),
+    }
+    if preset not in presets:
+        raise ValueError(f'unknown model preset {preset!r}; choose from {sorted(presets)}')
+    return ModelConfig(**{**presets[preset], **overrides})
+
+
+def check_fits(cfg, image_size, wrist_size):
+    """Raise ValueError unless a model built for `cfg` fits images of these (W, H) sizes."""
+    image_size, wrist_size = tuple(image_size), tuple(wrist_size)
+    problems = []
+    if image_size != cfg.image_size:
+        problems.append(f'bin images are {image_size} (W, H) but the model was built for {cfg.image_size}')
+    if wrist_size != cfg.wrist_size:
+        problems.append(f'wrist images are {wrist_size} but the model was built for {cfg.wrist_size}')
+    s_max = cfg.stage_strides[-1]
+    for name, (w, h) in (('bin', image_size), ('wrist', wrist_size)):
+        if w % s_max or h % s_max:
+            problems.append(f'{name} image size {(w, h)} is not divisible by the trunk stride {s_max}')
+    if cfg.out_stride not in cfg.stage_strides:
+        problems.append(f'out_stride {cfg.out_stride} is not one of the stage strides {cfg.stage_strides}')
+    if problems:
+        raise ValueError('model config does not fit the data: ' + '; '.join(problems))
+
+
+# ----------------------------------------------------------------------------- pixels <-> cells
+
+def px_to_cell(xy_px, stride):
+    """Image px (x, y) -> embedding cell (x, y) = px // stride. Arrays or tensors of shape (..., 2)."""
+    return xy_px // stride
+
+
+def cell_to_px(xy_cell, stride):
+    """Embedding cell (x, y) -> the image px at its centre: cell * stride + stride // 2.
+
+    A cell covers px [c*s, c*s + s - 1]; for even s the centre lies between two px
+    and we take the lower-right one (s // 2), so px_to_cell(cell_to_px(c)) == c.
+    """
+    return xy_cell * stride + stride // 2
+
+
+# ----------------------------------------------------------------------------- encoders
+
+class BasicBlock(nn.Module):
+    """ResNet basic block: relu(bn(conv(relu(bn(conv(x))))) + shortcut(x))."""
+
+    def __init__(self, c_in, c_out, stride):
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(c_out)
+        self.shortcut = nn.Identity() if stride == 1 and c_in == c_out else nn.Sequential(
+            nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out))
+
+    def forward(self, x):
+        out = F.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return F.relu(out + self.shortcut(x))
+
+
+class Encoder(nn.Module):
+    """Fully convolutional ResNet: (B, 3, H, W) in [0, 1] -> (B, D, H/s, W/s), s = out_stride.
+
+    Trunk stages down to stride max(stage_strides); a top-down path (FPN-style: 2x
+    nearest upsampling + 1x1 lateral + 3x3 conv) back up to out_stride; a 1x1 head
+    to D channels with no norm or ReLU, so embeddings can take any sign and size.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.register_buffer('mean', torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer('std', torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        if cfg.stem_pool:
+            self.stem = nn.Sequential(nn.Conv2d(3, cfg.stem, 7, 2, 3, bias=False), nn.BatchNorm2d(cfg.stem),
+                                      nn.ReLU(inplace=True), nn.MaxPool2d(3, 2, 1))
+        else:
+            self.stem = nn.Sequential(nn.Conv2d(3, cfg.stem, 3, 2, 1, bias=False), nn.BatchNorm2d(cfg.stem),
+                                      nn.ReLU(inplace=True))
+        stages, c = [], cfg.stem
+        for width, n, stride in zip(cfg.widths, cfg.blocks, cfg.strides):
+            stages.append(nn.Sequential(*[BasicBlock(c if i == 0 else width, width, stride if i == 0 else 1)
+                                          for i in range(n)]))
+            c = width
+        self.stages = nn.ModuleList(stages)
+        self.out_level = cfg.stage_strides.index(cfg.out_stride)
+        c_dec = cfg.widths[self.out_level]
+        n_up = len(cfg.widths) - 1 - self.out_level
+        self.top = nn.Conv2d(cfg.widths[-1], c_dec, 1) if n_up else nn.Identity()
+        self.laterals = nn.ModuleList([nn.Conv2d(cfg.widths[lvl], c_dec, 1)
+                                       for lvl in range(len(cfg.widths) - 2, self.out_level - 1, -1)])
+        self.smooth = nn.ModuleList([nn.Sequential(nn.Conv2d(c_dec, c_dec, 3, 1, 1, bias=False),
+                                                   nn.BatchNorm2d(c_dec), nn.ReLU(inplace=True))
+                                     for _ in range(n_up)])
+        self.head = nn.Conv2d(c_dec, cfg.D, 1)
+
+    def forward(self, x):
+        x = (x - self.mean) / self.std                  # (B, 3, H, W)
+        x = self.stem(x)
+        feats = []
+        for stage in self.stages:
+            x = stage(x)
+            feats.append(x)                             # (B, C_l, H/s_l, W/s_l)
+        y = self.top(feats[-1])
+        for lateral, smooth, f in zip(self.laterals, self.smooth, reversed(feats[self.out_level:-1])):
+            y = F.interpolate(y, size=f.shape[-2:], mode='nearest') + lateral(f)
+            y = smooth(y)
+        return self.head(y)                             # (B, D, H/s, W/s)
+
+
+class PixelEmbedder(nn.Module):
+    """Phi_B (bin images) and Phi_W (wrist images): same architecture, separate weights (Sec. II)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.phi_B = Encoder(cfg)
+        self.phi_W = Encoder(cfg)
+
+    def forward(self, I_grasp, I_place, I_wrist):
+        """(B, 3, H, W), (B, 3, H, W), (B, 3, h, w) in [0, 1] -> three (B, D, ., .) maps."""
+        B = I_grasp.shape[0]
+        bins = self.phi_B(torch.cat([I_grasp, I_place]))    # (2B, D, H/s, W/s), one pass for both bins
+        return bins[:B], bins[B:], self.phi_W(I_wrist)
+
+
+def to_input(rgb_uint8):
+    """(B, H, W, 3) uint8 tensor -> (B, 3, H, W) float in [0, 1], channels_last memory."""
+    return rgb_uint8.permute(0, 3, 1, 2).float().div_(255).contiguous(memory_format=torch.channels_last)
+
+
+def load_checkpoint(path, map_location='cpu'):
+    """Rebuild a PixelEmbedder from a train.py checkpoint (weights_only: no arbitrary pickle)."""
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    names = {f.name for f in fields(ModelConfig)}
+    cfg = ModelConfig(**{k: v for k, v in ckpt['model_config'].items() if k in names})
+    model = PixelEmbedder(cfg)
+    model.load_state_dict(ckpt['model'])
+    return model.eval(), ckpt
+
+
+# ----------------------------------------------------------------------------- losses (Sec. II-A)
+
+def gather_cells(phi_map, xy_cell):
+    """(B, D, h, w) map and (B, 2) cells (x, y) -> (B, D) embeddings."""
+    B, D, h, w = phi_map.shape
+    idx = (xy_cell[:, 1] * w + xy_cell[:, 0]).long()              # (B,) flat cell index
+    return phi_map.flatten(2).gather(2, idx.view(B, 1, 1).expand(B, D, 1))[..., 0]
+
+
+def contrastive_loss(anchor, positive, negatives, neg_mask=None):
+    """L_con(a, p, n) = -log(e^{a.p} / (e^{a.p} + sum_k e^{a.n_k})), mean over B (Sec. II-A).
+
+    anchor, positive (B, D); negatives (B, K, D); neg_mask (B, K) bool marks the
+    negatives that count (None: all). Plain dot-product logits, via logsumexp.
+    """
+    pos = (anchor * positive).sum(-1)                              # (B,)
+    neg = torch.einsum('bd,bkd->bk', anchor, negatives)            # (B, K)
+    if neg_mask is not None:
+        neg = neg.masked_fill(~neg_mask, float('-inf'))
+    logits = torch.cat([pos[:, None], neg], 1)                     # (B, 1 + K)
+    return (torch.logsumexp(logits, 1) - pos).mean()
+
+
+def magnitude_reg(v):
+    """L_reg(v) = ||v||_2 if ||v||_2 > 1 else 0 (Sec. II-A). v (..., D) -> (...)."""
+    n = torch.linalg.vector_norm(v, dim=-1)
+    return torch.where(n > 1, n, torch.zeros_like(n))
+
+
+def gamma_negative_cells(xy_cell, map_wh, K, generator=None):
+    """K cells per sample at Gamma(alpha, beta)-distributed distances in uniform directions (Sec. II-B).
+
+    xy_cell (B, 2) positives; map_wh = (w, h) in cells. Returns (B, K, 2) cells
+    that are inside the map and never the positive (those are resampled).
+    Note: the paper writes gamma(x; alpha, beta) with beta as a rate, but
+    beta = w/8 as a rate puts every negative within a cell of the positive,
+    against its stated aim of keeping negatives off the selected object. We read
+    beta as the scale: mean distance alpha * w/8 = w/2, in cells of the map.
+    """
+    w, h = map_wh
+    B = xy_cell.shape[0]
+    scale = w / GAMMA_BETA_DIV
+    out = torch.empty(B, K, 2, dtype=torch.long)
+    todo = torch.ones(B, K, dtype=torch.bool)
+    pos = xy_cell.view(B, 1, 2).expand(B, K, 2).float()
+    for _ in range(1000):
+        n = int(todo.sum())
+        if n == 0:
+            return out
+        # Gamma(alpha, scale) for integer alpha: a sum of alpha Exp(1) draws, times the
+        # scale; exact, and it takes our generator (torch's Gamma sampler does not).
+        d = -torch.log1p(-torch.rand(n, int(GAMMA_ALPHA), generator=generator)).sum(1) * scale  # (n,) cells
+        theta = torch.rand(n, generator=generator) * (2 * math.pi)
+        cand = (pos[todo] + torch.stack([d * torch.cos(theta), d * torch.sin(theta)], 1)).round().long()
+        ok = ((cand[:, 0] >= 0) & (cand[:, 0] < w) & (cand[:, 1] >= 0) & (cand[:, 1] < h)
+              & (cand != xy_cell.view(B, 1, 2).expand(B, K, 2)[todo]).any(1))
+        idx = todo.nonzero()[ok]                                   # (n_ok, 2) (sample, k)
+        out[idx[:, 0], idx[:, 1]] = cand[ok]
+        todo[idx[:, 0], idx[:, 1]] = False
+    raise RuntimeError('gamma negative sampling did not converge (map too small?)')
+
+
+def negative_cells(xy_cell, map_wh, mode, K, generator=None):
+    """Negative cells for positives xy_cell (B, 2): flat indices (B, N) and a mask (B, N) (Sec. II-B).
+
+    'full': every cell of the map, masked to exclude the positive ("all other pixels").
+    'gamma': K Gamma-distance cells. 'both': the two lists concatenated.
+    Note: as a set, full ∪ gamma = full; we take the union as a list, so cells
+    drawn by Gamma count twice (weighting negatives near the positive up).
+    """
+    w, h = map_wh
+    B, dev = xy_cell.shape[0], xy_cell.device
+    xy_cell = xy_cell.cpu()                                        # sampled on the CPU generator
+    pos_idx = (xy_cell[:, 1] * w + xy_cell[:, 0]).long()           # (B,)
+    parts = []
+    if mode in ('full', 'both'):
+        idx = torch.arange(w * h).expand(B, w * h)                 # (B, w*h)
+        parts.append((idx, idx != pos_idx[:, None]))
+    if mode in ('gamma', 'both'):
+        c = gamma_negative_cells(xy_cell, map_wh, K, generator)    # (B, K, 2)
+        parts.append((c[..., 1] * w + c[..., 0], torch.ones(B, K, dtype=torch.bool)))
+    if not parts:
+        raise ValueError(f"negatives must be 'full', 'gamma' or 'both', not {mode!r}")
+    return torch.cat([p[0] for p in parts], 1).to(dev), torch.cat([p[1] for p in parts], 1).to(dev)
+
+
+def gather_flat(phi_map, idx):
+    """(B, D, h, w) map, (B, N) flat cell indices -> (B, N, D)."""
+    B, D = phi_map.shape[:2]
+    return phi_map.flatten(2).gather(2, idx[:, None, :].expand(B, D, idx.shape[1])).transpose(1, 2)
+
+
+def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wrist_cell, *,
+                    negatives='both', K=128, grasp_place=True, reg='sum', reg_weight=1.0,
+                    anchor='map', generator=None):
+    """The total loss L of Sec. II-A, for maps (B, D, h, w) and cells (B, 2). Returns (L, terms).
+
+    The defaults are the paper as written; train.py's defaults are the measured choices.
+
+    L = L_con(g, w, v_g) + L_con(g, p, v_g) + L_con(p, w, v_p) + L_con(p, g, v_p)
+        + reg_weight * R,  R over v in [g, p, w, v_g,1:K, v_p,1:K] of L_reg(v).
+    Grasp:Place off drops the g<->p terms (only g<->w and p<->w remain).
+    reg='sum' is the paper's literal sum; reg='mean' averages over the same list.
+    anchor='map' is the paper as written: the anchor of each L_con is the map's own
+    embedding (g or p), the positive is the other view. anchor='query' swaps the two:
+    L_con(w, g, v_g) etc., a softmax over the map's cells for the other view's embedding,
+    i.e. the "classification over the image" of Sec. II-B and the offline metric.
+    Note: with anchor='map', phi_w appears only in positives, so a large |phi_w|
+    alone drives the wrist terms to zero (README, Deviations).
+    Note: summed literally over ~1500 Full-image negatives the regulariser pins the
+    maps to norm <= 1 and the contrastive terms stall (README, Deviations).
+    """
+    g = gather_cells(phi_grasp, grasp_cell)                         # (B, D)
+    p = gather_cells(phi_place, place_cell)                         # (B, D)
+    w = gather_cells(phi_wrist, wrist_cell)                         # (B, D)  phi_w
+    map_wh = (phi_grasp.shape[3], phi_grasp.shape[2])
+    idx_g, mask_g = negative_cells(grasp_cell, map_wh, negatives, K, generator)
+    idx_p, mask_p = negative_cells(place_cell, map_wh, negatives, K, generator)
+    v_g, v_p = gather_flat(phi_grasp, idx_g), gather_flat(phi_place, idx_p)   # (B, N, D)
+    if anchor not in ('map', 'query'):
+        raise ValueError(f"anchor must be 'map' or 'query', not {anchor!r}")
+
+    def con(a, p_, n, m):  # L_con(a, p, n) with a the map's embedding, or swapped
+        return contrastive_loss(a, p_, n, m) if anchor == 'map' else contrastive_loss(p_, a, n, m)
+    terms = {'con_gw': con(g, w, v_g, mask_g), 'con_pw': con(p, w, v_p, mask_p)}
+    if grasp_place:
+        terms['con_gp'] = con(g, p, v_g, mask_g)
+        terms['con_pg'] = con(p, g, v_p, mask_p)
+    r = (magnitude_reg(torch.stack([g, p, w], 1)).sum(1)            # (B,)
+         + (magnitude_reg(v_g) * mask_g).sum(1) + (magnitude_reg(v_p) * mask_p).sum(1))
+    if reg == 'mean':
+        r = r / (3 + mask_g.sum(1) + mask_p.sum(1))
+    elif reg != 'sum':
+        raise ValueError(f"reg must be 'sum' or 'mean', not {reg!r}")
+    terms['reg'] = r.mean()
+    total = sum(v for k, v in terms.items() if k != 'reg') + reg_weight * terms['reg']
+    return total, terms
+
+
+# ----------------------------------------------------------------------------- using the maps
+
+def argmax_cell(phi_w, phi_map):
+    """Cell (x, y) of phi_map (B, D, h, w) with the largest dot product with phi_w (B, D) -> (B, 2)."""
+    w = phi_map.shape[3]
+    s = torch.einsum('bd,bdhw->bhw', phi_w, phi_map).flatten(1)   # (B, h*w)
+    i = s.argmax(1)
+    return torch.stack([i % w, i // w], 1)
+
+
+def object_hits(pred_px, seg, object_id):
+    """Offline success (Sec. IV-A): is image px pred_px (N, 2) on object_id (N,) in seg (N, H, W)?"""
+    n = torch.arange(seg.shape[0])
+    return seg[n, pred_px[:, 1], pred_px[:, 0]] == object_id
+
+
+@torch.no_grad()
+def predict_px(model, samples, batch_size=64, autocast=False):
+    """Predicted grasp and place px (N, 2) each: the argmax_cell of phi_w over each bin map.
+
+    samples: dict of uint8 arrays/tensors 'grasp_rgb', 'place_rgb', 'wrist_rgb' (N, ., ., 3)
+    and 'wrist_px' (N, 2), as from GraspDataset.arrays().
+    """
+    was_training = model.training
+    model.eval()
+    s, dev = model.cfg.out_stride, next(model.parameters()).device
+    out_g, out_p = [], []
+    N = len(samples['grasp_rgb'])
+    for i in range(0, N, batch_size):
+        b = {k: torch.as_tensor(samples[k][i:i + batch_size]).to(dev)
+             for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'wrist_px')}
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=autocast):
+            phi_g, phi_p, phi_wm = model(to_input(b['grasp_rgb']), to_input(b['place_rgb']), to_input(b['wrist_rgb']))
+        phi_w = gather_cells(phi_wm.float(), px_to_cell(b['wrist_px'].long(), s))
+        out_g.append(cell_to_px(argmax_cell(phi_w, phi_g.float()), s).cpu())
+        out_p.append(cell_to_px(argmax_cell(phi_w, phi_p.float()), s).cpu())
+    model.train(was_training)
+    return torch.cat(out_g), torch.cat(out_p)
+
+
+def offline_accuracy(model, samples, batch_size=64, autocast=False):
+    """Offline accuracy of Sec. IV-A: {'grasp', 'place', 'mean'} fractions of hits on the moved object.
+
+    samples also needs 'grasp_seg', 'place_seg' (N, H, W) and 'object_id' (N,).
+    """
+    pred_g, pred_p = predict_px(model, samples, batch_size, autocast)
+    obj = torch.as_tensor(samples['object_id'])
+    g = object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).float().mean().item()
+    p = object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).float().mean().item()
+    return {'grasp': g, 'place': p, 'mean': (g + p) / 2}
+
+
+def grasp_map(phi_parts, phi_kit, phi_goal, chunk=256):
+    """Eq. 1 score of every grasp cell: S[y, x] = max_(i,j) (phi_parts^{x,y} - phi_kit^{i,j}) . phi_goal^{i,j}.
+
+    phi_parts (D, H, W); phi_kit, phi_goal (D, H', W') -> S (H, W); the grasp is argmax S.
+    = max_c [P^T G - b][xy, c] with b_c = kit_c . goal_c: one matmul per chunk of rows.
+    """
+    D, H, W = phi_parts.shape
+    P = phi_parts.reshape(D, H * W).t()                            # (HW, D)
+    G = phi_goal.reshape(D, -1)                                    # (D, H'W')
+    b = (phi_kit.reshape(D, -1) * G).sum(0)                        # (H'W',)
+    S = torch.cat([torch.addmm(-b, P[i:i + chunk], G).amax(1) for i in range(0, H * W, chunk)])  # (HW,)
+    return S.view(H, W)
+
+
+def place_map(phi_w, phi_goal, phi_kit):
+    """Eq. 2 score of every place cell: S[y, x] = phi_w . (phi_goal^{x,y} - phi_kit^{x,y}).
+
+    phi_w (D,); phi_goal, phi_kit (D, H, W) -> (H, W); the place is argmax S.
+    """
+    return torch.einsum('d,dhw->hw', phi_w, phi_goal - phi_kit)

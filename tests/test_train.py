@@ -1,0 +1,184 @@
+"""train.py end to end on a tiny synthetic dataset: learning, resume, refusals, NaN stop, loading."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import dataset
+import model as M
+import train
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+COLOURS = np.array([[220, 40, 40], [40, 200, 40], [40, 60, 220], [230, 220, 40], [200, 40, 220], [40, 210, 210]],
+                   dtype=np.uint8)
+
+
+def make_dataset(root, n, seed, W=32, H=24, w=16):
+    """Coloured boxes on grey: the wrist image shows the grasped box's colour, the place image the
+    box at a new spot. Learnable by colour alone; chance is the box's share of the cells (~10%)."""
+    rng = np.random.default_rng(seed)
+    a = {k: [] for k in dataset.SAMPLE_KEYS}
+    for _ in range(n):
+        cols = rng.choice(len(COLOURS), 3, replace=False)
+        g_rgb = np.full((H, W, 3), 128, np.uint8); g_seg = -np.ones((H, W), np.int8)
+        boxes = []
+        for oid in range(3):
+            while True:
+                x0, y0 = rng.integers(0, W - 7), rng.integers(0, H - 7)
+                if (g_seg[y0:y0 + 7, x0:x0 + 7] == -1).all():
+                    break
+            g_rgb[y0:y0 + 7, x0:x0 + 7] = COLOURS[cols[oid]]; g_seg[y0:y0 + 7, x0:x0 + 7] = oid
+            boxes.append((x0, y0))
+        obj = int(rng.integers(0, 3))
+        x0, y0 = boxes[obj]
+        gpx = (x0 + int(rng.integers(0, 7)), y0 + int(rng.integers(0, 7)))
+        p_rgb = np.full((H, W, 3), 100, np.uint8); p_seg = -np.ones((H, W), np.int8)
+        px0, py0 = rng.integers(0, W - 7), rng.integers(0, H - 7)
+        p_rgb[py0:py0 + 7, px0:px0 + 7] = COLOURS[cols[obj]]; p_seg[py0:py0 + 7, px0:px0 + 7] = obj
+        ppx = (px0 + gpx[0] - x0, py0 + gpx[1] - y0)
+        w_rgb = np.full((w, w, 3), 60, np.uint8); w_seg = -np.ones((w, w), np.int8)
+        w_rgb[3:13, 3:13] = COLOURS[cols[obj]]; w_seg[3:13, 3:13] = obj
+        vals = dict(grasp_rgb=g_rgb, grasp_seg=g_seg, place_rgb=p_rgb, place_seg=p_seg, wrist_rgb=w_rgb,
+                    wrist_seg=w_seg, grasp_px=np.array(gpx, np.int16), place_px=np.array(ppx, np.int16),
+                    wrist_px=np.array([w // 2, w // 2], np.int16), object_id=np.int8(obj))
+        for k in a:
+            a[k].append(vals.get(k, np.zeros((3, 9) if k == 'light' else (3,) if k.endswith(('point', 'dims')) else (),
+                                             np.float32)))
+    os.makedirs(root, exist_ok=True)
+    dataset.write_npz(os.path.join(root, 'shard_00000.npz'), {k: np.stack(v) for k, v in a.items()})
+    with open(os.path.join(root, 'config.json'), 'w') as f:
+        json.dump({'grasps': n, 'shard_size': n, 'split': 'train', 'seed': seed}, f)
+    return root
+
+
+@pytest.fixture(scope='module')
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp('data')
+    return make_dataset(str(d / 'train'), 256, 0), make_dataset(str(d / 'val'), 128, 1)
+
+
+def cfg_for(data, out, **kw):
+    base = dict(data=data[0], out=str(out), preset='smoke', quiet=True, log_every=10, ckpt_every=10,
+                negatives='both', K=16, precision='fp32', threads=1)
+    return train.TrainConfig(**{**base, **kw})
+
+
+def chance(arrays, stride):
+    """Expected hit rate of a uniformly random cell centre."""
+    seg, obj = arrays['grasp_seg'], arrays['object_id']
+    H, W = seg.shape[1:]
+    ys = M.cell_to_px(np.arange(H // stride), stride); xs = M.cell_to_px(np.arange(W // stride), stride)
+    return float((seg[:, ys][:, :, xs] == obj[:, None, None]).mean())
+
+
+def test_training_lowers_loss_and_beats_chance(data, tmp_path):
+    last = train.train(cfg_for(data, tmp_path / 'run', steps=250, val=[data[1]], lr=3e-3))
+    rows = [json.loads(l) for l in open(tmp_path / 'run' / 'metrics.jsonl')]
+    losses = [r['loss'] for r in rows if 'loss' in r]
+    assert losses[-1] < 0.6 * losses[0]
+    val = train.load_split(data[1], train.VAL_KEYS)
+    c = chance({k: v.numpy() for k, v in val.items()}, 4)
+    assert 0.05 < c < 0.2
+    assert last['val/val/mean'] > c + 0.3, (last, c)
+    for f in ('config.json', 'metrics.jsonl', 'loss.png', 'ckpt.pt'):
+        assert os.path.getsize(tmp_path / 'run' / f) > 0
+    saved = json.load(open(tmp_path / 'run' / 'config.json'))
+    assert saved['config']['steps'] == 250 and saved['model_config']['image_size'] == [32, 24]
+
+
+def _state(out):
+    return torch.load(os.path.join(out, 'ckpt.pt'), weights_only=True)
+
+
+def test_resume_equals_uninterrupted(data, tmp_path, monkeypatch):
+    train.train(cfg_for(data, tmp_path / 'a', steps=30))
+    real, calls = M.pick_place_loss, [0]
+
+    def dying(*a, **kw):                 # a run killed during step 25 (after the checkpoint at 20)
+        calls[0] += 1
+        if calls[0] == 26:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+    monkeypatch.setattr(M, 'pick_place_loss', dying)
+    with pytest.raises(KeyboardInterrupt):
+        train.train(cfg_for(data, tmp_path / 'b', steps=30))
+    monkeypatch.setattr(M, 'pick_place_loss', real)
+    assert _state(tmp_path / 'b')['step'] == 20
+    with pytest.raises(SystemExit, match='--resume'):      # a run folder is never reused silently
+        train.train(cfg_for(data, tmp_path / 'b', steps=30))
+    with pytest.raises(SystemExit, match='different config'):
+        train.train(cfg_for(data, tmp_path / 'b', steps=30, lr=1e-2, resume=True))
+    train.train(cfg_for(data, tmp_path / 'b', steps=30, resume=True))
+    a, b = _state(tmp_path / 'a'), _state(tmp_path / 'b')
+    assert a['step'] == b['step'] == 30
+    for k in a['model']:
+        assert torch.equal(a['model'][k], b['model'][k]), k
+    ra = [json.loads(l) for l in open(tmp_path / 'a' / 'metrics.jsonl')]
+    rb = [json.loads(l) for l in open(tmp_path / 'b' / 'metrics.jsonl')]
+    assert [r['step'] for r in rb] == [r['step'] for r in ra] == [10, 20, 30]
+    assert [r['loss'] for r in rb] == [r['loss'] for r in ra]
+    # resuming a finished run does nothing
+    train.train(cfg_for(data, tmp_path / 'b', steps=30, resume=True))
+    assert torch.equal(_state(tmp_path / 'b')['model'][k], a['model'][k])
+
+
+def test_nan_loss_stops_and_keeps_last_checkpoint(data, tmp_path, monkeypatch):
+    real, calls = M.pick_place_loss, [0]
+
+    def nan_at_15(*a, **kw):
+        calls[0] += 1
+        L, t = real(*a, **kw)
+        return (L * float('nan'), t) if calls[0] == 15 else (L, t)
+    monkeypatch.setattr(M, 'pick_place_loss', nan_at_15)
+    with pytest.raises(SystemExit, match='non-finite loss .* step 14'):
+        train.train(cfg_for(data, tmp_path / 'r', steps=30))
+    ck = _state(tmp_path / 'r')
+    assert ck['step'] == 10 and all(torch.isfinite(v).all() for v in ck['model'].values() if v.is_floating_point())
+
+
+def test_checkpoint_loads_weights_only_and_checks_fit(data, tmp_path):
+    train.train(cfg_for(data, tmp_path / 'r', steps=10))
+    m, ck = M.load_checkpoint(tmp_path / 'r' / 'ckpt.pt')
+    assert set(ck) >= {'model', 'optimizer', 'step', 'model_config', 'config', 'rng'}
+    assert m.cfg.image_size == (32, 24) and m.cfg.wrist_size == (16, 16)
+    M.check_fits(m.cfg, (32, 24), (16, 16))
+    with pytest.raises(ValueError, match='does not fit'):
+        M.check_fits(m.cfg, (128, 96), (64, 64))
+    val = train.load_split(data[1], train.VAL_KEYS)
+    acc = M.offline_accuracy(m, val)
+    assert 0 <= acc['grasp'] <= 1 and acc['mean'] == pytest.approx((acc['grasp'] + acc['place']) / 2)
+
+
+def test_batch_order_is_a_permutation_per_epoch():
+    order = train.BatchOrder(10, 3, seed=0)
+    epoch0 = torch.cat([order(t) for t in range(3)])
+    assert len(set(epoch0.tolist())) == 9
+    assert torch.equal(order(4), train.BatchOrder(10, 3, seed=0)(4))
+    assert not torch.equal(order(0), train.BatchOrder(10, 3, seed=1)(0))
+
+
+def test_help_lists_every_flag_with_default():
+    out = subprocess.run([sys.executable, 'train.py', '--help'], cwd=ROOT, capture_output=True, text=True,
+                         check=True).stdout
+    for f in ('--negatives', '--grasp-place', '--no-grasp-place', '--steps', '--batch-size', '--lr', '--seed',
+              '--preset', '--data', '--out', '--resume', '--reg', '--reg-weight', '--K', '--val'):
+        assert f in out
+    assert out.count('default') >= 20
+
+
+def test_benchmark_runs(capsys):
+    train.benchmark(['--models', 'tiny', '--steps', '1', '--threads', '1'])
+    out = capsys.readouterr().out
+    assert 'tiny' in out and 'fp32' in out and 'bf16' in out and 'speed-up' in out
+
+
+def test_streaming_loader_matches_in_ram(data, tmp_path):
+    train.train(cfg_for(data, tmp_path / 'ram', steps=10))
+    train.train(cfg_for(data, tmp_path / 'disk', steps=10, ram_gb=0.0, workers=0))
+    a, b = _state(tmp_path / 'ram'), _state(tmp_path / 'disk')
+    for k in a['model']:
+        assert torch.equal(a['model'][k], b['model'][k]), k

@@ -1,0 +1,449 @@
+"""Train Phi_B and Phi_W on random grasps with the contrastive loss of Sec. II-A.
+
+    python train.py --data data/train50 --out runs/full_gamma_gp --negatives both --grasp-place
+    python train.py ... --resume          # continue a killed run (same flags)
+
+A run folder holds config.json (resolved config), metrics.jsonl (one JSON line
+per log interval and per validation), loss.png, and ckpt.pt, a dict
+{model, optimizer, step, model_config, config, rng} written atomically every
+--ckpt-every steps and at the end. Batches and negatives are drawn from
+generators seeded by (seed, step), so a resumed run equals an uninterrupted one.
+"""
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+import model as M
+from util import Progress, atomic_writer, write_json
+
+TRAIN_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_px', 'place_px', 'wrist_px')
+VAL_KEYS = TRAIN_KEYS + ('grasp_seg', 'place_seg', 'object_id')
+# Flags that may differ between a run and its --resume (they do not change the result).
+RESUME_FREE = ('steps', 'resume', 'log_every', 'ckpt_every', 'threads', 'workers', 'quiet')
+
+# Per-preset defaults of the flags marked (preset) below: quick = laptop, paper = Sec. IV at 512 px.
+PRESETS = {
+    'quick': dict(model='quick', steps=300, batch_size=24, lr=1e-3),
+    # Note: the paper gives neither steps, batch size nor learning rate.
+    'paper': dict(model='paper', steps=20000, batch_size=32, lr=1e-4),
+    'smoke': dict(model='tiny', steps=60, batch_size=8, lr=3e-3),
+}
+
+
+def arg(default, help, factory=None):
+    """A TrainConfig field with its --help text."""
+    if factory:
+        return field(default_factory=factory, metadata={'help': help})
+    return field(default=default, metadata={'help': help})
+
+
+@dataclass
+class TrainConfig:
+    """Resolved training config; stored in RUN/config.json and in every checkpoint."""
+    data: str = arg(None, 'training dataset folder (collect.py --split train)')
+    out: str = arg(None, 'run folder to create (or continue with --resume)')
+    preset: str = arg('quick', 'quick (laptop), paper (Sec. IV scale, for a GPU) or smoke (tiny, for tests)')
+    model: str = arg(None, 'model.model_config preset')
+    D: int = arg(None, 'embedding size D; unset: the model preset\'s (64)')
+    steps: int = arg(None, 'optimiser steps')
+    batch_size: int = arg(None, 'samples per step; each is 2 bin images + 1 wrist image')
+    lr: float = arg(None, 'Adam learning rate')
+    seed: int = arg(0, 'seed of the weights, batches and negatives')
+    negatives: str = arg('both', 'negatives of Sec. II-B: full (every other cell of the map), '
+                                 'gamma (K cells at Gamma distances), both (the two lists)')
+    # Note: the paper does not give K.
+    K: int = arg(128, 'number of Gamma negatives per map')
+    grasp_place: bool = arg(True, 'Grasp:Place: also contrast g<->p and p<->g (off: only the two wrist terms)')
+    # Note: the paper writes L_con(phi_g, phi_w, v_g), anchor = the map's embedding ('map'). Measured
+    # (README): 'query' reaches 70% Val Unseen where 'map' reaches 44%, same data and steps.
+    anchor: str = arg('query', 'anchor of each L_con: map (as written: g or p, the map\'s own embedding) or query '
+                             '(swapped: w or the other bin\'s embedding, a softmax over the map\'s cells)')
+    # Note: the paper sums L_reg over g, p, w and all ~1500 negatives ('sum'); we average ('mean').
+    reg: str = arg('mean', 'L_reg reduction over [g, p, w, negatives]: sum (the paper, literal) or mean')
+    reg_weight: float = arg(1.0, 'weight of the L_reg term')
+    # Note: this laptop's CPU (AVX2, no AMX) runs bf16 convolutions ~7x slower than fp32, so 'auto' is fp32 here.
+    precision: str = arg('auto', 'bf16 autocast (the loss stays fp32), fp32, or auto: bf16 on CUDA and on CPUs '
+                                 'with AMX/AVX512-BF16, else fp32 (bf16 is emulated, ~7x slower, on AVX2 CPUs)')
+    val: list = arg(None, 'validation dataset folders for offline accuracy (Sec. IV-A)', factory=list)
+    val_every: int = arg(0, 'validate every N steps (0: only at the end)')
+    val_max: int = arg(500, 'samples of each validation set used')
+    log_every: int = arg(20, 'steps per metrics line')
+    ckpt_every: int = arg(100, 'steps per checkpoint')
+    threads: int = arg(0, "torch CPU threads (0: torch's default)")
+    workers: int = arg(2, 'DataLoader workers when the dataset does not fit in RAM')
+    ram_gb: float = arg(8.0, 'load the training set into RAM when it is smaller than this (GB)')
+    resume: bool = arg(False, 'continue the run in --out from its checkpoint')
+    quiet: bool = arg(False, 'no progress bar')
+
+    def resolve(self):
+        """Fill the preset fields left unset from PRESETS[preset]."""
+        if self.preset not in PRESETS:
+            raise ValueError(f'unknown preset {self.preset!r}')
+        for k, v in PRESETS[self.preset].items():
+            if getattr(self, k) is None:
+                setattr(self, k, v)
+        return self
+
+    @property
+    def bf16(self):
+        """Use bf16 autocast? 'auto': where the hardware has bf16 matrix units."""
+        return self.precision == 'bf16' or (self.precision == 'auto' and fast_bf16())
+
+
+def fast_bf16():
+    """True on CUDA and on CPUs with AMX or AVX512-BF16 (oneDNN falls back to slow kernels elsewhere)."""
+    if torch.cuda.is_available():
+        return True
+    cpu = torch.cpu
+    return any(getattr(cpu, f, lambda: False)() for f in ('_is_amx_tile_supported', '_is_avx512_bf16_supported'))
+
+
+def build_parser():
+    """argparse flags from TrainConfig: --batch-size for batch_size, help from each field's metadata."""
+    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    choices = {'preset': sorted(PRESETS), 'negatives': ['full', 'gamma', 'both'], 'reg': ['sum', 'mean'],
+               'precision': ['auto', 'bf16', 'fp32'], 'anchor': ['map', 'query'], 'model': ['quick', 'paper', 'tiny']}
+    for f in dataclasses.fields(TrainConfig):
+        flag, h = '--' + f.name.replace('_', '-'), f.metadata['help']
+        if f.name in PRESETS['quick']:
+            per = ', '.join(f'{p}: {v[f.name]}' for p, v in PRESETS.items())
+            ap.add_argument(flag, type=type(PRESETS['quick'][f.name]), default=None, choices=choices.get(f.name),
+                            help=f'{h} (default: from --preset; {per})')
+        elif f.name == 'grasp_place':
+            ap.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
+                            help=f'{h} (default: on)')
+        elif f.type is bool:
+            ap.add_argument(flag, action='store_true', help=f'{h} (default: off)')
+        elif f.name == 'val':
+            ap.add_argument(flag, nargs='*', default=[], metavar='DIR', help=f'{h} (default: none)')
+        else:
+            typ = int if f.name == 'D' else type(f.default) if f.default is not None else str
+            required = f.name in ('data', 'out')
+            ap.add_argument(flag, type=typ, default=f.default, choices=choices.get(f.name), required=required,
+                            help=f'{h} (' + ('required' if required else f'default: {f.default}') + ')'
+                            if f.default is not None or required else h)
+    return ap
+
+
+# ----------------------------------------------------------------------------- data
+
+def load_split(path, keys, limit=None):
+    """A dataset folder as a dict of (N, ...) torch tensors, in RAM."""
+    from dataset import GraspDataset
+    arrays = GraspDataset(path).arrays(keys)
+    return {k: torch.from_numpy(np.ascontiguousarray(v[:limit])) for k, v in arrays.items()}
+
+
+def image_sizes(arrays):
+    """(W, H) of bin images and (w, h) of wrist images of a dict of (N, H, W, 3) arrays."""
+    return (arrays['grasp_rgb'].shape[2], arrays['grasp_rgb'].shape[1]), \
+           (arrays['wrist_rgb'].shape[2], arrays['wrist_rgb'].shape[1])
+
+
+class BatchOrder:
+    """Batch indices of step t: an epoch-wise permutation seeded by (seed, epoch), drop-last."""
+
+    def __init__(self, n, batch_size, seed):
+        if n < batch_size:
+            raise ValueError(f'dataset of {n} samples is smaller than one batch of {batch_size}')
+        self.n, self.B, self.seed = n, batch_size, seed
+        self.per_epoch = n // batch_size
+        self._epoch, self._perm = None, None
+
+    def __call__(self, step):
+        epoch, k = divmod(step, self.per_epoch)
+        if epoch != self._epoch:
+            g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
+            self._epoch, self._perm = epoch, torch.randperm(self.n, generator=g)
+        return self._perm[k * self.B:(k + 1) * self.B]
+
+
+class StreamBatches(torch.utils.data.Dataset):
+    """Whole batches read from disk by DataLoader workers, for datasets larger than RAM."""
+
+    def __init__(self, path, order, start, steps):
+        self.path, self.order, self.start, self.steps = path, order, start, steps
+        self.ds = None
+
+    def __len__(self):
+        return self.steps - self.start
+
+    def __getitem__(self, i):
+        from dataset import GraspDataset
+        if self.ds is None:
+            self.ds = GraspDataset(self.path, max_cached_shards=8)
+        items = [self.ds[int(j)] for j in self.order(self.start + i)]
+        return {k: torch.from_numpy(np.stack([s[k] for s in items])) for k in TRAIN_KEYS}
+
+
+def batches(cfg, order, start):
+    """An iterator of (step, batch dict) from `start` to cfg.steps; in RAM when the set is small enough.
+
+    The in-RAM load happens here, before the first step, so it is not counted as waiting for data.
+    """
+    from dataset import GraspDataset
+    ds = GraspDataset(cfg.data)
+    s = ds[0]
+    nbytes = len(ds) * sum(s[k].nbytes for k in TRAIN_KEYS)
+    if nbytes <= cfg.ram_gb * 2 ** 30:
+        data = load_split(cfg.data, TRAIN_KEYS)
+
+        def in_ram():
+            for t in range(start, cfg.steps):
+                idx = order(t)
+                yield t, {k: v[idx] for k, v in data.items()}
+        return in_ram()
+    loader = torch.utils.data.DataLoader(StreamBatches(cfg.data, order, start, cfg.steps), batch_size=None,
+                                         num_workers=cfg.workers, prefetch_factor=4 if cfg.workers else None)
+    return enumerate(loader, start)
+
+
+# ----------------------------------------------------------------------------- one step
+
+def step_loss(model, batch, cfg, step, device):
+    """Forward both encoders on a batch and return the total loss of Sec. II-A and its terms."""
+    s = model.cfg.out_stride
+    x = {k: M.to_input(batch[k].to(device, non_blocking=True)) for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb')}
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+        phi_grasp, phi_place, phi_wrist = model(x['grasp_rgb'], x['place_rgb'], x['wrist_rgb'])
+    cells = {k: M.px_to_cell(batch[k + '_px'].long(), s).to(device) for k in ('grasp', 'place', 'wrist')}
+    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + 500_009 + step)   # negatives of this step
+    # the loss math in fp32
+    return M.pick_place_loss(phi_grasp.float(), phi_place.float(), phi_wrist.float(),
+                             cells['grasp'], cells['place'], cells['wrist'],
+                             negatives=cfg.negatives, K=cfg.K, grasp_place=cfg.grasp_place,
+                             reg=cfg.reg, reg_weight=cfg.reg_weight, anchor=cfg.anchor, generator=g)
+
+
+def make_model(cfg, bin_wh, wrist_wh):
+    over = dict(image_size=bin_wh, wrist_size=wrist_wh)
+    if cfg.D is not None:
+        over['D'] = cfg.D
+    mcfg = M.model_config(cfg.model, **over)
+    M.check_fits(mcfg, bin_wh, wrist_wh)
+    return M.PixelEmbedder(mcfg)
+
+
+# ----------------------------------------------------------------------------- run folder
+
+def save_checkpoint(path, model, opt, step, cfg):
+    ckpt = {'model': model.state_dict(), 'optimizer': opt.state_dict(), 'step': step,
+            'model_config': asdict(model.cfg), 'config': asdict(cfg), 'rng': {'torch': torch.get_rng_state()}}
+    atomic_writer(path, lambda tmp: torch.save(ckpt, tmp))
+
+
+def read_metrics(path, max_step=None):
+    if not os.path.exists(path):
+        return []
+    rows = [json.loads(line) for line in open(path) if line.strip()]
+    return [r for r in rows if max_step is None or r['step'] <= max_step]
+
+
+def plot_losses(rows, path):
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    tr = [r for r in rows if 'loss' in r]
+    va = [r for r in rows if any(k.startswith('val/') for k in r)]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    if tr:
+        st = [r['step'] for r in tr]
+        ax.plot(st, [r['loss'] for r in tr], 'k', label='L (total)')
+        for k in ('con_gw', 'con_pw', 'con_gp', 'con_pg', 'reg'):
+            if k in tr[0]:
+                ax.plot(st, [r[k] for r in tr], lw=0.8, label=k)
+    ax.set_xlabel('step'), ax.set_ylabel('loss'), ax.set_yscale('log')
+    ax.legend(loc='upper left', fontsize=7)
+    if va:
+        ax2 = ax.twinx()
+        for k in sorted({k for r in va for k in r if k.endswith('/mean')}):
+            pts = [(r['step'], r[k]) for r in va if k in r]
+            ax2.plot(*zip(*pts), 'o--', label=k.replace('val/', '').replace('/mean', ''))
+        ax2.set_ylabel('offline accuracy'), ax2.set_ylim(0, 1), ax2.legend(loc='upper right', fontsize=7)
+    fig.tight_layout()
+    atomic_writer(path, lambda tmp: fig.savefig(tmp, dpi=100, format='png'))
+    plt.close(fig)
+
+
+def validate(model, val_sets, step, cfg):
+    """Offline accuracy (Sec. IV-A) on each val set -> flat dict {'val/<name>/<grasp|place|mean>': acc}."""
+    out = {}
+    for name, arrays in val_sets.items():
+        acc = M.offline_accuracy(model, arrays, autocast=cfg.bf16)
+        out.update({f'val/{name}/{k}': v for k, v in acc.items()})
+    return out
+
+
+# ----------------------------------------------------------------------------- main
+
+def train(cfg: TrainConfig):
+    """Train and return the final metrics row. Raises SystemExit on a refused run folder or NaN."""
+    cfg.resolve()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
+    ckpt_path = os.path.join(cfg.out, 'ckpt.pt')
+    metrics_path = os.path.join(cfg.out, 'metrics.jsonl')
+    ckpt = None
+    if os.path.exists(ckpt_path):
+        if not cfg.resume:
+            raise SystemExit(f'{cfg.out} already holds a run ({ckpt_path}); pass --resume to continue it, '
+                             f'or choose another --out.')
+        ckpt = torch.load(ckpt_path, map_location='cpu', weights_only=True)
+        diff = {k: (v, getattr(cfg, k)) for k, v in ckpt['config'].items()
+                if k not in RESUME_FREE and getattr(cfg, k, None) != v}
+        if diff:
+            raise SystemExit(f'--resume with a different config than the run in {cfg.out}: '
+                             + ', '.join(f'{k}: saved {a!r} != given {b!r}' for k, (a, b) in diff.items()))
+        if ckpt['step'] >= cfg.steps:
+            print(f'{cfg.out}: already finished ({ckpt["step"]} steps); nothing to do.', file=sys.stderr)
+            rows = read_metrics(metrics_path)
+            return rows[-1] if rows else {}
+
+    from dataset import GraspDataset
+    ds = GraspDataset(cfg.data)
+    probe = {k: v[None] for k, v in ds[0].items()}
+    bin_wh, wrist_wh = image_sizes(probe)
+    torch.manual_seed(cfg.seed)
+    model = make_model(cfg, bin_wh, wrist_wh)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    start = 0
+    if ckpt is not None:
+        M.check_fits(M.ModelConfig(**ckpt['model_config']), bin_wh, wrist_wh)
+        model.load_state_dict(ckpt['model'])
+        opt.load_state_dict(ckpt['optimizer'])
+        torch.set_rng_state(ckpt['rng']['torch'])
+        start = ckpt['step']
+    model.to(device, memory_format=torch.channels_last).train()
+    os.makedirs(cfg.out, exist_ok=True)
+    write_json(os.path.join(cfg.out, 'config.json'), {'config': asdict(cfg), 'model_config': asdict(model.cfg)})
+    rows = read_metrics(metrics_path, max_step=start)      # drop lines logged after the last checkpoint
+    with open(metrics_path, 'w') as f:
+        f.writelines(json.dumps(r) + '\n' for r in rows)
+
+    val_sets = {os.path.basename(os.path.normpath(p)): load_split(p, VAL_KEYS, cfg.val_max) for p in cfg.val}
+    for name, arrays in val_sets.items():
+        M.check_fits(model.cfg, *image_sizes(arrays))
+    order = BatchOrder(len(ds), cfg.batch_size, cfg.seed)
+    acc = {k: 0.0 for k in ('loss', 'con_gw', 'con_pw', 'con_gp', 'con_pg', 'reg')}
+    n_acc, t_data, t_win, last = 0, 0.0, time.time(), {}
+    bar = None if cfg.quiet else Progress(cfg.steps, desc=os.path.basename(os.path.normpath(cfg.out)),
+                                          unit='step', start=start)
+    t0 = time.time()
+    it = batches(cfg, order, start)
+    for step in range(start, cfg.steps):
+        td = time.time()
+        _, batch = next(it)
+        t_data += time.time() - td
+        loss, terms = step_loss(model, batch, cfg, step, device)
+        if not torch.isfinite(loss):
+            raise SystemExit(f'non-finite loss {loss.item()} at step {step} '
+                             f'({ {k: round(v.item(), 4) for k, v in terms.items()} }); stopping. '
+                             f'The last good checkpoint ({ckpt_path}) is kept.')
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        acc['loss'] += loss.item()
+        for k, v in terms.items():
+            acc[k] += v.item()
+        n_acc += 1
+        done = step + 1
+        if done % cfg.log_every == 0 or done == cfg.steps:
+            dt = time.time() - t_win
+            last = {'step': done, **{k: v / n_acc for k, v in acc.items() if v or k == 'loss'},
+                    'samples_per_s': n_acc * cfg.batch_size / dt, 'data_frac': t_data / dt,
+                    'time_s': time.time() - t0}
+            with open(metrics_path, 'a') as f:
+                f.write(json.dumps(last) + '\n')
+            acc = {k: 0.0 for k in acc}
+            n_acc, t_data, t_win = 0, 0.0, time.time()
+        if val_sets and ((cfg.val_every and done % cfg.val_every == 0) or done == cfg.steps):
+            v = validate(model, val_sets, done, cfg)
+            with open(metrics_path, 'a') as f:
+                f.write(json.dumps({'step': done, **v}) + '\n')
+            last.update(v)
+        if done % cfg.ckpt_every == 0 or done == cfg.steps:
+            save_checkpoint(ckpt_path, model, opt, done, cfg)
+            plot_losses(read_metrics(metrics_path), os.path.join(cfg.out, 'loss.png'))
+        if bar:
+            bar.update(1, loss=loss.item(), **({'samples/s': round(last['samples_per_s'], 1)} if last else {}))
+    if bar:
+        bar.close()
+    return last
+
+
+def benchmark(argv):
+    """`python bench.py train`: training samples/s of the laptop and paper models in fp32 and bf16
+    on this machine, and the fraction of a step spent outside the encoders (negatives + loss)."""
+    ap = argparse.ArgumentParser(prog='bench.py train', description=benchmark.__doc__)
+    ap.add_argument('--models', nargs='*', default=['quick', 'paper'], help='model presets (default: quick paper)')
+    ap.add_argument('--batch-size', type=int, default=None, help='samples per step (default: 16; 1 for paper)')
+    ap.add_argument('--steps', type=int, default=3, help='timed steps per setting, after 1 warm-up (default: 3)')
+    ap.add_argument('--negatives', default='both', choices=['full', 'gamma', 'both'], help='(default: both)')
+    ap.add_argument('--threads', type=int, default=0, help="torch threads (default: 0, torch's choice)")
+    a = ap.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
+    sync = torch.cuda.synchronize if dev.type == 'cuda' else (lambda: None)
+    print(f'torch {torch.__version__} on {dev.type}, {torch.get_num_threads()} threads, negatives={a.negatives}, '
+          f'fast bf16: {fast_bf16()}')
+    print(f'{"model":6s} {"bin + wrist px":>18s} {"prec":>5s} {"B":>3s} {"samples/s":>9s} {"outside enc":>11s}')
+    for name in a.models:
+        mcfg = M.model_config(name)
+        B = a.batch_size or (1 if name == 'paper' else 16)
+        (W, H), (w, h) = mcfg.image_size, mcfg.wrist_size
+        gen = torch.Generator().manual_seed(0)
+        img = lambda hh, ww: torch.randint(0, 256, (B, hh, ww, 3), dtype=torch.uint8, generator=gen)
+        batch = {'grasp_rgb': img(H, W), 'place_rgb': img(H, W), 'wrist_rgb': img(h, w),
+                 'grasp_px': torch.stack([torch.randint(0, W, (B,)), torch.randint(0, H, (B,))], 1),
+                 'place_px': torch.stack([torch.randint(0, W, (B,)), torch.randint(0, H, (B,))], 1),
+                 'wrist_px': torch.tensor([[w // 2, h // 2]] * B)}
+        rates = {}
+        for prec in ('fp32', 'bf16'):
+            cfg = TrainConfig(preset='quick', model=name, negatives=a.negatives, precision=prec).resolve()
+            torch.manual_seed(0)
+            model = M.PixelEmbedder(mcfg).to(dev, memory_format=torch.channels_last).train()
+            opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+            n = a.steps if fast_bf16() or prec == 'fp32' else 1   # emulated bf16: one timed step is enough
+            times = {}
+            for mode in ('full', 'encoders'):
+                ts = []
+                for i in range(n + 1):
+                    sync(); t = time.perf_counter()
+                    if mode == 'full':
+                        loss, _ = step_loss(model, batch, cfg, i, dev)
+                    else:   # the same forward/backward with a trivial loss: the encoders' time alone
+                        x = [M.to_input(batch[k].to(dev)) for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb')]
+                        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=prec == 'bf16'):
+                            outs = model(*x)
+                        loss = sum(o.float().mean() for o in outs)
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+                    sync(); ts.append(time.perf_counter() - t)
+                times[mode] = float(np.median(ts[1:]))
+            rates[prec] = B / times['full']
+            outside = max(0.0, 1 - times['encoders'] / times['full'])
+            print(f'{name:6s} {f"{W}x{H} + {w}x{h}":>18s} {prec:>5s} {B:3d} {rates[prec]:9.2f} {outside:11.1%}',
+                  flush=True)
+        print(f'{name:6s} bf16 / fp32 speed-up: {rates["bf16"] / rates["fp32"]:.2f}x'
+              + ('' if fast_bf16() else ' (no AMX/AVX512-BF16 on this CPU: bf16 is emulated; train.py uses fp32)'))
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    cfg = TrainConfig(**vars(args))
+    last = train(cfg)
+    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in last.items()}))
+
+
+if __name__ == '__main__':
+    main()
