@@ -38,17 +38,24 @@ SIZES = {
 }
 # Per-preset training of the 12 runs. steps: optimiser steps per run (None: train.py's preset);
 # seeds: seeds of every row; full_seeds: seeds of the full method's rows (Full + Gamma + G:P);
-# jobs: runs at a time; precision: train.py --precision (None: train.py's default).
-# Note: on this laptop's CPU (AMD EPYC, AVX2, no AVX512-BF16/AMX) bf16 autocast measured 4.6x
-# slower than fp32 for a 3x3 conv and 8x slower for a training step of the quick model, so the
-# CPU presets train in fp32; the paper preset (a GPU) keeps train.py's bf16.
+# jobs: runs at a time;
+# figures: offline_eval.py's figures for 'seed0' of every row or only the 'full' method's seed 0,
+# with fig_samples samples per heatmap figure; episodes: kitting_demo.py --episodes (None: its default).
+# Budget of the quick preset (measured on the 2-core laptop, shared with other jobs, so CPU seconds):
+# a training step of the quick model (B = 24, fp32, 1 thread) costs 1.30 CPU-s, a run's start-up,
+# data loading and checkpoints ~15 CPU-s, an offline evaluation (2000 samples + figures) ~40 CPU-s.
+# 16 runs x 200 steps: 16 x 275 CPU-s / 2 cores = 37 min of training; with collection (~2.5 min),
+# evaluation (~5 min) and kitting (~5 min) about 50 min in all.
 # Note: two 1-thread processes instead of one 2-thread process: on 2 shared cores a 2-thread
 # step of the tiny model measured 25x slower than a 1-thread one (OpenMP threads waiting on
 # each other), and the runs are independent.
 TRAIN = {
-    'smoke': dict(steps=8, seeds=1, full_seeds=2, jobs=2, precision='fp32', episodes=1),
-    'quick': dict(steps=600, seeds=1, full_seeds=3, jobs=2, precision='fp32', episodes=None),
-    'paper': dict(steps=None, seeds=1, full_seeds=3, jobs=1, precision=None, episodes=None),
+    'smoke': dict(steps=8, seeds=1, full_seeds=2, jobs=2, figures='full', fig_samples=2,
+                  episodes=1),
+    'quick': dict(steps=200, seeds=1, full_seeds=3, jobs=2, figures='seed0', fig_samples=4,
+                  episodes=None),
+    'paper': dict(steps=None, seeds=1, full_seeds=2, jobs=1, figures='seed0', fig_samples=4,
+                  episodes=None),
 }
 PY = sys.executable
 
@@ -122,7 +129,6 @@ def train_steps(args):
 
 
 def stage_train(args, root, runs):
-    t = TRAIN[args.preset]
     steps = train_steps(args)
     threads = max(1, (os.cpu_count() or 1) // args.jobs)
     jobs, n_done = [], 0
@@ -138,8 +144,6 @@ def stage_train(args, root, runs):
                 '--negatives', table1.negatives_flag(v),
                 '--grasp-place' if table1.VARIANTS[v][2] else '--no-grasp-place',
                 '--threads', str(threads), '--quiet']
-        if t['precision']:
-            argv += ['--precision', t['precision']]
         if step is not None:
             argv.append('--resume')
         jobs.append((name, argv, os.path.join(root, 'logs', name + '.train.log')))
@@ -156,6 +160,7 @@ def eval_current(run_dir):
 
 
 def stage_eval(args, root, runs):
+    t = TRAIN[args.preset]
     data = os.path.join(root, 'data')
     results = os.path.join(root, 'results')
     threads = max(1, (os.cpu_count() or 1) // args.jobs)
@@ -166,9 +171,11 @@ def stage_eval(args, root, runs):
         if eval_current(out):
             n_done += 1
             continue
-        argv = [PY, 'offline_eval.py', '--run', out, '--data', data, '--threads', str(threads)]
-        # figures only for seed 0 of each row: they are diagnostics, and the seeds' plots look alike
-        if seed:
+        argv = [PY, 'offline_eval.py', '--run', out, '--data', data, '--threads', str(threads),
+                '--figure-samples', str(t['fig_samples'])]
+        # figures are diagnostics: seed 0 only (the seeds' plots look alike), and in the smoke
+        # preset only the full method's, to keep it within its time
+        if seed or (t['figures'] == 'full' and v != table1.FULL_METHOD):
             argv.append('--no-figures')
         jobs.append((name, argv, os.path.join(root, 'logs', name + '.eval.log')))
     print(f'   {len(runs)} runs: {n_done} evaluated, {len(jobs)} to evaluate', flush=True)
@@ -209,9 +216,9 @@ def main(argv=None):
     ap.add_argument('--seeds', type=int, default=None,
                     help='seeds of every row of Table 1 (default: smoke 1, quick 1, paper 1)')
     ap.add_argument('--full-seeds', type=int, default=None,
-                    help='seeds of the full method\'s rows, at least --seeds (default: smoke 2, quick 3, paper 3)')
+                    help='seeds of the full method\'s rows, at least --seeds (default: smoke 2, quick 3, paper 2)')
     ap.add_argument('--steps', type=int, default=None,
-                    help='training steps per run (default: smoke 8, quick 600, paper: train.py\'s 40000)')
+                    help='training steps per run (default: smoke 8, quick 200, paper: train.py\'s 40000)')
     ap.add_argument('--jobs', type=int, default=None,
                     help='training / evaluation processes at a time (default: smoke 2, quick 2, paper 1)')
     args = ap.parse_args(argv)

@@ -1,0 +1,312 @@
+"""Offline evaluation of a trained run (Sec. IV-A, the numbers of Table I).
+
+    python offline_eval.py --run runs/quick/runs/tex50_full_gamma_gp_s0 --data runs/quick/data
+
+For every sample: the grasp prediction is the cell of Phi_B(I_grasp) with the
+largest dot product with phi_w (Phi_W(I_wrist) at the wrist centre), mapped back
+to image px by model.cell_to_px; it is a success if that px lies on the moved
+object in grasp_seg. The same for Phi_B(I_place) and place_seg. We report grasp
+and place accuracy and their mean (the paper's number) on the four columns of
+Table I:
+    train       500 samples of the run's own training set
+    val_train   other episodes with the training texture pool (val_train<T>)
+    val_seen    unseen textures of the training classes
+    val_unseen  textures of held-out classes
+beside the chance level of each split: the expected accuracy of a uniformly
+random cell, from the masks (the fraction of cells whose centre px is on the
+object).
+
+Writes RUN/offline_eval.json, RUN/heatmaps_<split>.png (bin image, phi_w
+dot-product heatmap, argmax, true object outline) and RUN/pca.png (embedding
+maps projected to RGB by PCA), and prints a summary.
+"""
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+import model as M
+from dataset import GraspDataset
+from train import fast_bf16
+from util import atomic_writer, write_json
+
+SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')     # the columns of Table I
+SPLIT_TITLES = {'train': 'Train', 'val_train': 'Val Train', 'val_seen': 'Val Seen', 'val_unseen': 'Val Unseen'}
+EVAL_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_seg', 'place_seg', 'grasp_px', 'place_px',
+             'wrist_px', 'object_id')
+SUBSET_SEED = 0    # which samples of the training set form the Train column
+
+
+# ----------------------------------------------------------------------------- data
+
+def load_samples(path, max_n=500, seed=SUBSET_SEED):
+    """Up to max_n samples of a dataset as a dict of (N, ...) numpy arrays.
+
+    A set larger than max_n gives a seeded random subset (sorted indices), so
+    the Train column is the same 500 samples for every run of that set.
+    """
+    ds = GraspDataset(path, max_cached_shards=2)    # sorted indices visit each shard once
+    n = len(ds)
+    if n <= max_n:
+        return ds.arrays(EVAL_KEYS)
+    idx = np.sort(np.random.default_rng(seed).choice(n, max_n, replace=False))
+    items = [ds[int(i)] for i in idx]
+    return {k: np.stack([s[k] for s in items]) for k in EVAL_KEYS}
+
+
+def split_paths(run_cfg, data_root, overrides):
+    """{split: dataset folder} for a run: its own training set and the three validation sets."""
+    train = run_cfg['data']
+    if data_root and not os.path.isdir(train):   # a run made from another working directory
+        train = os.path.join(data_root, os.path.basename(os.path.normpath(train)))
+    textures = GraspDataset(train).meta['textures']
+    paths = {'train': train}
+    if data_root:
+        paths.update(val_train=os.path.join(data_root, f'val_train{textures}'),
+                     val_seen=os.path.join(data_root, 'val_seen'),
+                     val_unseen=os.path.join(data_root, 'val_unseen'))
+    paths.update({k: v for k, v in overrides.items() if v})
+    missing = [s for s in SPLITS if s not in paths]
+    if missing:
+        raise SystemExit(f'offline_eval.py: no dataset for {missing}; pass --data ROOT/data or --{missing[0].replace("_", "-")}')
+    return paths, textures
+
+
+# ----------------------------------------------------------------------------- the metric (Sec. IV-A)
+
+def chance_level(seg, object_id, stride):
+    """Expected accuracy of a uniformly random cell, per sample: (N,) fraction of cells on the object.
+
+    seg (N, H, W) ints, object_id (N,). A cell counts when its centre px,
+    model.cell_to_px (the conversion the metric uses), lies on the object.
+    """
+    N, H, W = seg.shape
+    w, h = W // stride, H // stride
+    cells = np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1).reshape(-1, 2)   # (h*w, 2) (x, y)
+    px = M.cell_to_px(cells, stride)                                                 # (h*w, 2) image px
+    on = seg[:, px[:, 1], px[:, 0]] == np.asarray(object_id).reshape(N, 1)           # (N, h*w)
+    return on.mean(1)
+
+
+def evaluate_split(model, samples, batch_size=64, autocast=True):
+    """Sec. IV-A on one split: grasp, place and mean accuracy, per-sample hits, and chance levels.
+
+    The predictions are model.predict_px (argmax of phi_w . Phi_B over the map,
+    cell centre by model.cell_to_px); a hit is model.object_hits.
+    """
+    pred_g, pred_p = M.predict_px(model, samples, batch_size, autocast)              # (N, 2) image px
+    obj = torch.as_tensor(samples['object_id'])
+    hit_g = M.object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).numpy()
+    hit_p = M.object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).numpy()
+    s = model.cfg.out_stride
+    ch_g = chance_level(samples['grasp_seg'], samples['object_id'], s).mean()
+    ch_p = chance_level(samples['place_seg'], samples['object_id'], s).mean()
+    g, p = float(hit_g.mean()), float(hit_p.mean())
+    return {'n': int(len(hit_g)), 'grasp': g, 'place': p, 'mean': (g + p) / 2,
+            'chance': {'grasp': float(ch_g), 'place': float(ch_p), 'mean': float(ch_g + ch_p) / 2},
+            'hits': {'grasp': hit_g, 'place': hit_p}, 'pred_px': {'grasp': pred_g.numpy(), 'place': pred_p.numpy()}}
+
+
+@torch.no_grad()
+def embed(model, samples, autocast=True):
+    """Maps of a few samples: phi_grasp, phi_place (n, D, h, w), phi_wrist map (n, D, h', w'), phi_w (n, D)."""
+    model.eval()
+    dev = next(model.parameters()).device
+    x = [M.to_input(torch.as_tensor(samples[k]).to(dev)) for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb')]
+    with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=autocast):
+        phi_g, phi_p, phi_wm = (t.float().cpu() for t in model(*x))
+    phi_w = M.gather_cells(phi_wm, M.px_to_cell(torch.as_tensor(samples['wrist_px']).long(), model.cfg.out_stride))
+    return phi_g, phi_p, phi_wm, phi_w
+
+
+# ----------------------------------------------------------------------------- figures
+
+def _plt():
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _save(fig, path):
+    atomic_writer(path, lambda tmp: fig.savefig(tmp, dpi=110, format='png'))
+    _plt().close(fig)
+
+
+def figure_indices(n, k):
+    """k sample indices spread evenly over n."""
+    return np.unique(np.linspace(0, n - 1, min(k, n)).round().astype(int))
+
+
+def heatmap_figure(model, samples, result, title, path, k=4, autocast=True):
+    """Rows of samples; columns: I_wrist, then for grasp and place: the bin image with the true object's
+    outline, and the phi_w dot-product heatmap over it with its argmax (green hit, red miss)."""
+    plt = _plt()
+    idx = figure_indices(len(samples['object_id']), k)
+    sub = {key: v[idx] for key, v in samples.items()}
+    phi_g, phi_p, _, phi_w = embed(model, sub, autocast)
+    fig, axes = plt.subplots(len(idx), 5, figsize=(13, 2.4 * len(idx)), squeeze=False)
+    for r, i in enumerate(idx):
+        ax = axes[r]
+        ax[0].imshow(sub['wrist_rgb'][r])
+        ax[0].plot(*sub['wrist_px'][r], 'c+', ms=10, mew=2)
+        ax[0].set_title('I_wrist, (x, y)_w' if r == 0 else '', fontsize=8)
+        for c, (name, phi) in enumerate((('grasp', phi_g), ('place', phi_p))):
+            img, seg = sub[f'{name}_rgb'][r], sub[f'{name}_seg'][r]
+            H, W = seg.shape
+            heat = torch.einsum('d,dhw->hw', phi_w[r], phi[r]).numpy()        # (h, w) phi_w . Phi_B
+            pred = result['pred_px'][name][i]
+            hit = bool(result['hits'][name][i])
+            a_img, a_heat = ax[1 + 2 * c], ax[2 + 2 * c]
+            a_img.imshow(img)
+            a_heat.imshow(img)
+            # cell c covers px [c*s, c*s + s - 1]: the extent lines the cells up with the image px
+            im = a_heat.imshow(heat, cmap='magma', alpha=0.65, extent=(-0.5, W - 0.5, H - 0.5, -0.5),
+                               interpolation='nearest')
+            for a in (a_img, a_heat):
+                a.contour(np.arange(W), np.arange(H), (seg == sub['object_id'][r]).astype(float), [0.5],
+                          colors='cyan', linewidths=1)
+            a_img.plot(*sub[f'{name}_px'][r], 'c+', ms=8, mew=1.5)
+            a_heat.plot(*pred, 'x', color='lime' if hit else 'red', ms=10, mew=2.5)
+            fig.colorbar(im, ax=a_heat, fraction=0.035, pad=0.02)
+            if r == 0:
+                a_img.set_title(f'I_{name}, object outline, true px', fontsize=8)
+                a_heat.set_title(f'phi_w . Phi_B(I_{name}), argmax', fontsize=8)
+        for a in ax:
+            a.set_xticks([]), a.set_yticks([])
+    fig.suptitle(f'{title}: grasp {100 * result["grasp"]:.1f}%, place {100 * result["place"]:.1f}% '
+                 f'(chance {100 * result["chance"]["mean"]:.1f}%)', fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def pca_rgb(maps, basis=None):
+    """Project (n, D, h, w) maps on the top-3 principal components -> (n, h, w, 3) in [0, 1], and the basis.
+
+    basis (mean (D,), components (D, 3), lo (3,), hi (3,)) from an earlier call
+    gives the same colours to another map.
+    """
+    n, D, h, w = maps.shape
+    X = maps.permute(0, 2, 3, 1).reshape(-1, D).double()                 # (n*h*w, D)
+    if basis is None:
+        mu = X.mean(0)
+        _, _, V = torch.linalg.svd(X - mu, full_matrices=False)
+        comps = V[:3].T                                                  # (D, 3)
+        Y = (X - mu) @ comps
+        lo, hi = torch.quantile(Y, 0.01, dim=0), torch.quantile(Y, 0.99, dim=0)
+        basis = (mu, comps, lo, hi)
+    mu, comps, lo, hi = basis
+    Y = ((X - mu) @ comps - lo) / (hi - lo).clamp_min(1e-9)
+    return Y.clamp(0, 1).reshape(n, h, w, 3).float().numpy(), basis
+
+
+def pca_figure(model, split_samples, path, autocast=True):
+    """One row per split: I_grasp, I_wrist, I_place and their embedding maps in one shared PCA-to-RGB basis
+    (fitted on the bin maps of all rows), so the same object should take the same colour in all three."""
+    plt = _plt()
+    names = list(split_samples)
+    subs = {s: {k: v[:1] for k, v in split_samples[s].items()} for s in names}
+    emb = {s: embed(model, subs[s], autocast) for s in names}
+    bins = torch.cat([torch.cat([emb[s][0], emb[s][1]]) for s in names])    # (2 * rows, D, h, w)
+    _, basis = pca_rgb(bins)
+    fig, axes = plt.subplots(len(names), 6, figsize=(13, 2.2 * len(names)), squeeze=False)
+    for r, s in enumerate(names):
+        phi_g, phi_p, phi_wm, _ = emb[s]
+        cols = [(subs[s]['grasp_rgb'][0], 'I_grasp'), (pca_rgb(phi_g, basis)[0][0], 'Phi_B(I_grasp)'),
+                (subs[s]['wrist_rgb'][0], 'I_wrist'), (pca_rgb(phi_wm, basis)[0][0], 'Phi_W(I_wrist)'),
+                (subs[s]['place_rgb'][0], 'I_place'), (pca_rgb(phi_p, basis)[0][0], 'Phi_B(I_place)')]
+        for c, (img, t) in enumerate(cols):
+            axes[r, c].imshow(img, interpolation='nearest')
+            axes[r, c].set_xticks([]), axes[r, c].set_yticks([])
+            axes[r, c].set_title(t if r == 0 else '', fontsize=8)
+        axes[r, 0].set_ylabel(SPLIT_TITLES[s], fontsize=9)
+    fig.suptitle('Embedding maps, top-3 principal components as RGB (one basis for all panels)', fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+# ----------------------------------------------------------------------------- main
+
+def summary(out):
+    """The readable stdout table of offline_eval.json's contents."""
+    r = out['run']
+    lines = [f'{out["run_dir"]}: step {r["step"]}, negatives={r["negatives"]}, grasp_place={r["grasp_place"]}, '
+             f'{r["textures"]} training textures, seed {r["seed"]}',
+             f'  {"split":11s} {"n":>4s} {"grasp":>6s} {"place":>6s} {"mean":>6s}   {"chance":>6s}']
+    for s in SPLITS:
+        v = out['splits'][s]
+        lines.append(f'  {SPLIT_TITLES[s]:11s} {v["n"]:4d} {100 * v["grasp"]:6.1f} {100 * v["place"]:6.1f} '
+                     f'{100 * v["mean"]:6.1f}   {100 * v["chance"]["mean"]:6.1f}   (% accuracy)')
+    return '\n'.join(lines)
+
+
+def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, batch_size=64, figures=True):
+    """Evaluate run_dir on the four splits, write offline_eval.json and the figures; returns the dict."""
+    t0 = time.time()
+    ckpt_path = os.path.join(run_dir, 'ckpt.pt')
+    if not os.path.exists(ckpt_path):
+        raise SystemExit(f'offline_eval.py: {run_dir} has no checkpoint (ckpt.pt); train it first with train.py')
+    model, ckpt = M.load_checkpoint(ckpt_path)
+    if torch.cuda.is_available():
+        model.cuda()
+    cfg = ckpt['config']
+    if ckpt['step'] < cfg['steps']:
+        print(f'offline_eval.py: warning: {run_dir} is unfinished ({ckpt["step"]} of {cfg["steps"]} steps)',
+              file=sys.stderr)
+    # the run's own precision: bf16 autocast where it trained with it
+    autocast = cfg.get('precision') == 'bf16' or (cfg.get('precision') == 'auto' and fast_bf16())
+    paths, textures = split_paths(cfg, data_root, overrides or {})
+    out = {'run_dir': run_dir, 'checkpoint': ckpt_path,
+           'run': {'step': ckpt['step'], 'steps': cfg['steps'], 'negatives': cfg['negatives'],
+                   'grasp_place': cfg['grasp_place'], 'textures': textures, 'seed': cfg['seed'],
+                   'preset': cfg['preset']},
+           'data': paths, 'max_samples': max_n, 'splits': {}, 'figures': {}}
+    samples = {}
+    for s in SPLITS:
+        samples[s] = load_samples(paths[s], max_n)
+        M.check_fits(model.cfg, samples[s]['grasp_rgb'].shape[2:0:-1], samples[s]['wrist_rgb'].shape[2:0:-1])
+        res = evaluate_split(model, samples[s], batch_size, autocast)
+        out['splits'][s] = {k: res[k] for k in ('n', 'grasp', 'place', 'mean', 'chance')}
+        if figures:
+            path = os.path.join(run_dir, f'heatmaps_{s}.png')
+            heatmap_figure(model, samples[s], res, f'{os.path.basename(os.path.normpath(run_dir))}, '
+                           f'{SPLIT_TITLES[s]}', path, n_fig, autocast)
+            out['figures'][s] = path
+    if figures:
+        out['figures']['pca'] = os.path.join(run_dir, 'pca.png')
+        pca_figure(model, samples, out['figures']['pca'], autocast)
+    out['time_s'] = time.time() - t0
+    write_json(os.path.join(run_dir, 'offline_eval.json'), out)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument('--run', required=True, help='run folder of train.py (holds ckpt.pt) (required)')
+    ap.add_argument('--data', default=None,
+                    help='folder holding val_train<T>, val_seen, val_unseen (reproduce.py: ROOT/data) (default: none)')
+    for s in SPLITS:
+        ap.add_argument(f'--{s.replace("_", "-")}', default=None,
+                        help=f'dataset folder for the {SPLIT_TITLES[s]} column (default: from the run config and --data)')
+    ap.add_argument('--max-samples', type=int, default=500,
+                    help='samples per split; Train is a seeded subset of the training set (default: 500, as Sec. IV)')
+    ap.add_argument('--figure-samples', type=int, default=4, help='samples per heatmap figure (default: 4)')
+    ap.add_argument('--no-figures', action='store_true', help='numbers only (default: off)')
+    ap.add_argument('--batch-size', type=int, default=64, help='samples per forward pass (default: 64)')
+    ap.add_argument('--threads', type=int, default=0, help="torch CPU threads (0: torch's default) (default: 0)")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    overrides = {s: getattr(args, s) for s in SPLITS}
+    out = evaluate_run(args.run, args.data, overrides, args.max_samples, args.figure_samples, args.batch_size,
+                       figures=not args.no_figures)
+    print(summary(out))
+    print(f'  -> {os.path.join(args.run, "offline_eval.json")}' +
+          (f', heatmaps_<split>.png, pca.png ({out["time_s"]:.1f} s)' if not args.no_figures else ''))
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""offline_eval.py: the Sec. IV-A metric and its chance level on hand-built embeddings and masks."""
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), '..'))
+import model as M  # noqa: E402
+import offline_eval as E  # noqa: E402
+
+S = 4   # output stride: 3 x 2 cells <-> 12 x 8 px bins; 2 x 2 cells <-> 8 x 8 px wrist
+
+
+class HandBuiltModel(torch.nn.Module):
+    """Stands in for a PixelEmbedder: returns fixed maps for each sample; the sample index is
+    written into pixel (0, 0) of I_grasp."""
+
+    def __init__(self, phi_grasp, phi_place, phi_wrist):
+        super().__init__()
+        self.cfg = M.ModelConfig(out_stride=S)
+        self.device_probe = torch.nn.Parameter(torch.zeros(1))   # predict_px reads the model's device
+        self.maps = (phi_grasp, phi_place, phi_wrist)
+
+    def forward(self, I_grasp, I_place, I_wrist):
+        i = (I_grasp[:, 0, 0, 0] * 255).round().long()
+        return tuple(m[i] for m in self.maps)
+
+
+def one_hot_map(n_cells_wh, best_cells):
+    """(N, 2, h, w) maps: (1, 1) at best_cells[i], a decoy (1, -1) at cell (0, 0) unless that is the
+    best one, zeros elsewhere. With phi_w = (1, 0.5): 1.5 at the best cell, 0.5 at the decoy."""
+    w, h = n_cells_wh
+    m = torch.zeros(len(best_cells), 2, h, w)
+    for i, (x, y) in enumerate(best_cells):
+        m[i, :, 0, 0] = torch.tensor([1.0, -1.0])
+        m[i, :, y, x] = torch.tensor([1.0, 1.0])
+    return m
+
+
+def hand_built():
+    N = 3
+    phi_w = torch.zeros(N, 2, 2, 2)
+    phi_w[:, :, 1, 1] = torch.tensor([1.0, 0.5])                 # wrist_px (4, 4) -> cell (1, 1)
+    phi_g = one_hot_map((3, 2), [(2, 1), (2, 1), (0, 1)])       # argmax -> px (10, 6), (10, 6), (2, 6)
+    phi_p = one_hot_map((3, 2), [(0, 0), (1, 0), (2, 0)])       # argmax -> px (2, 2), (6, 2), (10, 2)
+    gseg = -np.ones((N, 8, 12), np.int8)
+    pseg = -np.ones((N, 8, 12), np.int8)
+    gseg[0, 4:8, 8:12] = 3       # hit: the object covers cell (2, 1) and its centre px (10, 6)
+    gseg[1, 4:6, 8:10] = 3       # miss: the object covers part of cell (2, 1) but not its centre px (10, 6)
+    gseg[2, 4:8, :] = 3          # hit
+    pseg[0, 0:4, 0:4] = 3        # hit
+    pseg[1, 0:4, 4:8] = 5        # miss: the argmax px (6, 2) is on another object
+    pseg[1, 4:8, 0:4] = 3
+    pseg[2, 0:8, 0:4] = 3        # miss: the argmax px (10, 2) is background
+    grasp_rgb = np.zeros((N, 8, 12, 3), np.uint8)
+    grasp_rgb[:, 0, 0, 0] = np.arange(N)
+    samples = {'grasp_rgb': grasp_rgb, 'place_rgb': np.zeros((N, 8, 12, 3), np.uint8),
+               'wrist_rgb': np.zeros((N, 8, 8, 3), np.uint8), 'wrist_px': np.array([[4, 4]] * N, np.int16),
+               'grasp_seg': gseg, 'place_seg': pseg, 'object_id': np.array([3, 3, 3], np.int8)}
+    return HandBuiltModel(phi_g, phi_p, phi_w), samples
+
+
+@pytest.mark.parametrize('batch_size', [1, 64])
+def test_accuracy_hand_built(batch_size):
+    model, samples = hand_built()
+    res = E.evaluate_split(model, samples, batch_size=batch_size, autocast=False)
+    assert res['pred_px']['grasp'].tolist() == [[10, 6], [10, 6], [2, 6]]
+    assert res['pred_px']['place'].tolist() == [[2, 2], [6, 2], [10, 2]]
+    assert res['hits']['grasp'].tolist() == [True, False, True]
+    assert res['hits']['place'].tolist() == [True, False, False]
+    assert res['grasp'] == pytest.approx(2 / 3)
+    assert res['place'] == pytest.approx(1 / 3)
+    assert res['mean'] == pytest.approx(0.5)
+    assert res['n'] == 3
+
+
+def test_chance_level_counts_cell_centres_not_pixels():
+    _, samples = hand_built()
+    # grasp: cell centres on object 3: 1 of 6, 0 of 6 (the object misses every centre), 3 of 6
+    ch = E.chance_level(samples['grasp_seg'], samples['object_id'], S)
+    assert ch.tolist() == pytest.approx([1 / 6, 0.0, 3 / 6])
+    # place: 1, 1 (object 5 does not count), 2 of 6
+    ch = E.chance_level(samples['place_seg'], samples['object_id'], S)
+    assert ch.tolist() == pytest.approx([1 / 6, 1 / 6, 2 / 6])
+    model, samples = hand_built()
+    res = E.evaluate_split(model, samples, autocast=False)
+    assert res['chance']['grasp'] == pytest.approx(2 / 9)
+    assert res['chance']['place'] == pytest.approx(2 / 9)
+    assert res['chance']['mean'] == pytest.approx(2 / 9)
+
+
+def test_chance_level_is_the_accuracy_of_a_random_cell():
+    """Over all cells, the mean hit rate of always predicting that cell equals the chance level."""
+    rng = np.random.default_rng(0)
+    seg = rng.integers(-1, 3, size=(5, 8, 12)).astype(np.int8)
+    obj = np.array([0, 1, 2, 0, 1], np.int8)
+    rates = []
+    for cy in range(2):
+        for cx in range(3):
+            px = M.cell_to_px(torch.tensor([[cx, cy]] * 5), S)
+            rates.append(M.object_hits(px, torch.as_tensor(seg), torch.as_tensor(obj)).float().numpy())
+    assert E.chance_level(seg, obj, S) == pytest.approx(np.mean(rates, 0))
+
+
+def test_evaluate_split_matches_model_offline_accuracy():
+    """Our per-split numbers are model.offline_accuracy's, on a random tiny network."""
+    torch.manual_seed(0)
+    cfg = M.model_config('tiny')
+    net = M.PixelEmbedder(cfg).eval()
+    (W, H), (w, h) = cfg.image_size, cfg.wrist_size
+    rng = np.random.default_rng(1)
+    N = 10
+    samples = {'grasp_rgb': rng.integers(0, 256, (N, H, W, 3), dtype=np.uint8),
+               'place_rgb': rng.integers(0, 256, (N, H, W, 3), dtype=np.uint8),
+               'wrist_rgb': rng.integers(0, 256, (N, h, w, 3), dtype=np.uint8),
+               'wrist_px': np.array([[w // 2, h // 2]] * N, np.int16),
+               'grasp_seg': rng.integers(-1, 2, (N, H, W)).astype(np.int8),
+               'place_seg': rng.integers(-1, 2, (N, H, W)).astype(np.int8),
+               'object_id': rng.integers(0, 2, N).astype(np.int8)}
+    ours = E.evaluate_split(net, samples, batch_size=4, autocast=False)
+    ref = M.offline_accuracy(net, samples, batch_size=4, autocast=False)
+    assert {k: ours[k] for k in ('grasp', 'place', 'mean')} == pytest.approx(ref)
+
+
+def test_pca_rgb_shared_basis():
+    torch.manual_seed(0)
+    maps = torch.randn(2, 8, 4, 5)
+    rgb, basis = E.pca_rgb(maps)
+    assert rgb.shape == (2, 4, 5, 3) and rgb.min() >= 0 and rgb.max() <= 1
+    again, _ = E.pca_rgb(maps[1:], basis)
+    assert np.allclose(again[0], rgb[1], atol=1e-6)
+    # the first component carries the most variance: a map varying along one direction gets it
+    d = torch.randn(8)
+    line = d.view(1, 8, 1, 1) * torch.linspace(-1, 1, 20).view(1, 1, 4, 5)
+    rgb, _ = E.pca_rgb(line + 1e-4 * torch.randn(1, 8, 4, 5))
+    assert np.ptp(rgb[..., 0]) > 0.9

@@ -1,0 +1,54 @@
+"""`make smoke` end to end: reproduce.py --preset smoke collects, trains the 12 variants, evaluates,
+builds Table 1 and its figures, runs the kitting demo; a rerun skips everything finished."""
+import csv
+import os
+import subprocess
+import sys
+import time
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..')
+sys.path.insert(0, ROOT)
+import table1  # noqa: E402
+
+SMOKE_LIMIT_S = 180   # the smoke preset's budget on the 2-core laptop
+
+
+def reproduce(root):
+    t = time.time()
+    out = subprocess.run([sys.executable, 'reproduce.py', '--preset', 'smoke', '--root', str(root)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=2 * SMOKE_LIMIT_S)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    return out.stdout, time.time() - t
+
+
+def test_smoke_pipeline(tmp_path):
+    stdout, dt = reproduce(tmp_path)
+    res = tmp_path / 'results'
+    rows = list(csv.DictReader(open(res / 'table1.csv')))
+    assert len(rows) == 12
+    assert [(int(r['textures']), r['variant']) for r in rows] == [(t, v) for t in (10, 50) for v in table1.VARIANTS]
+    for r in rows:
+        n = 2 if r['variant'] == table1.FULL_METHOD else 1
+        assert int(r['seeds']) == n, r
+        for s in table1.SPLITS:
+            assert 0 <= float(r[f'{s}_mean']) <= 100, r
+            assert 0 < float(r[f'{s}_chance']) < 50, r
+            assert int(r[f'{s}_paper']) == table1.PAPER[(int(r['textures']), r['variant'])][table1.SPLITS.index(s)]
+            assert (r[f'{s}_std'] != '') == (n > 1)
+    for f in ('table1.md', 'table1.tex', 'table1.png', 'heatmaps_tex10_val_unseen.png', 'heatmaps_tex50_val_unseen.png',
+              'pca_tex10.png', 'pca_tex50.png'):
+        assert (res / f).stat().st_size > 0, f
+    best = tmp_path / 'runs' / table1.run_name(50, table1.FULL_METHOD, 0)
+    for f in ('offline_eval.json', 'pca.png', 'loss.png') + tuple(f'heatmaps_{s}.png' for s in table1.SPLITS):
+        assert (best / f).exists(), f
+    assert '| 50 | ✓ | ✓ | ✓ | 2 |' in (res / 'table1.md').read_text()
+    assert 'stage times:' in stdout and 'total' in stdout
+    if os.path.exists(os.path.join(ROOT, 'kitting_demo.py')):
+        assert (res / 'kitting' / 'kitting.json').exists()
+    assert dt < SMOKE_LIMIT_S * 1.5, f'smoke took {dt:.0f} s'   # slack for a shared CPU
+
+    # Resumable: a rerun trains and evaluates nothing and gives the same table.
+    before = (res / 'table1.csv').read_text()
+    stdout, _ = reproduce(tmp_path)
+    assert '0 to train' in stdout and '0 to evaluate' in stdout, stdout
+    assert (res / 'table1.csv').read_text() == before

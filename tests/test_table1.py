@@ -1,0 +1,140 @@
+"""table1.py: the table builder on fixed inputs gives the expected markdown, csv and tex."""
+import csv
+import glob
+import io
+import os
+import re
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), '..'))
+import table1 as T  # noqa: E402
+from util import write_json  # noqa: E402
+
+PAPER_TEX = glob.glob(os.path.join(os.path.dirname(__file__), '..', '..', 'shared', 'paper', '*.tex'))
+
+
+def rec(textures, variant, seed, acc, chance):
+    return {'textures': textures, 'variant': variant, 'seed': seed, 'acc': dict(zip(T.SPLITS, acc)),
+            'chance': dict(zip(T.SPLITS, chance))}
+
+
+RECORDS = [
+    rec(10, 'full_gamma_gp', 0, (0.80, 0.50, 0.55, 0.60), (0.05, 0.06, 0.07, 0.08)),
+    rec(10, 'full_gamma_gp', 1, (0.90, 0.60, 0.65, 0.50), (0.05, 0.06, 0.07, 0.08)),
+    rec(10, 'full_gamma_gp', 2, (0.00, 0.00, 0.00, 0.00), (0.05, 0.06, 0.07, 0.08)),   # dropped by seeds=2
+    rec(10, 'full_gp', 0, (0.30, 0.31, 0.32, 0.33), (0.05, 0.06, 0.07, 0.08)),
+    rec(50, 'gamma', 0, (0.25, 0.24, 0.23, 0.22), (0.04, 0.05, 0.06, 0.07)),
+]
+
+EXPECTED_MD = """\
+# Table I, reproduced
+
+Offline accuracy (Sec. IV-A), % (mean of grasp and place): ours as mean ± std over seeds, (the paper's Table I number).
+
+| Textures | Gamma | Full | Grasp:Place | Seeds | Train | Val Train | Val Seen | Val Unseen |
+|---|---|---|---|---|---|---|---|---|
+| 10 | ✓ |  |  | 0 | — (23) | — (22) | — (20) | — (21) |
+| 10 | ✓ |  | ✓ | 0 | — (20) | — (19) | — (19) | — (18) |
+| 10 |  | ✓ |  | 0 | — (51) | — (29) | — (31) | — (31) |
+| 10 | ✓ | ✓ |  | 0 | — (82) | — (31) | — (32) | — (34) |
+| 10 |  | ✓ | ✓ | 1 | 30.0 (23) | 31.0 (26) | 32.0 (30) | 33.0 (29) |
+| 10 | ✓ | ✓ | ✓ | 2 | 85.0 ± 7.1 (88) | 55.0 ± 7.1 (54) | 60.0 ± 7.1 (59) | 55.0 ± 7.1 (60) |
+| 50 | ✓ |  |  | 1 | 25.0 (23) | 24.0 (24) | 23.0 (25) | 22.0 (24) |
+| 50 | ✓ |  | ✓ | 0 | — (25) | — (27) | — (27) | — (27) |
+| 50 |  | ✓ |  | 0 | — (70) | — (60) | — (59) | — (59) |
+| 50 | ✓ | ✓ |  | 0 | — (26) | — (34) | — (31) | — (32) |
+| 50 |  | ✓ | ✓ | 0 | — (45) | — (29) | — (29) | — (28) |
+| 50 | ✓ | ✓ | ✓ | 0 | — (83) | — (69) | — (70) | — (71) |
+| 10 | chance | | | | 5.0 | 6.0 | 7.0 | 8.0 |
+| 50 | chance | | | | 4.0 | 5.0 | 6.0 | 7.0 |
+
+Chance: the expected accuracy of a uniformly random cell, from the masks.
+
+Checks:
+- 10 textures: Full + Gamma + G:P on Val Unseen 55.0 ± 7.1; minus each variant lacking one part (points): \
+Full + Gamma not run, Full + G:P +22.0, Gamma + G:P not run; Val Unseen minus Val Seen: -5.0 points.
+"""
+
+
+@pytest.fixture
+def table():
+    return T.aggregate(RECORDS, seeds=2)
+
+
+def test_markdown(table):
+    assert T.to_markdown(*table) == EXPECTED_MD
+
+
+def test_csv(table):
+    text = T.to_csv(*table)
+    lines = text.splitlines()
+    assert len(lines) == 13
+    assert lines[0] == ('textures,variant,gamma,full,grasp_place,seeds,'
+                        'train_mean,train_std,train_paper,train_chance,'
+                        'val_train_mean,val_train_std,val_train_paper,val_train_chance,'
+                        'val_seen_mean,val_seen_std,val_seen_paper,val_seen_chance,'
+                        'val_unseen_mean,val_unseen_std,val_unseen_paper,val_unseen_chance')
+    assert lines[1] == '10,gamma,1,0,0,0,,,23,5.00,,,22,6.00,,,20,7.00,,,21,8.00'
+    assert lines[5] == '10,full_gp,0,1,1,1,30.00,,23,5.00,31.00,,26,6.00,32.00,,30,7.00,33.00,,29,8.00'
+    assert lines[6] == ('10,full_gamma_gp,1,1,1,2,85.00,7.07,88,5.00,55.00,7.07,54,6.00,'
+                        '60.00,7.07,59,7.00,55.00,7.07,60,8.00')
+    assert lines[7] == '50,gamma,1,0,0,1,25.00,,23,4.00,24.00,,24,5.00,23.00,,25,6.00,22.00,,24,7.00'
+    rows = list(csv.DictReader(io.StringIO(text)))
+    assert [r['variant'] for r in rows] == list(T.VARIANTS) * 2
+
+
+def test_tex(table):
+    lines = T.to_tex(*table).splitlines()
+    assert lines[2] == '\\begin{tabular}{|c|c|c|c|c|c|c|c|}' and lines[-1] == '\\end{tabular}'
+    head = next(i for i, ln in enumerate(lines) if ln.startswith('Num Train Textures'))
+    assert lines[head + 1] == '\\hline'
+    body = lines[head + 2:]
+    assert body[0] == '10 & \\checkmark &  &  & -- (23) & -- (22) & -- (20) & -- (21) \\\\ \\hline'
+    assert body[5] == ('10 & \\checkmark & \\checkmark & \\checkmark & 85.0$\\pm$7.1 (88) & 55.0$\\pm$7.1 (54) & '
+                       '60.0$\\pm$7.1 (59) & 55.0$\\pm$7.1 (60) \\\\ \\hline')
+    assert body[6] == '\\hline'       # the double rule between the 10- and 50-texture blocks
+    assert body[7] == '50 & \\checkmark &  &  & 25.0 (23) & 24.0 (24) & 23.0 (25) & 22.0 (24) \\\\ \\hline'
+    assert body[13] == '10 & \\multicolumn{3}{c|}{chance} & 5.0 & 6.0 & 7.0 & 8.0 \\\\ \\hline'
+    assert sum(1 for ln in body if re.match(r'(10|50) & ', ln) and 'chance' not in ln) == 12
+
+
+def test_seeds_filter_and_all(table):
+    rows, _ = T.aggregate(RECORDS)                         # seeds=None: all three seeds of the full method
+    full = next(r for r in rows if r['textures'] == 10 and r['variant'] == 'full_gamma_gp')
+    assert full['n'] == 3 and full['mean']['train'] == pytest.approx(1.7 / 3)
+
+
+def test_variant_flags_roundtrip():
+    for v in T.VARIANTS:
+        assert T.variant_of(T.negatives_flag(v), T.VARIANTS[v][2]) == v
+    assert T.negatives_flag('full_gamma') == 'both' and T.negatives_flag('gamma_gp') == 'gamma'
+
+
+@pytest.mark.skipif(not PAPER_TEX, reason='the paper source is not next to this checkout')
+def test_paper_numbers_match_the_papers_table():
+    """PAPER is keyed by the check marks of each row of Table I in the paper's .tex."""
+    tex = open(PAPER_TEX[0]).read()
+    table = tex[tex.index('Num Train Textures'):tex.index('\\end{tabular}', tex.index('Num Train Textures'))]
+    found = {}
+    for line in table.splitlines():
+        cells = [c.strip() for c in line.replace('\\hline', '').rstrip().rstrip('\\').split('&')]
+        if len(cells) != 8 or not cells[0].isdigit():
+            continue
+        marks = tuple('checkmark' in c for c in cells[1:4])           # Gamma, Full, Grasp:Place
+        variant = next(v for v, m in T.VARIANTS.items() if m == marks)
+        found[(int(cells[0]), variant)] = tuple(int(re.sub(r'\D', '', c)) for c in cells[4:])
+    assert found == T.PAPER
+
+
+def test_build_writes_files(tmp_path):
+    for i, r in enumerate(RECORDS[:2]):
+        e = {'run': {'textures': r['textures'], 'negatives': 'both', 'grasp_place': True, 'seed': r['seed']},
+             'splits': {s: {'mean': r['acc'][s], 'chance': {'mean': r['chance'][s]}} for s in T.SPLITS}}
+        write_json(str(tmp_path / 'runs' / f'run{i}' / 'offline_eval.json'), e)
+    rows, _ = T.build(str(tmp_path / 'runs'), str(tmp_path / 'results'))
+    for ext in ('md', 'csv', 'tex', 'png'):
+        assert (tmp_path / 'results' / f'table1.{ext}').stat().st_size > 0
+    full = next(r for r in rows if r['textures'] == 10 and r['variant'] == 'full_gamma_gp')
+    assert full['n'] == 2 and full['mean']['val_unseen'] == pytest.approx(0.55)
