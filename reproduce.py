@@ -21,6 +21,7 @@ import time
 
 import collect
 import table1
+import textures
 
 # Datasets of Table 1: name -> (split, training textures, seed). Seeds differ per dataset.
 DATASETS = {
@@ -68,6 +69,9 @@ def stage_collect(args, root):
                       '--grasps', str(n_train if split == 'train' else n_val), '--workers', str(args.workers),
                       '--image-size', str(px), '--wrist-size', str(wpx),
                       '--preset', 'paper' if args.preset == 'paper' else 'quick'])
+    sheet = os.path.join(root, 'results', 'textures.png')
+    if not os.path.exists(sheet):       # the paper's texture figure (Fig. 3 of the issue tracker)
+        textures.write_sheet(sheet)
 
 
 # ----------------------------------------------------------------------------- subprocess jobs
@@ -218,7 +222,7 @@ def main(argv=None):
     ap.add_argument('--full-seeds', type=int, default=None,
                     help='seeds of the full method\'s rows, at least --seeds (default: smoke 2, quick 3, paper 2)')
     ap.add_argument('--steps', type=int, default=None,
-                    help='training steps per run (default: smoke 8, quick 200, paper: train.py\'s 40000)')
+                    help='training steps per run (default: smoke 8, quick 200, paper: train.py\'s paper preset, 20000)')
     ap.add_argument('--jobs', type=int, default=None,
                     help='training / evaluation processes at a time (default: smoke 2, quick 2, paper 1)')
     args = ap.parse_args(argv)
@@ -244,7 +248,8 @@ def main(argv=None):
     total = time.time() - t_all
     print('\nstage times: ' + ', '.join(f'{k} {v / 60:.1f} min' for k, v in times.items())
           + f'; total {total / 60:.1f} min')
-    print(f'datasets:  {root}/data/*  (contact sheets: {root}/data/*/contact_sheet.png)')
+    print(f'datasets:  {root}/data/*  (contact sheets: {root}/data/*/contact_sheet.png; '
+          f'texture sheet: {root}/results/textures.png)')
     print(f'runs:      {root}/runs/tex<T>_<variant>_s<seed>/  (config.json, metrics.jsonl, loss.png, ckpt.pt, '
           f'offline_eval.json, heatmaps_<split>.png, pca.png); logs in {root}/logs/')
     print(f'Table 1:   {root}/results/table1.md, table1.csv, table1.tex, table1.png; '
