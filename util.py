@@ -10,15 +10,17 @@ import tempfile
 import time
 
 
-def atomic_write_bytes(path, data):
-    """Write `data` to `path` via a temp file in the same folder and a rename."""
+def atomic_writer(path, write_fn):
+    """Call write_fn(tmp_path) and rename the result onto `path` atomically
+    (a temp file in the same folder, fsynced, then os.replace)."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix='.' + os.path.basename(path) + '.', suffix='.tmp')
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix='.' + os.path.basename(path) + '.',
+                               suffix=os.path.splitext(path)[1] or '.tmp')
+    os.close(fd)
     try:
-        with os.fdopen(fd, 'wb') as f:
-            f.write(data)
-            f.flush()
+        write_fn(tmp)
+        with open(tmp, 'rb') as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
@@ -27,20 +29,12 @@ def atomic_write_bytes(path, data):
         raise
 
 
-def atomic_writer(path, write_fn):
-    """Call write_fn(tmp_path) and rename the result onto `path` atomically."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix='.' + os.path.basename(path) + '.',
-                               suffix=os.path.splitext(path)[1] or '.tmp')
-    os.close(fd)
-    try:
-        write_fn(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def atomic_write_bytes(path, data):
+    """Write `data` to `path` atomically."""
+    def write(tmp):
+        with open(tmp, 'wb') as f:
+            f.write(data)
+    atomic_writer(path, write)
 
 
 def write_json(path, obj):
