@@ -26,7 +26,7 @@ import numpy as np
 import dataset
 import sim
 import textures
-from util import Progress, read_json, write_json
+from util import Progress, atomic_writer, read_json, write_json
 
 SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')
 SPLIT_CODES = {s: i + 1 for i, s in enumerate(SPLITS)}
@@ -70,7 +70,7 @@ def collect_episode(cell, ep_seed, n_textures, max_samples, stats):
     rng = np.random.default_rng(ep_seed)
     cell.reset()
     specs = [sim.random_object_spec(rng, n_textures) for _ in range(sim.OBJECTS_PER_DROP)]
-    _, _ = cell.drop_objects(specs, rng, 'grasp')
+    cell.drop_objects(specs, rng, 'grasp')
     stats['escaped_objects'] += sim.OBJECTS_PER_DROP - len(cell.objects)
     samples, step = [], 0
     while len(samples) < max_samples and cell.objects_in('grasp'):
@@ -88,6 +88,8 @@ def collect_episode(cell, ep_seed, n_textures, max_samples, stats):
         visible, tries = False, 0
         while not visible and tries < PLACE_TRIES and oid in cell.objects:
             tries += 1
+            # Note: the paper places at "a random point"; we take the first of LANDING_CANDIDATES
+            # random points whose footprint is flat (else the flattest) so boxes do not tip over.
             cands = [cell.random_place_xy(rng) for _ in range(LANDING_CANDIDATES)]
             spreads = np.ptp(cell.footprint(held, cands)[0], axis=1)
             flat = [i for i, s in enumerate(spreads) if s < FLAT_TOL]
@@ -226,7 +228,6 @@ def contact_sheet(ds, path, n=4):
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    from util import atomic_writer
     n = min(n, len(ds))
     fig, axes = plt.subplots(n, 3, figsize=(9, 2.4 * n), squeeze=False)
     for r in range(n):

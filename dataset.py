@@ -67,6 +67,14 @@ def write_npz(path, arrays):
     atomic_writer(path, write)
 
 
+BAD_FILE = (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, zipfile.LargeZipFile)
+
+
+def corrupt(path, e):
+    return DatasetError(f'{path}: truncated or corrupt ({type(e).__name__}: {e}). Delete this file '
+                        f'and rerun the same collect.py command to regenerate it.')
+
+
 def read_npz(path):
     """Read every array of an .npz; a truncated or corrupt file raises DatasetError naming it."""
     try:
@@ -75,9 +83,8 @@ def read_npz(path):
     except FileNotFoundError:
         raise DatasetError(f'{path}: missing. Rerun the collect.py command that made this folder '
                            f'to finish it.') from None
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, zipfile.LargeZipFile) as e:
-        raise DatasetError(f'{path}: truncated or corrupt ({type(e).__name__}: {e}). Delete this file '
-                           f'and rerun the same collect.py command to regenerate it.') from None
+    except BAD_FILE as e:
+        raise corrupt(path, e) from None
 
 
 def shard_path(root, k):
@@ -147,6 +154,15 @@ class GraspDataset:
         return {key: np.concatenate([a[key] for a in parts]) for key in keys}
 
     def stats(self):
-        """Totals of the per-shard collection counters (SHARD_STATS)."""
-        parts = [self.shard(k) for k in range(len(self.sizes))]
-        return {key: int(sum(a[key].sum() for a in parts)) for key in SHARD_STATS}
+        """Totals of the per-shard collection counters (SHARD_STATS); reads only
+        those small arrays, not the images."""
+        total = dict.fromkeys(SHARD_STATS, 0)
+        for k in range(len(self.sizes)):
+            path = shard_path(self.root, k)
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    for key in SHARD_STATS:
+                        total[key] += int(z[key].sum())
+            except BAD_FILE as e:
+                raise corrupt(path, e) from None
+        return total

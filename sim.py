@@ -76,6 +76,8 @@ def random_object_spec(rng, n_textures):
 def random_light(rng):
     """Light direction, colour and brightness, randomised for every image (Sec. IV).
 
+    Note: the paper gives no ranges; these are ours (README).
+
     Returns 9 floats: direction (3, unit, from the scene towards the light),
     colour (3, RGB in [0.5, 1]), ambient, diffuse, specular coefficients.
     """
@@ -173,7 +175,9 @@ class Camera:
 
 
 def bin_image_shape(image_size):
-    """(W, H) of a bin image whose long edge is image_size px (4:3, like the bins)."""
+    """(W, H) of a bin image whose long edge is image_size px.
+
+    Note: the paper gives only the long edge (512 px); our bins and images are 4:3."""
     return image_size, int(round(image_size * CAM_VIEW[1] / CAM_VIEW[0]))
 
 
@@ -368,7 +372,11 @@ class Cell:
         """Suction at a surface point: the tool approaches along the face normal,
         and the object is held with that face up (normal along +z, the tool axis).
         The face is the one the point lies on among those facing the camera of
-        bin `seen_from` (this resolves points on an edge)."""
+        bin `seen_from` (this resolves points on an edge).
+
+        Note: the paper does not say how the tool approaches; along the face
+        normal, with the grasped face held up, is our choice (README).
+        """
         pos, orn = self.pose(oid)
         R = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
         local = R.T @ (np.asarray(world_point) - pos)
