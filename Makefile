@@ -2,6 +2,7 @@
 # Both create .venv from requirements.txt when it is missing or stale.
 PY      := .venv/bin/python
 PRESET  ?= quick
+TABLE   ?= ours
 OUT     ?= .
 
 .PHONY: reproduce smoke test bench clean-venv
@@ -12,10 +13,10 @@ OUT     ?= .
 	touch .venv/stamp
 
 reproduce: .venv/stamp
-	$(PY) reproduce.py --preset $(PRESET)
+	$(PY) reproduce.py --preset $(PRESET) --table $(TABLE)
 
 smoke: .venv/stamp
-	$(PY) reproduce.py --preset smoke --root runs/smoke
+	$(PY) reproduce.py --preset smoke --root runs/smoke --table both
 
 test: .venv/stamp
 	$(PY) -m pytest -q tests

@@ -68,6 +68,8 @@ def model_config(preset='quick', **overrides):
         'paper': dict(image_size=(512, 384), wrist_size=(128, 128), stem=64, stem_pool=True,
                       widths=(64, 128, 256, 512), blocks=(3, 4, 6, 3), strides=(1, 2, 2, 2),
                       out_stride=8, D=64),
+        'slim': dict(stem=16, widths=(32, 64)),
+        'mid': dict(stem=24, widths=(48, 96)),
         'tiny': dict(image_size=(32, 24), wrist_size=(16, 16), stem=8, widths=(8, 16),
                      blocks=(1, 1), strides=(2, 2), out_stride=4, D=8),
     }
@@ -234,9 +236,20 @@ def contrastive_loss(anchor, positive, negatives, neg_mask=None):
     return (torch.logsumexp(logits, 1) - pos).mean()
 
 
-def magnitude_reg(v):
-    """L_reg(v) = ||v||_2 if ||v||_2 > 1 else 0 (Sec. II-A). v (..., D) -> (...)."""
-    n = torch.linalg.vector_norm(v, dim=-1)
+def contrastive_from_logits(pos, cell_logits, idx, neg_mask=None):
+    """L_con from logits: pos (B,) = a . p and cell_logits (B, h*w) = a . phi^{cell} for every cell of
+    the negatives' map; the negatives are the cells idx (B, K) (mask neg_mask). Equal to
+    contrastive_loss(a, p, gather_flat(phi, idx), neg_mask) without gathering K embeddings."""
+    neg = cell_logits.gather(1, idx)                               # (B, K) = a . v_k
+    if neg_mask is not None:
+        neg = neg.masked_fill(~neg_mask, float('-inf'))
+    logits = torch.cat([pos[:, None], neg], 1)                     # (B, 1 + K)
+    return (torch.logsumexp(logits, 1) - pos).mean()
+
+
+def magnitude_reg(v, dim=-1):
+    """L_reg(v) = ||v||_2 if ||v||_2 > 1 else 0 (Sec. II-A). v (..., D) -> (...), or D along `dim`."""
+    n = torch.linalg.vector_norm(v, dim=dim)
     return torch.where(n > 1, n, torch.zeros_like(n))
 
 
@@ -322,6 +335,8 @@ def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wri
     alone drives the wrist terms to zero (README, Deviations).
     Note: summed literally over ~1500 Full-image negatives the regulariser pins the
     maps to norm <= 1 and the contrastive terms stall (README, Deviations).
+    Computed from each anchor's dot products with whole maps (contrastive_from_logits),
+    not by gathering the negatives; equal to contrastive_loss on gather_flat's (tested).
     """
     g = gather_cells(phi_grasp, grasp_cell)                         # (B, D)
     p = gather_cells(phi_place, place_cell)                         # (B, D)
@@ -329,18 +344,26 @@ def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wri
     map_wh = (phi_grasp.shape[3], phi_grasp.shape[2])
     idx_g, mask_g = negative_cells(grasp_cell, map_wh, negatives, K, generator)
     idx_p, mask_p = negative_cells(place_cell, map_wh, negatives, K, generator)
-    v_g, v_p = gather_flat(phi_grasp, idx_g), gather_flat(phi_place, idx_p)   # (B, N, D)
     if anchor not in ('map', 'query'):
         raise ValueError(f"anchor must be 'map' or 'query', not {anchor!r}")
 
-    def con(a, p_, n, m):  # L_con(a, p, n) with a the map's embedding, or swapped
-        return contrastive_loss(a, p_, n, m) if anchor == 'map' else contrastive_loss(p_, a, n, m)
-    terms = {'con_gw': con(g, w, v_g, mask_g), 'con_pw': con(p, w, v_p, mask_p)}
+    def con(phi, own, idx, m, views):
+        """[L_con of the map's own embedding `own` and each other view]; the negatives are phi at idx.
+        The negative logits of a term are its anchor's dot products with every cell of phi."""
+        if anchor == 'map':   # L_con(own, view, v): the anchor is `own` for every view
+            cells = torch.einsum('bd,bdn->bn', own, phi.flatten(2))[:, None].expand(-1, len(views), -1)
+        else:                 # L_con(view, own, v): each view is the anchor of its own term
+            cells = torch.bmm(torch.stack(views, 1), phi.flatten(2))     # (B, n_views, h*w)
+        return [contrastive_from_logits((own * v).sum(-1), cells[:, i], idx, m) for i, v in enumerate(views)]
     if grasp_place:
-        terms['con_gp'] = con(g, p, v_g, mask_g)
-        terms['con_pg'] = con(p, g, v_p, mask_p)
+        terms = dict(zip(('con_gw', 'con_gp'), con(phi_grasp, g, idx_g, mask_g, [w, p])))
+        terms.update(zip(('con_pw', 'con_pg'), con(phi_place, p, idx_p, mask_p, [w, g])))
+    else:
+        terms = {'con_gw': con(phi_grasp, g, idx_g, mask_g, [w])[0], 'con_pw': con(phi_place, p, idx_p, mask_p, [w])[0]}
+    reg_g = magnitude_reg(phi_grasp, dim=1).flatten(1)             # (B, h*w): L_reg of every cell
+    reg_p = magnitude_reg(phi_place, dim=1).flatten(1)
     r = (magnitude_reg(torch.stack([g, p, w], 1)).sum(1)            # (B,)
-         + (magnitude_reg(v_g) * mask_g).sum(1) + (magnitude_reg(v_p) * mask_p).sum(1))
+         + (reg_g.gather(1, idx_g) * mask_g).sum(1) + (reg_p.gather(1, idx_p) * mask_p).sum(1))
     if reg == 'mean':
         r = r / (3 + mask_g.sum(1) + mask_p.sum(1))
     elif reg != 'sum':

@@ -27,6 +27,7 @@ import time
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 import model as M
 from dataset import GraspDataset
@@ -83,12 +84,87 @@ def chance_level(seg, object_id, stride):
     seg (N, H, W) ints, object_id (N,). A cell counts when its centre px,
     model.cell_to_px (the conversion the metric uses), lies on the object.
     """
-    N, H, W = seg.shape
-    w, h = W // stride, H // stride
-    cells = np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1).reshape(-1, 2)   # (h*w, 2) (x, y)
-    px = M.cell_to_px(cells, stride)                                                 # (h*w, 2) image px
+    N = len(seg)
+    px = cell_centres(seg.shape[1:], stride)                                         # (h*w, 2) image px
     on = seg[:, px[:, 1], px[:, 0]] == np.asarray(object_id).reshape(N, 1)           # (N, h*w)
     return on.mean(1)
+
+
+def cell_centres(seg_hw, stride):
+    """Centre px (h*w, 2) of every cell of a map over (H, W) images, row-major, by model.cell_to_px."""
+    H, W = seg_hw
+    cells = np.stack(np.meshgrid(np.arange(W // stride), np.arange(H // stride)), -1).reshape(-1, 2)
+    return M.cell_to_px(cells, stride)
+
+
+def random_object_level(seg, object_id, stride):
+    """Expected accuracy of a uniformly random object of the image, then a random cell of it, per sample (N,).
+
+    Objects are those that hold at least one cell centre (the metric scores cell
+    centres, model.cell_to_px); the draw hits iff it picks the moved object, so the
+    expectation is 1 / (number of such objects) when the moved object is one of
+    them, else 0. Object sizes do not matter, unlike chance_level.
+    """
+    px = cell_centres(seg.shape[1:], stride)
+    at = seg[:, px[:, 1], px[:, 0]]                                                  # (N, h*w) ids at centres
+    out = np.zeros(len(seg))
+    for i, (ids, obj) in enumerate(zip(at, np.asarray(object_id).reshape(-1))):
+        present = np.unique(ids[ids >= 0])
+        out[i] = (1.0 / len(present)) if obj in present else 0.0
+    return out
+
+
+# Note: our floor, not the paper's: nearest mean colour. Candidate patch sizes (px), wrist
+# patch x bin patch; table1.py reports the pair that is best on Val Train.
+COLOUR_PATCHES = ((1, 1), (4, 4), (8, 4), (8, 8), (16, 4), (16, 8))
+
+
+def box_mean(rgb, p, px):
+    """Mean colour (N, n, 3) of the p x p boxes of rgb (N, H, W, 3) whose top-left is px - p // 2 (n, 2)
+    or (N, n, 2); boxes are clipped at the image border."""
+    x = torch.as_tensor(rgb).permute(0, 3, 1, 2).float().div(255)                    # (N, 3, H, W)
+    x = F.pad(x, (p // 2, p - 1 - p // 2, p // 2, p - 1 - p // 2), mode='replicate')
+    m = F.avg_pool2d(x, p, stride=1)                                                  # (N, 3, H, W): box at each px
+    px = torch.as_tensor(px).long()
+    px = px.expand(len(rgb), *px.shape[-2:]) if px.dim() == 2 else px
+    n = torch.arange(len(rgb))[:, None]
+    return m[n, :, px[..., 1], px[..., 0]]                                            # (N, n, 3)
+
+
+def colour_match_px(samples, stride, wrist_patch, bin_patch):
+    """Training-free floor: the cell whose mean colour is nearest (L2 in RGB) to the wrist's -> px (N, 2) each.
+
+    c_w = mean RGB of the wrist_patch box at (x, y)_w of I_wrist; c_cell = mean RGB
+    of the bin_patch box at each cell's centre px; the prediction is the cell of
+    least ||c_w - c_cell||^2, mapped to px by model.cell_to_px (as the learned metric).
+    """
+    cw = box_mean(samples['wrist_rgb'], wrist_patch, np.asarray(samples['wrist_px'])[:, None])   # (N, 1, 3)
+    out = []
+    for name in ('grasp', 'place'):
+        rgb = samples[f'{name}_rgb']
+        px = cell_centres(rgb.shape[1:3], stride)                                     # (h*w, 2)
+        cc = box_mean(rgb, bin_patch, px)                                             # (N, h*w, 3)
+        best = ((cc - cw) ** 2).sum(-1).argmin(1)                                     # (N,)
+        out.append(torch.as_tensor(px)[best])
+    return out
+
+
+def floors(samples, stride):
+    """Training-free floors of one split, each by the Sec. IV-A metric (mean of grasp and place):
+    {'random_cell', 'random_object', 'colour': {'<pw>x<pb>': acc}}."""
+    obj = torch.as_tensor(samples['object_id'])
+    out = {}
+    for name, fn in (('random_cell', chance_level), ('random_object', random_object_level)):
+        g = fn(samples['grasp_seg'], samples['object_id'], stride).mean()
+        p = fn(samples['place_seg'], samples['object_id'], stride).mean()
+        out[name] = {'grasp': float(g), 'place': float(p), 'mean': float(g + p) / 2}
+    out['colour'] = {}
+    for pw, pb in COLOUR_PATCHES:
+        pg, pp = colour_match_px(samples, stride, pw, pb)
+        g = M.object_hits(pg, torch.as_tensor(samples['grasp_seg']), obj).float().mean().item()
+        p = M.object_hits(pp, torch.as_tensor(samples['place_seg']), obj).float().mean().item()
+        out['colour'][f'{pw}x{pb}'] = {'grasp': g, 'place': p, 'mean': (g + p) / 2}
+    return out
 
 
 def evaluate_split(model, samples, batch_size=64, autocast=True):
@@ -235,16 +311,29 @@ def summary(out):
     r = out['run']
     lines = [f'{out["run_dir"]}: step {r["step"]}, negatives={r["negatives"]}, grasp_place={r["grasp_place"]}, '
              f'{r["textures"]} training textures, seed {r["seed"]}',
-             f'  {"split":11s} {"n":>4s} {"grasp":>6s} {"place":>6s} {"mean":>6s}   {"chance":>6s}']
+             f'  {"split":11s} {"n":>4s} {"grasp":>6s} {"place":>6s} {"mean":>6s}   {"chance":>6s} {"object":>6s} '
+             f'{"colour":>6s} {"untrained":>9s}   (% accuracy; floors: random cell, random object, colour '
+             f'match (patch chosen on Val Train), untrained encoders)']
+    vt = out['splits']['val_train']['floors']['colour']
+    best_patch = max(vt, key=lambda k: vt[k]['mean'])     # the colour match's patch: chosen on Val Train
     for s in SPLITS:
         v = out['splits'][s]
+        fl = v['floors']
+        col = fl['colour'][best_patch]['mean']
+        unt = f'{100 * fl["untrained"]["mean"]:9.1f}' if 'untrained' in fl else f'{"-":>9s}'
         lines.append(f'  {SPLIT_TITLES[s]:11s} {v["n"]:4d} {100 * v["grasp"]:6.1f} {100 * v["place"]:6.1f} '
-                     f'{100 * v["mean"]:6.1f}   {100 * v["chance"]["mean"]:6.1f}   (% accuracy)')
+                     f'{100 * v["mean"]:6.1f}   {100 * v["chance"]["mean"]:6.1f} '
+                     f'{100 * fl["random_object"]["mean"]:6.1f} {100 * col:6.1f} {unt}')
     return '\n'.join(lines)
 
 
-def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, batch_size=64, figures=True):
-    """Evaluate run_dir on the four splits, write offline_eval.json and the figures; returns the dict."""
+def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, batch_size=64, figures=True,
+                 untrained=False):
+    """Evaluate run_dir on the four splits, write offline_eval.json and the figures; returns the dict.
+
+    Every split also gets its training-free floors (random cell, random object,
+    colour match); untrained=True adds the run's architecture at its initial weights.
+    """
     t0 = time.time()
     ckpt_path = os.path.join(run_dir, 'ckpt.pt')
     if not os.path.exists(ckpt_path):
@@ -265,11 +354,18 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
                    'preset': cfg['preset']},
            'data': paths, 'max_samples': max_n, 'splits': {}, 'figures': {}}
     samples = {}
+    if untrained:   # the same architecture at the run's own initial weights (train.py seeds, then builds)
+        torch.manual_seed(cfg['seed'])
+        model0 = M.PixelEmbedder(model.cfg).to(next(model.parameters()).device).eval()
     for s in SPLITS:
         samples[s] = load_samples(paths[s], max_n)
         M.check_fits(model.cfg, samples[s]['grasp_rgb'].shape[2:0:-1], samples[s]['wrist_rgb'].shape[2:0:-1])
         res = evaluate_split(model, samples[s], batch_size, autocast)
         out['splits'][s] = {k: res[k] for k in ('n', 'grasp', 'place', 'mean', 'chance')}
+        out['splits'][s]['floors'] = floors(samples[s], model.cfg.out_stride)
+        if untrained:
+            r0 = evaluate_split(model0, samples[s], batch_size, autocast)
+            out['splits'][s]['floors']['untrained'] = {k: r0[k] for k in ('grasp', 'place', 'mean')}
         if figures:
             path = os.path.join(run_dir, f'heatmaps_{s}.png')
             heatmap_figure(model, samples[s], res, f'{os.path.basename(os.path.normpath(run_dir))}, '
@@ -295,6 +391,9 @@ def main(argv=None):
                     help='samples per split; Train is a seeded subset of the training set (default: 500, as Sec. IV)')
     ap.add_argument('--figure-samples', type=int, default=4, help='samples per heatmap figure (default: 4)')
     ap.add_argument('--no-figures', action='store_true', help='numbers only (default: off)')
+    ap.add_argument('--untrained', action='store_true',
+                    help='also score the untrained encoders: the run\'s architecture at its initial weights '
+                         '(same seed) (default: off)')
     ap.add_argument('--batch-size', type=int, default=64, help='samples per forward pass (default: 64)')
     ap.add_argument('--threads', type=int, default=0, help="torch CPU threads (0: torch's default) (default: 0)")
     args = ap.parse_args(argv)
@@ -302,7 +401,7 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
     overrides = {s: getattr(args, s) for s in SPLITS}
     out = evaluate_run(args.run, args.data, overrides, args.max_samples, args.figure_samples, args.batch_size,
-                       figures=not args.no_figures)
+                       figures=not args.no_figures, untrained=args.untrained)
     print(summary(out))
     print(f'  -> {os.path.join(args.run, "offline_eval.json")}' +
           (f', heatmaps_<split>.png, pca.png ({out["time_s"]:.1f} s)' if not args.no_figures else ''))

@@ -8,7 +8,8 @@ Stages, each resumable (a rerun skips what is finished):
   3. offline evaluation (Sec. IV-A), Table 1 and its figures -> ROOT/results/table1.*
   4. the kitting demo and its figure                         -> ROOT/results/kitting
 
-Stages whose scripts have not landed yet are reported as such, never faked.
+With --table both, two more stages train and evaluate the 12 variants with the
+loss exactly as the paper prints it (ROOT/runs_as_written, results/table1_as_written.*).
 Training and evaluation run as subprocesses (--jobs at a time, their logs in
 ROOT/logs/); a killed run is continued with train.py --resume.
 """
@@ -132,13 +133,18 @@ def train_steps(args):
     return train.PRESETS[args.preset]['steps']
 
 
-def stage_train(args, root, runs):
+# Table 1 with the loss exactly as the paper prints it (--table both): run folder -> train.py flags.
+AS_WRITTEN = ('runs_as_written', ['--anchor', 'map', '--reg', 'sum'])
+
+
+def stage_train(args, root, runs, runs_dir='runs', extra=()):
+    """Train every planned run into ROOT/<runs_dir>/ (extra: train.py flags of every run)."""
     steps = train_steps(args)
     threads = max(1, (os.cpu_count() or 1) // args.jobs)
     jobs, n_done = [], 0
     for T, v, seed in runs:
         name = table1.run_name(T, v, seed)
-        out = os.path.join(root, 'runs', name)
+        out = os.path.join(root, runs_dir, name)
         step = ckpt_step(out)
         if step is not None and step >= steps:
             n_done += 1
@@ -147,10 +153,10 @@ def stage_train(args, root, runs):
                 '--preset', args.preset, '--steps', str(steps), '--seed', str(seed),
                 '--negatives', table1.negatives_flag(v),
                 '--grasp-place' if table1.VARIANTS[v][2] else '--no-grasp-place',
-                '--threads', str(threads), '--quiet']
+                '--threads', str(threads), '--quiet', *extra]
         if step is not None:
             argv.append('--resume')
-        jobs.append((name, argv, os.path.join(root, 'logs', name + '.train.log')))
+        jobs.append((name, argv, os.path.join(root, 'logs', runs_dir, name + '.train.log')))
     print(f'   {len(runs)} runs of {steps} steps: {n_done} finished, {len(jobs)} to train, {args.jobs} at a time',
           flush=True)
     if jobs:
@@ -163,7 +169,9 @@ def eval_current(run_dir):
     return os.path.exists(path) and os.path.getmtime(path) >= os.path.getmtime(os.path.join(run_dir, 'ckpt.pt'))
 
 
-def stage_eval(args, root, runs):
+def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I, reproduced'):
+    """Evaluate every run of ROOT/<runs_dir>/ and build ROOT/results/<table>.*; the full method's
+    runs also score their untrained encoders (a floor of the table)."""
     t = TRAIN[args.preset]
     data = os.path.join(root, 'data')
     results = os.path.join(root, 'results')
@@ -171,7 +179,7 @@ def stage_eval(args, root, runs):
     jobs, n_done = [], 0
     for T, v, seed in runs:
         name = table1.run_name(T, v, seed)
-        out = os.path.join(root, 'runs', name)
+        out = os.path.join(root, runs_dir, name)
         if eval_current(out):
             n_done += 1
             continue
@@ -179,19 +187,23 @@ def stage_eval(args, root, runs):
                 '--figure-samples', str(t['fig_samples'])]
         # figures are diagnostics: seed 0 only (the seeds' plots look alike), and in the smoke
         # preset only the full method's, to keep it within its time
-        if seed or (t['figures'] == 'full' and v != table1.FULL_METHOD):
+        if seed or (t['figures'] == 'full' and v != table1.FULL_METHOD) or runs_dir != 'runs':
             argv.append('--no-figures')
-        jobs.append((name, argv, os.path.join(root, 'logs', name + '.eval.log')))
+        if v == table1.FULL_METHOD:
+            argv.append('--untrained')
+        jobs.append((name, argv, os.path.join(root, 'logs', runs_dir, name + '.eval.log')))
     print(f'   {len(runs)} runs: {n_done} evaluated, {len(jobs)} to evaluate', flush=True)
     if jobs:
         run_jobs(jobs, args.jobs, 'eval')
-    rows, chance = table1.build(os.path.join(root, 'runs'), results)
+    rows, floors = table1.build(os.path.join(root, runs_dir), results, name=table, title=title)
+    print(table1.to_markdown(rows, floors, title), flush=True)
+    if runs_dir != 'runs':
+        return
     for T in table1.TEXTURES:   # the full method's diagnostics, next to the table
         best = os.path.join(root, 'runs', table1.run_name(T, table1.FULL_METHOD, 0))
         for src, dst in ((f'heatmaps_val_unseen.png', f'heatmaps_tex{T}_val_unseen.png'), ('pca.png', f'pca_tex{T}.png')):
             if os.path.exists(os.path.join(best, src)):
                 shutil.copyfile(os.path.join(best, src), os.path.join(results, dst))
-    print(table1.to_markdown(rows, chance), flush=True)
 
 
 def stage_kitting(args, root):
@@ -225,6 +237,10 @@ def main(argv=None):
                     help='training steps per run (default: smoke 8, quick 200, paper: train.py\'s paper preset, 20000)')
     ap.add_argument('--jobs', type=int, default=None,
                     help='training / evaluation processes at a time (default: smoke 2, quick 2, paper 1)')
+    ap.add_argument('--table', choices=['ours', 'both'], default='ours',
+                    help='ours: Table 1 with our loss reading (query anchor, averaged L_reg); both: also '
+                         'table1_as_written.*, the 12 variants with the loss as the paper prints it '
+                         '(train.py --anchor map --reg sum), into ROOT/runs_as_written (default: ours)')
     args = ap.parse_args(argv)
     args.jobs = args.jobs or TRAIN[args.preset]['jobs']
     root = args.root or os.path.join('runs', args.preset)
@@ -241,10 +257,14 @@ def main(argv=None):
     stage('collect', f'1/4 collect the six datasets of Table 1 into {root}/data', lambda: stage_collect(args, root))
     stage('train', f'2/4 train the 12 variants of Table 1 into {root}/runs', lambda: stage_train(args, root, runs))
     stage('eval', f'3/4 offline evaluation and Table 1 into {root}/results', lambda: stage_eval(args, root, runs))
-    if os.path.exists('kitting_demo.py'):
-        stage('kitting', f'4/4 kitting demo into {root}/results/kitting', lambda: stage_kitting(args, root))
-    else:
-        print('== 4/4 kitting_demo.py: not built yet; its stage is skipped (no result is produced for it)')
+    stage('kitting', f'4/4 kitting demo into {root}/results/kitting', lambda: stage_kitting(args, root))
+    if args.table == 'both':
+        d, flags = AS_WRITTEN
+        stage('train_as_written', f'5/6 train the 12 variants with the loss as written into {root}/{d}',
+              lambda: stage_train(args, root, runs, d, flags))
+        stage('eval_as_written', f'6/6 offline evaluation and Table 1 as written into {root}/results',
+              lambda: stage_eval(args, root, runs, d, 'table1_as_written', 'Table I with the loss as written '
+                                 '(--anchor map --reg sum)'))
     total = time.time() - t_all
     print('\nstage times: ' + ', '.join(f'{k} {v / 60:.1f} min' for k, v in times.items())
           + f'; total {total / 60:.1f} min')
@@ -254,8 +274,9 @@ def main(argv=None):
           f'offline_eval.json, heatmaps_<split>.png, pca.png); logs in {root}/logs/')
     print(f'Table 1:   {root}/results/table1.md, table1.csv, table1.tex, table1.png; '
           f'heatmaps_tex<T>_val_unseen.png, pca_tex<T>.png')
-    if 'kitting' in times:
-        print(f'kitting:   {root}/results/kitting/  (kitting.json, kitting.md, fig2_*.png)')
+    print(f'kitting:   {root}/results/kitting/  (kitting.json, kitting.md, fig2_*.png)')
+    if args.table == 'both':
+        print(f'as written: {root}/results/table1_as_written.md, .csv, .tex, .png (runs in {root}/runs_as_written/)')
 
 
 if __name__ == '__main__':

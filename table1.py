@@ -67,33 +67,97 @@ def run_name(textures, variant, seed):
 # ----------------------------------------------------------------------------- aggregation
 
 def load_evals(runs_dir):
-    """Every RUNS/*/offline_eval.json as records {textures, variant, seed, acc {split: mean}, chance {split: mean}}."""
+    """Every RUNS/*/offline_eval.json as records {textures, variant, seed, acc {split: mean},
+    chance {split: mean}, floors {split: {random_object, colour {patch: mean}[, untrained]}}}."""
     recs = []
     for path in sorted(glob.glob(os.path.join(runs_dir, '*', 'offline_eval.json'))):
         e = read_json(path)
         r = e['run']
-        recs.append({'textures': r['textures'], 'variant': variant_of(r['negatives'], r['grasp_place']),
-                     'seed': r['seed'], 'acc': {s: e['splits'][s]['mean'] for s in SPLITS},
-                     'chance': {s: e['splits'][s]['chance']['mean'] for s in SPLITS}})
+        rec = {'textures': r['textures'], 'variant': variant_of(r['negatives'], r['grasp_place']),
+               'seed': r['seed'], 'acc': {s: e['splits'][s]['mean'] for s in SPLITS},
+               'chance': {s: e['splits'][s]['chance']['mean'] for s in SPLITS}}
+        if all('floors' in e['splits'][s] for s in SPLITS):
+            rec['floors'] = {}
+            for s in SPLITS:
+                f = e['splits'][s]['floors']
+                rec['floors'][s] = {'random_object': f['random_object']['mean'],
+                                    'colour': {k: v['mean'] for k, v in f['colour'].items()}}
+                if 'untrained' in f:
+                    rec['floors'][s]['untrained'] = f['untrained']['mean']
+        recs.append(rec)
     return recs
+
+
+def colour_patch(records):
+    """The colour match's patch sizes: the candidate with the best mean Val Train accuracy over the
+    records that have floors (Val Train only: the reported columns never choose it). None if none."""
+    fl = [r['floors']['val_train']['colour'] for r in records if 'floors' in r]
+    if not fl:
+        return None
+    return max(fl[0], key=lambda k: (np.mean([f[k] for f in fl]), k))
 
 
 def aggregate(records, seeds=None):
     """The 12 rows of Table I: {textures, variant, n, mean, std, paper} (fractions; std None for n < 2),
-    and chance {textures: {split: mean over runs}}. seeds: only seeds < N count (None: all)."""
+    and the floors {textures: {'random_cell', 'random_object', 'colour': {split: mean over runs},
+    'colour_patch': 'PWxPB', 'untrained': {n, mean, std}}} (only the keys that were measured).
+    seeds: only seeds < N count (None: all)."""
     recs = [r for r in records if seeds is None or r['seed'] < seeds]
     rows = []
     for T in TEXTURES:
         for v in VARIANTS:
             rs = [r for r in recs if r['textures'] == T and r['variant'] == v]
-            vals = {s: np.array([r['acc'][s] for r in rs]) for s in SPLITS}
-            rows.append({'textures': T, 'variant': v, 'n': len(rs),
-                         'mean': {s: float(vals[s].mean()) if len(rs) else None for s in SPLITS},
-                         'std': {s: float(vals[s].std(ddof=1)) if len(rs) > 1 else None for s in SPLITS},
+            rows.append({'textures': T, 'variant': v, 'n': len(rs), **_stats([r['acc'] for r in rs]),
                          'paper': dict(zip(SPLITS, PAPER[(T, v)]))})
-    chance = {T: {s: float(np.mean([r['chance'][s] for r in recs if r['textures'] == T]))
-                  for s in SPLITS} for T in TEXTURES if any(r['textures'] == T for r in recs)}
-    return rows, chance
+    floors = {}
+    patch = colour_patch(recs)
+    for T in TEXTURES:
+        rs = [r for r in recs if r['textures'] == T]
+        if not rs:
+            continue
+        f = floors[T] = {'random_cell': {s: float(np.mean([r['chance'][s] for r in rs])) for s in SPLITS}}
+        rf = [r for r in rs if 'floors' in r]
+        if rf:
+            f['random_object'] = {s: float(np.mean([r['floors'][s]['random_object'] for r in rf])) for s in SPLITS}
+            f['colour'] = {s: float(np.mean([r['floors'][s]['colour'][patch] for r in rf])) for s in SPLITS}
+            f['colour_patch'] = patch
+        ru = [r for r in rf if r['variant'] == FULL_METHOD and 'untrained' in r['floors']['train']]
+        if ru:
+            f['untrained'] = {'n': len(ru), **_stats([{s: r['floors'][s]['untrained'] for s in SPLITS} for r in ru])}
+    return rows, floors
+
+
+def _stats(accs):
+    """{'mean', 'std'} per split of a list of {split: acc} (None where undefined)."""
+    vals = {s: np.array([a[s] for a in accs]) for s in SPLITS}
+    return {'mean': {s: float(vals[s].mean()) if len(accs) else None for s in SPLITS},
+            'std': {s: float(vals[s].std(ddof=1)) if len(accs) > 1 else None for s in SPLITS}}
+
+
+FLOOR_TITLES = {'random_cell': 'random cell', 'random_object': 'random object', 'colour': 'colour match',
+                'untrained': 'untrained encoders'}
+
+
+def floor_rows(floors):
+    """[(textures, title, {split: mean}, {split: std} or None)] of the floors, in table order."""
+    out = []
+    for T, f in floors.items():
+        for k in ('random_cell', 'random_object', 'colour', 'untrained'):
+            if k not in f:
+                continue
+            if k == 'untrained':
+                out.append((T, f'{FLOOR_TITLES[k]} ({f[k]["n"]} seeds)', f[k]['mean'], f[k]['std']))
+            else:
+                title = FLOOR_TITLES[k] + (f' ({f["colour_patch"]} px)' if k == 'colour' else '')
+                out.append((T, title, f[k], None))
+    return out
+
+
+def margins(rows, floors):
+    """{textures: {split: full method minus colour match}} (fractions) where both were measured."""
+    by = {(r['textures'], r['variant']): r for r in rows}
+    return {T: {s: by[(T, FULL_METHOD)]['mean'][s] - f['colour'][s] for s in SPLITS}
+            for T, f in floors.items() if 'colour' in f and by[(T, FULL_METHOD)]['n']}
 
 
 def fmt(mean, std):
@@ -103,10 +167,12 @@ def fmt(mean, std):
     return f'{100 * mean:.1f}' + (f' ± {100 * std:.1f}' if std is not None else '')
 
 
-def checks(rows):
+def checks(rows, floors=None):
     """The paper's claims measured on our rows (Val Unseen): the full method against every variant that
-    lacks one of its parts, and Val Unseen against Val Seen. Lines of text."""
+    lacks one of its parts, Val Unseen against Val Seen, and the full method against the colour match
+    on every column. Lines of text."""
     by = {(r['textures'], r['variant']): r for r in rows}
+    marg = margins(rows, floors or {})
     out = []
     for T in TEXTURES:
         best = by[(T, FULL_METHOD)]
@@ -121,6 +187,9 @@ def checks(rows):
         out.append(f'- {T} textures: Full + Gamma + G:P on Val Unseen {fmt(m, best["std"]["val_unseen"])}; '
                    f'minus each variant lacking one part (points): {", ".join(parts)}; '
                    f'Val Unseen minus Val Seen: {gap:+.1f} points.')
+        if T in marg:
+            out.append(f'- {T} textures: Full + Gamma + G:P minus colour match (points): '
+                       + ', '.join(f'{SPLIT_TITLES[s]} {100 * marg[T][s]:+.1f}' for s in SPLITS) + '.')
     return out
 
 
@@ -130,8 +199,9 @@ def _marks(v):
     return ['✓' if m else '' for m in VARIANTS[v]]
 
 
-def to_markdown(rows, chance, title='Table I, reproduced'):
-    """A markdown table: one row per (textures, variant), cells 'ours (paper)' in % accuracy."""
+def to_markdown(rows, floors, title='Table I, reproduced'):
+    """A markdown table: one row per (textures, variant), cells 'ours (paper)' in % accuracy, then the
+    floors of each texture count and the full method's margin over the colour match."""
     head = ['Textures', 'Gamma', 'Full', 'Grasp:Place', 'Seeds'] + [SPLIT_TITLES[s] for s in SPLITS]
     lines = [f'# {title}', '',
              'Offline accuracy (Sec. IV-A), % (mean of grasp and place): ours as mean ± std over seeds, '
@@ -141,60 +211,79 @@ def to_markdown(rows, chance, title='Table I, reproduced'):
         cells = [str(r['textures'])] + _marks(r['variant']) + [str(r['n'])]
         cells += [f'{fmt(r["mean"][s], r["std"][s])} ({r["paper"][s]})' for s in SPLITS]
         lines.append('| ' + ' | '.join(cells) + ' |')
-    for T, c in chance.items():
-        lines.append(f'| {T} | chance | | | | ' + ' | '.join(f'{100 * c[s]:.1f}' for s in SPLITS) + ' |')
-    lines += ['', 'Chance: the expected accuracy of a uniformly random cell, from the masks.']
-    ck = checks(rows)
+    for T, t, m, sd in floor_rows(floors):
+        lines.append(f'| {T} | {t} | | | | ' + ' | '.join(fmt(m[s], sd[s] if sd else None) for s in SPLITS) + ' |')
+    for T, d in margins(rows, floors).items():
+        lines.append(f'| {T} | Full + Gamma + G:P minus colour match | | | | '
+                     + ' | '.join(f'{100 * d[s]:+.1f}' for s in SPLITS) + ' |')
+    lines += ['', 'Floors, training-free and on the same samples with the same metric: random cell (the '
+              'expected accuracy of a uniformly random cell, from the masks); random object (a uniformly '
+              'random object of the image, then a random cell of it, in expectation); colour match (the cell '
+              'of nearest mean RGB to the wrist pixel\'s, patch sizes wrist x bin chosen on Val Train); '
+              'untrained encoders (the full method\'s architecture at its initial weights, same seeds).']
+    ck = checks(rows, floors)
     if ck:
         lines += ['', 'Checks:'] + ck
     return '\n'.join(lines) + '\n'
 
 
-def to_csv(rows, chance):
-    """One line per row; accuracies in %, the paper's beside ours, and the chance level of each split."""
+def to_csv(rows, floors):
+    """One line per row, then one per floor (variant = the floor's name, no check marks); accuracies in %,
+    the paper's beside ours, and the random-cell level of each split."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator='\n')
     w.writerow(['textures', 'variant', 'gamma', 'full', 'grasp_place', 'seeds']
                + [f'{s}_{k}' for s in SPLITS for k in ('mean', 'std', 'paper', 'chance')])
+    pct = lambda v: '' if v is None else f'{100 * v:.2f}'
     for r in rows:
-        c = chance.get(r['textures'])
+        c = floors.get(r['textures'], {}).get('random_cell')
         line = [r['textures'], r['variant']] + [int(m) for m in VARIANTS[r['variant']]] + [r['n']]
         for s in SPLITS:
-            m, sd = r['mean'][s], r['std'][s]
-            line += ['' if m is None else f'{100 * m:.2f}', '' if sd is None else f'{100 * sd:.2f}',
-                     r['paper'][s], '' if c is None else f'{100 * c[s]:.2f}']
+            line += [pct(r['mean'][s]), pct(r['std'][s]), r['paper'][s], '' if c is None else pct(c[s])]
         w.writerow(line)
+    for T, f in floors.items():
+        for k in ('random_cell', 'random_object', 'colour', 'untrained'):
+            if k in f:
+                m, sd, n = (f[k]['mean'], f[k]['std'], f[k]['n']) if k == 'untrained' else (f[k], None, '')
+                w.writerow([T, k, '', '', '', n] + [x for s in SPLITS
+                                                     for x in (pct(m[s]), pct(sd[s]) if sd else '', '',
+                                                               pct(f['random_cell'][s]))])
     return buf.getvalue()
 
 
-def to_tex(rows, chance):
-    """A tabular in the layout of the paper's Table I; cells 'ours$\\pm$std (paper)'. Needs amssymb."""
+def to_tex(rows, floors):
+    """A tabular in the layout of the paper's Table I; cells 'ours$\\pm$std (paper)', then the floors.
+    Needs amssymb."""
     lines = ['% Table I reproduced: ours (mean$\\pm$std over seeds) and the paper\'s number in parentheses.',
              '% Needs \\usepackage{amssymb} for \\checkmark.',
              '\\begin{tabular}{|c|c|c|c|c|c|c|c|}', '\\hline',
              'Num Train Textures & Gamma & Full Image & Grasp:Place & Train & Val Train & Val Seen & Val Unseen \\\\',
              '\\hline']
+    tex = lambda m, sd: fmt(m, sd).replace(' ± ', '$\\pm$').replace('—', '--')
     for i, r in enumerate(rows):
         marks = ['\\checkmark' if m else '' for m in VARIANTS[r['variant']]]
-        cells = [fmt(r['mean'][s], r['std'][s]).replace(' ± ', '$\\pm$').replace('—', '--') + f' ({r["paper"][s]})'
-                 for s in SPLITS]
+        cells = [tex(r['mean'][s], r['std'][s]) + f' ({r["paper"][s]})' for s in SPLITS]
         lines.append(' & '.join([str(r['textures'])] + marks + cells) + ' \\\\ \\hline')
         if i + 1 < len(rows) and rows[i + 1]['textures'] != r['textures']:
             lines.append('\\hline')
-    for T, c in chance.items():
-        lines.append(f'{T} & \\multicolumn{{3}}{{c|}}{{chance}} & '
-                     + ' & '.join(f'{100 * c[s]:.1f}' for s in SPLITS) + ' \\\\ \\hline')
+    for T, t, m, sd in floor_rows(floors):
+        lines.append(f'{T} & \\multicolumn{{3}}{{c|}}{{{t}}} & '
+                     + ' & '.join(tex(m[s], sd[s] if sd else None) for s in SPLITS) + ' \\\\ \\hline')
     lines.append('\\end{tabular}')
     return '\n'.join(lines) + '\n'
 
 
-def plot(rows, chance, path):
+FLOOR_STYLES = {'random_cell': ':', 'random_object': '-.', 'colour': '--', 'untrained': (0, (1, 3))}
+
+
+def plot(rows, floors, path, title='Table I'):
     """Bar chart: one panel per texture count, a group of four bars (splits) per variant, error bars for
-    the seed spread, the paper's numbers as black ticks and chance as dotted lines."""
+    the seed spread, the paper's numbers as black ticks and each floor as a line across its split's bars."""
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(TEXTURES), figsize=(13, 4.2), sharey=True)
+    from matplotlib.lines import Line2D
+    fig, axes = plt.subplots(1, len(TEXTURES), figsize=(13, 4.6), sharey=True)
     colours = ['#4c72b0', '#55a868', '#dd8452', '#c44e52']
     width = 0.2
     for ax, T in zip(axes, TEXTURES):
@@ -207,29 +296,35 @@ def plot(rows, chance, path):
             ax.bar(xs, m, width, yerr=e, capsize=2, color=colours[j], label=SPLIT_TITLES[s])
             ax.plot(xs, [r['paper'][s] for r in rs], '_', color='k', ms=9, mew=2,
                     label='paper' if j == 0 else None)
-            if T in chance:
-                ax.hlines(100 * chance[T][s], xs[0] - width / 2, xs[-1] + width / 2, colors=colours[j],
-                          linestyles=':', lw=0.8)
+            for k, ls in FLOOR_STYLES.items():
+                if k in floors.get(T, {}):
+                    v = floors[T][k]['mean'][s] if k == 'untrained' else floors[T][k][s]
+                    ax.hlines(100 * v, xs[0] - width / 2, xs[-1] + width / 2, colors=colours[j], linestyles=ls,
+                              lw=1.0)
         ax.set_xticks(x, [VARIANT_TITLES[r['variant']] for r in rs], rotation=25, ha='right', fontsize=8)
         ax.set_title(f'{T} training textures', fontsize=10)
         ax.set_ylim(0, 100)
         ax.grid(axis='y', alpha=0.3)
     axes[0].set_ylabel('offline accuracy, %')
-    fig.suptitle('Table I: ours (bars, ± std over seeds), the paper (black ticks), chance (dotted)', fontsize=10)
+    fig.suptitle(f'{title}: ours (bars, ± std over seeds), the paper (black ticks), training-free floors (lines, '
+                 f'in the colour of their split)', fontsize=10)
     axes[-1].legend(fontsize=7, loc='upper left')
+    axes[0].legend(handles=[Line2D([], [], color='grey', ls=ls, label=FLOOR_TITLES[k])
+                            for k, ls in FLOOR_STYLES.items()], fontsize=7, loc='upper left')
     fig.tight_layout()
     atomic_writer(path, lambda tmp: fig.savefig(tmp, dpi=110, format='png'))
     plt.close(fig)
 
 
-def build(runs_dir, out_dir, seeds=None):
-    """Write table1.{md,csv,tex,png} into out_dir; returns the rows."""
-    rows, chance = aggregate(load_evals(runs_dir), seeds)
+def build(runs_dir, out_dir, seeds=None, name='table1', title='Table I, reproduced'):
+    """Write NAME.{md,csv,tex,png} into out_dir; returns (rows, floors) of aggregate."""
+    rows, floors = aggregate(load_evals(runs_dir), seeds)
     os.makedirs(out_dir, exist_ok=True)
-    for ext, text in (('md', to_markdown(rows, chance)), ('csv', to_csv(rows, chance)), ('tex', to_tex(rows, chance))):
-        atomic_write_bytes(os.path.join(out_dir, f'table1.{ext}'), text.encode())
-    plot(rows, chance, os.path.join(out_dir, 'table1.png'))
-    return rows, chance
+    for ext, text in (('md', to_markdown(rows, floors, title)), ('csv', to_csv(rows, floors)),
+                      ('tex', to_tex(rows, floors))):
+        atomic_write_bytes(os.path.join(out_dir, f'{name}.{ext}'), text.encode())
+    plot(rows, floors, os.path.join(out_dir, f'{name}.png'), title)
+    return rows, floors
 
 
 def main(argv=None):
@@ -237,10 +332,12 @@ def main(argv=None):
     ap.add_argument('--runs', required=True, help='folder of run folders holding offline_eval.json (required)')
     ap.add_argument('--out', required=True, help='where table1.{md,csv,tex,png} go (required)')
     ap.add_argument('--seeds', type=int, default=None, help='use only seeds 0..N-1 (default: every seed found)')
+    ap.add_argument('--name', default='table1', help='output file stem, e.g. table1_as_written (default: table1)')
+    ap.add_argument('--title', default='Table I, reproduced', help='title line (default: Table I, reproduced)')
     args = ap.parse_args(argv)
-    rows, chance = build(args.runs, args.out, args.seeds)
-    sys.stdout.write(to_markdown(rows, chance))
-    print(f'-> {args.out}/table1.md, table1.csv, table1.tex, table1.png')
+    rows, floors = build(args.runs, args.out, args.seeds, args.name, args.title)
+    sys.stdout.write(to_markdown(rows, floors, args.title))
+    print(f'-> {args.out}/{args.name}.md, .csv, .tex, .png')
 
 
 if __name__ == '__main__':

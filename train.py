@@ -12,6 +12,7 @@ generators seeded by (seed, step), so a resumed run equals an uninterrupted one.
 import argparse
 import dataclasses
 import json
+import math
 import os
 import sys
 import time
@@ -30,10 +31,10 @@ RESUME_FREE = ('steps', 'resume', 'log_every', 'ckpt_every', 'threads', 'workers
 
 # Per-preset defaults of the flags marked (preset) below: quick = laptop, paper = Sec. IV at 512 px.
 PRESETS = {
-    'quick': dict(model='quick', steps=300, batch_size=24, lr=1e-3),
+    'quick': dict(model='quick', steps=300, batch_size=24, lr=1e-3, jitter=0.0),
     # Note: the paper gives neither steps, batch size nor learning rate.
-    'paper': dict(model='paper', steps=20000, batch_size=32, lr=1e-4),
-    'smoke': dict(model='tiny', steps=60, batch_size=8, lr=3e-3),
+    'paper': dict(model='paper', steps=20000, batch_size=32, lr=1e-4, jitter=0.0),
+    'smoke': dict(model='tiny', steps=60, batch_size=8, lr=3e-3, jitter=0.0),
 }
 
 
@@ -55,6 +56,12 @@ class TrainConfig:
     steps: int = arg(None, 'optimiser steps')
     batch_size: int = arg(None, 'samples per step; each is 2 bin images + 1 wrist image')
     lr: float = arg(None, 'Adam learning rate')
+    # Note: the paper gives no schedule; a cosine decay to 0 over --steps is our choice.
+    schedule: str = arg('cosine', 'learning-rate schedule: cosine (decay to 0 over --steps) or constant')
+    max_samples: int = arg(0, 'train on the first N samples of --data only (0: all); for data-size sweeps')
+    # Note: the paper randomises the light per image (so do we, in sim.py); this adds
+    # a photometric jitter of the network inputs on top. 0 turns it off.
+    jitter: float = arg(None, 'strength of the per-image colour/brightness jitter of the inputs (0: off)')
     seed: int = arg(0, 'seed of the weights, batches and negatives')
     negatives: str = arg('both', 'negatives of Sec. II-B: full (every other cell of the map), '
                                  'gamma (K cells at Gamma distances), both (the two lists)')
@@ -109,7 +116,8 @@ def build_parser():
     """argparse flags from TrainConfig: --batch-size for batch_size, help from each field's metadata."""
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     choices = {'preset': sorted(PRESETS), 'negatives': ['full', 'gamma', 'both'], 'reg': ['sum', 'mean'],
-               'precision': ['auto', 'bf16', 'fp32'], 'anchor': ['map', 'query'], 'model': ['quick', 'paper', 'tiny']}
+               'schedule': ['cosine', 'constant'],
+               'precision': ['auto', 'bf16', 'fp32'], 'anchor': ['map', 'query'], 'model': ['quick', 'slim', 'mid', 'paper', 'tiny']}
     for f in dataclasses.fields(TrainConfig):
         flag, h = '--' + f.name.replace('_', '-'), f.metadata['help']
         if f.name in PRESETS['quick']:
@@ -183,6 +191,11 @@ class StreamBatches(torch.utils.data.Dataset):
         return {k: torch.from_numpy(np.stack([s[k] for s in items])) for k in TRAIN_KEYS}
 
 
+def n_train(cfg, ds):
+    """Samples of the training set this run uses: all, or the first --max-samples."""
+    return min(len(ds), cfg.max_samples) if cfg.max_samples else len(ds)
+
+
 def batches(cfg, order, start):
     """An iterator of (step, batch dict) from `start` to cfg.steps; in RAM when the set is small enough.
 
@@ -191,9 +204,9 @@ def batches(cfg, order, start):
     from dataset import GraspDataset
     ds = GraspDataset(cfg.data)
     s = ds[0]
-    nbytes = len(ds) * sum(s[k].nbytes for k in TRAIN_KEYS)
+    nbytes = n_train(cfg, ds) * sum(s[k].nbytes for k in TRAIN_KEYS)
     if nbytes <= cfg.ram_gb * 2 ** 30:
-        data = load_split(cfg.data, TRAIN_KEYS)
+        data = load_split(cfg.data, TRAIN_KEYS, n_train(cfg, ds))
 
         def in_ram():
             for t in range(start, cfg.steps):
@@ -207,10 +220,34 @@ def batches(cfg, order, start):
 
 # ----------------------------------------------------------------------------- one step
 
+def jitter(x, strength, generator):
+    """Photometric jitter of (B, 3, H, W) images in [0, 1], independent per image (our addition).
+
+    x' = clip(((x - mean(x)) * c + mean(x)) * b * g, 0, 1) with contrast c and
+    brightness b ~ U(1 - strength, 1 + strength) and a per-channel gain
+    g ~ U(1 - strength / 2, 1 + strength / 2), mean(x) the image's grey level.
+    """
+    B = x.shape[0]
+    u = lambda n, r: (1 + r * (2 * torch.rand(B, n, 1, 1, generator=generator) - 1)).to(x.device)
+    c, b, g = u(1, strength), u(1, strength), u(3, strength / 2)
+    mean = x.mean((1, 2, 3), keepdim=True)
+    return (((x - mean) * c + mean) * (b * g)).clamp_(0, 1)
+
+
+def lr_at(cfg, step):
+    """Learning rate of step t: cosine from --lr to 0 over --steps, or constant."""
+    if cfg.schedule == 'constant':
+        return cfg.lr
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
+
+
 def step_loss(model, batch, cfg, step, device):
     """Forward both encoders on a batch and return the total loss of Sec. II-A and its terms."""
     s = model.cfg.out_stride
     x = {k: M.to_input(batch[k].to(device, non_blocking=True)) for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb')}
+    if cfg.jitter:
+        gj = torch.Generator().manual_seed(cfg.seed * 1_000_003 + 700_001 + step)   # jitter of this step
+        x = {k: jitter(v, cfg.jitter, gj) for k, v in x.items()}
     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
         phi_grasp, phi_place, phi_wrist = model(x['grasp_rgb'], x['place_rgb'], x['wrist_rgb'])
     cells = {k: M.px_to_cell(batch[k + '_px'].long(), s).to(device) for k in ('grasp', 'place', 'wrist')}
@@ -331,7 +368,7 @@ def train(cfg: TrainConfig):
     val_sets = {os.path.basename(os.path.normpath(p)): load_split(p, VAL_KEYS, cfg.val_max) for p in cfg.val}
     for name, arrays in val_sets.items():
         M.check_fits(model.cfg, *image_sizes(arrays))
-    order = BatchOrder(len(ds), cfg.batch_size, cfg.seed)
+    order = BatchOrder(n_train(cfg, ds), cfg.batch_size, cfg.seed)
     acc = {k: 0.0 for k in ('loss', 'con_gw', 'con_pw', 'con_gp', 'con_pg', 'reg')}
     n_acc, t_data, t_win, last = 0, 0.0, time.time(), {}
     bar = None if cfg.quiet else Progress(cfg.steps, desc=os.path.basename(os.path.normpath(cfg.out)),
@@ -342,6 +379,8 @@ def train(cfg: TrainConfig):
         td = time.time()
         _, batch = next(it)
         t_data += time.time() - td
+        for group in opt.param_groups:
+            group['lr'] = lr_at(cfg, step)
         loss, terms = step_loss(model, batch, cfg, step, device)
         if not torch.isfinite(loss):
             raise SystemExit(f'non-finite loss {loss.item()} at step {step} '

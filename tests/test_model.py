@@ -248,3 +248,43 @@ def test_argmax_and_offline_accuracy_hand_built():
     seg[1, 4:6, 8:10] = 3                 # object covers part of the cell but not its centre px (10, 6)
     hits = M.object_hits(px.expand(2, 2), seg, torch.tensor([3, 3], dtype=torch.int8))
     assert hits.tolist() == [True, False]
+
+
+@pytest.mark.parametrize('negatives', ['full', 'gamma', 'both'])
+@pytest.mark.parametrize('anchor', ['map', 'query'])
+@pytest.mark.parametrize('grasp_place', [True, False])
+@pytest.mark.parametrize('reg', ['sum', 'mean'])
+def test_pick_place_loss_equals_the_gathered_form(negatives, anchor, grasp_place, reg):
+    """The loss from whole-map logits equals the equation's form: L_con(a, p, v) on gathered negatives
+    v = gather_flat(phi, idx), and L_reg on each gathered vector; values and gradients."""
+    torch.manual_seed(0)
+    B, D, h, w = 3, 5, 4, 6
+    maps = [(2 * torch.randn(B, D, h, w)).requires_grad_() for _ in range(2)]
+    wmap = (2 * torch.randn(B, D, 3, 3)).requires_grad_()
+    gc, pc = torch.tensor([[0, 0], [5, 3], [2, 1]]), torch.tensor([[1, 2], [4, 0], [5, 3]])
+    wc = torch.tensor([[1, 1]] * B)
+    L, terms = M.pick_place_loss(*maps, wmap, gc, pc, wc, negatives=negatives, K=7, grasp_place=grasp_place,
+                                 reg=reg, anchor=anchor, generator=torch.Generator().manual_seed(3))
+    gen = torch.Generator().manual_seed(3)               # the same negatives, drawn in the same order
+    idx_g, m_g = M.negative_cells(gc, (w, h), negatives, 7, gen)
+    idx_p, m_p = M.negative_cells(pc, (w, h), negatives, 7, gen)
+    g, p, ww = M.gather_cells(maps[0], gc), M.gather_cells(maps[1], pc), M.gather_cells(wmap, wc)
+    v_g, v_p = M.gather_flat(maps[0], idx_g), M.gather_flat(maps[1], idx_p)
+    con = (lambda a, b, v, m: M.contrastive_loss(a, b, v, m)) if anchor == 'map' else \
+        (lambda a, b, v, m: M.contrastive_loss(b, a, v, m))
+    ref = {'con_gw': con(g, ww, v_g, m_g), 'con_pw': con(p, ww, v_p, m_p)}
+    if grasp_place:
+        ref.update(con_gp=con(g, p, v_g, m_g), con_pg=con(p, g, v_p, m_p))
+    r = (M.magnitude_reg(torch.stack([g, p, ww], 1)).sum(1) + (M.magnitude_reg(v_g) * m_g).sum(1)
+         + (M.magnitude_reg(v_p) * m_p).sum(1))
+    if reg == 'mean':
+        r = r / (3 + m_g.sum(1) + m_p.sum(1))
+    ref['reg'] = r.mean()
+    assert set(terms) == set(ref)
+    for k in ref:
+        assert terms[k].item() == pytest.approx(ref[k].item(), rel=1e-5), k
+    L_ref = sum(v for k, v in ref.items() if k != 'reg') + ref['reg']
+    grads = torch.autograd.grad(L, maps + [wmap])
+    grads_ref = torch.autograd.grad(L_ref, maps + [wmap])
+    for a, b in zip(grads, grads_ref):
+        assert torch.allclose(a, b, atol=1e-5)

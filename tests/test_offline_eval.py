@@ -136,3 +136,66 @@ def test_pca_rgb_shared_basis():
     line = d.view(1, 8, 1, 1) * torch.linspace(-1, 1, 20).view(1, 1, 4, 5)
     rgb, _ = E.pca_rgb(line + 1e-4 * torch.randn(1, 8, 4, 5))
     assert np.ptp(rgb[..., 0]) > 0.9
+
+
+# ----------------------------------------------------------------------------- floors
+
+def test_random_object_one_object_is_certain():
+    seg = -np.ones((1, 8, 12), np.int8)
+    seg[0, 0:4, 0:4] = 2                                   # one object holding the centre of cell (0, 0)
+    assert E.random_object_level(seg, np.array([2]), S).tolist() == [1.0]
+    # a random cell is far from certain on the same image: 1 of 6 cells
+    assert E.chance_level(seg, np.array([2]), S).tolist() == pytest.approx([1 / 6])
+
+
+def test_random_object_two_objects_of_known_sizes():
+    """Two objects, 1 and 4 cells big: the object is drawn uniformly, so 1/2 for either, whatever
+    its size (a random cell would give 1/6 and 4/6); an object that holds no cell centre counts for
+    neither the draw nor a hit."""
+    seg = -np.ones((3, 8, 12), np.int8)
+    seg[:, 0:4, 0:4] = 1                                   # object 1: cell (0, 0)
+    seg[:, 4:8, 0:12] = 4                                  # object 4: cells (0..2, 1)
+    seg[:, 0:4, 4:8] = 4                                   # ... and cell (1, 0)
+    seg[2, 0:2, 8:10] = 7                                  # object 7 misses the centre (10, 2) of cell (2, 0)
+    obj = np.array([1, 4, 7])
+    assert E.random_object_level(seg, obj, S).tolist() == pytest.approx([0.5, 0.5, 0.0])
+    assert E.chance_level(seg, obj, S).tolist() == pytest.approx([1 / 6, 4 / 6, 0.0])
+
+
+def test_colour_match_finds_the_unique_colour():
+    """The wrist pixel is red; the only red cell of each bin image is the answer, the rest is noise
+    far from red. The prediction is that cell's centre px, a hit on the object there."""
+    rng = np.random.default_rng(0)
+    N, H, W = 4, 8, 12
+    samples = {'wrist_rgb': np.zeros((N, 8, 8, 3), np.uint8), 'wrist_px': np.array([[4, 4]] * N, np.int16),
+               'object_id': np.full(N, 3, np.int8)}
+    samples['wrist_rgb'][:, :, :, 0] = 250                 # a red wrist view
+    answers = {}
+    for name in ('grasp', 'place'):
+        rgb = rng.integers(0, 100, (N, H, W, 3)).astype(np.uint8)   # dark noise
+        seg = -np.ones((N, H, W), np.int8)
+        cells = rng.integers(0, [3, 2], (N, 2))
+        for i, (cx, cy) in enumerate(cells):
+            rgb[i, cy * S:(cy + 1) * S, cx * S:(cx + 1) * S] = (240, 10, 10)
+            seg[i, cy * S:(cy + 1) * S, cx * S:(cx + 1) * S] = 3
+        samples[f'{name}_rgb'], samples[f'{name}_seg'] = rgb, seg
+        answers[name] = M.cell_to_px(cells, S)
+    for pw, pb in ((1, 1), (4, 4)):
+        pred_g, pred_p = E.colour_match_px(samples, S, pw, pb)
+        assert pred_g.tolist() == answers['grasp'].tolist()
+        assert pred_p.tolist() == answers['place'].tolist()
+    fl = E.floors(samples, S)
+    assert fl['colour']['1x1'] == {'grasp': 1.0, 'place': 1.0, 'mean': 1.0}
+
+
+def test_box_mean_is_the_mean_of_the_box():
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (2, 9, 11, 3)).astype(np.uint8)
+    px = np.array([[5, 4], [0, 0]])
+    got = E.box_mean(rgb, 4, px).numpy()                   # (2, 2, 3)
+    x, y = 5, 4                                            # box px [x - 2, x + 1] x [y - 2, y + 1]
+    want = rgb[:, y - 2:y + 2, x - 2:x + 2].reshape(2, -1, 3).mean(1) / 255
+    assert got[:, 0] == pytest.approx(want, abs=1e-6)
+    # at the border the box is clipped by replicating the edge
+    pad = np.pad(rgb, ((0, 0), (2, 1), (2, 1), (0, 0)), mode='edge')
+    assert got[:, 1] == pytest.approx(pad[:, 0:4, 0:4].reshape(2, -1, 3).mean(1) / 255, abs=1e-6)

@@ -15,16 +15,28 @@ from util import write_json  # noqa: E402
 PAPER_TEX = glob.glob(os.path.join(os.path.dirname(__file__), '..', '..', 'shared', 'paper', '*.tex'))
 
 
-def rec(textures, variant, seed, acc, chance):
-    return {'textures': textures, 'variant': variant, 'seed': seed, 'acc': dict(zip(T.SPLITS, acc)),
-            'chance': dict(zip(T.SPLITS, chance))}
+def rec(textures, variant, seed, acc, chance, floors=None):
+    r = {'textures': textures, 'variant': variant, 'seed': seed, 'acc': dict(zip(T.SPLITS, acc)),
+         'chance': dict(zip(T.SPLITS, chance))}
+    if floors:
+        r['floors'] = {s: {k: (v[i] if not isinstance(v, dict) else {p: q[i] for p, q in v.items()})
+                           for k, v in floors.items()} for i, s in enumerate(T.SPLITS)}
+    return r
+
+
+# Floors of the 10-texture runs: the colour match's '1x1' patch is best on Val Train (0.45 > 0.40)
+# although '4x4' is better on every other column, so the table must use '1x1'.
+FLOORS10 = {'random_object': (0.40, 0.41, 0.42, 0.43),
+            'colour': {'1x1': (0.30, 0.45, 0.30, 0.30), '4x4': (0.50, 0.40, 0.50, 0.50)}}
 
 
 RECORDS = [
-    rec(10, 'full_gamma_gp', 0, (0.80, 0.50, 0.55, 0.60), (0.05, 0.06, 0.07, 0.08)),
-    rec(10, 'full_gamma_gp', 1, (0.90, 0.60, 0.65, 0.50), (0.05, 0.06, 0.07, 0.08)),
+    rec(10, 'full_gamma_gp', 0, (0.80, 0.50, 0.55, 0.60), (0.05, 0.06, 0.07, 0.08),
+        {**FLOORS10, 'untrained': (0.10, 0.11, 0.12, 0.13)}),
+    rec(10, 'full_gamma_gp', 1, (0.90, 0.60, 0.65, 0.50), (0.05, 0.06, 0.07, 0.08),
+        {**FLOORS10, 'untrained': (0.20, 0.21, 0.22, 0.23)}),
     rec(10, 'full_gamma_gp', 2, (0.00, 0.00, 0.00, 0.00), (0.05, 0.06, 0.07, 0.08)),   # dropped by seeds=2
-    rec(10, 'full_gp', 0, (0.30, 0.31, 0.32, 0.33), (0.05, 0.06, 0.07, 0.08)),
+    rec(10, 'full_gp', 0, (0.30, 0.31, 0.32, 0.33), (0.05, 0.06, 0.07, 0.08), FLOORS10),
     rec(50, 'gamma', 0, (0.25, 0.24, 0.23, 0.22), (0.04, 0.05, 0.06, 0.07)),
 ]
 
@@ -47,14 +59,23 @@ Offline accuracy (Sec. IV-A), % (mean of grasp and place): ours as mean ± std o
 | 50 | ✓ | ✓ |  | 0 | — (26) | — (34) | — (31) | — (32) |
 | 50 |  | ✓ | ✓ | 0 | — (45) | — (29) | — (29) | — (28) |
 | 50 | ✓ | ✓ | ✓ | 0 | — (83) | — (69) | — (70) | — (71) |
-| 10 | chance | | | | 5.0 | 6.0 | 7.0 | 8.0 |
-| 50 | chance | | | | 4.0 | 5.0 | 6.0 | 7.0 |
+| 10 | random cell | | | | 5.0 | 6.0 | 7.0 | 8.0 |
+| 10 | random object | | | | 40.0 | 41.0 | 42.0 | 43.0 |
+| 10 | colour match (1x1 px) | | | | 30.0 | 45.0 | 30.0 | 30.0 |
+| 10 | untrained encoders (2 seeds) | | | | 15.0 ± 7.1 | 16.0 ± 7.1 | 17.0 ± 7.1 | 18.0 ± 7.1 |
+| 50 | random cell | | | | 4.0 | 5.0 | 6.0 | 7.0 |
+| 10 | Full + Gamma + G:P minus colour match | | | | +55.0 | +10.0 | +30.0 | +25.0 |
 
-Chance: the expected accuracy of a uniformly random cell, from the masks.
+Floors, training-free and on the same samples with the same metric: random cell (the expected accuracy of \
+a uniformly random cell, from the masks); random object (a uniformly random object of the image, then a random \
+cell of it, in expectation); colour match (the cell of nearest mean RGB to the wrist pixel's, patch sizes wrist \
+x bin chosen on Val Train); untrained encoders (the full method's architecture at its initial weights, same seeds).
 
 Checks:
 - 10 textures: Full + Gamma + G:P on Val Unseen 55.0 ± 7.1; minus each variant lacking one part (points): \
 Full + Gamma not run, Full + G:P +22.0, Gamma + G:P not run; Val Unseen minus Val Seen: -5.0 points.
+- 10 textures: Full + Gamma + G:P minus colour match (points): Train +55.0, Val Train +10.0, Val Seen +30.0, \
+Val Unseen +25.0.
 """
 
 
@@ -70,7 +91,7 @@ def test_markdown(table):
 def test_csv(table):
     text = T.to_csv(*table)
     lines = text.splitlines()
-    assert len(lines) == 13
+    assert len(lines) == 13 + 5       # 12 rows, then the floors: 4 of the 10-texture block, 1 of the 50
     assert lines[0] == ('textures,variant,gamma,full,grasp_place,seeds,'
                         'train_mean,train_std,train_paper,train_chance,'
                         'val_train_mean,val_train_std,val_train_paper,val_train_chance,'
@@ -81,8 +102,12 @@ def test_csv(table):
     assert lines[6] == ('10,full_gamma_gp,1,1,1,2,85.00,7.07,88,5.00,55.00,7.07,54,6.00,'
                         '60.00,7.07,59,7.00,55.00,7.07,60,8.00')
     assert lines[7] == '50,gamma,1,0,0,1,25.00,,23,4.00,24.00,,24,5.00,23.00,,25,6.00,22.00,,24,7.00'
+    assert lines[13] == '10,random_cell,,,,,5.00,,,5.00,6.00,,,6.00,7.00,,,7.00,8.00,,,8.00'
+    assert lines[15] == '10,colour,,,,,30.00,,,5.00,45.00,,,6.00,30.00,,,7.00,30.00,,,8.00'
+    assert lines[16] == '10,untrained,,,,2,15.00,7.07,,5.00,16.00,7.07,,6.00,17.00,7.07,,7.00,18.00,7.07,,8.00'
     rows = list(csv.DictReader(io.StringIO(text)))
-    assert [r['variant'] for r in rows] == list(T.VARIANTS) * 2
+    assert [r['variant'] for r in rows] == list(T.VARIANTS) * 2 + ['random_cell', 'random_object', 'colour',
+                                                                    'untrained', 'random_cell']
 
 
 def test_tex(table):
@@ -96,14 +121,24 @@ def test_tex(table):
                        '60.0$\\pm$7.1 (59) & 55.0$\\pm$7.1 (60) \\\\ \\hline')
     assert body[6] == '\\hline'       # the double rule between the 10- and 50-texture blocks
     assert body[7] == '50 & \\checkmark &  &  & 25.0 (23) & 24.0 (24) & 23.0 (25) & 22.0 (24) \\\\ \\hline'
-    assert body[13] == '10 & \\multicolumn{3}{c|}{chance} & 5.0 & 6.0 & 7.0 & 8.0 \\\\ \\hline'
-    assert sum(1 for ln in body if re.match(r'(10|50) & ', ln) and 'chance' not in ln) == 12
+    assert body[13] == '10 & \\multicolumn{3}{c|}{random cell} & 5.0 & 6.0 & 7.0 & 8.0 \\\\ \\hline'
+    assert body[16] == ('10 & \\multicolumn{3}{c|}{untrained encoders (2 seeds)} & 15.0$\\pm$7.1 & 16.0$\\pm$7.1 & '
+                        '17.0$\\pm$7.1 & 18.0$\\pm$7.1 \\\\ \\hline')
+    assert sum(1 for ln in body if re.match(r'(10|50) & ', ln) and 'multicolumn' not in ln) == 12
 
 
 def test_seeds_filter_and_all(table):
     rows, _ = T.aggregate(RECORDS)                         # seeds=None: all three seeds of the full method
     full = next(r for r in rows if r['textures'] == 10 and r['variant'] == 'full_gamma_gp')
     assert full['n'] == 3 and full['mean']['train'] == pytest.approx(1.7 / 3)
+
+
+def test_colour_patch_is_chosen_on_val_train_only():
+    assert T.colour_patch(RECORDS) == '1x1'
+    flipped = [dict(r, floors={s: dict(f, colour={'1x1': f['colour']['4x4'], '4x4': f['colour']['1x1']})
+                               for s, f in r['floors'].items()}) if 'floors' in r else r for r in RECORDS]
+    assert T.colour_patch(flipped) == '4x4'
+    assert T.colour_patch([r for r in RECORDS if 'floors' not in r]) is None
 
 
 def test_variant_flags_roundtrip():

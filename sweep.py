@@ -1,0 +1,118 @@
+"""Learning curves of the full method: offline accuracy against grasps seen, one line per training-set size.
+
+    python sweep.py --data runs/sweep/data --out runs/sweep --sizes 5000 10000 20000 --steps 1200
+
+DATA holds train50 (at least max(--sizes) samples; the first N samples of a
+dataset are exactly the N-sample dataset of the same seed, since shard k depends
+only on (split, seed, k)), val_train50, val_seen and val_unseen. Every size
+trains one run of train.py (Full + Gamma + G:P, 50 textures) on the first N
+samples with a constant learning rate (so every point of a curve is a run that
+could have stopped there), validated every --val-every steps on the first 500
+samples of its training set (Train), Val Train and Val Unseen. The figure
+OUT/learning_curve.png draws them with the colour match of each split (its
+patch chosen on Val Train) as a dashed line, and OUT/learning_curve.json holds
+every point. Choose settings by the Val Train panel only: Val Seen and Val
+Unseen are the reported test columns.
+"""
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+import offline_eval as E
+from util import atomic_writer, write_json
+
+PANELS = (('train', 'Train (500 of its own training set)'), ('val_train50', 'Val Train'),
+          ('val_unseen', 'Val Unseen (reported, not for choosing)'))
+
+
+def colour_floors(data, stride):
+    """{split: colour-match accuracy} with the patch that is best on Val Train, and that patch."""
+    fl = {s: E.floors(E.load_samples(os.path.join(data, s), 500), stride)['colour']
+          for s in ('val_train50', 'val_unseen')}
+    patch = max(fl['val_train50'], key=lambda k: fl['val_train50'][k]['mean'])
+    return {s: f[patch]['mean'] for s, f in fl.items()}, patch
+
+
+def curve(run):
+    """[(grasps seen, {panel: acc})] from a run's metrics.jsonl validation lines."""
+    cfg = json.load(open(os.path.join(run, 'config.json')))['config']
+    pts = []
+    for line in open(os.path.join(run, 'metrics.jsonl')):
+        r = json.loads(line)
+        if any(k.startswith('val/') for k in r):
+            pts.append((r['step'] * cfg['batch_size'],
+                        {p: r[f'val/{"train" if p == "train" else p}/mean'] for p, _ in PANELS}))
+    return pts
+
+
+def plot(curves, floors, patch, path):
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(PANELS), figsize=(13, 3.8), sharey=True)
+    for ax, (p, title) in zip(axes, PANELS):
+        for n, pts in sorted(curves.items()):
+            ax.plot([g for g, _ in pts], [100 * a[p] for _, a in pts], 'o-', ms=3, label=f'{n} grasps')
+        if p in floors:
+            ax.axhline(100 * floors[p], color='k', ls='--', lw=1, label=f'colour match ({patch} px)')
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel('grasps seen (steps x batch)')
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel('offline accuracy, %')
+    axes[1].legend(fontsize=7)
+    fig.suptitle('Full + Gamma + G:P, 50 textures, constant learning rate: accuracy against grasps seen',
+                 fontsize=10)
+    fig.tight_layout()
+    atomic_writer(path, lambda tmp: fig.savefig(tmp, dpi=110, format='png'))
+    plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument('--data', required=True, help='folder holding train50, val_train50, val_unseen (required)')
+    ap.add_argument('--out', required=True, help='folder for the runs and the figure (required)')
+    ap.add_argument('--sizes', type=int, nargs='+', default=[5000, 10000, 20000],
+                    help='training-set sizes, grasps (default: 5000 10000 20000)')
+    ap.add_argument('--steps', type=int, default=1200, help='steps per run (default: 1200)')
+    ap.add_argument('--val-every', type=int, default=200, help='steps between validations (default: 200)')
+    ap.add_argument('--jobs', type=int, default=2, help='runs at a time, 1 thread each (default: 2)')
+    ap.add_argument('--train-args', default='', help='more train.py flags for every run, one string (default: none)')
+    a = ap.parse_args(argv)
+    train = os.path.join(a.data, 'train50')
+    missing = [d for d in ('train50', 'val_train50', 'val_unseen') if not os.path.isdir(os.path.join(a.data, d))]
+    if missing:
+        raise SystemExit(f'sweep.py: {a.data} lacks {missing}; collect them with collect.py first')
+    procs, runs = [], {}
+    for n in a.sizes:
+        run = runs[n] = os.path.join(a.out, f'n{n}')
+        if os.path.exists(os.path.join(run, 'ckpt.pt')):
+            continue                          # finished (or resumable by hand with train.py --resume)
+        argv = [sys.executable, 'train.py', '--data', train, '--out', run, '--max-samples', str(n),
+                '--steps', str(a.steps), '--schedule', 'constant', '--negatives', 'both', '--grasp-place',
+                '--val', train, os.path.join(a.data, 'val_train50'), os.path.join(a.data, 'val_unseen'),
+                '--val-every', str(a.val_every), '--threads', '1', '--quiet', *a.train_args.split()]
+        if len(procs) >= a.jobs:
+            procs.pop(0).wait()
+        print(f'sweep: training {run}', flush=True)
+        procs.append(subprocess.Popen(argv))
+    for p in procs:
+        p.wait()
+    curves = {n: curve(r) for n, r in runs.items()}
+    floors, patch = colour_floors(a.data, 4)
+    write_json(os.path.join(a.out, 'learning_curve.json'),
+               {'curves': {str(n): c for n, c in curves.items()}, 'colour_match': floors, 'colour_patch': patch})
+    plot(curves, floors, patch, os.path.join(a.out, 'learning_curve.png'))
+    for n, pts in curves.items():
+        best = max(pts, key=lambda t: t[1]['val_train50'])
+        print(f'{n:6d} grasps: ' + ', '.join(f'{g}: {100 * v["val_train50"]:.1f}' for g, v in pts)
+              + f'  (Val Train by grasps seen; best {100 * best[1]["val_train50"]:.1f} at {best[0]})')
+    print(f'colour match ({patch} px): ' + ', '.join(f'{k} {100 * v:.1f}' for k, v in floors.items()))
+    print(f'-> {a.out}/learning_curve.png, learning_curve.json')
+
+
+if __name__ == '__main__':
+    sys.exit(main())
