@@ -32,7 +32,9 @@ SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')
 SPLIT_CODES = {s: i + 1 for i, s in enumerate(SPLITS)}
 PRESETS = {
     # name: (train grasps, val grasps, bin image long edge px, wrist px, texture px)
-    'quick': dict(train_grasps=5000, val_grasps=500, image_size=128, wrist_size=64, texture_size=128),
+    # Note: 10 000 training grasps (the paper: 40 000): at the quick budget of ~6 500 grasps seen per run more
+    # data does not help (README, learning_curve.png), and 20 000 would add ~4 min of collection.
+    'quick': dict(train_grasps=10000, val_grasps=500, image_size=128, wrist_size=64, texture_size=128),
     'paper': dict(train_grasps=40000, val_grasps=500, image_size=512, wrist_size=128, texture_size=256),
 }
 PLACE_TRIES = 3          # places of one object before its sample is discarded (hidden place point)
@@ -255,7 +257,7 @@ def build_parser():
                     help='training texture pool size N (N/5 per training class); used by train and '
                          'val_train, ignored by val_seen/val_unseen (default: 50)')
     ap.add_argument('--grasps', type=int, default=None,
-                    help='samples to collect (default: the preset\'s: quick 5000 train / 500 val, '
+                    help='samples to collect (default: the preset\'s: quick 10000 train / 500 val, '
                          'paper 40000 / 500)')
     ap.add_argument('--seed', type=int, default=0, help='dataset seed, 0 <= S < 1e6 (default: 0)')
     ap.add_argument('--workers', type=int, default=max(1, os.cpu_count() or 1),

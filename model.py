@@ -70,6 +70,8 @@ def model_config(preset='quick', **overrides):
                       out_stride=8, D=64),
         'slim': dict(stem=16, widths=(32, 64)),
         'mid': dict(stem=24, widths=(48, 96)),
+        'quick256': dict(image_size=(256, 192), widths=(64, 128, 128), blocks=(1, 1, 1), strides=(2, 2, 2),
+                         out_stride=8),
         'tiny': dict(image_size=(32, 24), wrist_size=(16, 16), stem=8, widths=(8, 16),
                      blocks=(1, 1), strides=(2, 2), out_stride=4, D=8),
     }

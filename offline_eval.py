@@ -121,29 +121,39 @@ COLOUR_PATCHES = ((1, 1), (4, 4), (8, 4), (8, 8), (16, 4), (16, 8))
 
 def box_mean(rgb, p, px):
     """Mean colour (N, n, 3) of the p x p boxes of rgb (N, H, W, 3) whose top-left is px - p // 2 (n, 2)
-    or (N, n, 2); boxes are clipped at the image border."""
-    x = torch.as_tensor(rgb).permute(0, 3, 1, 2).float().div(255)                    # (N, 3, H, W)
-    x = F.pad(x, (p // 2, p - 1 - p // 2, p // 2, p - 1 - p // 2), mode='replicate')
-    m = F.avg_pool2d(x, p, stride=1)                                                  # (N, 3, H, W): box at each px
+    or (N, n, 2); boxes are clipped at the image border (edge px repeated). By an integral image."""
+    x = torch.as_tensor(rgb).permute(0, 3, 1, 2).contiguous()                        # (N, 3, H, W) uint8
+    x = F.pad(x.float(), (p // 2, p - 1 - p // 2, p // 2, p - 1 - p // 2), mode='replicate').double()
+    S = F.pad(x.cumsum(2).cumsum(3), (1, 0, 1, 0))                                   # (N, 3, H+p, W+p) sums
     px = torch.as_tensor(px).long()
     px = px.expand(len(rgb), *px.shape[-2:]) if px.dim() == 2 else px
     n = torch.arange(len(rgb))[:, None]
-    return m[n, :, px[..., 1], px[..., 0]]                                            # (N, n, 3)
+    X, Y = px[..., 0], px[..., 1]                                                     # box = padded [Y, Y+p) x [X, X+p)
+    at = lambda yy, xx: S[n, :, yy, xx]                                               # (N, n, 3)
+    return ((at(Y + p, X + p) - at(Y, X + p) - at(Y + p, X) + at(Y, X)) / (255 * p * p)).float()
 
 
-def colour_match_px(samples, stride, wrist_patch, bin_patch):
+def colour_match_px(samples, stride, wrist_patch, bin_patch, _cache=None):
     """Training-free floor: the cell whose mean colour is nearest (L2 in RGB) to the wrist's -> px (N, 2) each.
 
     c_w = mean RGB of the wrist_patch box at (x, y)_w of I_wrist; c_cell = mean RGB
     of the bin_patch box at each cell's centre px; the prediction is the cell of
     least ||c_w - c_cell||^2, mapped to px by model.cell_to_px (as the learned metric).
+    _cache: a dict reused across calls on the same samples (box means by key).
     """
-    cw = box_mean(samples['wrist_rgb'], wrist_patch, np.asarray(samples['wrist_px'])[:, None])   # (N, 1, 3)
+    cache = {} if _cache is None else _cache
+
+    def cached(key, fn):
+        if key not in cache:
+            cache[key] = fn()
+        return cache[key]
+    cw = cached(('wrist', wrist_patch), lambda: box_mean(samples['wrist_rgb'], wrist_patch,
+                                                          np.asarray(samples['wrist_px'])[:, None]))   # (N, 1, 3)
     out = []
     for name in ('grasp', 'place'):
         rgb = samples[f'{name}_rgb']
         px = cell_centres(rgb.shape[1:3], stride)                                     # (h*w, 2)
-        cc = box_mean(rgb, bin_patch, px)                                             # (N, h*w, 3)
+        cc = cached((name, bin_patch), lambda: box_mean(rgb, bin_patch, px))          # (N, h*w, 3)
         best = ((cc - cw) ** 2).sum(-1).argmin(1)                                     # (N,)
         out.append(torch.as_tensor(px)[best])
     return out
@@ -158,9 +168,9 @@ def floors(samples, stride):
         g = fn(samples['grasp_seg'], samples['object_id'], stride).mean()
         p = fn(samples['place_seg'], samples['object_id'], stride).mean()
         out[name] = {'grasp': float(g), 'place': float(p), 'mean': float(g + p) / 2}
-    out['colour'] = {}
+    out['colour'], cache = {}, {}
     for pw, pb in COLOUR_PATCHES:
-        pg, pp = colour_match_px(samples, stride, pw, pb)
+        pg, pp = colour_match_px(samples, stride, pw, pb, cache)
         g = M.object_hits(pg, torch.as_tensor(samples['grasp_seg']), obj).float().mean().item()
         p = M.object_hits(pp, torch.as_tensor(samples['place_seg']), obj).float().mean().item()
         out['colour'][f'{pw}x{pb}'] = {'grasp': g, 'place': p, 'mean': (g + p) / 2}
@@ -314,25 +324,26 @@ def summary(out):
              f'  {"split":11s} {"n":>4s} {"grasp":>6s} {"place":>6s} {"mean":>6s}   {"chance":>6s} {"object":>6s} '
              f'{"colour":>6s} {"untrained":>9s}   (% accuracy; floors: random cell, random object, colour '
              f'match (patch chosen on Val Train), untrained encoders)']
-    vt = out['splits']['val_train']['floors']['colour']
-    best_patch = max(vt, key=lambda k: vt[k]['mean'])     # the colour match's patch: chosen on Val Train
+    vt = out['splits']['val_train'].get('floors', {}).get('colour')
+    best_patch = vt and max(vt, key=lambda k: vt[k]['mean'])     # the colour match's patch: chosen on Val Train
+    pct = lambda d, w: f'{100 * d["mean"]:{w}.1f}' if d else f'{"-":>{w}s}'
     for s in SPLITS:
         v = out['splits'][s]
-        fl = v['floors']
-        col = fl['colour'][best_patch]['mean']
-        unt = f'{100 * fl["untrained"]["mean"]:9.1f}' if 'untrained' in fl else f'{"-":>9s}'
+        fl = v.get('floors', {})
         lines.append(f'  {SPLIT_TITLES[s]:11s} {v["n"]:4d} {100 * v["grasp"]:6.1f} {100 * v["place"]:6.1f} '
-                     f'{100 * v["mean"]:6.1f}   {100 * v["chance"]["mean"]:6.1f} '
-                     f'{100 * fl["random_object"]["mean"]:6.1f} {100 * col:6.1f} {unt}')
+                     f'{100 * v["mean"]:6.1f}   {100 * v["chance"]["mean"]:6.1f} {pct(fl.get("random_object"), 6)} '
+                     f'{pct(fl.get("colour", {}).get(best_patch), 6)} {pct(fl.get("untrained"), 9)}')
     return '\n'.join(lines)
 
 
 def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, batch_size=64, figures=True,
-                 untrained=False):
+                 untrained=False, with_floors=True):
     """Evaluate run_dir on the four splits, write offline_eval.json and the figures; returns the dict.
 
-    Every split also gets its training-free floors (random cell, random object,
-    colour match); untrained=True adds the run's architecture at its initial weights.
+    with_floors: every split also gets its training-free floors (random cell,
+    random object, colour match; they depend only on the samples, so the runs of
+    one dataset share them); untrained=True adds the run's architecture at its
+    initial weights.
     """
     t0 = time.time()
     ckpt_path = os.path.join(run_dir, 'ckpt.pt')
@@ -362,10 +373,12 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
         M.check_fits(model.cfg, samples[s]['grasp_rgb'].shape[2:0:-1], samples[s]['wrist_rgb'].shape[2:0:-1])
         res = evaluate_split(model, samples[s], batch_size, autocast)
         out['splits'][s] = {k: res[k] for k in ('n', 'grasp', 'place', 'mean', 'chance')}
-        out['splits'][s]['floors'] = floors(samples[s], model.cfg.out_stride)
+        fl = floors(samples[s], model.cfg.out_stride) if with_floors else {}
         if untrained:
             r0 = evaluate_split(model0, samples[s], batch_size, autocast)
-            out['splits'][s]['floors']['untrained'] = {k: r0[k] for k in ('grasp', 'place', 'mean')}
+            fl['untrained'] = {k: r0[k] for k in ('grasp', 'place', 'mean')}
+        if fl:
+            out['splits'][s]['floors'] = fl
         if figures:
             path = os.path.join(run_dir, f'heatmaps_{s}.png')
             heatmap_figure(model, samples[s], res, f'{os.path.basename(os.path.normpath(run_dir))}, '
@@ -391,6 +404,9 @@ def main(argv=None):
                     help='samples per split; Train is a seeded subset of the training set (default: 500, as Sec. IV)')
     ap.add_argument('--figure-samples', type=int, default=4, help='samples per heatmap figure (default: 4)')
     ap.add_argument('--no-figures', action='store_true', help='numbers only (default: off)')
+    ap.add_argument('--no-floors', action='store_true',
+                    help='skip the training-free floors (random object, colour match), e.g. for all but one run '
+                         'of a dataset (default: off)')
     ap.add_argument('--untrained', action='store_true',
                     help='also score the untrained encoders: the run\'s architecture at its initial weights '
                          '(same seed) (default: off)')
@@ -401,7 +417,8 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
     overrides = {s: getattr(args, s) for s in SPLITS}
     out = evaluate_run(args.run, args.data, overrides, args.max_samples, args.figure_samples, args.batch_size,
-                       figures=not args.no_figures, untrained=args.untrained)
+                       figures=not args.no_figures, untrained=args.untrained,
+                       with_floors=not args.no_floors)
     print(summary(out))
     print(f'  -> {os.path.join(args.run, "offline_eval.json")}' +
           (f', heatmaps_<split>.png, pca.png ({out["time_s"]:.1f} s)' if not args.no_figures else ''))

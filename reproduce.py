@@ -43,18 +43,19 @@ SIZES = {
 # jobs: runs at a time;
 # figures: offline_eval.py's figures for 'seed0' of every row or only the 'full' method's seed 0,
 # with fig_samples samples per heatmap figure; episodes: kitting_demo.py --episodes (None: its default).
-# Budget of the quick preset (measured on the 2-core laptop, shared with other jobs, so CPU seconds):
-# a training step of the quick model (B = 24, fp32, 1 thread) costs 1.30 CPU-s, a run's start-up,
-# data loading and checkpoints ~15 CPU-s, an offline evaluation (2000 samples + figures) ~40 CPU-s.
-# 16 runs x 200 steps: 16 x 275 CPU-s / 2 cores = 37 min of training; with collection (~2.5 min),
-# evaluation (~5 min) and kitting (~5 min) about 50 min in all.
+# Budget of the quick preset: <= 60 min on the slower 2-core host (AMD EPYC, AVX2, fp32), in CPU
+# seconds there: a training step of the quick model (B = 24, 1 thread) ~1.30 CPU-s, a run's start-up,
+# data loading and checkpoints ~15 CPU-s, an offline evaluation (2000 samples + figures) ~40 CPU-s
+# (+ ~80 for the floors and untrained encoders of a full-method run), collection ~22 CPU-s per 1000
+# grasps. 14 runs x 270 steps: 14 x 366 CPU-s / 2 cores = 43 min of training; collection (22 000
+# grasps) ~4 min, evaluation ~7 min, kitting ~4 min: about 58 min in all (README, "Results").
 # Note: two 1-thread processes instead of one 2-thread process: on 2 shared cores a 2-thread
 # step of the tiny model measured 25x slower than a 1-thread one (OpenMP threads waiting on
 # each other), and the runs are independent.
 TRAIN = {
     'smoke': dict(steps=8, seeds=1, full_seeds=2, jobs=2, figures='full', fig_samples=2,
                   episodes=1),
-    'quick': dict(steps=200, seeds=1, full_seeds=3, jobs=2, figures='seed0', fig_samples=4,
+    'quick': dict(steps=None, seeds=1, full_seeds=2, jobs=2, figures='seed0', fig_samples=4,
                   episodes=None),
     'paper': dict(steps=None, seeds=1, full_seeds=2, jobs=1, figures='seed0', fig_samples=4,
                   episodes=None),
@@ -189,8 +190,9 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
         # preset only the full method's, to keep it within its time
         if seed or (t['figures'] == 'full' and v != table1.FULL_METHOD) or runs_dir != 'runs':
             argv.append('--no-figures')
-        if v == table1.FULL_METHOD:
-            argv.append('--untrained')
+        # the floors depend only on the data: computed by the full method's runs, which also
+        # score their untrained encoders
+        argv.append('--untrained' if v == table1.FULL_METHOD else '--no-floors')
         jobs.append((name, argv, os.path.join(root, 'logs', runs_dir, name + '.eval.log')))
     print(f'   {len(runs)} runs: {n_done} evaluated, {len(jobs)} to evaluate', flush=True)
     if jobs:
@@ -232,9 +234,9 @@ def main(argv=None):
     ap.add_argument('--seeds', type=int, default=None,
                     help='seeds of every row of Table 1 (default: smoke 1, quick 1, paper 1)')
     ap.add_argument('--full-seeds', type=int, default=None,
-                    help='seeds of the full method\'s rows, at least --seeds (default: smoke 2, quick 3, paper 2)')
+                    help='seeds of the full method\'s rows, at least --seeds (default: smoke 2, quick 2, paper 2)')
     ap.add_argument('--steps', type=int, default=None,
-                    help='training steps per run (default: smoke 8, quick 200, paper: train.py\'s paper preset, 20000)')
+                    help='training steps per run (default: smoke 8; quick and paper: train.py\'s preset, 270 and 20000)')
     ap.add_argument('--jobs', type=int, default=None,
                     help='training / evaluation processes at a time (default: smoke 2, quick 2, paper 1)')
     ap.add_argument('--table', choices=['ours', 'both'], default='ours',

@@ -45,7 +45,7 @@ def curve(run):
         r = json.loads(line)
         if any(k.startswith('val/') for k in r):
             pts.append((r['step'] * cfg['batch_size'],
-                        {p: r[f'val/{"train" if p == "train" else p}/mean'] for p, _ in PANELS}))
+                        {p: r[f'val/{"train50" if p == "train" else p}/mean'] for p, _ in PANELS}))
     return pts
 
 

@@ -80,10 +80,9 @@ def load_evals(runs_dir):
             rec['floors'] = {}
             for s in SPLITS:
                 f = e['splits'][s]['floors']
-                rec['floors'][s] = {'random_object': f['random_object']['mean'],
-                                    'colour': {k: v['mean'] for k, v in f['colour'].items()}}
-                if 'untrained' in f:
-                    rec['floors'][s]['untrained'] = f['untrained']['mean']
+                rec['floors'][s] = {k: f[k]['mean'] for k in ('random_object', 'untrained') if k in f}
+                if 'colour' in f:
+                    rec['floors'][s]['colour'] = {k: v['mean'] for k, v in f['colour'].items()}
         recs.append(rec)
     return recs
 
@@ -91,7 +90,7 @@ def load_evals(runs_dir):
 def colour_patch(records):
     """The colour match's patch sizes: the candidate with the best mean Val Train accuracy over the
     records that have floors (Val Train only: the reported columns never choose it). None if none."""
-    fl = [r['floors']['val_train']['colour'] for r in records if 'floors' in r]
+    fl = [r['floors']['val_train']['colour'] for r in records if 'colour' in r.get('floors', {}).get('val_train', {})]
     if not fl:
         return None
     return max(fl[0], key=lambda k: (np.mean([f[k] for f in fl]), k))
@@ -116,12 +115,12 @@ def aggregate(records, seeds=None):
         if not rs:
             continue
         f = floors[T] = {'random_cell': {s: float(np.mean([r['chance'][s] for r in rs])) for s in SPLITS}}
-        rf = [r for r in rs if 'floors' in r]
+        rf = [r for r in rs if 'colour' in r.get('floors', {}).get('train', {})]
         if rf:
             f['random_object'] = {s: float(np.mean([r['floors'][s]['random_object'] for r in rf])) for s in SPLITS}
             f['colour'] = {s: float(np.mean([r['floors'][s]['colour'][patch] for r in rf])) for s in SPLITS}
             f['colour_patch'] = patch
-        ru = [r for r in rf if r['variant'] == FULL_METHOD and 'untrained' in r['floors']['train']]
+        ru = [r for r in rs if r['variant'] == FULL_METHOD and 'untrained' in r.get('floors', {}).get('train', {})]
         if ru:
             f['untrained'] = {'n': len(ru), **_stats([{s: r['floors'][s]['untrained'] for s in SPLITS} for r in ru])}
     return rows, floors
