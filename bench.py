@@ -9,9 +9,11 @@ Each subcommand takes its own flags (`python bench.py collect --help`).
 import importlib
 import sys
 
+from util import run_main
+
 COMMANDS = {'collect': 'collect', 'train': 'train', 'kitting': 'kitting_demo'}
 
 if __name__ == '__main__':
     if len(sys.argv) < 2 or sys.argv[1] not in COMMANDS:
         sys.exit(__doc__)
-    importlib.import_module(COMMANDS[sys.argv[1]]).benchmark(sys.argv[2:])
+    run_main(lambda: importlib.import_module(COMMANDS[sys.argv[1]]).benchmark(sys.argv[2:]))

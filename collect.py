@@ -26,7 +26,7 @@ import numpy as np
 import dataset
 import sim
 import textures
-from util import Progress, atomic_writer, read_json, write_json
+from util import Progress, atomic_writer, read_json, run_main, write_json
 
 SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')
 SPLIT_CODES = {s: i + 1 for i, s in enumerate(SPLITS)}
@@ -328,4 +328,4 @@ def benchmark(argv):
 
 
 if __name__ == '__main__':
-    main()
+    run_main(main)

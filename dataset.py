@@ -20,7 +20,7 @@ import zipfile
 
 import numpy as np
 
-from util import atomic_writer, read_json
+from util import InputError, atomic_writer, read_json
 
 CONFIG_NAME = 'config.json'
 FORMAT_VERSION = 1
@@ -50,8 +50,8 @@ SAMPLE_KEYS = {
 SHARD_STATS = ('rejected_wrist', 'rejected_hidden', 'escaped_objects', 'episodes')
 
 
-class DatasetError(RuntimeError):
-    """A dataset folder or file that cannot be read; the message names it."""
+class DatasetError(InputError, RuntimeError):
+    """A dataset folder or file that cannot be read; the message names it and says what to do."""
 
 
 def write_npz(path, arrays):
@@ -110,7 +110,11 @@ class GraspDataset:
         try:
             self.meta = read_json(cfg_path)
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise DatasetError(f'{cfg_path}: unreadable ({e}).') from None
+            raise DatasetError(f'{cfg_path}: unreadable ({e}). Delete the folder and rerun the collect.py '
+                               f'command that made it.') from None
+        if not isinstance(self.meta, dict) or not {'grasps', 'shard_size'} <= set(self.meta):
+            raise DatasetError(f'{root}: not a dataset folder ({CONFIG_NAME} is not a collect.py config). '
+                               f'Pass a folder made by collect.py.')
         self.sizes = shard_sizes(self.meta['grasps'], self.meta['shard_size'])
         missing = [shard_path(root, k) for k in range(len(self.sizes)) if not os.path.isfile(shard_path(root, k))]
         if missing:

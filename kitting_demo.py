@@ -27,19 +27,18 @@ every episode's record), kitting.md (the table), fig2_<condition>.png.
 import argparse
 import math
 import os
-import sys
 import time
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
-import pybullet as p
 import torch
 import torch.nn.functional as F
 
 import model as M
 import sim
+from sim import p     # pybullet, imported by sim without its stderr banner
 import textures
-from util import Progress, atomic_write_bytes, atomic_writer, read_json, write_json
+from util import Progress, atomic_write_bytes, atomic_writer, read_json, run_main, write_json
 
 # ----------------------------------------------------------------------------- constants
 KIT_SEED_TAG = 5_0000_0005       # first word of every kitting seed: disjoint from collect.py's int seeds
@@ -634,4 +633,4 @@ def benchmark(argv):
 
 
 if __name__ == '__main__':
-    sys.exit(main() and 0)
+    run_main(main)

@@ -14,11 +14,14 @@ image pixels, `_cell` are cells of an embedding map with output stride s;
 px_to_cell / cell_to_px are the only conversion between the two.
 """
 import math
+import os
 from dataclasses import dataclass, fields
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from util import InputError
 
 GAMMA_ALPHA = 4.0      # shape alpha of the Gamma distance distribution (Sec. II-B)
 GAMMA_BETA_DIV = 8.0   # beta = w / GAMMA_BETA_DIV, w the map width (Sec. II-B)
@@ -76,8 +79,9 @@ def model_config(preset='quick', **overrides):
     return ModelConfig(**{**presets[preset], **overrides})
 
 
-def check_fits(cfg, image_size, wrist_size):
-    """Raise ValueError unless a model built for `cfg` fits images of these (W, H) sizes."""
+def check_fits(cfg, image_size, wrist_size, data=None):
+    """Raise InputError (a ValueError) unless a model built for `cfg` fits images of these
+    (W, H) sizes; `data` names the dataset they come from in the message."""
     image_size, wrist_size = tuple(image_size), tuple(wrist_size)
     problems = []
     if image_size != cfg.image_size:
@@ -91,7 +95,9 @@ def check_fits(cfg, image_size, wrist_size):
     if cfg.out_stride not in cfg.stage_strides:
         problems.append(f'out_stride {cfg.out_stride} is not one of the stage strides {cfg.stage_strides}')
     if problems:
-        raise ValueError('model config does not fit the data: ' + '; '.join(problems))
+        raise InputError((f'{data}: ' if data else '') + 'model config does not fit the data: '
+                         + '; '.join(problems) + '. Use data collected at the model\'s sizes (collect.py '
+                         '--image-size, --wrist-size) or a model built for these.')
 
 
 # ----------------------------------------------------------------------------- pixels <-> cells
@@ -201,13 +207,42 @@ def to_input(rgb_uint8):
     return rgb_uint8.permute(0, 3, 1, 2).float().div_(255).contiguous(memory_format=torch.channels_last)
 
 
-def load_checkpoint(path, map_location='cpu'):
-    """Rebuild a PixelEmbedder from a train.py checkpoint (weights_only: no arbitrary pickle)."""
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+class CheckpointError(InputError):
+    """A checkpoint file that is missing, unreadable, or not one of train.py's; the message names it."""
+
+
+REDO_CHECKPOINT = 'Delete it (or its run folder) and rerun the train.py command that made it.'
+
+
+def read_checkpoint(path, keys=('model', 'model_config'), map_location='cpu'):
+    """The dict of a train.py checkpoint (weights_only: no arbitrary pickle). A missing, truncated
+    or foreign file, or one without `keys`, raises CheckpointError naming it and what to do."""
+    if not os.path.isfile(path):
+        raise CheckpointError(f'{path}: missing. Pass a train.py run folder (holding ckpt.pt) or its '
+                              f'checkpoint file.')
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:      # torch raises several types for a truncated or foreign file
+        raise CheckpointError(f'{path}: not a readable checkpoint ({type(e).__name__}): truncated or not '
+                              f'written by train.py. {REDO_CHECKPOINT}') from None
+    missing = [k for k in keys if not isinstance(ckpt, dict) or k not in ckpt]
+    if missing:
+        raise CheckpointError(f'{path}: not a train.py checkpoint (no {missing[0]!r}). {REDO_CHECKPOINT}')
+    return ckpt
+
+
+def load_checkpoint(path, map_location='cpu', keys=('model', 'model_config')):
+    """Rebuild a PixelEmbedder from a train.py checkpoint (weights_only: no arbitrary pickle);
+    `keys`: what the caller needs in it (read_checkpoint)."""
+    ckpt = read_checkpoint(path, keys, map_location)
     names = {f.name for f in fields(ModelConfig)}
-    cfg = ModelConfig(**{k: v for k, v in ckpt['model_config'].items() if k in names})
-    model = PixelEmbedder(cfg)
-    model.load_state_dict(ckpt['model'])
+    try:
+        cfg = ModelConfig(**{k: v for k, v in ckpt['model_config'].items() if k in names})
+        model = PixelEmbedder(cfg)
+        model.load_state_dict(ckpt['model'])
+    except (AttributeError, TypeError, ValueError, RuntimeError) as e:   # weights that do not fit the config
+        raise CheckpointError(f'{path}: its weights do not match its model config ({type(e).__name__}). '
+                              + REDO_CHECKPOINT) from None
     return model.eval(), ckpt
 
 

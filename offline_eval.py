@@ -31,7 +31,7 @@ import torch
 import model as M
 from dataset import GraspDataset
 from train import fast_bf16
-from util import atomic_writer, write_json
+from util import InputError, atomic_writer, run_main, write_json
 
 SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')     # the columns of Table I
 SPLIT_TITLES = {'train': 'Train', 'val_train': 'Val Train', 'val_seen': 'Val Seen', 'val_unseen': 'Val Unseen'}
@@ -72,6 +72,11 @@ def split_paths(run_cfg, data_root, overrides):
     missing = [s for s in SPLITS if s not in paths]
     if missing:
         raise SystemExit(f'offline_eval.py: no dataset for {missing}; pass --data ROOT/data or --{missing[0].replace("_", "-")}')
+    for s in SPLITS:      # a column fed another split would score the wrong (or the training) samples
+        got = GraspDataset(paths[s]).meta.get('split', s)
+        if got != s:
+            raise InputError(f'{paths[s]}: a {got} dataset given for the {SPLIT_TITLES[s]} column; pass one '
+                             f'collected with collect.py --split {s}.')
     return paths, textures
 
 
@@ -249,7 +254,7 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
     ckpt_path = os.path.join(run_dir, 'ckpt.pt')
     if not os.path.exists(ckpt_path):
         raise SystemExit(f'offline_eval.py: {run_dir} has no checkpoint (ckpt.pt); train it first with train.py')
-    model, ckpt = M.load_checkpoint(ckpt_path)
+    model, ckpt = M.load_checkpoint(ckpt_path, keys=('model', 'model_config', 'step', 'config'))
     if torch.cuda.is_available():
         model.cuda()
     cfg = ckpt['config']
@@ -267,7 +272,8 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
     samples = {}
     for s in SPLITS:
         samples[s] = load_samples(paths[s], max_n)
-        M.check_fits(model.cfg, samples[s]['grasp_rgb'].shape[2:0:-1], samples[s]['wrist_rgb'].shape[2:0:-1])
+        M.check_fits(model.cfg, samples[s]['grasp_rgb'].shape[2:0:-1], samples[s]['wrist_rgb'].shape[2:0:-1],
+                     data=paths[s])
         res = evaluate_split(model, samples[s], batch_size, autocast)
         out['splits'][s] = {k: res[k] for k in ('n', 'grasp', 'place', 'mean', 'chance')}
         if figures:
@@ -309,4 +315,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    run_main(main)

@@ -22,6 +22,7 @@ import time
 import collect
 import table1
 import textures
+from util import run_main
 
 # Datasets of Table 1: name -> (split, training textures, seed). Seeds differ per dataset.
 DATASETS = {
@@ -109,8 +110,8 @@ def ckpt_step(run_dir):
     path = os.path.join(run_dir, 'ckpt.pt')
     if not os.path.exists(path):
         return None
-    import torch
-    return int(torch.load(path, map_location='cpu', weights_only=True)['step'])
+    import model
+    return int(model.read_checkpoint(path, keys=('step',))['step'])
 
 
 def planned_runs(preset, seeds=None, full_seeds=None):
@@ -259,4 +260,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    run_main(main)

@@ -24,8 +24,24 @@ import tempfile
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as p
 from PIL import Image
+
+
+def _import_pybullet():
+    """Import pybullet with fd 2 muted: it prints its build time on stderr at import,
+    which would sit in front of a script's one-line error message."""
+    saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 2)
+    try:
+        import pybullet
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+    return pybullet
+
+
+p = _import_pybullet()
 
 # ----------------------------------------------------------------------------- constants
 BIN_INNER = (0.40, 0.30)           # metres, inner floor size (x, y); 4:3 like the images

@@ -19,7 +19,7 @@ import sys
 
 import numpy as np
 
-from util import atomic_write_bytes, atomic_writer, read_json
+from util import InputError, atomic_write_bytes, atomic_writer, read_json, run_main
 
 SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')
 SPLIT_TITLES = {'train': 'Train', 'val_train': 'Val Train', 'val_seen': 'Val Seen', 'val_unseen': 'Val Unseen'}
@@ -68,13 +68,22 @@ def run_name(textures, variant, seed):
 
 def load_evals(runs_dir):
     """Every RUNS/*/offline_eval.json as records {textures, variant, seed, acc {split: mean}, chance {split: mean}}."""
+    if not os.path.isdir(runs_dir):
+        raise InputError(f'{runs_dir}: no such folder. Pass the folder of run folders (reproduce.py: ROOT/runs).')
     recs = []
     for path in sorted(glob.glob(os.path.join(runs_dir, '*', 'offline_eval.json'))):
-        e = read_json(path)
-        r = e['run']
-        recs.append({'textures': r['textures'], 'variant': variant_of(r['negatives'], r['grasp_place']),
-                     'seed': r['seed'], 'acc': {s: e['splits'][s]['mean'] for s in SPLITS},
-                     'chance': {s: e['splits'][s]['chance']['mean'] for s in SPLITS}})
+        try:
+            e = read_json(path)
+            r = e['run']
+            recs.append({'textures': r['textures'], 'variant': variant_of(r['negatives'], r['grasp_place']),
+                         'seed': r['seed'], 'acc': {s: e['splits'][s]['mean'] for s in SPLITS},
+                         'chance': {s: e['splits'][s]['chance']['mean'] for s in SPLITS}})
+        except (ValueError, KeyError, TypeError, StopIteration) as err:     # JSONDecodeError is a ValueError
+            raise InputError(f'{path}: not an offline_eval.py result ({type(err).__name__}: {err}). Rerun '
+                             f'offline_eval.py --run {os.path.dirname(path)}.') from None
+    if not recs:
+        raise InputError(f'{runs_dir}: no run folder holds an offline_eval.json. Run offline_eval.py --run '
+                         f'on each run first.')
     return recs
 
 
@@ -244,4 +253,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    run_main(main)

@@ -22,12 +22,12 @@ Pixel convention: images are (H, W, 3) uint8, row-major; the generators work on
 normalised coordinates x (column) and y (row) in [0, 1).
 """
 import argparse
-import os
-import tempfile
 from pathlib import Path
 from typing import NamedTuple, Union
 
 import numpy as np
+
+from util import InputError, atomic_writer, run_main
 
 TRAIN_CLASSES = ('banded', 'blotchy', 'braided', 'dotted', 'paisley')  # Fig. 4, train / val seen
 HELDOUT_CLASSES = ('grid', 'honeycombed', 'marbled', 'woven', 'zigzagged')  # Fig. 4, val unseen
@@ -472,7 +472,7 @@ GENERATORS = {
 
 def _check_class(cls):
     if cls not in GENERATORS:
-        raise ValueError(f'unknown texture class {cls!r}; procedural classes are: {", ".join(GENERATORS)}')
+        raise InputError(f'unknown texture class {cls!r}; procedural classes are: {", ".join(GENERATORS)}')
 
 
 def make_texture(cls: str, index: int, size: int = TEXTURE_SIZE) -> np.ndarray:
@@ -518,11 +518,12 @@ def _dtd_files(texture_dir, cls, needed, why):
     """Sorted image file names of one DTD class; refuse if fewer than `needed`."""
     folder = Path(texture_dir) / 'images' / cls
     if not folder.is_dir():
-        raise ValueError(f'texture class folder {folder} is missing (expected DTD layout '
-                         f'{Path(texture_dir) / "images" / "<class>" / "*.jpg"})')
+        raise InputError(f'texture class folder {folder} is missing (expected DTD layout '
+                         f'{Path(texture_dir) / "images" / "<class>" / "*.jpg"}). Pass a DTD folder as '
+                         f'--texture-dir, or leave it out for the procedural textures.')
     files = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in DTD_EXTENSIONS)
     if len(files) < needed:
-        raise ValueError(f'texture class {cls!r} in {folder} has {len(files)} images, '
+        raise InputError(f'texture class {cls!r} in {folder} has {len(files)} images, '
                          f'needs at least {needed} ({why})')
     return files
 
@@ -648,17 +649,7 @@ def write_sheet(path, size=TEXTURE_SIZE, texture_dir=None, train_classes=TRAIN_C
             if c == 0:
                 ax.set_ylabel(label, fontsize=10)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + '.', suffix='.tmp')
-    try:
-        with os.fdopen(fd, 'wb') as f:
-            fig.savefig(f, format='png', dpi=100)
-        os.chmod(tmp, 0o644)  # mkstemp makes it owner-only
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    atomic_writer(str(path), lambda tmp: fig.savefig(tmp, format='png', dpi=100))
 
 
 def main(argv=None):
@@ -674,4 +665,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    main()
+    run_main(main)

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 import model as M
-from util import Progress, atomic_writer, write_json
+from util import InputError, Progress, atomic_writer, run_main, write_json
 
 TRAIN_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_px', 'place_px', 'wrist_px')
 VAL_KEYS = TRAIN_KEYS + ('grasp_seg', 'place_seg', 'object_id')
@@ -227,7 +227,7 @@ def make_model(cfg, bin_wh, wrist_wh):
     if cfg.D is not None:
         over['D'] = cfg.D
     mcfg = M.model_config(cfg.model, **over)
-    M.check_fits(mcfg, bin_wh, wrist_wh)
+    M.check_fits(mcfg, bin_wh, wrist_wh, data=cfg.data)
     return M.PixelEmbedder(mcfg)
 
 
@@ -254,11 +254,11 @@ def plot_losses(rows, path):
     va = [r for r in rows if any(k.startswith('val/') for k in r)]
     fig, ax = plt.subplots(figsize=(7, 4))
     if tr:
-        st = [r['step'] for r in tr]
-        ax.plot(st, [r['loss'] for r in tr], 'k', label='L (total)')
+        ax.plot([r['step'] for r in tr], [r['loss'] for r in tr], 'k', label='L (total)')
         for k in ('con_gw', 'con_pw', 'con_gp', 'con_pg', 'reg'):
-            if k in tr[0]:
-                ax.plot(st, [r[k] for r in tr], lw=0.8, label=k)
+            pts = [(r['step'], r[k]) for r in tr if k in r]     # rows may differ in their terms
+            if pts:
+                ax.plot(*zip(*pts), lw=0.8, label=k)
     ax.set_xlabel('step'), ax.set_ylabel('loss'), ax.set_yscale('log')
     ax.legend(loc='upper left', fontsize=7)
     if va:
@@ -296,7 +296,7 @@ def train(cfg: TrainConfig):
         if not cfg.resume:
             raise SystemExit(f'{cfg.out} already holds a run ({ckpt_path}); pass --resume to continue it, '
                              f'or choose another --out.')
-        ckpt = torch.load(ckpt_path, map_location='cpu', weights_only=True)
+        ckpt = M.read_checkpoint(ckpt_path, keys=('model', 'optimizer', 'step', 'model_config', 'config', 'rng'))
         diff = {k: (v, getattr(cfg, k)) for k, v in ckpt['config'].items()
                 if k not in RESUME_FREE and getattr(cfg, k, None) != v}
         if diff:
@@ -309,6 +309,12 @@ def train(cfg: TrainConfig):
 
     from dataset import GraspDataset
     ds = GraspDataset(cfg.data)
+    if ds.meta.get('split', 'train') != 'train':
+        raise InputError(f'{cfg.data}: a {ds.meta["split"]} dataset; train on one collected with '
+                         f'collect.py --split train (validation sets go to --val).')
+    if len(ds) < cfg.batch_size:
+        raise InputError(f'{cfg.data}: {len(ds)} samples, fewer than one batch of {cfg.batch_size}. '
+                         f'Pass a smaller --batch-size, or collect more grasps.')
     probe = {k: v[None] for k, v in ds[0].items()}
     bin_wh, wrist_wh = image_sizes(probe)
     torch.manual_seed(cfg.seed)
@@ -316,7 +322,7 @@ def train(cfg: TrainConfig):
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start = 0
     if ckpt is not None:
-        M.check_fits(M.ModelConfig(**ckpt['model_config']), bin_wh, wrist_wh)
+        M.check_fits(M.ModelConfig(**ckpt['model_config']), bin_wh, wrist_wh, data=cfg.data)
         model.load_state_dict(ckpt['model'])
         opt.load_state_dict(ckpt['optimizer'])
         torch.set_rng_state(ckpt['rng']['torch'])
@@ -329,10 +335,10 @@ def train(cfg: TrainConfig):
         f.writelines(json.dumps(r) + '\n' for r in rows)
 
     val_sets = {os.path.basename(os.path.normpath(p)): load_split(p, VAL_KEYS, cfg.val_max) for p in cfg.val}
-    for name, arrays in val_sets.items():
-        M.check_fits(model.cfg, *image_sizes(arrays))
+    for p in cfg.val:
+        M.check_fits(model.cfg, *image_sizes(val_sets[os.path.basename(os.path.normpath(p))]), data=p)
     order = BatchOrder(len(ds), cfg.batch_size, cfg.seed)
-    acc = {k: 0.0 for k in ('loss', 'con_gw', 'con_pw', 'con_gp', 'con_pg', 'reg')}
+    acc = {}                   # sums over the log window of the loss and every term it returns
     n_acc, t_data, t_win, last = 0, 0.0, time.time(), {}
     bar = None if cfg.quiet else Progress(cfg.steps, desc=os.path.basename(os.path.normpath(cfg.out)),
                                           unit='step', start=start)
@@ -350,19 +356,18 @@ def train(cfg: TrainConfig):
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        acc['loss'] += loss.item()
-        for k, v in terms.items():
-            acc[k] += v.item()
+        for k, v in {'loss': loss, **terms}.items():
+            acc[k] = acc.get(k, 0.0) + v.item()
         n_acc += 1
         done = step + 1
         if done % cfg.log_every == 0 or done == cfg.steps:
             dt = time.time() - t_win
-            last = {'step': done, **{k: v / n_acc for k, v in acc.items() if v or k == 'loss'},
+            last = {'step': done, **{k: v / n_acc for k, v in acc.items()},
                     'samples_per_s': n_acc * cfg.batch_size / dt, 'data_frac': t_data / dt,
                     'time_s': time.time() - t0}
             with open(metrics_path, 'a') as f:
                 f.write(json.dumps(last) + '\n')
-            acc = {k: 0.0 for k in acc}
+            acc = {}
             n_acc, t_data, t_win = 0, 0.0, time.time()
         if val_sets and ((cfg.val_every and done % cfg.val_every == 0) or done == cfg.steps):
             v = validate(model, val_sets, done, cfg)
@@ -446,4 +451,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    main()
+    run_main(main)

@@ -1,23 +1,35 @@
-"""Small shared helpers: atomic file writes, JSON, and a progress bar.
+"""Small shared helpers: atomic file writes, JSON, a progress bar, and the
+one-line exit of a script on bad input.
 
 Kept dependency-free (no tqdm): the bar writes to stderr so that it never
 mixes with a script's stdout summary or PyBullet's own prints.
 """
 import json
 import os
+import secrets
 import sys
-import tempfile
 import time
+
+
+def _new_temp_file(folder, prefix, suffix):
+    """Create an empty, unused file in `folder` with the mode any newly created file
+    gets (0o666 & ~umask); tempfile.mkstemp would make it owner-only (0o600)."""
+    while True:
+        tmp = os.path.join(folder, f'{prefix}{secrets.token_hex(6)}{suffix}')
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            return tmp
+        except FileExistsError:
+            continue
 
 
 def atomic_writer(path, write_fn):
     """Call write_fn(tmp_path) and rename the result onto `path` atomically
-    (a temp file in the same folder, fsynced, then os.replace)."""
+    (a temp file in the same folder, fsynced, then os.replace). The file gets
+    the mode the user's umask gives a newly created file."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix='.' + os.path.basename(path) + '.',
-                               suffix=os.path.splitext(path)[1] or '.tmp')
-    os.close(fd)
+    tmp = _new_temp_file(folder, '.' + os.path.basename(path) + '.', os.path.splitext(path)[1] or '.tmp')
     try:
         write_fn(tmp)
         with open(tmp, 'rb') as f:
@@ -44,6 +56,33 @@ def write_json(path, obj):
 def read_json(path):
     with open(path) as f:
         return json.load(f)
+
+
+class InputError(ValueError):
+    """A file, folder or flag given to a script that cannot be used. The message
+    names it and says what to do; run_main prints it as one line."""
+
+
+def fail(msg):
+    """End the script: `msg` as one line on stderr, exit status 1, no traceback."""
+    raise SystemExit(' '.join(str(msg).split()))
+
+
+def run_main(main):
+    """Run a script's main(). Bad input (an InputError, or an OSError on a named
+    path: a missing folder, a file where a folder should be) ends it with one
+    line naming the input, prefixed with the script's name, and exit status 1."""
+    prog = os.path.basename(sys.argv[0])
+    try:
+        main()
+    except InputError as e:
+        fail(f'{prog}: {e}')
+    except OSError as e:
+        if e.filename is None:
+            raise
+        why = 'a file is in the way of a folder' if isinstance(e, (FileExistsError, NotADirectoryError)) \
+            else (e.strerror or type(e).__name__).lower()
+        fail(f'{prog}: {e.filename}: {why}. Check the path, or pass another one.')
 
 
 def _fmt_time(s):
