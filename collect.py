@@ -26,7 +26,7 @@ import numpy as np
 import dataset
 import sim
 import textures
-from util import Progress, atomic_writer, read_json, run_main, write_json
+from util import InputError, Progress, atomic_writer, read_json, run_main, write_json
 
 SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')
 SPLIT_CODES = {s: i + 1 for i, s in enumerate(SPLITS)}
@@ -184,7 +184,10 @@ def collect(cfg, root, workers=1, quiet=False):
     cfg_path = os.path.join(root, dataset.CONFIG_NAME)
     want = dataclasses.asdict(cfg)
     if os.path.exists(cfg_path):
-        have = read_json(cfg_path)
+        try:
+            have = read_json(cfg_path)
+        except ValueError as e:             # not JSON, or not text
+            raise InputError(f'{cfg_path}: unreadable ({e}). Use another --out, or delete the folder.') from None
         diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
         if diff:
             raise SystemExit(f'collect.py: {root} already holds a dataset made with another config '

@@ -211,7 +211,8 @@ class CheckpointError(InputError):
     """A checkpoint file that is missing, unreadable, or not one of train.py's; the message names it."""
 
 
-REDO_CHECKPOINT = 'Delete it (or its run folder) and rerun the train.py command that made it.'
+REDO_CHECKPOINT = ('Pass a checkpoint written by train.py; if this is one from a killed or broken run, '
+                   'delete it (or its run folder) and rerun the train.py command that made it.')
 
 
 def read_checkpoint(path, keys=('model', 'model_config'), map_location='cpu'):

@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 
+from util import run_main
+
 
 def _import_pybullet():
     """Import pybullet with fd 2 muted: it prints its build time on stderr at import,
@@ -484,4 +486,4 @@ def main():
 
 
 if __name__ == '__main__':
-    main()
+    run_main(main)

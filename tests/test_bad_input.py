@@ -30,7 +30,7 @@ def w(tmp_path_factory):
     for name, content in (('garbage', np.random.default_rng(0).bytes(4000)), ('truncated', good[:len(good) // 2])):
         (d / name).mkdir()
         (d / name / 'ckpt.pt').write_bytes(content)
-        (d / name / 'config.json').write_text('{}')
+        (d / name / 'config.json').write_text('{"split": ')          # cut short
     (d / 'foreign').mkdir()
     torch.save({'weights': torch.zeros(3)}, d / 'foreign' / 'ckpt.pt')
     (d / 'a_file').write_text('not a folder')
@@ -58,6 +58,8 @@ def test_collect(w):
     assert f'{w / "no_dtd"}/images/banded is missing' in line and '--texture-dir' in line
     line = fails_in_one_line('collect.py', '--out', w / 'a_file', '--split', 'train', '--grasps', '2', *SMALL)
     assert f'{w / "a_file"}: a file is in the way of a folder' in line
+    line = fails_in_one_line('collect.py', '--out', w / 'garbage', '--split', 'train', '--grasps', '2', *SMALL)
+    assert f'{w / "garbage" / "config.json"}: unreadable' in line and 'Use another --out' in line
 
 
 @pytest.mark.parametrize('case', ['missing_data', 'val_split_as_data', 'garbage_resume', 'val_of_another_size'])
