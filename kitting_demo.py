@@ -510,13 +510,23 @@ def main(argv=None):
     first = next(iter(nets.values()), None)
     mcfg = first[0].cfg if first else M.model_config('quick', image_size=(a.image_size or 128,) * 2)
     if first:
+        given = {'--image-size': (a.image_size, mcfg.image_size[0]), '--wrist-size': (a.wrist_size, mcfg.wrist_size[0])}
+        bad = [f'{flag} {g} but the checkpoint is built for {c}' for flag, (g, c) in given.items() if g and g != c]
+        if bad:   # e.g. quick sizes with a paper-preset checkpoint
+            raise SystemExit(f'kitting_demo.py: {checkpoint_path(a.run[0])} ({first[1]["config"]["preset"]} '
+                             f'preset) does not fit: ' + '; '.join(bad) + '. Leave the sizes out to use the '
+                             f'checkpoint\'s.')
         a.image_size, a.wrist_size = mcfg.image_size[0], mcfg.wrist_size[0]
         a.texture_size = a.texture_size or run_texture_size(first[1])
     a.image_size, a.wrist_size = a.image_size or 128, a.wrist_size or 64
     a.texture_size = a.texture_size or textures.TEXTURE_SIZE
     bin_wh = sim.bin_image_shape(a.image_size)
-    for name, (net, _) in nets.items():
-        M.check_fits(net.cfg, bin_wh, (a.wrist_size, a.wrist_size))
+    for name, (net, ckpt) in nets.items():
+        try:
+            M.check_fits(net.cfg, bin_wh, (a.wrist_size, a.wrist_size))
+        except ValueError as e:   # runs of different presets in one call
+            raise SystemExit(f'kitting_demo.py: --run {name} ({ckpt["config"]["preset"]} preset) does not fit the '
+                             f'first run\'s sizes: {e}')
     if not first:
         mcfg = M.model_config('quick', image_size=bin_wh, wrist_size=(a.wrist_size, a.wrist_size))
     s = mcfg.out_stride

@@ -267,7 +267,12 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
     samples = {}
     for s in SPLITS:
         samples[s] = load_samples(paths[s], max_n)
-        M.check_fits(model.cfg, samples[s]['grasp_rgb'].shape[2:0:-1], samples[s]['wrist_rgb'].shape[2:0:-1])
+        try:
+            M.check_fits(model.cfg, samples[s]['grasp_rgb'].shape[2:0:-1], samples[s]['wrist_rgb'].shape[2:0:-1])
+        except ValueError as e:   # e.g. a paper-preset checkpoint on quick-size data, or the other way round
+            raise SystemExit(f'offline_eval.py: {ckpt_path} ({cfg["preset"]} preset) cannot be evaluated on '
+                             f'{paths[s]} ({SPLIT_TITLES[s]}): {e}. Evaluate it on data collected at its own '
+                             f'sizes (collect.py --preset {cfg["preset"]}).')
         res = evaluate_split(model, samples[s], batch_size, autocast)
         out['splits'][s] = {k: res[k] for k in ('n', 'grasp', 'place', 'mean', 'chance')}
         if figures:

@@ -22,6 +22,7 @@ import time
 import collect
 import table1
 import textures
+from util import read_json, write_json
 
 # Datasets of Table 1: name -> (split, training textures, seed). Seeds differ per dataset.
 DATASETS = {
@@ -63,6 +64,7 @@ PY = sys.executable
 
 def stage_collect(args, root):
     n_train, n_val, px, wpx = SIZES[args.preset]
+    n_train, n_val = args.train_grasps or n_train, args.val_grasps or n_val
     for name, (split, n_tex, seed) in DATASETS.items():
         out = os.path.join(root, 'data', name)
         collect.main(['--out', out, '--split', split, '--textures', str(n_tex), '--seed', str(seed),
@@ -76,32 +78,67 @@ def stage_collect(args, root):
 
 # ----------------------------------------------------------------------------- subprocess jobs
 
-def run_jobs(jobs, parallel, label):
+def visible_gpus():
+    """GPU ids that jobs can be given: CUDA_VISIBLE_DEVICES's list when it is set, else 0..N-1 for the N
+    GPUs torch sees ([] without CUDA)."""
+    env = os.environ.get('CUDA_VISIBLE_DEVICES')
+    if env is not None:
+        return [g.strip() for g in env.split(',') if g.strip() and g.strip() != '-1']
+    import torch
+    return [str(i) for i in range(torch.cuda.device_count())]
+
+
+def pick_gpu(gpus, busy):
+    """The GPU for the next job: a free one (no running job) first, else the least loaded; ties go to
+    the earliest in `gpus`, so N jobs on N GPUs get one GPU each and more jobs go round-robin.
+    busy: the GPUs of the running jobs (with repeats). None when there is no GPU."""
+    if not gpus:
+        return None
+    return min(gpus, key=lambda g: (busy.count(g), gpus.index(g)))
+
+
+def run_jobs(jobs, parallel, label, gpus=(), record=None):
     """Run jobs [(name, argv, log path)] with up to `parallel` at a time; one progress line per job.
 
+    With `gpus`, each job sees one GPU (CUDA_VISIBLE_DEVICES, chosen by pick_gpu); the GPU of every
+    job is printed and, with `record` (a JSON path), stored there as {job: {stage, gpu, seconds, ok}}.
     Every job runs to its end; a failed one is reported with its log's tail and
     the stage stops with an error after the others finished.
     """
+    gpus = list(gpus)
     todo, running, failed, done, t0 = list(jobs), {}, [], 0, time.time()
     while todo or running:
         while todo and len(running) < parallel:
             name, argv, log = todo.pop(0)
             os.makedirs(os.path.dirname(log), exist_ok=True)
             f = open(log, 'w')
-            running[name] = (subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT), f, log, time.time())
+            gpu = pick_gpu(gpus, [r[4] for r in running.values()])
+            env = os.environ if gpu is None else {**os.environ, 'CUDA_VISIBLE_DEVICES': gpu}
+            running[name] = (subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env), f, log,
+                             time.time(), gpu)
         time.sleep(0.2)
         for name in [n for n, (proc, *_) in running.items() if proc.poll() is not None]:
-            proc, f, log, ts = running.pop(name)
+            proc, f, log, ts, gpu = running.pop(name)
             f.close()
             done += 1
             ok = proc.returncode == 0
-            print(f'   [{label} {done}/{len(jobs)}] {name} {"done" if ok else "FAILED"} in {time.time() - ts:.0f} s '
+            on = '' if gpu is None else f' on GPU {gpu}'
+            print(f'   [{label} {done}/{len(jobs)}] {name} {"done" if ok else "FAILED"}{on} in {time.time() - ts:.0f} s '
                   f'(stage {(time.time() - t0) / 60:.1f} min)', flush=True)
+            if record:
+                rec = read_json(record) if os.path.exists(record) else {}
+                rec[f'{name}.{label}'] = {'stage': label, 'gpu': gpu, 'seconds': round(time.time() - ts, 1), 'ok': ok}
+                write_json(record, rec)
             if not ok:
                 failed.append(name)
                 print(''.join(open(log).readlines()[-15:]), file=sys.stderr)
     if failed:
         raise SystemExit(f'{label}: {len(failed)} job(s) failed: {failed} (logs in {os.path.dirname(jobs[0][2])})')
+
+
+def gpu_record(root):
+    """Where run_jobs records which GPU ran which job (only when there are GPUs)."""
+    return os.path.join(root, 'runs', 'gpus.json')
 
 
 def ckpt_step(run_dir):
@@ -148,13 +185,15 @@ def stage_train(args, root, runs):
                 '--negatives', table1.negatives_flag(v),
                 '--grasp-place' if table1.VARIANTS[v][2] else '--no-grasp-place',
                 '--threads', str(threads), '--quiet']
+        if args.batch_size:
+            argv += ['--batch-size', str(args.batch_size)]
         if step is not None:
             argv.append('--resume')
         jobs.append((name, argv, os.path.join(root, 'logs', name + '.train.log')))
     print(f'   {len(runs)} runs of {steps} steps: {n_done} finished, {len(jobs)} to train, {args.jobs} at a time',
           flush=True)
     if jobs:
-        run_jobs(jobs, args.jobs, 'train')
+        run_jobs(jobs, args.jobs, 'train', args.gpus, gpu_record(root))
 
 
 def eval_current(run_dir):
@@ -184,7 +223,7 @@ def stage_eval(args, root, runs):
         jobs.append((name, argv, os.path.join(root, 'logs', name + '.eval.log')))
     print(f'   {len(runs)} runs: {n_done} evaluated, {len(jobs)} to evaluate', flush=True)
     if jobs:
-        run_jobs(jobs, args.jobs, 'eval')
+        run_jobs(jobs, args.jobs, 'eval', args.gpus, gpu_record(root))
     rows, chance = table1.build(os.path.join(root, 'runs'), results)
     for T in table1.TEXTURES:   # the full method's diagnostics, next to the table
         best = os.path.join(root, 'runs', table1.run_name(T, table1.FULL_METHOD, 0))
@@ -202,9 +241,11 @@ def stage_kitting(args, root):
         print(f'   {done} is up to date; skipped', flush=True)
         return
     argv = [PY, 'kitting_demo.py', '--run', run, '--out', out, '--quiet']
-    if TRAIN[args.preset]['episodes']:
-        argv += ['--episodes', str(TRAIN[args.preset]['episodes'])]
-    run_jobs([('kitting', argv, os.path.join(root, 'logs', 'kitting.log'))], 1, 'kitting')
+    episodes = args.episodes or TRAIN[args.preset]['episodes']
+    if episodes:
+        argv += ['--episodes', str(episodes)]
+    run_jobs([('kitting', argv, os.path.join(root, 'logs', 'kitting.log'))], 1, 'kitting', args.gpus,
+             gpu_record(root))
 
 
 # ----------------------------------------------------------------------------- main
@@ -224,10 +265,28 @@ def main(argv=None):
     ap.add_argument('--steps', type=int, default=None,
                     help='training steps per run (default: smoke 8, quick 200, paper: train.py\'s paper preset, 20000)')
     ap.add_argument('--jobs', type=int, default=None,
-                    help='training / evaluation processes at a time (default: smoke 2, quick 2, paper 1)')
+                    help='training / evaluation processes at a time; with GPUs each job gets its own '
+                         '(CUDA_VISIBLE_DEVICES), round-robin when there are more jobs than GPUs (default: '
+                         'smoke 2, quick 2, paper: one per GPU, else 1)')
+    ap.add_argument('--gpus', nargs='*', default=None, metavar='ID',
+                    help='GPU ids to spread the jobs over, none for CPU only (default: every visible GPU: '
+                         'CUDA_VISIBLE_DEVICES, else all that torch sees)')
+    ap.add_argument('--train-grasps', type=int, default=None,
+                    help='grasps of each training set (default: smoke 200, quick 5000, paper 40000)')
+    ap.add_argument('--val-grasps', type=int, default=None,
+                    help='grasps of each validation set (default: smoke 60, quick 500, paper 500)')
+    ap.add_argument('--batch-size', type=int, default=None,
+                    help='samples per training step (default: train.py\'s preset: smoke 8, quick 24, paper 32)')
+    ap.add_argument('--episodes', type=int, default=None,
+                    help='kitting goal scenes per condition (default: smoke 1, quick and paper: '
+                         'kitting_demo.py\'s 40)')
     args = ap.parse_args(argv)
-    args.jobs = args.jobs or TRAIN[args.preset]['jobs']
+    args.gpus = visible_gpus() if args.gpus is None else args.gpus
+    args.jobs = args.jobs or (len(args.gpus) if args.preset == 'paper' and args.gpus else TRAIN[args.preset]['jobs'])
     root = args.root or os.path.join('runs', args.preset)
+    if args.gpus:
+        print(f'GPUs {", ".join(args.gpus)}, {args.jobs} job(s) at a time, each on its own GPU while there are '
+              f'enough; which GPU ran what: {gpu_record(root)}', flush=True)
     runs = planned_runs(args.preset, args.seeds, args.full_seeds)
     times, t_all = {}, time.time()
 

@@ -26,7 +26,7 @@ from util import Progress, atomic_writer, write_json
 TRAIN_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_px', 'place_px', 'wrist_px')
 VAL_KEYS = TRAIN_KEYS + ('grasp_seg', 'place_seg', 'object_id')
 # Flags that may differ between a run and its --resume (they do not change the result).
-RESUME_FREE = ('steps', 'resume', 'log_every', 'ckpt_every', 'threads', 'workers', 'quiet')
+RESUME_FREE = ('steps', 'resume', 'log_every', 'ckpt_every', 'threads', 'workers', 'quiet', 'data_device')
 
 # Per-preset defaults of the flags marked (preset) below: quick = laptop, paper = Sec. IV at 512 px.
 PRESETS = {
@@ -79,6 +79,10 @@ class TrainConfig:
     threads: int = arg(0, "torch CPU threads (0: torch's default)")
     workers: int = arg(2, 'DataLoader workers when the dataset does not fit in RAM')
     ram_gb: float = arg(8.0, 'load the training set into RAM when it is smaller than this (GB)')
+    data_device: str = arg('auto', 'where an in-RAM training set is kept: host (batches gathered in pinned memory '
+                                   'on CUDA, copied non-blocking), device (the whole set on the GPU as uint8, batches '
+                                   'gathered there), or auto: device on CUDA when the set takes under half the GPU\'s '
+                                   'memory, else host')
     resume: bool = arg(False, 'continue the run in --out from its checkpoint')
     quiet: bool = arg(False, 'no progress bar')
 
@@ -109,7 +113,7 @@ def build_parser():
     """argparse flags from TrainConfig: --batch-size for batch_size, help from each field's metadata."""
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     choices = {'preset': sorted(PRESETS), 'negatives': ['full', 'gamma', 'both'], 'reg': ['sum', 'mean'],
-               'precision': ['auto', 'bf16', 'fp32'], 'anchor': ['map', 'query'], 'model': ['quick', 'paper', 'tiny']}
+               'precision': ['auto', 'bf16', 'fp32'], 'data_device': ['auto', 'host', 'device'], 'anchor': ['map', 'query'], 'model': ['quick', 'paper', 'tiny']}
     for f in dataclasses.fields(TrainConfig):
         flag, h = '--' + f.name.replace('_', '-'), f.metadata['help']
         if f.name in PRESETS['quick']:
@@ -183,8 +187,34 @@ class StreamBatches(torch.utils.data.Dataset):
         return {k: torch.from_numpy(np.stack([s[k] for s in items])) for k in TRAIN_KEYS}
 
 
-def batches(cfg, order, start):
-    """An iterator of (step, batch dict) from `start` to cfg.steps; in RAM when the set is small enough.
+def ram_batches(data, order, start, steps, device, on_device):
+    """(step, batch dict) from a dict of (N, ...) tensors held in memory, for steps start..steps-1.
+
+    on_device: the whole set is moved to `device` once and each batch is gathered there (no copy per
+    step); else each batch is gathered on the host, into pinned memory when `device` is CUDA so that
+    step_loss's .to(device, non_blocking=True) is an asynchronous copy. Both give the same batches.
+    """
+    if on_device:
+        data = {k: v.to(device) for k, v in data.items()}
+    pin = device.type == 'cuda' and not on_device
+    for t in range(start, steps):
+        idx = order(t)
+        batch = {k: v[idx.to(v.device)] for k, v in data.items()}
+        yield t, ({k: v.pin_memory() for k, v in batch.items()} if pin else batch)
+
+
+def data_on_device(cfg, nbytes, device):
+    """Keep the in-RAM training set on the GPU? cfg.data_device, 'auto': when it takes < half its memory."""
+    if cfg.data_device == 'device':
+        return True
+    if cfg.data_device == 'host' or device.type != 'cuda':
+        return False
+    return nbytes < 0.5 * torch.cuda.get_device_properties(device).total_memory
+
+
+def batches(cfg, order, start, device=torch.device('cpu')):
+    """(iterator of (step, batch dict) from `start` to cfg.steps, where the data lives: 'device', 'host
+    RAM' or 'streamed ...'). In RAM when the set is under cfg.ram_gb, else read by DataLoader workers.
 
     The in-RAM load happens here, before the first step, so it is not counted as waiting for data.
     """
@@ -193,16 +223,13 @@ def batches(cfg, order, start):
     s = ds[0]
     nbytes = len(ds) * sum(s[k].nbytes for k in TRAIN_KEYS)
     if nbytes <= cfg.ram_gb * 2 ** 30:
-        data = load_split(cfg.data, TRAIN_KEYS)
-
-        def in_ram():
-            for t in range(start, cfg.steps):
-                idx = order(t)
-                yield t, {k: v[idx] for k, v in data.items()}
-        return in_ram()
+        on_device = data_on_device(cfg, nbytes, device)
+        return (ram_batches(load_split(cfg.data, TRAIN_KEYS), order, start, cfg.steps, device, on_device),
+                f'{nbytes / 2 ** 30:.2f} GB on the {device.type}' if on_device else f'{nbytes / 2 ** 30:.2f} GB in RAM')
     loader = torch.utils.data.DataLoader(StreamBatches(cfg.data, order, start, cfg.steps), batch_size=None,
-                                         num_workers=cfg.workers, prefetch_factor=4 if cfg.workers else None)
-    return enumerate(loader, start)
+                                         num_workers=cfg.workers, prefetch_factor=4 if cfg.workers else None,
+                                         pin_memory=device.type == 'cuda')
+    return enumerate(loader, start), f'{nbytes / 2 ** 30:.1f} GB streamed from disk by {cfg.workers} workers'
 
 
 # ----------------------------------------------------------------------------- one step
@@ -220,6 +247,10 @@ def step_loss(model, batch, cfg, step, device):
                              cells['grasp'], cells['place'], cells['wrist'],
                              negatives=cfg.negatives, K=cfg.K, grasp_place=cfg.grasp_place,
                              reg=cfg.reg, reg_weight=cfg.reg_weight, anchor=cfg.anchor, generator=g)
+
+
+def device_name(device):
+    return f'cuda ({torch.cuda.get_device_name(device)})' if device.type == 'cuda' else 'cpu'
 
 
 def make_model(cfg, bin_wh, wrist_wh):
@@ -289,6 +320,8 @@ def train(cfg: TrainConfig):
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     device = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
+    if device.type == 'cuda':
+        torch.backends.cudnn.benchmark = True      # fixed input sizes: let cuDNN pick the fastest kernels
     ckpt_path = os.path.join(cfg.out, 'ckpt.pt')
     metrics_path = os.path.join(cfg.out, 'metrics.jsonl')
     ckpt = None
@@ -316,7 +349,11 @@ def train(cfg: TrainConfig):
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start = 0
     if ckpt is not None:
-        M.check_fits(M.ModelConfig(**ckpt['model_config']), bin_wh, wrist_wh)
+        try:
+            M.check_fits(M.ModelConfig(**ckpt['model_config']), bin_wh, wrist_wh)
+        except ValueError as e:   # e.g. the data folder was re-collected at another preset's sizes
+            raise SystemExit(f'--resume: the checkpoint in {cfg.out} ({ckpt["config"]["preset"]} preset) does not '
+                             f'fit the data in {cfg.data}: {e}')
         model.load_state_dict(ckpt['model'])
         opt.load_state_dict(ckpt['optimizer'])
         torch.set_rng_state(ckpt['rng']['torch'])
@@ -337,7 +374,9 @@ def train(cfg: TrainConfig):
     bar = None if cfg.quiet else Progress(cfg.steps, desc=os.path.basename(os.path.normpath(cfg.out)),
                                           unit='step', start=start)
     t0 = time.time()
-    it = batches(cfg, order, start)
+    it, where = batches(cfg, order, start, device)
+    print(f'{cfg.out}: {cfg.steps - start} steps on {device_name(device)}, {"bf16" if cfg.bf16 else "fp32"}, '
+          f'batch {cfg.batch_size}, training set {where}', flush=True)
     for step in range(start, cfg.steps):
         td = time.time()
         _, batch = next(it)
@@ -362,6 +401,9 @@ def train(cfg: TrainConfig):
                     'time_s': time.time() - t0}
             with open(metrics_path, 'a') as f:
                 f.write(json.dumps(last) + '\n')
+            if cfg.quiet:
+                print(f'step {done}/{cfg.steps}: loss {last["loss"]:.4f}, {last["samples_per_s"]:.1f} samples/s, '
+                      f'waiting for data {last["data_frac"]:.1%} of the time', flush=True)
             acc = {k: 0.0 for k in acc}
             n_acc, t_data, t_win = 0, 0.0, time.time()
         if val_sets and ((cfg.val_every and done % cfg.val_every == 0) or done == cfg.steps):
@@ -373,7 +415,8 @@ def train(cfg: TrainConfig):
             save_checkpoint(ckpt_path, model, opt, done, cfg)
             plot_losses(read_metrics(metrics_path), os.path.join(cfg.out, 'loss.png'))
         if bar:
-            bar.update(1, loss=loss.item(), **({'samples/s': round(last['samples_per_s'], 1)} if last else {}))
+            bar.update(1, loss=loss.item(), **({'samples/s': round(last['samples_per_s'], 1),
+                                                'data': f"{last['data_frac']:.0%}"} if last else {}))
     if bar:
         bar.close()
     return last

@@ -182,3 +182,28 @@ def test_streaming_loader_matches_in_ram(data, tmp_path):
     a, b = _state(tmp_path / 'ram'), _state(tmp_path / 'disk')
     for k in a['model']:
         assert torch.equal(a['model'][k], b['model'][k]), k
+
+
+def test_device_resident_sampler_matches_host(data, tmp_path, capsys):
+    """The sampler that keeps the set on the device (the GPU path), run with device='cpu': the same
+    batches as the host path, and a run with it equals one without, bit for bit."""
+    arrays = train.load_split(data[0], train.TRAIN_KEYS)
+    order = train.BatchOrder(len(arrays['grasp_rgb']), 8, seed=3)
+    cpu = torch.device('cpu')
+    host = list(train.ram_batches(arrays, order, 5, 40, cpu, on_device=False))
+    dev = list(train.ram_batches(arrays, order, 5, 40, cpu, on_device=True))
+    assert [t for t, _ in host] == [t for t, _ in dev] == list(range(5, 40))   # past the first epoch (32 steps)
+    for (t, a), (_, b) in zip(host, dev):
+        assert set(a) == set(train.TRAIN_KEYS)
+        for k in a:
+            assert torch.equal(a[k], b[k]), (t, k)
+        assert torch.equal(a['grasp_px'], arrays['grasp_px'][order(t)])
+    train.train(cfg_for(data, tmp_path / 'host', steps=10, data_device='host'))
+    train.train(cfg_for(data, tmp_path / 'dev', steps=10, data_device='device'))
+    out = capsys.readouterr().out
+    assert 'in RAM' in out and 'on the cpu' in out
+    assert 'samples/s, waiting for data' in out          # one line per log interval in --quiet runs
+    a, b = _state(tmp_path / 'host'), _state(tmp_path / 'dev')
+    for k in a['model']:
+        assert torch.equal(a['model'][k], b['model'][k]), k
+    assert not train.data_on_device(train.TrainConfig(data_device='auto'), 1, cpu)   # auto: GPUs only

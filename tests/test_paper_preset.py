@@ -1,0 +1,208 @@
+"""The paper preset at a tiny size: reproduce.py --preset paper end to end on the CPU (512 px bins,
+128 px wrist, ResNet-34 at stride 8, lr 1e-4), the refusal of checkpoints of the other preset's
+sizes, and the one-GPU-per-job assignment of reproduce.py --jobs (with fake GPU ids)."""
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..')
+sys.path.insert(0, ROOT)
+import collect  # noqa: E402
+import kitting_demo  # noqa: E402
+import offline_eval  # noqa: E402
+import reproduce  # noqa: E402
+import table1  # noqa: E402
+import train  # noqa: E402
+
+# Only the sizes are overridden. Batch 2 instead of the paper's 32: one step of ResNet-34 on
+# 32 x (2 bin images at 512 x 384 + 1 wrist image at 128 x 128) costs ~100 CPU-s on the AMD
+# hosts (0.33 samples/s, README "Benchmarks"), 14 runs of it would take the test past its
+# budget; 2 samples keep the paper's batch structure (B samples, each 2 bin images + 1 wrist
+# image, the four L_con terms and L_reg over the batch) and the BatchNorm statistics over a batch.
+TINY = ['--train-grasps', '2', '--val-grasps', '2', '--steps', '1', '--batch-size', '2', '--episodes', '1']
+LIMIT_S = 900   # generous: the run itself measured ~2-3 min on an idle 2-core host (README)
+
+
+@pytest.fixture(scope='module')
+def paper_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp('paper')
+    t = time.time()
+    out = subprocess.run([sys.executable, 'reproduce.py', '--preset', 'paper', '--root', str(root), '--jobs', '2',
+                          '--gpus'] + TINY, cwd=ROOT, capture_output=True, text=True, timeout=LIMIT_S)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    print(f'\nreproduce.py --preset paper (tiny sizes): {time.time() - t:.0f} s')
+    return root, out.stdout
+
+
+def test_paper_preset_end_to_end(paper_root):
+    root, stdout = paper_root
+    # the data: the paper's image sizes and texture resolution
+    for name in reproduce.DATASETS:
+        cfg = json.load(open(root / 'data' / name / 'config.json'))
+        assert (cfg['preset'], cfg['image_size'], cfg['wrist_size'], cfg['texture_size']) == ('paper', 512, 128, 256)
+        assert cfg['grasps'] == 2
+    # 14 runs (the full method over 2 seeds), each ResNet-34 at stride 8 with the paper's lr
+    runs = reproduce.planned_runs('paper')
+    assert len(runs) == 14
+    for T, v, seed in runs:
+        rc = json.load(open(root / 'runs' / table1.run_name(T, v, seed) / 'config.json'))
+        m, c = rc['model_config'], rc['config']
+        assert m['image_size'] == [512, 384] and m['wrist_size'] == [128, 128]
+        assert m['blocks'] == [3, 4, 6, 3] and m['widths'] == [64, 128, 256, 512] and m['out_stride'] == 8
+        assert m['stem_pool'] and m['stem'] == 64
+        assert (c['preset'], c['model'], c['lr'], c['steps'], c['batch_size']) == ('paper', 'paper', 1e-4, 1, 2)
+        assert c['negatives'] == table1.negatives_flag(v) and c['grasp_place'] == table1.VARIANTS[v][2]
+    # Table 1: 12 rows, every accuracy a percentage, the paper's numbers beside them
+    res = root / 'results'
+    rows = list(csv.DictReader(open(res / 'table1.csv')))
+    assert [(int(r['textures']), r['variant']) for r in rows] == [(t, v) for t in (10, 50) for v in table1.VARIANTS]
+    for r in rows:
+        assert int(r['seeds']) == (2 if r['variant'] == table1.FULL_METHOD else 1)
+        for s in table1.SPLITS:
+            assert 0 <= float(r[f'{s}_mean']) <= 100 and 0 < float(r[f'{s}_chance']) < 50
+    md = (res / 'table1.md').read_text()
+    assert sum(line.startswith(('| 10 | ', '| 50 | ')) for line in md.splitlines()) == 12
+    assert '| 50 | ✓ | ✓ | ✓ | 2 |' in md
+    # the figures
+    for f in ('table1.png', 'textures.png', 'heatmaps_tex10_val_unseen.png', 'heatmaps_tex50_val_unseen.png',
+              'pca_tex10.png', 'pca_tex50.png', 'kitting/fig2_learned_val_seen.png', 'kitting/fig2_learned_val_unseen.png'):
+        assert (res / f).stat().st_size > 0, f
+    # one kitting episode per condition, with the trained paper encoders
+    k = json.load(open(res / 'kitting' / 'kitting.json'))
+    kc = json.load(open(res / 'kitting' / 'config.json'))
+    assert kc['episodes'] == 1 and kc['image_size'] == 512 and kc['wrist_size'] == 128
+    assert kc['model_config']['blocks'] == [3, 4, 6, 3]
+    assert any(c.startswith('learned') for c in kc['conditions']), kc['conditions']
+    assert k
+    assert 'stage times:' in stdout and not (root / 'runs' / 'gpus.json').exists()   # no GPU: nothing recorded
+
+
+@pytest.fixture(scope='module')
+def quick_root(tmp_path_factory):
+    """Quick-size data (128 x 96 bins, 64 px wrist) for every split, and a quick run trained on it."""
+    root = tmp_path_factory.mktemp('quick')
+    for split in collect.SPLITS:
+        collect.main(['--out', str(root / split), '--split', split, '--textures', '10', '--grasps', '2',
+                      '--seed', '7', '--workers', '1', '--preset', 'quick', '--quiet'])
+    train.main(['--data', str(root / 'train'), '--out', str(root / 'run'), '--preset', 'quick', '--steps', '1',
+                '--batch-size', '2', '--precision', 'fp32', '--threads', '1', '--quiet'])
+    return root
+
+
+def split_flags(root):
+    return sum((['--' + s.replace('_', '-'), str(root / s)] for s in offline_eval.SPLITS), [])
+
+
+def test_paper_checkpoint_refused_on_quick_data(paper_root, quick_root):
+    root, _ = paper_root
+    run = root / 'runs' / table1.run_name(10, table1.FULL_METHOD, 0)
+    with pytest.raises(SystemExit, match=r'paper preset\) cannot be evaluated on .*built for \(512, 384\)'):
+        offline_eval.main(['--run', str(run), '--no-figures'] + split_flags(quick_root))
+    with pytest.raises(SystemExit, match=r'paper preset\) does not fit: --image-size 128 but the checkpoint is '
+                                         r'built for 512; --wrist-size 64 .* built for 128'):
+        kitting_demo.main(['--run', str(run), '--out', str(quick_root / 'kit'), '--image-size', '128',
+                           '--wrist-size', '64', '--episodes', '1'])
+    # --resume of a paper run with the quick pipeline's flags names what differs
+    with pytest.raises(SystemExit, match=r"different config.*preset: saved 'paper' != given 'quick'"):
+        train.main(['--data', json.load(open(run / 'config.json'))['config']['data'], '--out', str(run),
+                    '--preset', 'quick', '--steps', '2', '--resume', '--quiet'])
+
+
+def test_resume_refused_when_the_data_changed_size(paper_root, quick_root, tmp_path):
+    """A run resumed on a data folder re-collected at the other preset's sizes, both ways round."""
+    import shutil
+    root, _ = paper_root
+    paper_run = root / 'runs' / table1.run_name(10, table1.FULL_METHOD, 0)
+    for src_run, other_data, preset, built in ((paper_run, quick_root / 'train', 'paper', r'\(512, 384\)'),
+                                              (quick_root / 'run', root / 'data' / 'train10', 'quick', r'\(128, 96\)')):
+        run = tmp_path / f'{preset}_run'
+        shutil.copytree(src_run, run)
+        cfg = json.load(open(run / 'config.json'))['config']
+        data = tmp_path / f'{preset}_data'      # the run's data path, now holding the other preset's samples
+        shutil.copytree(other_data, data)
+        import torch
+        ckpt = torch.load(run / 'ckpt.pt', weights_only=True)
+        ckpt['config']['data'], ckpt['config']['out'] = str(data), str(run)
+        torch.save(ckpt, run / 'ckpt.pt')
+        argv = ['--data', str(data), '--out', str(run), '--preset', preset, '--steps', '2', '--resume', '--quiet',
+                '--negatives', cfg['negatives'], '--batch-size', str(cfg['batch_size']),
+                '--precision', cfg['precision'], '--threads', '1']
+        with pytest.raises(SystemExit, match=rf'--resume: the checkpoint in .*\({preset} preset\) does not fit '
+                                             rf'the data .*built for {built}'):
+            train.main(argv)
+
+
+def test_quick_checkpoint_refused_on_paper_data(paper_root, quick_root):
+    root, _ = paper_root
+    run = quick_root / 'run'
+    paper = {s: root / 'data' / n for s, n in (('train', 'train10'), ('val_train', 'val_train10'),
+                                               ('val_seen', 'val_seen'), ('val_unseen', 'val_unseen'))}
+    flags = sum((['--' + s.replace('_', '-'), str(p)] for s, p in paper.items()), [])
+    with pytest.raises(SystemExit, match=r'quick preset\) cannot be evaluated on .*built for \(128, 96\)'):
+        offline_eval.main(['--run', str(run), '--no-figures'] + flags)
+    with pytest.raises(SystemExit, match=r'quick preset\) does not fit: --image-size 512 but the checkpoint is '
+                                         r'built for 128'):
+        kitting_demo.main(['--run', str(run), '--out', str(quick_root / 'kit'), '--image-size', '512',
+                           '--episodes', '1'])
+
+
+# ----------------------------------------------------------------------------- GPUs, one per job
+
+def test_pick_gpu_one_each_then_round_robin():
+    gpus = ['0', '1', '2']
+    busy = []
+    for _ in range(3):
+        busy.append(reproduce.pick_gpu(gpus, busy))
+    assert busy == ['0', '1', '2']                        # N jobs on N GPUs: one GPU each
+    assert reproduce.pick_gpu(gpus, busy) == '0'          # a 4th job doubles up on the first
+    assert reproduce.pick_gpu(gpus, ['0', '2', '0']) == '1'   # a freed GPU is taken first
+    assert reproduce.pick_gpu(gpus, ['1', '1', '0', '2', '2']) == '0'
+    assert reproduce.pick_gpu([], ['0']) is None
+
+
+def test_visible_gpus_follow_cuda_visible_devices(monkeypatch):
+    monkeypatch.setenv('CUDA_VISIBLE_DEVICES', '3,5')
+    assert reproduce.visible_gpus() == ['3', '5']
+    monkeypatch.setenv('CUDA_VISIBLE_DEVICES', '')
+    assert reproduce.visible_gpus() == []
+
+
+def test_run_jobs_gives_each_job_its_own_gpu(tmp_path):
+    """Six jobs, three at a time, on fake GPUs 4, 6, 7: each job sees one GPU, no two running jobs share one,
+    and gpus.json records which GPU ran what."""
+    script = ('import os, sys, time; g = os.environ["CUDA_VISIBLE_DEVICES"]; '
+              'open(os.path.join(sys.argv[1], sys.argv[2] + ".gpu"), "w").write(g); '
+              f'open(os.path.join(sys.argv[1], sys.argv[2] + ".t"), "w").write(repr((time.time(), g))); '
+              'time.sleep(0.5); open(os.path.join(sys.argv[1], sys.argv[2] + ".t"), "a").write(" " + repr(time.time()))')
+    jobs = [(f'job{i}', [sys.executable, '-c', script, str(tmp_path), f'job{i}'], str(tmp_path / 'logs' / f'job{i}.log'))
+            for i in range(6)]
+    record = str(tmp_path / 'runs' / 'gpus.json')
+    os.makedirs(tmp_path / 'runs')
+    reproduce.run_jobs(jobs, 3, 'train', ['4', '6', '7'], record)
+    seen = {f'job{i}': (tmp_path / f'job{i}.gpu').read_text() for i in range(6)}
+    assert [seen[f'job{i}'] for i in range(3)] == ['4', '6', '7']
+    rec = json.load(open(record))
+    assert {k: v['gpu'] for k, v in rec.items()} == {f'{n}.train': g for n, g in seen.items()}
+    assert all(v['ok'] and v['stage'] == 'train' for v in rec.values())
+    # no two jobs on one GPU at the same time
+    spans = []
+    for i in range(6):
+        start, end = (tmp_path / f'job{i}.t').read_text().rsplit(' ', 1)
+        t0, g = eval(start)
+        spans.append((g, t0, float(end)))
+    for a in spans:
+        for b in spans:
+            if a is not b and a[0] == b[0]:
+                assert a[2] <= b[1] or b[2] <= a[1], (a, b)
+
+
+def test_reproduce_help_lists_the_paper_flags():
+    out = subprocess.run([sys.executable, 'reproduce.py', '--help'], cwd=ROOT, capture_output=True, text=True,
+                         check=True).stdout
+    for flag in ('--train-grasps', '--val-grasps', '--steps', '--episodes', '--batch-size', '--jobs', '--gpus'):
+        assert flag in out, flag
