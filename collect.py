@@ -305,17 +305,18 @@ def benchmark(argv):
     images = [textures.load_texture(textures.TextureRef(*r), cfg.texture_size) for r in cfg.texture_pool]
     cell = sim.Cell(images, cfg.image_size, cfg.wrist_size)
     prof = cProfile.Profile()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     prof.enable()
     collect_shard(cell, cfg, 0, a.grasps)
     prof.disable()
-    total = time.perf_counter() - t0
+    total, cpu = time.perf_counter() - t0, time.process_time() - c0
     cell.close()
     st = pstats.Stats(prof)
     render = sum(v[3] for k, v in st.stats.items() if k[2] == 'getCameraImage' or 'getCameraImage' in k[2])
     step = sum(v[3] for k, v in st.stats.items() if 'stepSimulation' in k[2])
     print(f'collect, {a.image_size} px bins, {a.wrist_size} px wrist, 1 process:')
-    print(f'  {1000 * total / a.grasps:.1f} ms/sample; getCameraImage {render / total:.2f} of the time, '
+    print(f'  {1000 * total / a.grasps:.1f} ms/sample ({1000 * cpu / a.grasps:.1f} ms of CPU time: the same on an '
+          f'idle machine, lower than the first on a loaded one); getCameraImage {render / total:.2f} of the time, '
           f'stepSimulation {step / total:.2f}, other {1 - (render + step) / total:.2f}')
     times = {}
     for w in (1, 2):

@@ -136,6 +136,10 @@ def run_jobs(jobs, parallel, label, gpus=(), record=None):
         raise SystemExit(f'{label}: {len(failed)} job(s) failed: {failed} (logs in {os.path.dirname(jobs[0][2])})')
 
 
+def host_ram_gb():
+    return os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') / 2 ** 30
+
+
 def gpu_record(root):
     """Where run_jobs records which GPU ran which job (only when there are GPUs)."""
     return os.path.join(root, 'runs', 'gpus.json')
@@ -187,6 +191,11 @@ def stage_train(args, root, runs):
                 '--threads', str(threads), '--quiet']
         if args.batch_size:
             argv += ['--batch-size', str(args.batch_size)]
+        if args.preset == 'paper':
+            # Note: 40 000 paper-size samples take 49 GB in RAM, over train.py's default --ram-gb of 8.
+            # Each job gets its share of 70 % of the host's memory (one job on a 128 GB host holds the set
+            # in RAM); a set that does not fit streams from disk with the job's share of the cores.
+            argv += ['--ram-gb', f'{0.7 * host_ram_gb() / args.jobs:.1f}', '--workers', str(threads)]
         if step is not None:
             argv.append('--resume')
         jobs.append((name, argv, os.path.join(root, 'logs', name + '.train.log')))

@@ -26,7 +26,7 @@ from util import Progress, atomic_writer, write_json
 TRAIN_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_px', 'place_px', 'wrist_px')
 VAL_KEYS = TRAIN_KEYS + ('grasp_seg', 'place_seg', 'object_id')
 # Flags that may differ between a run and its --resume (they do not change the result).
-RESUME_FREE = ('steps', 'resume', 'log_every', 'ckpt_every', 'threads', 'workers', 'quiet', 'data_device')
+RESUME_FREE = ('steps', 'resume', 'log_every', 'ckpt_every', 'threads', 'workers', 'quiet', 'data_device', 'ram_gb')
 
 # Per-preset defaults of the flags marked (preset) below: quick = laptop, paper = Sec. IV at 512 px.
 PRESETS = {
@@ -139,10 +139,23 @@ def build_parser():
 # ----------------------------------------------------------------------------- data
 
 def load_split(path, keys, limit=None):
-    """A dataset folder as a dict of (N, ...) torch tensors, in RAM."""
+    """The first `limit` samples (None: all) of a dataset folder as a dict of (N, ...) torch tensors, in RAM.
+
+    Filled shard by shard into preallocated arrays, so the peak memory is the result plus one
+    decompressed shard (the paper preset's 40 000 samples take 49 GB of these keys).
+    """
     from dataset import GraspDataset
-    arrays = GraspDataset(path).arrays(keys)
-    return {k: torch.from_numpy(np.ascontiguousarray(v[:limit])) for k, v in arrays.items()}
+    ds = GraspDataset(path, max_cached_shards=1)
+    n = len(ds) if limit is None else min(limit, len(ds))
+    first = ds[0]
+    out = {k: np.empty((n,) + first[k].shape, first[k].dtype) for k in keys}
+    for k, (a, b) in enumerate(zip(ds.starts[:-1], ds.starts[1:])):
+        if a >= n:
+            break
+        shard, b = ds.shard(k), min(b, n)
+        for key in keys:
+            out[key][a:b] = shard[key][:b - a]
+    return {k: torch.from_numpy(v) for k, v in out.items()}
 
 
 def image_sizes(arrays):

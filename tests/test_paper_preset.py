@@ -32,8 +32,8 @@ LIMIT_S = 900   # generous: the run itself measured ~2-3 min on an idle 2-core h
 def paper_root(tmp_path_factory):
     root = tmp_path_factory.mktemp('paper')
     t = time.time()
-    out = subprocess.run([sys.executable, 'reproduce.py', '--preset', 'paper', '--root', str(root), '--jobs', '2',
-                          '--gpus'] + TINY, cwd=ROOT, capture_output=True, text=True, timeout=LIMIT_S)
+    out = subprocess.run([sys.executable, 'reproduce.py', '--preset', 'paper', '--root', str(root), '--jobs', '2']
+                         + TINY, cwd=ROOT, capture_output=True, text=True, timeout=LIMIT_S)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     print(f'\nreproduce.py --preset paper (tiny sizes): {time.time() - t:.0f} s')
     return root, out.stdout
@@ -74,12 +74,14 @@ def test_paper_preset_end_to_end(paper_root):
         assert (res / f).stat().st_size > 0, f
     # one kitting episode per condition, with the trained paper encoders
     k = json.load(open(res / 'kitting' / 'kitting.json'))
-    kc = json.load(open(res / 'kitting' / 'config.json'))
+    kc = k['config']
     assert kc['episodes'] == 1 and kc['image_size'] == 512 and kc['wrist_size'] == 128
     assert kc['model_config']['blocks'] == [3, 4, 6, 3]
-    assert any(c.startswith('learned') for c in kc['conditions']), kc['conditions']
-    assert k
-    assert 'stage times:' in stdout and not (root / 'runs' / 'gpus.json').exists()   # no GPU: nothing recorded
+    assert kc['runs'] == {'learned': str(root / 'runs' / table1.run_name(50, table1.FULL_METHOD, 0) / 'ckpt.pt')}
+    for cond in ('learned_val_seen', 'learned_val_unseen', 'random_val_seen', 'oracle_val_seen'):
+        assert len(k['results'][cond]['single']) == 1 and len(k['results'][cond]['multi']) == 1, cond
+    assert 'stage times:' in stdout
+    assert (root / 'runs' / 'gpus.json').exists() == bool(reproduce.visible_gpus())   # recorded only with GPUs
 
 
 @pytest.fixture(scope='module')

@@ -207,3 +207,18 @@ def test_device_resident_sampler_matches_host(data, tmp_path, capsys):
     for k in a['model']:
         assert torch.equal(a['model'][k], b['model'][k]), k
     assert not train.data_on_device(train.TrainConfig(data_device='auto'), 1, cpu)   # auto: GPUs only
+
+
+def test_load_split_across_shards_equals_the_stacked_dataset(tmp_path):
+    root = make_dataset(str(tmp_path / 'd'), 25, 4)
+    whole = dataset.read_npz(os.path.join(root, 'shard_00000.npz'))
+    for k, (a, b) in enumerate(((0, 10), (10, 20), (20, 25))):       # re-shard: 10 + 10 + 5 samples
+        dataset.write_npz(os.path.join(root, f'shard_{k:05d}.npz'), {key: v[a:b] for key, v in whole.items()})
+    with open(os.path.join(root, 'config.json'), 'w') as f:
+        json.dump({'grasps': 25, 'shard_size': 10, 'split': 'train', 'seed': 4}, f)
+    ref = dataset.GraspDataset(root).arrays(train.VAL_KEYS)
+    for limit in (None, 7, 10, 13, 25, 99):
+        got = train.load_split(root, train.VAL_KEYS, limit)
+        assert set(got) == set(train.VAL_KEYS)
+        for k in train.VAL_KEYS:
+            assert np.array_equal(got[k].numpy(), ref[k][:limit]), (limit, k)
