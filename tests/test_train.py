@@ -232,3 +232,43 @@ def test_max_samples_trains_on_the_first_n(data, tmp_path, monkeypatch):
     rows = {bytes(r.numpy()) for r in first16}
     assert all(bytes(im.numpy()) in rows for b in seen for im in b)
     assert {bytes(im.numpy()) for b in seen for im in b} == rows
+
+
+def test_device_resident_sampler_matches_host(data, tmp_path, capsys):
+    """The sampler that keeps the set on the device (the GPU path), run with device='cpu': the same
+    batches as the host path, and a run with it equals one without, bit for bit."""
+    arrays = train.load_split(data[0], train.TRAIN_KEYS)
+    order = train.BatchOrder(len(arrays['grasp_rgb']), 8, seed=3)
+    cpu = torch.device('cpu')
+    host = list(train.ram_batches(arrays, order, 5, 40, cpu, on_device=False))
+    dev = list(train.ram_batches(arrays, order, 5, 40, cpu, on_device=True))
+    assert [t for t, _ in host] == [t for t, _ in dev] == list(range(5, 40))   # past the first epoch (32 steps)
+    for (t, a), (_, b) in zip(host, dev):
+        assert set(a) == set(train.TRAIN_KEYS)
+        for k in a:
+            assert torch.equal(a[k], b[k]), (t, k)
+        assert torch.equal(a['grasp_px'], arrays['grasp_px'][order(t)])
+    train.train(cfg_for(data, tmp_path / 'host', steps=10, data_device='host'))
+    train.train(cfg_for(data, tmp_path / 'dev', steps=10, data_device='device'))
+    out = capsys.readouterr().out
+    assert 'in RAM' in out and 'on the cpu' in out
+    assert 'samples/s, waiting for data' in out          # one line per log interval in --quiet runs
+    a, b = _state(tmp_path / 'host'), _state(tmp_path / 'dev')
+    for k in a['model']:
+        assert torch.equal(a['model'][k], b['model'][k]), k
+    assert not train.data_on_device(train.TrainConfig(data_device='auto'), 1, cpu)   # auto: GPUs only
+
+
+def test_load_split_across_shards_equals_the_stacked_dataset(tmp_path):
+    root = make_dataset(str(tmp_path / 'd'), 25, 4)
+    whole = dataset.read_npz(os.path.join(root, 'shard_00000.npz'))
+    for k, (a, b) in enumerate(((0, 10), (10, 20), (20, 25))):       # re-shard: 10 + 10 + 5 samples
+        dataset.write_npz(os.path.join(root, f'shard_{k:05d}.npz'), {key: v[a:b] for key, v in whole.items()})
+    with open(os.path.join(root, 'config.json'), 'w') as f:
+        json.dump({'grasps': 25, 'shard_size': 10, 'split': 'train', 'seed': 4}, f)
+    ref = dataset.GraspDataset(root).arrays(train.VAL_KEYS)
+    for limit in (None, 7, 10, 13, 25, 99):
+        got = train.load_split(root, train.VAL_KEYS, limit)
+        assert set(got) == set(train.VAL_KEYS)
+        for k in train.VAL_KEYS:
+            assert np.array_equal(got[k].numpy(), ref[k][:limit]), (limit, k)
