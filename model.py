@@ -422,3 +422,61 @@ def place_map(phi_w, phi_goal, phi_kit):
     phi_w (D,); phi_goal, phi_kit (D, H, W) -> (H, W); the place is argmax S.
     """
     return torch.einsum('d,dhw->hw', phi_w, phi_goal - phi_kit)
+
+
+def place_pose_map(phi_wm, mask_cell, wrist_cell, phi_goal, phi_kit, scale, n_theta=36):
+    """Pose score of every place cell (x, y) and yaw theta: the held object's whole wrist template.
+
+    Note: our extension beyond the paper, which places by Eq. 2 (position only). With
+    O the wrist cells on the held object, u_w the suction cell and phi_w^u = Phi_W(I_wrist)^u,
+
+        S(theta, x, y) = 1/|O| sum_{u in O} phi_w^u . (phi_goal - phi_kit)^{(x, y) + rho R(theta) (u - u_w)},
+
+    the mean Eq. 2 score of the template turned by theta and scaled by rho = `scale` (bin
+    cells per wrist cell), read bilinearly between cells (zero off the map). For
+    O = {u_w} every theta gives Eq. 2 exactly: S(theta) = place_map(phi_w^{u_w}, phi_goal, phi_kit).
+
+    theta is the yaw the tool turns the held object by about the suction axis: world +z,
+    counter-clockwise seen from above. Both the wrist camera and the overhead cameras
+    have image x along world +x and image y along world -y, so in cell offsets (dx, dy)
+    R(theta) = [[cos, sin], [-sin, cos]] (counter-clockwise on screen).
+
+    phi_wm (D, h, w) wrist map; mask_cell (h, w) bool: the object's wrist cells;
+    wrist_cell (x, y) = u_w; phi_goal, phi_kit (D, H, W). Returns S (n_theta, H, W) and
+    theta (n_theta,) radians, theta_k = 2 pi k / n_theta (ravens' Transporter uses 36).
+    Vectorised as one batched correlation: every template cell is splatted bilinearly at its
+    turned and scaled offset into one kernel per angle, K (n_theta, D, k, k), and
+    S = conv2d(phi_goal - phi_kit, K) / |O| (zero padding); no Python loop over cells or angles.
+    """
+    D, H, W = phi_goal.shape
+    dt = phi_goal.dtype
+    ys, xs = torch.nonzero(mask_cell, as_tuple=True)                       # (N,) template cells
+    N = len(xs)
+    if N == 0:
+        raise ValueError('place_pose_map: the wrist mask holds no cell')
+    T = phi_wm[:, ys, xs].t()                                              # (N, D)
+    theta = torch.arange(n_theta, dtype=dt) * (2 * math.pi / n_theta)
+    c, s = torch.cos(theta)[:, None], torch.sin(theta)[:, None]           # (n_theta, 1)
+    du = (xs - wrist_cell[0]).to(dt)[None] * scale                         # (1, N) bin cells
+    dv = (ys - wrist_cell[1]).to(dt)[None] * scale
+    ox, oy = c * du + s * dv, -s * du + c * dv                             # (n_theta, N) offsets, bin cells
+    r = int(math.ceil(max(float(ox.abs().max()), float(oy.abs().max())))) + 1
+    k = 2 * r + 1                                                          # kernel side, centre r = offset 0
+    x0, y0 = torch.floor(ox), torch.floor(oy)
+    fx, fy = ox - x0, oy - y0
+    kx = torch.stack([x0, x0 + 1, x0, x0 + 1], -1).long() + r               # (n_theta, N, 4) bilinear corners
+    ky = torch.stack([y0, y0, y0 + 1, y0 + 1], -1).long() + r
+    w = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    u = torch.arange(N)[None, :, None].expand_as(kx)
+    splat = torch.zeros(n_theta, k * k * N, dtype=dt)
+    splat.scatter_add_(1, ((ky * k + kx) * N + u).reshape(n_theta, -1), w.reshape(n_theta, -1))
+    K = (splat.view(n_theta, k * k, N) @ T).view(n_theta, k, k, D).permute(0, 3, 1, 2)  # (n_theta, D, k, k)
+    S = F.conv2d((phi_goal - phi_kit)[None], K.contiguous(), padding=r)[0] / N          # (n_theta, H, W)
+    return S, theta
+
+
+def argmax_pose(S):
+    """(theta index, x, y) cell of the largest score of S (n_theta, H, W)."""
+    n, H, W = S.shape
+    i = int(torch.argmax(S))
+    return i // (H * W), i % W, (i // W) % H

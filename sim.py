@@ -133,6 +133,7 @@ class Camera:
     def __init__(self, eye, target, up, fov_y, width, height, near, far, centre_on_pixel=False):
         self.W, self.H, self.near, self.far = width, height, near, far
         self.eye = np.asarray(eye, float)
+        self.focal_px = height / 2 / math.tan(math.radians(fov_y) / 2)   # px per unit of tan(angle), square px
         self.view = p.computeViewMatrix(eye, target, up)
         proj = np.array(p.computeProjectionMatrixFOV(fov_y, width / height, near, far)).reshape(4, 4).T
         if centre_on_pixel:
@@ -163,6 +164,10 @@ class Camera:
         x = (ndc[..., 0] + 1) / 2 * self.W - 0.5
         y = (1 - ndc[..., 1]) / 2 * self.H - 0.5
         return np.stack([x, y], -1), h[..., 3]          # clip w = linear depth for a perspective camera
+
+    def px_per_m(self, depth):
+        """Image px per metre of a plane facing the camera at linear depth `depth` (metres)."""
+        return self.focal_px / depth
 
     def back_project(self, xy, depth):
         """Pixel (x, y) (..., 2) with linear depth (...) in metres -> world points (..., 3)."""
@@ -418,9 +423,17 @@ class Cell:
         heights = np.maximum(top - (top - bottom) * frac, 0.0)  # no hit: the floor level
         return heights.reshape(len(xys), 9), rel[:, 2].min()
 
-    def place(self, held, xy, settle=True):
-        """Lower the held object so its grasp point lands over world (x, y), just
-        clear of the highest surface under it, release, and let it settle."""
+    def turned(self, held, yaw):
+        """The held object after the tool turns it by `yaw` radians about the suction axis
+        (world +z through the grasp point; counter-clockwise seen from above)."""
+        _, orn = p.multiplyTransforms([0, 0, 0], p.getQuaternionFromEuler([0, 0, yaw]), [0, 0, 0], held.orn)
+        return Held(held.oid, held.local_point, tuple(orn))
+
+    def place(self, held, xy, settle=True, yaw=0.0):
+        """Turn the held object by `yaw` about the suction axis (Cell.turned), lower it so its
+        grasp point lands over world (x, y), just clear of the highest surface under it,
+        release, and let it settle."""
+        held = self.turned(held, yaw) if yaw else held
         heights, bottom = self.footprint(held, [xy])
         z = heights.max() + PLACE_CLEARANCE - bottom
         self.set_pose(held.oid, self._pos_for(held, [xy[0], xy[1], z]), held.orn)
