@@ -258,9 +258,10 @@ def object_pose_check(cell, oid, goal_obj, tol):
 
 
 # ----------------------------------------------------------------------------- policies
-# Every policy has  grasp(I_goal, I_parts, I_kit, rng, priv) -> (grasp px, Eq. 1 map or None)
-# and  place(I_goal, I_kit, I_wrist, wrist_px, rng, priv) -> Place; priv (Privileged) is read
-# by the oracle only. Policies keep no state between calls.
+# Every policy has  read_goal(I_goal) -> goal  (once per episode: what it reads of the goal),
+# grasp(goal, I_parts, I_kit, rng, priv) -> (grasp px, Eq. 1 map or None, kit: what it read of
+# I_kit) and  place(goal, kit, I_wrist, wrist_px, rng, priv) -> Place; priv (Privileged) is read
+# by the oracle only. Policies keep no state between calls: what place reuses is passed in.
 
 @dataclass
 class Place:
@@ -313,6 +314,15 @@ def wrist_to_bin_scale(cams, d_wrist, d_bin):
     return cams.bin_cam.px_per_m(d_bin) / cams.wrist_cam.px_per_m(d_wrist)
 
 
+@dataclass
+class GoalMaps:
+    """What an EmbeddingPolicy reads of I_goal: the view (its depth, for the pose step's
+    scale), Phi_B(I_goal) as the map side (Eq. 2) and as the query side (Eq. 1), (D, h, w)."""
+    view: object
+    phi_map: torch.Tensor
+    phi_query: torch.Tensor
+
+
 class EmbeddingPolicy:
     """Eq. 1 and Eq. 2 (or the pose step) on the maps of a bin embedder and a wrist embedder.
 
@@ -327,14 +337,18 @@ class EmbeddingPolicy:
         self.embed_bin, self.embed_wrist, self.s = embed_bin, embed_wrist, stride
         self.embed_goal, self.pose = embed_goal or embed_bin, pose
 
-    def grasp(self, I_goal, I_parts, I_kit, rng, priv):
-        phi = self.embed_bin(np.stack([I_parts.rgb, I_kit.rgb]))           # (2, D, h, w)
-        phi_goal = self.embed_goal(I_goal.rgb[None])[0]                    # (D, h, w)
-        S = M.grasp_map(phi[0], phi[1], phi_goal)                          # (h, w) Eq. 1
-        return argmax_px(S, self.s), S
+    def read_goal(self, I_goal):
+        phi = self.embed_bin(I_goal.rgb[None])[0]                          # (D, h, w)
+        q = phi if self.embed_goal is self.embed_bin else self.embed_goal(I_goal.rgb[None])[0]
+        return GoalMaps(I_goal, phi, q)
 
-    def place(self, I_goal, I_kit, I_wrist, wrist_px, rng, priv):
-        phi_goal, phi_kit = self.embed_bin(np.stack([I_goal.rgb, I_kit.rgb]))   # (D, h, w) each
+    def grasp(self, goal, I_parts, I_kit, rng, priv):
+        phi = self.embed_bin(np.stack([I_parts.rgb, I_kit.rgb]))           # (2, D, h, w)
+        S = M.grasp_map(phi[0], phi[1], goal.phi_query)                    # (h, w) Eq. 1
+        return argmax_px(S, self.s), S, phi[1]                             # phi_kit, for place
+
+    def place(self, goal, phi_kit, I_wrist, wrist_px, rng, priv):
+        phi_goal, I_goal = goal.phi_map, goal.view
         phi_wm = self.embed_wrist(I_wrist.rgb[None])[0]                    # (D, h_w, w_w)
         u_w = tuple(int(v) for v in M.px_to_cell(np.asarray(wrist_px), self.s))
         S2 = M.place_map(phi_wm[:, u_w[1], u_w[0]], phi_goal, phi_kit)    # (h, w) Eq. 2
@@ -407,14 +421,17 @@ class RandomPolicy:
         xy, _ = cam.project(corners)
         self.box = np.ceil(xy.min(0)).astype(int), np.floor(xy.max(0)).astype(int)
 
-    def grasp(self, I_goal, I_parts, I_kit, rng, priv):
+    def read_goal(self, I_goal):
+        return None
+
+    def grasp(self, goal, I_parts, I_kit, rng, priv):
         ys, xs = np.nonzero(I_parts.seg >= 0)
         if len(xs) == 0:
-            return (0, 0), None
+            return (0, 0), None, None
         k = rng.integers(len(xs))
-        return (int(xs[k]), int(ys[k])), None
+        return (int(xs[k]), int(ys[k])), None, None
 
-    def place(self, I_goal, I_kit, I_wrist, wrist_px, rng, priv):
+    def place(self, goal, kit, I_wrist, wrist_px, rng, priv):
         lo, hi = self.box
         px = (int(rng.integers(lo[0], hi[0] + 1)), int(rng.integers(lo[1], hi[1] + 1)))
         return Place(px, float(rng.uniform(0, 2 * math.pi)))
@@ -426,8 +443,8 @@ def oracle_grasp(priv, I_parts):
         ys, xs = np.nonzero(I_parts.seg == oid)
         if len(xs) and oid in priv.cell.objects_in('grasp'):
             d = (xs - xs.mean()) ** 2 + (ys - ys.mean()) ** 2
-            return (int(xs[np.argmin(d)]), int(ys[np.argmin(d)])), None
-    return (0, 0), None
+            return (int(xs[np.argmin(d)]), int(ys[np.argmin(d)])), None, None
+    return (0, 0), None, None
 
 
 def oracle_place_px(priv, yaw):
@@ -446,10 +463,13 @@ class OraclePolicy:
     footprint onto its goal's (0 when another face is up: the tool cannot change the face);
     oracle_place_px for that yaw."""
 
-    def grasp(self, I_goal, I_parts, I_kit, rng, priv):
+    def read_goal(self, I_goal):
+        return None
+
+    def grasp(self, goal, I_parts, I_kit, rng, priv):
         return oracle_grasp(priv, I_parts)
 
-    def place(self, I_goal, I_kit, I_wrist, wrist_px, rng, priv):
+    def place(self, goal, kit, I_wrist, wrist_px, rng, priv):
         up, yaw = box_up_yaw(priv.held.orn)
         up_g, yaw_g = box_up_yaw(priv.goal[priv.goal_of[priv.held.oid]].orn)
         turn = yaw_g - yaw if up == up_g else 0.0
@@ -463,19 +483,24 @@ class YawCheckPolicy:
     def __init__(self, inner):
         self.inner = inner
 
-    def grasp(self, I_goal, I_parts, I_kit, rng, priv):
-        return oracle_grasp(priv, I_parts)
+    def read_goal(self, I_goal):
+        return self.inner.read_goal(I_goal)
 
-    def place(self, I_goal, I_kit, I_wrist, wrist_px, rng, priv):
-        yaw = self.inner.place(I_goal, I_kit, I_wrist, wrist_px, rng, priv).yaw
+    def grasp(self, goal, I_parts, I_kit, rng, priv):
+        _, _, kit = self.inner.grasp(goal, I_parts, I_kit, rng, priv)     # what the inner policy reads of the kit
+        return oracle_grasp(priv, I_parts)[:2] + (kit,)
+
+    def place(self, goal, kit, I_wrist, wrist_px, rng, priv):
+        yaw = self.inner.place(goal, kit, I_wrist, wrist_px, rng, priv).yaw
         return Place(oracle_place_px(priv, yaw), yaw)
 
 
 # ----------------------------------------------------------------------------- the method's loop
 
-def kitting_step(cell, policy, priv, I_goal, I_parts, I_kit, rng, light_rng, tol):
-    """One grasp and place (Sec. III). Returns (record, views for the figure, I_kit after)."""
-    grasp_px, S_grasp = policy.grasp(I_goal, I_parts, I_kit, rng, priv)
+def kitting_step(cell, policy, priv, goal_read, I_parts, I_kit, rng, light_rng, tol):
+    """One grasp and place (Sec. III); goal_read = policy.read_goal(I_goal).
+    Returns (record, views for the figure, I_kit after)."""
+    grasp_px, S_grasp, kit_read = policy.grasp(goal_read, I_parts, I_kit, rng, priv)
     oid = int(I_parts.seg[grasp_px[1], grasp_px[0]])
     in_parts = oid >= 0 and cell.in_bin(oid, 'grasp')
     g = priv.goal_of.get(oid, -1) if in_parts else -1
@@ -488,7 +513,7 @@ def kitting_step(cell, policy, priv, I_goal, I_parts, I_kit, rng, light_rng, tol
     point = cell.pixel_to_world('grasp', I_parts, grasp_px)          # depth back-projection
     held = cell.grasp(oid, point)
     I_wrist = cell.render_wrist(held, light_rng)
-    choice = policy.place(I_goal, I_kit, I_wrist, cell.wrist_px, rng, replace(priv, held=held))
+    choice = policy.place(goal_read, kit_read, I_wrist, cell.wrist_px, rng, replace(priv, held=held))
     cam = cell.cams['place']
     place_px = (min(max(choice.px[0], 0), cam.W - 1), min(max(choice.px[1], 0), cam.H - 1))
     xy = cell.pixel_to_world('place', I_kit, place_px)[:2]            # world (x, y), metres
@@ -528,12 +553,13 @@ def run_episode(cell, policy, split, tex_ids, a, episode, protocol):
                                                   orn=list(o.orn)) for o in goal],
                goal_in_parts=len(in_parts()), steps=[])
     I_kit = cell.render_bin('place', light_rng)
+    goal_read = policy.read_goal(I_goal)
     fig = None
     for t in range(1 if protocol == 'single' else a.K + 2):
         if not in_parts() or not cell.objects_in('grasp'):
             break
         I_parts = cell.render_bin('grasp', light_rng)
-        step, views, I_kit = kitting_step(cell, policy, priv, I_goal, I_parts, I_kit, pol_rng, light_rng, a.tol)
+        step, views, I_kit = kitting_step(cell, policy, priv, goal_read, I_parts, I_kit, pol_rng, light_rng, a.tol)
         rec['steps'].append(step)
         if t == 0:
             fig = dict(goal=I_goal, **views)

@@ -49,11 +49,13 @@ def test_grasp_lands_on_the_goal_object_and_place_on_its_goal_cell():
     kit = fill({(3, 0): B})
     parts = fill({(4, 1): A, (0, 0): C})
     policy = fake_policy({0: goal, 1: kit, 2: parts}, wrist=A)
-    grasp_px, S1 = policy.grasp(FakeView(0), FakeView(2), FakeView(1), None, None)
+    goal_read = policy.read_goal(FakeView(0))
+    grasp_px, S1, phi_kit = policy.grasp(goal_read, FakeView(2), FakeView(1), None, None)
+    assert torch.equal(phi_kit, kit)
     assert S1.shape == (H, W)
     assert tuple(M.px_to_cell(np.array(grasp_px), S)) == (4, 1)      # on A, not on C or the floor
     assert grasp_px == (4 * S + S // 2, 1 * S + S // 2)
-    place = policy.place(FakeView(0), FakeView(1), FakeView(3), (1, 1), None, None)
+    place = policy.place(goal_read, phi_kit, FakeView(3), (1, 1), None, None)
     assert tuple(M.px_to_cell(np.array(place.px), S)) == (1, 2)      # A's goal cell, not B's
     assert place.yaw == 0                                             # Eq. 2 keeps the grasped yaw
     # Scores by hand: Eq. 1 at A = (A - floor) . A = 1; at C and the floor, 0.
@@ -66,9 +68,10 @@ def test_grasp_follows_the_goal_not_the_parts_layout():
     kit = fill({(1, 2): A})
     parts = fill({(4, 1): A, (0, 2): B})
     policy = fake_policy({0: goal, 1: kit, 2: parts}, wrist=B)
-    grasp_px, _ = policy.grasp(FakeView(0), FakeView(2), FakeView(1), None, None)
+    goal_read = policy.read_goal(FakeView(0))
+    grasp_px, _, phi_kit = policy.grasp(goal_read, FakeView(2), FakeView(1), None, None)
     assert tuple(M.px_to_cell(np.array(grasp_px), S)) == (0, 2)
-    place = policy.place(FakeView(0), FakeView(1), FakeView(3), (1, 1), None, None)
+    place = policy.place(goal_read, phi_kit, FakeView(3), (1, 1), None, None)
     assert tuple(M.px_to_cell(np.array(place.px), S)) == (3, 0)
 
 
@@ -277,7 +280,8 @@ def test_tool_yaw_turns_the_box_as_the_pose_step_reads_it():
         assert abs(wrap(turned - 40, 360)) < 2                                  # counter-clockwise from above
         I_goal = cell.render_bin('place', light())
         policy = KD.colour_policy(4, KD.PoseCameras(cell.cams['place'], cell.wrist_cam))
-        choice = policy.place(I_goal, I_kit, I_wrist, cell.wrist_px, None, None)
+        phi_kit = KD.colour_embedder(4, 'map')(I_kit.rgb[None])[0]
+        choice = policy.place(policy.read_goal(I_goal), phi_kit, I_wrist, cell.wrist_px, None, None)
         assert abs(wrap(np.degrees(choice.yaw) - 40, 180)) <= 10
         grasp_px, _ = cell.cams['place'].project(cell.to_world(oid, held.local_point))
         assert np.abs(np.array(choice.px) - grasp_px).max() <= 6                # within ~1.5 cells
