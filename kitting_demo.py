@@ -81,6 +81,12 @@ YAW_TOL = math.radians(15)
 # within ~1 cm of itself, and its look is no more telling than the texture).
 SQUARE_TOL = 0.10
 N_THETA = 36                     # yaw bins of the pose step (ravens' Transporter uses 36)
+# Note: the pose step's template carries the mean wrist embedding over the held object's
+# cells at each of them (a footprint of the object's embedding), not each cell's own: the
+# encoders were trained on the suction cell of I_wrist only, and each cell's own embedding
+# found the yaw worse (README, Kitting: 28% against 81% of right-face places within 15 deg
+# at the oracle's position, 32 places on val unseen).
+TEMPLATE = 'mean'
 # Note: a wrist cell belongs to the held object's template when at least half its pixels
 # see the object. The object's pixels come from the wrist depth buffer: the wrist
 # camera's far plane (sim.WRIST_FAR = WRIST_DIST + 15 cm) lies short of the floor and the
@@ -299,12 +305,15 @@ def wrist_object_cells(I_wrist, far, stride, cover=WRIST_COVER):
 
 
 @dataclass
-class PoseCameras:
-    """What the pose step knows of the cameras: the place bin camera, the wrist camera
-    (sim.Camera: intrinsics and far plane), and the yaw bins."""
+class PoseStep:
+    """Settings of the pose step: the place bin camera and the wrist camera (sim.Camera:
+    intrinsics and far plane), the yaw bins, and the template's embeddings: 'mean' (the
+    mean wrist embedding over the object's cells at every cell of its footprint) or 'cells'
+    (each cell's own wrist embedding)."""
     bin_cam: object
     wrist_cam: object
     n_theta: int = N_THETA
+    template: str = TEMPLATE
 
 
 def wrist_to_bin_scale(cams, d_wrist, d_bin):
@@ -330,7 +339,7 @@ class EmbeddingPolicy:
     Eq. 2, I_goal; embed_goal (default embed_bin): I_goal's map in Eq. 1, where it is the
     query side of the dot product; embed_wrist: (1, h, w, 3) uint8 -> (1, D, h/s, w/s);
     stride s = image px per cell (bin and wrist maps alike). pose: None places by Eq. 2,
-    PoseCameras by model.place_pose_map.
+    PoseStep by model.place_pose_map.
     """
 
     def __init__(self, embed_bin, embed_wrist, stride, embed_goal=None, pose=None):
@@ -361,6 +370,8 @@ class EmbeddingPolicy:
         # goal's top face, which the grasped face becomes), through the two pinhole models.
         mask = wrist_object_cells(I_wrist, self.pose.wrist_cam.far, self.s)
         mask[u_w[1], u_w[0]] = True
+        if self.pose.template == 'mean':   # phi_w-bar over the object's cells, at each of them
+            phi_wm = phi_wm[:, mask].mean(1)[:, None, None].expand_as(phi_wm).contiguous()
         rho = wrist_to_bin_scale(self.pose, float(I_wrist.depth[wrist_px[1], wrist_px[0]]),
                                  float(I_goal.depth[px2[1], px2[0]]))      # bin px per wrist px
         S, theta = M.place_pose_map(phi_wm, mask, u_w, phi_goal, phi_kit, rho, self.pose.n_theta)
@@ -478,7 +489,9 @@ class OraclePolicy:
 
 class YawCheckPolicy:
     """The oracle's grasp and centre position with the yaw of another policy's pose step:
-    what the yaw alone gets right (the oracle_place_px of that yaw)."""
+    what the yaw alone gets right. For each yaw bin theta the oracle gives the cell where
+    the grasp point must go for the centre to land on the goal centre; the yaw is the
+    theta whose pose score S(theta) is largest at its own oracle cell."""
 
     def __init__(self, inner):
         self.inner = inner
@@ -491,7 +504,12 @@ class YawCheckPolicy:
         return oracle_grasp(priv, I_parts)[:2] + (kit,)
 
     def place(self, goal, kit, I_wrist, wrist_px, rng, priv):
-        yaw = self.inner.place(goal, kit, I_wrist, wrist_px, rng, priv).yaw
+        S = self.inner.place(goal, kit, I_wrist, wrist_px, rng, priv).S           # (n_theta, h, w)
+        n, h, w = S.shape
+        theta = 2 * math.pi * np.arange(n) / n
+        cells = [M.px_to_cell(np.asarray(oracle_place_px(priv, t)), self.inner.s) for t in theta]
+        score = [float(S[k, min(max(y, 0), h - 1), min(max(x, 0), w - 1)]) for k, (x, y) in enumerate(cells)]
+        yaw = float(theta[int(np.argmax(score))])
         return Place(oracle_place_px(priv, yaw), yaw)
 
 
@@ -769,6 +787,9 @@ def build_parser():
                          'layouts are the same on every split (default: val_seen)')
     ap.add_argument('--n-theta', type=int, default=N_THETA,
                     help=f'yaw bins of the pose step over 360 deg (default: {N_THETA})')
+    ap.add_argument('--template', choices=('mean', 'cells'), default=TEMPLATE,
+                    help='pose step template: the mean wrist embedding over the object\'s cells at each of '
+                         f'them, or each cell\'s own (default: {TEMPLATE})')
     ap.add_argument('--textures', type=int, default=50,
                     help='training pool size, used only for --splits train (default: 50)')
     ap.add_argument('--image-size', type=int, default=None,
@@ -797,9 +818,9 @@ def run_texture_size(ckpt):
     return read_json(path).get('texture_size') if path and os.path.exists(path) else None
 
 
-def make_policy(method, cell, nets, untrained, s, n_theta):
+def make_policy(method, cell, nets, untrained, s, n_theta, template):
     """{condition name prefix: policy} for one method (one entry per --run for learned ones)."""
-    pose = PoseCameras(cell.cams['place'], cell.wrist_cam, n_theta)
+    pose = PoseStep(cell.cams['place'], cell.wrist_cam, n_theta, template)
     if method == 'random':
         return {'random': RandomPolicy(cell)}
     if method == 'oracle':
@@ -858,7 +879,7 @@ def main(argv=None):
     torch.manual_seed(a.seed)
     untrained = M.PixelEmbedder(mcfg)          # the same architecture as the first run, at init
     conds = [(f'{name}_{sp}', sp, policy) for m in a.methods
-             for name, policy in make_policy(m, cell, nets, untrained, s, a.n_theta).items() for sp in splits_of(m)]
+             for name, policy in make_policy(m, cell, nets, untrained, s, a.n_theta, a.template).items() for sp in splits_of(m)]
 
     os.makedirs(a.out, exist_ok=True)
     config = {k: v for k, v in vars(a).items()}
@@ -944,7 +965,7 @@ def benchmark(argv):
     (W, H), (w, h), s = mcfg.image_size, mcfg.wrist_size, mcfg.out_stride
     cell = sim.Cell([np.zeros((8, 8, 3), np.uint8)], W, w)
     d_wrist, d_bin = sim.WRIST_DIST, sim.CAM_HEIGHT - 0.06                # metres
-    rho = wrist_to_bin_scale(PoseCameras(cell.cams['place'], cell.wrist_cam), d_wrist, d_bin)
+    rho = wrist_to_bin_scale(PoseStep(cell.cams['place'], cell.wrist_cam), d_wrist, d_bin)
     cell.close()
     half = 0.055 * cell.wrist_cam.px_per_m(d_wrist)                        # wrist px
     yy, xx = np.mgrid[0:h, 0:w] + 0.5 - np.array([h, w])[:, None, None] / 2

@@ -279,7 +279,8 @@ def test_tool_yaw_turns_the_box_as_the_pose_step_reads_it():
         turned = np.degrees(KD.box_up_yaw(cell.pose(oid)[1])[1] - KD.box_up_yaw(held.orn)[1])
         assert abs(wrap(turned - 40, 360)) < 2                                  # counter-clockwise from above
         I_goal = cell.render_bin('place', light())
-        policy = KD.colour_policy(4, KD.PoseCameras(cell.cams['place'], cell.wrist_cam))
+        # Each cell's own colour (template 'cells'): the texture pins the turn more sharply than the mean.
+        policy = KD.colour_policy(4, KD.PoseStep(cell.cams['place'], cell.wrist_cam, template='cells'))
         phi_kit = KD.colour_embedder(4, 'map')(I_kit.rgb[None])[0]
         choice = policy.place(policy.read_goal(I_goal), phi_kit, I_wrist, cell.wrist_px, None, None)
         assert abs(wrap(np.degrees(choice.yaw) - 40, 180)) <= 10
