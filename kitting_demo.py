@@ -892,7 +892,7 @@ def main(argv=None):
                    stream=open(os.devnull, 'w') if a.quiet else None)
     results, t0 = {}, time.time()
     for name, sp, policy in conds:
-        single, multi, rows = [], [], []
+        single, multi, rows, t_cond = [], [], [], time.time()
         for e in episodes:
             rec, fig = run_episode(cell, policy, sp, tex_ids[sp], a, e, 'single')
             single.append(rec)
@@ -900,7 +900,8 @@ def main(argv=None):
                 rows.append((rec, fig))
             multi.append(run_episode(cell, policy, sp, tex_ids[sp], a, e, 'multi')[0])
             bar.update(1, cond=name)
-        results[name] = dict(summary=summarise(single, multi, a.tol), single=single, multi=multi)
+        results[name] = dict(summary=summarise(single, multi, a.tol), single=single, multi=multi,
+                             seconds=round(time.time() - t_cond, 1))
         if rows:
             write_figure(os.path.join(a.out, f'fig2_{name}.png'), rows, s,
                          f'{name}: one step of Sec. III (K = {a.K}, M = {a.M}, tolerance {100 * a.tol:.0f} cm, '
