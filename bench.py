@@ -2,7 +2,7 @@
 
     python bench.py collect    ms/sample, share of time in getCameraImage, 2-worker speed-up
     python bench.py train      training samples/s, fp32 vs bf16, time outside the encoders
-    python bench.py kitting    Eq. 1 / Eq. 2 timings
+    python bench.py kitting    Eq. 1 / Eq. 2 / pose step timings
 
 Each subcommand takes its own flags (`python bench.py collect --help`).
 """

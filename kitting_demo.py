@@ -97,7 +97,9 @@ GOAL_MARGIN = 0.008              # metres: goal footprints keep this far from wa
 GOAL_TRIES = 500                 # position draws per goal layout before new objects are drawn
 DROP_TRIES = 5                   # parts-bin drops until every goal object stays in the bin
 TOP_FRACTION = 0.10              # Fig. 2: the top 10% of Eq. 1 scores are shown in red
-EPISODES = 40                    # default goal scenes per condition (each run once per protocol)
+# Note: 20 scenes by default keep `make reproduce`'s kitting stage at a few minutes on a 2-core
+# CPU with its 12 conditions (README, Kitting); the headline numbers take --episodes 100.
+EPISODES = 20                    # default goal scenes per condition (each run once per protocol)
 FAILURES = ('wrong object', 'right object, wrong place', 'wrong face', 'wrong yaw', 'success')
 
 
@@ -892,7 +894,7 @@ def main(argv=None):
                    stream=open(os.devnull, 'w') if a.quiet else None)
     results, t0 = {}, time.time()
     for name, sp, policy in conds:
-        single, multi, rows, t_cond = [], [], [], time.time()
+        single, multi, rows, t_cond, cpu_cond = [], [], [], time.time(), time.process_time()
         for e in episodes:
             rec, fig = run_episode(cell, policy, sp, tex_ids[sp], a, e, 'single')
             single.append(rec)
@@ -901,7 +903,8 @@ def main(argv=None):
             multi.append(run_episode(cell, policy, sp, tex_ids[sp], a, e, 'multi')[0])
             bar.update(1, cond=name)
         results[name] = dict(summary=summarise(single, multi, a.tol), single=single, multi=multi,
-                             seconds=round(time.time() - t_cond, 1))
+                             seconds=round(time.time() - t_cond, 1),
+                             cpu_seconds=round(time.process_time() - cpu_cond, 1))
         if rows:
             write_figure(os.path.join(a.out, f'fig2_{name}.png'), rows, s,
                          f'{name}: one step of Sec. III (K = {a.K}, M = {a.M}, tolerance {100 * a.tol:.0f} cm, '

@@ -255,7 +255,7 @@ def main(argv=None):
     print(f'Table 1:   {root}/results/table1.md, table1.csv, table1.tex, table1.png; '
           f'heatmaps_tex<T>_val_unseen.png, pca_tex<T>.png')
     if 'kitting' in times:
-        print(f'kitting:   {root}/results/kitting/  (kitting.json, kitting.md, fig2_*.png)')
+        print(f'kitting:   {root}/results/kitting/  (kitting.json, kitting.md, fig2_*.png, kitting_failures.png)')
 
 
 if __name__ == '__main__':
