@@ -344,7 +344,7 @@ def main(argv=None):
           f'offline_eval.json, heatmaps_<split>.png, pca.png); logs in {root}/logs/')
     print(f'Table 1:   {root}/results/table1.md, table1.csv, table1.tex, table1.png; '
           f'heatmaps_tex<T>_val_unseen.png, pca_tex<T>.png')
-    print(f'kitting:   {root}/results/kitting/  (kitting.json, kitting.md, fig2_*.png)')
+    print(f'kitting:   {root}/results/kitting/  (kitting.json, kitting.md, fig2_*.png, kitting_failures.png)')
     if args.table == 'both':
         print(f'as written: {root}/results/table1_as_written.md, .csv, .tex, .png (runs in {root}/runs_as_written/)')
 
