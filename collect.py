@@ -32,9 +32,10 @@ SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')
 SPLIT_CODES = {s: i + 1 for i, s in enumerate(SPLITS)}
 PRESETS = {
     # name: (train grasps, val grasps, bin image long edge px, wrist px, texture px)
-    # Note: 10 000 training grasps (the paper: 40 000): at the quick budget of ~6 500 grasps seen per run more
-    # data does not help (README, learning_curve.png), and 20 000 would add ~4 min of collection.
-    'quick': dict(train_grasps=10000, val_grasps=500, image_size=128, wrist_size=64, texture_size=128),
+    # Note: 5 000 training grasps at 256 px (the paper: 40 000 at 512 px): at the quick budget of ~5 300
+    # grasps seen per run more data does not help (README, learning_curve.png), and each 5 000 more
+    # cost ~3 min of collection at 256 px on the 2-core hosts.
+    'quick': dict(train_grasps=5000, val_grasps=500, image_size=256, wrist_size=64, texture_size=128),
     'paper': dict(train_grasps=40000, val_grasps=500, image_size=512, wrist_size=128, texture_size=256),
 }
 PLACE_TRIES = 3          # places of one object before its sample is discarded (hidden place point)
@@ -260,14 +261,14 @@ def build_parser():
                     help='training texture pool size N (N/5 per training class); used by train and '
                          'val_train, ignored by val_seen/val_unseen (default: 50)')
     ap.add_argument('--grasps', type=int, default=None,
-                    help='samples to collect (default: the preset\'s: quick 10000 train / 500 val, '
+                    help='samples to collect (default: the preset\'s: quick 5000 train / 500 val, '
                          'paper 40000 / 500)')
     ap.add_argument('--seed', type=int, default=0, help='dataset seed, 0 <= S < 1e6 (default: 0)')
     ap.add_argument('--workers', type=int, default=max(1, os.cpu_count() or 1),
                     help='worker processes; the output bytes do not depend on it (default: CPU count)')
     ap.add_argument('--shard-size', type=int, default=100, help='samples per shard file (default: 100)')
     ap.add_argument('--image-size', type=int, default=None,
-                    help='bin image long edge in px, 4:3 aspect (default: preset, quick 128, paper 512)')
+                    help='bin image long edge in px, 4:3 aspect (default: preset, quick 256, paper 512)')
     ap.add_argument('--wrist-size', type=int, default=None,
                     help='wrist image size in px, square (default: preset, quick 64, paper 128)')
     ap.add_argument('--preset', choices=sorted(PRESETS), default='quick',

@@ -854,7 +854,7 @@ def main(argv=None):
         net, ckpt = M.load_checkpoint(checkpoint_path(run))
         nets['' if len(a.run) == 1 else '-' + os.path.basename(os.path.normpath(run))] = (net, ckpt)
     first = next(iter(nets.values()), None)
-    mcfg = first[0].cfg if first else M.model_config('quick', image_size=(a.image_size or 128,) * 2)
+    mcfg = first[0].cfg if first else M.model_config('quick', image_size=(a.image_size or M.ModelConfig.image_size[0],) * 2)
     if first:
         given = {'--image-size': (a.image_size, mcfg.image_size[0]), '--wrist-size': (a.wrist_size, mcfg.wrist_size[0])}
         bad = [f'{flag} {g} but the checkpoint is built for {c}' for flag, (g, c) in given.items() if g and g != c]

@@ -34,15 +34,16 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 @dataclass
 class ModelConfig:
     """One encoder architecture (Phi_B and Phi_W share it) and the image sizes it was built for."""
-    image_size: tuple = (128, 96)   # (W, H) of bin images, image px
+    image_size: tuple = (256, 192)  # (W, H) of bin images, image px
     wrist_size: tuple = (64, 64)    # (w, h) of wrist images, image px
     stem: int = 32                  # stem channels
     stem_pool: bool = False         # ResNet stem (7x7/2 conv + 3x3/2 max-pool) instead of one 3x3/2 conv
+    stem_stride: int = 4            # stride of the stem conv without the pool: 2 (a 3x3 conv) or 4 (a 4x4 patchify conv)
     widths: tuple = (64, 128)       # channels of each trunk stage
     blocks: tuple = (1, 1)          # basic blocks per stage
     strides: tuple = (2, 2)         # stride of each stage's first block
-    out_stride: int = 4             # s: image px per embedding cell (paper: 8)
-    D: int = 64                     # Note: embedding size, not given by the paper; 64 as in the prototype
+    out_stride: int = 8             # s: image px per embedding cell (the paper's 8)
+    D: int = 64                     # Note: embedding size, not given by the paper (README, Deviations)
 
     def __post_init__(self):  # JSON / checkpoints give lists back
         for f in ('image_size', 'wrist_size', 'widths', 'blocks', 'strides'):
@@ -51,7 +52,7 @@ class ModelConfig:
     @property
     def stage_strides(self):
         """Cumulative stride (image px per cell) at the output of each stage."""
-        s, out = (4 if self.stem_pool else 2), []
+        s, out = (4 if self.stem_pool else self.stem_stride), []
         for st in self.strides:
             s *= st
             out.append(s)
@@ -59,11 +60,14 @@ class ModelConfig:
 
 
 def model_config(preset='quick', **overrides):
-    """Named configs: 'quick' (laptop, 128x96 bins), 'paper' (512x384 bins), 'tiny' (tests)."""
+    """Named configs: 'quick' (laptop, 256x192 bins), 'paper' (512x384 bins), 'tiny' (tests), and the
+    alternatives the quick preset was chosen against (README, "Sizing the quick preset")."""
+    small = dict(image_size=(128, 96), stem_stride=2, out_stride=4)     # the 128 px alternatives
     presets = {
-        # Slim ResNet: 3x3/2 stem, stages at stride 4 and 8, one top-down level back to 4.
-        # Note: the paper uses stride 8; at 128 px that is a 16x12 map, too coarse for
-        # small objects, so the laptop preset decodes back to stride 4 (32x24 cells).
+        # Slim ResNet at the paper's stride 8: a 4x4/4 patchify stem, stages at strides 8 and 16,
+        # one top-down level back to 8 (a 32x24 map of a 256x192 image).
+        # Note: not the paper's stem (7x7/2 + max-pool): at the same cost per step as a 128 px
+        # model, the patchify stem lets the laptop preset see 256 px images (measured, README).
         'quick': dict(),
         # Note: "ResNet35" is not a standard depth. We take ResNet-34 (basic blocks
         # [3, 4, 6, 3], 7x7 stem + max-pool, 33 conv layers) with a top-down decoder
@@ -71,12 +75,14 @@ def model_config(preset='quick', **overrides):
         'paper': dict(image_size=(512, 384), wrist_size=(128, 128), stem=64, stem_pool=True,
                       widths=(64, 128, 256, 512), blocks=(3, 4, 6, 3), strides=(1, 2, 2, 2),
                       out_stride=8, D=64),
-        'slim': dict(stem=16, widths=(32, 64)),
-        'mid': dict(stem=24, widths=(48, 96)),
-        'quick256': dict(image_size=(256, 192), widths=(64, 128, 128), blocks=(1, 1, 1), strides=(2, 2, 2),
-                         out_stride=8),
-        'tiny': dict(image_size=(32, 24), wrist_size=(16, 16), stem=8, widths=(8, 16),
+        'tiny': dict(image_size=(32, 24), wrist_size=(16, 16), stem=8, widths=(8, 16), stem_stride=2,
                      blocks=(1, 1), strides=(2, 2), out_stride=4, D=8),
+        # the alternatives: 128 px with a 3x3/2 stem at stride 4 (32x24 cells), the same slimmer,
+        # and 256 px with the ResNet stem or with a 3x3/2 stem and a third stage
+        'quick128': small,
+        'slim128': dict(small, stem=16, widths=(32, 64)),
+        'quick256_pool': dict(stem_pool=True),
+        'quick256_deep': dict(stem_stride=2, widths=(64, 128, 128), blocks=(1, 1, 1), strides=(2, 2, 2)),
     }
     if preset not in presets:
         raise ValueError(f'unknown model preset {preset!r}; choose from {sorted(presets)}')
@@ -157,7 +163,8 @@ class Encoder(nn.Module):
             self.stem = nn.Sequential(nn.Conv2d(3, cfg.stem, 7, 2, 3, bias=False), nn.BatchNorm2d(cfg.stem),
                                       nn.ReLU(inplace=True), nn.MaxPool2d(3, 2, 1))
         else:
-            self.stem = nn.Sequential(nn.Conv2d(3, cfg.stem, 3, 2, 1, bias=False), nn.BatchNorm2d(cfg.stem),
+            k, st = (3, 1) if cfg.stem_stride == 2 else (cfg.stem_stride, 0)     # 3x3/2 pad 1, or k x k/k pad 0
+            self.stem = nn.Sequential(nn.Conv2d(3, cfg.stem, k, cfg.stem_stride, st, bias=False), nn.BatchNorm2d(cfg.stem),
                                       nn.ReLU(inplace=True))
         stages, c = [], cfg.stem
         for width, n, stride in zip(cfg.widths, cfg.blocks, cfg.strides):

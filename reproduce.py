@@ -74,7 +74,7 @@ def stage_collect(args, root):
                       '--image-size', str(px), '--wrist-size', str(wpx),
                       '--preset', 'paper' if args.preset == 'paper' else 'quick'])
     sheet = os.path.join(root, 'results', 'textures.png')
-    if not os.path.exists(sheet):       # the paper's texture figure (Fig. 3 of the issue tracker)
+    if not os.path.exists(sheet):       # the paper's texture figure (Fig. 4 of its source)
         textures.write_sheet(sheet)
 
 
@@ -286,7 +286,7 @@ def main(argv=None):
     ap.add_argument('--full-seeds', type=int, default=None,
                     help='seeds of the full method\'s rows, at least --seeds (default: smoke 2, quick 2, paper 2)')
     ap.add_argument('--steps', type=int, default=None,
-                    help='training steps per run (default: smoke 8; quick and paper: train.py\'s preset, 270 and 20000)')
+                    help='training steps per run (default: smoke 8; quick and paper: train.py\'s preset, 220 and 20000)')
     ap.add_argument('--jobs', type=int, default=None,
                     help='training / evaluation processes at a time; with GPUs each job gets its own '
                          '(CUDA_VISIBLE_DEVICES), round-robin when there are more jobs than GPUs (default: '
@@ -295,7 +295,7 @@ def main(argv=None):
                     help='GPU ids to spread the jobs over, none for CPU only (default: every visible GPU: '
                          'CUDA_VISIBLE_DEVICES, else all that torch sees)')
     ap.add_argument('--train-grasps', type=int, default=None,
-                    help='grasps of each training set (default: smoke 200, quick 10000, paper 40000)')
+                    help='grasps of each training set (default: smoke 200, quick 5000, paper 40000)')
     ap.add_argument('--val-grasps', type=int, default=None,
                     help='grasps of each validation set (default: smoke 60, quick 500, paper 500)')
     ap.add_argument('--batch-size', type=int, default=None,

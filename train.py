@@ -31,8 +31,8 @@ RESUME_FREE = ('steps', 'resume', 'log_every', 'ckpt_every', 'threads', 'workers
 
 # Per-preset defaults of the flags marked (preset) below: quick = laptop, paper = Sec. IV at 512 px.
 PRESETS = {
-    # Note: the quick budget (<= 60 min of make reproduce on a 2-core AMD host) buys 270 steps a run.
-    'quick': dict(model='quick', steps=270, batch_size=24, lr=3e-3, jitter=0.0),
+    # Note: the quick budget (<= 60 min of make reproduce on a 2-core AMD host) buys 220 steps a run.
+    'quick': dict(model='quick', steps=220, batch_size=24, lr=3e-3, jitter=0.0),
     # Note: the paper gives neither steps, batch size nor learning rate.
     'paper': dict(model='paper', steps=20000, batch_size=32, lr=1e-4, jitter=0.0),
     'smoke': dict(model='tiny', steps=60, batch_size=8, lr=3e-3, jitter=0.0),
@@ -123,7 +123,7 @@ def build_parser():
     choices = {'preset': sorted(PRESETS), 'negatives': ['full', 'gamma', 'both'], 'reg': ['sum', 'mean'],
                'schedule': ['cosine', 'constant'], 'data_device': ['auto', 'host', 'device'],
                'precision': ['auto', 'bf16', 'fp32'], 'anchor': ['map', 'query'],
-               'model': ['quick', 'slim', 'mid', 'quick256', 'paper', 'tiny']}
+               'model': ['quick', 'paper', 'tiny', 'quick128', 'slim128', 'quick256_pool', 'quick256_deep']}
     for f in dataclasses.fields(TrainConfig):
         flag, h = '--' + f.name.replace('_', '-'), f.metadata['help']
         if f.name in PRESETS['quick']:
