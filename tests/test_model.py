@@ -184,11 +184,11 @@ def test_paper_config_is_resnet34_stride8():
 
 def test_check_fits():
     cfg = M.model_config('quick')
-    M.check_fits(cfg, (128, 96), (64, 64))
+    M.check_fits(cfg, (256, 192), (64, 64))
     with pytest.raises(ValueError, match='built for'):
-        M.check_fits(cfg, (256, 192), (64, 64))
+        M.check_fits(cfg, (128, 96), (64, 64))
     with pytest.raises(ValueError, match='divisible'):
-        M.check_fits(M.model_config('quick', image_size=(130, 96)), (130, 96), (64, 64))
+        M.check_fits(M.model_config('quick', image_size=(260, 192)), (260, 192), (64, 64))
 
 
 def test_load_checkpoint_weights_only(tmp_path):

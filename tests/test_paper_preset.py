@@ -86,7 +86,7 @@ def test_paper_preset_end_to_end(paper_root):
 
 @pytest.fixture(scope='module')
 def quick_root(tmp_path_factory):
-    """Quick-size data (128 x 96 bins, 64 px wrist) for every split, and a quick run trained on it."""
+    """Quick-size data (256 x 192 bins, 64 px wrist) for every split, and a quick run trained on it."""
     root = tmp_path_factory.mktemp('quick')
     for split in collect.SPLITS:
         collect.main(['--out', str(root / split), '--split', split, '--textures', '10', '--grasps', '2',
@@ -105,9 +105,9 @@ def test_paper_checkpoint_refused_on_quick_data(paper_root, quick_root):
     run = root / 'runs' / table1.run_name(10, table1.FULL_METHOD, 0)
     with pytest.raises(SystemExit, match=r'paper preset\) cannot be evaluated on .*built for \(512, 384\)'):
         offline_eval.main(['--run', str(run), '--no-figures'] + split_flags(quick_root))
-    with pytest.raises(SystemExit, match=r'paper preset\) does not fit: --image-size 128 but the checkpoint is '
+    with pytest.raises(SystemExit, match=r'paper preset\) does not fit: --image-size 256 but the checkpoint is '
                                          r'built for 512; --wrist-size 64 .* built for 128'):
-        kitting_demo.main(['--run', str(run), '--out', str(quick_root / 'kit'), '--image-size', '128',
+        kitting_demo.main(['--run', str(run), '--out', str(quick_root / 'kit'), '--image-size', '256',
                            '--wrist-size', '64', '--episodes', '1'])
     # --resume of a paper run with the quick pipeline's flags names what differs
     with pytest.raises(SystemExit, match=r"different config.*preset: saved 'paper' != given 'quick'"):
@@ -121,7 +121,7 @@ def test_resume_refused_when_the_data_changed_size(paper_root, quick_root, tmp_p
     root, _ = paper_root
     paper_run = root / 'runs' / table1.run_name(10, table1.FULL_METHOD, 0)
     for src_run, other_data, preset, built in ((paper_run, quick_root / 'train', 'paper', r'\(512, 384\)'),
-                                              (quick_root / 'run', root / 'data' / 'train10', 'quick', r'\(128, 96\)')):
+                                              (quick_root / 'run', root / 'data' / 'train10', 'quick', r'\(256, 192\)')):
         run = tmp_path / f'{preset}_run'
         shutil.copytree(src_run, run)
         cfg = json.load(open(run / 'config.json'))['config']
@@ -145,10 +145,10 @@ def test_quick_checkpoint_refused_on_paper_data(paper_root, quick_root):
     paper = {s: root / 'data' / n for s, n in (('train', 'train10'), ('val_train', 'val_train10'),
                                                ('val_seen', 'val_seen'), ('val_unseen', 'val_unseen'))}
     flags = sum((['--' + s.replace('_', '-'), str(p)] for s, p in paper.items()), [])
-    with pytest.raises(SystemExit, match=r'quick preset\) cannot be evaluated on .*built for \(128, 96\)'):
+    with pytest.raises(SystemExit, match=r'quick preset\) cannot be evaluated on .*built for \(256, 192\)'):
         offline_eval.main(['--run', str(run), '--no-figures'] + flags)
     with pytest.raises(SystemExit, match=r'quick preset\) does not fit: --image-size 512 but the checkpoint is '
-                                         r'built for 128'):
+                                         r'built for 256'):
         kitting_demo.main(['--run', str(run), '--out', str(quick_root / 'kit'), '--image-size', '512',
                            '--episodes', '1'])
 
