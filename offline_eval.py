@@ -138,6 +138,18 @@ def box_mean(rgb, p, px):
     return ((at(Y + p, X + p) - at(Y, X + p) - at(Y + p, X) + at(Y, X)) / (255 * p * p)).float()
 
 
+def cell_box_mean(rgb, p, stride):
+    """box_mean(rgb, p, cell_centres(..)) of every cell: (N, h*w, 3). For p <= stride the boxes never
+    cross the border and one average pool at the cell stride gives them; else the integral image."""
+    H, W = rgb.shape[1:3]
+    if p > stride:
+        return box_mean(rgb, p, cell_centres((H, W), stride))
+    off = stride // 2 - p // 2                                  # box of cell c: px [c*s + off, c*s + off + p)
+    x = torch.as_tensor(rgb).permute(0, 3, 1, 2)[:, :, off:, off:].float().div(255)   # (N, 3, H - off, W - off)
+    m = F.avg_pool2d(x, p, stride=stride)[:, :, :H // stride, :W // stride]         # (N, 3, h, w)
+    return m.flatten(2).transpose(1, 2)                         # (N, h*w, 3), row-major as cell_centres
+
+
 def colour_match_px(samples, stride, wrist_patch, bin_patch, _cache=None):
     """Training-free floor: the cell whose mean colour is nearest (L2 in RGB) to the wrist's -> px (N, 2) each.
 
@@ -158,7 +170,7 @@ def colour_match_px(samples, stride, wrist_patch, bin_patch, _cache=None):
     for name in ('grasp', 'place'):
         rgb = samples[f'{name}_rgb']
         px = cell_centres(rgb.shape[1:3], stride)                                     # (h*w, 2)
-        cc = cached((name, bin_patch), lambda: box_mean(rgb, bin_patch, px))          # (N, h*w, 3)
+        cc = cached((name, bin_patch), lambda: cell_box_mean(rgb, bin_patch, stride))  # (N, h*w, 3)
         best = ((cc - cw) ** 2).sum(-1).argmin(1)                                     # (N,)
         out.append(torch.as_tensor(px)[best])
     return out

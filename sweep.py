@@ -1,6 +1,7 @@
 """Learning curves of the full method: offline accuracy against grasps seen, one line per training-set size.
 
-    python sweep.py --data runs/sweep/data --out runs/sweep --sizes 5000 10000 20000 --steps 1200
+    python sweep.py --data runs/sweep/data --out runs/sweep --sizes 5000 10000 20000 --steps 1200 \
+        [--train-args "--model quick128"]
 
 DATA holds train50 (at least max(--sizes) samples; the first N samples of a
 dataset are exactly the N-sample dataset of the same seed, since shard k depends
@@ -102,7 +103,8 @@ def main(argv=None):
     for p in procs:
         p.wait()
     curves = {n: curve(r) for n, r in runs.items()}
-    floors, patch = colour_floors(a.data, 4)
+    stride = json.load(open(os.path.join(runs[a.sizes[0]], 'config.json')))['model_config']['out_stride']
+    floors, patch = colour_floors(a.data, stride)
     write_json(os.path.join(a.out, 'learning_curve.json'),
                {'curves': {str(n): c for n, c in curves.items()}, 'colour_match': floors, 'colour_patch': patch})
     plot(curves, floors, patch, os.path.join(a.out, 'learning_curve.png'))

@@ -199,3 +199,13 @@ def test_box_mean_is_the_mean_of_the_box():
     # at the border the box is clipped by replicating the edge
     pad = np.pad(rgb, ((0, 0), (2, 1), (2, 1), (0, 0)), mode='edge')
     assert got[:, 1] == pytest.approx(pad[:, 0:4, 0:4].reshape(2, -1, 3).mean(1) / 255, abs=1e-6)
+
+
+@pytest.mark.parametrize('p, stride', [(1, 4), (4, 4), (2, 4), (8, 4), (1, 8), (4, 8), (8, 8), (16, 8)])
+def test_cell_box_mean_equals_box_mean_at_cell_centres(p, stride):
+    rng = np.random.default_rng(p + stride)
+    rgb = rng.integers(0, 256, (3, 24, 32, 3)).astype(np.uint8)
+    want = E.box_mean(rgb, p, E.cell_centres((24, 32), stride)).numpy()
+    got = E.cell_box_mean(rgb, p, stride).numpy()
+    assert got.shape == (3, (24 // stride) * (32 // stride), 3)
+    assert got == pytest.approx(want, abs=1e-6)
