@@ -151,7 +151,7 @@ def ckpt_step(run_dir):
     if not os.path.exists(path):
         return None
     import torch
-    return int(torch.load(path, map_location='cpu', weights_only=True)['step'])
+    return int(torch.load(path, map_location='cpu', weights_only=True, mmap=True)['step'])   # mmap: reads only 'step'
 
 
 def planned_runs(preset, seeds=None, full_seeds=None):

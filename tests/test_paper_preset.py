@@ -25,7 +25,7 @@ import train  # noqa: E402
 # budget; 2 samples keep the paper's batch structure (B samples, each 2 bin images + 1 wrist
 # image, the four L_con terms and L_reg over the batch) and the BatchNorm statistics over a batch.
 TINY = ['--train-grasps', '2', '--val-grasps', '2', '--steps', '1', '--batch-size', '2', '--episodes', '1']
-LIMIT_S = 900   # generous: the run itself measured ~2-3 min on an idle 2-core host (README)
+LIMIT_S = 1800  # a safety net, not a budget: on a 2-core host shared with other jobs a niced run took > 15 min
 
 
 @pytest.fixture(scope='module')
@@ -57,6 +57,8 @@ def test_paper_preset_end_to_end(paper_root):
         assert m['stem_pool'] and m['stem'] == 64
         assert (c['preset'], c['model'], c['lr'], c['steps'], c['batch_size']) == ('paper', 'paper', 1e-4, 1, 2)
         assert c['negatives'] == table1.negatives_flag(v) and c['grasp_place'] == table1.VARIANTS[v][2]
+        log = (root / 'logs' / (table1.run_name(T, v, seed) + '.train.log')).read_text()
+        assert 'training set' in log and 'samples/s, waiting for data' in log, log
     # Table 1: 12 rows, every accuracy a percentage, the paper's numbers beside them
     res = root / 'results'
     rows = list(csv.DictReader(open(res / 'table1.csv')))
