@@ -125,7 +125,7 @@ def run_jobs(jobs, parallel, label, gpus=(), record=None):
             on = '' if gpu is None else f' on GPU {gpu}'
             print(f'   [{label} {done}/{len(jobs)}] {name} {"done" if ok else "FAILED"}{on} in {time.time() - ts:.0f} s '
                   f'(stage {(time.time() - t0) / 60:.1f} min)', flush=True)
-            if record:
+            if record and gpus:
                 rec = read_json(record) if os.path.exists(record) else {}
                 rec[f'{name}.{label}'] = {'stage': label, 'gpu': gpu, 'seconds': round(time.time() - ts, 1), 'ok': ok}
                 write_json(record, rec)

@@ -68,7 +68,7 @@ def test_paper_preset_end_to_end(paper_root):
         for s in table1.SPLITS:
             assert 0 <= float(r[f'{s}_mean']) <= 100 and 0 < float(r[f'{s}_chance']) < 50
     md = (res / 'table1.md').read_text()
-    assert sum(line.startswith(('| 10 | ', '| 50 | ')) for line in md.splitlines()) == 12
+    assert sum(line.startswith(('| 10 | ', '| 50 | ')) and 'chance' not in line for line in md.splitlines()) == 12
     assert '| 50 | ✓ | ✓ | ✓ | 2 |' in md
     # the figures
     for f in ('table1.png', 'textures.png', 'heatmaps_tex10_val_unseen.png', 'heatmaps_tex50_val_unseen.png',
