@@ -25,7 +25,9 @@ import train  # noqa: E402
 # budget; 2 samples keep the paper's batch structure (B samples, each 2 bin images + 1 wrist
 # image, the four L_con terms and L_reg over the batch) and the BatchNorm statistics over a batch.
 TINY = ['--train-grasps', '2', '--val-grasps', '2', '--steps', '1', '--batch-size', '2', '--episodes', '1']
-LIMIT_S = 1800  # a safety net, not a budget: on a 2-core host shared with other jobs a niced run took > 15 min
+# A safety net, not a budget: the run is ~340 CPU-s on the Intel Xeon, but niced on a 2-core host shared
+# with other jobs it got ~15 % of the CPU and was past 30 min.
+LIMIT_S = 3600
 
 
 @pytest.fixture(scope='module')
