@@ -226,14 +226,15 @@ REDO_CHECKPOINT = ('Pass a checkpoint written by train.py; if this is one from a
                    'delete it (or its run folder) and rerun the train.py command that made it.')
 
 
-def read_checkpoint(path, keys=('model', 'model_config'), map_location='cpu'):
+def read_checkpoint(path, keys=('model', 'model_config'), map_location='cpu', mmap=False):
     """The dict of a train.py checkpoint (weights_only: no arbitrary pickle). A missing, truncated
-    or foreign file, or one without `keys`, raises CheckpointError naming it and what to do."""
+    or foreign file, or one without `keys`, raises CheckpointError naming it and what to do.
+    mmap: map the file instead of reading it (for a look at 'step' of a 521 MB paper checkpoint)."""
     if not os.path.isfile(path):
         raise CheckpointError(f'{path}: missing. Pass a train.py run folder (holding ckpt.pt) or its '
                               f'checkpoint file.')
     try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        ckpt = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as e:      # torch raises several types for a truncated or foreign file
         raise CheckpointError(f'{path}: not a readable checkpoint ({type(e).__name__}): truncated or not '
                               f'written by train.py. {REDO_CHECKPOINT}') from None
