@@ -84,8 +84,8 @@ N_THETA = 36                     # yaw bins of the pose step (ravens' Transporte
 # Note: the pose step's template carries the mean wrist embedding over the held object's
 # cells at each of them (a footprint of the object's embedding), not each cell's own: the
 # encoders were trained on the suction cell of I_wrist only, and each cell's own embedding
-# found the yaw worse (README, Kitting: 28% against 81% of right-face places within 15 deg
-# at the oracle's position, 32 places on val unseen).
+# found the yaw worse (README, Kitting: with the oracle's grasp and position, `yawcheck` on 40
+# val unseen scenes, 83% against 33% of the right-face single steps within 15 deg).
 TEMPLATE = 'mean'
 # Note: a wrist cell belongs to the held object's template when at least half its pixels
 # see the object. The object's pixels come from the wrist depth buffer: the wrist
@@ -376,6 +376,7 @@ class EmbeddingPolicy:
             phi_wm = phi_wm[:, mask].mean(1)[:, None, None].expand_as(phi_wm).contiguous()
         rho = wrist_to_bin_scale(self.pose, float(I_wrist.depth[wrist_px[1], wrist_px[0]]),
                                  float(I_goal.depth[px2[1], px2[0]]))      # bin px per wrist px
+        # = bin cells per wrist cell: both maps have stride s.
         S, theta = M.place_pose_map(phi_wm, mask, u_w, phi_goal, phi_kit, rho, self.pose.n_theta)
         k, x, y = M.argmax_pose(S)                                        # (theta bin, x, y) cells
         px = tuple(int(v) for v in M.cell_to_px(torch.tensor([x, y]), self.s))
