@@ -927,7 +927,7 @@ def main(argv=None):
 
 def benchmark(argv):
     """`python bench.py kitting`: Eq. 1 (model.grasp_map) and Eq. 2 (model.place_map) on
-    64x64 maps with D = 64, median ms, against the 50 ms target; the pose step
+    64x64 maps with D = 64, median ms (wall and CPU), against the 50 ms target; the pose step
     (model.place_pose_map) at the quick preset's map sizes; and one full step's encoders."""
     ap = argparse.ArgumentParser(prog='bench.py kitting', description=benchmark.__doc__)
     ap.add_argument('--size', type=int, default=64, help='map height = width in cells (default: 64)')
@@ -941,13 +941,17 @@ def benchmark(argv):
     parts, kit, goal = (torch.randn(b.D, b.size, b.size, generator=g) for _ in range(3))
     phi_w = torch.randn(b.D, generator=g)
 
+    cpu = []                      # CPU ms of each timing, in order: the wall clock counts waits on a shared CPU
+
     def ms(f):
         f()
-        ts = []
+        ts, cs = [], []
         for _ in range(b.reps):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             f()
             ts.append(time.perf_counter() - t)
+            cs.append(time.process_time() - c)
+        cpu.append(1000 * float(np.median(cs)))
         return 1000 * float(np.median(ts))
 
     def grasp_map_addmm(chunk=256):
@@ -963,7 +967,7 @@ def benchmark(argv):
                     (f'Eq. 1 addmm, chunk 256 ({"equal" if same else "DIFFERS"})', grasp_map_addmm),
                     ('Eq. 2 model.place_map', lambda: M.place_map(phi_w, goal, kit))):
         t = ms(f)
-        print(f'  {name:34s} {t:8.2f} ms  {"<=" if t <= 50 else ">"} 50 ms target')
+        print(f'  {name:34s} {t:8.2f} ms  {"<=" if t <= 50 else ">"} 50 ms target (CPU {cpu[-1]:.2f} ms)')
     mcfg = M.model_config('quick')
     # The pose step at the quick preset's maps: the largest face (11 x 11 cm) as the template,
     # turned by 30 deg in the wrist image, at the scale of a 6 cm high top face.
@@ -982,14 +986,15 @@ def benchmark(argv):
     u_w = (w // 2 // s, h // 2 // s)
     t = ms(lambda: M.place_pose_map(phi_wm, mask, u_w, goal_q, kit_q, rho, N_THETA))
     print(f'  pose step model.place_pose_map ({W // s}x{H // s} place cells, {int(mask.sum())} template cells, '
-          f'{N_THETA} yaws, D = {mcfg.D}, scale {rho:.2f}): {t:.2f} ms  {"<=" if t <= 50 else ">"} 50 ms target')
+          f'{N_THETA} yaws, D = {mcfg.D}, scale {rho:.2f}): {t:.2f} ms  {"<=" if t <= 50 else ">"} 50 ms target '
+          f'(CPU {cpu[-1]:.2f} ms)')
     net = M.PixelEmbedder(mcfg).eval()
     eb, ew = encoder_embedders(net)
     (W, H), (w, h) = mcfg.image_size, mcfg.wrist_size
     bins = np.zeros((2, H, W, 3), np.uint8)
     wrist = np.zeros((1, h, w, 3), np.uint8)
     t = ms(lambda: (eb(bins), ew(wrist)))
-    print(f'  quick encoders, one step (Phi_B on 2 bins {W}x{H}, Phi_W on {w}x{h}): {t:.1f} ms')
+    print(f'  quick encoders, one step (Phi_B on 2 bins {W}x{H}, Phi_W on {w}x{h}): {t:.1f} ms (CPU {cpu[-1]:.1f} ms)')
 
 
 if __name__ == '__main__':
