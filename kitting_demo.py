@@ -211,15 +211,6 @@ def build_start(cell, rng, goal, pre_kitted, distractor_specs):
     return goal_of, tries
 
 
-def place_error(cell, oid, goal_obj):
-    """Distance (metres) in the floor plane between the object's centre and its goal centre;
-    inf when the object is gone or not in the place bin."""
-    if oid not in cell.objects or not cell.in_bin(oid, 'place'):
-        return float('inf')
-    pos, _ = cell.pose(oid)
-    return float(math.hypot(pos[0] - goal_obj.pos[0], pos[1] - goal_obj.pos[1]))
-
-
 def box_up_yaw(orn):
     """(up, yaw) of a box at orientation `orn`: up = the box axis (0, 1, 2) closest to world z
     (the two faces on it are congruent and carry the same texture, so they count as one

@@ -235,7 +235,8 @@ def test_goal_scene_parts_bin_and_prefilled_kit(cell):
         assert cell.specs[oid] == goal[gi].spec                                     # identical size and texture
         assert cell.in_bin(oid, 'place' if gi == 1 else 'grasp')
     kit_oid = next(o for o, gi in goal_of.items() if gi == 1)
-    assert KD.place_error(cell, kit_oid, goal[1]) < 0.002                          # pre-kitted at its goal pose
+    c = KD.object_pose_check(cell, kit_oid, goal[1], KD.PLACE_TOL)                  # pre-kitted at its goal pose
+    assert c['err_m'] < 0.002 and c['pose_ok'] and c['yaw_err'] < 0.01
     others = [o for o in cell.objects if o not in goal_of]
     assert sorted(cell.specs[o].texture for o in others) == [10, 11]
 
