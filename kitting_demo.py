@@ -680,7 +680,7 @@ def turned_wrist(rgb, yaw):
     the object then looks from above (both cameras: image x along world +x, y along -y)."""
     from PIL import Image
     return np.asarray(Image.fromarray(rgb).rotate(math.degrees(yaw), resample=Image.BILINEAR,
-                                                  fillcolor=(235, 235, 235)))
+                                                  fillcolor=(255, 255, 255)))    # the sky is white
 
 
 def write_figure(path, rows, stride, title):
