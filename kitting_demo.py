@@ -83,8 +83,8 @@ N_THETA = 36                     # yaw bins of the pose step (ravens' Transporte
 # Note: the pose step's template carries the mean wrist embedding over the held object's
 # cells at each of them (a footprint of the object's embedding), not each cell's own: the
 # encoders were trained on the suction cell of I_wrist only, and each cell's own embedding
-# found the yaw worse (README, Kitting: 28% against 81% of right-face places within 15 deg
-# at the oracle's position, 32 places on val unseen).
+# found the yaw worse (README, Kitting: with the oracle's grasp and position, `yawcheck` on 40
+# val unseen scenes, 83% against 33% of the right-face single steps within 15 deg).
 TEMPLATE = 'mean'
 # Note: a wrist cell belongs to the held object's template when at least half its pixels
 # see the object. The object's pixels come from the wrist depth buffer: the wrist
@@ -208,15 +208,6 @@ def build_start(cell, rng, goal, pre_kitted, distractor_specs):
             break
     goal_of = {o: g for o, g in goal_of.items() if o in cell.objects}
     return goal_of, tries
-
-
-def place_error(cell, oid, goal_obj):
-    """Distance (metres) in the floor plane between the object's centre and its goal centre;
-    inf when the object is gone or not in the place bin."""
-    if oid not in cell.objects or not cell.in_bin(oid, 'place'):
-        return float('inf')
-    pos, _ = cell.pose(oid)
-    return float(math.hypot(pos[0] - goal_obj.pos[0], pos[1] - goal_obj.pos[1]))
 
 
 def box_up_yaw(orn):
@@ -375,6 +366,7 @@ class EmbeddingPolicy:
             phi_wm = phi_wm[:, mask].mean(1)[:, None, None].expand_as(phi_wm).contiguous()
         rho = wrist_to_bin_scale(self.pose, float(I_wrist.depth[wrist_px[1], wrist_px[0]]),
                                  float(I_goal.depth[px2[1], px2[0]]))      # bin px per wrist px
+        # = bin cells per wrist cell: both maps have stride s.
         S, theta = M.place_pose_map(phi_wm, mask, u_w, phi_goal, phi_kit, rho, self.pose.n_theta)
         k, x, y = M.argmax_pose(S)                                        # (theta bin, x, y) cells
         px = tuple(int(v) for v in M.cell_to_px(torch.tensor([x, y]), self.s))
@@ -687,7 +679,7 @@ def turned_wrist(rgb, yaw):
     the object then looks from above (both cameras: image x along world +x, y along -y)."""
     from PIL import Image
     return np.asarray(Image.fromarray(rgb).rotate(math.degrees(yaw), resample=Image.BILINEAR,
-                                                  fillcolor=(235, 235, 235)))
+                                                  fillcolor=(255, 255, 255)))    # the sky is white
 
 
 def write_figure(path, rows, stride, title):
@@ -936,7 +928,7 @@ def main(argv=None):
 
 def benchmark(argv):
     """`python bench.py kitting`: Eq. 1 (model.grasp_map) and Eq. 2 (model.place_map) on
-    64x64 maps with D = 64, median ms, against the 50 ms target; the pose step
+    64x64 maps with D = 64, median ms (wall and CPU), against the 50 ms target; the pose step
     (model.place_pose_map) at the quick preset's map sizes; and one full step's encoders."""
     ap = argparse.ArgumentParser(prog='bench.py kitting', description=benchmark.__doc__)
     ap.add_argument('--size', type=int, default=64, help='map height = width in cells (default: 64)')
@@ -950,13 +942,17 @@ def benchmark(argv):
     parts, kit, goal = (torch.randn(b.D, b.size, b.size, generator=g) for _ in range(3))
     phi_w = torch.randn(b.D, generator=g)
 
+    cpu = []                      # CPU ms of each timing, in order: the wall clock counts waits on a shared CPU
+
     def ms(f):
         f()
-        ts = []
+        ts, cs = [], []
         for _ in range(b.reps):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             f()
             ts.append(time.perf_counter() - t)
+            cs.append(time.process_time() - c)
+        cpu.append(1000 * float(np.median(cs)))
         return 1000 * float(np.median(ts))
 
     def grasp_map_addmm(chunk=256):
@@ -972,7 +968,7 @@ def benchmark(argv):
                     (f'Eq. 1 addmm, chunk 256 ({"equal" if same else "DIFFERS"})', grasp_map_addmm),
                     ('Eq. 2 model.place_map', lambda: M.place_map(phi_w, goal, kit))):
         t = ms(f)
-        print(f'  {name:34s} {t:8.2f} ms  {"<=" if t <= 50 else ">"} 50 ms target')
+        print(f'  {name:34s} {t:8.2f} ms  {"<=" if t <= 50 else ">"} 50 ms target (CPU {cpu[-1]:.2f} ms)')
     mcfg = M.model_config('quick')
     # The pose step at the quick preset's maps: the largest face (11 x 11 cm) as the template,
     # turned by 30 deg in the wrist image, at the scale of a 6 cm high top face.
@@ -991,14 +987,15 @@ def benchmark(argv):
     u_w = (w // 2 // s, h // 2 // s)
     t = ms(lambda: M.place_pose_map(phi_wm, mask, u_w, goal_q, kit_q, rho, N_THETA))
     print(f'  pose step model.place_pose_map ({W // s}x{H // s} place cells, {int(mask.sum())} template cells, '
-          f'{N_THETA} yaws, D = {mcfg.D}, scale {rho:.2f}): {t:.2f} ms  {"<=" if t <= 50 else ">"} 50 ms target')
+          f'{N_THETA} yaws, D = {mcfg.D}, scale {rho:.2f}): {t:.2f} ms  {"<=" if t <= 50 else ">"} 50 ms target '
+          f'(CPU {cpu[-1]:.2f} ms)')
     net = M.PixelEmbedder(mcfg).eval()
     eb, ew = encoder_embedders(net)
     (W, H), (w, h) = mcfg.image_size, mcfg.wrist_size
     bins = np.zeros((2, H, W, 3), np.uint8)
     wrist = np.zeros((1, h, w, 3), np.uint8)
     t = ms(lambda: (eb(bins), ew(wrist)))
-    print(f'  quick encoders, one step (Phi_B on 2 bins {W}x{H}, Phi_W on {w}x{h}): {t:.1f} ms')
+    print(f'  quick encoders, one step (Phi_B on 2 bins {W}x{H}, Phi_W on {w}x{h}): {t:.1f} ms (CPU {cpu[-1]:.1f} ms)')
 
 
 if __name__ == '__main__':
