@@ -145,15 +145,19 @@ def flat_orientation(up_axis, yaw):
 
 
 def sample_goal_layout(rng, textures_K):
-    """K boxes with the given (distinct) textures, lying flat at non-overlapping positions
-    in the place bin: list of (spec, pos, orn) before settling. Only `rng` draws, and
+    """K boxes with the given (distinct) textures, lying flat on their largest face at
+    non-overlapping positions in the place bin: list of (spec, pos, orn) before settling. Only `rng` draws, and
     never the textures, so the layout does not depend on the texture pool."""
     cx, cy = sim.BIN_CENTRES['place']
     bx, by = sim.BIN_INNER[0] / 2, sim.BIN_INNER[1] / 2
     K = len(textures_K)
     while True:
         specs = [replace(sim.random_object_spec(rng, 1), texture=int(t)) for t in textures_K]
-        ups = rng.integers(3, size=K)
+        # Note: each goal box lies on its largest face (its shortest edge up), the pose a box
+        # dropped on a floor settles in and the one the parts-bin drops mostly leave; the tool
+        # holds the grasped face up, so a goal on a random face would fail the pose test for
+        # any method (measured: 58-65 % of right objects on another face, the oracle's too).
+        ups = [int(np.argmin(s.dims)) for s in specs]
         yaws = rng.uniform(0, 2 * math.pi, size=K)
         # Bounding circle of each footprint (the two edges that are not up).
         radii = [0.5 * math.hypot(*[d for a, d in enumerate(s.dims) if a != u]) for s, u in zip(specs, ups)]
