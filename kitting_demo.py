@@ -154,9 +154,10 @@ def sample_goal_layout(rng, textures_K):
     while True:
         specs = [replace(sim.random_object_spec(rng, 1), texture=int(t)) for t in textures_K]
         # Note: each goal box lies on its largest face (its shortest edge up), the pose a box
-        # dropped on a floor settles in and the one the parts-bin drops mostly leave; the tool
-        # holds the grasped face up, so a goal on a random face would fail the pose test for
-        # any method (measured: 58-65 % of right objects on another face, the oracle's too).
+        # dropped on a floor most often settles in. The tool holds the grasped face up, so with
+        # goals on a uniformly random face 58-65 % of the right objects landed on another face
+        # for every method, the oracle's included; with this layout the oracle's share is ~35 %
+        # (the boxes grasped on a side face in the parts bin; README, Kitting).
         ups = [int(np.argmin(s.dims)) for s in specs]
         yaws = rng.uniform(0, 2 * math.pi, size=K)
         # Bounding circle of each footprint (the two edges that are not up).

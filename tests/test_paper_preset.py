@@ -63,18 +63,20 @@ def test_paper_preset_end_to_end(paper_root):
         assert 'training set' in log and 'samples/s, waiting for data' in log, log
     # Table 1: 12 rows, every accuracy a percentage, the paper's numbers beside them
     res = root / 'results'
-    rows = list(csv.DictReader(open(res / 'table1.csv')))
+    rows = [r for r in csv.DictReader(open(res / 'table1.csv')) if r['variant'] in table1.VARIANTS]   # then floors
     assert [(int(r['textures']), r['variant']) for r in rows] == [(t, v) for t in (10, 50) for v in table1.VARIANTS]
     for r in rows:
         assert int(r['seeds']) == (2 if r['variant'] == table1.FULL_METHOD else 1)
         for s in table1.SPLITS:
             assert 0 <= float(r[f'{s}_mean']) <= 100 and 0 < float(r[f'{s}_chance']) < 50
     md = (res / 'table1.md').read_text()
-    assert sum(line.startswith(('| 10 | ', '| 50 | ')) and 'chance' not in line for line in md.splitlines()) == 12
+    assert sum(line.startswith(('| 10 | ', '| 50 | ')) and '✓' in line for line in md.splitlines()) == 12
+    assert 'random object' in md and 'colour match (' in md and 'untrained encoders (2 seeds)' in md
     assert '| 50 | ✓ | ✓ | ✓ | 2 |' in md
     # the figures
     for f in ('table1.png', 'textures.png', 'heatmaps_tex10_val_unseen.png', 'heatmaps_tex50_val_unseen.png',
-              'pca_tex10.png', 'pca_tex50.png', 'kitting/fig2_learned_val_seen.png', 'kitting/fig2_learned_val_unseen.png'):
+              'pca_tex10.png', 'pca_tex50.png', 'kitting/fig2_learned_yaw_val_seen.png', 'kitting/fig2_learned_eq2_val_unseen.png',
+              'kitting/kitting_failures.png'):
         assert (res / f).stat().st_size > 0, f
     # one kitting episode per condition, with the trained paper encoders
     k = json.load(open(res / 'kitting' / 'kitting.json'))
