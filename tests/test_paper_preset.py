@@ -59,7 +59,7 @@ def test_paper_preset_end_to_end(paper_root):
         assert m['stem_pool'] and m['stem'] == 64
         assert (c['preset'], c['model'], c['lr'], c['steps'], c['batch_size']) == ('paper', 'paper', 1e-4, 1, 2)
         assert c['negatives'] == table1.negatives_flag(v) and c['grasp_place'] == table1.VARIANTS[v][2]
-        log = (root / 'logs' / (table1.run_name(T, v, seed) + '.train.log')).read_text()
+        log = (root / 'logs' / 'runs' / (table1.run_name(T, v, seed) + '.train.log')).read_text()
         assert 'training set' in log and 'samples/s, waiting for data' in log, log
     # Table 1: 12 rows, every accuracy a percentage, the paper's numbers beside them
     res = root / 'results'
@@ -84,7 +84,7 @@ def test_paper_preset_end_to_end(paper_root):
     assert kc['episodes'] == 1 and kc['image_size'] == 512 and kc['wrist_size'] == 128
     assert kc['model_config']['blocks'] == [3, 4, 6, 3]
     assert kc['runs'] == {'learned': str(root / 'runs' / table1.run_name(50, table1.FULL_METHOD, 0) / 'ckpt.pt')}
-    for cond in ('learned_val_seen', 'learned_val_unseen', 'random_val_seen', 'oracle_val_seen'):
+    for cond in ('learned_yaw_val_seen', 'learned_eq2_val_unseen', 'random_val_seen', 'oracle_val_seen'):
         assert len(k['results'][cond]['single']) == 1 and len(k['results'][cond]['multi']) == 1, cond
     assert 'stage times:' in stdout
     assert (root / 'runs' / 'gpus.json').exists() == bool(reproduce.visible_gpus())   # recorded only with GPUs
