@@ -45,11 +45,12 @@ SIZES = {
 # figures: offline_eval.py's figures for 'seed0' of every row or only the 'full' method's seed 0,
 # with fig_samples samples per heatmap figure; episodes: kitting_demo.py --episodes (None: its default).
 # Budget of the quick preset: <= 60 min on the slower 2-core host (AMD EPYC, AVX2, fp32), in CPU
-# seconds there: a training step of the quick model (B = 24, 1 thread) ~1.30 CPU-s, a run's start-up,
-# data loading and checkpoints ~15 CPU-s, an offline evaluation (2000 samples + figures) ~40 CPU-s
-# (+ ~80 for the floors and untrained encoders of a full-method run), collection ~22 CPU-s per 1000
-# grasps. 14 runs x 270 steps: 14 x 366 CPU-s / 2 cores = 43 min of training; collection (22 000
-# grasps) ~4 min, evaluation ~7 min, kitting ~4 min: about 58 min in all (README, "Results").
+# seconds there: a training step of the 256 px quick model (B = 24, 1 thread) ~1.4 CPU-s (the 128 px
+# model's measured 1.30 x its measured cost ratio 1.03-1.08), a run's start-up, data loading and
+# checkpoints ~15 CPU-s, an offline evaluation (2000 samples + figures) ~40 CPU-s (more for the
+# floors and untrained encoders of a full-method run), collection ~60 CPU-s per 1000 grasps at
+# 256 px. 14 runs x 220 steps: 14 x 323 CPU-s / 2 cores = 38 min of training; collection (12 000
+# grasps, 2 workers) ~6.5 min, evaluation ~7 min, kitting ~5 min: about 57 min (README, "Results").
 # Note: two 1-thread processes instead of one 2-thread process: on 2 shared cores a 2-thread
 # step of the tiny model measured 25x slower than a 1-thread one (OpenMP threads waiting on
 # each other), and the runs are independent.
