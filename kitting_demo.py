@@ -66,8 +66,8 @@ LEARNED = ('learned_eq2', 'learned_yaw', 'yawcheck')       # need --run
 # Note: the paper gives no place tolerance (its kitting results are qualitative).
 # 3 cm between the object's final centre and its goal centre, in the floor plane:
 # under half the mean box edge (7.5 cm; edges are 4-11 cm), so a success covers
-# most of the goal footprint, yet ~2 embedding cells (1.4 cm/cell at 128 px,
-# stride 4) so that a place one cell off on the right object still counts. A
+# most of the goal footprint, yet ~2 embedding cells (1.25 cm/cell: 40 cm over 32 cells at
+# 256 px, stride 8) so that a place one cell off on the right object still counts. A
 # random place meets it ~3% of the time (pi 3^2 / (34 x 24) cm^2).
 PLACE_TOL = 0.03                 # metres
 # Note: pose success (ours; the paper scores no pose) also needs the yaw within 15 deg of

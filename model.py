@@ -59,34 +59,38 @@ class ModelConfig:
         return out
 
 
+_SMALL = dict(image_size=(128, 96), stem_stride=2, out_stride=4)      # the 128 px alternatives
+# Named model configs (overrides of ModelConfig's defaults): 'quick' (laptop, 256x192 bins), 'paper'
+# (512x384 bins), 'tiny' (tests), and the alternatives the quick preset was chosen against
+# (README, "Sizing the quick preset").
+MODEL_PRESETS = {
+    # Slim ResNet at the paper's stride 8: a 4x4/4 patchify stem, stages at strides 8 and 16,
+    # one top-down level back to 8 (a 32x24 map of a 256x192 image).
+    # Note: not the paper's stem (7x7/2 + max-pool): at the same cost per step as a 128 px
+    # model, the patchify stem lets the laptop preset see 256 px images (measured, README).
+    'quick': dict(),
+    # Note: "ResNet35" is not a standard depth. We take ResNet-34 (basic blocks
+    # [3, 4, 6, 3], 7x7 stem + max-pool, 33 conv layers) with a top-down decoder
+    # from stride 32 back to the paper's stride 8 (two 3x3 convs) and a 1x1 head.
+    'paper': dict(image_size=(512, 384), wrist_size=(128, 128), stem=64, stem_pool=True,
+                  widths=(64, 128, 256, 512), blocks=(3, 4, 6, 3), strides=(1, 2, 2, 2),
+                  out_stride=8, D=64),
+    'tiny': dict(image_size=(32, 24), wrist_size=(16, 16), stem=8, widths=(8, 16), stem_stride=2,
+                 blocks=(1, 1), strides=(2, 2), out_stride=4, D=8),
+    # the alternatives: 128 px with a 3x3/2 stem at stride 4 (32x24 cells), the same slimmer,
+    # and 256 px with the ResNet stem or with a 3x3/2 stem and a third stage
+    'quick128': _SMALL,
+    'slim128': dict(_SMALL, stem=16, widths=(32, 64)),
+    'quick256_pool': dict(stem_pool=True),
+    'quick256_deep': dict(stem_stride=2, widths=(64, 128, 128), blocks=(1, 1, 1), strides=(2, 2, 2)),
+}
+
+
 def model_config(preset='quick', **overrides):
-    """Named configs: 'quick' (laptop, 256x192 bins), 'paper' (512x384 bins), 'tiny' (tests), and the
-    alternatives the quick preset was chosen against (README, "Sizing the quick preset")."""
-    small = dict(image_size=(128, 96), stem_stride=2, out_stride=4)     # the 128 px alternatives
-    presets = {
-        # Slim ResNet at the paper's stride 8: a 4x4/4 patchify stem, stages at strides 8 and 16,
-        # one top-down level back to 8 (a 32x24 map of a 256x192 image).
-        # Note: not the paper's stem (7x7/2 + max-pool): at the same cost per step as a 128 px
-        # model, the patchify stem lets the laptop preset see 256 px images (measured, README).
-        'quick': dict(),
-        # Note: "ResNet35" is not a standard depth. We take ResNet-34 (basic blocks
-        # [3, 4, 6, 3], 7x7 stem + max-pool, 33 conv layers) with a top-down decoder
-        # from stride 32 back to the paper's stride 8 (two 3x3 convs) and a 1x1 head.
-        'paper': dict(image_size=(512, 384), wrist_size=(128, 128), stem=64, stem_pool=True,
-                      widths=(64, 128, 256, 512), blocks=(3, 4, 6, 3), strides=(1, 2, 2, 2),
-                      out_stride=8, D=64),
-        'tiny': dict(image_size=(32, 24), wrist_size=(16, 16), stem=8, widths=(8, 16), stem_stride=2,
-                     blocks=(1, 1), strides=(2, 2), out_stride=4, D=8),
-        # the alternatives: 128 px with a 3x3/2 stem at stride 4 (32x24 cells), the same slimmer,
-        # and 256 px with the ResNet stem or with a 3x3/2 stem and a third stage
-        'quick128': small,
-        'slim128': dict(small, stem=16, widths=(32, 64)),
-        'quick256_pool': dict(stem_pool=True),
-        'quick256_deep': dict(stem_stride=2, widths=(64, 128, 128), blocks=(1, 1, 1), strides=(2, 2, 2)),
-    }
-    if preset not in presets:
-        raise ValueError(f'unknown model preset {preset!r}; choose from {sorted(presets)}')
-    return ModelConfig(**{**presets[preset], **overrides})
+    """ModelConfig of a named preset (MODEL_PRESETS), with overrides."""
+    if preset not in MODEL_PRESETS:
+        raise ValueError(f'unknown model preset {preset!r}; choose from {sorted(MODEL_PRESETS)}')
+    return ModelConfig(**{**MODEL_PRESETS[preset], **overrides})
 
 
 def check_fits(cfg, image_size, wrist_size, data=None):

@@ -303,7 +303,7 @@ def main(argv=None):
                     help='samples per training step (default: train.py\'s preset: smoke 8, quick 24, paper 32)')
     ap.add_argument('--episodes', type=int, default=None,
                     help='kitting goal scenes per condition (default: smoke 1, quick and paper: '
-                         'kitting_demo.py\'s 40)')
+                         'kitting_demo.py\'s 20)')
     ap.add_argument('--table', choices=['ours', 'both'], default='ours',
                     help='ours: Table 1 with our loss reading (query anchor, averaged L_reg); both: also '
                          'table1_as_written.*, the 12 variants with the loss as the paper prints it '

@@ -123,7 +123,7 @@ def build_parser():
     choices = {'preset': sorted(PRESETS), 'negatives': ['full', 'gamma', 'both'], 'reg': ['sum', 'mean'],
                'schedule': ['cosine', 'constant'], 'data_device': ['auto', 'host', 'device'],
                'precision': ['auto', 'bf16', 'fp32'], 'anchor': ['map', 'query'],
-               'model': ['quick', 'paper', 'tiny', 'quick128', 'slim128', 'quick256_pool', 'quick256_deep']}
+               'model': list(M.MODEL_PRESETS)}
     for f in dataclasses.fields(TrainConfig):
         flag, h = '--' + f.name.replace('_', '-'), f.metadata['help']
         if f.name in PRESETS['quick']:
