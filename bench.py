@@ -4,16 +4,198 @@
     python bench.py train      training samples/s, fp32 vs bf16, time outside the encoders
     python bench.py kitting    Eq. 1 / Eq. 2 / pose step timings
 
-Each subcommand takes its own flags (`python bench.py collect --help`).
+Each subcommand takes its own flags (`python bench.py collect --help`). Timings depend on the
+host and its load: write the CPU model (`lscpu`) beside any number you keep.
 """
-import importlib
+import argparse
+import math
+import os
 import sys
+import time
 
-from util import run_main
+import numpy as np
+import torch
+import torch.nn.functional as F
 
-COMMANDS = {'collect': 'collect', 'train': 'train', 'kitting': 'kitting_demo'}
+from util import InputError, run_main
+
+
+def bench_collect(argv):
+    """`python bench.py collect`: ms per sample, share of time in getCameraImage,
+    and the speed-up of 2 workers over 1."""
+    import cProfile
+    import pstats
+    import tempfile
+
+    import collect
+    import sim
+    import textures
+    ap = argparse.ArgumentParser(prog='bench.py collect', description=bench_collect.__doc__)
+    ap.add_argument('--grasps', type=int, default=300, help='samples per timing (default: 300)')
+    ap.add_argument('--image-size', type=int, default=128, help='bin image px (default: 128)')
+    ap.add_argument('--wrist-size', type=int, default=64, help='wrist image px (default: 64)')
+    a = ap.parse_args(argv)
+    if a.grasps <= 0:
+        raise InputError(f'--grasps must be positive, got {a.grasps}')
+    base = ['--split', 'train', '--textures', '10', '--grasps', str(a.grasps), '--shard-size', '50',
+            '--image-size', str(a.image_size), '--wrist-size', str(a.wrist_size), '--seed', '7']
+    cfg = collect.resolve_config(collect.build_parser().parse_args(['--out', 'x'] + base))
+    # In-process profile of one shard: where does the time go?
+    images = [textures.load_texture(textures.TextureRef(*r), cfg.texture_size) for r in cfg.texture_pool]
+    cell = sim.Cell(images, cfg.image_size, cfg.wrist_size)
+    prof = cProfile.Profile()
+    t0, c0 = time.perf_counter(), time.process_time()
+    prof.enable()
+    collect.collect_shard(cell, cfg, 0, a.grasps)
+    prof.disable()
+    total, cpu = time.perf_counter() - t0, time.process_time() - c0
+    cell.close()
+    st = pstats.Stats(prof)
+    render = sum(v[3] for k, v in st.stats.items() if k[2] == 'getCameraImage' or 'getCameraImage' in k[2])
+    step = sum(v[3] for k, v in st.stats.items() if 'stepSimulation' in k[2])
+    print(f'collect, {a.image_size} px bins, {a.wrist_size} px wrist, 1 process:')
+    print(f'  {1000 * total / a.grasps:.1f} ms/sample ({1000 * cpu / a.grasps:.1f} ms of CPU time: the same on an '
+          f'idle machine, lower than the first on a loaded one); getCameraImage {render / total:.2f} of the time, '
+          f'stepSimulation {step / total:.2f}, other {1 - (render + step) / total:.2f}')
+    times = {}
+    for w in (1, 2):
+        with tempfile.TemporaryDirectory() as d:
+            c = collect.resolve_config(collect.build_parser().parse_args(['--out', d] + base))
+            times[w] = collect.collect(c, d, workers=w, quiet=True)
+    print(f'  end to end (incl. writing): 1 worker {1000 * times[1] / a.grasps:.1f} ms/sample, '
+          f'2 workers {1000 * times[2] / a.grasps:.1f} ms/sample: speed-up {times[1] / times[2]:.2f}x '
+          f'on {os.cpu_count()} cores')
+
+
+def bench_train(argv):
+    """`python bench.py train`: training samples/s of the laptop and paper models in fp32 and bf16
+    on this machine, and the fraction of a step spent outside the encoders (negatives + loss)."""
+    import model as M
+    import train
+    ap = argparse.ArgumentParser(prog='bench.py train', description=bench_train.__doc__)
+    ap.add_argument('--models', nargs='*', default=['quick', 'paper'], help='model presets (default: quick paper)')
+    ap.add_argument('--batch-size', type=int, default=None, help='samples per step (default: 16; 1 for paper)')
+    ap.add_argument('--steps', type=int, default=3, help='timed steps per setting, after 1 warm-up (default: 3)')
+    ap.add_argument('--negatives', default='both', choices=['full', 'gamma', 'both'], help='(default: both)')
+    ap.add_argument('--threads', type=int, default=0, help="torch threads (default: 0, torch's choice)")
+    a = ap.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
+    sync = torch.cuda.synchronize if dev.type == 'cuda' else (lambda: None)
+    print(f'torch {torch.__version__} on {dev.type}, {torch.get_num_threads()} threads, negatives={a.negatives}, '
+          f'fast bf16: {M.fast_bf16()}')
+    print(f'{"model":6s} {"bin + wrist px":>18s} {"prec":>5s} {"B":>3s} {"samples/s":>9s} {"outside enc":>11s}')
+    for name in a.models:
+        mcfg = M.model_config(name)
+        B = a.batch_size or (1 if name == 'paper' else 16)
+        (W, H), (w, h) = mcfg.image_size, mcfg.wrist_size
+        gen = torch.Generator().manual_seed(0)
+        img = lambda hh, ww: torch.randint(0, 256, (B, hh, ww, 3), dtype=torch.uint8, generator=gen)
+        batch = {'grasp_rgb': img(H, W), 'place_rgb': img(H, W), 'wrist_rgb': img(h, w),
+                 'grasp_px': torch.stack([torch.randint(0, W, (B,)), torch.randint(0, H, (B,))], 1),
+                 'place_px': torch.stack([torch.randint(0, W, (B,)), torch.randint(0, H, (B,))], 1),
+                 'wrist_px': torch.tensor([[w // 2, h // 2]] * B)}
+        rates = {}
+        for prec in ('fp32', 'bf16'):
+            cfg = train.TrainConfig(preset='quick', model=name, negatives=a.negatives, precision=prec).resolve()
+            torch.manual_seed(0)
+            model = M.PixelEmbedder(mcfg).to(dev, memory_format=torch.channels_last).train()
+            opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+            n = a.steps if M.fast_bf16() or prec == 'fp32' else 1   # emulated bf16: one timed step is enough
+            times = {}
+            for mode in ('full', 'encoders'):
+                ts = []
+                for i in range(n + 1):
+                    sync(); t = time.perf_counter()
+                    if mode == 'full':
+                        loss, _ = train.step_loss(model, batch, cfg, i, dev)
+                    else:   # the same forward/backward with a trivial loss: the encoders' time alone
+                        x = [M.to_input(batch[k].to(dev)) for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb')]
+                        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=prec == 'bf16'):
+                            outs = model(*x)
+                        loss = sum(o.float().mean() for o in outs)
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+                    sync(); ts.append(time.perf_counter() - t)
+                times[mode] = float(np.median(ts[1:]))
+            rates[prec] = B / times['full']
+            outside = max(0.0, 1 - times['encoders'] / times['full'])
+            print(f'{name:6s} {f"{W}x{H} + {w}x{h}":>18s} {prec:>5s} {B:3d} {rates[prec]:9.2f} {outside:11.1%}',
+                  flush=True)
+        print(f'{name:6s} bf16 / fp32 speed-up: {rates["bf16"] / rates["fp32"]:.2f}x'
+              + ('' if M.fast_bf16() else ' (no AMX/AVX512-BF16 on this CPU: bf16 is emulated; train.py uses fp32)'))
+
+
+def bench_kitting(argv):
+    """`python bench.py kitting`: Eq. 1 (model.grasp_map) and Eq. 2 (model.place_map) on
+    64x64 maps with D = 64, median ms (wall and CPU), against the 50 ms target; the pose step
+    (model.place_pose_map) at the quick preset's map sizes; and one full step's encoders."""
+    import kitting_demo as KD
+    import model as M
+    import sim
+    ap = argparse.ArgumentParser(prog='bench.py kitting', description=bench_kitting.__doc__)
+    ap.add_argument('--size', type=int, default=64, help='map height = width in cells (default: 64)')
+    ap.add_argument('--D', type=int, default=64, help='embedding size (default: 64)')
+    ap.add_argument('--reps', type=int, default=15, help='timed repetitions, after one warm-up (default: 15)')
+    ap.add_argument('--threads', type=int, default=0, help="torch threads (default: 0, torch's default)")
+    b = ap.parse_args(argv)
+    if b.threads:
+        torch.set_num_threads(b.threads)
+    g = torch.Generator().manual_seed(0)
+    parts, kit, goal = (torch.randn(b.D, b.size, b.size, generator=g) for _ in range(3))
+    phi_w = torch.randn(b.D, generator=g)
+
+    cpu = []                      # CPU ms of each timing, in order: the wall clock counts waits on a shared CPU
+
+    def ms(f):
+        f()
+        ts, cs = [], []
+        for _ in range(b.reps):
+            t, c = time.perf_counter(), time.process_time()
+            f()
+            ts.append(time.perf_counter() - t)
+            cs.append(time.process_time() - c)
+        cpu.append(1000 * float(np.median(cs)))
+        return 1000 * float(np.median(ts))
+
+    print(f'torch {torch.__version__}, {torch.get_num_threads()} threads; maps {b.size}x{b.size}, D = {b.D}')
+    for name, f in (('Eq. 1 model.grasp_map', lambda: M.grasp_map(parts, kit, goal)),
+                    ('Eq. 2 model.place_map', lambda: M.place_map(phi_w, goal, kit))):
+        t = ms(f)
+        print(f'  {name:34s} {t:8.2f} ms  {"<=" if t <= 50 else ">"} 50 ms target (CPU {cpu[-1]:.2f} ms)')
+    mcfg = M.model_config('quick')
+    # The pose step at the quick preset's maps: the largest face (11 x 11 cm) as the template,
+    # turned by 30 deg in the wrist image, at the scale of a 6 cm high top face.
+    (W, H), (w, h), s = mcfg.image_size, mcfg.wrist_size, mcfg.out_stride
+    cell = sim.Cell([np.zeros((8, 8, 3), np.uint8)], W, w)
+    d_wrist, d_bin = sim.WRIST_DIST, sim.CAM_HEIGHT - 0.06                # metres
+    rho = KD.wrist_to_bin_scale(KD.PoseStep(cell.cams['place'], cell.wrist_cam), d_wrist, d_bin)
+    cell.close()
+    half = 0.055 * cell.wrist_cam.px_per_m(d_wrist)                        # wrist px
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5 - np.array([h, w])[:, None, None] / 2
+    c30, s30 = math.cos(math.radians(30)), math.sin(math.radians(30))
+    obj = (np.abs(c30 * xx + s30 * yy) <= half) & (np.abs(-s30 * xx + c30 * yy) <= half)
+    mask = F.avg_pool2d(torch.from_numpy(obj).float()[None, None], s)[0, 0] >= KD.WRIST_COVER
+    phi_wm = torch.randn(mcfg.D, h // s, w // s, generator=g)
+    goal_q, kit_q = (torch.randn(mcfg.D, H // s, W // s, generator=g) for _ in range(2))
+    u_w = (w // 2 // s, h // 2 // s)
+    t = ms(lambda: M.place_pose_map(phi_wm, mask, u_w, goal_q, kit_q, rho, KD.N_THETA))
+    print(f'  pose step model.place_pose_map ({W // s}x{H // s} place cells, {int(mask.sum())} template cells, '
+          f'{KD.N_THETA} yaws, D = {mcfg.D}, scale {rho:.2f}): {t:.2f} ms  {"<=" if t <= 50 else ">"} 50 ms '
+          f'target (CPU {cpu[-1]:.2f} ms)')
+    net = M.PixelEmbedder(mcfg).eval()
+    eb, ew = KD.encoder_embedders(net)
+    bins = np.zeros((2, H, W, 3), np.uint8)
+    wrist = np.zeros((1, h, w, 3), np.uint8)
+    t = ms(lambda: (eb(bins), ew(wrist)))
+    print(f'  quick encoders, one step (Phi_B on 2 bins {W}x{H}, Phi_W on {w}x{h}): {t:.1f} ms (CPU {cpu[-1]:.1f} ms)')
+
+
+COMMANDS = {'collect': bench_collect, 'train': bench_train, 'kitting': bench_kitting}
 
 if __name__ == '__main__':
     if len(sys.argv) < 2 or sys.argv[1] not in COMMANDS:
         sys.exit(__doc__)
-    run_main(lambda: importlib.import_module(COMMANDS[sys.argv[1]]).benchmark(sys.argv[2:]))
+    run_main(lambda: COMMANDS[sys.argv[1]](sys.argv[2:]))

@@ -24,20 +24,13 @@ from dataclasses import dataclass
 import numpy as np
 
 import dataset
+import presets
 import sim
 import textures
-from util import InputError, Progress, atomic_writer, read_json, run_main, write_json
+from presets import SPLIT_CODES, SPLITS
+from util import InputError, Progress, pyplot, read_json, run_main, save_figure, write_json
 
-SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')
-SPLIT_CODES = {s: i + 1 for i, s in enumerate(SPLITS)}
-PRESETS = {
-    # name: (train grasps, val grasps, bin image long edge px, wrist px, texture px)
-    # Note: 5 000 training grasps at 256 px (the paper: 40 000 at 512 px): at the quick budget of ~5 300
-    # grasps seen per run more data does not help (README, learning_curve.png), and each 5 000 more
-    # cost ~3 min of collection at 256 px on the 2-core hosts.
-    'quick': dict(train_grasps=5000, val_grasps=500, image_size=256, wrist_size=64, texture_size=128),
-    'paper': dict(train_grasps=40000, val_grasps=500, image_size=512, wrist_size=128, texture_size=256),
-}
+PRESETS = {name: p['collect'] for name, p in presets.PRESETS.items()}    # sizes per preset
 PLACE_TRIES = 3          # places of one object before its sample is discarded (hidden place point)
 LANDING_CANDIDATES = 8   # random place points tried for a flat landing spot
 FLAT_TOL = 0.012         # metres: max height spread under the footprint for a "flat" landing
@@ -173,7 +166,7 @@ def resolve_config(args):
     grasps = args.grasps if args.grasps is not None else \
         preset['train_grasps' if args.split == 'train' else 'val_grasps']
     if grasps <= 0:
-        raise SystemExit(f'collect.py: --grasps must be positive, got {grasps}')
+        raise InputError(f'--grasps must be positive, got {grasps}')
     return Config(split=args.split, textures=n_textures if train_like else len(pool), grasps=grasps,
                   seed=args.seed, shard_size=args.shard_size,
                   image_size=args.image_size or preset['image_size'],
@@ -231,9 +224,7 @@ def collect(cfg, root, workers=1, quiet=False):
 
 def contact_sheet(ds, path, n=4):
     """A few samples: I_grasp with (x, y)_g, I_wrist with its centre, I_place with (x, y)_p."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     n = min(n, len(ds))
     fig, axes = plt.subplots(n, 3, figsize=(9, 2.4 * n), squeeze=False)
     for r in range(n):
@@ -248,8 +239,7 @@ def contact_sheet(ds, path, n=4):
             ax.set_title(f'{title}  ep {s["episode_seed"]} step {s["step"]}' if c == 0 else title, fontsize=7)
             ax.axis('off')
     fig.tight_layout()
-    atomic_writer(path, lambda tmp: fig.savefig(tmp, dpi=110, format='png'))
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def build_parser():
@@ -261,18 +251,22 @@ def build_parser():
                     help='training texture pool size N (N/5 per training class); used by train and '
                          'val_train, ignored by val_seen/val_unseen (default: 50)')
     ap.add_argument('--grasps', type=int, default=None,
-                    help='samples to collect (default: the preset\'s: quick 5000 train / 500 val, '
-                         'paper 40000 / 500)')
+                    help='samples to collect (default: the preset\'s; train: '
+                         f'{presets.per_preset("collect", "train_grasps")}; validation splits: '
+                         f'{presets.per_preset("collect", "val_grasps")})')
     ap.add_argument('--seed', type=int, default=0, help='dataset seed, 0 <= S < 1e6 (default: 0)')
     ap.add_argument('--workers', type=int, default=max(1, os.cpu_count() or 1),
                     help='worker processes; the output bytes do not depend on it (default: CPU count)')
     ap.add_argument('--shard-size', type=int, default=100, help='samples per shard file (default: 100)')
     ap.add_argument('--image-size', type=int, default=None,
-                    help='bin image long edge in px, 4:3 aspect (default: preset, quick 256, paper 512)')
+                    help=f'bin image long edge in px, 4:3 aspect (default: the preset\'s, '
+                         f'{presets.per_preset("collect", "image_size")})')
     ap.add_argument('--wrist-size', type=int, default=None,
-                    help='wrist image size in px, square (default: preset, quick 64, paper 128)')
+                    help=f'wrist image size in px, square (default: the preset\'s, '
+                         f'{presets.per_preset("collect", "wrist_size")})')
     ap.add_argument('--preset', choices=sorted(PRESETS), default='quick',
-                    help='quick: laptop sizes; paper: 40000 grasps, 512 px bins (default: quick)')
+                    help='sizes of presets.PRESETS: smoke (tests), quick (laptop) or paper (Sec. IV) '
+                         '(default: quick)')
     ap.add_argument('--quiet', action='store_true', help='no progress bar (default: off)')
     textures.add_texture_args(ap)
     return ap
@@ -290,48 +284,6 @@ def main(argv=None):
     print(f'{args.out}: {len(ds)} samples ({cfg.split}, {len(cfg.texture_pool)} textures) in {secs:.1f} s; '
           f'discarded: {st["rejected_hidden"]} hidden place points, {st["rejected_wrist"]} wrist misses; '
           f'{st["episodes"]} episodes')
-
-
-# ----------------------------------------------------------------------------- benchmark
-def benchmark(argv):
-    """`python bench.py collect`: ms per sample, share of time in getCameraImage,
-    and the speed-up of 2 workers over 1."""
-    import cProfile
-    import pstats
-    import tempfile
-    ap = argparse.ArgumentParser(prog='bench.py collect', description=benchmark.__doc__)
-    ap.add_argument('--grasps', type=int, default=300, help='samples per timing (default: 300)')
-    ap.add_argument('--image-size', type=int, default=128, help='bin image px (default: 128)')
-    ap.add_argument('--wrist-size', type=int, default=64, help='wrist image px (default: 64)')
-    a = ap.parse_args(argv)
-    base = ['--split', 'train', '--textures', '10', '--grasps', str(a.grasps), '--shard-size', '50',
-            '--image-size', str(a.image_size), '--wrist-size', str(a.wrist_size), '--seed', '7']
-    cfg = resolve_config(build_parser().parse_args(['--out', 'x'] + base))
-    # In-process profile of one shard: where does the time go?
-    images = [textures.load_texture(textures.TextureRef(*r), cfg.texture_size) for r in cfg.texture_pool]
-    cell = sim.Cell(images, cfg.image_size, cfg.wrist_size)
-    prof = cProfile.Profile()
-    t0, c0 = time.perf_counter(), time.process_time()
-    prof.enable()
-    collect_shard(cell, cfg, 0, a.grasps)
-    prof.disable()
-    total, cpu = time.perf_counter() - t0, time.process_time() - c0
-    cell.close()
-    st = pstats.Stats(prof)
-    render = sum(v[3] for k, v in st.stats.items() if k[2] == 'getCameraImage' or 'getCameraImage' in k[2])
-    step = sum(v[3] for k, v in st.stats.items() if 'stepSimulation' in k[2])
-    print(f'collect, {a.image_size} px bins, {a.wrist_size} px wrist, 1 process:')
-    print(f'  {1000 * total / a.grasps:.1f} ms/sample ({1000 * cpu / a.grasps:.1f} ms of CPU time: the same on an '
-          f'idle machine, lower than the first on a loaded one); getCameraImage {render / total:.2f} of the time, '
-          f'stepSimulation {step / total:.2f}, other {1 - (render + step) / total:.2f}')
-    times = {}
-    for w in (1, 2):
-        with tempfile.TemporaryDirectory() as d:
-            c = resolve_config(build_parser().parse_args(['--out', d] + base))
-            times[w] = collect(c, d, workers=w, quiet=True)
-    print(f'  end to end (incl. writing): 1 worker {1000 * times[1] / a.grasps:.1f} ms/sample, '
-          f'2 workers {1000 * times[2] / a.grasps:.1f} ms/sample: speed-up {times[1] / times[2]:.2f}x '
-          f'on {os.cpu_count()} cores')
 
 
 if __name__ == '__main__':

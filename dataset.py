@@ -23,7 +23,7 @@ import numpy as np
 from util import InputError, atomic_writer, read_json
 
 CONFIG_NAME = 'config.json'
-FORMAT_VERSION = 1
+FORMAT_VERSION = 1        # of SAMPLE_KEYS and the shard layout; a reader refuses any other
 
 # Per-sample arrays of a shard: name -> meaning. Pixels are int (x, y) = (column, row).
 SAMPLE_KEYS = {
@@ -115,6 +115,10 @@ class GraspDataset:
         if not isinstance(self.meta, dict) or not {'grasps', 'shard_size'} <= set(self.meta):
             raise DatasetError(f'{root}: not a dataset folder ({CONFIG_NAME} is not a collect.py config). '
                                f'Pass a folder made by collect.py.')
+        version = self.meta.get('format_version')
+        if version != FORMAT_VERSION:
+            raise DatasetError(f'{root}: dataset format version {version}, this code reads version '
+                               f'{FORMAT_VERSION}. Collect it again with this code\'s collect.py into a new folder.')
         self.sizes = shard_sizes(self.meta['grasps'], self.meta['shard_size'])
         missing = [shard_path(root, k) for k in range(len(self.sizes)) if not os.path.isfile(shard_path(root, k))]
         if missing:

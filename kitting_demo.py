@@ -42,14 +42,16 @@ import torch
 import torch.nn.functional as F
 
 import model as M
+import presets
 import sim
+from presets import SPLIT_CODES
 from sim import p     # pybullet, imported by sim without its stderr banner
 import textures
-from util import Progress, atomic_write_bytes, atomic_writer, read_json, run_main, write_json
+from util import Progress, atomic_write_bytes, pyplot, read_json, run_main, save_figure, write_json
 
 # ----------------------------------------------------------------------------- constants
 KIT_SEED_TAG = 5_0000_0005       # first word of every kitting seed: disjoint from collect.py's int seeds
-SPLIT_CODES = {'train': 1, 'val_seen': 3, 'val_unseen': 4}
+KIT_SPLITS = ('train', 'val_seen', 'val_unseen')   # texture pools a scene can draw from (val_train's is train's)
 PROTOCOL_CODES = {'single': 1, 'multi': 2}
 # Child words of an episode's layout seed: lights, the policies' own draws, the textures.
 LIGHT_WORD, POLICY_WORD, TEXTURE_WORD = 1, 2, 3
@@ -66,9 +68,10 @@ LEARNED = ('learned_eq2', 'learned_yaw', 'yawcheck')       # need --run
 # Note: the paper gives no place tolerance (its kitting results are qualitative).
 # 3 cm between the object's final centre and its goal centre, in the floor plane:
 # under half the mean box edge (7.5 cm; edges are 4-11 cm), so a success covers
-# most of the goal footprint, yet ~2 embedding cells (1.25 cm/cell: 40 cm over 32 cells at
-# 256 px, stride 8) so that a place one cell off on the right object still counts. A
-# random place meets it ~3% of the time (pi 3^2 / (34 x 24) cm^2).
+# most of the goal footprint, yet ~2 embedding cells (1.375 cm/cell: the camera's 44 cm over
+# 32 cells at 256 px, stride 8) so that a place one cell off on the right object still
+# counts. A uniformly random place on the 40 x 30 cm floor meets it ~2.4% of the time
+# (pi 3^2 / (40 x 30) cm^2).
 PLACE_TOL = 0.03                 # metres
 # Note: pose success (ours; the paper scores no pose) also needs the yaw within 15 deg of
 # the goal's, modulo the box's symmetry: 1.5 angle bins of the pose step (36 bins of
@@ -96,9 +99,7 @@ GOAL_MARGIN = 0.008              # metres: goal footprints keep this far from wa
 GOAL_TRIES = 500                 # position draws per goal layout before new objects are drawn
 DROP_TRIES = 5                   # parts-bin drops until every goal object stays in the bin
 TOP_FRACTION = 0.10              # Fig. 2: the top 10% of Eq. 1 scores are shown in red
-# Note: 20 scenes by default keep `make reproduce`'s kitting stage at a few minutes on a 2-core
-# CPU with its 12 conditions (README, Kitting); the headline numbers take --episodes 100.
-EPISODES = 20                    # default goal scenes per condition (each run once per protocol)
+EPISODES = presets.PRESETS['quick']['kitting']['episodes']   # goal scenes per condition (each run once per protocol)
 FAILURES = ('wrong object', 'right object, wrong place', 'wrong face', 'wrong yaw', 'success')
 
 
@@ -219,7 +220,7 @@ def box_up_yaw(orn):
     """(up, yaw) of a box at orientation `orn`: up = the box axis (0, 1, 2) closest to world z
     (the two faces on it are congruent and carry the same texture, so they count as one
     face); yaw = world angle (radians) of the lower-numbered other axis, projected on the floor."""
-    R = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)          # columns: box axes in world
+    R = sim.rotation_matrix(orn)          # columns: box axes in world
     up = int(np.argmax(np.abs(R[2])))
     a = min(i for i in range(3) if i != up)
     return up, math.atan2(R[1, a], R[0, a])
@@ -461,7 +462,7 @@ def oracle_place_px(priv, yaw):
     its goal centre (state)."""
     cell, held = priv.cell, priv.cell.turned(priv.held, yaw)
     g = priv.goal[priv.goal_of[held.oid]]
-    R = np.array(p.getMatrixFromQuaternion(held.orn)).reshape(3, 3)
+    R = sim.rotation_matrix(held.orn)
     target = np.array([g.pos[0], g.pos[1], 0.0]) + np.r_[(R @ held.local_point)[:2], 0.0]
     xy, _ = cell.cams['place'].project(target)
     return int(round(xy[0])), int(round(xy[1]))
@@ -690,9 +691,7 @@ def turned_wrist(rgb, yaw):
 def write_figure(path, rows, stride, title):
     """The paper's Fig. 2: place bin before, goal, grasp bin with Eq. 1, wrist cam turned by the
     chosen yaw, place bin after (the place px, and an arrow along the yaw from the x axis)."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     heads = ('place bin before', 'goal', 'grasp bin: top 10% Eq. 1, argmax', 'wrist cam, turned by the yaw',
              'place bin after')
     fig, axes = plt.subplots(len(rows), 5, figsize=(13, 2.3 * len(rows) + 0.4), squeeze=False,
@@ -726,16 +725,13 @@ def write_figure(path, rows, stride, title):
                               f"{'' if step['face_ok'] or step['place_err_m'] is None else ', face'})", fontsize=7)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    atomic_writer(path, lambda tmp: fig.savefig(tmp, dpi=110, format='png'))
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def write_failures(path, results):
     """kitting_failures.png: per condition, the single steps by their first failed test
     (failure_mode), as one stacked horizontal bar of shares."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     names = list(results)
     colours = ('#b2182b', '#ef8a62', '#fddbc7', '#67a9cf', '#1a9850')
     fig, ax = plt.subplots(figsize=(8, 0.45 * len(names) + 1.4))
@@ -751,8 +747,7 @@ def write_failures(path, results):
     ax.set_xlabel('% of single-step episodes')
     ax.legend(fontsize=7, ncol=3, loc='lower center', bbox_to_anchor=(0.5, 1.0), frameon=False)
     fig.tight_layout()
-    atomic_writer(path, lambda tmp: fig.savefig(tmp, dpi=110, format='png'))
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -765,7 +760,8 @@ def build_parser():
                          'architecture (default: none, only the baselines)')
     ap.add_argument('--out', required=True, help='output folder for kitting.json, kitting.md, fig2_*.png (required)')
     ap.add_argument('--episodes', type=int, default=EPISODES,
-                    help='goal scenes per condition; each is run once per protocol (default: 40)')
+                    help=f'goal scenes per condition; each is run once per protocol (default: {EPISODES}, '
+                         f'the quick preset\'s)')
     ap.add_argument('--first-episode', type=int, default=0,
                     help='index of the first episode; with --episodes 1 it replays one episode (default: 0)')
     ap.add_argument('--seed', type=int, default=0, help='scene seed (default: 0)')
@@ -778,9 +774,9 @@ def build_parser():
                     help='methods to run (see METHODS); learned_eq2, learned_yaw and yawcheck need --run; '
                          'oracle is an upper bound from privileged state (default: '
                          + ' '.join(DEFAULT_METHODS) + ', the learned ones only with --run)')
-    ap.add_argument('--splits', nargs='+', choices=sorted(SPLIT_CODES), default=['val_seen', 'val_unseen'],
+    ap.add_argument('--splits', nargs='+', choices=KIT_SPLITS, default=['val_seen', 'val_unseen'],
                     help='texture pools of the scenes; every split has the same layouts (default: val_seen val_unseen)')
-    ap.add_argument('--state-splits', nargs='+', choices=sorted(SPLIT_CODES), default=['val_seen'],
+    ap.add_argument('--state-splits', nargs='+', choices=KIT_SPLITS, default=['val_seen'],
                     help='splits on which random and oracle run: they do not look at the textures, and the '
                          'layouts are the same on every split (default: val_seen)')
     ap.add_argument('--n-theta', type=int, default=N_THETA,
@@ -791,11 +787,14 @@ def build_parser():
     ap.add_argument('--textures', type=int, default=50,
                     help='training pool size, used only for --splits train (default: 50)')
     ap.add_argument('--image-size', type=int, default=None,
-                    help='bin image long edge in px without --run (default: the checkpoint\'s, else 128)')
+                    help='bin image long edge in px without --run (default: the checkpoint\'s, else the quick '
+                         f'preset\'s {presets.PRESETS["quick"]["collect"]["image_size"]})')
     ap.add_argument('--wrist-size', type=int, default=None,
-                    help='wrist image px without --run (default: the checkpoint\'s, else 64)')
+                    help='wrist image px without --run (default: the checkpoint\'s, else the quick preset\'s '
+                         f'{presets.PRESETS["quick"]["collect"]["wrist_size"]})')
     ap.add_argument('--texture-size', type=int, default=None,
-                    help='texture px (default: the run\'s dataset config, else 128)')
+                    help='texture px (default: the run\'s dataset config, else the quick preset\'s '
+                         f'{presets.PRESETS["quick"]["collect"]["texture_size"]})')
     ap.add_argument('--fig-rows', type=int, default=4, help='Fig. 2 rows per condition (default: 4)')
     # Note: one torch thread by default: the embeddings (and so every argmax) do not depend on
     # the core count, and on a shared 2-core CPU one thread ran the encoders ~30x faster than two.
@@ -836,6 +835,65 @@ def make_policy(method, cell, nets, untrained, s, n_theta, template):
     return out
 
 
+def load_runs(a):
+    """The learned nets of --run, {condition suffix: (net, checkpoint)}, and the model config every
+    method's maps follow (the first run's; without --run the quick architecture). Sets a.image_size,
+    a.wrist_size and a.texture_size: the first checkpoint's, else the flags, else the quick preset's."""
+    nets = {}
+    for run in a.run:
+        net, ckpt = M.load_checkpoint(checkpoint_path(run))
+        nets['' if len(a.run) == 1 else '-' + os.path.basename(os.path.normpath(run))] = (net, ckpt)
+    if nets:
+        net, ckpt = next(iter(nets.values()))
+        given = {'--image-size': (a.image_size, net.cfg.image_size[0]), '--wrist-size': (a.wrist_size, net.cfg.wrist_size[0])}
+        bad = [f'{flag} {g} but the checkpoint is built for {c}' for flag, (g, c) in given.items() if g and g != c]
+        if bad:   # e.g. quick sizes with a paper-preset checkpoint
+            raise SystemExit(f'kitting_demo.py: {checkpoint_path(a.run[0])} ({ckpt["config"]["preset"]} '
+                             f'preset) does not fit: ' + '; '.join(bad) + '. Leave the sizes out to use the '
+                             f'checkpoint\'s.')
+        a.image_size, a.wrist_size = net.cfg.image_size[0], net.cfg.wrist_size[0]
+        a.texture_size = a.texture_size or run_texture_size(ckpt)
+    quick = presets.PRESETS['quick']['collect']
+    a.image_size, a.wrist_size = a.image_size or quick['image_size'], a.wrist_size or quick['wrist_size']
+    a.texture_size = a.texture_size or quick['texture_size']
+    bin_wh, wrist_wh = sim.bin_image_shape(a.image_size), (a.wrist_size, a.wrist_size)
+    for name, (net, ckpt) in nets.items():
+        try:
+            M.check_fits(net.cfg, bin_wh, wrist_wh)
+        except ValueError as e:   # runs of different presets in one call
+            raise SystemExit(f'kitting_demo.py: --run {name} ({ckpt["config"]["preset"]} preset) does not fit the '
+                             f'first run\'s sizes: {e}')
+    mcfg = next(iter(nets.values()))[0].cfg if nets else M.model_config('quick', image_size=bin_wh, wrist_size=wrist_wh)
+    return nets, mcfg
+
+
+def build_cell(a, splits):
+    """One Cell that holds the textures of every split in `splits`; each split draws from its own
+    range of texture indices. -> (cell, {split: texture ids}, the texture pool)."""
+    pool, tex_ids = [], {}
+    for sp in splits:
+        refs = textures.pool_from_args(a, sp, a.textures)
+        tex_ids[sp] = list(range(len(pool), len(pool) + len(refs)))
+        pool += refs
+    images = [textures.load_texture(r, a.texture_size, a.texture_dir) for r in pool]
+    return sim.Cell(images, a.image_size, a.wrist_size), tex_ids, pool
+
+
+def run_condition(cell, policy, split, tex_ids, a, bar):
+    """Every episode of one condition (a policy on a split's textures), each under both protocols.
+    -> (the condition's result: summary, every episode's record, times; Fig. 2 rows)."""
+    single, multi, rows, t0, cpu0 = [], [], [], time.time(), time.process_time()
+    for e in range(a.first_episode, a.first_episode + a.episodes):
+        rec, fig = run_episode(cell, policy, split, tex_ids, a, e, 'single')
+        single.append(rec)
+        if fig is not None and len(rows) < a.fig_rows:
+            rows.append((rec, fig))
+        multi.append(run_episode(cell, policy, split, tex_ids, a, e, 'multi')[0])
+        bar.update(1)
+    return dict(summary=summarise(single, multi, a.tol), single=single, multi=multi,
+                seconds=round(time.time() - t0, 1), cpu_seconds=round(time.process_time() - cpu0, 1)), rows
+
+
 def main(argv=None):
     a = build_parser().parse_args(argv)
     if a.threads:
@@ -846,72 +904,26 @@ def main(argv=None):
         raise SystemExit('kitting_demo.py: --methods ' + ' / '.join(LEARNED) + ' need --run RUN')
     if a.episodes < 1 or a.K < 1 or a.M < 0 or a.n_theta < 1:
         raise SystemExit('kitting_demo.py: need --episodes >= 1, --K >= 1, --M >= 0, --n-theta >= 1')
-    nets = {}
-    for run in a.run:
-        net, ckpt = M.load_checkpoint(checkpoint_path(run))
-        nets['' if len(a.run) == 1 else '-' + os.path.basename(os.path.normpath(run))] = (net, ckpt)
-    first = next(iter(nets.values()), None)
-    mcfg = first[0].cfg if first else M.model_config('quick', image_size=(a.image_size or M.ModelConfig.image_size[0],) * 2)
-    if first:
-        given = {'--image-size': (a.image_size, mcfg.image_size[0]), '--wrist-size': (a.wrist_size, mcfg.wrist_size[0])}
-        bad = [f'{flag} {g} but the checkpoint is built for {c}' for flag, (g, c) in given.items() if g and g != c]
-        if bad:   # e.g. quick sizes with a paper-preset checkpoint
-            raise SystemExit(f'kitting_demo.py: {checkpoint_path(a.run[0])} ({first[1]["config"]["preset"]} '
-                             f'preset) does not fit: ' + '; '.join(bad) + '. Leave the sizes out to use the '
-                             f'checkpoint\'s.')
-        a.image_size, a.wrist_size = mcfg.image_size[0], mcfg.wrist_size[0]
-        a.texture_size = a.texture_size or run_texture_size(first[1])
-    a.image_size, a.wrist_size = a.image_size or 128, a.wrist_size or 64
-    a.texture_size = a.texture_size or textures.TEXTURE_SIZE
-    bin_wh = sim.bin_image_shape(a.image_size)
-    for name, (net, ckpt) in nets.items():
-        try:
-            M.check_fits(net.cfg, bin_wh, (a.wrist_size, a.wrist_size))
-        except ValueError as e:   # runs of different presets in one call
-            raise SystemExit(f'kitting_demo.py: --run {name} ({ckpt["config"]["preset"]} preset) does not fit the '
-                             f'first run\'s sizes: {e}')
-    if not first:
-        mcfg = M.model_config('quick', image_size=bin_wh, wrist_size=(a.wrist_size, a.wrist_size))
+    nets, mcfg = load_runs(a)
     s = mcfg.out_stride
     splits_of = lambda m: a.state_splits if m in ('random', 'oracle') else a.splits
-
-    # One Cell holds the textures of every split; each split draws from its own index range.
-    splits = sorted({sp for m in a.methods for sp in splits_of(m)}, key=list(SPLIT_CODES).index)
-    pool, tex_ids = [], {}
-    for sp in splits:
-        refs = textures.pool_from_args(a, sp, a.textures)
-        tex_ids[sp] = list(range(len(pool), len(pool) + len(refs)))
-        pool += refs
-    images = [textures.load_texture(r, a.texture_size, a.texture_dir) for r in pool]
-    cell = sim.Cell(images, a.image_size, a.wrist_size)
-
+    cell, tex_ids, pool = build_cell(a, sorted({sp for m in a.methods for sp in splits_of(m)}, key=KIT_SPLITS.index))
     torch.manual_seed(a.seed)
     untrained = M.PixelEmbedder(mcfg)          # the same architecture as the first run, at init
     conds = [(f'{name}_{sp}', sp, policy) for m in a.methods
              for name, policy in make_policy(m, cell, nets, untrained, s, a.n_theta, a.template).items() for sp in splits_of(m)]
 
     os.makedirs(a.out, exist_ok=True)
-    config = {k: v for k, v in vars(a).items()}
-    config.update(conditions=[c[0] for c in conds], texture_pool=[list(r) for r in pool],
+    config = dict(vars(a), conditions=[c[0] for c in conds], texture_pool=[list(r) for r in pool],
                   model_config=asdict(mcfg), runs={n or 'learned': checkpoint_path(r) for n, r in zip(nets, a.run)},
                   yaw_tol_deg=math.degrees(YAW_TOL), square_tol=SQUARE_TOL, wrist_cover=WRIST_COVER)
     write_json(os.path.join(a.out, 'config.json'), config)
-    episodes = range(a.first_episode, a.first_episode + a.episodes)
     bar = Progress(len(conds) * a.episodes, desc='kitting', unit='episode',
                    stream=open(os.devnull, 'w') if a.quiet else None)
     results, t0 = {}, time.time()
     for name, sp, policy in conds:
-        single, multi, rows, t_cond, cpu_cond = [], [], [], time.time(), time.process_time()
-        for e in episodes:
-            rec, fig = run_episode(cell, policy, sp, tex_ids[sp], a, e, 'single')
-            single.append(rec)
-            if fig is not None and len(rows) < a.fig_rows:
-                rows.append((rec, fig))
-            multi.append(run_episode(cell, policy, sp, tex_ids[sp], a, e, 'multi')[0])
-            bar.update(1, cond=name)
-        results[name] = dict(summary=summarise(single, multi, a.tol), single=single, multi=multi,
-                             seconds=round(time.time() - t_cond, 1),
-                             cpu_seconds=round(time.process_time() - cpu_cond, 1))
+        bar.info = f'cond={name}'
+        results[name], rows = run_condition(cell, policy, sp, tex_ids[sp], a, bar)
         if rows:
             write_figure(os.path.join(a.out, f'fig2_{name}.png'), rows, s,
                          f'{name}: one step of Sec. III (K = {a.K}, M = {a.M}, tolerance {100 * a.tol:.0f} cm, '
@@ -927,80 +939,6 @@ def main(argv=None):
     print(table)
     print(f'wrote {a.out}/kitting.json, kitting.md, fig2_*.png, kitting_failures.png in {time.time() - t0:.0f} s')
     return results
-
-
-# ----------------------------------------------------------------------------- benchmark
-
-def benchmark(argv):
-    """`python bench.py kitting`: Eq. 1 (model.grasp_map) and Eq. 2 (model.place_map) on
-    64x64 maps with D = 64, median ms (wall and CPU), against the 50 ms target; the pose step
-    (model.place_pose_map) at the quick preset's map sizes; and one full step's encoders."""
-    ap = argparse.ArgumentParser(prog='bench.py kitting', description=benchmark.__doc__)
-    ap.add_argument('--size', type=int, default=64, help='map height = width in cells (default: 64)')
-    ap.add_argument('--D', type=int, default=64, help='embedding size (default: 64)')
-    ap.add_argument('--reps', type=int, default=15, help='timed repetitions, after one warm-up (default: 15)')
-    ap.add_argument('--threads', type=int, default=0, help="torch threads (default: 0, torch's default)")
-    b = ap.parse_args(argv)
-    if b.threads:
-        torch.set_num_threads(b.threads)
-    g = torch.Generator().manual_seed(0)
-    parts, kit, goal = (torch.randn(b.D, b.size, b.size, generator=g) for _ in range(3))
-    phi_w = torch.randn(b.D, generator=g)
-
-    cpu = []                      # CPU ms of each timing, in order: the wall clock counts waits on a shared CPU
-
-    def ms(f):
-        f()
-        ts, cs = [], []
-        for _ in range(b.reps):
-            t, c = time.perf_counter(), time.process_time()
-            f()
-            ts.append(time.perf_counter() - t)
-            cs.append(time.process_time() - c)
-        cpu.append(1000 * float(np.median(cs)))
-        return 1000 * float(np.median(ts))
-
-    def grasp_map_addmm(chunk=256):
-        """A candidate for model.grasp_map: the same Eq. 1 with the bias fused into the matmul
-        (torch.addmm) and chunks of rows small enough for the cache."""
-        P, G = parts.reshape(b.D, -1).t(), goal.reshape(b.D, -1)              # (HW, D), (D, H'W')
-        nb = -(kit.reshape(b.D, -1) * G).sum(0)                                  # (H'W',)
-        return torch.cat([torch.addmm(nb, P[i:i + chunk], G).amax(1) for i in range(0, P.shape[0], chunk)])
-
-    same = torch.allclose(grasp_map_addmm().view(b.size, b.size), M.grasp_map(parts, kit, goal), atol=1e-4)
-    print(f'torch {torch.__version__}, {torch.get_num_threads()} threads; maps {b.size}x{b.size}, D = {b.D}')
-    for name, f in (('Eq. 1 model.grasp_map', lambda: M.grasp_map(parts, kit, goal)),
-                    (f'Eq. 1 addmm, chunk 256 ({"equal" if same else "DIFFERS"})', grasp_map_addmm),
-                    ('Eq. 2 model.place_map', lambda: M.place_map(phi_w, goal, kit))):
-        t = ms(f)
-        print(f'  {name:34s} {t:8.2f} ms  {"<=" if t <= 50 else ">"} 50 ms target (CPU {cpu[-1]:.2f} ms)')
-    mcfg = M.model_config('quick')
-    # The pose step at the quick preset's maps: the largest face (11 x 11 cm) as the template,
-    # turned by 30 deg in the wrist image, at the scale of a 6 cm high top face.
-    (W, H), (w, h), s = mcfg.image_size, mcfg.wrist_size, mcfg.out_stride
-    cell = sim.Cell([np.zeros((8, 8, 3), np.uint8)], W, w)
-    d_wrist, d_bin = sim.WRIST_DIST, sim.CAM_HEIGHT - 0.06                # metres
-    rho = wrist_to_bin_scale(PoseStep(cell.cams['place'], cell.wrist_cam), d_wrist, d_bin)
-    cell.close()
-    half = 0.055 * cell.wrist_cam.px_per_m(d_wrist)                        # wrist px
-    yy, xx = np.mgrid[0:h, 0:w] + 0.5 - np.array([h, w])[:, None, None] / 2
-    c30, s30 = math.cos(math.radians(30)), math.sin(math.radians(30))
-    obj = (np.abs(c30 * xx + s30 * yy) <= half) & (np.abs(-s30 * xx + c30 * yy) <= half)
-    mask = F.avg_pool2d(torch.from_numpy(obj).float()[None, None], s)[0, 0] >= WRIST_COVER
-    phi_wm = torch.randn(mcfg.D, h // s, w // s, generator=g)
-    goal_q, kit_q = (torch.randn(mcfg.D, H // s, W // s, generator=g) for _ in range(2))
-    u_w = (w // 2 // s, h // 2 // s)
-    t = ms(lambda: M.place_pose_map(phi_wm, mask, u_w, goal_q, kit_q, rho, N_THETA))
-    print(f'  pose step model.place_pose_map ({W // s}x{H // s} place cells, {int(mask.sum())} template cells, '
-          f'{N_THETA} yaws, D = {mcfg.D}, scale {rho:.2f}): {t:.2f} ms  {"<=" if t <= 50 else ">"} 50 ms target '
-          f'(CPU {cpu[-1]:.2f} ms)')
-    net = M.PixelEmbedder(mcfg).eval()
-    eb, ew = encoder_embedders(net)
-    (W, H), (w, h) = mcfg.image_size, mcfg.wrist_size
-    bins = np.zeros((2, H, W, 3), np.uint8)
-    wrist = np.zeros((1, h, w, 3), np.uint8)
-    t = ms(lambda: (eb(bins), ew(wrist)))
-    print(f'  quick encoders, one step (Phi_B on 2 bins {W}x{H}, Phi_W on {w}x{h}): {t:.1f} ms (CPU {cpu[-1]:.1f} ms)')
 
 
 if __name__ == '__main__':

@@ -21,10 +21,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from presets import MODELS
 from util import InputError
 
 GAMMA_ALPHA = 4.0      # shape alpha of the Gamma distance distribution (Sec. II-B)
-GAMMA_BETA_DIV = 8.0   # beta = w / GAMMA_BETA_DIV, w the map width (Sec. II-B)
+GAMMA_BETA_DIV = 8.0   # beta = w / GAMMA_BETA_DIV (Sec. II-B), w the width: W/8 image px = w/8 map cells
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -33,7 +34,8 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 @dataclass
 class ModelConfig:
-    """One encoder architecture (Phi_B and Phi_W share it) and the image sizes it was built for."""
+    """One encoder architecture (Phi_B and Phi_W share it) and the image sizes it was built for.
+    The defaults are the laptop ('quick') architecture; presets.MODELS names the others."""
     image_size: tuple = (256, 192)  # (W, H) of bin images, image px
     wrist_size: tuple = (64, 64)    # (w, h) of wrist images, image px
     stem: int = 32                  # stem channels
@@ -59,38 +61,11 @@ class ModelConfig:
         return out
 
 
-_SMALL = dict(image_size=(128, 96), stem_stride=2, out_stride=4)      # the 128 px alternatives
-# Named model configs (overrides of ModelConfig's defaults): 'quick' (laptop, 256x192 bins), 'paper'
-# (512x384 bins), 'tiny' (tests), and the alternatives the quick preset was chosen against
-# (README, "Sizing the quick preset").
-MODEL_PRESETS = {
-    # Slim ResNet at the paper's stride 8: a 4x4/4 patchify stem, stages at strides 8 and 16,
-    # one top-down level back to 8 (a 32x24 map of a 256x192 image).
-    # Note: not the paper's stem (7x7/2 + max-pool): at the same cost per step as a 128 px
-    # model, the patchify stem lets the laptop preset see 256 px images (measured, README).
-    'quick': dict(),
-    # Note: "ResNet35" is not a standard depth. We take ResNet-34 (basic blocks
-    # [3, 4, 6, 3], 7x7 stem + max-pool, 33 conv layers) with a top-down decoder
-    # from stride 32 back to the paper's stride 8 (two 3x3 convs) and a 1x1 head.
-    'paper': dict(image_size=(512, 384), wrist_size=(128, 128), stem=64, stem_pool=True,
-                  widths=(64, 128, 256, 512), blocks=(3, 4, 6, 3), strides=(1, 2, 2, 2),
-                  out_stride=8, D=64),
-    'tiny': dict(image_size=(32, 24), wrist_size=(16, 16), stem=8, widths=(8, 16), stem_stride=2,
-                 blocks=(1, 1), strides=(2, 2), out_stride=4, D=8),
-    # the alternatives: 128 px with a 3x3/2 stem at stride 4 (32x24 cells), the same slimmer,
-    # and 256 px with the ResNet stem or with a 3x3/2 stem and a third stage
-    'quick128': _SMALL,
-    'slim128': dict(_SMALL, stem=16, widths=(32, 64)),
-    'quick256_pool': dict(stem_pool=True),
-    'quick256_deep': dict(stem_stride=2, widths=(64, 128, 128), blocks=(1, 1, 1), strides=(2, 2, 2)),
-}
-
-
 def model_config(preset='quick', **overrides):
-    """ModelConfig of a named preset (MODEL_PRESETS), with overrides."""
-    if preset not in MODEL_PRESETS:
-        raise ValueError(f'unknown model preset {preset!r}; choose from {sorted(MODEL_PRESETS)}')
-    return ModelConfig(**{**MODEL_PRESETS[preset], **overrides})
+    """ModelConfig of a named architecture (presets.MODELS: 'quick', 'paper', 'tiny', ...), with overrides."""
+    if preset not in MODELS:
+        raise ValueError(f'unknown model preset {preset!r}; choose from {sorted(MODELS)}')
+    return ModelConfig(**{**MODELS[preset], **overrides})
 
 
 def check_fits(cfg, image_size, wrist_size, data=None):
@@ -220,6 +195,23 @@ class PixelEmbedder(nn.Module):
 def to_input(rgb_uint8):
     """(B, H, W, 3) uint8 tensor -> (B, 3, H, W) float in [0, 1], channels_last memory."""
     return rgb_uint8.permute(0, 3, 1, 2).float().div_(255).contiguous(memory_format=torch.channels_last)
+
+
+def fast_bf16():
+    """True on CUDA and on CPUs with AMX or AVX512-BF16 (oneDNN falls back to slow kernels elsewhere)."""
+    if torch.cuda.is_available():
+        return True
+    cpu = torch.cpu
+    return any(getattr(cpu, f, lambda: False)() for f in ('_is_amx_tile_supported', '_is_avx512_bf16_supported'))
+
+
+def use_bf16(precision):
+    """Run the encoders under bf16 autocast for this precision setting? 'bf16', 'fp32', or 'auto':
+    bf16 where the hardware has bf16 matrix units (fast_bf16); the losses and scores stay fp32.
+    Note: an AVX2-only CPU (no AMX) runs bf16 convolutions ~7x slower than fp32, so 'auto' is fp32 there."""
+    if precision not in ('auto', 'bf16', 'fp32'):
+        raise ValueError(f"precision must be 'auto', 'bf16' or 'fp32', not {precision!r}")
+    return precision == 'bf16' or (precision == 'auto' and fast_bf16())
 
 
 class CheckpointError(InputError):
@@ -371,7 +363,9 @@ def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wri
                     anchor='map', generator=None):
     """The total loss L of Sec. II-A, for maps (B, D, h, w) and cells (B, 2). Returns (L, terms).
 
-    The defaults are the paper as written; train.py's defaults are the measured choices.
+    The defaults are the loss as the paper writes it (anchor='map', reg='sum'; K = 128 is ours,
+    the paper gives no K). train.py's defaults differ where we measured better on Val Train:
+    anchor='query' and reg='mean' (train.TrainConfig, README "Deviations and choices").
 
     L = L_con(g, w, v_g) + L_con(g, p, v_g) + L_con(p, w, v_p) + L_con(p, g, v_p)
         + reg_weight * R,  R over v in [g, p, w, v_g,1:K, v_p,1:K] of L_reg(v).
@@ -383,7 +377,7 @@ def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wri
     i.e. the "classification over the image" of Sec. II-B and the offline metric.
     Note: with anchor='map', phi_w appears only in positives, so a large |phi_w|
     alone drives the wrist terms to zero (README, Deviations).
-    Note: summed literally over ~1500 Full-image negatives the regulariser pins the
+    Note: summed literally over ~1800 negatives (quick scale) the regulariser pins the
     maps to norm <= 1 and the contrastive terms stall (README, Deviations).
     Computed from each anchor's dot products with whole maps (contrastive_from_logits),
     not by gathering the negatives; equal to contrastive_loss on gather_flat's (tested).

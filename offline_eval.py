@@ -31,11 +31,9 @@ import torch.nn.functional as F
 
 import model as M
 from dataset import GraspDataset
-from train import fast_bf16
-from util import InputError, atomic_writer, run_main, write_json
+from presets import SPLIT_TITLES, SPLITS        # the columns of Table I
+from util import InputError, image_wh, pyplot, run_main, save_figure, write_json
 
-SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')     # the columns of Table I
-SPLIT_TITLES = {'train': 'Train', 'val_train': 'Val Train', 'val_seen': 'Val Seen', 'val_unseen': 'Val Unseen'}
 EVAL_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_seg', 'place_seg', 'grasp_px', 'place_px',
              'wrist_px', 'object_id')
 SUBSET_SEED = 0    # which samples of the training set form the Train column
@@ -227,17 +225,6 @@ def embed(model, samples, autocast=True):
 
 # ----------------------------------------------------------------------------- figures
 
-def _plt():
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-    return plt
-
-
-def _save(fig, path):
-    atomic_writer(path, lambda tmp: fig.savefig(tmp, dpi=110, format='png'))
-    _plt().close(fig)
-
 
 def figure_indices(n, k):
     """k sample indices spread evenly over n."""
@@ -247,7 +234,7 @@ def figure_indices(n, k):
 def heatmap_figure(model, samples, result, title, path, k=4, autocast=True):
     """Rows of samples; columns: I_wrist, then for grasp and place: the bin image with the true object's
     outline, and the phi_w dot-product heatmap over it with its argmax (green hit, red miss)."""
-    plt = _plt()
+    plt = pyplot()
     idx = figure_indices(len(samples['object_id']), k)
     sub = {key: v[idx] for key, v in samples.items()}
     phi_g, phi_p, _, phi_w = embed(model, sub, autocast)
@@ -283,7 +270,7 @@ def heatmap_figure(model, samples, result, title, path, k=4, autocast=True):
     fig.suptitle(f'{title}: grasp {100 * result["grasp"]:.1f}%, place {100 * result["place"]:.1f}% '
                  f'(chance {100 * result["chance"]["mean"]:.1f}%)', fontsize=10)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def pca_rgb(maps, basis=None):
@@ -309,7 +296,7 @@ def pca_rgb(maps, basis=None):
 def pca_figure(model, split_samples, path, autocast=True):
     """One row per split: I_grasp, I_wrist, I_place and their embedding maps in one shared PCA-to-RGB basis
     (fitted on the bin maps of all rows), so the same object should take the same colour in all three."""
-    plt = _plt()
+    plt = pyplot()
     names = list(split_samples)
     subs = {s: {k: v[:1] for k, v in split_samples[s].items()} for s in names}
     emb = {s: embed(model, subs[s], autocast) for s in names}
@@ -328,7 +315,7 @@ def pca_figure(model, split_samples, path, autocast=True):
         axes[r, 0].set_ylabel(SPLIT_TITLES[s], fontsize=9)
     fig.suptitle('Embedding maps, top-3 principal components as RGB (one basis for all panels)', fontsize=10)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 # ----------------------------------------------------------------------------- main
@@ -374,7 +361,7 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
         print(f'offline_eval.py: warning: {run_dir} is unfinished ({ckpt["step"]} of {cfg["steps"]} steps)',
               file=sys.stderr)
     # the run's own precision: bf16 autocast where it trained with it
-    autocast = cfg.get('precision') == 'bf16' or (cfg.get('precision') == 'auto' and fast_bf16())
+    autocast = M.use_bf16(cfg.get('precision', 'fp32'))
     paths, textures = split_paths(cfg, data_root, overrides or {})
     out = {'run_dir': run_dir, 'checkpoint': ckpt_path,
            'run': {'step': ckpt['step'], 'steps': cfg['steps'], 'negatives': cfg['negatives'],
@@ -388,7 +375,7 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
     for s in SPLITS:
         samples[s] = load_samples(paths[s], max_n)
         try:
-            M.check_fits(model.cfg, samples[s]['grasp_rgb'].shape[2:0:-1], samples[s]['wrist_rgb'].shape[2:0:-1],
+            M.check_fits(model.cfg, image_wh(samples[s]['grasp_rgb']), image_wh(samples[s]['wrist_rgb']),
                          data=paths[s])
         except ValueError as e:   # e.g. a paper-preset checkpoint on quick-size data, or the other way round
             raise SystemExit(f'offline_eval.py: {ckpt_path} ({cfg["preset"]} preset) cannot be evaluated on '

@@ -21,6 +21,7 @@ import sys
 import time
 
 import collect
+import presets
 import table1
 import textures
 from util import read_json, run_main, write_json
@@ -31,49 +32,20 @@ DATASETS = {
     'train50': ('train', 50, 2), 'val_train50': ('val_train', 50, 3),
     'val_seen': ('val_seen', 50, 4), 'val_unseen': ('val_unseen', 50, 5),
 }
-# Per-preset collection sizes: (train grasps, val grasps, bin px, wrist px).
-SIZES = {
-    'smoke': (200, 60, 64, 32),
-    'quick': (collect.PRESETS['quick']['train_grasps'], collect.PRESETS['quick']['val_grasps'],
-              collect.PRESETS['quick']['image_size'], collect.PRESETS['quick']['wrist_size']),
-    'paper': (collect.PRESETS['paper']['train_grasps'], collect.PRESETS['paper']['val_grasps'],
-              collect.PRESETS['paper']['image_size'], collect.PRESETS['paper']['wrist_size']),
-}
-# Per-preset training of the 12 runs. steps: optimiser steps per run (None: train.py's preset);
-# seeds: seeds of every row; full_seeds: seeds of the full method's rows (Full + Gamma + G:P);
-# jobs: runs at a time;
-# figures: offline_eval.py's figures for 'seed0' of every row or only the 'full' method's seed 0,
-# with fig_samples samples per heatmap figure; episodes: kitting_demo.py --episodes (None: its default).
-# Budget of the quick preset: <= 60 min on the slower 2-core host (AMD EPYC, AVX2, fp32), in CPU
-# seconds there: a training step of the 256 px quick model (B = 24, 1 thread) ~1.4 CPU-s (the 128 px
-# model's measured 1.30 x its measured cost ratio 1.03-1.08), a run's start-up, data loading and
-# checkpoints ~15 CPU-s, an offline evaluation (2000 samples + figures) ~40 CPU-s (more for the
-# floors and untrained encoders of a full-method run), collection ~60 CPU-s per 1000 grasps at
-# 256 px. 14 runs x 220 steps: 14 x 323 CPU-s / 2 cores = 38 min of training; collection (12 000
-# grasps, 2 workers) ~6.5 min, evaluation ~7 min, kitting ~5 min: about 57 min (README, "Results").
-# Note: two 1-thread processes instead of one 2-thread process: on 2 shared cores a 2-thread
-# step of the tiny model measured 25x slower than a 1-thread one (OpenMP threads waiting on
-# each other), and the runs are independent.
-TRAIN = {
-    'smoke': dict(steps=8, seeds=1, full_seeds=2, jobs=2, figures='full', fig_samples=2,
-                  episodes=1),
-    'quick': dict(steps=None, seeds=1, full_seeds=2, jobs=2, figures='seed0', fig_samples=4,
-                  episodes=None),
-    'paper': dict(steps=None, seeds=1, full_seeds=2, jobs=1, figures='seed0', fig_samples=4,
-                  episodes=None),
-}
+# Per-preset plan of the 12 runs (presets.PRESETS[preset]['reproduce']; its comment explains each
+# entry and the quick preset's time budget).
+TRAIN = {name: p['reproduce'] for name, p in presets.PRESETS.items()}
 PY = sys.executable
 
 
 def stage_collect(args, root):
-    n_train, n_val, px, wpx = SIZES[args.preset]
-    n_train, n_val = args.train_grasps or n_train, args.val_grasps or n_val
+    sizes = collect.PRESETS[args.preset]
+    n_train, n_val = args.train_grasps or sizes['train_grasps'], args.val_grasps or sizes['val_grasps']
     for name, (split, n_tex, seed) in DATASETS.items():
         out = os.path.join(root, 'data', name)
         collect.main(['--out', out, '--split', split, '--textures', str(n_tex), '--seed', str(seed),
                       '--grasps', str(n_train if split == 'train' else n_val), '--workers', str(args.workers),
-                      '--image-size', str(px), '--wrist-size', str(wpx),
-                      '--preset', 'paper' if args.preset == 'paper' else 'quick'])
+                      '--preset', args.preset])
     sheet = os.path.join(root, 'results', 'textures.png')
     if not os.path.exists(sheet):       # the paper's texture figure (Fig. 4 of its source)
         textures.write_sheet(sheet)
@@ -167,13 +139,10 @@ def planned_runs(preset, seeds=None, full_seeds=None):
 
 
 def train_steps(args):
-    """Steps each run trains for: --steps, else the preset's, else train.py's own preset default."""
+    """Steps each run trains for: --steps, else the preset's plan, else train.py's preset default."""
     if args.steps:
         return args.steps
-    if TRAIN[args.preset]['steps']:
-        return TRAIN[args.preset]['steps']
-    import train
-    return train.PRESETS[args.preset]['steps']
+    return TRAIN[args.preset]['steps'] or presets.PRESETS[args.preset]['train']['steps']
 
 
 # Table 1 with the loss exactly as the paper prints it (--table both): run folder -> train.py flags.
@@ -265,9 +234,7 @@ def stage_kitting(args, root):
         print(f'   {done} is up to date; skipped', flush=True)
         return
     argv = [PY, 'kitting_demo.py', '--run', run, '--out', out, '--quiet']
-    episodes = args.episodes or TRAIN[args.preset]['episodes']
-    if episodes:
-        argv += ['--episodes', str(episodes)]
+    argv += ['--episodes', str(args.episodes or presets.PRESETS[args.preset]['kitting']['episodes'])]
     run_jobs([('kitting', argv, os.path.join(root, 'logs', 'kitting.log'))], 1, 'kitting', args.gpus,
              gpu_record(root))
 
@@ -276,34 +243,37 @@ def stage_kitting(args, root):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--preset', choices=sorted(SIZES), default='quick',
+    ap.add_argument('--preset', choices=list(presets.PRESETS), default='quick',
                     help='quick: the laptop reproduction; paper: the paper\'s scale (GPU); smoke: a tiny '
                          'end-to-end check (default: quick)')
     ap.add_argument('--root', default=None, help='where data/, runs/ and results/ go (default: runs/<preset>)')
     ap.add_argument('--workers', type=int, default=os.cpu_count() or 1,
                     help='collection worker processes (default: CPU count)')
     ap.add_argument('--seeds', type=int, default=None,
-                    help='seeds of every row of Table 1 (default: smoke 1, quick 1, paper 1)')
+                    help=f'seeds of every row of Table 1 (default: {presets.per_preset("reproduce", "seeds")})')
     ap.add_argument('--full-seeds', type=int, default=None,
-                    help='seeds of the full method\'s rows, at least --seeds (default: smoke 2, quick 2, paper 2)')
+                    help='seeds of the full method\'s rows, at least --seeds (default: '
+                         f'{presets.per_preset("reproduce", "full_seeds")})')
     ap.add_argument('--steps', type=int, default=None,
-                    help='training steps per run (default: smoke 8; quick and paper: train.py\'s preset, 220 and 20000)')
+                    help='training steps per run (default: '
+                         + ', '.join(f'{n} {p["reproduce"]["steps"] or p["train"]["steps"]}'
+                                     for n, p in presets.PRESETS.items()) + ')')
     ap.add_argument('--jobs', type=int, default=None,
                     help='training / evaluation processes at a time; with GPUs each job gets its own '
                          '(CUDA_VISIBLE_DEVICES), round-robin when there are more jobs than GPUs (default: '
-                         'smoke 2, quick 2, paper: one per GPU, else 1)')
+                         f'{presets.per_preset("reproduce", "jobs")}; paper: one per GPU when there are GPUs)')
     ap.add_argument('--gpus', nargs='*', default=None, metavar='ID',
                     help='GPU ids to spread the jobs over, none for CPU only (default: every visible GPU: '
                          'CUDA_VISIBLE_DEVICES, else all that torch sees)')
     ap.add_argument('--train-grasps', type=int, default=None,
-                    help='grasps of each training set (default: smoke 200, quick 5000, paper 40000)')
+                    help=f'grasps of each training set (default: {presets.per_preset("collect", "train_grasps")})')
     ap.add_argument('--val-grasps', type=int, default=None,
-                    help='grasps of each validation set (default: smoke 60, quick 500, paper 500)')
+                    help=f'grasps of each validation set (default: {presets.per_preset("collect", "val_grasps")})')
     ap.add_argument('--batch-size', type=int, default=None,
-                    help='samples per training step (default: train.py\'s preset: smoke 8, quick 24, paper 32)')
+                    help='samples per training step (default: train.py\'s preset: '
+                         f'{presets.per_preset("train", "batch_size")})')
     ap.add_argument('--episodes', type=int, default=None,
-                    help='kitting goal scenes per condition (default: smoke 1, quick and paper: '
-                         'kitting_demo.py\'s 20)')
+                    help=f'kitting goal scenes per condition (default: {presets.per_preset("kitting", "episodes")})')
     ap.add_argument('--table', choices=['ours', 'both'], default='ours',
                     help='ours: Table 1 with our loss reading (query anchor, averaged L_reg); both: also '
                          'table1_as_written.*, the 12 variants with the loss as the paper prints it '

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 
-from util import run_main
+from util import atomic_writer, run_main
 
 
 def _import_pybullet():
@@ -127,6 +127,11 @@ class Held:
     orn: tuple
 
 
+def rotation_matrix(orn):
+    """(3, 3) rotation matrix of a quaternion (x, y, z, w): its columns are the body axes in world."""
+    return np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+
+
 def _quat_from_two_vectors(a, b):
     """Smallest rotation (x, y, z, w) taking unit vector a onto unit vector b."""
     a, b = np.asarray(a, float), np.asarray(b, float)
@@ -213,7 +218,6 @@ class Cell:
 
     def __init__(self, textures, image_size=128, wrist_size=64, gui=False):
         self.client = p.connect(p.GUI if gui else p.DIRECT)
-        self.gui = gui
         self.textures = list(textures)
         self._tex_dir = tempfile.mkdtemp(prefix='cell_textures_')
         self._tex_files = []
@@ -308,7 +312,7 @@ class Cell:
 
     def to_world(self, oid, local_point):
         pos, orn = self.pose(oid)
-        R = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        R = rotation_matrix(orn)
         return pos + R @ np.asarray(local_point)
 
     def in_bin(self, oid, which):
@@ -401,7 +405,7 @@ class Cell:
         normal, with the grasped face held up, is our choice (README).
         """
         pos, orn = self.pose(oid)
-        R = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        R = rotation_matrix(orn)
         local = R.T @ (np.asarray(world_point) - pos)
         half = np.array(self.specs[oid].dims) / 2
         to_eye = R.T @ (self.cams[seen_from].eye - np.asarray(world_point))   # object frame
@@ -414,7 +418,7 @@ class Cell:
 
     def _pos_for(self, held, world_point):
         """Object position that puts the held grasp point at `world_point`."""
-        R = np.array(p.getMatrixFromQuaternion(held.orn)).reshape(3, 3)
+        R = rotation_matrix(held.orn)
         return np.asarray(world_point, float) - R @ held.local_point
 
     def render_wrist(self, held, rng):
@@ -428,7 +432,7 @@ class Cell:
         point were above each world (x, y) of `xys` (C, 2): a 3x3 grid of downward
         ray tests per candidate, all in one batch. Returns heights (C, 9) and the
         height of the object's lowest corner relative to its grasp point."""
-        R = np.array(p.getMatrixFromQuaternion(held.orn)).reshape(3, 3)
+        R = rotation_matrix(held.orn)
         half = np.array(self.specs[held.oid].dims) / 2
         rel = (_BOX_CORNERS * half - held.local_point) @ R.T   # (8, 3) corners relative to the grasp point
         lo, hi = rel[:, :2].min(0) * 0.85, rel[:, :2].max(0) * 0.85
@@ -447,7 +451,7 @@ class Cell:
         _, orn = p.multiplyTransforms([0, 0, 0], p.getQuaternionFromEuler([0, 0, yaw]), [0, 0, 0], held.orn)
         return Held(held.oid, held.local_point, tuple(orn))
 
-    def place(self, held, xy, settle=True, yaw=0.0):
+    def place(self, held, xy, yaw=0.0):
         """Turn the held object by `yaw` about the suction axis (Cell.turned), lower it so its
         grasp point lands over world (x, y), just clear of the highest surface under it,
         release, and let it settle."""
@@ -455,7 +459,7 @@ class Cell:
         heights, bottom = self.footprint(held, [xy])
         z = heights.max() + PLACE_CLEARANCE - bottom
         self.set_pose(held.oid, self._pos_for(held, [xy[0], xy[1], z]), held.orn)
-        return self.settle() if settle else 0
+        return self.settle()
 
     def random_place_xy(self, rng, which='place', margin=0.03):
         cx, cy = BIN_CENTRES[which]
@@ -493,7 +497,7 @@ def main():
     if not args.gui:
         h = max(v.shape[0] for v in views)
         sheet = np.concatenate([np.pad(v, ((0, h - v.shape[0]), (0, 4), (0, 0))) for v in views], 1)
-        Image.fromarray(sheet).save(args.out)
+        atomic_writer(args.out, lambda tmp: Image.fromarray(sheet).save(tmp, format='PNG'))
         print(f'wrote {args.out}')
     cell.close()
 

@@ -24,7 +24,7 @@ import sys
 import numpy as np
 
 import offline_eval as E
-from util import atomic_writer, write_json
+from util import pyplot, run_main, save_figure, write_json
 
 PANELS = (('train', 'Train (500 of its own training set)'), ('val_train50', 'Val Train'),
           ('val_unseen', 'Val Unseen (reported, not for choosing)'))
@@ -50,10 +50,16 @@ def curve(run):
     return pts
 
 
+def wait_ok(run, proc):
+    """Wait for the train.py process of `run`; a failed one ends the sweep (its error is printed above)."""
+    if proc.wait() != 0:
+        raise SystemExit(f'sweep.py: train.py for {run} failed (exit status {proc.returncode}); see its '
+                         f'message above, fix it and rerun the same sweep.py command (finished runs are kept).')
+
+
 def plot(curves, floors, patch, path):
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    """learning_curve.png: accuracy against grasps seen, one curve per training-set size and panel per split."""
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(PANELS), figsize=(13, 3.8), sharey=True)
     for ax, (p, title) in zip(axes, PANELS):
         for n, pts in sorted(curves.items()):
@@ -68,8 +74,7 @@ def plot(curves, floors, patch, path):
     fig.suptitle('Full + Gamma + G:P, 50 textures, constant learning rate: accuracy against grasps seen',
                  fontsize=10)
     fig.tight_layout()
-    atomic_writer(path, lambda tmp: fig.savefig(tmp, dpi=110, format='png'))
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv=None):
@@ -97,11 +102,11 @@ def main(argv=None):
                 '--val', train, os.path.join(a.data, 'val_train50'), os.path.join(a.data, 'val_unseen'),
                 '--val-every', str(a.val_every), '--threads', '1', '--quiet', *a.train_args.split()]
         if len(procs) >= a.jobs:
-            procs.pop(0).wait()
+            wait_ok(*procs.pop(0))
         print(f'sweep: training {run}', flush=True)
-        procs.append(subprocess.Popen(argv))
-    for p in procs:
-        p.wait()
+        procs.append((run, subprocess.Popen(argv)))
+    for run, proc in procs:
+        wait_ok(run, proc)
     curves = {n: curve(r) for n, r in runs.items()}
     stride = json.load(open(os.path.join(runs[a.sizes[0]], 'config.json')))['model_config']['out_stride']
     floors, patch = colour_floors(a.data, stride)
@@ -117,4 +122,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    run_main(main)

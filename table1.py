@@ -19,10 +19,9 @@ import sys
 
 import numpy as np
 
-from util import InputError, atomic_write_bytes, atomic_writer, read_json, run_main
+from presets import SPLIT_TITLES, SPLITS          # the columns of Table I
+from util import InputError, atomic_write_bytes, pyplot, read_json, run_main, save_figure
 
-SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')
-SPLIT_TITLES = {'train': 'Train', 'val_train': 'Val Train', 'val_seen': 'Val Seen', 'val_unseen': 'Val Unseen'}
 TEXTURES = (10, 50)
 # The six variants in the order of Table I's 10-texture block: name -> (Gamma, Full, Grasp:Place).
 VARIANTS = {
@@ -287,10 +286,8 @@ FLOOR_STYLES = {'random_cell': ':', 'random_object': '-.', 'colour': '--', 'untr
 def plot(rows, floors, path, title='Table I'):
     """Bar chart: one panel per texture count, a group of four bars (splits) per variant, error bars for
     the seed spread, the paper's numbers as black ticks and each floor as a line across its split's bars."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(TEXTURES), figsize=(13, 4.6), sharey=True)
     colours = ['#4c72b0', '#55a868', '#dd8452', '#c44e52']
     width = 0.2
@@ -320,8 +317,7 @@ def plot(rows, floors, path, title='Table I'):
     axes[0].legend(handles=[Line2D([], [], color='grey', ls=ls, label=FLOOR_TITLES[k])
                             for k, ls in FLOOR_STYLES.items()], fontsize=7, loc='upper left')
     fig.tight_layout()
-    atomic_writer(path, lambda tmp: fig.savefig(tmp, dpi=110, format='png'))
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def build(runs_dir, out_dir, seeds=None, name='table1', title='Table I, reproduced'):

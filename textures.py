@@ -27,13 +27,13 @@ from typing import NamedTuple, Union
 
 import numpy as np
 
-from util import InputError, atomic_writer, run_main
+from presets import SPLITS
+from util import InputError, run_main, save_figure
 
 TRAIN_CLASSES = ('banded', 'blotchy', 'braided', 'dotted', 'paisley')  # Fig. 4, train / val seen
 HELDOUT_CLASSES = ('grid', 'honeycombed', 'marbled', 'woven', 'zigzagged')  # Fig. 4, val unseen
 # Fixed class numbering for seeding: changing it changes every texture.
 CLASS_NUMBER = {c: i for i, c in enumerate(TRAIN_CLASSES + HELDOUT_CLASSES)}
-SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')
 # Note: "val seen" needs other textures of the training classes; procedural training
 # indices are 0..999 and val seen starts at 1000, so no training pool can reach it.
 MAX_TRAIN_PER_CLASS = 1000
@@ -649,7 +649,7 @@ def write_sheet(path, size=TEXTURE_SIZE, texture_dir=None, train_classes=TRAIN_C
             if c == 0:
                 ax.set_ylabel(label, fontsize=10)
     fig.tight_layout()
-    atomic_writer(str(path), lambda tmp: fig.savefig(tmp, format='png', dpi=100))
+    save_figure(fig, path, dpi=100)
 
 
 def main(argv=None):

@@ -22,21 +22,16 @@ import numpy as np
 import torch
 
 import model as M
-from util import InputError, Progress, atomic_writer, run_main, write_json
+import presets
+from util import InputError, Progress, atomic_writer, image_wh, pyplot, run_main, save_figure, write_json
 
 TRAIN_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_px', 'place_px', 'wrist_px')
 VAL_KEYS = TRAIN_KEYS + ('grasp_seg', 'place_seg', 'object_id')
 # Flags that may differ between a run and its --resume (they do not change the result).
 RESUME_FREE = ('steps', 'resume', 'log_every', 'ckpt_every', 'threads', 'workers', 'quiet', 'data_device', 'ram_gb')
 
-# Per-preset defaults of the flags marked (preset) below: quick = laptop, paper = Sec. IV at 512 px.
-PRESETS = {
-    # Note: the quick budget (<= 60 min of make reproduce on a 2-core AMD host) buys 220 steps a run.
-    'quick': dict(model='quick', steps=220, batch_size=24, lr=3e-3, jitter=0.0),
-    # Note: the paper gives neither steps, batch size nor learning rate.
-    'paper': dict(model='paper', steps=20000, batch_size=32, lr=1e-4, jitter=0.0),
-    'smoke': dict(model='tiny', steps=60, batch_size=8, lr=3e-3, jitter=0.0),
-}
+# Per-preset defaults of the flags marked "from --preset" below: presets.PRESETS[preset]['train'].
+PRESETS = {name: p['train'] for name, p in presets.PRESETS.items()}
 
 
 def arg(default, help, factory=None):
@@ -52,8 +47,8 @@ class TrainConfig:
     data: str = arg(None, 'training dataset folder (collect.py --split train)')
     out: str = arg(None, 'run folder to create (or continue with --resume)')
     preset: str = arg('quick', 'quick (laptop), paper (Sec. IV scale, for a GPU) or smoke (tiny, for tests)')
-    model: str = arg(None, 'model.model_config preset')
-    D: int = arg(None, 'embedding size D; unset: the model preset\'s (64)')
+    model: str = arg(None, 'architecture: a presets.MODELS name (model.model_config)')
+    D: int = arg(None, 'embedding size D; unset: the architecture\'s (presets.MODELS: 64 for quick and paper)')
     steps: int = arg(None, 'optimiser steps')
     batch_size: int = arg(None, 'samples per step; each is 2 bin images + 1 wrist image')
     lr: float = arg(None, 'Adam learning rate')
@@ -73,10 +68,9 @@ class TrainConfig:
     # (README): 'query' reaches 70% Val Unseen where 'map' reaches 44%, same data and steps.
     anchor: str = arg('query', 'anchor of each L_con: map (as written: g or p, the map\'s own embedding) or query '
                              '(swapped: w or the other bin\'s embedding, a softmax over the map\'s cells)')
-    # Note: the paper sums L_reg over g, p, w and all ~1500 negatives ('sum'); we average ('mean').
+    # Note: the paper sums L_reg over g, p, w and all negatives (~1800 at the quick scale; 'sum'); we average ('mean').
     reg: str = arg('mean', 'L_reg reduction over [g, p, w, negatives]: sum (the paper, literal) or mean')
     reg_weight: float = arg(1.0, 'weight of the L_reg term')
-    # Note: this laptop's CPU (AVX2, no AMX) runs bf16 convolutions ~7x slower than fp32, so 'auto' is fp32 here.
     precision: str = arg('auto', 'bf16 autocast (the loss stays fp32), fp32, or auto: bf16 on CUDA and on CPUs '
                                  'with AMX/AVX512-BF16, else fp32 (bf16 is emulated, ~7x slower, on AVX2 CPUs)')
     val: list = arg(None, 'validation dataset folders for offline accuracy (Sec. IV-A)', factory=list)
@@ -105,16 +99,8 @@ class TrainConfig:
 
     @property
     def bf16(self):
-        """Use bf16 autocast? 'auto': where the hardware has bf16 matrix units."""
-        return self.precision == 'bf16' or (self.precision == 'auto' and fast_bf16())
-
-
-def fast_bf16():
-    """True on CUDA and on CPUs with AMX or AVX512-BF16 (oneDNN falls back to slow kernels elsewhere)."""
-    if torch.cuda.is_available():
-        return True
-    cpu = torch.cpu
-    return any(getattr(cpu, f, lambda: False)() for f in ('_is_amx_tile_supported', '_is_avx512_bf16_supported'))
+        """Use bf16 autocast? model.use_bf16 of --precision."""
+        return M.use_bf16(self.precision)
 
 
 def build_parser():
@@ -123,7 +109,7 @@ def build_parser():
     choices = {'preset': sorted(PRESETS), 'negatives': ['full', 'gamma', 'both'], 'reg': ['sum', 'mean'],
                'schedule': ['cosine', 'constant'], 'data_device': ['auto', 'host', 'device'],
                'precision': ['auto', 'bf16', 'fp32'], 'anchor': ['map', 'query'],
-               'model': list(M.MODEL_PRESETS)}
+               'model': list(presets.MODELS)}
     for f in dataclasses.fields(TrainConfig):
         flag, h = '--' + f.name.replace('_', '-'), f.metadata['help']
         if f.name in PRESETS['quick']:
@@ -170,8 +156,7 @@ def load_split(path, keys, limit=None):
 
 def image_sizes(arrays):
     """(W, H) of bin images and (w, h) of wrist images of a dict of (N, H, W, 3) arrays."""
-    return (arrays['grasp_rgb'].shape[2], arrays['grasp_rgb'].shape[1]), \
-           (arrays['wrist_rgb'].shape[2], arrays['wrist_rgb'].shape[1])
+    return image_wh(arrays['grasp_rgb']), image_wh(arrays['wrist_rgb'])
 
 
 class BatchOrder:
@@ -330,9 +315,8 @@ def read_metrics(path, max_step=None):
 
 
 def plot_losses(rows, path):
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    """loss.png: the total loss and each of its terms over the steps, and the offline accuracies."""
+    plt = pyplot()
     tr = [r for r in rows if 'loss' in r]
     va = [r for r in rows if any(k.startswith('val/') for k in r)]
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -351,11 +335,10 @@ def plot_losses(rows, path):
             ax2.plot(*zip(*pts), 'o--', label=k.replace('val/', '').replace('/mean', ''))
         ax2.set_ylabel('offline accuracy'), ax2.set_ylim(0, 1), ax2.legend(loc='upper right', fontsize=7)
     fig.tight_layout()
-    atomic_writer(path, lambda tmp: fig.savefig(tmp, dpi=100, format='png'))
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
 
 
-def validate(model, val_sets, step, cfg):
+def validate(model, val_sets, cfg):
     """Offline accuracy (Sec. IV-A) on each val set -> flat dict {'val/<name>/<grasp|place|mean>': acc}."""
     out = {}
     for name, arrays in val_sets.items():
@@ -366,32 +349,41 @@ def validate(model, val_sets, step, cfg):
 
 # ----------------------------------------------------------------------------- main
 
-def train(cfg: TrainConfig):
-    """Train and return the final metrics row. Raises SystemExit on a refused run folder or NaN."""
-    cfg.resolve()
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    device = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
-    if device.type == 'cuda':
-        torch.backends.cudnn.benchmark = True      # fixed input sizes: let cuDNN pick the fastest kernels
-    ckpt_path = os.path.join(cfg.out, 'ckpt.pt')
-    metrics_path = os.path.join(cfg.out, 'metrics.jsonl')
-    ckpt = None
-    if os.path.exists(ckpt_path):
-        if not cfg.resume:
-            raise SystemExit(f'{cfg.out} already holds a run ({ckpt_path}); pass --resume to continue it, '
-                             f'or choose another --out.')
-        ckpt = M.read_checkpoint(ckpt_path, keys=('model', 'optimizer', 'step', 'model_config', 'config', 'rng'))
-        diff = {k: (v, getattr(cfg, k)) for k, v in ckpt['config'].items()
-                if k not in RESUME_FREE and getattr(cfg, k, None) != v}
-        if diff:
-            raise SystemExit(f'--resume with a different config than the run in {cfg.out}: '
-                             + ', '.join(f'{k}: saved {a!r} != given {b!r}' for k, (a, b) in diff.items()))
-        if ckpt['step'] >= cfg.steps:
-            print(f'{cfg.out}: already finished ({ckpt["step"]} steps); nothing to do.', file=sys.stderr)
-            rows = read_metrics(metrics_path)
-            return rows[-1] if rows else {}
+@dataclass
+class Run:
+    """A run set up by open_run, ready for the loop: the model and optimiser (restored on --resume),
+    the first step, the training order, the validation sets and the run folder's files."""
+    cfg: TrainConfig
+    device: torch.device
+    model: M.PixelEmbedder
+    opt: torch.optim.Optimizer
+    start: int
+    order: BatchOrder
+    val_sets: dict
+    ckpt_path: str
+    metrics_path: str
 
+
+def read_resume(cfg, ckpt_path):
+    """The checkpoint to resume from (None: a new run). Refuses a finished run folder without
+    --resume and a --resume with other flags than the run's (RESUME_FREE aside)."""
+    if not os.path.exists(ckpt_path):
+        return None
+    if not cfg.resume:
+        raise SystemExit(f'{cfg.out} already holds a run ({ckpt_path}); pass --resume to continue it, '
+                         f'or choose another --out.')
+    ckpt = M.read_checkpoint(ckpt_path, keys=('model', 'optimizer', 'step', 'model_config', 'config', 'rng'))
+    diff = {k: (v, getattr(cfg, k)) for k, v in ckpt['config'].items()
+            if k not in RESUME_FREE and getattr(cfg, k, None) != v}
+    if diff:
+        raise SystemExit(f'--resume with a different config than the run in {cfg.out}: '
+                         + ', '.join(f'{k}: saved {a!r} != given {b!r}' for k, (a, b) in diff.items()))
+    return ckpt
+
+
+def open_training_set(cfg):
+    """The training dataset, checked: a train split with at least one batch. -> (GraspDataset, bin (W, H),
+    wrist (w, h))."""
     from dataset import GraspDataset
     ds = GraspDataset(cfg.data)
     if ds.meta.get('split', 'train') != 'train':
@@ -400,8 +392,23 @@ def train(cfg: TrainConfig):
     if len(ds) < cfg.batch_size:
         raise InputError(f'{cfg.data}: {len(ds)} samples, fewer than one batch of {cfg.batch_size}. '
                          f'Pass a smaller --batch-size, or collect more grasps.')
-    probe = {k: v[None] for k, v in ds[0].items()}
-    bin_wh, wrist_wh = image_sizes(probe)
+    return (ds, *image_sizes({k: v[None] for k, v in ds[0].items()}))
+
+
+def open_run(cfg):
+    """Set up the run in cfg.out, or continue it with --resume: check the data, build the model and
+    the optimiser (weights, optimiser and RNG state from the checkpoint on --resume), write
+    config.json, cut metrics.jsonl back to the checkpoint's step, load the validation sets.
+    Returns a Run, or None when the checkpoint already has cfg.steps steps."""
+    device = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
+    if device.type == 'cuda':
+        torch.backends.cudnn.benchmark = True      # fixed input sizes: let cuDNN pick the fastest kernels
+    ckpt_path, metrics_path = os.path.join(cfg.out, 'ckpt.pt'), os.path.join(cfg.out, 'metrics.jsonl')
+    ckpt = read_resume(cfg, ckpt_path)
+    if ckpt is not None and ckpt['step'] >= cfg.steps:
+        print(f'{cfg.out}: already finished ({ckpt["step"]} steps); nothing to do.', file=sys.stderr)
+        return None
+    ds, bin_wh, wrist_wh = open_training_set(cfg)
     torch.manual_seed(cfg.seed)
     model = make_model(cfg, bin_wh, wrist_wh)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -422,20 +429,39 @@ def train(cfg: TrainConfig):
     rows = read_metrics(metrics_path, max_step=start)      # drop lines logged after the last checkpoint
     with open(metrics_path, 'w') as f:
         f.writelines(json.dumps(r) + '\n' for r in rows)
-
-    val_sets = {os.path.basename(os.path.normpath(p)): load_split(p, VAL_KEYS, cfg.val_max) for p in cfg.val}
+    val_sets = {}
     for p in cfg.val:
-        M.check_fits(model.cfg, *image_sizes(val_sets[os.path.basename(os.path.normpath(p))]), data=p)
-    order = BatchOrder(n_train(cfg, ds), cfg.batch_size, cfg.seed)
+        val_sets[os.path.basename(os.path.normpath(p))] = arrays = load_split(p, VAL_KEYS, cfg.val_max)
+        M.check_fits(model.cfg, *image_sizes(arrays), data=p)
+    return Run(cfg, device, model, opt, start, BatchOrder(n_train(cfg, ds), cfg.batch_size, cfg.seed), val_sets,
+               ckpt_path, metrics_path)
+
+
+def append_metrics(path, row):
+    with open(path, 'a') as f:
+        f.write(json.dumps(row) + '\n')
+
+
+def train(cfg: TrainConfig):
+    """Train and return the final metrics row. Raises SystemExit on a refused run folder or NaN."""
+    cfg.resolve()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    run = open_run(cfg)
+    if run is None:
+        rows = read_metrics(os.path.join(cfg.out, 'metrics.jsonl'))
+        return rows[-1] if rows else {}
+    model, opt, device = run.model, run.opt, run.device
     acc = {}                   # sums over the log window of the loss and every term it returns
     n_acc, t_data, t_win, last = 0, 0.0, time.time(), {}
     bar = None if cfg.quiet else Progress(cfg.steps, desc=os.path.basename(os.path.normpath(cfg.out)),
-                                          unit='step', start=start)
+                                          unit='step', start=run.start)
     t0 = time.time()
-    it, where = batches(cfg, order, start, device)
-    print(f'{cfg.out}: {cfg.steps - start} steps on {device_name(device)}, {"bf16" if cfg.bf16 else "fp32"}, '
+    it, where = batches(cfg, run.order, run.start, device)
+    print(f'{cfg.out}: {cfg.steps - run.start} steps on {device_name(device)}, {"bf16" if cfg.bf16 else "fp32"}, '
           f'batch {cfg.batch_size}, training set {where}', flush=True)
-    for step in range(start, cfg.steps):
+    for step in range(run.start, cfg.steps):
+        # ---- the method: one step of the loss of Sec. II-A
         td = time.time()
         _, batch = next(it)
         t_data += time.time() - td
@@ -445,10 +471,11 @@ def train(cfg: TrainConfig):
         if not torch.isfinite(loss):
             raise SystemExit(f'non-finite loss {loss.item()} at step {step} '
                              f'({ {k: round(v.item(), 4) for k, v in terms.items()} }); stopping. '
-                             f'The last good checkpoint ({ckpt_path}) is kept.')
+                             f'The last good checkpoint ({run.ckpt_path}) is kept.')
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        # ---- logging, validation, checkpoints
         for k, v in {'loss': loss, **terms}.items():
             acc[k] = acc.get(k, 0.0) + v.item()
         n_acc += 1
@@ -458,86 +485,25 @@ def train(cfg: TrainConfig):
             last = {'step': done, **{k: v / n_acc for k, v in acc.items()},
                     'samples_per_s': n_acc * cfg.batch_size / dt, 'data_frac': t_data / dt,
                     'time_s': time.time() - t0}
-            with open(metrics_path, 'a') as f:
-                f.write(json.dumps(last) + '\n')
+            append_metrics(run.metrics_path, last)
             if cfg.quiet:
                 print(f'step {done}/{cfg.steps}: loss {last["loss"]:.4f}, {last["samples_per_s"]:.1f} samples/s, '
                       f'waiting for data {last["data_frac"]:.1%} of the time', flush=True)
             acc = {}
             n_acc, t_data, t_win = 0, 0.0, time.time()
-        if val_sets and ((cfg.val_every and done % cfg.val_every == 0) or done == cfg.steps):
-            v = validate(model, val_sets, done, cfg)
-            with open(metrics_path, 'a') as f:
-                f.write(json.dumps({'step': done, **v}) + '\n')
+        if run.val_sets and ((cfg.val_every and done % cfg.val_every == 0) or done == cfg.steps):
+            v = validate(model, run.val_sets, cfg)
+            append_metrics(run.metrics_path, {'step': done, **v})
             last.update(v)
         if done % cfg.ckpt_every == 0 or done == cfg.steps:
-            save_checkpoint(ckpt_path, model, opt, done, cfg)
-            plot_losses(read_metrics(metrics_path), os.path.join(cfg.out, 'loss.png'))
+            save_checkpoint(run.ckpt_path, model, opt, done, cfg)
+            plot_losses(read_metrics(run.metrics_path), os.path.join(cfg.out, 'loss.png'))
         if bar:
             bar.update(1, loss=loss.item(), **({'samples/s': round(last['samples_per_s'], 1),
                                                 'data': f"{last['data_frac']:.0%}"} if last else {}))
     if bar:
         bar.close()
     return last
-
-
-def benchmark(argv):
-    """`python bench.py train`: training samples/s of the laptop and paper models in fp32 and bf16
-    on this machine, and the fraction of a step spent outside the encoders (negatives + loss)."""
-    ap = argparse.ArgumentParser(prog='bench.py train', description=benchmark.__doc__)
-    ap.add_argument('--models', nargs='*', default=['quick', 'paper'], help='model presets (default: quick paper)')
-    ap.add_argument('--batch-size', type=int, default=None, help='samples per step (default: 16; 1 for paper)')
-    ap.add_argument('--steps', type=int, default=3, help='timed steps per setting, after 1 warm-up (default: 3)')
-    ap.add_argument('--negatives', default='both', choices=['full', 'gamma', 'both'], help='(default: both)')
-    ap.add_argument('--threads', type=int, default=0, help="torch threads (default: 0, torch's choice)")
-    a = ap.parse_args(argv)
-    if a.threads:
-        torch.set_num_threads(a.threads)
-    dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
-    sync = torch.cuda.synchronize if dev.type == 'cuda' else (lambda: None)
-    print(f'torch {torch.__version__} on {dev.type}, {torch.get_num_threads()} threads, negatives={a.negatives}, '
-          f'fast bf16: {fast_bf16()}')
-    print(f'{"model":6s} {"bin + wrist px":>18s} {"prec":>5s} {"B":>3s} {"samples/s":>9s} {"outside enc":>11s}')
-    for name in a.models:
-        mcfg = M.model_config(name)
-        B = a.batch_size or (1 if name == 'paper' else 16)
-        (W, H), (w, h) = mcfg.image_size, mcfg.wrist_size
-        gen = torch.Generator().manual_seed(0)
-        img = lambda hh, ww: torch.randint(0, 256, (B, hh, ww, 3), dtype=torch.uint8, generator=gen)
-        batch = {'grasp_rgb': img(H, W), 'place_rgb': img(H, W), 'wrist_rgb': img(h, w),
-                 'grasp_px': torch.stack([torch.randint(0, W, (B,)), torch.randint(0, H, (B,))], 1),
-                 'place_px': torch.stack([torch.randint(0, W, (B,)), torch.randint(0, H, (B,))], 1),
-                 'wrist_px': torch.tensor([[w // 2, h // 2]] * B)}
-        rates = {}
-        for prec in ('fp32', 'bf16'):
-            cfg = TrainConfig(preset='quick', model=name, negatives=a.negatives, precision=prec).resolve()
-            torch.manual_seed(0)
-            model = M.PixelEmbedder(mcfg).to(dev, memory_format=torch.channels_last).train()
-            opt = torch.optim.Adam(model.parameters(), lr=1e-4)
-            n = a.steps if fast_bf16() or prec == 'fp32' else 1   # emulated bf16: one timed step is enough
-            times = {}
-            for mode in ('full', 'encoders'):
-                ts = []
-                for i in range(n + 1):
-                    sync(); t = time.perf_counter()
-                    if mode == 'full':
-                        loss, _ = step_loss(model, batch, cfg, i, dev)
-                    else:   # the same forward/backward with a trivial loss: the encoders' time alone
-                        x = [M.to_input(batch[k].to(dev)) for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb')]
-                        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=prec == 'bf16'):
-                            outs = model(*x)
-                        loss = sum(o.float().mean() for o in outs)
-                    opt.zero_grad()
-                    loss.backward()
-                    opt.step()
-                    sync(); ts.append(time.perf_counter() - t)
-                times[mode] = float(np.median(ts[1:]))
-            rates[prec] = B / times['full']
-            outside = max(0.0, 1 - times['encoders'] / times['full'])
-            print(f'{name:6s} {f"{W}x{H} + {w}x{h}":>18s} {prec:>5s} {B:3d} {rates[prec]:9.2f} {outside:11.1%}',
-                  flush=True)
-        print(f'{name:6s} bf16 / fp32 speed-up: {rates["bf16"] / rates["fp32"]:.2f}x'
-              + ('' if fast_bf16() else ' (no AMX/AVX512-BF16 on this CPU: bf16 is emulated; train.py uses fp32)'))
 
 
 def main(argv=None):

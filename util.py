@@ -1,5 +1,5 @@
-"""Small shared helpers: atomic file writes, JSON, a progress bar, and the
-one-line exit of a script on bad input.
+"""Small shared helpers: atomic file writes, JSON, figures, image sizes, a progress bar,
+and the one-line exit of a script on bad input.
 
 Kept dependency-free (no tqdm): the bar writes to stderr so that it never
 mixes with a script's stdout summary or PyBullet's own prints.
@@ -51,6 +51,25 @@ def atomic_write_bytes(path, data):
 
 def write_json(path, obj):
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + '\n').encode())
+
+
+def pyplot():
+    """matplotlib.pyplot on the headless Agg backend: figures are only ever written to files."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def save_figure(fig, path, dpi=110):
+    """Write a matplotlib figure to `path` as a PNG, atomically, and close it."""
+    atomic_writer(str(path), lambda tmp: fig.savefig(tmp, dpi=dpi, format='png'))
+    pyplot().close(fig)
+
+
+def image_wh(images):
+    """(W, H) of an image array or tensor of shape (..., H, W, C)."""
+    return int(images.shape[-2]), int(images.shape[-3])
 
 
 def read_json(path):

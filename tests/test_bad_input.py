@@ -1,6 +1,8 @@
 """Bad input to every script: one line on stderr that names the input and what to do,
 a non-zero exit status, and no traceback. Each case runs the script as a subprocess."""
+import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -19,10 +21,11 @@ SMALL = ['--textures', '10', '--wrist-size', '16', '--shard-size', '3', '--quiet
 
 @pytest.fixture(scope='module')
 def w(tmp_path_factory):
-    """Tiny inputs, good and bad: datasets at 32 px (train, val_seen) and 64 px (val_unseen), a 2-step
-    run, a checkpoint of random bytes, a truncated one, a torch file that is not a checkpoint."""
+    """Tiny inputs, good and bad: datasets at 32 px (train, val_train, val_seen) and 64 px (val_unseen), one
+    of an old format version, a 2-step run, a checkpoint of random bytes, a truncated one, a torch file
+    that is not a checkpoint."""
     d = tmp_path_factory.mktemp('inputs')
-    for split, px in (('train', 32), ('val_seen', 32), ('val_unseen', 64)):
+    for split, px in (('train', 32), ('val_train', 32), ('val_seen', 32), ('val_unseen', 64)):
         collect.main(['--out', str(d / split), '--split', split, '--grasps', '6', '--image-size', str(px)] + SMALL)
     train.train(train.TrainConfig(data=str(d / 'train'), out=str(d / 'run'), preset='smoke', quiet=True, steps=2,
                                   batch_size=2, K=8, precision='fp32', threads=1))
@@ -31,6 +34,10 @@ def w(tmp_path_factory):
         (d / name).mkdir()
         (d / name / 'ckpt.pt').write_bytes(content)
         (d / name / 'config.json').write_text('{"split": ')          # cut short
+    old = d / 'old_format'                                            # a dataset of another format version
+    shutil.copytree(d / 'train', old)
+    cfg = json.loads((old / 'config.json').read_text())
+    (old / 'config.json').write_text(json.dumps({**cfg, 'format_version': 0}))
     (d / 'foreign').mkdir()
     torch.save({'weights': torch.zeros(3)}, d / 'foreign' / 'ckpt.pt')
     (d / 'a_file').write_text('not a folder')
@@ -62,7 +69,8 @@ def test_collect(w):
     assert f'{w / "garbage" / "config.json"}: unreadable' in line and 'Use another --out' in line
 
 
-@pytest.mark.parametrize('case', ['missing_data', 'val_split_as_data', 'garbage_resume', 'val_of_another_size'])
+@pytest.mark.parametrize('case', ['missing_data', 'val_split_as_data', 'garbage_resume', 'val_of_another_size',
+                                  'old_format'])
 def test_train(w, case):
     base = ['--preset', 'smoke', '--steps', '2', '--batch-size', '2', '--quiet', '--threads', '1']
     args, want = {
@@ -75,13 +83,16 @@ def test_train(w, case):
                            f'{w / "garbage" / "ckpt.pt"}: not a readable checkpoint'),
         'val_of_another_size': (['--data', w / 'train', '--out', w / 't_c', '--val', w / 'val_unseen'],
                                 f'{w / "val_unseen"}: model config does not fit the data: bin images are (64, 48)'),
+        'old_format': (['--data', w / 'old_format', '--out', w / 't_d'],
+                       f'{w / "old_format"}: dataset format version 0, this code reads version 1. Collect it '
+                       f'again with this code\'s collect.py'),
     }[case]
     line = fails_in_one_line('train.py', *args, *base)
     assert want in line, line
     assert 'collect.py' in line or 'train.py command' in line        # what to do
 
 
-@pytest.mark.parametrize('case', ['missing_run', 'garbage', 'foreign', 'split_for_another_column'])
+@pytest.mark.parametrize('case', ['missing_run', 'garbage', 'foreign', 'split_for_another_column', 'another_size'])
 def test_offline_eval(w, case):
     sets = ['--train', w / 'train', '--val-train', w / 'train', '--val-seen', w / 'val_seen',
             '--val-unseen', w / 'val_seen']
@@ -91,7 +102,12 @@ def test_offline_eval(w, case):
         'foreign': (w / 'foreign', f'{w / "foreign" / "ckpt.pt"}: not a train.py checkpoint (no \'model\')'),
         'split_for_another_column': (w / 'run', f'{w / "train"}: a train dataset given for the Val Train column; '
                                                 f'pass one collected with collect.py --split val_train'),
+        'another_size': (w / 'run', f'cannot be evaluated on {w / "val_unseen"} (Val Unseen): {w / "val_unseen"}: '
+                                    f'model config does not fit the data: bin images are (64, 48)'),
     }[case]
+    if case == 'another_size':          # every column of its own split, Val Unseen at 64 px
+        sets = ['--train', w / 'train', '--val-train', w / 'val_train', '--val-seen', w / 'val_seen',
+                '--val-unseen', w / 'val_unseen']
     line = fails_in_one_line('offline_eval.py', '--run', run, '--no-figures', *sets)
     assert want in line, line
 
@@ -106,7 +122,8 @@ def test_table1(w):
 
 
 @pytest.mark.parametrize('run, want', [('missing', '{w}/missing: missing. Pass a train.py run folder'),
-                                       ('truncated', '{w}/truncated/ckpt.pt: not a readable checkpoint')])
+                                       ('truncated', '{w}/truncated/ckpt.pt: not a readable checkpoint'),
+                                       ('foreign', '{w}/foreign/ckpt.pt: not a train.py checkpoint (no \'model\')')])
 def test_kitting_demo(w, run, want):
     line = fails_in_one_line('kitting_demo.py', '--run', w / run, '--out', w / 'kit', '--episodes', '1')
     assert want.format(w=w) in line, line
@@ -129,10 +146,20 @@ def test_textures(w):
     assert f'{w / "a_file"}: a file is in the way of a folder' in line
 
 
+def test_sweep(w):
+    line = fails_in_one_line('sweep.py', '--data', w / 'missing', '--out', w / 'sweep')
+    assert f'{w / "missing"} lacks' in line and 'collect them with collect.py first' in line
+
+
+def test_sim(w):
+    line = fails_in_one_line('sim.py', '--image-size', '32', '--out', w / 'a_file' / 'cell.png')
+    assert f'{w / "a_file"}: a file is in the way of a folder' in line
+
+
 def test_bench(w):
     # bench.py takes no paths; its subcommands' bad flags end the same way
-    line = fails_in_one_line('bench.py', 'collect', '--grasps', '0', prog='collect.py')
-    assert line == 'collect.py: --grasps must be positive, got 0'
+    line = fails_in_one_line('bench.py', 'collect', '--grasps', '0')
+    assert line == 'bench.py: --grasps must be positive, got 0'
 
 
 def test_load_checkpoint_refuses_weights_that_do_not_fit_their_config(w, tmp_path):

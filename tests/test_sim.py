@@ -25,7 +25,7 @@ def test_back_projection_lands_on_box_surfaces(cell):
     dist = []
     for x, y, pt in zip(xs, ys, pts):
         pos, orn = cell.pose(int(view.seg[y, x]))
-        R = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        R = sim.rotation_matrix(orn)
         local = np.abs(R.T @ (pt - pos))
         half = np.array(cell.specs[int(view.seg[y, x])].dims) / 2
         dist.append(np.min(np.abs(local - half)) if np.all(local <= half + 0.005) else 1.0)
@@ -66,7 +66,7 @@ def test_grasp_holds_face_up_and_wrist_centre_is_the_grasp_point(cell):
     k = len(xs) // 3
     point = cell.pixel_to_world('grasp', view, (xs[k], ys[k]))
     held = cell.grasp(oid, point)
-    R = np.array(p.getMatrixFromQuaternion(held.orn)).reshape(3, 3)
+    R = sim.rotation_matrix(held.orn)
     assert np.allclose(R @ [1, 0, 0], [0, 0, 1], atol=1e-6)        # the grasped (+x) face is held up
     wrist = cell.render_wrist(held, rng)
     assert np.allclose(cell.to_world(oid, held.local_point), sim.WRIST_STAGING, atol=1e-9)

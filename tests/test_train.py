@@ -51,7 +51,8 @@ def make_dataset(root, n, seed, W=32, H=24, w=16):
     os.makedirs(root, exist_ok=True)
     dataset.write_npz(os.path.join(root, 'shard_00000.npz'), {k: np.stack(v) for k, v in a.items()})
     with open(os.path.join(root, 'config.json'), 'w') as f:
-        json.dump({'grasps': n, 'shard_size': n, 'split': 'train', 'seed': seed}, f)
+        json.dump({'grasps': n, 'shard_size': n, 'split': 'train', 'seed': seed,
+                   'format_version': dataset.FORMAT_VERSION}, f)
     return root
 
 
@@ -171,7 +172,8 @@ def test_help_lists_every_flag_with_default():
 
 
 def test_benchmark_runs(capsys):
-    train.benchmark(['--models', 'tiny', '--steps', '1', '--threads', '1'])
+    import bench
+    bench.bench_train(['--models', 'tiny', '--steps', '1', '--threads', '1'])
     out = capsys.readouterr().out
     assert 'tiny' in out and 'fp32' in out and 'bf16' in out and 'speed-up' in out
 
@@ -265,7 +267,8 @@ def test_load_split_across_shards_equals_the_stacked_dataset(tmp_path):
     for k, (a, b) in enumerate(((0, 10), (10, 20), (20, 25))):       # re-shard: 10 + 10 + 5 samples
         dataset.write_npz(os.path.join(root, f'shard_{k:05d}.npz'), {key: v[a:b] for key, v in whole.items()})
     with open(os.path.join(root, 'config.json'), 'w') as f:
-        json.dump({'grasps': 25, 'shard_size': 10, 'split': 'train', 'seed': 4}, f)
+        json.dump({'grasps': 25, 'shard_size': 10, 'split': 'train', 'seed': 4,
+                   'format_version': dataset.FORMAT_VERSION}, f)
     ref = dataset.GraspDataset(root).arrays(train.VAL_KEYS)
     for limit in (None, 7, 10, 13, 25, 99):
         got = train.load_split(root, train.VAL_KEYS, limit)
