@@ -3,6 +3,7 @@
     python bench.py collect    ms/sample, share of time in getCameraImage, 2-worker speed-up
     python bench.py train      training samples/s, fp32 vs bf16, time outside the encoders
     python bench.py kitting    Eq. 1 / Eq. 2 / pose step timings
+    python bench.py textures   ms per procedural texture, per class
 
 Each subcommand takes its own flags (`python bench.py collect --help`). Timings depend on the
 host and its load: write the CPU model (`lscpu`) beside any number you keep.
@@ -193,7 +194,27 @@ def bench_kitting(argv):
     print(f'  quick encoders, one step (Phi_B on 2 bins {W}x{H}, Phi_W on {w}x{h}): {t:.1f} ms (CPU {cpu[-1]:.1f} ms)')
 
 
-COMMANDS = {'collect': bench_collect, 'train': bench_train, 'kitting': bench_kitting}
+def bench_textures(argv):
+    """`python bench.py textures`: median ms to make one procedural texture of each class (target:
+    well under 20 ms at 128 px, so that a collection worker builds its pool in a second or two)."""
+    import textures
+    ap = argparse.ArgumentParser(prog='bench.py textures', description=bench_textures.__doc__)
+    ap.add_argument('--size', type=int, default=textures.TEXTURE_SIZE,
+                    help=f'texture px (default: {textures.TEXTURE_SIZE})')
+    ap.add_argument('--reps', type=int, default=5, help='textures per class, after one warm-up (default: 5)')
+    a = ap.parse_args(argv)
+    textures.make_texture('banded', 0, a.size)                 # warm-up
+    print(f'procedural textures, {a.size} px:')
+    for cls in textures.TRAIN_CLASSES + textures.HELDOUT_CLASSES:
+        ts = []
+        for i in range(a.reps):
+            t = time.perf_counter()
+            textures.make_texture(cls, i, a.size)
+            ts.append(time.perf_counter() - t)
+        print(f'  {cls:12s} {1000 * float(np.median(ts)):7.2f} ms')
+
+
+COMMANDS = {'collect': bench_collect, 'train': bench_train, 'kitting': bench_kitting, 'textures': bench_textures}
 
 if __name__ == '__main__':
     if len(sys.argv) < 2 or sys.argv[1] not in COMMANDS:

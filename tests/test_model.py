@@ -1,6 +1,5 @@
 """model.py: losses (Sec. II-A), negatives (Sec. II-B), encoders, Eq. 1/2 maps, offline accuracy."""
 import math
-import time
 
 import numpy as np
 import pytest
@@ -222,15 +221,18 @@ def test_grasp_and_place_map_vs_brute_force():
     assert torch.allclose(P, want, atol=1e-5)
 
 
-def test_grasp_map_speed():
-    maps = [torch.randn(64, 64, 64) for _ in range(3)]
-    M.grasp_map(*maps)
-    t = time.perf_counter()
-    for _ in range(3):
-        M.grasp_map(*maps)
-    # target 50 ms on an idle 2-core CPU (README); loose here for a shared CPU, but a python
-    # loop over cells (minutes) or an unchunked 3-D broadcast would still fail it
-    assert (time.perf_counter() - t) / 3 < 2.0
+def test_grasp_map_works_in_chunks_of_rows(monkeypatch):
+    """Eq. 1 at 64x64 maps never builds the whole (HW, H'W') score matrix (64 MB per map pair at
+    D = 64): every matmul is one chunk of rows, and the chunks give the one-matmul result.
+    Its speed is measured by `python bench.py kitting`, not here."""
+    g = torch.Generator().manual_seed(0)
+    maps = [torch.randn(64, 64, 64, generator=g) for _ in range(3)]
+    whole = M.grasp_map(*maps, chunk=64 * 64)
+    shapes, real = [], torch.addmm
+    monkeypatch.setattr(torch, 'addmm', lambda *a, **kw: shapes.append(real(*a, **kw).shape) or real(*a, **kw))
+    S = M.grasp_map(*maps)                                   # default chunk of 256 rows
+    assert shapes == [(256, 64 * 64)] * 16
+    assert torch.allclose(S, whole, atol=1e-4)
 
 
 def test_argmax_and_offline_accuracy_hand_built():
