@@ -204,9 +204,9 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
             continue
         argv = [PY, 'offline_eval.py', '--run', out, '--data', data, '--threads', str(threads),
                 '--figure-samples', str(t['fig_samples'])]
-        # figures are diagnostics: seed 0 only (the seeds' plots look alike), and in the smoke
-        # preset only the full method's, to keep it within its time
-        if seed or (t['figures'] == 'full' and v != table1.FULL_METHOD) or runs_dir != 'runs':
+        # figures are diagnostics: seed 0 only (the seeds' plots look alike), and with --figures full
+        # (the smoke preset's) only the full method's, to keep it within its time
+        if seed or ((args.figures or t['figures']) == 'full' and v != table1.FULL_METHOD) or runs_dir != 'runs':
             argv.append('--no-figures')
         # the floors depend only on the data: computed by the full method's runs, which also
         # score their untrained encoders
@@ -274,6 +274,9 @@ def main(argv=None):
                          f'{presets.per_preset("train", "batch_size")})')
     ap.add_argument('--episodes', type=int, default=None,
                     help=f'kitting goal scenes per condition (default: {presets.per_preset("kitting", "episodes")})')
+    ap.add_argument('--figures', choices=['seed0', 'full'], default=None,
+                    help='offline_eval.py heatmap and PCA figures for seed 0 of every row (seed0) or only of the '
+                         f'full method (full) (default: {presets.per_preset("reproduce", "figures")})')
     ap.add_argument('--table', choices=['ours', 'both'], default='ours',
                     help='ours: Table 1 with our loss reading (query anchor, averaged L_reg); both: also '
                          'table1_as_written.*, the 12 variants with the loss as the paper prints it '

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 
+import presets
 from util import atomic_writer, run_main
 
 
@@ -476,7 +477,9 @@ def main():
     ap = argparse.ArgumentParser(description='Watch the cell: drop boxes and move them with random grasps.')
     ap.add_argument('--gui', action='store_true', help='open a PyBullet window (default: headless, p.DIRECT)')
     ap.add_argument('--seed', type=int, default=0, help='episode seed (default: 0)')
-    ap.add_argument('--image-size', type=int, default=256, help='bin image long edge in px (default: 256)')
+    quick = presets.PRESETS['quick']['collect']
+    ap.add_argument('--image-size', type=int, default=quick['image_size'],
+                    help=f'bin image long edge in px (default: {quick["image_size"]}, the quick preset\'s)')
     ap.add_argument('--out', default='cell.png', help='headless: write the views here (default: cell.png)')
     args = ap.parse_args()
     import textures

@@ -24,7 +24,10 @@ import train  # noqa: E402
 # hosts (0.33 samples/s, README "Benchmarks"), 14 runs of it would take the test past its
 # budget; 2 samples keep the paper's batch structure (B samples, each 2 bin images + 1 wrist
 # image, the four L_con terms and L_reg over the batch) and the BatchNorm statistics over a batch.
-TINY = ['--train-grasps', '2', '--val-grasps', '2', '--steps', '1', '--batch-size', '2', '--episodes', '1']
+# --figures full: heatmaps and PCA of the full method's runs only, ~3 s less for each of the other
+# 10 evaluations (the figures checked below are the full method's).
+TINY = ['--train-grasps', '2', '--val-grasps', '2', '--steps', '1', '--batch-size', '2', '--episodes', '1',
+        '--figures', 'full']
 # A safety net, not a budget: the run is ~340 CPU-s on the Intel Xeon, but niced on a 2-core host shared
 # with other jobs it got ~15 % of the CPU and was past 30 min.
 LIMIT_S = 3600
@@ -78,6 +81,7 @@ def test_paper_preset_end_to_end(paper_root):
               'pca_tex10.png', 'pca_tex50.png', 'kitting/fig2_learned_yaw_val_seen.png', 'kitting/fig2_learned_eq2_val_unseen.png',
               'kitting/kitting_failures.png'):
         assert (res / f).stat().st_size > 0, f
+    assert not (root / 'runs' / table1.run_name(10, 'gamma', 0) / 'heatmaps_val_unseen.png').exists()   # --figures full
     # one kitting episode per condition, with the trained paper encoders
     k = json.load(open(res / 'kitting' / 'kitting.json'))
     kc = k['config']
