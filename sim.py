@@ -19,7 +19,7 @@ opens a window and plays a few random grasps.
 import argparse
 import math
 import os
-import shutil
+import hashlib
 import tempfile
 from dataclasses import dataclass
 
@@ -203,6 +203,23 @@ class Camera:
         return w[..., :3] / w[..., 3:4]
 
 
+# p.loadTexture reads textures from files. Note: one folder per user, shared by every Cell and
+# keyed by the image's bytes, instead of a temp folder per Cell: a killed process leaves no
+# folder behind, and the folder holds at most one PNG per distinct texture (~50 KB each).
+TEXTURE_CACHE = os.path.join(tempfile.gettempdir(), f'cell_textures_{os.getuid()}')
+
+
+def texture_file(img):
+    """Path of a PNG holding the (S, S, 3) uint8 texture `img`, for p.loadTexture: written once,
+    atomically, into TEXTURE_CACHE under the SHA-1 of the image's shape and bytes."""
+    img = np.ascontiguousarray(img, np.uint8)
+    key = hashlib.sha1(str(img.shape).encode() + img.tobytes()).hexdigest()
+    path = os.path.join(TEXTURE_CACHE, key + '.png')
+    if not os.path.exists(path):
+        atomic_writer(path, lambda tmp: Image.fromarray(img).save(tmp, format='PNG'))
+    return path
+
+
 def bin_image_shape(image_size):
     """(W, H) of a bin image whose long edge is image_size px.
 
@@ -220,12 +237,7 @@ class Cell:
     def __init__(self, textures, image_size=128, wrist_size=64, gui=False):
         self.client = p.connect(p.GUI if gui else p.DIRECT)
         self.textures = list(textures)
-        self._tex_dir = tempfile.mkdtemp(prefix='cell_textures_')
-        self._tex_files = []
-        for i, img in enumerate(self.textures):
-            path = os.path.join(self._tex_dir, f'{i}.png')
-            Image.fromarray(np.asarray(img, np.uint8)).save(path)
-            self._tex_files.append(path)
+        self._tex_files = [texture_file(img) for img in self.textures]
         W, H = bin_image_shape(image_size)
         fov_y = math.degrees(2 * math.atan(CAM_VIEW[1] / 2 / CAM_HEIGHT))
         self.cams = {}
@@ -470,7 +482,6 @@ class Cell:
     def close(self):
         if p.isConnected(self.client):
             p.disconnect(self.client)
-        shutil.rmtree(self._tex_dir, ignore_errors=True)
 
 
 def main():

@@ -87,3 +87,21 @@ def test_place_lands_the_point_and_escaped_boxes_are_removed(cell):
     stray = cell.add_object(sim.ObjectSpec((0.05, 0.05, 0.05), 0.1, 0), [0.0, 0.5, 0.3])   # between and beside the bins
     cell.settle()
     assert cell.remove_escaped() == [stray] and stray not in cell.objects and oid in cell.objects
+
+
+def test_texture_files_are_shared_and_keyed_by_content(tmp_path, monkeypatch):
+    """Cells write their textures once into one folder keyed by content, so a killed
+    process leaves no folder of its own behind."""
+    import os
+
+    from PIL import Image
+    monkeypatch.setattr(sim, 'TEXTURE_CACHE', str(tmp_path / 'cache'))
+    a = np.zeros((8, 8, 3), np.uint8)
+    b = a.copy()
+    b[0, 0] = 1
+    pa, pb = sim.texture_file(a), sim.texture_file(b)
+    assert pa != pb and sim.texture_file(a.copy()) == pa
+    assert np.array_equal(np.asarray(Image.open(pa)), a) and np.array_equal(np.asarray(Image.open(pb)), b)
+    for _ in range(2):
+        sim.Cell([a, b, a], 32, 16).close()
+    assert sorted(os.listdir(tmp_path / 'cache')) == sorted(os.path.basename(q) for q in (pa, pb))
