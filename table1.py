@@ -280,7 +280,8 @@ def to_tex(rows, floors):
     return '\n'.join(lines) + '\n'
 
 
-FLOOR_STYLES = {'random_cell': ':', 'random_object': '-.', 'colour': '--', 'untrained': (0, (1, 3))}
+# Line styles of the floors: each clearly apart at lw 1.2 (dots, dash-dot, dashes, long dash + two dots).
+FLOOR_STYLES = {'random_cell': (0, (1, 1.5)), 'random_object': '-.', 'colour': '--', 'untrained': (0, (6, 1.5, 1, 1.5, 1, 1.5))}
 
 
 def plot(rows, floors, path, title='Table I'):
@@ -288,7 +289,7 @@ def plot(rows, floors, path, title='Table I'):
     the seed spread, the paper's numbers as black ticks and each floor as a line across its split's bars."""
     from matplotlib.lines import Line2D
     plt = pyplot()
-    fig, axes = plt.subplots(1, len(TEXTURES), figsize=(13, 4.6), sharey=True)
+    fig, axes = plt.subplots(1, len(TEXTURES), figsize=(13, 5.0), sharey=True)
     colours = ['#4c72b0', '#55a868', '#dd8452', '#c44e52']
     width = 0.2
     for ax, T in zip(axes, TEXTURES):
@@ -305,7 +306,7 @@ def plot(rows, floors, path, title='Table I'):
                 if k in floors.get(T, {}):
                     v = floors[T][k]['mean'][s] if k == 'untrained' else floors[T][k][s]
                     ax.hlines(100 * v, xs[0] - width / 2, xs[-1] + width / 2, colors=colours[j], linestyles=ls,
-                              lw=1.0)
+                              lw=1.2)
         ax.set_xticks(x, [VARIANT_TITLES[r['variant']] for r in rs], rotation=25, ha='right', fontsize=8)
         ax.set_title(f'{T} training textures', fontsize=10)
         ax.set_ylim(0, 100)
@@ -313,10 +314,11 @@ def plot(rows, floors, path, title='Table I'):
     axes[0].set_ylabel('offline accuracy, %')
     fig.suptitle(f'{title}: ours (bars, ± std over seeds), the paper (black ticks), training-free floors (lines, '
                  f'in the colour of their split)', fontsize=10)
-    axes[-1].legend(fontsize=7, loc='upper left')
-    axes[0].legend(handles=[Line2D([], [], color='grey', ls=ls, label=FLOOR_TITLES[k])
-                            for k, ls in FLOOR_STYLES.items()], fontsize=7, loc='upper left')
-    fig.tight_layout()
+    # one legend under the panels, clear of the bars: the splits, the paper's ticks, the floors' styles
+    handles, _ = axes[0].get_legend_handles_labels()
+    handles += [Line2D([], [], color='grey', ls=ls, lw=1.2, label=FLOOR_TITLES[k]) for k, ls in FLOOR_STYLES.items()]
+    fig.legend(handles=handles, loc='lower center', ncol=len(handles), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     save_figure(fig, path)
 
 
