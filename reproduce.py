@@ -249,11 +249,6 @@ def main(argv=None):
     ap.add_argument('--root', default=None, help='where data/, runs/ and results/ go (default: runs/<preset>)')
     ap.add_argument('--workers', type=int, default=os.cpu_count() or 1,
                     help='collection worker processes (default: CPU count)')
-    ap.add_argument('--seeds', type=int, default=None,
-                    help=f'seeds of every row of Table 1 (default: {presets.per_preset("reproduce", "seeds")})')
-    ap.add_argument('--full-seeds', type=int, default=None,
-                    help='seeds of the full method\'s rows, at least --seeds (default: '
-                         f'{presets.per_preset("reproduce", "full_seeds")})')
     ap.add_argument('--steps', type=int, default=None,
                     help='training steps per run (default: '
                          + ', '.join(f'{n} {p["reproduce"]["steps"] or p["train"]["steps"]}'
@@ -265,15 +260,15 @@ def main(argv=None):
     ap.add_argument('--gpus', nargs='*', default=None, metavar='ID',
                     help='GPU ids to spread the jobs over, none for CPU only (default: every visible GPU: '
                          'CUDA_VISIBLE_DEVICES, else all that torch sees)')
-    ap.add_argument('--train-grasps', type=int, default=None,
-                    help=f'grasps of each training set (default: {presets.per_preset("collect", "train_grasps")})')
-    ap.add_argument('--val-grasps', type=int, default=None,
-                    help=f'grasps of each validation set (default: {presets.per_preset("collect", "val_grasps")})')
-    ap.add_argument('--batch-size', type=int, default=None,
-                    help='samples per training step (default: train.py\'s preset: '
-                         f'{presets.per_preset("train", "batch_size")})')
-    ap.add_argument('--episodes', type=int, default=None,
-                    help=f'kitting goal scenes per condition (default: {presets.per_preset("kitting", "episodes")})')
+    # the sizes and seeds whose default is the preset's: flag, presets part and key, what it sets
+    for flag, part, key, what in (
+            ('--seeds', 'reproduce', 'seeds', 'seeds of every row of Table 1'),
+            ('--full-seeds', 'reproduce', 'full_seeds', 'seeds of the full method\'s rows, at least --seeds'),
+            ('--train-grasps', 'collect', 'train_grasps', 'grasps of each training set'),
+            ('--val-grasps', 'collect', 'val_grasps', 'grasps of each validation set'),
+            ('--batch-size', 'train', 'batch_size', 'samples per training step'),
+            ('--episodes', 'kitting', 'episodes', 'kitting goal scenes per condition')):
+        ap.add_argument(flag, type=int, default=None, help=f'{what} (default: {presets.per_preset(part, key)})')
     ap.add_argument('--figures', choices=['seed0', 'full'], default=None,
                     help='offline_eval.py heatmap and PCA figures for seed 0 of every row (seed0) or only of the '
                          f'full method (full) (default: {presets.per_preset("reproduce", "figures")})')
