@@ -52,7 +52,7 @@ def bench_collect(argv):
     total, cpu = time.perf_counter() - t0, time.process_time() - c0
     cell.close()
     st = pstats.Stats(prof)
-    render = sum(v[3] for k, v in st.stats.items() if k[2] == 'getCameraImage' or 'getCameraImage' in k[2])
+    render = sum(v[3] for k, v in st.stats.items() if 'getCameraImage' in k[2])
     step = sum(v[3] for k, v in st.stats.items() if 'stepSimulation' in k[2])
     print(f'collect, {a.image_size} px bins, {a.wrist_size} px wrist, 1 process:')
     print(f'  {1000 * total / a.grasps:.1f} ms/sample ({1000 * cpu / a.grasps:.1f} ms of CPU time: the same on an '

@@ -17,7 +17,6 @@ import argparse
 import dataclasses
 import multiprocessing as mp
 import os
-import sys
 import time
 from dataclasses import dataclass
 

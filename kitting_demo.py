@@ -369,7 +369,7 @@ class EmbeddingPolicy:
         mask = wrist_object_cells(I_wrist, self.pose.wrist_cam.far, self.s)
         mask[u_w[1], u_w[0]] = True
         if self.pose.template == 'mean':   # phi_w-bar over the object's cells, at each of them
-            phi_wm = phi_wm[:, mask].mean(1)[:, None, None].expand_as(phi_wm).contiguous()
+            phi_wm = phi_wm[:, mask].mean(1)[:, None, None].expand_as(phi_wm)
         rho = wrist_to_bin_scale(self.pose, float(I_wrist.depth[wrist_px[1], wrist_px[0]]),
                                  float(I_goal.depth[px2[1], px2[0]]))      # bin px per wrist px
         # = bin cells per wrist cell: both maps have stride s.
@@ -499,17 +499,18 @@ class YawCheckPolicy:
         return self.inner.read_goal(I_goal)
 
     def grasp(self, goal, I_parts, I_kit, rng, priv):
-        _, _, kit = self.inner.grasp(goal, I_parts, I_kit, rng, priv)     # what the inner policy reads of the kit
+        kit = self.inner.embed_bin(I_kit.rgb[None])[0]                      # phi_kit, as the inner policy's place reads it
         return oracle_grasp(priv, I_parts)[:2] + (kit,)
 
     def place(self, goal, kit, I_wrist, wrist_px, rng, priv):
         S = self.inner.place(goal, kit, I_wrist, wrist_px, rng, priv).S           # (n_theta, h, w)
         n, h, w = S.shape
         theta = 2 * math.pi * np.arange(n) / n
-        cells = [M.px_to_cell(np.asarray(oracle_place_px(priv, t)), self.inner.s) for t in theta]
+        pxs = [oracle_place_px(priv, t) for t in theta]                  # the oracle's px for each yaw bin
+        cells = [M.px_to_cell(np.asarray(px), self.inner.s) for px in pxs]
         score = [float(S[k, min(max(y, 0), h - 1), min(max(x, 0), w - 1)]) for k, (x, y) in enumerate(cells)]
-        yaw = float(theta[int(np.argmax(score))])
-        return Place(oracle_place_px(priv, yaw), yaw)
+        k = int(np.argmax(score))
+        return Place(pxs[k], float(theta[k]))
 
 
 # ----------------------------------------------------------------------------- the method's loop
@@ -560,6 +561,8 @@ def run_episode(cell, policy, split, tex_ids, a, episode, protocol):
     # created and removed before, so this is what makes an episode replayable on its own.
     cell.rebuild(goal_tex + distractor_tex)
     goal, I_goal = build_goal(cell, layout, light_rng)
+    # Note: the paper's kitting starts from an empty place bin (n_pre = 0, every K-th single
+    # episode); n_pre > 0 goal objects already at their goal poses is our extension (README, Kitting).
     n_pre = episode % a.K if protocol == 'single' else 0
     pre = sorted(int(g) for g in rng.permutation(a.K)[:n_pre])
     goal_of, drop_tries = build_start(cell, rng, goal, pre, distractors)

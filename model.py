@@ -35,12 +35,14 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 @dataclass
 class ModelConfig:
     """One encoder architecture (Phi_B and Phi_W share it) and the image sizes it was built for.
-    The defaults are the laptop ('quick') architecture; presets.MODELS names the others."""
+    presets.MODELS names the architectures ('quick', 'paper', 'tiny', ...) as overrides of these defaults."""
     image_size: tuple = (256, 192)  # (W, H) of bin images, image px
     wrist_size: tuple = (64, 64)    # (w, h) of wrist images, image px
     stem: int = 32                  # stem channels
     stem_pool: bool = False         # ResNet stem (7x7/2 conv + 3x3/2 max-pool) instead of one 3x3/2 conv
-    stem_stride: int = 4            # stride of the stem conv without the pool: 2 (a 3x3 conv) or 4 (a 4x4 patchify conv)
+    # stride of the stem conv without the pool: 2 (a 3x3 conv) or 4 (a 4x4 patchify conv). The default stays
+    # 2, the stem of checkpoints written before this field existed, so that they still load; 'quick' sets 4.
+    stem_stride: int = 2
     widths: tuple = (64, 128)       # channels of each trunk stage
     blocks: tuple = (1, 1)          # basic blocks per stage
     strides: tuple = (2, 2)         # stride of each stage's first block

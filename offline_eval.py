@@ -32,7 +32,7 @@ import torch.nn.functional as F
 import model as M
 from dataset import GraspDataset
 from presets import SPLIT_TITLES, SPLITS        # the columns of Table I
-from util import InputError, image_wh, pyplot, run_main, save_figure, write_json
+from util import InputError, best_key, image_wh, pyplot, run_main, save_figure, write_json
 
 EVAL_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_seg', 'place_seg', 'grasp_px', 'place_px',
              'wrist_px', 'object_id')
@@ -176,13 +176,12 @@ def colour_match_px(samples, stride, wrist_patch, bin_patch, _cache=None):
 
 def floors(samples, stride):
     """Training-free floors of one split, each by the Sec. IV-A metric (mean of grasp and place):
-    {'random_cell', 'random_object', 'colour': {'<pw>x<pb>': acc}}."""
+    {'random_object', 'colour': {'<pw>x<pb>': acc}} (the random cell is evaluate_split's 'chance')."""
     obj = torch.as_tensor(samples['object_id'])
     out = {}
-    for name, fn in (('random_cell', chance_level), ('random_object', random_object_level)):
-        g = fn(samples['grasp_seg'], samples['object_id'], stride).mean()
-        p = fn(samples['place_seg'], samples['object_id'], stride).mean()
-        out[name] = {'grasp': float(g), 'place': float(p), 'mean': float(g + p) / 2}
+    g = random_object_level(samples['grasp_seg'], samples['object_id'], stride).mean()
+    p = random_object_level(samples['place_seg'], samples['object_id'], stride).mean()
+    out['random_object'] = {'grasp': float(g), 'place': float(p), 'mean': float(g + p) / 2}
     out['colour'], cache = {}, {}
     for pw, pb in COLOUR_PATCHES:
         pg, pp = colour_match_px(samples, stride, pw, pb, cache)
@@ -329,7 +328,7 @@ def summary(out):
              f'{"colour":>6s} {"untrained":>9s}   (% accuracy; floors: random cell, random object, colour '
              f'match (patch chosen on Val Train), untrained encoders)']
     vt = out['splits']['val_train'].get('floors', {}).get('colour')
-    best_patch = vt and max(vt, key=lambda k: vt[k]['mean'])     # the colour match's patch: chosen on Val Train
+    best_patch = vt and best_key({k: v['mean'] for k, v in vt.items()})   # the colour match's patch: chosen on Val Train
     pct = lambda d, w: f'{100 * d["mean"]:{w}.1f}' if d else f'{"-":>{w}s}'
     for s in SPLITS:
         v = out['splits'][s]

@@ -22,7 +22,7 @@ SPLIT_TITLES = {'train': 'Train', 'val_train': 'Val Train', 'val_seen': 'Val See
 SPLIT_CODES = {s: i + 1 for i, s in enumerate(SPLITS)}
 
 # ----------------------------------------------------------------------------- architectures
-# Overrides of model.ModelConfig's defaults (which are the 'quick' architecture): 'quick' (laptop,
+# Overrides of model.ModelConfig's defaults: 'quick' (laptop,
 # 256x192 bins), 'paper' (512x384 bins), 'tiny' (tests), and the alternatives the quick preset was
 # chosen against (README, "Sizing the quick preset").
 _SMALL = dict(image_size=(128, 96), stem_stride=2, out_stride=4)      # the 128 px alternatives
@@ -31,7 +31,7 @@ MODELS = {
     # one top-down level back to 8 (a 32x24 map of a 256x192 image).
     # Note: not the paper's stem (7x7/2 + max-pool): at the same cost per step as a 128 px
     # model, the patchify stem lets the laptop preset see 256 px images (measured, README).
-    'quick': dict(),
+    'quick': dict(stem_stride=4),
     # Note: "ResNet35" is not a standard depth. We take ResNet-34 (basic blocks
     # [3, 4, 6, 3], 7x7 stem + max-pool, 33 conv layers) with a top-down decoder
     # from stride 32 back to the paper's stride 8 (two 3x3 convs) and a 1x1 head.
@@ -44,7 +44,7 @@ MODELS = {
     # and 256 px with the ResNet stem or with a 3x3/2 stem and a third stage
     'quick128': _SMALL,
     'slim128': dict(_SMALL, stem=16, widths=(32, 64)),
-    'quick256_pool': dict(stem_pool=True),
+    'quick256_pool': dict(stem_pool=True),               # the pool stem ignores stem_stride
     'quick256_deep': dict(stem_stride=2, widths=(64, 128, 128), blocks=(1, 1, 1), strides=(2, 2, 2)),
 }
 
@@ -96,7 +96,7 @@ PRESETS = {
 }
 
 
-def per_preset(part, key, fmt=str):
+def per_preset(part, key):
     """'smoke 200, quick 5000, paper 40000': the value of PRESETS[.][part][key] in each preset,
     for --help texts."""
-    return ', '.join(f'{name} {fmt(p[part][key])}' for name, p in PRESETS.items())
+    return ', '.join(f'{name} {p[part][key]}' for name, p in PRESETS.items())

@@ -252,7 +252,8 @@ class Cell:
 
     # ------------------------------------------------------------------ world
     def rebuild(self, texture_ids=None):
-        """Floor, the two bins and every texture of the pool (once per Cell).
+        """A fresh world: floor, the two bins and the pool's textures (at the start of each shard,
+        and of each kitting episode).
 
         `texture_ids` (added for kitting_demo.py): load only these pool textures
         (default None: all). A history-free world for one episode then costs a few

@@ -16,15 +16,13 @@ every point. Choose settings by the Val Train panel only: Val Seen and Val
 Unseen are the reported test columns.
 """
 import argparse
-import json
 import os
 import subprocess
 import sys
 
-import numpy as np
-
 import offline_eval as E
-from util import pyplot, run_main, save_figure, write_json
+from train import read_metrics
+from util import best_key, pyplot, read_json, run_main, save_figure, write_json
 
 PANELS = (('train', 'Train (500 of its own training set)'), ('val_train50', 'Val Train'),
           ('val_unseen', 'Val Unseen (reported, not for choosing)'))
@@ -34,20 +32,15 @@ def colour_floors(data, stride):
     """{split: colour-match accuracy} with the patch that is best on Val Train, and that patch."""
     fl = {s: E.floors(E.load_samples(os.path.join(data, s), 500), stride)['colour']
           for s in ('val_train50', 'val_unseen')}
-    patch = max(fl['val_train50'], key=lambda k: fl['val_train50'][k]['mean'])
+    patch = best_key({k: v['mean'] for k, v in fl['val_train50'].items()})
     return {s: f[patch]['mean'] for s, f in fl.items()}, patch
 
 
 def curve(run):
     """[(grasps seen, {panel: acc})] from a run's metrics.jsonl validation lines."""
-    cfg = json.load(open(os.path.join(run, 'config.json')))['config']
-    pts = []
-    for line in open(os.path.join(run, 'metrics.jsonl')):
-        r = json.loads(line)
-        if any(k.startswith('val/') for k in r):
-            pts.append((r['step'] * cfg['batch_size'],
-                        {p: r[f'val/{"train50" if p == "train" else p}/mean'] for p, _ in PANELS}))
-    return pts
+    B = read_json(os.path.join(run, 'config.json'))['config']['batch_size']
+    return [(r['step'] * B, {p: r[f'val/{"train50" if p == "train" else p}/mean'] for p, _ in PANELS})
+            for r in read_metrics(os.path.join(run, 'metrics.jsonl')) if any(k.startswith('val/') for k in r)]
 
 
 def wait_ok(run, proc):
@@ -108,7 +101,7 @@ def main(argv=None):
     for run, proc in procs:
         wait_ok(run, proc)
     curves = {n: curve(r) for n, r in runs.items()}
-    stride = json.load(open(os.path.join(runs[a.sizes[0]], 'config.json')))['model_config']['out_stride']
+    stride = read_json(os.path.join(runs[a.sizes[0]], 'config.json'))['model_config']['out_stride']
     floors, patch = colour_floors(a.data, stride)
     write_json(os.path.join(a.out, 'learning_curve.json'),
                {'curves': {str(n): c for n, c in curves.items()}, 'colour_match': floors, 'colour_patch': patch})

@@ -20,7 +20,7 @@ import sys
 import numpy as np
 
 from presets import SPLIT_TITLES, SPLITS          # the columns of Table I
-from util import InputError, atomic_write_bytes, pyplot, read_json, run_main, save_figure
+from util import InputError, atomic_write_bytes, best_key, pyplot, read_json, run_main, save_figure
 
 TEXTURES = (10, 50)
 # The six variants in the order of Table I's 10-texture block: name -> (Gamma, Full, Grasp:Place).
@@ -101,7 +101,7 @@ def colour_patch(records):
     fl = [r['floors']['val_train']['colour'] for r in records if 'colour' in r.get('floors', {}).get('val_train', {})]
     if not fl:
         return None
-    return max(fl[0], key=lambda k: (np.mean([f[k] for f in fl]), k))
+    return best_key({k: np.mean([f[k] for f in fl]) for k in fl[0]})
 
 
 def aggregate(records, seeds=None):

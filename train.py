@@ -353,7 +353,6 @@ def validate(model, val_sets, cfg):
 class Run:
     """A run set up by open_run, ready for the loop: the model and optimiser (restored on --resume),
     the first step, the training order, the validation sets and the run folder's files."""
-    cfg: TrainConfig
     device: torch.device
     model: M.PixelEmbedder
     opt: torch.optim.Optimizer
@@ -410,15 +409,19 @@ def open_run(cfg):
         return None
     ds, bin_wh, wrist_wh = open_training_set(cfg)
     torch.manual_seed(cfg.seed)
-    model = make_model(cfg, bin_wh, wrist_wh)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    start = 0
-    if ckpt is not None:
+    if ckpt is None:
+        model = make_model(cfg, bin_wh, wrist_wh)
+    else:   # the checkpoint's own architecture, whatever the preset's is now
+        mcfg = M.ModelConfig(**ckpt['model_config'])
         try:
-            M.check_fits(M.ModelConfig(**ckpt['model_config']), bin_wh, wrist_wh, data=cfg.data)
+            M.check_fits(mcfg, bin_wh, wrist_wh, data=cfg.data)
         except ValueError as e:   # e.g. the data folder was re-collected at another preset's sizes
             raise SystemExit(f'--resume: the checkpoint in {cfg.out} ({ckpt["config"]["preset"]} preset) does not '
                              f'fit the data in {cfg.data}: {e}')
+        model = M.PixelEmbedder(mcfg)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    start = 0
+    if ckpt is not None:
         model.load_state_dict(ckpt['model'])
         opt.load_state_dict(ckpt['optimizer'])
         torch.set_rng_state(ckpt['rng']['torch'])
@@ -433,7 +436,7 @@ def open_run(cfg):
     for p in cfg.val:
         val_sets[os.path.basename(os.path.normpath(p))] = arrays = load_split(p, VAL_KEYS, cfg.val_max)
         M.check_fits(model.cfg, *image_sizes(arrays), data=p)
-    return Run(cfg, device, model, opt, start, BatchOrder(n_train(cfg, ds), cfg.batch_size, cfg.seed), val_sets,
+    return Run(device, model, opt, start, BatchOrder(n_train(cfg, ds), cfg.batch_size, cfg.seed), val_sets,
                ckpt_path, metrics_path)
 
 

@@ -72,6 +72,12 @@ def image_wh(images):
     return int(images.shape[-2]), int(images.shape[-3])
 
 
+def best_key(scores):
+    """The key of the largest score in {key: score}; a tie goes to the largest key, so every caller
+    that chooses among the same scores (e.g. the colour match's patch on Val Train) picks the same."""
+    return max(scores, key=lambda k: (scores[k], k))
+
+
 def read_json(path):
     with open(path) as f:
         return json.load(f)

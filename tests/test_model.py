@@ -290,3 +290,15 @@ def test_pick_place_loss_equals_the_gathered_form(negatives, anchor, grasp_place
     grads_ref = torch.autograd.grad(L_ref, maps + [wmap])
     for a, b in zip(grads, grads_ref):
         assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_checkpoint_without_stem_stride_loads_with_the_3x3_stem(tmp_path):
+    """Checkpoints written before ModelConfig had stem_stride (all 3x3/2 stems) still load."""
+    from dataclasses import asdict
+    cfg = M.model_config('quick128')                     # a 3x3/2 stem at stride 4
+    m = M.PixelEmbedder(cfg)
+    old = {k: v for k, v in asdict(cfg).items() if k != 'stem_stride'}
+    torch.save({'model': m.state_dict(), 'model_config': old}, tmp_path / 'old.pt')
+    net, _ = M.load_checkpoint(tmp_path / 'old.pt')
+    assert net.cfg == cfg
+    assert M.model_config('quick').stem_stride == 4     # the laptop preset's patchify stem
