@@ -112,10 +112,8 @@ def bench_train(argv):
                     if mode == 'full':
                         loss, _ = train.step_loss(model, batch, cfg, i, dev)
                     else:   # the same forward/backward with a trivial loss: the encoders' time alone
-                        x = [M.to_input(batch[k].to(dev)) for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb')]
-                        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=prec == 'bf16'):
-                            outs = model(*x)
-                        loss = sum(o.float().mean() for o in outs)
+                        outs = model(batch['grasp_rgb'], batch['place_rgb'], batch['wrist_rgb'], prec == 'bf16')
+                        loss = sum(o.mean() for o in outs)
                     opt.zero_grad()
                     loss.backward()
                     opt.step()

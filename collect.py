@@ -64,7 +64,7 @@ def collect_episode(cell, ep_seed, n_textures, max_samples, stats):
     """Run one episode from its seed; returns the list of sample dicts (<= max_samples)."""
     rng = np.random.default_rng(ep_seed)
     cell.reset()
-    specs = [sim.random_object_spec(rng, n_textures) for _ in range(sim.OBJECTS_PER_DROP)]
+    specs = sim.random_drop_specs(rng, n_textures)                  # 6 boxes, 6 distinct textures
     cell.drop_objects(specs, rng, 'grasp')
     stats['escaped_objects'] += sim.OBJECTS_PER_DROP - len(cell.objects)
     samples, step = [], 0

@@ -385,7 +385,7 @@ def encoder_embedders(net):
 
     @torch.no_grad()
     def embed(enc, rgb):
-        return enc(M.to_input(torch.from_numpy(np.ascontiguousarray(rgb)))).float().contiguous()
+        return M.encode(enc, np.ascontiguousarray(rgb)).contiguous()
 
     return (lambda rgb: embed(net.phi_B, rgb)), (lambda rgb: embed(net.phi_W, rgb))
 
@@ -406,7 +406,7 @@ def colour_embedder(stride, side):
         raise ValueError(f"side must be 'map' or 'query', not {side!r}")
 
     def embed(rgb):
-        c = F.avg_pool2d(M.to_input(torch.from_numpy(np.ascontiguousarray(rgb))), stride)   # (N, 3, h, w)
+        c = F.avg_pool2d(torch.from_numpy(np.ascontiguousarray(rgb)).permute(0, 3, 1, 2).float() / 255, stride)   # (N, 3, h, w)
         half_sq, one = -0.5 * (c * c).sum(1, keepdim=True), torch.ones_like(c[:, :1])
         return torch.cat([c, half_sq, one] if side == 'map' else [c, one, half_sq], 1).contiguous()  # (N, 5, h, w)
     return embed

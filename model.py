@@ -128,7 +128,7 @@ class BasicBlock(nn.Module):
 
 
 class Encoder(nn.Module):
-    """Fully convolutional ResNet: (B, 3, H, W) in [0, 1] -> (B, D, H/s, W/s), s = out_stride.
+    """Fully convolutional ResNet: (B, 3, H, W) normalised images (to_input) -> (B, D, H/s, W/s), s = out_stride.
 
     Trunk stages down to stride max(stage_strides); a top-down path (FPN-style: 2x
     nearest upsampling + 1x1 lateral + 3x3 conv) back up to out_stride; a 1x1 head
@@ -138,8 +138,6 @@ class Encoder(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
-        self.register_buffer('mean', torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer('std', torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         if cfg.stem_pool:
             self.stem = nn.Sequential(nn.Conv2d(3, cfg.stem, 7, 2, 3, bias=False), nn.BatchNorm2d(cfg.stem),
                                       nn.ReLU(inplace=True), nn.MaxPool2d(3, 2, 1))
@@ -165,7 +163,7 @@ class Encoder(nn.Module):
         self.head = nn.Conv2d(c_dec, cfg.D, 1)
 
     def forward(self, x):
-        x = (x - self.mean) / self.std                  # (B, 3, H, W)
+        """(B, 3, H, W) images normalised by to_input -> (B, D, H/s, W/s) embeddings."""
         x = self.stem(x)
         feats = []
         for stage in self.stages:
@@ -187,16 +185,36 @@ class PixelEmbedder(nn.Module):
         self.phi_B = Encoder(cfg)
         self.phi_W = Encoder(cfg)
 
-    def forward(self, I_grasp, I_place, I_wrist):
-        """(B, 3, H, W), (B, 3, H, W), (B, 3, h, w) in [0, 1] -> three (B, D, ., .) maps."""
-        B = I_grasp.shape[0]
-        bins = self.phi_B(torch.cat([I_grasp, I_place]))    # (2B, D, H/s, W/s), one pass for both bins
-        return bins[:B], bins[B:], self.phi_W(I_wrist)
+    def forward(self, grasp_rgb, place_rgb, wrist_rgb, autocast=False):
+        """uint8 images (B, H, W, 3), (B, H, W, 3), (B, H_w, W_w, 3), numpy or torch -> fp32 maps
+        phi_grasp, phi_place (B, D, h, w) and Phi_W(I_wrist) (B, D, h_w, w_w). Phi_B sees both bin images
+        in one pass; `autocast`: the encoders under bf16 autocast (use_bf16)."""
+        B = len(grasp_rgb)
+        bins = encode(self.phi_B, torch.cat([torch.as_tensor(grasp_rgb), torch.as_tensor(place_rgb)]), autocast)
+        return bins[:B], bins[B:], encode(self.phi_W, wrist_rgb, autocast)    # (B, D, h, w) x 2, (B, D, h_w, w_w)
 
 
-def to_input(rgb_uint8):
-    """(B, H, W, 3) uint8 tensor -> (B, 3, H, W) float in [0, 1], channels_last memory."""
-    return rgb_uint8.permute(0, 3, 1, 2).float().div_(255).contiguous(memory_format=torch.channels_last)
+def to_input(rgb):
+    """(N, H, W, 3) uint8 tensor -> (N, 3, H, W) float, normalised by IMAGENET_MEAN / STD, in channels_last
+    memory (the permuted (N, H, W, 3) tensor itself: no copy). One pass over the pixels: each row's W * 3
+    interleaved values get the per-channel scale and shift repeated W times (a broadcast over a last
+    dimension of 3 runs several times slower)."""
+    N, H, W, _ = rgb.shape
+    std, mean = torch.tensor(IMAGENET_STD), torch.tensor(IMAGENET_MEAN)
+    scale = (1 / (255 * std)).repeat(W).to(rgb.device)                          # (W * 3,)
+    shift = (-mean / std).repeat(W).to(rgb.device)
+    x = rgb.reshape(N, H, W * 3).float()
+    return torch.addcmul(shift, x, scale, out=x).view(N, H, W, 3).permute(0, 3, 1, 2)
+
+
+def encode(encoder, rgb, autocast=False):
+    """The encode step of training, evaluation, kitting and the figures: uint8 images (N, H, W, 3),
+    numpy or torch, on any device -> `encoder`'s fp32 maps (N, D, H/s, W/s) on its device (Phi_B or
+    Phi_W), under bf16 autocast when `autocast` (the maps, and so every score, stay fp32)."""
+    dev = next(encoder.parameters()).device
+    x = to_input(torch.as_tensor(rgb).to(dev, non_blocking=True))
+    with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=autocast):
+        return encoder(x).float()
 
 
 def fast_bf16():
@@ -448,13 +466,11 @@ def predict_px(model, samples, batch_size=64, autocast=False):
     out_g, out_p = [], []
     N = len(samples['grasp_rgb'])
     for i in range(0, N, batch_size):
-        b = {k: torch.as_tensor(samples[k][i:i + batch_size]).to(dev)
-             for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'wrist_px')}
-        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=autocast):
-            phi_g, phi_p, phi_wm = model(to_input(b['grasp_rgb']), to_input(b['place_rgb']), to_input(b['wrist_rgb']))
-        phi_w = gather_cells(phi_wm.float(), px_to_cell(b['wrist_px'].long(), s))
-        out_g.append(cell_to_px(argmax_cell(phi_w, phi_g.float()), s).cpu())
-        out_p.append(cell_to_px(argmax_cell(phi_w, phi_p.float()), s).cpu())
+        b = {k: samples[k][i:i + batch_size] for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'wrist_px')}
+        phi_g, phi_p, phi_wm = model(b['grasp_rgb'], b['place_rgb'], b['wrist_rgb'], autocast)
+        phi_w = gather_cells(phi_wm, px_to_cell(torch.as_tensor(b['wrist_px']).long().to(dev), s))
+        out_g.append(cell_to_px(argmax_cell(phi_w, phi_g), s).cpu())
+        out_p.append(cell_to_px(argmax_cell(phi_w, phi_p), s).cpu())
     model.train(was_training)
     return torch.cat(out_g), torch.cat(out_p)
 

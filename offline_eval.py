@@ -214,10 +214,8 @@ def evaluate_split(model, samples, batch_size=64, autocast=True):
 def embed(model, samples, autocast=True):
     """Maps of a few samples: phi_grasp, phi_place (n, D, h, w), phi_wrist map (n, D, h', w'), phi_w (n, D)."""
     model.eval()
-    dev = next(model.parameters()).device
-    x = [M.to_input(torch.as_tensor(samples[k]).to(dev)) for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb')]
-    with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=autocast):
-        phi_g, phi_p, phi_wm = (t.float().cpu() for t in model(*x))
+    phi_g, phi_p, phi_wm = (t.cpu() for t in model(samples['grasp_rgb'], samples['place_rgb'], samples['wrist_rgb'],
+                                                   autocast))
     phi_w = M.gather_cells(phi_wm, M.px_to_cell(torch.as_tensor(samples['wrist_px']).long(), model.cfg.out_stride))
     return phi_g, phi_p, phi_wm, phi_w
 

@@ -52,7 +52,7 @@ MODELS = {
 # collect:   train_grasps / val_grasps: samples of a training / validation set; image_size: bin image
 #            long edge in px (4:3 aspect); wrist_size: wrist image px (square); texture_size: texture px.
 # train:     train.py's defaults of the flags marked "from --preset": model (a MODELS name), steps,
-#            batch_size, lr, jitter.
+#            batch_size, lr.
 # reproduce: steps (per run, None: train's), seeds (of every row of Table 1), full_seeds (of the full
 #            method's rows), jobs (processes at a time), figures (offline_eval.py's figures for 'seed0'
 #            of every row or for the 'full' method's seed 0 only), fig_samples (samples per heatmap
@@ -69,7 +69,7 @@ MODELS = {
 PRESETS = {
     'smoke': dict(
         collect=dict(train_grasps=200, val_grasps=60, image_size=64, wrist_size=32, texture_size=128),
-        train=dict(model='tiny', steps=60, batch_size=8, lr=3e-3, jitter=0.0),
+        train=dict(model='tiny', steps=60, batch_size=8, lr=3e-3),
         reproduce=dict(steps=8, seeds=1, full_seeds=2, jobs=2, figures='full', fig_samples=2),
         kitting=dict(episodes=1)),
     'quick': dict(
@@ -78,7 +78,7 @@ PRESETS = {
         # 5 000 more cost ~3 min of collection at 256 px on the 2-core hosts.
         collect=dict(train_grasps=5000, val_grasps=500, image_size=256, wrist_size=64, texture_size=128),
         # Note: the quick budget above buys 220 steps a run.
-        train=dict(model='quick', steps=220, batch_size=24, lr=3e-3, jitter=0.0),
+        train=dict(model='quick', steps=220, batch_size=24, lr=3e-3),
         # Note: two 1-thread jobs instead of one 2-thread job: on 2 shared cores a 2-thread step of
         # the tiny model measured 25x slower than a 1-thread one (OpenMP threads waiting on each
         # other), and the runs are independent.
@@ -89,7 +89,7 @@ PRESETS = {
     'paper': dict(
         collect=dict(train_grasps=40000, val_grasps=500, image_size=512, wrist_size=128, texture_size=256),
         # Note: the paper gives neither steps, batch size nor learning rate.
-        train=dict(model='paper', steps=20000, batch_size=32, lr=1e-4, jitter=0.0),
+        train=dict(model='paper', steps=20000, batch_size=32, lr=1e-4),
         # jobs: one per GPU when there are GPUs (reproduce.py), else 1
         reproduce=dict(steps=None, seeds=1, full_seeds=2, jobs=1, figures='seed0', fig_samples=4),
         kitting=dict(episodes=20)),

@@ -87,9 +87,28 @@ class ObjectSpec:
     texture: int
 
 
-def random_object_spec(rng, n_textures):
+def random_object_spec(rng, texture):
+    """A box of random edges and mass (OBJ_DIMS_RANGE, OBJ_MASS_RANGE) wearing pool texture `texture`."""
     dims = tuple(float(rng.uniform(lo, hi)) for lo, hi in OBJ_DIMS_RANGE)
-    return ObjectSpec(dims, float(rng.uniform(*OBJ_MASS_RANGE)), int(rng.integers(n_textures)))
+    return ObjectSpec(dims, float(rng.uniform(*OBJ_MASS_RANGE)), int(texture))
+
+
+def drop_textures(rng, n_textures, n=OBJECTS_PER_DROP, exclude=()):
+    """Pool texture indices of the n boxes of one drop, none of them in `exclude`.
+
+    Note: the paper does not say how a drop's textures are drawn. We draw them without replacement
+    whenever the pool (less `exclude`) holds at least n: two boxes of one drop never wear one texture,
+    so the box to find is always the only one with its look (README, Deviations)."""
+    pool = [t for t in range(n_textures) if t not in set(exclude)]
+    if not pool:
+        raise ValueError(f'no texture left to draw: a pool of {n_textures} less {len(set(exclude))} excluded')
+    idx = rng.permutation(len(pool))[:n] if len(pool) >= n else rng.integers(len(pool), size=n)
+    return [pool[int(i)] for i in idx]
+
+
+def random_drop_specs(rng, n_textures, n=OBJECTS_PER_DROP):
+    """The n boxes of one drop: distinct textures (drop_textures), then each box's size and mass."""
+    return [random_object_spec(rng, t) for t in drop_textures(rng, n_textures, n)]
 
 
 def random_light(rng):
@@ -498,7 +517,7 @@ def main():
     pool = textures.texture_pool('train', 10)
     cell = Cell([textures.load_texture(r) for r in pool], args.image_size, 128, gui=args.gui)
     rng = np.random.default_rng(args.seed)
-    cell.drop_objects([random_object_spec(rng, len(pool)) for _ in range(OBJECTS_PER_DROP)], rng)
+    cell.drop_objects(random_drop_specs(rng, len(pool)), rng)
     views = [cell.render_bin('grasp', rng).rgb]
     for oid in list(cell.objects_in('grasp'))[:3]:
         pos, _ = cell.pose(oid)

@@ -55,9 +55,6 @@ class TrainConfig:
     # Note: the paper gives no schedule; a cosine decay to 0 over --steps is our choice.
     schedule: str = arg('cosine', 'learning-rate schedule: cosine (decay to 0 over --steps) or constant')
     max_samples: int = arg(0, 'train on the first N samples of --data only (0: all); for data-size sweeps')
-    # Note: the paper randomises the light per image (so do we, in sim.py); this adds
-    # a photometric jitter of the network inputs on top. 0 turns it off.
-    jitter: float = arg(None, 'strength of the per-image colour/brightness jitter of the inputs (0: off)')
     seed: int = arg(0, 'seed of the weights, batches and negatives')
     negatives: str = arg('both', 'negatives of Sec. II-B: full (every other cell of the map), '
                                  'gamma (K cells at Gamma distances), both (the two lists)')
@@ -247,20 +244,6 @@ def batches(cfg, order, start, device=torch.device('cpu')):
 
 # ----------------------------------------------------------------------------- one step
 
-def jitter(x, strength, generator):
-    """Photometric jitter of (B, 3, H, W) images in [0, 1], independent per image (our addition).
-
-    x' = clip(((x - mean(x)) * c + mean(x)) * b * g, 0, 1) with contrast c and
-    brightness b ~ U(1 - strength, 1 + strength) and a per-channel gain
-    g ~ U(1 - strength / 2, 1 + strength / 2), mean(x) the image's grey level.
-    """
-    B = x.shape[0]
-    u = lambda n, r: (1 + r * (2 * torch.rand(B, n, 1, 1, generator=generator) - 1)).to(x.device)
-    c, b, g = u(1, strength), u(1, strength), u(3, strength / 2)
-    mean = x.mean((1, 2, 3), keepdim=True)
-    return (((x - mean) * c + mean) * (b * g)).clamp_(0, 1)
-
-
 def lr_at(cfg, step):
     """Learning rate of step t: cosine from --lr to 0 over --steps, or constant."""
     if cfg.schedule == 'constant':
@@ -271,16 +254,11 @@ def lr_at(cfg, step):
 def step_loss(model, batch, cfg, step, device):
     """Forward both encoders on a batch and return the total loss of Sec. II-A and its terms."""
     s = model.cfg.out_stride
-    x = {k: M.to_input(batch[k].to(device, non_blocking=True)) for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb')}
-    if cfg.jitter:
-        gj = torch.Generator().manual_seed(cfg.seed * 1_000_003 + 700_001 + step)   # jitter of this step
-        x = {k: jitter(v, cfg.jitter, gj) for k, v in x.items()}
-    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-        phi_grasp, phi_place, phi_wrist = model(x['grasp_rgb'], x['place_rgb'], x['wrist_rgb'])
+    phi_grasp, phi_place, phi_wrist = model(batch['grasp_rgb'], batch['place_rgb'], batch['wrist_rgb'], cfg.bf16)
     cells = {k: M.px_to_cell(batch[k + '_px'].long(), s).to(device) for k in ('grasp', 'place', 'wrist')}
     g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + 500_009 + step)   # negatives of this step
-    # the loss math in fp32
-    return M.pick_place_loss(phi_grasp.float(), phi_place.float(), phi_wrist.float(),
+    # the loss math in fp32 (the maps are)
+    return M.pick_place_loss(phi_grasp, phi_place, phi_wrist,
                              cells['grasp'], cells['place'], cells['wrist'],
                              negatives=cfg.negatives, K=cfg.K, grasp_place=cfg.grasp_place,
                              reg=cfg.reg, reg_weight=cfg.reg_weight, anchor=cfg.anchor, generator=g)

@@ -158,3 +158,18 @@ def test_texture_dir_collects_with_a_fake_dtd(tmp_path):
     ds = run_collect(tmp_path / 'd', 'train', 10, extra=['--texture-dir', str(tmp_path / 'dtd')])
     assert all(r[0] in textures.TRAIN_CLASSES and str(r[1]).endswith('.jpg') for r in ds.meta['texture_pool'])
     assert len(ds) == 10
+
+
+@pytest.mark.parametrize('split', ['train', 'val_unseen'])
+def test_a_drops_boxes_wear_distinct_textures(splits, split):
+    """The boxes of one drop wear pairwise distinct textures (the pools hold >= 6): every object moved in an
+    episode, grouped by episode_seed, has its own texture. The 10-texture train pool would give two boxes
+    of a drop one texture in 85 % of drops if they were drawn with replacement."""
+    a = splits[split].arrays(['episode_seed', 'object_id', 'object_texture'])
+    episodes = {}
+    for e, o, t in zip(a['episode_seed'], a['object_id'], a['object_texture']):
+        tex = episodes.setdefault(int(e), {})
+        assert tex.setdefault(int(o), int(t)) == int(t)           # one object, one texture
+    assert sum(len(t) >= 3 for t in episodes.values()) >= 3          # enough objects per drop to matter
+    for tex in episodes.values():
+        assert len(set(tex.values())) == len(tex), tex

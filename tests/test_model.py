@@ -162,7 +162,8 @@ def test_encoder_shapes_and_gradients_reach_both(preset):
     m = M.PixelEmbedder(cfg)
     (W, H), (w, h) = cfg.image_size, cfg.wrist_size
     s = cfg.out_stride
-    out = m(torch.rand(2, 3, H, W), torch.rand(2, 3, H, W), torch.rand(2, 3, h, w))
+    u8 = lambda hh, ww: torch.randint(0, 256, (2, hh, ww, 3), dtype=torch.uint8)
+    out = m(u8(H, W), u8(H, W), u8(h, w))
     assert [o.shape for o in out] == [(2, cfg.D, H // s, W // s)] * 2 + [(2, cfg.D, h // s, w // s)]
     c = torch.tensor([[1, 1], [2, 0]])
     loss, _ = M.pick_place_loss(*out, c, c, c, negatives='both', K=4, generator=torch.Generator().manual_seed(0))
@@ -302,3 +303,27 @@ def test_checkpoint_without_stem_stride_loads_with_the_3x3_stem(tmp_path):
     net, _ = M.load_checkpoint(tmp_path / 'old.pt')
     assert net.cfg == cfg
     assert M.model_config('quick').stem_stride == 4     # the laptop preset's patchify stem
+
+
+def test_to_input_normalises_in_channels_last_and_encode_matches():
+    """to_input is (x / 255 - mean) / std per channel, in channels_last memory; encode
+    and PixelEmbedder take uint8 images and give fp32 maps equal to the encoder on to_input's output."""
+    g = torch.Generator().manual_seed(0)
+    rgb = torch.randint(0, 256, (2, 6, 10, 3), dtype=torch.uint8, generator=g)
+    want = (rgb.permute(0, 3, 1, 2).double() / 255 - torch.tensor(M.IMAGENET_MEAN, dtype=torch.double).view(1, 3, 1, 1)) \
+        / torch.tensor(M.IMAGENET_STD, dtype=torch.double).view(1, 3, 1, 1)
+    x = M.to_input(rgb)
+    assert x.shape == (2, 3, 6, 10) and x.dtype == torch.float32
+    assert x.is_contiguous(memory_format=torch.channels_last)
+    assert torch.allclose(x.double(), want, atol=1e-6)
+    cfg = M.model_config('tiny', image_size=(32, 24), wrist_size=(16, 16))
+    torch.manual_seed(0)
+    net = M.PixelEmbedder(cfg).eval()
+    bins = torch.randint(0, 256, (2, 24, 32, 3), dtype=torch.uint8, generator=g)
+    wrist = torch.randint(0, 256, (2, 16, 16, 3), dtype=torch.uint8, generator=g)
+    with torch.no_grad():
+        phi_g, phi_p, phi_wm = net(bins, bins.flip(0).numpy(), wrist)
+        assert torch.allclose(phi_g, net.phi_B(M.to_input(bins)), atol=1e-5)
+        assert torch.allclose(phi_p, net.phi_B(M.to_input(bins.flip(0))), atol=1e-5)
+        assert torch.allclose(phi_wm, M.encode(net.phi_W, wrist.numpy()), atol=1e-6)
+        assert phi_g.dtype == torch.float32 and M.encode(net.phi_W, wrist, autocast=True).dtype == torch.float32

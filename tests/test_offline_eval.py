@@ -23,8 +23,8 @@ class HandBuiltModel(torch.nn.Module):
         self.device_probe = torch.nn.Parameter(torch.zeros(1))   # predict_px reads the model's device
         self.maps = (phi_grasp, phi_place, phi_wrist)
 
-    def forward(self, I_grasp, I_place, I_wrist):
-        i = (I_grasp[:, 0, 0, 0] * 255).round().long()
+    def forward(self, grasp_rgb, place_rgb, wrist_rgb, autocast=False):
+        i = torch.as_tensor(grasp_rgb)[:, 0, 0, 0].long()
         return tuple(m[i] for m in self.maps)
 
 

@@ -18,7 +18,7 @@ def cell():
 def test_back_projection_lands_on_box_surfaces(cell):
     rng = np.random.default_rng(1)
     cell.reset()
-    cell.drop_objects([sim.random_object_spec(rng, 3) for _ in range(6)], rng)
+    cell.drop_objects(sim.random_drop_specs(rng, 3), rng)
     view = cell.render_bin('grasp', rng)
     ys, xs = np.nonzero(view.seg >= 0)
     pts = cell.cams['grasp'].back_project(np.stack([xs, ys], 1), view.depth[ys, xs])

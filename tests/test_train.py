@@ -186,31 +186,6 @@ def test_streaming_loader_matches_in_ram(data, tmp_path):
         assert torch.equal(a['model'][k], b['model'][k]), k
 
 
-def test_jitter_is_seeded_bounded_and_per_image():
-    torch.manual_seed(0)
-    x = torch.rand(6, 3, 8, 10)
-    a = train.jitter(x.clone(), 0.3, torch.Generator().manual_seed(1))
-    b = train.jitter(x.clone(), 0.3, torch.Generator().manual_seed(1))
-    assert torch.equal(a, b) and a.min() >= 0 and a.max() <= 1
-    assert not torch.allclose(a, x, atol=1e-3)
-    # per image: the mean brightness ratio differs between images
-    ratio = a.mean((1, 2, 3)) / x.mean((1, 2, 3))
-    assert ratio.std() > 0.02
-    # a grey image stays grey up to the per-channel gain of at most +-15%
-    g = torch.full((4, 3, 5, 5), 0.5)
-    out = train.jitter(g, 0.3, torch.Generator().manual_seed(2))
-    ch = out.mean((2, 3))                                  # (4, 3)
-    assert ((ch.max(1).values / ch.min(1).values) <= 1.15 / 0.85 + 1e-6).all()
-
-
-def test_jitter_off_and_on_in_training(data, tmp_path):
-    """--jitter 0 gives the run of no jitter; --jitter 0.2 changes the run (and is in its config)."""
-    a = train.train(cfg_for(data, tmp_path / 'a', steps=10, jitter=0.0))
-    b = train.train(cfg_for(data, tmp_path / 'b', steps=10, jitter=0.2))
-    assert a['loss'] != b['loss']
-    assert json.load(open(tmp_path / 'b' / 'config.json'))['config']['jitter'] == 0.2
-
-
 def test_cosine_schedule():
     cfg = train.TrainConfig(preset='smoke', lr=0.1, steps=100).resolve()
     assert cfg.schedule == 'cosine'
