@@ -4,7 +4,9 @@ and the one-line exit of a script on bad input.
 Kept dependency-free (no tqdm): the bar writes to stderr so that it never
 mixes with a script's stdout summary or PyBullet's own prints.
 """
+import argparse
 import json
+import math
 import os
 import secrets
 import sys
@@ -108,6 +110,49 @@ def run_main(main):
         why = 'a file is in the way of a folder' if isinstance(e, (FileExistsError, NotADirectoryError)) \
             else (e.strerror or type(e).__name__).lower()
         fail(f'{prog}: {e.filename}: {why}. Check the path, or pass another one.')
+
+
+class ArgParser(argparse.ArgumentParser):
+    """argparse with run_main's one-line error: `prog: argument --flag: what is wrong and the allowed
+    range`, exit status 1, no usage block and no traceback."""
+
+    def error(self, message):
+        fail(f'{self.prog}: {message}')
+
+
+def _bounded(kind, lo=None, hi=None, lo_open=False):
+    """An argparse type: `kind` (int or float) within [lo, hi] (lo excluded when lo_open); floats must be finite."""
+    what = 'an integer' if kind is int else 'a finite number'
+    rng = ' and '.join(x for x in ((f'> {lo}' if lo_open else f'>= {lo}') if lo is not None else '',
+                                   f'<= {hi}' if hi is not None else '') if x)
+
+    def parse(text):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'must be {what}{" " + rng if rng else ""}, got {text!r}') from None
+        bad = (kind is float and not math.isfinite(v)) or (lo is not None and (v <= lo if lo_open else v < lo)) \
+            or (hi is not None and v > hi)
+        if bad:
+            raise argparse.ArgumentTypeError(f'must be {what}{" " + rng if rng else ""}, got {text!r}')
+        return v
+    parse.__name__ = f'{kind.__name__}_in_range'
+    return parse
+
+
+def int_in(lo=None, hi=None):
+    """argparse type: an int in [lo, hi] (None: unbounded on that side)."""
+    return _bounded(int, lo, hi)
+
+
+def float_in(lo=None, hi=None, lo_open=False):
+    """argparse type: a finite float in [lo, hi], or (lo, hi] with lo_open."""
+    return _bounded(float, lo, hi, lo_open)
+
+
+positive_int = int_in(1)            # argparse types of the common kinds
+nonneg_int = int_in(0)
+positive_float = float_in(0, lo_open=True)
 
 
 def _fmt_time(s):
