@@ -18,6 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+import presets
 from util import InputError, run_main
 
 
@@ -68,28 +69,75 @@ def bench_collect(argv):
           f'on {os.cpu_count()} cores')
 
 
+def matmul_gflops(dtype, n=2048, reps=5):
+    """The host's ceiling: GFLOP/s of an n x n matmul in `dtype` on torch's current threads (median)."""
+    g = torch.Generator().manual_seed(0)
+    x, y = (torch.randn(n, n, generator=g).to(dtype) for _ in range(2))
+    x @ y
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        x @ y
+        ts.append(time.perf_counter() - t)
+    return 2 * n ** 3 / float(np.median(ts)) / 1e9
+
+
+def conv_gflop(model, batch):
+    """Forward GFLOP of the convolutions of one sample (two bin images and a wrist image), 2 per multiply-add."""
+    flops = []
+
+    def hook(m, inp, out):
+        flops.append(2 * out.numel() * m.in_channels // m.groups * m.kernel_size[0] * m.kernel_size[1])
+    hs = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, torch.nn.Conv2d)]
+    with torch.no_grad():
+        model(batch['grasp_rgb'][:1], batch['place_rgb'][:1], batch['wrist_rgb'][:1])
+    for h in hs:
+        h.remove()
+    return sum(flops) / 1e9
+
+
+def legacy_maps(model, batch, bf16):
+    """The encode step as it was before model.to_input normalised in one pass (the 'old' path): each image
+    converted to float [0, 1] and copied to channels_last, the two bin images concatenated in fp32, and
+    the ImageNet normalisation broadcast over (1, 3, 1, 1) inside the autocast region."""
+    import model as M
+    mean = torch.tensor(M.IMAGENET_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(M.IMAGENET_STD).view(1, 3, 1, 1)
+    x = {k: batch[k].permute(0, 3, 1, 2).float().div_(255).contiguous(memory_format=torch.channels_last)
+         for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb')}
+    B = len(batch['grasp_rgb'])
+    with torch.autocast('cpu', dtype=torch.bfloat16, enabled=bf16):
+        bins = model.phi_B((torch.cat([x['grasp_rgb'], x['place_rgb']]) - mean) / std)
+        wrist = model.phi_W((x['wrist_rgb'] - mean) / std)
+    return bins[:B].float(), bins[B:].float(), wrist.float()
+
+
 def bench_train(argv):
-    """`python bench.py train`: training samples/s of the laptop and paper models in fp32 and bf16
-    on this machine, and the fraction of a step spent outside the encoders (negatives + loss)."""
+    """`python bench.py train`: training samples/s per core of the laptop and paper models in fp32 and
+    bf16, for the old and the new encode step side by side, beside this host's ceiling (an n x n matmul
+    on the same threads) and the share of a step outside the encoders (negatives + loss)."""
     import model as M
     import train
     ap = argparse.ArgumentParser(prog='bench.py train', description=bench_train.__doc__)
     ap.add_argument('--models', nargs='*', default=['quick', 'paper'], help='model presets (default: quick paper)')
-    ap.add_argument('--batch-size', type=int, default=None, help='samples per step (default: 16; 1 for paper)')
-    ap.add_argument('--steps', type=int, default=3, help='timed steps per setting, after 1 warm-up (default: 3)')
-    ap.add_argument('--negatives', default='both', choices=['full', 'gamma', 'both'], help='(default: both)')
-    ap.add_argument('--threads', type=int, default=0, help="torch threads (default: 0, torch's choice)")
+    ap.add_argument('--batch-size', type=int, default=None,
+                    help='samples per step (default: the quick preset\'s 24; 1 for paper)')
+    ap.add_argument('--steps', type=int, default=5, help='timed steps per setting, after 2 warm-ups (default: 5)')
+    ap.add_argument('--paths', nargs='+', default=['old', 'new'], choices=['old', 'new'],
+                    help='encode steps to time: old (legacy_maps) and new (model.encode) (default: old new)')
+    ap.add_argument('--threads', type=int, default=1, help='torch threads: 1 gives samples/s per core (default: 1)')
     a = ap.parse_args(argv)
-    if a.threads:
-        torch.set_num_threads(a.threads)
+    torch.set_num_threads(a.threads)
     dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
     sync = torch.cuda.synchronize if dev.type == 'cuda' else (lambda: None)
-    print(f'torch {torch.__version__} on {dev.type}, {torch.get_num_threads()} threads, negatives={a.negatives}, '
-          f'fast bf16: {M.fast_bf16()}')
-    print(f'{"model":6s} {"bin + wrist px":>18s} {"prec":>5s} {"B":>3s} {"samples/s":>9s} {"outside enc":>11s}')
+    ceiling = {p: matmul_gflops(d) for p, d in (('fp32', torch.float32), ('bf16', torch.bfloat16))}
+    print(f'torch {torch.__version__} on {dev.type}, {torch.get_num_threads()} thread(s), fast bf16: {M.fast_bf16()}; '
+          f'ceiling (2048^2 matmul): fp32 {ceiling["fp32"]:.0f} GFLOP/s, bf16 {ceiling["bf16"]:.0f} GFLOP/s')
+    print(f'{"model":6s} {"bin + wrist px":>18s} {"prec":>5s} {"path":>4s} {"B":>3s} {"samples/s":>9s} '
+          f'{"GFLOP/s":>8s} {"of ceiling":>10s} {"outside enc":>11s}')
     for name in a.models:
         mcfg = M.model_config(name)
-        B = a.batch_size or (1 if name == 'paper' else 16)
+        B = a.batch_size or (1 if name == 'paper' else presets.PRESETS['quick']['train']['batch_size'])
         (W, H), (w, h) = mcfg.image_size, mcfg.wrist_size
         gen = torch.Generator().manual_seed(0)
         img = lambda hh, ww: torch.randint(0, 256, (B, hh, ww, 3), dtype=torch.uint8, generator=gen)
@@ -97,33 +145,47 @@ def bench_train(argv):
                  'grasp_px': torch.stack([torch.randint(0, W, (B,)), torch.randint(0, H, (B,))], 1),
                  'place_px': torch.stack([torch.randint(0, W, (B,)), torch.randint(0, H, (B,))], 1),
                  'wrist_px': torch.tensor([[w // 2, h // 2]] * B)}
+        gflop = conv_gflop(M.PixelEmbedder(mcfg), batch)
         rates = {}
         for prec in ('fp32', 'bf16'):
-            cfg = train.TrainConfig(preset='quick', model=name, negatives=a.negatives, precision=prec).resolve()
-            torch.manual_seed(0)
-            model = M.PixelEmbedder(mcfg).to(dev, memory_format=torch.channels_last).train()
-            opt = torch.optim.Adam(model.parameters(), lr=1e-4)
-            n = a.steps if M.fast_bf16() or prec == 'fp32' else 1   # emulated bf16: one timed step is enough
-            times = {}
-            for mode in ('full', 'encoders'):
-                ts = []
-                for i in range(n + 1):
-                    sync(); t = time.perf_counter()
-                    if mode == 'full':
-                        loss, _ = train.step_loss(model, batch, cfg, i, dev)
-                    else:   # the same forward/backward with a trivial loss: the encoders' time alone
-                        outs = model(batch['grasp_rgb'], batch['place_rgb'], batch['wrist_rgb'], prec == 'bf16')
-                        loss = sum(o.mean() for o in outs)
-                    opt.zero_grad()
-                    loss.backward()
-                    opt.step()
-                    sync(); ts.append(time.perf_counter() - t)
-                times[mode] = float(np.median(ts[1:]))
-            rates[prec] = B / times['full']
-            outside = max(0.0, 1 - times['encoders'] / times['full'])
-            print(f'{name:6s} {f"{W}x{H} + {w}x{h}":>18s} {prec:>5s} {B:3d} {rates[prec]:9.2f} {outside:11.1%}',
-                  flush=True)
-        print(f'{name:6s} bf16 / fp32 speed-up: {rates["bf16"] / rates["fp32"]:.2f}x'
+            for path in a.paths:
+                cfg = train.TrainConfig(preset='quick', model=name, precision=prec).resolve()
+                torch.manual_seed(0)
+                model = M.PixelEmbedder(mcfg).to(dev, memory_format=torch.channels_last).train()
+                opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+                n = a.steps if M.fast_bf16() or prec == 'fp32' else 1   # emulated bf16: one timed step is enough
+                times = {}
+                for mode in ('full', 'encoders'):
+                    ts = []
+                    for i in range(n + 2):
+                        sync(); t = time.perf_counter()
+                        if path == 'old':
+                            maps = legacy_maps(model, batch, prec == 'bf16')
+                        else:
+                            maps = model(batch['grasp_rgb'], batch['place_rgb'], batch['wrist_rgb'], prec == 'bf16')
+                        if mode == 'full':      # train.step_loss's loss on these maps
+                            s = mcfg.out_stride
+                            cells = [M.px_to_cell(batch[k + '_px'].long(), s) for k in ('grasp', 'place', 'wrist')]
+                            loss, _ = M.pick_place_loss(*maps, *cells, negatives=cfg.negatives, K=cfg.K,
+                                                        grasp_place=True, reg=cfg.reg, anchor=cfg.anchor,
+                                                        generator=torch.Generator().manual_seed(i))
+                        else:                   # a trivial loss: the encoders' time alone
+                            loss = sum(o.mean() for o in maps)
+                        opt.zero_grad(set_to_none=True)
+                        loss.backward()
+                        opt.step()
+                        sync(); ts.append(time.perf_counter() - t)
+                    times[mode] = float(np.median(ts[2:]))
+                rates[prec, path] = r = B / times['full']
+                outside = max(0.0, 1 - times['encoders'] / times['full'])
+                achieved = 3 * gflop * r        # forward + backward ~ 3 x the forward
+                print(f'{name:6s} {f"{W}x{H} + {w}x{h}":>18s} {prec:>5s} {path:>4s} {B:3d} {r:9.2f} {achieved:8.1f} '
+                      f'{achieved / ceiling[prec]:10.1%} {outside:11.1%}', flush=True)
+        for prec in ('fp32', 'bf16'):
+            if ('old' in a.paths) and ('new' in a.paths):
+                print(f'{name:6s} {prec}: new / old {rates[prec, "new"] / rates[prec, "old"]:.2f}x')
+        print(f'{name:6s} {gflop:.3f} GFLOP per sample forward (convolutions); bf16 / fp32 (new path): '
+              f'{rates["bf16", a.paths[-1]] / rates["fp32", a.paths[-1]]:.2f}x'
               + ('' if M.fast_bf16() else ' (no AMX/AVX512-BF16 on this CPU: bf16 is emulated; train.py uses fp32)'))
 
 

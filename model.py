@@ -40,6 +40,7 @@ class ModelConfig:
     wrist_size: tuple = (64, 64)    # (w, h) of wrist images, image px
     stem: int = 32                  # stem channels
     stem_pool: bool = False         # ResNet stem (7x7/2 conv + 3x3/2 max-pool) instead of one 3x3/2 conv
+    stem_norm: bool = True          # BatchNorm + ReLU after the stem conv (False: a linear patch embedding)
     # stride of the stem conv without the pool: 2 (a 3x3 conv) or 4 (a 4x4 patchify conv). The default stays
     # 2, the stem of checkpoints written before this field existed, so that they still load; 'quick' sets 4.
     stem_stride: int = 2
@@ -143,8 +144,9 @@ class Encoder(nn.Module):
                                       nn.ReLU(inplace=True), nn.MaxPool2d(3, 2, 1))
         else:
             k, st = (3, 1) if cfg.stem_stride == 2 else (cfg.stem_stride, 0)     # 3x3/2 pad 1, or k x k/k pad 0
-            self.stem = nn.Sequential(nn.Conv2d(3, cfg.stem, k, cfg.stem_stride, st, bias=False), nn.BatchNorm2d(cfg.stem),
-                                      nn.ReLU(inplace=True))
+            conv = nn.Conv2d(3, cfg.stem, k, cfg.stem_stride, st, bias=not cfg.stem_norm)
+            self.stem = nn.Sequential(conv, nn.BatchNorm2d(cfg.stem), nn.ReLU(inplace=True)) if cfg.stem_norm \
+                else nn.Sequential(conv)
         stages, c = [], cfg.stem
         for width, n, stride in zip(cfg.widths, cfg.blocks, cfg.strides):
             stages.append(nn.Sequential(*[BasicBlock(c if i == 0 else width, width, stride if i == 0 else 1)
@@ -191,7 +193,8 @@ class PixelEmbedder(nn.Module):
         in one pass; `autocast`: the encoders under bf16 autocast (use_bf16)."""
         B = len(grasp_rgb)
         bins = encode(self.phi_B, torch.cat([torch.as_tensor(grasp_rgb), torch.as_tensor(place_rgb)]), autocast)
-        return bins[:B], bins[B:], encode(self.phi_W, wrist_rgb, autocast)    # (B, D, h, w) x 2, (B, D, h_w, w_w)
+        phi_grasp, phi_place = bins.split(B)            # (B, D, h, w) each; split's backward is one cat
+        return phi_grasp, phi_place, encode(self.phi_W, wrist_rgb, autocast)      # ..., (B, D, h_w, w_w)
 
 
 def to_input(rgb):

@@ -22,16 +22,14 @@ SPLIT_TITLES = {'train': 'Train', 'val_train': 'Val Train', 'val_seen': 'Val See
 SPLIT_CODES = {s: i + 1 for i, s in enumerate(SPLITS)}
 
 # ----------------------------------------------------------------------------- architectures
-# Overrides of model.ModelConfig's defaults: 'quick' (laptop,
-# 256x192 bins), 'paper' (512x384 bins), 'tiny' (tests), and the alternatives the quick preset was
-# chosen against (README, "Sizing the quick preset").
-_SMALL = dict(image_size=(128, 96), stem_stride=2, out_stride=4)      # the 128 px alternatives
+# Overrides of model.ModelConfig's defaults: 'quick' (laptop, 256x192 bins), 'paper' (512x384 bins),
+# 'tiny' (tests), and the alternatives the quick preset was chosen against.
 MODELS = {
-    # Slim ResNet at the paper's stride 8: a 4x4/4 patchify stem, stages at strides 8 and 16,
-    # one top-down level back to 8 (a 32x24 map of a 256x192 image).
-    # Note: not the paper's stem (7x7/2 + max-pool): at the same cost per step as a 128 px
-    # model, the patchify stem lets the laptop preset see 256 px images (measured, README).
-    'quick': dict(stem_stride=4),
+    # Slim ResNet at the paper's stride 8: a 4x4/4 patchify stem (a linear patch embedding, no norm), one
+    # basic block at each of strides 8, 16 and 32, top-down levels back to 8 (a 32x24 map of a 256x192 image).
+    # Note: not the paper's stem (7x7/2 + max-pool + BatchNorm): at the quick preset's budget on a CPU the
+    # patchify stem lets it see 256 px images, and the stride-32 stage costs little (docs/training.md).
+    'quick': dict(stem_stride=4, stem_norm=False, widths=(64, 128, 256), blocks=(1, 1, 1), strides=(2, 2, 2)),
     # Note: "ResNet35" is not a standard depth. We take ResNet-34 (basic blocks
     # [3, 4, 6, 3], 7x7 stem + max-pool, 33 conv layers) with a top-down decoder
     # from stride 32 back to the paper's stride 8 (two 3x3 convs) and a 1x1 head.
@@ -40,12 +38,13 @@ MODELS = {
                   out_stride=8, D=64),
     'tiny': dict(image_size=(32, 24), wrist_size=(16, 16), stem=8, widths=(8, 16), stem_stride=2,
                  blocks=(1, 1), strides=(2, 2), out_stride=4, D=8),
-    # the alternatives: 128 px with a 3x3/2 stem at stride 4 (32x24 cells), the same slimmer,
-    # and 256 px with the ResNet stem or with a 3x3/2 stem and a third stage
-    'quick128': _SMALL,
-    'slim128': dict(_SMALL, stem=16, widths=(32, 64)),
-    'quick256_pool': dict(stem_pool=True),               # the pool stem ignores stem_stride
-    'quick256_deep': dict(stem_stride=2, widths=(64, 128, 128), blocks=(1, 1, 1), strides=(2, 2, 2)),
+    # the alternatives the quick preset was chosen against (docs/training.md): the stem with BatchNorm and
+    # ReLU, without and with the stride-32 stage, and with two blocks at stride 16; no stride-32 stage; wider
+    'quick_bn2': dict(stem_stride=4),
+    'quick_bn3': dict(stem_stride=4, widths=(64, 128, 256), blocks=(1, 1, 1), strides=(2, 2, 2)),
+    'quick_bn2b': dict(stem_stride=4, blocks=(1, 2)),
+    'quick_lin2': dict(stem_stride=4, stem_norm=False),
+    'quick_wide': dict(stem_stride=4, stem_norm=False, widths=(64, 192, 384), blocks=(1, 1, 1), strides=(2, 2, 2)),
 }
 
 # ----------------------------------------------------------------------------- presets
@@ -54,44 +53,32 @@ MODELS = {
 # train:     train.py's defaults of the flags marked "from --preset": model (a MODELS name), steps,
 #            batch_size, lr.
 # reproduce: steps (per run, None: train's), seeds (of every row of Table 1), full_seeds (of the full
-#            method's rows), jobs (processes at a time), figures (offline_eval.py's figures for 'seed0'
-#            of every row or for the 'full' method's seed 0 only), fig_samples (samples per heatmap
-#            figure).
+#            method's rows), figures (offline_eval.py's figures for 'seed0' of every row or for the 'full'
+#            method's seed 0 only), fig_samples (samples per heatmap figure).
 # kitting:   episodes: goal scenes per condition (kitting_demo.py --episodes; its default is quick's).
 #
-# Budget of the quick preset: <= 60 min on the slower 2-core host (AMD EPYC, AVX2, fp32), in CPU
-# seconds there: a training step of the 256 px quick model (B = 24, 1 thread) ~1.4 CPU-s (the 128 px
-# model's measured 1.30 x its measured cost ratio 1.03-1.08), a run's start-up, data loading and
-# checkpoints ~15 CPU-s, an offline evaluation (2000 samples + figures) ~40 CPU-s (more for the
-# floors and untrained encoders of a full-method run), collection ~60 CPU-s per 1000 grasps at
-# 256 px. 14 runs x 220 steps: 14 x 323 CPU-s / 2 cores = 38 min of training; collection (12 000
-# grasps, 2 workers) ~6.5 min, evaluation ~7 min, kitting ~5 min: about 57 min (README, "Results").
+# The quick preset is sized to `make reproduce` <= 60 min on the 2-core Intel Xeon (AMX, bf16), idle,
+# from the learning curve on Val Train (docs/training.md); reproduce.py prints the plan and its expected
+# time on any host before it starts.
 PRESETS = {
     'smoke': dict(
         collect=dict(train_grasps=200, val_grasps=60, image_size=64, wrist_size=32, texture_size=128),
         train=dict(model='tiny', steps=60, batch_size=8, lr=3e-3),
-        reproduce=dict(steps=8, seeds=1, full_seeds=2, jobs=2, figures='full', fig_samples=2),
+        reproduce=dict(steps=8, seeds=1, full_seeds=2, figures='full', fig_samples=2),
         kitting=dict(episodes=1)),
     'quick': dict(
-        # Note: 5 000 training grasps at 256 px (the paper: 40 000 at 512 px): at the quick budget of
-        # ~5 300 grasps seen per run more data does not help (README, learning_curve.png), and each
-        # 5 000 more cost ~3 min of collection at 256 px on the 2-core hosts.
-        collect=dict(train_grasps=5000, val_grasps=500, image_size=256, wrist_size=64, texture_size=128),
-        # Note: the quick budget above buys 220 steps a run.
-        train=dict(model='quick', steps=220, batch_size=24, lr=3e-3),
-        # Note: two 1-thread jobs instead of one 2-thread job: on 2 shared cores a 2-thread step of
-        # the tiny model measured 25x slower than a 1-thread one (OpenMP threads waiting on each
-        # other), and the runs are independent.
-        reproduce=dict(steps=None, seeds=1, full_seeds=2, jobs=2, figures='seed0', fig_samples=4),
-        # Note: 20 scenes keep `make reproduce`'s kitting stage at a few minutes on a 2-core CPU with
-        # its 12 conditions (README, Kitting); the headline numbers take --episodes 100.
-        kitting=dict(episodes=20)),
+        # Note: 10 000 training grasps at 256 px (the paper: 40 000 at 512 px): on Val Train 10 000 beat
+        # 5 000 and 20 000 did not beat 10 000 at this budget (docs/training.md).
+        collect=dict(train_grasps=10000, val_grasps=500, image_size=256, wrist_size=64, texture_size=128),
+        # Note: the paper gives no steps, batch or learning rate; the budget above buys these steps.
+        train=dict(model='quick', steps=1000, batch_size=24, lr=3e-3),
+        reproduce=dict(steps=None, seeds=1, full_seeds=2, figures='full', fig_samples=4),
+        kitting=dict(episodes=100)),
     'paper': dict(
         collect=dict(train_grasps=40000, val_grasps=500, image_size=512, wrist_size=128, texture_size=256),
         # Note: the paper gives neither steps, batch size nor learning rate.
         train=dict(model='paper', steps=20000, batch_size=32, lr=1e-4),
-        # jobs: one per GPU when there are GPUs (reproduce.py), else 1
-        reproduce=dict(steps=None, seeds=1, full_seeds=2, jobs=1, figures='seed0', fig_samples=4),
+        reproduce=dict(steps=None, seeds=1, full_seeds=2, figures='seed0', fig_samples=4),
         kitting=dict(episodes=20)),
 }
 

@@ -111,6 +111,11 @@ def run_jobs(jobs, parallel, label, gpus=(), record=None):
         raise SystemExit(f'{label}: {len(failed)} job(s) failed: {failed} (logs in {os.path.dirname(jobs[0][2])})')
 
 
+def job_threads(args):
+    """torch threads of each training / evaluation job: the cores shared out over --jobs."""
+    return max(1, (os.cpu_count() or 1) // args.jobs)
+
+
 def host_ram_gb():
     return os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') / 2 ** 30
 
@@ -152,7 +157,7 @@ AS_WRITTEN = ('runs_as_written', ['--anchor', 'map', '--reg', 'sum'])
 def stage_train(args, root, runs, runs_dir='runs', extra=()):
     """Train every planned run into ROOT/<runs_dir>/ (extra: train.py flags of every run)."""
     steps = train_steps(args)
-    threads = max(1, (os.cpu_count() or 1) // args.jobs)
+    threads = job_threads(args)
     jobs, n_done = [], 0
     for T, v, seed in runs:
         name = table1.run_name(T, v, seed)
@@ -194,7 +199,7 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
     t = TRAIN[args.preset]
     data = os.path.join(root, 'data')
     results = os.path.join(root, 'results')
-    threads = max(1, (os.cpu_count() or 1) // args.jobs)
+    threads = job_threads(args)
     jobs, n_done = [], 0
     for T, v, seed in runs:
         name = table1.run_name(T, v, seed)
@@ -239,6 +244,103 @@ def stage_kitting(args, root):
              gpu_record(root))
 
 
+# ----------------------------------------------------------------------------- the plan and its time
+
+# Fixed costs of a job, in seconds on the 2-core Intel Xeon (AMX) of the README's timings, that do not
+# scale with steps or samples: a train.py run's start-up, data loading and checkpoints; an offline_eval.py
+# run's start-up, loading and figures (its forward passes are counted from the measured step).
+RUN_OVERHEAD_S, EVAL_OVERHEAD_S = 12.0, 10.0
+# A kitting episode (both protocols) costs about this many collected samples of rendering and physics,
+# plus this many forward passes of one sample (the three bin images and the wrist image of each step).
+KIT_EPISODE_SAMPLES, KIT_EPISODE_FORWARDS = 6.0, 12.0
+
+
+def measure_step_s(preset, batch_size, threads):
+    """Seconds of one training step of the preset's model and batch on this host, as a job runs it (bf16 where
+    fast, `threads` torch threads, the GPU if there is one): the median of 3 timed steps after a warm-up,
+    on random images. Over 8 samples it times 8 and scales linearly (samples/s barely changes with B)."""
+    import torch
+    import model as M
+    import train
+    torch.set_num_threads(threads)
+    cfg = train.TrainConfig(preset=preset).resolve()
+    mcfg = M.model_config(cfg.model)
+    dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
+    B = min(batch_size or cfg.batch_size, 8)
+    (W, H), (w, h) = mcfg.image_size, mcfg.wrist_size
+    g = torch.Generator().manual_seed(0)
+    batch = {'grasp_rgb': torch.randint(0, 256, (B, H, W, 3), dtype=torch.uint8, generator=g),
+             'place_rgb': torch.randint(0, 256, (B, H, W, 3), dtype=torch.uint8, generator=g),
+             'wrist_rgb': torch.randint(0, 256, (B, h, w, 3), dtype=torch.uint8, generator=g),
+             **{k: torch.tensor([[W // 2, H // 2]] * B) for k in ('grasp_px', 'place_px')},
+             'wrist_px': torch.tensor([[w // 2, h // 2]] * B)}
+    net = M.PixelEmbedder(mcfg).to(dev, memory_format=torch.channels_last).train()
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    ts = []
+    for i in range(4):
+        t = time.perf_counter()
+        loss, _ = train.step_loss(net, batch, cfg, i, dev)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if dev.type == 'cuda':
+            torch.cuda.synchronize()
+        ts.append(time.perf_counter() - t)
+    return sorted(ts[1:])[1] * (batch_size or cfg.batch_size) / B
+
+
+def measure_sample_s(preset):
+    """Seconds of one collected sample at the preset's image sizes on this host, in one process: one
+    episode of a 6-texture pool (its world built first, as each shard's is)."""
+    import sim
+    sizes = presets.PRESETS[preset]['collect']
+    images = [textures.load_texture(r, sizes['texture_size']) for r in textures.texture_pool('train', 10)[:6]]
+    cell = sim.Cell(images, sizes['image_size'], sizes['wrist_size'])
+    stats = dict.fromkeys(('escaped_objects', 'rejected_wrist', 'rejected_hidden'), 0)
+    t = time.perf_counter()
+    n = len(collect.collect_episode(cell, collect.episode_seed('train', 999_999, 0, 0), 6, 6, stats))
+    cell.close()
+    return (time.perf_counter() - t) / max(n, 1)
+
+
+def plan(args, root, runs):
+    """What is left to do and its expected seconds per stage: {stage: (what, seconds)}, from one measured
+    training step and one collected episode on this host (measure_step_s, measure_sample_s) and the fixed
+    costs above. Finished datasets, runs and evaluations are not counted."""
+    sizes = presets.PRESETS[args.preset]['collect']
+    n_train, n_val = args.train_grasps or sizes['train_grasps'], args.val_grasps or sizes['val_grasps']
+    todo = {name: n_train if split == 'train' else n_val for name, (split, _, _) in DATASETS.items()
+            if not os.path.exists(os.path.join(root, 'data', name, 'contact_sheet.png'))}
+    steps = train_steps(args)
+    left = [r for r in runs if (ckpt_step(os.path.join(root, 'runs', table1.run_name(*r))) or 0) < steps]
+    step_s, sample_s = measure_step_s(args.preset, args.batch_size, job_threads(args)), measure_sample_s(args.preset)
+    B = args.batch_size or presets.PRESETS[args.preset]['train']['batch_size']
+    fwd_s = step_s / (3 * B)                                    # one sample's forward: ~1/3 of its training step
+    episodes = args.episodes or presets.PRESETS[args.preset]['kitting']['episodes']
+    n_cond = 12                                                 # kitting_demo.py's default conditions
+    parallel = min(args.workers, os.cpu_count() or 1)
+    out = {'collect': (f'{len(todo)} datasets, {sum(todo.values())} grasps at {sizes["image_size"]} px, '
+                       f'{sample_s * 1000:.0f} ms a sample', sum(todo.values()) * sample_s / parallel),
+           'train': (f'{len(left)} of {len(runs)} runs x {steps} steps of batch {B}, {step_s:.2f} s a step',
+                     len(left) * (steps * step_s + RUN_OVERHEAD_S) / args.jobs),
+           'eval': (f'{len(runs)} evaluations, kitting {episodes} scenes x {n_cond} conditions',
+                    (len(runs) * (EVAL_OVERHEAD_S + 4 * n_val * fwd_s)
+                     + n_cond * episodes * (KIT_EPISODE_SAMPLES * sample_s + KIT_EPISODE_FORWARDS * fwd_s)) / args.jobs)}
+    if args.table == 'both':
+        out['as written'] = (f'{len(runs)} more runs and evaluations', out['train'][1] * len(runs) / max(len(left), 1)
+                             + len(runs) * (EVAL_OVERHEAD_S + 4 * n_val * fwd_s) / args.jobs)
+    return out
+
+
+def print_plan(args, root, runs):
+    """Print the plan and its expected time before the first stage."""
+    p = plan(args, root, runs)
+    print('plan, measured on this host (one training step, one collected episode):', flush=True)
+    for stage, (what, s) in p.items():
+        print(f'   {stage:10s} ~{s / 60:5.1f} min   {what}', flush=True)
+    print(f'   {"total":10s} ~{sum(s for _, s in p.values()) / 60:5.1f} min', flush=True)
+
+
 # ----------------------------------------------------------------------------- main
 
 def main(argv=None):
@@ -255,8 +357,8 @@ def main(argv=None):
                                      for n, p in presets.PRESETS.items()) + ')')
     ap.add_argument('--jobs', type=int, default=None,
                     help='training / evaluation processes at a time; with GPUs each job gets its own '
-                         '(CUDA_VISIBLE_DEVICES), round-robin when there are more jobs than GPUs (default: '
-                         f'{presets.per_preset("reproduce", "jobs")}; paper: one per GPU when there are GPUs)')
+                         '(CUDA_VISIBLE_DEVICES), round-robin when there are more jobs than GPUs (default: one '
+                         'per GPU when there are GPUs, else one per CPU core, each with one torch thread)')
     ap.add_argument('--gpus', nargs='*', default=None, metavar='ID',
                     help='GPU ids to spread the jobs over, none for CPU only (default: every visible GPU: '
                          'CUDA_VISIBLE_DEVICES, else all that torch sees)')
@@ -278,12 +380,19 @@ def main(argv=None):
                          '(train.py --anchor map --reg sum), into ROOT/runs_as_written (default: ours)')
     args = ap.parse_args(argv)
     args.gpus = visible_gpus() if args.gpus is None else args.gpus
-    args.jobs = args.jobs or (len(args.gpus) if args.preset == 'paper' and args.gpus else TRAIN[args.preset]['jobs'])
+    # Note: the runs are independent, so the jobs are one per GPU, else one 1-thread job per core: on 2
+    # shared cores a 2-thread step of the tiny model measured 25x slower than a 1-thread one (OpenMP
+    # threads waiting on each other).
+    args.jobs = args.jobs or (len(args.gpus) if args.gpus else os.cpu_count() or 1)
     root = args.root or os.path.join('runs', args.preset)
     if args.gpus:
         print(f'GPUs {", ".join(args.gpus)}, {args.jobs} job(s) at a time, each on its own GPU while there are '
               f'enough; which GPU ran what: {gpu_record(root)}', flush=True)
+    else:
+        print(f'{args.jobs} job(s) at a time on {os.cpu_count()} CPU cores, {job_threads(args)} torch thread(s) each; '
+              f'collection with {args.workers} worker(s)', flush=True)
     runs = planned_runs(args.preset, args.seeds, args.full_seeds)
+    print_plan(args, root, runs)
     times, t_all = {}, time.time()
 
     def stage(key, title, fn):

@@ -1,7 +1,7 @@
 """Learning curves of the full method: offline accuracy against grasps seen, one line per training-set size.
 
-    python sweep.py --data runs/sweep/data --out runs/sweep --sizes 5000 10000 20000 --steps 1200 \
-        [--train-args "--model quick128"]
+    python sweep.py --data runs/sweep/data --out runs/sweep --sizes 5000 10000 --steps 2000 \
+        [--train-args "--model quick_bn2"]
 
 DATA holds train50 (at least max(--sizes) samples; the first N samples of a
 dataset are exactly the N-sample dataset of the same seed, since shard k depends
@@ -74,10 +74,10 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--data', required=True, help='folder holding train50, val_train50, val_unseen (required)')
     ap.add_argument('--out', required=True, help='folder for the runs and the figure (required)')
-    ap.add_argument('--sizes', type=int, nargs='+', default=[5000, 10000, 20000],
-                    help='training-set sizes, grasps (default: 5000 10000 20000)')
-    ap.add_argument('--steps', type=int, default=1200, help='steps per run (default: 1200)')
-    ap.add_argument('--val-every', type=int, default=200, help='steps between validations (default: 200)')
+    ap.add_argument('--sizes', type=int, nargs='+', default=[5000, 10000],
+                    help='training-set sizes, grasps (default: 5000 10000)')
+    ap.add_argument('--steps', type=int, default=2000, help='steps per run (default: 2000)')
+    ap.add_argument('--val-every', type=int, default=250, help='steps between validations (default: 250)')
     ap.add_argument('--jobs', type=int, default=2, help='runs at a time, 1 thread each (default: 2)')
     ap.add_argument('--train-args', default='', help='more train.py flags for every run, one string (default: none)')
     a = ap.parse_args(argv)

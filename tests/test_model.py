@@ -293,16 +293,19 @@ def test_pick_place_loss_equals_the_gathered_form(negatives, anchor, grasp_place
         assert torch.allclose(a, b, atol=1e-5)
 
 
-def test_checkpoint_without_stem_stride_loads_with_the_3x3_stem(tmp_path):
-    """Checkpoints written before ModelConfig had stem_stride (all 3x3/2 stems) still load."""
+def test_checkpoint_without_stem_fields_loads_with_the_3x3_stem(tmp_path):
+    """Checkpoints written before ModelConfig had stem_stride and stem_norm (all 3x3/2 stems with
+    BatchNorm and ReLU) still load with those defaults."""
     from dataclasses import asdict
-    cfg = M.model_config('quick128')                     # a 3x3/2 stem at stride 4
+    cfg = M.model_config('tiny')                          # a 3x3/2 stem with BatchNorm and ReLU
+    assert cfg.stem_stride == 2 and cfg.stem_norm
     m = M.PixelEmbedder(cfg)
-    old = {k: v for k, v in asdict(cfg).items() if k != 'stem_stride'}
+    old = {k: v for k, v in asdict(cfg).items() if k not in ('stem_stride', 'stem_norm')}
     torch.save({'model': m.state_dict(), 'model_config': old}, tmp_path / 'old.pt')
     net, _ = M.load_checkpoint(tmp_path / 'old.pt')
     assert net.cfg == cfg
-    assert M.model_config('quick').stem_stride == 4     # the laptop preset's patchify stem
+    quick = M.model_config('quick')                       # the laptop preset's linear patchify stem
+    assert quick.stem_stride == 4 and not quick.stem_norm and len(M.Encoder(quick).stem) == 1
 
 
 def test_to_input_normalises_in_channels_last_and_encode_matches():
