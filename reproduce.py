@@ -168,8 +168,8 @@ def stage_train(args, root, runs, runs_dir='runs', extra=()):
             continue
         argv = [PY, 'train.py', '--data', os.path.join(root, 'data', f'train{T}'), '--out', out,
                 '--preset', args.preset, '--steps', str(steps), '--seed', str(seed),
-                '--negatives', table1.negatives_flag(v),
-                '--grasp-place' if table1.VARIANTS[v][2] else '--no-grasp-place',
+                '--negatives', table1.VARIANTS[v].negatives,
+                '--grasp-place' if table1.VARIANTS[v].grasp_place else '--no-grasp-place',
                 '--threads', str(threads), '--quiet', *extra]
         if args.batch_size:
             argv += ['--batch-size', str(args.batch_size)]

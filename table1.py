@@ -16,6 +16,7 @@ import glob
 import io
 import os
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -23,17 +24,37 @@ from presets import SPLIT_TITLES, SPLITS          # the columns of Table I
 from util import InputError, atomic_write_bytes, best_key, pyplot, read_json, run_main, save_figure
 
 TEXTURES = (10, 50)
-# The six variants in the order of Table I's 10-texture block: name -> (Gamma, Full, Grasp:Place).
-VARIANTS = {
-    'gamma': (True, False, False),
-    'gamma_gp': (True, False, True),
-    'full': (False, True, False),
-    'full_gamma': (True, True, False),
-    'full_gp': (False, True, True),
-    'full_gamma_gp': (True, True, True),
-}
-VARIANT_TITLES = {'gamma': 'Gamma', 'gamma_gp': 'Gamma + G:P', 'full': 'Full', 'full_gamma': 'Full + Gamma',
-                  'full_gp': 'Full + G:P', 'full_gamma_gp': 'Full + Gamma + G:P'}
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A row of Table I: its negatives (Sec. II-B: Gamma, Full Image, or both) and whether it has the
+    Grasp:Place terms (Sec. IV-A)."""
+    name: str
+    title: str
+    gamma: bool
+    full: bool
+    grasp_place: bool
+
+    @property
+    def marks(self):
+        """The check marks of Table I's columns Gamma, Full Image, Grasp:Place."""
+        return self.gamma, self.full, self.grasp_place
+
+    @property
+    def negatives(self):
+        """train.py --negatives: both, gamma or full."""
+        return 'both' if self.gamma and self.full else 'gamma' if self.gamma else 'full'
+
+
+# The six variants in the order of Table I's 10-texture block.
+VARIANTS = {v.name: v for v in (
+    Variant('gamma', 'Gamma', True, False, False),
+    Variant('gamma_gp', 'Gamma + G:P', True, False, True),
+    Variant('full', 'Full', False, True, False),
+    Variant('full_gamma', 'Full + Gamma', True, True, False),
+    Variant('full_gp', 'Full + G:P', False, True, True),
+    Variant('full_gamma_gp', 'Full + Gamma + G:P', True, True, True))}
 FULL_METHOD = 'full_gamma_gp'
 # Table I of the paper, % accuracy (Train, Val Train, Val Seen, Val Unseen), keyed by the
 # check marks (the paper lists the 50-texture block's Full + G:P and Full + Gamma rows
@@ -46,16 +67,9 @@ PAPER = {
 }
 
 
-def negatives_flag(variant):
-    """train.py --negatives of a variant: gamma, full, or both."""
-    gamma, full, _ = VARIANTS[variant]
-    return 'both' if gamma and full else 'gamma' if gamma else 'full'
-
-
 def variant_of(negatives, grasp_place):
-    """Inverse of (negatives_flag, Grasp:Place): the variant name of a run."""
-    marks = (negatives in ('gamma', 'both'), negatives in ('full', 'both'), bool(grasp_place))
-    return next(v for v, m in VARIANTS.items() if m == marks)
+    """The variant name of a run from its train.py --negatives and Grasp:Place."""
+    return next(v.name for v in VARIANTS.values() if (v.negatives, v.grasp_place) == (negatives, bool(grasp_place)))
 
 
 def run_name(textures, variant, seed):
@@ -104,10 +118,15 @@ def colour_patch(records):
     return best_key({k: np.mean([f[k] for f in fl]) for k in fl[0]})
 
 
+FLOORS = {'random_cell': 'random cell', 'random_object': 'random object', 'colour': 'colour match',
+          'untrained': 'untrained encoders'}
+
+
 def aggregate(records, seeds=None):
-    """The 12 rows of Table I: {textures, variant, n, mean, std, paper} (fractions; std None for n < 2),
-    and the floors {textures: {'random_cell', 'random_object', 'colour': {split: mean over runs},
-    'colour_patch': 'PWxPB', 'untrained': {n, mean, std}}} (only the keys that were measured).
+    """The 12 rows of Table I: {textures, variant, n, mean, std, paper} (fractions; std None for n < 2), and
+    the floors {textures: {floor: {n, mean, std, title}}} for the floors of FLOORS that were measured: n runs,
+    mean and std {split: value} over them (std None unless the floor differs per run: the untrained
+    encoders, one per seed), and a title for the table (the colour match names its patch).
     seeds: only seeds < N count (None: all)."""
     recs = [r for r in records if seeds is None or r['seed'] < seeds]
     rows = []
@@ -122,15 +141,20 @@ def aggregate(records, seeds=None):
         rs = [r for r in recs if r['textures'] == T]
         if not rs:
             continue
-        f = floors[T] = {'random_cell': {s: float(np.mean([r['chance'][s] for r in rs])) for s in SPLITS}}
         rf = [r for r in rs if 'colour' in r.get('floors', {}).get('train', {})]
-        if rf:
-            f['random_object'] = {s: float(np.mean([r['floors'][s]['random_object'] for r in rf])) for s in SPLITS}
-            f['colour'] = {s: float(np.mean([r['floors'][s]['colour'][patch] for r in rf])) for s in SPLITS}
-            f['colour_patch'] = patch
         ru = [r for r in rs if r['variant'] == FULL_METHOD and 'untrained' in r.get('floors', {}).get('train', {})]
-        if ru:
-            f['untrained'] = {'n': len(ru), **_stats([{s: r['floors'][s]['untrained'] for s in SPLITS} for r in ru])}
+        per_run = {'random_cell': (rs, lambda r, s: r['chance'][s]),
+                   'random_object': (rf, lambda r, s: r['floors'][s]['random_object']),
+                   'colour': (rf, lambda r, s: r['floors'][s]['colour'][patch]),
+                   'untrained': (ru, lambda r, s: r['floors'][s]['untrained'])}
+        floors[T] = {}
+        for k, (runs, value) in per_run.items():
+            if runs:
+                st = _stats([{s: value(r, s) for s in SPLITS} for r in runs])
+                title = {'colour': f'colour match ({patch} px)', 'untrained': f'untrained encoders ({len(runs)} seeds)'
+                         }.get(k, FLOORS[k])
+                floors[T][k] = {'n': len(runs), 'mean': st['mean'], 'title': title,
+                                'std': st['std'] if k == 'untrained' else None}   # the rest: the same samples
     return rows, floors
 
 
@@ -141,29 +165,19 @@ def _stats(accs):
             'std': {s: float(vals[s].std(ddof=1)) if len(accs) > 1 else None for s in SPLITS}}
 
 
-FLOOR_TITLES = {'random_cell': 'random cell', 'random_object': 'random object', 'colour': 'colour match',
-                'untrained': 'untrained encoders'}
-
-
 def floor_rows(floors):
-    """[(textures, title, {split: mean}, {split: std} or None)] of the floors, in table order."""
-    out = []
-    for T, f in floors.items():
-        for k in ('random_cell', 'random_object', 'colour', 'untrained'):
-            if k not in f:
-                continue
-            if k == 'untrained':
-                out.append((T, f'{FLOOR_TITLES[k]} ({f[k]["n"]} seeds)', f[k]['mean'], f[k]['std']))
-            else:
-                title = FLOOR_TITLES[k] + (f' ({f["colour_patch"]} px)' if k == 'colour' else '')
-                out.append((T, title, f[k], None))
-    return out
+    """[(textures, floor dict with its 'key')] in table order (FLOORS)."""
+    return [(T, dict(f[k], key=k)) for T, f in floors.items() for k in FLOORS if k in f]
+
+
+def _std(floor, split):
+    return floor['std'][split] if floor['std'] else None
 
 
 def margins(rows, floors):
     """{textures: {split: full method minus colour match}} (fractions) where both were measured."""
     by = {(r['textures'], r['variant']): r for r in rows}
-    return {T: {s: by[(T, FULL_METHOD)]['mean'][s] - f['colour'][s] for s in SPLITS}
+    return {T: {s: by[(T, FULL_METHOD)]['mean'][s] - f['colour']['mean'][s] for s in SPLITS}
             for T, f in floors.items() if 'colour' in f and by[(T, FULL_METHOD)]['n']}
 
 
@@ -189,7 +203,7 @@ def checks(rows, floors=None):
         parts = []
         for v in ('full_gamma', 'full_gp', 'gamma_gp'):     # lacking G:P, Gamma, Full
             o = by[(T, v)]
-            parts.append(f'{VARIANT_TITLES[v]} ' + (f'{100 * (m - o["mean"]["val_unseen"]):+.1f}' if o['n'] else 'not run'))
+            parts.append(f'{VARIANTS[v].title} ' + (f'{100 * (m - o["mean"]["val_unseen"]):+.1f}' if o['n'] else 'not run'))
         gap = 100 * (m - best['mean']['val_seen'])
         out.append(f'- {T} textures: Full + Gamma + G:P on Val Unseen {fmt(m, best["std"]["val_unseen"])}; '
                    f'minus each variant lacking one part (points): {", ".join(parts)}; '
@@ -203,7 +217,7 @@ def checks(rows, floors=None):
 # ----------------------------------------------------------------------------- writers
 
 def _marks(v):
-    return ['✓' if m else '' for m in VARIANTS[v]]
+    return ['✓' if m else '' for m in VARIANTS[v].marks]
 
 
 def to_markdown(rows, floors, title='Table I, reproduced'):
@@ -218,8 +232,8 @@ def to_markdown(rows, floors, title='Table I, reproduced'):
         cells = [str(r['textures'])] + _marks(r['variant']) + [str(r['n'])]
         cells += [f'{fmt(r["mean"][s], r["std"][s])} ({r["paper"][s]})' for s in SPLITS]
         lines.append('| ' + ' | '.join(cells) + ' |')
-    for T, t, m, sd in floor_rows(floors):
-        lines.append(f'| {T} | {t} | | | | ' + ' | '.join(fmt(m[s], sd[s] if sd else None) for s in SPLITS) + ' |')
+    for T, f in floor_rows(floors):
+        lines.append(f'| {T} | {f["title"]} | | | | ' + ' | '.join(fmt(f['mean'][s], _std(f, s)) for s in SPLITS) + ' |')
     for T, d in margins(rows, floors).items():
         lines.append(f'| {T} | Full + Gamma + G:P minus colour match | | | | '
                      + ' | '.join(f'{100 * d[s]:+.1f}' for s in SPLITS) + ' |')
@@ -243,18 +257,15 @@ def to_csv(rows, floors):
                + [f'{s}_{k}' for s in SPLITS for k in ('mean', 'std', 'paper', 'chance')])
     pct = lambda v: '' if v is None else f'{100 * v:.2f}'
     for r in rows:
-        c = floors.get(r['textures'], {}).get('random_cell')
-        line = [r['textures'], r['variant']] + [int(m) for m in VARIANTS[r['variant']]] + [r['n']]
+        c = floors.get(r['textures'], {}).get('random_cell', {}).get('mean')
+        line = [r['textures'], r['variant']] + [int(m) for m in VARIANTS[r['variant']].marks] + [r['n']]
         for s in SPLITS:
             line += [pct(r['mean'][s]), pct(r['std'][s]), r['paper'][s], '' if c is None else pct(c[s])]
         w.writerow(line)
-    for T, f in floors.items():
-        for k in ('random_cell', 'random_object', 'colour', 'untrained'):
-            if k in f:
-                m, sd, n = (f[k]['mean'], f[k]['std'], f[k]['n']) if k == 'untrained' else (f[k], None, '')
-                w.writerow([T, k, '', '', '', n] + [x for s in SPLITS
-                                                     for x in (pct(m[s]), pct(sd[s]) if sd else '', '',
-                                                               pct(f['random_cell'][s]))])
+    for T, f in floor_rows(floors):
+        chance = floors[T]['random_cell']['mean']
+        w.writerow([T, f['key'], '', '', '', f['n'] if f['std'] else '']
+                   + [x for s in SPLITS for x in (pct(f['mean'][s]), pct(_std(f, s)), '', pct(chance[s]))])
     return buf.getvalue()
 
 
@@ -268,14 +279,14 @@ def to_tex(rows, floors):
              '\\hline']
     tex = lambda m, sd: fmt(m, sd).replace(' ± ', '$\\pm$').replace('—', '--')
     for i, r in enumerate(rows):
-        marks = ['\\checkmark' if m else '' for m in VARIANTS[r['variant']]]
+        marks = ['\\checkmark' if m else '' for m in VARIANTS[r['variant']].marks]
         cells = [tex(r['mean'][s], r['std'][s]) + f' ({r["paper"][s]})' for s in SPLITS]
         lines.append(' & '.join([str(r['textures'])] + marks + cells) + ' \\\\ \\hline')
         if i + 1 < len(rows) and rows[i + 1]['textures'] != r['textures']:
             lines.append('\\hline')
-    for T, t, m, sd in floor_rows(floors):
-        lines.append(f'{T} & \\multicolumn{{3}}{{c|}}{{{t}}} & '
-                     + ' & '.join(tex(m[s], sd[s] if sd else None) for s in SPLITS) + ' \\\\ \\hline')
+    for T, f in floor_rows(floors):
+        lines.append(f'{T} & \\multicolumn{{3}}{{c|}}{{{f["title"]}}} & '
+                     + ' & '.join(tex(f['mean'][s], _std(f, s)) for s in SPLITS) + ' \\\\ \\hline')
     lines.append('\\end{tabular}')
     return '\n'.join(lines) + '\n'
 
@@ -304,10 +315,10 @@ def plot(rows, floors, path, title='Table I'):
                     label='paper' if j == 0 else None)
             for k, ls in FLOOR_STYLES.items():
                 if k in floors.get(T, {}):
-                    v = floors[T][k]['mean'][s] if k == 'untrained' else floors[T][k][s]
+                    v = floors[T][k]['mean'][s]
                     ax.hlines(100 * v, xs[0] - width / 2, xs[-1] + width / 2, colors=colours[j], linestyles=ls,
                               lw=1.2)
-        ax.set_xticks(x, [VARIANT_TITLES[r['variant']] for r in rs], rotation=25, ha='right', fontsize=8)
+        ax.set_xticks(x, [VARIANTS[r['variant']].title for r in rs], rotation=25, ha='right', fontsize=8)
         ax.set_title(f'{T} training textures', fontsize=10)
         ax.set_ylim(0, 100)
         ax.grid(axis='y', alpha=0.3)
@@ -316,7 +327,7 @@ def plot(rows, floors, path, title='Table I'):
                  f'in the colour of their split)', fontsize=10)
     # one legend under the panels, clear of the bars: the splits, the paper's ticks, the floors' styles
     handles, _ = axes[0].get_legend_handles_labels()
-    handles += [Line2D([], [], color='grey', ls=ls, lw=1.2, label=FLOOR_TITLES[k]) for k, ls in FLOOR_STYLES.items()]
+    handles += [Line2D([], [], color='grey', ls=ls, lw=1.2, label=FLOORS[k]) for k, ls in FLOOR_STYLES.items()]
     fig.legend(handles=handles, loc='lower center', ncol=len(handles), fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0.06, 1, 1))
     save_figure(fig, path)

@@ -61,7 +61,7 @@ def test_paper_preset_end_to_end(paper_root):
         assert m['blocks'] == [3, 4, 6, 3] and m['widths'] == [64, 128, 256, 512] and m['out_stride'] == 8
         assert m['stem_pool'] and m['stem'] == 64
         assert (c['preset'], c['model'], c['lr'], c['steps'], c['batch_size']) == ('paper', 'paper', 1e-4, 1, 2)
-        assert c['negatives'] == table1.negatives_flag(v) and c['grasp_place'] == table1.VARIANTS[v][2]
+        assert c['negatives'] == table1.VARIANTS[v].negatives and c['grasp_place'] == table1.VARIANTS[v].grasp_place
         log = (root / 'logs' / 'runs' / (table1.run_name(T, v, seed) + '.train.log')).read_text()
         assert 'training set' in log and 'samples/s, waiting for data' in log, log
     # Table 1: 12 rows, every accuracy a percentage, the paper's numbers beside them

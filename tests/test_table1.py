@@ -142,9 +142,10 @@ def test_colour_patch_is_chosen_on_val_train_only():
 
 
 def test_variant_flags_roundtrip():
-    for v in T.VARIANTS:
-        assert T.variant_of(T.negatives_flag(v), T.VARIANTS[v][2]) == v
-    assert T.negatives_flag('full_gamma') == 'both' and T.negatives_flag('gamma_gp') == 'gamma'
+    for name, v in T.VARIANTS.items():
+        assert v.name == name and T.variant_of(v.negatives, v.grasp_place) == name
+    assert T.VARIANTS['full_gamma'].negatives == 'both' and T.VARIANTS['gamma_gp'].negatives == 'gamma'
+    assert T.VARIANTS['full_gp'].marks == (False, True, True)
 
 
 @pytest.mark.skipif(not PAPER_TEX, reason='the paper source is not next to this checkout')
@@ -158,7 +159,7 @@ def test_paper_numbers_match_the_papers_table():
         if len(cells) != 8 or not cells[0].isdigit():
             continue
         marks = tuple('checkmark' in c for c in cells[1:4])           # Gamma, Full, Grasp:Place
-        variant = next(v for v, m in T.VARIANTS.items() if m == marks)
+        variant = next(v.name for v in T.VARIANTS.values() if v.marks == marks)
         found[(int(cells[0]), variant)] = tuple(int(re.sub(r'\D', '', c)) for c in cells[4:])
     assert found == T.PAPER
 
