@@ -41,19 +41,27 @@ SUBSET_SEED = 0    # which samples of the training set form the Train column
 
 # ----------------------------------------------------------------------------- data
 
-def load_samples(path, max_n=500, seed=SUBSET_SEED):
+def load_samples(path, max_n=500, seed=SUBSET_SEED, cache=None):
     """Up to max_n samples of a dataset as a dict of (N, ...) numpy arrays.
 
     A set larger than max_n gives a seeded random subset (sorted indices), so
     the Train column is the same 500 samples for every run of that set.
+    cache: a dict that keeps what was loaded, by (path, max_n), for the next run of one process.
     """
+    key = (os.path.realpath(path), max_n, seed)
+    if cache is not None and key in cache:
+        return cache[key]
     ds = GraspDataset(path, max_cached_shards=2)    # sorted indices visit each shard once
     n = len(ds)
     if n <= max_n:
-        return ds.arrays(EVAL_KEYS)
-    idx = np.sort(np.random.default_rng(seed).choice(n, max_n, replace=False))
-    items = [ds[int(i)] for i in idx]
-    return {k: np.stack([s[k] for s in items]) for k in EVAL_KEYS}
+        out = ds.arrays(EVAL_KEYS)
+    else:
+        idx = np.sort(np.random.default_rng(seed).choice(n, max_n, replace=False))
+        items = [ds[int(i)] for i in idx]
+        out = {k: np.stack([s[k] for s in items]) for k in EVAL_KEYS}
+    if cache is not None:
+        cache[key] = out
+    return out
 
 
 def split_paths(run_cfg, data_root, overrides):
@@ -189,6 +197,16 @@ def floors(samples, stride):
         p = M.object_hits(pp, torch.as_tensor(samples['place_seg']), obj).float().mean().item()
         out['colour'][f'{pw}x{pb}'] = {'grasp': g, 'place': p, 'mean': (g + p) / 2}
     return out
+
+
+def cached_floors(path, samples, stride, cache=None):
+    """floors() of one dataset's samples, computed once per process when `cache` (a dict) is given."""
+    key = ('floors', os.path.realpath(path), len(samples['object_id']), stride)
+    if cache is None:
+        return floors(samples, stride)
+    if key not in cache:
+        cache[key] = floors(samples, stride)
+    return cache[key]
 
 
 def evaluate_split(model, samples, batch_size=64, autocast=True):
@@ -338,13 +356,14 @@ def summary(out):
 
 
 def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, batch_size=64, figures=True,
-                 untrained=False, with_floors=True):
+                 untrained=False, with_floors=True, cache=None):
     """Evaluate run_dir on the four splits, write offline_eval.json and the figures; returns the dict.
 
     with_floors: every split also gets its training-free floors (random cell,
     random object, colour match; they depend only on the samples, so the runs of
     one dataset share them); untrained=True adds the run's architecture at its
-    initial weights.
+    initial weights. cache: a dict shared by the runs of one process, which keeps
+    the samples and floors of each dataset (load_samples).
     """
     t0 = time.time()
     ckpt_path = os.path.join(run_dir, 'ckpt.pt')
@@ -370,7 +389,7 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
         torch.manual_seed(cfg['seed'])
         model0 = M.PixelEmbedder(model.cfg).to(next(model.parameters()).device).eval()
     for s in SPLITS:
-        samples[s] = load_samples(paths[s], max_n)
+        samples[s] = load_samples(paths[s], max_n, cache=cache)
         try:
             M.check_fits(model.cfg, image_wh(samples[s]['grasp_rgb']), image_wh(samples[s]['wrist_rgb']),
                          data=paths[s])
@@ -380,7 +399,7 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
                              f'sizes (collect.py --preset {cfg["preset"]}).')
         res = evaluate_split(model, samples[s], batch_size, autocast)
         out['splits'][s] = {k: res[k] for k in ('n', 'grasp', 'place', 'mean', 'chance')}
-        fl = floors(samples[s], model.cfg.out_stride) if with_floors else {}
+        fl = dict(cached_floors(paths[s], samples[s], model.cfg.out_stride, cache)) if with_floors else {}
         if untrained:
             r0 = evaluate_split(model0, samples[s], batch_size, autocast)
             fl['untrained'] = {k: r0[k] for k in ('grasp', 'place', 'mean')}
@@ -401,7 +420,9 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--run', required=True, help='run folder of train.py (holds ckpt.pt) (required)')
+    ap.add_argument('--run', required=True, nargs='+', metavar='RUN',
+                    help='train.py run folder(s) (holding ckpt.pt); several are evaluated in one process, which '
+                         'loads each dataset once (required)')
     ap.add_argument('--data', default=None,
                     help='folder holding val_train<T>, val_seen, val_unseen (reproduce.py: ROOT/data) (default: none)')
     for s in SPLITS:
@@ -422,13 +443,15 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    overrides = {s: getattr(args, s) for s in SPLITS}
-    out = evaluate_run(args.run, args.data, overrides, args.max_samples, args.figure_samples, args.batch_size,
-                       figures=not args.no_figures, untrained=args.untrained,
-                       with_floors=not args.no_floors)
-    print(summary(out))
-    print(f'  -> {os.path.join(args.run, "offline_eval.json")}' +
-          (f', heatmaps_<split>.png, pca.png ({out["time_s"]:.1f} s)' if not args.no_figures else ''))
+    overrides, cache = {s: getattr(args, s) for s in SPLITS}, {}
+    for run in args.run:
+        out = evaluate_run(run, args.data, overrides, args.max_samples, args.figure_samples, args.batch_size,
+                           figures=not args.no_figures, untrained=args.untrained,
+                           with_floors=not args.no_floors, cache=cache)
+        print(summary(out))
+        print(f'  -> {os.path.join(run, "offline_eval.json")}' +
+              (f', heatmaps_<split>.png, pca.png' if not args.no_figures else '') + f' ({out["time_s"]:.1f} s)',
+              flush=True)
 
 
 if __name__ == '__main__':

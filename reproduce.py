@@ -199,25 +199,30 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
     t = TRAIN[args.preset]
     data = os.path.join(root, 'data')
     results = os.path.join(root, 'results')
-    threads = job_threads(args)
-    jobs, n_done = [], 0
+    groups, n_done = {}, 0            # offline_eval.py flags -> the runs that take them
     for T, v, seed in runs:
-        name = table1.run_name(T, v, seed)
-        out = os.path.join(root, runs_dir, name)
+        out = os.path.join(root, runs_dir, table1.run_name(T, v, seed))
         if eval_current(out):
             n_done += 1
             continue
-        argv = [PY, 'offline_eval.py', '--run', out, '--data', data, '--threads', str(threads),
-                '--figure-samples', str(t['fig_samples'])]
         # figures are diagnostics: seed 0 only (the seeds' plots look alike), and with --figures full
-        # (the smoke preset's) only the full method's, to keep it within its time
-        if seed or ((args.figures or t['figures']) == 'full' and v != table1.FULL_METHOD) or runs_dir != 'runs':
-            argv.append('--no-figures')
+        # only the full method's, to keep it within its time
+        figures = not (seed or ((args.figures or t['figures']) == 'full' and v != table1.FULL_METHOD)
+                       or runs_dir != 'runs')
         # the floors depend only on the data: computed by the full method's runs, which also
         # score their untrained encoders
-        argv.append('--untrained' if v == table1.FULL_METHOD else '--no-floors')
-        jobs.append((name, argv, os.path.join(root, 'logs', runs_dir, name + '.eval.log')))
-    print(f'   {len(runs)} runs: {n_done} evaluated, {len(jobs)} to evaluate', flush=True)
+        flags = ([] if figures else ['--no-figures']) + (['--untrained'] if v == table1.FULL_METHOD else ['--no-floors'])
+        groups.setdefault(tuple(flags), []).append(out)
+    jobs = []
+    for flags, outs in groups.items():   # each group in up to --jobs processes, each loading its datasets once
+        for k in range(min(args.jobs, len(outs))):
+            chunk = outs[k::args.jobs]
+            name = '+'.join(os.path.basename(o) for o in chunk)
+            argv = [PY, 'offline_eval.py', '--run', *chunk, '--data', data, '--threads', str(job_threads(args)),
+                    '--figure-samples', str(t['fig_samples']), *flags]
+            jobs.append((name, argv, os.path.join(root, 'logs', runs_dir, os.path.basename(chunk[0]) + '.eval.log')))
+    print(f'   {len(runs)} runs: {n_done} evaluated, {len(runs) - n_done} to evaluate in {len(jobs)} processes',
+          flush=True)
     if jobs:
         run_jobs(jobs, args.jobs, 'eval', args.gpus, gpu_record(root))
     rows, floors = table1.build(os.path.join(root, runs_dir), results, name=table, title=title)
