@@ -173,6 +173,8 @@ def stage_train(args, root, runs, runs_dir='runs', extra=()):
                 '--threads', str(threads), '--quiet', *extra]
         if args.batch_size:
             argv += ['--batch-size', str(args.batch_size)]
+        if args.width_div > 1:
+            argv += ['--width-div', str(args.width_div)]
         if args.preset == 'paper':
             # Note: 40 000 paper-size samples take 49 GB in RAM, over train.py's default --ram-gb of 8.
             # Each job gets its share of 70 % of the host's memory (one job on a 128 GB host holds the set
@@ -376,6 +378,9 @@ def main(argv=None):
             ('--batch-size', 'train', 'batch_size', 'samples per training step'),
             ('--episodes', 'kitting', 'episodes', 'kitting goal scenes per condition')):
         ap.add_argument(flag, type=int, default=None, help=f'{what} (default: {presets.per_preset(part, key)})')
+    ap.add_argument('--width-div', type=int, default=1,
+                    help='divide every run\'s channels by N (train.py --width-div): a test-only size override that '
+                         'keeps the architecture\'s depth and strides (default: 1, the preset\'s architecture)')
     ap.add_argument('--figures', choices=['seed0', 'full'], default=None,
                     help='offline_eval.py heatmap and PCA figures for seed 0 of every row (seed0) or only of the '
                          f'full method (full) (default: {presets.per_preset("reproduce", "figures")})')

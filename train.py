@@ -49,6 +49,8 @@ class TrainConfig:
     preset: str = arg('quick', 'quick (laptop), paper (Sec. IV scale, for a GPU) or smoke (tiny, for tests)')
     model: str = arg(None, 'architecture: a presets.MODELS name (model.model_config)')
     D: int = arg(None, 'embedding size D; unset: the architecture\'s (presets.MODELS: 64 for quick and paper)')
+    width_div: int = arg(1, 'divide the stem\'s and every stage\'s channels by N: a test-only size override (the '
+                            'paper preset end to end at a fraction of its cost); 1: the architecture as named')
     steps: int = arg(None, 'optimiser steps')
     batch_size: int = arg(None, 'samples per step; each is 2 bin images + 1 wrist image')
     lr: float = arg(None, 'Adam learning rate')
@@ -269,9 +271,16 @@ def device_name(device):
 
 
 def make_model(cfg, bin_wh, wrist_wh):
+    """The PixelEmbedder of --model for these image sizes, with --D and --width-div applied."""
     over = dict(image_size=bin_wh, wrist_size=wrist_wh)
     if cfg.D is not None:
         over['D'] = cfg.D
+    if cfg.width_div > 1:
+        base = M.model_config(cfg.model)
+        if any(c % cfg.width_div for c in (base.stem, *base.widths)):
+            raise InputError(f'--width-div {cfg.width_div} does not divide the channels of --model {cfg.model} '
+                             f'(stem {base.stem}, stages {base.widths})')
+        over.update(stem=base.stem // cfg.width_div, widths=tuple(c // cfg.width_div for c in base.widths))
     mcfg = M.model_config(cfg.model, **over)
     M.check_fits(mcfg, bin_wh, wrist_wh, data=cfg.data)
     return M.PixelEmbedder(mcfg)

@@ -26,8 +26,10 @@ import train  # noqa: E402
 # image, the four L_con terms and L_reg over the batch) and the BatchNorm statistics over a batch.
 # --figures full: heatmaps and PCA of the full method's runs only, ~3 s less for each of the other
 # 10 evaluations (the figures checked below are the full method's).
+# --width-div 16: the ResNet-34 at a 16th of its channels (its depth, strides and stem kept), so that the
+# 14 runs write checkpoints of a few MB, not 521 MB each.
 TINY = ['--train-grasps', '2', '--val-grasps', '2', '--steps', '1', '--batch-size', '2', '--episodes', '1',
-        '--figures', 'full']
+        '--figures', 'full', '--width-div', '16']
 # A safety net, not a budget: the run is ~340 CPU-s on the Intel Xeon, but niced on a 2-core host shared
 # with other jobs it got ~15 % of the CPU and was past 30 min.
 LIMIT_S = 3600
@@ -58,8 +60,9 @@ def test_paper_preset_end_to_end(paper_root):
         rc = json.load(open(root / 'runs' / table1.run_name(T, v, seed) / 'config.json'))
         m, c = rc['model_config'], rc['config']
         assert m['image_size'] == [512, 384] and m['wrist_size'] == [128, 128]
-        assert m['blocks'] == [3, 4, 6, 3] and m['widths'] == [64, 128, 256, 512] and m['out_stride'] == 8
-        assert m['stem_pool'] and m['stem'] == 64
+        assert m['blocks'] == [3, 4, 6, 3] and m['widths'] == [4, 8, 16, 32] and m['out_stride'] == 8   # / 16
+        assert m['stem_pool'] and m['stem'] == 4 and m['strides'] == [1, 2, 2, 2] and m['D'] == 64
+        assert c['width_div'] == 16
         assert (c['preset'], c['model'], c['lr'], c['steps'], c['batch_size']) == ('paper', 'paper', 1e-4, 1, 2)
         assert c['negatives'] == table1.VARIANTS[v].negatives and c['grasp_place'] == table1.VARIANTS[v].grasp_place
         log = (root / 'logs' / 'runs' / (table1.run_name(T, v, seed) + '.train.log')).read_text()
@@ -143,7 +146,7 @@ def test_resume_refused_when_the_data_changed_size(paper_root, quick_root, tmp_p
         torch.save(ckpt, run / 'ckpt.pt')
         argv = ['--data', str(data), '--out', str(run), '--preset', preset, '--steps', '2', '--resume', '--quiet',
                 '--negatives', cfg['negatives'], '--batch-size', str(cfg['batch_size']),
-                '--precision', cfg['precision'], '--threads', '1']
+                '--precision', cfg['precision'], '--threads', '1', '--width-div', str(cfg['width_div'])]
         with pytest.raises(SystemExit, match=rf'--resume: the checkpoint in .*\({preset} preset\) does not fit '
                                              rf'the data .*built for {built}'):
             train.main(argv)

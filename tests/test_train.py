@@ -250,3 +250,11 @@ def test_load_split_across_shards_equals_the_stacked_dataset(tmp_path):
         assert set(got) == set(train.VAL_KEYS)
         for k in train.VAL_KEYS:
             assert np.array_equal(got[k].numpy(), ref[k][:limit]), (limit, k)
+
+
+def test_width_div_scales_the_channels_and_refuses_what_it_cannot_divide():
+    cfg = train.TrainConfig(data='d', out='o', preset='smoke', width_div=2).resolve()
+    net = train.make_model(cfg, (32, 24), (16, 16))
+    assert net.cfg.stem == 4 and net.cfg.widths == (4, 8) and net.cfg.blocks == (1, 1) and net.cfg.D == 8
+    with pytest.raises(ValueError, match='--width-div 3 does not divide'):
+        train.make_model(train.TrainConfig(data='d', out='o', preset='smoke', width_div=3).resolve(), (32, 24), (16, 16))
