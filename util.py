@@ -1,10 +1,11 @@
 """Small shared helpers: atomic file writes, JSON, figures, image sizes, a progress bar,
-and the one-line exit of a script on bad input.
+a folder lock, and the one-line exit of a script on bad input.
 
 Kept dependency-free (no tqdm): the bar writes to stderr so that it never
 mixes with a script's stdout summary or PyBullet's own prints.
 """
 import argparse
+import fcntl
 import json
 import math
 import os
@@ -88,6 +89,36 @@ def read_json(path):
 class InputError(ValueError):
     """A file, folder or flag given to a script that cannot be used. The message
     names it and says what to do; run_main prints it as one line."""
+
+
+LOCK_NAME = '.lock'
+
+
+def hold_lock(folder, what):
+    """Claim `folder` for one writer: an exclusive fcntl.flock on folder/.lock, which then holds
+    'PID WHAT'. Returns the open lock file; the lock lasts while it is open (`with hold_lock(...):`),
+    and dies with the process, so a killed writer leaves no stale lock. A folder that another
+    process holds is refused with an InputError naming that process."""
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, LOCK_NAME)
+    try:
+        f = open(path, 'a+')
+    except OSError as e:
+        raise InputError(f'{folder}: cannot write into this folder ({(e.strerror or type(e).__name__).lower()}). '
+                         f'Check its permissions, or pass another folder.') from None
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().split()
+        f.close()
+        who = f'{" ".join(holder[1:])} (pid {holder[0]})' if len(holder) >= 2 else 'another process'
+        raise InputError(f'{folder}: in use by {who}, which is writing there. Wait for it to end, '
+                         f'or pass another folder.') from None
+    f.truncate(0)
+    f.write(f'{os.getpid()} {what}\n')
+    f.flush()
+    return f
 
 
 def fail(msg):
