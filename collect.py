@@ -9,14 +9,18 @@ objects accumulate in the place bin within an episode.
 
 Samples are written in shards; shard k is collected from seeds derived only
 from (split, --seed, k), so the bytes do not depend on --workers, and a killed
-run resumes where it stopped when the same command is run again.
+run resumes where it stopped when the same command is run again. A worker that
+dies or cannot start stops the run within seconds, with the shards it was on;
+the finished shards stay. One collect.py at a time writes a folder (its .lock).
 
     python collect.py --out data/train10 --split train --textures 10 --seed 0 --workers 2
 """
 import argparse
+import concurrent.futures as cf
 import dataclasses
 import multiprocessing as mp
 import os
+import signal
 import time
 from dataclasses import dataclass
 
@@ -27,12 +31,15 @@ import presets
 import sim
 import textures
 from presets import SPLIT_CODES, SPLITS
-from util import InputError, Progress, pyplot, read_json, run_main, save_figure, write_json
+from util import (ArgParser, InputError, Progress, hold_lock, int_in, positive_int, pyplot, read_json, run_main,
+                  save_figure, write_json)
 
 PRESETS = {name: p['collect'] for name, p in presets.PRESETS.items()}    # sizes per preset
 PLACE_TRIES = 3          # places of one object before its sample is discarded (hidden place point)
 LANDING_CANDIDATES = 8   # random place points tried for a flat landing spot
 FLAT_TOL = 0.012         # metres: max height spread under the footprint for a "flat" landing
+# episode_seed's ranges: dataset seeds, shards, and samples per shard (far fewer than its 10**4 episodes)
+MAX_SEED, MAX_SHARDS, MAX_SHARD_SIZE = 10**6 - 1, 10**5, 1000
 
 
 @dataclass
@@ -117,19 +124,18 @@ def collect_episode(cell, ep_seed, n_textures, max_samples, stats):
     return samples
 
 
-def collect_shard(cell, cfg, k, size, counter=None):
-    """Collect shard k: fresh episodes from seeds (split, seed, k, e) until `size` samples."""
+def collect_shard(cell, cfg, k, size, progress=None):
+    """Collect shard k: fresh episodes from seeds (split, seed, k, e) until `size` samples.
+    progress: a shared array whose slot k gets the samples collected so far."""
     stats = dict.fromkeys(dataset.SHARD_STATS, 0)
     cell.rebuild()                 # a shard never depends on what its worker ran before
     samples, e = [], 0
     while len(samples) < size:
-        new = collect_episode(cell, episode_seed(cfg.split, cfg.seed, k, e), len(cfg.texture_pool),
-                              size - len(samples), stats)
-        samples += new
+        samples += collect_episode(cell, episode_seed(cfg.split, cfg.seed, k, e), len(cfg.texture_pool),
+                                   size - len(samples), stats)
         e += 1
-        if counter is not None:
-            with counter.get_lock():
-                counter.value += len(new)
+        if progress is not None:
+            progress[k] = len(samples)
     stats['episodes'] = e
     arrays = {key: np.stack([s[key] for s in samples]) for key in dataset.SAMPLE_KEYS}
     arrays.update({key: np.array([v], np.int64) for key, v in stats.items()})
@@ -140,32 +146,40 @@ def collect_shard(cell, cfg, k, size, counter=None):
 _worker = {}
 
 
-def _init_worker(cfg_dict, counter):
+def _init_worker(meta, images, progress, cause):
+    """Set up a worker process: its own Cell of the pool's `images`. A failure is written into the
+    shared `cause` for the parent's message, and the worker exits: the pool sees only a dead worker."""
     # PyBullet prints to fd 1 without newlines; keep it away from the progress bar.
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
-    cfg = Config(**cfg_dict)
-    images = [textures.load_texture(textures.TextureRef(*r), cfg.texture_size, cfg.texture_dir)
-              for r in cfg.texture_pool]
-    _worker.update(cfg=cfg, counter=counter, cell=sim.Cell(images, cfg.image_size, cfg.wrist_size))
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C reaches the parent, which ends the workers
+    try:
+        cfg = Config(**meta)
+        _worker.update(cfg=cfg, meta=meta, progress=progress, cell=sim.Cell(images, cfg.image_size, cfg.wrist_size))
+    except BaseException as e:
+        cause.value = f'{type(e).__name__}: {e}'.encode()[:len(cause) - 1]
+        os._exit(1)
 
 
 def _run_shard(job):
     k, size, root = job
-    arrays = collect_shard(_worker['cell'], _worker['cfg'], k, size, _worker['counter'])
-    dataset.write_npz(dataset.shard_path(root, k), arrays)
+    _worker['progress'][k] = 0                     # started
+    arrays = collect_shard(_worker['cell'], _worker['cfg'], k, size, _worker['progress'])
+    dataset.write_shard(root, k, arrays, _worker['meta'])
     return k
 
 
 def resolve_config(args):
+    """The Config of the parsed flags; refuses those that only fail together (InputError)."""
     preset = PRESETS[args.preset]
     train_like = args.split in ('train', 'val_train')
     n_textures = args.textures
     pool = textures.pool_from_args(args, args.split, n_textures)
     grasps = args.grasps if args.grasps is not None else \
         preset['train_grasps' if args.split == 'train' else 'val_grasps']
-    if grasps <= 0:
-        raise InputError(f'--grasps must be positive, got {grasps}')
+    if len(dataset.shard_sizes(grasps, args.shard_size)) > MAX_SHARDS:
+        raise InputError(f'--grasps {grasps} with --shard-size {args.shard_size} makes more than {MAX_SHARDS} '
+                         f'shards; pass a larger --shard-size (up to {MAX_SHARD_SIZE}).')
     return Config(split=args.split, textures=n_textures if train_like else len(pool), grasps=grasps,
                   seed=args.seed, shard_size=args.shard_size,
                   image_size=args.image_size or preset['image_size'],
@@ -174,8 +188,9 @@ def resolve_config(args):
                   texture_pool=[list(r) for r in pool], texture_dir=args.texture_dir)
 
 
-def collect(cfg, root, workers=1, quiet=False):
-    """Collect (or finish collecting) the dataset `cfg` into `root`. Returns seconds spent."""
+def open_dataset_folder(cfg, root):
+    """Check or write root/config.json for `cfg` and drop temp files of a killed run; returns the
+    config as stored (what the shards' identity is of). The caller holds the folder's lock."""
     cfg_path = os.path.join(root, dataset.CONFIG_NAME)
     want = dataclasses.asdict(cfg)
     if os.path.exists(cfg_path):
@@ -188,36 +203,92 @@ def collect(cfg, root, workers=1, quiet=False):
             raise SystemExit(f'collect.py: {root} already holds a dataset made with another config '
                              f'(differs in: {", ".join(diff)}). Use another --out, or delete the folder.')
     else:
-        os.makedirs(root, exist_ok=True)
         write_json(cfg_path, want)
     for f in os.listdir(root):                       # temp files of a killed run
         if f.startswith('.') and f.endswith('.npz'):
             os.unlink(os.path.join(root, f))
-    sizes = dataset.shard_sizes(cfg.grasps, cfg.shard_size)
-    todo = [(k, n, root) for k, n in enumerate(sizes) if not os.path.exists(dataset.shard_path(root, k))]
-    done = sum(sizes) - sum(n for _, n, _ in todo)
-    t0 = time.time()
-    if todo:
-        counter = mp.Value('q', 0)
-        bar = Progress(sum(sizes), desc=f'collect {cfg.split}', unit='samples', start=done,
-                       stream=open(os.devnull, 'w') if quiet else None)
-        ctx = mp.get_context('fork')
-        with ctx.Pool(min(workers, len(todo)), _init_worker, (want, counter)) as pool:
-            pending = pool.imap_unordered(_run_shard, todo)
-            finished = 0
-            while finished < len(todo):
-                try:
-                    pending.next(timeout=0.25)
-                    finished += 1
-                except mp.TimeoutError:
-                    pass
-                bar.n = done + counter.value
-                bar.update(0)
-        bar.n = sum(sizes)
-        bar.close()
-    secs = time.time() - t0
-    if not os.path.exists(os.path.join(root, 'contact_sheet.png')):
-        contact_sheet(dataset.GraspDataset(root), os.path.join(root, 'contact_sheet.png'))
+    return read_json(cfg_path)
+
+
+def pool_images(cfg):
+    """The texture pool's images, each also in the texture cache; made in the parent, first, so that a
+    bad --texture-dir file or cache folder ends the run with its own message before a worker starts
+    or a config.json is written."""
+    images = [textures.load_texture(textures.TextureRef(*r), cfg.texture_size, cfg.texture_dir)
+              for r in cfg.texture_pool]
+    for img in images:
+        sim.texture_file(img)
+    return images
+
+
+def worker_failure(procs, cause, futures, progress, n_shards):
+    """The one-line InputError of a broken pool (its workers `procs` joined): the shards in flight, the
+    cause, and what to do."""
+    # The pool ends the other workers with SIGTERM: the first other exit code is the cause.
+    codes = sorted((proc.exitcode for proc in procs.values() if proc.exitcode), key=lambda c: c == -signal.SIGTERM)
+    why = cause.value.decode(errors='replace') or next(
+        (f'killed by {signal.Signals(-c).name}: out of memory, or a kill' if c < 0 else f'exit status {c}'
+         for c in codes), 'its exit status is unknown')
+    lost = sorted(k for f, k in futures.items() if progress[k] >= 0 and not (f.done() and not f.exception()))
+    done = sum(f.done() and not f.exception() for f in futures)
+    return InputError(f'a collection worker died ({why}); shard(s) in flight: {", ".join(map(str, lost)) or "none"}; '
+                      f'{n_shards - len(futures) + done} of {n_shards} shards are finished and kept. '
+                      f'Fix the cause and rerun the same command: it resumes.')
+
+
+def run_workers(meta, images, todo, workers, bar, done, n_shards):
+    """Collect the shards `todo` [(k, size, root)] of the dataset `meta` in `workers` processes, each with
+    a Cell of the pool's `images`; the bar counts samples."""
+    ctx = mp.get_context('fork')
+    progress = ctx.Array('q', [-1] * n_shards, lock=False)   # per shard: samples so far, -1 not started
+    cause = ctx.Array('c', 400, lock=False)                 # why a worker could not start
+    ex = cf.ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_init_worker,
+                                initargs=(meta, images, progress, cause))
+    futures = {ex.submit(_run_shard, job): job[0] for job in todo}
+    # Note: the workers (and their exit codes) are only in the private ProcessPoolExecutor._processes.
+    procs = ex._processes
+    try:
+        pending = set(futures)
+        while pending:
+            finished, pending = cf.wait(pending, timeout=0.25, return_when=cf.FIRST_COMPLETED)
+            for f in finished:
+                f.result()                                   # a worker's exception ends the run here
+            bar.n = done + sum(max(progress[k], 0) for k, _, _ in todo)
+            bar.update(0)
+    except cf.process.BrokenProcessPool:
+        ex.shutdown(wait=True)                               # joins every worker: their exit codes are known
+        raise worker_failure(procs, cause, futures, progress, n_shards) from None
+    except BaseException:
+        for proc in list(procs.values()):
+            proc.terminate()                                 # an interrupted run: its shards are redone
+        raise
+    finally:
+        ex.shutdown(wait=True, cancel_futures=True)
+
+
+def collect(cfg, root, workers=1, quiet=False):
+    """Collect (or finish collecting) the dataset `cfg` into `root`, holding its lock. Returns seconds spent."""
+    with hold_lock(root, 'collect.py'):
+        images = pool_images(cfg)
+        meta = open_dataset_folder(cfg, root)
+        sizes = dataset.shard_sizes(cfg.grasps, cfg.shard_size)
+        for k in range(len(sizes)):                  # finished shards: of this dataset?
+            if os.path.exists(dataset.shard_path(root, k)):
+                dataset.check_identity(dataset.shard_path(root, k), k, meta)
+        todo = [(k, n, root) for k, n in enumerate(sizes) if not os.path.exists(dataset.shard_path(root, k))]
+        done = sum(sizes) - sum(n for _, n, _ in todo)
+        t0 = time.time()
+        if todo:
+            bar = Progress(sum(sizes), desc=f'collect {cfg.split}', unit='samples', start=done,
+                           stream=open(os.devnull, 'w') if quiet else None)
+            try:
+                run_workers(meta, images, todo, workers, bar, done, len(sizes))
+                bar.n = sum(sizes)
+            finally:
+                bar.close()
+        secs = time.time() - t0
+        if not os.path.exists(os.path.join(root, 'contact_sheet.png')):
+            contact_sheet(dataset.GraspDataset(root), os.path.join(root, 'contact_sheet.png'))
     return secs
 
 
@@ -242,27 +313,30 @@ def contact_sheet(ds, path, n=4):
 
 
 def build_parser():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    """collect.py's flags, each checked as it is parsed (one line naming the flag, exit 1)."""
+    px = int_in(*sim.IMAGE_PX)
+    ap = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--out', required=True, help='dataset folder to create or finish (required)')
     ap.add_argument('--split', required=True, choices=SPLITS,
                     help='which split: its texture pool and its seed space (required)')
-    ap.add_argument('--textures', type=int, default=50,
+    ap.add_argument('--textures', type=positive_int, default=50,
                     help='training texture pool size N (N/5 per training class); used by train and '
                          'val_train, ignored by val_seen/val_unseen (default: 50)')
-    ap.add_argument('--grasps', type=int, default=None,
+    ap.add_argument('--grasps', type=positive_int, default=None,
                     help='samples to collect (default: the preset\'s; train: '
                          f'{presets.per_preset("collect", "train_grasps")}; validation splits: '
                          f'{presets.per_preset("collect", "val_grasps")})')
-    ap.add_argument('--seed', type=int, default=0, help='dataset seed, 0 <= S < 1e6 (default: 0)')
-    ap.add_argument('--workers', type=int, default=max(1, os.cpu_count() or 1),
+    ap.add_argument('--seed', type=int_in(0, MAX_SEED), default=0, help=f'dataset seed, 0 to {MAX_SEED} (default: 0)')
+    ap.add_argument('--workers', type=positive_int, default=max(1, os.cpu_count() or 1),
                     help='worker processes; the output bytes do not depend on it (default: CPU count)')
-    ap.add_argument('--shard-size', type=int, default=100, help='samples per shard file (default: 100)')
-    ap.add_argument('--image-size', type=int, default=None,
-                    help=f'bin image long edge in px, 4:3 aspect (default: the preset\'s, '
-                         f'{presets.per_preset("collect", "image_size")})')
-    ap.add_argument('--wrist-size', type=int, default=None,
-                    help=f'wrist image size in px, square (default: the preset\'s, '
-                         f'{presets.per_preset("collect", "wrist_size")})')
+    ap.add_argument('--shard-size', type=int_in(1, MAX_SHARD_SIZE), default=100,
+                    help=f'samples per shard file, 1 to {MAX_SHARD_SIZE} (default: 100)')
+    ap.add_argument('--image-size', type=px, default=None,
+                    help=f'bin image long edge in px, 4:3 aspect, {sim.IMAGE_PX[0]} to {sim.IMAGE_PX[1]} (default: '
+                         f'the preset\'s, {presets.per_preset("collect", "image_size")})')
+    ap.add_argument('--wrist-size', type=px, default=None,
+                    help=f'wrist image size in px, square, {sim.IMAGE_PX[0]} to {sim.IMAGE_PX[1]} (default: the '
+                         f'preset\'s, {presets.per_preset("collect", "wrist_size")})')
     ap.add_argument('--preset', choices=sorted(PRESETS), default='quick',
                     help='sizes of presets.PRESETS: smoke (tests), quick (laptop) or paper (Sec. IV) '
                          '(default: quick)')

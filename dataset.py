@@ -7,12 +7,16 @@ A dataset folder holds
     shard_00001.npz     one zip of .npy arrays, DEFLATE-compressed, readable with
     ...                 np.load(path, allow_pickle=False)
     contact_sheet.png   a few samples drawn with their pixels (written last)
+    .lock               held by the collect.py writing the folder (util.hold_lock)
 
-Every array in a shard has the sample axis first (N, ...); see SAMPLE_KEYS.
+Every array in a shard has the sample axis first (N, ...); see SAMPLE_KEYS. A
+shard also carries its identity (shard_identity: split, dataset seed, shard index,
+image sizes, config hash), and the reader refuses a shard of another dataset.
 Zip entries carry a fixed timestamp so the same samples give the same bytes.
 
     ds = GraspDataset(DIR); len(ds); s = ds[i]; ds.meta; ds.arrays(['grasp_px'])
 """
+import hashlib
 import io
 import json
 import os
@@ -23,7 +27,7 @@ import numpy as np
 from util import InputError, atomic_writer, read_json
 
 CONFIG_NAME = 'config.json'
-FORMAT_VERSION = 1        # of SAMPLE_KEYS and the shard layout; a reader refuses any other
+FORMAT_VERSION = 2        # of SAMPLE_KEYS and the shard layout (2: the identity entry); a reader refuses any other
 
 # Per-sample arrays of a shard: name -> meaning. Pixels are int (x, y) = (column, row).
 SAMPLE_KEYS = {
@@ -48,6 +52,7 @@ SAMPLE_KEYS = {
 }
 # Per-shard counters (shape (1,)): samples discarded while collecting the shard.
 SHARD_STATS = ('rejected_wrist', 'rejected_hidden', 'escaped_objects', 'episodes')
+IDENTITY_KEY = 'identity'   # (1,) str: the JSON of shard_identity
 
 
 class DatasetError(InputError, RuntimeError):
@@ -65,6 +70,24 @@ def write_npz(path, arrays):
                 np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
                 zf.writestr(info, buf.getvalue())
     atomic_writer(path, write)
+
+
+def config_hash(meta):
+    """SHA-1 of a dataset's config (the content of its config.json): names the dataset a shard is of."""
+    return hashlib.sha1(json.dumps(meta, sort_keys=True).encode()).hexdigest()
+
+
+def shard_identity(meta, k):
+    """What shard k of the dataset with config `meta` is: its split, dataset seed, index, image sizes
+    and the config hash."""
+    return {'split': meta.get('split'), 'seed': meta.get('seed'), 'shard': k, 'image_size': meta.get('image_size'),
+            'wrist_size': meta.get('wrist_size'), 'config': config_hash(meta)}
+
+
+def write_shard(root, k, arrays, meta):
+    """Write shard k of the dataset with config `meta` into `root`: its arrays and its identity."""
+    identity = np.array([json.dumps(shard_identity(meta, k), sort_keys=True)])
+    write_npz(shard_path(root, k), {**arrays, IDENTITY_KEY: identity})
 
 
 BAD_FILE = (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, zipfile.LargeZipFile)
@@ -85,6 +108,29 @@ def read_npz(path):
                            f'to finish it.') from None
     except BAD_FILE as e:
         raise corrupt(path, e) from None
+
+
+def check_identity(path, k, meta, identity=None):
+    """Refuse shard k at `path` unless it is of the dataset `meta` (its identity, read from the file
+    unless given, equals shard_identity(meta, k)); the message names what differs."""
+    if identity is None:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                identity = z[IDENTITY_KEY]
+        except BAD_FILE as e:
+            raise corrupt(path, e) from None
+    try:
+        have = json.loads(str(identity[0]))
+    except (ValueError, TypeError) as e:
+        raise corrupt(path, e) from None
+    want = shard_identity(meta, k)
+    diff = [key for key in want if have.get(key) != want[key]]
+    if diff:
+        def show(key, v):                          # a config hash by its first 8 digits
+            return v[:8] if key == 'config' and isinstance(v, str) else v
+        raise DatasetError(f'{path}: a shard of another dataset (' + ', '.join(
+            f'{key} {show(key, have.get(key))!r} where this dataset has {show(key, want[key])!r}' for key in diff)
+            + '). Delete it and rerun the same collect.py command to regenerate it.')
 
 
 def shard_path(root, k):
@@ -125,6 +171,8 @@ class GraspDataset:
             raise DatasetError(f'{root}: incomplete, {len(missing)} of {len(self.sizes)} shards missing '
                                f'(first: {os.path.basename(missing[0])}). Rerun the same collect.py '
                                f'command to finish it.')
+        for k in range(len(self.sizes)):          # reads only each shard's small identity entry
+            check_identity(shard_path(root, k), k, self.meta)
         self.starts = np.cumsum([0] + self.sizes)
         self.max_cached = max_cached_shards or len(self.sizes)
         self._cache = {}
@@ -139,6 +187,7 @@ class GraspDataset:
             return self._cache[k]
         path = shard_path(self.root, k)
         arrays = read_npz(path)
+        check_identity(path, k, self.meta, arrays.get(IDENTITY_KEY))
         bad = [key for key in SAMPLE_KEYS if key not in arrays or len(arrays[key]) != self.sizes[k]]
         if bad:
             raise DatasetError(f'{path}: wrong contents (array {bad[0]!r} missing or of the wrong '

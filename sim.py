@@ -16,7 +16,6 @@ Frames and pixels (see also README "Conventions"):
 Headless (p.DIRECT, TinyRenderer on the CPU) by default; `python sim.py --gui`
 opens a window and plays a few random grasps.
 """
-import argparse
 import math
 import os
 import hashlib
@@ -27,7 +26,7 @@ import numpy as np
 from PIL import Image
 
 import presets
-from util import atomic_writer, run_main
+from util import ArgParser, InputError, atomic_writer, int_in, nonneg_int, run_main
 
 
 def _import_pybullet():
@@ -56,6 +55,8 @@ BIN_COLOUR = (0.55, 0.55, 0.58, 1.0)
 CAM_HEIGHT = 0.75                  # metres above the bin floor
 CAM_VIEW = (0.44, 0.33)            # metres seen at the floor (x, y): bin plus a 2 cm rim
 CAM_NEAR, CAM_FAR = 0.3, 1.0       # metres
+
+IMAGE_PX = (8, 4096)               # image px: the bin and wrist image sizes the flags accept
 
 WRIST_STAGING = (0.0, 0.60, 0.60)  # metres: where the held object is shown to the wrist camera
 WRIST_DIST = 0.20                  # metres from the camera to the suction point
@@ -228,15 +229,49 @@ class Camera:
 TEXTURE_CACHE = os.path.join(tempfile.gettempdir(), f'cell_textures_{os.getuid()}')
 
 
+def _texture_key(img):
+    """The cache key of a texture: SHA-1 of its shape and bytes."""
+    return hashlib.sha1(str(img.shape).encode() + img.tobytes()).hexdigest()
+
+
+def _cached_key(path):
+    """The key of the pixels the PNG at `path` decodes to; None when it is missing or unreadable."""
+    try:
+        with Image.open(path) as im:
+            return _texture_key(np.asarray(im.convert('RGB')))
+    except (OSError, ValueError):
+        return None
+
+
 def texture_file(img):
-    """Path of a PNG holding the (S, S, 3) uint8 texture `img`, for p.loadTexture: written once,
-    atomically, into TEXTURE_CACHE under the SHA-1 of the image's shape and bytes."""
+    """Path of a PNG holding the (S, S, 3) uint8 texture `img`, for p.loadTexture, in TEXTURE_CACHE under
+    the SHA-1 of the image's shape and bytes. Trusted by content, not by name: a file that is missing,
+    unreadable or of other pixels (a stray or damaged file) is (re)written, atomically."""
     img = np.ascontiguousarray(img, np.uint8)
-    key = hashlib.sha1(str(img.shape).encode() + img.tobytes()).hexdigest()
+    key = _texture_key(img)
     path = os.path.join(TEXTURE_CACHE, key + '.png')
-    if not os.path.exists(path):
-        atomic_writer(path, lambda tmp: Image.fromarray(img).save(tmp, format='PNG'))
+    if _cached_key(path) != key:
+        try:
+            atomic_writer(path, lambda tmp: Image.fromarray(img).save(tmp, format='PNG'))
+        except OSError as e:
+            raise InputError(f'texture cache {TEXTURE_CACHE}: cannot write {os.path.basename(path)} '
+                             f'({(e.strerror or type(e).__name__).lower()}). Make it a writable folder, or set '
+                             f'TMPDIR to one (the cache is TMPDIR/cell_textures_<uid>).') from None
     return path
+
+
+def load_texture_file(path):
+    """p.loadTexture of a texture_file PNG; its id, or an InputError naming the file."""
+    try:
+        tid = p.loadTexture(path)
+    except p.error as e:
+        tid, why = -1, str(e)
+    else:
+        why = f'loadTexture returned {tid}'
+    if tid < 0:
+        raise InputError(f'{path}: PyBullet could not load this texture ({why}). Delete it (it is rewritten '
+                         f'from the texture) and rerun.')
+    return tid
 
 
 def bin_image_shape(image_size):
@@ -300,7 +335,7 @@ class Cell:
                 p.changeDynamics(uid, -1, lateralFriction=OBJ_FRICTION)
                 self.static_uids.append(uid)
         keep = range(len(self._tex_files)) if texture_ids is None else set(texture_ids)
-        self._tex_ids = [p.loadTexture(f) if i in keep else None for i, f in enumerate(self._tex_files)]
+        self._tex_ids = [load_texture_file(f) if i in keep else None for i, f in enumerate(self._tex_files)]
         self.objects, self.specs, self._lut, self._episodes = {}, {}, None, 0
 
     def reset(self):
@@ -505,12 +540,13 @@ class Cell:
 
 
 def main():
-    ap = argparse.ArgumentParser(description='Watch the cell: drop boxes and move them with random grasps.')
+    ap = ArgParser(description='Watch the cell: drop boxes and move them with random grasps.')
     ap.add_argument('--gui', action='store_true', help='open a PyBullet window (default: headless, p.DIRECT)')
-    ap.add_argument('--seed', type=int, default=0, help='episode seed (default: 0)')
+    ap.add_argument('--seed', type=nonneg_int, default=0, help='episode seed (default: 0)')
     quick = presets.PRESETS['quick']['collect']
-    ap.add_argument('--image-size', type=int, default=quick['image_size'],
-                    help=f'bin image long edge in px (default: {quick["image_size"]}, the quick preset\'s)')
+    ap.add_argument('--image-size', type=int_in(*IMAGE_PX), default=quick['image_size'],
+                    help=f'bin image long edge in px, {IMAGE_PX[0]} to {IMAGE_PX[1]} '
+                         f'(default: {quick["image_size"]}, the quick preset\'s)')
     ap.add_argument('--out', default='cell.png', help='headless: write the views here (default: cell.png)')
     args = ap.parse_args()
     import textures

@@ -28,7 +28,7 @@ from typing import NamedTuple, Union
 import numpy as np
 
 from presets import SPLITS
-from util import InputError, run_main, save_figure
+from util import ArgParser, InputError, int_in, run_main, save_figure
 
 TRAIN_CLASSES = ('banded', 'blotchy', 'braided', 'dotted', 'paisley')  # Fig. 4, train / val seen
 HELDOUT_CLASSES = ('grid', 'honeycombed', 'marbled', 'woven', 'zigzagged')  # Fig. 4, val unseen
@@ -504,13 +504,18 @@ def load_texture(ref: TextureRef, size: int = TEXTURE_SIZE, texture_dir=None) ->
         if texture_dir is None:
             raise ValueError(f'{ref} names a DTD file but no texture_dir was given')
         from PIL import Image
-        with Image.open(Path(texture_dir) / ref.key) as im:
-            im = im.convert('RGB')
-            w, h = im.size
-            s = min(w, h)
-            left, top = (w - s) // 2, (h - s) // 2
-            im = im.crop((left, top, left + s, top + s)).resize((size, size), Image.Resampling.LANCZOS)
-            return np.asarray(im, dtype=np.uint8).copy()
+        path = Path(texture_dir) / ref.key
+        try:
+            with Image.open(path) as im:
+                im = im.convert('RGB')
+                w, h = im.size
+                s = min(w, h)
+                left, top = (w - s) // 2, (h - s) // 2
+                im = im.crop((left, top, left + s, top + s)).resize((size, size), Image.Resampling.LANCZOS)
+                return np.asarray(im, dtype=np.uint8).copy()
+        except (OSError, ValueError) as e:         # PIL's UnidentifiedImageError is an OSError
+            raise InputError(f'{path}: not a readable image ({type(e).__name__}: {e}). Replace it in '
+                             f'--texture-dir, or remove it (the pool then takes the next file).') from None
     return make_texture(ref.cls, ref.key, size)
 
 
@@ -653,11 +658,11 @@ def write_sheet(path, size=TEXTURE_SIZE, texture_dir=None, train_classes=TRAIN_C
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser = ArgParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--sheet', required=True,
                         help='write the Fig. 4 texture sheet to this PNG (required)')
-    parser.add_argument('--size', type=int, default=TEXTURE_SIZE,
-                        help=f'texture size in pixels (default: {TEXTURE_SIZE})')
+    parser.add_argument('--size', type=int_in(8, 2048), default=TEXTURE_SIZE,
+                        help=f'texture size in pixels, 8 to 2048 (default: {TEXTURE_SIZE})')
     add_texture_args(parser)
     args = parser.parse_args(argv)
     write_sheet(args.sheet, args.size, args.texture_dir, args.train_classes, args.heldout_classes)

@@ -113,7 +113,7 @@ def test_sigkill_then_rerun_equals_uninterrupted(tmp_path):
     assert 2 <= n_before < 6, 'the kill should land mid-run'
     subprocess.run(cmd + ['--out', str(out)], check=True, cwd=ROOT, capture_output=True)
     assert digest(out) == digest(ref)
-    assert not [f for f in os.listdir(out) if f.startswith('.')], 'temp files left behind'
+    assert not [f for f in os.listdir(out) if f.startswith('.') and f != '.lock'], 'temp files left behind'
     assert len(GraspDataset(str(out))) == 60
 
 
@@ -128,10 +128,8 @@ def test_truncated_file_is_reported_by_name(tmp_path):
     path = dataset.shard_path(str(tmp_path / 'd'), 1)
     data = open(path, 'rb').read()
     open(path, 'wb').write(data[:len(data) // 2])
-    ds = GraspDataset(str(tmp_path / 'd'))
-    ds[0]                                               # shard 0 is fine
-    with pytest.raises(DatasetError, match='shard_00001.npz'):
-        ds[15]
+    with pytest.raises(DatasetError, match='shard_00001.npz: truncated or corrupt'):
+        GraspDataset(str(tmp_path / 'd'))              # found on opening: each shard's identity is read
     os.unlink(path)
     with pytest.raises(DatasetError, match='incomplete.*shard_00001.npz'):
         GraspDataset(str(tmp_path / 'd'))

@@ -49,10 +49,10 @@ def make_dataset(root, n, seed, W=32, H=24, w=16):
             a[k].append(vals.get(k, np.zeros((3, 9) if k == 'light' else (3,) if k.endswith(('point', 'dims')) else (),
                                              np.float32)))
     os.makedirs(root, exist_ok=True)
-    dataset.write_npz(os.path.join(root, 'shard_00000.npz'), {k: np.stack(v) for k, v in a.items()})
+    meta = {'grasps': n, 'shard_size': n, 'split': 'train', 'seed': seed, 'format_version': dataset.FORMAT_VERSION}
     with open(os.path.join(root, 'config.json'), 'w') as f:
-        json.dump({'grasps': n, 'shard_size': n, 'split': 'train', 'seed': seed,
-                   'format_version': dataset.FORMAT_VERSION}, f)
+        json.dump(meta, f)
+    dataset.write_shard(root, 0, {k: np.stack(v) for k, v in a.items()}, meta)
     return root
 
 
@@ -239,11 +239,11 @@ def test_device_resident_sampler_matches_host(data, tmp_path, capsys):
 def test_load_split_across_shards_equals_the_stacked_dataset(tmp_path):
     root = make_dataset(str(tmp_path / 'd'), 25, 4)
     whole = dataset.read_npz(os.path.join(root, 'shard_00000.npz'))
-    for k, (a, b) in enumerate(((0, 10), (10, 20), (20, 25))):       # re-shard: 10 + 10 + 5 samples
-        dataset.write_npz(os.path.join(root, f'shard_{k:05d}.npz'), {key: v[a:b] for key, v in whole.items()})
+    meta = {'grasps': 25, 'shard_size': 10, 'split': 'train', 'seed': 4, 'format_version': dataset.FORMAT_VERSION}
     with open(os.path.join(root, 'config.json'), 'w') as f:
-        json.dump({'grasps': 25, 'shard_size': 10, 'split': 'train', 'seed': 4,
-                   'format_version': dataset.FORMAT_VERSION}, f)
+        json.dump(meta, f)
+    for k, (a, b) in enumerate(((0, 10), (10, 20), (20, 25))):       # re-shard: 10 + 10 + 5 samples
+        dataset.write_shard(root, k, {key: v[a:b] for key, v in whole.items() if key in dataset.SAMPLE_KEYS}, meta)
     ref = dataset.GraspDataset(root).arrays(train.VAL_KEYS)
     for limit in (None, 7, 10, 13, 25, 99):
         got = train.load_split(root, train.VAL_KEYS, limit)
