@@ -4,10 +4,12 @@
     python train.py ... --resume          # continue a killed run (same flags)
 
 A run folder holds config.json (resolved config), metrics.jsonl (one JSON line
-per log interval and per validation), loss.png, and ckpt.pt, a dict
-{model, optimizer, step, model_config, config, rng} written atomically every
---ckpt-every steps and at the end. Batches and negatives are drawn from
-generators seeded by (seed, step), so a resumed run equals an uninterrupted one.
+per log interval and per validation, each on disk before the next step), loss.png,
+and ckpt.pt, a dict {model, optimizer, step, model_config, config, rng} written
+atomically every --ckpt-every steps and at the end, only when every weight is
+finite. Batches and negatives are drawn from generators seeded by (seed, step), so
+a resumed run equals an uninterrupted one. One train.py at a time writes a run
+folder (its .lock).
 """
 import argparse
 import dataclasses
@@ -23,22 +25,27 @@ import torch
 
 import model as M
 import presets
-from util import InputError, Progress, atomic_writer, image_wh, pyplot, run_main, save_figure, write_json
+from util import (ArgParser, InputError, Progress, atomic_writer, float_in, hold_lock, image_wh, int_in, nonneg_int,
+                  positive_float, positive_int, pyplot, run_main, save_figure, write_json)
 
 TRAIN_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_px', 'place_px', 'wrist_px')
 VAL_KEYS = TRAIN_KEYS + ('grasp_seg', 'place_seg', 'object_id')
-# Flags that may differ between a run and its --resume (they do not change the result).
-RESUME_FREE = ('steps', 'resume', 'log_every', 'ckpt_every', 'threads', 'workers', 'quiet', 'data_device', 'ram_gb')
+# Flags that may differ between a run and its --resume (they do not change the result). Not --steps:
+# it sets the learning-rate schedule.
+RESUME_FREE = ('resume', 'log_every', 'ckpt_every', 'threads', 'workers', 'quiet', 'data_device', 'ram_gb')
+PATH_FIELDS = ('data', 'out', 'val')     # compared as absolute paths on --resume: X/ is X
 
 # Per-preset defaults of the flags marked "from --preset" below: presets.PRESETS[preset]['train'].
 PRESETS = {name: p['train'] for name, p in presets.PRESETS.items()}
 
 
-def arg(default, help, factory=None):
-    """A TrainConfig field with its --help text."""
+def arg(default, help, factory=None, bound=None):
+    """A TrainConfig field with its --help text and, for a number, its allowed values: an argparse type
+    of util (positive_int, int_in(lo, hi), ...), checked as the flag is parsed and again by resolve()."""
+    meta = {'help': help, 'bound': bound}
     if factory:
-        return field(default_factory=factory, metadata={'help': help})
-    return field(default=default, metadata={'help': help})
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
 
 
 @dataclass
@@ -48,18 +55,20 @@ class TrainConfig:
     out: str = arg(None, 'run folder to create (or continue with --resume)')
     preset: str = arg('quick', 'quick (laptop), paper (Sec. IV scale, for a GPU) or smoke (tiny, for tests)')
     model: str = arg(None, 'architecture: a presets.MODELS name (model.model_config)')
-    D: int = arg(None, 'embedding size D; unset: the architecture\'s (presets.MODELS: 64 for quick and paper)')
-    steps: int = arg(None, 'optimiser steps')
-    batch_size: int = arg(None, 'samples per step; each is 2 bin images + 1 wrist image')
-    lr: float = arg(None, 'Adam learning rate')
+    D: int = arg(None, 'embedding size D; unset: the architecture\'s (presets.MODELS: 64 for quick and paper)',
+                 bound=int_in(1, 4096))
+    steps: int = arg(None, 'optimiser steps', bound=positive_int)
+    batch_size: int = arg(None, 'samples per step; each is 2 bin images + 1 wrist image', bound=positive_int)
+    lr: float = arg(None, 'Adam learning rate', bound=positive_float)
     # Note: the paper gives no schedule; a cosine decay to 0 over --steps is our choice.
     schedule: str = arg('cosine', 'learning-rate schedule: cosine (decay to 0 over --steps) or constant')
-    max_samples: int = arg(0, 'train on the first N samples of --data only (0: all); for data-size sweeps')
-    seed: int = arg(0, 'seed of the weights, batches and negatives')
+    max_samples: int = arg(0, 'train on the first N samples of --data only (0: all); for data-size sweeps',
+                           bound=nonneg_int)
+    seed: int = arg(0, 'seed of the weights, batches and negatives', bound=int_in(0, 10**9))
     negatives: str = arg('both', 'negatives of Sec. II-B: full (every other cell of the map), '
                                  'gamma (K cells at Gamma distances), both (the two lists)')
     # Note: the paper does not give K.
-    K: int = arg(128, 'number of Gamma negatives per map')
+    K: int = arg(128, 'number of Gamma negatives per map, at most its cells', bound=positive_int)
     grasp_place: bool = arg(True, 'Grasp:Place: also contrast g<->p and p<->g (off: only the two wrist terms)')
     # Note: the paper writes L_con(phi_g, phi_w, v_g), anchor = the map's embedding ('map'). Measured
     # (README): 'query' reaches 70% Val Unseen where 'map' reaches 44%, same data and steps.
@@ -67,17 +76,17 @@ class TrainConfig:
                              '(swapped: w or the other bin\'s embedding, a softmax over the map\'s cells)')
     # Note: the paper sums L_reg over g, p, w and all negatives (~1800 at the quick scale; 'sum'); we average ('mean').
     reg: str = arg('mean', 'L_reg reduction over [g, p, w, negatives]: sum (the paper, literal) or mean')
-    reg_weight: float = arg(1.0, 'weight of the L_reg term')
+    reg_weight: float = arg(1.0, 'weight of the L_reg term', bound=float_in(0))
     precision: str = arg('auto', 'bf16 autocast (the loss stays fp32), fp32, or auto: bf16 on CUDA and on CPUs '
                                  'with AMX/AVX512-BF16, else fp32 (bf16 is emulated, ~7x slower, on AVX2 CPUs)')
     val: list = arg(None, 'validation dataset folders for offline accuracy (Sec. IV-A)', factory=list)
-    val_every: int = arg(0, 'validate every N steps (0: only at the end)')
-    val_max: int = arg(500, 'samples of each validation set used')
-    log_every: int = arg(20, 'steps per metrics line')
-    ckpt_every: int = arg(100, 'steps per checkpoint')
-    threads: int = arg(0, "torch CPU threads (0: torch's default)")
-    workers: int = arg(2, 'DataLoader workers when the dataset does not fit in RAM')
-    ram_gb: float = arg(8.0, 'load the training set into RAM when it is smaller than this (GB)')
+    val_every: int = arg(0, 'validate every N steps (0: only at the end)', bound=nonneg_int)
+    val_max: int = arg(500, 'samples of each validation set used', bound=positive_int)
+    log_every: int = arg(20, 'steps per metrics line', bound=positive_int)
+    ckpt_every: int = arg(100, 'steps per checkpoint', bound=positive_int)
+    threads: int = arg(0, "torch CPU threads (0: torch's default)", bound=nonneg_int)
+    workers: int = arg(2, 'DataLoader workers when the dataset does not fit in RAM', bound=nonneg_int)
+    ram_gb: float = arg(8.0, 'load the training set into RAM when it is smaller than this (GB)', bound=float_in(0))
     data_device: str = arg('auto', 'where an in-RAM training set is kept: host (batches gathered in pinned memory '
                                    'on CUDA, copied non-blocking), device (the whole set on the GPU as uint8, batches '
                                    'gathered there), or auto: device on CUDA when the set takes under half the GPU\'s '
@@ -86,12 +95,20 @@ class TrainConfig:
     quiet: bool = arg(False, 'no progress bar')
 
     def resolve(self):
-        """Fill the preset fields left unset from PRESETS[preset]."""
+        """Fill the preset fields left unset from PRESETS[preset], and check every bounded field (for a
+        config built in code, not parsed: InputError naming the flag)."""
         if self.preset not in PRESETS:
             raise ValueError(f'unknown preset {self.preset!r}')
         for k, v in PRESETS[self.preset].items():
             if getattr(self, k) is None:
                 setattr(self, k, v)
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.metadata['bound'] and value is not None:
+                try:
+                    f.metadata['bound'](str(value))
+                except argparse.ArgumentTypeError as e:
+                    raise InputError(f'argument --{f.name.replace("_", "-")}: {e}') from None
         return self
 
     @property
@@ -101,8 +118,8 @@ class TrainConfig:
 
 
 def build_parser():
-    """argparse flags from TrainConfig: --batch-size for batch_size, help from each field's metadata."""
-    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    """argparse flags from TrainConfig: --batch-size for batch_size, help and bound from each field's metadata."""
+    ap = ArgParser(description=__doc__.split('\n')[0])
     choices = {'preset': sorted(PRESETS), 'negatives': ['full', 'gamma', 'both'], 'reg': ['sum', 'mean'],
                'schedule': ['cosine', 'constant'], 'data_device': ['auto', 'host', 'device'],
                'precision': ['auto', 'bf16', 'fp32'], 'anchor': ['map', 'query'],
@@ -111,7 +128,8 @@ def build_parser():
         flag, h = '--' + f.name.replace('_', '-'), f.metadata['help']
         if f.name in PRESETS['quick']:
             per = ', '.join(f'{p}: {v[f.name]}' for p, v in PRESETS.items())
-            ap.add_argument(flag, type=type(PRESETS['quick'][f.name]), default=None, choices=choices.get(f.name),
+            ap.add_argument(flag, type=f.metadata['bound'] or type(PRESETS['quick'][f.name]), default=None,
+                            choices=choices.get(f.name),
                             help=f'{h} (default: from --preset; {per})')
         elif f.name == 'grasp_place':
             ap.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
@@ -121,7 +139,7 @@ def build_parser():
         elif f.name == 'val':
             ap.add_argument(flag, nargs='*', default=[], metavar='DIR', help=f'{h} (default: none)')
         else:
-            typ = int if f.name == 'D' else type(f.default) if f.default is not None else str
+            typ = f.metadata['bound'] or (type(f.default) if f.default is not None else str)
             required = f.name in ('data', 'out')
             ap.add_argument(flag, type=typ, default=f.default, choices=choices.get(f.name), required=required,
                             help=f'{h} (' + ('required' if required else f'default: {f.default}') + ')'
@@ -193,8 +211,9 @@ class StreamBatches(torch.utils.data.Dataset):
 
 
 def n_train(cfg, ds):
-    """Samples of the training set this run uses: all, or the first --max-samples."""
-    return min(len(ds), cfg.max_samples) if cfg.max_samples else len(ds)
+    """Samples of the training set this run uses: all, or the first --max-samples (open_training_set
+    checked that there are that many)."""
+    return cfg.max_samples or len(ds)
 
 
 def ram_batches(data, order, start, steps, device, on_device):
@@ -279,6 +298,16 @@ def make_model(cfg, bin_wh, wrist_wh):
 
 # ----------------------------------------------------------------------------- run folder
 
+def nonfinite(model, opt):
+    """Names of the model's weights and buffers and of the optimiser's state tensors that hold a NaN
+    or an inf, and how many tensors were checked."""
+    tensors = dict(model.state_dict())
+    for i, state in opt.state_dict()['state'].items():
+        tensors.update({f'optimizer.{i}.{k}': v for k, v in state.items()})
+    floats = {k: v for k, v in tensors.items() if torch.is_tensor(v) and v.is_floating_point()}
+    return [k for k, v in floats.items() if not torch.isfinite(v).all()], len(floats)
+
+
 def save_checkpoint(path, model, opt, step, cfg):
     ckpt = {'model': model.state_dict(), 'optimizer': opt.state_dict(), 'step': step,
             'model_config': asdict(model.cfg), 'config': asdict(cfg), 'rng': {'torch': torch.get_rng_state()}}
@@ -286,10 +315,41 @@ def save_checkpoint(path, model, opt, step, cfg):
 
 
 def read_metrics(path, max_step=None):
+    """The rows of a metrics.jsonl (up to max_step). A torn last line, of a run killed while writing it,
+    is left out and said so on stderr; a bad line before it is an InputError naming it."""
     if not os.path.exists(path):
         return []
-    rows = [json.loads(line) for line in open(path) if line.strip()]
+    with open(path) as f:
+        lines = f.read().splitlines()
+    rows = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            if i < len(lines) - 1:
+                raise InputError(f'{path}: line {i + 1} is not a JSON record. Delete that line, or '
+                                 f'train into another --out.') from None
+            print(f'{path}: its last line is cut short (a run killed while writing it); dropped.',
+                  file=sys.stderr, flush=True)
     return [r for r in rows if max_step is None or r['step'] <= max_step]
+
+
+def write_metrics(path, rows):
+    """Rewrite metrics.jsonl with `rows`, atomically (a crash leaves the old file or the new one)."""
+    def write(tmp):
+        with open(tmp, 'w') as f:
+            f.writelines(json.dumps(r) + '\n' for r in rows)
+    atomic_writer(path, write)
+
+
+def append_metrics(path, row):
+    """Append one row to metrics.jsonl and fsync it: a crash loses at most the line being written."""
+    with open(path, 'a') as f:
+        f.write(json.dumps(row) + '\n')
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def plot_losses(rows, path):
@@ -330,7 +390,8 @@ def validate(model, val_sets, cfg):
 @dataclass
 class Run:
     """A run set up by open_run, ready for the loop: the model and optimiser (restored on --resume),
-    the first step, the training order, the validation sets and the run folder's files."""
+    the first step, the training order, the validation sets, the run folder's files and the step of
+    its last checkpoint (None: none yet)."""
     device: torch.device
     model: M.PixelEmbedder
     opt: torch.optim.Optimizer
@@ -339,6 +400,17 @@ class Run:
     val_sets: dict
     ckpt_path: str
     metrics_path: str
+    saved_step: int = None
+
+
+def _abs(v):
+    """A path, or a list of paths, made absolute (anything else as it is)."""
+    return [_abs(x) for x in v] if isinstance(v, list) else os.path.abspath(v) if isinstance(v, str) else v
+
+
+def same_setting(key, saved, given):
+    """Does a run's saved config value equal the one given to --resume? Paths compare as absolute paths."""
+    return _abs(saved) == _abs(given) if key in PATH_FIELDS else saved == given
 
 
 def read_resume(cfg, ckpt_path):
@@ -351,32 +423,48 @@ def read_resume(cfg, ckpt_path):
                          f'or choose another --out.')
     ckpt = M.read_checkpoint(ckpt_path, keys=('model', 'optimizer', 'step', 'model_config', 'config', 'rng'))
     diff = {k: (v, getattr(cfg, k)) for k, v in ckpt['config'].items()
-            if k not in RESUME_FREE and getattr(cfg, k, None) != v}
+            if k not in RESUME_FREE and not same_setting(k, v, getattr(cfg, k, None))}
     if diff:
         raise SystemExit(f'--resume with a different config than the run in {cfg.out}: '
-                         + ', '.join(f'{k}: saved {a!r} != given {b!r}' for k, (a, b) in diff.items()))
+                         + ', '.join(f'{k}: saved {a!r} != given {b!r}' for k, (a, b) in diff.items())
+                         + ('. A run\'s --steps sets its learning-rate schedule' if 'steps' in diff else '')
+                         + '. Pass the run\'s own flags to continue it, or train into another --out.')
     return ckpt
 
 
 def open_training_set(cfg):
-    """The training dataset, checked: a train split with at least one batch. -> (GraspDataset, bin (W, H),
-    wrist (w, h))."""
+    """The training dataset, checked: a train split with at least one batch in the samples used.
+    -> (GraspDataset, bin (W, H), wrist (w, h))."""
     from dataset import GraspDataset
     ds = GraspDataset(cfg.data)
     if ds.meta.get('split', 'train') != 'train':
         raise InputError(f'{cfg.data}: a {ds.meta["split"]} dataset; train on one collected with '
                          f'collect.py --split train (validation sets go to --val).')
+    if cfg.max_samples > len(ds):
+        raise InputError(f'--max-samples {cfg.max_samples}: {cfg.data} holds only {len(ds)} samples. Pass at '
+                         f'most {len(ds)} (0: all), or collect more grasps.')
+    if cfg.max_samples and cfg.max_samples < cfg.batch_size:
+        raise InputError(f'--max-samples {cfg.max_samples} is fewer than one batch of {cfg.batch_size}. Pass '
+                         f'a larger --max-samples or a smaller --batch-size.')
     if len(ds) < cfg.batch_size:
         raise InputError(f'{cfg.data}: {len(ds)} samples, fewer than one batch of {cfg.batch_size}. '
                          f'Pass a smaller --batch-size, or collect more grasps.')
     return (ds, *image_sizes({k: v[None] for k, v in ds[0].items()}))
 
 
+def check_K(cfg, mcfg):
+    """Refuse more Gamma negatives than the embedding map has cells (InputError)."""
+    w, h = (n // mcfg.out_stride for n in mcfg.image_size)
+    if cfg.negatives in ('gamma', 'both') and cfg.K > w * h:
+        raise InputError(f'--K {cfg.K}: more Gamma negatives than the {w * h} cells of the model\'s {w}x{h} '
+                         f'embedding map. Pass --K {w * h} or fewer.')
+
+
 def open_run(cfg):
-    """Set up the run in cfg.out, or continue it with --resume: check the data, build the model and
-    the optimiser (weights, optimiser and RNG state from the checkpoint on --resume), write
-    config.json, cut metrics.jsonl back to the checkpoint's step, load the validation sets.
-    Returns a Run, or None when the checkpoint already has cfg.steps steps."""
+    """Set up the run in cfg.out (whose lock the caller holds), or continue it with --resume: check the
+    data, build the model and the optimiser (weights, optimiser and RNG state from the checkpoint on
+    --resume), write config.json, cut metrics.jsonl back to the checkpoint's step, load the validation
+    sets. Returns a Run, or None when the checkpoint already has cfg.steps steps."""
     device = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
     if device.type == 'cuda':
         torch.backends.cudnn.benchmark = True      # fixed input sizes: let cuDNN pick the fastest kernels
@@ -397,6 +485,7 @@ def open_run(cfg):
             raise SystemExit(f'--resume: the checkpoint in {cfg.out} ({ckpt["config"]["preset"]} preset) does not '
                              f'fit the data in {cfg.data}: {e}')
         model = M.PixelEmbedder(mcfg)
+    check_K(cfg, model.cfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start = 0
     if ckpt is not None:
@@ -405,33 +494,40 @@ def open_run(cfg):
         torch.set_rng_state(ckpt['rng']['torch'])
         start = ckpt['step']
     model.to(device, memory_format=torch.channels_last).train()
-    os.makedirs(cfg.out, exist_ok=True)
     write_json(os.path.join(cfg.out, 'config.json'), {'config': asdict(cfg), 'model_config': asdict(model.cfg)})
     rows = read_metrics(metrics_path, max_step=start)      # drop lines logged after the last checkpoint
-    with open(metrics_path, 'w') as f:
-        f.writelines(json.dumps(r) + '\n' for r in rows)
+    write_metrics(metrics_path, rows)
     val_sets = {}
     for p in cfg.val:
         val_sets[os.path.basename(os.path.normpath(p))] = arrays = load_split(p, VAL_KEYS, cfg.val_max)
         M.check_fits(model.cfg, *image_sizes(arrays), data=p)
     return Run(device, model, opt, start, BatchOrder(n_train(cfg, ds), cfg.batch_size, cfg.seed), val_sets,
-               ckpt_path, metrics_path)
+               ckpt_path, metrics_path, None if ckpt is None else start)
 
 
-def append_metrics(path, row):
-    with open(path, 'a') as f:
-        f.write(json.dumps(row) + '\n')
+def stop(run, why):
+    """End a run that went non-finite: exit 1 with `why` and what is kept."""
+    kept = (f'The last good checkpoint ({run.ckpt_path}, step {run.saved_step}) is kept'
+            if run.saved_step is not None else 'No checkpoint was written')
+    raise SystemExit(f'train.py: {why}; stopping. {kept}. Lower --lr, or check the data, and train again.')
 
 
 def train(cfg: TrainConfig):
-    """Train and return the final metrics row. Raises SystemExit on a refused run folder or NaN."""
+    """Train and return the final metrics row, holding the run folder's lock. Raises SystemExit on a
+    refused run folder or a non-finite loss or weights."""
     cfg.resolve()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    run = open_run(cfg)
-    if run is None:
-        rows = read_metrics(os.path.join(cfg.out, 'metrics.jsonl'))
-        return rows[-1] if rows else {}
+    with hold_lock(cfg.out, 'train.py'):
+        run = open_run(cfg)
+        if run is None:
+            rows = read_metrics(os.path.join(cfg.out, 'metrics.jsonl'))
+            return rows[-1] if rows else {}
+        return run_steps(cfg, run)
+
+
+def run_steps(cfg, run):
+    """The training loop of an open run, from run.start to cfg.steps; returns the last metrics row."""
     model, opt, device = run.model, run.opt, run.device
     acc = {}                   # sums over the log window of the loss and every term it returns
     n_acc, t_data, t_win, last = 0, 0.0, time.time(), {}
@@ -450,9 +546,8 @@ def train(cfg: TrainConfig):
             group['lr'] = lr_at(cfg, step)
         loss, terms = step_loss(model, batch, cfg, step, device)
         if not torch.isfinite(loss):
-            raise SystemExit(f'non-finite loss {loss.item()} at step {step} '
-                             f'({ {k: round(v.item(), 4) for k, v in terms.items()} }); stopping. '
-                             f'The last good checkpoint ({run.ckpt_path}) is kept.')
+            stop(run, f'non-finite loss {loss.item()} at step {step} '
+                      f'({ {k: round(v.item(), 4) for k, v in terms.items()} })')
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -477,7 +572,11 @@ def train(cfg: TrainConfig):
             append_metrics(run.metrics_path, {'step': done, **v})
             last.update(v)
         if done % cfg.ckpt_every == 0 or done == cfg.steps:
+            bad, n = nonfinite(model, opt)
+            if bad:
+                stop(run, f'non-finite weights after step {done} ({len(bad)} of {n} tensors, first: {bad[0]})')
             save_checkpoint(run.ckpt_path, model, opt, done, cfg)
+            run.saved_step = done
             plot_losses(read_metrics(run.metrics_path), os.path.join(cfg.out, 'loss.png'))
         if bar:
             bar.update(1, loss=loss.item(), **({'samples/s': round(last['samples_per_s'], 1),

@@ -44,7 +44,7 @@ def test_outputs_get_the_mode_of_the_umask(tmp_path, umask):
     for f in (data / 'shard_00000.npz', data / 'shard_00001.npz', data / 'config.json', data / 'contact_sheet.png',
               run / 'ckpt.pt', run / 'config.json', run / 'loss.png', sheet):
         assert mode(f) == 0o644, (f, oct(mode(f)))
-    assert not [f for f in os.listdir(run) if f.startswith('.')]          # no temp file left behind
+    assert not [f for f in os.listdir(run) if f.startswith('.') and f != '.lock']     # no temp file left behind
     umask(0o027)                                                          # another umask, another mode
     util.write_json(str(tmp_path / 'a.json'), {'a': 1})
     util.atomic_write_bytes(str(tmp_path / 'new' / 'b.bin'), b'x')

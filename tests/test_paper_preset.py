@@ -140,8 +140,10 @@ def test_resume_refused_when_the_data_changed_size(paper_root, quick_root, tmp_p
         import torch
         ckpt = torch.load(run / 'ckpt.pt', weights_only=True)
         ckpt['config']['data'], ckpt['config']['out'] = str(data), str(run)
+        ckpt['config']['steps'] = ckpt['step'] + 1              # a run stopped one step short
         torch.save(ckpt, run / 'ckpt.pt')
-        argv = ['--data', str(data), '--out', str(run), '--preset', preset, '--steps', '2', '--resume', '--quiet',
+        argv = ['--data', str(data), '--out', str(run), '--preset', preset, '--steps', str(ckpt['step'] + 1),
+                '--resume', '--quiet',
                 '--negatives', cfg['negatives'], '--batch-size', str(cfg['batch_size']),
                 '--precision', cfg['precision'], '--threads', '1']
         with pytest.raises(SystemExit, match=rf'--resume: the checkpoint in .*\({preset} preset\) does not fit '
