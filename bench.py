@@ -8,7 +8,6 @@
 Each subcommand takes its own flags (`python bench.py collect --help`). Timings depend on the
 host and its load: write the CPU model (`lscpu`) beside any number you keep.
 """
-import argparse
 import math
 import os
 import sys
@@ -18,7 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from util import InputError, run_main
+from util import ArgParser, int_in, nonneg_int, positive_int, run_main
 
 
 def bench_collect(argv):
@@ -31,13 +30,12 @@ def bench_collect(argv):
     import collect
     import sim
     import textures
-    ap = argparse.ArgumentParser(prog='bench.py collect', description=bench_collect.__doc__)
-    ap.add_argument('--grasps', type=int, default=300, help='samples per timing (default: 300)')
-    ap.add_argument('--image-size', type=int, default=128, help='bin image px (default: 128)')
-    ap.add_argument('--wrist-size', type=int, default=64, help='wrist image px (default: 64)')
+    px = int_in(*sim.IMAGE_PX)
+    ap = ArgParser(prog='bench.py collect', description=bench_collect.__doc__)
+    ap.add_argument('--grasps', type=positive_int, default=300, help='samples per timing (default: 300)')
+    ap.add_argument('--image-size', type=px, default=128, help='bin image px (default: 128)')
+    ap.add_argument('--wrist-size', type=px, default=64, help='wrist image px (default: 64)')
     a = ap.parse_args(argv)
-    if a.grasps <= 0:
-        raise InputError(f'--grasps must be positive, got {a.grasps}')
     base = ['--split', 'train', '--textures', '10', '--grasps', str(a.grasps), '--shard-size', '50',
             '--image-size', str(a.image_size), '--wrist-size', str(a.wrist_size), '--seed', '7']
     cfg = collect.resolve_config(collect.build_parser().parse_args(['--out', 'x'] + base))
@@ -73,12 +71,12 @@ def bench_train(argv):
     on this machine, and the fraction of a step spent outside the encoders (negatives + loss)."""
     import model as M
     import train
-    ap = argparse.ArgumentParser(prog='bench.py train', description=bench_train.__doc__)
+    ap = ArgParser(prog='bench.py train', description=bench_train.__doc__)
     ap.add_argument('--models', nargs='*', default=['quick', 'paper'], help='model presets (default: quick paper)')
-    ap.add_argument('--batch-size', type=int, default=None, help='samples per step (default: 16; 1 for paper)')
-    ap.add_argument('--steps', type=int, default=3, help='timed steps per setting, after 1 warm-up (default: 3)')
+    ap.add_argument('--batch-size', type=positive_int, default=None, help='samples per step (default: 16; 1 for paper)')
+    ap.add_argument('--steps', type=positive_int, default=3, help='timed steps per setting, after 1 warm-up (default: 3)')
     ap.add_argument('--negatives', default='both', choices=['full', 'gamma', 'both'], help='(default: both)')
-    ap.add_argument('--threads', type=int, default=0, help="torch threads (default: 0, torch's choice)")
+    ap.add_argument('--threads', type=nonneg_int, default=0, help="torch threads (default: 0, torch's choice)")
     a = ap.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -134,11 +132,11 @@ def bench_kitting(argv):
     import kitting_demo as KD
     import model as M
     import sim
-    ap = argparse.ArgumentParser(prog='bench.py kitting', description=bench_kitting.__doc__)
-    ap.add_argument('--size', type=int, default=64, help='map height = width in cells (default: 64)')
-    ap.add_argument('--D', type=int, default=64, help='embedding size (default: 64)')
-    ap.add_argument('--reps', type=int, default=15, help='timed repetitions, after one warm-up (default: 15)')
-    ap.add_argument('--threads', type=int, default=0, help="torch threads (default: 0, torch's default)")
+    ap = ArgParser(prog='bench.py kitting', description=bench_kitting.__doc__)
+    ap.add_argument('--size', type=positive_int, default=64, help='map height = width in cells (default: 64)')
+    ap.add_argument('--D', type=positive_int, default=64, help='embedding size (default: 64)')
+    ap.add_argument('--reps', type=positive_int, default=15, help='timed repetitions, after one warm-up (default: 15)')
+    ap.add_argument('--threads', type=nonneg_int, default=0, help="torch threads (default: 0, torch's default)")
     b = ap.parse_args(argv)
     if b.threads:
         torch.set_num_threads(b.threads)
@@ -196,10 +194,10 @@ def bench_textures(argv):
     """`python bench.py textures`: median ms to make one procedural texture of each class (target:
     well under 20 ms at 128 px, so that a collection worker builds its pool in a second or two)."""
     import textures
-    ap = argparse.ArgumentParser(prog='bench.py textures', description=bench_textures.__doc__)
-    ap.add_argument('--size', type=int, default=textures.TEXTURE_SIZE,
+    ap = ArgParser(prog='bench.py textures', description=bench_textures.__doc__)
+    ap.add_argument('--size', type=int_in(8, 2048), default=textures.TEXTURE_SIZE,
                     help=f'texture px (default: {textures.TEXTURE_SIZE})')
-    ap.add_argument('--reps', type=int, default=5, help='textures per class, after one warm-up (default: 5)')
+    ap.add_argument('--reps', type=positive_int, default=5, help='textures per class, after one warm-up (default: 5)')
     a = ap.parse_args(argv)
     textures.make_texture('banded', 0, a.size)                 # warm-up
     print(f'procedural textures, {a.size} px:')

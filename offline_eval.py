@@ -32,7 +32,7 @@ import torch.nn.functional as F
 import model as M
 from dataset import GraspDataset
 from presets import SPLIT_TITLES, SPLITS        # the columns of Table I
-from util import InputError, best_key, image_wh, pyplot, run_main, save_figure, write_json
+from util import ArgParser, InputError, best_key, image_wh, nonneg_int, positive_int, pyplot, run_main, save_figure, write_json
 
 EVAL_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_seg', 'place_seg', 'grasp_px', 'place_px',
              'wrist_px', 'object_id')
@@ -400,16 +400,16 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--run', required=True, help='run folder of train.py (holds ckpt.pt) (required)')
     ap.add_argument('--data', default=None,
                     help='folder holding val_train<T>, val_seen, val_unseen (reproduce.py: ROOT/data) (default: none)')
     for s in SPLITS:
         ap.add_argument(f'--{s.replace("_", "-")}', default=None,
                         help=f'dataset folder for the {SPLIT_TITLES[s]} column (default: from the run config and --data)')
-    ap.add_argument('--max-samples', type=int, default=500,
+    ap.add_argument('--max-samples', type=positive_int, default=500,
                     help='samples per split; Train is a seeded subset of the training set (default: 500, as Sec. IV)')
-    ap.add_argument('--figure-samples', type=int, default=4, help='samples per heatmap figure (default: 4)')
+    ap.add_argument('--figure-samples', type=positive_int, default=4, help='samples per heatmap figure (default: 4)')
     ap.add_argument('--no-figures', action='store_true', help='numbers only (default: off)')
     ap.add_argument('--no-floors', action='store_true',
                     help='skip the training-free floors (random object, colour match), e.g. for all but one run '
@@ -417,8 +417,8 @@ def main(argv=None):
     ap.add_argument('--untrained', action='store_true',
                     help='also score the untrained encoders: the run\'s architecture at its initial weights '
                          '(same seed) (default: off)')
-    ap.add_argument('--batch-size', type=int, default=64, help='samples per forward pass (default: 64)')
-    ap.add_argument('--threads', type=int, default=0, help="torch CPU threads (0: torch's default) (default: 0)")
+    ap.add_argument('--batch-size', type=positive_int, default=64, help='samples per forward pass (default: 64)')
+    ap.add_argument('--threads', type=nonneg_int, default=0, help="torch CPU threads (0: torch's default) (default: 0)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)

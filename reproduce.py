@@ -11,11 +11,13 @@ Stages, each resumable (a rerun skips what is finished):
 With --table both, two more stages train and evaluate the 12 variants with the
 loss exactly as the paper prints it (ROOT/runs_as_written, results/table1_as_written.*).
 Training and evaluation run as subprocesses (--jobs at a time, their logs in
-ROOT/logs/); a killed run is continued with train.py --resume.
+ROOT/logs/); a killed run is continued with train.py --resume. A SIGTERM or
+Ctrl-C ends the running jobs too; rerun the same command to resume.
 """
 import argparse
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -24,7 +26,7 @@ import collect
 import presets
 import table1
 import textures
-from util import read_json, run_main, write_json
+from util import ArgParser, positive_int, read_json, run_main, write_json
 
 # Datasets of Table 1: name -> (split, training textures, seed). Seeds differ per dataset.
 DATASETS = {
@@ -78,37 +80,70 @@ def run_jobs(jobs, parallel, label, gpus=(), record=None):
     With `gpus`, each job sees one GPU (CUDA_VISIBLE_DEVICES, chosen by pick_gpu); the GPU of every
     job is printed and, with `record` (a JSON path), stored there as {job: {stage, gpu, seconds, ok}}.
     Every job runs to its end; a failed one is reported with its log's tail and
-    the stage stops with an error after the others finished.
+    the stage stops with an error after the others finished. Leaving early (an exception, a SIGTERM
+    or Ctrl-C through stop_on_signals) ends the running jobs first (end_jobs).
     """
+    if parallel < 1:
+        raise ValueError(f'run_jobs: parallel must be >= 1, got {parallel}')    # else no job ever starts
     gpus = list(gpus)
     todo, running, failed, done, t0 = list(jobs), {}, [], 0, time.time()
-    while todo or running:
-        while todo and len(running) < parallel:
-            name, argv, log = todo.pop(0)
-            os.makedirs(os.path.dirname(log), exist_ok=True)
-            f = open(log, 'w')
-            gpu = pick_gpu(gpus, [r[4] for r in running.values()])
-            env = os.environ if gpu is None else {**os.environ, 'CUDA_VISIBLE_DEVICES': gpu}
-            running[name] = (subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env), f, log,
-                             time.time(), gpu)
-        time.sleep(0.2)
-        for name in [n for n, (proc, *_) in running.items() if proc.poll() is not None]:
-            proc, f, log, ts, gpu = running.pop(name)
-            f.close()
-            done += 1
-            ok = proc.returncode == 0
-            on = '' if gpu is None else f' on GPU {gpu}'
-            print(f'   [{label} {done}/{len(jobs)}] {name} {"done" if ok else "FAILED"}{on} in {time.time() - ts:.0f} s '
-                  f'(stage {(time.time() - t0) / 60:.1f} min)', flush=True)
-            if record and gpus:
-                rec = read_json(record) if os.path.exists(record) else {}
-                rec[f'{name}.{label}'] = {'stage': label, 'gpu': gpu, 'seconds': round(time.time() - ts, 1), 'ok': ok}
-                write_json(record, rec)
-            if not ok:
-                failed.append(name)
-                print(''.join(open(log).readlines()[-15:]), file=sys.stderr)
+    try:
+        while todo or running:
+            while todo and len(running) < parallel:
+                name, argv, log = todo.pop(0)
+                os.makedirs(os.path.dirname(log), exist_ok=True)
+                f = open(log, 'w')
+                gpu = pick_gpu(gpus, [r[4] for r in running.values()])
+                env = os.environ if gpu is None else {**os.environ, 'CUDA_VISIBLE_DEVICES': gpu}
+                running[name] = (subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env), f, log,
+                                 time.time(), gpu)
+            time.sleep(0.2)
+            for name in [n for n, (proc, *_) in running.items() if proc.poll() is not None]:
+                proc, f, log, ts, gpu = running.pop(name)
+                f.close()
+                done += 1
+                ok = proc.returncode == 0
+                on = '' if gpu is None else f' on GPU {gpu}'
+                print(f'   [{label} {done}/{len(jobs)}] {name} {"done" if ok else "FAILED"}{on} in '
+                      f'{time.time() - ts:.0f} s (stage {(time.time() - t0) / 60:.1f} min)', flush=True)
+                if record and gpus:
+                    rec = read_json(record) if os.path.exists(record) else {}
+                    rec[f'{name}.{label}'] = {'stage': label, 'gpu': gpu, 'seconds': round(time.time() - ts, 1),
+                                              'ok': ok}
+                    write_json(record, rec)
+                if not ok:
+                    failed.append(name)
+                    print(''.join(open(log).readlines()[-15:]), file=sys.stderr)
+    finally:
+        end_jobs(running)
     if failed:
         raise SystemExit(f'{label}: {len(failed)} job(s) failed: {failed} (logs in {os.path.dirname(jobs[0][2])})')
+
+
+def end_jobs(running, grace_s=10):
+    """Stop the jobs still in `running` {name: (Popen, log file, ...)}: SIGTERM, then SIGKILL after
+    grace_s. A train.py job keeps its last checkpoint, so a rerun resumes it."""
+    for proc, *_ in running.values():
+        if proc.poll() is None:
+            proc.terminate()
+    deadline = time.time() + grace_s
+    for proc, f, *_ in running.values():
+        try:
+            proc.wait(max(0.0, deadline - time.time()))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        f.close()
+
+
+def stop_on_signals():
+    """Make SIGTERM and SIGINT end reproduce.py with one line through SystemExit, so that run_jobs
+    ends its jobs on the way out and what is finished stays."""
+    def handler(signum, frame):
+        raise SystemExit(f'reproduce.py: stopped by {signal.Signals(signum).name}; the running jobs were ended. '
+                         f'Rerun the same command to resume.')
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, handler)
 
 
 def host_ram_gb():
@@ -242,18 +277,18 @@ def stage_kitting(args, root):
 # ----------------------------------------------------------------------------- main
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--preset', choices=list(presets.PRESETS), default='quick',
                     help='quick: the laptop reproduction; paper: the paper\'s scale (GPU); smoke: a tiny '
                          'end-to-end check (default: quick)')
     ap.add_argument('--root', default=None, help='where data/, runs/ and results/ go (default: runs/<preset>)')
-    ap.add_argument('--workers', type=int, default=os.cpu_count() or 1,
+    ap.add_argument('--workers', type=positive_int, default=os.cpu_count() or 1,
                     help='collection worker processes (default: CPU count)')
-    ap.add_argument('--steps', type=int, default=None,
+    ap.add_argument('--steps', type=positive_int, default=None,
                     help='training steps per run (default: '
                          + ', '.join(f'{n} {p["reproduce"]["steps"] or p["train"]["steps"]}'
                                      for n, p in presets.PRESETS.items()) + ')')
-    ap.add_argument('--jobs', type=int, default=None,
+    ap.add_argument('--jobs', type=positive_int, default=None,
                     help='training / evaluation processes at a time; with GPUs each job gets its own '
                          '(CUDA_VISIBLE_DEVICES), round-robin when there are more jobs than GPUs (default: '
                          f'{presets.per_preset("reproduce", "jobs")}; paper: one per GPU when there are GPUs)')
@@ -268,7 +303,7 @@ def main(argv=None):
             ('--val-grasps', 'collect', 'val_grasps', 'grasps of each validation set'),
             ('--batch-size', 'train', 'batch_size', 'samples per training step'),
             ('--episodes', 'kitting', 'episodes', 'kitting goal scenes per condition')):
-        ap.add_argument(flag, type=int, default=None, help=f'{what} (default: {presets.per_preset(part, key)})')
+        ap.add_argument(flag, type=positive_int, default=None, help=f'{what} (default: {presets.per_preset(part, key)})')
     ap.add_argument('--figures', choices=['seed0', 'full'], default=None,
                     help='offline_eval.py heatmap and PCA figures for seed 0 of every row (seed0) or only of the '
                          f'full method (full) (default: {presets.per_preset("reproduce", "figures")})')
@@ -277,6 +312,7 @@ def main(argv=None):
                          'table1_as_written.*, the 12 variants with the loss as the paper prints it '
                          '(train.py --anchor map --reg sum), into ROOT/runs_as_written (default: ours)')
     args = ap.parse_args(argv)
+    stop_on_signals()
     args.gpus = visible_gpus() if args.gpus is None else args.gpus
     args.jobs = args.jobs or (len(args.gpus) if args.preset == 'paper' and args.gpus else TRAIN[args.preset]['jobs'])
     root = args.root or os.path.join('runs', args.preset)

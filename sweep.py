@@ -21,8 +21,9 @@ import subprocess
 import sys
 
 import offline_eval as E
+from dataset import GraspDataset
 from train import read_metrics
-from util import best_key, pyplot, read_json, run_main, save_figure, write_json
+from util import ArgParser, InputError, best_key, positive_int, pyplot, read_json, run_main, save_figure, write_json
 
 PANELS = (('train', 'Train (500 of its own training set)'), ('val_train50', 'Val Train'),
           ('val_unseen', 'Val Unseen (reported, not for choosing)'))
@@ -71,20 +72,25 @@ def plot(curves, floors, patch, path):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--data', required=True, help='folder holding train50, val_train50, val_unseen (required)')
     ap.add_argument('--out', required=True, help='folder for the runs and the figure (required)')
-    ap.add_argument('--sizes', type=int, nargs='+', default=[5000, 10000, 20000],
+    ap.add_argument('--sizes', type=positive_int, nargs='+', default=[5000, 10000, 20000],
                     help='training-set sizes, grasps (default: 5000 10000 20000)')
-    ap.add_argument('--steps', type=int, default=1200, help='steps per run (default: 1200)')
-    ap.add_argument('--val-every', type=int, default=200, help='steps between validations (default: 200)')
-    ap.add_argument('--jobs', type=int, default=2, help='runs at a time, 1 thread each (default: 2)')
+    ap.add_argument('--steps', type=positive_int, default=1200, help='steps per run (default: 1200)')
+    ap.add_argument('--val-every', type=positive_int, default=200, help='steps between validations (default: 200)')
+    ap.add_argument('--jobs', type=positive_int, default=2, help='runs at a time, 1 thread each (default: 2)')
     ap.add_argument('--train-args', default='', help='more train.py flags for every run, one string (default: none)')
     a = ap.parse_args(argv)
     train = os.path.join(a.data, 'train50')
     missing = [d for d in ('train50', 'val_train50', 'val_unseen') if not os.path.isdir(os.path.join(a.data, d))]
     if missing:
         raise SystemExit(f'sweep.py: {a.data} lacks {missing}; collect them with collect.py first')
+    n_data = len(GraspDataset(train))
+    too_big = [n for n in a.sizes if n > n_data]
+    if too_big:
+        raise InputError(f'--sizes {" ".join(map(str, too_big))}: {train} holds only {n_data} samples. Pass sizes '
+                         f'up to {n_data}, or collect more grasps into it.')
     procs, runs = [], {}
     for n in a.sizes:
         run = runs[n] = os.path.join(a.out, f'n{n}')

@@ -20,7 +20,7 @@ import sys
 import numpy as np
 
 from presets import SPLIT_TITLES, SPLITS          # the columns of Table I
-from util import InputError, atomic_write_bytes, best_key, pyplot, read_json, run_main, save_figure
+from util import ArgParser, InputError, atomic_write_bytes, best_key, positive_int, pyplot, read_json, run_main, save_figure
 
 TEXTURES = (10, 50)
 # The six variants in the order of Table I's 10-texture block: name -> (Gamma, Full, Grasp:Place).
@@ -334,10 +334,10 @@ def build(runs_dir, out_dir, seeds=None, name='table1', title='Table I, reproduc
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--runs', required=True, help='folder of run folders holding offline_eval.json (required)')
     ap.add_argument('--out', required=True, help='where table1.{md,csv,tex,png} go (required)')
-    ap.add_argument('--seeds', type=int, default=None, help='use only seeds 0..N-1 (default: every seed found)')
+    ap.add_argument('--seeds', type=positive_int, default=None, help='use only seeds 0..N-1 (default: every seed found)')
     ap.add_argument('--name', default='table1', help='output file stem, e.g. table1_as_written (default: table1)')
     ap.add_argument('--title', default='Table I, reproduced', help='title line (default: Table I, reproduced)')
     args = ap.parse_args(argv)

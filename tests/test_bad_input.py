@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import collect
+import dataset
 import model as M
 import reproduce
 import train
@@ -72,7 +73,7 @@ def test_collect(w):
 @pytest.mark.parametrize('case', ['missing_data', 'val_split_as_data', 'garbage_resume', 'val_of_another_size',
                                   'old_format'])
 def test_train(w, case):
-    base = ['--preset', 'smoke', '--steps', '2', '--batch-size', '2', '--quiet', '--threads', '1']
+    base = ['--preset', 'smoke', '--steps', '2', '--batch-size', '2', '--K', '8', '--quiet', '--threads', '1']
     args, want = {
         'missing_data': (['--data', w / 'missing', '--out', w / 't_a'],
                          f'{w / "missing"}: not a dataset folder (no config.json). Make one with collect.py'),
@@ -84,8 +85,8 @@ def test_train(w, case):
         'val_of_another_size': (['--data', w / 'train', '--out', w / 't_c', '--val', w / 'val_unseen'],
                                 f'{w / "val_unseen"}: model config does not fit the data: bin images are (64, 48)'),
         'old_format': (['--data', w / 'old_format', '--out', w / 't_d'],
-                       f'{w / "old_format"}: dataset format version 0, this code reads version 1. Collect it '
-                       f'again with this code\'s collect.py'),
+                       f'{w / "old_format"}: dataset format version 0, this code reads version '
+                       f'{dataset.FORMAT_VERSION}. Collect it again with this code\'s collect.py'),
     }[case]
     line = fails_in_one_line('train.py', *args, *base)
     assert want in line, line
@@ -158,8 +159,8 @@ def test_sim(w):
 
 def test_bench(w):
     # bench.py takes no paths; its subcommands' bad flags end the same way
-    line = fails_in_one_line('bench.py', 'collect', '--grasps', '0')
-    assert line == 'bench.py: --grasps must be positive, got 0'
+    line = fails_in_one_line('bench.py', 'collect', '--grasps', '0', prog='bench.py collect')
+    assert line == "bench.py collect: argument --grasps: must be an integer >= 1, got '0'"
 
 
 def test_load_checkpoint_refuses_weights_that_do_not_fit_their_config(w, tmp_path):
