@@ -143,8 +143,10 @@ def test_resume_refused_when_the_data_changed_size(paper_root, quick_root, tmp_p
         import torch
         ckpt = torch.load(run / 'ckpt.pt', weights_only=True)
         ckpt['config']['data'], ckpt['config']['out'] = str(data), str(run)
+        ckpt['config']['steps'] = ckpt['step'] + 1              # a run stopped one step short
         torch.save(ckpt, run / 'ckpt.pt')
-        argv = ['--data', str(data), '--out', str(run), '--preset', preset, '--steps', '2', '--resume', '--quiet',
+        argv = ['--data', str(data), '--out', str(run), '--preset', preset, '--steps', str(ckpt['step'] + 1),
+                '--resume', '--quiet',
                 '--negatives', cfg['negatives'], '--batch-size', str(cfg['batch_size']),
                 '--precision', cfg['precision'], '--threads', '1', '--width-div', str(cfg['width_div'])]
         with pytest.raises(SystemExit, match=rf'--resume: the checkpoint in .*\({preset} preset\) does not fit '
