@@ -297,7 +297,7 @@ RUN_OVERHEAD_S, EVAL_OVERHEAD_S = 12.0, 10.0
 KIT_EPISODE_SAMPLES, KIT_EPISODE_FORWARDS = 6.0, 12.0
 
 
-def measure_step_s(preset, batch_size, threads):
+def measure_step_s(preset, batch_size, threads, width_div=1):
     """Seconds of one training step of the preset's model and batch on this host, as a job runs it (bf16 where
     fast, `threads` torch threads, the GPU if there is one): the median of 3 timed steps after a warm-up,
     on random images. Over 8 samples it times 8 and scales linearly (samples/s barely changes with B)."""
@@ -305,8 +305,9 @@ def measure_step_s(preset, batch_size, threads):
     import model as M
     import train
     torch.set_num_threads(threads)
-    cfg = train.TrainConfig(preset=preset).resolve()
+    cfg = train.TrainConfig(preset=preset, width_div=width_div).resolve()
     mcfg = M.model_config(cfg.model)
+    net = train.make_model(cfg, mcfg.image_size, mcfg.wrist_size)
     dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
     B = min(batch_size or cfg.batch_size, 8)
     (W, H), (w, h) = mcfg.image_size, mcfg.wrist_size
@@ -316,7 +317,7 @@ def measure_step_s(preset, batch_size, threads):
              'wrist_rgb': torch.randint(0, 256, (B, h, w, 3), dtype=torch.uint8, generator=g),
              **{k: torch.tensor([[W // 2, H // 2]] * B) for k in ('grasp_px', 'place_px')},
              'wrist_px': torch.tensor([[w // 2, h // 2]] * B)}
-    net = M.PixelEmbedder(mcfg).to(dev, memory_format=torch.channels_last).train()
+    net = net.to(dev, memory_format=torch.channels_last).train()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     ts = []
     for i in range(4):
@@ -355,7 +356,8 @@ def plan(args, root, runs):
             if not os.path.exists(os.path.join(root, 'data', name, 'contact_sheet.png'))}
     steps = train_steps(args)
     left = [r for r in runs if (ckpt_step(os.path.join(root, 'runs', table1.run_name(*r))) or 0) < steps]
-    step_s, sample_s = measure_step_s(args.preset, args.batch_size, job_threads(args)), measure_sample_s(args.preset)
+    step_s = measure_step_s(args.preset, args.batch_size, job_threads(args), args.width_div)
+    sample_s = measure_sample_s(args.preset)
     B = args.batch_size or presets.PRESETS[args.preset]['train']['batch_size']
     fwd_s = step_s / (3 * B)                                    # one sample's forward: ~1/3 of its training step
     episodes = args.episodes or presets.PRESETS[args.preset]['kitting']['episodes']
