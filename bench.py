@@ -131,7 +131,7 @@ def bench_kitting(argv):
     """`python bench.py kitting`: Eq. 1 (model.grasp_map) and Eq. 2 (model.place_map) on
     64x64 maps with D = 64, median ms (wall and CPU), against the 50 ms target; the pose step
     (model.place_pose_map) at the quick preset's map sizes; and one full step's encoders."""
-    import kitting_demo as KD
+    import kitting as KT
     import model as M
     import sim
     ap = argparse.ArgumentParser(prog='bench.py kitting', description=bench_kitting.__doc__)
@@ -170,25 +170,25 @@ def bench_kitting(argv):
     (W, H), (w, h), s = mcfg.image_size, mcfg.wrist_size, mcfg.out_stride
     cell = sim.Cell([np.zeros((8, 8, 3), np.uint8)], W, w)
     d_wrist, d_bin = sim.WRIST_DIST, sim.CAM_HEIGHT - 0.06                # metres
-    rho = KD.wrist_to_bin_scale(KD.PoseStep(cell.cams['place'], cell.wrist_cam), d_wrist, d_bin)
+    rho = KT.wrist_to_bin_scale(KT.PoseStep(cell.cams['place'], cell.wrist_cam), d_wrist, d_bin)
     cell.close()
     half = 0.055 * cell.wrist_cam.px_per_m(d_wrist)                        # wrist px
     yy, xx = np.mgrid[0:h, 0:w] + 0.5 - np.array([h, w])[:, None, None] / 2
     c30, s30 = math.cos(math.radians(30)), math.sin(math.radians(30))
     obj = (np.abs(c30 * xx + s30 * yy) <= half) & (np.abs(-s30 * xx + c30 * yy) <= half)
-    mask = F.avg_pool2d(torch.from_numpy(obj).float()[None, None], s)[0, 0] >= KD.WRIST_COVER
+    mask = F.avg_pool2d(torch.from_numpy(obj).float()[None, None], s)[0, 0] >= KT.WRIST_COVER
     phi_wm = torch.randn(mcfg.D, h // s, w // s, generator=g)
     goal_q, kit_q = (torch.randn(mcfg.D, H // s, W // s, generator=g) for _ in range(2))
     u_w = (w // 2 // s, h // 2 // s)
-    t = ms(lambda: M.place_pose_map(phi_wm, mask, u_w, goal_q, kit_q, rho, KD.N_THETA))
+    t = ms(lambda: M.place_pose_map(phi_wm, mask, u_w, goal_q, kit_q, rho, KT.N_THETA))
     print(f'  pose step model.place_pose_map ({W // s}x{H // s} place cells, {int(mask.sum())} template cells, '
-          f'{KD.N_THETA} yaws, D = {mcfg.D}, scale {rho:.2f}): {t:.2f} ms  {"<=" if t <= 50 else ">"} 50 ms '
+          f'{KT.N_THETA} yaws, D = {mcfg.D}, scale {rho:.2f}): {t:.2f} ms  {"<=" if t <= 50 else ">"} 50 ms '
           f'target (CPU {cpu[-1]:.2f} ms)')
     net = M.PixelEmbedder(mcfg).eval()
-    eb, ew = KD.encoder_embedders(net)
+    eb, ew = KT.encoder_embedders(net)
     bins = np.zeros((2, H, W, 3), np.uint8)
-    wrist = np.zeros((1, h, w, 3), np.uint8)
-    t = ms(lambda: (eb(bins), ew(wrist)))
+    wrist = np.zeros((h, w, 3), np.uint8)
+    t = ms(lambda: (eb(bins), ew(wrist, (w // 2, h // 2))))
     print(f'  quick encoders, one step (Phi_B on 2 bins {W}x{H}, Phi_W on {w}x{h}): {t:.1f} ms (CPU {cpu[-1]:.1f} ms)')
 
 

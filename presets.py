@@ -15,7 +15,7 @@ kitting tolerances) live next to the code that uses them.
 
 # ----------------------------------------------------------------------------- splits (Sec. IV-A)
 # The columns of Table I. A split fixes the texture pool (textures.texture_pool) and, through
-# its code, the seed space of its episodes (collect.episode_seed, kitting_demo.texture_seed):
+# its code, the seed space of its episodes (collect.episode_seed, kitting_scenes.texture_seed):
 # codes never change, so seeds of different splits never collide.
 SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')
 SPLIT_TITLES = {'train': 'Train', 'val_train': 'Val Train', 'val_seen': 'Val Seen', 'val_unseen': 'Val Unseen'}

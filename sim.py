@@ -165,6 +165,64 @@ def _quat_from_two_vectors(a, b):
     return tuple(q / np.linalg.norm(q))
 
 
+# ----------------------------------------------------------------------------- box geometry
+# Note: a footprint (the two box edges that are not up) counts as square, so symmetric under a quarter
+# turn, where its edges differ by at most SQUARE_TOL; two faces of one box count as the same face where
+# their footprints match edge for edge within it (then a quarter turn, or the other face, leaves the
+# footprint within ~1 cm of itself, and its look from above is no more telling than the texture).
+SQUARE_TOL = 0.10
+
+
+def box_up(orn):
+    """(axis, sign) of a box at orientation `orn`: the box axis (0, 1, 2) closest to world z, and the
+    sign of its end that looks up (the up face's outward normal is sign * that axis)."""
+    R = rotation_matrix(orn)
+    up = int(np.argmax(np.abs(R[2])))
+    return up, (1 if R[2, up] > 0 else -1)
+
+
+def footprint_edges(dims, up):
+    """(long edge, short edge, long edge's box axis) of the footprint of a box with edges `dims`
+    (metres) and axis `up` vertical."""
+    a, b = (i for i in range(3) if i != up)
+    return (dims[a], dims[b], a) if dims[a] >= dims[b] else (dims[b], dims[a], b)
+
+
+def box_up_yaw(orn, dims):
+    """(up, yaw) of a box: up = box_up's axis; yaw = world angle (radians, counter-clockwise from +x
+    seen from above) of its footprint's long edge, projected on the floor."""
+    R = rotation_matrix(orn)
+    up = box_up(orn)[0]
+    a = footprint_edges(dims, up)[2]
+    return up, math.atan2(R[1, a], R[0, a])
+
+
+def yaw_period(dims, up):
+    """Symmetry period (radians) of the footprint about z: pi, or pi / 2 where it is square (SQUARE_TOL)."""
+    long, short, _ = footprint_edges(dims, up)
+    return math.pi / 2 if long - short <= SQUARE_TOL * long else math.pi
+
+
+def same_face(dims, up_a, up_b):
+    """Does a box show the same face from above with axis up_a or up_b up: the same axis (its two ends are
+    congruent and wear one texture), or footprints whose edges match within SQUARE_TOL?"""
+    (la, sa, _), (lb, sb, _) = footprint_edges(dims, up_a), footprint_edges(dims, up_b)
+    return up_a == up_b or (abs(la - lb) <= SQUARE_TOL * max(la, lb) and abs(sa - sb) <= SQUARE_TOL * max(sa, sb))
+
+
+def level(orn):
+    """`orn` turned by the smallest rotation that puts the box's up axis (box_up) exactly vertical:
+    the same face up, the long edge at nearly the same yaw."""
+    up, sign = box_up(orn)
+    align = _quat_from_two_vectors(sign * rotation_matrix(orn)[:, up], [0, 0, 1])
+    return tuple(p.multiplyTransforms([0, 0, 0], align, [0, 0, 0], orn)[1])
+
+
+def turn(orn, yaw):
+    """`orn` turned by `yaw` radians about world z (counter-clockwise seen from above)."""
+    return tuple(p.multiplyTransforms([0, 0, 0], p.getQuaternionFromEuler([0, 0, yaw]), [0, 0, 0], orn)[1])
+
+
 _BOX_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)  # (8, 3)
 _FOOTPRINT_GRID = np.array([[u, v] for v in (0, 0.5, 1) for u in (0, 0.5, 1)])                # (9, 2)
 
@@ -274,7 +332,7 @@ class Cell:
         """A fresh world: floor, the two bins and the pool's textures (at the start of each shard,
         and of each kitting episode).
 
-        `texture_ids` (added for kitting_demo.py): load only these pool textures
+        `texture_ids` (for kitting): load only these pool textures
         (default None: all). A history-free world for one episode then costs a few
         tens of ms instead of ~7 ms per pool texture; objects may use only these."""
         p.resetSimulation(physicsClientId=self.client)
@@ -481,8 +539,7 @@ class Cell:
     def turned(self, held, yaw):
         """The held object after the tool turns it by `yaw` radians about the suction axis
         (world +z through the grasp point; counter-clockwise seen from above)."""
-        _, orn = p.multiplyTransforms([0, 0, 0], p.getQuaternionFromEuler([0, 0, yaw]), [0, 0, 0], held.orn)
-        return Held(held.oid, held.local_point, tuple(orn))
+        return Held(held.oid, held.local_point, turn(held.orn, yaw))
 
     def place(self, held, xy, yaw=0.0):
         """Turn the held object by `yaw` about the suction axis (Cell.turned), lower it so its

@@ -1,16 +1,26 @@
-"""Goal-conditioned kitting (Sec. III): Eq. 1 / Eq. 2 choices on hand-built embeddings,
-the goal scenes, an end-to-end run that writes the figure and the metrics, and replay."""
+"""Goal-conditioned kitting (Sec. III): Eq. 1 / Eq. 2 choices on hand-built embeddings, the pose step,
+the success tests, the goal scenes built from the parts drop, the oracle, the colour match, the place
+back-projection, an end-to-end run with replay and workers, and the CLI's flag checks."""
 import json
+import math
 import os
+import subprocess
+import sys
 from dataclasses import asdict
 
 import numpy as np
+import pybullet as pb
 import pytest
 import torch
 import torch.nn.functional as F
 
+import kitting as KT
+import kitting_baselines as KB
 import kitting_demo as KD
+import kitting_report as KR
+import kitting_scenes as KS
 import model as M
+import offline_eval as OE
 import sim
 import textures
 
@@ -38,8 +48,8 @@ class FakeView:
 def fake_policy(maps, wrist):
     """EmbeddingPolicy whose 'encoders' return fixed maps, looked up by the image's tag."""
     embed_bin = lambda rgb: torch.stack([maps[int(img[0, 0, 0])] for img in rgb])
-    embed_wrist = lambda rgb: wrist.view(1, 4, 1, 1).repeat(1, 1, 2, 2)
-    return KD.EmbeddingPolicy(embed_bin, embed_wrist, S)
+    embed_wrist = lambda rgb, px: (wrist.view(4, 1, 1).repeat(1, 2, 2), wrist)
+    return KT.EmbeddingPolicy(embed_bin, embed_wrist, S)
 
 
 def test_grasp_lands_on_the_goal_object_and_place_on_its_goal_cell():
@@ -50,16 +60,16 @@ def test_grasp_lands_on_the_goal_object_and_place_on_its_goal_cell():
     parts = fill({(4, 1): A, (0, 0): C})
     policy = fake_policy({0: goal, 1: kit, 2: parts}, wrist=A)
     goal_read = policy.read_goal(FakeView(0))
-    grasp_px, S1, phi_kit = policy.grasp(goal_read, FakeView(2), FakeView(1), None, None)
-    assert torch.equal(phi_kit, kit)
-    assert S1.shape == (H, W)
-    assert tuple(M.px_to_cell(np.array(grasp_px), S)) == (4, 1)      # on A, not on C or the floor
-    assert grasp_px == (4 * S + S // 2, 1 * S + S // 2)
-    place = policy.place(goal_read, phi_kit, FakeView(3), (1, 1), None, None)
+    grasp = policy.grasp(goal_read, FakeView(2), FakeView(1), None, None)
+    assert torch.equal(grasp.phi_kit, kit)                            # what place needs of I_kit
+    assert grasp.S.shape == (H, W)
+    assert tuple(M.px_to_cell(np.array(grasp.px), S)) == (4, 1)      # on A, not on C or the floor
+    assert grasp.px == (4 * S + S // 2, 1 * S + S // 2)
+    place = policy.place(goal_read, grasp, FakeView(3), (1, 1), None, None)
     assert tuple(M.px_to_cell(np.array(place.px), S)) == (1, 2)      # A's goal cell, not B's
     assert place.yaw == 0                                             # Eq. 2 keeps the grasped yaw
     # Scores by hand: Eq. 1 at A = (A - floor) . A = 1; at C and the floor, 0.
-    assert S1[1, 4] == 1 and S1[0, 0] == 0 and S1[2, 2] == 0
+    assert grasp.S[1, 4] == 1 and grasp.S[0, 0] == 0 and grasp.S[2, 2] == 0
 
 
 def test_grasp_follows_the_goal_not_the_parts_layout():
@@ -69,9 +79,9 @@ def test_grasp_follows_the_goal_not_the_parts_layout():
     parts = fill({(4, 1): A, (0, 2): B})
     policy = fake_policy({0: goal, 1: kit, 2: parts}, wrist=B)
     goal_read = policy.read_goal(FakeView(0))
-    grasp_px, _, phi_kit = policy.grasp(goal_read, FakeView(2), FakeView(1), None, None)
-    assert tuple(M.px_to_cell(np.array(grasp_px), S)) == (0, 2)
-    place = policy.place(goal_read, phi_kit, FakeView(3), (1, 1), None, None)
+    grasp = policy.grasp(goal_read, FakeView(2), FakeView(1), None, None)
+    assert tuple(M.px_to_cell(np.array(grasp.px), S)) == (0, 2)
+    place = policy.place(goal_read, grasp, FakeView(3), (1, 1), None, None)
     assert tuple(M.px_to_cell(np.array(place.px), S)) == (3, 0)
 
 
@@ -138,72 +148,63 @@ def test_pose_step_scale_shrinks_the_template():
 
 # ----------------------------------------------------------------------------- pose success
 
-def yaw_orn(yaw, up=2, flip=False):
+def flat(up, yaw, flip=False):
     """A box with axis `up` vertical (upside down with flip) turned by `yaw` radians."""
-    import pybullet as pb
-    q = KD.flat_orientation(up, yaw)
-    if flip:   # half a turn about the box's own lower-numbered floor axis: the same footprint, upside down
-        a = min(i for i in range(3) if i != up)
-        _, q = pb.multiplyTransforms([0, 0, 0], q, [0, 0, 0], pb.getQuaternionFromAxisAngle(np.eye(3)[a], np.pi))
-    return q
+    base = {0: pb.getQuaternionFromEuler([0, math.pi / 2, 0]), 1: pb.getQuaternionFromEuler([math.pi / 2, 0, 0]),
+            2: (0, 0, 0, 1)}[up]
+    if flip:   # half a turn about another box axis: the same footprint, upside down
+        _, base = pb.multiplyTransforms([0, 0, 0], base, [0, 0, 0],
+                                        pb.getQuaternionFromAxisAngle(np.eye(3)[(up + 1) % 3], np.pi))
+    return sim.turn(base, yaw)
 
 
 def test_pose_check_thresholds_symmetry_and_face():
     box, square = (0.10, 0.05, 0.03), (0.08, 0.075, 0.03)    # footprint edges 50% apart / within 10%
-    g_pos, g_orn = (0.3, 0.0, 0.015), yaw_orn(0.4)
-    check = lambda pos, orn, dims=box: KD.pose_check(pos, orn, g_pos, g_orn, dims)
+    g_pos, g_orn = (0.3, 0.0, 0.015), flat(2, 0.4)
+    check = lambda pos, orn, dims=box: KS.pose_check(pos, orn, g_pos, g_orn, dims)
     c = check(g_pos, g_orn)
     assert c['pose_ok'] and c['pos_ok'] and c['face_ok'] and c['yaw_err'] < 1e-6 and c['err_m'] == 0
     assert check((0.325, 0.0, 0.015), g_orn)['pose_ok']                                    # 2.5 cm off
     c = check((0.3, 0.035, 0.015), g_orn)                                                  # 3.5 cm off
     assert not c['pos_ok'] and not c['pose_ok'] and c['face_ok']
-    assert check(g_pos, yaw_orn(0.4 + np.radians(12)))['pose_ok']                          # 12 deg
-    c = check(g_pos, yaw_orn(0.4 - np.radians(18)))                                        # 18 deg
+    assert check(g_pos, flat(2, 0.4 + np.radians(12)))['pose_ok']                          # 12 deg
+    c = check(g_pos, flat(2, 0.4 - np.radians(18)))                                        # 18 deg
     assert c['pos_ok'] and not c['pose_ok'] and abs(np.degrees(c['yaw_err']) - 18) < 1e-4
-    c = check(g_pos, yaw_orn(0.4 + np.pi + np.radians(5)))                                 # 180 deg symmetry
+    c = check(g_pos, flat(2, 0.4 + np.pi + np.radians(5)))                                 # 180 deg symmetry
     assert c['pose_ok'] and abs(np.degrees(c['yaw_err']) - 5) < 1e-4
-    assert not check(g_pos, yaw_orn(0.4 + np.pi / 2))['pose_ok']                           # 90 deg: not square
-    assert check(g_pos, yaw_orn(0.4 + np.pi / 2), square)['pose_ok']                       # 90 deg: square
-    assert check(g_pos, yaw_orn(0.4, flip=True))['pose_ok']                                # the opposite face
-    c = check(g_pos, yaw_orn(0.4, up=0))                                                   # another face up
+    assert not check(g_pos, flat(2, 0.4 + np.pi / 2))['pose_ok']                           # 90 deg: not square
+    assert check(g_pos, flat(2, 0.4 + np.pi / 2), square)['pose_ok']                       # 90 deg: square
+    assert check(g_pos, flat(2, 0.4, flip=True))['pose_ok']                                # the opposite face
+    c = check(g_pos, flat(0, 0.4))                                                         # another face up
     assert c['pos_ok'] and not c['face_ok'] and not c['pose_ok'] and c['yaw_err'] is None
+    # Footprints a millimetre apart are one face: 10 x 5 cm on axis 2, 10 x 4.9 cm on axis 1; the yaw is
+    # the long edge's (axis 0 in both), so the same turn passes and a quarter turn fails.
+    near = (0.10, 0.049, 0.05)
+    c = KS.pose_check(g_pos, flat(1, 0.4 + np.radians(3)), g_pos, g_orn, near)
+    assert c['face_ok'] and c['pose_ok'] and abs(np.degrees(c['yaw_err']) - 3) < 1e-4
+    assert not KS.pose_check(g_pos, flat(1, 0.4 + np.pi / 2), g_pos, g_orn, near)['pose_ok']
+    assert sim.same_face(near, 1, 2) and not sim.same_face(near, 0, 2) and not sim.same_face(box, 1, 2)
 
 
 def test_failure_modes_in_order():
-    step = dict(pick_ok=True, place_ok=True, face_ok=True, pose_ok=True)
-    assert KD.failure_mode(step) == 'success'
-    assert KD.failure_mode({**step, 'pose_ok': False}) == 'wrong yaw'
-    assert KD.failure_mode({**step, 'face_ok': False, 'pose_ok': False}) == 'wrong face'
-    assert KD.failure_mode({**step, 'place_ok': False, 'face_ok': False, 'pose_ok': False}) == \
-        'right object, wrong place'
-    assert KD.failure_mode({**step, 'pick_ok': False}) == 'wrong object'
+    step = KT.StepRecord([0, 0], 1, 0, pick_ok=True, top_grasp=True, place_ok=True, face_ok=True, pose_ok=True)
+    mode = lambda **kw: KR.failure_mode(KT.StepRecord(**{**asdict(step), **kw}))
+    assert mode() == 'success'
+    assert mode(pose_ok=False) == 'wrong yaw'
+    assert mode(face_ok=False, pose_ok=False, top_grasp=False) == 'wrong face: side face grasped'
+    assert mode(face_ok=False, pose_ok=False) == 'wrong face: top face grasped'
+    assert mode(place_ok=False, face_ok=False, pose_ok=False) == 'right object, wrong place'
+    assert mode(pick_ok=False) == 'wrong object'
+    assert set(KR.FAILURES) == {'wrong object', 'right object, wrong place', 'wrong face: side face grasped',
+                                'wrong face: top face grasped', 'wrong yaw', 'success'}
 
 
 def test_wilson_interval_known_values():
-    p, lo, hi = KD.wilson(5, 10)
+    p, lo, hi = KR.wilson(5, 10)
     assert p == 0.5 and abs(lo - 0.2366) < 1e-3 and abs(hi - 0.7634) < 1e-3
-    p, lo, hi = KD.wilson(0, 10)
+    p, lo, hi = KR.wilson(0, 10)
     assert p == 0 and lo == 0 and abs(hi - 0.2775) < 1e-3
-    assert KD.wilson(0, 0) == (None, None, None)
-
-
-def test_colour_match_dot_products_rank_cells_by_l2_colour_distance():
-    rng = np.random.default_rng(5)
-    bins = rng.integers(0, 256, size=(1, 24, 32, 3), dtype=np.uint8)
-    wrist = rng.integers(0, 256, size=(1, 4, 4, 3), dtype=np.uint8)
-    m = KD.colour_embedder(4, 'map')(bins)[0]                     # (5, 6, 8)
-    q = KD.colour_embedder(4, 'query')(wrist)[0, :, 0, 0]         # (5,), one wrist cell
-    assert m.shape == (5, 6, 8)
-    c = bins.reshape(6, 4, 8, 4, 3).mean((1, 3)) / 255            # (6, 8, 3) cell mean colours
-    cq = wrist[0].mean((0, 1)) / 255
-    d2 = ((c - cq) ** 2).sum(-1).ravel()                          # L2 colour distance squared
-    dots = torch.einsum('d,dhw->hw', q, m).numpy().ravel()
-    assert np.allclose(dots, -0.5 * d2, atol=1e-5)
-    assert (np.argsort(-dots, kind='stable') == np.argsort(d2, kind='stable')).all()
-    # Eq. 2 with a flat kit colour ranks the goal cells by the same distance.
-    kit = np.broadcast_to(bins[:, :1, :1], bins.shape).copy()
-    S2 = M.place_map(q, m, KD.colour_embedder(4, 'map')(kit)[0]).numpy().ravel()
-    assert (np.argsort(-S2, kind='stable') == np.argsort(d2, kind='stable')).all()
+    assert KR.wilson(0, 0) == (None, None, None)
 
 
 # ----------------------------------------------------------------------------- scenes in the cell
@@ -218,39 +219,100 @@ def cell():
     c.close()
 
 
-def test_goal_scene_parts_bin_and_prefilled_kit(cell):
-    rng, light = np.random.default_rng(3), np.random.default_rng(4)
-    tex_ids = list(range(50))
-    cell.rebuild()
-    goal_tex, _ = KD.scene_textures(rng, tex_ids, 3, 0)
-    goal, I_goal = KD.build_goal(cell, KD.sample_goal_layout(rng, goal_tex), light)
-    assert sorted(np.unique(I_goal.seg[I_goal.seg >= 0]).tolist()) == [0, 1, 2]     # all three visible
-    assert len({g.spec.texture for g in goal}) == 3
-    for g in goal:                                    # lying flat, inside the place bin
-        assert abs(g.pos[2] - min(g.spec.dims)) < 0.07 and g.pos[2] < max(g.spec.dims) / 2 + 0.003
-    distractors = [sim.ObjectSpec((0.05, 0.05, 0.03), 0.1, t) for t in (10, 11)]
-    goal_of, tries = KD.build_start(cell, rng, goal, [1], distractors)
-    assert sorted(goal_of.values()) == [0, 1, 2]
-    for oid, gi in goal_of.items():
-        assert cell.specs[oid] == goal[gi].spec                                     # identical size and texture
-        assert cell.in_bin(oid, 'place' if gi == 1 else 'grasp')
-    kit_oid = next(o for o, gi in goal_of.items() if gi == 1)
-    c = KD.object_pose_check(cell, kit_oid, goal[1], KD.PLACE_TOL)                  # pre-kitted at its goal pose
-    assert c['err_m'] < 0.002 and c['pose_ok'] and c['yaw_err'] < 0.01
-    others = [o for o in cell.objects if o not in goal_of]
-    assert sorted(cell.specs[o].texture for o in others) == [10, 11]
+TEX = list(range(50))
+
+
+def test_goal_boxes_show_the_face_they_show_in_the_parts_bin(cell):
+    s = KS.KitSettings(K=3, M=3)
+    for episode in range(3):                                        # n_pre = 0, 1, 2 goal boxes already kitted
+        scene = KS.build_scene(cell, 'val_seen', TEX, s, episode, 'single')
+        assert scene.n_pre == episode and len(scene.pre_kitted) == episode
+        assert sorted(scene.goal_of.values()) == [0, 1, 2]
+        for oid, g in scene.goal_of.items():
+            goal = scene.goal[g]
+            up, sign = sim.box_up(goal.orn)
+            assert abs(sim.rotation_matrix(goal.orn)[2, up] - sign) < 1e-6                  # laid exactly level
+            assert abs(goal.pos[2] - goal.spec.dims[up] / 2) < 1e-9 and cell.specs[oid] == goal.spec
+            pos, orn = cell.pose(oid)
+            if g in scene.pre_kitted:                                                       # at its goal pose
+                assert np.allclose(pos, goal.pos) and KS.pose_check(pos, orn, goal.pos, goal.orn, goal.spec.dims)['pose_ok']
+            else:                                                # in the parts bin, the goal's face up
+                assert cell.in_bin(oid, 'grasp') and sim.box_up(orn) == (up, sign)
+        assert len(np.unique(scene.I_goal.seg[scene.I_goal.seg >= 0])) == 3                # all three in I_goal
+        tex = [spec.texture for spec, _, _ in scene.start]
+        assert len(set(tex)) == len(tex)                        # distractors share no goal's or each other's
+        assert len(scene.start) == len(cell.objects)            # the cell is in the start state
 
 
 def test_seen_and_unseen_scenes_share_the_layout_not_the_textures(cell):
-    a = KD.build_parser().parse_args(['--out', 'unused', '--K', '2', '--M', '2'])
-    recs = {}
-    for split, ids in (('val_seen', list(range(0, 25))), ('val_unseen', list(range(25, 50)))):
-        recs[split], _ = KD.run_episode(cell, KD.OraclePolicy(), split, ids, a, 3, 'single')
-    s, u = recs['val_seen'], recs['val_unseen']
-    assert s['seed'] == u['seed'] and s['texture_seed'] != u['texture_seed']
-    assert [(g['dims'], g['pos'], g['orn']) for g in s['goal']] == [(g['dims'], g['pos'], g['orn']) for g in u['goal']]
-    assert {g['texture'] for g in s['goal']} <= set(range(25)) and {g['texture'] for g in u['goal']} <= set(range(25, 50))
-    assert s['final_err_m'] == u['final_err_m']        # the same physics: textures do not touch it
+    s = KS.KitSettings(K=2, M=2)
+    seen = KS.build_scene(cell, 'val_seen', list(range(25)), s, 3, 'single')
+    unseen = KS.build_scene(cell, 'val_unseen', list(range(25, 50)), s, 3, 'single')
+    assert seen.seed == unseen.seed and seen.texture_seed != unseen.texture_seed
+    layout = lambda sc: [(o.spec.dims, o.pos, o.orn) for o in sc.goal]
+    assert layout(seen) == layout(unseen)
+    assert [o.spec.texture for o in seen.goal] != [o.spec.texture for o in unseen.goal]
+    assert {o.spec.texture for o in seen.goal} <= set(range(25))
+    assert {o.spec.texture for o in unseen.goal} <= set(range(25, 50))
+
+
+def test_the_oracle_kits_a_scene_by_pose(cell):
+    s = KS.KitSettings(K=3, M=3)
+    scene = KS.build_scene(cell, 'val_seen', TEX, s, 0, 'multi')
+    rec, views = KT.run_episode(cell, KB.OraclePolicy(), scene, s.K, s.tol)
+    assert rec.objects == 3 and rec.objects_pose_ok == 3 and len(rec.steps) == 3
+    for st in rec.steps:            # the top face, the exact yaw, the centre on the goal centre
+        assert st.pick_ok and st.top_grasp and st.pose_ok and st.place_err_m < 0.006 and st.yaw_err_deg < 2
+    assert views.after is not None                   # the kit after a step that another step follows
+    again, _ = KT.run_episode(cell, KB.OraclePolicy(), scene, s.K, s.tol)
+    assert asdict(again) == asdict(rec)              # every run starts from the same state
+
+
+def test_colour_match_picks_table1s_colour_match_cell(cell):
+    """The kitting colour match and offline_eval.colour_match_px choose the same cell of one bin image for
+    one wrist image, for every patch pair, and its dot products are -|c_w - c_cell|^2 / 2."""
+    s = KS.KitSettings(K=3, M=3)
+    scene = KS.build_scene(cell, 'val_seen', TEX, s, 1, 'multi')
+    oid = next(iter(scene.goal_of))
+    ys, xs = np.nonzero(scene.I_parts.seg == oid)
+    held = cell.grasp(oid, cell.pixel_to_world('grasp', scene.I_parts, (xs[len(xs) // 2], ys[len(xs) // 2])))
+    I_wrist = cell.render_wrist(held, np.random.default_rng(0))
+    samples = dict(grasp_rgb=scene.I_parts.rgb[None], place_rgb=scene.I_goal.rgb[None], wrist_rgb=I_wrist.rgb[None],
+                   wrist_px=np.array([cell.wrist_px]))
+    for pw, pb_ in OE.COLOUR_PATCHES:
+        want = OE.colour_match_px(samples, 4, pw, pb_)
+        embed_bin, embed_goal, embed_wrist = KB.colour_embedders(4, f'{pw}x{pb_}')
+        phi_wm, phi_w = embed_wrist(I_wrist.rgb, cell.wrist_px)
+        for img, w in zip((scene.I_parts, scene.I_goal), want):
+            got = M.cell_to_px(M.argmax_cell(phi_w[None], embed_bin(img.rgb[None])), 4)
+            assert torch.equal(got, w), (pw, pb_)
+    # the exact-L2 form: q(c_w) . m(c) = -|c_w - c|^2 / 2, and the query side of I_goal against its map side
+    c = OE.cell_box_mean(scene.I_parts.rgb[None], 4, 4)[0]                            # (h*w, 3)
+    cw = OE.box_mean(I_wrist.rgb[None], 8, np.array([cell.wrist_px]))[0, 0]
+    embed_bin, embed_goal, embed_wrist = KB.colour_embedders(4, '8x4')
+    dots = torch.einsum('d,dn->n', embed_wrist(I_wrist.rgb, cell.wrist_px)[1], embed_bin(scene.I_parts.rgb[None])[0].flatten(1))
+    assert torch.allclose(dots, -0.5 * ((c - cw) ** 2).sum(1), atol=1e-5)
+    q, m = embed_goal(scene.I_goal.rgb[None])[0].flatten(1), embed_bin(scene.I_goal.rgb[None])[0].flatten(1)
+    assert torch.allclose((q * m).sum(0), torch.zeros(q.shape[1]), atol=1e-6)        # a colour's distance to itself
+
+
+def test_place_point_is_on_the_goal_box_top_not_the_floor(cell):
+    """The place px of a goal box's top goes to the world through I_goal's depth: that top's height,
+    under the px. Through the empty kit's depth (the floor) it would miss by r h / (H - h)."""
+    cell.rebuild()
+    cx, cy = sim.BIN_CENTRES['place']
+    h = 0.05
+    cell.add_object(sim.ObjectSpec((0.08, 0.06, h), 0.1, 0), (cx + 0.12, cy + 0.08, h / 2))
+    I_goal = cell.render_bin('place', np.random.default_rng(0))
+    top = np.array([cx + 0.12, cy + 0.08, h])
+    (x, y), _ = cell.cams['place'].project(top)
+    px = (int(round(x)), int(round(y)))
+    pt = KT.place_point(cell, I_goal, px)
+    metres_per_px = sim.CAM_VIEW[0] / cell.cams['place'].W
+    assert abs(pt[2] - h) < 1e-3 and np.abs(pt[:2] - top[:2]).max() < metres_per_px
+    floor = cell.cams['place'].back_project(np.array(px, float), sim.CAM_HEIGHT)     # the kit's depth there
+    r = math.hypot(*(top[:2] - [cx, cy]))
+    assert abs(math.hypot(*(floor[:2] - [cx, cy])) - r * sim.CAM_HEIGHT / (sim.CAM_HEIGHT - h)) < metres_per_px
 
 
 def test_camera_scale_matches_projection(cell):
@@ -270,20 +332,21 @@ def test_tool_yaw_turns_the_box_as_the_pose_step_reads_it():
     cell = sim.Cell([textures.load_texture(r, 32) for r in pool[:1]], 128, 64)
     try:
         cell.rebuild()
-        oid = cell.add_object(sim.ObjectSpec((0.10, 0.04, 0.03), 0.1, 0), (-0.3, 0.0, 0.016), KD.flat_orientation(2, 0.3))
+        dims = (0.10, 0.04, 0.03)
+        oid = cell.add_object(sim.ObjectSpec(dims, 0.1, 0), (-0.3, 0.0, 0.016), flat(2, 0.3))
         cell.settle()
         held = cell.grasp(oid, cell.to_world(oid, [0.02, 0.0, 0.015]))          # the top face, off centre
         light = lambda: np.random.default_rng(0)                               # one light for every image
         I_wrist, I_kit = cell.render_wrist(held, light()), cell.render_bin('place', light())
         cell.place(held, (0.31, 0.02), yaw=np.radians(40))
         wrap = lambda deg, period: (deg + period / 2) % period - period / 2
-        turned = np.degrees(KD.box_up_yaw(cell.pose(oid)[1])[1] - KD.box_up_yaw(held.orn)[1])
+        turned = np.degrees(sim.box_up_yaw(cell.pose(oid)[1], dims)[1] - sim.box_up_yaw(held.orn, dims)[1])
         assert abs(wrap(turned - 40, 360)) < 2                                  # counter-clockwise from above
         I_goal = cell.render_bin('place', light())
         # Each cell's own colour (template 'cells'): the texture pins the turn more sharply than the mean.
-        policy = KD.colour_policy(4, KD.PoseStep(cell.cams['place'], cell.wrist_cam, template='cells'))
-        phi_kit = KD.colour_embedder(4, 'map')(I_kit.rgb[None])[0]
-        choice = policy.place(policy.read_goal(I_goal), phi_kit, I_wrist, cell.wrist_px, None, None)
+        policy = KB.colour_policy(4, '4x4', KT.PoseStep(cell.cams['place'], cell.wrist_cam, template='cells'))
+        grasp = KT.Grasp((0, 0), None, policy.embed_bin(I_kit.rgb[None])[0])
+        choice = policy.place(policy.read_goal(I_goal), grasp, I_wrist, cell.wrist_px, None, None)
         assert abs(wrap(np.degrees(choice.yaw) - 40, 180)) <= 10
         grasp_px, _ = cell.cams['place'].project(cell.to_world(oid, held.local_point))
         assert np.abs(np.array(choice.px) - grasp_px).max() <= 6                # within ~1.5 cells
@@ -308,34 +371,65 @@ def run_demo(tmp_path, name, extra):
     return out, json.load(open(out / 'kitting.json'))
 
 
-def test_one_episode_run_writes_figure_and_metrics_and_replays(tmp_path):
+def test_a_run_writes_figures_and_metrics_replays_and_is_the_same_in_two_processes(tmp_path):
     tiny_checkpoint(tmp_path / 'ckpt.pt')
     out, res = run_demo(tmp_path, 'a', ['--episodes', '2', '--methods', 'learned_eq2', 'learned_yaw', 'oracle',
                                         'random', 'colour_yaw'])
     for f in ('kitting.json', 'kitting.md', 'config.json', 'kitting_failures.png', 'fig2_learned_eq2_val_seen.png',
               'fig2_learned_yaw_val_seen.png', 'fig2_oracle_val_seen.png', 'fig2_colour_yaw_val_seen.png'):
         assert (out / f).stat().st_size > 0, f
-    assert not [f for f in os.listdir(out) if f.startswith('.')]                 # no temp files left
+    assert not [f for f in (out).iterdir() if f.name.startswith('.')]          # no temp files left
     r = res['results']
     assert set(r) == {'learned_eq2_val_seen', 'learned_yaw_val_seen', 'oracle_val_seen', 'random_val_seen',
                       'colour_yaw_val_seen'}
+    assert res['config']['colour_patch'] == KB.COLOUR_PATCH and res['config']['colour_patch_source'] == 'default'
     s = r['learned_yaw_val_seen']['summary']
     assert s['pick']['n'] == 2 and s['multi_kit']['n'] == 2 and s['multi_object']['n'] == 4
-    assert sum(s['failures'].values()) == 2 and set(s['failures']) == set(KD.FAILURES)
+    assert sum(s['failures'].values()) == 2 and set(s['failures']) == set(KR.FAILURES)
+    assert set(s) >= {'pick', 'place', 'pose', 'multi_kit_pose'} and set(s['pose']) >= {'p', 'lo', 'hi'}
     assert all(st['yaw'] == 0 for e in r['learned_eq2_val_seen']['single'] for st in e['steps']
                if st['place_px'] is not None)                                  # Eq. 2: no turn
     table = (out / 'kitting.md').read_text()
     assert '| learned_yaw_val_seen |' in table and '15 deg' in table
-    # The privileged oracle checks the scene, the pixel path, the tool's yaw and the metric together:
-    # every right-face placement is a pose success.
-    o = r['oracle_val_seen']['summary']
-    assert o['pick']['p'] == 1 and o['place']['p'] == 1 and o['multi_kit']['p'] == 1
-    assert o['pose_given_face']['n'] == 0 or o['pose_given_face']['p'] == 1
-    assert o['pose']['k'] + o['failures']['wrong face'] == 2
-    # Same scenes for every method: goals and pre-kitted objects agree.
-    for proto in ('single', 'multi'):
+    o = r['oracle_val_seen']['summary']                  # the upper bound, on 32 x 24 px images
+    assert o['pick']['p'] == 1 and o['pose']['p'] == 1 and o['multi_kit_pose']['p'] == 1
+    for proto in ('single', 'multi'):                    # the same scenes for every method
         assert [e['goal'] for e in r['learned_yaw_val_seen'][proto]] == [e['goal'] for e in r['random_val_seen'][proto]]
-    # Replay: episode 1 alone equals episode 1 run after episode 0, byte for byte in the record.
+    # Replay: episode 1 alone equals episode 1 run after episode 0, byte for byte in the record; and in
+    # two worker processes, without the other methods, every record is the one of the first run.
     _, res1 = run_demo(tmp_path, 'b', ['--episodes', '1', '--first-episode', '1', '--methods', 'learned_yaw'])
+    _, res2 = run_demo(tmp_path, 'c', ['--episodes', '2', '--methods', 'learned_yaw', 'oracle', '--workers', '2'])
     for proto in ('single', 'multi'):
         assert res1['results']['learned_yaw_val_seen'][proto][0] == r['learned_yaw_val_seen'][proto][1]
+        for cond in ('learned_yaw_val_seen', 'oracle_val_seen'):
+            assert res2['results'][cond][proto] == r[cond][proto]
+
+
+def test_val_train_patch_from_the_runs_offline_eval(tmp_path):
+    assert KB.val_train_patch(str(tmp_path / 'ckpt.pt')) is None                    # no offline_eval.json
+    floors = {k: {'grasp': 0.0, 'place': 0.0, 'mean': v} for k, v in (('1x1', 0.70), ('8x4', 0.78), ('16x8', 0.78))}
+    (tmp_path / 'offline_eval.json').write_text(json.dumps({'splits': {'val_train': {'floors': {'colour': floors}},
+                                                                       'val_unseen': {'floors': {'colour': {}}}}}))
+    assert KB.val_train_patch(str(tmp_path / 'ckpt.pt')) == '8x4'                   # util.best_key: a tie goes high
+
+
+@pytest.mark.parametrize('flag, value, allowed', [
+    ('--seed', '-3', 'an integer >= 0'), ('--first-episode', '-3', 'an integer >= 0'),
+    ('--image-size', '50', 'a multiple of 64 in [64, 1024]'), ('--episodes', '0', 'an integer >= 1 and <= 100000'),
+    ('--K', '0', 'an integer >= 1 and <= 5'), ('--K', '7', 'an integer >= 1 and <= 5'),
+    ('--M', '-1', 'an integer >= 0 and <= 5'), ('--M', '40', 'an integer >= 0 and <= 5'),
+    ('--tol', '-1', 'a finite number > 0 and <= 0.1'), ('--wrist-size', '20', 'a multiple of 16 in [16, 512]'),
+    ('--workers', '0', 'an integer >= 1 and <= 64')])
+def test_bad_flags_name_the_flag_and_the_range(flag, value, allowed, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        KD.main(['--out', str(tmp_path / 'kit'), flag, value])
+    assert e.value.code == f"kitting_demo.py: argument {flag}: must be {allowed}, got '{value}'"
+    assert not (tmp_path / 'kit').exists()
+
+
+def test_a_bad_flag_exits_1_in_one_line():
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = subprocess.run([sys.executable, 'kitting_demo.py', '--out', 'unused', '--K', '7'], cwd=root,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 1 and out.stdout == '' and 'Traceback' not in out.stderr
+    assert out.stderr.strip().splitlines() == ["kitting_demo.py: argument --K: must be an integer >= 1 and <= 5, got '7'"]

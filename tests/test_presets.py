@@ -4,6 +4,7 @@ import pytest
 
 import collect
 import kitting_demo
+import kitting_scenes
 import model as M
 import presets
 import reproduce
@@ -14,7 +15,7 @@ def test_split_codes_are_pinned():
     # every episode and texture seed is built from these codes: changing one changes every dataset
     assert presets.SPLIT_CODES == {'train': 1, 'val_train': 2, 'val_seen': 3, 'val_unseen': 4}
     assert collect.episode_seed('val_seen', 7, 2, 5) == ((3 * 10**6 + 7) * 10**5 + 2) * 10**4 + 5
-    assert kitting_demo.texture_seed('val_unseen', 0, 3, 'single')[-1] == 4
+    assert kitting_scenes.texture_seed('val_unseen', 0, 3, 'single')[-1] == 4
     assert list(presets.SPLIT_TITLES) == list(presets.SPLITS)
 
 

@@ -1,0 +1,305 @@
+"""Goal-conditioned pick and place with frozen pixel embeddings (Devin et al., Sec. III).
+
+Given the goal image I_goal, the parts bin I_parts and the kit I_kit, one step is:
+  1. phi_parts, phi_kit, phi_goal = Phi_B(I_parts), Phi_B(I_kit), Phi_B(I_goal) (frozen);
+  2. grasp at (x, y)_g = argmax Eq. 1 (model.grasp_map); the tool lifts the box by that point;
+  3. phi_w = Phi_W(I_wrist) at the suction pixel; place at (x, y)_p = argmax Eq. 2
+     (model.place_map), keeping the yaw the box was grasped at (the paper), or by the pose step
+     (ours): the argmax over (x, y, theta) of model.place_pose_map, the tool turning the box by
+     theta first; the place pixel goes to the world through I_goal's depth there (Eq. 2's pixel
+     sees the goal box's top face);
+  4. the box settles; the kit is rendered again. Iterated, this kits several boxes (the
+     'multi' protocol of kitting_scenes).
+A policy is anything with read_goal / grasp / place (Policy); EmbeddingPolicy is the paper's
+method on any pair of embedders (the learned encoders here, colours in kitting_baselines).
+"""
+from dataclasses import dataclass, field, replace
+from typing import Optional, Protocol
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+import model as M
+import sim
+from kitting_scenes import POLICY_WORD, light_rng, object_pose_check, restore
+
+N_THETA = 36                     # yaw bins of the pose step (ravens' Transporter uses 36)
+# Note: the pose step's template carries the mean wrist embedding over the held object's cells
+# at each of them (a footprint of the object's embedding), not each cell's own: the encoders
+# were trained on the suction cell of I_wrist only. Chosen by `yawcheck` on scenes that are not
+# reported (README, Kitting).
+TEMPLATE = 'mean'
+# Note: a wrist cell belongs to the held object's template when at least half its pixels see the
+# object. The object's pixels come from the wrist depth buffer: the wrist camera's far plane
+# (sim.WRIST_FAR = WRIST_DIST + 15 cm) lies short of the floor and the bins, so anything nearer
+# than it is the held object (the background is empty sky); no simulator segmentation is used.
+WRIST_COVER = 0.5
+
+
+# ----------------------------------------------------------------------------- the policy interface
+
+@dataclass
+class Privileged:
+    """Simulator state, read by the oracle only: the cell, the goal boxes, {object id: goal index}
+    and the held object (None before the grasp)."""
+    cell: sim.Cell
+    goal: list
+    goal_of: dict
+    held: Optional[sim.Held] = None
+
+
+@dataclass
+class Grasp:
+    """A grasp choice: the I_parts px (x, y) to grasp at, its Eq. 1 scores (h, w) or None, and what
+    place reads of I_kit (phi_kit (D, h, w) or None)."""
+    px: tuple
+    S: Optional[torch.Tensor] = None
+    phi_kit: Optional[torch.Tensor] = None
+
+
+@dataclass
+class Place:
+    """A place choice: the I_goal px (x, y) the grasp point goes over, the yaw (radians,
+    counter-clockwise seen from above) the tool turns the box by first, and its scores
+    (Eq. 2 (h, w), pose step (n_theta, h, w), or None)."""
+    px: tuple
+    yaw: float = 0.0
+    S: Optional[torch.Tensor] = None
+
+
+class Policy(Protocol):
+    """What a kitting method is: read the goal once per episode, then per step a grasp and a place.
+    rng: the policy's own draws; priv (Privileged): read by the oracle only."""
+
+    def read_goal(self, I_goal: sim.View) -> object: ...
+
+    def grasp(self, goal, I_parts: sim.View, I_kit: sim.View, rng, priv: Privileged) -> Grasp: ...
+
+    def place(self, goal, grasp: Grasp, I_wrist: sim.View, wrist_px, rng, priv: Privileged) -> Place: ...
+
+
+# ----------------------------------------------------------------------------- Eq. 1, Eq. 2, the pose step
+
+def argmax_px(S, stride):
+    """Image px (x, y) at the centre of the argmax cell of a score map S (h, w)."""
+    i = int(torch.argmax(S))
+    return tuple(int(v) for v in M.cell_to_px(torch.tensor([i % S.shape[1], i // S.shape[1]]), stride))
+
+
+def wrist_object_cells(I_wrist, far, stride, cover=WRIST_COVER):
+    """The held object's cells of the wrist map, without segmentation: px nearer than the wrist
+    camera's far plane `far` (metres) are the object, and a cell counts when at least `cover` of
+    its px do. -> (h/s, w/s) bool."""
+    obj = torch.from_numpy(I_wrist.depth < far * (1 - 1e-3)).float()            # (h, w) image px
+    return F.avg_pool2d(obj[None, None], stride)[0, 0] >= cover                  # (h/s, w/s)
+
+
+@dataclass
+class PoseStep:
+    """Settings of the pose step: the place bin camera and the wrist camera (sim.Camera), the yaw
+    bins, and the template: 'mean' (the mean wrist embedding over the object's cells at each of
+    them) or 'cells' (each cell's own)."""
+    bin_cam: sim.Camera
+    wrist_cam: sim.Camera
+    n_theta: int = N_THETA
+    template: str = TEMPLATE
+
+
+def wrist_to_bin_scale(pose, d_wrist, d_bin):
+    """Bin image px per wrist image px for a face at linear depth d_wrist (metres) from the wrist
+    camera that will lie at depth d_bin from the bin camera (pinholes: f / d px per metre)."""
+    return pose.bin_cam.px_per_m(d_bin) / pose.wrist_cam.px_per_m(d_wrist)
+
+
+@dataclass
+class GoalMaps:
+    """What an EmbeddingPolicy reads of I_goal: the view (its depth scales the pose step), and
+    Phi_B(I_goal) as the map side (Eq. 2) and as the query side (Eq. 1), (D, h, w) each."""
+    view: sim.View
+    phi_map: torch.Tensor
+    phi_query: torch.Tensor
+
+
+class EmbeddingPolicy:
+    """Eq. 1 and Eq. 2 (or the pose step) on the maps of a bin embedder and a wrist embedder.
+
+    embed_bin: (N, H, W, 3) uint8 -> (N, D, H/s, W/s), the maps of I_parts, I_kit and, in Eq. 2,
+    I_goal; embed_goal (default embed_bin): I_goal's map in Eq. 1, where it is the query side of the
+    dot product; embed_wrist: ((h, w, 3) uint8, suction px (x, y)) -> (phi_wm (D, h/s, w/s), phi_w (D,));
+    stride s = image px per cell. pose: None places by Eq. 2, a PoseStep by model.place_pose_map.
+    """
+
+    def __init__(self, embed_bin, embed_wrist, stride, embed_goal=None, pose=None):
+        self.embed_bin, self.embed_wrist, self.s = embed_bin, embed_wrist, stride
+        self.embed_goal, self.pose = embed_goal or embed_bin, pose
+
+    def read_goal(self, I_goal):
+        phi = self.embed_bin(I_goal.rgb[None])[0]                          # (D, h, w)
+        q = phi if self.embed_goal is self.embed_bin else self.embed_goal(I_goal.rgb[None])[0]
+        return GoalMaps(I_goal, phi, q)
+
+    def grasp(self, goal, I_parts, I_kit, rng, priv):
+        phi = self.embed_bin(np.stack([I_parts.rgb, I_kit.rgb]))           # (2, D, h, w) phi_parts, phi_kit
+        S = M.grasp_map(phi[0], phi[1], goal.phi_query)                    # (h, w) Eq. 1
+        return Grasp(argmax_px(S, self.s), S, phi[1])
+
+    def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
+        phi_wm, phi_w = self.embed_wrist(I_wrist.rgb, wrist_px)            # (D, h_w, w_w), (D,)
+        S2 = M.place_map(phi_w, goal.phi_map, grasp.phi_kit)               # (h, w) Eq. 2
+        px2 = argmax_px(S2, self.s)
+        if self.pose is None:
+            return Place(px2, 0.0, S2)
+        # Note: the pose step (ours). Template: the held object's wrist cells (depth buffer,
+        # wrist_object_cells) and always the suction cell. Scale: the suction point's depth in the
+        # wrist image, and I_goal's depth where Eq. 2 puts the object (the goal's top face, which
+        # the grasped face becomes), through the two pinhole models.
+        u_w = tuple(int(v) for v in M.px_to_cell(np.asarray(wrist_px), self.s))
+        mask = wrist_object_cells(I_wrist, self.pose.wrist_cam.far, self.s)
+        mask[u_w[1], u_w[0]] = True
+        if self.pose.template == 'mean':   # phi_w-bar over the object's cells, at each of them
+            phi_wm = phi_wm[:, mask].mean(1)[:, None, None].expand_as(phi_wm)
+        rho = wrist_to_bin_scale(self.pose, float(I_wrist.depth[wrist_px[1], wrist_px[0]]),
+                                 float(goal.view.depth[px2[1], px2[0]]))   # bin px per wrist px = cells per cell
+        S, theta = M.place_pose_map(phi_wm, mask, u_w, goal.phi_map, grasp.phi_kit, rho, self.pose.n_theta)
+        k, x, y = M.argmax_pose(S)                                        # (theta bin, x, y) cells
+        return Place(tuple(int(v) for v in M.cell_to_px(torch.tensor([x, y]), self.s)), float(theta[k]), S)
+
+
+def encoder_embedders(net):
+    """The frozen Phi_B / Phi_W of a PixelEmbedder as (embed_bin, embed_wrist) for EmbeddingPolicy
+    (fp32, eval mode, model.encode); phi_w is Phi_W(I_wrist) at the suction px's cell."""
+    net.eval()
+    s = net.cfg.out_stride
+
+    @torch.no_grad()
+    def embed_bin(rgb):
+        return M.encode(net.phi_B, np.ascontiguousarray(rgb)).contiguous()        # (N, D, h, w)
+
+    @torch.no_grad()
+    def embed_wrist(rgb, wrist_px):
+        phi_wm = M.encode(net.phi_W, np.ascontiguousarray(rgb[None]))[0].contiguous()   # (D, h_w, w_w)
+        x, y = (int(v) for v in M.px_to_cell(np.asarray(wrist_px), s))
+        return phi_wm, phi_wm[:, y, x]
+
+    return embed_bin, embed_wrist
+
+
+# ----------------------------------------------------------------------------- one step, one episode
+
+def place_point(cell, I_goal, px):
+    """The world point (3,) a place px goes to: back-projected through I_goal's depth at px, so a px
+    on a goal box sees that box's top face (Eq. 2 compares the goal's embedding there)."""
+    return cell.pixel_to_world('place', I_goal, px)
+
+
+@dataclass
+class StepRecord:
+    """One grasp and place and its tests (kitting.json's steps); px are image px (x, y)."""
+    grasp_px: list                          # in I_parts
+    picked: int = -1                        # object id under it in the parts bin, -1: none
+    picked_goal: int = -1                   # its goal index, -1: a distractor or none
+    pick_ok: bool = False                   # a goal box not yet in the kit
+    top_grasp: bool = False                 # on the box's top face (its up face stays up)
+    place_px: Optional[list] = None         # in I_goal
+    place_xy: Optional[list] = None         # world (x, y), metres
+    yaw: Optional[float] = None             # the tool's turn, radians
+    place_err_m: Optional[float] = None     # centre to goal centre (goal boxes only)
+    place_ok: bool = False                  # err <= tol
+    face_ok: bool = False                   # the goal's face up
+    yaw_err_deg: Optional[float] = None     # modulo the footprint's symmetry, on the right face
+    pose_ok: bool = False                   # all three
+
+
+@dataclass
+class StepViews:
+    """The images of one step, for Fig. 2: I_kit and I_parts before, Eq. 1's scores, I_wrist and
+    the kit after (None when not rendered)."""
+    kit: sim.View
+    parts: sim.View
+    S_grasp: Optional[torch.Tensor] = None
+    wrist: Optional[sim.View] = None
+    after: Optional[sim.View] = None
+
+
+def kitting_step(cell, policy, priv, goal_read, I_goal, I_parts, I_kit, rng, wrist_light, tol):
+    """One grasp and place of Sec. III; goal_read = policy.read_goal(I_goal). -> (StepRecord, StepViews)."""
+    grasp = policy.grasp(goal_read, I_parts, I_kit, rng, priv)
+    oid = int(I_parts.seg[grasp.px[1], grasp.px[0]])
+    in_parts = oid >= 0 and cell.in_bin(oid, 'grasp')
+    g = priv.goal_of.get(oid, -1) if in_parts else -1
+    rec = StepRecord(list(grasp.px), oid if in_parts else -1, g, g >= 0)
+    views = StepViews(I_kit, I_parts, grasp.S)
+    if not in_parts:                        # suction on the floor or a wall: nothing moves
+        return rec, views
+    up = sim.box_up(cell.pose(oid)[1])[0]
+    held = cell.grasp(oid, cell.pixel_to_world('grasp', I_parts, grasp.px))   # depth back-projection
+    views.wrist = cell.render_wrist(held, wrist_light)
+    choice = policy.place(goal_read, grasp, views.wrist, cell.wrist_px, rng, replace(priv, held=held))
+    cam = cell.cams['place']
+    px = (min(max(choice.px[0], 0), cam.W - 1), min(max(choice.px[1], 0), cam.H - 1))
+    xy = place_point(cell, I_goal, px)[:2]
+    cell.place(held, (float(xy[0]), float(xy[1])), yaw=choice.yaw)
+    cell.remove_escaped()
+    rec.top_grasp = sim.box_up(held.orn)[0] == up
+    rec.place_px, rec.place_xy, rec.yaw = list(px), [float(xy[0]), float(xy[1])], choice.yaw
+    if g >= 0:
+        c = object_pose_check(cell, oid, priv.goal[g], tol)
+        rec.place_err_m, rec.place_ok, rec.face_ok, rec.pose_ok = c['err_m'], c['pos_ok'], c['face_ok'], c['pose_ok']
+        rec.yaw_err_deg = None if c['yaw_err'] is None else float(np.degrees(c['yaw_err']))
+    return rec, views
+
+
+@dataclass
+class EpisodeRecord:
+    """One method on one goal scene (kitting.json's episodes): the scene's seeds and goal, the steps,
+    and the final tests of the goal boxes that started in the parts bin."""
+    episode: int
+    protocol: str
+    seed: list
+    texture_seed: list
+    n_pre: int
+    pre_kitted: list
+    scene_tries: int
+    goal: list                              # [{dims, texture, pos, orn}]
+    steps: list = field(default_factory=list)
+    final_err_m: list = field(default_factory=list)
+    objects_ok: int = 0                     # by position
+    objects_pose_ok: int = 0
+    objects: int = 0
+
+
+def run_episode(cell, policy, scene, K, tol, figure=False):
+    """A policy on one goal scene (kitting_scenes.Scene): one step ('single'), or steps until no goal
+    box is left in the parts bin, the parts bin is empty, or K + 2 steps ('multi'). The kit after a
+    step is rendered when a step follows, or for the figure. -> (EpisodeRecord, first StepViews)."""
+    restore(cell, scene)
+    priv = Privileged(cell, scene.goal, scene.goal_of)
+    rng = np.random.default_rng(scene.seed + [POLICY_WORD])            # the random baseline's draws
+    goal_read = policy.read_goal(scene.I_goal)
+    rec = EpisodeRecord(scene.episode, scene.protocol, scene.seed, scene.texture_seed, scene.n_pre,
+                        scene.pre_kitted, scene.tries, [dict(dims=list(o.spec.dims), texture=o.spec.texture,
+                                                             pos=list(o.pos), orn=list(o.orn)) for o in scene.goal])
+    todo = lambda: [o for o, g in scene.goal_of.items() if g not in scene.pre_kitted and o in cell.objects_in('grasp')]
+    I_parts, I_kit, first = scene.I_parts, scene.I_kit, None
+    n_steps = 1 if scene.protocol == 'single' else K + 2
+    for t in range(n_steps):
+        step, views = kitting_step(cell, policy, priv, goal_read, scene.I_goal, I_parts, I_kit, rng,
+                                   light_rng(scene.seed, t, 'wrist'), tol)
+        rec.steps.append(step)
+        if t == 0:
+            first = views
+        more = t + 1 < n_steps and bool(todo()) and bool(cell.objects_in('grasp'))
+        if more or (figure and t == 0):
+            I_kit = views.after = cell.render_bin('place', light_rng(scene.seed, t, 'after'))
+        if not more:
+            break
+        I_parts = cell.render_bin('grasp', light_rng(scene.seed, t + 1, 'parts'))
+    oid_of = {g: o for o, g in scene.goal_of.items()}
+    checks = [object_pose_check(cell, oid_of[g], scene.goal[g], tol) for g in range(len(scene.goal))
+              if g not in scene.pre_kitted]
+    rec.final_err_m = [c['err_m'] for c in checks]
+    rec.objects_ok = int(sum(c['pos_ok'] for c in checks))
+    rec.objects_pose_ok = int(sum(c['pose_ok'] for c in checks))
+    rec.objects = len(checks)
+    return rec, first

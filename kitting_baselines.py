@@ -1,0 +1,211 @@
+"""Baselines of the kitting evaluation (kitting.Policy): random, colour match, oracle, yawcheck.
+
+random    a random visible box pixel of the parts bin, a random pixel over the place bin's
+          floor, a random yaw;
+colour    Table 1's colour match (offline_eval.colour_match_px) through the method's own
+          equations: mean colours for embeddings, in the form that makes every dot product of
+          Eq. 1, Eq. 2 and the pose step rank by L2 colour distance;
+oracle    the upper bound from simulator state: the top face of a goal box, the exact yaw, the
+          centre on the goal centre;
+yawcheck  the oracle's grasp and centre position with another policy's pose-step yaw: what the
+          yaw alone gets right.
+"""
+import math
+import os
+
+import numpy as np
+import torch
+
+import kitting as KT
+import model as M
+import offline_eval as OE
+import sim
+from util import best_key, read_json
+
+# Note: the colour match's patch pair (wrist px x bin px) where the run has no Val Train choice
+# (no offline_eval.json with floors): 1 x 1, the pair Table 1 chose on Val Train for the quick preset
+# (README, Results); kitting.json records which pair was used and where it came from.
+COLOUR_PATCH = '1x1'
+
+
+class RandomPolicy:
+    """A uniformly random visible box pixel of the parts bin, a uniformly random pixel over the place
+    bin's inner floor, and a uniformly random yaw."""
+
+    def __init__(self, cell):
+        cx, cy = sim.BIN_CENTRES['place']
+        corners = np.array([[cx + sx * sim.BIN_INNER[0] / 2, cy + sy * sim.BIN_INNER[1] / 2, 0.0]
+                            for sx in (-1, 1) for sy in (-1, 1)])
+        xy, _ = cell.cams['place'].project(corners)
+        self.box = np.ceil(xy.min(0)).astype(int), np.floor(xy.max(0)).astype(int)
+
+    def read_goal(self, I_goal):
+        return None
+
+    def grasp(self, goal, I_parts, I_kit, rng, priv):
+        ys, xs = np.nonzero(I_parts.seg >= 0)
+        if len(xs) == 0:
+            return KT.Grasp((0, 0))
+        k = rng.integers(len(xs))
+        return KT.Grasp((int(xs[k]), int(ys[k])))
+
+    def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
+        lo, hi = self.box
+        px = (int(rng.integers(lo[0], hi[0] + 1)), int(rng.integers(lo[1], hi[1] + 1)))
+        return KT.Place(px, float(rng.uniform(0, 2 * math.pi)))
+
+
+# ----------------------------------------------------------------------------- colour match
+
+def patch_pair(name):
+    """'PWxPB' -> (wrist patch px, bin patch px)."""
+    pw, pb = (int(v) for v in name.split('x'))
+    return pw, pb
+
+
+def val_train_patch(ckpt_path):
+    """The colour match's patch pair chosen on Val Train for the run of `ckpt_path`: util.best_key over
+    the val_train colour floors of RUN/offline_eval.json (as table1.colour_patch), or None without them."""
+    path = os.path.join(os.path.dirname(os.path.abspath(ckpt_path)), 'offline_eval.json')
+    try:
+        floors = read_json(path)['splits']['val_train']['floors']['colour']
+        return best_key({k: v['mean'] for k, v in floors.items()})
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def colour_embedders(stride, patch):
+    """Table 1's colour match as embedders (embed_bin, embed_goal, embed_wrist) for EmbeddingPolicy.
+
+    c = the mean RGB in [0, 1] of the pb x pb box at each cell's centre px of a bin image
+    (offline_eval.cell_box_mean), or of the pw x pw box at the exact suction px of I_wrist
+    (offline_eval.box_mean; each other wrist cell: its centre px), patch = 'PWxPB'; embedded
+    (D = 5) as
+
+        map side    m(c) = [c, -|c|^2 / 2, 1]      (I_parts, I_kit, and I_goal in Eq. 2)
+        query side  q(c) = [c, 1, -|c|^2 / 2]      (I_wrist, and I_goal in Eq. 1)
+        q(a) . m(b) = a.b - |b|^2 / 2 - |a|^2 / 2 = -|a - b|^2 / 2.
+
+    So argmax_cell(phi_w, m(I)) is offline_eval.colour_match_px's cell, Eq. 2 scores
+    -|c_w - c_goal|^2 / 2 + |c_w - c_kit|^2 / 2 and Eq. 1 max_(i,j) [-|c_parts - c_goal^ij|^2 / 2
+    + |c_kit^ij - c_goal^ij|^2 / 2]: the learned method's equations with colours for embeddings.
+    """
+    pw, pb = patch_pair(patch)
+
+    def cells(rgb, p):                       # (N, H, W, 3) uint8 -> (N, 3, H/s, W/s) cell colours
+        N, H, W, _ = rgb.shape
+        return OE.cell_box_mean(rgb, p, stride).transpose(1, 2).reshape(N, 3, H // stride, W // stride)
+
+    def embed(c, side):                      # (N, 3, h, w) -> (N, 5, h, w)
+        half_sq, one = -0.5 * (c * c).sum(1, keepdim=True), torch.ones_like(c[:, :1])
+        return torch.cat([c, half_sq, one] if side == 'map' else [c, one, half_sq], 1).contiguous()
+
+    def embed_wrist(rgb, wrist_px):
+        c = cells(rgb[None], pw)                                                     # (1, 3, h_w, w_w)
+        x, y = (int(v) for v in M.px_to_cell(np.asarray(wrist_px), stride))
+        c[0, :, y, x] = OE.box_mean(rgb[None], pw, np.asarray(wrist_px)[None])[0, 0]   # the exact suction px
+        phi_wm = embed(c, 'query')[0]                                                # (5, h_w, w_w)
+        return phi_wm, phi_wm[:, y, x]
+
+    return (lambda rgb: embed(cells(rgb, pb), 'map')), (lambda rgb: embed(cells(rgb, pb), 'query')), embed_wrist
+
+
+def colour_policy(stride, patch, pose=None):
+    """EmbeddingPolicy on colour_embedders: the map side for the bins, the query side for I_goal in
+    Eq. 1 and for the wrist."""
+    embed_bin, embed_goal, embed_wrist = colour_embedders(stride, patch)
+    return KT.EmbeddingPolicy(embed_bin, embed_wrist, stride, embed_goal=embed_goal, pose=pose)
+
+
+# ----------------------------------------------------------------------------- oracle
+
+def top_face_px(cell, I_parts, oid):
+    """The I_parts px (x, y) on box oid's top face (its up face, sim.box_up) nearest that face's
+    centre, from the depth back-projection; None when no px of that face is visible."""
+    ys, xs = np.nonzero(I_parts.seg == oid)
+    if len(xs) == 0:
+        return None
+    pts = cell.cams['grasp'].back_project(np.stack([xs, ys], 1), I_parts.depth[ys, xs])     # (n, 3) world
+    pos, orn = cell.pose(oid)
+    R = sim.rotation_matrix(orn)
+    up, sign = sim.box_up(orn)
+    half = cell.specs[oid].dims[up] / 2
+    on = np.abs(sign * ((pts - pos) @ R[:, up]) - half) < 0.002          # within 2 mm of the top plane
+    if not on.any():
+        return None
+    (cx, cy), _ = cell.cams['grasp'].project(pos + sign * half * R[:, up])
+    k = np.flatnonzero(on)[np.argmin((xs[on] - cx) ** 2 + (ys[on] - cy) ** 2)]
+    return int(xs[k]), int(ys[k])
+
+
+def oracle_grasp(priv, I_parts):
+    """The top face of the goal box in the parts bin whose top is highest (so no box lies on it),
+    nearest its centre; (0, 0) when no goal box shows its top face."""
+    cell, best = priv.cell, None
+    for oid in sorted(priv.goal_of):
+        if oid in cell.objects and cell.in_bin(oid, 'grasp'):
+            px = top_face_px(cell, I_parts, oid)
+            pos, orn = cell.pose(oid)
+            up = sim.box_up(orn)[0]
+            top = pos[2] + abs(sim.rotation_matrix(orn)[2, up]) * cell.specs[oid].dims[up] / 2
+            if px is not None and (best is None or top > best[0]):
+                best = (top, px)
+    return KT.Grasp((0, 0) if best is None else best[1])
+
+
+def oracle_place_px(priv, yaw):
+    """I_goal px over which the grasp point must go so that, turned by `yaw`, the held box's centre
+    lands on its goal centre: the grasp point's place at the goal pose, projected (state)."""
+    held = priv.cell.turned(priv.held, yaw)
+    g = priv.goal[priv.goal_of[held.oid]]
+    xy, _ = priv.cell.cams['place'].project(np.asarray(g.pos) + sim.rotation_matrix(held.orn) @ held.local_point)
+    return int(round(xy[0])), int(round(xy[1]))
+
+
+def oracle_turn(priv):
+    """The yaw that turns the held box's footprint onto its goal's (0 on another face: the tool
+    cannot change the face)."""
+    dims = priv.cell.specs[priv.held.oid].dims
+    up, yaw = sim.box_up_yaw(priv.held.orn, dims)
+    up_g, yaw_g = sim.box_up_yaw(priv.goal[priv.goal_of[priv.held.oid]].orn, dims)
+    return yaw_g - yaw if sim.same_face(dims, up, up_g) else 0.0
+
+
+class OraclePolicy:
+    """Upper bound from privileged state: oracle_grasp, oracle_turn, oracle_place_px for that turn."""
+
+    def read_goal(self, I_goal):
+        return None
+
+    def grasp(self, goal, I_parts, I_kit, rng, priv):
+        return oracle_grasp(priv, I_parts)
+
+    def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
+        turn = oracle_turn(priv)
+        return KT.Place(oracle_place_px(priv, turn), turn)
+
+
+class YawCheckPolicy:
+    """The oracle's grasp and centre position with the yaw of another policy's pose step. For each
+    yaw bin theta the oracle gives the px where the grasp point must go for the centre to land on
+    the goal centre; the yaw is the theta whose pose score S(theta) is largest at its own oracle cell."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def read_goal(self, I_goal):
+        return self.inner.read_goal(I_goal)
+
+    def grasp(self, goal, I_parts, I_kit, rng, priv):
+        phi_kit = self.inner.embed_bin(I_kit.rgb[None])[0]                # as the inner policy's place reads it
+        return KT.Grasp(oracle_grasp(priv, I_parts).px, None, phi_kit)
+
+    def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
+        S = self.inner.place(goal, grasp, I_wrist, wrist_px, rng, priv).S            # (n_theta, h, w)
+        n, h, w = S.shape
+        theta = 2 * math.pi * np.arange(n) / n
+        pxs = [oracle_place_px(priv, t) for t in theta]                   # the oracle's px for each yaw bin
+        cells = [M.px_to_cell(np.asarray(px), self.inner.s) for px in pxs]
+        score = [float(S[k, min(max(y, 0), h - 1), min(max(x, 0), w - 1)]) for k, (x, y) in enumerate(cells)]
+        k = int(np.argmax(score))
+        return KT.Place(pxs[k], float(theta[k]))

@@ -1,0 +1,185 @@
+"""The kitting report: success rates with 95 % Wilson intervals, the table, the paper's Fig. 2 and
+the failure figure (kitting_failures.png)."""
+import math
+
+import numpy as np
+
+from kitting_scenes import YAW_TOL
+from util import pyplot, save_figure
+
+TOP_FRACTION = 0.10              # Fig. 2: the top 10% of Eq. 1 scores are shown in red
+# The first test a single step fails. With goals built from the parts bin (kitting_scenes) every goal
+# face can be reached by a top grasp, so a wrong face is a grasp on a side face, or a box that turned
+# over after a top grasp (tipped on landing).
+FAILURES = ('wrong object', 'right object, wrong place', 'wrong face: side face grasped',
+            'wrong face: top face grasped', 'wrong yaw', 'success')
+COLOURS = ('#b2182b', '#ef8a62', '#fddbc7', '#c2a5cf', '#67a9cf', '#1a9850')
+
+
+def wilson(k, n, z=1.96):
+    """95% Wilson score interval of a binomial proportion k / n -> (p, lo, hi); (None,)*3 for n = 0."""
+    if n == 0:
+        return None, None, None
+    ph = k / n
+    d = 1 + z * z / n
+    c = (ph + z * z / (2 * n)) / d
+    h = z * math.sqrt(ph * (1 - ph) / n + z * z / (4 * n * n)) / d
+    return ph, max(0.0, c - h), min(1.0, c + h)
+
+
+def failure_mode(step):
+    """The first test a kitting.StepRecord fails, in FAILURES order, or 'success' (pose success)."""
+    if not step.pick_ok:
+        return 'wrong object'
+    if not step.place_ok:
+        return 'right object, wrong place'
+    if not step.face_ok:
+        return 'wrong face: top face grasped' if step.top_grasp else 'wrong face: side face grasped'
+    return 'success' if step.pose_ok else 'wrong yaw'
+
+
+def summarise(single, multi, tol):
+    """Per-condition metrics of kitting.EpisodeRecords with 95% Wilson intervals (README, Kitting)."""
+    steps = [r.steps[0] for r in single if r.steps]
+    n = len(single)
+    picks = sum(s.pick_ok for s in steps)
+    places = sum(s.place_ok for s in steps)
+    poses = sum(s.pose_ok for s in steps)
+    landed = [s for s in steps if s.pick_ok and s.place_err_m is not None]      # right object, in the bin
+    errs = [s.place_err_m for s in landed]
+    yaw_errs = [s.yaw_err_deg for s in landed if s.yaw_err_deg is not None]
+    # Note: objects of one episode are not independent, so the per-object interval is a
+    # little optimistic; the whole-kit interval is per episode and exact in that sense.
+    obj_n = sum(r.objects for r in multi)
+    ci = lambda k, m: dict(zip(('p', 'lo', 'hi'), wilson(k, m)), k=int(k), n=int(m))
+    modes = [failure_mode(r.steps[0]) if r.steps else 'wrong object' for r in single]
+    return dict(
+        pick=ci(picks, n), place=ci(places, n), pose=ci(poses, n), place_given_pick=ci(places, picks),
+        side_grasp=ci(sum(not s.top_grasp for s in steps if s.pick_ok), picks),
+        wrong_face=ci(sum(not s.face_ok for s in landed), len(landed)),
+        pose_given_face=ci(sum(s.pose_ok for s in landed if s.face_ok), sum(s.face_ok and s.place_ok for s in landed)),
+        place_err_median_cm=float(np.median(errs) * 100) if errs else None,
+        yaw_err_median_deg=float(np.median(yaw_errs)) if yaw_errs else None,
+        failures={f: modes.count(f) for f in FAILURES},
+        multi_object=ci(sum(r.objects_ok for r in multi), obj_n),
+        multi_object_pose=ci(sum(r.objects_pose_ok for r in multi), obj_n),
+        multi_kit=ci(sum(r.objects_ok == r.objects for r in multi), len(multi)),
+        multi_kit_pose=ci(sum(r.objects_pose_ok == r.objects for r in multi), len(multi)),
+        multi_steps_mean=float(np.mean([len(r.steps) for r in multi])) if multi else None,
+        multi_distractor_picks=int(sum(s.picked >= 0 and s.picked_goal < 0 for r in multi for s in r.steps)),
+        tol_m=tol, yaw_tol_deg=math.degrees(YAW_TOL))
+
+
+def markdown_table(summaries, K, M, episodes, tol):
+    """kitting.md: one row per condition of {condition: summarise(...)}."""
+    fmt = lambda c: '-' if c['p'] is None else f"{100 * c['p']:.0f} [{100 * c['lo']:.0f}, {100 * c['hi']:.0f}]"
+    num = lambda v, f: '-' if v is None else f.format(v)
+    lines = [f'Kitting, K = {K} goal objects, M = {M} distractors, {episodes} episodes per protocol; '
+             f'% with 95% Wilson intervals. Place (position): object centre within {100 * tol:.0f} cm of its '
+             f'goal centre; place (pose): and the same face up, and yaw within {math.degrees(YAW_TOL):.0f} deg '
+             f'modulo the footprint\'s symmetry. Every goal face is the face its box shows in the parts bin; '
+             f'side grasp: share of the right objects grasped on a side face; wrong face: share of the right '
+             f'objects placed in the bin on another face than in the goal.',
+             '',
+             '| condition | pick | place (position) | place (pose) | side grasp | wrong face | pose \\| position, face | '
+             'median err (cm) | median yaw err (deg) | multi-step per object (position) | (pose) | '
+             'whole kit (position) | whole kit (pose) | steps |',
+             '|---|---|---|---|---|---|---|---|---|---|---|---|---|---|']
+    for name, s in summaries.items():
+        lines.append(f"| {name} | {fmt(s['pick'])} | {fmt(s['place'])} | {fmt(s['pose'])} | {fmt(s['side_grasp'])} | "
+                     f"{fmt(s['wrong_face'])} | {fmt(s['pose_given_face'])} | {num(s['place_err_median_cm'], '{:.1f}')} | "
+                     f"{num(s['yaw_err_median_deg'], '{:.0f}')} | {fmt(s['multi_object'])} | "
+                     f"{fmt(s['multi_object_pose'])} | {fmt(s['multi_kit'])} | {fmt(s['multi_kit_pose'])} | "
+                     f"{num(s['multi_steps_mean'], '{:.1f}')} |")
+    return '\n'.join(lines) + '\n'
+
+
+# ----------------------------------------------------------------------------- figures
+
+def overlay_scores(rgb, S, stride, px):
+    """Fig. 2 grasp panel: the top TOP_FRACTION of Eq. 1 cells tinted red, the argmax a green square."""
+    img = rgb.astype(np.float32).copy()
+    if S is not None:
+        S = S.numpy()
+        top = np.kron(S >= np.quantile(S, 1 - TOP_FRACTION), np.ones((stride, stride), bool))
+        top = top[:img.shape[0], :img.shape[1]]
+        grey = img.mean(-1, keepdims=True)
+        img = np.where(top[..., None], 0.35 * grey + 0.65 * np.array([255, 0, 0]), 0.6 * grey + 0.4 * img)
+    img = img.astype(np.uint8)
+    r = max(stride // 2 + 1, 3)
+    x0, x1 = max(px[0] - r, 0), min(px[0] + r, img.shape[1] - 1)
+    y0, y1 = max(px[1] - r, 0), min(px[1] + r, img.shape[0] - 1)
+    for t in range(max(1, img.shape[0] // 96)):
+        img[y0 + t, x0:x1 + 1] = img[y1 - t, x0:x1 + 1] = (0, 255, 0)
+        img[y0:y1 + 1, x0 + t] = img[y0:y1 + 1, x1 - t] = (0, 255, 0)
+    return img
+
+
+def turned_wrist(rgb, yaw):
+    """Fig. 2 wrist panel turned by the tool's yaw: counter-clockwise on screen for yaw > 0, as
+    the object then looks from above (both cameras: image x along world +x, y along -y)."""
+    from PIL import Image
+    return np.asarray(Image.fromarray(rgb).rotate(math.degrees(yaw), resample=Image.BILINEAR,
+                                                  fillcolor=(255, 255, 255)))    # the sky is white
+
+
+def write_figure(path, rows, stride, title):
+    """The paper's Fig. 2, one row per (kitting.EpisodeRecord, I_goal, kitting.StepViews of its step):
+    place bin before, goal, grasp bin with Eq. 1, wrist cam turned by the chosen yaw, place bin after
+    (the place px, and an arrow along the yaw from the x axis)."""
+    plt = pyplot()
+    heads = ('place bin before', 'goal', 'grasp bin: top 10% Eq. 1, argmax', 'wrist cam, turned by the yaw',
+             'place bin after')
+    fig, axes = plt.subplots(len(rows), 5, figsize=(13, 2.3 * len(rows) + 0.4), squeeze=False,
+                             gridspec_kw=dict(width_ratios=[4, 4, 4, 3, 4]))
+    for r, (rec, I_goal, v) in enumerate(rows):
+        step = rec.steps[0]
+        yaw = step.yaw or 0.0
+        wrist = turned_wrist(v.wrist.rgb, yaw) if v.wrist is not None else np.full((8, 8, 3), 235, np.uint8)
+        after = v.after if v.after is not None else v.kit
+        panels = (v.kit.rgb, I_goal.rgb, overlay_scores(v.parts.rgb, v.S_grasp, stride, step.grasp_px), wrist, after.rgb)
+        for c, img in enumerate(panels):
+            ax = axes[r, c]
+            ax.imshow(img)
+            ax.set_xticks([]), ax.set_yticks([])
+            if r == 0:
+                ax.set_title(heads[c], fontsize=8)
+        if v.wrist is None:
+            axes[r, 3].text(3.5, 3.5, 'nothing grasped', ha='center', va='center', fontsize=8)
+        else:
+            axes[r, 3].set_xlabel(f'yaw {math.degrees(yaw):+.0f} deg' + ('' if step.top_grasp else ', side face'),
+                                  fontsize=7)
+        if step.place_px is not None:
+            x, y = step.place_px
+            L = after.rgb.shape[1] / 10                       # arrow length, image px
+            axes[r, 4].annotate('', xy=(x + L * math.cos(yaw), y - L * math.sin(yaw)), xytext=(x, y),
+                                arrowprops=dict(arrowstyle='->', color='yellow', lw=1.5))
+            axes[r, 4].plot(x, y, 'x', color='yellow', ms=7, mew=2)
+        err = '-' if step.place_err_m is None else f'{100 * step.place_err_m:.1f} cm'
+        yerr = '' if step.yaw_err_deg is None else f', {step.yaw_err_deg:.0f} deg'
+        axes[r, 0].set_ylabel(f"ep {rec.episode}, {rec.n_pre} in kit\npick {'ok' if step.pick_ok else 'x'}, "
+                              f"pose {'ok' if step.pose_ok else 'x'}\n({err}{yerr}"
+                              f"{'' if step.face_ok or step.place_err_m is None else ', face'})", fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def write_failures(path, summaries):
+    """kitting_failures.png: per condition, the single steps by their first failed test (failure_mode),
+    as one stacked horizontal bar of shares."""
+    plt = pyplot()
+    names = list(summaries)
+    fig, ax = plt.subplots(figsize=(8, 0.45 * len(names) + 1.6))
+    left = np.zeros(len(names))
+    for f, col in zip(FAILURES, COLOURS):
+        share = np.array([summaries[n]['failures'][f] / max(1, sum(summaries[n]['failures'].values())) for n in names])
+        ax.barh(range(len(names)), 100 * share, left=100 * left, color=col, label=f)
+        left += share
+    ax.set_yticks(range(len(names)), names, fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlim(0, 100)
+    ax.set_xlabel('% of single-step episodes (every goal face is reachable by a top grasp)')
+    ax.legend(fontsize=7, ncol=3, loc='lower center', bbox_to_anchor=(0.5, 1.0), frameon=False)
+    fig.tight_layout()
+    save_figure(fig, path)

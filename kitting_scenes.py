@@ -1,0 +1,252 @@
+"""Kitting scenes and their scoring (Sec. III, Sec. IV-B): seeds, the parts drop, the goal, the success tests.
+
+A goal scene (one episode under one protocol) is built from the parts bin:
+  1. K goal boxes and M distractors (distinct textures where the split's pool allows) are
+     dropped into the parts bin together, as in a training drop;
+  2. in the 'single' protocol, n_pre = episode mod K of the goal boxes are already kitted:
+     they leave the parts bin (which settles again);
+  3. each goal box is laid in the goal with the face up that it shows in the parts bin (that
+     face made exactly level), at a random yaw and a random position in the place bin where
+     no two footprints come within GOAL_MARGIN: a top grasp (the tool keeps the grasped face
+     up, sim.Cell.grasp) can reach every goal pose;
+  4. I_goal is rendered with the K goal boxes at their goal poses; the kit keeps the
+     n_pre pre-kitted ones.
+Every method starts from the same state (restore: a fresh world, the objects at their
+settled poses) and the same images I_goal, I_kit, I_parts. The layout (sizes, drops, poses,
+lights) depends only on --seed and the episode, so every texture split gets the same one; the
+textures come from the split's pool by a second seed.
+"""
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+import sim
+from presets import SPLIT_CODES
+from util import InputError
+
+KIT_SEED_TAG = 5_0000_0005       # first word of every kitting seed: disjoint from collect.py's int seeds
+KIT_SPLITS = ('train', 'val_seen', 'val_unseen')   # texture pools a scene can draw from (val_train's is train's)
+PROTOCOL_CODES = {'single': 1, 'multi': 2}
+# Child words of an episode's seed: the images' lights, the policies' own draws, the textures.
+LIGHT_WORD, POLICY_WORD, TEXTURE_WORD = 1, 2, 3
+IMAGE_CODES = {'goal': 1, 'kit': 2, 'parts': 3, 'wrist': 4, 'after': 5}   # one light per image and step
+# Note: the paper gives no place tolerance (its kitting results are qualitative).
+# 3 cm between the object's final centre and its goal centre, in the floor plane:
+# under half the mean box edge (7.5 cm; edges are 4-11 cm), so a success covers
+# most of the goal footprint, yet ~2 embedding cells (1.375 cm/cell: the camera's 44 cm over
+# 32 cells at 256 px, stride 8) so that a place one cell off on the right object still
+# counts. A uniformly random place on the 40 x 30 cm floor meets it ~2.4% of the time
+# (pi 3^2 / (40 x 30) cm^2).
+PLACE_TOL = 0.03                 # metres
+# Note: pose success (ours; the paper scores no pose) also needs the same face up (sim.same_face)
+# and the yaw within 15 deg of the goal's, modulo the footprint's symmetry (sim.yaw_period): 1.5
+# angle bins of the pose step (36 bins of 10 deg), so a choice one bin off still counts, and at
+# 15 deg the corners of the largest footprint (11 x 11 cm) move at most 2 cm, under PLACE_TOL.
+YAW_TOL = math.radians(15)
+# Note: at most 5 goal boxes and 5 distractors. Five random footprints fit the 40 x 30 cm place bin
+# in ~90 % of draws (six in ~40 %), and a drop of ten boxes keeps all of them in the parts bin ~90 %
+# of the time (twelve: ~78 %); SCENE_TRIES redraws cover the rest.
+K_MAX, M_MAX = 5, 5
+GOAL_MARGIN = 0.008              # metres: goal footprints keep this far from the walls and from each other
+GOAL_TRIES = 500                 # position and yaw draws per goal layout
+SCENE_TRIES = 20                 # drops (with new boxes) until every goal box stays in the parts bin and fits the goal
+
+
+@dataclass(frozen=True)
+class KitSettings:
+    """What a scene and its scoring depend on: K goal boxes, M distractors, the scene seed, and the
+    place tolerance (metres)."""
+    K: int = 3
+    M: int = 3
+    seed: int = 0
+    tol: float = PLACE_TOL
+
+
+@dataclass
+class GoalObject:
+    """One box of the goal: its spec and its pose in the place bin."""
+    spec: sim.ObjectSpec
+    pos: tuple        # metres, world
+    orn: tuple        # quaternion (x, y, z, w)
+
+
+@dataclass
+class Scene:
+    """One goal scene under one protocol, as every method starts it.
+
+    start: the cell's objects in object-id order, (spec, pos, orn) each, at rest; goal_of: {object
+    id: goal index} of every goal box in the cell (pre-kitted ones included); textures: the pool
+    indices the world loads; I_goal, I_kit, I_parts: the images of the start (sim.View)."""
+    episode: int
+    protocol: str
+    seed: list
+    texture_seed: list
+    n_pre: int
+    pre_kitted: list
+    tries: int
+    goal: list
+    start: list
+    goal_of: dict
+    textures: list
+    I_goal: sim.View
+    I_kit: sim.View
+    I_parts: sim.View
+
+
+def kit_seed(seed, episode, protocol):
+    """The seed words of one episode's layout (box sizes, drops, poses, lights): SeedSequence
+    entropy, so replayable and disjoint from collect.py's integer episode seeds and across
+    seeds, episodes and protocols. Split-free: every texture split gets the same layout."""
+    return [KIT_SEED_TAG, int(seed), int(episode), PROTOCOL_CODES[protocol]]
+
+
+def texture_seed(split, seed, episode, protocol):
+    """The seed words of the textures an episode draws from `split`'s pool."""
+    return kit_seed(seed, episode, protocol) + [TEXTURE_WORD, SPLIT_CODES[split]]
+
+
+def light_rng(seed, step, image):
+    """The generator of the light of one image ('goal', 'kit', 'parts', 'wrist', 'after') at `step`:
+    whichever images a method renders, every method sees the same light in each."""
+    return np.random.default_rng(list(seed) + [LIGHT_WORD, int(step), IMAGE_CODES[image]])
+
+
+def scene_textures(tex_rng, tex_ids, K, M):
+    """K goal textures and M distractor textures from the pool `tex_ids` (sim.drop_textures): no two
+    boxes share one where the pool allows, and a distractor never wears a goal's, so "the same
+    object" is well defined."""
+    goal = sim.drop_textures(tex_rng, len(tex_ids), K)
+    rest = sim.drop_textures(tex_rng, len(tex_ids), M, exclude=goal) if M else []
+    return [tex_ids[i] for i in goal], [tex_ids[i] for i in rest]
+
+
+def footprints_meet(a, b, margin):
+    """Do two floor rectangles a, b = (centre (x, y), (long, short) half edges, yaw of the long
+    edge) come within `margin` (metres) of each other? The separating-axis test."""
+    d = np.subtract(b[0], a[0])
+    for phi in (a[2], a[2] + math.pi / 2, b[2], b[2] + math.pi / 2):
+        reach = lambda r: r[1][0] * abs(math.cos(r[2] - phi)) + r[1][1] * abs(math.sin(r[2] - phi))
+        if abs(d[0] * math.cos(phi) + d[1] * math.sin(phi)) > reach(a) + reach(b) + margin:
+            return False
+    return True
+
+
+def goal_layout(rng, specs, orns):
+    """Goal poses [(pos, orn)] of boxes `specs` whose up faces are those of the level orientations
+    `orns`: each turned by a random yaw, at a random position in the place bin, no two footprints and
+    no wall within GOAL_MARGIN; None when GOAL_TRIES draws find none."""
+    cx, cy = sim.BIN_CENTRES['place']
+    bx, by = sim.BIN_INNER[0] / 2 - GOAL_MARGIN, sim.BIN_INNER[1] / 2 - GOAL_MARGIN
+    for _ in range(GOAL_TRIES):
+        poses, rects = [], []
+        for spec, orn in zip(specs, orns):
+            q = sim.turn(orn, float(rng.uniform(0, 2 * math.pi)))
+            up, yaw = sim.box_up_yaw(q, spec.dims)
+            long, short, _ = sim.footprint_edges(spec.dims, up)
+            ex = (long * abs(math.cos(yaw)) + short * abs(math.sin(yaw))) / 2      # half extents along x, y
+            ey = (long * abs(math.sin(yaw)) + short * abs(math.cos(yaw))) / 2
+            x, y = cx + rng.uniform(-1, 1) * (bx - ex), cy + rng.uniform(-1, 1) * (by - ey)   # boxes <= 11 cm fit
+            poses.append(((x, y, spec.dims[up] / 2), q))
+            rects.append(((x, y), (long / 2, short / 2), yaw))
+        if not any(footprints_meet(rects[i], rects[j], GOAL_MARGIN) for i in range(len(rects)) for j in range(i)):
+            return poses
+    return None
+
+
+def restore(cell, scene):
+    """Put the cell in the scene's start state: a fresh world (PyBullet's results depend on the bodies
+    it created and removed before) holding the start's objects at rest; object ids 0, 1, ... in order."""
+    cell.rebuild(scene.textures)
+    for spec, pos, orn in scene.start:
+        cell.add_object(spec, pos, orn)
+
+
+def build_scene(cell, split, tex_ids, s, episode, protocol):
+    """The goal scene of `episode` under `protocol` ('single' or 'multi') on `split`'s textures
+    `tex_ids` (the module docstring); the cell is left in its start state."""
+    seed = kit_seed(s.seed, episode, protocol)
+    rng = np.random.default_rng(seed)                              # every draw but the textures
+    tex_seed = texture_seed(split, s.seed, episode, protocol)
+    goal_tex, distractor_tex = scene_textures(np.random.default_rng(tex_seed), tex_ids, s.K, s.M)
+    # Note: the paper's kitting starts from an empty place bin (n_pre = 0, every K-th single
+    # episode); n_pre > 0 goal boxes already at their goal poses is our extension (README, Kitting).
+    n_pre = episode % s.K if protocol == 'single' else 0
+    pre = sorted(int(g) for g in rng.permutation(s.K)[:n_pre])
+    for tries in range(1, SCENE_TRIES + 1):
+        specs = [sim.random_object_spec(rng, t) for t in goal_tex + distractor_tex]
+        order = rng.permutation(len(specs))                        # drop order; goal g is box g of specs
+        cell.rebuild(goal_tex + distractor_tex)
+        cell.drop_objects([specs[i] for i in order], rng, 'grasp')
+        oid_of = {int(i): k for k, i in enumerate(order)}          # box -> object id
+        in_parts = lambda gs: all(oid_of[g] in cell.objects and cell.in_bin(oid_of[g], 'grasp') for g in gs)
+        todo = [g for g in range(s.K) if g not in pre]
+        if not in_parts(range(s.K)):
+            continue
+        orns = {g: cell.pose(oid_of[g])[1] for g in pre}
+        for g in pre:                                               # kitted before: out of the parts bin
+            cell.remove_object(oid_of[g])
+        if pre:
+            cell.settle()
+            cell.remove_escaped()
+            if not in_parts(todo):
+                continue
+        orns.update({g: cell.pose(oid_of[g])[1] for g in todo})
+        layout = goal_layout(rng, specs[:s.K], [sim.level(orns[g]) for g in range(s.K)])
+        if layout is not None:
+            break
+    else:
+        raise InputError(f'no goal scene for episode {episode} ({protocol}): in {SCENE_TRIES} drops of K + M = '
+                         f'{s.K + s.M} boxes a goal box left the parts bin or the K = {s.K} goal footprints did not '
+                         f'fit the place bin. Use a smaller --K or --M.')
+    goal = [GoalObject(specs[g], tuple(map(float, pos)), tuple(map(float, orn))) for g, (pos, orn) in enumerate(layout)]
+    # I_goal: the K goal boxes at their goal poses, laid exactly level (no physics runs); the place
+    # camera does not see the parts bin.
+    copies = [cell.add_object(o.spec, o.pos, o.orn) for o in goal]
+    I_goal = cell.render_bin('place', light_rng(seed, 0, 'goal'))
+    for g, oid in enumerate(copies):
+        if g not in pre:
+            cell.remove_object(oid)
+    kept = sorted(cell.objects)                                     # the parts bin, then the pre-kitted copies
+    start = [(cell.specs[o], tuple(map(float, cell.pose(o)[0])), tuple(map(float, cell.pose(o)[1]))) for o in kept]
+    goal_ids = {**{oid_of[g]: g for g in todo}, **{copies[g]: g for g in pre}}
+    scene = Scene(episode, protocol, seed, tex_seed, n_pre, pre, tries, goal, start,
+                  {k: goal_ids[o] for k, o in enumerate(kept) if o in goal_ids}, goal_tex + distractor_tex,
+                  I_goal, None, None)
+    restore(cell, scene)
+    scene.I_kit = cell.render_bin('place', light_rng(seed, 0, 'kit'))
+    scene.I_parts = cell.render_bin('grasp', light_rng(seed, 0, 'parts'))
+    return scene
+
+
+# ----------------------------------------------------------------------------- success tests
+
+def pose_check(pos, orn, goal_pos, goal_orn, dims, tol=PLACE_TOL, yaw_tol=YAW_TOL):
+    """Place success of one box at (pos, orn) against its goal pose (README, Kitting).
+
+    err_m: centre to goal centre in the floor plane; pos_ok: err_m <= tol (the position-only score,
+    comparable with Eq. 2); face_ok: the same face up as the goal's (sim.same_face); yaw_err:
+    |yaw - yaw_goal| of the footprints' long edges modulo the goal footprint's symmetry
+    (sim.yaw_period), None on a wrong face; pose_ok: pos_ok and face_ok and yaw_err <= yaw_tol."""
+    err = float(math.hypot(pos[0] - goal_pos[0], pos[1] - goal_pos[1]))
+    up, yaw = sim.box_up_yaw(orn, dims)
+    up_g, yaw_g = sim.box_up_yaw(goal_orn, dims)
+    face_ok = sim.same_face(dims, up, up_g)
+    yaw_err = None
+    if face_ok:
+        P = sim.yaw_period(dims, up_g)
+        yaw_err = abs((yaw - yaw_g + P / 2) % P - P / 2)
+    pos_ok = err <= tol
+    return dict(err_m=err, pos_ok=pos_ok, face_ok=face_ok, yaw_err=yaw_err,
+                pose_ok=bool(pos_ok and face_ok and yaw_err <= yaw_tol))
+
+
+FAILED = dict(err_m=None, pos_ok=False, face_ok=False, yaw_err=None, pose_ok=False)   # a box that left the place bin
+
+
+def object_pose_check(cell, oid, goal_obj, tol):
+    """pose_check of a cell object against its goal; FAILED when it is gone or not in the place bin."""
+    if oid not in cell.objects or not cell.in_bin(oid, 'place'):
+        return FAILED
+    pos, orn = cell.pose(oid)
+    return pose_check(pos, orn, goal_obj.pos, goal_obj.orn, goal_obj.spec.dims, tol)
