@@ -25,11 +25,14 @@ import sim
 from kitting_scenes import POLICY_WORD, light_rng, object_pose_check, restore
 
 N_THETA = 36                     # yaw bins of the pose step (ravens' Transporter uses 36)
-# Note: the pose step's template carries the mean wrist embedding over the held object's cells
-# at each of them (a footprint of the object's embedding), not each cell's own: the encoders
-# were trained on the suction cell of I_wrist only. Chosen by `yawcheck` on scenes that are not
-# reported (README, Kitting).
+# Note: the pose step's template carries the mean wrist embedding over the held object's cells at
+# every point of its footprint (the object's shape with its mean embedding), not each cell's own:
+# the encoders were trained on the suction cell of I_wrist only. The footprint is read from the
+# wrist depth at FOOTPRINT_SUB x FOOTPRINT_SUB points per wrist cell (every 2 px at stride 8), not one
+# per cell: at the quick preset's 8 x 8 wrist cells a box is ~3 cells wide. Both chosen by
+# `yawcheck` on scenes that are not reported: --seed 1, the train split (README, Kitting).
 TEMPLATE = 'mean'
+FOOTPRINT_SUB = 4
 # Note: a wrist cell belongs to the held object's template when at least half its pixels see the
 # object. The object's pixels come from the wrist depth buffer: the wrist camera's far plane
 # (sim.WRIST_FAR = WRIST_DIST + 15 cm) lies short of the floor and the bins, so anything nearer
@@ -98,8 +101,8 @@ def wrist_object_cells(I_wrist, far, stride, cover=WRIST_COVER):
 @dataclass
 class PoseStep:
     """Settings of the pose step: the place bin camera and the wrist camera (sim.Camera), the yaw
-    bins, and the template: 'mean' (the mean wrist embedding over the object's cells at each of
-    them) or 'cells' (each cell's own)."""
+    bins, and the template: 'mean' (the mean wrist embedding over the object's cells, at every point
+    of its footprint) or 'cells' (each object cell's own)."""
     bin_cam: sim.Camera
     wrist_cam: sim.Camera
     n_theta: int = N_THETA
@@ -157,11 +160,18 @@ class EmbeddingPolicy:
         u_w = tuple(int(v) for v in M.px_to_cell(np.asarray(wrist_px), self.s))
         mask = wrist_object_cells(I_wrist, self.pose.wrist_cam.far, self.s)
         mask[u_w[1], u_w[0]] = True
-        if self.pose.template == 'mean':   # phi_w-bar over the object's cells, at each of them
-            phi_wm = phi_wm[:, mask].mean(1)[:, None, None].expand_as(phi_wm)
         rho = wrist_to_bin_scale(self.pose, float(I_wrist.depth[wrist_px[1], wrist_px[0]]),
                                  float(goal.view.depth[px2[1], px2[0]]))   # bin px per wrist px = cells per cell
-        S, theta = M.place_pose_map(phi_wm, mask, u_w, goal.phi_map, grasp.phi_kit, rho, self.pose.n_theta)
+        if self.pose.template == 'cells':
+            S, theta = M.place_pose_map(phi_wm, mask, u_w, goal.phi_map, grasp.phi_kit, rho, self.pose.n_theta)
+        else:   # 'mean': phi_w-bar . (phi_goal - phi_kit) over the footprint, sampled every f wrist px
+            f = max(1, self.s // FOOTPRINT_SUB)
+            foot = wrist_object_cells(I_wrist, self.pose.wrist_cam.far, f)            # (h/f, w/f)
+            u_f = tuple(int(v) for v in np.asarray(wrist_px) // f)
+            foot[u_f[1], u_f[0]] = True
+            A = torch.einsum('d,dhw->hw', phi_wm[:, mask].mean(1), goal.phi_map - grasp.phi_kit)[None]   # (1, h, w)
+            S, theta = M.place_pose_map(torch.ones(1, *foot.shape), foot, u_f, A, torch.zeros_like(A),
+                                        rho * f / self.s, self.pose.n_theta)
         k, x, y = M.argmax_pose(S)                                        # (theta bin, x, y) cells
         return Place(tuple(int(v) for v in M.cell_to_px(torch.tensor([x, y]), self.s)), float(theta[k]), S)
 

@@ -103,8 +103,8 @@ def build_parser():
     ap.add_argument('--n-theta', type=int_in(1, 360), default=KT.N_THETA,
                     help=f'yaw bins of the pose step over 360 deg, 1..360 (default: {KT.N_THETA})')
     ap.add_argument('--template', choices=('mean', 'cells'), default=KT.TEMPLATE,
-                    help='pose step template: the mean wrist embedding over the object\'s cells at each of '
-                         f'them, or each cell\'s own (default: {KT.TEMPLATE})')
+                    help='pose step template: the mean wrist embedding over the object\'s cells at every point '
+                         f'of its footprint, or each object cell\'s own embedding (default: {KT.TEMPLATE})')
     ap.add_argument('--colour-patch', choices=('auto',) + COLOUR_PATCHES, default='auto',
                     help='the colour match\'s patch pair, wrist px x bin px (offline_eval.COLOUR_PATCHES); auto: '
                          'the first run\'s Val Train choice from RUN/offline_eval.json, else '

@@ -233,7 +233,7 @@ def stage_kitting(args, root):
     if os.path.exists(done) and os.path.getmtime(done) >= os.path.getmtime(os.path.join(run, 'ckpt.pt')):
         print(f'   {done} is up to date; skipped', flush=True)
         return
-    argv = [PY, 'kitting_demo.py', '--run', run, '--out', out, '--quiet']
+    argv = [PY, 'kitting_demo.py', '--run', run, '--out', out, '--quiet', '--workers', str(args.jobs)]
     argv += ['--episodes', str(args.episodes or presets.PRESETS[args.preset]['kitting']['episodes'])]
     run_jobs([('kitting', argv, os.path.join(root, 'logs', 'kitting.log'))], 1, 'kitting', args.gpus,
              gpu_record(root))

@@ -324,10 +324,12 @@ def test_camera_scale_matches_projection(cell):
         assert abs(np.linalg.norm(xy[1] - xy[0]) - 0.01 * cam.px_per_m(depth)) < 1e-4
 
 
-def test_tool_yaw_turns_the_box_as_the_pose_step_reads_it():
+@pytest.mark.parametrize('template', ['cells', 'mean'])
+def test_tool_yaw_turns_the_box_as_the_pose_step_reads_it(template):
     """Physical sign check: a long box placed with the tool's yaw +40 deg is the goal; the
     colour-match pose step, from the box's wrist image before the turn, recovers +40 deg
-    (modulo the box's 180 deg symmetry; -40 deg would be 140), where the grasp point lies."""
+    (modulo the box's 180 deg symmetry; -40 deg would be 140), where the grasp point lies: from each
+    cell's own colour, and from the footprint alone (the mean colour at every point of it)."""
     pool = textures.texture_pool('val_seen', 50)
     cell = sim.Cell([textures.load_texture(r, 32) for r in pool[:1]], 128, 64)
     try:
@@ -343,8 +345,7 @@ def test_tool_yaw_turns_the_box_as_the_pose_step_reads_it():
         turned = np.degrees(sim.box_up_yaw(cell.pose(oid)[1], dims)[1] - sim.box_up_yaw(held.orn, dims)[1])
         assert abs(wrap(turned - 40, 360)) < 2                                  # counter-clockwise from above
         I_goal = cell.render_bin('place', light())
-        # Each cell's own colour (template 'cells'): the texture pins the turn more sharply than the mean.
-        policy = KB.colour_policy(4, '4x4', KT.PoseStep(cell.cams['place'], cell.wrist_cam, template='cells'))
+        policy = KB.colour_policy(4, '4x4', KT.PoseStep(cell.cams['place'], cell.wrist_cam, template=template))
         grasp = KT.Grasp((0, 0), None, policy.embed_bin(I_kit.rgb[None])[0])
         choice = policy.place(policy.read_goal(I_goal), grasp, I_wrist, cell.wrist_px, None, None)
         assert abs(wrap(np.degrees(choice.yaw) - 40, 180)) <= 10
