@@ -199,7 +199,12 @@ def encoder_embedders(net):
 
 def place_point(cell, I_goal, px):
     """The world point (3,) a place px goes to: back-projected through I_goal's depth at px, so a px
-    on a goal box sees that box's top face (Eq. 2 compares the goal's embedding there)."""
+    on a goal box sees that box's top face (Eq. 2 compares the goal's embedding there).
+
+    Note: the paper does not say how the place pixel becomes a place. Through the kit's depth (the
+    floor, where the kit is empty) a px on a goal box's top would land r h / (H - h) further out, r
+    the distance from the optical axis, h the box height, H the camera height (~0.4 cm typically,
+    up to 1.7 cm near the bin's corners)."""
     return cell.pixel_to_world('place', I_goal, px)
 
 

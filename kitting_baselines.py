@@ -119,6 +119,10 @@ def colour_policy(stride, patch, pose=None):
 
 # ----------------------------------------------------------------------------- oracle
 
+TOP_FACE_TOL = 0.002            # metres: a px is on the top face within this of its plane ...
+TOP_FACE_INSET = 0.004          # ... and this far inside its edges (an edge px may resolve to a side face)
+
+
 def top_face_px(cell, I_parts, oid):
     """The I_parts px (x, y) on box oid's top face (its up face, sim.box_up) nearest that face's
     centre, from the depth back-projection; None when no px of that face is visible."""
@@ -129,11 +133,14 @@ def top_face_px(cell, I_parts, oid):
     pos, orn = cell.pose(oid)
     R = sim.rotation_matrix(orn)
     up, sign = sim.box_up(orn)
-    half = cell.specs[oid].dims[up] / 2
-    on = np.abs(sign * ((pts - pos) @ R[:, up]) - half) < 0.002          # within 2 mm of the top plane
+    half = np.array(cell.specs[oid].dims) / 2
+    local = (pts - pos) @ R                                                # (n, 3) box frame
+    others = [a for a in range(3) if a != up]
+    on = (np.abs(sign * local[:, up] - half[up]) < TOP_FACE_TOL) \
+        & (np.abs(local[:, others]) <= half[others] - TOP_FACE_INSET).all(1)
     if not on.any():
         return None
-    (cx, cy), _ = cell.cams['grasp'].project(pos + sign * half * R[:, up])
+    (cx, cy), _ = cell.cams['grasp'].project(pos + sign * half[up] * R[:, up])
     k = np.flatnonzero(on)[np.argmin((xs[on] - cx) ** 2 + (ys[on] - cy) ** 2)]
     return int(xs[k]), int(ys[k])
 

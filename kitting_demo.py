@@ -248,7 +248,8 @@ def _init_worker(job, quiet_stdout=True):
 
 def _run_task(task):
     """One scene, (split, episode, figure), under both protocols, for every condition on that split.
-    -> {'scene_cpu_seconds': s, condition: (single record, multi record, Fig. 2 views or None, CPU-s)}."""
+    -> {'scene_cpu_seconds': s, condition: ([single, multi] kitting.EpisodeRecord, Fig. 2 row or None,
+    CPU-s)}."""
     split, episode, figure = task
     job, cell = _worker['job'], _worker['cell']
     out, scene_cpu = {}, 0.0
@@ -270,11 +271,11 @@ def _run_task(task):
 
 
 def run_scenes(job, episodes, first_episode, fig_rows, workers, bar):
-    """Every condition of the job on `episodes` scenes from `first_episode`; the scenes of one split in
-    one task each, in `workers` processes (the same results for any number: each scene is rebuilt
-    from its seeds in a fresh world). -> ({condition: result}, {condition: Fig. 2 rows}, scene CPU-s)."""
-    splits = [sp for sp in job.splits if any(c[3] == sp for c in job.conditions)]
-    tasks = [(sp, e, e - first_episode < fig_rows) for sp in splits for e in range(first_episode, first_episode + episodes)]
+    """Every condition of the job on `episodes` scenes from `first_episode`, one task per (split, episode),
+    in `workers` processes (the same results for any number: each scene is rebuilt from its seeds in a
+    fresh world). -> ({condition: records and CPU-s}, {condition: Fig. 2 rows}, scene CPU-s)."""
+    tasks = [(sp, e, e - first_episode < fig_rows) for sp in job.splits
+             for e in range(first_episode, first_episode + episodes)]
     got = {name: dict(single=[], multi=[], cpu_seconds=0.0) for name, *_ in job.conditions}
     rows, scene_cpu = {name: [] for name, *_ in job.conditions}, 0.0
 
@@ -295,12 +296,13 @@ def run_scenes(job, episodes, first_episode, fig_rows, workers, bar):
             collect(map(_run_task, tasks))
         finally:
             _worker.pop('cell').close()
+            _worker.clear()
     else:
         try:
             with ProcessPoolExecutor(min(workers, len(tasks)), mp.get_context('spawn'), _init_worker, (job,)) as ex:
                 collect(ex.map(_run_task, tasks))
         except BrokenProcessPool as e:
-            fail(f'kitting_demo.py: a worker process died ({e}); nothing was written. Rerun, or use --workers 1.')
+            fail(f'kitting_demo.py: a worker process died ({e}); kitting.json was not written. Rerun, or use --workers 1.')
     return got, rows, scene_cpu
 
 

@@ -156,7 +156,10 @@ def goal_layout(rng, specs, orns):
 
 def restore(cell, scene):
     """Put the cell in the scene's start state: a fresh world (PyBullet's results depend on the bodies
-    it created and removed before) holding the start's objects at rest; object ids 0, 1, ... in order."""
+    it created and removed before) holding the start's objects; object ids 0, 1, ... in order.
+
+    Note: the objects come back at their settled poses with zero velocity (the drop left them below
+    sim.REST_LIN / REST_ANG), so every method, and a replay of the episode alone, starts from one state."""
     cell.rebuild(scene.textures)
     for spec, pos, orn in scene.start:
         cell.add_object(spec, pos, orn)
@@ -164,7 +167,12 @@ def restore(cell, scene):
 
 def build_scene(cell, split, tex_ids, s, episode, protocol):
     """The goal scene of `episode` under `protocol` ('single' or 'multi') on `split`'s textures
-    `tex_ids` (the module docstring); the cell is left in its start state."""
+    `tex_ids` (the module docstring); the cell is left in its start state.
+
+    Note: the paper gives no scene layout. Goals built from the parts drop can all be reached by the
+    tool, which keeps the grasped face up: with goal boxes on a fixed face (their largest), a top grasp
+    reached the goal's face only when the box happened to rest on it (~50 %), which bounded every
+    method, the oracle included."""
     seed = kit_seed(s.seed, episode, protocol)
     rng = np.random.default_rng(seed)                              # every draw but the textures
     tex_seed = texture_seed(split, s.seed, episode, protocol)
