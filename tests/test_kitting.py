@@ -244,6 +244,14 @@ def test_goal_boxes_show_the_face_they_show_in_the_parts_bin(cell):
         assert len(scene.start) == len(cell.objects)            # the cell is in the start state
 
 
+def test_scene_retries_are_bounded_and_say_what_to_change(cell, monkeypatch):
+    monkeypatch.setattr(KS, 'GOAL_TRIES', 0)                  # no goal layout ever fits
+    monkeypatch.setattr(KS, 'SCENE_TRIES', 2)
+    with pytest.raises(KS.InputError, match=r'no goal scene for episode 0 \(multi\): in 2 drops of K \+ M = 6 boxes'
+                                            r'.*Use a smaller --K or --M'):
+        KS.build_scene(cell, 'val_seen', TEX, KS.KitSettings(K=3, M=3), 0, 'multi')
+
+
 def test_seen_and_unseen_scenes_share_the_layout_not_the_textures(cell):
     s = KS.KitSettings(K=2, M=2)
     seen = KS.build_scene(cell, 'val_seen', list(range(25)), s, 3, 'single')
