@@ -22,6 +22,8 @@ import subprocess
 import sys
 import time
 
+import numpy as np
+
 import collect
 import presets
 import table1
@@ -288,19 +290,20 @@ def stage_kitting(args, root):
 
 # ----------------------------------------------------------------------------- the plan and its time
 
-# Fixed costs of a job, in seconds on the 2-core Intel Xeon (AMX) of the README's timings, that do not
-# scale with steps or samples: a train.py run's start-up, data loading and checkpoints; an offline_eval.py
-# run's start-up, loading and figures (its forward passes are counted from the measured step).
-RUN_OVERHEAD_S, EVAL_OVERHEAD_S = 12.0, 10.0
-# A kitting episode (both protocols) costs about this many collected samples of rendering and physics,
-# plus this many forward passes of one sample (the three bin images and the wrist image of each step).
-KIT_EPISODE_SAMPLES, KIT_EPISODE_FORWARDS = 6.0, 12.0
+# The cost model of the plan, in units measured on this host (one training step, one collected sample,
+# one sample read back from a shard) and these fixed costs, in seconds of the 2-core Intel Xeon (AMX):
+# a job's start (Python, torch, the optimiser's first use, matplotlib); the figures of a run that draws
+# them. A kitting scene costs about KIT_SCENE_SAMPLES collected samples of rendering and physics, and each
+# condition's episode (both protocols) KIT_EPISODE_SAMPLES of them plus KIT_EPISODE_FORWARDS forward passes.
+JOB_START_S, FIGURES_S = 4.0, 8.0
+KIT_SCENE_SAMPLES, KIT_EPISODE_SAMPLES, KIT_EPISODE_FORWARDS = 7.0, 3.0, 18.0
 
 
 def measure_step_s(preset, batch_size, threads, width_div=1):
     """Seconds of one training step of the preset's model and batch on this host, as a job runs it (bf16 where
     fast, `threads` torch threads, the GPU if there is one): the median of 3 timed steps after a warm-up,
-    on random images. Over 8 samples it times 8 and scales linearly (samples/s barely changes with B)."""
+    on random images. A batch over 24 on a CPU (the paper preset's, meant for a GPU) is timed at 2 samples and
+    scaled linearly."""
     import torch
     import model as M
     import train
@@ -309,7 +312,8 @@ def measure_step_s(preset, batch_size, threads, width_div=1):
     mcfg = M.model_config(cfg.model)
     net = train.make_model(cfg, mcfg.image_size, mcfg.wrist_size)
     dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
-    B = min(batch_size or cfg.batch_size, 8)
+    B = batch_size or cfg.batch_size
+    B = B if dev.type == 'cuda' or B <= 24 else 2
     (W, H), (w, h) = mcfg.image_size, mcfg.wrist_size
     g = torch.Generator().manual_seed(0)
     batch = {'grasp_rgb': torch.randint(0, 256, (B, H, W, 3), dtype=torch.uint8, generator=g),
@@ -333,17 +337,27 @@ def measure_step_s(preset, batch_size, threads, width_div=1):
 
 
 def measure_sample_s(preset):
-    """Seconds of one collected sample at the preset's image sizes on this host, in one process: one
-    episode of a 6-texture pool (its world built first, as each shard's is)."""
+    """Seconds of one collected sample at the preset's image sizes on this host, in one process (one
+    episode of a 6-texture pool, its world built first, as each shard's is), and of reading one back
+    from a shard (its decompression, as train.py and offline_eval.py load them)."""
+    import tempfile
+    import dataset
     import sim
     sizes = presets.PRESETS[preset]['collect']
     images = [textures.load_texture(r, sizes['texture_size']) for r in textures.texture_pool('train', 10)[:6]]
     cell = sim.Cell(images, sizes['image_size'], sizes['wrist_size'])
     stats = dict.fromkeys(('escaped_objects', 'rejected_wrist', 'rejected_hidden'), 0)
     t = time.perf_counter()
-    n = len(collect.collect_episode(cell, collect.episode_seed('train', 999_999, 0, 0), 6, 6, stats))
+    samples = collect.collect_episode(cell, collect.episode_seed('train', 999_999, 0, 0), 6, 6, stats)
+    sample_s = (time.perf_counter() - t) / max(len(samples), 1)
     cell.close()
-    return (time.perf_counter() - t) / max(n, 1)
+    with tempfile.TemporaryDirectory() as d:
+        path = os.path.join(d, 'shard.npz')
+        dataset.write_npz(path, {k: np.stack([s[k] for s in samples]) for k in dataset.SAMPLE_KEYS})
+        t = time.perf_counter()
+        dataset.read_npz(path)
+        load_s = (time.perf_counter() - t) / max(len(samples), 1)
+    return sample_s, load_s
 
 
 def plan(args, root, runs):
@@ -357,22 +371,27 @@ def plan(args, root, runs):
     steps = train_steps(args)
     left = [r for r in runs if (ckpt_step(os.path.join(root, 'runs', table1.run_name(*r))) or 0) < steps]
     step_s = measure_step_s(args.preset, args.batch_size, job_threads(args), args.width_div)
-    sample_s = measure_sample_s(args.preset)
+    sample_s, load_s = measure_sample_s(args.preset)
     B = args.batch_size or presets.PRESETS[args.preset]['train']['batch_size']
     fwd_s = step_s / (3 * B)                                    # one sample's forward: ~1/3 of its training step
     episodes = args.episodes or presets.PRESETS[args.preset]['kitting']['episodes']
     n_cond = 12                                                 # kitting_demo.py's default conditions
     parallel = min(args.workers, os.cpu_count() or 1)
+    train_s = len(left) * (steps * step_s + JOB_START_S + n_train * load_s) / args.jobs
+    n_proc = min(6, len(runs))                                  # stage_eval's groups: ~6 processes
+    eval_s = (n_proc * (JOB_START_S + (2 * n_train + 4 * n_val) * load_s) + len(runs) * 4 * n_val * fwd_s
+              + 2 * FIGURES_S) / args.jobs
+    kit_s = episodes * (KIT_SCENE_SAMPLES * sample_s
+                        + n_cond * (KIT_EPISODE_SAMPLES * sample_s + KIT_EPISODE_FORWARDS * fwd_s)) / args.jobs
     out = {'collect': (f'{len(todo)} datasets, {sum(todo.values())} grasps at {sizes["image_size"]} px, '
                        f'{sample_s * 1000:.0f} ms a sample', sum(todo.values()) * sample_s / parallel),
            'train': (f'{len(left)} of {len(runs)} runs x {steps} steps of batch {B}, {step_s:.2f} s a step',
-                     len(left) * (steps * step_s + RUN_OVERHEAD_S) / args.jobs),
-           'eval': (f'{len(runs)} evaluations, kitting {episodes} scenes x {n_cond} conditions',
-                    (len(runs) * (EVAL_OVERHEAD_S + 4 * n_val * fwd_s)
-                     + n_cond * episodes * (KIT_EPISODE_SAMPLES * sample_s + KIT_EPISODE_FORWARDS * fwd_s)) / args.jobs)}
+                     train_s),
+           'eval': (f'{len(runs)} runs in ~{n_proc} processes', eval_s),
+           'kitting': (f'{episodes} scenes x {n_cond} conditions', kit_s)}
     if args.table == 'both':
-        out['as written'] = (f'{len(runs)} more runs and evaluations', out['train'][1] * len(runs) / max(len(left), 1)
-                             + len(runs) * (EVAL_OVERHEAD_S + 4 * n_val * fwd_s) / args.jobs)
+        out['as written'] = (f'{len(runs)} more runs and their evaluation',
+                             len(runs) * (steps * step_s + JOB_START_S + n_train * load_s) / args.jobs + eval_s)
     return out
 
 
