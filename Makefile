@@ -5,7 +5,7 @@ PRESET  ?= quick
 TABLE   ?= ours
 OUT     ?= .
 
-.PHONY: reproduce smoke test bench clean-venv
+.PHONY: reproduce smoke test test-fast bench clean-venv
 
 .venv/stamp: requirements.txt
 	python3 -m venv .venv
@@ -19,7 +19,11 @@ smoke: .venv/stamp
 	$(PY) reproduce.py --preset smoke --root runs/smoke --table both
 
 test: .venv/stamp
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=10 tests
+
+# the unit tests alone, without the two end-to-end pipelines (tests/test_smoke.py, tests/test_paper_preset.py)
+test-fast: .venv/stamp
+	$(PY) -m pytest -q --durations=10 tests --ignore=tests/test_smoke.py --ignore=tests/test_paper_preset.py
 
 bench: .venv/stamp
 	$(PY) bench.py collect

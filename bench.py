@@ -136,13 +136,13 @@ def bench_train(argv):
     for name in a.models:
         mcfg = M.model_config(name)
         B = a.batch_size or (1 if name == 'paper' else presets.PRESETS['quick']['train']['batch_size'])
-        (W, H), (w, h) = mcfg.image_size, mcfg.wrist_size
+        (W, H), (Ww, Hw) = mcfg.image_size, mcfg.wrist_size
         gen = torch.Generator().manual_seed(0)
         img = lambda hh, ww: torch.randint(0, 256, (B, hh, ww, 3), dtype=torch.uint8, generator=gen)
-        batch = {'grasp_rgb': img(H, W), 'place_rgb': img(H, W), 'wrist_rgb': img(h, w),
+        batch = {'grasp_rgb': img(H, W), 'place_rgb': img(H, W), 'wrist_rgb': img(Hw, Ww),
                  'grasp_px': torch.stack([torch.randint(0, W, (B,)), torch.randint(0, H, (B,))], 1),
                  'place_px': torch.stack([torch.randint(0, W, (B,)), torch.randint(0, H, (B,))], 1),
-                 'wrist_px': torch.tensor([[w // 2, h // 2]] * B)}
+                 'wrist_px': torch.tensor([[Ww // 2, Hw // 2]] * B)}
         gflop = conv_gflop(M.PixelEmbedder(mcfg), batch)
         rates = {}
         for prec in ('fp32', 'bf16'):
@@ -177,7 +177,7 @@ def bench_train(argv):
                 rates[prec, path] = r = B / times['full']
                 outside = max(0.0, 1 - times['encoders'] / times['full'])
                 achieved = 3 * gflop * r        # forward + backward ~ 3 x the forward
-                print(f'{name:6s} {f"{W}x{H} + {w}x{h}":>18s} {prec:>5s} {path:>4s} {B:3d} {r:9.2f} {achieved:8.1f} '
+                print(f'{name:6s} {f"{W}x{H} + {Ww}x{Hw}":>18s} {prec:>5s} {path:>4s} {B:3d} {r:9.2f} {achieved:8.1f} '
                       f'{achieved / ceiling[prec]:10.1%} {outside:11.1%}', flush=True)
         for prec in ('fp32', 'bf16'):
             if ('old' in a.paths) and ('new' in a.paths):
@@ -227,19 +227,19 @@ def bench_kitting(argv):
     mcfg = M.model_config('quick')
     # The pose step at the quick preset's maps: the largest face (11 x 11 cm) as the template,
     # turned by 30 deg in the wrist image, at the scale of a 6 cm high top face.
-    (W, H), (w, h), s = mcfg.image_size, mcfg.wrist_size, mcfg.out_stride
-    cell = sim.Cell([np.zeros((8, 8, 3), np.uint8)], W, w)
+    (W, H), (Ww, Hw), s = mcfg.image_size, mcfg.wrist_size, mcfg.out_stride
+    cell = sim.Cell([np.zeros((8, 8, 3), np.uint8)], W, Ww)
     d_wrist, d_bin = sim.WRIST_DIST, sim.CAM_HEIGHT - 0.06                # metres
     rho = KT.wrist_to_bin_scale(KT.PoseStep(cell.cams['place'], cell.wrist_cam), d_wrist, d_bin)
     cell.close()
     half = 0.055 * cell.wrist_cam.px_per_m(d_wrist)                        # wrist px
-    yy, xx = np.mgrid[0:h, 0:w] + 0.5 - np.array([h, w])[:, None, None] / 2
+    yy, xx = np.mgrid[0:Hw, 0:Ww] + 0.5 - np.array([Hw, Ww])[:, None, None] / 2
     c30, s30 = math.cos(math.radians(30)), math.sin(math.radians(30))
     obj = (np.abs(c30 * xx + s30 * yy) <= half) & (np.abs(-s30 * xx + c30 * yy) <= half)
     mask = F.avg_pool2d(torch.from_numpy(obj).float()[None, None], s)[0, 0] >= KT.WRIST_COVER
-    phi_wm = torch.randn(mcfg.D, h // s, w // s, generator=g)
+    phi_wm = torch.randn(mcfg.D, Hw // s, Ww // s, generator=g)
     goal_q, kit_q = (torch.randn(mcfg.D, H // s, W // s, generator=g) for _ in range(2))
-    u_w = (w // 2 // s, h // 2 // s)
+    u_w = (Ww // 2 // s, Hw // 2 // s)
     t = ms(lambda: M.place_pose_map(phi_wm, mask, u_w, goal_q, kit_q, rho, KT.N_THETA))
     print(f'  pose step model.place_pose_map ({W // s}x{H // s} place cells, {int(mask.sum())} template cells, '
           f'{KT.N_THETA} yaws, D = {mcfg.D}, scale {rho:.2f}): {t:.2f} ms  {"<=" if t <= 50 else ">"} 50 ms '
@@ -247,9 +247,9 @@ def bench_kitting(argv):
     net = M.PixelEmbedder(mcfg).eval()
     eb, ew = KT.encoder_embedders(net)
     bins = np.zeros((2, H, W, 3), np.uint8)
-    wrist = np.zeros((h, w, 3), np.uint8)
-    t = ms(lambda: (eb(bins), ew(wrist, (w // 2, h // 2))))
-    print(f'  quick encoders, one step (Phi_B on 2 bins {W}x{H}, Phi_W on {w}x{h}): {t:.1f} ms (CPU {cpu[-1]:.1f} ms)')
+    wrist = np.zeros((Hw, Ww, 3), np.uint8)
+    t = ms(lambda: (eb(bins), ew(wrist, (Ww // 2, Hw // 2))))
+    print(f'  quick encoders, one step (Phi_B on 2 bins {W}x{H}, Phi_W on {Ww}x{Hw}): {t:.1f} ms (CPU {cpu[-1]:.1f} ms)')
 
 
 def bench_textures(argv):

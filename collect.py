@@ -14,6 +14,8 @@ dies or cannot start stops the run within seconds, with the shards it was on;
 the finished shards stay. One collect.py at a time writes a folder (its .lock).
 
     python collect.py --out data/train10 --split train --textures 10 --seed 0 --workers 2
+
+Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import argparse
 import concurrent.futures as cf

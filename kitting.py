@@ -12,6 +12,8 @@ Given the goal image I_goal, the parts bin I_parts and the kit I_kit, one step i
      'multi' protocol of kitting_scenes).
 A policy is anything with read_goal / grasp / place (Policy); EmbeddingPolicy is the paper's
 method on any pair of embedders (the learned encoders here, colours in kitting_baselines).
+
+Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 from dataclasses import dataclass, field, replace
 from typing import Optional, Protocol
@@ -30,7 +32,7 @@ N_THETA = 36                     # yaw bins of the pose step (ravens' Transporte
 # the encoders were trained on the suction cell of I_wrist only. The footprint is read from the
 # wrist depth at FOOTPRINT_SUB x FOOTPRINT_SUB points per wrist cell (every 2 px at stride 8), not one
 # per cell: at the quick preset's 8 x 8 wrist cells a box is ~3 cells wide. Both chosen by
-# `yawcheck` on scenes that are not reported: --seed 1, the train split (README, Kitting).
+# `yawcheck` on scenes that are not reported: --seed 1, the train split (docs/kitting.md).
 TEMPLATE = 'mean'
 FOOTPRINT_SUB = 4
 # Note: a wrist cell belongs to the held object's template when at least half its pixels see the
@@ -129,7 +131,7 @@ class EmbeddingPolicy:
 
     embed_bin: (N, H, W, 3) uint8 -> (N, D, H/s, W/s), the maps of I_parts, I_kit and, in Eq. 2,
     I_goal; embed_goal (default embed_bin): I_goal's map in Eq. 1, where it is the query side of the
-    dot product; embed_wrist: ((h, w, 3) uint8, suction px (x, y)) -> (phi_wm (D, h/s, w/s), phi_w (D,));
+    dot product; embed_wrist: ((H_w, W_w, 3) uint8, suction px (x, y)) -> (phi_wm (D, h_w, w_w), phi_w (D,));
     stride s = image px per cell. pose: None places by Eq. 2, a PoseStep by model.place_pose_map.
     """
 

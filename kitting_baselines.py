@@ -9,6 +9,8 @@ oracle    the upper bound from simulator state: the top face of a goal box, the 
           centre on the goal centre;
 yawcheck  the oracle's grasp and centre position with another policy's pose-step yaw: what the
           yaw alone gets right.
+
+Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import math
 import os
@@ -24,7 +26,7 @@ from util import best_key, read_json
 
 # Note: the colour match's patch pair (wrist px x bin px) where the run has no Val Train choice
 # (no offline_eval.json with floors): 1 x 1, the pair Table 1 chose on Val Train for the quick preset
-# (README, Results); kitting.json records which pair was used and where it came from.
+# (docs/results.md); kitting.json records which pair was used and where it came from.
 COLOUR_PATCH = '1x1'
 
 

@@ -39,7 +39,7 @@ def failure_mode(step):
 
 
 def summarise(single, multi, tol):
-    """Per-condition metrics of kitting.EpisodeRecords with 95% Wilson intervals (README, Kitting)."""
+    """Per-condition metrics of kitting.EpisodeRecords with 95% Wilson intervals (docs/kitting.md)."""
     steps = [r.steps[0] for r in single if r.steps]
     n = len(single)
     picks = sum(s.pick_ok for s in steps)

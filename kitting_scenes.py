@@ -15,6 +15,8 @@ Every method starts from the same state (restore: a fresh world, the objects at 
 settled poses) and the same images I_goal, I_kit, I_parts. The layout (sizes, drops, poses,
 lights) depends only on --seed and the episode, so every texture split gets the same one; the
 textures come from the split's pool by a second seed.
+
+Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import math
 from dataclasses import dataclass
@@ -178,7 +180,7 @@ def build_scene(cell, split, tex_ids, s, episode, protocol):
     tex_seed = texture_seed(split, s.seed, episode, protocol)
     goal_tex, distractor_tex = scene_textures(np.random.default_rng(tex_seed), tex_ids, s.K, s.M)
     # Note: the paper's kitting starts from an empty place bin (n_pre = 0, every K-th single
-    # episode); n_pre > 0 goal boxes already at their goal poses is our extension (README, Kitting).
+    # episode); n_pre > 0 goal boxes already at their goal poses is our extension (docs/kitting.md).
     n_pre = episode % s.K if protocol == 'single' else 0
     pre = sorted(int(g) for g in rng.permutation(s.K)[:n_pre])
     for tries in range(1, SCENE_TRIES + 1):
@@ -230,7 +232,7 @@ def build_scene(cell, split, tex_ids, s, episode, protocol):
 # ----------------------------------------------------------------------------- success tests
 
 def pose_check(pos, orn, goal_pos, goal_orn, dims, tol=PLACE_TOL, yaw_tol=YAW_TOL):
-    """Place success of one box at (pos, orn) against its goal pose (README, Kitting).
+    """Place success of one box at (pos, orn) against its goal pose (docs/kitting.md).
 
     err_m: centre to goal centre in the floor plane; pos_ok: err_m <= tol (the position-only score,
     comparable with Eq. 2); face_ok: the same face up as the goal's (sim.same_face); yaw_err:

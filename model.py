@@ -12,6 +12,8 @@ Symbols (paper -> code):
 Pixel conventions: (x, y) = (column, row) everywhere. Names ending in `_px` are
 image pixels, `_cell` are cells of an embedding map with output stride s;
 px_to_cell / cell_to_px are the only conversion between the two.
+
+Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import math
 import os
@@ -37,7 +39,7 @@ class ModelConfig:
     """One encoder architecture (Phi_B and Phi_W share it) and the image sizes it was built for.
     presets.MODELS names the architectures ('quick', 'paper', 'tiny', ...) as overrides of these defaults."""
     image_size: tuple = (256, 192)  # (W, H) of bin images, image px
-    wrist_size: tuple = (64, 64)    # (w, h) of wrist images, image px
+    wrist_size: tuple = (64, 64)    # (W_w, H_w) of wrist images, image px
     stem: int = 32                  # stem channels
     stem_pool: bool = False         # ResNet stem (7x7/2 conv + 3x3/2 max-pool) instead of one 3x3/2 conv
     stem_norm: bool = True          # BatchNorm + ReLU after the stem conv (False: a linear patch embedding)
@@ -48,7 +50,7 @@ class ModelConfig:
     blocks: tuple = (1, 1)          # basic blocks per stage
     strides: tuple = (2, 2)         # stride of each stage's first block
     out_stride: int = 8             # s: image px per embedding cell (the paper's 8)
-    D: int = 64                     # Note: embedding size, not given by the paper (README, Deviations)
+    D: int = 64                     # Note: embedding size, not given by the paper (README, the paper and ours)
 
     def __post_init__(self):  # JSON / checkpoints give lists back
         for f in ('image_size', 'wrist_size', 'widths', 'blocks', 'strides'):
@@ -81,9 +83,9 @@ def check_fits(cfg, image_size, wrist_size, data=None):
     if wrist_size != cfg.wrist_size:
         problems.append(f'wrist images are {wrist_size} but the model was built for {cfg.wrist_size}')
     s_max = cfg.stage_strides[-1]
-    for name, (w, h) in (('bin', image_size), ('wrist', wrist_size)):
-        if w % s_max or h % s_max:
-            problems.append(f'{name} image size {(w, h)} is not divisible by the trunk stride {s_max}')
+    for name, (W, H) in (('bin', image_size), ('wrist', wrist_size)):
+        if W % s_max or H % s_max:
+            problems.append(f'{name} image size {(W, H)} is not divisible by the trunk stride {s_max}')
     if cfg.out_stride not in cfg.stage_strides:
         problems.append(f'out_stride {cfg.out_stride} is not one of the stage strides {cfg.stage_strides}')
     if problems:
@@ -388,7 +390,7 @@ def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wri
 
     The defaults are the loss as the paper writes it (anchor='map', reg='sum'; K = 128 is ours,
     the paper gives no K). train.py's defaults differ where we measured better on Val Train:
-    anchor='query' and reg='mean' (train.TrainConfig, README "Deviations and choices").
+    anchor='query' and reg='mean' (train.TrainConfig, README, the paper and ours).
 
     L = L_con(g, w, v_g) + L_con(g, p, v_g) + L_con(p, w, v_p) + L_con(p, g, v_p)
         + reg_weight * R,  R over v in [g, p, w, v_g,1:K, v_p,1:K] of L_reg(v).
@@ -399,9 +401,9 @@ def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wri
     L_con(w, g, v_g) etc., a softmax over the map's cells for the other view's embedding,
     i.e. the "classification over the image" of Sec. II-B and the offline metric.
     Note: with anchor='map', phi_w appears only in positives, so a large |phi_w|
-    alone drives the wrist terms to zero (README, Deviations).
+    alone drives the wrist terms to zero (README, the paper and ours).
     Note: summed literally over ~1800 negatives (quick scale) the regulariser pins the
-    maps to norm <= 1 and the contrastive terms stall (README, Deviations).
+    maps to norm <= 1 and the contrastive terms stall (README, the paper and ours).
     Computed from each anchor's dot products with whole maps (contrastive_from_logits),
     not by gathering the negatives; equal to contrastive_loss on gather_flat's (tested).
     """
@@ -493,21 +495,21 @@ def offline_accuracy(model, samples, batch_size=64, autocast=False):
 def grasp_map(phi_parts, phi_kit, phi_goal, chunk=256):
     """Eq. 1 score of every grasp cell: S[y, x] = max_(i,j) (phi_parts^{x,y} - phi_kit^{i,j}) . phi_goal^{i,j}.
 
-    phi_parts (D, H, W); phi_kit, phi_goal (D, H', W') -> S (H, W); the grasp is argmax S.
+    phi_parts (D, h, w); phi_kit, phi_goal (D, h', w') -> S (h, w) map cells; the grasp is argmax S.
     = max_c [P^T G - b][xy, c] with b_c = kit_c . goal_c: one matmul per chunk of rows.
     """
-    D, H, W = phi_parts.shape
-    P = phi_parts.reshape(D, H * W).t()                            # (HW, D)
-    G = phi_goal.reshape(D, -1)                                    # (D, H'W')
-    b = (phi_kit.reshape(D, -1) * G).sum(0)                        # (H'W',)
-    S = torch.cat([torch.addmm(-b, P[i:i + chunk], G).amax(1) for i in range(0, H * W, chunk)])  # (HW,)
-    return S.view(H, W)
+    D, h, w = phi_parts.shape
+    P = phi_parts.reshape(D, h * w).t()                            # (hw, D)
+    G = phi_goal.reshape(D, -1)                                    # (D, h'w')
+    b = (phi_kit.reshape(D, -1) * G).sum(0)                        # (h'w',)
+    S = torch.cat([torch.addmm(-b, P[i:i + chunk], G).amax(1) for i in range(0, h * w, chunk)])  # (hw,)
+    return S.view(h, w)
 
 
 def place_map(phi_w, phi_goal, phi_kit):
     """Eq. 2 score of every place cell: S[y, x] = phi_w . (phi_goal^{x,y} - phi_kit^{x,y}).
 
-    phi_w (D,); phi_goal, phi_kit (D, H, W) -> (H, W); the place is argmax S.
+    phi_w (D,); phi_goal, phi_kit (D, h, w) -> (h, w) map cells; the place is argmax S.
     """
     return torch.einsum('d,dhw->hw', phi_w, phi_goal - phi_kit)
 
@@ -529,14 +531,14 @@ def place_pose_map(phi_wm, mask_cell, wrist_cell, phi_goal, phi_kit, scale, n_th
     have image x along world +x and image y along world -y, so in cell offsets (dx, dy)
     R(theta) = [[cos, sin], [-sin, cos]] (counter-clockwise on screen).
 
-    phi_wm (D, h, w) wrist map; mask_cell (h, w) bool: the object's wrist cells;
-    wrist_cell (x, y) = u_w; phi_goal, phi_kit (D, H, W). Returns S (n_theta, H, W) and
+    phi_wm (D, h_w, w_w) wrist map; mask_cell (h_w, w_w) bool: the object's wrist cells;
+    wrist_cell (x, y) = u_w; phi_goal, phi_kit (D, h, w). Returns S (n_theta, h, w) and
     theta (n_theta,) radians, theta_k = 2 pi k / n_theta (ravens' Transporter uses 36).
     Vectorised as one batched correlation: every template cell is splatted bilinearly at its
     turned and scaled offset into one kernel per angle, K (n_theta, D, k, k), and
     S = conv2d(phi_goal - phi_kit, K) / |O| (zero padding); no Python loop over cells or angles.
     """
-    D, H, W = phi_goal.shape
+    D = phi_goal.shape[0]
     dt = phi_goal.dtype
     ys, xs = torch.nonzero(mask_cell, as_tuple=True)                       # (N,) template cells
     N = len(xs)
@@ -554,17 +556,17 @@ def place_pose_map(phi_wm, mask_cell, wrist_cell, phi_goal, phi_kit, scale, n_th
     fx, fy = ox - x0, oy - y0
     kx = torch.stack([x0, x0 + 1, x0, x0 + 1], -1).long() + r               # (n_theta, N, 4) bilinear corners
     ky = torch.stack([y0, y0, y0 + 1, y0 + 1], -1).long() + r
-    w = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    wt = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)   # bilinear weights
     u = torch.arange(N)[None, :, None].expand_as(kx)
     splat = torch.zeros(n_theta, k * k * N, dtype=dt)
-    splat.scatter_add_(1, ((ky * k + kx) * N + u).reshape(n_theta, -1), w.reshape(n_theta, -1))
+    splat.scatter_add_(1, ((ky * k + kx) * N + u).reshape(n_theta, -1), wt.reshape(n_theta, -1))
     K = (splat.view(n_theta, k * k, N) @ T).view(n_theta, k, k, D).permute(0, 3, 1, 2)  # (n_theta, D, k, k)
-    S = F.conv2d((phi_goal - phi_kit)[None], K.contiguous(), padding=r)[0] / N          # (n_theta, H, W)
+    S = F.conv2d((phi_goal - phi_kit)[None], K.contiguous(), padding=r)[0] / N          # (n_theta, h, w)
     return S, theta
 
 
 def argmax_pose(S):
-    """(theta index, x, y) cell of the largest score of S (n_theta, H, W)."""
-    n, H, W = S.shape
+    """(theta index, x, y) cell of the largest score of S (n_theta, h, w)."""
+    n, h, w = S.shape
     i = int(torch.argmax(S))
-    return i // (H * W), i % W, (i // W) % H
+    return i // (h * w), i % w, (i // w) % h

@@ -19,6 +19,8 @@ object).
 Writes RUN/offline_eval.json, RUN/heatmaps_<split>.png (bin image, phi_w
 dot-product heatmap, argmax, true object outline) and RUN/pca.png (embedding
 maps projected to RGB by PCA), and prints a summary.
+
+Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import argparse
 import os

@@ -11,6 +11,8 @@ Each script reads its own part of PRESETS[preset]: collect.py 'collect', train.p
 the others). Their --help texts are built from here (per_preset), so a value
 is written once. Settings that do not change with the scale (the loss, the negatives, the
 kitting tolerances) live next to the code that uses them.
+
+Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 
 # ----------------------------------------------------------------------------- splits (Sec. IV-A)

@@ -13,6 +13,8 @@ loss exactly as the paper prints it (ROOT/runs_as_written, results/table1_as_wri
 Training and evaluation run as subprocesses (--jobs at a time, their logs in
 ROOT/logs/); a killed run is continued with train.py --resume. A SIGTERM or
 Ctrl-C ends the running jobs too; rerun the same command to resume.
+
+Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import argparse
 import os
@@ -36,14 +38,19 @@ DATASETS = {
     'train50': ('train', 50, 2), 'val_train50': ('val_train', 50, 3),
     'val_seen': ('val_seen', 50, 4), 'val_unseen': ('val_unseen', 50, 5),
 }
-# Per-preset plan of the 12 runs (presets.PRESETS[preset]['reproduce']; its comment explains each
-# entry and the quick preset's time budget).
-TRAIN = {name: p['reproduce'] for name, p in presets.PRESETS.items()}
+
+
+def preset_part(preset, part):
+    """The one way this script reads a preset: presets.PRESETS[preset][part] ('collect', 'train',
+    'reproduce' (the plan of the runs) or 'kitting'; presets.py explains each entry)."""
+    return presets.PRESETS[preset][part]
+
+
 PY = sys.executable
 
 
 def stage_collect(args, root):
-    sizes = collect.PRESETS[args.preset]
+    sizes = preset_part(args.preset, 'collect')
     n_train, n_val = args.train_grasps or sizes['train_grasps'], args.val_grasps or sizes['val_grasps']
     for name, (split, n_tex, seed) in DATASETS.items():
         out = os.path.join(root, 'data', name)
@@ -173,7 +180,7 @@ def ckpt_step(run_dir):
 
 def planned_runs(preset, seeds=None, full_seeds=None):
     """[(textures, variant, seed)] of Table 1: every row over `seeds`, the full method over `full_seeds`."""
-    t = TRAIN[preset]
+    t = preset_part(preset, 'reproduce')
     seeds = t['seeds'] if seeds is None else seeds
     full_seeds = max(seeds, t['full_seeds'] if full_seeds is None else full_seeds)
     return [(T, v, s) for T in table1.TEXTURES for v in table1.VARIANTS
@@ -184,7 +191,7 @@ def train_steps(args):
     """Steps each run trains for: --steps, else the preset's plan, else train.py's preset default."""
     if args.steps:
         return args.steps
-    return TRAIN[args.preset]['steps'] or presets.PRESETS[args.preset]['train']['steps']
+    return preset_part(args.preset, 'reproduce')['steps'] or preset_part(args.preset, 'train')['steps']
 
 
 # Table 1 with the loss exactly as the paper prints it (--table both): run folder -> train.py flags.
@@ -235,7 +242,7 @@ def eval_current(run_dir):
 def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I, reproduced'):
     """Evaluate every run of ROOT/<runs_dir>/ and build ROOT/results/<table>.*; the full method's
     runs also score their untrained encoders (a floor of the table)."""
-    t = TRAIN[args.preset]
+    t = preset_part(args.preset, 'reproduce')
     data = os.path.join(root, 'data')
     results = os.path.join(root, 'results')
     groups, n_done = {}, 0            # offline_eval.py flags -> the runs that take them
@@ -283,7 +290,7 @@ def stage_kitting(args, root):
         print(f'   {done} is up to date; skipped', flush=True)
         return
     argv = [PY, 'kitting_demo.py', '--run', run, '--out', out, '--quiet', '--workers', str(args.jobs)]
-    argv += ['--episodes', str(args.episodes or presets.PRESETS[args.preset]['kitting']['episodes'])]
+    argv += ['--episodes', str(args.episodes or preset_part(args.preset, 'kitting')['episodes'])]
     run_jobs([('kitting', argv, os.path.join(root, 'logs', 'kitting.log'))], 1, 'kitting', args.gpus,
              gpu_record(root))
 
@@ -314,13 +321,13 @@ def measure_step_s(preset, batch_size, threads, width_div=1):
     dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
     B = batch_size or cfg.batch_size
     B = B if dev.type == 'cuda' or B <= 24 else 2
-    (W, H), (w, h) = mcfg.image_size, mcfg.wrist_size
+    (W, H), (Ww, Hw) = mcfg.image_size, mcfg.wrist_size
     g = torch.Generator().manual_seed(0)
     batch = {'grasp_rgb': torch.randint(0, 256, (B, H, W, 3), dtype=torch.uint8, generator=g),
              'place_rgb': torch.randint(0, 256, (B, H, W, 3), dtype=torch.uint8, generator=g),
-             'wrist_rgb': torch.randint(0, 256, (B, h, w, 3), dtype=torch.uint8, generator=g),
+             'wrist_rgb': torch.randint(0, 256, (B, Hw, Ww, 3), dtype=torch.uint8, generator=g),
              **{k: torch.tensor([[W // 2, H // 2]] * B) for k in ('grasp_px', 'place_px')},
-             'wrist_px': torch.tensor([[w // 2, h // 2]] * B)}
+             'wrist_px': torch.tensor([[Ww // 2, Hw // 2]] * B)}
     net = net.to(dev, memory_format=torch.channels_last).train()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     ts = []
@@ -343,7 +350,7 @@ def measure_sample_s(preset):
     import tempfile
     import dataset
     import sim
-    sizes = presets.PRESETS[preset]['collect']
+    sizes = preset_part(preset, 'collect')
     images = [textures.load_texture(r, sizes['texture_size']) for r in textures.texture_pool('train', 10)[:6]]
     cell = sim.Cell(images, sizes['image_size'], sizes['wrist_size'])
     stats = dict.fromkeys(('escaped_objects', 'rejected_wrist', 'rejected_hidden'), 0)
@@ -364,7 +371,7 @@ def plan(args, root, runs):
     """What is left to do and its expected seconds per stage: {stage: (what, seconds)}, from one measured
     training step and one collected episode on this host (measure_step_s, measure_sample_s) and the fixed
     costs above. Finished datasets, runs and evaluations are not counted."""
-    sizes = presets.PRESETS[args.preset]['collect']
+    sizes = preset_part(args.preset, 'collect')
     n_train, n_val = args.train_grasps or sizes['train_grasps'], args.val_grasps or sizes['val_grasps']
     todo = {name: n_train if split == 'train' else n_val for name, (split, _, _) in DATASETS.items()
             if not os.path.exists(os.path.join(root, 'data', name, 'contact_sheet.png'))}
@@ -372,9 +379,9 @@ def plan(args, root, runs):
     left = [r for r in runs if (ckpt_step(os.path.join(root, 'runs', table1.run_name(*r))) or 0) < steps]
     step_s = measure_step_s(args.preset, args.batch_size, job_threads(args), args.width_div)
     sample_s, load_s = measure_sample_s(args.preset)
-    B = args.batch_size or presets.PRESETS[args.preset]['train']['batch_size']
+    B = args.batch_size or preset_part(args.preset, 'train')['batch_size']
     fwd_s = step_s / (3 * B)                                    # one sample's forward: ~1/3 of its training step
-    episodes = args.episodes or presets.PRESETS[args.preset]['kitting']['episodes']
+    episodes = args.episodes or preset_part(args.preset, 'kitting')['episodes']
     n_cond = 12                                                 # kitting_demo.py's default conditions
     parallel = min(args.workers, os.cpu_count() or 1)
     train_s = len(left) * (steps * step_s + JOB_START_S + n_train * load_s) / args.jobs

@@ -6,7 +6,7 @@ suction axis. Grasp dynamics are not simulated (Sec. IV: "all surfaces of the
 objects are considered graspable"): a grasp attaches the object rigidly to the
 tool at the grasp point. There is no arm model.
 
-Frames and pixels (see also README "Conventions"):
+Frames and pixels (see also docs/data.md):
 - world: metres, z up; the bin floors are at z = 0.
 - image pixels: (x, y) = (column, row), row 0 at the top; integer coordinates
   are pixel centres. Overhead cameras look straight down with image x along
@@ -15,6 +15,8 @@ Frames and pixels (see also README "Conventions"):
 
 Headless (p.DIRECT, TinyRenderer on the CPU) by default; `python sim.py --gui`
 opens a window and plays a few random grasps.
+
+Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import math
 import os
@@ -99,7 +101,7 @@ def drop_textures(rng, n_textures, n=OBJECTS_PER_DROP, exclude=()):
 
     Note: the paper does not say how a drop's textures are drawn. We draw them without replacement
     whenever the pool (less `exclude`) holds at least n: two boxes of one drop never wear one texture,
-    so the box to find is always the only one with its look (README, Deviations)."""
+    so the box to find is always the only one with its look (README, the paper and ours)."""
     pool = [t for t in range(n_textures) if t not in set(exclude)]
     if not pool:
         raise ValueError(f'no texture left to draw: a pool of {n_textures} less {len(set(exclude))} excluded')
@@ -115,7 +117,7 @@ def random_drop_specs(rng, n_textures, n=OBJECTS_PER_DROP):
 def random_light(rng):
     """Light direction, colour and brightness, randomised for every image (Sec. IV).
 
-    Note: the paper gives no ranges; these are ours (README).
+    Note: the paper gives no ranges; these are ours (README, the paper and ours).
 
     Returns 9 floats: direction (3, unit, from the scene towards the light),
     colour (3, RGB in [0.5, 1]), ambient, diffuse, specular coefficients.
@@ -528,7 +530,7 @@ class Cell:
         bin `seen_from` (this resolves points on an edge).
 
         Note: the paper does not say how the tool approaches; along the face
-        normal, with the grasped face held up, is our choice (README).
+        normal, with the grasped face held up, is our choice (README, the paper and ours).
         """
         pos, orn = self.pose(oid)
         R = rotation_matrix(orn)

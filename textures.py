@@ -20,6 +20,8 @@ of `TextureRef`s and `load_texture(ref, size, texture_dir)` gives the image.
 
 Pixel convention: images are (H, W, 3) uint8, row-major; the generators work on
 normalised coordinates x (column) and y (row) in [0, 1).
+
+Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import argparse
 from pathlib import Path
@@ -39,7 +41,8 @@ CLASS_NUMBER = {c: i for i, c in enumerate(TRAIN_CLASSES + HELDOUT_CLASSES)}
 MAX_TRAIN_PER_CLASS = 1000
 # Note: the paper does not say how many textures "val seen" / "val unseen" use; 10 per class.
 N_VAL_PER_CLASS = 10
-# Note: the paper does not give a texture resolution; 128 px is plenty for the box faces.
+# Note: the paper does not give a texture resolution. 128 px is this module's default; the presets set
+# their own (presets.PRESETS[p]['collect']['texture_size']: quick 128, paper 256).
 TEXTURE_SIZE = 128
 DTD_EXTENSIONS = ('.jpg', '.jpeg', '.png')
 

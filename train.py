@@ -10,6 +10,8 @@ atomically every --ckpt-every steps and at the end, only when every weight is
 finite. Batches and negatives are drawn from generators seeded by (seed, step), so
 a resumed run equals an uninterrupted one. One train.py at a time writes a run
 folder (its .lock).
+
+Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import argparse
 import dataclasses
@@ -74,7 +76,7 @@ class TrainConfig:
     K: int = arg(128, 'number of Gamma negatives per map, at most its cells', bound=positive_int)
     grasp_place: bool = arg(True, 'Grasp:Place: also contrast g<->p and p<->g (off: only the two wrist terms)')
     # Note: the paper writes L_con(phi_g, phi_w, v_g), anchor = the map's embedding ('map'). Measured
-    # (README): 'query' reaches 70% Val Unseen where 'map' reaches 44%, same data and steps.
+    # We swap anchor and positive ('query'): README, the paper and ours; docs/results.md has both tables.
     anchor: str = arg('query', 'anchor of each L_con: map (as written: g or p, the map\'s own embedding) or query '
                              '(swapped: w or the other bin\'s embedding, a softmax over the map\'s cells)')
     # Note: the paper sums L_reg over g, p, w and all negatives (~1800 at the quick scale; 'sum'); we average ('mean').
@@ -173,7 +175,7 @@ def load_split(path, keys, limit=None):
 
 
 def image_sizes(arrays):
-    """(W, H) of bin images and (w, h) of wrist images of a dict of (N, H, W, 3) arrays."""
+    """(W, H) of bin images and (W_w, H_w) of wrist images of a dict of (N, H, W, 3) arrays."""
     return image_wh(arrays['grasp_rgb']), image_wh(arrays['wrist_rgb'])
 
 
@@ -444,7 +446,7 @@ def read_resume(cfg, ckpt_path):
 
 def open_training_set(cfg):
     """The training dataset, checked: a train split with at least one batch in the samples used.
-    -> (GraspDataset, bin (W, H), wrist (w, h))."""
+    -> (GraspDataset, bin (W, H), wrist (W_w, H_w))."""
     from dataset import GraspDataset
     ds = GraspDataset(cfg.data)
     if ds.meta.get('split', 'train') != 'train':

@@ -4,6 +4,7 @@ sizes, and the one-GPU-per-job assignment of reproduce.py --jobs (with fake GPU 
 import csv
 import json
 import os
+import pathlib
 import subprocess
 import sys
 import time
@@ -35,15 +36,15 @@ TINY = ['--train-grasps', '2', '--val-grasps', '2', '--steps', '1', '--batch-siz
 LIMIT_S = 3600
 
 
+# started in the background right after collection (conftest.py), so it runs beside the unit tests
+BACKGROUND = ['reproduce.py', '--preset', 'paper', '--jobs', '2'] + TINY
+
+
 @pytest.fixture(scope='module')
-def paper_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp('paper')
-    t = time.time()
-    out = subprocess.run([sys.executable, 'reproduce.py', '--preset', 'paper', '--root', str(root), '--jobs', '2']
-                         + TINY, cwd=ROOT, capture_output=True, text=True, timeout=LIMIT_S)
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    print(f'\nreproduce.py --preset paper (tiny sizes): {time.time() - t:.0f} s')
-    return root, out.stdout
+def paper_root(background):
+    root, stdout, seconds = background.result(LIMIT_S)
+    print(f'\nreproduce.py --preset paper (tiny sizes): {seconds:.0f} s')
+    return pathlib.Path(root), stdout
 
 
 def test_paper_preset_end_to_end(paper_root):

@@ -30,7 +30,7 @@ def test_every_preset_has_every_part():
 def test_scripts_read_their_part():
     for name, p in presets.PRESETS.items():
         assert collect.PRESETS[name] is p['collect'] and train.PRESETS[name] is p['train']
-        assert reproduce.TRAIN[name] is p['reproduce']
+        assert all(reproduce.preset_part(name, part) is p[part] for part in p)
     assert kitting_demo.EPISODES == presets.PRESETS['quick']['kitting']['episodes']
     cfg = train.TrainConfig(data='d', out='o', preset='paper').resolve()
     assert (cfg.model, cfg.steps, cfg.batch_size, cfg.lr) == ('paper', 20000, 32, 1e-4)

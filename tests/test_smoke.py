@@ -2,6 +2,7 @@
 builds Table 1 and its figures, runs the kitting demo; a rerun skips everything finished."""
 import csv
 import os
+import pathlib
 import subprocess
 import sys
 import time
@@ -11,20 +12,22 @@ sys.path.insert(0, ROOT)
 import table1  # noqa: E402
 
 TIMEOUT_S = 900   # a hung pipeline fails the test; its speed is measured by `make smoke`, not here
+# started in the background right after collection (conftest.py), so it runs beside the unit tests
+BACKGROUND = ['reproduce.py', '--preset', 'smoke', '--table', 'both']
 
 
 def reproduce(root):
     t = time.time()
-    out = subprocess.run([sys.executable, 'reproduce.py', '--preset', 'smoke', '--root', str(root), '--table', 'both'],
-                         cwd=ROOT,
+    out = subprocess.run([sys.executable, *BACKGROUND, '--root', str(root)], cwd=ROOT,
                          capture_output=True, text=True, timeout=TIMEOUT_S)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     return out.stdout, time.time() - t
 
 
-def test_smoke_pipeline(tmp_path):
-    stdout, dt = reproduce(tmp_path)
-    res = tmp_path / 'results'
+def test_smoke_pipeline(background):
+    root, stdout, dt = background.result(TIMEOUT_S)
+    root = pathlib.Path(root)
+    res = root / 'results'
     all_rows = list(csv.DictReader(open(res / 'table1.csv')))
     rows = [r for r in all_rows if r['variant'] in table1.VARIANTS]
     assert len(rows) == 12
@@ -44,7 +47,7 @@ def test_smoke_pipeline(tmp_path):
     assert [(int(r['textures']), r['variant']) for r in written if r['variant'] in table1.VARIANTS] == \
         [(int(r['textures']), r['variant']) for r in rows]
     assert 'loss as written' in (res / 'table1_as_written.md').read_text()
-    cfg = __import__('json').load(open(tmp_path / 'runs_as_written' / table1.run_name(10, 'gamma', 0) / 'config.json'))
+    cfg = __import__('json').load(open(root / 'runs_as_written' / table1.run_name(10, 'gamma', 0) / 'config.json'))
     assert cfg['config']['anchor'] == 'map' and cfg['config']['reg'] == 'sum'
     for r in rows:
         n = 2 if r['variant'] == table1.FULL_METHOD else 1
@@ -58,7 +61,7 @@ def test_smoke_pipeline(tmp_path):
               'heatmaps_tex10_val_unseen.png', 'heatmaps_tex50_val_unseen.png',
               'pca_tex10.png', 'pca_tex50.png'):
         assert (res / f).stat().st_size > 0, f
-    best = tmp_path / 'runs' / table1.run_name(50, table1.FULL_METHOD, 0)
+    best = root / 'runs' / table1.run_name(50, table1.FULL_METHOD, 0)
     for f in ('offline_eval.json', 'pca.png', 'loss.png') + tuple(f'heatmaps_{s}.png' for s in table1.SPLITS):
         assert (best / f).exists(), f
     assert '| 50 | ✓ | ✓ | ✓ | 2 |' in (res / 'table1.md').read_text()
@@ -68,6 +71,6 @@ def test_smoke_pipeline(tmp_path):
 
     # Resumable: a rerun trains and evaluates nothing and gives the same table.
     before = (res / 'table1.csv').read_text()
-    stdout, _ = reproduce(tmp_path)
+    stdout, _ = reproduce(root)
     assert stdout.count('0 to train') == 2 and stdout.count('0 to evaluate') == 2, stdout
     assert (res / 'table1.csv').read_text() == before
