@@ -24,7 +24,7 @@ import torch.nn.functional as F
 
 import model as M
 import sim
-from kitting_scenes import POLICY_WORD, light_rng, object_pose_check, restore
+from kitting_scenes import POLICY_WORD, SceneId, light_rng, object_pose_check, restore
 
 N_THETA = 36                     # yaw bins of the pose step (ravens' Transporter uses 36)
 # Note: the pose step's template carries the mean wrist embedding over the held object's cells at
@@ -268,15 +268,9 @@ def kitting_step(cell, policy, priv, goal_read, I_goal, I_parts, I_kit, rng, wri
 
 
 @dataclass
-class EpisodeRecord:
-    """One method on one goal scene (kitting.json's episodes): the scene's seeds and goal, the steps,
-    and the final tests of the goal boxes that started in the parts bin."""
-    episode: int
-    protocol: str
-    seed: list
-    texture_seed: list
-    n_pre: int
-    pre_kitted: list
+class EpisodeRecord(SceneId):
+    """One method on one goal scene (kitting.json's episodes): the scene (SceneId, its draws and goal),
+    the steps, and the final tests of the goal boxes that started in the parts bin."""
     scene_tries: int
     goal: list                              # [{dims, texture, pos, orn}]
     steps: list = field(default_factory=list)

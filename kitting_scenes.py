@@ -74,18 +74,25 @@ class GoalObject:
 
 
 @dataclass
-class Scene:
-    """One goal scene under one protocol, as every method starts it.
-
-    start: the cell's objects in object-id order, (spec, pos, orn) each, at rest; goal_of: {object
-    id: goal index} of every goal box in the cell (pre-kitted ones included); textures: the pool
-    indices the world loads; I_goal, I_kit, I_parts: the images of the start (sim.View)."""
+class SceneId:
+    """Which goal scene: the episode, the protocol, the layout and texture seeds, and the n_pre goal
+    boxes kitted before the first step (pre_kitted: their goal indices)."""
     episode: int
     protocol: str
     seed: list
     texture_seed: list
     n_pre: int
     pre_kitted: list
+
+
+@dataclass
+class Scene(SceneId):
+    """One goal scene under one protocol, as every method starts it.
+
+    tries: the draws it took (build_scene); start: the cell's objects in object-id order, (spec, pos,
+    orn) each, at rest; goal_of: {object id: goal index} of every goal box in the cell (pre-kitted ones
+    included); textures: the pool indices the world loads; I_goal, I_kit, I_parts: the images of the
+    start (sim.View)."""
     tries: int
     goal: list
     start: list

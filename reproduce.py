@@ -282,12 +282,23 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
                 shutil.copyfile(os.path.join(best, src), os.path.join(results, dst))
 
 
+def kitting_run(root):
+    """(the run kitting uses: the 50-texture full method, seed 0; its output folder)."""
+    return (os.path.join(root, 'runs', table1.run_name(50, table1.FULL_METHOD, 0)),
+            os.path.join(root, 'results', 'kitting'))
+
+
+def kitting_current(root):
+    """True when results/kitting/kitting.json is of the current checkpoint of kitting's run."""
+    run, out = kitting_run(root)
+    done, ckpt = os.path.join(out, 'kitting.json'), os.path.join(run, 'ckpt.pt')
+    return os.path.exists(done) and os.path.exists(ckpt) and os.path.getmtime(done) >= os.path.getmtime(ckpt)
+
+
 def stage_kitting(args, root):
-    run = os.path.join(root, 'runs', table1.run_name(50, table1.FULL_METHOD, 0))
-    out = os.path.join(root, 'results', 'kitting')
-    done = os.path.join(out, 'kitting.json')
-    if os.path.exists(done) and os.path.getmtime(done) >= os.path.getmtime(os.path.join(run, 'ckpt.pt')):
-        print(f'   {done} is up to date; skipped', flush=True)
+    run, out = kitting_run(root)
+    if kitting_current(root):
+        print(f'   {os.path.join(out, "kitting.json")} is up to date; skipped', flush=True)
         return
     argv = [PY, 'kitting_demo.py', '--run', run, '--out', out, '--quiet', '--workers', str(args.jobs)]
     argv += ['--episodes', str(args.episodes or preset_part(args.preset, 'kitting')['episodes'])]
@@ -302,8 +313,11 @@ def stage_kitting(args, root):
 # a job's start (Python, torch, the optimiser's first use, matplotlib); the figures of a run that draws
 # them. A kitting scene costs about KIT_SCENE_SAMPLES collected samples of rendering and physics, and each
 # condition's episode (both protocols) KIT_EPISODE_SAMPLES of them plus KIT_EPISODE_FORWARDS forward passes.
+# Jobs that share the cores run slower than one alone (memory bandwidth, shared caches): SHARED_SLOWDOWN,
+# calibrated on `make reproduce` (2 jobs, 2 workers): its stages took 1.15-1.25x the plan of a job alone.
 JOB_START_S, FIGURES_S = 4.0, 8.0
-KIT_SCENE_SAMPLES, KIT_EPISODE_SAMPLES, KIT_EPISODE_FORWARDS = 7.0, 3.0, 18.0
+KIT_SCENE_SAMPLES, KIT_EPISODE_SAMPLES, KIT_EPISODE_FORWARDS = 9.0, 4.0, 22.0
+SHARED_SLOWDOWN = 1.2
 
 
 def measure_step_s(preset, batch_size, threads, width_div=1):
@@ -370,13 +384,17 @@ def measure_sample_s(preset):
 def plan(args, root, runs):
     """What is left to do and its expected seconds per stage: {stage: (what, seconds)}, from one measured
     training step and one collected episode on this host (measure_step_s, measure_sample_s) and the fixed
-    costs above. Finished datasets, runs and evaluations are not counted."""
+    costs above. Finished datasets, runs, evaluations and kitting are not counted."""
     sizes = preset_part(args.preset, 'collect')
     n_train, n_val = args.train_grasps or sizes['train_grasps'], args.val_grasps or sizes['val_grasps']
     todo = {name: n_train if split == 'train' else n_val for name, (split, _, _) in DATASETS.items()
             if not os.path.exists(os.path.join(root, 'data', name, 'contact_sheet.png'))}
     steps = train_steps(args)
-    left = [r for r in runs if (ckpt_step(os.path.join(root, 'runs', table1.run_name(*r))) or 0) < steps]
+
+    def left(runs_dir):       # the runs of ROOT/<runs_dir> still to train, and those still to evaluate
+        dirs = [os.path.join(root, runs_dir, table1.run_name(*r)) for r in runs]
+        return (sum((ckpt_step(d) or 0) < steps for d in dirs),
+                sum(not (os.path.exists(os.path.join(d, 'ckpt.pt')) and eval_current(d)) for d in dirs))
     step_s = measure_step_s(args.preset, args.batch_size, job_threads(args), args.width_div)
     sample_s, load_s = measure_sample_s(args.preset)
     B = args.batch_size or preset_part(args.preset, 'train')['batch_size']
@@ -384,21 +402,26 @@ def plan(args, root, runs):
     episodes = args.episodes or preset_part(args.preset, 'kitting')['episodes']
     n_cond = 12                                                 # kitting_demo.py's default conditions
     parallel = min(args.workers, os.cpu_count() or 1)
-    train_s = len(left) * (steps * step_s + JOB_START_S + n_train * load_s) / args.jobs
-    n_proc = min(6, len(runs))                                  # stage_eval's groups: ~6 processes
-    eval_s = (n_proc * (JOB_START_S + (2 * n_train + 4 * n_val) * load_s) + len(runs) * 4 * n_val * fwd_s
-              + 2 * FIGURES_S) / args.jobs
-    kit_s = episodes * (KIT_SCENE_SAMPLES * sample_s
-                        + n_cond * (KIT_EPISODE_SAMPLES * sample_s + KIT_EPISODE_FORWARDS * fwd_s)) / args.jobs
+    k = SHARED_SLOWDOWN if not args.gpus and max(parallel, args.jobs) > 1 else 1.0
+    run_s = k * (steps * step_s + n_train * load_s) + JOB_START_S          # one run, in its job
+
+    def eval_s(n_eval, figures=True):                                 # stage_eval's groups: ~6 processes
+        n_proc = min(6, n_eval)
+        return (n_proc * (JOB_START_S + k * (2 * n_train + 4 * n_val) * load_s) + k * n_eval * 4 * n_val * fwd_s
+                + 2 * FIGURES_S * figures * (n_eval > 0)) / args.jobs
+    n_train_left, n_eval_left = left('runs')
+    kit_s = 0.0 if kitting_current(root) else k * episodes * (
+        KIT_SCENE_SAMPLES * sample_s + n_cond * (KIT_EPISODE_SAMPLES * sample_s + KIT_EPISODE_FORWARDS * fwd_s)) / args.jobs
     out = {'collect': (f'{len(todo)} datasets, {sum(todo.values())} grasps at {sizes["image_size"]} px, '
-                       f'{sample_s * 1000:.0f} ms a sample', sum(todo.values()) * sample_s / parallel),
-           'train': (f'{len(left)} of {len(runs)} runs x {steps} steps of batch {B}, {step_s:.2f} s a step',
-                     train_s),
-           'eval': (f'{len(runs)} runs in ~{n_proc} processes', eval_s),
-           'kitting': (f'{episodes} scenes x {n_cond} conditions', kit_s)}
+                       f'{sample_s * 1000:.0f} ms a sample alone', k * sum(todo.values()) * sample_s / parallel),
+           'train': (f'{n_train_left} of {len(runs)} runs x {steps} steps of batch {B}, {step_s:.2f} s a step alone'
+                     + (f', x{k} with the cores shared' if k > 1 else ''), n_train_left * run_s / args.jobs),
+           'eval': (f'{n_eval_left} of {len(runs)} runs', eval_s(n_eval_left)),
+           'kitting': (f'{episodes} scenes x {n_cond} conditions' if kit_s else 'up to date', kit_s)}
     if args.table == 'both':
-        out['as written'] = (f'{len(runs)} more runs and their evaluation',
-                             len(runs) * (steps * step_s + JOB_START_S + n_train * load_s) / args.jobs + eval_s)
+        n_train_aw, n_eval_aw = left(AS_WRITTEN[0])
+        out['as written'] = (f'{n_train_aw} of {len(runs)} runs with the loss as written, {n_eval_aw} evaluations',
+                             n_train_aw * run_s / args.jobs + eval_s(n_eval_aw, figures=False))
     return out
 
 
