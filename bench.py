@@ -137,12 +137,7 @@ def bench_train(argv):
         mcfg = M.model_config(name)
         B = a.batch_size or (1 if name == 'paper' else presets.PRESETS['quick']['train']['batch_size'])
         (W, H), (Ww, Hw) = mcfg.image_size, mcfg.wrist_size
-        gen = torch.Generator().manual_seed(0)
-        img = lambda hh, ww: torch.randint(0, 256, (B, hh, ww, 3), dtype=torch.uint8, generator=gen)
-        batch = {'grasp_rgb': img(H, W), 'place_rgb': img(H, W), 'wrist_rgb': img(Hw, Ww),
-                 'grasp_px': torch.stack([torch.randint(0, W, (B,)), torch.randint(0, H, (B,))], 1),
-                 'place_px': torch.stack([torch.randint(0, W, (B,)), torch.randint(0, H, (B,))], 1),
-                 'wrist_px': torch.tensor([[Ww // 2, Hw // 2]] * B)}
+        batch = train.random_batch(B, mcfg.image_size, mcfg.wrist_size, torch.Generator().manual_seed(0))
         gflop = conv_gflop(M.PixelEmbedder(mcfg), batch)
         rates = {}
         for prec in ('fp32', 'bf16'):

@@ -233,10 +233,15 @@ def stage_train(args, root, runs, runs_dir='runs', extra=()):
         run_jobs(jobs, args.jobs, 'train', args.gpus, gpu_record(root))
 
 
+def of_checkpoint(path, ckpt):
+    """True when the output `path` was written from the checkpoint `ckpt` as it is now (both exist, path
+    not older)."""
+    return os.path.exists(path) and os.path.exists(ckpt) and os.path.getmtime(path) >= os.path.getmtime(ckpt)
+
+
 def eval_current(run_dir):
     """True when the run's offline_eval.json is of its current checkpoint."""
-    path = os.path.join(run_dir, 'offline_eval.json')
-    return os.path.exists(path) and os.path.getmtime(path) >= os.path.getmtime(os.path.join(run_dir, 'ckpt.pt'))
+    return of_checkpoint(os.path.join(run_dir, 'offline_eval.json'), os.path.join(run_dir, 'ckpt.pt'))
 
 
 def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I, reproduced'):
@@ -291,8 +296,7 @@ def kitting_run(root):
 def kitting_current(root):
     """True when results/kitting/kitting.json is of the current checkpoint of kitting's run."""
     run, out = kitting_run(root)
-    done, ckpt = os.path.join(out, 'kitting.json'), os.path.join(run, 'ckpt.pt')
-    return os.path.exists(done) and os.path.exists(ckpt) and os.path.getmtime(done) >= os.path.getmtime(ckpt)
+    return of_checkpoint(os.path.join(out, 'kitting.json'), os.path.join(run, 'ckpt.pt'))
 
 
 def stage_kitting(args, root):
@@ -335,13 +339,7 @@ def measure_step_s(preset, batch_size, threads, width_div=1):
     dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
     B = batch_size or cfg.batch_size
     B = B if dev.type == 'cuda' or B <= 24 else 2
-    (W, H), (Ww, Hw) = mcfg.image_size, mcfg.wrist_size
-    g = torch.Generator().manual_seed(0)
-    batch = {'grasp_rgb': torch.randint(0, 256, (B, H, W, 3), dtype=torch.uint8, generator=g),
-             'place_rgb': torch.randint(0, 256, (B, H, W, 3), dtype=torch.uint8, generator=g),
-             'wrist_rgb': torch.randint(0, 256, (B, Hw, Ww, 3), dtype=torch.uint8, generator=g),
-             **{k: torch.tensor([[W // 2, H // 2]] * B) for k in ('grasp_px', 'place_px')},
-             'wrist_px': torch.tensor([[Ww // 2, Hw // 2]] * B)}
+    batch = train.random_batch(B, mcfg.image_size, mcfg.wrist_size, torch.Generator().manual_seed(0))
     net = net.to(dev, memory_format=torch.channels_last).train()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     ts = []
@@ -367,7 +365,7 @@ def measure_sample_s(preset):
     sizes = preset_part(preset, 'collect')
     images = [textures.load_texture(r, sizes['texture_size']) for r in textures.texture_pool('train', 10)[:6]]
     cell = sim.Cell(images, sizes['image_size'], sizes['wrist_size'])
-    stats = dict.fromkeys(('escaped_objects', 'rejected_wrist', 'rejected_hidden'), 0)
+    stats = dict.fromkeys(dataset.SHARD_STATS, 0)
     t = time.perf_counter()
     samples = collect.collect_episode(cell, collect.episode_seed('train', 999_999, 0, 0), 6, 6, stats)
     sample_s = (time.perf_counter() - t) / max(len(samples), 1)
@@ -394,13 +392,14 @@ def plan(args, root, runs):
     def left(runs_dir):       # the runs of ROOT/<runs_dir> still to train, and those still to evaluate
         dirs = [os.path.join(root, runs_dir, table1.run_name(*r)) for r in runs]
         return (sum((ckpt_step(d) or 0) < steps for d in dirs),
-                sum(not (os.path.exists(os.path.join(d, 'ckpt.pt')) and eval_current(d)) for d in dirs))
+                sum(not eval_current(d) for d in dirs))
     step_s = measure_step_s(args.preset, args.batch_size, job_threads(args), args.width_div)
     sample_s, load_s = measure_sample_s(args.preset)
     B = args.batch_size or preset_part(args.preset, 'train')['batch_size']
     fwd_s = step_s / (3 * B)                                    # one sample's forward: ~1/3 of its training step
     episodes = args.episodes or preset_part(args.preset, 'kitting')['episodes']
-    n_cond = 12                                                 # kitting_demo.py's default conditions
+    import kitting_demo as KD                                   # its default conditions: the state methods
+    n_cond = sum(1 if m in KD.STATE_METHODS else 2 for m in KD.DEFAULT_METHODS)   # on val seen, the rest on both
     parallel = min(args.workers, os.cpu_count() or 1)
     k = SHARED_SLOWDOWN if not args.gpus and max(parallel, args.jobs) > 1 else 1.0
     run_s = k * (steps * step_s + n_train * load_s) + JOB_START_S          # one run, in its job

@@ -292,6 +292,17 @@ def device_name(device):
     return f'cuda ({torch.cuda.get_device_name(device)})' if device.type == 'cuda' else 'cpu'
 
 
+def random_batch(B, bin_wh, wrist_wh, generator):
+    """A batch of B random uint8 images and pixels in the training set's layout (for timing a step:
+    bench.py train, reproduce.py's plan); the wrist pixel is the image centre, as collected."""
+    (W, H), (Ww, Hw) = bin_wh, wrist_wh
+    img = lambda h, w: torch.randint(0, 256, (B, h, w, 3), dtype=torch.uint8, generator=generator)
+    px = lambda: torch.stack([torch.randint(0, W, (B,), generator=generator),
+                              torch.randint(0, H, (B,), generator=generator)], 1)
+    return {'grasp_rgb': img(H, W), 'place_rgb': img(H, W), 'wrist_rgb': img(Hw, Ww),
+            'grasp_px': px(), 'place_px': px(), 'wrist_px': torch.tensor([[Ww // 2, Hw // 2]] * B)}
+
+
 def make_model(cfg, bin_wh, wrist_wh):
     """The PixelEmbedder of --model for these image sizes, with --D and --width-div applied."""
     over = dict(image_size=bin_wh, wrist_size=wrist_wh)
