@@ -43,27 +43,31 @@ SUBSET_SEED = 0    # which samples of the training set form the Train column
 
 # ----------------------------------------------------------------------------- data
 
+def memo(cache, key, fn):
+    """fn(), kept in `cache` (a dict shared by the runs of one process) under `key`; no cache: just fn()."""
+    if cache is None:
+        return fn()
+    if key not in cache:
+        cache[key] = fn()
+    return cache[key]
+
+
 def load_samples(path, max_n=500, seed=SUBSET_SEED, cache=None):
     """Up to max_n samples of a dataset as a dict of (N, ...) numpy arrays.
 
     A set larger than max_n gives a seeded random subset (sorted indices), so
     the Train column is the same 500 samples for every run of that set.
-    cache: a dict that keeps what was loaded, by (path, max_n), for the next run of one process.
+    cache: see memo; keyed by (path, max_n, seed).
     """
-    key = (os.path.realpath(path), max_n, seed)
-    if cache is not None and key in cache:
-        return cache[key]
-    ds = GraspDataset(path, max_cached_shards=2)    # sorted indices visit each shard once
-    n = len(ds)
-    if n <= max_n:
-        out = ds.arrays(EVAL_KEYS)
-    else:
+    def load():
+        ds = GraspDataset(path, max_cached_shards=2)    # sorted indices visit each shard once
+        n = len(ds)
+        if n <= max_n:
+            return ds.arrays(EVAL_KEYS)
         idx = np.sort(np.random.default_rng(seed).choice(n, max_n, replace=False))
         items = [ds[int(i)] for i in idx]
-        out = {k: np.stack([s[k] for s in items]) for k in EVAL_KEYS}
-    if cache is not None:
-        cache[key] = out
-    return out
+        return {k: np.stack([s[k] for s in items]) for k in EVAL_KEYS}
+    return memo(cache, (os.path.realpath(path), max_n, seed), load)
 
 
 def split_paths(run_cfg, data_root, overrides):
@@ -199,16 +203,6 @@ def floors(samples, stride):
         p = M.object_hits(pp, torch.as_tensor(samples['place_seg']), obj).float().mean().item()
         out['colour'][f'{pw}x{pb}'] = {'grasp': g, 'place': p, 'mean': (g + p) / 2}
     return out
-
-
-def cached_floors(path, samples, stride, cache=None):
-    """floors() of one dataset's samples, computed once per process when `cache` (a dict) is given."""
-    key = ('floors', os.path.realpath(path), len(samples['object_id']), stride)
-    if cache is None:
-        return floors(samples, stride)
-    if key not in cache:
-        cache[key] = floors(samples, stride)
-    return cache[key]
 
 
 def evaluate_split(model, samples, batch_size=64, autocast=True):
@@ -365,7 +359,7 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
     random object, colour match; they depend only on the samples, so the runs of
     one dataset share them); untrained=True adds the run's architecture at its
     initial weights. cache: a dict shared by the runs of one process, which keeps
-    the samples and floors of each dataset (load_samples).
+    the samples and floors of each dataset (memo).
     """
     t0 = time.time()
     ckpt_path = os.path.join(run_dir, 'ckpt.pt')
@@ -401,7 +395,8 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
                              f'sizes (collect.py --preset {cfg["preset"]}).')
         res = evaluate_split(model, samples[s], batch_size, autocast)
         out['splits'][s] = {k: res[k] for k in ('n', 'grasp', 'place', 'mean', 'chance')}
-        fl = dict(cached_floors(paths[s], samples[s], model.cfg.out_stride, cache)) if with_floors else {}
+        fl = dict(memo(cache, ('floors', os.path.realpath(paths[s]), max_n, model.cfg.out_stride),
+                       lambda: floors(samples[s], model.cfg.out_stride))) if with_floors else {}
         if untrained:
             r0 = evaluate_split(model0, samples[s], batch_size, autocast)
             fl['untrained'] = {k: r0[k] for k in ('grasp', 'place', 'mean')}
