@@ -1,7 +1,7 @@
 """Benchmarks: measure and print; never part of the tests.
 
     python bench.py collect    ms/sample, share of time in getCameraImage, 2-worker speed-up
-    python bench.py train      training samples/s, fp32 vs bf16, time outside the encoders
+    python bench.py train      training samples/s per precision and memory format, time outside the encoders
     python bench.py kitting    Eq. 1 / Eq. 2 / pose step timings
     python bench.py textures   ms per procedural texture, per class
 
@@ -67,6 +67,9 @@ def bench_collect(argv):
           f'on {os.cpu_count()} cores')
 
 
+FORMATS = {'channels_last': torch.channels_last, 'contiguous': torch.contiguous_format}   # bench.py train --formats
+
+
 def matmul_gflops(dtype, n=2048, reps=5):
     """The host's ceiling: GFLOP/s of an n x n matmul in `dtype` on torch's current threads (median)."""
     g = torch.Generator().manual_seed(0)
@@ -94,44 +97,38 @@ def conv_gflop(model, batch):
     return sum(flops) / 1e9
 
 
-def legacy_maps(model, batch, bf16):
-    """The encode step as it was before model.to_input normalised in one pass (the 'old' path): each image
-    converted to float [0, 1] and copied to channels_last, the two bin images concatenated in fp32, and
-    the ImageNet normalisation broadcast over (1, 3, 1, 1) inside the autocast region."""
-    import model as M
-    mean = torch.tensor(M.IMAGENET_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(M.IMAGENET_STD).view(1, 3, 1, 1)
-    x = {k: batch[k].permute(0, 3, 1, 2).float().div_(255).contiguous(memory_format=torch.channels_last)
-         for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb')}
-    B = len(batch['grasp_rgb'])
-    with torch.autocast('cpu', dtype=torch.bfloat16, enabled=bf16):
-        bins = model.phi_B((torch.cat([x['grasp_rgb'], x['place_rgb']]) - mean) / std)
-        wrist = model.phi_W((x['wrist_rgb'] - mean) / std)
-    return bins[:B].float(), bins[B:].float(), wrist.float()
-
-
 def bench_train(argv):
-    """`python bench.py train`: training samples/s per core of the laptop and paper models in fp32 and
-    bf16, for the old and the new encode step side by side, beside this host's ceiling (an n x n matmul
-    on the same threads) and the share of a step outside the encoders (negatives + loss)."""
+    """`python bench.py train`: training samples/s per core of the laptop and paper models (train.step_loss,
+    Adam) for each precision and memory format, beside this host's ceiling (an n x n matmul on the same
+    threads) and the share of a step outside the encoders (negatives + loss)."""
     import model as M
     import train
     ap = ArgParser(prog='bench.py train', description=bench_train.__doc__)
-    ap.add_argument('--models', nargs='*', default=['quick', 'paper'], help='model presets (default: quick paper)')
+    ap.add_argument('--models', nargs='+', default=['quick', 'paper'], choices=sorted(presets.MODELS), metavar='MODEL',
+                    help=f'model presets, of {", ".join(sorted(presets.MODELS))} (default: quick paper)')
     ap.add_argument('--batch-size', type=positive_int, default=None,
                     help='samples per step (default: the quick preset\'s 24; 1 for paper)')
     ap.add_argument('--steps', type=positive_int, default=5, help='timed steps per setting, after 2 warm-ups (default: 5)')
-    ap.add_argument('--paths', nargs='+', default=['old', 'new'], choices=['old', 'new'],
-                    help='encode steps to time: old (legacy_maps) and new (model.encode) (default: old new)')
+    ap.add_argument('--precisions', nargs='+', choices=['fp32', 'bf16'], default=None,
+                    help='encoder precisions to time (default: fp32, and bf16 where the CPU has AMX or AVX512-BF16 '
+                         'or on CUDA: emulated bf16 takes minutes a step and no run uses it)')
+    ap.add_argument('--formats', nargs='+', choices=sorted(FORMATS), default=sorted(FORMATS),
+                    help='memory formats of the encoders to time; "*" marks the one train.py runs (model.memory_format) '
+                         '(default: both)')
     ap.add_argument('--threads', type=positive_int, default=1, help='torch threads: 1 gives samples/s per core (default: 1)')
+    ap.add_argument('--ceiling-size', type=int_in(64, 8192), default=2048,
+                    help='n of the n x n matmul that measures the ceiling (default: 2048)')
     a = ap.parse_args(argv)
+    precisions = a.precisions or (['fp32', 'bf16'] if M.fast_bf16() else ['fp32'])
     torch.set_num_threads(a.threads)
     dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
     sync = torch.cuda.synchronize if dev.type == 'cuda' else (lambda: None)
-    ceiling = {p: matmul_gflops(d) for p, d in (('fp32', torch.float32), ('bf16', torch.bfloat16))}
-    print(f'torch {torch.__version__} on {dev.type}, {torch.get_num_threads()} thread(s), fast bf16: {M.fast_bf16()}; '
-          f'ceiling (2048^2 matmul): fp32 {ceiling["fp32"]:.0f} GFLOP/s, bf16 {ceiling["bf16"]:.0f} GFLOP/s')
-    print(f'{"model":6s} {"bin + wrist px":>18s} {"prec":>5s} {"path":>4s} {"B":>3s} {"samples/s":>9s} '
+    ceiling = {p: matmul_gflops(getattr(torch, {'fp32': 'float32', 'bf16': 'bfloat16'}[p]), a.ceiling_size)
+               for p in precisions}
+    print(f'torch {torch.__version__} on {dev.type} (CPU capability {torch.backends.cpu.get_cpu_capability()}), '
+          f'{torch.get_num_threads()} thread(s), fast bf16: {M.fast_bf16()}; ceiling ({a.ceiling_size}^2 matmul): '
+          + ', '.join(f'{p} {c:.0f} GFLOP/s' for p, c in ceiling.items()))
+    print(f'{"model":6s} {"bin + wrist px":>18s} {"prec":>5s} {"format":>15s} {"B":>3s} {"samples/s":>9s} '
           f'{"GFLOP/s":>8s} {"of ceiling":>10s} {"outside enc":>11s}')
     for name in a.models:
         mcfg = M.model_config(name)
@@ -139,47 +136,38 @@ def bench_train(argv):
         (W, H), (Ww, Hw) = mcfg.image_size, mcfg.wrist_size
         batch = train.random_batch(B, mcfg.image_size, mcfg.wrist_size, torch.Generator().manual_seed(0))
         gflop = conv_gflop(M.PixelEmbedder(mcfg), batch)
-        rates = {}
-        for prec in ('fp32', 'bf16'):
-            for path in a.paths:
-                cfg = train.TrainConfig(preset='quick', model=name, precision=prec).resolve()
+        for prec in precisions:
+            cfg = train.TrainConfig(preset='quick', model=name, precision=prec).resolve()
+            for fmt in a.formats:
                 torch.manual_seed(0)
-                model = M.PixelEmbedder(mcfg).to(dev, memory_format=torch.channels_last).train()
+                model = M.PixelEmbedder(mcfg)
+                chosen = model.phi_B.memory_format == FORMATS[fmt]
+                for enc in (model.phi_B, model.phi_W):
+                    enc.memory_format = FORMATS[fmt]
+                M.to_device(model, dev).train()
                 opt = torch.optim.Adam(model.parameters(), lr=1e-4)
-                n = a.steps if M.fast_bf16() or prec == 'fp32' else 1   # emulated bf16: one timed step is enough
                 times = {}
                 for mode in ('full', 'encoders'):
                     ts = []
-                    for i in range(n + 2):
+                    for i in range(a.steps + 2):
                         sync(); t = time.perf_counter()
-                        if path == 'old':
-                            maps = legacy_maps(model, batch, prec == 'bf16')
-                        else:
-                            maps = model(batch['grasp_rgb'], batch['place_rgb'], batch['wrist_rgb'], prec == 'bf16')
-                        if mode == 'full':      # train.step_loss's loss on these maps
-                            s = mcfg.out_stride
-                            cells = [M.px_to_cell(batch[k + '_px'].long(), s) for k in ('grasp', 'place', 'wrist')]
-                            loss, _ = M.pick_place_loss(*maps, *cells, negatives=cfg.negatives, K=cfg.K,
-                                                        grasp_place=True, reg=cfg.reg, anchor=cfg.anchor,
-                                                        generator=torch.Generator().manual_seed(i))
+                        if mode == 'full':
+                            loss, _ = train.step_loss(model, batch, cfg, i, dev)
                         else:                   # a trivial loss: the encoders' time alone
+                            maps = model(batch['grasp_rgb'], batch['place_rgb'], batch['wrist_rgb'], cfg.bf16)
                             loss = sum(o.mean() for o in maps)
                         opt.zero_grad(set_to_none=True)
                         loss.backward()
                         opt.step()
                         sync(); ts.append(time.perf_counter() - t)
                     times[mode] = float(np.median(ts[2:]))
-                rates[prec, path] = r = B / times['full']
+                r = B / times['full']
                 outside = max(0.0, 1 - times['encoders'] / times['full'])
                 achieved = 3 * gflop * r        # forward + backward ~ 3 x the forward
-                print(f'{name:6s} {f"{W}x{H} + {Ww}x{Hw}":>18s} {prec:>5s} {path:>4s} {B:3d} {r:9.2f} {achieved:8.1f} '
-                      f'{achieved / ceiling[prec]:10.1%} {outside:11.1%}', flush=True)
-        for prec in ('fp32', 'bf16'):
-            if ('old' in a.paths) and ('new' in a.paths):
-                print(f'{name:6s} {prec}: new / old {rates[prec, "new"] / rates[prec, "old"]:.2f}x')
-        print(f'{name:6s} {gflop:.3f} GFLOP per sample forward (convolutions); bf16 / fp32 (new path): '
-              f'{rates["bf16", a.paths[-1]] / rates["fp32", a.paths[-1]]:.2f}x'
-              + ('' if M.fast_bf16() else ' (no AMX/AVX512-BF16 on this CPU: bf16 is emulated; train.py uses fp32)'))
+                label = fmt + ('*' if chosen else ' ')
+                print(f'{name:6s} {f"{W}x{H} + {Ww}x{Hw}":>18s} {prec:>5s} {label:>15s} {B:3d} {r:9.2f} '
+                      f'{achieved:8.1f} {achieved / ceiling[prec]:10.1%} {outside:11.1%}', flush=True)
+        print(f'{name:6s} {gflop:.3f} GFLOP per sample forward (convolutions)')
 
 
 def bench_kitting(argv):

@@ -165,6 +165,7 @@ class Encoder(nn.Module):
                                                    nn.BatchNorm2d(c_dec), nn.ReLU(inplace=True))
                                      for _ in range(n_up)])
         self.head = nn.Conv2d(c_dec, cfg.D, 1)
+        self.memory_format = memory_format(self)
 
     def forward(self, x):
         """(B, 3, H, W) images normalised by to_input -> (B, D, H/s, W/s) embeddings."""
@@ -178,6 +179,26 @@ class Encoder(nn.Module):
             y = F.interpolate(y, size=f.shape[-2:], mode='nearest') + lateral(f)
             y = smooth(y)
         return self.head(y)                             # (B, D, H/s, W/s)
+
+
+def memory_format(encoder):
+    """The memory format an Encoder runs in (its input, activations and weights): channels_last, a
+    training step 10-30 % faster than NCHW on the CPUs measured (docs/benchmarks.md), unless it has a
+    strided 1x1 convolution (a ResNet shortcut) with fewer than 8 input channels, then NCHW.
+    Note: oneDNN's AVX2 kernel for the weight gradient of such a convolution in channels_last
+    (jit_1x1:avx2, backward_weights) writes past its buffer: a heap-corruption abort, a segfault or a
+    hang, on AVX2-only CPUs and wherever oneDNN runs at AVX2 (docs/benchmarks.md has the reproduction).
+    Only test sizes (train.py --width-div) build stages that narrow."""
+    narrow = any(isinstance(m, nn.Conv2d) and m.kernel_size == (1, 1) and m.stride != (1, 1) and m.in_channels < 8
+                 for m in encoder.modules())
+    return torch.contiguous_format if narrow else torch.channels_last
+
+
+def to_device(net, device):
+    """`net` (a PixelEmbedder) on `device`, each encoder's weights in the memory format it runs in."""
+    for enc in (net.phi_B, net.phi_W):
+        enc.to(device, memory_format=enc.memory_format)
+    return net
 
 
 class PixelEmbedder(nn.Module):
@@ -201,7 +222,7 @@ class PixelEmbedder(nn.Module):
 
 def to_input(rgb):
     """(N, H, W, 3) uint8 tensor -> (N, 3, H, W) float, normalised by IMAGENET_MEAN / STD, in channels_last
-    memory (the permuted (N, H, W, 3) tensor itself: no copy). One pass over the pixels: each row's W * 3
+    memory (the permuted (N, H, W, 3) tensor itself: no copy; encode copies it for an NCHW encoder). One pass over the pixels: each row's W * 3
     interleaved values get the per-channel scale and shift repeated W times (a broadcast over a last
     dimension of 3 runs several times slower)."""
     N, H, W, _ = rgb.shape
@@ -215,9 +236,10 @@ def to_input(rgb):
 def encode(encoder, rgb, autocast=False):
     """The encode step of training, evaluation, kitting and the figures: uint8 images (N, H, W, 3),
     numpy or torch, on any device -> `encoder`'s fp32 maps (N, D, H/s, W/s) on its device (Phi_B or
-    Phi_W), under bf16 autocast when `autocast` (the maps, and so every score, stay fp32)."""
+    Phi_W), under bf16 autocast when `autocast` (the maps, and so every score, stay fp32), in the
+    encoder's memory format."""
     dev = next(encoder.parameters()).device
-    x = to_input(torch.as_tensor(rgb).to(dev, non_blocking=True))
+    x = to_input(torch.as_tensor(rgb).to(dev, non_blocking=True)).contiguous(memory_format=encoder.memory_format)
     with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=autocast):
         return encoder(x).float()
 

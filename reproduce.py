@@ -340,7 +340,7 @@ def measure_step_s(preset, batch_size, threads, width_div=1):
     B = batch_size or cfg.batch_size
     B = B if dev.type == 'cuda' or B <= 24 else 2
     batch = train.random_batch(B, mcfg.image_size, mcfg.wrist_size, torch.Generator().manual_seed(0))
-    net = net.to(dev, memory_format=torch.channels_last).train()
+    net = M.to_device(net, dev).train()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     ts = []
     for i in range(4):

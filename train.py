@@ -516,7 +516,7 @@ def open_run(cfg):
         opt.load_state_dict(ckpt['optimizer'])
         torch.set_rng_state(ckpt['rng']['torch'])
         start = ckpt['step']
-    model.to(device, memory_format=torch.channels_last).train()
+    M.to_device(model, device).train()
     write_json(os.path.join(cfg.out, 'config.json'), {'config': asdict(cfg), 'model_config': asdict(model.cfg)})
     rows = read_metrics(metrics_path, max_step=start)      # drop lines logged after the last checkpoint
     write_metrics(metrics_path, rows)

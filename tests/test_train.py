@@ -171,11 +171,16 @@ def test_help_lists_every_flag_with_default():
     assert out.count('default') >= 20
 
 
-def test_benchmark_runs(capsys):
-    import bench
-    bench.bench_train(['--models', 'tiny', '--steps', '1', '--threads', '1'])
-    out = capsys.readouterr().out
-    assert 'tiny' in out and 'fp32' in out and 'bf16' in out and 'new / old' in out and 'ceiling' in out
+def test_bench_train_command_line_at_a_tiny_size():
+    """bench.py train's command line end to end in seconds (the benchmark itself is not a test): one row per
+    memory format with a positive rate, the format train.py runs marked, no emulated bf16 unless asked."""
+    out = subprocess.run([sys.executable, 'bench.py', 'train', '--models', 'tiny', '--batch-size', '2', '--steps', '1',
+                          '--ceiling-size', '64'], cwd=ROOT, capture_output=True, text=True, check=True, timeout=120).stdout
+    rows = [line.split() for line in out.splitlines() if line.startswith('tiny ') and 'fp32' in line]
+    assert [r[5].rstrip('*') for r in rows] == ['channels_last', 'contiguous']
+    assert [r[5].endswith('*') for r in rows] == [True, False]         # the tiny model has no narrow stride-2 1x1 conv
+    assert all(float(r[7]) > 0 for r in rows)
+    assert ('bf16' in out.split('ceiling')[1]) == M.fast_bf16()
 
 
 def test_streaming_loader_matches_in_ram(data, tmp_path):
