@@ -15,6 +15,7 @@ method on any pair of embedders (the learned encoders here, colours in kitting_b
 
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
+import math
 from dataclasses import dataclass, field, replace
 from typing import Optional, Protocol
 
@@ -22,6 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+import kitting_geometry as KG
 import model as M
 import sim
 from kitting_scenes import POLICY_WORD, SceneId, light_rng, object_pose_check, restore
@@ -118,12 +120,29 @@ def wrist_to_bin_scale(pose, d_wrist, d_bin):
 
 
 @dataclass
+class Reading:
+    """The depth readings (kitting_geometry, ours) an EmbeddingPolicy adds to Eq. 1 / Eq. 2, and the
+    cameras they read through (sim.Cell.cams['grasp'] / ['place'], sim.Cell.wrist_cam).
+    outline: the place pose from the goal face's outline, at the goal face Eq. 2 chose (instead of
+    the pose step); level: Eq. 1's argmax over level-face px only; objects: Eq. 1 and Eq. 2 read per
+    face (the mean score over a face's px) instead of per cell, the grasp at the face's centre."""
+    parts_cam: sim.Camera
+    goal_cam: sim.Camera
+    wrist_cam: sim.Camera
+    outline: bool = True
+    level: bool = False
+    objects: bool = False
+
+
+@dataclass
 class GoalMaps:
     """What an EmbeddingPolicy reads of I_goal: the view (its depth scales the pose step), and
-    Phi_B(I_goal) as the map side (Eq. 2) and as the query side (Eq. 1), (D, h, w) each."""
+    Phi_B(I_goal) as the map side (Eq. 2) and as the query side (Eq. 1), (D, h, w) each; with a
+    Reading, I_goal's level faces (kitting_geometry.faces labels (H, W))."""
     view: sim.View
     phi_map: torch.Tensor
     phi_query: torch.Tensor
+    faces: Optional[np.ndarray] = None
 
 
 class EmbeddingPolicy:
@@ -132,27 +151,59 @@ class EmbeddingPolicy:
     embed_bin: (N, H, W, 3) uint8 -> (N, D, H/s, W/s), the maps of I_parts, I_kit and, in Eq. 2,
     I_goal; embed_goal (default embed_bin): I_goal's map in Eq. 1, where it is the query side of the
     dot product; embed_wrist: ((H_w, W_w, 3) uint8, suction px (x, y)) -> (phi_wm (D, h_w, w_w), phi_w (D,));
-    stride s = image px per cell. pose: None places by Eq. 2, a PoseStep by model.place_pose_map.
+    stride s = image px per cell. pose: None places by Eq. 2, a PoseStep by model.place_pose_map;
+    reading: None, or the depth readings (Reading) added to both.
     """
 
-    def __init__(self, embed_bin, embed_wrist, stride, embed_goal=None, pose=None):
+    def __init__(self, embed_bin, embed_wrist, stride, embed_goal=None, pose=None, reading=None):
         self.embed_bin, self.embed_wrist, self.s = embed_bin, embed_wrist, stride
-        self.embed_goal, self.pose = embed_goal or embed_bin, pose
+        self.embed_goal, self.pose, self.reading = embed_goal or embed_bin, pose, reading
 
     def read_goal(self, I_goal):
         phi = self.embed_bin(I_goal.rgb[None])[0]                          # (D, h, w)
         q = phi if self.embed_goal is self.embed_bin else self.embed_goal(I_goal.rgb[None])[0]
-        return GoalMaps(I_goal, phi, q)
+        r = self.reading
+        return GoalMaps(I_goal, phi, q, None if r is None else KG.faces(KG.level_px(r.goal_cam, I_goal, 'place')))
+
+    def embed_kit(self, I_kit):
+        """Phi_B(I_kit) (D, h, w), as grasp hands it to place."""
+        return self.embed_bin(I_kit.rgb[None])[0]
 
     def grasp(self, goal, I_parts, I_kit, rng, priv):
         phi = self.embed_bin(np.stack([I_parts.rgb, I_kit.rgb]))           # (2, D, h, w) phi_parts, phi_kit
         S = M.grasp_map(phi[0], phi[1], goal.phi_query)                    # (h, w) Eq. 1
-        return Grasp(argmax_px(S, self.s), S, phi[1])
+        r = self.reading
+        if r is None or not (r.level or r.objects):
+            return Grasp(argmax_px(S, self.s), S, phi[1])
+        # Note: ours. Eq. 1 read on the level faces of I_parts (kitting_geometry): per cell, the argmax
+        # over the cells whose centre px lies on one (level); per face, the face of the largest mean
+        # score, grasped at its centre (objects). Without a level face in view, Eq. 1's own argmax.
+        level = KG.level_px(r.parts_cam, I_parts, 'grasp')
+        if not level.any():
+            return Grasp(argmax_px(S, self.s), S, phi[1])
+        if r.objects:
+            labels = KG.faces(level)
+            return Grasp(KG.face_centre_px(labels, int(np.argmax(KG.face_scores(labels, S, self.s)))), S, phi[1])
+        h, w = S.shape
+        centres = M.cell_to_px(np.stack(np.mgrid[0:h, 0:w][::-1], -1), self.s)             # (h, w, 2) px (x, y)
+        on = torch.from_numpy(level[np.minimum(centres[..., 1], level.shape[0] - 1),
+                                    np.minimum(centres[..., 0], level.shape[1] - 1)])
+        if not on.any():
+            return Grasp(argmax_px(S, self.s), S, phi[1])
+        return Grasp(argmax_px(torch.where(on, S, torch.tensor(-math.inf)), self.s), S, phi[1])
 
     def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
         phi_wm, phi_w = self.embed_wrist(I_wrist.rgb, wrist_px)            # (D, h_w, w_w), (D,)
         S2 = M.place_map(phi_w, goal.phi_map, grasp.phi_kit)               # (h, w) Eq. 2
         px2 = argmax_px(S2, self.s)
+        r = self.reading
+        if r is not None and r.outline and (goal.faces >= 0).any():
+            # Note: ours. The goal face Eq. 2 chose (its argmax px's face, or per face the largest mean
+            # score), and the pose that lays the held box's wrist footprint onto that face's outline.
+            k = int(np.argmax(KG.face_scores(goal.faces, S2, self.s))) if r.objects else KG.face_at(goal.faces, px2)
+            px, yaw = KG.outline_place(r.goal_cam, goal.view, goal.faces, k,
+                                       KG.wrist_footprint(r.wrist_cam, I_wrist, wrist_px))
+            return Place(px, yaw, S2)
         if self.pose is None:
             return Place(px2, 0.0, S2)
         # Note: the pose step (ours). Template: the held object's wrist cells (depth buffer,

@@ -112,11 +112,11 @@ def colour_embedders(stride, patch):
     return (lambda rgb: embed(cells(rgb, pb), 'map')), (lambda rgb: embed(cells(rgb, pb), 'query')), embed_wrist
 
 
-def colour_policy(stride, patch, pose=None):
+def colour_policy(stride, patch, pose=None, reading=None):
     """EmbeddingPolicy on colour_embedders: the map side for the bins, the query side for I_goal in
     Eq. 1 and for the wrist."""
     embed_bin, embed_goal, embed_wrist = colour_embedders(stride, patch)
-    return KT.EmbeddingPolicy(embed_bin, embed_wrist, stride, embed_goal=embed_goal, pose=pose)
+    return KT.EmbeddingPolicy(embed_bin, embed_wrist, stride, embed_goal=embed_goal, pose=pose, reading=reading)
 
 
 # ----------------------------------------------------------------------------- oracle
@@ -206,8 +206,7 @@ class YawCheckPolicy:
         return self.inner.read_goal(I_goal)
 
     def grasp(self, goal, I_parts, I_kit, rng, priv):
-        phi_kit = self.inner.embed_bin(I_kit.rgb[None])[0]                # as the inner policy's place reads it
-        return KT.Grasp(oracle_grasp(priv, I_parts).px, None, phi_kit)
+        return KT.Grasp(oracle_grasp(priv, I_parts).px, None, self.inner.embed_kit(I_kit))
 
     def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
         S = self.inner.place(goal, grasp, I_wrist, wrist_px, rng, priv).S            # (n_theta, h, w)

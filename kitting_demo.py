@@ -43,13 +43,20 @@ from util import (ArgParser, Progress, atomic_write_bytes, fail, float_in, int_i
                   positive_int, read_json, run_main, write_json)
 
 # Methods (a condition is method_split). *_eq2 places by Eq. 2 (position only, the paper); *_yaw by
-# the pose step over (x, y, theta) (our extension). colour: Table 1's colour match through the same
-# equations; untrained: the encoders at initialisation; oracle: simulator state (upper bound);
-# yawcheck: the oracle's grasp and position with the learned pose step's yaw (the yaw alone).
-METHODS = ('random', 'colour_eq2', 'colour_yaw', 'untrained_eq2', 'untrained_yaw',
-           'learned_eq2', 'learned_yaw', 'oracle', 'yawcheck')
-DEFAULT_METHODS = ('random', 'colour_eq2', 'colour_yaw', 'untrained_yaw', 'learned_eq2', 'learned_yaw', 'oracle')
-LEARNED = ('learned_eq2', 'learned_yaw', 'yawcheck')       # need --run
+# the pose step over (x, y, theta) (ours); each of the next adds one depth reading (kitting.Reading,
+# ours) to the one before: *_outline the place pose from the goal face's outline at Eq. 2's choice,
+# *_level Eq. 1 on level faces only, *_objects Eq. 1 and Eq. 2 read per face. colour: Table 1's colour
+# match through the same equations; untrained: the encoders at initialisation; oracle: simulator
+# state (every goal reachable); yawcheck: the oracle's grasp and position with the learned pose
+# step's yaw (the yaw alone).
+READINGS = {'outline': dict(outline=True), 'level': dict(outline=True, level=True),
+            'objects': dict(outline=True, level=True, objects=True)}
+METHODS = ('random', 'colour_eq2', 'colour_yaw', 'colour_objects', 'untrained_eq2', 'untrained_yaw',
+           'untrained_objects', 'learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_objects',
+           'oracle', 'yawcheck')
+DEFAULT_METHODS = ('random', 'colour_eq2', 'colour_yaw', 'colour_objects', 'untrained_objects', 'learned_eq2',
+                   'learned_yaw', 'learned_outline', 'learned_level', 'learned_objects', 'oracle')
+LEARNED = ('learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_objects', 'yawcheck')   # need --run
 STATE_METHODS = ('random', 'oracle')                       # blind to textures: --state-splits
 EPISODES = presets.PRESETS['quick']['kitting']['episodes']   # goal scenes per condition (each run once per protocol)
 COLOUR_PATCHES = tuple(f'{pw}x{pb}' for pw, pb in OE.COLOUR_PATCHES)
@@ -214,17 +221,23 @@ def build_cell(job):
 def make_policy(method, cell, job, nets, untrained, suffix):
     """The kitting.Policy of one method (for learned ones: the net of --run `suffix`)."""
     s = job.model_config['out_stride']
-    pose = KT.PoseStep(cell.cams['place'], cell.wrist_cam, job.n_theta, job.template)
+    rule = method.split('_', 1)[-1]                       # eq2, yaw, or a READINGS key
+    pose = KT.PoseStep(cell.cams['place'], cell.wrist_cam, job.n_theta, job.template) if rule == 'yaw' else None
+    reading = KT.Reading(cell.cams['grasp'], cell.cams['place'], cell.wrist_cam, **READINGS[rule]) \
+        if rule in READINGS else None
     if method == 'random':
         return KB.RandomPolicy(cell)
     if method == 'oracle':
         return KB.OraclePolicy()
     if method.startswith('colour'):
-        return KB.colour_policy(s, job.colour_patch, pose if method.endswith('_yaw') else None)
+        return KB.colour_policy(s, job.colour_patch, pose, reading)
     if method.startswith('untrained'):
-        return KT.EmbeddingPolicy(*KT.encoder_embedders(untrained), s, pose=pose if method.endswith('_yaw') else None)
-    inner = KT.EmbeddingPolicy(*KT.encoder_embedders(nets[suffix]), s, pose=None if method == 'learned_eq2' else pose)
-    return KB.YawCheckPolicy(inner) if method == 'yawcheck' else inner
+        return KT.EmbeddingPolicy(*KT.encoder_embedders(untrained), s, pose=pose, reading=reading)
+    if method == 'yawcheck':
+        return KB.YawCheckPolicy(KT.EmbeddingPolicy(*KT.encoder_embedders(nets[suffix]), s,
+                                                    pose=KT.PoseStep(cell.cams['place'], cell.wrist_cam,
+                                                                     job.n_theta, job.template)))
+    return KT.EmbeddingPolicy(*KT.encoder_embedders(nets[suffix]), s, pose=pose, reading=reading)
 
 
 # ----------------------------------------------------------------------------- scenes, in one or more processes

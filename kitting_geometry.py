@@ -1,0 +1,178 @@
+"""What the depth images say about the boxes, for kitting (ours: the paper's method reads only RGB
+embeddings). Three readings, each a switch of kitting.EmbeddingPolicy (kitting.Reading) and a row of
+the kitting table, so that a reader sees what each adds to Eq. 1 / Eq. 2:
+
+  level    faces: the px of a bin image whose surface (back-projected through the image's depth)
+           is within LEVEL_TILT of horizontal, above the floor, inside the bin, and at least
+           FACE_INSET inside the face's edges; a suction cup wants such a face, and the goal shows
+           each box by such a face (its up face);
+  faces    the connected level faces (faces): one label per visible box top;
+  outline  the place pose from the goal face's outline: the held box's footprint (the wrist
+           depth, sim.WRIST_FAR cuts off the background) turned so that its long edge lies along
+           the goal face's in I_goal (fit_footprint), centre onto centre.
+
+Shapes: (H, W) bin image px; world points in metres; (x, y) = (column, row) for px, world (x, y) for
+points. No simulator state is read: only the cameras' pinhole models and the depth of each view.
+
+Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
+"""
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+import sim
+
+# Note: a px belongs to a face a suction cup can take when its surface normal is within LEVEL_TILT of
+# vertical (a box's up face, sim.box_up, is within 55 deg; a side face of a box lying flat is at 90),
+# when it lies FLOOR_CLEAR above the bin floor (the floor is level too) and inside the bin's inner
+# floor (the wall tops are level too), and when every px within FACE_INSET of it passes as well
+# (an edge px may resolve to a side face; the oracle keeps the same inset).
+LEVEL_TILT = math.radians(40)
+FLOOR_CLEAR = 0.008                # metres above the floor (the lowest box is 2 cm high)
+FACE_INSET = 0.004                 # metres
+STEP_TOL = 0.004                   # metres: neighbouring px further apart in height lie on two faces
+SQUARE_MOMENTS = 1.3               # long_edge_yaw: second moments closer than this ratio (edges within ~14 %)
+YAW_STEPS = 90                     # long_edge_yaw's bounding-rectangle search over [0, pi / 2): 1 deg
+
+
+def surface(cam, view):
+    """World points (H, W, 3) of every px of a bin view, back-projected through its depth."""
+    H, W = view.depth.shape
+    ys, xs = np.mgrid[0:H, 0:W]
+    return cam.back_project(np.stack([xs, ys], -1), view.depth)
+
+
+def level_px(cam, view, which):
+    """(H, W) bool: the px on a level face of a box in bin `which` ('grasp' or 'place'), FACE_INSET
+    inside its edges (the module docstring)."""
+    P = surface(cam, view)                                                  # (H, W, 3) metres
+    dx, dy = np.zeros_like(P), np.zeros_like(P)
+    dx[:, 1:-1], dy[1:-1] = P[:, 2:] - P[:, :-2], P[2:] - P[:-2]            # central differences
+    n = np.cross(dx, dy)
+    n_len = np.linalg.norm(n, axis=-1)
+    level = np.abs(n[..., 2]) > math.cos(LEVEL_TILT) * np.maximum(n_len, 1e-12)
+    cx, cy = sim.BIN_CENTRES[which]
+    inside = (np.abs(P[..., 0] - cx) < sim.BIN_INNER[0] / 2) & (np.abs(P[..., 1] - cy) < sim.BIN_INNER[1] / 2)
+    z = P[..., 2]
+    step = np.zeros_like(level)                                              # a height step to a 4-neighbour
+    step[:, 1:] |= np.abs(z[:, 1:] - z[:, :-1]) > STEP_TOL
+    step[:, :-1] |= np.abs(z[:, 1:] - z[:, :-1]) > STEP_TOL
+    step[1:] |= np.abs(z[1:] - z[:-1]) > STEP_TOL
+    step[:-1] |= np.abs(z[1:] - z[:-1]) > STEP_TOL
+    ok = level & inside & (z > FLOOR_CLEAR) & ~step & (n_len > 0)
+    r = max(1, round(FACE_INSET * cam.px_per_m(sim.CAM_HEIGHT)))          # inset in px (at the floor: the fewest)
+    bad = torch.from_numpy(~ok).float()[None, None]
+    return (F.max_pool2d(bad, 2 * r + 1, 1, r)[0, 0] == 0).numpy()          # erode: every px within r passes
+
+
+def faces(mask):
+    """Connected components (8-neighbours) of an (H, W) bool mask -> (H, W) int64 labels, -1 off the
+    mask, 0..n-1 in the order of each face's first px (row-major). Label propagation by max-pooling."""
+    H, W = mask.shape
+    m = torch.from_numpy(mask)
+    lab = torch.where(m, torch.arange(1, H * W + 1, dtype=torch.float64).view(H, W), torch.zeros(H, W, dtype=torch.float64))
+    while True:                                                             # each px takes its neighbours' max
+        new = torch.where(m, F.max_pool2d(lab[None, None], 3, 1, 1)[0, 0], lab)
+        if torch.equal(new, lab):
+            break
+        lab = new
+    ids = lab.long().numpy()
+    out = np.full((H, W), -1, np.int64)
+    if mask.any():
+        first = {}
+        for v in ids[mask]:                       # row-major order of the first px of each face
+            first.setdefault(int(v), len(first))
+        out[mask] = np.vectorize(first.get)(ids[mask])
+    return out
+
+
+def face_scores(labels, S, stride):
+    """Mean score of each face: S (h, w) map cells read at the cell of every face px, averaged over
+    the face's px (a face's cells weighted by their share of it). -> (n_faces,) float array."""
+    n = int(labels.max()) + 1
+    if n <= 0:
+        return np.zeros(0)
+    ys, xs = np.nonzero(labels >= 0)
+    h, w = S.shape
+    s = np.asarray(S, float)[np.minimum(ys // stride, h - 1), np.minimum(xs // stride, w - 1)]
+    lab = labels[ys, xs]
+    return np.bincount(lab, weights=s, minlength=n) / np.bincount(lab, minlength=n)
+
+
+def face_centre_px(labels, k):
+    """The px of face k nearest its centroid (x, y)."""
+    ys, xs = np.nonzero(labels == k)
+    i = int(np.argmin((xs - xs.mean()) ** 2 + (ys - ys.mean()) ** 2))
+    return int(xs[i]), int(ys[i])
+
+
+def face_at(labels, px):
+    """The face under px (x, y), else the face of the nearest labelled px; -1 when there is none."""
+    x, y = px
+    if labels[y, x] >= 0:
+        return int(labels[y, x])
+    ys, xs = np.nonzero(labels >= 0)
+    if len(xs) == 0:
+        return -1
+    i = int(np.argmin((xs - x) ** 2 + (ys - y) ** 2))
+    return int(labels[ys[i], xs[i]])
+
+
+def wrist_footprint(wrist_cam, I_wrist, wrist_px):
+    """The held box's face seen by the wrist camera, as world (x, y) offsets (N, 2) metres from the
+    suction point: the px nearer than the far plane (the object, sim.WRIST_FAR), back-projected. The
+    wrist camera looks down the suction axis at the face that will be up once placed."""
+    ys, xs = np.nonzero(I_wrist.depth < wrist_cam.far * (1 - 1e-3))
+    pts = wrist_cam.back_project(np.stack([xs, ys], 1), I_wrist.depth[ys, xs])             # (N, 3)
+    x, y = wrist_px
+    suction = wrist_cam.back_project(np.array([x, y], float), I_wrist.depth[y, x])
+    return pts[:, :2] - suction[:2]
+
+
+def long_edge_yaw(pts):
+    """World angle (radians, in [0, pi)) of the long edge of a rectangle seen as points (N, 2), metres:
+    the principal axis of their second moments, sub-px accurate for a filled rectangle; where the two
+    moments are within SQUARE_MOMENTS of each other (a near-square face: the axis is ill-defined), the
+    side of the smallest bounding rectangle over YAW_STEPS yaws in [0, pi / 2), then refined to 0.05 deg,
+    whose edge is longer."""
+    d = pts - pts.mean(0)
+    lam, vec = np.linalg.eigh(d.T @ d / len(d))                            # ascending
+    if lam[1] > SQUARE_MOMENTS * lam[0]:
+        return float(np.arctan2(vec[1, 1], vec[0, 1]) % math.pi)
+
+    def sides(theta):                                                       # (T,) -> extents along theta, theta + pi/2
+        c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
+        u, v = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]        # (T, N)
+        return u.max(1) - u.min(1), v.max(1) - v.min(1)
+    theta = np.arange(YAW_STEPS) * (math.pi / 2 / YAW_STEPS)
+    for step in (math.pi / 2 / YAW_STEPS, math.radians(0.05)):
+        a, b = sides(theta)
+        t = theta[int(np.argmin(a * b))]
+        theta = t + np.arange(-10, 11) * step / 10
+    a, b = sides(np.array([t]))
+    return float((t if a[0] >= b[0] else t + math.pi / 2) % math.pi)
+
+
+def fit_footprint(foot, goal):
+    """The turn that lays a footprint onto a goal face: foot (N, 2) and goal (G, 2) world (x, y) points,
+    metres. theta (radians, counter-clockwise seen from above, as sim.Cell.turned) turns the footprint's
+    long edge onto the goal's (long_edge_yaw; a box's footprint repeats every pi, so theta is taken in
+    (-pi/2, pi/2]). -> (theta, the footprint's centroid (2,), the goal's centroid (2,))."""
+    theta = (long_edge_yaw(goal) - long_edge_yaw(foot) + math.pi / 2) % math.pi - math.pi / 2
+    return float(theta), foot.mean(0), goal.mean(0)
+
+
+def outline_place(goal_cam, I_goal, labels, k, foot):
+    """The place of the held box whose wrist footprint is `foot` (wrist_footprint) on goal face k of
+    I_goal (labels: faces of level_px(goal)): the yaw of fit_footprint, and the I_goal px over which the
+    suction point goes so that the footprint's centroid lands on the face's. -> (px (x, y), yaw)."""
+    ys, xs = np.nonzero(labels == k)
+    pts = goal_cam.back_project(np.stack([xs, ys], 1), I_goal.depth[ys, xs])               # (G, 3) world
+    theta, cf, cg = fit_footprint(foot, pts[:, :2])
+    c, s = math.cos(theta), math.sin(theta)
+    suction = cg - np.array([c * cf[0] - s * cf[1], s * cf[0] + c * cf[1]])    # centroid + R(theta) (0 - cf)
+    xy, _ = goal_cam.project(np.array([suction[0], suction[1], float(np.median(pts[:, 2]))]))
+    W, H = goal_cam.W, goal_cam.H
+    return (min(max(int(round(xy[0])), 0), W - 1), min(max(int(round(xy[1])), 0), H - 1)), theta
