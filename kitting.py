@@ -325,7 +325,8 @@ class EpisodeRecord(SceneId):
     scene_tries: int
     goal: list                              # [{dims, texture, pos, orn}]
     steps: list = field(default_factory=list)
-    final_err_m: list = field(default_factory=list)
+    final_err_m: list = field(default_factory=list)   # None: not in the place bin
+    final_pose_ok: list = field(default_factory=list)
     objects_ok: int = 0                     # by position
     objects_pose_ok: int = 0
     objects: int = 0
@@ -361,6 +362,7 @@ def run_episode(cell, policy, scene, K, tol, figure=False):
     checks = [object_pose_check(cell, oid_of[g], scene.goal[g], tol) for g in range(len(scene.goal))
               if g not in scene.pre_kitted]
     rec.final_err_m = [c['err_m'] for c in checks]
+    rec.final_pose_ok = [bool(c['pose_ok']) for c in checks]
     rec.objects_ok = int(sum(c['pos_ok'] for c in checks))
     rec.objects_pose_ok = int(sum(c['pose_ok'] for c in checks))
     rec.objects = len(checks)

@@ -321,6 +321,16 @@ def run_scenes(job, episodes, first_episode, fig_rows, workers, bar):
 
 # ----------------------------------------------------------------------------- main
 
+def paper_row(name, conditions):
+    """The condition of the paper's method (Eq. 1 / Eq. 2) that `name` is compared with on the same scenes:
+    the *_eq2 condition of the same embedder (and --run), split; None for random, oracle and yawcheck."""
+    method, sfx, split = next((m, x, sp) for n, m, x, sp in conditions if n == name)
+    if method in STATE_METHODS or method == 'yawcheck':
+        return None
+    eq2 = method.split('_', 1)[0] + '_eq2'
+    return next((n for n, m, x, sp in conditions if m == eq2 and x == sfx and sp == split), None)
+
+
 def main(argv=None):
     ap = build_parser()
     a = ap.parse_args(argv)
@@ -372,8 +382,11 @@ def main(argv=None):
                             f'{name}: one step of Sec. III (K = {a.K}, M = {a.M}, tolerance {100 * a.tol:.0f} cm, '
                             f'{math.degrees(KS.YAW_TOL):.0f} deg)')
     summaries = {name: r['summary'] for name, r in results.items()}
+    paired = KR.paired_against(got, lambda name: paper_row(name, conditions))
+    for name, row in paired.items():
+        results[name]['paired'] = row
     KR.write_failures(os.path.join(a.out, 'kitting_failures.png'), summaries)
-    table = KR.markdown_table(summaries, a.K, a.M, a.episodes, a.tol)
+    table = KR.markdown_table(summaries, a.K, a.M, a.episodes, a.tol) + KR.budget_table(summaries, paired)
     atomic_write_bytes(os.path.join(a.out, 'kitting.md'), table.encode())
     # kitting.json last: its presence marks a finished evaluation (reproduce.py checks it).
     write_json(os.path.join(a.out, 'kitting.json'),

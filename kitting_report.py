@@ -5,7 +5,7 @@ import math
 import numpy as np
 
 from kitting_scenes import YAW_TOL
-from stats import wilson
+from stats import mcnemar_exact, wilson
 from util import pyplot, save_figure
 
 TOP_FRACTION = 0.10              # Fig. 2: the top 10% of Eq. 1 scores are shown in red
@@ -57,7 +57,52 @@ def summarise(single, multi, tol):
         multi_kit_pose=ci(sum(r.objects_pose_ok == r.objects for r in multi), len(multi)),
         multi_steps_mean=float(np.mean([len(r.steps) for r in multi])) if multi else None,
         multi_distractor_picks=int(sum(s.picked >= 0 and s.picked_goal < 0 for r in multi for s in r.steps)),
+        multi_empty_picks=int(sum(s.picked < 0 for r in multi for s in r.steps)),
+        multi_left=left_budget(multi, tol),
+        by_n_pre={int(k): dict(pick=ci(sum(r.steps[0].pick_ok for r in rs), len(rs)),
+                               pose=ci(sum(r.steps[0].pose_ok for r in rs), len(rs)))
+                  for k in sorted({r.n_pre for r in single})
+                  for rs in [[r for r in single if r.n_pre == k and r.steps]]},
         tol_m=tol, yaw_tol_deg=math.degrees(YAW_TOL))
+
+
+LEFT = ('kitted by pose', 'in the kit, wrong face or yaw', 'in the kit, wrong place', 'not in the kit')
+
+
+def left_budget(multi, tol):
+    """Where the goal boxes of the multi-step episodes end: {LEFT: count}; 'not in the kit' is still in
+    the parts bin (or fell out of both bins)."""
+    out = dict.fromkeys(LEFT, 0)
+    for r in multi:
+        for err, ok in zip(r.final_err_m, r.final_pose_ok):
+            out[LEFT[0] if ok else LEFT[3] if err is None else LEFT[2] if err > tol else LEFT[1]] += 1
+    return out
+
+
+def episode_hits(records, multi):
+    """Per episode, in episode order: the single step's pose success, or the multi-step whole kit by pose."""
+    recs = sorted(records, key=lambda r: r.episode)
+    return [r.objects_pose_ok == r.objects for r in recs] if multi else [bool(r.steps and r.steps[0].pose_ok) for r in recs]
+
+
+def paired_against(got, base):
+    """Each condition of `got` ({name: {'single': records, 'multi': records}}) against the condition
+    base(name) on the same scenes (None: no comparison): the difference in place by pose (single) and
+    whole kit by pose (multi), percentage points, with the exact McNemar p-value. -> {name: {...}}."""
+    out = {}
+    for name, g in got.items():
+        b = base(name)
+        if b is None or b == name or b not in got:
+            continue
+        row = dict(base=b)
+        for key, multi in (('pose', False), ('multi_kit_pose', True)):
+            x, y = episode_hits(g['multi' if multi else 'single'], multi), \
+                episode_hits(got[b]['multi' if multi else 'single'], multi)
+            row[key] = dict(diff_pp=100.0 * (sum(x) - sum(y)) / max(1, len(x)), p=mcnemar_exact(x, y),
+                            better=int(sum(a and not c for a, c in zip(x, y))),
+                            worse=int(sum(c and not a for a, c in zip(x, y))))
+        out[name] = row
+    return out
 
 
 def markdown_table(summaries, K, M, episodes, tol):
@@ -81,6 +126,28 @@ def markdown_table(summaries, K, M, episodes, tol):
                      f"{num(s['yaw_err_median_deg'], '{:.0f}')} | {fmt(s['multi_object'])} | "
                      f"{fmt(s['multi_object_pose'])} | {fmt(s['multi_kit'])} | {fmt(s['multi_kit_pose'])} | "
                      f"{num(s['multi_steps_mean'], '{:.1f}')} |")
+    return '\n'.join(lines) + '\n'
+
+
+def budget_table(summaries, paired):
+    """kitting.md's second part: each condition's paired test against the paper's row on the same
+    scenes, the multi-step failure budget, and the single step by n_pre."""
+    n_pre = sorted({k for s in summaries.values() for k in s['by_n_pre']})
+    fmt = lambda c: '-' if c['p'] is None else f"{100 * c['p']:.0f}"
+    pp = lambda name, key: '-' if name not in paired else \
+        f"{paired[name][key]['diff_pp']:+.0f} (p = {paired[name][key]['p']:.2g})"
+    lines = ['', 'Paired against the paper\'s Eq. 1 / Eq. 2 row on the same scenes (learned_eq2 for learned '
+             'conditions, colour_eq2 / untrained_eq2 for theirs; difference in percentage points, exact McNemar '
+             'p-value); the multi-step budget (goal boxes at the end, steps that picked a distractor or nothing); '
+             'place by pose of the single step by the number of goal boxes already kitted (n_pre).', '',
+             '| condition | place (pose) vs Eq. 2 | whole kit (pose) vs Eq. 2 | ' + ' | '.join(LEFT)
+             + ' | distractor picks | empty picks | ' + ' | '.join(f'pose, n_pre = {k}' for k in n_pre) + ' |',
+             '|---' * (5 + len(LEFT) + len(n_pre)) + '|']
+    for name, s in summaries.items():
+        lines.append(f"| {name} | {pp(name, 'pose')} | {pp(name, 'multi_kit_pose')} | "
+                     + ' | '.join(str(s['multi_left'][k]) for k in LEFT)
+                     + f" | {s['multi_distractor_picks']} | {s['multi_empty_picks']} | "
+                     + ' | '.join(fmt(s['by_n_pre'][k]['pose']) if k in s['by_n_pre'] else '-' for k in n_pre) + ' |')
     return '\n'.join(lines) + '\n'
 
 

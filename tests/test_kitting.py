@@ -199,6 +199,52 @@ def test_failure_modes_in_order():
                                 'wrong face: top face grasped', 'wrong yaw', 'success'}
 
 
+def records(single_pose, kits, n_pre=None):
+    """EpisodeRecords of one condition: single-step pose successes, and multi-step kits as lists of
+    (final error m or None, pose ok) per goal box."""
+    rec = lambda e, proto, k: KT.EpisodeRecord(e, proto, [0, e], [1, e], k, [], 1, [])
+    single = []
+    for e, ok in enumerate(single_pose):
+        r = rec(e, 'single', e % 3 if n_pre is None else n_pre)
+        r.steps = [KT.StepRecord([0, 0], 1, 0, pick_ok=ok, top_grasp=True, place_ok=ok, face_ok=ok, pose_ok=ok)]
+        single.append(r)
+    multi = []
+    for e, boxes in enumerate(kits):
+        r = rec(e, 'multi', 0)
+        r.final_err_m, r.final_pose_ok = [b[0] for b in boxes], [b[1] for b in boxes]
+        r.objects, r.objects_pose_ok = len(boxes), sum(b[1] for b in boxes)
+        r.steps = [KT.StepRecord([0, 0], 2, -1, pick_ok=False)]            # one distractor pick
+        multi.append(r)
+    return single, multi
+
+
+def test_paired_test_against_the_paper_row_and_the_failure_budget_by_hand():
+    # 10 scenes: the new method wins 6 the paper's row loses and loses 1 it wins (McNemar: n = 7 discordant,
+    # p = 2 * (C(7, 0) + C(7, 1)) / 2^7 = 0.125); the multi-step kits tie.
+    base = [True, True, False, False, False, False, False, False, True, False]
+    new = [True, False, True, True, True, True, True, True, True, False]
+    ok, bad, gone = (0.01, True), (0.05, False), (None, False)
+    kits = [[ok, ok, ok], [ok, bad, gone]]
+    got = {'learned_objects_val_unseen': dict(zip(('single', 'multi'), records(new, kits))),
+           'learned_eq2_val_unseen': dict(zip(('single', 'multi'), records(base, kits)))}
+    conditions = (('learned_objects_val_unseen', 'learned_objects', None, 'val_unseen'),
+                  ('learned_eq2_val_unseen', 'learned_eq2', None, 'val_unseen'))
+    paired = KR.paired_against(got, lambda n: KD.paper_row(n, conditions))
+    assert list(paired) == ['learned_objects_val_unseen']
+    row = paired['learned_objects_val_unseen']
+    assert row['base'] == 'learned_eq2_val_unseen'
+    assert row['pose']['diff_pp'] == pytest.approx(50.0) and row['pose']['p'] == pytest.approx(0.125)
+    assert (row['pose']['better'], row['pose']['worse']) == (6, 1)
+    assert row['multi_kit_pose']['diff_pp'] == 0 and row['multi_kit_pose']['p'] == 1.0
+    s = KR.summarise(*records(new, kits), tol=0.03)
+    assert s['multi_left'] == {'kitted by pose': 4, 'in the kit, wrong face or yaw': 0,
+                               'in the kit, wrong place': 1, 'not in the kit': 1}
+    assert s['multi_distractor_picks'] == 2 and s['multi_empty_picks'] == 0
+    assert {k: v['pose']['k'] for k, v in s['by_n_pre'].items()} == {0: 3, 1: 2, 2: 3}   # episodes 0, 3, 6, 9 / 1, 4, 7 / 2, 5, 8
+    table = KR.budget_table({'learned_objects_val_unseen': s}, paired)
+    assert '| learned_objects_val_unseen | +50 (p = 0.12) | +0 (p = 1) | 4 | 0 | 1 | 1 | 2 | 0 | 75 | 67 | 100 |' in table
+
+
 def test_wilson_interval_known_values():
     p, lo, hi = KR.wilson(5, 10)
     assert p == 0.5 and abs(lo - 0.2366) < 1e-3 and abs(hi - 0.7634) < 1e-3
