@@ -125,13 +125,15 @@ class Reading:
     cameras they read through (sim.Cell.cams['grasp'] / ['place'], sim.Cell.wrist_cam).
     outline: the place pose from the goal face's outline, at the goal face Eq. 2 chose (instead of
     the pose step); level: Eq. 1's argmax over level-face px only; objects: Eq. 1 and Eq. 2 read per
-    face (the mean score over a face's px) instead of per cell, the grasp at the face's centre."""
+    face (the mean score over a face's px) instead of per cell, the grasp at the face's centre; shape:
+    Eq. 2 chooses among the goal faces whose size fits the held box's footprint (all, if none does)."""
     parts_cam: sim.Camera
     goal_cam: sim.Camera
     wrist_cam: sim.Camera
     outline: bool = True
     level: bool = False
     objects: bool = False
+    shape: bool = False
 
 
 @dataclass
@@ -199,10 +201,16 @@ class EmbeddingPolicy:
         r = self.reading
         if r is not None and r.outline and (goal.faces >= 0).any():
             # Note: ours. The goal face Eq. 2 chose (its argmax px's face, or per face the largest mean
-            # score), and the pose that lays the held box's wrist footprint onto that face's outline.
-            k = int(np.argmax(KG.face_scores(goal.faces, S2, self.s))) if r.objects else KG.face_at(goal.faces, px2)
-            px, yaw = KG.outline_place(r.goal_cam, goal.view, goal.faces, k,
-                                       KG.wrist_footprint(r.wrist_cam, I_wrist, wrist_px))
+            # score; with shape, among the faces that fit the held box), and the pose that lays the held
+            # box's wrist footprint onto that face's outline.
+            foot = KG.wrist_footprint(r.wrist_cam, I_wrist, wrist_px)
+            scores = KG.face_scores(goal.faces, S2, self.s)
+            fits = KG.fitting_faces(r.goal_cam, goal.view, goal.faces, foot) if r.shape else np.ones(len(scores), bool)
+            fits = fits if fits.any() else np.ones(len(scores), bool)
+            k = KG.face_at(goal.faces, px2)
+            if r.objects or not fits[k]:
+                k = int(np.argmax(np.where(fits, scores, -np.inf)))
+            px, yaw = KG.outline_place(r.goal_cam, goal.view, goal.faces, k, foot)
             return Place(px, yaw, S2)
         if self.pose is None:
             return Place(px2, 0.0, S2)

@@ -45,18 +45,21 @@ from util import (ArgParser, Progress, atomic_write_bytes, fail, float_in, int_i
 # Methods (a condition is method_split). *_eq2 places by Eq. 2 (position only, the paper); *_yaw by
 # the pose step over (x, y, theta) (ours); each of the next adds one depth reading (kitting.Reading,
 # ours) to the one before: *_outline the place pose from the goal face's outline at Eq. 2's choice,
-# *_level Eq. 1 on level faces only, *_objects Eq. 1 and Eq. 2 read per face. colour: Table 1's colour
+# *_level Eq. 1 on level faces only, *_shape Eq. 2 among the goal faces that fit the held box's size,
+# *_objects Eq. 1 and Eq. 2 read per face. colour: Table 1's colour
 # match through the same equations; untrained: the encoders at initialisation; oracle: simulator
 # state (every goal reachable); yawcheck: the oracle's grasp and position with the learned pose
 # step's yaw (the yaw alone).
 READINGS = {'outline': dict(outline=True), 'level': dict(outline=True, level=True),
-            'objects': dict(outline=True, level=True, objects=True)}
+            'shape': dict(outline=True, level=True, shape=True),
+            'objects': dict(outline=True, level=True, shape=True, objects=True)}
 METHODS = ('random', 'colour_eq2', 'colour_yaw', 'colour_objects', 'untrained_eq2', 'untrained_yaw',
-           'untrained_objects', 'learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_objects',
-           'oracle', 'yawcheck')
-DEFAULT_METHODS = ('random', 'colour_eq2', 'colour_yaw', 'colour_objects', 'untrained_objects', 'learned_eq2',
-                   'learned_yaw', 'learned_outline', 'learned_level', 'learned_objects', 'oracle')
-LEARNED = ('learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_objects', 'yawcheck')   # need --run
+           'untrained_objects', 'learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_shape',
+           'learned_objects', 'oracle', 'yawcheck')
+DEFAULT_METHODS = ('random', 'colour_eq2', 'colour_objects', 'untrained_objects', 'learned_eq2', 'learned_yaw',
+                   'learned_outline', 'learned_level', 'learned_shape', 'learned_objects', 'oracle')
+LEARNED = ('learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_shape', 'learned_objects',
+           'yawcheck')   # need --run
 STATE_METHODS = ('random', 'oracle')                       # blind to textures: --state-splits
 EPISODES = presets.PRESETS['quick']['kitting']['episodes']   # goal scenes per condition (each run once per protocol)
 COLOUR_PATCHES = tuple(f'{pw}x{pb}' for pw, pb in OE.COLOUR_PATCHES)

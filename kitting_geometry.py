@@ -7,6 +7,7 @@ the kitting table, so that a reader sees what each adds to Eq. 1 / Eq. 2:
            FACE_INSET inside the face's edges; a suction cup wants such a face, and the goal shows
            each box by such a face (its up face);
   faces    the connected level faces (faces): one label per visible box top;
+  shape    the goal faces whose size fits the held box's footprint (fitting_faces);
   outline  the place pose from the goal face's outline: the held box's footprint (the wrist
            depth, sim.WRIST_FAR cuts off the background) turned so that its long edge lies along
            the goal face's in I_goal (fit_footprint), centre onto centre.
@@ -32,6 +33,12 @@ import sim
 LEVEL_TILT = math.radians(40)
 FLOOR_CLEAR = 0.008                # metres above the floor (the lowest box is 2 cm high)
 FACE_INSET = 0.004                 # metres
+# Note: the shape reading. A goal face's level px lie FACE_INSET and about a px more inside its edges,
+# so its extents read GOAL_SHRINK short of the box's (measured on built scenes: 0.9-1.1 cm); the held
+# box's wrist footprint reads its face's edges within 3 mm. A goal face fits the held box when both
+# extents agree within SIZE_TOL.
+GOAL_SHRINK = 0.010                # metres
+SIZE_TOL = 0.008                   # metres
 STEP_TOL = 0.004                   # metres: neighbouring px further apart in height lie on two faces
 SQUARE_MOMENTS = 1.3               # long_edge_yaw: second moments closer than this ratio (edges within ~14 %)
 YAW_STEPS = 90                     # long_edge_yaw's bounding-rectangle search over [0, pi / 2): 1 deg
@@ -69,22 +76,28 @@ def level_px(cam, view, which):
 
 def faces(mask):
     """Connected components (8-neighbours) of an (H, W) bool mask -> (H, W) int64 labels, -1 off the
-    mask, 0..n-1 in the order of each face's first px (row-major). Label propagation by max-pooling."""
+    mask, 0..n-1 in the order of each face's first px (row-major). Every px starts with its own index;
+    each round it takes its neighbours' largest and then the label of the px that label names
+    (pointer jumping), so a face settles on its largest index in a few rounds."""
     H, W = mask.shape
     m = torch.from_numpy(mask)
-    lab = torch.where(m, torch.arange(1, H * W + 1, dtype=torch.float64).view(H, W), torch.zeros(H, W, dtype=torch.float64))
-    while True:                                                             # each px takes its neighbours' max
+    idx = torch.arange(1, H * W + 1, dtype=torch.float64).view(H, W)
+    lab = torch.where(m, idx, torch.zeros(()).double())                                   # 0 off the mask
+    while True:
         new = torch.where(m, F.max_pool2d(lab[None, None], 3, 1, 1)[0, 0], lab)
+        flat = torch.cat([torch.zeros(1).double(), new.reshape(-1)])                      # flat[i] = label of px i
+        for _ in range(4):                                                                # jump: follow the named px
+            new = torch.where(m, flat[new.long()].view(H, W), new)
+            flat = torch.cat([torch.zeros(1).double(), new.reshape(-1)])
         if torch.equal(new, lab):
             break
         lab = new
-    ids = lab.long().numpy()
     out = np.full((H, W), -1, np.int64)
-    if mask.any():
-        first = {}
-        for v in ids[mask]:                       # row-major order of the first px of each face
-            first.setdefault(int(v), len(first))
-        out[mask] = np.vectorize(first.get)(ids[mask])
+    ids = lab.numpy()[mask]
+    if len(ids):
+        uniq, first, inv = np.unique(ids, return_index=True, return_inverse=True)
+        order = np.argsort(np.argsort(first))                                             # rank by first px
+        out[mask] = order[inv]
     return out
 
 
@@ -155,6 +168,31 @@ def long_edge_yaw(pts):
     return float((t if a[0] >= b[0] else t + math.pi / 2) % math.pi)
 
 
+def extents(pts):
+    """(long, short) extents in metres of points (N, 2) along their long edge (long_edge_yaw) and across it."""
+    yaw = long_edge_yaw(pts)
+    c, s = math.cos(yaw), math.sin(yaw)
+    d = pts - pts.mean(0)
+    return float(np.ptp(c * d[:, 0] + s * d[:, 1])), float(np.ptp(-s * d[:, 0] + c * d[:, 1]))
+
+
+def face_points(goal_cam, I_goal, labels, k):
+    """World points (G, 3) of goal face k, back-projected through I_goal's depth."""
+    ys, xs = np.nonzero(labels == k)
+    return goal_cam.back_project(np.stack([xs, ys], 1), I_goal.depth[ys, xs])
+
+
+def fitting_faces(goal_cam, I_goal, labels, foot):
+    """(n_faces,) bool: the goal faces whose extents, GOAL_SHRINK added, match the held box's wrist
+    footprint `foot` (wrist_footprint) within SIZE_TOL on both edges."""
+    fl, fs = extents(foot)
+    out = np.zeros(int(labels.max()) + 1, bool)
+    for k in range(len(out)):
+        gl, gs = extents(face_points(goal_cam, I_goal, labels, k)[:, :2])
+        out[k] = abs(fl - gl - GOAL_SHRINK) <= SIZE_TOL and abs(fs - gs - GOAL_SHRINK) <= SIZE_TOL
+    return out
+
+
 def fit_footprint(foot, goal):
     """The turn that lays a footprint onto a goal face: foot (N, 2) and goal (G, 2) world (x, y) points,
     metres. theta (radians, counter-clockwise seen from above, as sim.Cell.turned) turns the footprint's
@@ -168,8 +206,7 @@ def outline_place(goal_cam, I_goal, labels, k, foot):
     """The place of the held box whose wrist footprint is `foot` (wrist_footprint) on goal face k of
     I_goal (labels: faces of level_px(goal)): the yaw of fit_footprint, and the I_goal px over which the
     suction point goes so that the footprint's centroid lands on the face's. -> (px (x, y), yaw)."""
-    ys, xs = np.nonzero(labels == k)
-    pts = goal_cam.back_project(np.stack([xs, ys], 1), I_goal.depth[ys, xs])               # (G, 3) world
+    pts = face_points(goal_cam, I_goal, labels, k)                                       # (G, 3) world
     theta, cf, cg = fit_footprint(foot, pts[:, :2])
     c, s = math.cos(theta), math.sin(theta)
     suction = cg - np.array([c * cf[0] - s * cf[1], s * cf[0] + c * cf[1]])    # centroid + R(theta) (0 - cf)

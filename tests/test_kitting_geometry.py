@@ -58,6 +58,28 @@ def test_faces_labels_connected_components_in_row_major_order():
     assert KG.face_centre_px(lab, 1) in {(0, 2), (1, 2), (0, 3), (1, 3)}
 
 
+def test_faces_match_a_flood_fill_on_random_masks():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        m = rng.random((20, 30)) < 0.45
+        lab = KG.faces(m)
+        ref, n = np.full(m.shape, -1), 0                       # flood fill, row-major seeds
+        for y0, x0 in zip(*np.nonzero(m)):
+            if ref[y0, x0] >= 0:
+                continue
+            stack, ref[y0, x0] = [(y0, x0)], n
+            while stack:
+                y, x = stack.pop()
+                for dy in (-1, 0, 1):
+                    for dx in (-1, 0, 1):
+                        v, u = y + dy, x + dx
+                        if 0 <= v < 20 and 0 <= u < 30 and m[v, u] and ref[v, u] < 0:
+                            ref[v, u] = n
+                            stack.append((v, u))
+            n += 1
+        assert (lab == ref).all()
+
+
 @pytest.fixture(scope='module')
 def cell():
     pool = textures.texture_pool('val_seen', 50)
