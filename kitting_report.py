@@ -5,6 +5,7 @@ import math
 import numpy as np
 
 from kitting_scenes import YAW_TOL
+from stats import wilson
 from util import pyplot, save_figure
 
 TOP_FRACTION = 0.10              # Fig. 2: the top 10% of Eq. 1 scores are shown in red
@@ -14,17 +15,6 @@ TOP_FRACTION = 0.10              # Fig. 2: the top 10% of Eq. 1 scores are shown
 FAILURES = ('wrong object', 'right object, wrong place', 'wrong face: side face grasped',
             'wrong face: top face grasped', 'wrong yaw', 'success')
 COLOURS = ('#b2182b', '#ef8a62', '#fddbc7', '#c2a5cf', '#67a9cf', '#1a9850')
-
-
-def wilson(k, n, z=1.96):
-    """95% Wilson score interval of a binomial proportion k / n -> (p, lo, hi); (None,)*3 for n = 0."""
-    if n == 0:
-        return None, None, None
-    ph = k / n
-    d = 1 + z * z / n
-    c = (ph + z * z / (2 * n)) / d
-    h = z * math.sqrt(ph * (1 - ph) / n + z * z / (4 * n * n)) / d
-    return ph, max(0.0, c - h), min(1.0, c + h)
 
 
 def failure_mode(step):
