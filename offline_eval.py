@@ -32,12 +32,12 @@ import torch
 import torch.nn.functional as F
 
 import model as M
-from dataset import GraspDataset
+from dataset import GraspDataset, read_npz, write_npz
 from presets import SPLIT_TITLES, SPLITS        # the columns of Table I
 from util import ArgParser, InputError, best_key, image_wh, nonneg_int, positive_int, pyplot, run_main, save_figure, write_json
 
 EVAL_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_seg', 'place_seg', 'grasp_px', 'place_px',
-             'wrist_px', 'object_id')
+             'wrist_px', 'object_id', 'episode_seed')
 SUBSET_SEED = 0    # which samples of the training set form the Train column
 
 
@@ -134,6 +134,21 @@ def random_object_level(seg, object_id, stride):
 # Note: our floor, not the paper's: nearest mean colour. Candidate patch sizes (px), wrist
 # patch x bin patch; table1.py reports the pair that is best on Val Train.
 COLOUR_PATCHES = ((1, 1), (4, 4), (8, 4), (8, 8), (16, 4), (16, 8))
+# Note: illumination-normalised colour, our floors too (the light's colour and brightness are drawn
+# for every image, sim.random_light). 'chroma': the chromaticity (r, g) = (R, G) / (R + G + B) of a
+# patch's mean colour, blind to a brightness scale; 'greyworld': each channel divided by the image's
+# mean of that channel, blind to a per-channel gain (the light's colour) where the two images hold the
+# same mix of colours; 'greyworld_chroma': both. The colour match's candidate patches, chosen the same way.
+NORMALISED = ('chroma', 'greyworld', 'greyworld_chroma')
+# Note: a colour histogram over the patch (Swain and Ballard's colour indexing): 4 x 4 x 4 RGB bins
+# ('rgb') or 8 x 8 chromaticity (r, g) bins ('chroma'), matched by histogram intersection; candidates
+# space x (wrist patch, bin patch), chosen on Val Train as the colour match's.
+HIST_SPACES = ('rgb', 'chroma')
+HIST_PATCHES = ((8, 8), (16, 8), (16, 16))
+HIST_BINS = 64
+# The floor keys of offline_eval.json with a candidate per key, and the floors table1.py may call the
+# strongest (every one chosen on Val Train).
+CANDIDATE_FLOORS = ('colour',) + NORMALISED + ('histogram',)
 
 
 def box_mean(rgb, p, px):
@@ -162,12 +177,23 @@ def cell_box_mean(rgb, p, stride):
     return m.flatten(2).transpose(1, 2)                         # (N, h*w, 3), row-major as cell_centres
 
 
-def colour_match_px(samples, stride, wrist_patch, bin_patch, _cache=None):
+def normalise_colour(c, space, image_mean):
+    """Mean colours c (N, n, 3) in [0, 1] in a colour space of NORMALISED (or 'rgb': as they are), with
+    image_mean (N, 1, 3) the mean colour of each image (grey-world) -> (N, n, 3), or (N, n, 2) chromaticity."""
+    if space in ('greyworld', 'greyworld_chroma'):
+        c = c / image_mean.clamp_min(1e-6)
+    if space in ('chroma', 'greyworld_chroma'):
+        c = c[..., :2] / c.sum(-1, keepdim=True).clamp_min(1e-6)      # (r, g); black -> (0, 0)
+    return c
+
+
+def colour_match_px(samples, stride, wrist_patch, bin_patch, _cache=None, space='rgb'):
     """Training-free floor: the cell whose mean colour is nearest (L2 in RGB) to the wrist's -> px (N, 2) each.
 
     c_w = mean RGB of the wrist_patch box at (x, y)_w of I_wrist; c_cell = mean RGB
     of the bin_patch box at each cell's centre px; the prediction is the cell of
     least ||c_w - c_cell||^2, mapped to px by model.cell_to_px (as the learned metric).
+    space: 'rgb', or one of NORMALISED: both colours normalised first (normalise_colour).
     _cache: a dict reused across calls on the same samples (box means by key).
     """
     cache = {} if _cache is None else _cache
@@ -178,31 +204,82 @@ def colour_match_px(samples, stride, wrist_patch, bin_patch, _cache=None):
         return cache[key]
     cw = cached(('wrist', wrist_patch), lambda: box_mean(samples['wrist_rgb'], wrist_patch,
                                                           np.asarray(samples['wrist_px'])[:, None]))   # (N, 1, 3)
+    image_mean = lambda name: cached(('mean', name), lambda: torch.as_tensor(samples[f'{name}_rgb']).float()
+                                     .mean((1, 2))[:, None].div(255))                # (N, 1, 3)
+    cw = normalise_colour(cw, space, image_mean('wrist') if space != 'rgb' else None)
     out = []
     for name in ('grasp', 'place'):
         rgb = samples[f'{name}_rgb']
         px = cell_centres(rgb.shape[1:3], stride)                                     # (h*w, 2)
         cc = cached((name, bin_patch), lambda: cell_box_mean(rgb, bin_patch, stride))  # (N, h*w, 3)
+        cc = normalise_colour(cc, space, image_mean(name) if space != 'rgb' else None)
         best = ((cc - cw) ** 2).sum(-1).argmin(1)                                     # (N,)
         out.append(torch.as_tensor(px)[best])
     return out
 
 
-def floors(samples, stride):
-    """Training-free floors of one split, each by the Sec. IV-A metric (mean of grasp and place):
-    {'random_object', 'colour': {'<pw>x<pb>': acc}} (the random cell is evaluate_split's 'chance')."""
-    obj = torch.as_tensor(samples['object_id'])
-    out = {}
-    g = random_object_level(samples['grasp_seg'], samples['object_id'], stride).mean()
-    p = random_object_level(samples['place_seg'], samples['object_id'], stride).mean()
-    out['random_object'] = {'grasp': float(g), 'place': float(p), 'mean': float(g + p) / 2}
-    out['colour'], cache = {}, {}
-    for pw, pb in COLOUR_PATCHES:
-        pg, pp = colour_match_px(samples, stride, pw, pb, cache)
-        g = M.object_hits(pg, torch.as_tensor(samples['grasp_seg']), obj).float().mean().item()
-        p = M.object_hits(pp, torch.as_tensor(samples['place_seg']), obj).float().mean().item()
-        out['colour'][f'{pw}x{pb}'] = {'grasp': g, 'place': p, 'mean': (g + p) / 2}
+def colour_bins(rgb, space):
+    """The histogram bin (N, H, W) of every px of rgb (N, H, W, 3) uint8: 4 x 4 x 4 RGB bins ('rgb') or
+    8 x 8 chromaticity (r, g) bins ('chroma'); HIST_BINS in all."""
+    x = torch.as_tensor(rgb).long()
+    if space == 'rgb':
+        q = x // 64
+        return q[..., 0] * 16 + q[..., 1] * 4 + q[..., 2]
+    total = x.sum(-1).clamp_min(1)
+    r, g = ((8 * x[..., 0]) // total).clamp(max=7), ((8 * x[..., 1]) // total).clamp(max=7)
+    return r * 8 + g
+
+
+def histogram_match_px(samples, stride, wrist_patch, bin_patch, space='rgb', chunk=8):
+    """Training-free floor: the cell whose colour histogram (bin_patch box at its centre px) has the largest
+    intersection sum_k min(h_w[k], h_cell[k]) with that of the wrist_patch box at (x, y)_w -> px (N, 2) each.
+    Histograms are the fractions of the box's px in each colour_bins bin (by box_mean over one-hot bins);
+    `chunk` samples at a time bound the memory."""
+    out = []
+    for name in ('grasp', 'place'):
+        rgb = samples[f'{name}_rgb']
+        px = torch.as_tensor(cell_centres(rgb.shape[1:3], stride))                   # (h*w, 2)
+        best = []
+        for i in range(0, len(rgb), chunk):
+            sl = slice(i, i + chunk)
+            one_hot = lambda im: F.one_hot(colour_bins(im, space), HIST_BINS).to(torch.uint8)   # (n, H, W, bins)
+            hw = 255 * box_mean(one_hot(samples['wrist_rgb'][sl]), wrist_patch,
+                                np.asarray(samples['wrist_px'][sl])[:, None])          # (n, 1, bins)
+            hc = 255 * cell_box_mean(one_hot(rgb[sl]), bin_patch, stride)             # (n, h*w, bins)
+            best.append(torch.minimum(hc, hw).sum(-1).argmax(1))                     # (n,)
+        out.append(px[torch.cat(best)])
     return out
+
+
+def floor_hits(samples, stride):
+    """Per-sample hits of every training-free floor of one split, (grasp (N,), place (N,)) each:
+    {'random_object': .., 'colour': {'<pw>x<pb>': ..}, '<space of NORMALISED>': {'<pw>x<pb>': ..},
+    'histogram': {'<space>:<pw>x<pb>': ..}}; the random object's as its expectation (floats), the rest bool.
+    (The random cell is evaluate_split's 'chance'.)"""
+    obj = torch.as_tensor(samples['object_id'])
+    hits = lambda pg, pp: (M.object_hits(pg, torch.as_tensor(samples['grasp_seg']), obj).numpy(),
+                           M.object_hits(pp, torch.as_tensor(samples['place_seg']), obj).numpy())
+    out = {'random_object': tuple(random_object_level(samples[f'{n}_seg'], samples['object_id'], stride)
+                                  for n in ('grasp', 'place'))}
+    cache = {}
+    for space in ('rgb',) + NORMALISED:
+        out['colour' if space == 'rgb' else space] = {
+            f'{pw}x{pb}': hits(*colour_match_px(samples, stride, pw, pb, cache, space)) for pw, pb in COLOUR_PATCHES}
+    out['histogram'] = {f'{space}:{pw}x{pb}': hits(*histogram_match_px(samples, stride, pw, pb, space))
+                        for space in HIST_SPACES for pw, pb in HIST_PATCHES}
+    return out
+
+
+def floors(samples, stride, hits=None):
+    """Training-free floors of one split, each by the Sec. IV-A metric (mean of grasp and place):
+    {'random_object': acc, 'colour': {'<pw>x<pb>': acc}, ...} with acc = {grasp, place, mean}, from
+    floor_hits (computed unless given)."""
+    hits = hits or floor_hits(samples, stride)
+
+    def acc(gp):
+        g, p = float(np.mean(gp[0])), float(np.mean(gp[1]))
+        return {'grasp': g, 'place': p, 'mean': (g + p) / 2}
+    return {k: acc(v) if isinstance(v, tuple) else {c: acc(h) for c, h in v.items()} for k, v in hits.items()}
 
 
 def evaluate_split(model, samples, batch_size=64, autocast=True):
@@ -216,11 +293,12 @@ def evaluate_split(model, samples, batch_size=64, autocast=True):
     hit_g = M.object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).numpy()
     hit_p = M.object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).numpy()
     s = model.cfg.out_stride
-    ch_g = chance_level(samples['grasp_seg'], samples['object_id'], s).mean()
-    ch_p = chance_level(samples['place_seg'], samples['object_id'], s).mean()
+    chance = tuple(chance_level(samples[f'{n}_seg'], samples['object_id'], s) for n in ('grasp', 'place'))   # (N,) each
+    ch_g, ch_p = chance[0].mean(), chance[1].mean()
     g, p = float(hit_g.mean()), float(hit_p.mean())
     return {'n': int(len(hit_g)), 'grasp': g, 'place': p, 'mean': (g + p) / 2,
             'chance': {'grasp': float(ch_g), 'place': float(ch_p), 'mean': float(ch_g + ch_p) / 2},
+            'chance_per_sample': chance,
             'hits': {'grasp': hit_g, 'place': hit_p}, 'pred_px': {'grasp': pred_g.numpy(), 'place': pred_p.numpy()}}
 
 
@@ -351,6 +429,37 @@ def summary(out):
     return '\n'.join(lines)
 
 
+PER_SAMPLE_NAME = 'offline_eval_samples.npz'    # beside offline_eval.json: per-sample hits and episodes
+
+
+def per_sample_arrays(split, episode, hits):
+    """The arrays of one split in PER_SAMPLE_NAME: '<split>/episode' (N,) int64, the episode seed of each
+    sample (the unit a bootstrap resamples, stats.bootstrap_ci), and '<split>/<method>[/<candidate>]/grasp'
+    and '/place' (N,), a method's per-sample hit (bool) or expected hit (the random cell and object),
+    from hits {method: (grasp, place) or {candidate: (grasp, place)}}."""
+    out = {f'{split}/episode': np.asarray(episode, np.int64)}
+    for method, v in hits.items():
+        for cand, (g, p) in (v.items() if isinstance(v, dict) else [(None, v)]):
+            key = f'{split}/{method}' + (f'/{cand}' if cand else '')
+            out[f'{key}/grasp'], out[f'{key}/place'] = np.asarray(g), np.asarray(p)
+    return out
+
+
+def read_per_sample(path):
+    """PER_SAMPLE_NAME back as {split: {'episode': (N,), method or 'method/candidate': (N,) the mean of
+    grasp and place per sample, the Table 1 number's per-sample value}}."""
+    arrays = read_npz(path)
+    out = {}
+    for key, v in arrays.items():
+        split, rest = key.split('/', 1)
+        if rest == 'episode':
+            out.setdefault(split, {})['episode'] = v
+        elif rest.endswith('/grasp'):
+            m = rest[:-len('/grasp')]
+            out.setdefault(split, {})[m] = (v.astype(np.float64) + arrays[f'{split}/{m}/place']) / 2
+    return out
+
+
 def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, batch_size=64, figures=True,
                  untrained=False, with_floors=True, cache=None):
     """Evaluate run_dir on the four splits, write offline_eval.json and the figures; returns the dict.
@@ -380,7 +489,7 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
                    'grasp_place': cfg['grasp_place'], 'textures': textures, 'seed': cfg['seed'],
                    'preset': cfg['preset']},
            'data': paths, 'max_samples': max_n, 'splits': {}, 'figures': {}}
-    samples = {}
+    samples, per_sample = {}, {}
     if untrained:   # the same architecture at the run's own initial weights (train.py seeds, then builds)
         torch.manual_seed(cfg['seed'])
         model0 = M.PixelEmbedder(model.cfg).to(next(model.parameters()).device).eval()
@@ -395,11 +504,17 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
                              f'sizes (collect.py --preset {cfg["preset"]}).')
         res = evaluate_split(model, samples[s], batch_size, autocast)
         out['splits'][s] = {k: res[k] for k in ('n', 'grasp', 'place', 'mean', 'chance')}
-        fl = dict(memo(cache, ('floors', os.path.realpath(paths[s]), max_n, model.cfg.out_stride),
-                       lambda: floors(samples[s], model.cfg.out_stride))) if with_floors else {}
+        hits = {'learned': (res['hits']['grasp'], res['hits']['place']), 'random_cell': res['chance_per_sample']}
+        if with_floors:
+            hits.update(memo(cache, ('floors', os.path.realpath(paths[s]), max_n, model.cfg.out_stride),
+                             lambda: floor_hits(samples[s], model.cfg.out_stride)))
+        fl = floors(samples[s], None, {k: v for k, v in hits.items() if k not in ('learned', 'random_cell')}) \
+            if with_floors else {}
         if untrained:
             r0 = evaluate_split(model0, samples[s], batch_size, autocast)
             fl['untrained'] = {k: r0[k] for k in ('grasp', 'place', 'mean')}
+            hits['untrained'] = (r0['hits']['grasp'], r0['hits']['place'])
+        per_sample.update(per_sample_arrays(s, samples[s]['episode_seed'], hits))
         if fl:
             out['splits'][s]['floors'] = fl
         if figures:
@@ -410,6 +525,8 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
     if figures:
         out['figures']['pca'] = os.path.join(run_dir, 'pca.png')
         pca_figure(model, samples, out['figures']['pca'], autocast)
+    out['per_sample'] = PER_SAMPLE_NAME
+    write_npz(os.path.join(run_dir, PER_SAMPLE_NAME), per_sample)
     out['time_s'] = time.time() - t0
     write_json(os.path.join(run_dir, 'offline_eval.json'), out)
     return out

@@ -9,6 +9,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), '..'))
 import model as M  # noqa: E402
 import offline_eval as E  # noqa: E402
+from dataset import GraspDataset  # noqa: E402
 
 S = 4   # output stride: 3 x 2 cells <-> 12 x 8 px bins; 2 x 2 cells <-> 8 x 8 px wrist
 
@@ -209,3 +210,114 @@ def test_cell_box_mean_equals_box_mean_at_cell_centres(p, stride):
     got = E.cell_box_mean(rgb, p, stride).numpy()
     assert got.shape == (3, (24 // stride) * (32 // stride), 3)
     assert got == pytest.approx(want, abs=1e-6)
+
+
+# ----------------------------------------------------------------------------- stronger floors
+
+def bin_sample(cells, wrist, wrist_px):
+    """One sample: a 12 x 8 px bin image of 3 x 2 uniform cells (cells: 6 colours or (4, 4, 3) patches,
+    row-major), object id k on cell k, for grasp and place alike; `wrist` the wrist image."""
+    rgb, seg = np.zeros((1, 8, 12, 3), np.uint8), np.zeros((1, 8, 12), np.int8)
+    for k, c in enumerate(cells):
+        y, x = divmod(k, 3)
+        rgb[0, y * S:(y + 1) * S, x * S:(x + 1) * S] = c
+        seg[0, y * S:(y + 1) * S, x * S:(x + 1) * S] = k
+    return {'grasp_rgb': rgb, 'place_rgb': rgb, 'grasp_seg': seg, 'place_seg': seg,
+            'wrist_rgb': np.asarray(wrist, np.uint8)[None], 'wrist_px': np.array([wrist_px], np.int16)}
+
+
+def test_chromaticity_is_blind_to_brightness_where_rgb_is_not():
+    """The wrist sees (200, 100, 50); the object (cell 5) is the same colour at half the brightness, a
+    decoy (cell 0) a different hue close in RGB. RGB takes the decoy, chromaticity the object, also with
+    the whole bin image dimmed."""
+    c = (200, 100, 50)
+    cells = [(200, 110, 40), (128, 128, 128), (128, 128, 128), (128, 128, 128), (128, 128, 128), (100, 50, 25)]
+    s = bin_sample(cells, np.full((8, 8, 3), c), (4, 4))
+    px = lambda smp, space: E.colour_match_px(smp, S, 1, 1, space=space)[0].tolist()
+    assert px(s, 'rgb') == M.cell_to_px(np.array([[0, 0]]), S).tolist()
+    assert px(s, 'chroma') == M.cell_to_px(np.array([[2, 1]]), S).tolist()
+    dim = dict(s, grasp_rgb=s['grasp_rgb'] // 2, place_rgb=s['place_rgb'] // 2)
+    assert px(dim, 'chroma') == px(s, 'chroma')
+
+
+def test_grey_world_is_blind_to_the_light_colour():
+    """Six colours in both images (the wrist's the bin's rolled by a cell, the object T at its wrist px),
+    the wrist under a red light (gains 1, .5, .5), the bin under a blue one (.5, .5, 1). In RGB the wrist's
+    T equals the bin's B exactly; grey-world divides each light out and finds T."""
+    T_, A, B, C, D, E_ = (120, 60, 60), (60, 60, 120), (240, 60, 30), (100, 200, 100), (200, 200, 200), (20, 20, 20)
+    cells = np.array([B, A, C, D, E_, T_], float)                  # T on cell 5 = (2, 1)
+    bin_cells = cells * (0.5, 0.5, 1.0)
+    s = bin_sample(bin_cells.astype(np.uint8), np.zeros((8, 12, 3)), (0, 0))
+    wrist = np.roll(s['grasp_rgb'][0].astype(float) / (0.5, 0.5, 1.0), -S, axis=1) * (1.0, 0.5, 0.5)
+    s['wrist_rgb'] = wrist.round().astype(np.uint8)[None]          # T now on wrist cell (1, 1): px (6, 6)
+    s['wrist_px'] = np.array([[6, 6]], np.int16)
+    assert s['wrist_rgb'][0, 6, 6].tolist() == [120, 30, 30] == s['grasp_rgb'][0, 0, 0].tolist()
+    px = lambda space: E.colour_match_px(s, S, 1, 1, space=space)[0].tolist()
+    assert px('rgb') == M.cell_to_px(np.array([[0, 0]]), S).tolist()              # B
+    for space in ('greyworld', 'greyworld_chroma'):
+        assert px(space) == M.cell_to_px(np.array([[2, 1]]), S).tolist(), space   # T
+
+
+def test_histogram_tells_a_checker_from_its_mean_colour():
+    """The object (cell 4) is a red/blue checker; cell 0 is uniform in the checker's mean colour, so the
+    mean-colour match cannot tell them apart (it takes the first, cell 0); the histograms can."""
+    checker = np.zeros((4, 4, 3), np.uint8)
+    checker[...] = (250, 10, 10)
+    checker[(np.indices((4, 4)).sum(0) % 2) == 1] = (10, 10, 250)
+    cells = [(130, 10, 130), (128, 128, 128), (90, 200, 60), (128, 128, 128), checker, (128, 128, 128)]
+    wrist = np.tile(checker, (2, 2, 1))                            # (8, 8, 3), the same checker
+    s = bin_sample(cells, wrist, (4, 4))
+    assert E.colour_match_px(s, S, 4, 4)[0].tolist() == M.cell_to_px(np.array([[0, 0]]), S).tolist()
+    for space in E.HIST_SPACES:
+        assert E.histogram_match_px(s, S, 4, 4, space)[0].tolist() == M.cell_to_px(np.array([[1, 1]]), S).tolist()
+    # every floor and candidate gives per-sample hits of the right length, and floors() their means
+    s['object_id'] = np.array([4], np.int8)
+    hits = E.floor_hits(s, S)
+    assert set(hits) == {'random_object', *E.CANDIDATE_FLOORS}
+    assert set(hits['histogram']) == {f'{sp}:{pw}x{pb}' for sp in E.HIST_SPACES for pw, pb in E.HIST_PATCHES}
+    assert all(len(g) == len(p) == 1 for v in hits.values() for g, p in (v.values() if isinstance(v, dict) else [v]))
+    fl = E.floors(s, S, hits)
+    assert fl['colour']['4x4'] == {'grasp': 0.0, 'place': 0.0, 'mean': 0.0}
+    assert fl['random_object']['mean'] == pytest.approx(1 / 6)
+
+
+def test_chroma_bins_are_blind_to_brightness():
+    rgb = np.array([[[[200, 100, 50], [100, 50, 25], [0, 0, 0], [255, 255, 255]]]], np.uint8)
+    b = E.colour_bins(rgb, 'chroma')[0, 0].tolist()
+    assert b[0] == b[1] and b[2] == 0 and b[3] == 2 * 8 + 2        # r, g = 1/3 -> bin (2, 2)
+    assert E.colour_bins(rgb, 'rgb')[0, 0].tolist()[:2] == [3 * 16 + 1 * 4 + 0, 1 * 16 + 0 * 4 + 0]
+
+
+# ----------------------------------------------------------------------------- the per-sample file
+
+def test_evaluate_run_saves_per_sample_hits_and_episodes(tmp_path, monkeypatch):
+    """offline_eval_samples.npz holds, per split, each sample's episode and every method's per-sample
+    hit; their means are the numbers of offline_eval.json."""
+    import collect
+    import textures
+    import train
+    # plain noise for the 110 procedural textures of the four pools and no contact sheets: most of the time
+    monkeypatch.setattr(textures, 'make_texture', lambda cls, key, size: np.random.default_rng(
+        [(textures.TRAIN_CLASSES + textures.HELDOUT_CLASSES).index(cls), key]).integers(0, 256, (size, size, 3),
+                                                                                       dtype=np.uint8))
+    monkeypatch.setattr(collect, 'contact_sheet', lambda ds, path: None)
+    small = ['--textures', '10', '--grasps', '6', '--image-size', '32', '--wrist-size', '16', '--shard-size', '3',
+             '--quiet', '--workers', '1']
+    for split in E.SPLITS:
+        collect.main(['--out', str(tmp_path / 'data' / (split + '10' if split == 'val_train' else split)),
+                      '--split', split] + small)
+    run = tmp_path / 'run'
+    train.train(train.TrainConfig(data=str(tmp_path / 'data' / 'train'), out=str(run), preset='smoke', quiet=True,
+                                  steps=1, batch_size=2, K=8, precision='fp32', threads=1))
+    out = E.evaluate_run(str(run), str(tmp_path / 'data'), figures=False, untrained=True)
+    per = E.read_per_sample(str(run / out['per_sample']))
+    for s in E.SPLITS:
+        want = GraspDataset(out['data'][s]).arrays(['episode_seed'])['episode_seed']
+        assert per[s]['episode'].tolist() == want.tolist()
+        res = out['splits'][s]
+        assert per[s]['learned'].mean() == pytest.approx(res['mean'])
+        assert per[s]['random_cell'].mean() == pytest.approx(res['chance']['mean'])
+        assert per[s]['untrained'].mean() == pytest.approx(res['floors']['untrained']['mean'])
+        for floor in E.CANDIDATE_FLOORS:
+            for cand, acc in res['floors'][floor].items():
+                assert per[s][f'{floor}/{cand}'].mean() == pytest.approx(acc['mean'])
