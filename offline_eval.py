@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 
 import model as M
-from dataset import GraspDataset, read_npz, write_npz
+from dataset import GraspDataset, write_npz
 from presets import SPLIT_TITLES, SPLITS        # the columns of Table I
 from util import ArgParser, InputError, best_key, image_wh, nonneg_int, positive_int, pyplot, run_main, save_figure, write_json
 
@@ -436,27 +436,12 @@ def per_sample_arrays(split, episode, hits):
     """The arrays of one split in PER_SAMPLE_NAME: '<split>/episode' (N,) int64, the episode seed of each
     sample (the unit a bootstrap resamples, stats.bootstrap_ci), and '<split>/<method>[/<candidate>]/grasp'
     and '/place' (N,), a method's per-sample hit (bool) or expected hit (the random cell and object),
-    from hits {method: (grasp, place) or {candidate: (grasp, place)}}."""
+    from hits {method: (grasp, place) or {candidate: (grasp, place)}}. table1.read_per_sample reads it."""
     out = {f'{split}/episode': np.asarray(episode, np.int64)}
     for method, v in hits.items():
         for cand, (g, p) in (v.items() if isinstance(v, dict) else [(None, v)]):
             key = f'{split}/{method}' + (f'/{cand}' if cand else '')
             out[f'{key}/grasp'], out[f'{key}/place'] = np.asarray(g), np.asarray(p)
-    return out
-
-
-def read_per_sample(path):
-    """PER_SAMPLE_NAME back as {split: {'episode': (N,), method or 'method/candidate': (N,) the mean of
-    grasp and place per sample, the Table 1 number's per-sample value}}."""
-    arrays = read_npz(path)
-    out = {}
-    for key, v in arrays.items():
-        split, rest = key.split('/', 1)
-        if rest == 'episode':
-            out.setdefault(split, {})['episode'] = v
-        elif rest.endswith('/grasp'):
-            m = rest[:-len('/grasp')]
-            out.setdefault(split, {})[m] = (v.astype(np.float64) + arrays[f'{split}/{m}/place']) / 2
     return out
 
 

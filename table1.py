@@ -4,8 +4,8 @@
 
 Reads every RUNS/*/offline_eval.json (written by offline_eval.py), groups the
 runs by (training textures, variant), and writes OUT/table1.md, .csv and .tex
-(ours as mean ± std over seeds, the paper's number beside it in parentheses)
-and the bar chart OUT/table1.png. Variants (Sec. II-B, IV-A):
+(ours as mean [95 % interval] where the runs saved their per-sample hits, else mean ± std over
+seeds; the paper's number beside it in parentheses) and the bar chart OUT/table1.png. Variants (Sec. II-B, IV-A):
     Gamma        negatives at Gamma-distributed distances
     Full         every other cell of the map as a negative
     Grasp:Place  the g<->p and p<->g contrastive terms on top of the two wrist terms
@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import stats
+from dataset import read_npz
 from presets import SPLIT_TITLES, SPLITS          # the columns of Table I
 from util import ArgParser, InputError, atomic_write_bytes, best_key, positive_int, pyplot, read_json, run_main, save_figure
 
@@ -97,11 +99,13 @@ def load_evals(runs_dir):
                 for s in SPLITS:
                     f = e['splits'][s]['floors']
                     rec['floors'][s] = {k: f[k]['mean'] for k in ('random_object', 'untrained') if k in f}
-                    if 'colour' in f:
-                        rec['floors'][s]['colour'] = {k: v['mean'] for k, v in f['colour'].items()}
+                    rec['floors'][s].update({k: {c: v['mean'] for c, v in f[k].items()}
+                                             for k in CANDIDATE_FLOORS if k in f})
         except (ValueError, KeyError, TypeError, StopIteration) as err:     # JSONDecodeError is a ValueError
             raise InputError(f'{path}: not an offline_eval.py result ({type(err).__name__}: {err}). Rerun '
                              f'offline_eval.py --run {os.path.dirname(path)}.') from None
+        if isinstance(e.get('per_sample'), str):
+            rec['samples'] = read_per_sample(os.path.join(os.path.dirname(path), e['per_sample']))
         recs.append(rec)
     if not recs:
         raise InputError(f'{runs_dir}: no run folder holds an offline_eval.json. Run offline_eval.py --run '
@@ -109,17 +113,90 @@ def load_evals(runs_dir):
     return recs
 
 
-def colour_patch(records):
-    """The colour match's patch sizes: the candidate with the best mean Val Train accuracy over the
-    records that have floors (Val Train only: the reported columns never choose it). None if none."""
-    fl = [r['floors']['val_train']['colour'] for r in records if 'colour' in r.get('floors', {}).get('val_train', {})]
+def read_per_sample(path):
+    """offline_eval.py's per-sample file (offline_eval.per_sample_arrays) as {split: {'episode': (N,),
+    method or 'method/candidate': (N,) the mean of its grasp and place hit per sample, the per-sample value
+    of the Table 1 number}}."""
+    try:
+        arrays = read_npz(path)
+        out = {}
+        for key, v in arrays.items():
+            split, rest = key.split('/', 1)
+            if rest == 'episode':
+                out.setdefault(split, {})['episode'] = v
+            elif rest.endswith('/grasp'):
+                m = rest[:-len('/grasp')]
+                out.setdefault(split, {})[m] = (v.astype(np.float64) + arrays[f'{split}/{m}/place']) / 2
+    except (InputError, ValueError, KeyError) as err:
+        raise InputError(f'{path}: not an offline_eval.py per-sample file ({type(err).__name__}: {err}). Rerun '
+                         f'offline_eval.py --run {os.path.dirname(path)}.') from None
+    return out
+
+
+# The floors with candidates (offline_eval.CANDIDATE_FLOORS), each candidate chosen on Val Train.
+CANDIDATE_FLOORS = {'colour': 'colour match', 'chroma': 'chromaticity match', 'greyworld': 'grey-world colour match',
+                    'greyworld_chroma': 'grey-world chromaticity match', 'histogram': 'colour histogram match'}
+
+
+def floor_choice(records, floor='colour'):
+    """A candidate floor's candidate (e.g. the colour match's patch sizes): the one with the best mean Val
+    Train accuracy over the records that have it (Val Train only: the reported columns never choose it).
+    None if none."""
+    fl = [r['floors']['val_train'][floor] for r in records if floor in r.get('floors', {}).get('val_train', {})]
     if not fl:
         return None
     return best_key({k: np.mean([f[k] for f in fl]) for k in fl[0]})
 
 
+def colour_patch(records):
+    """The colour match's patch sizes, chosen on Val Train (floor_choice)."""
+    return floor_choice(records, 'colour')
+
+
+def strongest_floor(records):
+    """(floor, candidate) of the strongest candidate floor: each floor at its candidate chosen on Val Train,
+    then the floor of the best mean Val Train accuracy; None unless two or more were measured (with the
+    colour match alone, its own row is the strongest)."""
+    # Note: the strongest floor is chosen on Val Train, like each floor's patch: chosen on a reported
+    # column it would be the best of many on the samples it is scored on, biased upwards.
+    chosen = {k: c for k in CANDIDATE_FLOORS if (c := floor_choice(records, k)) is not None}
+    if len(chosen) < 2:
+        return None
+    val_train = lambda k: np.mean([r['floors']['val_train'][k][chosen[k]] for r in records
+                                   if k in r.get('floors', {}).get('val_train', {})])
+    k = max(chosen, key=lambda k: (val_train(k), k))
+    return k, chosen[k]
+
+
 FLOORS = {'random_cell': 'random cell', 'random_object': 'random object', 'colour': 'colour match',
-          'untrained': 'untrained encoders'}
+          'strongest': 'strongest floor', 'untrained': 'untrained encoders'}
+BOOT_SEED = 0      # the bootstrap's generator seed: the same runs give the same intervals
+
+
+def interval(recs, method, split):
+    """(lo, hi) 95 % bootstrap interval of the mean of `method`'s per-sample values over recs (stats.bootstrap_ci:
+    episodes and, with several records, seeds resampled), or None unless every record saved them."""
+    if not recs or not all(method in r.get('samples', {}).get(split, {}) for r in recs):
+        return None
+    vals, eps, seeds = _per_sample(recs, method, split)
+    return stats.bootstrap_ci(vals, eps, seeds, rng=BOOT_SEED)[1:]
+
+
+def margin_interval(recs, method, split):
+    """(lo, hi) 95 % interval of the full method minus `method` (a floor of the same samples), by the paired
+    bootstrap over episodes and seeds (stats.paired_bootstrap), or None unless every record saved both."""
+    if not recs or not all({'learned', method} <= set(r.get('samples', {}).get(split, {})) for r in recs):
+        return None
+    a, eps, seeds = _per_sample(recs, 'learned', split)
+    b, _, _ = _per_sample(recs, method, split)
+    return stats.paired_bootstrap(a, b, eps, seeds, rng=BOOT_SEED)[1:]
+
+
+def _per_sample(recs, method, split):
+    """Per-sample values, episodes and seeds of `method` on `split`, concatenated over recs."""
+    got = [r['samples'][split] for r in recs]
+    return (np.concatenate([g[method] for g in got]), np.concatenate([g['episode'] for g in got]),
+            np.concatenate([np.full(len(g[method]), r['seed']) for r, g in zip(recs, got)]))
 
 
 def aggregate(records, seeds=None):
@@ -134,27 +211,40 @@ def aggregate(records, seeds=None):
         for v in VARIANTS:
             rs = [r for r in recs if r['textures'] == T and r['variant'] == v]
             rows.append({'textures': T, 'variant': v, 'n': len(rs), **_stats([r['acc'] for r in rs]),
+                         'ci': {s: interval(rs, 'learned', s) for s in SPLITS},
                          'paper': dict(zip(SPLITS, PAPER[(T, v)]))})
     floors = {}
     patch = colour_patch(recs)
+    strongest = strongest_floor(recs)
     for T in TEXTURES:
         rs = [r for r in recs if r['textures'] == T]
         if not rs:
             continue
         rf = [r for r in rs if 'colour' in r.get('floors', {}).get('train', {})]
         ru = [r for r in rs if r['variant'] == FULL_METHOD and 'untrained' in r.get('floors', {}).get('train', {})]
-        per_run = {'random_cell': (rs, lambda r, s: r['chance'][s]),
-                   'random_object': (rf, lambda r, s: r['floors'][s]['random_object']),
-                   'colour': (rf, lambda r, s: r['floors'][s]['colour'][patch]),
-                   'untrained': (ru, lambda r, s: r['floors'][s]['untrained'])}
+        per_run = {'random_cell': (rs, 'random_cell', lambda r, s: r['chance'][s]),
+                   'random_object': (rf, 'random_object', lambda r, s: r['floors'][s]['random_object']),
+                   'colour': (rf, f'colour/{patch}', lambda r, s: r['floors'][s]['colour'][patch]),
+                   'untrained': (ru, 'untrained', lambda r, s: r['floors'][s]['untrained'])}
+        if strongest:
+            fk, c = strongest
+            per_run['strongest'] = ([r for r in rf if fk in r['floors']['train']], f'{fk}/{c}',
+                                    lambda r, s: r['floors'][s][fk][c])
+        full = [r for r in rs if r['variant'] == FULL_METHOD]
         floors[T] = {}
-        for k, (runs, value) in per_run.items():
+        for k, (runs, method, value) in per_run.items():
             if runs:
                 st = _stats([{s: value(r, s) for s in SPLITS} for r in runs])
-                title = {'colour': f'colour match ({patch} px)', 'untrained': f'untrained encoders ({len(runs)} seeds)'
-                         }.get(k, FLOORS[k])
-                floors[T][k] = {'n': len(runs), 'mean': st['mean'], 'title': title,
+                title = {'colour': f'colour match ({patch} px)', 'untrained': f'untrained encoders ({len(runs)} seeds)',
+                         'strongest': strongest and f'strongest floor: {CANDIDATE_FLOORS[strongest[0]]} '
+                                                    f'({strongest[1]} px)'}.get(k, FLOORS[k])
+                # the floors other than the untrained encoders depend on the samples alone: one run's
+                few = runs if k == 'untrained' else runs[:1]
+                floors[T][k] = {'n': len(runs), 'mean': st['mean'], 'title': title, 'method': method,
+                                'ci': {s: interval(few, method, s) for s in SPLITS},
                                 'std': st['std'] if k == 'untrained' else None}   # the rest: the same samples
+                if k in ('colour', 'strongest'):
+                    floors[T][k]['margin_ci'] = {s: margin_interval(full, method, s) for s in SPLITS}
     return rows, floors
 
 
@@ -174,18 +264,30 @@ def _std(floor, split):
     return floor['std'][split] if floor['std'] else None
 
 
-def margins(rows, floors):
-    """{textures: {split: full method minus colour match}} (fractions) where both were measured."""
+def margins(rows, floors, floor='colour'):
+    """{textures: {split: full method minus the floor}} (fractions; floor 'colour' or 'strongest') where both
+    were measured."""
     by = {(r['textures'], r['variant']): r for r in rows}
-    return {T: {s: by[(T, FULL_METHOD)]['mean'][s] - f['colour']['mean'][s] for s in SPLITS}
-            for T, f in floors.items() if 'colour' in f and by[(T, FULL_METHOD)]['n']}
+    return {T: {s: by[(T, FULL_METHOD)]['mean'][s] - f[floor]['mean'][s] for s in SPLITS}
+            for T, f in floors.items() if floor in f and by[(T, FULL_METHOD)]['n']}
 
 
-def fmt(mean, std):
-    """'58.5 ± 1.2' in %, '58.5' with one seed, '—' when not run."""
+MARGINS = {'colour': 'colour match', 'strongest': 'the strongest floor'}
+
+
+def fmt(mean, std, ci=None, sign=''):
+    """'58.5 [55.1, 61.8]' in % with a 95 % interval ci (lo, hi), else '58.5 ± 1.2', '58.5' with one seed,
+    '—' when not run; sign '+': signed."""
     if mean is None:
         return '—'
-    return f'{100 * mean:.1f}' + (f' ± {100 * std:.1f}' if std is not None else '')
+    if ci is not None:
+        return f'{100 * mean:{sign}.1f} [{100 * ci[0]:{sign}.1f}, {100 * ci[1]:{sign}.1f}]'
+    return f'{100 * mean:{sign}.1f}' + (f' ± {100 * std:.1f}' if std is not None else '')
+
+
+def _ci(d, s):
+    """The interval of split s in a row or floor dict d, or None."""
+    return (d.get('ci') or {}).get(s)
 
 
 def checks(rows, floors=None):
@@ -205,7 +307,8 @@ def checks(rows, floors=None):
             o = by[(T, v)]
             parts.append(f'{VARIANTS[v].title} ' + (f'{100 * (m - o["mean"]["val_unseen"]):+.1f}' if o['n'] else 'not run'))
         gap = 100 * (m - best['mean']['val_seen'])
-        out.append(f'- {T} textures: Full + Gamma + G:P on Val Unseen {fmt(m, best["std"]["val_unseen"])}; '
+        out.append(f'- {T} textures: Full + Gamma + G:P on Val Unseen '
+                   f'{fmt(m, best["std"]["val_unseen"], _ci(best, "val_unseen"))}; '
                    f'minus each variant lacking one part (points): {", ".join(parts)}; '
                    f'Val Unseen minus Val Seen: {gap:+.1f} points.')
         if T in marg:
@@ -224,24 +327,34 @@ def to_markdown(rows, floors, title='Table I, reproduced'):
     """A markdown table: one row per (textures, variant), cells 'ours (paper)' in % accuracy, then the
     floors of each texture count and the full method's margin over the colour match."""
     head = ['Textures', 'Gamma', 'Full', 'Grasp:Place', 'Seeds'] + [SPLIT_TITLES[s] for s in SPLITS]
+    with_ci = any(_ci(r, s) for r in rows for s in SPLITS)
+    ours = ('ours as mean [95 % interval: a bootstrap over episodes and seeds] (mean ± std over seeds for runs '
+            'without per-sample results)' if with_ci else 'ours as mean ± std over seeds')
     lines = [f'# {title}', '',
-             'Offline accuracy (Sec. IV-A), % (mean of grasp and place): ours as mean ± std over seeds, '
+             f'Offline accuracy (Sec. IV-A), % (mean of grasp and place): {ours}, '
              "(the paper's Table I number).", '',
              '| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for r in rows:
         cells = [str(r['textures'])] + _marks(r['variant']) + [str(r['n'])]
-        cells += [f'{fmt(r["mean"][s], r["std"][s])} ({r["paper"][s]})' for s in SPLITS]
+        cells += [f'{fmt(r["mean"][s], r["std"][s], _ci(r, s))} ({r["paper"][s]})' for s in SPLITS]
         lines.append('| ' + ' | '.join(cells) + ' |')
     for T, f in floor_rows(floors):
-        lines.append(f'| {T} | {f["title"]} | | | | ' + ' | '.join(fmt(f['mean'][s], _std(f, s)) for s in SPLITS) + ' |')
-    for T, d in margins(rows, floors).items():
-        lines.append(f'| {T} | Full + Gamma + G:P minus colour match | | | | '
-                     + ' | '.join(f'{100 * d[s]:+.1f}' for s in SPLITS) + ' |')
+        lines.append(f'| {T} | {f["title"]} | | | | ' + ' | '.join(fmt(f['mean'][s], _std(f, s), _ci(f, s))
+                                                                    for s in SPLITS) + ' |')
+    for key, what in MARGINS.items():
+        for T, d in margins(rows, floors, key).items():
+            ci = floors[T][key].get('margin_ci') or {}
+            lines.append(f'| {T} | Full + Gamma + G:P minus {what} | | | | '
+                         + ' | '.join(fmt(d[s], None, ci.get(s), '+') for s in SPLITS) + ' |')
     lines += ['', 'Floors, training-free and on the same samples with the same metric: random cell (the '
               'expected accuracy of a uniformly random cell, from the masks); random object (a uniformly '
               'random object of the image, then a random cell of it, in expectation); colour match (the cell '
               'of nearest mean RGB to the wrist pixel\'s, patch sizes wrist x bin chosen on Val Train); '
               'untrained encoders (the full method\'s architecture at its initial weights, same seeds).']
+    if any('strongest' in f for f in floors.values()):
+        lines[-1] += (' The strongest floor: the best on Val Train of the colour match, its illumination-normalised '
+                      'forms (chromaticity, grey-world, both) and the colour-histogram match, each at its patch '
+                      'chosen on Val Train; the margins\' intervals are paired bootstraps over the same episodes.')
     ck = checks(rows, floors)
     if ck:
         lines += ['', 'Checks:'] + ck
@@ -254,45 +367,50 @@ def to_csv(rows, floors):
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator='\n')
     w.writerow(['textures', 'variant', 'gamma', 'full', 'grasp_place', 'seeds']
-               + [f'{s}_{k}' for s in SPLITS for k in ('mean', 'std', 'paper', 'chance')])
+               + [f'{s}_{k}' for s in SPLITS for k in ('mean', 'std', 'paper', 'chance')]
+               + [f'{s}_{k}' for s in SPLITS for k in ('lo', 'hi')])
     pct = lambda v: '' if v is None else f'{100 * v:.2f}'
+    bounds = lambda d: [pct(x) for s in SPLITS for x in (_ci(d, s) or (None, None))]
     for r in rows:
         c = floors.get(r['textures'], {}).get('random_cell', {}).get('mean')
         line = [r['textures'], r['variant']] + [int(m) for m in VARIANTS[r['variant']].marks] + [r['n']]
         for s in SPLITS:
             line += [pct(r['mean'][s]), pct(r['std'][s]), r['paper'][s], '' if c is None else pct(c[s])]
-        w.writerow(line)
+        w.writerow(line + bounds(r))
     for T, f in floor_rows(floors):
         chance = floors[T]['random_cell']['mean']
-        w.writerow([T, f['key'], '', '', '', f['n'] if f['std'] else '']
-                   + [x for s in SPLITS for x in (pct(f['mean'][s]), pct(_std(f, s)), '', pct(chance[s]))])
+        name = f['key'] if f['key'] != 'strongest' else f'strongest={f["method"]}'
+        w.writerow([T, name, '', '', '', f['n'] if f['std'] else '']
+                   + [x for s in SPLITS for x in (pct(f['mean'][s]), pct(_std(f, s)), '', pct(chance[s]))] + bounds(f))
     return buf.getvalue()
 
 
 def to_tex(rows, floors):
     """A tabular in the layout of the paper's Table I; cells 'ours$\\pm$std (paper)', then the floors.
     Needs amssymb."""
-    lines = ['% Table I reproduced: ours (mean$\\pm$std over seeds) and the paper\'s number in parentheses.',
+    lines = ['% Table I reproduced: ours (mean [95 % interval], else mean$\\pm$std over seeds) and the paper\'s '
+             'number in parentheses.',
              '% Needs \\usepackage{amssymb} for \\checkmark.',
              '\\begin{tabular}{|c|c|c|c|c|c|c|c|}', '\\hline',
              'Num Train Textures & Gamma & Full Image & Grasp:Place & Train & Val Train & Val Seen & Val Unseen \\\\',
              '\\hline']
-    tex = lambda m, sd: fmt(m, sd).replace(' ± ', '$\\pm$').replace('—', '--')
+    tex = lambda m, sd, ci=None: fmt(m, sd, ci).replace(' ± ', '$\\pm$').replace('—', '--')
     for i, r in enumerate(rows):
         marks = ['\\checkmark' if m else '' for m in VARIANTS[r['variant']].marks]
-        cells = [tex(r['mean'][s], r['std'][s]) + f' ({r["paper"][s]})' for s in SPLITS]
+        cells = [tex(r['mean'][s], r['std'][s], _ci(r, s)) + f' ({r["paper"][s]})' for s in SPLITS]
         lines.append(' & '.join([str(r['textures'])] + marks + cells) + ' \\\\ \\hline')
         if i + 1 < len(rows) and rows[i + 1]['textures'] != r['textures']:
             lines.append('\\hline')
     for T, f in floor_rows(floors):
         lines.append(f'{T} & \\multicolumn{{3}}{{c|}}{{{f["title"]}}} & '
-                     + ' & '.join(tex(f['mean'][s], _std(f, s)) for s in SPLITS) + ' \\\\ \\hline')
+                     + ' & '.join(tex(f['mean'][s], _std(f, s), _ci(f, s)) for s in SPLITS) + ' \\\\ \\hline')
     lines.append('\\end{tabular}')
     return '\n'.join(lines) + '\n'
 
 
-# Line styles of the floors: each clearly apart at lw 1.2 (dots, dash-dot, dashes, long dash + two dots).
-FLOOR_STYLES = {'random_cell': (0, (1, 1.5)), 'random_object': '-.', 'colour': '--', 'untrained': (0, (6, 1.5, 1, 1.5, 1, 1.5))}
+# Line styles of the floors: each clearly apart at lw 1.2 (dots, dash-dot, dashes, solid, long dash + two dots).
+FLOOR_STYLES = {'random_cell': (0, (1, 1.5)), 'random_object': '-.', 'colour': '--', 'strongest': '-',
+                'untrained': (0, (6, 1.5, 1, 1.5, 1, 1.5))}
 
 
 def plot(rows, floors, path, title='Table I'):
@@ -309,7 +427,9 @@ def plot(rows, floors, path, title='Table I'):
         for j, s in enumerate(SPLITS):
             xs = x + (j - 1.5) * width
             m = [100 * (r['mean'][s] or 0) for r in rs]
-            e = [100 * r['std'][s] if r['std'][s] is not None else np.nan for r in rs]   # no bar for 1 seed
+            # the 95 % interval where the runs saved per-sample hits, else the seed spread (none for 1 seed)
+            e = np.array([[100 * abs(r['mean'][s] - b) for b in _ci(r, s)] if _ci(r, s) else
+                          [100 * r['std'][s]] * 2 if r['std'][s] is not None else [np.nan] * 2 for r in rs]).T
             ax.bar(xs, m, width, yerr=e, capsize=2, color=colours[j], label=SPLIT_TITLES[s])
             ax.plot(xs, [r['paper'][s] for r in rs], '_', color='k', ms=9, mew=2,
                     label='paper' if j == 0 else None)
@@ -323,7 +443,8 @@ def plot(rows, floors, path, title='Table I'):
         ax.set_ylim(0, 100)
         ax.grid(axis='y', alpha=0.3)
     axes[0].set_ylabel('offline accuracy, %')
-    fig.suptitle(f'{title}: ours (bars, ± std over seeds), the paper (black ticks), training-free floors (lines, '
+    spread = '95 % intervals' if any(_ci(r, s) for r in rows for s in SPLITS) else '± std over seeds'
+    fig.suptitle(f'{title}: ours (bars, {spread}), the paper (black ticks), training-free floors (lines, '
                  f'in the colour of their split)', fontsize=10)
     # one legend under the panels, clear of the bars: the splits, the paper's ticks, the floors' styles
     handles, _ = axes[0].get_legend_handles_labels()

@@ -294,6 +294,7 @@ def test_evaluate_run_saves_per_sample_hits_and_episodes(tmp_path, monkeypatch):
     """offline_eval_samples.npz holds, per split, each sample's episode and every method's per-sample
     hit; their means are the numbers of offline_eval.json."""
     import collect
+    import table1
     import textures
     import train
     # plain noise for the 110 procedural textures of the four pools and no contact sheets: most of the time
@@ -310,7 +311,8 @@ def test_evaluate_run_saves_per_sample_hits_and_episodes(tmp_path, monkeypatch):
     train.train(train.TrainConfig(data=str(tmp_path / 'data' / 'train'), out=str(run), preset='smoke', quiet=True,
                                   steps=1, batch_size=2, K=8, precision='fp32', threads=1))
     out = E.evaluate_run(str(run), str(tmp_path / 'data'), figures=False, untrained=True)
-    per = E.read_per_sample(str(run / out['per_sample']))
+    per = table1.read_per_sample(str(run / out['per_sample']))
+    assert tuple(table1.CANDIDATE_FLOORS) == E.CANDIDATE_FLOORS
     for s in E.SPLITS:
         want = GraspDataset(out['data'][s]).arrays(['episode_seed'])['episode_seed']
         assert per[s]['episode'].tolist() == want.tolist()

@@ -9,6 +9,9 @@ import sys
 import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), '..'))
+import dataset  # noqa: E402
+import numpy as np  # noqa: E402
+import stats  # noqa: E402
 import table1 as T  # noqa: E402
 from util import write_json  # noqa: E402
 
@@ -96,15 +99,17 @@ def test_csv(table):
                         'train_mean,train_std,train_paper,train_chance,'
                         'val_train_mean,val_train_std,val_train_paper,val_train_chance,'
                         'val_seen_mean,val_seen_std,val_seen_paper,val_seen_chance,'
-                        'val_unseen_mean,val_unseen_std,val_unseen_paper,val_unseen_chance')
-    assert lines[1] == '10,gamma,1,0,0,0,,,23,5.00,,,22,6.00,,,20,7.00,,,21,8.00'
-    assert lines[5] == '10,full_gp,0,1,1,1,30.00,,23,5.00,31.00,,26,6.00,32.00,,30,7.00,33.00,,29,8.00'
+                        'val_unseen_mean,val_unseen_std,val_unseen_paper,val_unseen_chance,'
+                        'train_lo,train_hi,val_train_lo,val_train_hi,val_seen_lo,val_seen_hi,val_unseen_lo,val_unseen_hi')
+    no_ci = ',' * 8                   # these records saved no per-sample hits: no intervals
+    assert lines[1] == '10,gamma,1,0,0,0,,,23,5.00,,,22,6.00,,,20,7.00,,,21,8.00' + no_ci
+    assert lines[5] == '10,full_gp,0,1,1,1,30.00,,23,5.00,31.00,,26,6.00,32.00,,30,7.00,33.00,,29,8.00' + no_ci
     assert lines[6] == ('10,full_gamma_gp,1,1,1,2,85.00,7.07,88,5.00,55.00,7.07,54,6.00,'
-                        '60.00,7.07,59,7.00,55.00,7.07,60,8.00')
-    assert lines[7] == '50,gamma,1,0,0,1,25.00,,23,4.00,24.00,,24,5.00,23.00,,25,6.00,22.00,,24,7.00'
-    assert lines[13] == '10,random_cell,,,,,5.00,,,5.00,6.00,,,6.00,7.00,,,7.00,8.00,,,8.00'
-    assert lines[15] == '10,colour,,,,,30.00,,,5.00,45.00,,,6.00,30.00,,,7.00,30.00,,,8.00'
-    assert lines[16] == '10,untrained,,,,2,15.00,7.07,,5.00,16.00,7.07,,6.00,17.00,7.07,,7.00,18.00,7.07,,8.00'
+                        '60.00,7.07,59,7.00,55.00,7.07,60,8.00' + no_ci)
+    assert lines[7] == '50,gamma,1,0,0,1,25.00,,23,4.00,24.00,,24,5.00,23.00,,25,6.00,22.00,,24,7.00' + no_ci
+    assert lines[13] == '10,random_cell,,,,,5.00,,,5.00,6.00,,,6.00,7.00,,,7.00,8.00,,,8.00' + no_ci
+    assert lines[15] == '10,colour,,,,,30.00,,,5.00,45.00,,,6.00,30.00,,,7.00,30.00,,,8.00' + no_ci
+    assert lines[16] == '10,untrained,,,,2,15.00,7.07,,5.00,16.00,7.07,,6.00,17.00,7.07,,7.00,18.00,7.07,,8.00' + no_ci
     rows = list(csv.DictReader(io.StringIO(text)))
     assert [r['variant'] for r in rows] == list(T.VARIANTS) * 2 + ['random_cell', 'random_object', 'colour',
                                                                     'untrained', 'random_cell']
@@ -174,3 +179,68 @@ def test_build_writes_files(tmp_path):
         assert (tmp_path / 'results' / f'table1.{ext}').stat().st_size > 0
     full = next(r for r in rows if r['textures'] == 10 and r['variant'] == 'full_gamma_gp')
     assert full['n'] == 2 and full['mean']['val_unseen'] == pytest.approx(0.55)
+
+
+# ----------------------------------------------------------------------------- intervals
+
+def write_run(folder, seed, learned, floor_hits):
+    """A 50-texture full-method run folder as offline_eval.py writes it: offline_eval.json and the per-sample
+    file, from per-split hits {split: (grasp, place)} of the run and of each floor (offline_eval.floor_hits
+    form), on 4 episodes of 2 samples per split."""
+    import offline_eval as E
+    e = {'run': {'textures': 50, 'negatives': 'both', 'grasp_place': True, 'seed': seed},
+         'splits': {}, 'per_sample': E.PER_SAMPLE_NAME}
+    arrays = {}
+    for k, s in enumerate(T.SPLITS):
+        g, p = (np.array(x, bool) for x in learned[s])
+        chance = (np.full(8, 0.1), np.full(8, 0.1))
+        e['splits'][s] = {'n': 8, 'grasp': g.mean(), 'place': p.mean(), 'mean': (g.mean() + p.mean()) / 2,
+                          'chance': {'mean': 0.1}, 'floors': E.floors(None, None, floor_hits[s])}
+        arrays.update(E.per_sample_arrays(s, 100 * k + np.repeat(np.arange(4), 2),
+                                          {'learned': (g, p), 'random_cell': chance, **floor_hits[s]}))
+    folder.mkdir(parents=True)
+    write_json(str(folder / 'offline_eval.json'), e)
+    dataset.write_npz(str(folder / E.PER_SAMPLE_NAME), arrays)
+
+
+def test_intervals_over_episodes_and_seeds(tmp_path):
+    """Every episode alike: zero-width intervals; the strongest floor is the best on Val Train (chromaticity,
+    although the histogram is better on every reported column), and its margin has a paired interval."""
+    half = ([1, 0] * 4, [1, 0] * 4)                         # per sample 1, 0: every episode 0.5
+    seen = {0: ([1, 1, 0, 0, 1, 1, 1, 1],) * 2, 1: ([1, 1, 1, 1, 0, 0, 1, 1],) * 2}
+    zero = ([0] * 8, [0] * 8)
+    quarter = ([1, 0] * 4, [0] * 8)                         # per sample .5, 0: every episode 0.25
+    floors = {s: {'random_object': (np.full(8, 0.2), np.full(8, 0.2)), 'colour': {'1x1': zero, '4x4': zero},
+                  'chroma': {'1x1': quarter},
+                  'histogram': {'rgb:8x8': zero if s == 'val_train' else half}} for s in T.SPLITS}
+    for seed in (0, 1):
+        write_run(tmp_path / 'runs' / f's{seed}', seed, {**{s: half for s in T.SPLITS}, 'val_seen': seen[seed]}, floors)
+    rows, fl = T.build(str(tmp_path / 'runs'), str(tmp_path / 'results'))
+    full = next(r for r in rows if r['textures'] == 50 and r['variant'] == T.FULL_METHOD)
+    assert full['n'] == 2 and full['ci']['val_unseen'] == (0.5, 0.5)
+    # Val Seen: the two-level bootstrap over the 4 shared episodes and the 2 seeds, as stats computes it
+    vals = np.concatenate([np.array(seen[k][0], float) for k in (0, 1)])
+    want = stats.bootstrap_ci(vals, np.tile(100 * 2 + np.repeat(np.arange(4), 2), 2), np.repeat([0, 1], 8),
+                              rng=T.BOOT_SEED)
+    assert full['mean']['val_seen'] == pytest.approx(want[0]) and full['ci']['val_seen'] == want[1:]
+    assert want[1] < want[0] < want[2] == 1.0
+    assert T.strongest_floor(T.load_evals(str(tmp_path / 'runs'))) == ('chroma', '1x1')
+    st = fl[50]['strongest']
+    assert st['title'] == 'strongest floor: chromaticity match (1x1 px)' and st['ci']['val_unseen'] == (0.25, 0.25)
+    assert st['margin_ci']['val_unseen'] == (0.25, 0.25)
+    md = (tmp_path / 'results' / 'table1.md').read_text()
+    assert '| 50 | ✓ | ✓ | ✓ | 2 | 50.0 [50.0, 50.0] (83) | 50.0 [50.0, 50.0] (69) |' in md
+    assert '| 50 | strongest floor: chromaticity match (1x1 px) | | | | 25.0 [25.0, 25.0] |' in md
+    assert ('| 50 | Full + Gamma + G:P minus the strongest floor | | | | +25.0 [+25.0, +25.0] | +25.0 [+25.0, +25.0] | '
+            in md)
+    assert '| 50 | Full + Gamma + G:P minus colour match | | | | +50.0 [+50.0, +50.0] |' in md
+    head, *lines = (tmp_path / 'results' / 'table1.csv').read_text().splitlines()
+    row = dict(zip(head.split(','), next(ln for ln in lines if ln.startswith('50,full_gamma_gp')).split(',')))
+    assert (row['val_unseen_lo'], row['val_unseen_hi']) == ('50.00', '50.00')
+    assert any(ln.startswith('50,strongest=chroma/1x1,') for ln in lines)
+    assert '50.0 [50.0, 50.0] (71)' in (tmp_path / 'results' / 'table1.tex').read_text()
+    # a torn per-sample file is refused by name, with what to do
+    (tmp_path / 'runs' / 's1' / 'offline_eval_samples.npz').write_bytes(b'PK\x03\x04 torn')
+    with pytest.raises(T.InputError, match='^[^ ]*offline_eval_samples.npz: not an offline_eval.py per-sample file '
+                                           '.* Rerun offline_eval.py --run'):
+        T.load_evals(str(tmp_path / 'runs'))
