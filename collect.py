@@ -200,7 +200,7 @@ def open_dataset_folder(cfg, root):
             have = read_json(cfg_path)
         except ValueError as e:             # not JSON, or not text
             raise InputError(f'{cfg_path}: unreadable ({e}). Use another --out, or delete the folder.') from None
-        diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+        diff = sorted(k for k in (set(want) | set(have)) - {dataset.FINGERPRINT_KEY} if want.get(k) != have.get(k))
         if diff:
             raise SystemExit(f'collect.py: {root} already holds a dataset made with another config '
                              f'(differs in: {", ".join(diff)}). Use another --out, or delete the folder.')
@@ -291,6 +291,10 @@ def collect(cfg, root, workers=1, quiet=False):
             finally:
                 bar.close()
         secs = time.time() - t0
+        if todo or dataset.FINGERPRINT_KEY not in meta:     # the data's hash, once every shard is there
+            ds = dataset.GraspDataset(root, max_cached_shards=1)
+            write_json(os.path.join(root, dataset.CONFIG_NAME),
+                       {**meta, dataset.FINGERPRINT_KEY: dataset.fingerprint(ds)})
         if not os.path.exists(os.path.join(root, 'contact_sheet.png')):
             contact_sheet(dataset.GraspDataset(root), os.path.join(root, 'contact_sheet.png'))
     return secs
@@ -360,7 +364,7 @@ def main(argv=None):
     st = ds.stats()
     print(f'{args.out}: {len(ds)} samples ({cfg.split}, {len(cfg.texture_pool)} textures) in {secs:.1f} s; '
           f'discarded: {st["rejected_hidden"]} hidden place points, {st["rejected_wrist"]} wrist misses; '
-          f'{st["episodes"]} episodes')
+          f'{st["episodes"]} episodes; fingerprint {ds.meta[dataset.FINGERPRINT_KEY]}')
 
 
 if __name__ == '__main__':

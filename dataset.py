@@ -2,7 +2,8 @@
 
 A dataset folder holds
     config.json         the collection config and seeds (written first; a rerun
-                        with another config is refused)
+                        with another config is refused), and once every shard is
+                        there the data's `fingerprint` (fingerprint)
     shard_00000.npz     `shard_size` samples each (the last one: the remainder),
     shard_00001.npz     one zip of .npy arrays, DEFLATE-compressed, readable with
     ...                 np.load(path, allow_pickle=False)
@@ -72,9 +73,28 @@ def write_npz(path, arrays):
     atomic_writer(path, write)
 
 
+FINGERPRINT_KEY = 'fingerprint'      # of config.json: the data's hash, written once the shards are all there
+
+
 def config_hash(meta):
-    """SHA-1 of a dataset's config (the content of its config.json): names the dataset a shard is of."""
+    """SHA-1 of a dataset's config (the content of its config.json but its fingerprint): names the dataset
+    a shard is of."""
+    meta = {k: v for k, v in meta.items() if k != FINGERPRINT_KEY}
     return hashlib.sha1(json.dumps(meta, sort_keys=True).encode()).hexdigest()
+
+
+def fingerprint(ds):
+    """SHA-256 over every shard's sample arrays (SAMPLE_KEYS), shard by shard in order, each array by its
+    name, dtype, shape and bytes: equal for equal samples, whatever the worker count, zip compression or
+    file timestamps; a GraspDataset's samples -> 64 hex digits."""
+    h = hashlib.sha256()
+    for k in range(len(ds.sizes)):
+        arrays = ds.shard(k)
+        for key in sorted(SAMPLE_KEYS):
+            a = np.ascontiguousarray(arrays[key])
+            h.update(f'{key} {a.dtype.str} {a.shape}\n'.encode())
+            h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def shard_identity(meta, k):

@@ -96,6 +96,25 @@ def test_one_and_two_workers_write_identical_bytes(tmp_path):
     assert len(d1) == 3 and d1 == d2
 
 
+def test_fingerprint_is_the_same_for_one_and_two_workers(tmp_path, capsys, monkeypatch):
+    """config.json's fingerprint is a hash of the samples: the same for 1 and 2 workers, printed, kept by a
+    rerun, and another for another seed."""
+    monkeypatch.setattr(collect, 'contact_sheet', lambda ds, path: None)       # most of the time, and no data
+    tiny = ['--split', 'val_train', '--textures', '10', '--grasps', '8', '--image-size', '32', '--wrist-size', '16',
+            '--shard-size', '4', '--quiet']
+    fps = {}
+    for name, extra in (('w1', ['--workers', '1']), ('w2', ['--workers', '2']),
+                        ('s1', ['--workers', '2', '--seed', '1'])):
+        collect.main(['--out', str(tmp_path / name)] + tiny + extra)
+        ds = GraspDataset(str(tmp_path / name))
+        fps[name] = ds.meta['fingerprint']
+        assert f'fingerprint {fps[name]}' in capsys.readouterr().out
+        assert len(ds.sizes) == 2 and dataset.fingerprint(ds) == fps[name] and len(fps[name]) == 64
+    assert fps['w1'] == fps['w2'] != fps['s1']
+    collect.main(['--out', str(tmp_path / 'w1')] + tiny + ['--workers', '1'])     # a rerun of a finished one
+    assert GraspDataset(str(tmp_path / 'w1')).meta['fingerprint'] == fps['w1']
+
+
 def test_sigkill_then_rerun_equals_uninterrupted(tmp_path):
     cmd = [sys.executable, os.path.join(ROOT, 'collect.py'), '--split', 'val_seen', '--grasps', '60',
            '--seed', '9', '--workers', '1'] + SMALL
