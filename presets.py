@@ -22,6 +22,9 @@ Choices the paper leaves open are marked `# Note:` here and listed in the README
 SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')
 SPLIT_TITLES = {'train': 'Train', 'val_train': 'Val Train', 'val_seen': 'Val Seen', 'val_unseen': 'Val Unseen'}
 SPLIT_CODES = {s: i + 1 for i, s in enumerate(SPLITS)}
+# The reported test columns: no sizing, sweep or --val default reads them (tests/test_presets.py); settings
+# are chosen on Train and Val Train only.
+REPORTED_SPLITS = ('val_seen', 'val_unseen')
 
 # ----------------------------------------------------------------------------- architectures
 # Overrides of model.ModelConfig's defaults: 'quick' (laptop, 256x192 bins), 'paper' (512x384 bins),

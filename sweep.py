@@ -5,15 +5,14 @@
 
 DATA holds train50 (at least max(--sizes) samples; the first N samples of a
 dataset are exactly the N-sample dataset of the same seed, since shard k depends
-only on (split, seed, k)), val_train50, val_seen and val_unseen. Every size
-trains one run of train.py (Full + Gamma + G:P, 50 textures) on the first N
-samples with a constant learning rate (so every point of a curve is a run that
-could have stopped there), validated every --val-every steps on the first 500
-samples of its training set (Train), Val Train and Val Unseen. The figure
-OUT/learning_curve.png draws them with the colour match of each split (its
-patch chosen on Val Train) as a dashed line, and OUT/learning_curve.json holds
-every point. Choose settings by the Val Train panel only: Val Seen and Val
-Unseen are the reported test columns.
+only on (split, seed, k)) and val_train50. Every size trains one run of train.py
+(Full + Gamma + G:P, 50 textures) on the first N samples with a constant learning
+rate (so every point of a curve is a run that could have stopped there),
+validated every --val-every steps on the first 500 samples of its training set
+(Train) and Val Train. The figure OUT/learning_curve.png draws them with the
+colour match of Val Train (its patch chosen there) as a dashed line, and
+OUT/learning_curve.json holds every point. Val Seen and Val Unseen, the reported
+test columns (presets.REPORTED_SPLITS), are never read: a sweep sizes settings.
 """
 import argparse
 import os
@@ -25,14 +24,13 @@ from dataset import GraspDataset
 from train import read_metrics
 from util import ArgParser, InputError, best_key, positive_int, pyplot, read_json, run_main, save_figure, write_json
 
-PANELS = (('train', 'Train (500 of its own training set)'), ('val_train50', 'Val Train'),
-          ('val_unseen', 'Val Unseen (reported, not for choosing)'))
+PANELS = (('train', 'Train (500 of its own training set)'), ('val_train50', 'Val Train'))
+DATASETS = ('train50', 'val_train50')    # of DATA: the training set and the validation set, no reported split
 
 
 def colour_floors(data, stride):
     """{split: colour-match accuracy} with the patch that is best on Val Train, and that patch."""
-    fl = {s: E.floors(E.load_samples(os.path.join(data, s), 500), stride)['colour']
-          for s in ('val_train50', 'val_unseen')}
+    fl = {s: E.floors(E.load_samples(os.path.join(data, s), 500), stride)['colour'] for s in ('val_train50',)}
     patch = best_key({k: v['mean'] for k, v in fl['val_train50'].items()})
     return {s: f[patch]['mean'] for s, f in fl.items()}, patch
 
@@ -42,6 +40,15 @@ def curve(run):
     B = read_json(os.path.join(run, 'config.json'))['config']['batch_size']
     return [(r['step'] * B, {p: r[f'val/{"train50" if p == "train" else p}/mean'] for p, _ in PANELS})
             for r in read_metrics(os.path.join(run, 'metrics.jsonl')) if any(k.startswith('val/') for k in r)]
+
+
+def train_argv(data, run, n, steps, val_every, train_args=''):
+    """The train.py command of one size: the first n samples of DATA/train50, validated on its first 500
+    (Train) and on DATA/val_train50 (DATASETS)."""
+    train, val = (os.path.join(data, d) for d in DATASETS)
+    return [sys.executable, 'train.py', '--data', train, '--out', run, '--max-samples', str(n),
+            '--steps', str(steps), '--schedule', 'constant', '--negatives', 'both', '--grasp-place',
+            '--val', train, val, '--val-every', str(val_every), '--threads', '1', '--quiet', *train_args.split()]
 
 
 def wait_ok(run, proc):
@@ -73,7 +80,7 @@ def plot(curves, floors, patch, path):
 
 def main(argv=None):
     ap = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--data', required=True, help='folder holding train50, val_train50, val_unseen (required)')
+    ap.add_argument('--data', required=True, help='folder holding train50 and val_train50 (required)')
     ap.add_argument('--out', required=True, help='folder for the runs and the figure (required)')
     ap.add_argument('--sizes', type=positive_int, nargs='+', default=[5000, 10000],
                     help='training-set sizes, grasps (default: 5000 10000)')
@@ -83,7 +90,7 @@ def main(argv=None):
     ap.add_argument('--train-args', default='', help='more train.py flags for every run, one string (default: none)')
     a = ap.parse_args(argv)
     train = os.path.join(a.data, 'train50')
-    missing = [d for d in ('train50', 'val_train50', 'val_unseen') if not os.path.isdir(os.path.join(a.data, d))]
+    missing = [d for d in DATASETS if not os.path.isdir(os.path.join(a.data, d))]
     if missing:
         raise SystemExit(f'sweep.py: {a.data} lacks {missing}; collect them with collect.py first')
     n_data = len(GraspDataset(train))
@@ -96,10 +103,7 @@ def main(argv=None):
         run = runs[n] = os.path.join(a.out, f'n{n}')
         if os.path.exists(os.path.join(run, 'ckpt.pt')):
             continue                          # finished (or resumable by hand with train.py --resume)
-        argv = [sys.executable, 'train.py', '--data', train, '--out', run, '--max-samples', str(n),
-                '--steps', str(a.steps), '--schedule', 'constant', '--negatives', 'both', '--grasp-place',
-                '--val', train, os.path.join(a.data, 'val_train50'), os.path.join(a.data, 'val_unseen'),
-                '--val-every', str(a.val_every), '--threads', '1', '--quiet', *a.train_args.split()]
+        argv = train_argv(a.data, run, n, a.steps, a.val_every, a.train_args)
         if len(procs) >= a.jobs:
             wait_ok(*procs.pop(0))
         print(f'sweep: training {run}', flush=True)

@@ -50,3 +50,51 @@ def test_help_texts_are_built_from_the_presets(monkeypatch, capsys):
 
 def test_per_preset():
     assert presets.per_preset('collect', 'image_size') == 'smoke 64, quick 256, paper 512'
+
+
+def _strings(x):
+    """Every string inside nested dicts, lists and tuples (keys too)."""
+    if isinstance(x, str):
+        return [x]
+    if isinstance(x, dict):
+        return [s for k, v in x.items() for s in _strings(k) + _strings(v)]
+    if isinstance(x, (list, tuple, set)):
+        return [s for v in x for s in _strings(v)]
+    return []
+
+
+def _parser_of(main, monkeypatch, argv):
+    """The ArgParser a script's main(argv) builds, caught as it parses (main stops there)."""
+    import util
+
+    class Caught(Exception):
+        pass
+    seen = []
+
+    def catch(self, *a, **k):
+        seen.append(self)
+        raise Caught
+    monkeypatch.setattr(util.ArgParser, 'parse_args', catch)
+    with pytest.raises(Caught):
+        main(argv)
+    return seen[0]
+
+
+def test_no_reported_split_in_any_sizing_default(monkeypatch, tmp_path):
+    """Val Seen and Val Unseen are the reported test columns: no default of presets.py, of train.py's
+    flags, or of sweep.py (its flags, its panels, its datasets, the --val of the train.py runs it
+    starts) names one, so nothing is sized on them."""
+    import sweep
+    reported = presets.REPORTED_SPLITS
+    assert set(reported) == set(presets.SPLITS) - {'train', 'val_train'}
+    bad = lambda x: [s for s in _strings(x) if any(r in s for r in reported)]
+    assert not bad(presets.PRESETS) and not bad(presets.MODELS)
+    assert not bad([a.default for a in train.build_parser()._actions])
+    assert not bad([f.default_factory() if callable(f.default_factory) else f.default
+                    for f in train.dataclasses.fields(train.TrainConfig)])
+    ap = _parser_of(sweep.main, monkeypatch, [])
+    assert not bad([a.default for a in ap._actions])
+    assert not bad(sweep.PANELS) and not bad(sweep.DATASETS)
+    argv = sweep.train_argv(str(tmp_path / 'data'), str(tmp_path / 'run'), 100, 10, 5)
+    val = argv[argv.index('--val') + 1:argv.index('--val-every')]
+    assert [p.split('/')[-1] for p in val] == ['train50', 'val_train50'] and not bad(argv)
