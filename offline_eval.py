@@ -23,6 +23,7 @@ maps projected to RGB by PCA), and prints a summary.
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import argparse
+import math
 import os
 import sys
 import time
@@ -144,7 +145,7 @@ NORMALISED = ('chroma', 'greyworld', 'greyworld_chroma')
 # ('rgb') or 8 x 8 chromaticity (r, g) bins ('chroma'), matched by histogram intersection; candidates
 # space x (wrist patch, bin patch), chosen on Val Train as the colour match's.
 HIST_SPACES = ('rgb', 'chroma')
-HIST_PATCHES = ((8, 8), (16, 8), (16, 16))
+HIST_PATCHES = ((8, 8), (16, 8), (16, 24), (24, 24))     # bin boxes of 8 and 24 px share one grid at stride 8
 HIST_BINS = 64
 # The floor keys of offline_eval.json with a candidate per key, and the floors table1.py may call the
 # strongest (every one chosen on Val Train).
@@ -219,36 +220,77 @@ def colour_match_px(samples, stride, wrist_patch, bin_patch, _cache=None, space=
 
 
 def colour_bins(rgb, space):
-    """The histogram bin (N, H, W) of every px of rgb (N, H, W, 3) uint8: 4 x 4 x 4 RGB bins ('rgb') or
-    8 x 8 chromaticity (r, g) bins ('chroma'); HIST_BINS in all."""
-    x = torch.as_tensor(rgb).long()
+    """The histogram bin (N, H, W) uint8 of every px of rgb (N, H, W, 3) uint8: 4 x 4 x 4 RGB bins ('rgb')
+    or 8 x 8 chromaticity (r, g) bins ('chroma'); HIST_BINS in all."""
+    x = np.asarray(rgb)
     if space == 'rgb':
-        q = x // 64
-        return q[..., 0] * 16 + q[..., 1] * 4 + q[..., 2]
-    total = x.sum(-1).clamp_min(1)
-    r, g = ((8 * x[..., 0]) // total).clamp(max=7), ((8 * x[..., 1]) // total).clamp(max=7)
-    return r * 8 + g
+        q = x >> 6
+        return (q[..., 0] << 4) | (q[..., 1] << 2) | q[..., 2]
+    R, G, B = (x[..., i].astype(np.int32) for i in range(3))
+    total = R + G + B
+    return np.take(_CHROMA_BIN, R * 766 + total) * 8 + np.take(_CHROMA_BIN, G * 766 + total)
 
 
-def histogram_match_px(samples, stride, wrist_patch, bin_patch, space='rgb', chunk=8):
-    """Training-free floor: the cell whose colour histogram (bin_patch box at its centre px) has the largest
-    intersection sum_k min(h_w[k], h_cell[k]) with that of the wrist_patch box at (x, y)_w -> px (N, 2) each.
-    Histograms are the fractions of the box's px in each colour_bins bin (by box_mean over one-hot bins);
-    `chunk` samples at a time bound the memory."""
-    out = []
-    for name in ('grasp', 'place'):
-        rgb = samples[f'{name}_rgb']
-        px = torch.as_tensor(cell_centres(rgb.shape[1:3], stride))                   # (h*w, 2)
-        best = []
-        for i in range(0, len(rgb), chunk):
-            sl = slice(i, i + chunk)
-            one_hot = lambda im: F.one_hot(colour_bins(im, space), HIST_BINS).to(torch.uint8)   # (n, H, W, bins)
-            hw = 255 * box_mean(one_hot(samples['wrist_rgb'][sl]), wrist_patch,
-                                np.asarray(samples['wrist_px'][sl])[:, None])          # (n, 1, bins)
-            hc = 255 * cell_box_mean(one_hot(rgb[sl]), bin_patch, stride)             # (n, h*w, bins)
-            best.append(torch.minimum(hc, hw).sum(-1).argmax(1))                     # (n,)
-        out.append(px[torch.cat(best)])
+# min(8 v // (R + G + B), 7) for v in 0..255 and R + G + B in 0..765 (0 counts as 1): a chromaticity bin
+_CHROMA_BIN = np.minimum(8 * np.arange(256)[:, None] // np.maximum(np.arange(766), 1), 7).astype(np.uint8).ravel()
+
+
+def cell_histograms(bins, patches, stride):
+    """{p: colour histograms (N, h*w, HIST_BINS) float32 of the p x p boxes at every cell's centre px}
+    for each p of `patches` (the boxes of cell_box_mean, clipped at the border the same way: edge px
+    repeated), as fractions of the box's px, from the bin indices (N, H, W) of colour_bins. One grid of
+    blocks of b px, b dividing the stride and every box's size and start, is counted by one bincount; a box
+    is the sum of its blocks (rows, then columns)."""
+    N, H, W = bins.shape
+    h, w = H // stride, W // stride
+    starts = {p: stride // 2 - p // 2 for p in patches}             # px of cell 0's box; cell c's: + c * stride
+    b = math.gcd(stride, *patches, *starts.values())
+    lo, hi = min(starts.values()), max(starts[p] + p for p in patches)
+    ys = np.clip(np.arange(lo, (h - 1) * stride + hi), 0, H - 1)                # the grid's px, clipped
+    xs = np.clip(np.arange(lo, (w - 1) * stride + hi), 0, W - 1)
+    ny, nx, sb = len(ys) // b, len(xs) // b, stride // b
+    block = ((np.arange(ny * b) // b)[:, None] * nx + (np.arange(nx * b) // b)[None, :]) * HIST_BINS
+    idx = bins[:, ys][:, :, xs] + block.astype(np.int32)                             # (N, ny*b, nx*b)
+    idx += (np.arange(N, dtype=np.int32) * (ny * nx * HIST_BINS))[:, None, None]
+    hb = np.bincount(idx.ravel(), minlength=N * ny * nx * HIST_BINS).reshape(N, ny, nx, HIST_BINS)
+    hb = hb.astype(np.float32)
+    out = {}
+    for p in patches:
+        f, k = (starts[p] - lo) // b, p // b         # cell c's box: blocks f + c * sb ... + k - 1, per axis
+        rows = sum(hb[:, f + d:f + d + (h - 1) * sb + 1:sb] for d in range(k))                   # (N, h, nx, bins)
+        box = sum(rows[:, :, f + d:f + d + (w - 1) * sb + 1:sb] for d in range(k))               # (N, h, w, bins)
+        out[p] = (box / np.float32(p * p)).reshape(N, h * w, HIST_BINS)
     return out
+
+
+def point_histograms(bins, p, px):
+    """Colour histograms (N, HIST_BINS) float32 of the p x p box at px (N, 2) of each image (box_mean's box)."""
+    N, H, W = bins.shape
+    off = np.arange(p) - p // 2
+    ys = np.clip(np.asarray(px)[:, 1, None] + off, 0, H - 1)                      # (N, p)
+    xs = np.clip(np.asarray(px)[:, 0, None] + off, 0, W - 1)
+    g = bins[np.arange(N)[:, None, None], ys[:, :, None], xs[:, None, :]]         # (N, p, p)
+    idx = np.arange(N)[:, None, None] * HIST_BINS + g
+    return (np.bincount(idx.ravel(), minlength=N * HIST_BINS).reshape(N, HIST_BINS) / (p * p)).astype(np.float32)
+
+
+def histogram_match_px(samples, stride, patches, space='rgb', chunk=32):
+    """Training-free floor: the cell whose colour histogram (bin patch box at its centre px) has the largest
+    intersection sum_k min(h_w[k], h_cell[k]) with that of the wrist patch box at (x, y)_w, for each
+    (wrist patch, bin patch) of `patches` -> {(pw, pb): (grasp px (N, 2), place px (N, 2))}. Histograms of
+    colour_bins in `space`; `chunk` samples at a time."""
+    best = {pq: ([], []) for pq in patches}
+    for i in range(0, len(samples['wrist_px']), chunk):
+        sl = slice(i, i + chunk)
+        wb = colour_bins(samples['wrist_rgb'][sl], space)
+        hw = {pw: point_histograms(wb, pw, samples['wrist_px'][sl])[:, None] for pw in {pw for pw, _ in patches}}
+        for j, name in enumerate(('grasp', 'place')):
+            hc = cell_histograms(colour_bins(samples[f'{name}_rgb'][sl], space), sorted({pb for _, pb in patches}),
+                                 stride)
+            for pw, pb in patches:                   # (n,) argmax: the first of ties
+                best[(pw, pb)][j].append(np.minimum(hc[pb], hw[pw]).sum(-1).argmax(1))
+    px = torch.as_tensor(cell_centres(samples['grasp_rgb'].shape[1:3], stride))      # (h*w, 2)
+    return {pq: tuple(px[torch.as_tensor(np.concatenate(b))] for b in bs) for pq, bs in best.items()}
 
 
 def floor_hits(samples, stride):
@@ -265,8 +307,8 @@ def floor_hits(samples, stride):
     for space in ('rgb',) + NORMALISED:
         out['colour' if space == 'rgb' else space] = {
             f'{pw}x{pb}': hits(*colour_match_px(samples, stride, pw, pb, cache, space)) for pw, pb in COLOUR_PATCHES}
-    out['histogram'] = {f'{space}:{pw}x{pb}': hits(*histogram_match_px(samples, stride, pw, pb, space))
-                        for space in HIST_SPACES for pw, pb in HIST_PATCHES}
+    out['histogram'] = {f'{space}:{pw}x{pb}': hits(*pred) for space in HIST_SPACES
+                        for (pw, pb), pred in histogram_match_px(samples, stride, HIST_PATCHES, space).items()}
     return out
 
 

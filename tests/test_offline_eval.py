@@ -269,7 +269,8 @@ def test_histogram_tells_a_checker_from_its_mean_colour():
     s = bin_sample(cells, wrist, (4, 4))
     assert E.colour_match_px(s, S, 4, 4)[0].tolist() == M.cell_to_px(np.array([[0, 0]]), S).tolist()
     for space in E.HIST_SPACES:
-        assert E.histogram_match_px(s, S, 4, 4, space)[0].tolist() == M.cell_to_px(np.array([[1, 1]]), S).tolist()
+        pred = E.histogram_match_px(s, S, [(4, 4), (2, 4)], space)
+        assert pred[(4, 4)][0].tolist() == M.cell_to_px(np.array([[1, 1]]), S).tolist()
     # every floor and candidate gives per-sample hits of the right length, and floors() their means
     s['object_id'] = np.array([4], np.int8)
     hits = E.floor_hits(s, S)
@@ -286,6 +287,10 @@ def test_chroma_bins_are_blind_to_brightness():
     b = E.colour_bins(rgb, 'chroma')[0, 0].tolist()
     assert b[0] == b[1] and b[2] == 0 and b[3] == 2 * 8 + 2        # r, g = 1/3 -> bin (2, 2)
     assert E.colour_bins(rgb, 'rgb')[0, 0].tolist()[:2] == [3 * 16 + 1 * 4 + 0, 1 * 16 + 0 * 4 + 0]
+    x = np.random.default_rng(0).integers(0, 256, (1, 200, 300, 3)).astype(np.int64)   # float32 = integer division
+    total = np.maximum(x.sum(-1), 1)
+    want = np.minimum(8 * x[..., 0] // total, 7) * 8 + np.minimum(8 * x[..., 1] // total, 7)
+    assert (E.colour_bins(x.astype(np.uint8), 'chroma') == want).all()
 
 
 # ----------------------------------------------------------------------------- the per-sample file
@@ -323,3 +328,22 @@ def test_evaluate_run_saves_per_sample_hits_and_episodes(tmp_path, monkeypatch):
         for floor in E.CANDIDATE_FLOORS:
             for cand, acc in res['floors'][floor].items():
                 assert per[s][f'{floor}/{cand}'].mean() == pytest.approx(acc['mean'])
+
+
+@pytest.mark.parametrize('p, stride', [(4, 4), (8, 4), (2, 4), (8, 8), (16, 8), (4, 8), (12, 8)])
+def test_histograms_are_box_means_of_one_hot_bins(p, stride):
+    """cell_histograms / point_histograms equal box_mean over the one-hot colour bins, border boxes included
+    (edge px repeated)."""
+    rng = np.random.default_rng(p * stride)
+    rgb = rng.integers(0, 256, (3, 24, 32, 3)).astype(np.uint8)
+    bins = E.colour_bins(rgb, 'rgb')
+    one_hot = np.eye(E.HIST_BINS, dtype=np.uint8)[bins]                         # (3, 24, 32, bins)
+    want = 255 * E.box_mean(one_hot, p, E.cell_centres((24, 32), stride)).numpy()
+    assert E.cell_histograms(bins, [p], stride)[p] == pytest.approx(want, abs=1e-5)
+    both = E.cell_histograms(bins, [p, 2 * p], stride)              # one block grid for two box sizes
+    assert both[p] == pytest.approx(want, abs=1e-5)
+    want2 = 255 * E.box_mean(one_hot, 2 * p, E.cell_centres((24, 32), stride)).numpy()
+    assert both[2 * p] == pytest.approx(want2, abs=1e-5)
+    px = np.array([[0, 0], [31, 23], [13, 7]])
+    want = 255 * E.box_mean(one_hot, p, px[:, None]).numpy()[:, 0]
+    assert E.point_histograms(bins, p, px) == pytest.approx(want, abs=1e-5)
