@@ -16,7 +16,9 @@ beside the chance level of each split: the expected accuracy of a uniformly
 random cell, from the masks (the fraction of cells whose centre px is on the
 object).
 
-Writes RUN/offline_eval.json, RUN/heatmaps_<split>.png (bin image, phi_w
+Writes RUN/offline_eval.json, RUN/offline_eval_samples.npz (each sample's episode
+and every method's per-sample hit, for the intervals of table1.py),
+RUN/heatmaps_<split>.png (bin image, phi_w
 dot-product heatmap, argmax, true object outline) and RUN/pca.png (embedding
 maps projected to RGB by PCA), and prints a summary.
 
