@@ -183,13 +183,16 @@ def interval(recs, method, split):
 
 
 def margin_interval(recs, method, split):
-    """(lo, hi) 95 % interval of the full method minus `method` (a floor of the same samples), by the paired
-    bootstrap over episodes and seeds (stats.paired_bootstrap), or None unless every record saved both."""
-    if not recs or not all({'learned', method} <= set(r.get('samples', {}).get(split, {})) for r in recs):
+    """(lo, hi) 95 % interval of the full method's records minus `method` (a floor of the same samples), by
+    the paired bootstrap over episodes and seeds (stats.paired_bootstrap), or None unless every record saved
+    its per-sample hits on the same episodes and one of them the floor's (which depends on the samples alone)."""
+    got = [r.get('samples', {}).get(split, {}) for r in recs]
+    floor = next((g for g in got if method in g), None)
+    if not recs or floor is None or not all('learned' in g and np.array_equal(g['episode'], floor['episode'])
+                                            for g in got):
         return None
     a, eps, seeds = _per_sample(recs, 'learned', split)
-    b, _, _ = _per_sample(recs, method, split)
-    return stats.paired_bootstrap(a, b, eps, seeds, rng=BOOT_SEED)[1:]
+    return stats.paired_bootstrap(a, np.tile(floor[method], len(recs)), eps, seeds, rng=BOOT_SEED)[1:]
 
 
 def _per_sample(recs, method, split):

@@ -32,8 +32,9 @@ def test_smoke_pipeline(background):
     rows = [r for r in all_rows if r['variant'] in table1.VARIANTS]
     assert len(rows) == 12
     assert [(int(r['textures']), r['variant']) for r in rows] == [(t, v) for t in (10, 50) for v in table1.VARIANTS]
-    floors = {(int(r['textures']), r['variant']): r for r in all_rows if r['variant'] not in table1.VARIANTS}
-    assert set(floors) == {(t, f) for t in (10, 50) for f in ('random_cell', 'random_object', 'colour', 'untrained')}
+    floors = {(int(r['textures']), r['variant'].split('=')[0]): r for r in all_rows if r['variant'] not in table1.VARIANTS}
+    assert set(floors) == {(t, f) for t in (10, 50)
+                           for f in ('random_cell', 'random_object', 'colour', 'strongest', 'untrained')}
     for (t, f), r in floors.items():
         for s in table1.SPLITS:
             assert 0 <= float(r[f'{s}_mean']) <= 100, r
@@ -42,6 +43,9 @@ def test_smoke_pipeline(background):
     assert int(floors[(50, 'untrained')]['seeds']) == 2
     md = (res / 'table1.md').read_text()
     assert md.count('Full + Gamma + G:P minus colour match') == 4     # two table lines, two check lines
+    assert md.count('Full + Gamma + G:P minus the strongest floor') == 2
+    full50 = next(r for r in rows if (int(r['textures']), r['variant']) == (50, table1.FULL_METHOD))
+    assert float(full50['val_unseen_lo']) <= float(full50['val_unseen_mean']) <= float(full50['val_unseen_hi'])
     assert 'colour match (' in md and 'random object' in md and 'untrained encoders (2 seeds)' in md
     written = list(csv.DictReader(open(res / 'table1_as_written.csv')))
     assert [(int(r['textures']), r['variant']) for r in written if r['variant'] in table1.VARIANTS] == \
