@@ -287,24 +287,31 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
                 shutil.copyfile(os.path.join(best, src), os.path.join(results, dst))
 
 
-def kitting_run(root):
-    """(the run kitting uses: the 50-texture full method, seed 0; its output folder)."""
-    return (os.path.join(root, 'runs', table1.run_name(50, table1.FULL_METHOD, 0)),
+# Kitting runs on the unseen textures (the kitting goals are called there); random and the oracle, blind
+# to textures, on val seen (kitting_demo's --state-splits).
+KIT_SPLITS = ('val_unseen',)
+
+
+def kitting_runs(args, root):
+    """(the runs kitting uses: the 50-texture full method, every seed of its row; the output folder)."""
+    return ([os.path.join(root, 'runs', table1.run_name(T, v, s))
+             for T, v, s in planned_runs(args.preset, args.seeds, args.full_seeds) if T == 50 and v == table1.FULL_METHOD],
             os.path.join(root, 'results', 'kitting'))
 
 
-def kitting_current(root):
-    """True when results/kitting/kitting.json is of the current checkpoint of kitting's run."""
-    run, out = kitting_run(root)
-    return of_checkpoint(os.path.join(out, 'kitting.json'), os.path.join(run, 'ckpt.pt'))
+def kitting_current(args, root):
+    """True when results/kitting/kitting.json is of the current checkpoints of kitting's runs."""
+    runs, out = kitting_runs(args, root)
+    return all(of_checkpoint(os.path.join(out, 'kitting.json'), os.path.join(r, 'ckpt.pt')) for r in runs)
 
 
 def stage_kitting(args, root):
-    run, out = kitting_run(root)
-    if kitting_current(root):
+    runs, out = kitting_runs(args, root)
+    if kitting_current(args, root):
         print(f'   {os.path.join(out, "kitting.json")} is up to date; skipped', flush=True)
         return
-    argv = [PY, 'kitting_demo.py', '--run', run, '--out', out, '--quiet', '--workers', str(args.jobs)]
+    argv = [PY, 'kitting_demo.py', '--run', *runs, '--out', out, '--quiet', '--workers', str(args.jobs),
+            '--splits', *KIT_SPLITS]
     argv += ['--episodes', str(args.episodes or preset_part(args.preset, 'kitting')['episodes'])]
     run_jobs([('kitting', argv, os.path.join(root, 'logs', 'kitting.log'))], 1, 'kitting', args.gpus,
              gpu_record(root))
@@ -399,7 +406,9 @@ def plan(args, root, runs):
     fwd_s = step_s / (3 * B)                                    # one sample's forward: ~1/3 of its training step
     episodes = args.episodes or preset_part(args.preset, 'kitting')['episodes']
     import kitting_demo as KD                                   # its default conditions: the state methods
-    n_cond = sum(1 if m in KD.STATE_METHODS else 2 for m in KD.DEFAULT_METHODS)   # on val seen, the rest on both
+    n_runs = len(kitting_runs(args, root)[0])                   # on val seen, the rest on KIT_SPLITS, learned per run
+    n_cond = sum(1 if m in KD.STATE_METHODS else len(KIT_SPLITS) * (n_runs if m in KD.LEARNED else 1)
+                 for m in KD.DEFAULT_METHODS)
     parallel = min(args.workers, os.cpu_count() or 1)
     k = SHARED_SLOWDOWN if not args.gpus and max(parallel, args.jobs) > 1 else 1.0
     run_s = k * (steps * step_s + n_train * load_s) + JOB_START_S          # one run, in its job
@@ -409,7 +418,7 @@ def plan(args, root, runs):
         return (n_proc * (JOB_START_S + k * (2 * n_train + 4 * n_val) * load_s) + k * n_eval * 4 * n_val * fwd_s
                 + 2 * FIGURES_S * figures * (n_eval > 0)) / args.jobs
     n_train_left, n_eval_left = left('runs')
-    kit_s = 0.0 if kitting_current(root) else k * episodes * (
+    kit_s = 0.0 if kitting_current(args, root) else k * episodes * (
         KIT_SCENE_SAMPLES * sample_s + n_cond * (KIT_EPISODE_SAMPLES * sample_s + KIT_EPISODE_FORWARDS * fwd_s)) / args.jobs
     out = {'collect': (f'{len(todo)} datasets, {sum(todo.values())} grasps at {sizes["image_size"]} px, '
                        f'{sample_s * 1000:.0f} ms a sample alone', k * sum(todo.values()) * sample_s / parallel),
