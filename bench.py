@@ -117,7 +117,8 @@ def bench_train(argv):
     import model as M
     import train
     ap = ArgParser(prog='bench.py train', description=bench_train.__doc__)
-    ap.add_argument('--models', nargs='*', default=['quick', 'paper'], help='model presets (default: quick paper)')
+    ap.add_argument('--models', nargs='*', default=['quick', 'paper'], choices=list(presets.MODELS),
+                    help='model presets (default: quick paper)')
     ap.add_argument('--batch-size', type=positive_int, default=None,
                     help='samples per step (default: the quick preset\'s 24; 1 for paper)')
     ap.add_argument('--steps', type=positive_int, default=5, help='timed steps per setting, after 2 warm-ups (default: 5)')
@@ -270,6 +271,9 @@ def bench_textures(argv):
 COMMANDS = {'collect': bench_collect, 'train': bench_train, 'kitting': bench_kitting, 'textures': bench_textures}
 
 if __name__ == '__main__':
+    if sys.argv[1:2] in (['-h'], ['--help']):
+        print(__doc__)
+        sys.exit(0)
     if len(sys.argv) < 2 or sys.argv[1] not in COMMANDS:
         sys.exit(__doc__)
     run_main(lambda: COMMANDS[sys.argv[1]](sys.argv[2:]))

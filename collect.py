@@ -33,8 +33,8 @@ import presets
 import sim
 import textures
 from presets import SPLIT_CODES, SPLITS
-from util import (ArgParser, InputError, Progress, hold_lock, int_in, positive_int, pyplot, read_json, run_main,
-                  save_figure, write_json)
+from util import (ArgParser, InputError, Progress, as_pool_worker, hold_lock, int_in, positive_int, pyplot, read_json,
+                  run_main, save_figure, write_json)
 
 PRESETS = {name: p['collect'] for name, p in presets.PRESETS.items()}    # sizes per preset
 PLACE_TRIES = 3          # places of one object before its sample is discarded (hidden place point)
@@ -154,7 +154,7 @@ def _init_worker(meta, images, progress, cause):
     # PyBullet prints to fd 1 without newlines; keep it away from the progress bar.
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C reaches the parent, which ends the workers
+    as_pool_worker()          # SIGTERM (the parent's, ending the pool) kills it; Ctrl-C and the lock are the parent's
     try:
         cfg = Config(**meta)
         _worker.update(cfg=cfg, meta=meta, progress=progress, cell=sim.Cell(images, cfg.image_size, cfg.wrist_size))
@@ -179,7 +179,7 @@ def resolve_config(args):
     pool = textures.pool_from_args(args, args.split, n_textures)
     grasps = args.grasps if args.grasps is not None else \
         preset['train_grasps' if args.split == 'train' else 'val_grasps']
-    if len(dataset.shard_sizes(grasps, args.shard_size)) > MAX_SHARDS:
+    if -(-grasps // args.shard_size) > MAX_SHARDS:          # the shard count, without building their list
         raise InputError(f'--grasps {grasps} with --shard-size {args.shard_size} makes more than {MAX_SHARDS} '
                          f'shards; pass a larger --shard-size (up to {MAX_SHARD_SIZE}).')
     return Config(split=args.split, textures=n_textures if train_like else len(pool), grasps=grasps,
@@ -200,7 +200,15 @@ def open_dataset_folder(cfg, root):
             have = read_json(cfg_path)
         except ValueError as e:             # not JSON, or not text
             raise InputError(f'{cfg_path}: unreadable ({e}). Use another --out, or delete the folder.') from None
+        if not isinstance(have, dict):
+            raise InputError(f'{cfg_path}: not a collect.py config (a JSON {type(have).__name__}). Restore the '
+                             f'config.json collect.py wrote there, or use another --out.')
         diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+        if diff and dataset.shards_of(root, want):    # the shards are of this command's config: the file changed
+            raise InputError(f'{cfg_path} was changed after its shards were written: they were collected with this '
+                             f'command\'s config, which differs from the file in ' + ', '.join(
+                                 f'{k} ({want.get(k)!r} there, {have.get(k)!r} in the file)' for k in diff)
+                             + '. Restore those keys in the file and rerun; the shards are fine.')
         if diff:
             raise SystemExit(f'collect.py: {root} already holds a dataset made with another config '
                              f'(differs in: {", ".join(diff)}). Use another --out, or delete the folder.')

@@ -20,6 +20,7 @@ import hashlib
 import io
 import json
 import os
+import re
 import zipfile
 
 import numpy as np
@@ -110,9 +111,8 @@ def read_npz(path):
         raise corrupt(path, e) from None
 
 
-def check_identity(path, k, meta, identity=None):
-    """Refuse shard k at `path` unless it is of the dataset `meta` (its identity, read from the file
-    unless given, equals shard_identity(meta, k)); the message names what differs."""
+def read_identity(path, identity=None):
+    """The identity dict of the shard at `path` (from its identity entry, read from the file unless given)."""
     if identity is None:
         try:
             with np.load(path, allow_pickle=False) as z:
@@ -123,6 +123,40 @@ def check_identity(path, k, meta, identity=None):
         have = json.loads(str(identity[0]))
     except (ValueError, TypeError) as e:
         raise corrupt(path, e) from None
+    if not isinstance(have, dict):
+        raise corrupt(path, TypeError(f'identity {have!r}'))
+    return have
+
+
+def shards_of(root, meta):
+    """True when `root` holds shards and every one is of the dataset with config `meta`."""
+    ks = sorted(int(f[6:11]) for f in os.listdir(root) if re.fullmatch(r'shard_\d{5}\.npz', f)) \
+        if os.path.isdir(root) else []
+    try:
+        return bool(ks) and all(read_identity(shard_path(root, k)) == shard_identity(meta, k) for k in ks)
+    except DatasetError:
+        return False
+
+
+def config_changed(root, meta, n_shards):
+    """The DatasetError blaming ROOT/config.json when all of its n_shards shards agree with it on everything
+    but the config hash, and on one hash among themselves: the file was edited, not the shards; else None."""
+    ids = [read_identity(shard_path(root, k)) for k in range(n_shards)]
+    want = [shard_identity(meta, k) for k in range(n_shards)]
+    rest = lambda d: {key: v for key, v in d.items() if key != 'config'}
+    hashes = {i.get('config') for i in ids}
+    if len(hashes) != 1 or hashes == {want[0]['config']} or any(rest(i) != rest(w) for i, w in zip(ids, want)):
+        return None
+    return DatasetError(f'{os.path.join(root, CONFIG_NAME)}: changed after its {n_shards} shard(s) were written '
+                        f'(they all carry config {str(hashes.pop())[:8]}, the file is {want[0]["config"][:8]}). '
+                        f'Restore the file: rerun the collect.py command that made the folder and it names the '
+                        f'keys that differ. The shards are fine; do not delete them.')
+
+
+def check_identity(path, k, meta, identity=None):
+    """Refuse shard k at `path` unless it is of the dataset `meta` (its identity, read from the file
+    unless given, equals shard_identity(meta, k)); the message names what differs."""
+    have = read_identity(path, identity)
     want = shard_identity(meta, k)
     diff = [key for key in want if have.get(key) != want[key]]
     if diff:
@@ -171,7 +205,10 @@ class GraspDataset:
             raise DatasetError(f'{root}: incomplete, {len(missing)} of {len(self.sizes)} shards missing '
                                f'(first: {os.path.basename(missing[0])}). Rerun the same collect.py '
                                f'command to finish it.')
-        for k in range(len(self.sizes)):          # reads only each shard's small identity entry
+        blame = config_changed(root, self.meta, len(self.sizes))    # reads only each shard's small identity entry
+        if blame:
+            raise blame
+        for k in range(len(self.sizes)):
             check_identity(shard_path(root, k), k, self.meta)
         self.starts = np.cumsum([0] + self.sizes)
         self.max_cached = max_cached_shards or len(self.sizes)

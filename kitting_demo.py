@@ -39,8 +39,8 @@ import offline_eval as OE
 import presets
 import sim
 import textures
-from util import (ArgParser, Progress, atomic_write_bytes, fail, float_in, int_in, nonneg_int,
-                  positive_int, read_json, run_main, write_json)
+from util import (ArgParser, InputError, Progress, as_pool_worker, atomic_write_bytes, end_pool, fail, float_in,
+                  int_in, nonneg_int, positive_int, read_json, run_main, thread_count, unique_names, write_json)
 
 # Methods (a condition is method_split). *_eq2 places by Eq. 2 (position only, the paper); *_yaw by
 # the pose step over (x, y, theta) (our extension). colour: Table 1's colour match through the same
@@ -81,8 +81,8 @@ def build_parser():
                          f'{EPISODES}, the quick preset\'s)')
     ap.add_argument('--first-episode', type=nonneg_int, default=0,
                     help='index of the first episode, >= 0; with --episodes 1 it replays one episode (default: 0)')
-    ap.add_argument('--seed', type=nonneg_int, default=0,
-                    help='scene seed, >= 0; the reported scenes are seed 0 (default: 0)')
+    ap.add_argument('--seed', type=int_in(0, 10**9), default=0,      # torch.manual_seed takes it too
+                    help='scene seed, 0..10^9; the reported scenes are seed 0 (default: 0)')
     ap.add_argument('--K', type=int_in(1, KS.K_MAX), default=3,
                     help=f'goal objects per scene, 1..{KS.K_MAX} (default: 3)')
     ap.add_argument('--M', type=int_in(0, KS.M_MAX), default=3,
@@ -124,8 +124,9 @@ def build_parser():
                     help='Fig. 2 rows per condition, 0..20 (default: 4)')
     # Note: one torch thread by default: the embeddings (and so every argmax) do not depend on
     # the core count, and on a shared 2-core CPU one thread ran the encoders ~30x faster than two.
-    ap.add_argument('--threads', type=nonneg_int, default=1,
-                    help="torch CPU threads per process, 0: torch's default (default: 1)")
+    ap.add_argument('--threads', type=thread_count, default=1,
+                    help=f"torch CPU threads per process, at most the host's {os.cpu_count()} cores, 0: torch's "
+                         f"default (default: 1)")
     ap.add_argument('--workers', type=int_in(1, 64), default=1,
                     help='processes running the scenes, 1..64; the results are the same for any number '
                          '(default: 1)')
@@ -140,11 +141,24 @@ def checkpoint_path(run):
     return os.path.join(run, 'ckpt.pt') if os.path.isdir(run) else run
 
 
+def run_folder(run):
+    """The run folder of --run RUN (a folder, or a checkpoint file: RUN/ckpt.pt, or any other file, named by
+    its stem), which names its conditions."""
+    run = os.path.normpath(run)
+    if os.path.isdir(run):
+        return run
+    return os.path.dirname(run) or '.' if os.path.basename(run) == 'ckpt.pt' else os.path.splitext(run)[0]
+
+
 def run_texture_size(ckpt):
     """texture_size of the dataset a checkpoint was trained on, if its config.json is readable."""
     data = ckpt.get('config', {}).get('data')
     path = os.path.join(data, 'config.json') if data else None
-    return read_json(path).get('texture_size') if path and os.path.exists(path) else None
+    meta = read_json(path) if path and os.path.exists(path) else {}
+    if not isinstance(meta, dict):
+        raise InputError(f'{path}: not a collect.py config (a JSON {type(meta).__name__}), read for the run\'s texture '
+                         f'size. Restore it, or pass --texture-size.')
+    return meta.get('texture_size')
 
 
 def load_runs(runs, image_size=None, wrist_size=None, texture_size=None):
@@ -152,9 +166,10 @@ def load_runs(runs, image_size=None, wrist_size=None, texture_size=None):
     (the first run's; without --run the quick architecture) and the sizes (image, wrist, texture px):
     the first checkpoint's, else the flags', else the quick preset's."""
     nets, first = {}, None
-    for run in runs:
+    names = unique_names([run_folder(r) for r in runs])           # one condition, and one fig2_*.png, per run
+    for run, name in zip(runs, names):
         net, ckpt = M.load_checkpoint(checkpoint_path(run))
-        nets['' if len(runs) == 1 else '-' + os.path.basename(os.path.normpath(run))] = net
+        nets['' if len(runs) == 1 else '-' + name] = net
         first = first or (net, ckpt)
     if first:
         net, ckpt = first
@@ -246,6 +261,12 @@ def _init_worker(job, quiet_stdout=True):
     _worker.update(job=job, cell=cell, tex_ids=tex_ids, policies=policies)
 
 
+def _init_pool_worker(job):
+    """A worker process of run_scenes: ended by its parent's SIGTERM, with its parent (util.as_pool_worker)."""
+    as_pool_worker()
+    _init_worker(job)
+
+
 def _run_task(task):
     """One scene, (split, episode, figure), under both protocols, for every condition on that split.
     -> {'scene_cpu_seconds': s, condition: ([single, multi] kitting.EpisodeRecord, Fig. 2 row or None,
@@ -298,11 +319,16 @@ def run_scenes(job, episodes, first_episode, fig_rows, workers, bar):
             _worker.pop('cell').close()
             _worker.clear()
     else:
+        ex = ProcessPoolExecutor(min(workers, len(tasks)), mp.get_context('spawn'), _init_pool_worker, (job,))
         try:
-            with ProcessPoolExecutor(min(workers, len(tasks)), mp.get_context('spawn'), _init_worker, (job,)) as ex:
-                collect(ex.map(_run_task, tasks))
+            collect(ex.map(_run_task, tasks))
         except BrokenProcessPool as e:
             fail(f'kitting_demo.py: a worker process died ({e}); kitting.json was not written. Rerun, or use --workers 1.')
+        except BaseException:       # a SIGTERM, Ctrl-C (util.Stopped) or an error: end the workers, not wait for them
+            end_pool(ex._processes)     # Note: the workers are only in the private ProcessPoolExecutor._processes
+            raise
+        finally:
+            ex.shutdown(wait=True, cancel_futures=True)
     return got, rows, scene_cpu
 
 
@@ -332,6 +358,12 @@ def main(argv=None):
     suffixes = list(nets) if nets else [None]
     conditions = tuple((f'{m}{sfx if m in LEARNED else ""}_{sp}', m, sfx if m in LEARNED else None, sp)
                        for m in methods for sfx in (suffixes if m in LEARNED else [None]) for sp in splits_of(m))
+    for sp in {c[3] for c in conditions}:      # each box of a scene wears its own texture (sim.drop_textures)
+        n_pool = len(textures.texture_pool(sp, a.textures, a.texture_dir, a.train_classes, a.heldout_classes))
+        if n_pool < a.K + a.M:
+            ap.error(f'argument --K/--M: the {sp} texture pool holds {n_pool} textures, fewer than the K + M = '
+                     f'{a.K + a.M} boxes of a scene. Pass a smaller --K or --M' + (', or a larger --textures'
+                                                                              if sp == 'train' else '') + '.')
     settings = KS.KitSettings(a.K, a.M, a.seed, a.tol)
     job = Job(settings, conditions, tuple(zip(nets, map(checkpoint_path, a.run))), asdict(mcfg), image_size, wrist_size,
               texture_size, tuple(sp for sp in KS.KIT_SPLITS if any(c[3] == sp for c in conditions)), a.textures,

@@ -34,7 +34,8 @@ import torch.nn.functional as F
 import model as M
 from dataset import GraspDataset
 from presets import SPLIT_TITLES, SPLITS        # the columns of Table I
-from util import ArgParser, InputError, best_key, image_wh, nonneg_int, positive_int, pyplot, run_main, save_figure, write_json
+from util import (ArgParser, InputError, best_key, image_wh, positive_int, pyplot, run_main, save_figure, thread_count,
+                  write_json)
 
 EVAL_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_seg', 'place_seg', 'grasp_px', 'place_px',
              'wrist_px', 'object_id')
@@ -72,10 +73,15 @@ def load_samples(path, max_n=500, seed=SUBSET_SEED, cache=None):
 
 def split_paths(run_cfg, data_root, overrides):
     """{split: dataset folder} for a run: its own training set and the three validation sets."""
-    train = run_cfg['data']
-    if data_root and not os.path.isdir(train):   # a run made from another working directory
-        train = os.path.join(data_root, os.path.basename(os.path.normpath(train)))
+    recorded = run_cfg['data']
+    if data_root and not os.path.isdir(recorded):   # a run made from another working directory
+        recorded = os.path.join(data_root, os.path.basename(os.path.normpath(recorded)))
+    train = overrides.get('train') or recorded
     textures = GraspDataset(train).meta['textures']
+    if train != recorded and os.path.isdir(recorded) and GraspDataset(recorded).meta['textures'] != textures:
+        raise InputError(f'{train}: a {textures}-texture training set, but the run trained on '
+                         f'{GraspDataset(recorded).meta["textures"]} textures ({recorded}). Pass the run\'s own '
+                         f'training set as --train.')
     paths = {'train': train}
     if data_root:
         paths.update(val_train=os.path.join(data_root, f'val_train{textures}'),
@@ -86,10 +92,15 @@ def split_paths(run_cfg, data_root, overrides):
     if missing:
         raise SystemExit(f'offline_eval.py: no dataset for {missing}; pass --data ROOT/data or --{missing[0].replace("_", "-")}')
     for s in SPLITS:      # a column fed another split would score the wrong (or the training) samples
-        got = GraspDataset(paths[s]).meta.get('split', s)
+        meta = GraspDataset(paths[s]).meta
+        got = meta.get('split', s)
         if got != s:
             raise InputError(f'{paths[s]}: a {got} dataset given for the {SPLIT_TITLES[s]} column; pass one '
                              f'collected with collect.py --split {s}.')
+        if s == 'val_train' and meta.get('textures') != textures:   # Val Train is the training pool's
+            raise InputError(f'{paths[s]}: a Val Train set of {meta.get("textures")} textures, but the run trained '
+                             f'on {textures} ({train}). Pass val_train{textures}, collected with collect.py '
+                             f'--split val_train --textures {textures}.')
     return paths, textures
 
 
@@ -436,7 +447,8 @@ def main(argv=None):
                     help='also score the untrained encoders: the run\'s architecture at its initial weights '
                          '(same seed) (default: off)')
     ap.add_argument('--batch-size', type=positive_int, default=64, help='samples per forward pass (default: 64)')
-    ap.add_argument('--threads', type=nonneg_int, default=0, help="torch CPU threads (0: torch's default) (default: 0)")
+    ap.add_argument('--threads', type=thread_count, default=0,
+                    help=f"torch CPU threads, at most the host's {os.cpu_count()} cores (0: torch's default) (default: 0)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -12,14 +12,14 @@ With --table both, two more stages train and evaluate the 12 variants with the
 loss exactly as the paper prints it (ROOT/runs_as_written, results/table1_as_written.*).
 Training and evaluation run as subprocesses (--jobs at a time, their logs in
 ROOT/logs/); a killed run is continued with train.py --resume. A SIGTERM or
-Ctrl-C ends the running jobs too; rerun the same command to resume.
+Ctrl-C ends the running jobs too, each with what it started; rerun the same
+command to resume. One reproduce.py at a time runs in a ROOT (its .lock).
 
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import argparse
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -30,7 +30,8 @@ import collect
 import presets
 import table1
 import textures
-from util import ArgParser, positive_int, read_json, run_main, write_json
+from util import (ArgParser, InputError, end_jobs as end_groups, hold_lock, positive_int, read_json, run_main, start_job,
+                  write_json)
 
 # Datasets of Table 1: name -> (split, training textures, seed). Seeds differ per dataset.
 DATASETS = {
@@ -74,6 +75,21 @@ def visible_gpus():
     return [str(i) for i in range(torch.cuda.device_count())]
 
 
+def check_gpus(gpus):
+    """The GPU ids of --gpus (None: every visible one), refused unless torch sees a GPU and each id is visible,
+    so that gpus.json never says a GPU ran a job that ran on the CPU."""
+    import torch
+    have = visible_gpus() if torch.cuda.device_count() else []
+    if gpus is None:
+        return have
+    bad = [g for g in gpus if g not in have]
+    if bad:
+        raise InputError(f'--gpus {" ".join(gpus)}: ' + (f'no GPU {", ".join(bad)} among the visible ones '
+                         f'({", ".join(have)})' if have else 'torch sees no GPU on this host') +
+                         '. Pass visible GPU ids, or --gpus with none to run on the CPU.')
+    return gpus
+
+
 def pick_gpu(gpus, busy):
     """The GPU for the next job: a free one (no running job) first, else the least loaded; ties go to
     the earliest in `gpus`, so N jobs on N GPUs get one GPU each and more jobs go round-robin.
@@ -90,7 +106,7 @@ def run_jobs(jobs, parallel, label, gpus=(), record=None):
     job is printed and, with `record` (a JSON path), stored there as {job: {stage, gpu, seconds, ok}}.
     Every job runs to its end; a failed one is reported with its log's tail and
     the stage stops with an error after the others finished. Leaving early (an exception, a SIGTERM
-    or Ctrl-C through stop_on_signals) ends the running jobs first (end_jobs).
+    or Ctrl-C: util.Stopped) ends the running jobs first, each in its own process group (end_jobs).
     """
     if parallel < 1:
         raise ValueError(f'run_jobs: parallel must be >= 1, got {parallel}')    # else no job ever starts
@@ -104,7 +120,7 @@ def run_jobs(jobs, parallel, label, gpus=(), record=None):
                 f = open(log, 'w')
                 gpu = pick_gpu(gpus, [r[4] for r in running.values()])
                 env = os.environ if gpu is None else {**os.environ, 'CUDA_VISIBLE_DEVICES': gpu}
-                running[name] = (subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env), f, log,
+                running[name] = (start_job(argv, stdout=f, stderr=subprocess.STDOUT, env=env), f, log,
                                  time.time(), gpu)
             time.sleep(0.2)
             for name in [n for n, (proc, *_) in running.items() if proc.poll() is not None]:
@@ -135,29 +151,11 @@ def job_threads(args):
 
 
 def end_jobs(running, grace_s=10):
-    """Stop the jobs still in `running` {name: (Popen, log file, ...)}: SIGTERM, then SIGKILL after
-    grace_s. A train.py job keeps its last checkpoint, so a rerun resumes it."""
-    for proc, *_ in running.values():
-        if proc.poll() is None:
-            proc.terminate()
-    deadline = time.time() + grace_s
-    for proc, f, *_ in running.values():
-        try:
-            proc.wait(max(0.0, deadline - time.time()))
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    """Stop the jobs still in `running` {name: (Popen, log file, ...)} with their process groups (util.end_jobs:
+    SIGTERM, then SIGKILL after grace_s). A train.py job keeps its last checkpoint, so a rerun resumes it."""
+    end_groups([proc for proc, *_ in running.values()], grace_s)
+    for _, f, *_ in running.values():
         f.close()
-
-
-def stop_on_signals():
-    """Make SIGTERM and SIGINT end reproduce.py with one line through SystemExit, so that run_jobs
-    ends its jobs on the way out and what is finished stays."""
-    def handler(signum, frame):
-        raise SystemExit(f'reproduce.py: stopped by {signal.Signals(signum).name}; the running jobs were ended. '
-                         f'Rerun the same command to resume.')
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, handler)
 
 
 def host_ram_gb():
@@ -182,6 +180,9 @@ def planned_runs(preset, seeds=None, full_seeds=None):
     """[(textures, variant, seed)] of Table 1: every row over `seeds`, the full method over `full_seeds`."""
     t = preset_part(preset, 'reproduce')
     seeds = t['seeds'] if seeds is None else seeds
+    if full_seeds is not None and full_seeds < seeds:
+        raise InputError(f'--full-seeds {full_seeds} is fewer than the {seeds} seeds of every row (--seeds). Pass '
+                         f'--full-seeds {seeds} or more, or fewer --seeds.')
     full_seeds = max(seeds, t['full_seeds'] if full_seeds is None else full_seeds)
     return [(T, v, s) for T in table1.TEXTURES for v in table1.VARIANTS
             for s in range(full_seeds if v == table1.FULL_METHOD else seeds)]
@@ -474,20 +475,25 @@ def main(argv=None):
                          'table1_as_written.*, the 12 variants with the loss as the paper prints it '
                          '(train.py --anchor map --reg sum), into ROOT/runs_as_written (default: ours)')
     args = ap.parse_args(argv)
-    stop_on_signals()
-    args.gpus = visible_gpus() if args.gpus is None else args.gpus
+    args.gpus = check_gpus(args.gpus)
+    root = args.root or os.path.join('runs', args.preset)
+    runs = planned_runs(args.preset, args.seeds, args.full_seeds)
+    with hold_lock(root, 'reproduce.py'):         # its stages and jobs collide with a second one's
+        run_stages(args, root, runs)
+
+
+def run_stages(args, root, runs):
+    """The plan, then every stage, into `root` (whose lock the caller holds)."""
     # Note: the runs are independent, so the jobs are one per GPU, else one 1-thread job per core: on 2
     # shared cores a 2-thread step of the tiny model measured 25x slower than a 1-thread one (OpenMP
     # threads waiting on each other).
     args.jobs = args.jobs or (len(args.gpus) if args.gpus else os.cpu_count() or 1)
-    root = args.root or os.path.join('runs', args.preset)
     if args.gpus:
         print(f'GPUs {", ".join(args.gpus)}, {args.jobs} job(s) at a time, each on its own GPU while there are '
               f'enough; which GPU ran what: {gpu_record(root)}', flush=True)
     else:
         print(f'{args.jobs} job(s) at a time on {os.cpu_count()} CPU cores, {job_threads(args)} torch thread(s) each; '
               f'collection with {args.workers} worker(s)', flush=True)
-    runs = planned_runs(args.preset, args.seeds, args.full_seeds)
     print_plan(args, root, runs)
     times, t_all = {}, time.time()
 

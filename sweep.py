@@ -13,20 +13,27 @@ samples of its training set (Train), Val Train and Val Unseen. The figure
 OUT/learning_curve.png draws them with the colour match of each split (its
 patch chosen on Val Train) as a dashed line, and OUT/learning_curve.json holds
 every point. Choose settings by the Val Train panel only: Val Seen and Val
-Unseen are the reported test columns.
+Unseen are the reported test columns. A rerun keeps the finished runs of the same
+settings, resumes the unfinished ones and trains again those of other settings;
+each curve is labelled with what its run's config.json says.
 """
 import argparse
 import os
+import shutil
 import subprocess
 import sys
 
+import model as M
 import offline_eval as E
+import train as T
 from dataset import GraspDataset
 from train import read_metrics
-from util import ArgParser, InputError, best_key, positive_int, pyplot, read_json, run_main, save_figure, write_json
+from util import (ArgParser, InputError, best_key, end_jobs, positive_int, pyplot, read_json, run_main, save_figure,
+                  start_job, write_json)
 
 PANELS = (('train', 'Train (500 of its own training set)'), ('val_train50', 'Val Train'),
           ('val_unseen', 'Val Unseen (reported, not for choosing)'))
+OWN_FLAGS = ('--data', '--out', '--max-samples', '--steps', '--val', '--val-every', '--resume')   # set per run here
 
 
 def colour_floors(data, stride):
@@ -37,11 +44,28 @@ def colour_floors(data, stride):
     return {s: f[patch]['mean'] for s, f in fl.items()}, patch
 
 
-def curve(run):
-    """[(grasps seen, {panel: acc})] from a run's metrics.jsonl validation lines."""
-    B = read_json(os.path.join(run, 'config.json'))['config']['batch_size']
-    return [(r['step'] * B, {p: r[f'val/{"train50" if p == "train" else p}/mean'] for p, _ in PANELS})
-            for r in read_metrics(os.path.join(run, 'metrics.jsonl')) if any(k.startswith('val/') for k in r)]
+def curve(run, n_data):
+    """(its training-set size, [(grasps seen, {panel: acc})]) of a run, from its config.json (of a training set
+    of n_data samples) and its metrics.jsonl validation lines."""
+    cfg = read_json(os.path.join(run, 'config.json'))['config']
+    B = cfg['batch_size']
+    return cfg['max_samples'] or n_data, [
+        (r['step'] * B, {p: r[f'val/{"train50" if p == "train" else p}/mean'] for p, _ in PANELS})
+        for r in read_metrics(os.path.join(run, 'metrics.jsonl')) if any(k.startswith('val/') for k in r)]
+
+
+def run_state(run, want):
+    """What to do with the run folder `run` for the resolved train.TrainConfig `want`: 'new' (no checkpoint),
+    'done', 'resume' (unfinished, same settings) or 'other' (trained with other settings: its config.json
+    differs, flags that do not change the result aside), and the settings that differ."""
+    if not os.path.exists(os.path.join(run, 'ckpt.pt')):
+        return 'new', []
+    have = read_json(os.path.join(run, 'config.json'))['config']
+    diff = [k for k, v in have.items() if k not in T.RESUME_FREE and not T.same_setting(k, v, getattr(want, k, None))]
+    if diff:
+        return 'other', diff
+    step = int(M.read_checkpoint(os.path.join(run, 'ckpt.pt'), keys=('step',), mmap=True)['step'])
+    return ('done' if step >= want.steps else 'resume'), []
 
 
 def wait_ok(run, proc):
@@ -82,6 +106,10 @@ def main(argv=None):
     ap.add_argument('--jobs', type=positive_int, default=2, help='runs at a time, 1 thread each (default: 2)')
     ap.add_argument('--train-args', default='', help='more train.py flags for every run, one string (default: none)')
     a = ap.parse_args(argv)
+    clash = [f for f in a.train_args.split() if f.split('=')[0] in OWN_FLAGS]
+    if clash:
+        raise InputError(f'--train-args {a.train_args!r}: sweep.py sets {clash[0]} of every run itself (from --data, '
+                         f'--out, --sizes, --steps, --val-every). Pass it to sweep.py, or leave it out.')
     train = os.path.join(a.data, 'train50')
     missing = [d for d in ('train50', 'val_train50', 'val_unseen') if not os.path.isdir(os.path.join(a.data, d))]
     if missing:
@@ -92,21 +120,30 @@ def main(argv=None):
         raise InputError(f'--sizes {" ".join(map(str, too_big))}: {train} holds only {n_data} samples. Pass sizes '
                          f'up to {n_data}, or collect more grasps into it.')
     procs, runs = [], {}
-    for n in a.sizes:
-        run = runs[n] = os.path.join(a.out, f'n{n}')
-        if os.path.exists(os.path.join(run, 'ckpt.pt')):
-            continue                          # finished (or resumable by hand with train.py --resume)
-        argv = [sys.executable, 'train.py', '--data', train, '--out', run, '--max-samples', str(n),
-                '--steps', str(a.steps), '--schedule', 'constant', '--negatives', 'both', '--grasp-place',
-                '--val', train, os.path.join(a.data, 'val_train50'), os.path.join(a.data, 'val_unseen'),
-                '--val-every', str(a.val_every), '--threads', '1', '--quiet', *a.train_args.split()]
-        if len(procs) >= a.jobs:
+    try:
+        for n in a.sizes:
+            run = runs[n] = os.path.join(a.out, f'n{n}')
+            argv = ['--data', train, '--out', run, '--max-samples', str(n),
+                    '--steps', str(a.steps), '--schedule', 'constant', '--negatives', 'both', '--grasp-place',
+                    '--val', train, os.path.join(a.data, 'val_train50'), os.path.join(a.data, 'val_unseen'),
+                    '--val-every', str(a.val_every), '--threads', '1', '--quiet', *a.train_args.split()]
+            state, diff = run_state(run, T.TrainConfig(**vars(T.build_parser().parse_args(argv))).resolve())
+            if state == 'done':
+                continue
+            if state == 'other':
+                print(f'sweep: {run} was trained with other settings ({", ".join(diff)}); training it again',
+                      flush=True)
+                shutil.rmtree(run)
+            if len(procs) >= a.jobs:
+                wait_ok(*procs.pop(0))
+            print(f'sweep: {"resuming" if state == "resume" else "training"} {run}', flush=True)
+            procs.append((run, start_job([sys.executable, 'train.py', *argv] + (['--resume'] if state == 'resume'
+                                                                                 else []))))
+        while procs:
             wait_ok(*procs.pop(0))
-        print(f'sweep: training {run}', flush=True)
-        procs.append((run, subprocess.Popen(argv)))
-    for run, proc in procs:
-        wait_ok(run, proc)
-    curves = {n: curve(r) for n, r in runs.items()}
+    finally:                                  # a SIGTERM, Ctrl-C or a failed run: end the runs still training
+        end_jobs([proc for _, proc in procs])
+    curves = dict(curve(r, n_data) for r in runs.values())
     stride = read_json(os.path.join(runs[a.sizes[0]], 'config.json'))['model_config']['out_stride']
     floors, patch = colour_floors(a.data, stride)
     write_json(os.path.join(a.out, 'learning_curve.json'),

@@ -102,11 +102,28 @@ def load_evals(runs_dir):
         except (ValueError, KeyError, TypeError, StopIteration) as err:     # JSONDecodeError is a ValueError
             raise InputError(f'{path}: not an offline_eval.py result ({type(err).__name__}: {err}). Rerun '
                              f'offline_eval.py --run {os.path.dirname(path)}.') from None
+        check_finished(path, r)
         recs.append(rec)
     if not recs:
         raise InputError(f'{runs_dir}: no run folder holds an offline_eval.json. Run offline_eval.py --run '
                          f'on each run first.')
     return recs
+
+
+def check_finished(path, run):
+    """Refuse an evaluation (at `path`, its 'run' record) of an unfinished run, or of a checkpoint the run
+    has since moved on from: averaged with finished runs it would make a row of mixed steps."""
+    step, steps = run.get('step'), run.get('steps')
+    if step is not None and steps is not None and step < steps:
+        raise InputError(f'{path}: scored at step {step} of a {steps}-step run. Finish the run (train.py --resume) '
+                         f'and rerun offline_eval.py --run {os.path.dirname(path)}.')
+    ckpt = os.path.join(os.path.dirname(path), 'ckpt.pt')
+    if step is not None and os.path.exists(ckpt):
+        import model
+        now = int(model.read_checkpoint(ckpt, keys=('step',), mmap=True)['step'])   # mmap: reads only 'step'
+        if now != step:
+            raise InputError(f'{path}: scored at step {step}, but {ckpt} is at step {now}. Rerun offline_eval.py '
+                             f'--run {os.path.dirname(path)}.')
 
 
 def colour_patch(records):
@@ -352,6 +369,9 @@ def main(argv=None):
     ap.add_argument('--name', default='table1', help='output file stem, e.g. table1_as_written (default: table1)')
     ap.add_argument('--title', default='Table I, reproduced', help='title line (default: Table I, reproduced)')
     args = ap.parse_args(argv)
+    if os.path.basename(args.name) != args.name or args.name in ('', '.', '..'):
+        raise InputError(f'--name {args.name}: a file stem, not a path (the files go into --out). Pass a name '
+                         f'like table1_as_written.')
     rows, floors = build(args.runs, args.out, args.seeds, args.name, args.title)
     sys.stdout.write(to_markdown(rows, floors, args.title))
     print(f'-> {args.out}/{args.name}.md, .csv, .tex, .png')

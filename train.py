@@ -15,6 +15,7 @@ Choices the paper leaves open are marked `# Note:` here and listed in the README
 """
 import argparse
 import dataclasses
+import io
 import json
 import math
 import os
@@ -27,8 +28,9 @@ import torch
 
 import model as M
 import presets
-from util import (ArgParser, InputError, Progress, atomic_writer, float_in, hold_lock, image_wh, int_in, nonneg_int,
-                  positive_float, positive_int, pyplot, run_main, save_figure, write_json)
+from util import (DISK_FULL, ArgParser, InputError, Progress, as_pool_worker, atomic_write_bytes, atomic_writer,
+                  disk_full, float_in, hold_lock, image_wh, int_in, nonneg_int, positive_int, pyplot, run_main,
+                  save_figure, thread_count, unique_names, write_json)
 
 TRAIN_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_px', 'place_px', 'wrist_px')
 VAL_KEYS = TRAIN_KEYS + ('grasp_seg', 'place_seg', 'object_id')
@@ -64,7 +66,9 @@ class TrainConfig:
                          bound=positive_int)
     steps: int = arg(None, 'optimiser steps', bound=positive_int)
     batch_size: int = arg(None, 'samples per step; each is 2 bin images + 1 wrist image', bound=positive_int)
-    lr: float = arg(None, 'Adam learning rate', bound=positive_float)
+    # Adam's step is about lr in weight units: above 1 every weight leaves its scale in a step (and near
+    # 1e38, lr / (1 - beta1) overflows fp32)
+    lr: float = arg(None, 'Adam learning rate, in (0, 1]', bound=float_in(0, 1, lo_open=True))
     # Note: the paper gives no schedule; a cosine decay to 0 over --steps is our choice.
     schedule: str = arg('cosine', 'learning-rate schedule: cosine (decay to 0 over --steps) or constant')
     max_samples: int = arg(0, 'train on the first N samples of --data only (0: all); for data-size sweeps',
@@ -89,7 +93,8 @@ class TrainConfig:
     val_max: int = arg(500, 'samples of each validation set used', bound=positive_int)
     log_every: int = arg(20, 'steps per metrics line', bound=positive_int)
     ckpt_every: int = arg(100, 'steps per checkpoint', bound=positive_int)
-    threads: int = arg(0, "torch CPU threads (0: torch's default)", bound=nonneg_int)
+    threads: int = arg(0, f"torch CPU threads, at most the host's {os.cpu_count()} cores (0: torch's default)",
+                       bound=thread_count)
     workers: int = arg(2, 'DataLoader workers when the dataset does not fit in RAM', bound=nonneg_int)
     ram_gb: float = arg(8.0, 'load the training set into RAM when it is smaller than this (GB)', bound=float_in(0))
     data_device: str = arg('auto', 'where an in-RAM training set is kept: host (batches gathered in pinned memory '
@@ -262,8 +267,13 @@ def batches(cfg, order, start, device=torch.device('cpu')):
                 f'{nbytes / 2 ** 30:.2f} GB on the {device.type}' if on_device else f'{nbytes / 2 ** 30:.2f} GB in RAM')
     loader = torch.utils.data.DataLoader(StreamBatches(cfg.data, order, start, cfg.steps), batch_size=None,
                                          num_workers=cfg.workers, prefetch_factor=4 if cfg.workers else None,
-                                         pin_memory=device.type == 'cuda')
+                                         pin_memory=device.type == 'cuda', worker_init_fn=_init_loader_worker)
     return enumerate(loader, start), f'{nbytes / 2 ** 30:.1f} GB streamed from disk by {cfg.workers} workers'
+
+
+def _init_loader_worker(worker_id):
+    """A DataLoader worker ends with the run: SIGTERM kills it, Ctrl-C and the folder lock are the parent's."""
+    as_pool_worker()
 
 
 # ----------------------------------------------------------------------------- one step
@@ -334,7 +344,9 @@ def nonfinite(model, opt):
 def save_checkpoint(path, model, opt, step, cfg):
     ckpt = {'model': model.state_dict(), 'optimizer': opt.state_dict(), 'step': step,
             'model_config': asdict(model.cfg), 'config': asdict(cfg), 'rng': {'torch': torch.get_rng_state()}}
-    atomic_writer(path, lambda tmp: torch.save(ckpt, tmp))
+    buf = io.BytesIO()         # serialised first: a full disk is then an OSError of the write (util.disk_full)
+    torch.save(ckpt, buf)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def read_metrics(path, max_step=None):
@@ -342,7 +354,7 @@ def read_metrics(path, max_step=None):
     is left out and said so on stderr; a bad line before it is an InputError naming it."""
     if not os.path.exists(path):
         return []
-    with open(path) as f:
+    with open(path, 'rb') as f:           # bytes: a torn tail may be cut inside a UTF-8 character
         lines = f.read().splitlines()
     rows = []
     for i, line in enumerate(lines):
@@ -350,7 +362,7 @@ def read_metrics(path, max_step=None):
             continue
         try:
             rows.append(json.loads(line))
-        except ValueError:
+        except ValueError:                # UnicodeDecodeError is one too
             if i < len(lines) - 1:
                 raise InputError(f'{path}: line {i + 1} is not a JSON record. Delete that line, or '
                                  f'train into another --out.') from None
@@ -369,10 +381,15 @@ def write_metrics(path, rows):
 
 def append_metrics(path, row):
     """Append one row to metrics.jsonl and fsync it: a crash loses at most the line being written."""
-    with open(path, 'a') as f:
-        f.write(json.dumps(row) + '\n')
-        f.flush()
-        os.fsync(f.fileno())
+    try:
+        with open(path, 'a') as f:
+            f.write(json.dumps(row) + '\n')
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:
+        if e.errno in DISK_FULL:
+            raise disk_full(os.path.dirname(os.path.abspath(path)), path) from None
+        raise
 
 
 def plot_losses(rows, path):
@@ -492,6 +509,7 @@ def open_run(cfg):
     if device.type == 'cuda':
         torch.backends.cudnn.benchmark = True      # fixed input sizes: let cuDNN pick the fastest kernels
     ckpt_path, metrics_path = os.path.join(cfg.out, 'ckpt.pt'), os.path.join(cfg.out, 'metrics.jsonl')
+    val_names = unique_names(cfg.val)            # the metrics' keys, val/<name>/...: one per folder
     ckpt = read_resume(cfg, ckpt_path)
     if ckpt is not None and ckpt['step'] >= cfg.steps:
         print(f'{cfg.out}: already finished ({ckpt["step"]} steps); nothing to do.', file=sys.stderr)
@@ -521,8 +539,8 @@ def open_run(cfg):
     rows = read_metrics(metrics_path, max_step=start)      # drop lines logged after the last checkpoint
     write_metrics(metrics_path, rows)
     val_sets = {}
-    for p in cfg.val:
-        val_sets[os.path.basename(os.path.normpath(p))] = arrays = load_split(p, VAL_KEYS, cfg.val_max)
+    for name, p in zip(val_names, cfg.val):
+        val_sets[name] = arrays = load_split(p, VAL_KEYS, cfg.val_max)
         M.check_fits(model.cfg, *image_sizes(arrays), data=p)
     return Run(device, model, opt, start, BatchOrder(n_train(cfg, ds), cfg.batch_size, cfg.seed), val_sets,
                ckpt_path, metrics_path, None if ckpt is None else start)

@@ -1,17 +1,23 @@
 """Small shared helpers: atomic file writes, JSON, figures, image sizes, a progress bar,
-a folder lock, and the one-line exit of a script on bad input.
+a folder lock, the one-line exit of a script on bad input, and the one way a script and its
+children stop on SIGTERM or Ctrl-C.
 
 Kept dependency-free (no tqdm): the bar writes to stderr so that it never
 mixes with a script's stdout summary or PyBullet's own prints.
 """
 import argparse
+import ctypes
+import errno
 import fcntl
 import json
 import math
 import os
 import secrets
+import signal
+import subprocess
 import sys
 import time
+import weakref
 
 
 def _new_temp_file(folder, prefix, suffix):
@@ -38,9 +44,11 @@ def atomic_writer(path, write_fn):
         with open(tmp, 'rb') as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(e, OSError) and e.errno in DISK_FULL:
+            raise disk_full(folder, path) from None
         raise
 
 
@@ -91,7 +99,17 @@ class InputError(ValueError):
     names it and says what to do; run_main prints it as one line."""
 
 
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+def disk_full(folder, path):
+    """The InputError of a write into `folder` (of the file `path`) that found its device full."""
+    return InputError(f'{folder}: no space left on its device (writing {os.path.basename(path)}). Free some space '
+                      f'and rerun the same command: what is finished is kept.')
+
+
 LOCK_NAME = '.lock'
+_held_locks = weakref.WeakSet()     # the lock files this process opened (forked children inherit them)
 
 
 def hold_lock(folder, what):
@@ -118,7 +136,87 @@ def hold_lock(folder, what):
     f.truncate(0)
     f.write(f'{os.getpid()} {what}\n')
     f.flush()
+    _held_locks.add(f)
     return f
+
+
+def drop_inherited_locks():
+    """In a forked child: let go of the parent's folder locks (the child's copies of their files point at
+    /dev/null), so that the locks end with the parent even while the child lives on."""
+    devnull = os.open(os.devnull, os.O_RDONLY)
+    for f in list(_held_locks):
+        if not f.closed:
+            os.dup2(devnull, f.fileno())
+    os.close(devnull)
+
+
+# ----------------------------------------------------------------------------- stopping: SIGTERM, Ctrl-C
+
+class Stopped(BaseException):
+    """Raised in the main thread by SIGTERM or SIGINT (stop_on_signals). A BaseException, as
+    KeyboardInterrupt is: `except Exception` never swallows it, while every `finally` and `with` on
+    the way out still runs (locks released, pools and jobs ended, temp files removed)."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def stop_on_signals():
+    """Make SIGTERM and SIGINT raise Stopped in the main thread; a second signal while stopping is ignored."""
+    def handler(signum, frame):
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, signal.SIG_IGN)
+        raise Stopped(signum)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, handler)
+
+
+def as_pool_worker():
+    """Set up a worker process of a pool (call first in its initializer): SIGTERM kills it (the parent
+    ends its pool with SIGTERM), Ctrl-C is left to the parent, the parent's folder locks are dropped, and
+    on Linux it dies with its parent, even one killed with SIGKILL."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    drop_inherited_locks()
+    if sys.platform.startswith('linux'):
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        if os.getppid() == 1:               # the parent ended before the line above
+            os._exit(1)
+
+
+def end_pool(procs):
+    """SIGTERM the live processes of a pool, {pid: multiprocessing.Process} (ProcessPoolExecutor's)."""
+    for proc in list(procs.values()):
+        if proc.is_alive():
+            proc.terminate()
+
+
+def start_job(argv, **kw):
+    """subprocess.Popen of a child script in a process group of its own, for end_jobs to end with
+    everything it started (pool workers, a resource tracker)."""
+    return subprocess.Popen(argv, start_new_session=True, **kw)
+
+
+def end_jobs(procs, grace_s=10):
+    """End the process groups of the jobs `procs` (Popen of start_job): SIGTERM to each group (a script
+    stops through run_main, keeping what is finished), then SIGKILL to what is left of them after grace_s."""
+    def signal_group(proc, sig):
+        try:
+            os.killpg(proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+    for proc in procs:
+        signal_group(proc, signal.SIGTERM)
+    deadline = time.time() + grace_s
+    for proc in procs:
+        try:
+            proc.wait(max(0.0, deadline - time.time()))
+        except subprocess.TimeoutExpired:
+            pass
+        signal_group(proc, signal.SIGKILL)     # the job, or children of it that outlived it
+        proc.wait()
 
 
 def fail(msg):
@@ -129,13 +227,23 @@ def fail(msg):
 def run_main(main):
     """Run a script's main(). Bad input (an InputError, or an OSError on a named
     path: a missing folder, a file where a folder should be) ends it with one
-    line naming the input, prefixed with the script's name, and exit status 1."""
+    line naming the input, prefixed with the script's name, and exit status 1.
+    SIGTERM or Ctrl-C ends it with its children and one line, exit status 128 + the
+    signal's number (143, 130), once every `finally` on the way out has run."""
     prog = os.path.basename(sys.argv[0])
+    stop_on_signals()
     try:
         main()
+    except Stopped as e:
+        print(f'{prog}: stopped by {signal.Signals(e.signum).name}; rerun the same command to resume.',
+              file=sys.stderr, flush=True)
+        raise SystemExit(128 + e.signum) from None
     except InputError as e:
         fail(f'{prog}: {e}')
     except OSError as e:
+        if e.filename is None and e.errno in DISK_FULL:
+            fail(f'{prog}: no space left on a device. Free some space and rerun the same command: what is '
+                 f'finished is kept.')
         if e.filename is None:
             raise
         why = 'a file is in the way of a folder' if isinstance(e, (FileExistsError, NotADirectoryError)) \
@@ -184,6 +292,23 @@ def float_in(lo=None, hi=None, lo_open=False):
 positive_int = int_in(1)            # argparse types of the common kinds
 nonneg_int = int_in(0)
 positive_float = float_in(0, lo_open=True)
+# torch CPU threads: 0 (torch's default) up to the host's cores; more only oversubscribe them, and
+# ~10^5 threads crash OpenMP
+thread_count = int_in(0, os.cpu_count() or 1)
+
+
+def unique_names(paths):
+    """A name per path for keys and file names: the folder's own name, or 'parent-name' where two share
+    it; InputError when two paths still share one (the same folder twice)."""
+    parts = [os.path.normpath(os.path.abspath(p)).split(os.sep) for p in paths]
+    names = [q[-1] for q in parts]
+    names = [f'{q[-2]}-{q[-1]}' if names.count(n) > 1 else n for q, n in zip(parts, names)]
+    for i, n in enumerate(names):
+        if names.count(n) > 1:
+            j = names.index(n, i + 1)
+            raise InputError(f'{paths[i]} and {paths[j]} would both be named {n!r} in the outputs. Pass each '
+                             f'folder once, from folders of different names.')
+    return names
 
 
 def _fmt_time(s):
