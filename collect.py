@@ -207,7 +207,7 @@ def open_dataset_folder(cfg, root):
         if diff and dataset.shards_of(root, want):    # the shards are of this command's config: the file changed
             raise InputError(f'{cfg_path} was changed after its shards were written: they were collected with this '
                              f'command\'s config, which differs from the file in ' + ', '.join(
-                                 f'{k} ({want.get(k)!r} there, {have.get(k)!r} in the file)' for k in diff)
+                                 f'{k} (the shards\' {want.get(k)!r}, the file\'s {have.get(k)!r})' for k in diff)
                              + '. Restore those keys in the file and rerun; the shards are fine.')
         if diff:
             raise SystemExit(f'collect.py: {root} already holds a dataset made with another config '

@@ -139,18 +139,19 @@ def shards_of(root, meta):
 
 
 def config_changed(root, meta, n_shards):
-    """The DatasetError blaming ROOT/config.json when all of its n_shards shards agree with it on everything
-    but the config hash, and on one hash among themselves: the file was edited, not the shards; else None."""
+    """The DatasetError blaming ROOT/config.json when its n_shards shards agree among themselves on what
+    dataset they are of (split, seed, sizes, config hash) and each is the shard of its index, but not with
+    the file: the file was edited (or replaced), not the shards; else None."""
     ids = [read_identity(shard_path(root, k)) for k in range(n_shards)]
-    want = [shard_identity(meta, k) for k in range(n_shards)]
-    rest = lambda d: {key: v for key, v in d.items() if key != 'config'}
-    hashes = {i.get('config') for i in ids}
-    if len(hashes) != 1 or hashes == {want[0]['config']} or any(rest(i) != rest(w) for i, w in zip(ids, want)):
+    want = shard_identity(meta, 0)
+    of = lambda d: {key: v for key, v in d.items() if key != 'shard'}
+    if not ids or any(of(i) != of(ids[0]) or i.get('shard') != k for k, i in enumerate(ids)) or of(ids[0]) == of(want):
         return None
-    return DatasetError(f'{os.path.join(root, CONFIG_NAME)}: changed after its {n_shards} shard(s) were written '
-                        f'(they all carry config {str(hashes.pop())[:8]}, the file is {want[0]["config"][:8]}). '
-                        f'Restore the file: rerun the collect.py command that made the folder and it names the '
-                        f'keys that differ. The shards are fine; do not delete them.')
+    diff = [key for key in of(want) if ids[0].get(key) != want[key]]
+    return DatasetError(f'{os.path.join(root, CONFIG_NAME)}: changed after its {n_shards} shard(s) were written (they '
+                        f'agree with each other and differ from it in {", ".join(diff)}). Restore the file: rerun the '
+                        f'collect.py command that made the folder and it names the keys that differ. The shards are '
+                        f'fine; do not delete them.')
 
 
 def check_identity(path, k, meta, identity=None):

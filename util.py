@@ -38,7 +38,12 @@ def atomic_writer(path, write_fn):
     the mode the user's umask gives a newly created file."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    tmp = _new_temp_file(folder, '.' + os.path.basename(path) + '.', os.path.splitext(path)[1] or '.tmp')
+    try:
+        tmp = _new_temp_file(folder, '.' + os.path.basename(path) + '.', os.path.splitext(path)[1] or '.tmp')
+    except OSError as e:
+        if e.errno in DISK_FULL:
+            raise disk_full(folder, path) from None
+        raise
     try:
         write_fn(tmp)
         with open(tmp, 'rb') as f:

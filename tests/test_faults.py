@@ -189,25 +189,31 @@ def test_reproduce_refuses_a_job_count_below_1_instead_of_looping():
 
 
 def test_sigterm_to_reproduce_ends_its_jobs(tmp_path):
-    """A SIGTERM to reproduce.py used to leave its train.py children running."""
-    job = 'import os, sys, time; open(sys.argv[1], "w").write(str(os.getpid())); time.sleep(300)'
+    """A SIGTERM to reproduce.py used to leave its train.py children running, and (second round, fault 2)
+    what the jobs started themselves: each job's process group is ended."""
+    job = ('import os, subprocess, sys, time; c = subprocess.Popen([sys.executable, "-c", "import time; '
+           'time.sleep(300)"]); open(sys.argv[1], "w").write(f"{os.getpid()} {c.pid}"); time.sleep(300)')
     jobs = [(f'j{i}', [sys.executable, '-c', job, str(tmp_path / f'pid{i}')], str(tmp_path / f'j{i}.log'))
             for i in range(2)]
-    code = (f'import reproduce; reproduce.stop_on_signals(); reproduce.run_jobs({jobs!r}, 2, "train")')
+    code = (f'import sys, reproduce, util; sys.argv = ["reproduce.py"]; '
+            f'util.run_main(lambda: reproduce.run_jobs({jobs!r}, 2, "train"))')
     proc = start([sys.executable, '-c', code])
     pid_files = [tmp_path / f'pid{i}' for i in range(2)]
     deadline = time.time() + 600
     while proc.poll() is None and time.time() < deadline and not all(f.exists() and f.read_text() for f in pid_files):
         time.sleep(0.05)
-    pids = [int(f.read_text()) for f in pid_files]
+    pids = [int(p) for f in pid_files for p in f.read_text().split()]     # the jobs and their children
     proc.send_signal(signal.SIGTERM)
     try:
         err = proc.communicate(timeout=HANG_S)[1]
         left = [pid for pid in pids if alive(pid)]
     finally:
         kill_group(proc)
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
     line = one_line(err)
-    assert proc.returncode == 1 and 'reproduce.py: stopped by SIGTERM; the running jobs were ended' in line, line
+    assert proc.returncode == 143 and line == 'reproduce.py: stopped by SIGTERM; rerun the same command to resume.', line
     assert not left
 
 
@@ -381,9 +387,9 @@ FLAGS = [   # (script, flags, what the one line must say)
     ('train.py', ['--max-samples', '999999'], '--max-samples 999999: {train} holds only 6 samples'),
     ('train.py', ['--log-every', '0'], "argument --log-every: must be an integer >= 1, got '0'"),
     ('train.py', ['--ckpt-every', '0'], "argument --ckpt-every: must be an integer >= 1, got '0'"),
-    ('train.py', ['--threads', '-2'], "argument --threads: must be an integer >= 0, got '-2'"),
-    ('train.py', ['--lr', 'nan'], "argument --lr: must be a finite number > 0, got 'nan'"),
-    ('train.py', ['--lr', 'inf'], "argument --lr: must be a finite number > 0, got 'inf'"),
+    ('train.py', ['--threads', '-2'], f"argument --threads: must be an integer >= 0 and <= {os.cpu_count()}, got '-2'"),
+    ('train.py', ['--lr', 'nan'], "argument --lr: must be a finite number > 0 and <= 1, got 'nan'"),
+    ('train.py', ['--lr', 'inf'], "argument --lr: must be a finite number > 0 and <= 1, got 'inf'"),
     ('train.py', ['--K', '-5'], "argument --K: must be an integer >= 1, got '-5'"),
     ('train.py', ['--K', '0', '--negatives', 'gamma'], "argument --K: must be an integer >= 1, got '0'"),
     ('train.py', ['--K', '1e8'], "argument --K: must be an integer >= 1, got '1e8'"),
