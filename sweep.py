@@ -135,12 +135,14 @@ def main(argv=None):
                       flush=True)
                 shutil.rmtree(run)
             if len(procs) >= a.jobs:
-                wait_ok(*procs.pop(0))
+                wait_ok(*procs[0])
+                procs.pop(0)
             print(f'sweep: {"resuming" if state == "resume" else "training"} {run}', flush=True)
             procs.append((run, start_job([sys.executable, 'train.py', *argv] + (['--resume'] if state == 'resume'
                                                                                  else []))))
-        while procs:
-            wait_ok(*procs.pop(0))
+        while procs:                          # each left in `procs` until it ended, for the `finally`
+            wait_ok(*procs[0])
+            procs.pop(0)
     finally:                                  # a SIGTERM, Ctrl-C or a failed run: end the runs still training
         end_jobs([proc for _, proc in procs])
     curves = dict(curve(r, n_data) for r in runs.values())

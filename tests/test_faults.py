@@ -390,6 +390,10 @@ FLAGS = [   # (script, flags, what the one line must say)
     ('train.py', ['--threads', '-2'], f"argument --threads: must be an integer >= 0 and <= {os.cpu_count()}, got '-2'"),
     ('train.py', ['--lr', 'nan'], "argument --lr: must be a finite number > 0 and <= 1, got 'nan'"),
     ('train.py', ['--lr', 'inf'], "argument --lr: must be a finite number > 0 and <= 1, got 'inf'"),
+    ('train.py', ['--lr', '1e38'], "argument --lr: must be a finite number > 0 and <= 1, got '1e38'"),   # Adam overflowed
+    ('train.py', ['--threads', '100000'], f"argument --threads: must be an integer >= 0 and <= {os.cpu_count()}"),
+    ('kitting_demo.py', ['--seed', str(10**23)], "argument --seed: must be an integer >= 0 and <= 1000000000"),
+    ('kitting_demo.py', ['--threads', '1000'], f"argument --threads: must be an integer >= 0 and <= {os.cpu_count()}"),
     ('train.py', ['--K', '-5'], "argument --K: must be an integer >= 1, got '-5'"),
     ('train.py', ['--K', '0', '--negatives', 'gamma'], "argument --K: must be an integer >= 1, got '0'"),
     ('train.py', ['--K', '1e8'], "argument --K: must be an integer >= 1, got '1e8'"),
@@ -419,7 +423,8 @@ def test_a_bad_flag_ends_in_one_line_naming_it(data, tmp_path, monkeypatch, scri
                          '--threads', '1'],
             'offline_eval.py': ['--run', str(out)], 'collect.py': ['--out', str(out), '--split', 'train'] + TINY,
             'textures.py': ['--sheet', str(out / 'sheet.png')], 'sim.py': ['--out', str(out / 'cell.png')],
-            'table1.py': ['--runs', str(out), '--out', str(out)], 'sweep.py': ['--data', str(out), '--out', str(out)]}
+            'table1.py': ['--runs', str(out), '--out', str(out)], 'sweep.py': ['--data', str(out), '--out', str(out)],
+            'kitting_demo.py': ['--out', str(out)]}
     monkeypatch.setattr(sys, 'argv', [script] + base[script] + flags)
     with pytest.raises(SystemExit) as e, within():
         util.run_main(importlib.import_module(script[:-3]).main)

@@ -3,8 +3,10 @@ writer, no silent wrong table"): a signal ends a script with its children and on
 root has one writer; readers check what they were handed; outputs are named uniquely; a full disk, an
 overflowing flag or a broken file ends in one line. Every process that could hang runs under a timeout."""
 import contextlib
+import importlib
 import json
 import os
+import runpy
 import shutil
 import signal
 import subprocess
@@ -205,29 +207,30 @@ def test_8_val_sets_of_one_folder_name_are_kept_apart(data, tmp_path):
         train.train(tiny_cfg(data, tmp_path / 'r2', val=[data['val_unseen'], data['val_unseen'] + '/']))
 
 
-def test_9_sweep_resumes_a_killed_run_retrains_other_settings_and_labels_from_config(data, tmp_path):
+def test_9_sweep_resumes_a_killed_run_retrains_other_settings_and_labels_from_config(data, tmp_path, capsys):
     """Fault 9: --train-args "--max-samples 40" --sizes 10 was labelled "10 grasps"; a rerun with other --steps
     reused the old runs; a sweep killed mid-run reran with rc 0 and plotted the partial curve."""
     d = tmp_path / 'data'
     for name, src in (('train50', 'train'), ('val_train50', 'val_train'), ('val_unseen', 'val_unseen')):
         shutil.copytree(data[src], d / name)
-    tiny = '--preset smoke --batch-size 2 --K 8 --precision fp32 --ckpt-every 5'
+    tiny = '--preset smoke --batch-size 2 --K 8 --precision fp32 --ckpt-every 20'
     base = ['--data', str(d), '--out', str(tmp_path / 'sweep'), '--sizes', '6', '--jobs', '1']
     with pytest.raises(util.InputError, match="sweep.py sets --max-samples of every run itself"):
         sweep.main(base + ['--steps', '4', '--train-args', tiny + ' --max-samples 40'])
     run = tmp_path / 'sweep' / 'n6'
-    cmd = [sys.executable, 'sweep.py'] + base + ['--steps', '1000', '--val-every', '500', '--train-args', tiny]
+    cmd = [sys.executable, 'sweep.py'] + base + ['--steps', '120', '--val-every', '60', '--train-args', tiny]
     proc = start(cmd)
     assert wait_for(lambda: proc.poll() is not None or (run / 'ckpt.pt').exists())
     err, left = stop(proc, signal.SIGTERM)
     assert proc.returncode == 143 and err.strip().endswith(stopped_line('sweep.py', signal.SIGTERM)) and not left
     step = lambda: torch.load(run / 'ckpt.pt', weights_only=True)['step']
-    assert step() < 1000
+    assert step() < 120
     with util.hold_lock(str(run), 'test'):        # its train.py ended too
         pass
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0 and f'sweep: resuming {run}' in out.stdout, out.stderr[-2000:]
-    assert step() == 1000
+    with within(600):                             # the same command again
+        sweep.main(cmd[2:])
+    assert f'sweep: resuming {run}' in capsys.readouterr().out
+    assert step() == 120
     sweep.main(base + ['--steps', '4', '--val-every', '2', '--train-args', tiny])
     assert step() == 4
     curves = json.loads((tmp_path / 'sweep' / 'learning_curve.json').read_text())['curves']
@@ -285,16 +288,28 @@ def test_12_an_edited_dataset_config_is_blamed_not_its_shards(data, tmp_path):
 
 # ----------------------------------------------------------------------------- 13-17: a line, not a crash
 
-def test_13_threads_are_bounded_by_the_cores(data, tmp_path):
-    """Fault 13: --threads 100000 segfaulted train.py and offline_eval.py (the flags of kitting_demo.py too:
-    test_faults.py::test_a_bad_flag_ends_in_one_line_naming_it)."""
+def main_of(script, argv, monkeypatch):
+    """`python SCRIPT ARGV` in this process (through util.run_main, or the script's __main__ block), under a
+    timeout: -> its SystemExit code."""
+    monkeypatch.setattr(sys, 'argv', [script] + [str(a) for a in argv])
+    with pytest.raises(SystemExit) as e, within():
+        if script == 'bench.py':
+            runpy.run_path(os.path.join(ROOT, script), run_name='__main__')
+        else:
+            util.run_main(importlib.import_module(script[:-3]).main)
+    return e.value.code
+
+
+def test_13_threads_are_bounded_by_the_cores(data, tmp_path, monkeypatch):
+    """Fault 13: --threads 100000 segfaulted train.py and offline_eval.py; kitting_demo.py's too."""
     want = f"argument --threads: must be an integer >= 0 and <= {os.cpu_count()}, got '100000'"
     for script, args in (('train.py', ['--data', data['train'], '--out', tmp_path / 'r']),
                          ('offline_eval.py', ['--run', data['run']]),
                          ('kitting_demo.py', ['--out', tmp_path / 'k'])):
-        proc = start([sys.executable, script, *map(str, args), '--threads', '100000'])
-        assert one_line(finish(proc)) == f'{script}: {want}' and proc.returncode == 1
+        assert one_line(main_of(script, args + ['--threads', '100000'], monkeypatch)) == f'{script}: {want}'
     assert not (tmp_path / 'r').exists() and not (tmp_path / 'k').exists()
+    with pytest.raises(util.InputError, match="argument --threads: must be an integer >= 0 and <= "):
+        train.TrainConfig(data=data['train'], out=str(tmp_path / 'r'), threads=100000).resolve()
 
 
 def in_full_tmpfs(kb, cmd, keep):
@@ -371,10 +386,8 @@ def test_16_too_many_shards_are_refused_before_their_list_is_built(monkeypatch):
         collect.resolve_config(args)
 
 
-def test_17_bench_help_exits_0_and_an_unknown_model_fails_at_once():
+def test_17_bench_help_exits_0_and_an_unknown_model_fails_at_once(monkeypatch, capsys):
     """Fault 17: bench.py --help exited 1; bench.py train --models nosuch ran the matmul ceiling for minutes first."""
-    out = subprocess.run([sys.executable, 'bench.py', '--help'], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0 and 'python bench.py train' in out.stdout
-    proc = start([sys.executable, 'bench.py', 'train', '--models', 'nosuch'])
-    line = one_line(finish(proc))
-    assert proc.returncode == 1 and line.startswith("bench.py train: argument --models: invalid choice: 'nosuch'")
+    assert main_of('bench.py', ['--help'], monkeypatch) == 0 and 'python bench.py train' in capsys.readouterr().out
+    line = one_line(main_of('bench.py', ['train', '--models', 'nosuch'], monkeypatch))
+    assert line.startswith("bench.py train: argument --models: invalid choice: 'nosuch'")
