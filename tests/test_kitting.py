@@ -423,7 +423,7 @@ def test_val_train_patch_from_the_runs_offline_eval(tmp_path):
 
 
 @pytest.mark.parametrize('flag, value, allowed', [
-    ('--seed', '-3', 'an integer >= 0'), ('--first-episode', '-3', 'an integer >= 0'),
+    ('--seed', '-3', 'an integer >= 0 and <= 1000000000'), ('--first-episode', '-3', 'an integer >= 0'),
     ('--image-size', '50', 'a multiple of 64 in [64, 1024]'), ('--episodes', '0', 'an integer >= 1 and <= 100000'),
     ('--K', '0', 'an integer >= 1 and <= 5'), ('--K', '7', 'an integer >= 1 and <= 5'),
     ('--M', '-1', 'an integer >= 0 and <= 5'), ('--M', '40', 'an integer >= 0 and <= 5'),
