@@ -83,15 +83,18 @@ def stopped_line(script, sig):
 
 # ----------------------------------------------------------------------------- 1, 2, 4: signals
 
-def test_1_sigterm_to_collect_ends_its_workers_and_frees_the_folder(tmp_path):
-    """Fault 1: the workers went on writing shards, then idled holding the inherited .lock."""
+@pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGKILL])
+def test_1_sigterm_to_collect_ends_its_workers_and_frees_the_folder(tmp_path, sig):
+    """Fault 1: the workers went on writing shards, then idled holding the inherited .lock. A parent killed
+    with SIGKILL takes its workers along too (util.as_pool_worker), with no line."""
     out = tmp_path / 'd'
     proc = start([sys.executable, 'collect.py', '--out', str(out), '--split', 'train', '--grasps', '600', '--workers',
                   '2', '--textures', '10', '--image-size', '32', '--wrist-size', '16', '--shard-size', '10', '--quiet'])
     assert wait_for(lambda: proc.poll() is not None or (len(children(proc.pid)) >= 2 and shards(out)))
     workers = children(proc.pid)
-    err, left = stop(proc, signal.SIGTERM)
-    assert proc.returncode == 143 and one_line(err) == stopped_line('collect.py', signal.SIGTERM)
+    err, left = stop(proc, sig)
+    if sig == signal.SIGTERM:
+        assert proc.returncode == 143 and one_line(err) == stopped_line('collect.py', signal.SIGTERM)
     assert not left and not [w for w in workers if alive(w)]
     with util.hold_lock(str(out), 'test'):        # a rerun is not refused
         pass
