@@ -5,10 +5,10 @@ random    a random visible box pixel of the parts bin, a random pixel over the p
 colour    Table 1's colour match (offline_eval.colour_match_px) through the method's own
           equations: mean colours for embeddings, in the form that makes every dot product of
           Eq. 1, Eq. 2 and the pose step rank by L2 colour distance;
-oracle    the upper bound from simulator state: the top face of a goal box, the exact yaw, the
-          centre on the goal centre;
-yawcheck  the oracle's grasp and centre position with another policy's pose-step yaw: what the
-          yaw alone gets right.
+oracle    a check that every goal is reachable, from simulator state: the top face of a goal box,
+          the exact yaw, the centre on the goal centre;
+yawcheck  the oracle's grasp and centre position with another policy's yaw (its pose step's, or
+          its readings'): what the yaw alone gets right.
 
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
@@ -195,9 +195,10 @@ class OraclePolicy:
 
 
 class YawCheckPolicy:
-    """The oracle's grasp and centre position with the yaw of another policy's pose step. For each
-    yaw bin theta the oracle gives the px where the grasp point must go for the centre to land on
-    the goal centre; the yaw is the theta whose pose score S(theta) is largest at its own oracle cell."""
+    """The oracle's grasp and centre position with the yaw of another policy: of its pose step, the theta
+    whose pose score S(theta) is largest at its own oracle cell (for each yaw bin the oracle gives the px
+    where the grasp point must go for the centre to land on the goal centre); of any other place rule,
+    the yaw it chose."""
 
     def __init__(self, inner):
         self.inner = inner
@@ -209,7 +210,10 @@ class YawCheckPolicy:
         return KT.Grasp(oracle_grasp(priv, I_parts).px, None, self.inner.embed_kit(I_kit))
 
     def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
-        S = self.inner.place(goal, grasp, I_wrist, wrist_px, rng, priv).S            # (n_theta, h, w)
+        choice = self.inner.place(goal, grasp, I_wrist, wrist_px, rng, priv)
+        if choice.S is None or choice.S.dim() != 3:                        # not the pose step: its own yaw
+            return KT.Place(oracle_place_px(priv, choice.yaw), choice.yaw)
+        S = choice.S                                                        # (n_theta, h, w)
         n, h, w = S.shape
         theta = 2 * math.pi * np.arange(n) / n
         pxs = [oracle_place_px(priv, t) for t in theta]                   # the oracle's px for each yaw bin

@@ -49,17 +49,18 @@ from util import (ArgParser, InputError, Progress, as_pool_worker, atomic_write_
 # *_objects Eq. 1 and Eq. 2 read per face. colour: Table 1's colour
 # match through the same equations; untrained: the encoders at initialisation; oracle: simulator
 # state (every goal reachable); yawcheck: the oracle's grasp and position with the learned pose
-# step's yaw (the yaw alone).
+# step's yaw (the yaw alone); yawcheck_objects: the same with learned_objects's yaw (the goal face Eq. 2
+# chose through the readings, the yaw of its outline).
 READINGS = {'outline': dict(outline=True), 'level': dict(outline=True, level=True),
             'shape': dict(outline=True, level=True, shape=True),
             'objects': dict(outline=True, level=True, shape=True, objects=True)}
 METHODS = ('random', 'colour_eq2', 'colour_yaw', 'colour_objects', 'untrained_eq2', 'untrained_yaw',
            'untrained_objects', 'learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_shape',
-           'learned_objects', 'oracle', 'yawcheck')
+           'learned_objects', 'oracle', 'yawcheck', 'yawcheck_objects')
 DEFAULT_METHODS = ('random', 'colour_eq2', 'colour_objects', 'untrained_objects', 'learned_eq2', 'learned_yaw',
                    'learned_outline', 'learned_level', 'learned_shape', 'learned_objects', 'oracle')
 LEARNED = ('learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_shape', 'learned_objects',
-           'yawcheck')   # need --run
+           'yawcheck', 'yawcheck_objects')   # need --run
 STATE_METHODS = ('random', 'oracle')                       # blind to textures: --state-splits
 EPISODES = presets.PRESETS['quick']['kitting']['episodes']   # goal scenes per condition (each run once per protocol)
 COLOUR_PATCHES = tuple(f'{pw}x{pb}' for pw, pb in OE.COLOUR_PATCHES)
@@ -102,8 +103,8 @@ def build_parser():
                     help=f'place tolerance in metres, object centre to goal centre, in (0, 0.1] '
                          f'(default: {KS.PLACE_TOL})')
     ap.add_argument('--methods', nargs='+', choices=METHODS, default=None,
-                    help='methods to run (see METHODS); learned_eq2, learned_yaw and yawcheck need --run; '
-                         'oracle is an upper bound from privileged state (default: '
+                    help='methods to run (see METHODS); the learned_* and yawcheck* methods need --run; '
+                         'oracle reads the simulator state: a check that every goal is reachable (default: '
                          + ' '.join(DEFAULT_METHODS) + ', the learned ones only with --run)')
     ap.add_argument('--splits', nargs='+', choices=KS.KIT_SPLITS, default=['val_seen', 'val_unseen'],
                     help='texture pools of the scenes; every split has the same layouts (default: val_seen val_unseen)')
@@ -251,10 +252,9 @@ def make_policy(method, cell, job, nets, untrained, suffix):
         return KB.colour_policy(s, job.colour_patch, pose, reading)
     if method.startswith('untrained'):
         return KT.EmbeddingPolicy(*KT.encoder_embedders(untrained), s, pose=pose, reading=reading)
-    if method == 'yawcheck':
-        return KB.YawCheckPolicy(KT.EmbeddingPolicy(*KT.encoder_embedders(nets[suffix]), s,
-                                                    pose=KT.PoseStep(cell.cams['place'], cell.wrist_cam,
-                                                                     job.n_theta, job.template)))
+    if method.startswith('yawcheck'):          # the pose step's yaw, or the readings' (yawcheck_objects)
+        pose = None if reading else KT.PoseStep(cell.cams['place'], cell.wrist_cam, job.n_theta, job.template)
+        return KB.YawCheckPolicy(KT.EmbeddingPolicy(*KT.encoder_embedders(nets[suffix]), s, pose=pose, reading=reading))
     return KT.EmbeddingPolicy(*KT.encoder_embedders(nets[suffix]), s, pose=pose, reading=reading)
 
 
@@ -350,11 +350,21 @@ def run_scenes(job, episodes, first_episode, fig_rows, workers, bar):
 
 # ----------------------------------------------------------------------------- main
 
+def floor_row(name, conditions):
+    """The colour match with the same place rule and readings as the learned condition `name`, on the same
+    split (learned_objects -> colour_objects), or None: the floor a learned row is compared with."""
+    method, sfx, split = next((m, x, sp) for n, m, x, sp in conditions if n == name)
+    if not method.startswith('learned_'):
+        return None
+    colour = 'colour_' + method.split('_', 1)[1]
+    return next((n for n, m, x, sp in conditions if m == colour and sp == split), None)
+
+
 def paper_row(name, conditions):
     """The condition of the paper's method (Eq. 1 / Eq. 2) that `name` is compared with on the same scenes:
     the *_eq2 condition of the same embedder (and --run), split; None for random, oracle and yawcheck."""
     method, sfx, split = next((m, x, sp) for n, m, x, sp in conditions if n == name)
-    if method in STATE_METHODS or method == 'yawcheck':
+    if method in STATE_METHODS or method.startswith('yawcheck'):
         return None
     eq2 = method.split('_', 1)[0] + '_eq2'
     return next((n for n, m, x, sp in conditions if m == eq2 and x == sfx and sp == split), None)
@@ -418,10 +428,13 @@ def main(argv=None):
                             f'{math.degrees(KS.YAW_TOL):.0f} deg)')
     summaries = {name: r['summary'] for name, r in results.items()}
     paired = KR.paired_against(got, lambda name: paper_row(name, conditions))
+    floor = KR.paired_against(got, lambda name: floor_row(name, conditions))
     for name, row in paired.items():
         results[name]['paired'] = row
+    for name, row in floor.items():
+        results[name]['paired_floor'] = row
     KR.write_failures(os.path.join(a.out, 'kitting_failures.png'), summaries)
-    table = KR.markdown_table(summaries, a.K, a.M, a.episodes, a.tol) + KR.budget_table(summaries, paired)
+    table = KR.markdown_table(summaries, a.K, a.M, a.episodes, a.tol) + KR.budget_table(summaries, paired, floor)
     atomic_write_bytes(os.path.join(a.out, 'kitting.md'), table.encode())
     # kitting.json last: its presence marks a finished evaluation (reproduce.py checks it).
     write_json(os.path.join(a.out, 'kitting.json'),

@@ -129,22 +129,26 @@ def markdown_table(summaries, K, M, episodes, tol):
     return '\n'.join(lines) + '\n'
 
 
-def budget_table(summaries, paired):
+def budget_table(summaries, paired, floor=None):
     """kitting.md's second part: each condition's paired test against the paper's row on the same
-    scenes, the multi-step failure budget, and the single step by n_pre."""
+    scenes (and a learned row's against the colour match with the same readings, `floor`), the
+    multi-step failure budget, and the single step by n_pre."""
+    floor = floor or {}
     n_pre = sorted({k for s in summaries.values() for k in s['by_n_pre']})
     fmt = lambda c: '-' if c['p'] is None else f"{100 * c['p']:.0f}"
-    pp = lambda name, key: '-' if name not in paired else \
-        f"{paired[name][key]['diff_pp']:+.0f} (p = {paired[name][key]['p']:.2g})"
+    pp = lambda name, key, rows=paired: '-' if name not in rows else \
+        f"{rows[name][key]['diff_pp']:+.0f} (p = {rows[name][key]['p']:.2g})"
     lines = ['', 'Paired against the paper\'s Eq. 1 / Eq. 2 row on the same scenes (learned_eq2 for learned '
              'conditions, colour_eq2 / untrained_eq2 for theirs; difference in percentage points, exact McNemar '
-             'p-value); the multi-step budget (goal boxes at the end, steps that picked a distractor or nothing); '
+             'p-value), and a learned row against the colour match with the same readings; the multi-step budget (goal boxes at the end, steps that picked a distractor or nothing); '
              'place by pose of the single step by the number of goal boxes already kitted (n_pre).', '',
-             '| condition | place (pose) vs Eq. 2 | whole kit (pose) vs Eq. 2 | ' + ' | '.join(LEFT)
-             + ' | distractor picks | empty picks | ' + ' | '.join(f'pose, n_pre = {k}' for k in n_pre) + ' |',
-             '|---' * (5 + len(LEFT) + len(n_pre)) + '|']
+             '| condition | place (pose) vs Eq. 2 | whole kit (pose) vs Eq. 2 | whole kit (pose) vs colour | '
+             + ' | '.join(LEFT) + ' | distractor picks | empty picks | '
+             + ' | '.join(f'pose, n_pre = {k}' for k in n_pre) + ' |',
+             '|---' * (6 + len(LEFT) + len(n_pre)) + '|']
     for name, s in summaries.items():
         lines.append(f"| {name} | {pp(name, 'pose')} | {pp(name, 'multi_kit_pose')} | "
+                     f"{pp(name, 'multi_kit_pose', floor)} | "
                      + ' | '.join(str(s['multi_left'][k]) for k in LEFT)
                      + f" | {s['multi_distractor_picks']} | {s['multi_empty_picks']} | "
                      + ' | '.join(fmt(s['by_n_pre'][k]['pose']) if k in s['by_n_pre'] else '-' for k in n_pre) + ' |')

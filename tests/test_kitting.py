@@ -242,7 +242,7 @@ def test_paired_test_against_the_paper_row_and_the_failure_budget_by_hand():
     assert s['multi_distractor_picks'] == 2 and s['multi_empty_picks'] == 0
     assert {k: v['pose']['k'] for k, v in s['by_n_pre'].items()} == {0: 3, 1: 2, 2: 3}   # episodes 0, 3, 6, 9 / 1, 4, 7 / 2, 5, 8
     table = KR.budget_table({'learned_objects_val_unseen': s}, paired)
-    assert '| learned_objects_val_unseen | +50 (p = 0.12) | +0 (p = 1) | 4 | 0 | 1 | 1 | 2 | 0 | 75 | 67 | 100 |' in table
+    assert '| learned_objects_val_unseen | +50 (p = 0.12) | +0 (p = 1) | - | 4 | 0 | 1 | 1 | 2 | 0 | 75 | 67 | 100 |' in table
 
 
 def test_wilson_interval_known_values():
