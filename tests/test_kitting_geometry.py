@@ -140,9 +140,11 @@ def test_a_level_reading_grasps_a_top_face_where_eq1_prefers_a_side_face(cell):
 
 def test_outline_place_lays_the_held_box_on_its_goal_pose(cell):
     """On built scenes, the oracle's grasp and the outline place on the right goal face: yaw within 2 deg
-    of the oracle's turn (modulo the footprint's symmetry), the suction px within 2 px of the oracle's."""
+    of the oracle's turn (modulo the footprint's symmetry), the suction px within 2 px of the oracle's; the
+    shape reading keeps the right goal face and drops faces of another size."""
     pool = textures.texture_pool('val_seen', 50)
     cell.rebuild(list(range(len(pool))))
+    dropped = 0
     for episode in range(4):
         scene = KS.build_scene(cell, 'val_seen', list(range(len(pool))), KS.KitSettings(), episode, 'single')
         priv = KT.Privileged(cell, scene.goal, scene.goal_of)
@@ -160,3 +162,15 @@ def test_outline_place_lays_the_held_box_on_its_goal_pose(cell):
         P = sim.yaw_period(cell.specs[oid].dims, sim.box_up(held.orn)[0])
         assert yaw_diff(yaw, turn, P) < math.radians(2), episode
         assert np.hypot(*(np.array(px) - KB.oracle_place_px(priv, yaw))) <= 2, episode
+        # the shape reading: the held box's own goal face fits it; a goal face 2 cm longer or shorter on an edge does not
+        fits = KG.fitting_faces(cell.cams['place'], scene.I_goal, labels, KG.wrist_footprint(cell.wrist_cam, wrist,
+                                                                                               cell.wrist_px))
+        assert fits[k], episode
+        long, short, _ = sim.footprint_edges(cell.specs[oid].dims, sim.box_up(held.orn)[0])
+        for obj in scene.goal:
+            l, s_, _ = sim.footprint_edges(obj.spec.dims, sim.box_up(obj.orn)[0])
+            if max(abs(l - long), abs(s_ - short)) > 0.02:
+                c, _ = cell.cams['place'].project(np.asarray(obj.pos))
+                assert not fits[KG.face_at(labels, (int(c[0]), int(c[1])))], episode
+                dropped += 1
+    assert dropped > 0                                              # the scenes hold such faces
