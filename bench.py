@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 
 import presets
-from util import ArgParser, InputError, int_in, nonneg_int, positive_int, run_main
+from util import ArgParser, InputError, fast_bf16, int_in, nonneg_int, positive_int, run_main
 
 
 def bench_collect(argv):
@@ -119,14 +119,14 @@ def bench_train(argv):
     ap.add_argument('--ceiling-size', type=int_in(64, 8192), default=2048,
                     help='n of the n x n matmul that measures the ceiling (default: 2048)')
     a = ap.parse_args(argv)
-    precisions = a.precisions or (['fp32', 'bf16'] if M.fast_bf16() else ['fp32'])
+    precisions = a.precisions or (['fp32', 'bf16'] if fast_bf16() else ['fp32'])
     torch.set_num_threads(a.threads)
     dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
     sync = torch.cuda.synchronize if dev.type == 'cuda' else (lambda: None)
     ceiling = {p: matmul_gflops(getattr(torch, {'fp32': 'float32', 'bf16': 'bfloat16'}[p]), a.ceiling_size)
                for p in precisions}
     print(f'torch {torch.__version__} on {dev.type} (CPU capability {torch.backends.cpu.get_cpu_capability()}), '
-          f'{torch.get_num_threads()} thread(s), fast bf16: {M.fast_bf16()}; ceiling ({a.ceiling_size}^2 matmul): '
+          f'{torch.get_num_threads()} thread(s), fast bf16: {fast_bf16()}; ceiling ({a.ceiling_size}^2 matmul): '
           + ', '.join(f'{p} {c:.0f} GFLOP/s' for p, c in ceiling.items()))
     print(f'{"model":6s} {"bin + wrist px":>18s} {"prec":>5s} {"format":>15s} {"B":>3s} {"samples/s":>9s} '
           f'{"GFLOP/s":>8s} {"of ceiling":>10s} {"outside enc":>11s}')
@@ -171,9 +171,9 @@ def bench_train(argv):
 
 
 def bench_kitting(argv):
-    """`python bench.py kitting`: Eq. 1 (model.grasp_map) and Eq. 2 (model.place_map) on
+    """`python bench.py kitting`: Eq. 1 (kitting.grasp_map) and Eq. 2 (kitting.place_map) on
     64x64 maps with D = 64, median ms (wall and CPU), against the 50 ms target; the pose step
-    (model.place_pose_map) at the quick preset's map sizes; and one full step's encoders."""
+    (kitting.place_pose_map) at the quick preset's map sizes; and one full step's encoders."""
     import kitting as KT
     import model as M
     import sim
@@ -203,8 +203,8 @@ def bench_kitting(argv):
         return 1000 * float(np.median(ts))
 
     print(f'torch {torch.__version__}, {torch.get_num_threads()} threads; maps {b.size}x{b.size}, D = {b.D}')
-    for name, f in (('Eq. 1 model.grasp_map', lambda: M.grasp_map(parts, kit, goal)),
-                    ('Eq. 2 model.place_map', lambda: M.place_map(phi_w, goal, kit))):
+    for name, f in (('Eq. 1 kitting.grasp_map', lambda: KT.grasp_map(parts, kit, goal)),
+                    ('Eq. 2 kitting.place_map', lambda: KT.place_map(phi_w, goal, kit))):
         t = ms(f)
         print(f'  {name:34s} {t:8.2f} ms  {"<=" if t <= 50 else ">"} 50 ms target (CPU {cpu[-1]:.2f} ms)')
     mcfg = M.model_config('quick')
@@ -223,8 +223,8 @@ def bench_kitting(argv):
     phi_wm = torch.randn(mcfg.D, Hw // s, Ww // s, generator=g)
     goal_q, kit_q = (torch.randn(mcfg.D, H // s, W // s, generator=g) for _ in range(2))
     u_w = (Ww // 2 // s, Hw // 2 // s)
-    t = ms(lambda: M.place_pose_map(phi_wm, mask, u_w, goal_q, kit_q, rho, KT.N_THETA))
-    print(f'  pose step model.place_pose_map ({W // s}x{H // s} place cells, {int(mask.sum())} template cells, '
+    t = ms(lambda: KT.place_pose_map(phi_wm, mask, u_w, goal_q, kit_q, rho, KT.N_THETA))
+    print(f'  pose step kitting.place_pose_map ({W // s}x{H // s} place cells, {int(mask.sum())} template cells, '
           f'{KT.N_THETA} yaws, D = {mcfg.D}, scale {rho:.2f}): {t:.2f} ms  {"<=" if t <= 50 else ">"} 50 ms '
           f'target (CPU {cpu[-1]:.2f} ms)')
     net = M.PixelEmbedder(mcfg).eval()

@@ -2,16 +2,21 @@
 
 Given the goal image I_goal, the parts bin I_parts and the kit I_kit, one step is:
   1. phi_parts, phi_kit, phi_goal = Phi_B(I_parts), Phi_B(I_kit), Phi_B(I_goal) (frozen);
-  2. grasp at (x, y)_g = argmax Eq. 1 (model.grasp_map); the tool lifts the box by that point;
+  2. grasp at (x, y)_g = argmax Eq. 1 (grasp_map); the tool lifts the box by that point;
   3. phi_w = Phi_W(I_wrist) at the suction pixel; place at (x, y)_p = argmax Eq. 2
-     (model.place_map), keeping the yaw the box was grasped at (the paper), or by the pose step
-     (ours): the argmax over (x, y, theta) of model.place_pose_map, the tool turning the box by
+     (place_map), keeping the yaw the box was grasped at (the paper), or by the pose step
+     (ours): the argmax over (x, y, theta) of place_pose_map, the tool turning the box by
      theta first; the place pixel goes to the world through I_goal's depth there (Eq. 2's pixel
      sees the goal box's top face);
   4. the box settles; the kit is rendered again. Iterated, this kits several boxes (the
      'multi' protocol of kitting_scenes).
 A policy is anything with read_goal / grasp / place (Policy); EmbeddingPolicy is the paper's
 method on any pair of embedders (the learned encoders here, colours in kitting_baselines).
+
+Each on one screen: the policy interface (lines 54–91); Eq. 1, Eq. 2 and the pose step (lines 96–173:
+grasp_map, place_map, place_pose_map, argmax_pose); EmbeddingPolicy (lines 235–322); one step and one
+episode (lines 346–462: kitting_step, run_episode). Scenes and success tests are in kitting_scenes.py,
+the baselines in kitting_baselines.py, the table and figures in kitting_report.py, the CLI in kitting_demo.py.
 
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
@@ -88,6 +93,86 @@ class Policy(Protocol):
 
 # ----------------------------------------------------------------------------- Eq. 1, Eq. 2, the pose step
 
+def grasp_map(phi_parts, phi_kit, phi_goal, chunk=256):
+    """Eq. 1 score of every grasp cell: S[y, x] = max_(i,j) (phi_parts^{x,y} - phi_kit^{i,j}) . phi_goal^{i,j}.
+
+    phi_parts (D, h, w); phi_kit, phi_goal (D, h', w') -> S (h, w) map cells; the grasp is argmax S.
+    = max_c [P^T G - b][xy, c] with b_c = kit_c . goal_c: one matmul per chunk of rows.
+    """
+    D, h, w = phi_parts.shape
+    P = phi_parts.reshape(D, h * w).t()                            # (hw, D)
+    G = phi_goal.reshape(D, -1)                                    # (D, h'w')
+    b = (phi_kit.reshape(D, -1) * G).sum(0)                        # (h'w',)
+    S = torch.cat([torch.addmm(-b, P[i:i + chunk], G).amax(1) for i in range(0, h * w, chunk)])  # (hw,)
+    return S.view(h, w)
+
+
+def place_map(phi_w, phi_goal, phi_kit):
+    """Eq. 2 score of every place cell: S[y, x] = phi_w . (phi_goal^{x,y} - phi_kit^{x,y}).
+
+    phi_w (D,); phi_goal, phi_kit (D, h, w) -> (h, w) map cells; the place is argmax S.
+    """
+    return torch.einsum('d,dhw->hw', phi_w, phi_goal - phi_kit)
+
+
+def place_pose_map(phi_wm, mask_cell, wrist_cell, phi_goal, phi_kit, scale, n_theta=N_THETA):
+    """Pose score of every place cell (x, y) and yaw theta: the held object's whole wrist template.
+
+    Note: our extension beyond the paper, which places by Eq. 2 (position only). With
+    O the wrist cells on the held object, u_w the suction cell and phi_w^u = Phi_W(I_wrist)^u,
+
+        S(theta, x, y) = 1/|O| sum_{u in O} phi_w^u . (phi_goal - phi_kit)^{(x, y) + rho R(theta) (u - u_w)},
+
+    the mean Eq. 2 score of the template turned by theta and scaled by rho = `scale` (bin
+    cells per wrist cell), read bilinearly between cells (zero off the map). For
+    O = {u_w} every theta gives Eq. 2 exactly: S(theta) = place_map(phi_w^{u_w}, phi_goal, phi_kit).
+
+    theta is the yaw the tool turns the held object by about the suction axis: world +z,
+    counter-clockwise seen from above. Both the wrist camera and the overhead cameras
+    have image x along world +x and image y along world -y, so in cell offsets (dx, dy)
+    R(theta) = [[cos, sin], [-sin, cos]] (counter-clockwise on screen).
+
+    phi_wm (D, h_w, w_w) wrist map; mask_cell (h_w, w_w) bool: the object's wrist cells;
+    wrist_cell (x, y) = u_w; phi_goal, phi_kit (D, h, w). Returns S (n_theta, h, w) and
+    theta (n_theta,) radians, theta_k = 2 pi k / n_theta (ravens' Transporter uses 36).
+    Vectorised as one batched correlation: every template cell is splatted bilinearly at its
+    turned and scaled offset into one kernel per angle, K (n_theta, D, k, k), and
+    S = conv2d(phi_goal - phi_kit, K) / |O| (zero padding); no Python loop over cells or angles.
+    """
+    D = phi_goal.shape[0]
+    dt = phi_goal.dtype
+    ys, xs = torch.nonzero(mask_cell, as_tuple=True)                       # (N,) template cells
+    N = len(xs)
+    if N == 0:
+        raise ValueError('place_pose_map: the wrist mask holds no cell')
+    T = phi_wm[:, ys, xs].t()                                              # (N, D)
+    theta = torch.arange(n_theta, dtype=dt) * (2 * math.pi / n_theta)
+    c, s = torch.cos(theta)[:, None], torch.sin(theta)[:, None]           # (n_theta, 1)
+    du = (xs - wrist_cell[0]).to(dt)[None] * scale                         # (1, N) bin cells
+    dv = (ys - wrist_cell[1]).to(dt)[None] * scale
+    ox, oy = c * du + s * dv, -s * du + c * dv                             # (n_theta, N) offsets, bin cells
+    r = int(math.ceil(max(float(ox.abs().max()), float(oy.abs().max())))) + 1
+    k = 2 * r + 1                                                          # kernel side, centre r = offset 0
+    x0, y0 = torch.floor(ox), torch.floor(oy)
+    fx, fy = ox - x0, oy - y0
+    kx = torch.stack([x0, x0 + 1, x0, x0 + 1], -1).long() + r               # (n_theta, N, 4) bilinear corners
+    ky = torch.stack([y0, y0, y0 + 1, y0 + 1], -1).long() + r
+    wt = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)   # bilinear weights
+    u = torch.arange(N)[None, :, None].expand_as(kx)
+    splat = torch.zeros(n_theta, k * k * N, dtype=dt)
+    splat.scatter_add_(1, ((ky * k + kx) * N + u).reshape(n_theta, -1), wt.reshape(n_theta, -1))
+    K = (splat.view(n_theta, k * k, N) @ T).view(n_theta, k, k, D).permute(0, 3, 1, 2)  # (n_theta, D, k, k)
+    S = F.conv2d((phi_goal - phi_kit)[None], K.contiguous(), padding=r)[0] / N          # (n_theta, h, w)
+    return S, theta
+
+
+def argmax_pose(S):
+    """(theta index, x, y) cell of the largest score of S (n_theta, h, w)."""
+    n, h, w = S.shape
+    i = int(torch.argmax(S))
+    return i // (h * w), i % w, (i // w) % h
+
+
 def argmax_px(S, stride):
     """Image px (x, y) at the centre of the argmax cell of a score map S (h, w)."""
     i = int(torch.argmax(S))
@@ -153,7 +238,7 @@ class EmbeddingPolicy:
     embed_bin: (N, H, W, 3) uint8 -> (N, D, H/s, W/s), the maps of I_parts, I_kit and, in Eq. 2,
     I_goal; embed_goal (default embed_bin): I_goal's map in Eq. 1, where it is the query side of the
     dot product; embed_wrist: ((H_w, W_w, 3) uint8, suction px (x, y)) -> (phi_wm (D, h_w, w_w), phi_w (D,));
-    stride s = image px per cell. pose: None places by Eq. 2, a PoseStep by model.place_pose_map;
+    stride s = image px per cell. pose: None places by Eq. 2, a PoseStep by place_pose_map;
     reading: None, or the depth readings (Reading) added to both.
     """
 
@@ -173,7 +258,7 @@ class EmbeddingPolicy:
 
     def grasp(self, goal, I_parts, I_kit, rng, priv):
         phi = self.embed_bin(np.stack([I_parts.rgb, I_kit.rgb]))           # (2, D, h, w) phi_parts, phi_kit
-        S = M.grasp_map(phi[0], phi[1], goal.phi_query)                    # (h, w) Eq. 1
+        S = grasp_map(phi[0], phi[1], goal.phi_query)                      # (h, w) Eq. 1
         r = self.reading
         if r is None or not (r.level or r.objects):
             return Grasp(argmax_px(S, self.s), S, phi[1])
@@ -196,7 +281,7 @@ class EmbeddingPolicy:
 
     def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
         phi_wm, phi_w = self.embed_wrist(I_wrist.rgb, wrist_px)            # (D, h_w, w_w), (D,)
-        S2 = M.place_map(phi_w, goal.phi_map, grasp.phi_kit)               # (h, w) Eq. 2
+        S2 = place_map(phi_w, goal.phi_map, grasp.phi_kit)                 # (h, w) Eq. 2
         px2 = argmax_px(S2, self.s)
         r = self.reading
         if r is not None and r.outline and (goal.faces >= 0).any():
@@ -224,16 +309,16 @@ class EmbeddingPolicy:
         rho = wrist_to_bin_scale(self.pose, float(I_wrist.depth[wrist_px[1], wrist_px[0]]),
                                  float(goal.view.depth[px2[1], px2[0]]))   # bin px per wrist px = cells per cell
         if self.pose.template == 'cells':
-            S, theta = M.place_pose_map(phi_wm, mask, u_w, goal.phi_map, grasp.phi_kit, rho, self.pose.n_theta)
+            S, theta = place_pose_map(phi_wm, mask, u_w, goal.phi_map, grasp.phi_kit, rho, self.pose.n_theta)
         else:   # 'mean': phi_w-bar . (phi_goal - phi_kit) over the footprint, sampled every f wrist px
             f = max(1, self.s // FOOTPRINT_SUB)
             foot = wrist_object_cells(I_wrist, self.pose.wrist_cam.far, f)            # (h/f, w/f)
             u_f = tuple(int(v) for v in np.asarray(wrist_px) // f)
             foot[u_f[1], u_f[0]] = True
             A = torch.einsum('d,dhw->hw', phi_wm[:, mask].mean(1), goal.phi_map - grasp.phi_kit)[None]   # (1, h, w)
-            S, theta = M.place_pose_map(torch.ones(1, *foot.shape), foot, u_f, A, torch.zeros_like(A),
-                                        rho * f / self.s, self.pose.n_theta)
-        k, x, y = M.argmax_pose(S)                                        # (theta bin, x, y) cells
+            S, theta = place_pose_map(torch.ones(1, *foot.shape), foot, u_f, A, torch.zeros_like(A),
+                                      rho * f / self.s, self.pose.n_theta)
+        k, x, y = argmax_pose(S)                                          # (theta bin, x, y) cells
         return Place(tuple(int(v) for v in M.cell_to_px(torch.tensor([x, y]), self.s)), float(theta[k]), S)
 
 

@@ -39,6 +39,7 @@ import offline_eval as OE
 import presets
 import sim
 import textures
+from checkpoint import load_checkpoint
 from util import (ArgParser, InputError, Progress, as_pool_worker, atomic_write_bytes, end_pool, fail, float_in,
                   int_in, nonneg_int, positive_int, read_json, run_main, thread_count, unique_names, write_json)
 
@@ -178,7 +179,7 @@ def load_runs(runs, image_size=None, wrist_size=None, texture_size=None):
     nets, first = {}, None
     names = unique_names([run_folder(r) for r in runs])           # one condition, and one fig2_*.png, per run
     for run, name in zip(runs, names):
-        net, ckpt = M.load_checkpoint(checkpoint_path(run))
+        net, ckpt = load_checkpoint(checkpoint_path(run))
         nets['' if len(runs) == 1 else '-' + name] = net
         first = first or (net, ckpt)
     if first:
@@ -270,7 +271,7 @@ def _init_worker(job, quiet_stdout=True):
     if job.threads:
         torch.set_num_threads(job.threads)
     cell, tex_ids, _ = build_cell(job)
-    nets = {sfx: M.load_checkpoint(path)[0] for sfx, path in job.runs}
+    nets = {sfx: load_checkpoint(path)[0] for sfx, path in job.runs}
     torch.manual_seed(job.settings.seed)
     untrained = M.PixelEmbedder(M.ModelConfig(**job.model_config))      # the first run's architecture, at init
     policies = {name: make_policy(m, cell, job, nets, untrained, sfx) for name, m, sfx, _ in job.conditions}

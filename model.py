@@ -1,5 +1,10 @@
 """Pixel-wise object embeddings of Devin et al., "Self-Supervised Goal-Conditioned
-Pick and Place", Sec. II, and the map operations that use them (Sec. III, IV-A).
+Pick and Place", Sec. II, and the offline metric that scores them (Sec. IV-A).
+
+Each on one screen: the encoders Phi_B, Phi_W (lines 119–248); the loss of Sec. II-A, its terms
+(lines 253–288) and the total L (lines 354–410); the negatives of Sec. II-B (lines 291–351); the
+offline metric of Sec. IV-A (lines 415–460). Eq. 1, Eq. 2 and the pose step (Sec. III) are in
+kitting.py; checkpoints in checkpoint.py.
 
 Symbols (paper -> code):
   Phi_B, Phi_W        bin and wrist encoders            PixelEmbedder.phi_B / .phi_W
@@ -16,8 +21,7 @@ px_to_cell / cell_to_px are the only conversion between the two.
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import math
-import os
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -213,7 +217,7 @@ class PixelEmbedder(nn.Module):
     def forward(self, grasp_rgb, place_rgb, wrist_rgb, autocast=False):
         """uint8 images (B, H, W, 3), (B, H, W, 3), (B, H_w, W_w, 3), numpy or torch -> fp32 maps
         phi_grasp, phi_place (B, D, h, w) and Phi_W(I_wrist) (B, D, h_w, w_w). Phi_B sees both bin images
-        in one pass; `autocast`: the encoders under bf16 autocast (use_bf16)."""
+        in one pass; `autocast`: the encoders under bf16 autocast (util.use_bf16)."""
         B = len(grasp_rgb)
         bins = encode(self.phi_B, torch.cat([torch.as_tensor(grasp_rgb), torch.as_tensor(place_rgb)]), autocast)
         phi_grasp, phi_place = bins.split(B)            # (B, D, h, w) each; split's backward is one cat
@@ -242,64 +246,6 @@ def encode(encoder, rgb, autocast=False):
     x = to_input(torch.as_tensor(rgb).to(dev, non_blocking=True)).contiguous(memory_format=encoder.memory_format)
     with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=autocast):
         return encoder(x).float()
-
-
-def fast_bf16():
-    """True on CUDA and on CPUs with AMX or AVX512-BF16 (oneDNN falls back to slow kernels elsewhere)."""
-    if torch.cuda.is_available():
-        return True
-    cpu = torch.cpu
-    return any(getattr(cpu, f, lambda: False)() for f in ('_is_amx_tile_supported', '_is_avx512_bf16_supported'))
-
-
-def use_bf16(precision):
-    """Run the encoders under bf16 autocast for this precision setting? 'bf16', 'fp32', or 'auto':
-    bf16 where the hardware has bf16 matrix units (fast_bf16); the losses and scores stay fp32.
-    Note: an AVX2-only CPU (no AMX) runs bf16 convolutions ~7x slower than fp32, so 'auto' is fp32 there."""
-    if precision not in ('auto', 'bf16', 'fp32'):
-        raise ValueError(f"precision must be 'auto', 'bf16' or 'fp32', not {precision!r}")
-    return precision == 'bf16' or (precision == 'auto' and fast_bf16())
-
-
-class CheckpointError(InputError):
-    """A checkpoint file that is missing, unreadable, or not one of train.py's; the message names it."""
-
-
-REDO_CHECKPOINT = ('Pass a checkpoint written by train.py; if this is one from a killed or broken run, '
-                   'delete it (or its run folder) and rerun the train.py command that made it.')
-
-
-def read_checkpoint(path, keys=('model', 'model_config'), map_location='cpu', mmap=False):
-    """The dict of a train.py checkpoint (weights_only: no arbitrary pickle). A missing, truncated
-    or foreign file, or one without `keys`, raises CheckpointError naming it and what to do.
-    mmap: map the file instead of reading it (for a look at 'step' of a 521 MB paper checkpoint)."""
-    if not os.path.isfile(path):
-        raise CheckpointError(f'{path}: missing. Pass a train.py run folder (holding ckpt.pt) or its '
-                              f'checkpoint file.')
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
-    except Exception as e:      # torch raises several types for a truncated or foreign file
-        raise CheckpointError(f'{path}: not a readable checkpoint ({type(e).__name__}): truncated or not '
-                              f'written by train.py. {REDO_CHECKPOINT}') from None
-    missing = [k for k in keys if not isinstance(ckpt, dict) or k not in ckpt]
-    if missing:
-        raise CheckpointError(f'{path}: not a train.py checkpoint (no {missing[0]!r}). {REDO_CHECKPOINT}')
-    return ckpt
-
-
-def load_checkpoint(path, map_location='cpu', keys=('model', 'model_config')):
-    """Rebuild a PixelEmbedder from a train.py checkpoint (weights_only: no arbitrary pickle);
-    `keys`: what the caller needs in it (read_checkpoint)."""
-    ckpt = read_checkpoint(path, keys, map_location)
-    names = {f.name for f in fields(ModelConfig)}
-    try:
-        cfg = ModelConfig(**{k: v for k, v in ckpt['model_config'].items() if k in names})
-        model = PixelEmbedder(cfg)
-        model.load_state_dict(ckpt['model'])
-    except (AttributeError, TypeError, ValueError, RuntimeError) as e:   # weights that do not fit the config
-        raise CheckpointError(f'{path}: its weights do not match its model config ({type(e).__name__}). '
-                              + REDO_CHECKPOINT) from None
-    return model.eval(), ckpt
 
 
 # ----------------------------------------------------------------------------- losses (Sec. II-A)
@@ -512,83 +458,3 @@ def offline_accuracy(model, samples, batch_size=64, autocast=False):
     g = object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).float().mean().item()
     p = object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).float().mean().item()
     return {'grasp': g, 'place': p, 'mean': (g + p) / 2}
-
-
-def grasp_map(phi_parts, phi_kit, phi_goal, chunk=256):
-    """Eq. 1 score of every grasp cell: S[y, x] = max_(i,j) (phi_parts^{x,y} - phi_kit^{i,j}) . phi_goal^{i,j}.
-
-    phi_parts (D, h, w); phi_kit, phi_goal (D, h', w') -> S (h, w) map cells; the grasp is argmax S.
-    = max_c [P^T G - b][xy, c] with b_c = kit_c . goal_c: one matmul per chunk of rows.
-    """
-    D, h, w = phi_parts.shape
-    P = phi_parts.reshape(D, h * w).t()                            # (hw, D)
-    G = phi_goal.reshape(D, -1)                                    # (D, h'w')
-    b = (phi_kit.reshape(D, -1) * G).sum(0)                        # (h'w',)
-    S = torch.cat([torch.addmm(-b, P[i:i + chunk], G).amax(1) for i in range(0, h * w, chunk)])  # (hw,)
-    return S.view(h, w)
-
-
-def place_map(phi_w, phi_goal, phi_kit):
-    """Eq. 2 score of every place cell: S[y, x] = phi_w . (phi_goal^{x,y} - phi_kit^{x,y}).
-
-    phi_w (D,); phi_goal, phi_kit (D, h, w) -> (h, w) map cells; the place is argmax S.
-    """
-    return torch.einsum('d,dhw->hw', phi_w, phi_goal - phi_kit)
-
-
-def place_pose_map(phi_wm, mask_cell, wrist_cell, phi_goal, phi_kit, scale, n_theta=36):
-    """Pose score of every place cell (x, y) and yaw theta: the held object's whole wrist template.
-
-    Note: our extension beyond the paper, which places by Eq. 2 (position only). With
-    O the wrist cells on the held object, u_w the suction cell and phi_w^u = Phi_W(I_wrist)^u,
-
-        S(theta, x, y) = 1/|O| sum_{u in O} phi_w^u . (phi_goal - phi_kit)^{(x, y) + rho R(theta) (u - u_w)},
-
-    the mean Eq. 2 score of the template turned by theta and scaled by rho = `scale` (bin
-    cells per wrist cell), read bilinearly between cells (zero off the map). For
-    O = {u_w} every theta gives Eq. 2 exactly: S(theta) = place_map(phi_w^{u_w}, phi_goal, phi_kit).
-
-    theta is the yaw the tool turns the held object by about the suction axis: world +z,
-    counter-clockwise seen from above. Both the wrist camera and the overhead cameras
-    have image x along world +x and image y along world -y, so in cell offsets (dx, dy)
-    R(theta) = [[cos, sin], [-sin, cos]] (counter-clockwise on screen).
-
-    phi_wm (D, h_w, w_w) wrist map; mask_cell (h_w, w_w) bool: the object's wrist cells;
-    wrist_cell (x, y) = u_w; phi_goal, phi_kit (D, h, w). Returns S (n_theta, h, w) and
-    theta (n_theta,) radians, theta_k = 2 pi k / n_theta (ravens' Transporter uses 36).
-    Vectorised as one batched correlation: every template cell is splatted bilinearly at its
-    turned and scaled offset into one kernel per angle, K (n_theta, D, k, k), and
-    S = conv2d(phi_goal - phi_kit, K) / |O| (zero padding); no Python loop over cells or angles.
-    """
-    D = phi_goal.shape[0]
-    dt = phi_goal.dtype
-    ys, xs = torch.nonzero(mask_cell, as_tuple=True)                       # (N,) template cells
-    N = len(xs)
-    if N == 0:
-        raise ValueError('place_pose_map: the wrist mask holds no cell')
-    T = phi_wm[:, ys, xs].t()                                              # (N, D)
-    theta = torch.arange(n_theta, dtype=dt) * (2 * math.pi / n_theta)
-    c, s = torch.cos(theta)[:, None], torch.sin(theta)[:, None]           # (n_theta, 1)
-    du = (xs - wrist_cell[0]).to(dt)[None] * scale                         # (1, N) bin cells
-    dv = (ys - wrist_cell[1]).to(dt)[None] * scale
-    ox, oy = c * du + s * dv, -s * du + c * dv                             # (n_theta, N) offsets, bin cells
-    r = int(math.ceil(max(float(ox.abs().max()), float(oy.abs().max())))) + 1
-    k = 2 * r + 1                                                          # kernel side, centre r = offset 0
-    x0, y0 = torch.floor(ox), torch.floor(oy)
-    fx, fy = ox - x0, oy - y0
-    kx = torch.stack([x0, x0 + 1, x0, x0 + 1], -1).long() + r               # (n_theta, N, 4) bilinear corners
-    ky = torch.stack([y0, y0, y0 + 1, y0 + 1], -1).long() + r
-    wt = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)   # bilinear weights
-    u = torch.arange(N)[None, :, None].expand_as(kx)
-    splat = torch.zeros(n_theta, k * k * N, dtype=dt)
-    splat.scatter_add_(1, ((ky * k + kx) * N + u).reshape(n_theta, -1), wt.reshape(n_theta, -1))
-    K = (splat.view(n_theta, k * k, N) @ T).view(n_theta, k, k, D).permute(0, 3, 1, 2)  # (n_theta, D, k, k)
-    S = F.conv2d((phi_goal - phi_kit)[None], K.contiguous(), padding=r)[0] / N          # (n_theta, h, w)
-    return S, theta
-
-
-def argmax_pose(S):
-    """(theta index, x, y) cell of the largest score of S (n_theta, h, w)."""
-    n, h, w = S.shape
-    i = int(torch.argmax(S))
-    return i // (h * w), i % w, (i // w) % h

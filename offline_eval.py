@@ -35,10 +35,11 @@ import torch
 import torch.nn.functional as F
 
 import model as M
+from checkpoint import load_checkpoint
 from dataset import GraspDataset, write_npz
 from presets import SPLIT_TITLES, SPLITS        # the columns of Table I
 from util import (ArgParser, InputError, best_key, image_wh, positive_int, pyplot, run_main, save_figure, thread_count,
-                  write_json)
+                  use_bf16, write_json)
 
 EVAL_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_seg', 'place_seg', 'grasp_px', 'place_px',
              'wrist_px', 'object_id', 'episode_seed')
@@ -514,7 +515,7 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
     ckpt_path = os.path.join(run_dir, 'ckpt.pt')
     if not os.path.exists(ckpt_path):
         raise SystemExit(f'offline_eval.py: {run_dir} has no checkpoint (ckpt.pt); train it first with train.py')
-    model, ckpt = M.load_checkpoint(ckpt_path, keys=('model', 'model_config', 'step', 'config'))
+    model, ckpt = load_checkpoint(ckpt_path, keys=('model', 'model_config', 'step', 'config'))
     if torch.cuda.is_available():
         model.cuda()
     cfg = ckpt['config']
@@ -522,7 +523,7 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
         print(f'offline_eval.py: warning: {run_dir} is unfinished ({ckpt["step"]} of {cfg["steps"]} steps)',
               file=sys.stderr)
     # the run's own precision: bf16 autocast where it trained with it
-    autocast = M.use_bf16(cfg.get('precision', 'fp32'))
+    autocast = use_bf16(cfg.get('precision', 'fp32'))
     paths, textures = split_paths(cfg, data_root, overrides or {})
     out = {'run_dir': run_dir, 'checkpoint': ckpt_path,
            'run': {'step': ckpt['step'], 'steps': cfg['steps'], 'negatives': cfg['negatives'],

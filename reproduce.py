@@ -172,8 +172,8 @@ def ckpt_step(run_dir):
     path = os.path.join(run_dir, 'ckpt.pt')
     if not os.path.exists(path):
         return None
-    import model
-    return int(model.read_checkpoint(path, keys=('step',), mmap=True)['step'])   # mmap: reads only 'step'
+    import checkpoint
+    return int(checkpoint.read_checkpoint(path, keys=('step',), mmap=True)['step'])   # mmap: reads only 'step'
 
 
 def planned_runs(preset, seeds=None, full_seeds=None):

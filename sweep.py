@@ -22,9 +22,9 @@ import os
 import shutil
 import sys
 
-import model as M
 import offline_eval as E
 import train as T
+from checkpoint import read_checkpoint
 from dataset import GraspDataset
 from train import read_metrics
 from util import (ArgParser, InputError, best_key, end_jobs, positive_int, pyplot, read_json, run_main, save_figure,
@@ -71,7 +71,7 @@ def run_state(run, want):
     diff = [k for k, v in have.items() if k not in T.RESUME_FREE and not T.same_setting(k, v, getattr(want, k, None))]
     if diff:
         return 'other', diff
-    step = int(M.read_checkpoint(os.path.join(run, 'ckpt.pt'), keys=('step',), mmap=True)['step'])
+    step = int(read_checkpoint(os.path.join(run, 'ckpt.pt'), keys=('step',), mmap=True)['step'])
     return ('done' if step >= want.steps else 'resume'), []
 
 

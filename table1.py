@@ -123,8 +123,8 @@ def check_finished(path, run):
                          f'and rerun offline_eval.py --run {os.path.dirname(path)}.')
     ckpt = os.path.join(os.path.dirname(path), 'ckpt.pt')
     if step is not None and os.path.exists(ckpt):
-        import model
-        now = int(model.read_checkpoint(ckpt, keys=('step',), mmap=True)['step'])   # mmap: reads only 'step'
+        import checkpoint
+        now = int(checkpoint.read_checkpoint(ckpt, keys=('step',), mmap=True)['step'])   # mmap: reads only 'step'
         if now != step:
             raise InputError(f'{path}: scored at step {step}, but {ckpt} is at step {now}. Rerun offline_eval.py '
                              f'--run {os.path.dirname(path)}.')

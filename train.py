@@ -15,7 +15,6 @@ Choices the paper leaves open are marked `# Note:` here and listed in the README
 """
 import argparse
 import dataclasses
-import io
 import json
 import math
 import os
@@ -28,9 +27,10 @@ import torch
 
 import model as M
 import presets
-from util import (DISK_FULL, ArgParser, InputError, Progress, as_pool_worker, atomic_write_bytes, atomic_writer,
+from checkpoint import read_checkpoint, save_checkpoint
+from util import (DISK_FULL, ArgParser, InputError, Progress, as_pool_worker, atomic_writer,
                   disk_full, float_in, hold_lock, image_wh, int_in, nonneg_int, positive_int, pyplot, run_main,
-                  save_figure, thread_count, unique_names, write_json)
+                  save_figure, thread_count, unique_names, use_bf16, write_json)
 
 TRAIN_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_px', 'place_px', 'wrist_px')
 VAL_KEYS = TRAIN_KEYS + ('grasp_seg', 'place_seg', 'object_id')
@@ -123,8 +123,8 @@ class TrainConfig:
 
     @property
     def bf16(self):
-        """Use bf16 autocast? model.use_bf16 of --precision."""
-        return M.use_bf16(self.precision)
+        """Use bf16 autocast? util.use_bf16 of --precision."""
+        return use_bf16(self.precision)
 
 
 def build_parser():
@@ -341,14 +341,6 @@ def nonfinite(model, opt):
     return [k for k, v in floats.items() if not torch.isfinite(v).all()], len(floats)
 
 
-def save_checkpoint(path, model, opt, step, cfg):
-    ckpt = {'model': model.state_dict(), 'optimizer': opt.state_dict(), 'step': step,
-            'model_config': asdict(model.cfg), 'config': asdict(cfg), 'rng': {'torch': torch.get_rng_state()}}
-    buf = io.BytesIO()         # serialised first: a full disk is then an OSError of the write (util.disk_full)
-    torch.save(ckpt, buf)
-    atomic_write_bytes(path, buf.getvalue())
-
-
 def read_metrics(path, max_step=None):
     """The rows of a metrics.jsonl (up to max_step). A torn last line, of a run killed while writing it,
     is left out and said so on stderr; a bad line before it is an InputError naming it."""
@@ -461,7 +453,7 @@ def read_resume(cfg, ckpt_path):
     if not cfg.resume:
         raise SystemExit(f'{cfg.out} already holds a run ({ckpt_path}); pass --resume to continue it, '
                          f'or choose another --out.')
-    ckpt = M.read_checkpoint(ckpt_path, keys=('model', 'optimizer', 'step', 'model_config', 'config', 'rng'))
+    ckpt = read_checkpoint(ckpt_path, keys=('model', 'optimizer', 'step', 'model_config', 'config', 'rng'))
     diff = {k: (v, getattr(cfg, k)) for k, v in ckpt['config'].items()
             if k not in RESUME_FREE and not same_setting(k, v, getattr(cfg, k, None))}
     if diff:

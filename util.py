@@ -1,6 +1,6 @@
 """Small shared helpers: atomic file writes, JSON, figures, image sizes, a progress bar,
-a folder lock, the one-line exit of a script on bad input, and the one way a script and its
-children stop on SIGTERM or Ctrl-C.
+a folder lock, the one-line exit of a script on bad input, bounded flags, the bf16 hardware probe
+(fast_bf16, use_bf16), and the one way a script and its children stop on SIGTERM or Ctrl-C.
 
 Kept dependency-free (no tqdm): the bar writes to stderr so that it never
 mixes with a script's stdout summary or PyBullet's own prints.
@@ -300,6 +300,24 @@ positive_float = float_in(0, lo_open=True)
 # torch CPU threads: 0 (torch's default) up to the host's cores; more only oversubscribe them, and
 # ~10^5 threads crash OpenMP
 thread_count = int_in(0, os.cpu_count() or 1)
+
+
+def fast_bf16():
+    """True on CUDA and on CPUs with AMX or AVX512-BF16 (oneDNN falls back to slow kernels elsewhere)."""
+    import torch                    # here, not at the top: util stays importable without torch
+    if torch.cuda.is_available():
+        return True
+    cpu = torch.cpu
+    return any(getattr(cpu, f, lambda: False)() for f in ('_is_amx_tile_supported', '_is_avx512_bf16_supported'))
+
+
+def use_bf16(precision):
+    """Run the encoders under bf16 autocast for this precision setting? 'bf16', 'fp32', or 'auto':
+    bf16 where the hardware has bf16 matrix units (fast_bf16); the losses and scores stay fp32.
+    Note: an AVX2-only CPU (no AMX) runs bf16 convolutions ~7x slower than fp32, so 'auto' is fp32 there."""
+    if precision not in ('auto', 'bf16', 'fp32'):
+        raise ValueError(f"precision must be 'auto', 'bf16' or 'fp32', not {precision!r}")
+    return precision == 'bf16' or (precision == 'auto' and fast_bf16())
 
 
 def unique_names(paths):

@@ -85,7 +85,37 @@ def test_grasp_follows_the_goal_not_the_parts_layout():
     assert tuple(M.px_to_cell(np.array(place.px), S)) == (3, 0)
 
 
-# ----------------------------------------------------------------------------- the pose step (model.place_pose_map)
+def test_grasp_and_place_map_vs_brute_force():
+    g = torch.Generator().manual_seed(0)
+    D, H, W, H2, W2 = 5, 3, 4, 2, 3
+    parts, kit, goal = torch.randn(D, H, W, generator=g), torch.randn(D, H2, W2, generator=g), torch.randn(D, H2, W2, generator=g)
+    S = KT.grasp_map(parts, kit, goal, chunk=5)
+    want = torch.empty(H, W)
+    for y in range(H):
+        for x in range(W):
+            want[y, x] = max(float((parts[:, y, x] - kit[:, i, j]) @ goal[:, i, j]) for i in range(H2) for j in range(W2))
+    assert torch.allclose(S, want, atol=1e-5)
+    kit = torch.randn(D, H, W, generator=g); goal = torch.randn(D, H, W, generator=g); w = torch.randn(D, generator=g)
+    P = KT.place_map(w, goal, kit)
+    want = torch.tensor([[float(w @ (goal[:, y, x] - kit[:, y, x])) for x in range(W)] for y in range(H)])
+    assert torch.allclose(P, want, atol=1e-5)
+
+
+def test_grasp_map_works_in_chunks_of_rows(monkeypatch):
+    """Eq. 1 at 64x64 maps never builds the whole (HW, H'W') score matrix (64 MB per map pair at
+    D = 64): every matmul is one chunk of rows, and the chunks give the one-matmul result.
+    Its speed is measured by `python bench.py kitting`, not here."""
+    g = torch.Generator().manual_seed(0)
+    maps = [torch.randn(64, 64, 64, generator=g) for _ in range(3)]
+    whole = KT.grasp_map(*maps, chunk=64 * 64)
+    shapes, real = [], torch.addmm
+    monkeypatch.setattr(torch, 'addmm', lambda *a, **kw: shapes.append(real(*a, **kw).shape) or real(*a, **kw))
+    S = KT.grasp_map(*maps)                                   # default chunk of 256 rows
+    assert shapes == [(256, 64 * 64)] * 16
+    assert torch.allclose(S, whole, atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- the pose step (place_pose_map)
 
 def screen_ccw(offsets, deg):
     """Cell offsets (N, 2) (dx, dy), y down, turned counter-clockwise on screen by `deg`."""
@@ -99,11 +129,11 @@ def test_pose_step_with_a_one_cell_template_is_eq2_at_every_yaw():
     phi_wm, goal, kit = torch.randn(8, 5, 5, generator=g), torch.randn(8, 6, 7, generator=g), torch.randn(8, 6, 7, generator=g)
     mask = torch.zeros(5, 5, dtype=torch.bool)
     mask[2, 3] = True
-    Sp, theta = M.place_pose_map(phi_wm, mask, (3, 2), goal, kit, scale=0.8, n_theta=36)
-    S2 = M.place_map(phi_wm[:, 2, 3], goal, kit)
+    Sp, theta = KT.place_pose_map(phi_wm, mask, (3, 2), goal, kit, scale=0.8, n_theta=36)
+    S2 = KT.place_map(phi_wm[:, 2, 3], goal, kit)
     assert Sp.shape == (36, 6, 7) and theta.shape == (36,)
     assert torch.allclose(Sp, S2.expand(36, 6, 7), atol=1e-5)
-    k, x, y = M.argmax_pose(Sp)
+    k, x, y = KT.argmax_pose(Sp)
     i = int(torch.argmax(S2))
     assert (x, y) == (i % 7, i // 7)
 
@@ -122,8 +152,8 @@ def test_pose_step_recovers_a_template_turned_counter_clockwise_on_screen(deg):
     goal, kit = torch.zeros(D, 18, 20), torch.zeros(D, 18, 20)
     for (dx, dy), e in zip(np.rint(screen_ccw(cells, deg)).astype(int), emb):
         goal[:, 8 + dy, 9 + dx] = e
-    Sp, theta = M.place_pose_map(phi_wm, mask, u_w, goal, kit, scale=1.0, n_theta=36)
-    k, x, y = M.argmax_pose(Sp)
+    Sp, theta = KT.place_pose_map(phi_wm, mask, u_w, goal, kit, scale=1.0, n_theta=36)
+    k, x, y = KT.argmax_pose(Sp)
     assert (x, y) == (9, 8)
     err = (np.degrees(float(theta[k])) - deg + 180) % 360 - 180
     assert abs(err) <= 10                                  # within one angle bin, and not -deg
@@ -131,7 +161,7 @@ def test_pose_step_recovers_a_template_turned_counter_clockwise_on_screen(deg):
     goal0 = torch.zeros_like(goal)
     for (dx, dy), e in zip(cells, emb):
         goal0[:, 8 + dy, 9 + dx] = e
-    assert M.argmax_pose(M.place_pose_map(phi_wm, mask, u_w, goal0, kit, 1.0, 36)[0]) == (0, 9, 8)
+    assert KT.argmax_pose(KT.place_pose_map(phi_wm, mask, u_w, goal0, kit, 1.0, 36)[0]) == (0, 9, 8)
 
 
 def test_pose_step_scale_shrinks_the_template():
@@ -142,8 +172,8 @@ def test_pose_step_scale_shrinks_the_template():
     mask[4, 4] = mask[4, 8] = True
     goal, kit = torch.zeros(D, 7, 9), torch.zeros(D, 7, 9)
     goal[:, 3, 3], goal[:, 3, 5] = torch.eye(D)[0], torch.eye(D)[1]
-    Sp, _ = M.place_pose_map(phi_wm, mask, (4, 4), goal, kit, scale=0.5, n_theta=4)
-    assert M.argmax_pose(Sp) == (0, 3, 3) and abs(float(Sp[0, 3, 3]) - 1) < 1e-6
+    Sp, _ = KT.place_pose_map(phi_wm, mask, (4, 4), goal, kit, scale=0.5, n_theta=4)
+    assert KT.argmax_pose(Sp) == (0, 3, 3) and abs(float(Sp[0, 3, 3]) - 1) < 1e-6
 
 
 # ----------------------------------------------------------------------------- pose success

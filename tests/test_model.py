@@ -1,4 +1,4 @@
-"""model.py: losses (Sec. II-A), negatives (Sec. II-B), encoders, Eq. 1/2 maps, offline accuracy."""
+"""model.py: losses (Sec. II-A), negatives (Sec. II-B), encoders, offline accuracy."""
 import math
 
 import numpy as np
@@ -191,51 +191,6 @@ def test_check_fits():
         M.check_fits(M.model_config('quick', image_size=(260, 192)), (260, 192), (64, 64))
 
 
-def test_load_checkpoint_weights_only(tmp_path):
-    cfg = M.model_config('tiny', D=5)
-    m = M.PixelEmbedder(cfg)
-    from dataclasses import asdict
-    torch.save({'model': m.state_dict(), 'model_config': asdict(cfg), 'step': 3}, tmp_path / 'c.pt')
-    m2, ck = M.load_checkpoint(tmp_path / 'c.pt')
-    assert m2.cfg == cfg and ck['step'] == 3 and not m2.training
-    for a, b in zip(m.state_dict().values(), m2.state_dict().values()):
-        assert torch.equal(a, b)
-    # a pickled arbitrary object is refused by weights_only
-    torch.save({'model': m.state_dict(), 'model_config': asdict(cfg), 'evil': M.ModelConfig()}, tmp_path / 'e.pt')
-    with pytest.raises(Exception):
-        M.load_checkpoint(tmp_path / 'e.pt')
-
-
-def test_grasp_and_place_map_vs_brute_force():
-    g = torch.Generator().manual_seed(0)
-    D, H, W, H2, W2 = 5, 3, 4, 2, 3
-    parts, kit, goal = torch.randn(D, H, W, generator=g), torch.randn(D, H2, W2, generator=g), torch.randn(D, H2, W2, generator=g)
-    S = M.grasp_map(parts, kit, goal, chunk=5)
-    want = torch.empty(H, W)
-    for y in range(H):
-        for x in range(W):
-            want[y, x] = max(float((parts[:, y, x] - kit[:, i, j]) @ goal[:, i, j]) for i in range(H2) for j in range(W2))
-    assert torch.allclose(S, want, atol=1e-5)
-    kit = torch.randn(D, H, W, generator=g); goal = torch.randn(D, H, W, generator=g); w = torch.randn(D, generator=g)
-    P = M.place_map(w, goal, kit)
-    want = torch.tensor([[float(w @ (goal[:, y, x] - kit[:, y, x])) for x in range(W)] for y in range(H)])
-    assert torch.allclose(P, want, atol=1e-5)
-
-
-def test_grasp_map_works_in_chunks_of_rows(monkeypatch):
-    """Eq. 1 at 64x64 maps never builds the whole (HW, H'W') score matrix (64 MB per map pair at
-    D = 64): every matmul is one chunk of rows, and the chunks give the one-matmul result.
-    Its speed is measured by `python bench.py kitting`, not here."""
-    g = torch.Generator().manual_seed(0)
-    maps = [torch.randn(64, 64, 64, generator=g) for _ in range(3)]
-    whole = M.grasp_map(*maps, chunk=64 * 64)
-    shapes, real = [], torch.addmm
-    monkeypatch.setattr(torch, 'addmm', lambda *a, **kw: shapes.append(real(*a, **kw).shape) or real(*a, **kw))
-    S = M.grasp_map(*maps)                                   # default chunk of 256 rows
-    assert shapes == [(256, 64 * 64)] * 16
-    assert torch.allclose(S, whole, atol=1e-4)
-
-
 def test_argmax_and_offline_accuracy_hand_built():
     # map 2x3 cells, stride 4 -> 8x12 px; phi_w matches cell (2, 1) best
     phi_map = torch.zeros(1, 2, 2, 3)
@@ -291,21 +246,6 @@ def test_pick_place_loss_equals_the_gathered_form(negatives, anchor, grasp_place
     grads_ref = torch.autograd.grad(L_ref, maps + [wmap])
     for a, b in zip(grads, grads_ref):
         assert torch.allclose(a, b, atol=1e-5)
-
-
-def test_checkpoint_without_stem_fields_loads_with_the_3x3_stem(tmp_path):
-    """Checkpoints written before ModelConfig had stem_stride and stem_norm (all 3x3/2 stems with
-    BatchNorm and ReLU) still load with those defaults."""
-    from dataclasses import asdict
-    cfg = M.model_config('tiny')                          # a 3x3/2 stem with BatchNorm and ReLU
-    assert cfg.stem_stride == 2 and cfg.stem_norm
-    m = M.PixelEmbedder(cfg)
-    old = {k: v for k, v in asdict(cfg).items() if k not in ('stem_stride', 'stem_norm')}
-    torch.save({'model': m.state_dict(), 'model_config': old}, tmp_path / 'old.pt')
-    net, _ = M.load_checkpoint(tmp_path / 'old.pt')
-    assert net.cfg == cfg
-    quick = M.model_config('quick')                       # the laptop preset's linear patchify stem
-    assert quick.stem_stride == 4 and not quick.stem_norm and len(M.Encoder(quick).stem) == 1
 
 
 def test_to_input_normalises_in_channels_last_and_encode_matches():

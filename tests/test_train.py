@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 import torch
 
+import checkpoint as C
 import dataset
 import model as M
 import train
+from util import fast_bf16
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COLOURS = np.array([[220, 40, 40], [40, 200, 40], [40, 60, 220], [230, 220, 40], [200, 40, 220], [40, 210, 210]],
@@ -143,7 +145,7 @@ def test_nan_loss_stops_and_keeps_last_checkpoint(data, tmp_path, monkeypatch):
 
 def test_checkpoint_loads_weights_only_and_checks_fit(data, tmp_path):
     train.train(cfg_for(data, tmp_path / 'r', steps=10))
-    m, ck = M.load_checkpoint(tmp_path / 'r' / 'ckpt.pt')
+    m, ck = C.load_checkpoint(tmp_path / 'r' / 'ckpt.pt')
     assert set(ck) >= {'model', 'optimizer', 'step', 'model_config', 'config', 'rng'}
     assert m.cfg.image_size == (32, 24) and m.cfg.wrist_size == (16, 16)
     M.check_fits(m.cfg, (32, 24), (16, 16))
@@ -180,7 +182,7 @@ def test_bench_train_command_line_at_a_tiny_size():
     assert [r[5].rstrip('*') for r in rows] == ['channels_last', 'contiguous']
     assert [r[5].endswith('*') for r in rows] == [True, False]         # the tiny model has no narrow stride-2 1x1 conv
     assert all(float(r[7]) > 0 for r in rows)
-    assert ('bf16' in out.split('ceiling')[1]) == M.fast_bf16()
+    assert ('bf16' in out.split('ceiling')[1]) == fast_bf16()
 
 
 def test_streaming_loader_matches_in_ram(data, tmp_path):
