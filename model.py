@@ -2,8 +2,8 @@
 Pick and Place", Sec. II, and the offline metric that scores them (Sec. IV-A).
 
 Each on one screen: the encoders Phi_B, Phi_W (lines 119–248); the loss of Sec. II-A, its terms
-(lines 253–288) and the total L (lines 354–410); the negatives of Sec. II-B (lines 291–351); the
-offline metric of Sec. IV-A (lines 415–460). Eq. 1, Eq. 2 and the pose step (Sec. III) are in
+(lines 253–288) and the total L (lines 354–414); the negatives of Sec. II-B (lines 291–351); the
+offline metric of Sec. IV-A (lines 419–464). Eq. 1, Eq. 2 and the pose step (Sec. III) are in
 kitting.py; checkpoints in checkpoint.py.
 
 Symbols (paper -> code):
@@ -372,7 +372,7 @@ def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wri
     alone drives the wrist terms to zero (README, the paper and ours).
     Note: summed literally over ~1800 negatives (quick scale) the regulariser pins the
     maps to norm <= 1 and the contrastive terms stall (README, the paper and ours).
-    Computed from each anchor's dot products with whole maps (contrastive_from_logits),
+    Each L_con is computed from its anchor's dot products with the whole map (contrastive_from_logits),
     not by gathering the negatives; equal to contrastive_loss on gather_flat's (tested).
     """
     g = gather_cells(phi_grasp, grasp_cell)                         # (B, D)
@@ -381,22 +381,26 @@ def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wri
     map_wh = (phi_grasp.shape[3], phi_grasp.shape[2])
     idx_g, mask_g = negative_cells(grasp_cell, map_wh, negatives, K, generator)
     idx_p, mask_p = negative_cells(place_cell, map_wh, negatives, K, generator)
-    if anchor not in ('map', 'query'):
-        raise ValueError(f"anchor must be 'map' or 'query', not {anchor!r}")
-
-    def con(phi, own, idx, m, views):
-        """[L_con of the map's own embedding `own` and each other view]; the negatives are phi at idx.
-        The negative logits of a term are its anchor's dot products with every cell of phi."""
-        if anchor == 'map':   # L_con(own, view, v): the anchor is `own` for every view
-            cells = torch.einsum('bd,bdn->bn', own, phi.flatten(2))[:, None].expand(-1, len(views), -1)
-        else:                 # L_con(view, own, v): each view is the anchor of its own term
-            cells = torch.bmm(torch.stack(views, 1), phi.flatten(2))     # (B, n_views, h*w)
-        return [contrastive_from_logits((own * v).sum(-1), cells[:, i], idx, m) for i, v in enumerate(views)]
-    if grasp_place:
-        terms = dict(zip(('con_gw', 'con_gp'), con(phi_grasp, g, idx_g, mask_g, [w, p])))
-        terms.update(zip(('con_pw', 'con_pg'), con(phi_place, p, idx_p, mask_p, [w, g])))
+    # The anchor reading, decided here once: the anchors of each map's terms, as written ('map': the
+    # map's own embedding anchors both, L_con(phi_g, phi_w, v_g)) or swapped ('query': each term's other
+    # view, L_con(phi_w, phi_g, v_g)); then each anchor's dot products with every cell of the map, one
+    # list per map: [0] the wrist term's anchor, [-1] the g<->p term's. Built map by map in this order,
+    # so that the gradients sum in the same order (and to the same bits) as in the runs reported.
+    views_g, views_p = ([w, p], [w, g]) if grasp_place else ([w], [w])
+    if anchor == 'map':
+        anchors = lambda own, views: own[:, None]                            # (B, 1, D)
+    elif anchor == 'query':
+        anchors = lambda own, views: torch.stack(views, 1)                   # (B, n_views, D)
     else:
-        terms = {'con_gw': con(phi_grasp, g, idx_g, mask_g, [w])[0], 'con_pw': con(phi_place, p, idx_p, mask_p, [w])[0]}
+        raise ValueError(f"anchor must be 'map' or 'query', not {anchor!r}")
+    on_g = torch.bmm(anchors(g, views_g), phi_grasp.flatten(2)).unbind(1)    # [(B, h*w)] a . phi_grasp^{cell}
+    terms = {'con_gw': contrastive_from_logits((g * w).sum(-1), on_g[0], idx_g, mask_g)}     # L_con(phi_g, phi_w, v_g)
+    if grasp_place:
+        terms['con_gp'] = contrastive_from_logits((g * p).sum(-1), on_g[-1], idx_g, mask_g)  # L_con(phi_g, phi_p, v_g)
+    on_p = torch.bmm(anchors(p, views_p), phi_place.flatten(2)).unbind(1)    # [(B, h*w)] a . phi_place^{cell}
+    terms['con_pw'] = contrastive_from_logits((p * w).sum(-1), on_p[0], idx_p, mask_p)       # L_con(phi_p, phi_w, v_p)
+    if grasp_place:
+        terms['con_pg'] = contrastive_from_logits((p * g).sum(-1), on_p[-1], idx_p, mask_p)  # L_con(phi_p, phi_g, v_p)
     reg_g = magnitude_reg(phi_grasp, dim=1).flatten(1)             # (B, h*w): L_reg of every cell
     reg_p = magnitude_reg(phi_place, dim=1).flatten(1)
     r = (magnitude_reg(torch.stack([g, p, w], 1)).sum(1)            # (B,)
