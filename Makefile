@@ -3,7 +3,6 @@
 PY      := .venv/bin/python
 PRESET  ?= quick
 TABLE   ?= ours
-OUT     ?= .
 
 .PHONY: reproduce smoke test test-fast bench clean-venv
 

@@ -1,4 +1,5 @@
-"""Benchmarks: measure and print; never part of the tests.
+"""Benchmarks: measure and print. The tests run only the command line, at a tiny size
+(tests/test_train.py, tests/test_bad_input.py, tests/test_faults2.py); no timing is tested.
 
     python bench.py collect    ms/sample, share of time in getCameraImage, 2-worker speed-up
     python bench.py train      training samples/s per precision and memory format, time outside the encoders

@@ -89,6 +89,6 @@ PRESETS = {
 
 
 def per_preset(part, key):
-    """'smoke 200, quick 5000, paper 40000': the value of PRESETS[.][part][key] in each preset,
+    """'smoke 200, quick 10000, paper 40000' (collect, train_grasps): PRESETS[.][part][key] in each preset,
     for --help texts."""
     return ', '.join(f'{name} {p[part][key]}' for name, p in PRESETS.items())

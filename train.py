@@ -79,8 +79,8 @@ class TrainConfig:
     # Note: the paper does not give K.
     K: int = arg(128, 'number of Gamma negatives per map, at most its cells', bound=positive_int)
     grasp_place: bool = arg(True, 'Grasp:Place: also contrast g<->p and p<->g (off: only the two wrist terms)')
-    # Note: the paper writes L_con(phi_g, phi_w, v_g), anchor = the map's embedding ('map'). Measured
-    # We swap anchor and positive ('query'): README, the paper and ours; docs/results.md has both tables.
+    # Note: the paper writes L_con(phi_g, phi_w, v_g), anchor = the map's embedding ('map'). We swap anchor
+    # and positive ('query'), better on Val Train: README, the paper and ours; docs/results.md has both tables.
     anchor: str = arg('query', 'anchor of each L_con: map (as written: g or p, the map\'s own embedding) or query '
                              '(swapped: w or the other bin\'s embedding, a softmax over the map\'s cells)')
     # Note: the paper sums L_reg over g, p, w and all negatives (~1800 at the quick scale; 'sum'); we average ('mean').
