@@ -4,7 +4,9 @@ import json
 import os
 import stat
 
+import numpy as np
 import pytest
+from PIL import Image
 
 import collect
 import model as M
@@ -25,6 +27,15 @@ def umask():
 
 def mode(path):
     return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def assert_loss_plot_drawn(path):
+    """train.plot_losses's figure: 7 x 4 in at 100 dpi, not blank, and with coloured curves (the axes,
+    ticks and labels are grey levels only)."""
+    px = np.asarray(Image.open(path).convert('RGB')).astype(int)     # (H, W, 3)
+    assert px.shape == (400, 700, 3)
+    assert px.std() > 0
+    assert ((px.max(2) - px.min(2)) > 60).sum() > 100, 'no curve drawn'
 
 
 def tiny_run(tmp_path, **kw):
@@ -72,7 +83,7 @@ def test_a_term_that_is_exactly_zero_is_logged_and_plotted(tmp_path, monkeypatch
         assert {'loss', 'con_gw', 'con_pw', 'con_gp', 'con_pg', 'reg'} <= set(r), r
     assert rows[0]['reg'] > 0 and rows[1]['reg'] > 0
     assert [r['reg'] for r in rows[2:]] == [0.0] * 4
-    assert (run / 'loss.png').stat().st_size > 0
+    assert_loss_plot_drawn(run / 'loss.png')
 
 
 def test_grasp_place_off_logs_only_the_terms_it_has(tmp_path):
@@ -88,4 +99,4 @@ def test_plot_losses_takes_rows_with_different_terms(tmp_path):
             {'step': 20, 'val/v/mean': 0.4},
             {'step': 30, 'loss': 1.5, 'con_gw': 0.7, 'con_gp': 0.2, 'reg': 0.0}]
     train.plot_losses(rows, str(tmp_path / 'loss.png'))
-    assert (tmp_path / 'loss.png').stat().st_size > 0
+    assert_loss_plot_drawn(tmp_path / 'loss.png')
