@@ -1,4 +1,5 @@
-"""Table I of the paper from the offline evaluations of the 12 ablation runs.
+"""Table I of the paper from the offline evaluations of its runs: the 12 rows, one run per seed
+(`make reproduce` trains 14: every row once, the full method over 2 seeds).
 
     python table1.py --runs runs/quick/runs --out runs/quick/results [--seeds N]
 
@@ -123,8 +124,8 @@ def check_finished(path, run):
                          f'and rerun offline_eval.py --run {os.path.dirname(path)}.')
     ckpt = os.path.join(os.path.dirname(path), 'ckpt.pt')
     if step is not None and os.path.exists(ckpt):
-        import model
-        now = int(model.read_checkpoint(ckpt, keys=('step',), mmap=True)['step'])   # mmap: reads only 'step'
+        import checkpoint
+        now = int(checkpoint.read_checkpoint(ckpt, keys=('step',), mmap=True)['step'])   # mmap: reads only 'step'
         if now != step:
             raise InputError(f'{path}: scored at step {step}, but {ckpt} is at step {now}. Rerun offline_eval.py '
                              f'--run {os.path.dirname(path)}.')
