@@ -312,7 +312,7 @@ def stage_kitting(args, root):
         print(f'   {os.path.join(out, "kitting.json")} is up to date; skipped', flush=True)
         return
     argv = [PY, 'kitting_demo.py', '--run', *runs, '--out', out, '--quiet', '--workers', str(args.jobs),
-            '--splits', *KIT_SPLITS]
+            '--splits', *KIT_SPLITS] + (['--methods', *args.kit_methods] if args.kit_methods else [])
     argv += ['--episodes', str(args.episodes or preset_part(args.preset, 'kitting')['episodes'])]
     run_jobs([('kitting', argv, os.path.join(root, 'logs', 'kitting.log'))], 1, 'kitting', args.gpus,
              gpu_record(root))
@@ -409,7 +409,7 @@ def plan(args, root, runs):
     import kitting_demo as KD                                   # its default conditions: the state methods
     n_runs = len(kitting_runs(args, root)[0])                   # on val seen, the rest on KIT_SPLITS, learned per run
     n_cond = sum(1 if m in KD.STATE_METHODS else len(KIT_SPLITS) * (n_runs if m in KD.LEARNED else 1)
-                 for m in KD.DEFAULT_METHODS)
+                 for m in args.kit_methods or KD.DEFAULT_METHODS)
     parallel = min(args.workers, os.cpu_count() or 1)
     k = SHARED_SLOWDOWN if not args.gpus and max(parallel, args.jobs) > 1 else 1.0
     run_s = k * (steps * step_s + n_train * load_s) + JOB_START_S          # one run, in its job
@@ -473,6 +473,10 @@ def main(argv=None):
             ('--batch-size', 'train', 'batch_size', 'samples per training step'),
             ('--episodes', 'kitting', 'episodes', 'kitting goal scenes per condition')):
         ap.add_argument(flag, type=positive_int, default=None, help=f'{what} (default: {presets.per_preset(part, key)})')
+    import kitting_demo as KD
+    ap.add_argument('--kit-methods', nargs='+', choices=KD.METHODS, default=None, metavar='METHOD',
+                    help='kitting_demo.py --methods of the kitting stage: a test-only override, like --width-div '
+                         '(default: kitting_demo.py\'s: ' + ' '.join(KD.DEFAULT_METHODS) + ')')
     ap.add_argument('--width-div', type=positive_int, default=1,
                     help='divide every run\'s channels by N (train.py --width-div): a test-only size override that '
                          'keeps the architecture\'s depth and strides (default: 1, the preset\'s architecture)')

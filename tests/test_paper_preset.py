@@ -27,10 +27,13 @@ import train  # noqa: E402
 # image, the four L_con terms and L_reg over the batch) and the BatchNorm statistics over a batch.
 # --figures full: heatmaps and PCA of the full method's runs only, ~3 s less for each of the other
 # 10 evaluations (the figures checked below are the full method's).
+# --kit-methods: the paper's row and the last of the readings' ladder, the floor and the state methods (each
+# kitting condition renders 512 px images at every step).
+KIT_METHODS = ['random', 'colour_objects', 'learned_eq2', 'learned_objects', 'oracle']
 # --width-div 16: the ResNet-34 at a 16th of its channels (its depth, strides and stem kept), so that the
 # 14 runs write checkpoints of a few MB, not 521 MB each.
 TINY = ['--train-grasps', '2', '--val-grasps', '2', '--steps', '1', '--batch-size', '2', '--episodes', '1',
-        '--figures', 'full', '--width-div', '16']
+        '--figures', 'full', '--width-div', '16', '--kit-methods', *KIT_METHODS]
 # A safety net, not a budget: the run is ~340 CPU-s on the Intel Xeon, but niced on a 2-core host shared
 # with other jobs it got ~15 % of the CPU and was past 30 min.
 LIMIT_S = 3600
@@ -82,7 +85,8 @@ def test_paper_preset_end_to_end(paper_root):
     assert '| 50 | ✓ | ✓ | ✓ | 2 |' in md
     # the figures
     for f in ('table1.png', 'textures.png', 'heatmaps_tex10_val_unseen.png', 'heatmaps_tex50_val_unseen.png',
-              'pca_tex10.png', 'pca_tex50.png', 'kitting/fig2_learned_yaw_val_seen.png', 'kitting/fig2_learned_eq2_val_unseen.png',
+              'pca_tex10.png', 'pca_tex50.png', 'kitting/fig2_learned_objects-tex50_full_gamma_gp_s0_val_unseen.png',
+              'kitting/fig2_learned_eq2-tex50_full_gamma_gp_s1_val_unseen.png',
               'kitting/kitting_failures.png'):
         assert (res / f).stat().st_size > 0, f
     assert not (root / 'runs' / table1.run_name(10, 'gamma', 0) / 'heatmaps_val_unseen.png').exists()   # --figures full
@@ -91,8 +95,11 @@ def test_paper_preset_end_to_end(paper_root):
     kc = k['config']
     assert kc['episodes'] == 1 and kc['image_size'] == 512 and kc['wrist_size'] == 128
     assert kc['model_config']['blocks'] == [3, 4, 6, 3]
-    assert kc['runs'] == {'learned': str(root / 'runs' / table1.run_name(50, table1.FULL_METHOD, 0) / 'ckpt.pt')}
-    for cond in ('learned_yaw_val_seen', 'learned_eq2_val_unseen', 'random_val_seen', 'oracle_val_seen'):
+    assert kc['methods'] == KIT_METHODS and kc['splits'] == ['val_unseen']
+    assert sorted(kc['runs'].values()) == [str(root / 'runs' / table1.run_name(50, table1.FULL_METHOD, s) / 'ckpt.pt')
+                                           for s in (0, 1)]        # both seeds of the full method
+    for cond in ('learned_objects-tex50_full_gamma_gp_s0_val_unseen', 'learned_eq2-tex50_full_gamma_gp_s1_val_unseen',
+                 'random_val_seen', 'oracle_val_seen'):
         assert len(k['results'][cond]['single']) == 1 and len(k['results'][cond]['multi']) == 1, cond
     assert 'stage times:' in stdout
     assert (root / 'runs' / 'gpus.json').exists() == bool(reproduce.visible_gpus())   # recorded only with GPUs
