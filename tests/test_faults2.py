@@ -71,7 +71,7 @@ def stop(proc, sig):
     proc.send_signal(sig)
     try:
         err = proc.communicate(timeout=HANG_S)[1]
-        time.sleep(0.5)                        # the children's own exits
+        wait_for(lambda: not group(proc.pid), timeout=10)      # the children's own exits (slow on a loaded host)
         return err, group(proc.pid)
     finally:
         kill_group(proc)
