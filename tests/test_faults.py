@@ -111,8 +111,11 @@ def children(pid):
     """Process ids of the children of `pid` (every thread's)."""
     out = []
     for f in glob.glob(f'/proc/{pid}/task/*/children'):
-        with open(f) as fh:
-            out += [int(c) for c in fh.read().split()]
+        try:
+            with open(f) as fh:
+                out += [int(c) for c in fh.read().split()]
+        except OSError:             # the thread ended between the listing and the read
+            pass
     return out
 
 
