@@ -30,7 +30,8 @@ import collect
 import presets
 import table1
 import textures
-from util import (ArgParser, InputError, end_jobs as end_groups, hold_lock, positive_int, read_json, run_main, start_job,
+import jobserver
+from util import (ArgParser, InputError, end_jobs as end_groups, hold_lock, positive_int, read_json, run_main,
                   write_json)
 
 # Datasets of Table 1: name -> (split, training textures, seed). Seeds differ per dataset.
@@ -102,6 +103,7 @@ def pick_gpu(gpus, busy):
 def run_jobs(jobs, parallel, label, gpus=(), record=None):
     """Run jobs [(name, argv, log path)] with up to `parallel` at a time; one progress line per job.
 
+    Each job is a forked child of jobserver.shared() (torch and the scripts imported once, not per job).
     With `gpus`, each job sees one GPU (CUDA_VISIBLE_DEVICES, chosen by pick_gpu); the GPU of every
     job is printed and, with `record` (a JSON path), stored there as {job: {stage, gpu, seconds, ok}}.
     Every job runs to its end; a failed one is reported with its log's tail and
@@ -112,22 +114,20 @@ def run_jobs(jobs, parallel, label, gpus=(), record=None):
         raise ValueError(f'run_jobs: parallel must be >= 1, got {parallel}')    # else no job ever starts
     gpus = list(gpus)
     todo, running, failed, done, t0 = list(jobs), {}, [], 0, time.time()
+    server = jobserver.shared()
     try:
         while todo or running:
             while todo and len(running) < parallel:
                 name, argv, log = todo.pop(0)
                 os.makedirs(os.path.dirname(log), exist_ok=True)
-                f = open(log, 'w')
-                gpu = pick_gpu(gpus, [r[4] for r in running.values()])
-                env = os.environ if gpu is None else {**os.environ, 'CUDA_VISIBLE_DEVICES': gpu}
-                running[name] = (start_job(argv, stdout=f, stderr=subprocess.STDOUT, env=env), f, log,
-                                 time.time(), gpu)
-            time.sleep(0.2)
-            for name in [n for n, (proc, *_) in running.items() if proc.poll() is not None]:
-                proc, f, log, ts, gpu = running.pop(name)
-                f.close()
+                gpu = pick_gpu(gpus, [r[3] for r in running.values()])
+                env = {} if gpu is None else {'CUDA_VISIBLE_DEVICES': gpu}
+                running[name] = (server.start(argv, log, env), log, time.time(), gpu)
+            server.pump(0.2)
+            for name in [n for n, (job, *_) in running.items() if job.returncode is not None]:
+                job, log, ts, gpu = running.pop(name)
                 done += 1
-                ok = proc.returncode == 0
+                ok = job.returncode == 0
                 on = '' if gpu is None else f' on GPU {gpu}'
                 print(f'   [{label} {done}/{len(jobs)}] {name} {"done" if ok else "FAILED"}{on} in '
                       f'{time.time() - ts:.0f} s (stage {(time.time() - t0) / 60:.1f} min)', flush=True)
@@ -151,11 +151,9 @@ def job_threads(args):
 
 
 def end_jobs(running, grace_s=10):
-    """Stop the jobs still in `running` {name: (Popen, log file, ...)} with their process groups (util.end_jobs:
+    """Stop the jobs still in `running` {name: (Job, ...)} with their process groups (util.end_jobs:
     SIGTERM, then SIGKILL after grace_s). A train.py job keeps its last checkpoint, so a rerun resumes it."""
-    end_groups([proc for proc, *_ in running.values()], grace_s)
-    for _, f, *_ in running.values():
-        f.close()
+    end_groups([job for job, *_ in running.values()], grace_s)
 
 
 def host_ram_gb():

@@ -22,13 +22,14 @@ import os
 import shutil
 import sys
 
+import jobserver
 import offline_eval as E
 import train as T
 from checkpoint import read_checkpoint
 from dataset import GraspDataset
 from train import read_metrics
 from util import (ArgParser, InputError, best_key, end_jobs, positive_int, pyplot, read_json, run_main, save_figure,
-                  start_job, write_json)
+                  write_json)
 
 PANELS = (('train', 'Train (500 of its own training set)'), ('val_train50', 'Val Train'))
 DATASETS = ('train50', 'val_train50')    # of DATA: the training set and the validation set, no reported split
@@ -142,8 +143,8 @@ def main(argv=None):
                 wait_ok(*procs[0])
                 procs.pop(0)
             print(f'sweep: {"resuming" if state == "resume" else "training"} {run}', flush=True)
-            procs.append((run, start_job([sys.executable, 'train.py', *argv] + (['--resume'] if state == 'resume'
-                                                                                 else []))))
+            procs.append((run, jobserver.shared().start([sys.executable, 'train.py', *argv] +
+                                                        (['--resume'] if state == 'resume' else []))))
         while procs:                          # each left in `procs` until it ended, for the `finally`
             wait_ok(*procs[0])
             procs.pop(0)

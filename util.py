@@ -198,14 +198,8 @@ def end_pool(procs):
             proc.terminate()
 
 
-def start_job(argv, **kw):
-    """subprocess.Popen of a child script in a process group of its own, for end_jobs to end with
-    everything it started (pool workers, a resource tracker)."""
-    return subprocess.Popen(argv, start_new_session=True, **kw)
-
-
 def end_jobs(procs, grace_s=10):
-    """End the process groups of the jobs `procs` (Popen of start_job): SIGTERM to each group (a script
+    """End the process groups of the jobs `procs` (jobserver.Job or a Popen, each a session leader): SIGTERM to each group (a script
     stops through run_main, keeping what is finished), then SIGKILL to what is left of them after grace_s."""
     def signal_group(proc, sig):
         try:

@@ -1,0 +1,224 @@
+"""Jobs without their start-up cost: a server process imports torch and the scripts once, then runs each job
+(a script's command line) in a forked child of itself.
+
+A new Python process spends ~4 CPU-s importing torch, ~2 s more on the optimiser's first use (it imports
+torch._dynamo) and ~1 s on matplotlib, on the 2-core Intel Xeon: more than a smoke or test run computes.
+reproduce.py runs its training, evaluation and kitting jobs here, sweep.py its training runs:
+`shared().start(argv, log)` gives a handle like subprocess.Popen's (pid, poll, wait, returncode) of a job that
+runs `script.main()` with sys.argv = argv[1:] (argv = [sys.executable, 'script.py', ...]; any other command
+is exec'd), its stdout and stderr in `log` (None: the caller's stderr), in a
+session of its own (util.end_jobs ends it with its process group).
+
+The server never computes (no torch thread pool, no CUDA context exists when it forks), so each child starts
+as a fresh process would, with the modules already imported. It talks over its stdin (a job: one JSON line)
+and stdout ('ready', 'started PID', 'ended PID STATUS'); it ends when its stdin closes.
+"""
+import atexit
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+
+SCRIPTS = ('train', 'offline_eval', 'kitting_demo')     # imported by the server: the scripts its jobs run
+
+
+class Job:
+    """A job of the server: the subset of subprocess.Popen that reproduce.py and util.end_jobs use."""
+
+    def __init__(self, server, pid, argv):
+        self.server, self.pid, self.args, self.returncode = server, pid, argv, None
+
+    def poll(self):
+        self.server.pump()
+        return self.returncode
+
+    def wait(self, timeout=None):
+        deadline = None if timeout is None else time.time() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.time() >= deadline:
+                raise subprocess.TimeoutExpired(self.args, timeout)
+            self.server.pump(0.05)
+        return self.returncode
+
+
+class JobServer:
+    """The server process, started at construction (it imports the scripts first: a few seconds); close()
+    (or the end of a `with` block) ends it. Jobs still running then keep running, as Popen's would."""
+
+    def __init__(self):
+        self.proc = subprocess.Popen([sys.executable, os.path.abspath(__file__)], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, start_new_session=True)
+        self.jobs, self._buf, self._started = {}, b'', []
+        while not self._started:                 # 'ready' is the first line
+            if not self._read(None):
+                raise RuntimeError(f'jobserver.py exited with status {self.proc.wait()} before it was ready; '
+                                   f'run `{sys.executable} jobserver.py` to see why')
+
+    def _read(self, timeout):
+        """Read what the server wrote (waiting up to `timeout` s, None: until a line); False at its end."""
+        while True:
+            if b'\n' in self._buf:
+                line, self._buf = self._buf.split(b'\n', 1)
+                word, *rest = line.decode().split()
+                if word in ('ready', 'started'):
+                    self._started.append(int(rest[0]) if rest else 0)
+                elif word == 'ended' and int(rest[0]) in self.jobs:
+                    self.jobs.pop(int(rest[0])).returncode = int(rest[1])
+                if timeout is None:
+                    return True
+                continue
+            if not select.select([self.proc.stdout], [], [], timeout)[0]:
+                return True
+            data = os.read(self.proc.stdout.fileno(), 65536)
+            if not data:
+                return False
+            self._buf += data
+
+    def pump(self, timeout=0):
+        """Take in the server's news (jobs that ended). If the server is gone, its jobs that are no longer
+        alive are counted as failed (status 1: what ended them is unknown)."""
+        if not self._read(timeout):
+            for pid in list(self.jobs):
+                if not pid_alive(pid):
+                    self.jobs.pop(pid).returncode = 1
+
+    def start(self, argv, log=None, env=None):
+        """Start `argv` ([python, 'script.py', *args]) with stdout and stderr in the file `log` (None: the
+        stderr of the server's starter), with the environment variables `env` set in the child; a Job."""
+        self.proc.stdin.write((json.dumps({'argv': list(argv), 'log': log and os.path.abspath(log), 'env': env or {},
+                                           'cwd': os.getcwd()}) + '\n').encode())
+        self.proc.stdin.flush()
+        self._started.clear()
+        while not self._started:
+            if not self._read(None):
+                raise RuntimeError(f'jobserver.py ended while starting {argv[1]} (status {self.proc.wait()})')
+        job = self.jobs[self._started[0]] = Job(self, self._started[0], argv)
+        return job
+
+    def close(self):
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self.proc.stdout.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+_shared = None
+
+
+def shared():
+    """This process's JobServer, started on first use (and again if it died); closed at exit."""
+    global _shared
+    if _shared is None or _shared.proc.poll() is not None:
+        if _shared is None:
+            atexit.register(lambda: _shared and _shared.close())
+        _shared = JobServer()
+    return _shared
+
+
+def pid_alive(pid):
+    try:
+        os.kill(pid, 0)
+        return True
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+
+
+# ----------------------------------------------------------------------------- the server
+
+def run_child(line):
+    """In the forked child: become the job of the JSON `line` (its session, files, environment, sys.argv),
+    run its script's main() as `python script.py` would, and exit with its status."""
+    code = 1
+    try:
+        job = json.loads(line)
+        os.setsid()
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGCHLD):
+            signal.signal(sig, signal.SIG_DFL)
+        fd = 2 if job['log'] is None else os.open(job['log'], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+        os.dup2(os.open(os.devnull, os.O_RDONLY), 0)
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        os.environ.update(job['env'])
+        os.chdir(job['cwd'])
+        argv = job['argv']
+        name = argv[1][:-3] if len(argv) > 1 and argv[0] == sys.executable else None
+        if name not in SCRIPTS:
+            os.execvp(argv[0], argv)            # any other command runs as subprocess.Popen would run it
+        sys.argv = argv[1:]
+        import util
+        util.run_main(sys.modules[name].main)
+        code = 0
+    except SystemExit as e:
+        if isinstance(e.code, str):
+            print(e.code, file=sys.stderr)
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    except BaseException:
+        import traceback
+        traceback.print_exc()
+    finally:
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(code)
+
+
+def serve():
+    """Import the scripts, then fork a child for each job line on stdin; report starts and ends on stdout."""
+    import importlib
+    import torch._dynamo  # noqa: F401  (the optimiser's first use imports it: paid here once)
+    import util
+    for name in SCRIPTS:
+        importlib.import_module(name)
+    util.pyplot()                                   # matplotlib with its backend, as the scripts' figures use it
+    out = os.fdopen(os.dup(1), 'w')
+    os.dup2(os.open(os.devnull, os.O_WRONLY), 1)    # nothing but the reports goes to reproduce.py's pipe
+
+    def say(line):
+        out.write(line + '\n')
+        out.flush()
+    say('ready')
+    buf = b''
+    while True:
+        if select.select([0], [], [], 0.05)[0]:
+            data = os.read(0, 65536)
+            if not data:
+                return
+            buf += data
+            while b'\n' in buf:
+                line, buf = buf.split(b'\n', 1)
+                pid = os.fork()
+                if pid == 0:
+                    out.close()
+                    run_child(line)
+                say(f'started {pid}')
+        while True:
+            try:
+                pid, status = os.waitpid(-1, os.WNOHANG)
+            except ChildProcessError:
+                break
+            if pid == 0:
+                break
+            say(f'ended {pid} {os.waitstatus_to_exitcode(status)}')
+
+
+if __name__ == '__main__':
+    signal.signal(signal.SIGINT, signal.SIG_IGN)    # reproduce.py ends the jobs; the server ends with its stdin
+    serve()
