@@ -13,10 +13,11 @@ Given the goal image I_goal, the parts bin I_parts and the kit I_kit, one step i
 A policy is anything with read_goal / grasp / place (Policy); EmbeddingPolicy is the paper's
 method on any pair of embedders (the learned encoders here, colours in kitting_baselines).
 
-Each on one screen: the policy interface (lines 54–91); Eq. 1, Eq. 2 and the pose step (lines 96–173:
-grasp_map, place_map, place_pose_map, argmax_pose); EmbeddingPolicy (lines 235–322); one step and one
-episode (lines 346–462: kitting_step, run_episode). Scenes and success tests are in kitting_scenes.py,
-the baselines in kitting_baselines.py, the table and figures in kitting_report.py, the CLI in kitting_demo.py.
+Each on one screen: the policy interface (lines 55–92); Eq. 1, Eq. 2 and the pose step (lines 97–174:
+grasp_map, place_map, place_pose_map, argmax_pose); EmbeddingPolicy (lines 236–324); one step and one
+episode (lines 348–458: kitting_step acts, run_episode runs the steps). Scenes, the success tests and the
+scoring of a step and of an episode (step_scores, kit_scores) are in kitting_scenes.py, the baselines in
+kitting_baselines.py, the table and figures in kitting_report.py, the CLI in kitting_demo.py.
 
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
@@ -31,7 +32,7 @@ import torch.nn.functional as F
 import kitting_geometry as KG
 import model as M
 import sim
-from kitting_scenes import POLICY_WORD, SceneId, light_rng, object_pose_check, restore
+from kitting_scenes import POLICY_WORD, SceneId, kit_scores, light_rng, restore, step_scores
 
 N_THETA = 36                     # yaw bins of the pose step (ravens' Transporter uses 36)
 # Note: the pose step's template carries the mean wrist embedding over the held object's cells at
@@ -250,7 +251,8 @@ class EmbeddingPolicy:
         phi = self.embed_bin(I_goal.rgb[None])[0]                          # (D, h, w)
         q = phi if self.embed_goal is self.embed_bin else self.embed_goal(I_goal.rgb[None])[0]
         r = self.reading
-        return GoalMaps(I_goal, phi, q, None if r is None else KG.faces(KG.level_px(r.goal_cam, I_goal, 'place')))
+        faces = None if r is None else KG.faces(KG.level_px(r.goal_cam, I_goal, 'place'))
+        return GoalMaps(view=I_goal, phi_map=phi, phi_query=q, faces=faces)
 
     def embed_kit(self, I_kit):
         """Phi_B(I_kit) (D, h, w), as grasp hands it to place."""
@@ -383,14 +385,15 @@ class StepViews:
     after: Optional[sim.View] = None
 
 
-def kitting_step(cell, policy, priv, goal_read, I_goal, I_parts, I_kit, rng, wrist_light, tol):
-    """One grasp and place of Sec. III; goal_read = policy.read_goal(I_goal). -> (StepRecord, StepViews)."""
+def kitting_step(cell, policy, priv, goal_read, I_goal, I_parts, I_kit, rng, wrist_light):
+    """One grasp and place of Sec. III (the act; kitting_scenes.step_scores tests the place);
+    goal_read = policy.read_goal(I_goal). -> (StepRecord without its place tests, StepViews)."""
     grasp = policy.grasp(goal_read, I_parts, I_kit, rng, priv)
     oid = int(I_parts.seg[grasp.px[1], grasp.px[0]])
     in_parts = oid >= 0 and cell.in_bin(oid, 'grasp')
     g = priv.goal_of.get(oid, -1) if in_parts else -1
-    rec = StepRecord(list(grasp.px), oid if in_parts else -1, g, g >= 0)
-    views = StepViews(I_kit, I_parts, grasp.S)
+    rec = StepRecord(grasp_px=list(grasp.px), picked=oid if in_parts else -1, picked_goal=g, pick_ok=g >= 0)
+    views = StepViews(kit=I_kit, parts=I_parts, S_grasp=grasp.S)
     if not in_parts:                        # suction on the floor or a wall: nothing moves
         return rec, views
     up = sim.box_up(cell.pose(oid)[1])[0]
@@ -404,10 +407,6 @@ def kitting_step(cell, policy, priv, goal_read, I_goal, I_parts, I_kit, rng, wri
     cell.remove_escaped()
     rec.top_grasp = sim.box_up(held.orn)[0] == up
     rec.place_px, rec.place_xy, rec.yaw = list(px), [float(xy[0]), float(xy[1])], choice.yaw
-    if g >= 0:
-        c = object_pose_check(cell, oid, priv.goal[g], tol)
-        rec.place_err_m, rec.place_ok, rec.face_ok, rec.pose_ok = c['err_m'], c['pos_ok'], c['face_ok'], c['pose_ok']
-        rec.yaw_err_deg = None if c['yaw_err'] is None else float(np.degrees(c['yaw_err']))
     return rec, views
 
 
@@ -425,24 +424,25 @@ class EpisodeRecord(SceneId):
     objects: int = 0
 
 
-def run_episode(cell, policy, scene, K, tol, figure=False):
-    """A policy on one goal scene (kitting_scenes.Scene): one step ('single'), or steps until no goal
-    box is left in the parts bin, the parts bin is empty, or K + 2 steps ('multi'). The kit after a
-    step is rendered when a step follows, or for the figure. -> (EpisodeRecord, first StepViews)."""
+def run_episode(cell, policy, scene, settings, figure=False):
+    """A policy on one goal scene (kitting_scenes.Scene) under the KitSettings `settings` (K goal boxes, the
+    place tolerance): one step ('single'), or steps until no goal box is left in the parts bin, the parts
+    bin is empty, or K + 2 steps ('multi'). Each step is scored as it ends (step_scores), the kit at the end
+    (kit_scores). The kit after a step is rendered when a step follows, or for the figure.
+    -> (EpisodeRecord, first StepViews)."""
     restore(cell, scene)
-    priv = Privileged(cell, scene.goal, scene.goal_of)
+    priv = Privileged(cell=cell, goal=scene.goal, goal_of=scene.goal_of)
     rng = np.random.default_rng(scene.seed + [POLICY_WORD])            # the random baseline's draws
     goal_read = policy.read_goal(scene.I_goal)
-    rec = EpisodeRecord(scene.episode, scene.protocol, scene.seed, scene.texture_seed, scene.n_pre,
-                        scene.pre_kitted, scene.tries, [dict(dims=list(o.spec.dims), texture=o.spec.texture,
-                                                             pos=list(o.pos), orn=list(o.orn)) for o in scene.goal])
     todo = lambda: [o for o, g in scene.goal_of.items() if g not in scene.pre_kitted and o in cell.objects_in('grasp')]
-    I_parts, I_kit, first = scene.I_parts, scene.I_kit, None
-    n_steps = 1 if scene.protocol == 'single' else K + 2
+    I_parts, I_kit, steps, first = scene.I_parts, scene.I_kit, [], None
+    n_steps = 1 if scene.protocol == 'single' else settings.n_goal_boxes + 2
     for t in range(n_steps):
         step, views = kitting_step(cell, policy, priv, goal_read, scene.I_goal, I_parts, I_kit, rng,
-                                   light_rng(scene.seed, t, 'wrist'), tol)
-        rec.steps.append(step)
+                                   light_rng(scene.seed, t, 'wrist'))
+        if step.picked_goal >= 0:           # a goal box, picked and placed
+            step = replace(step, **step_scores(cell, step.picked, scene.goal[step.picked_goal], settings.tol))
+        steps.append(step)
         if t == 0:
             first = views
         more = t + 1 < n_steps and bool(todo()) and bool(cell.objects_in('grasp'))
@@ -451,12 +451,8 @@ def run_episode(cell, policy, scene, K, tol, figure=False):
         if not more:
             break
         I_parts = cell.render_bin('grasp', light_rng(scene.seed, t + 1, 'parts'))
-    oid_of = {g: o for o, g in scene.goal_of.items()}
-    checks = [object_pose_check(cell, oid_of[g], scene.goal[g], tol) for g in range(len(scene.goal))
-              if g not in scene.pre_kitted]
-    rec.final_err_m = [c['err_m'] for c in checks]
-    rec.final_pose_ok = [bool(c['pose_ok']) for c in checks]
-    rec.objects_ok = int(sum(c['pos_ok'] for c in checks))
-    rec.objects_pose_ok = int(sum(c['pose_ok'] for c in checks))
-    rec.objects = len(checks)
+    goal = [dict(dims=list(o.spec.dims), texture=o.spec.texture, pos=list(o.pos), orn=list(o.orn)) for o in scene.goal]
+    rec = EpisodeRecord(episode=scene.episode, protocol=scene.protocol, seed=scene.seed,
+                        texture_seed=scene.texture_seed, n_pre=scene.n_pre, pre_kitted=scene.pre_kitted,
+                        scene_tries=scene.tries, goal=goal, steps=steps, **kit_scores(cell, scene, settings.tol))
     return rec, first

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 import kitting as KT
-import model as M
+import model
 import offline_eval as OE
 import sim
 from util import best_key, read_json
@@ -104,7 +104,7 @@ def colour_embedders(stride, patch):
 
     def embed_wrist(rgb, wrist_px):
         c = cells(rgb[None], pw)                                                     # (1, 3, h_w, w_w)
-        x, y = (int(v) for v in M.px_to_cell(np.asarray(wrist_px), stride))
+        x, y = (int(v) for v in model.px_to_cell(np.asarray(wrist_px), stride))
         c[0, :, y, x] = OE.box_mean(rgb[None], pw, np.asarray(wrist_px)[None])[0, 0]   # the exact suction px
         phi_wm = embed(c, 'query')[0]                                                # (5, h_w, w_w)
         return phi_wm, phi_wm[:, y, x]
@@ -217,7 +217,7 @@ class YawCheckPolicy:
         n, h, w = S.shape
         theta = 2 * math.pi * np.arange(n) / n
         pxs = [oracle_place_px(priv, t) for t in theta]                   # the oracle's px for each yaw bin
-        cells = [M.px_to_cell(np.asarray(px), self.inner.s) for px in pxs]
+        cells = [model.px_to_cell(np.asarray(px), self.inner.s) for px in pxs]
         score = [float(S[k, min(max(y, 0), h - 1), min(max(x, 0), w - 1)]) for k, (x, y) in enumerate(cells)]
         k = int(np.argmax(score))
         return KT.Place(pxs[k], float(theta[k]))

@@ -34,7 +34,7 @@ import kitting as KT
 import kitting_baselines as KB
 import kitting_report as KR
 import kitting_scenes as KS
-import model as M
+import model
 import offline_eval as OE
 import presets
 import sim
@@ -81,13 +81,22 @@ def multiple_of(step, lo, hi):
 
 
 def build_parser():
-    quick = presets.PRESETS['quick']['collect']
     ap = ArgParser(prog='kitting_demo.py', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--run', nargs='*', default=[], metavar='RUN',
                     help='train.py run folder(s) (RUN/ckpt.pt) or checkpoint file(s) to evaluate as '
                          '"learned"; the first also fixes the image sizes, the untrained architecture and '
                          'the colour match\'s patch pair (default: none, only the baselines)')
     ap.add_argument('--out', required=True, help='output folder for kitting.json, kitting.md, fig2_*.png (required)')
+    add_scene_args(ap)
+    add_condition_args(ap)
+    add_size_args(ap)
+    add_process_args(ap)
+    textures.add_texture_args(ap)
+    return ap
+
+
+def add_scene_args(ap):
+    """The scenes: how many, which, and their scoring (kitting_scenes.KitSettings)."""
     ap.add_argument('--episodes', type=int_in(1, 100_000), default=EPISODES,
                     help=f'goal scenes per condition, 1..100000; each is run once per protocol (default: '
                          f'{EPISODES}, the quick preset\'s)')
@@ -95,14 +104,18 @@ def build_parser():
                     help='index of the first episode, >= 0; with --episodes 1 it replays one episode (default: 0)')
     ap.add_argument('--seed', type=int_in(0, 10**9), default=0,      # torch.manual_seed takes it too
                     help='scene seed, 0..10^9; the reported scenes are seed 0 (default: 0)')
-    ap.add_argument('--K', type=int_in(1, KS.K_MAX), default=3,
-                    help=f'goal objects per scene, 1..{KS.K_MAX} (default: 3)')
-    ap.add_argument('--M', type=int_in(0, KS.M_MAX), default=3,
-                    help=f'distractors in the parts bin, 0..{KS.M_MAX} (default: 3; K + M = 6 boxes as in '
-                         f'the training drops)')
+    ap.add_argument('--K', type=int_in(1, KS.MAX_GOAL_BOXES), default=3,
+                    help=f'goal objects per scene, 1..{KS.MAX_GOAL_BOXES} (default: 3)')
+    ap.add_argument('--M', type=int_in(0, KS.MAX_DISTRACTORS), default=3,
+                    help=f'distractors in the parts bin, 0..{KS.MAX_DISTRACTORS} (default: 3; K + M = 6 boxes '
+                         f'as in the training drops)')
     ap.add_argument('--tol', type=float_in(0, 0.1, lo_open=True), default=KS.PLACE_TOL,
                     help=f'place tolerance in metres, object centre to goal centre, in (0, 0.1] '
                          f'(default: {KS.PLACE_TOL})')
+
+
+def add_condition_args(ap):
+    """The conditions (methods x splits) and the methods' settings."""
     ap.add_argument('--methods', nargs='+', choices=METHODS, default=None,
                     help='methods to run (see METHODS); the learned_* and yawcheck* methods need --run; '
                          'oracle reads the simulator state: a check that every goal is reachable (default: '
@@ -121,6 +134,11 @@ def build_parser():
                     help='the colour match\'s patch pair, wrist px x bin px (offline_eval.COLOUR_PATCHES); auto: '
                          'the first run\'s Val Train choice from RUN/offline_eval.json, else '
                          f'{KB.COLOUR_PATCH} (default: auto)')
+
+
+def add_size_args(ap):
+    """Texture pool and image sizes (without --run; a run's checkpoint fixes the image sizes)."""
+    quick = presets.PRESETS['quick']['collect']
     ap.add_argument('--textures', type=positive_int, default=50,
                     help='training pool size, used only for --splits train (default: 50)')
     ap.add_argument('--image-size', type=multiple_of(64, 64, 1024), default=None,
@@ -132,6 +150,10 @@ def build_parser():
     ap.add_argument('--texture-size', type=int_in(8, 1024), default=None,
                     help='texture px, 8..1024 (default: the run\'s dataset config, else the quick preset\'s '
                          f'{quick["texture_size"]})')
+
+
+def add_process_args(ap):
+    """Figures, threads, processes, progress."""
     ap.add_argument('--fig-rows', type=int_in(0, 20), default=4,
                     help='Fig. 2 rows per condition, 0..20 (default: 4)')
     # Note: one torch thread by default: the embeddings (and so every argmax) do not depend on
@@ -143,8 +165,6 @@ def build_parser():
                     help='processes running the scenes, 1..64; the results are the same for any number '
                          '(default: 1)')
     ap.add_argument('--quiet', action='store_true', help='no progress bar (default: off)')
-    textures.add_texture_args(ap)
-    return ap
 
 
 # ----------------------------------------------------------------------------- runs, cell, policies
@@ -198,10 +218,10 @@ def load_runs(runs, image_size=None, wrist_size=None, texture_size=None):
     bin_wh, wrist_wh = sim.bin_image_shape(sizes[0]), (sizes[1], sizes[1])
     for name, net in nets.items():
         try:
-            M.check_fits(net.cfg, bin_wh, wrist_wh)
+            model.check_fits(net.cfg, bin_wh, wrist_wh)
         except ValueError as e:   # runs of different presets in one call
             raise SystemExit(f'kitting_demo.py: --run {name} does not fit the first run\'s sizes: {e}')
-    mcfg = first[0].cfg if first else M.model_config('quick', image_size=bin_wh, wrist_size=wrist_wh)
+    mcfg = first[0].cfg if first else model.model_config('quick', image_size=bin_wh, wrist_size=wrist_wh)
     return nets, mcfg, sizes
 
 
@@ -238,13 +258,18 @@ def build_cell(job):
     return sim.Cell(images, job.image_size, job.wrist_size), tex_ids, pool
 
 
+def pose_step(cell, job):
+    """The pose step's settings (kitting.PoseStep) on the cell's cameras."""
+    return KT.PoseStep(bin_cam=cell.cams['place'], wrist_cam=cell.wrist_cam, n_theta=job.n_theta, template=job.template)
+
+
 def make_policy(method, cell, job, nets, untrained, suffix):
     """The kitting.Policy of one method (for learned ones: the net of --run `suffix`)."""
     s = job.model_config['out_stride']
     rule = method.split('_', 1)[-1]                       # eq2, yaw, or a READINGS key
-    pose = KT.PoseStep(cell.cams['place'], cell.wrist_cam, job.n_theta, job.template) if rule == 'yaw' else None
-    reading = KT.Reading(cell.cams['grasp'], cell.cams['place'], cell.wrist_cam, **READINGS[rule]) \
-        if rule in READINGS else None
+    pose = pose_step(cell, job) if rule == 'yaw' else None
+    reading = KT.Reading(parts_cam=cell.cams['grasp'], goal_cam=cell.cams['place'], wrist_cam=cell.wrist_cam,
+                         **READINGS[rule]) if rule in READINGS else None
     if method == 'random':
         return KB.RandomPolicy(cell)
     if method == 'oracle':
@@ -254,7 +279,7 @@ def make_policy(method, cell, job, nets, untrained, suffix):
     if method.startswith('untrained'):
         return KT.EmbeddingPolicy(*KT.encoder_embedders(untrained), s, pose=pose, reading=reading)
     if method.startswith('yawcheck'):          # the pose step's yaw, or the readings' (yawcheck_objects)
-        pose = None if reading else KT.PoseStep(cell.cams['place'], cell.wrist_cam, job.n_theta, job.template)
+        pose = None if reading else pose_step(cell, job)
         return KB.YawCheckPolicy(KT.EmbeddingPolicy(*KT.encoder_embedders(nets[suffix]), s, pose=pose, reading=reading))
     return KT.EmbeddingPolicy(*KT.encoder_embedders(nets[suffix]), s, pose=pose, reading=reading)
 
@@ -273,7 +298,7 @@ def _init_worker(job, quiet_stdout=True):
     cell, tex_ids, _ = build_cell(job)
     nets = {sfx: load_checkpoint(path)[0] for sfx, path in job.runs}
     torch.manual_seed(job.settings.seed)
-    untrained = M.PixelEmbedder(M.ModelConfig(**job.model_config))      # the first run's architecture, at init
+    untrained = model.PixelEmbedder(model.ModelConfig(**job.model_config))      # the first run's architecture, at init
     policies = {name: make_policy(m, cell, job, nets, untrained, sfx) for name, m, sfx, _ in job.conditions}
     _worker.update(job=job, cell=cell, tex_ids=tex_ids, policies=policies)
 
@@ -299,7 +324,7 @@ def _run_task(task):
             if sp != split:
                 continue
             c0 = time.process_time()
-            rec, views = KT.run_episode(cell, _worker['policies'][name], scene, job.settings.K, job.settings.tol,
+            rec, views = KT.run_episode(cell, _worker['policies'][name], scene, job.settings,
                                         figure=figure and protocol == 'single')
             row = (rec, scene.I_goal, views) if figure and protocol == 'single' and rec.steps else None
             prev = out.get(name, ([], None, 0.0))
@@ -371,6 +396,67 @@ def paper_row(name, conditions):
     return next((n for n, m, x, sp in conditions if m == eq2 and x == sfx and sp == split), None)
 
 
+def colour_patch_of(a, methods):
+    """The colour match's patch pair and where it came from: --colour-patch, or with auto the first run's
+    Val Train choice (RUN/offline_eval.json), else kitting_baselines.COLOUR_PATCH (with a note)."""
+    if a.colour_patch != 'auto':
+        return a.colour_patch, '--colour-patch'
+    chosen = KB.val_train_patch(checkpoint_path(a.run[0])) if a.run else None
+    if chosen:
+        return chosen, 'Val Train (RUN/offline_eval.json)'
+    if any(m.startswith('colour') for m in methods):
+        print(f'kitting_demo.py: note: no Val Train colour floors in RUN/offline_eval.json; the colour match '
+              f'uses {KB.COLOUR_PATCH} (--colour-patch chooses)', file=sys.stderr)
+    return KB.COLOUR_PATCH, 'default'
+
+
+def conditions_of(a, methods, nets):
+    """(condition name, method, --run suffix or None, split) of every method on its splits, a learned method
+    once per --run, in report order."""
+    splits_of = lambda m: a.state_splits if m in STATE_METHODS else a.splits
+    suffixes = list(nets) if nets else [None]
+    return tuple((f'{m}{sfx if m in LEARNED else ""}_{sp}', m, sfx if m in LEARNED else None, sp)
+                 for m in methods for sfx in (suffixes if m in LEARNED else [None]) for sp in splits_of(m))
+
+
+def check_pools(ap, a, settings, conditions):
+    """Each box of a scene wears its own texture (sim.drop_textures): every split's pool must hold K + M."""
+    n_boxes = settings.n_goal_boxes + settings.n_distractors
+    for sp in {c[3] for c in conditions}:
+        n_pool = len(textures.texture_pool(sp, a.textures, a.texture_dir, a.train_classes, a.heldout_classes))
+        if n_pool < n_boxes:
+            ap.error(f'argument --K/--M: the {sp} texture pool holds {n_pool} textures, fewer than the K + M = '
+                     f'{n_boxes} boxes of a scene. Pass a smaller --K or --M' + (', or a larger --textures'
+                                                                            if sp == 'train' else '') + '.')
+
+
+def write_report(out, got, rows, conditions, settings, episodes, stride):
+    """Per condition its summary, records, CPU-s and paired rows (against the paper's method on the same
+    embedder and against the colour floor), Fig. 2 and the failures figure, and kitting.md.
+    -> ({condition: results}, the markdown table)."""
+    results = {}
+    for name, g in got.items():
+        summary = KR.summarise(g['single'], g['multi'], settings.tol)
+        results[name] = dict(summary=summary, single=[asdict(r) for r in g['single']],
+                             multi=[asdict(r) for r in g['multi']], cpu_seconds=round(g['cpu_seconds'], 1))
+        if rows[name]:
+            KR.write_figure(os.path.join(out, f'fig2_{name}.png'), rows[name], stride,
+                            f'{name}: one step of Sec. III (K = {settings.n_goal_boxes}, M = {settings.n_distractors}, '
+                            f'tolerance {100 * settings.tol:.0f} cm, {math.degrees(KS.YAW_TOL):.0f} deg)')
+    summaries = {name: r['summary'] for name, r in results.items()}
+    paired = KR.paired_against(got, lambda name: paper_row(name, conditions))
+    floor = KR.paired_against(got, lambda name: floor_row(name, conditions))
+    for name, row in paired.items():
+        results[name]['paired'] = row
+    for name, row in floor.items():
+        results[name]['paired_floor'] = row
+    KR.write_failures(os.path.join(out, 'kitting_failures.png'), summaries)
+    table = (KR.markdown_table(summaries, settings.n_goal_boxes, settings.n_distractors, episodes, settings.tol)
+             + KR.budget_table(summaries, paired, floor))
+    atomic_write_bytes(os.path.join(out, 'kitting.md'), table.encode())
+    return results, table
+
+
 def main(argv=None):
     ap = build_parser()
     a = ap.parse_args(argv)
@@ -384,28 +470,16 @@ def main(argv=None):
     except ValueError as e:
         ap.error(f'argument --textures: {e}')
     nets, mcfg, (image_size, wrist_size, texture_size) = load_runs(a.run, a.image_size, a.wrist_size, a.texture_size)
-    patch, patch_source = a.colour_patch, '--colour-patch'
-    if patch == 'auto':
-        chosen = KB.val_train_patch(checkpoint_path(a.run[0])) if a.run else None
-        patch, patch_source = (chosen, 'Val Train (RUN/offline_eval.json)') if chosen else (KB.COLOUR_PATCH, 'default')
-        if not chosen and any(m.startswith('colour') for m in methods):
-            print(f'kitting_demo.py: note: no Val Train colour floors in RUN/offline_eval.json; the colour match '
-                  f'uses {patch} (--colour-patch chooses)', file=sys.stderr)
-    splits_of = lambda m: a.state_splits if m in STATE_METHODS else a.splits
-    suffixes = list(nets) if nets else [None]
-    conditions = tuple((f'{m}{sfx if m in LEARNED else ""}_{sp}', m, sfx if m in LEARNED else None, sp)
-                       for m in methods for sfx in (suffixes if m in LEARNED else [None]) for sp in splits_of(m))
-    for sp in {c[3] for c in conditions}:      # each box of a scene wears its own texture (sim.drop_textures)
-        n_pool = len(textures.texture_pool(sp, a.textures, a.texture_dir, a.train_classes, a.heldout_classes))
-        if n_pool < a.K + a.M:
-            ap.error(f'argument --K/--M: the {sp} texture pool holds {n_pool} textures, fewer than the K + M = '
-                     f'{a.K + a.M} boxes of a scene. Pass a smaller --K or --M' + (', or a larger --textures'
-                                                                              if sp == 'train' else '') + '.')
-    settings = KS.KitSettings(a.K, a.M, a.seed, a.tol)
-    job = Job(settings, conditions, tuple(zip(nets, map(checkpoint_path, a.run))), asdict(mcfg), image_size, wrist_size,
-              texture_size, tuple(sp for sp in KS.KIT_SPLITS if any(c[3] == sp for c in conditions)), a.textures,
-              a.texture_dir, tuple(a.train_classes), tuple(a.heldout_classes), a.n_theta, a.template, patch, a.threads)
-
+    patch, patch_source = colour_patch_of(a, methods)
+    conditions = conditions_of(a, methods, nets)
+    settings = KS.KitSettings(n_goal_boxes=a.K, n_distractors=a.M, seed=a.seed, tol=a.tol)
+    check_pools(ap, a, settings, conditions)
+    job = Job(settings=settings, conditions=conditions, runs=tuple(zip(nets, map(checkpoint_path, a.run))),
+              model_config=asdict(mcfg), image_size=image_size, wrist_size=wrist_size, texture_size=texture_size,
+              splits=tuple(sp for sp in KS.KIT_SPLITS if any(c[3] == sp for c in conditions)),
+              n_train_textures=a.textures, texture_dir=a.texture_dir, train_classes=tuple(a.train_classes),
+              heldout_classes=tuple(a.heldout_classes), n_theta=a.n_theta, template=a.template, colour_patch=patch,
+              threads=a.threads)
     os.makedirs(a.out, exist_ok=True)
     config = dict(vars(a), methods=methods, image_size=image_size, wrist_size=wrist_size, texture_size=texture_size,
                   conditions=[c[0] for c in conditions], model_config=asdict(mcfg),
@@ -413,30 +487,12 @@ def main(argv=None):
                   colour_patch=patch, colour_patch_source=patch_source, yaw_tol_deg=math.degrees(KS.YAW_TOL),
                   square_tol=sim.SQUARE_TOL, wrist_cover=KT.WRIST_COVER)
     write_json(os.path.join(a.out, 'config.json'), config)
-    n_tasks = len(job.splits) * a.episodes
-    bar = Progress(n_tasks, desc='kitting', unit='scene', stream=open(os.devnull, 'w') if a.quiet else None)
+    bar = Progress(len(job.splits) * a.episodes, desc='kitting', unit='scene',
+                   stream=open(os.devnull, 'w') if a.quiet else None)
     t0, c0 = time.time(), time.process_time()
     got, rows, scene_cpu = run_scenes(job, a.episodes, a.first_episode, a.fig_rows, a.workers, bar)
     bar.close()
-    results, s = {}, mcfg.out_stride
-    for name, g in got.items():
-        summary = KR.summarise(g['single'], g['multi'], a.tol)
-        results[name] = dict(summary=summary, single=[asdict(r) for r in g['single']],
-                             multi=[asdict(r) for r in g['multi']], cpu_seconds=round(g['cpu_seconds'], 1))
-        if rows[name]:
-            KR.write_figure(os.path.join(a.out, f'fig2_{name}.png'), rows[name], s,
-                            f'{name}: one step of Sec. III (K = {a.K}, M = {a.M}, tolerance {100 * a.tol:.0f} cm, '
-                            f'{math.degrees(KS.YAW_TOL):.0f} deg)')
-    summaries = {name: r['summary'] for name, r in results.items()}
-    paired = KR.paired_against(got, lambda name: paper_row(name, conditions))
-    floor = KR.paired_against(got, lambda name: floor_row(name, conditions))
-    for name, row in paired.items():
-        results[name]['paired'] = row
-    for name, row in floor.items():
-        results[name]['paired_floor'] = row
-    KR.write_failures(os.path.join(a.out, 'kitting_failures.png'), summaries)
-    table = KR.markdown_table(summaries, a.K, a.M, a.episodes, a.tol) + KR.budget_table(summaries, paired, floor)
-    atomic_write_bytes(os.path.join(a.out, 'kitting.md'), table.encode())
+    results, table = write_report(a.out, got, rows, conditions, settings, a.episodes, mcfg.out_stride)
     # kitting.json last: its presence marks a finished evaluation (reproduce.py checks it).
     write_json(os.path.join(a.out, 'kitting.json'),
                dict(config=config, results=results, scene_cpu_seconds=round(scene_cpu, 1),

@@ -105,12 +105,13 @@ def paired_against(got, base):
     return out
 
 
-def markdown_table(summaries, K, M, episodes, tol):
-    """kitting.md: one row per condition of {condition: summarise(...)}."""
+def markdown_table(summaries, n_goal_boxes, n_distractors, episodes, tol):
+    """kitting.md: one row per condition of {condition: summarise(...)}; the header names the scenes' K goal
+    boxes and M distractors."""
     fmt = lambda c: '-' if c['p'] is None else f"{100 * c['p']:.0f} [{100 * c['lo']:.0f}, {100 * c['hi']:.0f}]"
     num = lambda v, f: '-' if v is None else f.format(v)
-    lines = [f'Kitting, K = {K} goal objects, M = {M} distractors, {episodes} episodes per protocol; '
-             f'% with 95% Wilson intervals. Place (position): object centre within {100 * tol:.0f} cm of its '
+    lines = [f'Kitting, K = {n_goal_boxes} goal objects, M = {n_distractors} distractors, {episodes} episodes per '
+             f'protocol; % with 95% Wilson intervals. Place (position): object centre within {100 * tol:.0f} cm of its '
              f'goal centre; place (pose): and the same face up, and yaw within {math.degrees(YAW_TOL):.0f} deg '
              f'modulo the footprint\'s symmetry. Every goal face is the face its box shows in the parts bin; '
              f'side grasp: share of the right objects grasped on a side face; wrong face: share of the right '

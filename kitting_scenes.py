@@ -49,7 +49,7 @@ YAW_TOL = math.radians(15)
 # Note: at most 5 goal boxes and 5 distractors. Five random footprints fit the 40 x 30 cm place bin
 # in ~90 % of draws (six in ~40 %), and a drop of ten boxes keeps all of them in the parts bin ~90 %
 # of the time (twelve: ~78 %); SCENE_TRIES redraws cover the rest.
-K_MAX, M_MAX = 5, 5
+MAX_GOAL_BOXES, MAX_DISTRACTORS = 5, 5
 GOAL_MARGIN = 0.008              # metres: goal footprints keep this far from the walls and from each other
 GOAL_TRIES = 500                 # position and yaw draws per goal layout
 SCENE_TRIES = 20                 # drops (with new boxes) until every goal box stays in the parts bin and fits the goal
@@ -57,10 +57,10 @@ SCENE_TRIES = 20                 # drops (with new boxes) until every goal box s
 
 @dataclass(frozen=True)
 class KitSettings:
-    """What a scene and its scoring depend on: K goal boxes, M distractors, the scene seed, and the
-    place tolerance (metres)."""
-    K: int = 3
-    M: int = 3
+    """What a scene and its scoring depend on: the goal boxes (K, the 'multi' protocol's budget is K + 2
+    steps), the distractors (M), the scene seed, and the place tolerance (metres)."""
+    n_goal_boxes: int = 3
+    n_distractors: int = 3
     seed: int = 0
     tol: float = PLACE_TOL
 
@@ -121,12 +121,12 @@ def light_rng(seed, step, image):
     return np.random.default_rng(list(seed) + [LIGHT_WORD, int(step), IMAGE_CODES[image]])
 
 
-def scene_textures(tex_rng, tex_ids, K, M):
-    """K goal textures and M distractor textures from the pool `tex_ids` (sim.drop_textures): no two
-    boxes share one where the pool allows, and a distractor never wears a goal's, so "the same
-    object" is well defined."""
-    goal = sim.drop_textures(tex_rng, len(tex_ids), K)
-    rest = sim.drop_textures(tex_rng, len(tex_ids), M, exclude=goal) if M else []
+def scene_textures(tex_rng, tex_ids, n_goal_boxes, n_distractors):
+    """n_goal_boxes goal textures and n_distractors distractor textures from the pool `tex_ids`
+    (sim.drop_textures): no two boxes share one where the pool allows, and a distractor never wears a
+    goal's, so "the same object" is well defined."""
+    goal = sim.drop_textures(tex_rng, len(tex_ids), n_goal_boxes)
+    rest = sim.drop_textures(tex_rng, len(tex_ids), n_distractors, exclude=goal) if n_distractors else []
     return [tex_ids[i] for i in goal], [tex_ids[i] for i in rest]
 
 
@@ -174,31 +174,20 @@ def restore(cell, scene):
         cell.add_object(spec, pos, orn)
 
 
-def build_scene(cell, split, tex_ids, s, episode, protocol):
-    """The goal scene of `episode` under `protocol` ('single' or 'multi') on `split`'s textures
-    `tex_ids` (the module docstring); the cell is left in its start state.
-
-    Note: the paper gives no scene layout. Goals built from the parts drop can all be reached by the
-    tool, which keeps the grasped face up: with goal boxes on a fixed face (their largest), a top grasp
-    reached the goal's face only when the box happened to rest on it (~50 %), which bounded every
-    method, the oracle included."""
-    seed = kit_seed(s.seed, episode, protocol)
-    rng = np.random.default_rng(seed)                              # every draw but the textures
-    tex_seed = texture_seed(split, s.seed, episode, protocol)
-    goal_tex, distractor_tex = scene_textures(np.random.default_rng(tex_seed), tex_ids, s.K, s.M)
-    # Note: the paper's kitting starts from an empty place bin (n_pre = 0, every K-th single
-    # episode); n_pre > 0 goal boxes already at their goal poses is our extension (docs/kitting.md).
-    n_pre = episode % s.K if protocol == 'single' else 0
-    pre = sorted(int(g) for g in rng.permutation(s.K)[:n_pre])
+def drop_goal_boxes(cell, rng, tex, s, pre, episode, protocol):
+    """Steps 1-3 of the module docstring: drop the s.n_goal_boxes goal boxes and the distractors (textures
+    `tex`, goals first) into the parts bin, take the pre-kitted goal boxes `pre` out, and lay out the goal,
+    redrawing the boxes until every goal box stays in the parts bin and the goal footprints fit the place
+    bin. -> (the draws it took, the box specs, {box: object id}, the goal poses [(pos, orn)])."""
+    todo = [g for g in range(s.n_goal_boxes) if g not in pre]
     for tries in range(1, SCENE_TRIES + 1):
-        specs = [sim.random_object_spec(rng, t) for t in goal_tex + distractor_tex]
+        specs = [sim.random_object_spec(rng, t) for t in tex]
         order = rng.permutation(len(specs))                        # drop order; goal g is box g of specs
-        cell.rebuild(goal_tex + distractor_tex)
+        cell.rebuild(tex)
         cell.drop_objects([specs[i] for i in order], rng, 'grasp')
         oid_of = {int(i): k for k, i in enumerate(order)}          # box -> object id
         in_parts = lambda gs: all(oid_of[g] in cell.objects and cell.in_bin(oid_of[g], 'grasp') for g in gs)
-        todo = [g for g in range(s.K) if g not in pre]
-        if not in_parts(range(s.K)):
+        if not in_parts(range(s.n_goal_boxes)):
             continue
         orns = {g: cell.pose(oid_of[g])[1] for g in pre}
         for g in pre:                                               # kitted before: out of the parts bin
@@ -209,15 +198,35 @@ def build_scene(cell, split, tex_ids, s, episode, protocol):
             if not in_parts(todo):
                 continue
         orns.update({g: cell.pose(oid_of[g])[1] for g in todo})
-        layout = goal_layout(rng, specs[:s.K], [sim.level(orns[g]) for g in range(s.K)])
+        layout = goal_layout(rng, specs[:s.n_goal_boxes], [sim.level(orns[g]) for g in range(s.n_goal_boxes)])
         if layout is not None:
-            break
-    else:
-        raise InputError(f'no goal scene for episode {episode} ({protocol}): in {SCENE_TRIES} drops of K + M = '
-                         f'{s.K + s.M} boxes a goal box left the parts bin or the K = {s.K} goal footprints did not '
-                         f'fit the place bin. Use a smaller --K or --M.')
-    goal = [GoalObject(specs[g], tuple(map(float, pos)), tuple(map(float, orn))) for g, (pos, orn) in enumerate(layout)]
-    # I_goal: the K goal boxes at their goal poses, laid exactly level (no physics runs); the place
+            return tries, specs, oid_of, layout
+    raise InputError(f'no goal scene for episode {episode} ({protocol}): in {SCENE_TRIES} drops of K + M = '
+                     f'{s.n_goal_boxes + s.n_distractors} boxes a goal box left the parts bin or the K = '
+                     f'{s.n_goal_boxes} goal footprints did not fit the place bin. Use a smaller --K or --M.')
+
+
+def build_scene(cell, split, tex_ids, s, episode, protocol):
+    """The goal scene of `episode` under `protocol` ('single' or 'multi') on `split`'s textures
+    `tex_ids` (the module docstring) and the KitSettings `s`; the cell is left in its start state.
+
+    Note: the paper gives no scene layout. Goals built from the parts drop can all be reached by the
+    tool, which keeps the grasped face up: with goal boxes on a fixed face (their largest), a top grasp
+    reached the goal's face only when the box happened to rest on it (~50 %), which bounded every
+    method, the oracle included."""
+    seed = kit_seed(s.seed, episode, protocol)
+    rng = np.random.default_rng(seed)                              # every draw but the textures
+    tex_seed = texture_seed(split, s.seed, episode, protocol)
+    goal_tex, distractor_tex = scene_textures(np.random.default_rng(tex_seed), tex_ids, s.n_goal_boxes,
+                                              s.n_distractors)
+    # Note: the paper's kitting starts from an empty place bin (n_pre = 0, every K-th single
+    # episode); n_pre > 0 goal boxes already at their goal poses is our extension (docs/kitting.md).
+    n_pre = episode % s.n_goal_boxes if protocol == 'single' else 0
+    pre = sorted(int(g) for g in rng.permutation(s.n_goal_boxes)[:n_pre])
+    tries, specs, oid_of, layout = drop_goal_boxes(cell, rng, goal_tex + distractor_tex, s, pre, episode, protocol)
+    goal = [GoalObject(spec=specs[g], pos=tuple(map(float, pos)), orn=tuple(map(float, orn)))
+            for g, (pos, orn) in enumerate(layout)]
+    # I_goal: the goal boxes at their goal poses, laid exactly level (no physics runs); the place
     # camera does not see the parts bin.
     copies = [cell.add_object(o.spec, o.pos, o.orn) for o in goal]
     I_goal = cell.render_bin('place', light_rng(seed, 0, 'goal'))
@@ -226,10 +235,11 @@ def build_scene(cell, split, tex_ids, s, episode, protocol):
             cell.remove_object(oid)
     kept = sorted(cell.objects)                                     # the parts bin, then the pre-kitted copies
     start = [(cell.specs[o], tuple(map(float, cell.pose(o)[0])), tuple(map(float, cell.pose(o)[1]))) for o in kept]
-    goal_ids = {**{oid_of[g]: g for g in todo}, **{copies[g]: g for g in pre}}
-    scene = Scene(episode, protocol, seed, tex_seed, n_pre, pre, tries, goal, start,
-                  {k: goal_ids[o] for k, o in enumerate(kept) if o in goal_ids}, goal_tex + distractor_tex,
-                  I_goal, None, None)
+    goal_ids = {**{oid_of[g]: g for g in range(s.n_goal_boxes) if g not in pre}, **{copies[g]: g for g in pre}}
+    scene = Scene(episode=episode, protocol=protocol, seed=seed, texture_seed=tex_seed, n_pre=n_pre, pre_kitted=pre,
+                  tries=tries, goal=goal, start=start,
+                  goal_of={k: goal_ids[o] for k, o in enumerate(kept) if o in goal_ids},
+                  textures=goal_tex + distractor_tex, I_goal=I_goal, I_kit=None, I_parts=None)
     restore(cell, scene)
     scene.I_kit = cell.render_bin('place', light_rng(seed, 0, 'kit'))
     scene.I_parts = cell.render_bin('grasp', light_rng(seed, 0, 'parts'))
@@ -267,3 +277,22 @@ def object_pose_check(cell, oid, goal_obj, tol):
         return FAILED
     pos, orn = cell.pose(oid)
     return pose_check(pos, orn, goal_obj.pos, goal_obj.orn, goal_obj.spec.dims, tol)
+
+
+def step_scores(cell, oid, goal_obj, tol):
+    """The place tests of one step that moved the goal box `oid` (StepRecord's place_err_m, place_ok,
+    face_ok, yaw_err_deg, pose_ok), read right after its place: object_pose_check against its goal."""
+    c = object_pose_check(cell, oid, goal_obj, tol)
+    return dict(place_err_m=c['err_m'], place_ok=c['pos_ok'], face_ok=c['face_ok'], pose_ok=c['pose_ok'],
+                yaw_err_deg=None if c['yaw_err'] is None else float(np.degrees(c['yaw_err'])))
+
+
+def kit_scores(cell, scene, tol):
+    """The final tests of an episode (EpisodeRecord's final_err_m, final_pose_ok, objects_ok,
+    objects_pose_ok, objects): object_pose_check of every goal box that started in the parts bin."""
+    oid_of = {g: o for o, g in scene.goal_of.items()}
+    checks = [object_pose_check(cell, oid_of[g], scene.goal[g], tol) for g in range(len(scene.goal))
+              if g not in scene.pre_kitted]
+    return dict(final_err_m=[c['err_m'] for c in checks], final_pose_ok=[bool(c['pose_ok']) for c in checks],
+                objects_ok=int(sum(c['pos_ok'] for c in checks)),
+                objects_pose_ok=int(sum(c['pose_ok'] for c in checks)), objects=len(checks))

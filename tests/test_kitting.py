@@ -217,7 +217,8 @@ def test_pose_check_thresholds_symmetry_and_face():
 
 
 def test_failure_modes_in_order():
-    step = KT.StepRecord([0, 0], 1, 0, pick_ok=True, top_grasp=True, place_ok=True, face_ok=True, pose_ok=True)
+    step = KT.StepRecord(grasp_px=[0, 0], picked=1, picked_goal=0, pick_ok=True, top_grasp=True, place_ok=True,
+                         face_ok=True, pose_ok=True)
     mode = lambda **kw: KR.failure_mode(KT.StepRecord(**{**asdict(step), **kw}))
     assert mode() == 'success'
     assert mode(pose_ok=False) == 'wrong yaw'
@@ -232,18 +233,20 @@ def test_failure_modes_in_order():
 def records(single_pose, kits, n_pre=None):
     """EpisodeRecords of one condition: single-step pose successes, and multi-step kits as lists of
     (final error m or None, pose ok) per goal box."""
-    rec = lambda e, proto, k: KT.EpisodeRecord(e, proto, [0, e], [1, e], k, [], 1, [])
+    rec = lambda e, proto, k: KT.EpisodeRecord(episode=e, protocol=proto, seed=[0, e], texture_seed=[1, e], n_pre=k,
+                                           pre_kitted=[], scene_tries=1, goal=[])
     single = []
     for e, ok in enumerate(single_pose):
         r = rec(e, 'single', e % 3 if n_pre is None else n_pre)
-        r.steps = [KT.StepRecord([0, 0], 1, 0, pick_ok=ok, top_grasp=True, place_ok=ok, face_ok=ok, pose_ok=ok)]
+        r.steps = [KT.StepRecord(grasp_px=[0, 0], picked=1, picked_goal=0, pick_ok=ok, top_grasp=True, place_ok=ok,
+                                 face_ok=ok, pose_ok=ok)]
         single.append(r)
     multi = []
     for e, boxes in enumerate(kits):
         r = rec(e, 'multi', 0)
         r.final_err_m, r.final_pose_ok = [b[0] for b in boxes], [b[1] for b in boxes]
         r.objects, r.objects_pose_ok = len(boxes), sum(b[1] for b in boxes)
-        r.steps = [KT.StepRecord([0, 0], 2, -1, pick_ok=False)]            # one distractor pick
+        r.steps = [KT.StepRecord(grasp_px=[0, 0], picked=2, picked_goal=-1)]     # one distractor pick
         multi.append(r)
     return single, multi
 
@@ -303,7 +306,7 @@ TEX = list(range(50))
 
 
 def test_goal_boxes_show_the_face_they_show_in_the_parts_bin(cell):
-    s = KS.KitSettings(K=3, M=3)
+    s = KS.KitSettings(n_goal_boxes=3, n_distractors=3)
     for episode in range(3):                                        # n_pre = 0, 1, 2 goal boxes already kitted
         scene = KS.build_scene(cell, 'val_seen', TEX, s, episode, 'single')
         assert scene.n_pre == episode and len(scene.pre_kitted) == episode
@@ -329,11 +332,11 @@ def test_scene_retries_are_bounded_and_say_what_to_change(cell, monkeypatch):
     monkeypatch.setattr(KS, 'SCENE_TRIES', 2)
     with pytest.raises(KS.InputError, match=r'no goal scene for episode 0 \(multi\): in 2 drops of K \+ M = 6 boxes'
                                             r'.*Use a smaller --K or --M'):
-        KS.build_scene(cell, 'val_seen', TEX, KS.KitSettings(K=3, M=3), 0, 'multi')
+        KS.build_scene(cell, 'val_seen', TEX, KS.KitSettings(n_goal_boxes=3, n_distractors=3), 0, 'multi')
 
 
 def test_seen_and_unseen_scenes_share_the_layout_not_the_textures(cell):
-    s = KS.KitSettings(K=2, M=2)
+    s = KS.KitSettings(n_goal_boxes=2, n_distractors=2)
     seen = KS.build_scene(cell, 'val_seen', list(range(25)), s, 3, 'single')
     unseen = KS.build_scene(cell, 'val_unseen', list(range(25, 50)), s, 3, 'single')
     assert seen.seed == unseen.seed and seen.texture_seed != unseen.texture_seed
@@ -345,21 +348,36 @@ def test_seen_and_unseen_scenes_share_the_layout_not_the_textures(cell):
 
 
 def test_the_oracle_kits_a_scene_by_pose(cell):
-    s = KS.KitSettings(K=3, M=3)
+    s = KS.KitSettings(n_goal_boxes=3, n_distractors=3)
     scene = KS.build_scene(cell, 'val_seen', TEX, s, 0, 'multi')
-    rec, views = KT.run_episode(cell, KB.OraclePolicy(), scene, s.K, s.tol)
+    rec, views = KT.run_episode(cell, KB.OraclePolicy(), scene, s)
     assert rec.objects == 3 and rec.objects_pose_ok == 3 and len(rec.steps) == 3
     for st in rec.steps:            # the top face, the exact yaw, the centre on the goal centre
         assert st.pick_ok and st.top_grasp and st.pose_ok and st.place_err_m < 0.006 and st.yaw_err_deg < 2
     assert views.after is not None                   # the kit after a step that another step follows
-    again, _ = KT.run_episode(cell, KB.OraclePolicy(), scene, s.K, s.tol)
+    again, _ = KT.run_episode(cell, KB.OraclePolicy(), scene, s)
     assert asdict(again) == asdict(rec)              # every run starts from the same state
+
+
+def test_kit_scores_count_only_the_goal_boxes_that_started_in_the_parts_bin(cell):
+    """At the start of a single scene with n_pre = 2 the kit scores one goal box, still in the parts bin (no
+    error, not placed); the two kitted before are not counted, and each scores as placed at its goal pose."""
+    s = KS.KitSettings(n_goal_boxes=3, n_distractors=3)
+    scene = KS.build_scene(cell, 'val_seen', TEX, s, 2, 'single')
+    got = KS.kit_scores(cell, scene, s.tol)
+    assert got['objects'] == 1 and got['objects_ok'] == got['objects_pose_ok'] == 0
+    assert got['final_err_m'] == [None] and got['final_pose_ok'] == [False]
+    for oid, g in scene.goal_of.items():
+        if g in scene.pre_kitted:
+            step = KS.step_scores(cell, oid, scene.goal[g], s.tol)
+            assert step['place_ok'] and step['face_ok'] and step['pose_ok'], step
+            assert step['place_err_m'] < 1e-3 and step['yaw_err_deg'] < 0.5, step
 
 
 def test_colour_match_picks_table1s_colour_match_cell(cell):
     """The kitting colour match and offline_eval.colour_match_px choose the same cell of one bin image for
     one wrist image, for every patch pair, and its dot products are -|c_w - c_cell|^2 / 2."""
-    s = KS.KitSettings(K=3, M=3)
+    s = KS.KitSettings(n_goal_boxes=3, n_distractors=3)
     scene = KS.build_scene(cell, 'val_seen', TEX, s, 1, 'multi')
     oid = next(iter(scene.goal_of))
     ys, xs = np.nonzero(scene.I_parts.seg == oid)
@@ -433,7 +451,8 @@ def test_tool_yaw_turns_the_box_as_the_pose_step_reads_it(template):
         turned = np.degrees(sim.box_up_yaw(cell.pose(oid)[1], dims)[1] - sim.box_up_yaw(held.orn, dims)[1])
         assert abs(wrap(turned - 40, 360)) < 2                                  # counter-clockwise from above
         I_goal = cell.render_bin('place', light())
-        policy = KB.colour_policy(4, '4x4', KT.PoseStep(cell.cams['place'], cell.wrist_cam, template=template))
+        policy = KB.colour_policy(4, '4x4', KT.PoseStep(bin_cam=cell.cams['place'], wrist_cam=cell.wrist_cam,
+                                                       template=template))
         grasp = KT.Grasp((0, 0), None, policy.embed_bin(I_kit.rgb[None])[0])
         choice = policy.place(policy.read_goal(I_goal), grasp, I_wrist, cell.wrist_px, None, None)
         assert abs(wrap(np.degrees(choice.yaw) - 40, 180)) <= 10

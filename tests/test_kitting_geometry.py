@@ -127,11 +127,12 @@ def test_a_level_reading_grasps_a_top_face_where_eq1_prefers_a_side_face(cell):
         if len(rgb) == 2:
             maps[0, 0] += 0.01 * torch.from_numpy(view.seg[s // 2::s, s // 2::s] == oid).float()
         return maps
-    goal = KT.GoalMaps(view, torch.ones(1, h, w), torch.ones(1, h, w))
+    goal = KT.GoalMaps(view=view, phi_map=torch.ones(1, h, w), phi_query=torch.ones(1, h, w))
     plain = KT.EmbeddingPolicy(embed_bin, None, s).grasp(goal, view, view, None, None)
     assert plain.px == (side_cell[0] * s + s // 2, side_cell[1] * s + s // 2)
     for objects in (False, True):
-        r = KT.Reading(cam, cell.cams['place'], cell.wrist_cam, level=True, objects=objects)
+        r = KT.Reading(parts_cam=cam, goal_cam=cell.cams['place'], wrist_cam=cell.wrist_cam, level=True,
+                       objects=objects)
         g = KT.EmbeddingPolicy(embed_bin, None, s, reading=r).grasp(goal, view, view, None, None)
         assert view.seg[g.px[1], g.px[0]] == oid and abs(z[g.px[1], g.px[0]] - 0.04) < 0.002, objects
     centre, _ = cam.project(np.array([cx + 0.13, cy + 0.09, 0.04]))
@@ -147,7 +148,7 @@ def test_outline_place_lays_the_held_box_on_its_goal_pose(cell):
     dropped = 0
     for episode in range(4):
         scene = KS.build_scene(cell, 'val_seen', list(range(len(pool))), KS.KitSettings(), episode, 'single')
-        priv = KT.Privileged(cell, scene.goal, scene.goal_of)
+        priv = KT.Privileged(cell=cell, goal=scene.goal, goal_of=scene.goal_of)
         g = KB.oracle_grasp(priv, scene.I_parts)
         oid = int(scene.I_parts.seg[g.px[1], g.px[0]])
         priv.held = held = cell.grasp(oid, cell.pixel_to_world('grasp', scene.I_parts, g.px))
