@@ -98,12 +98,8 @@ def conv_gflop(model, batch):
     return sum(flops) / 1e9
 
 
-def bench_train(argv):
-    """`python bench.py train`: training samples/s per core of the laptop and paper models (train.step_loss,
-    Adam) for each precision and memory format, beside this host's ceiling (an n x n matmul on the same
-    threads) and the share of a step outside the encoders (negatives + loss)."""
-    import model as M
-    import train
+def train_parser():
+    """bench.py train's flags."""
     ap = ArgParser(prog='bench.py train', description=bench_train.__doc__)
     ap.add_argument('--models', nargs='+', default=['quick', 'paper'], choices=sorted(presets.MODELS), metavar='MODEL',
                     help=f'model presets, of {", ".join(sorted(presets.MODELS))} (default: quick paper)')
@@ -119,7 +115,39 @@ def bench_train(argv):
     ap.add_argument('--threads', type=positive_int, default=1, help='torch threads: 1 gives samples/s per core (default: 1)')
     ap.add_argument('--ceiling-size', type=int_in(64, 8192), default=2048,
                     help='n of the n x n matmul that measures the ceiling (default: 2048)')
-    a = ap.parse_args(argv)
+    return ap
+
+
+def time_steps(model, batch, cfg, n_steps, dev, sync):
+    """Median seconds of one Adam training step of `model` on `batch` after 2 warm-ups: {'full': train.step_loss,
+    'encoders': a trivial loss on the maps, the encoders' time alone}."""
+    import train
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    times = {}
+    for mode in ('full', 'encoders'):
+        ts = []
+        for i in range(n_steps + 2):
+            sync(); t = time.perf_counter()
+            if mode == 'full':
+                loss, _ = train.step_loss(model, batch, cfg, i, dev)
+            else:                   # a trivial loss: the encoders' time alone
+                maps = model(batch['grasp_rgb'], batch['place_rgb'], batch['wrist_rgb'], cfg.bf16)
+                loss = sum(o.mean() for o in maps)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sync(); ts.append(time.perf_counter() - t)
+        times[mode] = float(np.median(ts[2:]))
+    return times
+
+
+def bench_train(argv):
+    """`python bench.py train`: training samples/s per core of the laptop and paper models (train.step_loss,
+    Adam) for each precision and memory format, beside this host's ceiling (an n x n matmul on the same
+    threads) and the share of a step outside the encoders (negatives + loss)."""
+    import model as M
+    import train
+    a = train_parser().parse_args(argv)
     precisions = a.precisions or (['fp32', 'bf16'] if fast_bf16() else ['fp32'])
     torch.set_num_threads(a.threads)
     dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
@@ -146,22 +174,7 @@ def bench_train(argv):
                 for enc in (model.phi_B, model.phi_W):
                     enc.memory_format = FORMATS[fmt]
                 M.to_device(model, dev).train()
-                opt = torch.optim.Adam(model.parameters(), lr=1e-4)
-                times = {}
-                for mode in ('full', 'encoders'):
-                    ts = []
-                    for i in range(a.steps + 2):
-                        sync(); t = time.perf_counter()
-                        if mode == 'full':
-                            loss, _ = train.step_loss(model, batch, cfg, i, dev)
-                        else:                   # a trivial loss: the encoders' time alone
-                            maps = model(batch['grasp_rgb'], batch['place_rgb'], batch['wrist_rgb'], cfg.bf16)
-                            loss = sum(o.mean() for o in maps)
-                        opt.zero_grad(set_to_none=True)
-                        loss.backward()
-                        opt.step()
-                        sync(); ts.append(time.perf_counter() - t)
-                    times[mode] = float(np.median(ts[2:]))
+                times = time_steps(model, batch, cfg, a.steps, dev, sync)
                 r = B / times['full']
                 outside = max(0.0, 1 - times['encoders'] / times['full'])
                 achieved = 3 * gflop * r        # forward + backward ~ 3 x the forward
@@ -171,50 +184,40 @@ def bench_train(argv):
         print(f'{name:6s} {gflop:.3f} GFLOP per sample forward (convolutions)')
 
 
-def bench_kitting(argv):
-    """`python bench.py kitting`: Eq. 1 (kitting.grasp_map) and Eq. 2 (kitting.place_map) on
-    64x64 maps with D = 64, median ms (wall and CPU), against the 50 ms target; the pose step
-    (kitting.place_pose_map) at the quick preset's map sizes; and one full step's encoders."""
-    import kitting as KT
-    import model as M
-    import sim
+def kitting_parser():
+    """bench.py kitting's flags."""
     ap = ArgParser(prog='bench.py kitting', description=bench_kitting.__doc__)
     ap.add_argument('--size', type=positive_int, default=64, help='map height = width in cells (default: 64)')
     ap.add_argument('--D', type=positive_int, default=64, help='embedding size (default: 64)')
     ap.add_argument('--reps', type=positive_int, default=15, help='timed repetitions, after one warm-up (default: 15)')
     ap.add_argument('--threads', type=nonneg_int, default=0, help="torch threads (default: 0, torch's default)")
-    b = ap.parse_args(argv)
-    if b.threads:
-        torch.set_num_threads(b.threads)
-    g = torch.Generator().manual_seed(0)
-    parts, kit, goal = (torch.randn(b.D, b.size, b.size, generator=g) for _ in range(3))
-    phi_w = torch.randn(b.D, generator=g)
+    return ap
 
-    cpu = []                      # CPU ms of each timing, in order: the wall clock counts waits on a shared CPU
 
-    def ms(f):
+def median_ms(f, reps, cpu):
+    """Median wall ms of `reps` calls of f after one warm-up; appends their median CPU ms to the list `cpu`
+    (the wall clock counts waits on a shared CPU)."""
+    f()
+    ts, cs = [], []
+    for _ in range(reps):
+        t, c = time.perf_counter(), time.process_time()
         f()
-        ts, cs = [], []
-        for _ in range(b.reps):
-            t, c = time.perf_counter(), time.process_time()
-            f()
-            ts.append(time.perf_counter() - t)
-            cs.append(time.process_time() - c)
-        cpu.append(1000 * float(np.median(cs)))
-        return 1000 * float(np.median(ts))
+        ts.append(time.perf_counter() - t)
+        cs.append(time.process_time() - c)
+    cpu.append(1000 * float(np.median(cs)))
+    return 1000 * float(np.median(ts))
 
-    print(f'torch {torch.__version__}, {torch.get_num_threads()} threads; maps {b.size}x{b.size}, D = {b.D}')
-    for name, f in (('Eq. 1 kitting.grasp_map', lambda: KT.grasp_map(parts, kit, goal)),
-                    ('Eq. 2 kitting.place_map', lambda: KT.place_map(phi_w, goal, kit))):
-        t = ms(f)
-        print(f'  {name:34s} {t:8.2f} ms  {"<=" if t <= 50 else ">"} 50 ms target (CPU {cpu[-1]:.2f} ms)')
-    mcfg = M.model_config('quick')
-    # The pose step at the quick preset's maps: the largest face (11 x 11 cm) as the template,
-    # turned by 30 deg in the wrist image, at the scale of a 6 cm high top face.
+
+def pose_step_case(mcfg, g):
+    """The pose step's inputs at the maps of `mcfg`: the largest face (11 x 11 cm) as the template, turned by
+    30 deg in the wrist image, at the scale of a 6 cm high top face; random maps from the generator g.
+    -> (phi_wm, mask, u_w, goal_q, kit_q, rho), the arguments of kitting.place_pose_map."""
+    import kitting as KT
+    import sim
     (W, H), (Ww, Hw), s = mcfg.image_size, mcfg.wrist_size, mcfg.out_stride
     cell = sim.Cell([np.zeros((8, 8, 3), np.uint8)], W, Ww)
     d_wrist, d_bin = sim.WRIST_DIST, sim.CAM_HEIGHT - 0.06                # metres
-    rho = KT.wrist_to_bin_scale(KT.PoseStep(cell.cams['place'], cell.wrist_cam), d_wrist, d_bin)
+    rho = KT.wrist_to_bin_scale(KT.PoseStep(bin_cam=cell.cams['place'], wrist_cam=cell.wrist_cam), d_wrist, d_bin)
     cell.close()
     half = 0.055 * cell.wrist_cam.px_per_m(d_wrist)                        # wrist px
     yy, xx = np.mgrid[0:Hw, 0:Ww] + 0.5 - np.array([Hw, Ww])[:, None, None] / 2
@@ -223,7 +226,31 @@ def bench_kitting(argv):
     mask = F.avg_pool2d(torch.from_numpy(obj).float()[None, None], s)[0, 0] >= KT.WRIST_COVER
     phi_wm = torch.randn(mcfg.D, Hw // s, Ww // s, generator=g)
     goal_q, kit_q = (torch.randn(mcfg.D, H // s, W // s, generator=g) for _ in range(2))
-    u_w = (Ww // 2 // s, Hw // 2 // s)
+    return phi_wm, mask, (Ww // 2 // s, Hw // 2 // s), goal_q, kit_q, rho
+
+
+def bench_kitting(argv):
+    """`python bench.py kitting`: Eq. 1 (kitting.grasp_map) and Eq. 2 (kitting.place_map) on
+    64x64 maps with D = 64, median ms (wall and CPU), against the 50 ms target; the pose step
+    (kitting.place_pose_map) at the quick preset's map sizes; and one full step's encoders."""
+    import kitting as KT
+    import model as M
+    b = kitting_parser().parse_args(argv)
+    if b.threads:
+        torch.set_num_threads(b.threads)
+    g = torch.Generator().manual_seed(0)
+    parts, kit, goal = (torch.randn(b.D, b.size, b.size, generator=g) for _ in range(3))
+    phi_w = torch.randn(b.D, generator=g)
+    cpu = []                      # CPU ms of each timing, in order
+    ms = lambda f: median_ms(f, b.reps, cpu)
+    print(f'torch {torch.__version__}, {torch.get_num_threads()} threads; maps {b.size}x{b.size}, D = {b.D}')
+    for name, f in (('Eq. 1 kitting.grasp_map', lambda: KT.grasp_map(parts, kit, goal)),
+                    ('Eq. 2 kitting.place_map', lambda: KT.place_map(phi_w, goal, kit))):
+        t = ms(f)
+        print(f'  {name:34s} {t:8.2f} ms  {"<=" if t <= 50 else ">"} 50 ms target (CPU {cpu[-1]:.2f} ms)')
+    mcfg = M.model_config('quick')
+    (W, H), (Ww, Hw), s = mcfg.image_size, mcfg.wrist_size, mcfg.out_stride
+    phi_wm, mask, u_w, goal_q, kit_q, rho = pose_step_case(mcfg, g)
     t = ms(lambda: KT.place_pose_map(phi_wm, mask, u_w, goal_q, kit_q, rho, KT.N_THETA))
     print(f'  pose step kitting.place_pose_map ({W // s}x{H // s} place cells, {int(mask.sum())} template cells, '
           f'{KT.N_THETA} yaws, D = {mcfg.D}, scale {rho:.2f}): {t:.2f} ms  {"<=" if t <= 50 else ">"} 50 ms '
