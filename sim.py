@@ -499,7 +499,7 @@ class Cell:
     def _render(self, cam, rng):
         light = random_light(rng)
         rgb, seg, depth = cam.render(light)
-        return View(rgb, self._seg_to_ids(seg), depth, light)
+        return View(rgb=rgb, seg=self._seg_to_ids(seg), depth=depth, light=light)
 
     def render_bin(self, which, rng):
         """Overhead image of a bin: I_grasp or I_place."""

@@ -534,8 +534,9 @@ def open_run(cfg):
     for name, p in zip(val_names, cfg.val):
         val_sets[name] = arrays = load_split(p, VAL_KEYS, cfg.val_max)
         M.check_fits(model.cfg, *image_sizes(arrays), data=p)
-    return Run(device, model, opt, start, BatchOrder(n_train(cfg, ds), cfg.batch_size, cfg.seed), val_sets,
-               ckpt_path, metrics_path, None if ckpt is None else start)
+    return Run(device=device, model=model, opt=opt, start=start,
+               order=BatchOrder(n_train(cfg, ds), cfg.batch_size, cfg.seed), val_sets=val_sets, ckpt_path=ckpt_path,
+               metrics_path=metrics_path, saved_step=None if ckpt is None else start)
 
 
 def stop(run, why):
