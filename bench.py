@@ -285,10 +285,15 @@ def bench_textures(argv):
 
 COMMANDS = {'collect': bench_collect, 'train': bench_train, 'kitting': bench_kitting, 'textures': bench_textures}
 
-if __name__ == '__main__':
+def main():
+    """`bench.py COMMAND ...`: the usage above for -h, --help or an unknown command, else the command."""
     if sys.argv[1:2] in (['-h'], ['--help']):
         print(__doc__)
         sys.exit(0)
     if len(sys.argv) < 2 or sys.argv[1] not in COMMANDS:
         sys.exit(__doc__)
-    run_main(lambda: COMMANDS[sys.argv[1]](sys.argv[2:]))
+    COMMANDS[sys.argv[1]](sys.argv[2:])
+
+
+if __name__ == '__main__':
+    run_main(main)

@@ -5,8 +5,8 @@ A new Python process spends ~4 CPU-s importing torch, ~2 s more on the optimiser
 torch._dynamo) and ~1 s on matplotlib, on the 2-core Intel Xeon: more than a smoke or test run computes.
 reproduce.py runs its training, evaluation and kitting jobs here, sweep.py its training runs:
 `shared().start(argv, log)` gives a handle like subprocess.Popen's (pid, poll, wait, returncode) of a job that
-runs `script.main()` with sys.argv = argv[1:] (argv = [sys.executable, 'script.py', ...]; any other command
-is exec'd), its stdout and stderr in `log` (None: the caller's stderr), in a
+runs `script.main()` with sys.argv = argv[1:] (argv = [sys.executable, 'script.py', ...], a script of this
+folder, imported in the child unless it is one of SCRIPTS; any other command is exec'd), its stdout and stderr in `log` (None: the caller's stderr), in a
 session of its own (util.end_jobs ends it with its process group).
 
 The server never computes (no torch thread pool, no CUDA context exists when it forks), so each child starts
@@ -22,7 +22,7 @@ import subprocess
 import sys
 import time
 
-SCRIPTS = ('train', 'offline_eval', 'kitting_demo')     # imported by the server: the scripts its jobs run
+SCRIPTS = ('train', 'offline_eval', 'kitting_demo')     # imported by the server: the scripts reproduce.py runs
 
 
 class Job:
@@ -85,11 +85,14 @@ class JobServer:
                 if not pid_alive(pid):
                     self.jobs.pop(pid).returncode = 1
 
-    def start(self, argv, log=None, env=None):
+    def start(self, argv, log=None, env=None, err=None, cwd=None):
         """Start `argv` ([python, 'script.py', *args]) with stdout and stderr in the file `log` (None: the
-        stderr of the server's starter), with the environment variables `env` set in the child; a Job."""
-        self.proc.stdin.write((json.dumps({'argv': list(argv), 'log': log and os.path.abspath(log), 'env': env or {},
-                                           'cwd': os.getcwd()}) + '\n').encode())
+        stderr of the server's starter; `err`: stderr in a file of its own), in `cwd` (default: this
+        process's), with the environment variables `env` set in the child; a Job."""
+        path = lambda f: f and os.path.abspath(f)                                       # noqa: E731
+        self.proc.stdin.write((json.dumps({'argv': list(map(str, argv)), 'log': path(log), 'err': path(err),
+                                           'env': env or {}, 'cwd': os.path.abspath(cwd or os.getcwd())})
+                               + '\n').encode())
         self.proc.stdin.flush()
         self._started.clear()
         while not self._started:
@@ -115,6 +118,17 @@ class JobServer:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def script_name(argv):
+    """The module of a job `argv` that runs a script of this folder ([sys.executable, 'train.py', ...], the
+    path relative to the current folder or absolute), or None for any other command."""
+    if len(argv) < 2 or argv[0] != sys.executable or not argv[1].endswith('.py'):
+        return None
+    path = os.path.abspath(argv[1])
+    if os.path.dirname(path) != os.path.dirname(os.path.abspath(__file__)) or not os.path.isfile(path):
+        return None
+    return os.path.basename(path)[:-3]
 
 
 _shared = None
@@ -152,18 +166,20 @@ def run_child(line):
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGCHLD):
             signal.signal(sig, signal.SIG_DFL)
         fd = 2 if job['log'] is None else os.open(job['log'], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+        err = fd if job['err'] is None else os.open(job['err'], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
         os.dup2(os.open(os.devnull, os.O_RDONLY), 0)
         os.dup2(fd, 1)
-        os.dup2(fd, 2)
+        os.dup2(err, 2)
         os.environ.update(job['env'])
         os.chdir(job['cwd'])
         argv = job['argv']
-        name = argv[1][:-3] if len(argv) > 1 and argv[0] == sys.executable else None
-        if name not in SCRIPTS:
+        name = script_name(argv)
+        if name is None:
             os.execvp(argv[0], argv)            # any other command runs as subprocess.Popen would run it
         sys.argv = argv[1:]
+        import importlib
         import util
-        util.run_main(sys.modules[name].main)
+        util.run_main(importlib.import_module(name).main)
         code = 0
     except SystemExit as e:
         if isinstance(e.code, str):

@@ -71,3 +71,20 @@ def pytest_sessionfinish(session, exitstatus):
 def background(request):
     """The requesting module's BACKGROUND pipeline (a Pipeline: .result(timeout))."""
     return _started[request.module.__name__]
+
+
+def run_script(argv, cwd=ROOT, env=None, timeout=600):
+    """`python script.py args` (argv without the interpreter) as subprocess.run(capture_output=True, text=True)
+    would run it, as a forked child of the session's jobserver (torch imported once for the session): a
+    CompletedProcess with its returncode, stdout and stderr. `env`: variables to set in the child."""
+    import jobserver
+    with tempfile.TemporaryDirectory() as d:
+        out, err = os.path.join(d, 'out'), os.path.join(d, 'err')
+        job = jobserver.shared().start([sys.executable, *map(str, argv)], out, env, err=err, cwd=cwd)
+        try:
+            job.wait(timeout)
+        finally:
+            if job.returncode is None:
+                os.killpg(job.pid, signal.SIGKILL)
+                job.wait()
+        return subprocess.CompletedProcess(argv, job.returncode, open(out).read(), open(err).read())

@@ -1,10 +1,8 @@
 """Bad input to every script: one line on stderr that names the input and what to do,
-a non-zero exit status, and no traceback. Each case runs the script as a subprocess."""
+a non-zero exit status, and no traceback. Each case runs the script as a subprocess (conftest.run_script)."""
 import json
 import os
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -15,6 +13,7 @@ import collect
 import dataset
 import reproduce
 import train
+from conftest import run_script
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMALL = ['--textures', '10', '--wrist-size', '16', '--shard-size', '3', '--quiet', '--workers', '1']
@@ -50,8 +49,7 @@ def w(tmp_path_factory):
 def fails_in_one_line(script, *args, prog=None):
     """Run `python script args`; check the exit status, the single stderr line (starting with the
     name of the script, or `prog`) and that there is no traceback. Returns the line."""
-    out = subprocess.run([sys.executable, script, *map(str, args)], cwd=ROOT, capture_output=True, text=True,
-                         timeout=300)
+    out = run_script([script, *args], timeout=300)
     lines = [line for line in out.stderr.splitlines() if line.strip()]
     assert out.returncode != 0, out
     assert 'Traceback' not in out.stdout + out.stderr, out.stderr

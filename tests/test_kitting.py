@@ -4,8 +4,6 @@ back-projection, an end-to-end run with replay and workers, and the CLI's flag c
 import json
 import math
 import os
-import subprocess
-import sys
 from dataclasses import asdict
 
 import numpy as np
@@ -23,6 +21,7 @@ import model as M
 import offline_eval as OE
 import sim
 import textures
+from conftest import run_script  # noqa: E402
 
 # ----------------------------------------------------------------------------- Eq. 1 / Eq. 2 on known embeddings
 
@@ -537,7 +536,6 @@ def test_bad_flags_name_the_flag_and_the_range(flag, value, allowed, tmp_path):
 
 def test_a_bad_flag_exits_1_in_one_line():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    out = subprocess.run([sys.executable, 'kitting_demo.py', '--out', 'unused', '--K', '7'], cwd=root,
-                         capture_output=True, text=True, timeout=120)
+    out = run_script(['kitting_demo.py', '--out', 'unused', '--K', '7'], cwd=root, timeout=120)
     assert out.returncode == 1 and out.stdout == '' and 'Traceback' not in out.stderr
     assert out.stderr.strip().splitlines() == ["kitting_demo.py: argument --K: must be an integer >= 1 and <= 5, got '7'"]

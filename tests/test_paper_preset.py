@@ -5,7 +5,6 @@ import csv
 import json
 import os
 import pathlib
-import subprocess
 import sys
 import time
 
@@ -19,6 +18,7 @@ import offline_eval  # noqa: E402
 import reproduce  # noqa: E402
 import table1  # noqa: E402
 import train  # noqa: E402
+from conftest import run_script  # noqa: E402
 
 # Only the sizes are overridden. Batch 2 instead of the paper's 32: one step of ResNet-34 on
 # 32 x (2 bin images at 512 x 384 + 1 wrist image at 128 x 128) costs ~100 CPU-s on the AMD
@@ -227,7 +227,6 @@ def test_run_jobs_gives_each_job_its_own_gpu(tmp_path):
 
 
 def test_reproduce_help_lists_the_paper_flags():
-    out = subprocess.run([sys.executable, 'reproduce.py', '--help'], cwd=ROOT, capture_output=True, text=True,
-                         check=True).stdout
+    out = run_script(['reproduce.py', '--help']).stdout
     for flag in ('--train-grasps', '--val-grasps', '--steps', '--episodes', '--batch-size', '--jobs', '--gpus'):
         assert flag in out, flag

@@ -15,6 +15,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import textures as T  # noqa: E402
+from conftest import run_script  # noqa: E402
 
 ALL_CLASSES = T.TRAIN_CLASSES + T.HELDOUT_CLASSES
 
@@ -198,15 +199,13 @@ def test_dtd_centre_crop(tmp_path):
 # ---------------------------------------------------------------- the sheet CLI
 def test_sheet_cli(tmp_path, fake_dtd):
     out = tmp_path / 'sheets' / 'fig3.png'
-    subprocess.run([sys.executable, str(REPO / 'textures.py'), '--sheet', str(out), '--size', '24'],
-                   check=True, cwd=tmp_path, capture_output=True)
+    assert run_script([REPO / 'textures.py', '--sheet', out, '--size', '24'], cwd=tmp_path).returncode == 0
     with Image.open(out) as im:
         assert im.format == 'PNG' and im.size[0] > 5 * 24 and im.size[1] > 3 * 24
     assert [p.name for p in out.parent.iterdir()] == ['fig3.png']  # no temp file left behind
     out_dtd = tmp_path / 'dtd.png'
-    subprocess.run([sys.executable, str(REPO / 'textures.py'), '--sheet', str(out_dtd), '--size', '24',
-                    '--texture-dir', str(fake_dtd)], check=True, cwd=tmp_path, capture_output=True)
+    assert run_script([REPO / 'textures.py', '--sheet', out_dtd, '--size', '24', '--texture-dir', fake_dtd],
+                      cwd=tmp_path).returncode == 0
     assert out_dtd.stat().st_size > 0
-    bad = subprocess.run([sys.executable, str(REPO / 'textures.py'), '--sheet', str(tmp_path / 'x.png'),
-                          '--train-classes', 'stripy'], cwd=tmp_path, capture_output=True, text=True)
+    bad = run_script([REPO / 'textures.py', '--sheet', tmp_path / 'x.png', '--train-classes', 'stripy'], cwd=tmp_path)
     assert bad.returncode != 0 and 'stripy' in bad.stderr and not (tmp_path / 'x.png').exists()

@@ -1,8 +1,6 @@
 """train.py end to end on a tiny synthetic dataset: learning, resume, refusals, NaN stop, loading."""
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,6 +11,7 @@ import dataset
 import model as M
 import train
 from util import fast_bf16
+from conftest import run_script  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COLOURS = np.array([[220, 40, 40], [40, 200, 40], [40, 60, 220], [230, 220, 40], [200, 40, 220], [40, 210, 210]],
@@ -165,8 +164,7 @@ def test_batch_order_is_a_permutation_per_epoch():
 
 
 def test_help_lists_every_flag_with_default():
-    out = subprocess.run([sys.executable, 'train.py', '--help'], cwd=ROOT, capture_output=True, text=True,
-                         check=True).stdout
+    out = run_script(['train.py', '--help']).stdout
     for f in ('--negatives', '--grasp-place', '--no-grasp-place', '--steps', '--batch-size', '--lr', '--seed',
               '--preset', '--data', '--out', '--resume', '--reg', '--reg-weight', '--K', '--val'):
         assert f in out
@@ -176,8 +174,10 @@ def test_help_lists_every_flag_with_default():
 def test_bench_train_command_line_at_a_tiny_size():
     """bench.py train's command line end to end in seconds (the benchmark itself is not a test): one row per
     memory format with a positive rate, the format train.py runs marked, no emulated bf16 unless asked."""
-    out = subprocess.run([sys.executable, 'bench.py', 'train', '--models', 'tiny', '--batch-size', '2', '--steps', '1',
-                          '--ceiling-size', '64'], cwd=ROOT, capture_output=True, text=True, check=True, timeout=120).stdout
+    out = run_script(['bench.py', 'train', '--models', 'tiny', '--batch-size', '2', '--steps', '1',
+                      '--ceiling-size', '64'], timeout=120)
+    assert out.returncode == 0, out.stderr
+    out = out.stdout
     rows = [line.split() for line in out.splitlines() if line.startswith('tiny ') and 'fp32' in line]
     assert [r[5].rstrip('*') for r in rows] == ['channels_last', 'contiguous']
     assert [r[5].endswith('*') for r in rows] == [True, False]         # the tiny model has no narrow stride-2 1x1 conv
