@@ -114,6 +114,16 @@ def cell_to_px(xy_cell, stride):
     return xy_cell * stride + stride // 2
 
 
+def cell_to_flat(xy_cell, w):
+    """Cell (x, y) (..., 2) -> its row-major index y * w + x (...) in a map w cells wide."""
+    return xy_cell[..., 1] * w + xy_cell[..., 0]
+
+
+def flat_to_cell(i, w):
+    """Row-major index i (...) tensor -> cell (x, y) = (i % w, i // w) (..., 2) in a map w cells wide."""
+    return torch.stack([i % w, i // w], -1)
+
+
 # ----------------------------------------------------------------------------- encoders
 
 class BasicBlock(nn.Module):
@@ -253,7 +263,7 @@ def encode(encoder, rgb, autocast=False):
 def gather_cells(phi_map, xy_cell):
     """(B, D, h, w) map and (B, 2) cells (x, y) -> (B, D) embeddings."""
     B, D, h, w = phi_map.shape
-    idx = (xy_cell[:, 1] * w + xy_cell[:, 0]).long()              # (B,) flat cell index
+    idx = cell_to_flat(xy_cell, w).long()                          # (B,) flat cell index
     return phi_map.flatten(2).gather(2, idx.view(B, 1, 1).expand(B, D, 1))[..., 0]
 
 
@@ -332,14 +342,14 @@ def negative_cells(xy_cell, map_wh, mode, K, generator=None):
     w, h = map_wh
     B, dev = xy_cell.shape[0], xy_cell.device
     xy_cell = xy_cell.cpu()                                        # sampled on the CPU generator
-    pos_idx = (xy_cell[:, 1] * w + xy_cell[:, 0]).long()           # (B,)
+    pos_idx = cell_to_flat(xy_cell, w).long()                      # (B,)
     parts = []
     if mode in ('full', 'both'):
         idx = torch.arange(w * h).expand(B, w * h)                 # (B, w*h)
         parts.append((idx, idx != pos_idx[:, None]))
     if mode in ('gamma', 'both'):
         c = gamma_negative_cells(xy_cell, map_wh, K, generator)    # (B, K, 2)
-        parts.append((c[..., 1] * w + c[..., 0], torch.ones(B, K, dtype=torch.bool)))
+        parts.append((cell_to_flat(c, w), torch.ones(B, K, dtype=torch.bool)))
     if not parts:
         raise ValueError(f"negatives must be 'full', 'gamma' or 'both', not {mode!r}")
     return torch.cat([p[0] for p in parts], 1).to(dev), torch.cat([p[1] for p in parts], 1).to(dev)
@@ -420,8 +430,7 @@ def argmax_cell(phi_w, phi_map):
     """Cell (x, y) of phi_map (B, D, h, w) with the largest dot product with phi_w (B, D) -> (B, 2)."""
     w = phi_map.shape[3]
     s = torch.einsum('bd,bdhw->bhw', phi_w, phi_map).flatten(1)   # (B, h*w)
-    i = s.argmax(1)
-    return torch.stack([i % w, i // w], 1)
+    return flat_to_cell(s.argmax(1), w)
 
 
 def object_hits(pred_px, seg, object_id):

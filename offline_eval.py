@@ -123,10 +123,10 @@ def chance_level(seg, object_id, stride):
 
 
 def cell_centres(seg_hw, stride):
-    """Centre px (h*w, 2) of every cell of a map over (H, W) images, row-major, by model.cell_to_px."""
-    H, W = seg_hw
-    cells = np.stack(np.meshgrid(np.arange(W // stride), np.arange(H // stride)), -1).reshape(-1, 2)
-    return M.cell_to_px(cells, stride)
+    """Centre px (h*w, 2) of every cell of a map over (H, W) images, row-major (model.flat_to_cell), by
+    model.cell_to_px."""
+    h, w = seg_hw[0] // stride, seg_hw[1] // stride
+    return M.cell_to_px(M.flat_to_cell(torch.arange(h * w), w).numpy(), stride)
 
 
 def random_object_level(seg, object_id, stride):
