@@ -324,7 +324,7 @@ class EmbeddingPolicy:
 
 def encoder_embedders(net):
     """The frozen Phi_B / Phi_W of a PixelEmbedder as (embed_bin, embed_wrist) for EmbeddingPolicy
-    (fp32, eval mode, model.encode); phi_w is Phi_W(I_wrist) at the suction px's cell."""
+    (fp32, eval mode, model.encode); phi_w is Phi_W(I_wrist) at the suction px's cell (model.phi_w_at)."""
     net.eval()
     s = net.cfg.out_stride
 
@@ -335,8 +335,8 @@ def encoder_embedders(net):
     @torch.no_grad()
     def embed_wrist(rgb, wrist_px):
         phi_wm = M.encode(net.phi_W, np.ascontiguousarray(rgb[None]))[0].contiguous()   # (D, h_w, w_w)
-        x, y = (int(v) for v in M.px_to_cell(np.asarray(wrist_px), s))
-        return phi_wm, phi_wm[:, y, x]
+        phi_w = M.phi_w_at(phi_wm[None], np.asarray(wrist_px)[None], s)[0]             # (D,)
+        return phi_wm, phi_w
 
     return embed_bin, embed_wrist
 

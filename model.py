@@ -426,6 +426,13 @@ def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wri
 
 # ----------------------------------------------------------------------------- using the maps
 
+def phi_w_at(phi_wrist, wrist_px, stride):
+    """phi_w: Phi_W(I_wrist) maps (B, D, h_w, w_w) read at the cell of the suction px wrist_px (B, 2),
+    image px (x, y) -> (B, D)."""
+    xy_cell = px_to_cell(torch.as_tensor(wrist_px).long().to(phi_wrist.device), stride)
+    return gather_cells(phi_wrist, xy_cell)
+
+
 def argmax_cell(phi_w, phi_map):
     """Cell (x, y) of phi_map (B, D, h, w) with the largest dot product with phi_w (B, D) -> (B, 2)."""
     w = phi_map.shape[3]
@@ -448,13 +455,13 @@ def predict_px(model, samples, batch_size=64, autocast=False):
     """
     was_training = model.training
     model.eval()
-    s, dev = model.cfg.out_stride, next(model.parameters()).device
+    s = model.cfg.out_stride
     out_g, out_p = [], []
     N = len(samples['grasp_rgb'])
     for i in range(0, N, batch_size):
         b = {k: samples[k][i:i + batch_size] for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'wrist_px')}
         phi_g, phi_p, phi_wm = model(b['grasp_rgb'], b['place_rgb'], b['wrist_rgb'], autocast)
-        phi_w = gather_cells(phi_wm, px_to_cell(torch.as_tensor(b['wrist_px']).long().to(dev), s))
+        phi_w = phi_w_at(phi_wm, b['wrist_px'], s)
         out_g.append(cell_to_px(argmax_cell(phi_w, phi_g), s).cpu())
         out_p.append(cell_to_px(argmax_cell(phi_w, phi_p), s).cpu())
     model.train(was_training)

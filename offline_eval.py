@@ -364,7 +364,7 @@ def embed(model, samples, autocast=True):
     model.eval()
     phi_g, phi_p, phi_wm = (t.cpu() for t in model(samples['grasp_rgb'], samples['place_rgb'], samples['wrist_rgb'],
                                                    autocast))
-    phi_w = M.gather_cells(phi_wm, M.px_to_cell(torch.as_tensor(samples['wrist_px']).long(), model.cfg.out_stride))
+    phi_w = M.phi_w_at(phi_wm, samples['wrist_px'], model.cfg.out_stride)
     return phi_g, phi_p, phi_wm, phi_w
 
 

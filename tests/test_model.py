@@ -85,6 +85,16 @@ def test_px_cell_roundtrip():
     assert (M.px_to_cell(np.array([[9, 17]]), 8) == [[1, 2]]).all()
 
 
+def test_flat_index_is_row_major_and_phi_w_at_reads_the_suction_cell():
+    w, h = 5, 3
+    cells = torch.tensor([[x, y] for y in range(h) for x in range(w)])           # (x, y), row by row
+    assert M.cell_to_flat(cells, w).tolist() == list(range(w * h))
+    assert torch.equal(M.flat_to_cell(torch.arange(w * h), w), cells)
+    phi_wrist = torch.randn(2, 4, h, w)
+    wrist_px = np.array([[9, 5], [0, 11]])                                       # stride 4: cells (2, 1), (0, 2)
+    assert torch.equal(M.phi_w_at(phi_wrist, wrist_px, 4), torch.stack([phi_wrist[0, :, 1, 2], phi_wrist[1, :, 2, 0]]))
+
+
 def _maps(B=2, D=4, h=3, w=4, seed=0):
     g = torch.Generator().manual_seed(seed)
     return [torch.randn(B, D, *hw, generator=g, requires_grad=True) for hw in ((h, w), (h, w), (2, 2))]
