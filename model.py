@@ -23,6 +23,7 @@ Choices the paper leaves open are marked `# Note:` here and listed in the README
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -468,6 +469,14 @@ def predict_px(model, samples, batch_size=64, autocast=False):
     return torch.cat(out_g), torch.cat(out_p)
 
 
+def hit_rates(hit_grasp, hit_place):
+    """Offline accuracy of Sec. IV-A from per-sample hits (N,) each, array-likes of bools or of expected
+    hits (floats): {'grasp', 'place', 'mean'}, the two hit rates (np.mean, in float32 for float32 hits)
+    and their mean (the paper's number)."""
+    g, p = float(np.mean(hit_grasp)), float(np.mean(hit_place))
+    return {'grasp': g, 'place': p, 'mean': (g + p) / 2}
+
+
 def offline_accuracy(model, samples, batch_size=64, autocast=False):
     """Offline accuracy of Sec. IV-A: {'grasp', 'place', 'mean'} fractions of hits on the moved object.
 
@@ -475,6 +484,5 @@ def offline_accuracy(model, samples, batch_size=64, autocast=False):
     """
     pred_g, pred_p = predict_px(model, samples, batch_size, autocast)
     obj = torch.as_tensor(samples['object_id'])
-    g = object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).float().mean().item()
-    p = object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).float().mean().item()
-    return {'grasp': g, 'place': p, 'mean': (g + p) / 2}
+    return hit_rates(object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).float().numpy(),   # fp32
+                     object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).float().numpy())

@@ -331,11 +331,8 @@ def floors(samples, stride, hits=None):
     {'random_object': acc, 'colour': {'<pw>x<pb>': acc}, ...} with acc = {grasp, place, mean}, from
     floor_hits (computed unless given)."""
     hits = hits or floor_hits(samples, stride)
-
-    def acc(gp):
-        g, p = float(np.mean(gp[0])), float(np.mean(gp[1]))
-        return {'grasp': g, 'place': p, 'mean': (g + p) / 2}
-    return {k: acc(v) if isinstance(v, tuple) else {c: acc(h) for c, h in v.items()} for k, v in hits.items()}
+    return {k: M.hit_rates(*v) if isinstance(v, tuple) else {c: M.hit_rates(*h) for c, h in v.items()}
+            for k, v in hits.items()}
 
 
 def evaluate_split(model, samples, batch_size=64, autocast=True):
@@ -350,10 +347,7 @@ def evaluate_split(model, samples, batch_size=64, autocast=True):
     hit_p = M.object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).numpy()
     s = model.cfg.out_stride
     chance = tuple(chance_level(samples[f'{n}_seg'], samples['object_id'], s) for n in ('grasp', 'place'))   # (N,) each
-    ch_g, ch_p = chance[0].mean(), chance[1].mean()
-    g, p = float(hit_g.mean()), float(hit_p.mean())
-    return {'n': int(len(hit_g)), 'grasp': g, 'place': p, 'mean': (g + p) / 2,
-            'chance': {'grasp': float(ch_g), 'place': float(ch_p), 'mean': float(ch_g + ch_p) / 2},
+    return {'n': int(len(hit_g)), **M.hit_rates(hit_g, hit_p), 'chance': M.hit_rates(*chance),
             'chance_per_sample': chance,
             'hits': {'grasp': hit_g, 'place': hit_p}, 'pred_px': {'grasp': pred_g.numpy(), 'place': pred_p.numpy()}}
 

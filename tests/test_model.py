@@ -95,6 +95,14 @@ def test_flat_index_is_row_major_and_phi_w_at_reads_the_suction_cell():
     assert torch.equal(M.phi_w_at(phi_wrist, wrist_px, 4), torch.stack([phi_wrist[0, :, 1, 2], phi_wrist[1, :, 2, 0]]))
 
 
+def test_hit_rates_mean_of_grasp_and_place_in_the_hits_dtype():
+    assert M.hit_rates([True, False, True, True], np.array([0.0, 0.5, 0.5, 0.0])) == \
+        {'grasp': 0.75, 'place': 0.25, 'mean': 0.5}
+    hits = torch.tensor([True, False, False])                                   # 1/3: fp32 and fp64 differ
+    assert M.hit_rates(hits.float().numpy(), hits.float().numpy())['grasp'] == hits.float().mean().item() != 1 / 3
+    assert M.hit_rates(hits.numpy(), hits.numpy())['grasp'] == 1 / 3
+
+
 def _maps(B=2, D=4, h=3, w=4, seed=0):
     g = torch.Generator().manual_seed(seed)
     return [torch.randn(B, D, *hw, generator=g, requires_grad=True) for hw in ((h, w), (h, w), (2, 2))]
