@@ -22,7 +22,8 @@ import kitting as KT
 import model as M
 import offline_eval as OE
 import sim
-from util import best_key, read_json
+from table1 import val_train_choice
+from util import read_json
 
 # Note: the colour match's patch pair (wrist px x bin px) where the run has no Val Train choice
 # (no offline_eval.json with floors): 1 x 1, the pair Table 1 chose on Val Train for the quick preset
@@ -66,12 +67,11 @@ def patch_pair(name):
 
 
 def val_train_patch(ckpt_path):
-    """The colour match's patch pair chosen on Val Train for the run of `ckpt_path`: util.best_key over
-    the val_train colour floors of RUN/offline_eval.json (as table1.colour_patch), or None without them."""
+    """The colour match's patch pair chosen on Val Train for the run of `ckpt_path`: table1.val_train_choice
+    over the val_train colour floors of RUN/offline_eval.json (as table1.colour_patch), or None without them."""
     path = os.path.join(os.path.dirname(os.path.abspath(ckpt_path)), 'offline_eval.json')
     try:
-        floors = read_json(path)['splits']['val_train']['floors']['colour']
-        return best_key({k: v['mean'] for k, v in floors.items()})
+        return val_train_choice([read_json(path)['splits']['val_train']['floors']['colour']])
     except (OSError, ValueError, KeyError, TypeError):
         return None
 

@@ -38,7 +38,8 @@ import model as M
 from checkpoint import load_checkpoint
 from dataset import GraspDataset, write_npz
 from presets import SPLIT_TITLES, SPLITS        # the columns of Table I
-from util import (ArgParser, InputError, best_key, image_wh, positive_int, pyplot, run_main, save_figure, thread_count,
+from table1 import val_train_choice
+from util import (ArgParser, InputError, image_wh, positive_int, pyplot, run_main, save_figure, thread_count,
                   use_bf16, write_json)
 
 EVAL_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_seg', 'place_seg', 'grasp_px', 'place_px',
@@ -468,7 +469,7 @@ def summary(out):
              f'{"colour":>6s} {"untrained":>9s}   (% accuracy; floors: random cell, random object, colour '
              f'match (patch chosen on Val Train), untrained encoders)']
     vt = out['splits']['val_train'].get('floors', {}).get('colour')
-    best_patch = vt and best_key({k: v['mean'] for k, v in vt.items()})   # the colour match's patch: chosen on Val Train
+    best_patch = vt and val_train_choice([vt])   # the colour match's patch: chosen on Val Train
     pct = lambda d, w: f'{100 * d["mean"]:{w}.1f}' if d else f'{"-":>{w}s}'
     for s in SPLITS:
         v = out['splits'][s]

@@ -27,7 +27,8 @@ import train as T
 from checkpoint import read_checkpoint
 from dataset import GraspDataset
 from train import read_metrics
-from util import (ArgParser, InputError, best_key, end_jobs, positive_int, pyplot, read_json, run_main, save_figure,
+from table1 import val_train_choice
+from util import (ArgParser, InputError, end_jobs, positive_int, pyplot, read_json, run_main, save_figure,
                   start_job, write_json)
 
 PANELS = (('train', 'Train (500 of its own training set)'), ('val_train50', 'Val Train'))
@@ -38,7 +39,7 @@ OWN_FLAGS = ('--data', '--out', '--max-samples', '--steps', '--val', '--val-ever
 def colour_floors(data, stride):
     """{split: colour-match accuracy} with the patch that is best on Val Train, and that patch."""
     fl = {s: E.floors(E.load_samples(os.path.join(data, s), 500), stride)['colour'] for s in ('val_train50',)}
-    patch = best_key({k: v['mean'] for k, v in fl['val_train50'].items()})
+    patch = val_train_choice([fl['val_train50']])
     return {s: f[patch]['mean'] for s, f in fl.items()}, patch
 
 

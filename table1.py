@@ -156,14 +156,22 @@ CANDIDATE_FLOORS = {'colour': 'colour match', 'chroma': 'chromaticity match', 'g
                     'greyworld_chroma': 'grey-world chromaticity match', 'histogram': 'colour histogram match'}
 
 
+def val_train_choice(runs):
+    """A candidate floor's candidate (e.g. the colour match's patch sizes '<pw>x<pb>') from each run's Val Train
+    accuracies [{candidate: acc}], acc a fraction or offline_eval's {grasp, place, mean}: the best mean over
+    the runs, a tie to the largest candidate (util.best_key). offline_eval, sweep and kitting choose by it too."""
+    mean = lambda acc: acc['mean'] if isinstance(acc, dict) else acc
+    return best_key({k: np.mean([mean(r[k]) for r in runs]) for k in runs[0]})
+
+
 def floor_choice(records, floor='colour'):
     """A candidate floor's candidate (e.g. the colour match's patch sizes): the one with the best mean Val
-    Train accuracy over the records that have it (Val Train only: the reported columns never choose it).
-    None if none."""
+    Train accuracy over the records that have it (Val Train only: the reported columns never choose it),
+    by val_train_choice. None if none."""
     fl = [r['floors']['val_train'][floor] for r in records if floor in r.get('floors', {}).get('val_train', {})]
     if not fl:
         return None
-    return best_key({k: np.mean([f[k] for f in fl]) for k in fl[0]})
+    return val_train_choice(fl)
 
 
 def colour_patch(records):
