@@ -210,24 +210,19 @@ def colour_match_px(samples, stride, wrist_patch, bin_patch, _cache=None, space=
     of the bin_patch box at each cell's centre px; the prediction is the cell of
     least ||c_w - c_cell||^2, mapped to px by model.cell_to_px (as the learned metric).
     space: 'rgb', or one of NORMALISED: both colours normalised first (normalise_colour).
-    _cache: a dict reused across calls on the same samples (box means by key).
+    _cache: a dict reused across calls on the same samples (box means by key, memo).
     """
     cache = {} if _cache is None else _cache
-
-    def cached(key, fn):
-        if key not in cache:
-            cache[key] = fn()
-        return cache[key]
-    cw = cached(('wrist', wrist_patch), lambda: box_mean(samples['wrist_rgb'], wrist_patch,
-                                                          np.asarray(samples['wrist_px'])[:, None]))   # (N, 1, 3)
-    image_mean = lambda name: cached(('mean', name), lambda: torch.as_tensor(samples[f'{name}_rgb']).float()
-                                     .mean((1, 2))[:, None].div(255))                # (N, 1, 3)
+    cw = memo(cache, ('wrist', wrist_patch), lambda: box_mean(samples['wrist_rgb'], wrist_patch,
+                                                              np.asarray(samples['wrist_px'])[:, None]))  # (N, 1, 3)
+    image_mean = lambda name: memo(cache, ('mean', name), lambda: torch.as_tensor(samples[f'{name}_rgb']).float()
+                                   .mean((1, 2))[:, None].div(255))                  # (N, 1, 3)
     cw = normalise_colour(cw, space, image_mean('wrist') if space != 'rgb' else None)
     out = []
     for name in ('grasp', 'place'):
         rgb = samples[f'{name}_rgb']
         px = cell_centres(rgb.shape[1:3], stride)                                     # (h*w, 2)
-        cc = cached((name, bin_patch), lambda: cell_box_mean(rgb, bin_patch, stride))  # (N, h*w, 3)
+        cc = memo(cache, (name, bin_patch), lambda: cell_box_mean(rgb, bin_patch, stride))   # (N, h*w, 3)
         cc = normalise_colour(cc, space, image_mean(name) if space != 'rgb' else None)
         best = ((cc - cw) ** 2).sum(-1).argmin(1)                                     # (N,)
         out.append(torch.as_tensor(px)[best])
