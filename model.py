@@ -1,9 +1,9 @@
 """Pixel-wise object embeddings of Devin et al., "Self-Supervised Goal-Conditioned
 Pick and Place", Sec. II, and the offline metric that scores them (Sec. IV-A).
 
-Each on one screen: the encoders Phi_B, Phi_W (lines 119–248); the loss of Sec. II-A, its terms
-(lines 253–288) and the total L (lines 354–414); the negatives of Sec. II-B (lines 291–351); the
-offline metric of Sec. IV-A (lines 419–464). Eq. 1, Eq. 2 and the pose step (Sec. III) are in
+Each on one screen: the encoders Phi_B, Phi_W (lines 130–259); the loss of Sec. II-A, its terms
+(lines 264–299) and the total L (lines 365–425); the negatives of Sec. II-B (lines 302–362); the
+offline metric of Sec. IV-A (lines 430–488). Eq. 1, Eq. 2 and the pose step (Sec. III) are in
 kitting.py; checkpoints in checkpoint.py.
 
 Symbols (paper -> code):
