@@ -1,9 +1,9 @@
 """Pixel-wise object embeddings of Devin et al., "Self-Supervised Goal-Conditioned
 Pick and Place", Sec. II, and the offline metric that scores them (Sec. IV-A).
 
-Each on one screen: the encoders Phi_B, Phi_W (lines 119–248); the loss of Sec. II-A, its terms
-(lines 253–288) and the total L (lines 354–414); the negatives of Sec. II-B (lines 291–351); the
-offline metric of Sec. IV-A (lines 419–464). Eq. 1, Eq. 2 and the pose step (Sec. III) are in
+Each on one screen: the encoders Phi_B, Phi_W (lines 130–259); the loss of Sec. II-A, its terms
+(lines 264–299) and the total L (lines 365–425); the negatives of Sec. II-B (lines 302–362); the
+offline metric of Sec. IV-A (lines 430–488). Eq. 1, Eq. 2 and the pose step (Sec. III) are in
 kitting.py; checkpoints in checkpoint.py.
 
 Symbols (paper -> code):
@@ -23,6 +23,7 @@ Choices the paper leaves open are marked `# Note:` here and listed in the README
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -112,6 +113,16 @@ def cell_to_px(xy_cell, stride):
     and we take the lower-right one (s // 2), so px_to_cell(cell_to_px(c)) == c.
     """
     return xy_cell * stride + stride // 2
+
+
+def cell_to_flat(xy_cell, w):
+    """Cell (x, y) (..., 2) -> its row-major index y * w + x (...) in a map w cells wide."""
+    return xy_cell[..., 1] * w + xy_cell[..., 0]
+
+
+def flat_to_cell(i, w):
+    """Row-major index i (...) tensor -> cell (x, y) = (i % w, i // w) (..., 2) in a map w cells wide."""
+    return torch.stack([i % w, i // w], -1)
 
 
 # ----------------------------------------------------------------------------- encoders
@@ -253,7 +264,7 @@ def encode(encoder, rgb, autocast=False):
 def gather_cells(phi_map, xy_cell):
     """(B, D, h, w) map and (B, 2) cells (x, y) -> (B, D) embeddings."""
     B, D, h, w = phi_map.shape
-    idx = (xy_cell[:, 1] * w + xy_cell[:, 0]).long()              # (B,) flat cell index
+    idx = cell_to_flat(xy_cell, w).long()                          # (B,) flat cell index
     return phi_map.flatten(2).gather(2, idx.view(B, 1, 1).expand(B, D, 1))[..., 0]
 
 
@@ -332,14 +343,14 @@ def negative_cells(xy_cell, map_wh, mode, K, generator=None):
     w, h = map_wh
     B, dev = xy_cell.shape[0], xy_cell.device
     xy_cell = xy_cell.cpu()                                        # sampled on the CPU generator
-    pos_idx = (xy_cell[:, 1] * w + xy_cell[:, 0]).long()           # (B,)
+    pos_idx = cell_to_flat(xy_cell, w).long()                      # (B,)
     parts = []
     if mode in ('full', 'both'):
         idx = torch.arange(w * h).expand(B, w * h)                 # (B, w*h)
         parts.append((idx, idx != pos_idx[:, None]))
     if mode in ('gamma', 'both'):
         c = gamma_negative_cells(xy_cell, map_wh, K, generator)    # (B, K, 2)
-        parts.append((c[..., 1] * w + c[..., 0], torch.ones(B, K, dtype=torch.bool)))
+        parts.append((cell_to_flat(c, w), torch.ones(B, K, dtype=torch.bool)))
     if not parts:
         raise ValueError(f"negatives must be 'full', 'gamma' or 'both', not {mode!r}")
     return torch.cat([p[0] for p in parts], 1).to(dev), torch.cat([p[1] for p in parts], 1).to(dev)
@@ -416,12 +427,18 @@ def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wri
 
 # ----------------------------------------------------------------------------- using the maps
 
+def phi_w_at(phi_wrist, wrist_px, stride):
+    """phi_w: Phi_W(I_wrist) maps (B, D, h_w, w_w) read at the cell of the suction px wrist_px (B, 2),
+    image px (x, y) -> (B, D)."""
+    xy_cell = px_to_cell(torch.as_tensor(wrist_px).long().to(phi_wrist.device), stride)
+    return gather_cells(phi_wrist, xy_cell)
+
+
 def argmax_cell(phi_w, phi_map):
     """Cell (x, y) of phi_map (B, D, h, w) with the largest dot product with phi_w (B, D) -> (B, 2)."""
     w = phi_map.shape[3]
     s = torch.einsum('bd,bdhw->bhw', phi_w, phi_map).flatten(1)   # (B, h*w)
-    i = s.argmax(1)
-    return torch.stack([i % w, i // w], 1)
+    return flat_to_cell(s.argmax(1), w)
 
 
 def object_hits(pred_px, seg, object_id):
@@ -439,17 +456,25 @@ def predict_px(model, samples, batch_size=64, autocast=False):
     """
     was_training = model.training
     model.eval()
-    s, dev = model.cfg.out_stride, next(model.parameters()).device
+    s = model.cfg.out_stride
     out_g, out_p = [], []
     N = len(samples['grasp_rgb'])
     for i in range(0, N, batch_size):
         b = {k: samples[k][i:i + batch_size] for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'wrist_px')}
         phi_g, phi_p, phi_wm = model(b['grasp_rgb'], b['place_rgb'], b['wrist_rgb'], autocast)
-        phi_w = gather_cells(phi_wm, px_to_cell(torch.as_tensor(b['wrist_px']).long().to(dev), s))
+        phi_w = phi_w_at(phi_wm, b['wrist_px'], s)
         out_g.append(cell_to_px(argmax_cell(phi_w, phi_g), s).cpu())
         out_p.append(cell_to_px(argmax_cell(phi_w, phi_p), s).cpu())
     model.train(was_training)
     return torch.cat(out_g), torch.cat(out_p)
+
+
+def hit_rates(hit_grasp, hit_place):
+    """Offline accuracy of Sec. IV-A from per-sample hits (N,) each, array-likes of bools or of expected
+    hits (floats): {'grasp', 'place', 'mean'}, the two hit rates (np.mean, in float32 for float32 hits)
+    and their mean (the paper's number)."""
+    g, p = float(np.mean(hit_grasp)), float(np.mean(hit_place))
+    return {'grasp': g, 'place': p, 'mean': (g + p) / 2}
 
 
 def offline_accuracy(model, samples, batch_size=64, autocast=False):
@@ -459,6 +484,5 @@ def offline_accuracy(model, samples, batch_size=64, autocast=False):
     """
     pred_g, pred_p = predict_px(model, samples, batch_size, autocast)
     obj = torch.as_tensor(samples['object_id'])
-    g = object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).float().mean().item()
-    p = object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).float().mean().item()
-    return {'grasp': g, 'place': p, 'mean': (g + p) / 2}
+    return hit_rates(object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).float().numpy(),   # fp32
+                     object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).float().numpy())

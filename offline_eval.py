@@ -38,7 +38,8 @@ import model as M
 from checkpoint import load_checkpoint
 from dataset import GraspDataset, write_npz
 from presets import SPLIT_TITLES, SPLITS        # the columns of Table I
-from util import (ArgParser, InputError, best_key, image_wh, positive_int, pyplot, run_main, save_figure, thread_count,
+from table1 import val_train_choice
+from util import (ArgParser, InputError, image_wh, positive_int, pyplot, run_main, save_figure, thread_count,
                   use_bf16, write_json)
 
 EVAL_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_seg', 'place_seg', 'grasp_px', 'place_px',
@@ -123,10 +124,10 @@ def chance_level(seg, object_id, stride):
 
 
 def cell_centres(seg_hw, stride):
-    """Centre px (h*w, 2) of every cell of a map over (H, W) images, row-major, by model.cell_to_px."""
-    H, W = seg_hw
-    cells = np.stack(np.meshgrid(np.arange(W // stride), np.arange(H // stride)), -1).reshape(-1, 2)
-    return M.cell_to_px(cells, stride)
+    """Centre px (h*w, 2) of every cell of a map over (H, W) images, row-major (model.flat_to_cell), by
+    model.cell_to_px."""
+    h, w = seg_hw[0] // stride, seg_hw[1] // stride
+    return M.cell_to_px(M.flat_to_cell(torch.arange(h * w), w).numpy(), stride)
 
 
 def random_object_level(seg, object_id, stride):
@@ -209,24 +210,19 @@ def colour_match_px(samples, stride, wrist_patch, bin_patch, _cache=None, space=
     of the bin_patch box at each cell's centre px; the prediction is the cell of
     least ||c_w - c_cell||^2, mapped to px by model.cell_to_px (as the learned metric).
     space: 'rgb', or one of NORMALISED: both colours normalised first (normalise_colour).
-    _cache: a dict reused across calls on the same samples (box means by key).
+    _cache: a dict reused across calls on the same samples (box means by key, memo).
     """
     cache = {} if _cache is None else _cache
-
-    def cached(key, fn):
-        if key not in cache:
-            cache[key] = fn()
-        return cache[key]
-    cw = cached(('wrist', wrist_patch), lambda: box_mean(samples['wrist_rgb'], wrist_patch,
-                                                          np.asarray(samples['wrist_px'])[:, None]))   # (N, 1, 3)
-    image_mean = lambda name: cached(('mean', name), lambda: torch.as_tensor(samples[f'{name}_rgb']).float()
-                                     .mean((1, 2))[:, None].div(255))                # (N, 1, 3)
+    cw = memo(cache, ('wrist', wrist_patch), lambda: box_mean(samples['wrist_rgb'], wrist_patch,
+                                                              np.asarray(samples['wrist_px'])[:, None]))  # (N, 1, 3)
+    image_mean = lambda name: memo(cache, ('mean', name), lambda: torch.as_tensor(samples[f'{name}_rgb']).float()
+                                   .mean((1, 2))[:, None].div(255))                  # (N, 1, 3)
     cw = normalise_colour(cw, space, image_mean('wrist') if space != 'rgb' else None)
     out = []
     for name in ('grasp', 'place'):
         rgb = samples[f'{name}_rgb']
         px = cell_centres(rgb.shape[1:3], stride)                                     # (h*w, 2)
-        cc = cached((name, bin_patch), lambda: cell_box_mean(rgb, bin_patch, stride))  # (N, h*w, 3)
+        cc = memo(cache, (name, bin_patch), lambda: cell_box_mean(rgb, bin_patch, stride))   # (N, h*w, 3)
         cc = normalise_colour(cc, space, image_mean(name) if space != 'rgb' else None)
         best = ((cc - cw) ** 2).sum(-1).argmin(1)                                     # (N,)
         out.append(torch.as_tensor(px)[best])
@@ -331,11 +327,8 @@ def floors(samples, stride, hits=None):
     {'random_object': acc, 'colour': {'<pw>x<pb>': acc}, ...} with acc = {grasp, place, mean}, from
     floor_hits (computed unless given)."""
     hits = hits or floor_hits(samples, stride)
-
-    def acc(gp):
-        g, p = float(np.mean(gp[0])), float(np.mean(gp[1]))
-        return {'grasp': g, 'place': p, 'mean': (g + p) / 2}
-    return {k: acc(v) if isinstance(v, tuple) else {c: acc(h) for c, h in v.items()} for k, v in hits.items()}
+    return {k: M.hit_rates(*v) if isinstance(v, tuple) else {c: M.hit_rates(*h) for c, h in v.items()}
+            for k, v in hits.items()}
 
 
 def evaluate_split(model, samples, batch_size=64, autocast=True):
@@ -350,10 +343,7 @@ def evaluate_split(model, samples, batch_size=64, autocast=True):
     hit_p = M.object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).numpy()
     s = model.cfg.out_stride
     chance = tuple(chance_level(samples[f'{n}_seg'], samples['object_id'], s) for n in ('grasp', 'place'))   # (N,) each
-    ch_g, ch_p = chance[0].mean(), chance[1].mean()
-    g, p = float(hit_g.mean()), float(hit_p.mean())
-    return {'n': int(len(hit_g)), 'grasp': g, 'place': p, 'mean': (g + p) / 2,
-            'chance': {'grasp': float(ch_g), 'place': float(ch_p), 'mean': float(ch_g + ch_p) / 2},
+    return {'n': int(len(hit_g)), **M.hit_rates(hit_g, hit_p), 'chance': M.hit_rates(*chance),
             'chance_per_sample': chance,
             'hits': {'grasp': hit_g, 'place': hit_p}, 'pred_px': {'grasp': pred_g.numpy(), 'place': pred_p.numpy()}}
 
@@ -364,7 +354,7 @@ def embed(model, samples, autocast=True):
     model.eval()
     phi_g, phi_p, phi_wm = (t.cpu() for t in model(samples['grasp_rgb'], samples['place_rgb'], samples['wrist_rgb'],
                                                    autocast))
-    phi_w = M.gather_cells(phi_wm, M.px_to_cell(torch.as_tensor(samples['wrist_px']).long(), model.cfg.out_stride))
+    phi_w = M.phi_w_at(phi_wm, samples['wrist_px'], model.cfg.out_stride)
     return phi_g, phi_p, phi_wm, phi_w
 
 
@@ -474,7 +464,7 @@ def summary(out):
              f'{"colour":>6s} {"untrained":>9s}   (% accuracy; floors: random cell, random object, colour '
              f'match (patch chosen on Val Train), untrained encoders)']
     vt = out['splits']['val_train'].get('floors', {}).get('colour')
-    best_patch = vt and best_key({k: v['mean'] for k, v in vt.items()})   # the colour match's patch: chosen on Val Train
+    best_patch = vt and val_train_choice([vt])   # the colour match's patch: chosen on Val Train
     pct = lambda d, w: f'{100 * d["mean"]:{w}.1f}' if d else f'{"-":>{w}s}'
     for s in SPLITS:
         v = out['splits'][s]
