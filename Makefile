@@ -18,11 +18,11 @@ smoke: .venv/stamp
 	$(PY) reproduce.py --preset smoke --root runs/smoke --table both
 
 test: .venv/stamp
-	$(PY) -m pytest -q --durations=10 tests
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=10 tests
 
 # the unit tests alone, without the two end-to-end pipelines (tests/test_smoke.py, tests/test_paper_preset.py)
 test-fast: .venv/stamp
-	$(PY) -m pytest -q --durations=10 tests --ignore=tests/test_smoke.py --ignore=tests/test_paper_preset.py
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=10 tests --ignore=tests/test_smoke.py --ignore=tests/test_paper_preset.py
 
 bench: .venv/stamp
 	$(PY) bench.py collect

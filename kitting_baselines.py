@@ -107,7 +107,7 @@ def colour_embedders(stride, patch):
         x, y = (int(v) for v in model.px_to_cell(np.asarray(wrist_px), stride))
         c[0, :, y, x] = OE.box_mean(rgb[None], pw, np.asarray(wrist_px)[None])[0, 0]   # the exact suction px
         phi_wm = embed(c, 'query')                                                   # (1, 5, h_w, w_w)
-        return phi_wm[0], M.phi_w_at(phi_wm, np.asarray(wrist_px)[None], stride)[0]
+        return phi_wm[0], model.phi_w_at(phi_wm, np.asarray(wrist_px)[None], stride)[0]
 
     return (lambda rgb: embed(cells(rgb, pb), 'map')), (lambda rgb: embed(cells(rgb, pb), 'query')), embed_wrist
 

@@ -1,11 +1,16 @@
-"""The end-to-end pipelines start in the background as soon as the tests are collected.
+"""The end-to-end pipelines start in the background as soon as the session starts.
 
 A test module that defines BACKGROUND (a reproduce.py command line without --root) and has a selected
-test using the `background` fixture gets its command started right after collection, in a temporary
-root, so that it runs while the other tests do (its jobs and the unit tests share the cores); the
-fixture then waits for it and hands over the root and the output. Whatever is still running when the
-session ends is killed, and the roots are removed.
+test using the `background` fixture gets its command started in a temporary root, so that it runs while
+the other tests do (its jobs and the unit tests share the cores); the fixture then waits for it and hands
+over the root and the output. With pytest-xdist (`-n 2`, as `make test` runs), the controller starts the
+pipelines before its workers exist and tells them the roots (PIPELINES, an environment variable); without
+it, the session starts them right after collection. Whatever is still running when the session ends is
+killed, and the roots are removed.
 """
+import glob
+import importlib
+import json
 import os
 import shutil
 import signal
@@ -13,64 +18,108 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
 
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+HERE = os.path.dirname(os.path.abspath(__file__))
+PIPELINES = 'PIPELINES'       # the environment variable that hands the controller's roots to xdist workers
 
 
-@dataclass
 class Pipeline:
-    """A BACKGROUND command started by pytest_collection_finish, and where it writes."""
-    proc: subprocess.Popen
-    root: str
-    t0: float
+    """A BACKGROUND command running in `root` (its output in stdout.txt and stderr.txt, its exit status in
+    rc when it ended), started by this process or by the xdist controller."""
+
+    def __init__(self, root):
+        self.root, self.t0 = root, time.time()
+
+    @classmethod
+    def start(cls, name, argv):
+        root = tempfile.mkdtemp(prefix=name + '_')
+        cmd = '"$@" > "$0/stdout.txt" 2> "$0/stderr.txt"; echo $? > "$0/rc"'
+        proc = subprocess.Popen(['sh', '-c', cmd, root, sys.executable, *argv, '--root', os.path.join(root, 'run')],
+                                cwd=ROOT, start_new_session=True)
+        with open(os.path.join(root, 'pgid'), 'w') as f:
+            f.write(str(proc.pid))
+        return cls(root)
+
+    def kill(self):
+        try:
+            os.killpg(int(open(os.path.join(self.root, 'pgid')).read()), signal.SIGKILL)   # the pipeline and its jobs
+        except (ProcessLookupError, OSError, ValueError):
+            pass
 
     def result(self, timeout):
         """(the run's root, its stdout, its seconds) once it ended with status 0; a failure or a run longer
         than `timeout` seconds fails the calling test with the end of its output."""
-        try:
-            self.proc.wait(timeout=max(1.0, timeout - (time.time() - self.t0)))
-        except subprocess.TimeoutExpired:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait()
+        rc_path = os.path.join(self.root, 'rc')
+        while not os.path.exists(rc_path) and time.time() - self.t0 < timeout:
+            time.sleep(0.5)
+        if not os.path.exists(rc_path):
+            self.kill()
+        time.sleep(0.1)                                  # the rc file is written, then closed
+        rc = open(rc_path).read().strip() if os.path.exists(rc_path) else f'none after {timeout} s'
         out, err = (open(os.path.join(self.root, f)).read() for f in ('stdout.txt', 'stderr.txt'))
-        assert self.proc.returncode == 0, f'exit status {self.proc.returncode}\n' + out[-3000:] + err[-3000:]
+        assert rc == '0', f'exit status {rc}\n' + out[-3000:] + err[-3000:]
         return os.path.join(self.root, 'run'), out, time.time() - self.t0
 
 
-_started = {}      # module name -> Pipeline
+_started = {}      # module name -> Pipeline, of the pipelines this process started
+_given = {}        # module name -> Pipeline, those the xdist controller started
+
+
+def is_worker(config):
+    return hasattr(config, 'workerinput')
+
+
+def is_controller(config):
+    return bool(getattr(config.option, 'numprocesses', None)) and not is_worker(config)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionstart(session):
+    """The xdist controller (it collects nothing): start the pipeline of every test module under the
+    session's paths that defines BACKGROUND, before the workers start, and hand them the roots."""
+    config = session.config
+    if is_worker(config) and PIPELINES in os.environ:
+        _given.update({k: Pipeline(v) for k, v in json.loads(os.environ[PIPELINES]).items()})
+    if not is_controller(config):
+        return
+    paths = [os.path.abspath(str(a).split('::')[0]) for a in config.args] or [HERE]
+    for path in sorted(glob.glob(os.path.join(HERE, 'test_*.py'))):
+        if not any(path == p or path.startswith(p.rstrip(os.sep) + os.sep) for p in paths):
+            continue
+        name = os.path.basename(path)[:-3]
+        if 'BACKGROUND' in open(path).read():
+            argv = getattr(importlib.import_module(name), 'BACKGROUND', None)
+            if argv is not None:
+                _started[name] = Pipeline.start(name, argv)
+    os.environ[PIPELINES] = json.dumps({k: p.root for k, p in _started.items()})
 
 
 def pytest_collection_finish(session):
-    """Start the BACKGROUND command of every module with a selected test that uses `background`."""
+    """Without xdist: start the BACKGROUND command of every module with a selected test that uses `background`."""
+    if is_worker(session.config) or is_controller(session.config):
+        return
     for item in session.items:
         mod = getattr(item, 'module', None)
         argv = getattr(mod, 'BACKGROUND', None)
         if argv is None or mod.__name__ in _started or 'background' not in item.fixturenames:
             continue
-        root = tempfile.mkdtemp(prefix=mod.__name__ + '_')
-        with open(os.path.join(root, 'stdout.txt'), 'w') as out, open(os.path.join(root, 'stderr.txt'), 'w') as err:
-            proc = subprocess.Popen([sys.executable, *argv, '--root', os.path.join(root, 'run')], cwd=ROOT,
-                                    stdout=out, stderr=err, start_new_session=True)
-        _started[mod.__name__] = Pipeline(proc, root, time.time())
+        _started[mod.__name__] = Pipeline.start(mod.__name__, argv)
 
 
 def pytest_sessionfinish(session, exitstatus):
     for p in _started.values():
-        try:
-            os.killpg(p.proc.pid, signal.SIGKILL)          # the pipeline and its jobs, if any are left
-        except ProcessLookupError:
-            pass
-        p.proc.wait()
+        p.kill()
         shutil.rmtree(p.root, ignore_errors=True)
 
 
 @pytest.fixture(scope='module')
 def background(request):
     """The requesting module's BACKGROUND pipeline (a Pipeline: .result(timeout))."""
-    return _started[request.module.__name__]
+    name = request.module.__name__
+    return _given.get(name) or _started[name]
 
 
 def run_script(argv, cwd=ROOT, env=None, timeout=600):

@@ -3,7 +3,6 @@ worker counts, resume after SIGKILL, and clear errors on bad files."""
 import hashlib
 import os
 import signal
-import subprocess
 import sys
 import time
 
@@ -11,7 +10,9 @@ import numpy as np
 import pytest
 
 import collect
+import jobserver
 import dataset
+from conftest import run_script
 from dataset import DatasetError, GraspDataset
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -116,21 +117,19 @@ def test_fingerprint_is_the_same_for_one_and_two_workers(tmp_path, capsys, monke
 
 
 def test_sigkill_then_rerun_equals_uninterrupted(tmp_path):
-    cmd = [sys.executable, os.path.join(ROOT, 'collect.py'), '--split', 'val_seen', '--grasps', '60',
-           '--seed', '9', '--workers', '1'] + SMALL
+    cmd = ['collect.py', '--split', 'val_seen', '--grasps', '60', '--seed', '9', '--workers', '1'] + SMALL
     ref = tmp_path / 'ref'
-    subprocess.run(cmd + ['--out', str(ref)], check=True, cwd=ROOT, capture_output=True)
+    assert run_script(cmd + ['--out', ref]).returncode == 0
     out = tmp_path / 'killed'
-    proc = subprocess.Popen(cmd + ['--out', str(out)], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    job = jobserver.shared().start([sys.executable, *cmd, '--out', str(out)], os.devnull, cwd=ROOT)
     deadline = time.time() + 120
     while time.time() < deadline and not (out / 'shard_00001.npz').exists():
         time.sleep(0.02)
-    os.killpg(proc.pid, signal.SIGKILL)                  # the worker too
-    proc.wait()
+    os.killpg(job.pid, signal.SIGKILL)                   # the worker too
+    job.wait()
     n_before = len([f for f in os.listdir(out) if f.startswith('shard_')])
     assert 2 <= n_before < 6, 'the kill should land mid-run'
-    subprocess.run(cmd + ['--out', str(out)], check=True, cwd=ROOT, capture_output=True)
+    assert run_script(cmd + ['--out', out]).returncode == 0
     assert digest(out) == digest(ref)
     assert not [f for f in os.listdir(out) if f.startswith('.') and f != '.lock'], 'temp files left behind'
     assert len(GraspDataset(str(out))) == 60
