@@ -33,8 +33,8 @@ import presets
 import sim
 import textures
 from presets import SPLIT_CODES, SPLITS
-from util import (ArgParser, InputError, Progress, as_pool_worker, hold_lock, int_in, positive_int, pyplot, read_json,
-                  run_main, save_figure, write_json)
+from util import (ArgParser, InputError, Progress, as_pool_worker, atomic_writer, hold_lock, int_in, positive_int,
+                  read_json, run_main, write_json)
 
 PRESETS = {name: p['collect'] for name, p in presets.PRESETS.items()}    # sizes per preset
 PLACE_TRIES = 3          # places of one object before its sample is discarded (hidden place point)
@@ -258,8 +258,15 @@ def run_workers(meta, images, todo, workers, bar, done, n_shards):
     # Note: the workers (and their exit codes) are only in the private ProcessPoolExecutor._processes.
     procs = ex._processes
     try:
-        for job in todo:                                     # a worker can die while the shards are handed out
-            futures[ex.submit(_run_shard, job)] = job[0]
+        # Note: the workers fork inside the first submit. SIGTERM and SIGINT are blocked across the submits, so
+        # a worker never runs this process's handlers (a traceback) before as_pool_worker sets its own: a
+        # signal sent meanwhile stays pending until then.
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
+        try:
+            for job in todo:                                 # a worker can die while the shards are handed out
+                futures[ex.submit(_run_shard, job)] = job[0]
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
         pending = set(futures)
         while pending:
             finished, pending = cf.wait(pending, timeout=0.25, return_when=cf.FIRST_COMPLETED)
@@ -308,24 +315,35 @@ def collect(cfg, root, workers=1, quiet=False):
     return secs
 
 
-def contact_sheet(ds, path, n=4):
-    """A few samples: I_grasp with (x, y)_g, I_wrist with its centre, I_place with (x, y)_p."""
-    plt = pyplot()
+def contact_sheet(ds, path, n=4, cell_w=300):
+    """A few samples: I_grasp with (x, y)_g, I_wrist with its centre, I_place with (x, y)_p, each px ringed in
+    red. Drawn with PIL (a collection's last output, ~50 ms; matplotlib took ~1.5 s)."""
+    from PIL import Image, ImageDraw, ImageFont
+    font = ImageFont.load_default(size=12)
     n = min(n, len(ds))
-    fig, axes = plt.subplots(n, 3, figsize=(9, 2.4 * n), squeeze=False)
-    for r in range(n):
-        s = ds[r * (len(ds) // n)]
-        for c, (img, px, title) in enumerate([(s['grasp_rgb'], s['grasp_px'], 'I_grasp, (x,y)_g'),
-                                              (s['wrist_rgb'], s['wrist_px'], 'I_wrist, (x,y)_w'),
-                                              (s['place_rgb'], s['place_px'], 'I_place, (x,y)_p')]):
-            ax = axes[r, c]
-            ax.imshow(img)
-            ax.plot(px[0], px[1], 'o', ms=9, mfc='none', mec='red', mew=2)
-            ax.plot(px[0], px[1], '+', ms=6, color='red')
-            ax.set_title(f'{title}  ep {s["episode_seed"]} step {s["step"]}' if c == 0 else title, fontsize=7)
-            ax.axis('off')
-    fig.tight_layout()
-    save_figure(fig, path)
+    rows = [ds[r * (len(ds) // n)] for r in range(n)]
+    img_h = max(round(cell_w * s[k].shape[0] / s[k].shape[1]) for s in rows for k in ('grasp_rgb', 'wrist_rgb'))
+    label_h, pad = 18, 6
+    sheet = Image.new('RGB', (3 * (cell_w + pad) + pad, n * (img_h + label_h + pad) + pad), 'white')
+    draw = ImageDraw.Draw(sheet)
+    for r, s in enumerate(rows):
+        for c, (key, px_key, title) in enumerate((('grasp_rgb', 'grasp_px', 'I_grasp, (x,y)_g'),
+                                                 ('wrist_rgb', 'wrist_px', 'I_wrist, (x,y)_w'),
+                                                 ('place_rgb', 'place_px', 'I_place, (x,y)_p'))):
+            img = s[key]
+            scale = min(cell_w / img.shape[1], img_h / img.shape[0])
+            tile = Image.fromarray(img).resize((round(img.shape[1] * scale), round(img.shape[0] * scale)),
+                                               Image.NEAREST)
+            x0, y0 = pad + c * (cell_w + pad), pad + r * (img_h + label_h + pad)
+            label = f'{title}  ep {s["episode_seed"]} step {s["step"]}' if c == 0 else title
+            draw.text((x0, y0), label, fill='black', font=font)
+            sheet.paste(tile, (x0, y0 + label_h))
+            # px (x, y) = (column, row): its centre at (x + 0.5, y + 0.5) in image px
+            u, v = x0 + (s[px_key][0] + 0.5) * scale, y0 + label_h + (s[px_key][1] + 0.5) * scale
+            draw.ellipse((u - 7, v - 7, u + 7, v + 7), outline='red', width=2)
+            draw.line((u - 4, v, u + 4, v), fill='red', width=1)
+            draw.line((u, v - 4, u, v + 4), fill='red', width=1)
+    atomic_writer(path, lambda tmp: sheet.save(tmp, format='PNG'))
 
 
 def build_parser():

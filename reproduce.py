@@ -10,8 +10,8 @@ Stages, each resumable (a rerun skips what is finished):
 
 With --table both, two more stages train and evaluate the 12 variants with the
 loss exactly as the paper prints it (ROOT/runs_as_written, results/table1_as_written.*).
-Training and evaluation run as subprocesses (--jobs at a time, their logs in
-ROOT/logs/); a killed run is continued with train.py --resume. A SIGTERM or
+Training, evaluation and kitting run as subprocesses (--jobs at a time, their logs in
+ROOT/logs/), forked from jobserver.py, which imports torch and the scripts once; a killed run is continued with train.py --resume. A SIGTERM or
 Ctrl-C ends the running jobs too, each with what it started; rerun the same
 command to resume. One reproduce.py at a time runs in a ROOT (its .lock).
 
@@ -320,12 +320,13 @@ def stage_kitting(args, root):
 
 # The cost model of the plan, in units measured on this host (one training step, one collected sample,
 # one sample read back from a shard) and these fixed costs, in seconds of the 2-core Intel Xeon (AMX):
-# a job's start (Python, torch, the optimiser's first use, matplotlib); the figures of a run that draws
+# a job's start (a fork of jobserver.py, which paid for Python, torch, the optimiser's first use and
+# matplotlib once, ~7 s); the figures of a run that draws
 # them. A kitting scene costs about KIT_SCENE_SAMPLES collected samples of rendering and physics, and each
 # condition's episode (both protocols) KIT_EPISODE_SAMPLES of them plus KIT_EPISODE_FORWARDS forward passes.
 # Jobs that share the cores run slower than one alone (memory bandwidth, shared caches): SHARED_SLOWDOWN,
 # calibrated on `make reproduce` (2 jobs, 2 workers): its stages took 1.15-1.25x the plan of a job alone.
-JOB_START_S, FIGURES_S = 4.0, 8.0
+JOB_START_S, FIGURES_S = 0.5, 8.0
 KIT_SCENE_SAMPLES, KIT_EPISODE_SAMPLES, KIT_EPISODE_FORWARDS = 9.0, 4.0, 22.0
 SHARED_SLOWDOWN = 1.2
 

@@ -183,6 +183,7 @@ def as_pool_worker():
     on Linux it dies with its parent, even one killed with SIGKILL."""
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM, signal.SIGINT})   # blocked by a parent's fork
     drop_inherited_locks()
     if sys.platform.startswith('linux'):
         PR_SET_PDEATHSIG = 1

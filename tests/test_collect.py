@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from PIL import Image
 
 import collect
 import jobserver
@@ -189,3 +190,18 @@ def test_a_drops_boxes_wear_distinct_textures(splits, split):
     assert sum(len(t) >= 3 for t in episodes.values()) >= 3          # enough objects per drop to matter
     for tex in episodes.values():
         assert len(set(tex.values())) == len(tex), tex
+
+
+def test_contact_sheet_rings_each_px_in_red(splits):
+    """contact_sheet.png: a 4 x 3 grid of the samples, each px ringed in red where the sample says it is."""
+    ds = splits['train']
+    with Image.open(os.path.join(ds.root, 'contact_sheet.png')) as im:
+        sheet = np.asarray(im.convert('RGB')).astype(int)
+    assert sheet.shape[1] == 3 * (300 + 6) + 6 and sheet.shape[0] > 4 * 300
+    red = (sheet[..., 0] > 200) & (sheet[..., 1] < 60) & (sheet[..., 2] < 60)
+    s = ds[0]                                          # row 0, column 0: I_grasp (64 x 48) at scale 300 / 64
+    scale = 300 / s['grasp_rgb'].shape[1]
+    u, v = 6 + (s['grasp_px'][0] + 0.5) * scale, 6 + 18 + (s['grasp_px'][1] + 0.5) * scale
+    ring = red[int(v) - 9:int(v) + 10, int(u) - 9:int(u) + 10]
+    assert ring.sum() > 20, 'no red ring at (x, y)_g'
+    assert red.sum() < 0.02 * red.size and sheet.std() > 20            # rings, not a red or blank sheet
