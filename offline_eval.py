@@ -491,6 +491,20 @@ def per_sample_arrays(split, episode, hits):
     return out
 
 
+def load_run(run_dir):
+    """(ckpt path, model on the GPU if there is one, checkpoint) of a run folder; warns if it is unfinished."""
+    ckpt_path = os.path.join(run_dir, 'ckpt.pt')
+    if not os.path.exists(ckpt_path):
+        raise SystemExit(f'offline_eval.py: {run_dir} has no checkpoint (ckpt.pt); train it first with train.py')
+    model, ckpt = load_checkpoint(ckpt_path, keys=('model', 'model_config', 'step', 'config'))
+    if torch.cuda.is_available():
+        model.cuda()
+    if ckpt['step'] < ckpt['config']['steps']:
+        print(f'offline_eval.py: warning: {run_dir} is unfinished ({ckpt["step"]} of {ckpt["config"]["steps"]} '
+              f'steps)', file=sys.stderr)
+    return ckpt_path, model, ckpt
+
+
 def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, batch_size=64, figures=True,
                  untrained=False, with_floors=True, cache=None):
     """Evaluate run_dir on the four splits, write offline_eval.json and the figures; returns the dict.
@@ -502,18 +516,9 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
     the samples and floors of each dataset (memo).
     """
     t0 = time.time()
-    ckpt_path = os.path.join(run_dir, 'ckpt.pt')
-    if not os.path.exists(ckpt_path):
-        raise SystemExit(f'offline_eval.py: {run_dir} has no checkpoint (ckpt.pt); train it first with train.py')
-    model, ckpt = load_checkpoint(ckpt_path, keys=('model', 'model_config', 'step', 'config'))
-    if torch.cuda.is_available():
-        model.cuda()
+    ckpt_path, model, ckpt = load_run(run_dir)
     cfg = ckpt['config']
-    if ckpt['step'] < cfg['steps']:
-        print(f'offline_eval.py: warning: {run_dir} is unfinished ({ckpt["step"]} of {cfg["steps"]} steps)',
-              file=sys.stderr)
-    # the run's own precision: bf16 autocast where it trained with it
-    autocast = use_bf16(cfg.get('precision', 'fp32'))
+    autocast = use_bf16(cfg.get('precision', 'fp32'))   # the run's own precision: bf16 where it trained with it
     paths, textures = split_paths(cfg, data_root, overrides or {})
     out = {'run_dir': run_dir, 'checkpoint': ckpt_path,
            'run': {'step': ckpt['step'], 'steps': cfg['steps'], 'negatives': cfg['negatives'],
