@@ -494,6 +494,24 @@ def main(argv=None):
         run_stages(args, root, runs)
 
 
+def resolved_config(args, root, runs):
+    """ROOT/reproduce_config.json: every flag with the value the stages use (a preset's default filled in),
+    and the runs of Table 1."""
+    import kitting_demo as KD
+    collect_p, train_p = preset_part(args.preset, 'collect'), preset_part(args.preset, 'train')
+    return {**vars(args), 'root': root, 'steps': train_steps(args),
+            'train_grasps': args.train_grasps or collect_p['train_grasps'],
+            'val_grasps': args.val_grasps or collect_p['val_grasps'],
+            'batch_size': args.batch_size or train_p['batch_size'],
+            'episodes': args.episodes or preset_part(args.preset, 'kitting')['episodes'],
+            'figures': args.figures or preset_part(args.preset, 'reproduce')['figures'],
+            'seeds': args.seeds or preset_part(args.preset, 'reproduce')['seeds'],
+            'full_seeds': max(r[2] for r in runs) + 1,
+            'kit_methods': args.kit_methods or list(KD.DEFAULT_METHODS), 'kit_splits': list(KIT_SPLITS),
+            'threads_per_job': job_threads(args),
+            'runs': [table1.run_name(*r) for r in runs], 'argv': sys.argv}
+
+
 def run_stages(args, root, runs):
     """The plan, then every stage, into `root` (whose lock the caller holds)."""
     # Note: the runs are independent, so the jobs are one per GPU, else one 1-thread job per core: on 2
@@ -506,6 +524,7 @@ def run_stages(args, root, runs):
     else:
         print(f'{args.jobs} job(s) at a time on {os.cpu_count()} CPU cores, {job_threads(args)} torch thread(s) each; '
               f'collection with {args.workers} worker(s)', flush=True)
+    write_json(os.path.join(root, 'reproduce_config.json'), resolved_config(args, root, runs))
     print_plan(args, root, runs)
     times, t_all = {}, time.time()
 
