@@ -24,13 +24,12 @@ import subprocess
 import sys
 import time
 
-import numpy as np
-
 import collect
 import presets
 import table1
 import textures
 import jobserver
+import cost_model
 from util import (ArgParser, InputError, end_jobs as end_groups, hold_lock, positive_int, read_json, run_main,
                   write_json)
 
@@ -318,78 +317,9 @@ def stage_kitting(args, root):
 
 # ----------------------------------------------------------------------------- the plan and its time
 
-# The cost model of the plan, in units measured on this host (one training step, one collected sample,
-# one sample read back from a shard) and these fixed costs, in seconds of the 2-core Intel Xeon (AMX):
-# a job's start (a fork of jobserver.py, which paid for Python, torch, the optimiser's first use and
-# matplotlib once, ~7 s); the figures of a run that draws
-# them. A kitting scene costs about KIT_SCENE_SAMPLES collected samples of rendering and physics, and each
-# condition's episode (both protocols) KIT_EPISODE_SAMPLES of them plus KIT_EPISODE_FORWARDS forward passes.
-# Jobs that share the cores run slower than one alone (memory bandwidth, shared caches): SHARED_SLOWDOWN,
-# calibrated on `make reproduce` (2 jobs, 2 workers): its stages took 1.15-1.25x the plan of a job alone.
-JOB_START_S, FIGURES_S = 0.5, 8.0
-KIT_SCENE_SAMPLES, KIT_EPISODE_SAMPLES, KIT_EPISODE_FORWARDS = 9.0, 4.0, 22.0
-SHARED_SLOWDOWN = 1.2
-
-
-def measure_step_s(preset, batch_size, threads, width_div=1):
-    """Seconds of one training step of the preset's model and batch on this host, as a job runs it (bf16 where
-    fast, `threads` torch threads, the GPU if there is one): the median of 3 timed steps after a warm-up,
-    on random images. A batch over 24 on a CPU (the paper preset's, meant for a GPU) is timed at 2 samples and
-    scaled linearly."""
-    import torch
-    import model as M
-    import train
-    torch.set_num_threads(threads)
-    cfg = train.TrainConfig(preset=preset, width_div=width_div).resolve()
-    mcfg = M.model_config(cfg.model)
-    net = train.make_model(cfg, mcfg.image_size, mcfg.wrist_size)
-    dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
-    B = batch_size or cfg.batch_size
-    B = B if dev.type == 'cuda' or B <= 24 else 2
-    batch = train.random_batch(B, mcfg.image_size, mcfg.wrist_size, torch.Generator().manual_seed(0))
-    net = M.to_device(net, dev).train()
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    ts = []
-    for i in range(4):
-        t = time.perf_counter()
-        loss, _ = train.step_loss(net, batch, cfg, i, dev)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if dev.type == 'cuda':
-            torch.cuda.synchronize()
-        ts.append(time.perf_counter() - t)
-    return sorted(ts[1:])[1] * (batch_size or cfg.batch_size) / B
-
-
-def measure_sample_s(preset):
-    """Seconds of one collected sample at the preset's image sizes on this host, in one process (one
-    episode of a 6-texture pool, its world built first, as each shard's is), and of reading one back
-    from a shard (its decompression, as train.py and offline_eval.py load them)."""
-    import tempfile
-    import dataset
-    import sim
-    sizes = preset_part(preset, 'collect')
-    images = [textures.load_texture(r, sizes['texture_size']) for r in textures.texture_pool('train', 10)[:6]]
-    cell = sim.Cell(images, sizes['image_size'], sizes['wrist_size'])
-    stats = dict.fromkeys(dataset.SHARD_STATS, 0)
-    t = time.perf_counter()
-    samples = collect.collect_episode(cell, collect.episode_seed('train', 999_999, 0, 0), 6, 6, stats)
-    sample_s = (time.perf_counter() - t) / max(len(samples), 1)
-    cell.close()
-    with tempfile.TemporaryDirectory() as d:
-        path = os.path.join(d, 'shard.npz')
-        dataset.write_npz(path, {k: np.stack([s[k] for s in samples]) for k in dataset.SAMPLE_KEYS})
-        t = time.perf_counter()
-        dataset.read_npz(path)
-        load_s = (time.perf_counter() - t) / max(len(samples), 1)
-    return sample_s, load_s
-
-
 def plan(args, root, runs):
-    """What is left to do and its expected seconds per stage: {stage: (what, seconds)}, from one measured
-    training step and one collected episode on this host (measure_step_s, measure_sample_s) and the fixed
-    costs above. Finished datasets, runs, evaluations and kitting are not counted."""
+    """What is left to do (cost_model.Work) and its expected seconds per stage: {stage: (what, seconds)}, from
+    one measured training step and one collected episode on this host (cost_model.py)."""
     sizes = preset_part(args.preset, 'collect')
     n_train, n_val = args.train_grasps or sizes['train_grasps'], args.val_grasps or sizes['val_grasps']
     todo = {name: n_train if split == 'train' else n_val for name, (split, _, _) in DATASETS.items()
@@ -400,37 +330,23 @@ def plan(args, root, runs):
         dirs = [os.path.join(root, runs_dir, table1.run_name(*r)) for r in runs]
         return (sum((ckpt_step(d) or 0) < steps for d in dirs),
                 sum(not eval_current(d) for d in dirs))
-    step_s = measure_step_s(args.preset, args.batch_size, job_threads(args), args.width_div)
-    sample_s, load_s = measure_sample_s(args.preset)
-    B = args.batch_size or preset_part(args.preset, 'train')['batch_size']
-    fwd_s = step_s / (3 * B)                                    # one sample's forward: ~1/3 of its training step
-    episodes = args.episodes or preset_part(args.preset, 'kitting')['episodes']
     import kitting_demo as KD                                   # its default conditions: the state methods
     n_runs = len(kitting_runs(args, root)[0])                   # on val seen, the rest on KIT_SPLITS, learned per run
     n_cond = sum(1 if m in KD.STATE_METHODS else len(KIT_SPLITS) * (n_runs if m in KD.LEARNED else 1)
                  for m in args.kit_methods or KD.DEFAULT_METHODS)
-    parallel = min(args.workers, os.cpu_count() or 1)
-    k = SHARED_SLOWDOWN if not args.gpus and max(parallel, args.jobs) > 1 else 1.0
-    run_s = k * (steps * step_s + n_train * load_s) + JOB_START_S          # one run, in its job
-
-    def eval_s(n_eval, figures=True):                                 # stage_eval's groups: ~6 processes
-        n_proc = min(6, n_eval)
-        return (n_proc * (JOB_START_S + k * (2 * n_train + 4 * n_val) * load_s) + k * n_eval * 4 * n_val * fwd_s
-                + 2 * FIGURES_S * figures * (n_eval > 0)) / args.jobs
     n_train_left, n_eval_left = left('runs')
-    kit_s = 0.0 if kitting_current(args, root) else k * episodes * (
-        KIT_SCENE_SAMPLES * sample_s + n_cond * (KIT_EPISODE_SAMPLES * sample_s + KIT_EPISODE_FORWARDS * fwd_s)) / args.jobs
-    out = {'collect': (f'{len(todo)} datasets, {sum(todo.values())} grasps at {sizes["image_size"]} px, '
-                       f'{sample_s * 1000:.0f} ms a sample alone', k * sum(todo.values()) * sample_s / parallel),
-           'train': (f'{n_train_left} of {len(runs)} runs x {steps} steps of batch {B}, {step_s:.2f} s a step alone'
-                     + (f', x{k} with the cores shared' if k > 1 else ''), n_train_left * run_s / args.jobs),
-           'eval': (f'{n_eval_left} of {len(runs)} runs', eval_s(n_eval_left)),
-           'kitting': (f'{episodes} scenes x {n_cond} conditions' if kit_s else 'up to date', kit_s)}
-    if args.table == 'both':
-        n_train_aw, n_eval_aw = left(AS_WRITTEN[0])
-        out['as written'] = (f'{n_train_aw} of {len(runs)} runs with the loss as written, {n_eval_aw} evaluations',
-                             n_train_aw * run_s / args.jobs + eval_s(n_eval_aw, figures=False))
-    return out
+    work = cost_model.Work(runs=len(runs), datasets=len(todo), grasps=sum(todo.values()), train_runs=n_train_left,
+                           eval_runs=n_eval_left, steps=steps,
+                           batch=args.batch_size or preset_part(args.preset, 'train')['batch_size'],
+                           n_train=n_train, n_val=n_val, kit_conditions=0 if kitting_current(args, root) else n_cond,
+                           episodes=args.episodes or preset_part(args.preset, 'kitting')['episodes'],
+                           as_written=left(AS_WRITTEN[0]) if args.table == 'both' else None)
+    parallel = min(args.workers, os.cpu_count() or 1)
+    step_s = cost_model.measure_step_s(args.preset, args.batch_size, job_threads(args), args.width_div)
+    sample_s, load_s = cost_model.measure_sample_s(args.preset)
+    return cost_model.stage_seconds(work, step_s, sample_s, load_s, args.jobs, parallel,
+                                    shared=not args.gpus and max(parallel, args.jobs) > 1,
+                                    image_size=sizes['image_size'])
 
 
 def print_plan(args, root, runs):
