@@ -171,13 +171,13 @@ def argmax_pose(S):
     """(theta index, x, y) cell of the largest score of S (n_theta, h, w)."""
     n, h, w = S.shape
     i = int(torch.argmax(S))
-    return i // (h * w), i % w, (i // w) % h
+    x, y = (int(v) for v in M.flat_to_cell(torch.tensor(i % (h * w)), w))
+    return i // (h * w), x, y
 
 
 def argmax_px(S, stride):
     """Image px (x, y) at the centre of the argmax cell of a score map S (h, w)."""
-    i = int(torch.argmax(S))
-    return tuple(int(v) for v in M.cell_to_px(torch.tensor([i % S.shape[1], i // S.shape[1]]), stride))
+    return tuple(int(v) for v in M.cell_to_px(M.flat_to_cell(torch.argmax(S), S.shape[1]), stride))
 
 
 def wrist_object_cells(I_wrist, far, stride, cover=WRIST_COVER):
@@ -244,7 +244,7 @@ class EmbeddingPolicy:
     """
 
     def __init__(self, embed_bin, embed_wrist, stride, embed_goal=None, pose=None, reading=None):
-        self.embed_bin, self.embed_wrist, self.s = embed_bin, embed_wrist, stride
+        self.embed_bin, self.embed_wrist, self.stride = embed_bin, embed_wrist, stride
         self.embed_goal, self.pose, self.reading = embed_goal or embed_bin, pose, reading
 
     def read_goal(self, I_goal):
@@ -263,35 +263,35 @@ class EmbeddingPolicy:
         S = grasp_map(phi[0], phi[1], goal.phi_query)                      # (h, w) Eq. 1
         r = self.reading
         if r is None or not (r.level or r.objects):
-            return Grasp(argmax_px(S, self.s), S, phi[1])
+            return Grasp(argmax_px(S, self.stride), S, phi[1])
         # Note: ours. Eq. 1 read on the level faces of I_parts (kitting_geometry): per cell, the argmax
         # over the cells whose centre px lies on one (level); per face, the face of the largest mean
         # score, grasped at its centre (objects). Without a level face in view, Eq. 1's own argmax.
         level = KG.level_px(r.parts_cam, I_parts, 'grasp')
         if not level.any():
-            return Grasp(argmax_px(S, self.s), S, phi[1])
+            return Grasp(argmax_px(S, self.stride), S, phi[1])
         if r.objects:
             labels = KG.faces(level)
-            return Grasp(KG.face_centre_px(labels, int(np.argmax(KG.face_scores(labels, S, self.s)))), S, phi[1])
+            return Grasp(KG.face_centre_px(labels, int(np.argmax(KG.face_scores(labels, S, self.stride)))), S, phi[1])
         h, w = S.shape
-        centres = M.cell_to_px(np.stack(np.mgrid[0:h, 0:w][::-1], -1), self.s)             # (h, w, 2) px (x, y)
+        centres = M.cell_to_px(np.stack(np.mgrid[0:h, 0:w][::-1], -1), self.stride)             # (h, w, 2) px (x, y)
         on = torch.from_numpy(level[np.minimum(centres[..., 1], level.shape[0] - 1),
                                     np.minimum(centres[..., 0], level.shape[1] - 1)])
         if not on.any():
-            return Grasp(argmax_px(S, self.s), S, phi[1])
-        return Grasp(argmax_px(torch.where(on, S, torch.tensor(-math.inf)), self.s), S, phi[1])
+            return Grasp(argmax_px(S, self.stride), S, phi[1])
+        return Grasp(argmax_px(torch.where(on, S, torch.tensor(-math.inf)), self.stride), S, phi[1])
 
     def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
         phi_wm, phi_w = self.embed_wrist(I_wrist.rgb, wrist_px)            # (D, h_w, w_w), (D,)
         S2 = place_map(phi_w, goal.phi_map, grasp.phi_kit)                 # (h, w) Eq. 2
-        px2 = argmax_px(S2, self.s)
+        px2 = argmax_px(S2, self.stride)
         r = self.reading
         if r is not None and r.outline and (goal.faces >= 0).any():
             # Note: ours. The goal face Eq. 2 chose (its argmax px's face, or per face the largest mean
             # score; with shape, among the faces that fit the held box), and the pose that lays the held
             # box's wrist footprint onto that face's outline.
             foot = KG.wrist_footprint(r.wrist_cam, I_wrist, wrist_px)
-            scores = KG.face_scores(goal.faces, S2, self.s)
+            scores = KG.face_scores(goal.faces, S2, self.stride)
             fits = KG.fitting_faces(r.goal_cam, goal.view, goal.faces, foot) if r.shape else np.ones(len(scores), bool)
             fits = fits if fits.any() else np.ones(len(scores), bool)
             k = KG.face_at(goal.faces, px2)
@@ -305,23 +305,23 @@ class EmbeddingPolicy:
         # wrist_object_cells) and always the suction cell. Scale: the suction point's depth in the
         # wrist image, and I_goal's depth where Eq. 2 puts the object (the goal's top face, which
         # the grasped face becomes), through the two pinhole models.
-        u_w = tuple(int(v) for v in M.px_to_cell(np.asarray(wrist_px), self.s))
-        mask = wrist_object_cells(I_wrist, self.pose.wrist_cam.far, self.s)
+        u_w = tuple(int(v) for v in M.px_to_cell(np.asarray(wrist_px), self.stride))
+        mask = wrist_object_cells(I_wrist, self.pose.wrist_cam.far, self.stride)
         mask[u_w[1], u_w[0]] = True
         rho = wrist_to_bin_scale(self.pose, float(I_wrist.depth[wrist_px[1], wrist_px[0]]),
                                  float(goal.view.depth[px2[1], px2[0]]))   # bin px per wrist px = cells per cell
         if self.pose.template == 'cells':
             S, theta = place_pose_map(phi_wm, mask, u_w, goal.phi_map, grasp.phi_kit, rho, self.pose.n_theta)
         else:   # 'mean': phi_w-bar . (phi_goal - phi_kit) over the footprint, sampled every f wrist px
-            f = max(1, self.s // FOOTPRINT_SUB)
+            f = max(1, self.stride // FOOTPRINT_SUB)
             foot = wrist_object_cells(I_wrist, self.pose.wrist_cam.far, f)            # (h/f, w/f)
             u_f = tuple(int(v) for v in np.asarray(wrist_px) // f)
             foot[u_f[1], u_f[0]] = True
             A = torch.einsum('d,dhw->hw', phi_wm[:, mask].mean(1), goal.phi_map - grasp.phi_kit)[None]   # (1, h, w)
             S, theta = place_pose_map(torch.ones(1, *foot.shape), foot, u_f, A, torch.zeros_like(A),
-                                      rho * f / self.s, self.pose.n_theta)
+                                      rho * f / self.stride, self.pose.n_theta)
         k, x, y = argmax_pose(S)                                          # (theta bin, x, y) cells
-        return Place(tuple(int(v) for v in M.cell_to_px(torch.tensor([x, y]), self.s)), float(theta[k]), S)
+        return Place(tuple(int(v) for v in M.cell_to_px(torch.tensor([x, y]), self.stride)), float(theta[k]), S)
 
 
 def encoder_embedders(net):

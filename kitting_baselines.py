@@ -198,7 +198,8 @@ class YawCheckPolicy:
     """The oracle's grasp and centre position with the yaw of another policy: of its pose step, the theta
     whose pose score S(theta) is largest at its own oracle cell (for each yaw bin the oracle gives the px
     where the grasp point must go for the centre to land on the goal centre); of any other place rule,
-    the yaw it chose."""
+    the yaw it chose. `inner`: a kitting.EmbeddingPolicy (its embed_kit and stride, beside the Policy
+    protocol)."""
 
     def __init__(self, inner):
         self.inner = inner
@@ -217,7 +218,7 @@ class YawCheckPolicy:
         n, h, w = S.shape
         theta = 2 * math.pi * np.arange(n) / n
         pxs = [oracle_place_px(priv, t) for t in theta]                   # the oracle's px for each yaw bin
-        cells = [model.px_to_cell(np.asarray(px), self.inner.s) for px in pxs]
+        cells = [model.px_to_cell(np.asarray(px), self.inner.stride) for px in pxs]
         score = [float(S[k, min(max(y, 0), h - 1), min(max(x, 0), w - 1)]) for k, (x, y) in enumerate(cells)]
         k = int(np.argmax(score))
         return KT.Place(pxs[k], float(theta[k]))
