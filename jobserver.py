@@ -189,21 +189,27 @@ def run_child(line):
         import traceback
         traceback.print_exc()
     finally:
-        try:
-            sys.stdout.flush()
-            sys.stderr.flush()
-        finally:
-            os._exit(code)
+        for f in (sys.stdout, sys.stderr):
+            try:
+                f.flush()
+            except OSError:
+                pass
+    # unwinds out of serve(): the child ends as `python script.py` does, its threads joined and its atexit
+    # functions run (a pool's, a temp folder's)
+    sys.exit(code)
 
 
 def serve():
     """Import the scripts, then fork a child for each job line on stdin; report starts and ends on stdout."""
     import importlib
+    import torch
     import torch._dynamo  # noqa: F401  (the optimiser's first use imports it: paid here once)
     import util
     for name in SCRIPTS:
         importlib.import_module(name)
     util.pyplot()                                   # matplotlib with its backend, as the scripts' figures use it
+    if torch.cuda.is_initialized():                 # a CUDA context does not survive a fork
+        raise RuntimeError('jobserver.py: CUDA was initialised while importing the scripts; its jobs could not use it')
     out = os.fdopen(os.dup(1), 'w')
     os.dup2(os.open(os.devnull, os.O_WRONLY), 1)    # nothing but the reports goes to reproduce.py's pipe
 
