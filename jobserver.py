@@ -46,13 +46,13 @@ class Job:
 
 class JobServer:
     """The server process, started at construction (it imports the scripts first: a few seconds); close()
-    (or the end of a `with` block) ends it. Jobs still running then keep running, as Popen's would."""
+    ends it. Jobs still running then keep running, as Popen's would."""
 
     def __init__(self):
         self.proc = subprocess.Popen([sys.executable, os.path.abspath(__file__)], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, start_new_session=True)
-        self.jobs, self._buf, self._started = {}, b'', []
-        while not self._started:                 # 'ready' is the first line
+        self.jobs, self._buf, self._started = {}, b'', None     # _started: the pid of the last 'started' (0: 'ready')
+        while self._started is None:             # 'ready' is the first line
             if not self._read(None):
                 raise RuntimeError(f'jobserver.py exited with status {self.proc.wait()} before it was ready; '
                                    f'run `{sys.executable} jobserver.py` to see why')
@@ -64,7 +64,7 @@ class JobServer:
                 line, self._buf = self._buf.split(b'\n', 1)
                 word, *rest = line.decode().split()
                 if word in ('ready', 'started'):
-                    self._started.append(int(rest[0]) if rest else 0)
+                    self._started = int(rest[0]) if rest else 0
                 elif word == 'ended' and int(rest[0]) in self.jobs:
                     self.jobs.pop(int(rest[0])).returncode = int(rest[1])
                 if timeout is None:
@@ -94,11 +94,11 @@ class JobServer:
                                            'env': env or {}, 'cwd': os.path.abspath(cwd or os.getcwd())})
                                + '\n').encode())
         self.proc.stdin.flush()
-        self._started.clear()
-        while not self._started:
+        self._started = None
+        while self._started is None:
             if not self._read(None):
                 raise RuntimeError(f'jobserver.py ended while starting {argv[1]} (status {self.proc.wait()})')
-        job = self.jobs[self._started[0]] = Job(self, self._started[0], argv)
+        job = self.jobs[self._started] = Job(self, self._started, argv)
         return job
 
     def close(self):
@@ -112,12 +112,6 @@ class JobServer:
             self.proc.kill()
             self.proc.wait()
         self.proc.stdout.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 def script_name(argv):
@@ -157,46 +151,30 @@ def pid_alive(pid):
 # ----------------------------------------------------------------------------- the server
 
 def run_child(line):
-    """In the forked child: become the job of the JSON `line` (its session, files, environment, sys.argv),
-    run its script's main() as `python script.py` would, and exit with its status."""
-    code = 1
-    try:
-        job = json.loads(line)
-        os.setsid()
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGCHLD):
-            signal.signal(sig, signal.SIG_DFL)
-        fd = 2 if job['log'] is None else os.open(job['log'], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
-        err = fd if job['err'] is None else os.open(job['err'], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
-        os.dup2(os.open(os.devnull, os.O_RDONLY), 0)
-        os.dup2(fd, 1)
-        os.dup2(err, 2)
-        os.environ.update(job['env'])
-        os.chdir(job['cwd'])
-        argv = job['argv']
-        name = script_name(argv)
-        if name is None:
-            os.execvp(argv[0], argv)            # any other command runs as subprocess.Popen would run it
-        sys.argv = argv[1:]
-        import importlib
-        import util
-        util.run_main(importlib.import_module(name).main)
-        code = 0
-    except SystemExit as e:
-        if isinstance(e.code, str):
-            print(e.code, file=sys.stderr)
-        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-    except BaseException:
-        import traceback
-        traceback.print_exc()
-    finally:
-        for f in (sys.stdout, sys.stderr):
-            try:
-                f.flush()
-            except OSError:
-                pass
-    # unwinds out of serve(): the child ends as `python script.py` does, its threads joined and its atexit
-    # functions run (a pool's, a temp folder's)
-    sys.exit(code)
+    """In the forked child: become the job of the JSON `line` (its session, files, environment, sys.argv)
+    and run its script's main() as `python script.py` would. Whatever ends it (its return, a SystemExit, an
+    exception) unwinds out of serve(), so the child exits as that script does: the same status and message,
+    its threads joined and its atexit functions run."""
+    job = json.loads(line)
+    os.setsid()
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGCHLD):
+        signal.signal(sig, signal.SIG_DFL)
+    out = 2 if job['log'] is None else os.open(job['log'], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+    err = out if job['err'] is None else os.open(job['err'], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+    os.dup2(os.open(os.devnull, os.O_RDONLY), 0)
+    os.dup2(out, 1)
+    os.dup2(err, 2)
+    os.environ.update(job['env'])
+    os.chdir(job['cwd'])
+    argv = job['argv']
+    name = script_name(argv)
+    if name is None:
+        os.execvp(argv[0], argv)                # any other command runs as subprocess.Popen would run it
+    sys.argv = argv[1:]
+    import importlib
+    import util
+    util.run_main(importlib.import_module(name).main)
+    sys.exit(0)
 
 
 def serve():

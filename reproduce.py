@@ -20,16 +20,15 @@ Choices the paper leaves open are marked `# Note:` here and listed in the README
 import argparse
 import os
 import shutil
-import subprocess
 import sys
 import time
 
 import collect
+import cost_model
+import jobserver
 import presets
 import table1
 import textures
-import jobserver
-import cost_model
 from util import (ArgParser, InputError, end_jobs as end_groups, hold_lock, positive_int, read_json, run_main,
                   write_json)
 

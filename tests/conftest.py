@@ -28,7 +28,7 @@ PIPELINES = 'PIPELINES'       # the environment variable that hands the controll
 
 class Pipeline:
     """A BACKGROUND command running in `root` (its output in stdout.txt and stderr.txt, its exit status in
-    rc when it ended), started by this process or by the xdist controller."""
+    rc, renamed into place when it ended), started by this process or by the xdist controller."""
 
     def __init__(self, root):
         self.root, self.t0 = root, time.time()
@@ -36,7 +36,7 @@ class Pipeline:
     @classmethod
     def start(cls, name, argv):
         root = tempfile.mkdtemp(prefix=name + '_')
-        cmd = '"$@" > "$0/stdout.txt" 2> "$0/stderr.txt"; echo $? > "$0/rc"'
+        cmd = '"$@" > "$0/stdout.txt" 2> "$0/stderr.txt"; echo $? > "$0/rc.tmp"; mv "$0/rc.tmp" "$0/rc"'
         proc = subprocess.Popen(['sh', '-c', cmd, root, sys.executable, *argv, '--root', os.path.join(root, 'run')],
                                 cwd=ROOT, start_new_session=True)
         with open(os.path.join(root, 'pgid'), 'w') as f:
@@ -57,7 +57,6 @@ class Pipeline:
             time.sleep(0.5)
         if not os.path.exists(rc_path):
             self.kill()
-        time.sleep(0.1)                                  # the rc file is written, then closed
         rc = open(rc_path).read().strip() if os.path.exists(rc_path) else f'none after {timeout} s'
         out, err = (open(os.path.join(self.root, f)).read() for f in ('stdout.txt', 'stderr.txt'))
         assert rc == '0', f'exit status {rc}\n' + out[-3000:] + err[-3000:]
