@@ -362,59 +362,56 @@ def gather_flat(phi_map, idx):
     return phi_map.flatten(2).gather(2, idx[:, None, :].expand(B, D, idx.shape[1])).transpose(1, 2)
 
 
+def anchor_logits(phi_map, own, others, anchor):
+    """The anchor reading of L_con, decided here once: each term's anchor . phi^{cell} for every cell of
+    phi_map (B, D, h, w), one (B, h*w) per term on that map. The terms pair the map's own embedding own
+    (B, D) with each other view in others [(B, D)]. anchor='map' (the paper as written) anchors every
+    term on own (one product, shared); 'query' anchors each on its other view, a softmax over the map's
+    cells for that view's embedding: the "classification over the image" of Sec. II-B and the offline
+    metric."""
+    if anchor == 'map':
+        return torch.bmm(own[:, None], phi_map.flatten(2)).unbind(1) * len(others)   # (B, 1, D) @ (B, D, h*w)
+    if anchor == 'query':
+        return torch.bmm(torch.stack(others, 1), phi_map.flatten(2)).unbind(1)        # (B, n, D) @ (B, D, h*w)
+    raise ValueError(f"anchor must be 'map' or 'query', not {anchor!r}")
+
+
 def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wrist_cell, *,
                     negatives='both', K=128, grasp_place=True, reg='sum', reg_weight=1.0,
                     anchor='map', generator=None):
-    """The total loss L of Sec. II-A, for maps (B, D, h, w) and cells (B, 2). Returns (L, terms).
+    """The total loss L of Sec. II-A for maps (B, D, h, w) and cells (B, 2). Returns (L, terms).
 
-    The defaults are the loss as the paper writes it (anchor='map', reg='sum'; K = 128 is ours,
-    the paper gives no K). train.py's defaults differ where we measured better on Val Train:
-    anchor='query' and reg='mean' (train.TrainConfig, README, the paper and ours).
+        L = L_con(g, w, v_g) + L_con(g, p, v_g) + L_con(p, w, v_p) + L_con(p, g, v_p)
+            + reg_weight * sum of L_reg(v) for v in [g, p, w, v_g,1:K, v_p,1:K],
 
-    L = L_con(g, w, v_g) + L_con(g, p, v_g) + L_con(p, w, v_p) + L_con(p, g, v_p)
-        + reg_weight * R,  R over v in [g, p, w, v_g,1:K, v_p,1:K] of L_reg(v).
-    Grasp:Place off drops the g<->p terms (only g<->w and p<->w remain).
-    reg='sum' is the paper's literal sum; reg='mean' averages over the same list.
-    anchor='map' is the paper as written: the anchor of each L_con is the map's own
-    embedding (g or p), the positive is the other view. anchor='query' swaps the two:
-    L_con(w, g, v_g) etc., a softmax over the map's cells for the other view's embedding,
-    i.e. the "classification over the image" of Sec. II-B and the offline metric.
-    Note: with anchor='map', phi_w appears only in positives, so a large |phi_w|
-    alone drives the wrist terms to zero (README, the paper and ours).
-    Note: summed literally over ~1800 negatives (quick scale) the regulariser pins the
+    g, p, w = phi_grasp, phi_place, phi_w at the cells, v_g, v_p the negatives (negative_cells, Sec. II-B).
+    Grasp:Place off drops the g<->p terms. The defaults are the paper as written (K = 128 is ours, the
+    paper gives none); train.py's differ where we measured better on Val Train: anchor='query'
+    (anchor_logits) and reg='mean', the mean over the same list (train.TrainConfig, README, the paper and ours).
+    Note: with anchor='map', phi_w appears only in positives, so a large |phi_w| alone drives the
+    wrist terms to zero; summed literally over ~1800 negatives (quick scale) the regulariser pins the
     maps to norm <= 1 and the contrastive terms stall (README, the paper and ours).
-    Each L_con is computed from its anchor's dot products with the whole map (contrastive_from_logits),
-    not by gathering the negatives; equal to contrastive_loss on gather_flat's (tested).
+    Each L_con comes from its anchor's products with the whole map (contrastive_from_logits), not from
+    gathered negatives: equal to contrastive_loss on gather_flat's (tested). The graph is built grasp map
+    first, then place map, so that gradients sum in the order (and to the bits) of the runs reported.
     """
     g = gather_cells(phi_grasp, grasp_cell)                         # (B, D)
     p = gather_cells(phi_place, place_cell)                         # (B, D)
     w = gather_cells(phi_wrist, wrist_cell)                         # (B, D)  phi_w
     map_wh = (phi_grasp.shape[3], phi_grasp.shape[2])
-    idx_g, mask_g = negative_cells(grasp_cell, map_wh, negatives, K, generator)
-    idx_p, mask_p = negative_cells(place_cell, map_wh, negatives, K, generator)
-    # The anchor reading, decided here once: the anchors of each map's terms, as written ('map': the
-    # map's own embedding anchors both, L_con(phi_g, phi_w, v_g)) or swapped ('query': each term's other
-    # view, L_con(phi_w, phi_g, v_g)); then each anchor's dot products with every cell of the map, one
-    # list per map: [0] the wrist term's anchor, [-1] the g<->p term's. Built map by map in this order,
-    # so that the gradients sum in the same order (and to the same bits) as in the runs reported.
-    views_g, views_p = ([w, p], [w, g]) if grasp_place else ([w], [w])
-    if anchor == 'map':
-        anchors = lambda own, views: own[:, None]                            # (B, 1, D)
-    elif anchor == 'query':
-        anchors = lambda own, views: torch.stack(views, 1)                   # (B, n_views, D)
-    else:
-        raise ValueError(f"anchor must be 'map' or 'query', not {anchor!r}")
-    on_g = torch.bmm(anchors(g, views_g), phi_grasp.flatten(2)).unbind(1)    # [(B, h*w)] a . phi_grasp^{cell}
-    terms = {'con_gw': contrastive_from_logits((g * w).sum(-1), on_g[0], idx_g, mask_g)}     # L_con(phi_g, phi_w, v_g)
+    idx_g, mask_g = negative_cells(grasp_cell, map_wh, negatives, K, generator)   # v_g: (B, N) cells, mask
+    idx_p, mask_p = negative_cells(place_cell, map_wh, negatives, K, generator)   # v_p
+    on_g = anchor_logits(phi_grasp, g, [w, p] if grasp_place else [w], anchor)    # [(B, h*w)] per term
+    terms = {'con_gw': contrastive_from_logits((g * w).sum(-1), on_g[0], idx_g, mask_g)}      # wrist <-> grasp
     if grasp_place:
-        terms['con_gp'] = contrastive_from_logits((g * p).sum(-1), on_g[-1], idx_g, mask_g)  # L_con(phi_g, phi_p, v_g)
-    on_p = torch.bmm(anchors(p, views_p), phi_place.flatten(2)).unbind(1)    # [(B, h*w)] a . phi_place^{cell}
-    terms['con_pw'] = contrastive_from_logits((p * w).sum(-1), on_p[0], idx_p, mask_p)       # L_con(phi_p, phi_w, v_p)
+        terms['con_gp'] = contrastive_from_logits((g * p).sum(-1), on_g[1], idx_g, mask_g)   # grasp <-> place
+    on_p = anchor_logits(phi_place, p, [w, g] if grasp_place else [w], anchor)    # [(B, h*w)] per term
+    terms['con_pw'] = contrastive_from_logits((p * w).sum(-1), on_p[0], idx_p, mask_p)       # wrist <-> place
     if grasp_place:
-        terms['con_pg'] = contrastive_from_logits((p * g).sum(-1), on_p[-1], idx_p, mask_p)  # L_con(phi_p, phi_g, v_p)
-    reg_g = magnitude_reg(phi_grasp, dim=1).flatten(1)             # (B, h*w): L_reg of every cell
+        terms['con_pg'] = contrastive_from_logits((p * g).sum(-1), on_p[1], idx_p, mask_p)   # place <-> grasp
+    reg_g = magnitude_reg(phi_grasp, dim=1).flatten(1)              # (B, h*w): L_reg of every cell
     reg_p = magnitude_reg(phi_place, dim=1).flatten(1)
-    r = (magnitude_reg(torch.stack([g, p, w], 1)).sum(1)            # (B,)
+    r = (magnitude_reg(torch.stack([g, p, w], 1)).sum(1)            # (B,) L_reg of g, p, w, v_g, v_p
          + (reg_g.gather(1, idx_g) * mask_g).sum(1) + (reg_p.gather(1, idx_p) * mask_p).sum(1))
     if reg == 'mean':
         r = r / (3 + mask_g.sum(1) + mask_p.sum(1))
