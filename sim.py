@@ -341,30 +341,73 @@ def bin_image_shape(image_size):
     return image_size, int(round(image_size * CAM_VIEW[1] / CAM_VIEW[0]))
 
 
-class Cell:
-    """The cell: bins, cameras, objects, and the suction tool's operations.
+def bin_camera(which, image_size):
+    """The overhead camera of bin `which` ('grasp' or 'place'): straight down from CAM_HEIGHT, seeing
+    CAM_VIEW at the floor, bin_image_shape(image_size) px."""
+    W, H = bin_image_shape(image_size)
+    fov_y = math.degrees(2 * math.atan(CAM_VIEW[1] / 2 / CAM_HEIGHT))
+    cx, cy = BIN_CENTRES[which]
+    return Camera((cx, cy, CAM_HEIGHT), (cx, cy, 0.0), (0, 1, 0), fov_y, W, H, CAM_NEAR, CAM_FAR)
 
-    `textures` is a list of (S, S, 3) uint8 images (the split's pool); an
-    ObjectSpec's `texture` indexes it.
+
+def wrist_camera(wrist_size):
+    """The wrist camera: down the suction axis onto the suction point at WRIST_STAGING, from WRIST_DIST
+    above; wrist_size x wrist_size px, the optical axis through the centre px (x, y)_w."""
+    sx, sy, sz = WRIST_STAGING
+    return Camera((sx, sy, sz + WRIST_DIST), (sx, sy, sz), (0, 1, 0), WRIST_FOV, wrist_size, wrist_size,
+                  WRIST_NEAR, WRIST_FAR, centre_on_pixel=True)
+
+
+def build_bins():
+    """The floor and the two bins (a floor slab and four walls each) as static bodies; their uids."""
+    # The floor has no visual: each bin's slab covers its camera's whole view,
+    # which saves TinyRenderer a full-image pass per image.
+    uids = [p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE), -1, [0, 0, -0.03])]
+    bx, by = BIN_INNER[0] / 2, BIN_INNER[1] / 2
+    t, h = BIN_WALL_T, BIN_WALL_H
+    sx, sy = CAM_VIEW[0] / 2 + 0.03, CAM_VIEW[1] / 2 + 0.03
+    for cx, cy in BIN_CENTRES.values():
+        parts = [((sx, sy, 0.015), (0, 0, -0.015)),                          # floor slab, top at z = 0
+                 ((t / 2, by + t, h / 2), (-bx - t / 2, 0, h / 2)),          # walls
+                 ((t / 2, by + t, h / 2), (bx + t / 2, 0, h / 2)),
+                 ((bx, t / 2, h / 2), (0, -by - t / 2, h / 2)),
+                 ((bx, t / 2, h / 2), (0, by + t / 2, h / 2))]
+        for half, off in parts:
+            c = p.createCollisionShape(p.GEOM_BOX, halfExtents=half)
+            v = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=BIN_COLOUR)
+            uid = p.createMultiBody(0, c, v, [cx + off[0], cy + off[1], off[2]])
+            p.changeDynamics(uid, -1, lateralFriction=OBJ_FRICTION)
+            uids.append(uid)
+    return uids
+
+
+def settle_bodies(uids, max_steps=SETTLE_MAX_STEPS):
+    """Step physics until every body of `uids` is at rest (REST_LIN, REST_ANG) or max_steps have run.
+    Returns the steps taken."""
+    for step in range(1, max_steps + 1):
+        p.stepSimulation()
+        if step >= SETTLE_MIN_STEPS and step % SETTLE_CHECK_EVERY == 0:
+            if all(math.hypot(*lin) < REST_LIN and math.hypot(*ang) < REST_ANG
+                   for lin, ang in (p.getBaseVelocity(u) for u in uids)):
+                return step
+    return max_steps
+
+
+# ----------------------------------------------------------------------------- the world and its objects
+
+class World:
+    """The PyBullet world of the cell: the floor, the bins, the pool's textures, and the episode's
+    objects (object id -> PyBullet uid in `objects`, -> ObjectSpec in `specs`), moved by physics.
+
+    `textures` is a list of (S, S, 3) uint8 images (the split's pool); an ObjectSpec's `texture` indexes it.
     """
 
-    def __init__(self, textures, image_size=128, wrist_size=64, gui=False):
+    def __init__(self, textures, gui=False):
         self.client = p.connect(p.GUI if gui else p.DIRECT)
         self.textures = list(textures)
         self._tex_files = [texture_file(img) for img in self.textures]
-        W, H = bin_image_shape(image_size)
-        fov_y = math.degrees(2 * math.atan(CAM_VIEW[1] / 2 / CAM_HEIGHT))
-        self.cams = {}
-        for name, (cx, cy) in BIN_CENTRES.items():
-            self.cams[name] = Camera((cx, cy, CAM_HEIGHT), (cx, cy, 0.0), (0, 1, 0), fov_y, W, H,
-                                     CAM_NEAR, CAM_FAR)
-        sx, sy, sz = WRIST_STAGING
-        self.wrist_cam = Camera((sx, sy, sz + WRIST_DIST), (sx, sy, sz), (0, 1, 0), WRIST_FOV,
-                                wrist_size, wrist_size, WRIST_NEAR, WRIST_FAR, centre_on_pixel=True)
-        self.wrist_px = (wrist_size // 2, wrist_size // 2)     # the suction point (x, y)_w
         self.rebuild()
 
-    # ------------------------------------------------------------------ world
     def rebuild(self, texture_ids=None):
         """A fresh world: floor, the two bins and the pool's textures (at the start of each shard,
         and of each kitting episode).
@@ -375,28 +418,10 @@ class Cell:
         p.resetSimulation(physicsClientId=self.client)
         p.setGravity(0, 0, -9.81)
         p.setPhysicsEngineParameter(fixedTimeStep=SIM_DT, numSolverIterations=SOLVER_ITERATIONS)
-        self.static_uids = []
-        # The floor has no visual: each bin's slab covers its camera's whole view,
-        # which saves TinyRenderer a full-image pass per image.
-        self.static_uids.append(p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE), -1, [0, 0, -0.03]))
-        bx, by = BIN_INNER[0] / 2, BIN_INNER[1] / 2
-        t, h = BIN_WALL_T, BIN_WALL_H
-        sx, sy = CAM_VIEW[0] / 2 + 0.03, CAM_VIEW[1] / 2 + 0.03
-        for cx, cy in BIN_CENTRES.values():
-            parts = [((sx, sy, 0.015), (0, 0, -0.015)),                          # floor slab, top at z = 0
-                     ((t / 2, by + t, h / 2), (-bx - t / 2, 0, h / 2)),          # walls
-                     ((t / 2, by + t, h / 2), (bx + t / 2, 0, h / 2)),
-                     ((bx, t / 2, h / 2), (0, -by - t / 2, h / 2)),
-                     ((bx, t / 2, h / 2), (0, by + t / 2, h / 2))]
-            for half, off in parts:
-                c = p.createCollisionShape(p.GEOM_BOX, halfExtents=half)
-                v = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=BIN_COLOUR)
-                uid = p.createMultiBody(0, c, v, [cx + off[0], cy + off[1], off[2]])
-                p.changeDynamics(uid, -1, lateralFriction=OBJ_FRICTION)
-                self.static_uids.append(uid)
+        self.static_uids = build_bins()
         keep = range(len(self._tex_files)) if texture_ids is None else set(texture_ids)
         self._tex_ids = [load_texture_file(f) if i in keep else None for i, f in enumerate(self._tex_files)]
-        self.objects, self.specs, self._lut, self._episodes = {}, {}, None, 0
+        self.objects, self.specs, self._episodes = {}, {}, 0
 
     def reset(self):
         """Start an episode: empty bins, object ids restart at 0. The world is
@@ -404,12 +429,21 @@ class Cell:
         PyBullet keeps of removed bodies cannot pile up."""
         for oid in list(self.objects):
             self.remove_object(oid)
-        self.specs, self._lut = {}, None
+        self.specs = {}
         self._episodes += 1
         if self._episodes > WORLD_REBUILD_EVERY:
             self.rebuild()
             self._episodes = 1
 
+    def settle(self, max_steps=SETTLE_MAX_STEPS):
+        """Step physics until every object is at rest (or max_steps). Returns steps taken."""
+        return settle_bodies(list(self.objects.values()), max_steps)
+
+    def close(self):
+        if p.isConnected(self.client):
+            p.disconnect(self.client)
+
+    # ------------------------------------------------------------------ the episode's objects
     def add_object(self, spec, pos, orn=(0, 0, 0, 1)):
         """Spawn a textured box; returns its per-episode object id."""
         if self._tex_ids[spec.texture] is None:
@@ -422,12 +456,20 @@ class Cell:
         p.changeVisualShape(uid, -1, textureUniqueId=self._tex_ids[spec.texture], rgbaColor=[1, 1, 1, 1])
         oid = len(self.specs)
         self.objects[oid], self.specs[oid] = uid, spec
-        self._lut = None
         return oid
 
     def remove_object(self, oid):
         p.removeBody(self.objects.pop(oid))
-        self._lut = None
+
+    def object_ids(self, seg):
+        """A PyBullet segmentation (H, W) of uids -> per-episode object ids (H, W) int8, -1 elsewhere."""
+        lut = np.full(max([0] + list(self.objects.values()) + self.static_uids) + 2, -1, np.int64)   # uid -> id
+        for oid, uid in self.objects.items():
+            lut[uid] = oid
+        out = np.full(seg.shape, -1, np.int8)
+        ok = (seg >= 0) & (seg < len(lut))
+        out[ok] = lut[seg[ok]]
+        return out
 
     def pose(self, oid):
         pos, orn = p.getBasePositionAndOrientation(self.objects[oid])
@@ -440,8 +482,7 @@ class Cell:
 
     def to_world(self, oid, local_point):
         pos, orn = self.pose(oid)
-        R = rotation_matrix(orn)
-        return pos + R @ np.asarray(local_point)
+        return pos + rotation_matrix(orn) @ np.asarray(local_point)
 
     def in_bin(self, oid, which):
         """Is the object's centre over the inner floor of `which` bin?"""
@@ -461,17 +502,6 @@ class Cell:
             self.remove_object(oid)
         return gone
 
-    def settle(self, max_steps=SETTLE_MAX_STEPS):
-        """Step physics until every object is at rest (or max_steps). Returns steps taken."""
-        uids = list(self.objects.values())
-        for step in range(1, max_steps + 1):
-            p.stepSimulation()
-            if step >= SETTLE_MIN_STEPS and step % SETTLE_CHECK_EVERY == 0:
-                if all(math.hypot(*lin) < REST_LIN and math.hypot(*ang) < REST_ANG
-                       for lin, ang in (p.getBaseVelocity(u) for u in uids)):
-                    return step
-        return max_steps
-
     def drop_objects(self, specs, rng, which='grasp'):
         """Drop boxes at random poses into a bin and let them settle (Sec. IV)."""
         cx, cy = BIN_CENTRES[which]
@@ -484,22 +514,71 @@ class Cell:
         self.remove_escaped()
         return [i for i in ids if i in self.objects], steps
 
-    # ------------------------------------------------------------------ cameras
-    def _seg_to_ids(self, seg):
-        if self._lut is None:
-            n = max([0] + list(self.objects.values()) + self.static_uids) + 2
-            self._lut = np.full(n, -1, np.int64)
-            for oid, uid in self.objects.items():
-                self._lut[uid] = oid
-        out = np.full(seg.shape, -1, np.int8)
-        ok = (seg >= 0) & (seg < len(self._lut))
-        out[ok] = self._lut[seg[ok]]
-        return out
 
+# ----------------------------------------------------------------------------- the suction tool
+
+def suction_hold(oid, pos, orn, dims, world_point, eye):
+    """Suction on box oid (at pos, orn, edges dims) at a surface point: the tool approaches along the
+    face normal, and the box is held with that face up (normal along +z, the tool axis). The face is
+    the one the point lies on among those facing `eye`, a camera's position (this resolves points on
+    an edge). -> Held.
+
+    Note: the paper does not say how the tool approaches; along the face
+    normal, with the grasped face held up, is our choice (README, the paper and ours).
+    """
+    R = rotation_matrix(orn)
+    local = R.T @ (np.asarray(world_point) - pos)
+    half = np.array(dims) / 2
+    to_eye = R.T @ (eye - np.asarray(world_point))                 # object frame
+    faces = np.concatenate([np.eye(3), -np.eye(3)])            # (6, 3) outward normals
+    score = faces @ (local / half) - 10.0 * (faces @ to_eye <= 0)  # on the face, and facing the eye
+    n_local = faces[int(np.argmax(score))]
+    align = _quat_from_two_vectors(R @ n_local, [0, 0, 1])
+    _, held_orn = p.multiplyTransforms([0, 0, 0], align, [0, 0, 0], orn)
+    return Held(oid, local, tuple(held_orn))
+
+
+def held_position(held, world_point):
+    """Object position that puts the held grasp point at `world_point`."""
+    return np.asarray(world_point, float) - rotation_matrix(held.orn) @ held.local_point
+
+
+def footprint_heights(held, dims, xys):
+    """Surface heights (metres) under the footprint of the held box (edges dims) if its grasp point
+    were above each world (x, y) of `xys` (C, 2): a 3x3 grid of downward ray tests per candidate, all
+    in one batch. Returns heights (C, 9) and the height of the box's lowest corner relative to its
+    grasp point."""
+    R = rotation_matrix(held.orn)
+    rel = (_BOX_CORNERS * (np.array(dims) / 2) - held.local_point) @ R.T   # (8, 3) corners from the grasp point
+    lo, hi = rel[:, :2].min(0) * 0.85, rel[:, :2].max(0) * 0.85
+    grid = lo + _FOOTPRINT_GRID * (hi - lo)                 # (9, 2) metres, relative
+    pts = (np.asarray(xys, float)[:, None, :] + grid).reshape(-1, 2)    # (C * 9, 2)
+    top, bottom = 0.6, -0.02
+    hits = p.rayTestBatch(np.c_[pts, np.full(len(pts), top)].tolist(),
+                          np.c_[pts, np.full(len(pts), bottom)].tolist())
+    frac = np.array([h[2] if h[0] >= 0 else 1.0 for h in hits])
+    heights = np.maximum(top - (top - bottom) * frac, 0.0)  # no hit: the floor level
+    return heights.reshape(len(xys), 9), rel[:, 2].min()
+
+
+# ----------------------------------------------------------------------------- the cell
+
+class Cell(World):
+    """The cell of Fig. 1: the World (bins, objects, physics) seen by an overhead camera per bin
+    (`cams`, I_grasp and I_place) and the wrist camera (`wrist_cam`, I_wrist, suction px `wrist_px`),
+    and worked by the suction tool (grasp, render_wrist, place)."""
+
+    def __init__(self, textures, image_size=128, wrist_size=64, gui=False):
+        self.cams = {name: bin_camera(name, image_size) for name in BIN_CENTRES}
+        self.wrist_cam = wrist_camera(wrist_size)
+        self.wrist_px = (wrist_size // 2, wrist_size // 2)     # the suction point (x, y)_w
+        super().__init__(textures, gui)
+
+    # ------------------------------------------------------------------ cameras
     def _render(self, cam, rng):
         light = random_light(rng)
         rgb, seg, depth = cam.render(light)
-        return View(rgb=rgb, seg=self._seg_to_ids(seg), depth=depth, light=light)
+        return View(rgb=rgb, seg=self.object_ids(seg), depth=depth, light=light)
 
     def render_bin(self, which, rng):
         """Overhead image of a bin: I_grasp or I_place."""
@@ -514,64 +593,29 @@ class Cell:
         """Project a world point into a bin view. Returns (pixel (x, y) int, visible):
         visible iff inside the image, the segmentation there is `oid`, and the
         linear depth there matches the point's within VISIBLE_DEPTH_TOL."""
-        xy, d = self.cams[which].project(world_point)
-        px = (int(round(xy[0])), int(round(xy[1])))
         cam = self.cams[which]
+        xy, d = cam.project(world_point)
+        px = (int(round(xy[0])), int(round(xy[1])))
         if not (0 <= px[0] < cam.W and 0 <= px[1] < cam.H):
             return px, False
         ok = view.seg[px[1], px[0]] == oid and abs(view.depth[px[1], px[0]] - d) < VISIBLE_DEPTH_TOL
         return px, bool(ok)
 
-    # ------------------------------------------------------------------ tool
+    # ------------------------------------------------------------------ the suction tool
     def grasp(self, oid, world_point, seen_from='grasp'):
-        """Suction at a surface point: the tool approaches along the face normal,
-        and the object is held with that face up (normal along +z, the tool axis).
-        The face is the one the point lies on among those facing the camera of
-        bin `seen_from` (this resolves points on an edge).
-
-        Note: the paper does not say how the tool approaches; along the face
-        normal, with the grasped face held up, is our choice (README, the paper and ours).
-        """
+        """Suction on object oid at a surface point seen from bin `seen_from`'s camera (suction_hold)."""
         pos, orn = self.pose(oid)
-        R = rotation_matrix(orn)
-        local = R.T @ (np.asarray(world_point) - pos)
-        half = np.array(self.specs[oid].dims) / 2
-        to_eye = R.T @ (self.cams[seen_from].eye - np.asarray(world_point))   # object frame
-        faces = np.concatenate([np.eye(3), -np.eye(3)])            # (6, 3) outward normals
-        score = faces @ (local / half) - 10.0 * (faces @ to_eye <= 0)  # on the face, and facing the eye
-        n_local = faces[int(np.argmax(score))]
-        align = _quat_from_two_vectors(R @ n_local, [0, 0, 1])
-        _, held_orn = p.multiplyTransforms([0, 0, 0], align, [0, 0, 0], orn)
-        return Held(oid, local, tuple(held_orn))
-
-    def _pos_for(self, held, world_point):
-        """Object position that puts the held grasp point at `world_point`."""
-        R = rotation_matrix(held.orn)
-        return np.asarray(world_point, float) - R @ held.local_point
+        return suction_hold(oid, pos, orn, self.specs[oid].dims, world_point, self.cams[seen_from].eye)
 
     def render_wrist(self, held, rng):
         """Move the held object clear of the bins and take I_wrist; the suction
         point is the centre pixel (x, y)_w."""
-        self.set_pose(held.oid, self._pos_for(held, WRIST_STAGING), held.orn)
+        self.set_pose(held.oid, held_position(held, WRIST_STAGING), held.orn)
         return self._render(self.wrist_cam, rng)
 
     def footprint(self, held, xys):
-        """Surface heights (metres) under the held object's footprint if its grasp
-        point were above each world (x, y) of `xys` (C, 2): a 3x3 grid of downward
-        ray tests per candidate, all in one batch. Returns heights (C, 9) and the
-        height of the object's lowest corner relative to its grasp point."""
-        R = rotation_matrix(held.orn)
-        half = np.array(self.specs[held.oid].dims) / 2
-        rel = (_BOX_CORNERS * half - held.local_point) @ R.T   # (8, 3) corners relative to the grasp point
-        lo, hi = rel[:, :2].min(0) * 0.85, rel[:, :2].max(0) * 0.85
-        grid = lo + _FOOTPRINT_GRID * (hi - lo)                 # (9, 2) metres, relative
-        pts = (np.asarray(xys, float)[:, None, :] + grid).reshape(-1, 2)    # (C * 9, 2)
-        top, bottom = 0.6, -0.02
-        hits = p.rayTestBatch(np.c_[pts, np.full(len(pts), top)].tolist(),
-                              np.c_[pts, np.full(len(pts), bottom)].tolist())
-        frac = np.array([h[2] if h[0] >= 0 else 1.0 for h in hits])
-        heights = np.maximum(top - (top - bottom) * frac, 0.0)  # no hit: the floor level
-        return heights.reshape(len(xys), 9), rel[:, 2].min()
+        """footprint_heights of the held object over the world (x, y) of `xys` (C, 2)."""
+        return footprint_heights(held, self.specs[held.oid].dims, xys)
 
     def turned(self, held, yaw):
         """The held object after the tool turns it by `yaw` radians about the suction axis
@@ -585,17 +629,13 @@ class Cell:
         held = self.turned(held, yaw) if yaw else held
         heights, bottom = self.footprint(held, [xy])
         z = heights.max() + PLACE_CLEARANCE - bottom
-        self.set_pose(held.oid, self._pos_for(held, [xy[0], xy[1], z]), held.orn)
+        self.set_pose(held.oid, held_position(held, [xy[0], xy[1], z]), held.orn)
         return self.settle()
 
     def random_place_xy(self, rng, which='place', margin=0.03):
         cx, cy = BIN_CENTRES[which]
         return (cx + rng.uniform(-BIN_INNER[0] / 2 + margin, BIN_INNER[0] / 2 - margin),
                 cy + rng.uniform(-BIN_INNER[1] / 2 + margin, BIN_INNER[1] / 2 - margin))
-
-    def close(self):
-        if p.isConnected(self.client):
-            p.disconnect(self.client)
 
 
 def main():
