@@ -74,20 +74,24 @@ class Grasp:
 @dataclass
 class Place:
     """A place choice: the I_goal px (x, y) the grasp point goes over, the yaw (radians,
-    counter-clockwise seen from above) the tool turns the box by first, and its scores
-    (Eq. 2 (h, w), pose step (n_theta, h, w), or None)."""
+    counter-clockwise seen from above) the tool turns the box by first, and its scores over map
+    cells (Eq. 2 (h, w), pose step (n_theta, h, w), or None) with the image px per cell of S."""
     px: tuple
     yaw: float = 0.0
     S: Optional[torch.Tensor] = None
+    stride: Optional[int] = None
 
 
 class Policy(Protocol):
     """What a kitting method is: read the goal once per episode, then per step a grasp and a place.
-    rng: the policy's own draws; priv (Privileged): read by the oracle only."""
+    rng: the policy's own draws; priv (Privileged): read by the oracle only. grasp_at: the Grasp at a
+    px chosen elsewhere (by a wrapper, kitting_baselines.YawCheckPolicy), with what place reads of I_kit."""
 
     def read_goal(self, I_goal: sim.View) -> object: ...
 
     def grasp(self, goal, I_parts: sim.View, I_kit: sim.View, rng, priv: Privileged) -> Grasp: ...
+
+    def grasp_at(self, goal, px, I_parts: sim.View, I_kit: sim.View) -> Grasp: ...
 
     def place(self, goal, grasp: Grasp, I_wrist: sim.View, wrist_px, rng, priv: Privileged) -> Place: ...
 
@@ -254,9 +258,8 @@ class EmbeddingPolicy:
         faces = None if r is None else KG.faces(KG.level_px(r.goal_cam, I_goal, 'place'))
         return GoalMaps(view=I_goal, phi_map=phi, phi_query=q, faces=faces)
 
-    def embed_kit(self, I_kit):
-        """Phi_B(I_kit) (D, h, w), as grasp hands it to place."""
-        return self.embed_bin(I_kit.rgb[None])[0]
+    def grasp_at(self, goal, px, I_parts, I_kit):
+        return Grasp(px, None, self.embed_bin(I_kit.rgb[None])[0])     # phi_kit (D, h, w) for place
 
     def grasp(self, goal, I_parts, I_kit, rng, priv):
         phi = self.embed_bin(np.stack([I_parts.rgb, I_kit.rgb]))           # (2, D, h, w) phi_parts, phi_kit
@@ -274,9 +277,9 @@ class EmbeddingPolicy:
             labels = KG.faces(level)
             return Grasp(KG.face_centre_px(labels, int(np.argmax(KG.face_scores(labels, S, self.stride)))), S, phi[1])
         h, w = S.shape
-        centres = M.cell_to_px(np.stack(np.mgrid[0:h, 0:w][::-1], -1), self.stride)             # (h, w, 2) px (x, y)
-        on = torch.from_numpy(level[np.minimum(centres[..., 1], level.shape[0] - 1),
-                                    np.minimum(centres[..., 0], level.shape[1] - 1)])
+        centres = M.cell_to_px(M.flat_to_cell(torch.arange(h * w), w), self.stride).numpy()    # (h*w, 2) px (x, y)
+        on = torch.from_numpy(level[np.minimum(centres[:, 1], level.shape[0] - 1),
+                                    np.minimum(centres[:, 0], level.shape[1] - 1)]).view(h, w)
         if not on.any():
             return Grasp(argmax_px(S, self.stride), S, phi[1])
         return Grasp(argmax_px(torch.where(on, S, torch.tensor(-math.inf)), self.stride), S, phi[1])
@@ -291,16 +294,16 @@ class EmbeddingPolicy:
             # score; with shape, among the faces that fit the held box), and the pose that lays the held
             # box's wrist footprint onto that face's outline.
             foot = KG.wrist_footprint(r.wrist_cam, I_wrist, wrist_px)
-            scores = KG.face_scores(goal.faces, S2, self.stride)
-            fits = KG.fitting_faces(r.goal_cam, goal.view, goal.faces, foot) if r.shape else np.ones(len(scores), bool)
-            fits = fits if fits.any() else np.ones(len(scores), bool)
+            fits = KG.fitting_faces(r.goal_cam, goal.view, goal.faces, foot) if r.shape else None
+            fits = fits if fits is not None and fits.any() else None               # None: every face fits
             k = KG.face_at(goal.faces, px2)
-            if r.objects or not fits[k]:
-                k = int(np.argmax(np.where(fits, scores, -np.inf)))
+            if r.objects or (fits is not None and not fits[k]):
+                scores = KG.face_scores(goal.faces, S2, self.stride)             # (n_faces,)
+                k = int(np.argmax(scores if fits is None else np.where(fits, scores, -np.inf)))
             px, yaw = KG.outline_place(r.goal_cam, goal.view, goal.faces, k, foot)
-            return Place(px, yaw, S2)
+            return Place(px, yaw, S2, self.stride)
         if self.pose is None:
-            return Place(px2, 0.0, S2)
+            return Place(px2, 0.0, S2, self.stride)
         # Note: the pose step (ours). Template: the held object's wrist cells (depth buffer,
         # wrist_object_cells) and always the suction cell. Scale: the suction point's depth in the
         # wrist image, and I_goal's depth where Eq. 2 puts the object (the goal's top face, which
@@ -321,7 +324,8 @@ class EmbeddingPolicy:
             S, theta = place_pose_map(torch.ones(1, *foot.shape), foot, u_f, A, torch.zeros_like(A),
                                       rho * f / self.stride, self.pose.n_theta)
         k, x, y = argmax_pose(S)                                          # (theta bin, x, y) cells
-        return Place(tuple(int(v) for v in M.cell_to_px(torch.tensor([x, y]), self.stride)), float(theta[k]), S)
+        return Place(tuple(int(v) for v in M.cell_to_px(torch.tensor([x, y]), self.stride)), float(theta[k]), S,
+                     self.stride)
 
 
 def encoder_embedders(net):

@@ -45,6 +45,9 @@ class RandomPolicy:
     def read_goal(self, I_goal):
         return None
 
+    def grasp_at(self, goal, px, I_parts, I_kit):
+        return KT.Grasp(px)
+
     def grasp(self, goal, I_parts, I_kit, rng, priv):
         ys, xs = np.nonzero(I_parts.seg >= 0)
         if len(xs) == 0:
@@ -186,6 +189,9 @@ class OraclePolicy:
     def read_goal(self, I_goal):
         return None
 
+    def grasp_at(self, goal, px, I_parts, I_kit):
+        return KT.Grasp(px)
+
     def grasp(self, goal, I_parts, I_kit, rng, priv):
         return oracle_grasp(priv, I_parts)
 
@@ -198,8 +204,8 @@ class YawCheckPolicy:
     """The oracle's grasp and centre position with the yaw of another policy: of its pose step, the theta
     whose pose score S(theta) is largest at its own oracle cell (for each yaw bin the oracle gives the px
     where the grasp point must go for the centre to land on the goal centre); of any other place rule,
-    the yaw it chose. `inner`: a kitting.EmbeddingPolicy (its embed_kit and stride, beside the Policy
-    protocol)."""
+    the yaw it chose. `inner`: any kitting.Policy; its grasp_at carries the oracle's grasp, its Place the
+    stride of its scores."""
 
     def __init__(self, inner):
         self.inner = inner
@@ -208,7 +214,7 @@ class YawCheckPolicy:
         return self.inner.read_goal(I_goal)
 
     def grasp(self, goal, I_parts, I_kit, rng, priv):
-        return KT.Grasp(oracle_grasp(priv, I_parts).px, None, self.inner.embed_kit(I_kit))
+        return self.inner.grasp_at(goal, oracle_grasp(priv, I_parts).px, I_parts, I_kit)
 
     def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
         choice = self.inner.place(goal, grasp, I_wrist, wrist_px, rng, priv)
@@ -218,7 +224,7 @@ class YawCheckPolicy:
         n, h, w = S.shape
         theta = 2 * math.pi * np.arange(n) / n
         pxs = [oracle_place_px(priv, t) for t in theta]                   # the oracle's px for each yaw bin
-        cells = [model.px_to_cell(np.asarray(px), self.inner.stride) for px in pxs]
+        cells = [model.px_to_cell(np.asarray(px), choice.stride) for px in pxs]
         score = [float(S[k, min(max(y, 0), h - 1), min(max(x, 0), w - 1)]) for k, (x, y) in enumerate(cells)]
         k = int(np.argmax(score))
         return KT.Place(pxs[k], float(theta[k]))

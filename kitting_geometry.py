@@ -23,6 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+import model as M
 import sim
 
 # Note: a px belongs to a face a suction cup can take when its surface normal is within LEVEL_TILT of
@@ -109,7 +110,8 @@ def face_scores(labels, S, stride):
         return np.zeros(0)
     ys, xs = np.nonzero(labels >= 0)
     h, w = S.shape
-    s = np.asarray(S, float)[np.minimum(ys // stride, h - 1), np.minimum(xs // stride, w - 1)]
+    cx, cy = M.px_to_cell(np.stack([xs, ys], 1), stride).T                     # (n,) each, map cells
+    s = np.asarray(S, float)[np.minimum(cy, h - 1), np.minimum(cx, w - 1)]
     lab = labels[ys, xs]
     return np.bincount(lab, weights=s, minlength=n) / np.bincount(lab, minlength=n)
 
