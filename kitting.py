@@ -13,10 +13,11 @@ Given the goal image I_goal, the parts bin I_parts and the kit I_kit, one step i
 A policy is anything with read_goal / grasp / place (Policy); EmbeddingPolicy is the paper's
 method on any pair of embedders (the learned encoders here, colours in kitting_baselines).
 
-Each on one screen: the policy interface (lines 55–92); Eq. 1, Eq. 2 and the pose step (lines 97–174:
-grasp_map, place_map, place_pose_map, argmax_pose); EmbeddingPolicy (lines 236–324); one step and one
-episode (lines 348–458: kitting_step acts, run_episode runs the steps). Scenes, the success tests and the
-scoring of a step and of an episode (step_scores, kit_scores) are in kitting_scenes.py, the baselines in
+Each on one screen: the policy interface (lines 56–97); Eq. 1 and Eq. 2 (lines 102–126); the pose step
+(place_pose_map, argmax_pose, lines 131–187; its template, scale and place, pose_place, lines 192–242);
+EmbeddingPolicy (lines 296–364; its embedders and readings, lines 247–291); one step (kitting_step,
+lines 369–431) and one episode (run_episode, lines 436–481). Scenes, the success tests and the scoring
+of a step and of an episode (step_scores, kit_scores) are in kitting_scenes.py, the baselines in
 kitting_baselines.py, the table and figures in kitting_report.py, the CLI in kitting_demo.py.
 
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
@@ -96,7 +97,7 @@ class Policy(Protocol):
     def place(self, goal, grasp: Grasp, I_wrist: sim.View, wrist_px, rng, priv: Privileged) -> Place: ...
 
 
-# ----------------------------------------------------------------------------- Eq. 1, Eq. 2, the pose step
+# ----------------------------------------------------------------------------- Eq. 1, Eq. 2
 
 def grasp_map(phi_parts, phi_kit, phi_goal, chunk=256):
     """Eq. 1 score of every grasp cell: S[y, x] = max_(i,j) (phi_parts^{x,y} - phi_kit^{i,j}) . phi_goal^{i,j}.
@@ -119,6 +120,13 @@ def place_map(phi_w, phi_goal, phi_kit):
     """
     return torch.einsum('d,dhw->hw', phi_w, phi_goal - phi_kit)
 
+
+def argmax_px(S, stride):
+    """Image px (x, y) at the centre of the argmax cell of a score map S (h, w)."""
+    return tuple(int(v) for v in M.cell_to_px(M.flat_to_cell(torch.argmax(S), S.shape[1]), stride))
+
+
+# ----------------------------------------------------------------------------- the pose step (ours): its score map
 
 def place_pose_map(phi_wm, mask_cell, wrist_cell, phi_goal, phi_kit, scale, n_theta=N_THETA):
     """Pose score of every place cell (x, y) and yaw theta: the held object's whole wrist template.
@@ -179,10 +187,7 @@ def argmax_pose(S):
     return i // (h * w), x, y
 
 
-def argmax_px(S, stride):
-    """Image px (x, y) at the centre of the argmax cell of a score map S (h, w)."""
-    return tuple(int(v) for v in M.cell_to_px(M.flat_to_cell(torch.argmax(S), S.shape[1]), stride))
-
+# ----------------------------------------------------------------------------- the pose step: template, scale, place
 
 def wrist_object_cells(I_wrist, far, stride, cover=WRIST_COVER):
     """The held object's cells of the wrist map, without segmentation: px nearer than the wrist
@@ -207,6 +212,55 @@ def wrist_to_bin_scale(pose, d_wrist, d_bin):
     """Bin image px per wrist image px for a face at linear depth d_wrist (metres) from the wrist
     camera that will lie at depth d_bin from the bin camera (pinholes: f / d px per metre)."""
     return pose.bin_cam.px_per_m(d_bin) / pose.wrist_cam.px_per_m(d_wrist)
+
+
+def pose_place(pose, phi_wm, I_wrist, wrist_px, I_goal, phi_goal, phi_kit, px2, stride):
+    """The Place of the pose step (PoseStep `pose`): the argmax over (x, y, theta) of place_pose_map.
+    phi_wm (D, h_w, w_w) = Phi_W(I_wrist), wrist_px its suction px; phi_goal, phi_kit (D, h, w); px2 the
+    I_goal px of Eq. 2's argmax; stride s = image px per cell of both maps.
+
+    Note: the pose step (ours). Template: the held object's wrist cells (depth buffer,
+    wrist_object_cells) and always the suction cell. Scale: the suction point's depth in the
+    wrist image, and I_goal's depth where Eq. 2 puts the object (the goal's top face, which
+    the grasped face becomes), through the two pinhole models."""
+    u_w = tuple(int(v) for v in M.px_to_cell(np.asarray(wrist_px), stride))
+    mask = wrist_object_cells(I_wrist, pose.wrist_cam.far, stride)
+    mask[u_w[1], u_w[0]] = True
+    rho = wrist_to_bin_scale(pose, float(I_wrist.depth[wrist_px[1], wrist_px[0]]),
+                             float(I_goal.depth[px2[1], px2[0]]))          # bin px per wrist px = cells per cell
+    if pose.template == 'cells':
+        S, theta = place_pose_map(phi_wm, mask, u_w, phi_goal, phi_kit, rho, pose.n_theta)
+    else:   # 'mean': phi_w-bar . (phi_goal - phi_kit) over the footprint, sampled every f wrist px
+        f = max(1, stride // FOOTPRINT_SUB)
+        foot = wrist_object_cells(I_wrist, pose.wrist_cam.far, f)                 # (h/f, w/f)
+        u_f = tuple(int(v) for v in M.px_to_cell(np.asarray(wrist_px), f))
+        foot[u_f[1], u_f[0]] = True
+        A = torch.einsum('d,dhw->hw', phi_wm[:, mask].mean(1), phi_goal - phi_kit)[None]      # (1, h, w)
+        S, theta = place_pose_map(torch.ones(1, *foot.shape), foot, u_f, A, torch.zeros_like(A),
+                                  rho * f / stride, pose.n_theta)
+    k, x, y = argmax_pose(S)                                              # (theta bin, x, y) cells
+    return Place(tuple(int(v) for v in M.cell_to_px(torch.tensor([x, y]), stride)), float(theta[k]), S, stride)
+
+
+# ----------------------------------------------------------------------------- the method's embedders and readings
+
+def encoder_embedders(net):
+    """The frozen Phi_B / Phi_W of a PixelEmbedder as (embed_bin, embed_wrist) for EmbeddingPolicy
+    (fp32, eval mode, model.encode); phi_w is Phi_W(I_wrist) at the suction px's cell (model.phi_w_at)."""
+    net.eval()
+    s = net.cfg.out_stride
+
+    @torch.no_grad()
+    def embed_bin(rgb):
+        return M.encode(net.phi_B, np.ascontiguousarray(rgb)).contiguous()        # (N, D, h, w)
+
+    @torch.no_grad()
+    def embed_wrist(rgb, wrist_px):
+        phi_wm = M.encode(net.phi_W, np.ascontiguousarray(rgb[None]))[0].contiguous()   # (D, h_w, w_w)
+        phi_w = M.phi_w_at(phi_wm[None], np.asarray(wrist_px)[None], s)[0]             # (D,)
+        return phi_wm, phi_w
+
+    return embed_bin, embed_wrist
 
 
 @dataclass
@@ -236,6 +290,8 @@ class GoalMaps:
     phi_query: torch.Tensor
     faces: Optional[np.ndarray] = None
 
+
+# ----------------------------------------------------------------------------- the method: EmbeddingPolicy
 
 class EmbeddingPolicy:
     """Eq. 1 and Eq. 2 (or the pose step) on the maps of a bin embedder and a wrist embedder.
@@ -304,50 +360,11 @@ class EmbeddingPolicy:
             return Place(px, yaw, S2, self.stride)
         if self.pose is None:
             return Place(px2, 0.0, S2, self.stride)
-        # Note: the pose step (ours). Template: the held object's wrist cells (depth buffer,
-        # wrist_object_cells) and always the suction cell. Scale: the suction point's depth in the
-        # wrist image, and I_goal's depth where Eq. 2 puts the object (the goal's top face, which
-        # the grasped face becomes), through the two pinhole models.
-        u_w = tuple(int(v) for v in M.px_to_cell(np.asarray(wrist_px), self.stride))
-        mask = wrist_object_cells(I_wrist, self.pose.wrist_cam.far, self.stride)
-        mask[u_w[1], u_w[0]] = True
-        rho = wrist_to_bin_scale(self.pose, float(I_wrist.depth[wrist_px[1], wrist_px[0]]),
-                                 float(goal.view.depth[px2[1], px2[0]]))   # bin px per wrist px = cells per cell
-        if self.pose.template == 'cells':
-            S, theta = place_pose_map(phi_wm, mask, u_w, goal.phi_map, grasp.phi_kit, rho, self.pose.n_theta)
-        else:   # 'mean': phi_w-bar . (phi_goal - phi_kit) over the footprint, sampled every f wrist px
-            f = max(1, self.stride // FOOTPRINT_SUB)
-            foot = wrist_object_cells(I_wrist, self.pose.wrist_cam.far, f)            # (h/f, w/f)
-            u_f = tuple(int(v) for v in np.asarray(wrist_px) // f)
-            foot[u_f[1], u_f[0]] = True
-            A = torch.einsum('d,dhw->hw', phi_wm[:, mask].mean(1), goal.phi_map - grasp.phi_kit)[None]   # (1, h, w)
-            S, theta = place_pose_map(torch.ones(1, *foot.shape), foot, u_f, A, torch.zeros_like(A),
-                                      rho * f / self.stride, self.pose.n_theta)
-        k, x, y = argmax_pose(S)                                          # (theta bin, x, y) cells
-        return Place(tuple(int(v) for v in M.cell_to_px(torch.tensor([x, y]), self.stride)), float(theta[k]), S,
-                     self.stride)
+        return pose_place(self.pose, phi_wm, I_wrist, wrist_px, goal.view, goal.phi_map, grasp.phi_kit, px2,
+                          self.stride)
 
 
-def encoder_embedders(net):
-    """The frozen Phi_B / Phi_W of a PixelEmbedder as (embed_bin, embed_wrist) for EmbeddingPolicy
-    (fp32, eval mode, model.encode); phi_w is Phi_W(I_wrist) at the suction px's cell (model.phi_w_at)."""
-    net.eval()
-    s = net.cfg.out_stride
-
-    @torch.no_grad()
-    def embed_bin(rgb):
-        return M.encode(net.phi_B, np.ascontiguousarray(rgb)).contiguous()        # (N, D, h, w)
-
-    @torch.no_grad()
-    def embed_wrist(rgb, wrist_px):
-        phi_wm = M.encode(net.phi_W, np.ascontiguousarray(rgb[None]))[0].contiguous()   # (D, h_w, w_w)
-        phi_w = M.phi_w_at(phi_wm[None], np.asarray(wrist_px)[None], s)[0]             # (D,)
-        return phi_wm, phi_w
-
-    return embed_bin, embed_wrist
-
-
-# ----------------------------------------------------------------------------- one step, one episode
+# ----------------------------------------------------------------------------- one step
 
 def place_point(cell, I_goal, px):
     """The world point (3,) a place px goes to: back-projected through I_goal's depth at px, so a px
@@ -413,6 +430,8 @@ def kitting_step(cell, policy, priv, goal_read, I_goal, I_parts, I_kit, rng, wri
     rec.place_px, rec.place_xy, rec.yaw = list(px), [float(xy[0]), float(xy[1])], choice.yaw
     return rec, views
 
+
+# ----------------------------------------------------------------------------- one episode
 
 @dataclass
 class EpisodeRecord(SceneId):

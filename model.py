@@ -1,10 +1,10 @@
 """Pixel-wise object embeddings of Devin et al., "Self-Supervised Goal-Conditioned
 Pick and Place", Sec. II, and the offline metric that scores them (Sec. IV-A).
 
-Each on one screen: the encoders Phi_B, Phi_W (lines 130–259); the loss of Sec. II-A, its terms
-(lines 264–299) and the total L (lines 365–425); the negatives of Sec. II-B (lines 302–362); the
-offline metric of Sec. IV-A (lines 430–488). Eq. 1, Eq. 2 and the pose step (Sec. III) are in
-kitting.py; checkpoints in checkpoint.py.
+Each on one screen: the encoders Phi_B, Phi_W (lines 130–196) and their encode step (lines 201–261);
+the loss of Sec. II-A, its terms (lines 266–301) and the total L (lines 371–428); the negatives of
+Sec. II-B (lines 306–366); the offline metric of Sec. IV-A (lines 433–491). Eq. 1, Eq. 2 and the pose
+step (Sec. III) are in kitting.py; checkpoints in checkpoint.py.
 
 Symbols (paper -> code):
   Phi_B, Phi_W        bin and wrist encoders            PixelEmbedder.phi_B / .phi_W
@@ -196,6 +196,8 @@ class Encoder(nn.Module):
         return self.head(y)                             # (B, D, H/s, W/s)
 
 
+# ----------------------------------------------------------------------------- the encode step
+
 def memory_format(encoder):
     """The memory format an Encoder runs in (its input, activations and weights): channels_last, a
     training step 10-30 % faster than NCHW on the CPUs measured (docs/benchmarks.md), unless it has a
@@ -299,6 +301,8 @@ def magnitude_reg(v, dim=-1):
     return torch.where(n > 1, n, torch.zeros_like(n))
 
 
+# ----------------------------------------------------------------------------- negatives (Sec. II-B)
+
 def gamma_negative_cells(xy_cell, map_wh, K, generator=None):
     """K cells per sample at Gamma(alpha, beta)-distributed distances in uniform directions (Sec. II-B).
 
@@ -361,6 +365,8 @@ def gather_flat(phi_map, idx):
     B, D = phi_map.shape[:2]
     return phi_map.flatten(2).gather(2, idx[:, None, :].expand(B, D, idx.shape[1])).transpose(1, 2)
 
+
+# ----------------------------------------------------------------------------- the total loss L (Sec. II-A)
 
 def anchor_logits(phi_map, own, others, anchor):
     """The anchor reading of L_con, decided here once: each term's anchor . phi^{cell} for every cell of
