@@ -341,6 +341,8 @@ def bin_image_shape(image_size):
     return image_size, int(round(image_size * CAM_VIEW[1] / CAM_VIEW[0]))
 
 
+# ----------------------------------------------------------------------------- the cell's parts: cameras, bins, physics
+
 def bin_camera(which, image_size):
     """The overhead camera of bin `which` ('grasp' or 'place'): straight down from CAM_HEIGHT, seeing
     CAM_VIEW at the floor, bin_image_shape(image_size) px."""
