@@ -33,8 +33,8 @@ import presets
 import sim
 import textures
 from presets import SPLIT_CODES, SPLITS
-from util import (ArgParser, InputError, Progress, as_pool_worker, atomic_writer, hold_lock, int_in, positive_int,
-                  read_json, run_main, write_json)
+from util import (InputError, Progress, arg, as_pool_worker, atomic_writer, config_parser, hold_lock, int_in,
+                  positive_int, read_json, run_main, write_json)
 
 PRESETS = {name: p['collect'] for name, p in presets.PRESETS.items()}    # sizes per preset
 PLACE_TRIES = 3          # places of one object before its sample is discarded (hidden place point)
@@ -42,6 +42,33 @@ LANDING_CANDIDATES = 8   # random place points tried for a flat landing spot
 FLAT_TOL = 0.012         # metres: max height spread under the footprint for a "flat" landing
 # episode_seed's ranges: dataset seeds, shards, and samples per shard (far fewer than its 10**4 episodes)
 MAX_SEED, MAX_SHARDS, MAX_SHARD_SIZE = 10**6 - 1, 10**5, 1000
+
+
+PX = int_in(*sim.IMAGE_PX)      # --image-size, --wrist-size
+
+
+@dataclass
+class CollectConfig(textures.TextureConfig):
+    """collect.py's flags (and the texture flags of textures.TextureConfig); resolve_config makes the
+    dataset's Config of them."""
+    out: str = arg(None, 'dataset folder to create or finish', required=True)
+    split: str = arg(None, 'which split: its texture pool and its seed space', required=True, choices=SPLITS)
+    textures: int = arg(50, 'training texture pool size N (N/5 per training class); used by train and val_train, '
+                            'ignored by val_seen/val_unseen', bound=positive_int)
+    grasps: int = arg(None, 'samples to collect', bound=positive_int,
+                      shown=lambda: f'the preset\'s; train: {presets.per_preset("collect", "train_grasps")}; '
+                                    f'validation splits: {presets.per_preset("collect", "val_grasps")}')
+    seed: int = arg(0, f'dataset seed, 0 to {MAX_SEED}', bound=int_in(0, MAX_SEED))
+    workers: int = arg(max(1, os.cpu_count() or 1), 'worker processes; the output bytes do not depend on it',
+                       bound=positive_int, shown='CPU count')
+    shard_size: int = arg(100, f'samples per shard file, 1 to {MAX_SHARD_SIZE}', bound=int_in(1, MAX_SHARD_SIZE))
+    image_size: int = arg(None, f'bin image long edge in px, 4:3 aspect, {sim.IMAGE_PX[0]} to {sim.IMAGE_PX[1]}',
+                          bound=PX, shown=lambda: f'the preset\'s, {presets.per_preset("collect", "image_size")}')
+    wrist_size: int = arg(None, f'wrist image size in px, square, {sim.IMAGE_PX[0]} to {sim.IMAGE_PX[1]}',
+                          bound=PX, shown=lambda: f'the preset\'s, {presets.per_preset("collect", "wrist_size")}')
+    preset: str = arg('quick', 'sizes of presets.PRESETS: smoke (tests), quick (laptop) or paper (Sec. IV)',
+                      choices=lambda: sorted(PRESETS))
+    quiet: bool = arg(False, 'no progress bar')
 
 
 @dataclass
@@ -347,40 +374,12 @@ def contact_sheet(ds, path, n=4, cell_w=300):
 
 
 def build_parser():
-    """collect.py's flags, each checked as it is parsed (one line naming the flag, exit 1)."""
-    px = int_in(*sim.IMAGE_PX)
-    ap = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--out', required=True, help='dataset folder to create or finish (required)')
-    ap.add_argument('--split', required=True, choices=SPLITS,
-                    help='which split: its texture pool and its seed space (required)')
-    ap.add_argument('--textures', type=positive_int, default=50,
-                    help='training texture pool size N (N/5 per training class); used by train and '
-                         'val_train, ignored by val_seen/val_unseen (default: 50)')
-    ap.add_argument('--grasps', type=positive_int, default=None,
-                    help='samples to collect (default: the preset\'s; train: '
-                         f'{presets.per_preset("collect", "train_grasps")}; validation splits: '
-                         f'{presets.per_preset("collect", "val_grasps")})')
-    ap.add_argument('--seed', type=int_in(0, MAX_SEED), default=0, help=f'dataset seed, 0 to {MAX_SEED} (default: 0)')
-    ap.add_argument('--workers', type=positive_int, default=max(1, os.cpu_count() or 1),
-                    help='worker processes; the output bytes do not depend on it (default: CPU count)')
-    ap.add_argument('--shard-size', type=int_in(1, MAX_SHARD_SIZE), default=100,
-                    help=f'samples per shard file, 1 to {MAX_SHARD_SIZE} (default: 100)')
-    ap.add_argument('--image-size', type=px, default=None,
-                    help=f'bin image long edge in px, 4:3 aspect, {sim.IMAGE_PX[0]} to {sim.IMAGE_PX[1]} (default: '
-                         f'the preset\'s, {presets.per_preset("collect", "image_size")})')
-    ap.add_argument('--wrist-size', type=px, default=None,
-                    help=f'wrist image size in px, square, {sim.IMAGE_PX[0]} to {sim.IMAGE_PX[1]} (default: the '
-                         f'preset\'s, {presets.per_preset("collect", "wrist_size")})')
-    ap.add_argument('--preset', choices=sorted(PRESETS), default='quick',
-                    help='sizes of presets.PRESETS: smoke (tests), quick (laptop) or paper (Sec. IV) '
-                         '(default: quick)')
-    ap.add_argument('--quiet', action='store_true', help='no progress bar (default: off)')
-    textures.add_texture_args(ap)
-    return ap
+    """collect.py's flags from CollectConfig, each checked as it is parsed (one line naming the flag, exit 1)."""
+    return config_parser(CollectConfig, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 
 
 def main(argv=None):
-    args = build_parser().parse_args(argv)
+    args = CollectConfig(**vars(build_parser().parse_args(argv)))
     try:
         cfg = resolve_config(args)
     except ValueError as e:

@@ -4,10 +4,10 @@ The method is kitting.py (Eq. 1, Eq. 2, the pose step, one step, one episode); t
 their success tests kitting_scenes.py; the baselines kitting_baselines.py; the table and the
 figures kitting_report.py. A condition is a method on one texture split's scenes; every method
 sees the same scenes, and every split the same layouts. Each scene is run under two protocols:
-  single  one step; the kit holds n_pre = episode mod K goal boxes at their goal poses
+  single  one step; the kit holds n_pre = episode mod --goal-boxes goal boxes at their goal poses
           (n_pre = 0: empty kit, as in the paper's Fig. 2);
   multi   the kit starts empty and steps repeat until no goal box is left in the parts bin,
-          the parts bin is empty, or K + 2 steps.
+          the parts bin is empty, or --goal-boxes + 2 steps.
 
     python kitting_demo.py --run runs/quick/runs/tex50_full_gamma_gp_s0 --out results/kitting
     python kitting_demo.py --run RUN --out OUT --episodes 1 --first-episode 7   # replay episode 7
@@ -40,8 +40,9 @@ import presets
 import sim
 import textures
 from checkpoint import load_checkpoint
-from util import (ArgParser, InputError, Progress, as_pool_worker, atomic_write_bytes, end_pool, fail, float_in,
-                  int_in, nonneg_int, positive_int, read_json, run_main, thread_count, unique_names, write_json)
+from util import (InputError, Progress, arg, as_pool_worker, atomic_write_bytes, config_parser, end_pool, fail,
+                  float_in, int_in, nonneg_int, positive_int, read_json, run_main, thread_count, unique_names,
+                  write_json)
 
 # Methods (a condition is method_split). *_eq2 places by Eq. 2 (position only, the paper); *_yaw by
 # the pose step over (x, y, theta) (ours); each of the next adds one depth reading (kitting.Reading,
@@ -65,6 +66,7 @@ LEARNED = ('learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'le
 STATE_METHODS = ('random', 'oracle')                       # blind to textures: --state-splits
 EPISODES = presets.PRESETS['quick']['kitting']['episodes']   # goal scenes per condition (each run once per protocol)
 COLOUR_PATCHES = tuple(f'{pw}x{pb}' for pw, pb in OE.COLOUR_PATCHES)
+QUICK_SIZES = presets.PRESETS['quick']['collect']            # image sizes without --run (load_runs)
 
 
 def multiple_of(step, lo, hi):
@@ -80,91 +82,94 @@ def multiple_of(step, lo, hi):
     return parse
 
 
-def build_parser():
-    ap = ArgParser(prog='kitting_demo.py', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--run', nargs='*', default=[], metavar='RUN',
-                    help='train.py run folder(s) (RUN/ckpt.pt) or checkpoint file(s) to evaluate as '
-                         '"learned"; the first also fixes the image sizes, the untrained architecture and '
-                         'the colour match\'s patch pair (default: none, only the baselines)')
-    ap.add_argument('--out', required=True, help='output folder for kitting.json, kitting.md, fig2_*.png (required)')
-    add_scene_args(ap)
-    add_condition_args(ap)
-    add_size_args(ap)
-    add_process_args(ap)
-    textures.add_texture_args(ap)
-    return ap
-
-
-def add_scene_args(ap):
-    """The scenes: how many, which, and their scoring (kitting_scenes.KitSettings)."""
-    ap.add_argument('--episodes', type=int_in(1, 100_000), default=EPISODES,
-                    help=f'goal scenes per condition, 1..100000; each is run once per protocol (default: '
-                         f'{EPISODES}, the quick preset\'s)')
-    ap.add_argument('--first-episode', type=nonneg_int, default=0,
-                    help='index of the first episode, >= 0; with --episodes 1 it replays one episode (default: 0)')
-    ap.add_argument('--seed', type=int_in(0, 10**9), default=0,      # torch.manual_seed takes it too
-                    help='scene seed, 0..10^9; the reported scenes are seed 0 (default: 0)')
-    ap.add_argument('--K', type=int_in(1, KS.MAX_GOAL_BOXES), default=3,
-                    help=f'goal objects per scene, 1..{KS.MAX_GOAL_BOXES} (default: 3)')
-    ap.add_argument('--M', type=int_in(0, KS.MAX_DISTRACTORS), default=3,
-                    help=f'distractors in the parts bin, 0..{KS.MAX_DISTRACTORS} (default: 3; K + M = 6 boxes '
-                         f'as in the training drops)')
-    ap.add_argument('--tol', type=float_in(0, 0.1, lo_open=True), default=KS.PLACE_TOL,
-                    help=f'place tolerance in metres, object centre to goal centre, in (0, 0.1] '
-                         f'(default: {KS.PLACE_TOL})')
-
-
-def add_condition_args(ap):
-    """The conditions (methods x splits) and the methods' settings."""
-    ap.add_argument('--methods', nargs='+', choices=METHODS, default=None,
-                    help='methods to run (see METHODS); the learned_* and yawcheck* methods need --run; '
-                         'oracle reads the simulator state: a check that every goal is reachable (default: '
-                         + ' '.join(DEFAULT_METHODS) + ', the learned ones only with --run)')
-    ap.add_argument('--splits', nargs='+', choices=KS.KIT_SPLITS, default=['val_seen', 'val_unseen'],
-                    help='texture pools of the scenes; every split has the same layouts (default: val_seen val_unseen)')
-    ap.add_argument('--state-splits', nargs='+', choices=KS.KIT_SPLITS, default=['val_seen'],
-                    help='splits on which random and oracle run: they do not look at the textures, and the '
-                         'layouts are the same on every split (default: val_seen)')
-    ap.add_argument('--n-theta', type=int_in(1, 360), default=KT.N_THETA,
-                    help=f'yaw bins of the pose step over 360 deg, 1..360 (default: {KT.N_THETA})')
-    ap.add_argument('--template', choices=('mean', 'cells'), default=KT.TEMPLATE,
-                    help='pose step template: the mean wrist embedding over the object\'s cells at every point '
-                         f'of its footprint, or each object cell\'s own embedding (default: {KT.TEMPLATE})')
-    ap.add_argument('--colour-patch', choices=('auto',) + COLOUR_PATCHES, default='auto',
-                    help='the colour match\'s patch pair, wrist px x bin px (offline_eval.COLOUR_PATCHES); auto: '
-                         'the first run\'s Val Train choice from RUN/offline_eval.json, else '
-                         f'{KB.COLOUR_PATCH} (default: auto)')
-
-
-def add_size_args(ap):
-    """Texture pool and image sizes (without --run; a run's checkpoint fixes the image sizes)."""
-    quick = presets.PRESETS['quick']['collect']
-    ap.add_argument('--textures', type=positive_int, default=50,
-                    help='training pool size, used only for --splits train (default: 50)')
-    ap.add_argument('--image-size', type=multiple_of(64, 64, 1024), default=None,
-                    help='bin image long edge in px without --run, a multiple of 64 in [64, 1024] (default: the '
-                         f'checkpoint\'s, else the quick preset\'s {quick["image_size"]})')
-    ap.add_argument('--wrist-size', type=multiple_of(16, 16, 512), default=None,
-                    help='wrist image px without --run, a multiple of 16 in [16, 512] (default: the checkpoint\'s, '
-                         f'else the quick preset\'s {quick["wrist_size"]})')
-    ap.add_argument('--texture-size', type=int_in(8, 1024), default=None,
-                    help='texture px, 8..1024 (default: the run\'s dataset config, else the quick preset\'s '
-                         f'{quick["texture_size"]})')
-
-
-def add_process_args(ap):
-    """Figures, threads, processes, progress."""
-    ap.add_argument('--fig-rows', type=int_in(0, 20), default=4,
-                    help='Fig. 2 rows per condition, 0..20 (default: 4)')
+@dataclass
+class KitConfig(textures.TextureConfig):
+    """kitting_demo.py's flags (and the texture flags of textures.TextureConfig), as written to OUT/config.json."""
+    run: list = arg(None, 'train.py run folder(s) (RUN/ckpt.pt) or checkpoint file(s) to evaluate as "learned"; the '
+                          'first also fixes the image sizes, the untrained architecture and the colour match\'s patch '
+                          'pair', factory=list, nargs='*', metavar='RUN', shown='none, only the baselines')
+    out: str = arg(None, 'output folder for kitting.json, kitting.md, fig2_*.png', required=True)
+    # the scenes: how many, which, and their scoring (kitting_scenes.KitSettings)
+    episodes: int = arg(EPISODES, 'goal scenes per condition, 1..100000; each is run once per protocol',
+                        bound=int_in(1, 100_000), shown=f'{EPISODES}, the quick preset\'s')
+    first_episode: int = arg(0, 'index of the first episode, >= 0; with --episodes 1 it replays one episode',
+                             bound=nonneg_int)
+    seed: int = arg(0, 'scene seed, 0..10^9; the reported scenes are seed 0',
+                    bound=int_in(0, 10**9))       # torch.manual_seed takes it too
+    goal_boxes: int = arg(3, f'goal boxes per scene, 1..{KS.MAX_GOAL_BOXES}', bound=int_in(1, KS.MAX_GOAL_BOXES),
+                          aliases=('--K',), metavar='N')
+    distractors: int = arg(3, f'distractors in the parts bin, 0..{KS.MAX_DISTRACTORS}',
+                           bound=int_in(0, KS.MAX_DISTRACTORS), aliases=('--M',), metavar='N',
+                           shown='3; with 3 goal boxes the 6 boxes of the training drops')
+    tol: float = arg(KS.PLACE_TOL, 'place tolerance in metres, object centre to goal centre, in (0, 0.1]',
+                     bound=float_in(0, 0.1, lo_open=True))
+    # the conditions (methods x splits) and the methods' settings
+    methods: list = arg(None, 'methods to run (see METHODS); the learned_* and yawcheck* methods need --run; oracle '
+                              'reads the simulator state: a check that every goal is reachable', nargs='+',
+                        choices=METHODS, shown=' '.join(DEFAULT_METHODS) + ', the learned ones only with --run')
+    splits: list = arg(None, 'texture pools of the scenes; every split has the same layouts', nargs='+',
+                       choices=KS.KIT_SPLITS, factory=lambda: ['val_seen', 'val_unseen'], shown='val_seen val_unseen')
+    state_splits: list = arg(None, 'splits on which random and oracle run: they do not look at the textures, and the '
+                                   'layouts are the same on every split', nargs='+', choices=KS.KIT_SPLITS,
+                             factory=lambda: ['val_seen'], shown='val_seen')
+    n_theta: int = arg(KT.N_THETA, 'yaw bins of the pose step over 360 deg, 1..360', bound=int_in(1, 360))
+    template: str = arg(KT.TEMPLATE, 'pose step template: the mean wrist embedding over the object\'s cells at every '
+                                     'point of its footprint, or each object cell\'s own embedding',
+                        choices=('mean', 'cells'))
+    colour_patch: str = arg('auto', 'the colour match\'s patch pair, wrist px x bin px (offline_eval.COLOUR_PATCHES); '
+                                    'auto: the first run\'s Val Train choice from RUN/offline_eval.json, else '
+                                    f'{KB.COLOUR_PATCH}', choices=('auto',) + COLOUR_PATCHES)
+    # the texture pool and image sizes (without --run; a run's checkpoint fixes the image sizes)
+    textures: int = arg(50, 'training pool size, used only for --splits train', bound=positive_int)
+    image_size: int = arg(None, 'bin image long edge in px without --run, a multiple of 64 in [64, 1024]',
+                          bound=multiple_of(64, 64, 1024),
+                          shown=lambda: f"the checkpoint's, else the quick preset's {QUICK_SIZES['image_size']}")
+    wrist_size: int = arg(None, 'wrist image px without --run, a multiple of 16 in [16, 512]',
+                          bound=multiple_of(16, 16, 512),
+                          shown=lambda: f"the checkpoint's, else the quick preset's {QUICK_SIZES['wrist_size']}")
+    texture_size: int = arg(None, 'texture px, 8..1024', bound=int_in(8, 1024),
+                            shown=lambda: f"the run's dataset config, else the quick preset's "
+                                          f"{QUICK_SIZES['texture_size']}")
+    # figures, threads, processes, progress
+    fig_rows: int = arg(4, 'Fig. 2 rows per condition, 0..20', bound=int_in(0, 20))
     # Note: one torch thread by default: the embeddings (and so every argmax) do not depend on
     # the core count, and on a shared 2-core CPU one thread ran the encoders ~30x faster than two.
-    ap.add_argument('--threads', type=thread_count, default=1,
-                    help=f"torch CPU threads per process, at most the host's {os.cpu_count()} cores, 0: torch's "
-                         f"default (default: 1)")
-    ap.add_argument('--workers', type=int_in(1, 64), default=1,
-                    help='processes running the scenes, 1..64; the results are the same for any number '
-                         '(default: 1)')
-    ap.add_argument('--quiet', action='store_true', help='no progress bar (default: off)')
+    threads: int = arg(1, f"torch CPU threads per process, at most the host's {os.cpu_count()} cores, 0: torch's "
+                          f"default", bound=thread_count)
+    workers: int = arg(1, 'processes running the scenes, 1..64; the results are the same for any number',
+                       bound=int_in(1, 64))
+    quiet: bool = arg(False, 'no progress bar')
+
+
+def build_parser():
+    """kitting_demo.py's flags from KitConfig (util.config_parser)."""
+    return config_parser(KitConfig, prog='kitting_demo.py', description=__doc__,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def check_config(ap, a):
+    """The checks of flags that only fail together, before any run is loaded; -> the methods to run."""
+    methods = a.methods or [m for m in DEFAULT_METHODS if a.run or m not in LEARNED]
+    if any(m in LEARNED for m in methods) and not a.run:
+        ap.error('argument --methods: ' + ' / '.join(LEARNED) + ' need --run RUN')
+    try:
+        textures.pool_from_args(a, 'train', a.textures)
+    except ValueError as e:
+        ap.error(f'argument --textures: {e}')
+    return methods
+
+
+def check_pools(ap, a, settings, conditions):
+    """Each box of a scene wears its own texture (sim.drop_textures): every split's pool must hold the goal
+    boxes and the distractors."""
+    n_boxes = settings.n_goal_boxes + settings.n_distractors
+    for sp in {c[3] for c in conditions}:
+        n_pool = len(textures.texture_pool(sp, a.textures, a.texture_dir, a.train_classes, a.heldout_classes))
+        if n_pool < n_boxes:
+            ap.error(f'argument --goal-boxes/--distractors: the {sp} texture pool holds {n_pool} textures, fewer than '
+                     f'the --goal-boxes {settings.n_goal_boxes} + --distractors {settings.n_distractors} = {n_boxes} '
+                     f'boxes of a scene. Pass a smaller --goal-boxes or --distractors'
+                     + (', or a larger --textures' if sp == 'train' else '') + '.')
 
 
 # ----------------------------------------------------------------------------- runs, cell, policies
@@ -213,8 +218,8 @@ def load_runs(runs, image_size=None, wrist_size=None, texture_size=None):
                              f'checkpoint\'s.')
         image_size, wrist_size = net.cfg.image_size[0], net.cfg.wrist_size[0]
         texture_size = texture_size or run_texture_size(ckpt)
-    quick = presets.PRESETS['quick']['collect']
-    sizes = (image_size or quick['image_size'], wrist_size or quick['wrist_size'], texture_size or quick['texture_size'])
+    sizes = (image_size or QUICK_SIZES['image_size'], wrist_size or QUICK_SIZES['wrist_size'],
+             texture_size or QUICK_SIZES['texture_size'])
     bin_wh, wrist_wh = sim.bin_image_shape(sizes[0]), (sizes[1], sizes[1])
     for name, net in nets.items():
         try:
@@ -419,17 +424,6 @@ def conditions_of(a, methods, nets):
                  for m in methods for sfx in (suffixes if m in LEARNED else [None]) for sp in splits_of(m))
 
 
-def check_pools(ap, a, settings, conditions):
-    """Each box of a scene wears its own texture (sim.drop_textures): every split's pool must hold K + M."""
-    n_boxes = settings.n_goal_boxes + settings.n_distractors
-    for sp in {c[3] for c in conditions}:
-        n_pool = len(textures.texture_pool(sp, a.textures, a.texture_dir, a.train_classes, a.heldout_classes))
-        if n_pool < n_boxes:
-            ap.error(f'argument --K/--M: the {sp} texture pool holds {n_pool} textures, fewer than the K + M = '
-                     f'{n_boxes} boxes of a scene. Pass a smaller --K or --M' + (', or a larger --textures'
-                                                                            if sp == 'train' else '') + '.')
-
-
 def write_report(out, got, rows, conditions, settings, episodes, stride):
     """Per condition its summary, records, CPU-s and paired rows (against the paper's method on the same
     embedder and against the colour floor), Fig. 2 and the failures figure, and kitting.md.
@@ -441,7 +435,8 @@ def write_report(out, got, rows, conditions, settings, episodes, stride):
                              multi=[asdict(r) for r in g['multi']], cpu_seconds=round(g['cpu_seconds'], 1))
         if rows[name]:
             KR.write_figure(os.path.join(out, f'fig2_{name}.png'), rows[name], stride,
-                            f'{name}: one step of Sec. III (K = {settings.n_goal_boxes}, M = {settings.n_distractors}, '
+                            f'{name}: one step of Sec. III ({settings.n_goal_boxes} goal boxes, {settings.n_distractors} '
+                            f'distractors, '
                             f'tolerance {100 * settings.tol:.0f} cm, {math.degrees(KS.YAW_TOL):.0f} deg)')
     summaries = {name: r['summary'] for name, r in results.items()}
     paired = KR.paired_against(got, lambda name: paper_row(name, conditions))
@@ -459,20 +454,14 @@ def write_report(out, got, rows, conditions, settings, episodes, stride):
 
 def main(argv=None):
     ap = build_parser()
-    a = ap.parse_args(argv)
+    a = KitConfig(**vars(ap.parse_args(argv)))
     if a.threads:
         torch.set_num_threads(a.threads)
-    methods = a.methods or [m for m in DEFAULT_METHODS if a.run or m not in LEARNED]
-    if any(m in LEARNED for m in methods) and not a.run:
-        ap.error('argument --methods: ' + ' / '.join(LEARNED) + ' need --run RUN')
-    try:
-        textures.pool_from_args(a, 'train', a.textures)
-    except ValueError as e:
-        ap.error(f'argument --textures: {e}')
+    methods = check_config(ap, a)
     nets, mcfg, (image_size, wrist_size, texture_size) = load_runs(a.run, a.image_size, a.wrist_size, a.texture_size)
     patch, patch_source = colour_patch_of(a, methods)
     conditions = conditions_of(a, methods, nets)
-    settings = KS.KitSettings(n_goal_boxes=a.K, n_distractors=a.M, seed=a.seed, tol=a.tol)
+    settings = KS.KitSettings(n_goal_boxes=a.goal_boxes, n_distractors=a.distractors, seed=a.seed, tol=a.tol)
     check_pools(ap, a, settings, conditions)
     job = Job(settings=settings, conditions=conditions, runs=tuple(zip(nets, map(checkpoint_path, a.run))),
               model_config=asdict(mcfg), image_size=image_size, wrist_size=wrist_size, texture_size=texture_size,
@@ -481,7 +470,7 @@ def main(argv=None):
               heldout_classes=tuple(a.heldout_classes), n_theta=a.n_theta, template=a.template, colour_patch=patch,
               threads=a.threads)
     os.makedirs(a.out, exist_ok=True)
-    config = dict(vars(a), methods=methods, image_size=image_size, wrist_size=wrist_size, texture_size=texture_size,
+    config = dict(asdict(a), methods=methods, image_size=image_size, wrist_size=wrist_size, texture_size=texture_size,
                   conditions=[c[0] for c in conditions], model_config=asdict(mcfg),
                   runs={n or 'learned': checkpoint_path(r) for n, r in zip(nets, a.run)},
                   colour_patch=patch, colour_patch_source=patch_source, yaw_tol_deg=math.degrees(KS.YAW_TOL),

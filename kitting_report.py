@@ -106,11 +106,11 @@ def paired_against(got, base):
 
 
 def markdown_table(summaries, n_goal_boxes, n_distractors, episodes, tol):
-    """kitting.md: one row per condition of {condition: summarise(...)}; the header names the scenes' K goal
-    boxes and M distractors."""
+    """kitting.md: one row per condition of {condition: summarise(...)}; the header gives the scenes' counts of
+    goal boxes and distractors."""
     fmt = lambda c: '-' if c['p'] is None else f"{100 * c['p']:.0f} [{100 * c['lo']:.0f}, {100 * c['hi']:.0f}]"
     num = lambda v, f: '-' if v is None else f.format(v)
-    lines = [f'Kitting, K = {n_goal_boxes} goal objects, M = {n_distractors} distractors, {episodes} episodes per '
+    lines = [f'Kitting, {n_goal_boxes} goal boxes, {n_distractors} distractors, {episodes} episodes per '
              f'protocol; % with 95% Wilson intervals. Place (position): object centre within {100 * tol:.0f} cm of its '
              f'goal centre; place (pose): and the same face up, and yaw within {math.degrees(YAW_TOL):.0f} deg '
              f'modulo the footprint\'s symmetry. Every goal face is the face its box shows in the parts bin; '

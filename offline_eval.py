@@ -29,6 +29,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -39,8 +40,8 @@ from checkpoint import load_checkpoint
 from dataset import GraspDataset, write_npz
 from presets import SPLIT_TITLES, SPLITS        # the columns of Table I
 from table1 import val_train_choice
-from util import (ArgParser, InputError, image_wh, positive_int, pyplot, run_main, save_figure, thread_count,
-                  use_bf16, write_json)
+from util import (InputError, arg, config_parser, image_wh, positive_int, pyplot, run_main, save_figure,
+                  thread_count, use_bf16, write_json)
 
 EVAL_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_seg', 'place_seg', 'grasp_px', 'place_px',
              'wrist_px', 'object_id', 'episode_seed')
@@ -505,6 +506,27 @@ def load_run(run_dir):
     return ckpt_path, model, ckpt
 
 
+def score_split(model, model0, samples, batch_size=64, autocast=True, floors_of=None):
+    """One split of evaluate_run: (its offline_eval.json entry {n, grasp, place, mean, chance[, floors]}, its
+    per-sample hits {method: (grasp, place)} for per_sample_arrays, evaluate_split's result for the figure).
+    floors_of: None, or a function giving the training-free floors' hits (floor_hits, kept per dataset);
+    model0: the untrained encoders, scored as one more floor, or None."""
+    res = evaluate_split(model, samples, batch_size, autocast)
+    entry = {k: res[k] for k in ('n', 'grasp', 'place', 'mean', 'chance')}
+    hits = {'learned': (res['hits']['grasp'], res['hits']['place']), 'random_cell': res['chance_per_sample']}
+    if floors_of:
+        hits.update(floors_of())
+    fl = floors(samples, None, {k: v for k, v in hits.items() if k not in ('learned', 'random_cell')}) \
+        if floors_of else {}
+    if model0 is not None:
+        r0 = evaluate_split(model0, samples, batch_size, autocast)
+        fl['untrained'] = {k: r0[k] for k in ('grasp', 'place', 'mean')}
+        hits['untrained'] = (r0['hits']['grasp'], r0['hits']['place'])
+    if fl:
+        entry['floors'] = fl
+    return entry, hits, res
+
+
 def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, batch_size=64, figures=True,
                  untrained=False, with_floors=True, cache=None):
     """Evaluate run_dir on the four splits, write offline_eval.json and the figures; returns the dict.
@@ -525,7 +547,7 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
                    'grasp_place': cfg['grasp_place'], 'textures': textures, 'seed': cfg['seed'],
                    'preset': cfg['preset']},
            'data': paths, 'max_samples': max_n, 'splits': {}, 'figures': {}}
-    samples, per_sample = {}, {}
+    samples, per_sample, model0 = {}, {}, None
     if untrained:   # the same architecture at the run's own initial weights (train.py seeds, then builds)
         torch.manual_seed(cfg['seed'])
         model0 = M.PixelEmbedder(model.cfg).to(next(model.parameters()).device).eval()
@@ -538,21 +560,10 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
             raise SystemExit(f'offline_eval.py: {ckpt_path} ({cfg["preset"]} preset) cannot be evaluated on '
                              f'{paths[s]} ({SPLIT_TITLES[s]}): {e}. Evaluate it on data collected at its own '
                              f'sizes (collect.py --preset {cfg["preset"]}).')
-        res = evaluate_split(model, samples[s], batch_size, autocast)
-        out['splits'][s] = {k: res[k] for k in ('n', 'grasp', 'place', 'mean', 'chance')}
-        hits = {'learned': (res['hits']['grasp'], res['hits']['place']), 'random_cell': res['chance_per_sample']}
-        if with_floors:
-            hits.update(memo(cache, ('floors', os.path.realpath(paths[s]), max_n, model.cfg.out_stride),
-                             lambda: floor_hits(samples[s], model.cfg.out_stride)))
-        fl = floors(samples[s], None, {k: v for k, v in hits.items() if k not in ('learned', 'random_cell')}) \
-            if with_floors else {}
-        if untrained:
-            r0 = evaluate_split(model0, samples[s], batch_size, autocast)
-            fl['untrained'] = {k: r0[k] for k in ('grasp', 'place', 'mean')}
-            hits['untrained'] = (r0['hits']['grasp'], r0['hits']['place'])
+        floors_of = (lambda: memo(cache, ('floors', os.path.realpath(paths[s]), max_n, model.cfg.out_stride),
+                                  lambda: floor_hits(samples[s], model.cfg.out_stride))) if with_floors else None
+        out['splits'][s], hits, res = score_split(model, model0, samples[s], batch_size, autocast, floors_of)
         per_sample.update(per_sample_arrays(s, samples[s]['episode_seed'], hits))
-        if fl:
-            out['splits'][s]['floors'] = fl
         if figures:
             path = os.path.join(run_dir, f'heatmaps_{s}.png')
             heatmap_figure(model, samples[s], res, f'{os.path.basename(os.path.normpath(run_dir))}, '
@@ -568,30 +579,42 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, ba
     return out
 
 
+def split_arg(split):
+    """The EvalConfig field of a split's flag: --train, --val-train, --val-seen or --val-unseen."""
+    return arg(None, f'dataset folder for the {SPLIT_TITLES[split]} column', shown='from the run config and --data')
+
+
+@dataclass
+class EvalConfig:
+    """offline_eval.py's flags."""
+    run: list = arg(None, 'train.py run folder(s) (holding ckpt.pt); several are evaluated in one process, which '
+                          'loads each dataset once', required=True, nargs='+', metavar='RUN')
+    data: str = arg(None, 'folder holding val_train<T>, val_seen, val_unseen (reproduce.py: ROOT/data)',
+                    shown='none')
+    train: str = split_arg('train')         # the four columns of Table I (presets.SPLITS)
+    val_train: str = split_arg('val_train')
+    val_seen: str = split_arg('val_seen')
+    val_unseen: str = split_arg('val_unseen')
+    max_samples: int = arg(500, 'samples per split; Train is a seeded subset of the training set',
+                           bound=positive_int, shown='500, as Sec. IV')
+    figure_samples: int = arg(4, 'samples per heatmap figure', bound=positive_int)
+    no_figures: bool = arg(False, 'numbers only')
+    no_floors: bool = arg(False, 'skip the training-free floors (random object, colour match), e.g. for all but '
+                                 'one run of a dataset')
+    untrained: bool = arg(False, 'also score the untrained encoders: the run\'s architecture at its initial '
+                                 'weights (same seed)')
+    batch_size: int = arg(64, 'samples per forward pass', bound=positive_int)
+    threads: int = arg(0, f"torch CPU threads, at most the host's {os.cpu_count()} cores (0: torch's default)",
+                       bound=thread_count)
+
+
+def build_parser():
+    """offline_eval.py's flags from EvalConfig (util.config_parser)."""
+    return config_parser(EvalConfig, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
 def main(argv=None):
-    ap = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--run', required=True, nargs='+', metavar='RUN',
-                    help='train.py run folder(s) (holding ckpt.pt); several are evaluated in one process, which '
-                         'loads each dataset once (required)')
-    ap.add_argument('--data', default=None,
-                    help='folder holding val_train<T>, val_seen, val_unseen (reproduce.py: ROOT/data) (default: none)')
-    for s in SPLITS:
-        ap.add_argument(f'--{s.replace("_", "-")}', default=None,
-                        help=f'dataset folder for the {SPLIT_TITLES[s]} column (default: from the run config and --data)')
-    ap.add_argument('--max-samples', type=positive_int, default=500,
-                    help='samples per split; Train is a seeded subset of the training set (default: 500, as Sec. IV)')
-    ap.add_argument('--figure-samples', type=positive_int, default=4, help='samples per heatmap figure (default: 4)')
-    ap.add_argument('--no-figures', action='store_true', help='numbers only (default: off)')
-    ap.add_argument('--no-floors', action='store_true',
-                    help='skip the training-free floors (random object, colour match), e.g. for all but one run '
-                         'of a dataset (default: off)')
-    ap.add_argument('--untrained', action='store_true',
-                    help='also score the untrained encoders: the run\'s architecture at its initial weights '
-                         '(same seed) (default: off)')
-    ap.add_argument('--batch-size', type=positive_int, default=64, help='samples per forward pass (default: 64)')
-    ap.add_argument('--threads', type=thread_count, default=0,
-                    help=f"torch CPU threads, at most the host's {os.cpu_count()} cores (0: torch's default) (default: 0)")
-    args = ap.parse_args(argv)
+    args = EvalConfig(**vars(build_parser().parse_args(argv)))
     if args.threads:
         torch.set_num_threads(args.threads)
     overrides, cache = {s: getattr(args, s) for s in SPLITS}, {}

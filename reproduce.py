@@ -22,6 +22,7 @@ import os
 import shutil
 import sys
 import time
+from dataclasses import asdict, dataclass
 
 import collect
 import cost_model
@@ -29,8 +30,8 @@ import jobserver
 import presets
 import table1
 import textures
-from util import (ArgParser, InputError, end_jobs as end_groups, hold_lock, positive_int, read_json, run_main,
-                  write_json)
+from util import (InputError, arg, config_parser, end_jobs as end_groups, hold_lock, positive_int, read_json,
+                  run_main, write_json)
 
 # Datasets of Table 1: name -> (split, training textures, seed). Seeds differ per dataset.
 DATASETS = {
@@ -359,49 +360,59 @@ def print_plan(args, root, runs):
 
 # ----------------------------------------------------------------------------- main
 
-def main(argv=None):
-    ap = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--preset', choices=list(presets.PRESETS), default='quick',
-                    help='quick: the laptop reproduction; paper: the paper\'s scale (GPU); smoke: a tiny '
-                         'end-to-end check (default: quick)')
-    ap.add_argument('--root', default=None, help='where data/, runs/ and results/ go (default: runs/<preset>)')
-    ap.add_argument('--workers', type=positive_int, default=os.cpu_count() or 1,
-                    help='collection worker processes (default: CPU count)')
-    ap.add_argument('--steps', type=positive_int, default=None,
-                    help='training steps per run (default: '
-                         + ', '.join(f'{n} {p["reproduce"]["steps"] or p["train"]["steps"]}'
-                                     for n, p in presets.PRESETS.items()) + ')')
-    ap.add_argument('--jobs', type=positive_int, default=None,
-                    help='training / evaluation processes at a time; with GPUs each job gets its own '
-                         '(CUDA_VISIBLE_DEVICES), round-robin when there are more jobs than GPUs (default: one '
-                         'per GPU when there are GPUs, else one per CPU core, each with one torch thread)')
-    ap.add_argument('--gpus', nargs='*', default=None, metavar='ID',
-                    help='GPU ids to spread the jobs over, none for CPU only (default: every visible GPU: '
-                         'CUDA_VISIBLE_DEVICES, else all that torch sees)')
-    # the sizes and seeds whose default is the preset's: flag, presets part and key, what it sets
-    for flag, part, key, what in (
-            ('--seeds', 'reproduce', 'seeds', 'seeds of every row of Table 1'),
-            ('--full-seeds', 'reproduce', 'full_seeds', 'seeds of the full method\'s rows, at least --seeds'),
-            ('--train-grasps', 'collect', 'train_grasps', 'grasps of each training set'),
-            ('--val-grasps', 'collect', 'val_grasps', 'grasps of each validation set'),
-            ('--batch-size', 'train', 'batch_size', 'samples per training step'),
-            ('--episodes', 'kitting', 'episodes', 'kitting goal scenes per condition')):
-        ap.add_argument(flag, type=positive_int, default=None, help=f'{what} (default: {presets.per_preset(part, key)})')
+def kitting_methods():
+    """kitting_demo.py's (METHODS, DEFAULT_METHODS), imported only when needed: it imports torch."""
     import kitting_demo as KD
-    ap.add_argument('--kit-methods', nargs='+', choices=KD.METHODS, default=None, metavar='METHOD',
-                    help='kitting_demo.py --methods of the kitting stage: a test-only override, like --width-div '
-                         '(default: kitting_demo.py\'s: ' + ' '.join(KD.DEFAULT_METHODS) + ')')
-    ap.add_argument('--width-div', type=positive_int, default=1,
-                    help='divide every run\'s channels by N (train.py --width-div): a test-only size override that '
-                         'keeps the architecture\'s depth and strides (default: 1, the preset\'s architecture)')
-    ap.add_argument('--figures', choices=['seed0', 'full'], default=None,
-                    help='offline_eval.py heatmap and PCA figures for seed 0 of every row (seed0) or only of the '
-                         f'full method (full) (default: {presets.per_preset("reproduce", "figures")})')
-    ap.add_argument('--table', choices=['ours', 'both'], default='ours',
-                    help='ours: Table 1 with our loss reading (query anchor, averaged L_reg); both: also '
-                         'table1_as_written.*, the 12 variants with the loss as the paper prints it '
-                         '(train.py --anchor map --reg sum), into ROOT/runs_as_written (default: ours)')
-    args = ap.parse_args(argv)
+    return KD.METHODS, KD.DEFAULT_METHODS
+
+
+def preset_arg(what, part, key):
+    """A ReproduceConfig field whose default is the preset's presets.PRESETS[.][part][key] (None until resolved)."""
+    return arg(None, what, bound=positive_int, shown=lambda: presets.per_preset(part, key))
+
+
+@dataclass
+class ReproduceConfig:
+    """reproduce.py's flags; ROOT/reproduce_config.json holds them resolved (resolved_config)."""
+    preset: str = arg('quick', 'quick: the laptop reproduction; paper: the paper\'s scale (GPU); smoke: a tiny '
+                               'end-to-end check', choices=lambda: list(presets.PRESETS))
+    root: str = arg(None, 'where data/, runs/ and results/ go', shown='runs/<preset>')
+    workers: int = arg(os.cpu_count() or 1, 'collection worker processes', bound=positive_int, shown='CPU count')
+    steps: int = arg(None, 'training steps per run', bound=positive_int,
+                     shown=lambda: ', '.join(f'{n} {p["reproduce"]["steps"] or p["train"]["steps"]}'
+                                             for n, p in presets.PRESETS.items()))
+    jobs: int = arg(None, 'training / evaluation processes at a time; with GPUs each job gets its own '
+                          '(CUDA_VISIBLE_DEVICES), round-robin when there are more jobs than GPUs', bound=positive_int,
+                    shown='one per GPU when there are GPUs, else one per CPU core, each with one torch thread')
+    gpus: list = arg(None, 'GPU ids to spread the jobs over, none for CPU only', nargs='*', metavar='ID',
+                     shown='every visible GPU: CUDA_VISIBLE_DEVICES, else all that torch sees')
+    seeds: int = preset_arg('seeds of every row of Table 1', 'reproduce', 'seeds')
+    full_seeds: int = preset_arg('seeds of the full method\'s rows, at least --seeds', 'reproduce', 'full_seeds')
+    train_grasps: int = preset_arg('grasps of each training set', 'collect', 'train_grasps')
+    val_grasps: int = preset_arg('grasps of each validation set', 'collect', 'val_grasps')
+    batch_size: int = preset_arg('samples per training step', 'train', 'batch_size')
+    episodes: int = preset_arg('kitting goal scenes per condition', 'kitting', 'episodes')
+    kit_methods: list = arg(None, 'kitting_demo.py --methods of the kitting stage: a test-only override, like '
+                                  '--width-div', nargs='+', choices=lambda: kitting_methods()[0], metavar='METHOD',
+                            shown=lambda: 'kitting_demo.py\'s: ' + ' '.join(kitting_methods()[1]))
+    width_div: int = arg(1, 'divide every run\'s channels by N (train.py --width-div): a test-only size override '
+                            'that keeps the architecture\'s depth and strides', bound=positive_int,
+                         shown='1, the preset\'s architecture')
+    figures: str = arg(None, 'offline_eval.py heatmap and PCA figures for seed 0 of every row (seed0) or only of the '
+                             'full method (full)', choices=['seed0', 'full'],
+                       shown=lambda: presets.per_preset('reproduce', 'figures'))
+    table: str = arg('ours', 'ours: Table 1 with our loss reading (query anchor, averaged L_reg); both: also '
+                             'table1_as_written.*, the 12 variants with the loss as the paper prints it (train.py '
+                             '--anchor map --reg sum), into ROOT/runs_as_written', choices=['ours', 'both'])
+
+
+def build_parser():
+    """reproduce.py's flags from ReproduceConfig (util.config_parser)."""
+    return config_parser(ReproduceConfig, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def main(argv=None):
+    args = ReproduceConfig(**vars(build_parser().parse_args(argv)))
     args.gpus = check_gpus(args.gpus)
     root = args.root or os.path.join('runs', args.preset)
     runs = planned_runs(args.preset, args.seeds, args.full_seeds)
@@ -412,9 +423,8 @@ def main(argv=None):
 def resolved_config(args, root, runs):
     """ROOT/reproduce_config.json: every flag with the value the stages use (a preset's default filled in),
     and the runs of Table 1."""
-    import kitting_demo as KD
     collect_p, train_p = preset_part(args.preset, 'collect'), preset_part(args.preset, 'train')
-    return {**vars(args), 'root': root, 'steps': train_steps(args),
+    return {**asdict(args), 'root': root, 'steps': train_steps(args),
             'train_grasps': args.train_grasps or collect_p['train_grasps'],
             'val_grasps': args.val_grasps or collect_p['val_grasps'],
             'batch_size': args.batch_size or train_p['batch_size'],
@@ -422,7 +432,7 @@ def resolved_config(args, root, runs):
             'figures': args.figures or preset_part(args.preset, 'reproduce')['figures'],
             'seeds': args.seeds or preset_part(args.preset, 'reproduce')['seeds'],
             'full_seeds': max(r[2] for r in runs) + 1,
-            'kit_methods': args.kit_methods or list(KD.DEFAULT_METHODS), 'kit_splits': list(KIT_SPLITS),
+            'kit_methods': args.kit_methods or list(kitting_methods()[1]), 'kit_splits': list(KIT_SPLITS),
             'threads_per_job': job_threads(args),
             'runs': [table1.run_name(*r) for r in runs], 'argv': sys.argv}
 

@@ -14,8 +14,8 @@ ships (`DIR/images/<class>/*.jpg`) and uses its images instead.
     python textures.py --sheet sheet.png                    # Fig. 4, procedural
     python textures.py --sheet sheet.png --texture-dir dtd/ # Fig. 4, real DTD
 
-Other scripts add the same texture flags with `add_texture_args(parser)` and
-get their pool with `pool_from_args(args, split, n_textures)`; a pool is a list
+Other scripts take the same texture flags by inheriting `TextureConfig` in their config and
+get their pool with `pool_from_args(cfg, split, n_textures)`; a pool is a list
 of `TextureRef`s and `load_texture(ref, size, texture_dir)` gives the image.
 
 Pixel convention: images are (H, W, 3) uint8, row-major; the generators work on
@@ -24,13 +24,14 @@ normalised coordinates x (column) and y (row) in [0, 1).
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import argparse
+from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple, Union
 
 import numpy as np
 
 from presets import SPLITS
-from util import ArgParser, InputError, int_in, run_main, save_figure
+from util import InputError, arg, config_parser, int_in, run_main, save_figure
 
 TRAIN_CLASSES = ('banded', 'blotchy', 'braided', 'dotted', 'paisley')  # Fig. 4, train / val seen
 HELDOUT_CLASSES = ('grid', 'honeycombed', 'marbled', 'woven', 'zigzagged')  # Fig. 4, val unseen
@@ -605,22 +606,20 @@ def _class_list(text):
     return names
 
 
-def add_texture_args(parser):
-    """Add --texture-dir, --train-classes and --heldout-classes to `parser`."""
-    parser.add_argument('--texture-dir', default=None,
-                        help='real DTD folder (DIR/images/<class>/*.jpg) to use instead of the '
-                             'procedural textures (default: None, procedural)')
-    parser.add_argument('--train-classes', type=_class_list, default=TRAIN_CLASSES,
-                        help='comma-separated classes of the train / val seen textures '
-                             f'(default: {",".join(TRAIN_CLASSES)})')
-    parser.add_argument('--heldout-classes', type=_class_list, default=HELDOUT_CLASSES,
-                        help='comma-separated held-out classes of the val unseen textures '
-                             f'(default: {",".join(HELDOUT_CLASSES)})')
-    return parser
+@dataclass
+class TextureConfig:
+    """The texture flags of collect.py, kitting_demo.py and textures.py: their configs inherit these fields
+    (listed after their own in --help); pool_from_args reads them."""
+    texture_dir: str = arg(None, 'real DTD folder (DIR/images/<class>/*.jpg) to use instead of the procedural '
+                                 'textures', shown='None, procedural')
+    train_classes: tuple = arg(TRAIN_CLASSES, 'comma-separated classes of the train / val seen textures',
+                               bound=_class_list, shown=','.join(TRAIN_CLASSES))
+    heldout_classes: tuple = arg(HELDOUT_CLASSES, 'comma-separated held-out classes of the val unseen textures',
+                                 bound=_class_list, shown=','.join(HELDOUT_CLASSES))
 
 
 def pool_from_args(args, split, n_textures):
-    """texture_pool(split, n_textures) with the flags of add_texture_args."""
+    """texture_pool(split, n_textures) with the flags of TextureConfig (a config that inherits it)."""
     return texture_pool(split, n_textures, texture_dir=args.texture_dir,
                         train_classes=args.train_classes, heldout_classes=args.heldout_classes)
 
@@ -660,16 +659,17 @@ def write_sheet(path, size=TEXTURE_SIZE, texture_dir=None, train_classes=TRAIN_C
     save_figure(fig, path, dpi=100)
 
 
+@dataclass
+class SheetConfig(TextureConfig):
+    """textures.py's flags: the Fig. 4 sheet, and the texture flags it inherits."""
+    sheet: str = arg(None, 'write the Fig. 4 texture sheet to this PNG', required=True)
+    size: int = arg(TEXTURE_SIZE, 'texture size in pixels, 8 to 2048', bound=int_in(8, 2048))
+
+
 def main(argv=None):
-    parser = ArgParser(description=__doc__.split('\n\n')[0])
-    parser.add_argument('--sheet', required=True,
-                        help='write the Fig. 4 texture sheet to this PNG (required)')
-    parser.add_argument('--size', type=int_in(8, 2048), default=TEXTURE_SIZE,
-                        help=f'texture size in pixels, 8 to 2048 (default: {TEXTURE_SIZE})')
-    add_texture_args(parser)
-    args = parser.parse_args(argv)
-    write_sheet(args.sheet, args.size, args.texture_dir, args.train_classes, args.heldout_classes)
-    print(f'wrote {args.sheet}')
+    cfg = SheetConfig(**vars(config_parser(SheetConfig, description=__doc__.split('\n\n')[0]).parse_args(argv)))
+    write_sheet(cfg.sheet, cfg.size, cfg.texture_dir, cfg.train_classes, cfg.heldout_classes)
+    print(f'wrote {cfg.sheet}')
 
 
 if __name__ == '__main__':

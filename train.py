@@ -20,7 +20,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -28,9 +28,9 @@ import torch
 import model as M
 import presets
 from checkpoint import read_checkpoint, save_checkpoint
-from util import (DISK_FULL, ArgParser, InputError, Progress, as_pool_worker, atomic_writer,
-                  disk_full, float_in, hold_lock, image_wh, int_in, nonneg_int, positive_int, pyplot, run_main,
-                  save_figure, thread_count, unique_names, use_bf16, write_json)
+from util import (DISK_FULL, InputError, Progress, arg, as_pool_worker, atomic_writer, config_parser, disk_full,
+                  float_in, hold_lock, image_wh, int_in, nonneg_int, positive_int, pyplot, run_main, save_figure,
+                  thread_count, unique_names, use_bf16, write_json)
 
 TRAIN_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_px', 'place_px', 'wrist_px')
 VAL_KEYS = TRAIN_KEYS + ('grasp_seg', 'place_seg', 'object_id')
@@ -43,22 +43,15 @@ PATH_FIELDS = ('data', 'out', 'val')     # compared as absolute paths on --resum
 PRESETS = {name: p['train'] for name, p in presets.PRESETS.items()}
 
 
-def arg(default, help, factory=None, bound=None):
-    """A TrainConfig field with its --help text and, for a number, its allowed values: an argparse type
-    of util (positive_int, int_in(lo, hi), ...), checked as the flag is parsed and again by resolve()."""
-    meta = {'help': help, 'bound': bound}
-    if factory:
-        return field(default_factory=factory, metadata=meta)
-    return field(default=default, metadata=meta)
-
-
 @dataclass
 class TrainConfig:
     """Resolved training config; stored in RUN/config.json and in every checkpoint."""
-    data: str = arg(None, 'training dataset folder (collect.py --split train)')
-    out: str = arg(None, 'run folder to create (or continue with --resume)')
-    preset: str = arg('quick', 'quick (laptop), paper (Sec. IV scale, for a GPU) or smoke (tiny, for tests)')
-    model: str = arg(None, 'architecture: a presets.MODELS name (model.model_config)')
+    data: str = arg(None, 'training dataset folder (collect.py --split train)', required=True)
+    out: str = arg(None, 'run folder to create (or continue with --resume)', required=True)
+    preset: str = arg('quick', 'quick (laptop), paper (Sec. IV scale, for a GPU) or smoke (tiny, for tests)',
+                      choices=lambda: sorted(PRESETS))
+    model: str = arg(None, 'architecture: a presets.MODELS name (model.model_config)',
+                     choices=lambda: list(presets.MODELS))
     D: int = arg(None, 'embedding size D; unset: the architecture\'s (presets.MODELS: 64 for quick and paper)',
                  bound=int_in(1, 4096))
     width_div: int = arg(1, 'divide the stem\'s and every stage\'s channels by N: a test-only size override (the '
@@ -70,25 +63,31 @@ class TrainConfig:
     # 1e38, lr / (1 - beta1) overflows fp32)
     lr: float = arg(None, 'Adam learning rate, in (0, 1]', bound=float_in(0, 1, lo_open=True))
     # Note: the paper gives no schedule; a cosine decay to 0 over --steps is our choice.
-    schedule: str = arg('cosine', 'learning-rate schedule: cosine (decay to 0 over --steps) or constant')
+    schedule: str = arg('cosine', 'learning-rate schedule: cosine (decay to 0 over --steps) or constant',
+                        choices=['cosine', 'constant'])
     max_samples: int = arg(0, 'train on the first N samples of --data only (0: all); for data-size sweeps',
                            bound=nonneg_int)
     seed: int = arg(0, 'seed of the weights, batches and negatives', bound=int_in(0, 10**9))
     negatives: str = arg('both', 'negatives of Sec. II-B: full (every other cell of the map), '
-                                 'gamma (K cells at Gamma distances), both (the two lists)')
+                                 'gamma (K cells at Gamma distances), both (the two lists)',
+                         choices=['full', 'gamma', 'both'])
     # Note: the paper does not give K.
     K: int = arg(128, 'number of Gamma negatives per map, at most its cells', bound=positive_int)
     grasp_place: bool = arg(True, 'Grasp:Place: also contrast g<->p and p<->g (off: only the two wrist terms)')
     # Note: the paper writes L_con(phi_g, phi_w, v_g), anchor = the map's embedding ('map'). We swap anchor
     # and positive ('query'), better on Val Train: README, the paper and ours; docs/results.md has both tables.
     anchor: str = arg('query', 'anchor of each L_con: map (as written: g or p, the map\'s own embedding) or query '
-                             '(swapped: w or the other bin\'s embedding, a softmax over the map\'s cells)')
+                             '(swapped: w or the other bin\'s embedding, a softmax over the map\'s cells)',
+                      choices=['map', 'query'])
     # Note: the paper sums L_reg over g, p, w and all negatives (~1800 at the quick scale; 'sum'); we average ('mean').
-    reg: str = arg('mean', 'L_reg reduction over [g, p, w, negatives]: sum (the paper, literal) or mean')
+    reg: str = arg('mean', 'L_reg reduction over [g, p, w, negatives]: sum (the paper, literal) or mean',
+                   choices=['sum', 'mean'])
     reg_weight: float = arg(1.0, 'weight of the L_reg term', bound=float_in(0))
     precision: str = arg('auto', 'bf16 autocast (the loss stays fp32), fp32, or auto: bf16 on CUDA and on CPUs '
-                                 'with AMX/AVX512-BF16, else fp32 (bf16 is emulated, ~7x slower, on AVX2 CPUs)')
-    val: list = arg(None, 'validation dataset folders for offline accuracy (Sec. IV-A)', factory=list)
+                                 'with AMX/AVX512-BF16, else fp32 (bf16 is emulated, ~7x slower, on AVX2 CPUs)',
+                         choices=['auto', 'bf16', 'fp32'])
+    val: list = arg(None, 'validation dataset folders for offline accuracy (Sec. IV-A)', factory=list, nargs='*',
+                     metavar='DIR')
     val_every: int = arg(0, 'validate every N steps (0: only at the end)', bound=nonneg_int)
     val_max: int = arg(500, 'samples of each validation set used', bound=positive_int)
     log_every: int = arg(20, 'steps per metrics line', bound=positive_int)
@@ -100,7 +99,7 @@ class TrainConfig:
     data_device: str = arg('auto', 'where an in-RAM training set is kept: host (batches gathered in pinned memory '
                                    'on CUDA, copied non-blocking), device (the whole set on the GPU as uint8, batches '
                                    'gathered there), or auto: device on CUDA when the set takes under half the GPU\'s '
-                                   'memory, else host')
+                                   'memory, else host', choices=['auto', 'host', 'device'])
     resume: bool = arg(False, 'continue the run in --out from its checkpoint')
     quiet: bool = arg(False, 'no progress bar')
 
@@ -128,33 +127,9 @@ class TrainConfig:
 
 
 def build_parser():
-    """argparse flags from TrainConfig: --batch-size for batch_size, help and bound from each field's metadata."""
-    ap = ArgParser(description=__doc__.split('\n')[0])
-    choices = {'preset': sorted(PRESETS), 'negatives': ['full', 'gamma', 'both'], 'reg': ['sum', 'mean'],
-               'schedule': ['cosine', 'constant'], 'data_device': ['auto', 'host', 'device'],
-               'precision': ['auto', 'bf16', 'fp32'], 'anchor': ['map', 'query'],
-               'model': list(presets.MODELS)}
-    for f in dataclasses.fields(TrainConfig):
-        flag, h = '--' + f.name.replace('_', '-'), f.metadata['help']
-        if f.name in PRESETS['quick']:
-            per = ', '.join(f'{p}: {v[f.name]}' for p, v in PRESETS.items())
-            ap.add_argument(flag, type=f.metadata['bound'] or type(PRESETS['quick'][f.name]), default=None,
-                            choices=choices.get(f.name),
-                            help=f'{h} (default: from --preset; {per})')
-        elif f.name == 'grasp_place':
-            ap.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
-                            help=f'{h} (default: on)')
-        elif f.type is bool:
-            ap.add_argument(flag, action='store_true', help=f'{h} (default: off)')
-        elif f.name == 'val':
-            ap.add_argument(flag, nargs='*', default=[], metavar='DIR', help=f'{h} (default: none)')
-        else:
-            typ = f.metadata['bound'] or (type(f.default) if f.default is not None else str)
-            required = f.name in ('data', 'out')
-            ap.add_argument(flag, type=typ, default=f.default, choices=choices.get(f.name), required=required,
-                            help=f'{h} (' + ('required' if required else f'default: {f.default}') + ')'
-                            if f.default is not None or required else h)
-    return ap
+    """argparse flags from TrainConfig (util.config_parser): --batch-size for batch_size, help and bound from
+    each field's metadata, the preset fields' defaults listed per preset."""
+    return config_parser(TrainConfig, PRESETS, description=__doc__.split('\n')[0])
 
 
 # ----------------------------------------------------------------------------- data

@@ -372,9 +372,10 @@ def test_15_overflows_and_broken_files_are_one_line(data, tmp_path, capsys):
     with pytest.raises(SystemExit) as e, within():
         KD.main(['--out', str(tmp_path / 'k'), '--splits', 'train', '--state-splits', 'train', '--textures', '5',
                  '--K', '5', '--M', '1', '--methods', 'random', '--episodes', '1'])
-    assert one_line(str(e.value.code)) == ('kitting_demo.py: argument --K/--M: the train texture pool holds 5 textures, '
-                                           'fewer than the K + M = 6 boxes of a scene. Pass a smaller --K or --M, or '
-                                           'a larger --textures.')
+    assert one_line(str(e.value.code)) == ('kitting_demo.py: argument --goal-boxes/--distractors: the train texture '
+                                           'pool holds 5 textures, fewer than the --goal-boxes 5 + --distractors 1 = 6 '
+                                           'boxes of a scene. Pass a smaller --goal-boxes or --distractors, or a '
+                                           'larger --textures.')
 
 
 def test_16_too_many_shards_are_refused_before_their_list_is_built(monkeypatch):

@@ -473,8 +473,8 @@ def tiny_checkpoint(path):
 
 def run_demo(tmp_path, name, extra):
     out = tmp_path / name
-    KD.main(['--run', str(tmp_path / 'ckpt.pt'), '--out', str(out), '--splits', 'val_seen', '--K', '2', '--M', '2',
-             '--texture-size', '32', '--fig-rows', '2', '--quiet'] + extra)
+    KD.main(['--run', str(tmp_path / 'ckpt.pt'), '--out', str(out), '--splits', 'val_seen', '--goal-boxes', '2',
+             '--distractors', '2', '--texture-size', '32', '--fig-rows', '2', '--quiet'] + extra)
     return out, json.load(open(out / 'kitting.json'))
 
 
@@ -523,14 +523,16 @@ def test_val_train_patch_from_the_runs_offline_eval(tmp_path):
 @pytest.mark.parametrize('flag, value, allowed', [
     ('--seed', '-3', 'an integer >= 0 and <= 1000000000'), ('--first-episode', '-3', 'an integer >= 0'),
     ('--image-size', '50', 'a multiple of 64 in [64, 1024]'), ('--episodes', '0', 'an integer >= 1 and <= 100000'),
-    ('--K', '0', 'an integer >= 1 and <= 5'), ('--K', '7', 'an integer >= 1 and <= 5'),
-    ('--M', '-1', 'an integer >= 0 and <= 5'), ('--M', '40', 'an integer >= 0 and <= 5'),
+    ('--goal-boxes', '0', 'an integer >= 1 and <= 5'), ('--K', '7', 'an integer >= 1 and <= 5'),
+    ('--distractors', '-1', 'an integer >= 0 and <= 5'), ('--M', '40', 'an integer >= 0 and <= 5'),
     ('--tol', '-1', 'a finite number > 0 and <= 0.1'), ('--wrist-size', '20', 'a multiple of 16 in [16, 512]'),
     ('--workers', '0', 'an integer >= 1 and <= 64')])
 def test_bad_flags_name_the_flag_and_the_range(flag, value, allowed, tmp_path):
     with pytest.raises(SystemExit) as e:
         KD.main(['--out', str(tmp_path / 'kit'), flag, value])
-    assert e.value.code == f"kitting_demo.py: argument {flag}: must be {allowed}, got '{value}'"
+    name = {'--goal-boxes': '--goal-boxes/--K', '--K': '--goal-boxes/--K', '--distractors': '--distractors/--M',
+            '--M': '--distractors/--M'}.get(flag, flag)       # --K, --M: the old names, still accepted
+    assert e.value.code == f"kitting_demo.py: argument {name}: must be {allowed}, got '{value}'"
     assert not (tmp_path / 'kit').exists()
 
 
@@ -538,4 +540,5 @@ def test_a_bad_flag_exits_1_in_one_line():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     out = run_script(['kitting_demo.py', '--out', 'unused', '--K', '7'], cwd=root, timeout=120)
     assert out.returncode == 1 and out.stdout == '' and 'Traceback' not in out.stderr
-    assert out.stderr.strip().splitlines() == ["kitting_demo.py: argument --K: must be an integer >= 1 and <= 5, got '7'"]
+    assert out.stderr.strip().splitlines() == ["kitting_demo.py: argument --goal-boxes/--K: must be an integer >= 1 "
+                                               "and <= 5, got '7'"]

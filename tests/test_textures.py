@@ -15,6 +15,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import textures as T  # noqa: E402
+import util  # noqa: E402
 from conftest import run_script  # noqa: E402
 
 ALL_CLASSES = T.TRAIN_CLASSES + T.HELDOUT_CLASSES
@@ -131,7 +132,7 @@ def test_bad_split_and_bad_n():
 
 
 def test_shared_flags():
-    parser = T.add_texture_args(argparse.ArgumentParser())
+    parser = util.add_config_args(argparse.ArgumentParser(), T.TextureConfig)
     args = parser.parse_args([])
     assert args.texture_dir is None and args.train_classes == T.TRAIN_CLASSES
     assert T.pool_from_args(args, 'val_unseen', 10) == T.texture_pool('val_unseen', 10)
