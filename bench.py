@@ -5,6 +5,8 @@
     python bench.py train      training samples/s per precision and memory format, time outside the encoders
     python bench.py kitting    Eq. 1 / Eq. 2 / pose step timings
     python bench.py textures   ms per procedural texture, per class
+    python bench.py suite      the test suite's wall time and the CPU-seconds of all its processes, and how
+                               much two single-threaded loops gain from the host's two cores
 
 Each subcommand takes its own flags (`python bench.py collect --help`). Timings depend on the
 host and its load: write the CPU model (`lscpu`) beside any number you keep.
@@ -283,7 +285,58 @@ def bench_textures(argv):
         print(f'  {cls:12s} {1000 * float(np.median(ts)):7.2f} ms')
 
 
-COMMANDS = {'collect': bench_collect, 'train': bench_train, 'kitting': bench_kitting, 'textures': bench_textures}
+
+def _spin(n):
+    """CPU-seconds of a pure-Python loop (one core's speed)."""
+    t = time.process_time()
+    x = 0
+    for i in range(n):
+        x += i
+    return time.process_time() - t
+
+
+def bench_suite(argv):
+    """`python bench.py suite`: run pytest over tests/ as `make test` does (or one process, --serial) as a
+    child subreaper, so every process it starts is counted however it was detached: prints the wall time
+    and the CPU-seconds of them all. First, the host's parallel speed-up: one pure-Python loop alone, then
+    two at once (on two idle cores the pair takes as long as one)."""
+    import ctypes
+    import resource
+    import subprocess
+    from multiprocessing import Pool
+    ap = ArgParser(prog='bench.py suite', description=bench_suite.__doc__)
+    ap.add_argument('--serial', action='store_true', help='one pytest process, no xdist (default: -n 2)')
+    ap.add_argument('--loop', type=positive_int, default=10_000_000,
+                    help='iterations of the pure-Python loop (default: 10000000, ~2 s)')
+    ap.add_argument('pytest_args', nargs='*', help='pytest arguments after --, in place of `tests` (default: tests)')
+    a = ap.parse_args(argv)
+    one = _spin(a.loop)
+    t = time.time()
+    with Pool(2) as pool:
+        pool.map(_spin, [a.loop] * 2)
+    both = time.time() - t
+    print(f'one loop alone {one:.2f} s; two at once {both:.2f} s wall: the two cores give {2 * one / both:.2f}x '
+          f'one core', flush=True)
+    if ctypes.CDLL(None).prctl(36, 1, 0, 0, 0) != 0:            # PR_SET_CHILD_SUBREAPER
+        raise InputError('bench.py suite: prctl(PR_SET_CHILD_SUBREAPER) failed (Linux only)')
+    cmd = [sys.executable, '-m', 'pytest', '-q'] + (['-p', 'no:xdist'] if a.serial else ['-n', '2', '--dist', 'loadfile'])
+    cmd += a.pytest_args or ['tests']
+    t = time.time()
+    proc = subprocess.Popen(cmd)
+    rc = None
+    while True:                                   # reap every descendant, orphans included
+        try:
+            pid, status = os.waitpid(-1, 0)
+        except ChildProcessError:
+            break
+        if pid == proc.pid:
+            rc = os.waitstatus_to_exitcode(status)
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    print(f'{" ".join(cmd[1:])}: exit {rc}, {(time.time() - t) / 60:.1f} min wall, '
+          f'{r.ru_utime + r.ru_stime:.0f} CPU-s (user {r.ru_utime:.0f}, sys {r.ru_stime:.0f}) of all its processes')
+
+COMMANDS = {'collect': bench_collect, 'train': bench_train, 'kitting': bench_kitting, 'textures': bench_textures,
+            'suite': bench_suite}
 
 def main():
     """`bench.py COMMAND ...`: the usage above for -h, --help or an unknown command, else the command."""

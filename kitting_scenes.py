@@ -201,9 +201,10 @@ def drop_goal_boxes(cell, rng, tex, s, pre, episode, protocol):
         layout = goal_layout(rng, specs[:s.n_goal_boxes], [sim.level(orns[g]) for g in range(s.n_goal_boxes)])
         if layout is not None:
             return tries, specs, oid_of, layout
-    raise InputError(f'no goal scene for episode {episode} ({protocol}): in {SCENE_TRIES} drops of K + M = '
-                     f'{s.n_goal_boxes + s.n_distractors} boxes a goal box left the parts bin or the K = '
-                     f'{s.n_goal_boxes} goal footprints did not fit the place bin. Use a smaller --K or --M.')
+    raise InputError(f'no goal scene for episode {episode} ({protocol}): in {SCENE_TRIES} drops of '
+                     f'{s.n_goal_boxes} goal boxes + {s.n_distractors} distractors a goal box left the parts bin or '
+                     f'the {s.n_goal_boxes} goal footprints did not fit the place bin. Use a smaller --goal-boxes or '
+                     f'--distractors.')
 
 
 def build_scene(cell, split, tex_ids, s, episode, protocol):

@@ -24,6 +24,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 
+import claims
 import collect
 import cost_model
 import jobserver
@@ -278,6 +279,7 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
     print(table1.to_markdown(rows, floors, title), flush=True)
     if runs_dir != 'runs':
         return
+    print(claims.build(os.path.join(root, runs_dir), results), flush=True)     # results/claims.md
     for T in table1.TEXTURES:   # the full method's diagnostics, next to the table
         best = os.path.join(root, 'runs', table1.run_name(T, table1.FULL_METHOD, 0))
         for src, dst in ((f'heatmaps_val_unseen.png', f'heatmaps_tex{T}_val_unseen.png'), ('pca.png', f'pca_tex{T}.png')):
@@ -479,7 +481,7 @@ def run_stages(args, root, runs):
     print(f'runs:      {root}/runs/tex<T>_<variant>_s<seed>/  (config.json, metrics.jsonl, loss.png, ckpt.pt, '
           f'offline_eval.json, heatmaps_<split>.png, pca.png); logs in {root}/logs/')
     print(f'Table 1:   {root}/results/table1.md, table1.csv, table1.tex, table1.png; '
-          f'heatmaps_tex<T>_val_unseen.png, pca_tex<T>.png')
+          f'heatmaps_tex<T>_val_unseen.png, pca_tex<T>.png; the paper\'s claims called: claims.md')
     print(f'kitting:   {root}/results/kitting/  (kitting.json, kitting.md, fig2_*.png, kitting_failures.png)')
     if args.table == 'both':
         print(f'as written: {root}/results/table1_as_written.md, .csv, .tex, .png (runs in {root}/runs_as_written/)')

@@ -4,6 +4,8 @@
     bootstrap_ci(values, groups, seeds)           percentile bootstrap of a mean over whole groups
                                                   (episodes) and seeds -> (mean, lo, hi)
     paired_bootstrap(a, b, groups, seeds)         the same for mean(a - b) on paired samples
+    difference_ci(a, b, same_samples, same_seeds) mean(A) - mean(B) of two arms (runs, splits), their
+                                                  episodes and seeds drawn jointly or apart
     mcnemar_exact(a, b)                           exact two-sided McNemar p-value of paired hits
 
 Samples of one episode share a scene, its boxes, textures and light, so they are not independent:
@@ -60,30 +62,40 @@ def _counts(rng, n, size):
     return rng.multinomial(n, np.full(n, 1.0 / n), size=size)
 
 
+def _seed_means(S, C, rng, b, W=None):
+    """(b, n_seeds) each seed's mean in b replicates. W (b, n_groups): episode draws to use (another arm's,
+    for paired samples); else drawn here."""
+    n_s, n_g = S.shape
+    if W is None and np.all(C > 0):
+        # Note: every seed was scored on the same episodes (the same test set), so one draw of
+        # episodes serves all the seeds of a replicate: the test set's share of the variance is
+        # common to them, as in the real table.
+        W = _counts(rng, n_g, b)                                       # (b, n_g) episode multiplicities
+    if W is not None:
+        return (W @ S.T) / (W @ C.T)
+    # Note: each seed has its own episodes (e.g. the Train column's subset of its own run): its
+    # episodes are redrawn within it, once per replicate; a seed drawn twice in one replicate reuses
+    # that draw.
+    M = np.empty((b, n_s))
+    for k in range(n_s):
+        own = np.flatnonzero(C[k] > 0)
+        Wk = _counts(rng, len(own), b)                                 # (b, n_g of seed k)
+        M[:, k] = (Wk @ S[k, own]) / (Wk @ C[k, own])
+    return M
+
+
+def _seed_draws(rng, n_s, b):
+    """(b, n_s) seed multiplicities (all ones for one seed)."""
+    return _counts(rng, n_s, b) if n_s > 1 else np.ones((b, 1))
+
+
 def _replicates(S, C, n_boot, rng):
     """(n_boot,) bootstrap replicates of the mean over seeds of each seed's mean, from the tables."""
-    n_s, n_g = S.shape
-    crossed = bool(np.all(C > 0))
     out = []
     for start in range(0, n_boot, CHUNK):
         b = min(CHUNK, n_boot - start)
-        if crossed:
-            # Note: every seed was scored on the same episodes (the same test set), so one draw of
-            # episodes serves all the seeds of a replicate: the test set's share of the variance is
-            # common to them, as in the real table.
-            W = _counts(rng, n_g, b)                                   # (b, n_g) episode multiplicities
-            M = (W @ S.T) / (W @ C.T)                                  # (b, n_s) each seed's mean
-        else:
-            # Note: each seed has its own episodes (e.g. the Train column's subset of its own run):
-            # its episodes are redrawn within it, once per replicate; a seed drawn twice in one
-            # replicate reuses that draw.
-            M = np.empty((b, n_s))
-            for k in range(n_s):
-                own = np.flatnonzero(C[k] > 0)
-                W = _counts(rng, len(own), b)                          # (b, n_g of seed k)
-                M[:, k] = (W @ S[k, own]) / (W @ C[k, own])
-        V = _counts(rng, n_s, b) if n_s > 1 else np.ones((b, 1))       # (b, n_s) seed multiplicities
-        out.append((V * M).sum(1) / n_s)
+        M = _seed_means(S, C, rng, b)
+        out.append((_seed_draws(rng, S.shape[0], b) * M).sum(1) / S.shape[0])
     return np.concatenate(out)
 
 
@@ -117,6 +129,36 @@ def paired_bootstrap(a, b, groups=None, seeds=None, n_boot=N_BOOT, rng=0, level=
     if a.shape != b.shape:
         raise ValueError(f'paired values of different lengths ({len(a)} and {len(b)}); pair them sample by sample')
     return bootstrap_ci(a - b, groups, seeds, n_boot, rng, level)
+
+
+def difference_ci(a, b, same_samples=False, same_seeds=False, n_boot=N_BOOT, rng=0, level=0.95):
+    """Percentile bootstrap interval of mean(A) - mean(B) of two arms -> (difference, lo, hi).
+
+    a, b: (values, groups, seeds) of each arm, as bootstrap_ci takes them (each arm's number is the mean
+    over its seeds of each seed's mean). same_samples: every seed of both arms was scored on one test set
+    (the same episodes, e.g. two variants on Val Unseen): one draw of episodes serves both, paired; else each arm's
+    episodes are drawn on their own. same_seeds: the arms are the same trained models (seed k of A is
+    seed k of B, e.g. one model on two splits): one draw of seeds serves both; else each arm's own.
+    """
+    (Sa, Ca), (Sb, Cb) = _tables(*a), _tables(*b)
+    if same_samples and not (np.array_equal(np.unique(a[1]), np.unique(b[1])) and np.all(Ca > 0) and np.all(Cb > 0)):
+        raise ValueError('same_samples, but the arms were not all scored on the same episodes')
+    if same_seeds and Sa.shape[0] != Sb.shape[0]:
+        raise ValueError(f'same_seeds, but the arms have {Sa.shape[0]} and {Sb.shape[0]} seeds')
+    if not 0 < level < 1:
+        raise ValueError(f'level must be in (0, 1), got {level}')
+    rng = np.random.default_rng(rng)
+    diff = float(np.mean(Sa.sum(1) / Ca.sum(1)) - np.mean(Sb.sum(1) / Cb.sum(1)))
+    out = []
+    for start in range(0, int(n_boot), CHUNK):
+        k = min(CHUNK, int(n_boot) - start)
+        W = _counts(rng, Sa.shape[1], k) if same_samples else None
+        Ma, Mb = _seed_means(Sa, Ca, rng, k, W), _seed_means(Sb, Cb, rng, k, W)
+        Va = _seed_draws(rng, Sa.shape[0], k)
+        Vb = Va if same_seeds else _seed_draws(rng, Sb.shape[0], k)
+        out.append((Va * Ma).sum(1) / Sa.shape[0] - (Vb * Mb).sum(1) / Sb.shape[0])
+    lo, hi = np.quantile(np.concatenate(out), [(1 - level) / 2, (1 + level) / 2])
+    return diff, float(lo), float(hi)
 
 
 def mcnemar_exact(a, b):

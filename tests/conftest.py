@@ -21,6 +21,11 @@ import time
 
 import pytest
 
+# One torch (OpenMP) thread per test process and per script it starts: the suite already runs two xdist
+# workers beside the pipelines' jobs on the cores; more threads would only wait on each other. A test that
+# needs more threads asks for them (tests/test_memory_format.py).
+os.environ['OMP_NUM_THREADS'] = '1'
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 HERE = os.path.dirname(os.path.abspath(__file__))
 PIPELINES = 'PIPELINES'       # the environment variable that hands the controller's roots to xdist workers
@@ -136,3 +141,15 @@ def run_script(argv, cwd=ROOT, env=None, timeout=600):
                 os.killpg(job.pid, signal.SIGKILL)
                 job.wait()
         return subprocess.CompletedProcess(argv, job.returncode, open(out).read(), open(err).read())
+
+
+def assert_figure(path, min_wh=(64, 64)):
+    """`path` is a PNG of at least `min_wh` px (width, height) that is not blank: more than one colour, and
+    no one colour covering all but a sliver of it (a figure whose axes or images were never drawn)."""
+    from PIL import Image
+    with Image.open(path) as im:
+        assert im.format == 'PNG', (path, im.format)
+        assert im.size[0] >= min_wh[0] and im.size[1] >= min_wh[1], (path, im.size)
+        colours = im.convert('RGB').getcolors(maxcolors=1 << 24)
+    top = max(n for n, _ in colours)
+    assert len(colours) > 1 and top < 0.995 * im.size[0] * im.size[1], (path, len(colours), top)

@@ -216,7 +216,7 @@ def test_9_sweep_resumes_a_killed_run_retrains_other_settings_and_labels_from_co
     d = tmp_path / 'data'
     for name, src in (('train50', 'train'), ('val_train50', 'val_train'), ('val_unseen', 'val_unseen')):
         shutil.copytree(data[src], d / name)
-    tiny = '--preset smoke --batch-size 2 --K 8 --precision fp32 --ckpt-every 20'
+    tiny = '--preset smoke --batch-size 2 --K 8 --precision fp32 --ckpt-every 40'
     base = ['--data', str(d), '--out', str(tmp_path / 'sweep'), '--sizes', '6', '--jobs', '1']
     with pytest.raises(util.InputError, match="sweep.py sets --max-samples of every run itself"):
         sweep.main(base + ['--steps', '4', '--train-args', tiny + ' --max-samples 40'])

@@ -21,7 +21,7 @@ import model as M
 import offline_eval as OE
 import sim
 import textures
-from conftest import run_script  # noqa: E402
+from conftest import assert_figure, run_script  # noqa: E402
 
 # ----------------------------------------------------------------------------- Eq. 1 / Eq. 2 on known embeddings
 
@@ -329,8 +329,8 @@ def test_goal_boxes_show_the_face_they_show_in_the_parts_bin(cell):
 def test_scene_retries_are_bounded_and_say_what_to_change(cell, monkeypatch):
     monkeypatch.setattr(KS, 'GOAL_TRIES', 0)                  # no goal layout ever fits
     monkeypatch.setattr(KS, 'SCENE_TRIES', 2)
-    with pytest.raises(KS.InputError, match=r'no goal scene for episode 0 \(multi\): in 2 drops of K \+ M = 6 boxes'
-                                            r'.*Use a smaller --K or --M'):
+    with pytest.raises(KS.InputError, match=r'no goal scene for episode 0 \(multi\): in 2 drops of 3 goal boxes \+ '
+                                            r'3 distractors.*Use a smaller --goal-boxes or --distractors'):
         KS.build_scene(cell, 'val_seen', TEX, KS.KitSettings(n_goal_boxes=3, n_distractors=3), 0, 'multi')
 
 
@@ -484,7 +484,8 @@ def test_a_run_writes_figures_and_metrics_replays_and_is_the_same_in_two_process
                                         'random', 'colour_yaw'])
     for f in ('kitting.json', 'kitting.md', 'config.json', 'kitting_failures.png', 'fig2_learned_eq2_val_seen.png',
               'fig2_learned_yaw_val_seen.png', 'fig2_oracle_val_seen.png', 'fig2_colour_yaw_val_seen.png'):
-        assert (out / f).stat().st_size > 0, f
+        if f.endswith('.png'):
+            assert_figure(out / f)
     assert not [f for f in (out).iterdir() if f.name.startswith('.')]          # no temp files left
     r = res['results']
     assert set(r) == {'learned_eq2_val_seen', 'learned_yaw_val_seen', 'oracle_val_seen', 'random_val_seen',

@@ -18,7 +18,7 @@ import offline_eval  # noqa: E402
 import reproduce  # noqa: E402
 import table1  # noqa: E402
 import train  # noqa: E402
-from conftest import run_script  # noqa: E402
+from conftest import assert_figure, run_script  # noqa: E402
 
 # Only the sizes are overridden. Batch 2 instead of the paper's 32: one step of ResNet-34 on
 # 32 x (2 bin images at 512 x 384 + 1 wrist image at 128 x 128) costs ~100 CPU-s on the AMD
@@ -27,9 +27,10 @@ from conftest import run_script  # noqa: E402
 # image, the four L_con terms and L_reg over the batch) and the BatchNorm statistics over a batch.
 # --figures full: heatmaps and PCA of the full method's runs only, ~3 s less for each of the other
 # 10 evaluations (the figures checked below are the full method's).
-# --kit-methods: the paper's row and the last of the readings' ladder, the floor and the state methods (each
-# kitting condition renders 512 px images at every step).
-KIT_METHODS = ['random', 'colour_objects', 'learned_eq2', 'learned_objects', 'oracle']
+# --kit-methods: the paper's row and the last of the readings' ladder and the state methods (each kitting
+# condition renders 512 px images at every step; the floors' code paths do not depend on the size, and the
+# smoke pipeline kits with every default method).
+KIT_METHODS = ['random', 'learned_eq2', 'learned_objects', 'oracle']
 # --width-div 16: the ResNet-34 at a 16th of its channels (its depth, strides and stem kept), so that the
 # 14 runs write checkpoints of a few MB, not 521 MB each.
 TINY = ['--train-grasps', '2', '--val-grasps', '2', '--steps', '1', '--batch-size', '2', '--episodes', '1',
@@ -88,7 +89,7 @@ def test_paper_preset_end_to_end(paper_root):
               'pca_tex10.png', 'pca_tex50.png', 'kitting/fig2_learned_objects-tex50_full_gamma_gp_s0_val_unseen.png',
               'kitting/fig2_learned_eq2-tex50_full_gamma_gp_s1_val_unseen.png',
               'kitting/kitting_failures.png'):
-        assert (res / f).stat().st_size > 0, f
+        assert_figure(res / f)
     assert not (root / 'runs' / table1.run_name(10, 'gamma', 0) / 'heatmaps_val_unseen.png').exists()   # --figures full
     # one kitting episode per condition, with the trained paper encoders
     k = json.load(open(res / 'kitting' / 'kitting.json'))

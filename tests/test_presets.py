@@ -98,3 +98,26 @@ def test_no_reported_split_in_any_sizing_default(monkeypatch, tmp_path):
     argv = sweep.train_argv(str(tmp_path / 'data'), str(tmp_path / 'run'), 100, 10, 5)
     val = argv[argv.index('--val') + 1:argv.index('--val-every')]
     assert [p.split('/')[-1] for p in val] == ['train50', 'val_train50'] and not bad(argv)
+
+
+def test_table_both_trains_and_evaluates_the_runs_again_with_the_loss_as_written(tmp_path, monkeypatch):
+    """reproduce.py --table both: stages 5 and 6 are stages 2 and 3 on ROOT/runs_as_written, every train.py
+    job with --anchor map --reg sum, the table named table1_as_written (the smoke pipeline runs 1 to 4)."""
+    calls, jobs = [], []
+    for name in ('stage_collect', 'stage_train', 'stage_eval', 'stage_kitting', 'print_plan'):
+        monkeypatch.setattr(reproduce, name, lambda *a, name=name: calls.append((name, a[3:])))
+    monkeypatch.setattr(reproduce, 'run_jobs', lambda js, *a: jobs.extend(js))
+    reproduce.main(['--preset', 'smoke', '--root', str(tmp_path / 'r'), '--table', 'both', '--jobs', '1'])
+    assert [c for c, _ in calls] == ['print_plan', 'stage_collect', 'stage_train', 'stage_eval', 'stage_kitting',
+                                     'stage_train', 'stage_eval']
+    assert calls[2][1] == () and calls[5][1] == reproduce.AS_WRITTEN == ('runs_as_written', ['--anchor', 'map',
+                                                                                               '--reg', 'sum'])
+    assert calls[6][1][:2] == ('runs_as_written', 'table1_as_written')
+    monkeypatch.undo()
+    monkeypatch.setattr(reproduce, 'run_jobs', lambda js, *a: jobs.extend(js))
+    args = reproduce.ReproduceConfig(**vars(reproduce.build_parser().parse_args(['--preset', 'smoke', '--jobs', '1'])))
+    reproduce.stage_train(args, str(tmp_path / 'r'), reproduce.planned_runs('smoke'), *reproduce.AS_WRITTEN)
+    assert len(jobs) == 14
+    for name, argv, log in jobs:
+        assert argv[argv.index('--out') + 1] == str(tmp_path / 'r' / 'runs_as_written' / name)
+        assert argv[-4:] == ['--anchor', 'map', '--reg', 'sum'] and log.endswith(f'runs_as_written/{name}.train.log')

@@ -1,5 +1,7 @@
-"""`make smoke` end to end: reproduce.py --preset smoke collects, trains the 12 variants, evaluates,
-builds Table 1 and its figures, runs the kitting demo; a rerun skips everything finished."""
+"""reproduce.py --preset smoke end to end: it collects, trains the 12 variants, evaluates, builds Table 1
+and its figures, runs the kitting demo; a rerun skips everything finished. (`make smoke` adds the table with
+the loss as written, --table both: the same two stages again on other runs, whose plan tests/test_presets.py
+checks.)"""
 import csv
 import os
 import pathlib
@@ -10,10 +12,11 @@ import time
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..')
 sys.path.insert(0, ROOT)
 import table1  # noqa: E402
+from conftest import assert_figure  # noqa: E402
 
 TIMEOUT_S = 900   # a hung pipeline fails the test; its speed is measured by `make smoke`, not here
 # started in the background right after collection (conftest.py), so it runs beside the unit tests
-BACKGROUND = ['reproduce.py', '--preset', 'smoke', '--table', 'both']
+BACKGROUND = ['reproduce.py', '--preset', 'smoke']
 
 
 def reproduce(root):
@@ -47,12 +50,6 @@ def test_smoke_pipeline(background):
     full50 = next(r for r in rows if (int(r['textures']), r['variant']) == (50, table1.FULL_METHOD))
     assert float(full50['val_unseen_lo']) <= float(full50['val_unseen_mean']) <= float(full50['val_unseen_hi'])
     assert 'colour match (' in md and 'random object' in md and 'untrained encoders (2 seeds)' in md
-    written = list(csv.DictReader(open(res / 'table1_as_written.csv')))
-    assert [(int(r['textures']), r['variant']) for r in written if r['variant'] in table1.VARIANTS] == \
-        [(int(r['textures']), r['variant']) for r in rows]
-    assert 'loss as written' in (res / 'table1_as_written.md').read_text()
-    cfg = __import__('json').load(open(root / 'runs_as_written' / table1.run_name(10, 'gamma', 0) / 'config.json'))
-    assert cfg['config']['anchor'] == 'map' and cfg['config']['reg'] == 'sum'
     for r in rows:
         n = 2 if r['variant'] == table1.FULL_METHOD else 1
         assert int(r['seeds']) == n, r
@@ -61,10 +58,17 @@ def test_smoke_pipeline(background):
             assert 0 < float(r[f'{s}_chance']) < 50, r
             assert int(r[f'{s}_paper']) == table1.PAPER[(int(r['textures']), r['variant'])][table1.SPLITS.index(s)]
             assert (r[f'{s}_std'] != '') == (n > 1)
-    for f in ('table1.md', 'table1.tex', 'table1.png', 'table1_as_written.png', 'table1_as_written.tex',
+    for f in ('table1.md', 'table1.tex', 'table1.png',
               'heatmaps_tex10_val_unseen.png', 'heatmaps_tex50_val_unseen.png',
               'pca_tex10.png', 'pca_tex50.png'):
-        assert (res / f).stat().st_size > 0, f
+        if f.endswith('.png'):
+            assert_figure(res / f)
+        else:                                        # 12 learned rows and the 10 floors, 10 and 50 textures
+            lines = (res / f).read_text().splitlines()
+            assert len([l for l in lines if l.startswith(('| 10 |', '| 50 |', '10 &', '50 &'))]) >= 22, f
+    claims_md = (res / 'claims.md').read_text().splitlines()             # every claim of the paper's text called
+    assert len([l for l in claims_md if l.startswith('| ') and ('confirmed' in l or 'resolved' in l
+                                                               or 'contradicted' in l)]) == 16
     best = root / 'runs' / table1.run_name(50, table1.FULL_METHOD, 0)
     for f in ('offline_eval.json', 'pca.png', 'loss.png') + tuple(f'heatmaps_{s}.png' for s in table1.SPLITS):
         assert (best / f).exists(), f
@@ -73,7 +77,7 @@ def test_smoke_pipeline(background):
     rc = __import__('json').load(open(root / 'reproduce_config.json'))          # every default resolved
     assert (rc['preset'], rc['steps'], rc['train_grasps'], rc['val_grasps'], rc['batch_size'], rc['episodes']) == \
         ('smoke', 8, 200, 60, 8, 1)
-    assert (rc['seeds'], rc['full_seeds'], rc['table']) == (1, 2, 'both') and rc['jobs'] >= 1
+    assert (rc['seeds'], rc['full_seeds'], rc['table']) == (1, 2, 'ours') and rc['jobs'] >= 1
     assert len(rc['runs']) == 14 and rc['kit_methods'][-1] == 'oracle'
     if os.path.exists(os.path.join(ROOT, 'kitting_demo.py')):
         assert (res / 'kitting' / 'kitting.json').exists()
@@ -81,5 +85,5 @@ def test_smoke_pipeline(background):
     # Resumable: a rerun trains and evaluates nothing and gives the same table.
     before = (res / 'table1.csv').read_text()
     stdout, _ = reproduce(root)
-    assert stdout.count('0 to train') == 2 and stdout.count('0 to evaluate') == 2, stdout
+    assert stdout.count('0 to train') == 1 and stdout.count('0 to evaluate') == 1, stdout
     assert (res / 'table1.csv').read_text() == before

@@ -158,3 +158,31 @@ def test_bootstrap_is_seeded_and_checks_its_input():
         stats.bootstrap_ci([1, 0], groups=[0])
     with pytest.raises(ValueError):
         stats.bootstrap_ci([1, float('nan')])
+
+
+def test_difference_ci_by_hand_and_its_pairings():
+    rng = np.random.default_rng(0)
+    x = rng.random(40)                                   # 40 episodes of one sample, very unlike each other
+    ep = np.arange(40)
+    # paired samples: A = B + 0.1 on every sample, so every replicate of the difference is exactly 0.1
+    d, lo, hi = stats.difference_ci((x + 0.1, ep, None), (x, ep, None), same_samples=True)
+    assert d == pytest.approx(0.1) and lo == pytest.approx(0.1) and hi == pytest.approx(0.1)
+    # the same arms drawn apart: the episodes' spread enters, the interval is the difference of two means'
+    d2, lo2, hi2 = stats.difference_ci((x + 0.1, ep, None), (x, ep, None))
+    assert d2 == pytest.approx(0.1) and lo2 < 0.05 and hi2 > 0.15
+    # by enumeration: A = [1, 0] on 2 episodes, B = [0, 0]: each replicate's mean of A is 0, 1/2 or 1 with
+    # probabilities 1/4, 1/2, 1/4, so the 2.5 % and 97.5 % quantiles of A - B are 0 and 1
+    d3, lo3, hi3 = stats.difference_ci((np.array([1., 0.]), [0, 1], None), (np.zeros(2), [0, 1], None),
+                                       same_samples=True, n_boot=20000)
+    assert (d3, lo3, hi3) == (0.5, 0.0, 1.0)
+    # same models: a seed effect common to both arms cancels; seeds drawn apart it does not
+    seeds = np.repeat([0, 1, 2], 40)
+    effect = np.repeat([0.0, 0.3, 0.6], 40)
+    A, B = (np.tile(x, 3) + effect + 0.1, np.tile(ep, 3), seeds), (np.tile(x, 3) + effect, np.tile(ep, 3), seeds)
+    assert stats.difference_ci(A, B, True, True)[1:] == pytest.approx((0.1, 0.1))
+    _, lo4, hi4 = stats.difference_ci(A, B, True, False)
+    assert lo4 < -0.2 and hi4 > 0.4
+    with pytest.raises(ValueError, match='arms have 3 and 1 seeds'):
+        stats.difference_ci(A, (x, ep, None), True, True)
+    with pytest.raises(ValueError, match='not all scored on the same episodes'):
+        stats.difference_ci((x, ep, None), (x, ep + 100, None), same_samples=True)

@@ -13,6 +13,7 @@ import dataset  # noqa: E402
 import numpy as np  # noqa: E402
 import stats  # noqa: E402
 import table1 as T  # noqa: E402
+from conftest import assert_figure  # noqa: E402
 from util import write_json  # noqa: E402
 
 PAPER_TEX = glob.glob(os.path.join(os.path.dirname(__file__), '..', '..', 'shared', 'paper', '*.tex'))
@@ -175,10 +176,14 @@ def test_build_writes_files(tmp_path):
              'splits': {s: {'mean': r['acc'][s], 'chance': {'mean': r['chance'][s]}} for s in T.SPLITS}}
         write_json(str(tmp_path / 'runs' / f'run{i}' / 'offline_eval.json'), e)
     rows, _ = T.build(str(tmp_path / 'runs'), str(tmp_path / 'results'))
-    for ext in ('md', 'csv', 'tex', 'png'):
-        assert (tmp_path / 'results' / f'table1.{ext}').stat().st_size > 0
     full = next(r for r in rows if r['textures'] == 10 and r['variant'] == 'full_gamma_gp')
     assert full['n'] == 2 and full['mean']['val_unseen'] == pytest.approx(0.55)
+    res = tmp_path / 'results'                          # each file holds the row: mean 55.0 % over 2 seeds
+    assert '| 10 | ✓ | ✓ | ✓ | 2 | 85.0 ± 7.1' in (res / 'table1.md').read_text()
+    assert '10 & \\checkmark & \\checkmark & \\checkmark & 85.0$\\pm$7.1' in (res / 'table1.tex').read_text()
+    row = next(r for r in csv.DictReader(open(res / 'table1.csv')) if r['variant'] == 'full_gamma_gp')
+    assert float(row['val_unseen_mean']) == pytest.approx(55.0) and row['seeds'] == '2'
+    assert_figure(res / 'table1.png')
 
 
 # ----------------------------------------------------------------------------- intervals

@@ -16,7 +16,7 @@ sys.path.insert(0, str(REPO))
 
 import textures as T  # noqa: E402
 import util  # noqa: E402
-from conftest import run_script  # noqa: E402
+from conftest import assert_figure, run_script  # noqa: E402
 
 ALL_CLASSES = T.TRAIN_CLASSES + T.HELDOUT_CLASSES
 
@@ -207,6 +207,6 @@ def test_sheet_cli(tmp_path, fake_dtd):
     out_dtd = tmp_path / 'dtd.png'
     assert run_script([REPO / 'textures.py', '--sheet', out_dtd, '--size', '24', '--texture-dir', fake_dtd],
                       cwd=tmp_path).returncode == 0
-    assert out_dtd.stat().st_size > 0
+    assert_figure(out_dtd, (5 * 24, 3 * 24))
     bad = run_script([REPO / 'textures.py', '--sheet', tmp_path / 'x.png', '--train-classes', 'stripy'], cwd=tmp_path)
     assert bad.returncode != 0 and 'stripy' in bad.stderr and not (tmp_path / 'x.png').exists()

@@ -11,7 +11,7 @@ import dataset
 import model as M
 import train
 from util import fast_bf16
-from conftest import run_script  # noqa: E402
+from conftest import assert_figure, run_script  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COLOURS = np.array([[220, 40, 40], [40, 200, 40], [40, 60, 220], [230, 220, 40], [200, 40, 220], [40, 210, 210]],
@@ -78,7 +78,7 @@ def chance(arrays, stride):
 
 
 def test_training_lowers_loss_and_beats_chance(data, tmp_path):
-    last = train.train(cfg_for(data, tmp_path / 'run', steps=250, val=[data[1]], lr=3e-3))
+    last = train.train(cfg_for(data, tmp_path / 'run', steps=150, val=[data[1]], lr=3e-3, ckpt_every=50))
     rows = [json.loads(l) for l in open(tmp_path / 'run' / 'metrics.jsonl')]
     losses = [r['loss'] for r in rows if 'loss' in r]
     assert losses[-1] < 0.6 * losses[0]
@@ -86,10 +86,10 @@ def test_training_lowers_loss_and_beats_chance(data, tmp_path):
     c = chance({k: v.numpy() for k, v in val.items()}, 4)
     assert 0.05 < c < 0.2
     assert last['val/val/mean'] > c + 0.3, (last, c)
-    for f in ('config.json', 'metrics.jsonl', 'loss.png', 'ckpt.pt'):
-        assert os.path.getsize(tmp_path / 'run' / f) > 0
+    assert_figure(tmp_path / 'run' / 'loss.png')
+    assert torch.load(tmp_path / 'run' / 'ckpt.pt', weights_only=True)['step'] == 150
     saved = json.load(open(tmp_path / 'run' / 'config.json'))
-    assert saved['config']['steps'] == 250 and saved['model_config']['image_size'] == [32, 24]
+    assert saved['config']['steps'] == 150 and saved['model_config']['image_size'] == [32, 24]
 
 
 def _state(out):
@@ -183,6 +183,18 @@ def test_bench_train_command_line_at_a_tiny_size():
     assert [r[5].endswith('*') for r in rows] == [True, False]         # the tiny model has no narrow stride-2 1x1 conv
     assert all(float(r[7]) > 0 for r in rows)
     assert ('bf16' in out.split('ceiling')[1]) == fast_bf16()
+
+
+def test_bench_suite_counts_every_process_of_a_small_run():
+    """bench.py suite's command line on one test file (the suite itself is not run): the loop line, then the
+    pytest line with its exit status and CPU-seconds of every process it started."""
+    out = run_script(['bench.py', 'suite', '--serial', '--loop', '100000', '--',
+                      'tests/test_stats.py', '-k', 'wilson'], timeout=120)
+    assert out.returncode == 0, out.stderr
+    loop, last = out.stdout.splitlines()[0], out.stdout.splitlines()[-1]
+    assert loop.startswith('one loop alone ') and 'x one core' in loop
+    assert 'pytest -q -p no:xdist tests/test_stats.py -k wilson: exit 0, ' in last, last
+    assert float(last.split(' min wall, ')[1].split(' CPU-s')[0]) > 0       # pytest's own import at least
 
 
 def test_streaming_loader_matches_in_ram(data, tmp_path):

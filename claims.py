@@ -1,0 +1,156 @@
+"""The claims of the paper's Table I text (Sec. IV-B and the table's caption), each called on our runs.
+
+    python claims.py --runs ROOT/runs --out ROOT/results        -> claims.md (reproduce.py writes it too)
+
+Each claim is a difference between two arms, A - B, in points of offline accuracy, with a 95 % interval from
+stats.difference_ci: episodes resampled (jointly when both arms were scored on the same test samples: a
+paired test) and training seeds resampled (jointly when both arms are the same trained models).
+
+The call, for a claim "A is better than B": confirmed when the interval lies above 0, contradicted when it
+lies below 0, else not resolved. For "A is no worse than B" (no drop from held-out grasps to new textures):
+confirmed when the interval lies above -MARGIN points, contradicted when below it. A difference between
+arms trained on their own seeds is called only with at least MIN_SEEDS seeds in each arm: with one seed
+the seed's share of the variance is unmeasured and the interval too narrow. Where a claim is not resolved,
+`seeds to resolve` is the seeds per arm at which the interval would exclude the line, if the difference
+stayed as measured (seeds_needed): n = ceil(2 (1.96 sd / d)^2), sd the full method's spread over its seeds
+on that split (the seed's share of the variance, the larger one here), d the distance of the mean from
+the line; for one model on two splits, sd is the spread of its per-seed differences and the factor 1.
+"""
+import math
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+import stats
+import table1
+from presets import SPLIT_TITLES
+from util import ArgParser, atomic_write_bytes, run_main
+
+MARGIN = 2.0          # points: "no more difficult" allows a drop of less than this
+MIN_SEEDS = 2         # seeds per independently trained arm before a difference is called
+VAL_SPLITS = ('val_train', 'val_seen', 'val_unseen')
+
+
+@dataclass
+class Claim:
+    """One claim: arm A (textures, variant, split) minus arm B; kind '>' (A better) or '>=' (A no worse by
+    MARGIN)."""
+    text: str
+    a: tuple
+    b: tuple
+    kind: str = '>'
+
+
+def paper_claims():
+    """The claims, in the paper's words (abridged), each as differences of our Table 1 cells."""
+    full = table1.FULL_METHOD
+    out = []
+    for T in table1.TEXTURES:        # "best performance ... Gamma and Full ... together with Grasp:Place"
+        for v in table1.VARIANTS:
+            if v != full:
+                out.append(Claim(f'{T} textures: Gamma + Full + Grasp:Place is best (against {table1.VARIANTS[v].title})',
+                                 (T, full, 'val_unseen'), (T, v, 'val_unseen')))
+    for s in VAL_SPLITS:             # "training on more textures leads to increased performance on all validation sets"
+        out.append(Claim('50 textures beat 10 on every validation set', (50, full, s), (10, full, s)))
+    for s in ('val_seen', 'val_unseen'):   # "no drop from the train-textures validation to the unseen textures"
+        out.append(Claim('new textures are no harder than held-out grasps (50 textures)', (50, full, s),
+                         (50, full, 'val_train'), '>='))
+    out.append(Claim('a drop from Train to Val Train (50 textures)', (50, full, 'train'), (50, full, 'val_train')))
+    return out
+
+
+def arm(records, T, variant, split):
+    """(values, episodes, seeds) of the learned per-sample values of every seed of (T, variant) on split."""
+    recs = sorted((r for r in records if r['textures'] == T and r['variant'] == variant and 'samples' in r),
+                  key=lambda r: r['seed'])
+    if not recs:
+        return None
+    got = [r['samples'][split] for r in recs]
+    return (np.concatenate([g['learned'] for g in got]), np.concatenate([g['episode'] for g in got]),
+            np.concatenate([np.full(len(g['learned']), r['seed']) for r, g in zip(recs, got)]))
+
+
+def seed_sd(records, T, split):
+    """Spread (points, ddof 1) over seeds of the full method's accuracy on split; None with one seed."""
+    accs = [100 * r['acc'][split] for r in records if r['textures'] == T and r['variant'] == table1.FULL_METHOD]
+    return float(np.std(accs, ddof=1)) if len(accs) > 1 else None
+
+
+def seeds_needed(records, claim, gap):
+    """Seeds per arm at which a difference `gap` points from the line would be called (None: unknown): with
+    arms trained apart n = 2 (1.96 sd / gap)^2, sd the full method's spread over seeds on A's split; with
+    one model on two splits n = (1.96 sd / gap)^2, sd the spread of its per-seed differences. At least
+    MIN_SEEDS."""
+    if claim.a[:2] == claim.b[:2]:
+        runs = [r for r in records if (r['textures'], r['variant']) == claim.a[:2]]
+        diffs = [100 * (r['acc'][claim.a[2]] - r['acc'][claim.b[2]]) for r in runs]
+        sd, k = (float(np.std(diffs, ddof=1)) if len(diffs) > 1 else None), 1
+    else:
+        sd, k = seed_sd(records, claim.a[0], claim.a[2]), 2
+    if not sd or gap <= 0:
+        return None
+    return max(MIN_SEEDS, math.ceil(k * (1.96 * sd / gap) ** 2))
+
+
+def call(claim, records):
+    """{'diff', 'lo', 'hi' (points), 'seeds' (A, B), 'call', 'need'} of one claim, or None without its runs."""
+    A, B = arm(records, *claim.a), arm(records, *claim.b)
+    if A is None or B is None:
+        return None
+    same_model = claim.a[:2] == claim.b[:2]
+    # the same test samples: two variants of one texture count on a column (Val Seen / Unseen for any two)
+    same_samples = claim.a[2] == claim.b[2] and (claim.a[0] == claim.b[0] or claim.a[2] in ('val_seen', 'val_unseen'))
+    d, lo, hi = (100 * x for x in stats.difference_ci(A, B, same_samples, same_model, rng=table1.BOOT_SEED))
+    n = (len(np.unique(A[2])), len(np.unique(B[2])))
+    line = 0.0 if claim.kind == '>' else -MARGIN
+    enough = same_model or min(n) >= MIN_SEEDS
+    verdict = ('confirmed' if lo > line else 'contradicted' if hi < line else 'not resolved') if enough else \
+        f'not resolved ({min(n)} seed)'
+    need = None
+    if not verdict.startswith(('confirmed', 'contradicted')):
+        need = seeds_needed(records, claim, abs(d - line))
+    return {'diff': d, 'lo': lo, 'hi': hi, 'seeds': n, 'call': verdict, 'need': need}
+
+
+def arm_title(a):
+    T, v, s = a
+    return f'{T} tex {table1.VARIANTS[v].title}, {SPLIT_TITLES[s]}'
+
+
+def to_markdown(records):
+    """claims.md: one row per claim with its difference, interval, seeds and call."""
+    lines = ['# The claims of the paper\'s Table I, called on our runs', '',
+             f'A - B in points of offline accuracy, 95 % bootstrap interval (episodes and seeds; paired where '
+             f'the arms share the test samples or the models). Better: the interval above 0; no harder: above '
+             f'-{MARGIN:g}. Arms trained apart are called with >= {MIN_SEEDS} seeds each. Seeds to resolve: per '
+             f'arm, from the full method\'s seed spread, if the difference stays as measured.', '',
+             '| claim | A | B | A - B [95 %] | seeds A / B | call | seeds to resolve |', '|---|---|---|---|---|---|---|']
+    for c in paper_claims():
+        r = call(c, records)
+        if r is None:
+            continue
+        need = '' if r['call'] in ('confirmed', 'contradicted') else (str(r['need']) if r['need'] else 'unknown')
+        lines.append(f'| {c.text} | {arm_title(c.a)} | {arm_title(c.b)} | {r["diff"]:+.1f} [{r["lo"]:+.1f}, '
+                     f'{r["hi"]:+.1f}] | {r["seeds"][0]} / {r["seeds"][1]} | {r["call"]} | {need} |')
+    return '\n'.join(lines) + '\n'
+
+
+def build(runs_dir, out_dir):
+    """Write OUT/claims.md from the runs' offline_eval.json and per-sample files; returns its text."""
+    text = to_markdown(table1.load_evals(runs_dir))
+    os.makedirs(out_dir, exist_ok=True)
+    atomic_write_bytes(os.path.join(out_dir, 'claims.md'), text.encode())
+    return text
+
+
+def main(argv=None):
+    ap = ArgParser(description=__doc__.split('\n')[0])
+    ap.add_argument('--runs', required=True, help='folder of run folders, each with offline_eval.json (required)')
+    ap.add_argument('--out', required=True, help='folder to write claims.md into (required)')
+    a = ap.parse_args(argv)
+    print(build(a.runs, a.out), end='')
+
+
+if __name__ == '__main__':
+    run_main(main)

@@ -1,0 +1,60 @@
+"""claims.py: each claim of the paper's Table I text called on constructed runs of known differences."""
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), '..'))
+import claims  # noqa: E402
+import table1  # noqa: E402
+
+FULL = table1.FULL_METHOD
+EPISODES = np.repeat(np.arange(30), 4)          # 30 episodes of 4 samples
+
+
+def run(T, variant, seed, hit_rate):
+    """A record of a run whose per-sample values on every split are 1 for the first `hit_rate` of the samples
+    of each episode (the same samples on every split), so its accuracy is hit_rate exactly."""
+    k = round(4 * hit_rate)
+    vals = np.tile(np.r_[np.ones(k), np.zeros(4 - k)], 30)
+    return {'textures': T, 'variant': variant, 'seed': seed, 'acc': {s: hit_rate for s in table1.SPLITS},
+            'samples': {s: {'episode': EPISODES, 'learned': vals} for s in table1.SPLITS}}
+
+
+def claim_of(text_start, records):
+    c = next(c for c in claims.paper_claims() if c.text.startswith(text_start))
+    return claims.call(c, records)
+
+
+def test_a_difference_is_called_only_with_two_seeds_per_arm():
+    best = '10 textures: Gamma + Full + Grasp:Place is best (against Gamma)'
+    recs = [run(10, FULL, 0, 1.0), run(10, FULL, 1, 0.75), run(10, 'gamma', 0, 0.25)]
+    r = claim_of(best, recs)
+    assert r['call'] == 'not resolved (1 seed)' and r['seeds'] == (2, 1)
+    assert r['diff'] == 87.5 - 25.0 and r['lo'] > 0
+    recs.append(run(10, 'gamma', 1, 0.25))
+    assert claim_of(best, recs)['call'] == 'confirmed'
+    flipped = [run(10, FULL, 0, 0.25), run(10, FULL, 1, 0.25), run(10, 'gamma', 0, 1.0), run(10, 'gamma', 1, 1.0)]
+    assert claim_of(best, flipped)['call'] == 'contradicted'
+
+
+def test_no_harder_allows_a_drop_within_the_margin_and_seeds_needed():
+    recs = [run(50, FULL, s, 0.75) for s in (0, 1)]
+    r = claim_of('new textures are no harder', recs)       # the same accuracy on Val Seen and Val Train
+    assert r['call'] == 'confirmed' and r['diff'] == 0.0
+    # two seeds of the full method 10 points apart on Val Unseen, the variant at the mean: not resolved, and
+    # 2 (1.96 sd / d)^2 seeds per arm would resolve it (sd = 7.07, d = 2.5 points)
+    recs = [run(10, FULL, 0, 0.75), run(10, FULL, 1, 0.5), run(10, 'gamma', 0, 0.6), run(10, 'gamma', 1, 0.6)]
+    for r in recs:
+        r['acc']['val_unseen'] = {0: 0.7, 1: 0.6}.get(r['seed']) if r['variant'] == FULL else 0.625
+    c = next(c for c in claims.paper_claims() if c.text.endswith('(against Gamma)') and c.a[0] == 10)
+    assert claims.seeds_needed(recs, c, 2.5) == int(np.ceil(2 * (1.96 * np.std([70, 60], ddof=1) / 2.5) ** 2))
+
+
+def test_claims_md_has_a_row_per_claim(tmp_path):
+    recs = [run(T, v, s, 0.5 + 0.25 * (v == FULL)) for T in table1.TEXTURES for v in table1.VARIANTS
+            for s in ((0, 1) if v == FULL else (0,))]
+    text = claims.to_markdown(recs)
+    rows = [l for l in text.splitlines() if l.startswith('| ') and not l.startswith(('| claim', '|---'))]
+    assert len(rows) == len(claims.paper_claims()) == 16
+    assert rows[0].split(' | ')[3] == '+25.0 [+25.0, +25.0]' and 'not resolved (1 seed)' in rows[0]
