@@ -286,13 +286,32 @@ def bench_textures(argv):
 
 
 
-def _spin(n):
-    """CPU-seconds of a pure-Python loop (one core's speed)."""
-    t = time.process_time()
-    x = 0
-    for i in range(n):
-        x += i
-    return time.process_time() - t
+SPIN = 'import sys\nx = 0\nfor i in range(int(sys.argv[1])):\n    x += i\n'     # one core's work
+
+
+def _spin_wall(n, copies):
+    """Wall seconds of `copies` fresh Python processes each running a pure-Python loop of n steps at once
+    (fresh processes, not forks of this threaded one: a fork can inherit a held lock)."""
+    import subprocess
+    t = time.time()
+    procs = [subprocess.Popen([sys.executable, '-c', SPIN, str(n)]) for _ in range(copies)]
+    for p in procs:
+        p.wait()
+    return time.time() - t
+
+
+def _kill_children():
+    """SIGKILL this process's children (a subreaper's: the orphans it inherited); -> how many."""
+    import signal
+    me, n = str(os.getpid()), 0
+    for pid in filter(str.isdigit, os.listdir('/proc')):
+        try:
+            if open(f'/proc/{pid}/stat').read().rsplit(')', 1)[1].split()[1] == me:
+                os.kill(int(pid), signal.SIGKILL)
+                n += 1
+        except (OSError, IndexError):
+            pass
+    return n
 
 
 def bench_suite(argv):
@@ -303,18 +322,13 @@ def bench_suite(argv):
     import ctypes
     import resource
     import subprocess
-    from multiprocessing import Pool
     ap = ArgParser(prog='bench.py suite', description=bench_suite.__doc__)
     ap.add_argument('--serial', action='store_true', help='one pytest process, no xdist (default: -n 2)')
     ap.add_argument('--loop', type=positive_int, default=10_000_000,
                     help='iterations of the pure-Python loop (default: 10000000, ~2 s)')
     ap.add_argument('pytest_args', nargs='*', help='pytest arguments after --, in place of `tests` (default: tests)')
     a = ap.parse_args(argv)
-    one = _spin(a.loop)
-    t = time.time()
-    with Pool(2) as pool:
-        pool.map(_spin, [a.loop] * 2)
-    both = time.time() - t
+    one, both = _spin_wall(a.loop, 1), _spin_wall(a.loop, 2)
     print(f'one loop alone {one:.2f} s; two at once {both:.2f} s wall: the two cores give {2 * one / both:.2f}x '
           f'one core', flush=True)
     if ctypes.CDLL(None).prctl(36, 1, 0, 0, 0) != 0:            # PR_SET_CHILD_SUBREAPER
@@ -323,15 +337,22 @@ def bench_suite(argv):
     cmd += a.pytest_args or ['tests']
     t = time.time()
     proc = subprocess.Popen(cmd)
-    rc = None
+    rc, left, t_end = None, 0, None
     while True:                                   # reap every descendant, orphans included
         try:
-            pid, status = os.waitpid(-1, 0)
+            pid, status = os.waitpid(-1, os.WNOHANG if rc is not None else 0)
         except ChildProcessError:
             break
         if pid == proc.pid:
-            rc = os.waitstatus_to_exitcode(status)
+            rc, t_end = os.waitstatus_to_exitcode(status), time.time()
+        elif pid == 0:                            # pytest ended, some descendant not yet: 30 s, then SIGKILL
+            if time.time() - t_end > 30:
+                left = _kill_children()
+                t_end = math.inf
+            time.sleep(0.2)
     r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if left:
+        print(f'bench.py suite: {left} process(es) still running 30 s after pytest ended were killed')
     print(f'{" ".join(cmd[1:])}: exit {rc}, {(time.time() - t) / 60:.1f} min wall, '
           f'{r.ru_utime + r.ru_stime:.0f} CPU-s (user {r.ru_utime:.0f}, sys {r.ru_stime:.0f}) of all its processes')
 
