@@ -27,6 +27,8 @@ import table1
 from presets import SPLIT_TITLES
 from util import ArgParser, atomic_write_bytes, run_main
 
+# Note: the paper calls its claims from single numbers; the margin of "no more difficult" and the seeds a
+# call needs are ours (README, the paper and ours).
 MARGIN = 2.0          # points: "no more difficult" allows a drop of less than this
 MIN_SEEDS = 2         # seeds per independently trained arm before a difference is called
 VAL_SPLITS = ('val_train', 'val_seen', 'val_unseen')
@@ -64,11 +66,7 @@ def arm(records, T, variant, split):
     """(values, episodes, seeds) of the learned per-sample values of every seed of (T, variant) on split."""
     recs = sorted((r for r in records if r['textures'] == T and r['variant'] == variant and 'samples' in r),
                   key=lambda r: r['seed'])
-    if not recs:
-        return None
-    got = [r['samples'][split] for r in recs]
-    return (np.concatenate([g['learned'] for g in got]), np.concatenate([g['episode'] for g in got]),
-            np.concatenate([np.full(len(g['learned']), r['seed']) for r, g in zip(recs, got)]))
+    return table1.per_sample(recs, 'learned', split) if recs else None
 
 
 def seed_sd(records, T, split):
@@ -104,12 +102,11 @@ def call(claim, records):
     d, lo, hi = (100 * x for x in stats.difference_ci(A, B, same_samples, same_model, rng=table1.BOOT_SEED))
     n = (len(np.unique(A[2])), len(np.unique(B[2])))
     line = 0.0 if claim.kind == '>' else -MARGIN
-    enough = same_model or min(n) >= MIN_SEEDS
-    verdict = ('confirmed' if lo > line else 'contradicted' if hi < line else 'not resolved') if enough else \
-        f'not resolved ({min(n)} seed)'
-    need = None
-    if not verdict.startswith(('confirmed', 'contradicted')):
-        need = seeds_needed(records, claim, abs(d - line))
+    if not (same_model or min(n) >= MIN_SEEDS):
+        verdict = f'not resolved ({min(n)} seed)'
+    else:
+        verdict = 'confirmed' if lo > line else 'contradicted' if hi < line else 'not resolved'
+    need = seeds_needed(records, claim, abs(d - line)) if verdict.startswith('not resolved') else None
     return {'diff': d, 'lo': lo, 'hi': hi, 'seeds': n, 'call': verdict, 'need': need}
 
 
@@ -130,15 +127,16 @@ def to_markdown(records):
         r = call(c, records)
         if r is None:
             continue
-        need = '' if r['call'] in ('confirmed', 'contradicted') else (str(r['need']) if r['need'] else 'unknown')
+        need = '' if not r['call'].startswith('not resolved') else str(r['need'] or 'unknown')
         lines.append(f'| {c.text} | {arm_title(c.a)} | {arm_title(c.b)} | {r["diff"]:+.1f} [{r["lo"]:+.1f}, '
                      f'{r["hi"]:+.1f}] | {r["seeds"][0]} / {r["seeds"][1]} | {r["call"]} | {need} |')
     return '\n'.join(lines) + '\n'
 
 
-def build(runs_dir, out_dir):
-    """Write OUT/claims.md from the runs' offline_eval.json and per-sample files; returns its text."""
-    text = to_markdown(table1.load_evals(runs_dir))
+def build(runs_dir, out_dir, records=None):
+    """Write OUT/claims.md from the runs' offline_eval.json and per-sample files (records: table1.load_evals
+    of runs_dir when the caller has them already); returns its text."""
+    text = to_markdown(records or table1.load_evals(runs_dir))
     os.makedirs(out_dir, exist_ok=True)
     atomic_write_bytes(os.path.join(out_dir, 'claims.md'), text.encode())
     return text

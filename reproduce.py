@@ -275,11 +275,12 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
           flush=True)
     if jobs:
         run_jobs(jobs, args.jobs, 'eval', args.gpus, gpu_record(root))
-    rows, floors = table1.build(os.path.join(root, runs_dir), results, name=table, title=title)
+    records = table1.load_evals(os.path.join(root, runs_dir))       # read once, for the table and the claims
+    rows, floors = table1.build(os.path.join(root, runs_dir), results, name=table, title=title, records=records)
     print(table1.to_markdown(rows, floors, title), flush=True)
     if runs_dir != 'runs':
         return
-    print(claims.build(os.path.join(root, runs_dir), results), flush=True)     # results/claims.md
+    print(claims.build(os.path.join(root, runs_dir), results, records), flush=True)     # results/claims.md
     for T in table1.TEXTURES:   # the full method's diagnostics, next to the table
         best = os.path.join(root, 'runs', table1.run_name(T, table1.FULL_METHOD, 0))
         for src, dst in ((f'heatmaps_val_unseen.png', f'heatmaps_tex{T}_val_unseen.png'), ('pca.png', f'pca_tex{T}.png')):

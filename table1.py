@@ -106,7 +106,7 @@ def load_evals(runs_dir):
             raise InputError(f'{path}: not an offline_eval.py result ({type(err).__name__}: {err}). Rerun '
                              f'offline_eval.py --run {os.path.dirname(path)}.') from None
         if isinstance(e.get('per_sample'), str):
-            rec['samples'] = read_per_sample(os.path.join(os.path.dirname(path), e['per_sample']))
+            rec['samples'] = readper_sample(os.path.join(os.path.dirname(path), e['per_sample']))
         check_finished(path, r)
         recs.append(rec)
     if not recs:
@@ -131,7 +131,7 @@ def check_finished(path, run):
                              f'--run {os.path.dirname(path)}.')
 
 
-def read_per_sample(path):
+def readper_sample(path):
     """offline_eval.py's per-sample file (offline_eval.per_sample_arrays) as {split: {'episode': (N,),
     method or 'method/candidate': (N,) the mean of its grasp and place hit per sample, the per-sample value
     of the Table 1 number}}."""
@@ -204,7 +204,7 @@ def interval(recs, method, split):
     episodes and, with several records, seeds resampled), or None unless every record saved them."""
     if not recs or not all(method in r.get('samples', {}).get(split, {}) for r in recs):
         return None
-    vals, eps, seeds = _per_sample(recs, method, split)
+    vals, eps, seeds = per_sample(recs, method, split)
     return stats.bootstrap_ci(vals, eps, seeds, rng=BOOT_SEED)[1:]
 
 
@@ -217,12 +217,13 @@ def margin_interval(recs, method, split):
     if not recs or floor is None or not all('learned' in g and np.array_equal(g['episode'], floor['episode'])
                                             for g in got):
         return None
-    a, eps, seeds = _per_sample(recs, 'learned', split)
+    a, eps, seeds = per_sample(recs, 'learned', split)
     return stats.paired_bootstrap(a, np.tile(floor[method], len(recs)), eps, seeds, rng=BOOT_SEED)[1:]
 
 
-def _per_sample(recs, method, split):
-    """Per-sample values, episodes and seeds of `method` on `split`, concatenated over recs."""
+def per_sample(recs, method, split):
+    """Per-sample values, episodes and seeds of `method` on `split`, concatenated over recs (the arrays
+    stats.bootstrap_ci and stats.difference_ci take)."""
     got = [r['samples'][split] for r in recs]
     return (np.concatenate([g[method] for g in got]), np.concatenate([g['episode'] for g in got]),
             np.concatenate([np.full(len(g[method]), r['seed']) for r, g in zip(recs, got)]))
@@ -483,9 +484,10 @@ def plot(rows, floors, path, title='Table I'):
     save_figure(fig, path)
 
 
-def build(runs_dir, out_dir, seeds=None, name='table1', title='Table I, reproduced'):
-    """Write NAME.{md,csv,tex,png} into out_dir; returns (rows, floors) of aggregate."""
-    rows, floors = aggregate(load_evals(runs_dir), seeds)
+def build(runs_dir, out_dir, seeds=None, name='table1', title='Table I, reproduced', records=None):
+    """Write NAME.{md,csv,tex,png} into out_dir; returns (rows, floors) of aggregate. records: load_evals of
+    runs_dir when the caller has them already."""
+    rows, floors = aggregate(records or load_evals(runs_dir), seeds)
     os.makedirs(out_dir, exist_ok=True)
     for ext, text in (('md', to_markdown(rows, floors, title)), ('csv', to_csv(rows, floors)),
                       ('tex', to_tex(rows, floors))):
