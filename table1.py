@@ -106,7 +106,7 @@ def load_evals(runs_dir):
             raise InputError(f'{path}: not an offline_eval.py result ({type(err).__name__}: {err}). Rerun '
                              f'offline_eval.py --run {os.path.dirname(path)}.') from None
         if isinstance(e.get('per_sample'), str):
-            rec['samples'] = readper_sample(os.path.join(os.path.dirname(path), e['per_sample']))
+            rec['samples'] = read_per_sample(os.path.join(os.path.dirname(path), e['per_sample']))
         check_finished(path, r)
         recs.append(rec)
     if not recs:
@@ -131,7 +131,7 @@ def check_finished(path, run):
                              f'--run {os.path.dirname(path)}.')
 
 
-def readper_sample(path):
+def read_per_sample(path):
     """offline_eval.py's per-sample file (offline_eval.per_sample_arrays) as {split: {'episode': (N,),
     method or 'method/candidate': (N,) the mean of its grasp and place hit per sample, the per-sample value
     of the Table 1 number}}."""
