@@ -14,6 +14,7 @@ as a fresh process would, with the modules already imported. It talks over its s
 and stdout ('ready', 'started PID', 'ended PID STATUS'); it ends when its stdin closes.
 """
 import atexit
+import gc
 import json
 import os
 import select
@@ -152,9 +153,7 @@ def pid_alive(pid):
 
 def run_child(line):
     """In the forked child: become the job of the JSON `line` (its session, files, environment, sys.argv)
-    and run its script's main() as `python script.py` would. Whatever ends it (its return, a SystemExit, an
-    exception) unwinds out of serve(), so the child exits as that script does: the same status and message,
-    its threads joined and its atexit functions run."""
+    and run its script's main() as `python script.py` would; exit_like_python ends it."""
     job = json.loads(line)
     os.setsid()
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGCHLD):
@@ -173,8 +172,35 @@ def run_child(line):
     sys.argv = argv[1:]
     import importlib
     import util
-    util.run_main(importlib.import_module(name).main)
-    sys.exit(0)
+    exit_like_python(lambda: util.run_main(importlib.import_module(name).main))
+
+
+def exit_like_python(run):
+    """Call run(), then exit as the interpreter would after the script: the status of its return (0) or
+    SystemExit (a message for a non-integer one), a traceback and 1 for any other exception; its non-daemon
+    threads joined, its atexit functions run and stdout and stderr flushed. What it skips is the teardown of
+    the modules (os._exit, as multiprocessing's forked children end): in a child of the server that costs
+    ~1.8 s of the ~2 s a job that fails at once takes, and a test session runs hundreds of such jobs."""
+    import threading
+    try:
+        run()
+        code = 0
+    except SystemExit as e:
+        code = e.code
+        if code is not None and not isinstance(code, int):
+            print(code, file=sys.stderr)
+            code = 1
+    except BaseException:
+        sys.excepthook(*sys.exc_info())
+        code = 1
+    threading._shutdown()           # what Py_FinalizeEx does first: join the non-daemon threads
+    atexit._run_exitfuncs()
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit((code or 0) & 0xFF)
 
 
 def serve():
@@ -186,6 +212,7 @@ def serve():
     for name in SCRIPTS:
         importlib.import_module(name)
     util.pyplot()                                   # matplotlib with its backend, as the scripts' figures use it
+    gc.freeze()      # what is imported stays out of the children's collections (nor copied into them by one)
     if torch.cuda.is_initialized():                 # a CUDA context does not survive a fork
         raise RuntimeError('jobserver.py: CUDA was initialised while importing the scripts; its jobs could not use it')
     out = os.fdopen(os.dup(1), 'w')

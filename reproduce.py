@@ -49,6 +49,12 @@ def preset_part(preset, part):
 
 
 PY = sys.executable
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def script(name):
+    """The path of this folder's script `name`: the jobs run from any current folder."""
+    return os.path.join(HERE, name)
 
 
 def stage_collect(args, root):
@@ -209,7 +215,7 @@ def stage_train(args, root, runs, runs_dir='runs', extra=()):
         if step is not None and step >= steps:
             n_done += 1
             continue
-        argv = [PY, 'train.py', '--data', os.path.join(root, 'data', f'train{T}'), '--out', out,
+        argv = [PY, script('train.py'), '--data', os.path.join(root, 'data', f'train{T}'), '--out', out,
                 '--preset', args.preset, '--steps', str(steps), '--seed', str(seed),
                 '--negatives', table1.VARIANTS[v].negatives,
                 '--grasp-place' if table1.VARIANTS[v].grasp_place else '--no-grasp-place',
@@ -268,7 +274,7 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
         for k in range(min(args.jobs, len(outs))):
             chunk = outs[k::args.jobs]
             name = '+'.join(os.path.basename(o) for o in chunk)
-            argv = [PY, 'offline_eval.py', '--run', *chunk, '--data', data, '--threads', str(job_threads(args)),
+            argv = [PY, script('offline_eval.py'), '--run', *chunk, '--data', data, '--threads', str(job_threads(args)),
                     '--figure-samples', str(t['fig_samples']), *flags]
             jobs.append((name, argv, os.path.join(root, 'logs', runs_dir, os.path.basename(chunk[0]) + '.eval.log')))
     print(f'   {len(runs)} runs: {n_done} evaluated, {len(runs) - n_done} to evaluate in {len(jobs)} processes',
@@ -311,7 +317,7 @@ def stage_kitting(args, root):
     if kitting_current(args, root):
         print(f'   {os.path.join(out, "kitting.json")} is up to date; skipped', flush=True)
         return
-    argv = [PY, 'kitting_demo.py', '--run', *runs, '--out', out, '--quiet', '--workers', str(args.jobs),
+    argv = [PY, script('kitting_demo.py'), '--run', *runs, '--out', out, '--quiet', '--workers', str(args.jobs),
             '--splits', *KIT_SPLITS] + (['--methods', *args.kit_methods] if args.kit_methods else [])
     argv += ['--episodes', str(args.episodes or preset_part(args.preset, 'kitting')['episodes'])]
     run_jobs([('kitting', argv, os.path.join(root, 'logs', 'kitting.log'))], 1, 'kitting', args.gpus,

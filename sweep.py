@@ -35,6 +35,7 @@ from util import (ArgParser, InputError, end_jobs, positive_int, pyplot, read_js
 PANELS = (('train', 'Train (500 of its own training set)'), ('val_train50', 'Val Train'))
 DATASETS = ('train50', 'val_train50')    # of DATA: the training set and the validation set, no reported split
 OWN_FLAGS = ('--data', '--out', '--max-samples', '--steps', '--val', '--val-every', '--resume')   # set per run here
+TRAIN_PY = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'train.py')   # run from any current folder
 
 
 def colour_floors(data, stride):
@@ -144,7 +145,7 @@ def main(argv=None):
                 wait_ok(*procs[0])
                 procs.pop(0)
             print(f'sweep: {"resuming" if state == "resume" else "training"} {run}', flush=True)
-            procs.append((run, jobserver.shared().start([sys.executable, 'train.py', *argv] +
+            procs.append((run, jobserver.shared().start([sys.executable, TRAIN_PY, *argv] +
                                                         (['--resume'] if state == 'resume' else []))))
         while procs:                          # each left in `procs` until it ended, for the `finally`
             wait_ok(*procs[0])

@@ -265,7 +265,7 @@ def aggregate(records, seeds=None):
         for k, (runs, method, value) in per_run.items():
             if runs:
                 st = _stats([{s: value(r, s) for s in SPLITS} for r in runs])
-                title = {'colour': f'colour match ({patch} px)', 'untrained': f'untrained encoders ({len(runs)} seeds)',
+                title = {'colour': f'colour match ({patch} px)', 'untrained': f'untrained encoders ({len(runs)} seed{"s" * (len(runs) > 1)})',
                          'strongest': strongest and f'strongest floor: {CANDIDATE_FLOORS[strongest[0]]} '
                                                     f'({strongest[1]} px)'}.get(k, FLOORS[k])
                 # the floors other than the untrained encoders depend on the samples alone: one run's

@@ -24,6 +24,7 @@ normalised coordinates x (column) and y (row) in [0, 1).
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import argparse
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple, Union
@@ -520,7 +521,14 @@ def load_texture(ref: TextureRef, size: int = TEXTURE_SIZE, texture_dir=None) ->
         except (OSError, ValueError) as e:         # PIL's UnidentifiedImageError is an OSError
             raise InputError(f'{path}: not a readable image ({type(e).__name__}: {e}). Replace it in '
                              f'--texture-dir, or remove it (the pool then takes the next file).') from None
-    return make_texture(ref.cls, ref.key, size)
+    return _procedural(ref.cls, ref.key, size).copy()
+
+
+@functools.lru_cache(maxsize=256)
+def _procedural(cls, index, size):
+    """make_texture, made once per process: the pools of one reproduce.py share textures (train10 is inside
+    train50, val_train has its train set's pool), and one 256 px texture takes ~0.1 s."""
+    return make_texture(cls, index, size)
 
 
 def _dtd_files(texture_dir, cls, needed, why):

@@ -32,10 +32,12 @@ from conftest import assert_figure, run_script  # noqa: E402
 # smoke pipeline kits with every default method).
 KIT_METHODS = ['random', 'learned_eq2', 'learned_objects', 'oracle']
 # --width-div 16: the ResNet-34 at a 16th of its channels (its depth, strides and stem kept), so that the
-# 14 runs write checkpoints of a few MB, not 521 MB each.
+# runs write checkpoints of a few MB, not 521 MB each.
+# --full-seeds 1: the 12 rows once (the preset's second seed of the full method is the same code as the
+# first, and the smoke pipeline trains, evaluates and kits two seeds of it).
 TINY = ['--train-grasps', '2', '--val-grasps', '2', '--steps', '1', '--batch-size', '2', '--episodes', '1',
-        '--figures', 'full', '--width-div', '16', '--kit-methods', *KIT_METHODS]
-# A safety net, not a budget: the run is ~340 CPU-s on the Intel Xeon, but niced on a 2-core host shared
+        '--figures', 'full', '--width-div', '16', '--kit-methods', *KIT_METHODS, '--full-seeds', '1']
+# A safety net, not a budget: the run is ~150 CPU-s on the Intel Xeon, but niced on a 2-core host shared
 # with other jobs it got ~15 % of the CPU and was past 30 min.
 LIMIT_S = 3600
 
@@ -58,9 +60,11 @@ def test_paper_preset_end_to_end(paper_root):
         cfg = json.load(open(root / 'data' / name / 'config.json'))
         assert (cfg['preset'], cfg['image_size'], cfg['wrist_size'], cfg['texture_size']) == ('paper', 512, 128, 256)
         assert cfg['grasps'] == 2
-    # 14 runs (the full method over 2 seeds), each ResNet-34 at stride 8 with the paper's lr
-    runs = reproduce.planned_runs('paper')
-    assert len(runs) == 14
+    # the preset plans 14 runs (the full method over 2 seeds); --full-seeds 1 trains the 12 rows, each
+    # ResNet-34 at stride 8 with the paper's lr
+    assert len(reproduce.planned_runs('paper')) == 14
+    runs = reproduce.planned_runs('paper', full_seeds=1)
+    assert len(runs) == 12 and sorted(os.listdir(root / 'runs')) == sorted(table1.run_name(*r) for r in runs)
     for T, v, seed in runs:
         rc = json.load(open(root / 'runs' / table1.run_name(T, v, seed) / 'config.json'))
         m, c = rc['model_config'], rc['config']
@@ -77,17 +81,17 @@ def test_paper_preset_end_to_end(paper_root):
     rows = [r for r in csv.DictReader(open(res / 'table1.csv')) if r['variant'] in table1.VARIANTS]   # then floors
     assert [(int(r['textures']), r['variant']) for r in rows] == [(t, v) for t in (10, 50) for v in table1.VARIANTS]
     for r in rows:
-        assert int(r['seeds']) == (2 if r['variant'] == table1.FULL_METHOD else 1)
+        assert int(r['seeds']) == 1
         for s in table1.SPLITS:
             assert 0 <= float(r[f'{s}_mean']) <= 100 and 0 < float(r[f'{s}_chance']) < 50
     md = (res / 'table1.md').read_text()
     assert sum(line.startswith(('| 10 | ', '| 50 | ')) and '✓' in line for line in md.splitlines()) == 12
-    assert 'random object' in md and 'colour match (' in md and 'untrained encoders (2 seeds)' in md
-    assert '| 50 | ✓ | ✓ | ✓ | 2 |' in md
+    assert 'random object' in md and 'colour match (' in md and 'untrained encoders (1 seed)' in md
+    assert '| 50 | ✓ | ✓ | ✓ | 1 |' in md
     # the figures
     for f in ('table1.png', 'textures.png', 'heatmaps_tex10_val_unseen.png', 'heatmaps_tex50_val_unseen.png',
-              'pca_tex10.png', 'pca_tex50.png', 'kitting/fig2_learned_objects-tex50_full_gamma_gp_s0_val_unseen.png',
-              'kitting/fig2_learned_eq2-tex50_full_gamma_gp_s1_val_unseen.png',
+              'pca_tex10.png', 'pca_tex50.png', 'kitting/fig2_learned_objects_val_unseen.png',
+              'kitting/fig2_learned_eq2_val_unseen.png',
               'kitting/kitting_failures.png'):
         assert_figure(res / f)
     assert not (root / 'runs' / table1.run_name(10, 'gamma', 0) / 'heatmaps_val_unseen.png').exists()   # --figures full
@@ -97,10 +101,8 @@ def test_paper_preset_end_to_end(paper_root):
     assert kc['episodes'] == 1 and kc['image_size'] == 512 and kc['wrist_size'] == 128
     assert kc['model_config']['blocks'] == [3, 4, 6, 3]
     assert kc['methods'] == KIT_METHODS and kc['splits'] == ['val_unseen']
-    assert sorted(kc['runs'].values()) == [str(root / 'runs' / table1.run_name(50, table1.FULL_METHOD, s) / 'ckpt.pt')
-                                           for s in (0, 1)]        # both seeds of the full method
-    for cond in ('learned_objects-tex50_full_gamma_gp_s0_val_unseen', 'learned_eq2-tex50_full_gamma_gp_s1_val_unseen',
-                 'random_val_seen', 'oracle_val_seen'):
+    assert list(kc['runs'].values()) == [str(root / 'runs' / table1.run_name(50, table1.FULL_METHOD, 0) / 'ckpt.pt')]
+    for cond in ('learned_objects_val_unseen', 'learned_eq2_val_unseen', 'random_val_seen', 'oracle_val_seen'):
         assert len(k['results'][cond]['single']) == 1 and len(k['results'][cond]['multi']) == 1, cond
     assert 'stage times:' in stdout
     assert (root / 'runs' / 'gpus.json').exists() == bool(reproduce.visible_gpus())   # recorded only with GPUs
