@@ -95,6 +95,7 @@ class Work:
     kit_conditions: int     # kitting conditions, 0 when kitting is up to date
     episodes: int
     as_written: tuple = None    # (runs to train, runs to evaluate) of --table both, else None
+    figures: bool = True        # the evaluation draws its figures (reproduce.py --figures other than none)
 
 
 def stage_seconds(work, step_s, sample_s, load_s, jobs, parallel, shared, image_size):
@@ -114,7 +115,7 @@ def stage_seconds(work, step_s, sample_s, load_s, jobs, parallel, shared, image_
                        f'{sample_s * 1000:.0f} ms a sample alone', k * work.grasps * sample_s / parallel),
            'train': (f'{work.train_runs} of {work.runs} runs x {work.steps} steps of batch {work.batch}, {step_s:.2f} s a step alone'
                      + (f', x{k} with the cores shared' if k > 1 else ''), work.train_runs * run_s / jobs),
-           'eval': (f'{work.eval_runs} of {work.runs} runs', eval_s(work.eval_runs)),
+           'eval': (f'{work.eval_runs} of {work.runs} runs', eval_s(work.eval_runs, work.figures)),
            'kitting': (f'{work.episodes} scenes x {work.kit_conditions} conditions' if kit_s else 'up to date', kit_s)}
     if work.as_written is not None:
         n_train_aw, n_eval_aw = work.as_written

@@ -58,8 +58,8 @@ MODELS = {
 # train:     train.py's defaults of the flags marked "from --preset": model (a MODELS name), steps,
 #            batch_size, lr.
 # reproduce: steps (per run, None: train's), seeds (of every row of Table 1), full_seeds (of the full
-#            method's rows), figures (offline_eval.py's figures for 'seed0' of every row or for the 'full'
-#            method's seed 0 only), fig_samples (samples per heatmap figure).
+#            method's rows), figures (offline_eval.py's figures for 'seed0' of every row, for the 'full'
+#            method's seed 0 only, or 'none'), fig_samples (samples per heatmap figure).
 # kitting:   episodes: goal scenes per condition (kitting_demo.py --episodes; its default is quick's).
 #
 # The quick preset is sized to `make reproduce` <= 60 min on the 2-core Intel Xeon (AMX, bf16), idle,

@@ -263,8 +263,8 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
             continue
         # figures are diagnostics: seed 0 only (the seeds' plots look alike), and with --figures full
         # only the full method's, to keep it within its time
-        figures = not (seed or ((args.figures or t['figures']) == 'full' and v != table1.FULL_METHOD)
-                       or runs_dir != 'runs')
+        which = args.figures or t['figures']
+        figures = not (seed or which == 'none' or (which == 'full' and v != table1.FULL_METHOD) or runs_dir != 'runs')
         # the floors depend only on the data: computed by the full method's runs, which also
         # score their untrained encoders
         flags = ([] if figures else ['--no-figures']) + (['--untrained'] if v == table1.FULL_METHOD else ['--no-floors'])
@@ -349,7 +349,8 @@ def plan(args, root, runs):
                            batch=args.batch_size or preset_part(args.preset, 'train')['batch_size'],
                            n_train=n_train, n_val=n_val, kit_conditions=0 if kitting_current(args, root) else n_cond,
                            episodes=args.episodes or preset_part(args.preset, 'kitting')['episodes'],
-                           as_written=left(AS_WRITTEN[0]) if args.table == 'both' else None)
+                           as_written=left(AS_WRITTEN[0]) if args.table == 'both' else None,
+                           figures=(args.figures or preset_part(args.preset, 'reproduce')['figures']) != 'none')
     parallel = min(args.workers, os.cpu_count() or 1)
     step_s = cost_model.measure_step_s(args.preset, args.batch_size, job_threads(args), args.width_div)
     sample_s, load_s = cost_model.measure_sample_s(args.preset)
@@ -407,8 +408,8 @@ class ReproduceConfig:
     width_div: int = arg(1, 'divide every run\'s channels by N (train.py --width-div): a test-only size override '
                             'that keeps the architecture\'s depth and strides', bound=positive_int,
                          shown='1, the preset\'s architecture')
-    figures: str = arg(None, 'offline_eval.py heatmap and PCA figures for seed 0 of every row (seed0) or only of the '
-                             'full method (full)', choices=['seed0', 'full'],
+    figures: str = arg(None, 'offline_eval.py heatmap and PCA figures for seed 0 of every row (seed0), only of the '
+                             'full method (full), or none (the numbers only)', choices=['seed0', 'full', 'none'],
                        shown=lambda: presets.per_preset('reproduce', 'figures'))
     table: str = arg('ours', 'ours: Table 1 with our loss reading (query anchor, averaged L_reg); both: also '
                              'table1_as_written.*, the 12 variants with the loss as the paper prints it (train.py '

@@ -25,8 +25,8 @@ from conftest import assert_figure, run_script  # noqa: E402
 # hosts (0.33 samples/s, README "Benchmarks"), 14 runs of it would take the test past its
 # budget; 2 samples keep the paper's batch structure (B samples, each 2 bin images + 1 wrist
 # image, the four L_con terms and L_reg over the batch) and the BatchNorm statistics over a batch.
-# --figures full: heatmaps and PCA of the full method's runs only, ~3 s less for each of the other
-# 10 evaluations (the figures checked below are the full method's).
+# --figures none: no heatmaps or PCA figures (~11 s of drawing for each full-method run at 512 px); their code
+# does not depend on the image size, and the smoke pipeline draws and checks them.
 # --kit-methods: the paper's row and the last of the readings' ladder and the state methods (each kitting
 # condition renders 512 px images at every step; the floors' code paths do not depend on the size, and the
 # smoke pipeline kits with every default method).
@@ -36,7 +36,7 @@ KIT_METHODS = ['random', 'learned_eq2', 'learned_objects', 'oracle']
 # --full-seeds 1: the 12 rows once (the preset's second seed of the full method is the same code as the
 # first, and the smoke pipeline trains, evaluates and kits two seeds of it).
 TINY = ['--train-grasps', '2', '--val-grasps', '2', '--steps', '1', '--batch-size', '2', '--episodes', '1',
-        '--figures', 'full', '--width-div', '16', '--kit-methods', *KIT_METHODS, '--full-seeds', '1']
+        '--figures', 'none', '--width-div', '16', '--kit-methods', *KIT_METHODS, '--full-seeds', '1']
 # A safety net, not a budget: the run is ~150 CPU-s on the Intel Xeon, but niced on a 2-core host shared
 # with other jobs it got ~15 % of the CPU and was past 30 min.
 LIMIT_S = 3600
@@ -89,12 +89,10 @@ def test_paper_preset_end_to_end(paper_root):
     assert 'random object' in md and 'colour match (' in md and 'untrained encoders (1 seed)' in md
     assert '| 50 | ✓ | ✓ | ✓ | 1 |' in md
     # the figures
-    for f in ('table1.png', 'textures.png', 'heatmaps_tex10_val_unseen.png', 'heatmaps_tex50_val_unseen.png',
-              'pca_tex10.png', 'pca_tex50.png', 'kitting/fig2_learned_objects_val_unseen.png',
-              'kitting/fig2_learned_eq2_val_unseen.png',
-              'kitting/kitting_failures.png'):
+    for f in ('table1.png', 'textures.png', 'kitting/fig2_learned_objects_val_unseen.png',
+              'kitting/fig2_learned_eq2_val_unseen.png', 'kitting/kitting_failures.png'):
         assert_figure(res / f)
-    assert not (root / 'runs' / table1.run_name(10, 'gamma', 0) / 'heatmaps_val_unseen.png').exists()   # --figures full
+    assert not list(root.glob('runs/*/heatmaps_*.png')) and not list(res.glob('heatmaps_*'))     # --figures none
     # one kitting episode per condition, with the trained paper encoders
     k = json.load(open(res / 'kitting' / 'kitting.json'))
     kc = k['config']
