@@ -104,9 +104,10 @@ class KitConfig(textures.TextureConfig):
     tol: float = arg(KS.PLACE_TOL, 'place tolerance in metres, object centre to goal centre, in (0, 0.1]',
                      bound=float_in(0, 0.1, lo_open=True))
     # the conditions (methods x splits) and the methods' settings
-    methods: list = arg(None, 'methods to run (see METHODS); the learned_* and yawcheck* methods need --run; oracle '
-                              'reads the simulator state: a check that every goal is reachable', nargs='+',
-                        choices=METHODS, shown=' '.join(DEFAULT_METHODS) + ', the learned ones only with --run')
+    methods: list = arg(None, lambda: 'methods to run, of: ' + ' '.join(METHODS) + '; the learned_* and yawcheck* '
+                              'methods need --run; oracle reads the simulator state: a check that every goal is '
+                              'reachable', nargs='+', choices=METHODS, metavar='METHOD',
+                        shown=' '.join(DEFAULT_METHODS) + ', the learned ones only with --run')
     splits: list = arg(None, 'texture pools of the scenes; every split has the same layouts', nargs='+',
                        choices=KS.KIT_SPLITS, factory=lambda: ['val_seen', 'val_unseen'], shown='val_seen val_unseen')
     state_splits: list = arg(None, 'splits on which random and oracle run: they do not look at the textures, and the '
