@@ -7,6 +7,7 @@
     python bench.py textures   ms per procedural texture, per class
     python bench.py suite      the test suite's wall time and the CPU-seconds of all its processes, and how
                                much two single-threaded loops gain from the host's two cores
+    python bench.py cpu -- CMD the same wall time and CPU-seconds of any command (a pipeline of the tests)
 
 Each subcommand takes its own flags (`python bench.py collect --help`). Timings depend on the
 host and its load: write the CPU model (`lscpu`) beside any number you keep.
@@ -314,14 +315,43 @@ def _kill_children():
     return n
 
 
-def bench_suite(argv):
-    """`python bench.py suite`: run pytest over tests/ as `make test` does (or one process, --serial) as a
-    child subreaper, so every process it starts is counted however it was detached: prints the wall time
-    and the CPU-seconds of them all. First, the host's parallel speed-up: one pure-Python loop alone, then
-    two at once (on two idle cores the pair takes as long as one)."""
+def run_reaped(cmd):
+    """Run `cmd` as the child of this process made a subreaper, so that every process it starts is reaped
+    here however it was detached; descendants still running 30 s after `cmd` ended are killed. Prints and
+    returns (exit status, wall s, CPU-s of them all)."""
     import ctypes
     import resource
     import subprocess
+    if ctypes.CDLL(None).prctl(36, 1, 0, 0, 0) != 0:            # PR_SET_CHILD_SUBREAPER
+        raise InputError('bench.py: prctl(PR_SET_CHILD_SUBREAPER) failed (Linux only)')
+    t = time.time()
+    proc = subprocess.Popen(cmd)
+    rc, t_end, left = None, None, 0
+    while True:                                   # reap every descendant, orphans included
+        try:
+            pid, status = os.waitpid(-1, os.WNOHANG if rc is not None else 0)
+        except ChildProcessError:
+            break
+        if pid == proc.pid:
+            rc, t_end = os.waitstatus_to_exitcode(status), time.time()
+        elif pid == 0:                            # cmd ended, some descendant not yet: 30 s, then SIGKILL
+            if not left and time.time() - t_end > 30:
+                left = _kill_children()
+            time.sleep(0.2)
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    wall, cpu = time.time() - t, r.ru_utime + r.ru_stime
+    if left:
+        print(f'bench.py: {left} process(es) still running 30 s after the command ended were killed')
+    print(f'{" ".join(cmd)}: exit {rc}, {wall / 60:.1f} min wall, {cpu:.0f} CPU-s (user {r.ru_utime:.0f}, '
+          f'sys {r.ru_stime:.0f}) of all its processes')
+    return rc, wall, cpu
+
+
+def bench_suite(argv):
+    """`python bench.py suite`: run pytest over tests/ as `make test` does (or one process, --serial) under
+    run_reaped: prints the wall time and the CPU-seconds of every process it starts. First, the host's
+    parallel speed-up: one pure-Python loop alone, then two at once (on two idle cores the pair takes as
+    long as one)."""
     ap = ArgParser(prog='bench.py suite', description=bench_suite.__doc__)
     ap.add_argument('--serial', action='store_true', help='one pytest process, no xdist (default: -n 2)')
     ap.add_argument('--loop', type=positive_int, default=10_000_000,
@@ -331,33 +361,21 @@ def bench_suite(argv):
     one, both = _spin_wall(a.loop, 1), _spin_wall(a.loop, 2)
     print(f'one loop alone {one:.2f} s; two at once {both:.2f} s wall: the two cores give {2 * one / both:.2f}x '
           f'one core', flush=True)
-    if ctypes.CDLL(None).prctl(36, 1, 0, 0, 0) != 0:            # PR_SET_CHILD_SUBREAPER
-        raise InputError('bench.py suite: prctl(PR_SET_CHILD_SUBREAPER) failed (Linux only)')
     cmd = [sys.executable, '-m', 'pytest', '-q'] + (['-p', 'no:xdist'] if a.serial else ['-n', '2', '--dist', 'loadfile'])
-    cmd += a.pytest_args or ['tests']
-    t = time.time()
-    proc = subprocess.Popen(cmd)
-    rc, left, t_end = None, 0, None
-    while True:                                   # reap every descendant, orphans included
-        try:
-            pid, status = os.waitpid(-1, os.WNOHANG if rc is not None else 0)
-        except ChildProcessError:
-            break
-        if pid == proc.pid:
-            rc, t_end = os.waitstatus_to_exitcode(status), time.time()
-        elif pid == 0:                            # pytest ended, some descendant not yet: 30 s, then SIGKILL
-            if time.time() - t_end > 30:
-                left = _kill_children()
-                t_end = math.inf
-            time.sleep(0.2)
-    r = resource.getrusage(resource.RUSAGE_CHILDREN)
-    if left:
-        print(f'bench.py suite: {left} process(es) still running 30 s after pytest ended were killed')
-    print(f'{" ".join(cmd[1:])}: exit {rc}, {(time.time() - t) / 60:.1f} min wall, '
-          f'{r.ru_utime + r.ru_stime:.0f} CPU-s (user {r.ru_utime:.0f}, sys {r.ru_stime:.0f}) of all its processes')
+    run_reaped(cmd + (a.pytest_args or ['tests']))
+
+
+def bench_cpu(argv):
+    """`python bench.py cpu -- COMMAND ...`: run any command under run_reaped (e.g. a pipeline of the tests,
+    `python bench.py cpu -- python reproduce.py --preset smoke --root /tmp/smoke`): its wall time and the
+    CPU-seconds of every process it starts."""
+    ap = ArgParser(prog='bench.py cpu', description=bench_cpu.__doc__)
+    ap.add_argument('command', nargs='+', help='the command and its arguments, after --')
+    run_reaped(ap.parse_args(argv).command)
+
 
 COMMANDS = {'collect': bench_collect, 'train': bench_train, 'kitting': bench_kitting, 'textures': bench_textures,
-            'suite': bench_suite}
+            'suite': bench_suite, 'cpu': bench_cpu}
 
 def main():
     """`bench.py COMMAND ...`: the usage above for -h, --help or an unknown command, else the command."""

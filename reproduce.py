@@ -192,6 +192,11 @@ def planned_runs(preset, seeds=None, full_seeds=None):
             for s in range(full_seeds if v == table1.FULL_METHOD else seeds)]
 
 
+def figures_of(args):
+    """--figures, else the preset's: seed0, full or none."""
+    return args.figures or preset_part(args.preset, 'reproduce')['figures']
+
+
 def train_steps(args):
     """Steps each run trains for: --steps, else the preset's plan, else train.py's preset default."""
     if args.steps:
@@ -256,6 +261,7 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
     data = os.path.join(root, 'data')
     results = os.path.join(root, 'results')
     groups, n_done = {}, 0            # offline_eval.py flags -> the runs that take them
+    which = figures_of(args)
     for T, v, seed in runs:
         out = os.path.join(root, runs_dir, table1.run_name(T, v, seed))
         if eval_current(out):
@@ -263,7 +269,6 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
             continue
         # figures are diagnostics: seed 0 only (the seeds' plots look alike), and with --figures full
         # only the full method's, to keep it within its time
-        which = args.figures or t['figures']
         figures = not (seed or which == 'none' or (which == 'full' and v != table1.FULL_METHOD) or runs_dir != 'runs')
         # the floors depend only on the data: computed by the full method's runs, which also
         # score their untrained encoders
@@ -350,7 +355,7 @@ def plan(args, root, runs):
                            n_train=n_train, n_val=n_val, kit_conditions=0 if kitting_current(args, root) else n_cond,
                            episodes=args.episodes or preset_part(args.preset, 'kitting')['episodes'],
                            as_written=left(AS_WRITTEN[0]) if args.table == 'both' else None,
-                           figures=(args.figures or preset_part(args.preset, 'reproduce')['figures']) != 'none')
+                           figures=figures_of(args) != 'none')
     parallel = min(args.workers, os.cpu_count() or 1)
     step_s = cost_model.measure_step_s(args.preset, args.batch_size, job_threads(args), args.width_div)
     sample_s, load_s = cost_model.measure_sample_s(args.preset)
@@ -439,7 +444,7 @@ def resolved_config(args, root, runs):
             'val_grasps': args.val_grasps or collect_p['val_grasps'],
             'batch_size': args.batch_size or train_p['batch_size'],
             'episodes': args.episodes or preset_part(args.preset, 'kitting')['episodes'],
-            'figures': args.figures or preset_part(args.preset, 'reproduce')['figures'],
+            'figures': figures_of(args),
             'seeds': args.seeds or preset_part(args.preset, 'reproduce')['seeds'],
             'full_seeds': max(r[2] for r in runs) + 1,
             'kit_methods': args.kit_methods or list(kitting_methods()[1]), 'kit_splits': list(KIT_SPLITS),

@@ -265,7 +265,8 @@ def aggregate(records, seeds=None):
         for k, (runs, method, value) in per_run.items():
             if runs:
                 st = _stats([{s: value(r, s) for s in SPLITS} for r in runs])
-                title = {'colour': f'colour match ({patch} px)', 'untrained': f'untrained encoders ({len(runs)} seed{"s" * (len(runs) > 1)})',
+                seeds_word = 'seed' if len(runs) == 1 else 'seeds'
+                title = {'colour': f'colour match ({patch} px)', 'untrained': f'untrained encoders ({len(runs)} {seeds_word})',
                          'strongest': strongest and f'strongest floor: {CANDIDATE_FLOORS[strongest[0]]} '
                                                     f'({strongest[1]} px)'}.get(k, FLOORS[k])
                 # the floors other than the untrained encoders depend on the samples alone: one run's
@@ -487,7 +488,7 @@ def plot(rows, floors, path, title='Table I'):
 def build(runs_dir, out_dir, seeds=None, name='table1', title='Table I, reproduced', records=None):
     """Write NAME.{md,csv,tex,png} into out_dir; returns (rows, floors) of aggregate. records: load_evals of
     runs_dir when the caller has them already."""
-    rows, floors = aggregate(records or load_evals(runs_dir), seeds)
+    rows, floors = aggregate(load_evals(runs_dir) if records is None else records, seeds)
     os.makedirs(out_dir, exist_ok=True)
     for ext, text in (('md', to_markdown(rows, floors, title)), ('csv', to_csv(rows, floors)),
                       ('tex', to_tex(rows, floors))):

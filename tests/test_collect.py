@@ -3,6 +3,7 @@ worker counts, resume after SIGKILL, and clear errors on bad files."""
 import hashlib
 import os
 import signal
+import subprocess
 import sys
 import time
 
@@ -122,7 +123,6 @@ def test_fingerprint_does_not_depend_on_numpys_simd_level(tmp_path):
     read when numpy is imported: a fresh process each) has the same fingerprint: the textures, the renders and
     the physics do not depend on the SIMD level numpy picks on this CPU (a proxy for CPUs without AVX-512 or
     AVX2; docs/data.md)."""
-    import subprocess
     tiny = ['--split', 'val_unseen', '--grasps', '4', '--image-size', '32', '--wrist-size', '16', '--workers', '1',
             '--quiet']
     fps = []

@@ -1,6 +1,7 @@
 """train.py end to end on a tiny synthetic dataset: learning, resume, refusals, NaN stop, loading."""
 import json
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -196,6 +197,18 @@ def test_bench_suite_counts_every_process_of_a_small_run():
     assert 'pytest -q -p no:xdist tests/test_stats.py -k wilson: exit 0, ' in last, last
     assert float(last.split(' min wall, ')[1].split(' CPU-s')[0]) > 0       # pytest's own import at least
 
+
+
+def test_bench_cpu_counts_a_detached_grandchild():
+    """bench.py cpu: a command whose child outlives it in a session of its own is still waited for and its
+    CPU-seconds counted (the pipelines of the tests detach their jobs so)."""
+    spin = 'x = 0\nfor i in range(3_000_000):\n    x += i\n'
+    starter = f'import subprocess, sys; subprocess.Popen([sys.executable, "-c", {spin!r}], start_new_session=True)'
+    out = run_script(['bench.py', 'cpu', '--', sys.executable, '-c', starter], timeout=120)
+    assert out.returncode == 0, out.stderr
+    last = out.stdout.splitlines()[-1]
+    assert ': exit 0, ' in last, last
+    assert float(last.split(' min wall, ')[1].split(' CPU-s')[0]) >= 0.1, last     # the loop's ~0.2 s at least
 
 def test_streaming_loader_matches_in_ram(data, tmp_path):
     train.train(cfg_for(data, tmp_path / 'ram', steps=10))
