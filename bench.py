@@ -104,8 +104,10 @@ def conv_gflop(model, batch):
 def train_parser():
     """bench.py train's flags."""
     ap = ArgParser(prog='bench.py train', description=bench_train.__doc__)
-    ap.add_argument('--models', nargs='+', default=['quick', 'paper'], choices=sorted(presets.MODELS), metavar='MODEL',
-                    help=f'model presets, of {", ".join(sorted(presets.MODELS))} (default: quick paper)')
+    default = [presets.PRESETS['quick']['train']['model'], 'paper']
+    ap.add_argument('--models', nargs='+', default=default, choices=sorted(presets.MODELS), metavar='MODEL',
+                    help=f'model presets, of {", ".join(sorted(presets.MODELS))} (default: {" ".join(default)}, the '
+                         f'quick and paper presets\' models)')
     ap.add_argument('--batch-size', type=positive_int, default=None,
                     help='samples per step (default: the quick preset\'s 24; 1 for paper)')
     ap.add_argument('--steps', type=positive_int, default=5, help='timed steps per setting, after 2 warm-ups (default: 5)')

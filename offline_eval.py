@@ -59,7 +59,7 @@ def memo(cache, key, fn):
     return cache[key]
 
 
-def load_samples(path, max_n=500, seed=SUBSET_SEED, cache=None):
+def load_samples(path, max_n=1000, seed=SUBSET_SEED, cache=None):
     """Up to max_n samples of a dataset as a dict of (N, ...) numpy arrays.
 
     A set larger than max_n gives a seeded random subset (sorted indices), so
@@ -527,7 +527,7 @@ def score_split(model, model0, samples, batch_size=64, autocast=True, floors_of=
     return entry, hits, res
 
 
-def evaluate_run(run_dir, data_root=None, overrides=None, max_n=500, n_fig=4, batch_size=64, figures=True,
+def evaluate_run(run_dir, data_root=None, overrides=None, max_n=1000, n_fig=4, batch_size=64, figures=True,
                  untrained=False, with_floors=True, cache=None):
     """Evaluate run_dir on the four splits, write offline_eval.json and the figures; returns the dict.
 
@@ -595,8 +595,8 @@ class EvalConfig:
     val_train: str = split_arg('val_train')
     val_seen: str = split_arg('val_seen')
     val_unseen: str = split_arg('val_unseen')
-    max_samples: int = arg(500, 'samples per split; Train is a seeded subset of the training set',
-                           bound=positive_int, shown='500, as Sec. IV')
+    max_samples: int = arg(1000, 'samples per split; Train is a seeded subset of the training set',
+                           bound=positive_int, shown='1000, the quick preset\'s validation sets (the paper: 500)')
     figure_samples: int = arg(4, 'samples per heatmap figure', bound=positive_int)
     no_figures: bool = arg(False, 'numbers only')
     no_floors: bool = arg(False, 'skip the training-free floors (random object, colour match), e.g. for all but '

@@ -27,14 +27,14 @@ SPLIT_CODES = {s: i + 1 for i, s in enumerate(SPLITS)}
 REPORTED_SPLITS = ('val_seen', 'val_unseen')
 
 # ----------------------------------------------------------------------------- architectures
-# Overrides of model.ModelConfig's defaults: 'quick' (laptop, 256x192 bins), 'paper' (512x384 bins),
-# 'tiny' (tests), and the alternatives the quick preset was chosen against.
+# Overrides of model.ModelConfig's defaults: 'quick_bn2' (the quick preset's, 256x192 bins), 'paper'
+# (512x384 bins), 'tiny' (tests), and the alternatives the quick preset was chosen against.
 MODELS = {
-    # Slim ResNet at the paper's stride 8: a 4x4/4 patchify stem (a linear patch embedding, no norm), one
-    # basic block at each of strides 8, 16 and 32, top-down levels back to 8 (a 32x24 map of a 256x192 image).
-    # Note: not the paper's stem (7x7/2 + max-pool + BatchNorm): at the quick preset's budget on a CPU the
-    # patchify stem lets it see 256 px images, and the stride-32 stage costs little (docs/training.md).
-    'quick': dict(stem_stride=4, stem_norm=False, widths=(64, 128, 256), blocks=(1, 1, 1), strides=(2, 2, 2)),
+    # Slim ResNet at the paper's stride 8: a 4x4/4 patchify stem (conv + BatchNorm + ReLU), one basic block
+    # at each of strides 8 and 16, a top-down level back to 8 (a 32x24 map of a 256x192 image).
+    # Note: not the paper's stem (7x7/2 + max-pool): at the quick preset's budget on a CPU the patchify
+    # stem lets it see 256 px images in 0.54 GFLOP a sample (docs/training.md).
+    'quick_bn2': dict(stem_stride=4),
     # Note: "ResNet35" is not a standard depth. We take ResNet-34 (basic blocks
     # [3, 4, 6, 3], 7x7 stem + max-pool, 33 conv layers) with a top-down decoder
     # from stride 32 back to the paper's stride 8 (two 3x3 convs) and a 1x1 head.
@@ -43,9 +43,10 @@ MODELS = {
                   out_stride=8, D=64),
     'tiny': dict(image_size=(32, 24), wrist_size=(16, 16), stem=8, widths=(8, 16), stem_stride=2,
                  blocks=(1, 1), strides=(2, 2), out_stride=4, D=8),
-    # the alternatives the quick preset was chosen against (docs/training.md): the stem with BatchNorm and
-    # ReLU, without and with the stride-32 stage, and with two blocks at stride 16; no stride-32 stage; wider
-    'quick_bn2': dict(stem_stride=4),
+    # the alternatives the quick preset was chosen against (docs/training.md): `quick`, the same with a
+    # linear stem (no norm) and a stride-32 stage (best at 1000 steps, not at the budget's 400); the BatchNorm
+    # stem with the stride-32 stage, with two blocks at stride 16; the linear stem without it; wider
+    'quick': dict(stem_stride=4, stem_norm=False, widths=(64, 128, 256), blocks=(1, 1, 1), strides=(2, 2, 2)),
     'quick_bn3': dict(stem_stride=4, widths=(64, 128, 256), blocks=(1, 1, 1), strides=(2, 2, 2)),
     'quick_bn2b': dict(stem_stride=4, blocks=(1, 2)),
     'quick_lin2': dict(stem_stride=4, stem_norm=False),
@@ -62,8 +63,8 @@ MODELS = {
 #            method's seed 0 only, or 'none'), fig_samples (samples per heatmap figure).
 # kitting:   episodes: goal scenes per condition (kitting_demo.py --episodes; its default is quick's).
 #
-# The quick preset is sized to `make reproduce` <= 60 min on the 2-core Intel Xeon (AMX, bf16), idle,
-# from the learning curve on Val Train (docs/training.md); reproduce.py prints the plan and its expected
+# The quick preset is sized to `make reproduce` <= 90 min on the idle 2-core AMD EPYC (AVX2, fp32) and
+# so <= 60 min on the 2-core Intel Xeon (AMX, bf16), by seeded runs on Val Train (docs/training.md); reproduce.py prints the plan and its expected
 # time on any host before it starts.
 PRESETS = {
     'smoke': dict(
@@ -74,10 +75,14 @@ PRESETS = {
     'quick': dict(
         # Note: 10 000 training grasps at 256 px (the paper: 40 000 at 512 px): on Val Train 10 000 beat
         # 5 000 and 20 000 did not beat 10 000 at this budget (docs/training.md).
-        collect=dict(train_grasps=10000, val_grasps=500, image_size=256, wrist_size=64, texture_size=128),
-        # Note: the paper gives no steps, batch or learning rate; the budget above buys these steps.
-        train=dict(model='quick', steps=1000, batch_size=24, lr=3e-3),
-        reproduce=dict(steps=None, seeds=1, full_seeds=2, figures='full', fig_samples=4),
+        # Note: 1000 grasps a validation set (the paper: 500), so a 95 % interval of one row is ~±2 points
+        # with its episodes resampled; the paper preset keeps the paper's 500.
+        collect=dict(train_grasps=10000, val_grasps=1000, image_size=256, wrist_size=64, texture_size=128),
+        # Note: the paper gives no steps, batch or learning rate. The budget (make reproduce <= 90 min on
+        # the 2-core AVX2 host, fp32) buys 550 steps of quick_bn2, which beat 400 of `quick` (their
+        # equal cost there) on Val Train, seeded (docs/training.md).
+        train=dict(model='quick_bn2', steps=550, batch_size=24, lr=3e-3),
+        reproduce=dict(steps=None, seeds=1, full_seeds=3, figures='full', fig_samples=4),
         kitting=dict(episodes=100)),
     'paper': dict(
         collect=dict(train_grasps=40000, val_grasps=500, image_size=512, wrist_size=128, texture_size=256),

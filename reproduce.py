@@ -258,6 +258,7 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
     """Evaluate every run of ROOT/<runs_dir>/ and build ROOT/results/<table>.*; the full method's
     runs also score their untrained encoders (a floor of the table)."""
     t = preset_part(args.preset, 'reproduce')
+    n_val = args.val_grasps or preset_part(args.preset, 'collect')['val_grasps']   # every sample of each val set
     data = os.path.join(root, 'data')
     results = os.path.join(root, 'results')
     groups, n_done = {}, 0            # offline_eval.py flags -> the runs that take them
@@ -280,7 +281,7 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
             chunk = outs[k::args.jobs]
             name = '+'.join(os.path.basename(o) for o in chunk)
             argv = [PY, script('offline_eval.py'), '--run', *chunk, '--data', data, '--threads', str(job_threads(args)),
-                    '--figure-samples', str(t['fig_samples']), *flags]
+                    '--max-samples', str(n_val), '--figure-samples', str(t['fig_samples']), *flags]
             jobs.append((name, argv, os.path.join(root, 'logs', runs_dir, os.path.basename(chunk[0]) + '.eval.log')))
     print(f'   {len(runs)} runs: {n_done} evaluated, {len(runs) - n_done} to evaluate in {len(jobs)} processes',
           flush=True)

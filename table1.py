@@ -1,5 +1,5 @@
 """Table I of the paper from the offline evaluations of its runs: the 12 rows, one run per seed
-(`make reproduce` trains 14: every row once, the full method over 2 seeds).
+(`make reproduce` trains 16: every row once, the full method over 3 seeds).
 
     python table1.py --runs runs/quick/runs --out runs/quick/results [--seeds N]
 

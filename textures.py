@@ -41,8 +41,10 @@ CLASS_NUMBER = {c: i for i, c in enumerate(TRAIN_CLASSES + HELDOUT_CLASSES)}
 # Note: "val seen" needs other textures of the training classes; procedural training
 # indices are 0..999 and val seen starts at 1000, so no training pool can reach it.
 MAX_TRAIN_PER_CLASS = 1000
-# Note: the paper does not say how many textures "val seen" / "val unseen" use; 10 per class.
-N_VAL_PER_CLASS = 10
+# Note: the paper does not say how many textures "val seen" / "val unseen" use; 20 per class (100 in a
+# pool), so that one draw of textures moves a floor less than the seeds of a learned row do: with 10 a
+# class, a fresh draw moved the colour match's Val Unseen by 2.6 points (docs/results.md).
+N_VAL_PER_CLASS = 20
 # Note: the paper does not give a texture resolution. 128 px is this module's default; the presets set
 # their own (presets.PRESETS[p]['collect']['texture_size']: quick 128, paper 256).
 TEXTURE_SIZE = 128

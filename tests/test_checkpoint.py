@@ -33,5 +33,5 @@ def test_checkpoint_without_stem_fields_loads_with_the_3x3_stem(tmp_path):
     torch.save({'model': m.state_dict(), 'model_config': old}, tmp_path / 'old.pt')
     net, _ = C.load_checkpoint(tmp_path / 'old.pt')
     assert net.cfg == cfg
-    quick = M.model_config('quick')                       # the laptop preset's linear patchify stem
+    quick = M.model_config('quick')                       # the linear patchify stem
     assert quick.stem_stride == 4 and not quick.stem_norm and len(M.Encoder(quick).stem) == 1

@@ -189,7 +189,7 @@ def test_texture_dir_collects_with_a_fake_dtd(tmp_path):
     for cls in textures.TRAIN_CLASSES + textures.HELDOUT_CLASSES:
         d = tmp_path / 'dtd' / 'images' / cls
         d.mkdir(parents=True)
-        for k in range(14):
+        for k in range(2 + textures.N_VAL_PER_CLASS):      # 2 training + the val seen images of a class
             Image.fromarray(rng.integers(0, 255, (40, 50, 3), dtype=np.uint8)).save(d / f'{cls}_{k:04d}.jpg')
     ds = run_collect(tmp_path / 'd', 'train', 10, extra=['--texture-dir', str(tmp_path / 'dtd')])
     assert all(r[0] in textures.TRAIN_CLASSES and str(r[1]).endswith('.jpg') for r in ds.meta['texture_pool'])

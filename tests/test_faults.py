@@ -159,10 +159,10 @@ def test_an_unstartable_worker_stops_collect_within_60_s_naming_the_cause(tmp_pa
         want = f'texture cache {tmp_path}/cell_textures_{os.getuid()}: cannot write'
     elif fault == 'corrupt_texture_file':
         rng = np.random.default_rng(0)
-        for cls in textures.TRAIN_CLASSES:               # 2 training + 10 val seen images per class
+        for cls in textures.TRAIN_CLASSES:               # 2 training + the val seen images of a class
             folder = tmp_path / 'dtd' / 'images' / cls
             folder.mkdir(parents=True)
-            for k in range(12):
+            for k in range(2 + textures.N_VAL_PER_CLASS):
                 Image.fromarray(rng.integers(0, 255, (20, 20, 3), dtype=np.uint8)).save(folder / f'{k:02d}.jpg')
         (tmp_path / 'dtd' / 'images' / 'banded' / '00.jpg').write_bytes(b'not a jpeg')
         cmd += ['--texture-dir', str(tmp_path / 'dtd')]

@@ -121,3 +121,20 @@ def test_table_both_trains_and_evaluates_the_runs_again_with_the_loss_as_written
     for name, argv, log in jobs:
         assert argv[argv.index('--out') + 1] == str(tmp_path / 'r' / 'runs_as_written' / name)
         assert argv[-4:] == ['--anchor', 'map', '--reg', 'sum'] and log.endswith(f'runs_as_written/{name}.train.log')
+
+
+def test_the_eval_stage_scores_every_sample_of_each_validation_set(tmp_path, monkeypatch):
+    """reproduce.py's offline_eval.py jobs take --max-samples of the validation sets' size (--val-grasps, else
+    the preset's), so a reported column is every sample collected, not offline_eval.py's default."""
+    jobs = []
+    monkeypatch.setattr(reproduce, 'run_jobs', lambda js, *a: jobs.extend(js))
+    monkeypatch.setattr(reproduce.table1, 'build', lambda *a, **k: ([], {}))
+    monkeypatch.setattr(reproduce.table1, 'to_markdown', lambda *a: '')
+    monkeypatch.setattr(reproduce.table1, 'load_evals', lambda *a: [])
+    monkeypatch.setattr(reproduce.claims, 'build', lambda *a: '')
+    for flags, want in (([], presets.PRESETS['smoke']['collect']['val_grasps']), (['--val-grasps', '37'], 37)):
+        jobs.clear()
+        args = reproduce.ReproduceConfig(**vars(reproduce.build_parser().parse_args(['--preset', 'smoke', '--jobs', '1',
+                                                                                     *flags])))
+        reproduce.stage_eval(args, str(tmp_path / 'r'), reproduce.planned_runs('smoke'))
+        assert jobs and all(argv[argv.index('--max-samples') + 1] == str(want) for _, argv, _ in jobs)

@@ -94,10 +94,10 @@ def test_pool_sizes_and_indices():
         assert [r.key for r in train if r.cls == cls] == list(range(10))
     assert T.texture_pool('val_train', 50) == train
     seen = T.texture_pool('val_seen', 50)
-    assert len(seen) == 50 and {r.cls for r in seen} == set(T.TRAIN_CLASSES)
+    assert len(seen) == 5 * T.N_VAL_PER_CLASS == 100 and {r.cls for r in seen} == set(T.TRAIN_CLASSES)
     assert all(r.key >= T.MAX_TRAIN_PER_CLASS for r in seen)
     unseen = T.texture_pool('val_unseen', 50)
-    assert len(unseen) == 50 and {r.cls for r in unseen} == set(T.HELDOUT_CLASSES)
+    assert len(unseen) == 100 and {r.cls for r in unseen} == set(T.HELDOUT_CLASSES)
 
 
 def test_small_pool_inside_large_pool():
