@@ -12,9 +12,11 @@ confirmed when the interval lies above -MARGIN points, contradicted when below i
 arms trained on their own seeds is called only with at least MIN_SEEDS seeds in each arm: with one seed
 the seed's share of the variance is unmeasured and the interval too narrow. Where a claim is not resolved,
 `seeds to resolve` is the seeds per arm at which the interval would exclude the line, if the difference
-stayed as measured (seeds_needed): n = ceil(2 (1.96 sd / d)^2), sd the full method's spread over its seeds
-on that split (the seed's share of the variance, the larger one here), d the distance of the mean from
-the line; for one model on two splits, sd is the spread of its per-seed differences and the factor 1.
+stayed as measured (seeds_needed): the least n with 1.96^2 (2 sd^2 / n + v) < d^2, sd the full method's
+spread over its seeds on that split, v the test samples' share of the measured interval's variance (what
+the seeds do not explain; more seeds do not shrink it), d the distance of the mean from the line; for one
+model on two splits, sd is the spread of its per-seed differences and the factor 1, not 2. Where v alone
+reaches the line, no number of seeds resolves the claim: "more test samples".
 """
 import math
 import os
@@ -75,11 +77,14 @@ def seed_sd(records, T, split):
     return float(np.std(accs, ddof=1)) if len(accs) > 1 else None
 
 
-def seeds_needed(records, claim, gap):
-    """Seeds per arm at which a difference `gap` points from the line would be called (None: unknown): with
-    arms trained apart n = 2 (1.96 sd / gap)^2, sd the full method's spread over seeds on A's split; with
-    one model on two splits n = (1.96 sd / gap)^2, sd the spread of its per-seed differences. At least
-    MIN_SEEDS."""
+def seeds_needed(records, claim, gap, se=None, n_now=None):
+    """Seeds per arm at which a difference `gap` points from the line would be called (None: unknown; inf:
+    no number of seeds, the test samples' share of the interval alone reaches the line): with arms trained
+    apart the seeds' variance of the difference is 2 sd^2 / n, sd the full method's spread over seeds on A's
+    split; with one model on two splits sd^2 / n, sd the spread of its per-seed differences. se (points): the
+    measured difference's standard error with n_now seeds per arm; what of its variance the seeds do not
+    explain is the test samples' share, which more seeds do not shrink. n: the least with
+    1.96^2 (k sd^2 / n + that share) < gap^2; at least MIN_SEEDS, and more than n_now."""
     if claim.a[:2] == claim.b[:2]:
         runs = [r for r in records if (r['textures'], r['variant']) == claim.a[:2]]
         diffs = [100 * (r['acc'][claim.a[2]] - r['acc'][claim.b[2]]) for r in runs]
@@ -88,7 +93,12 @@ def seeds_needed(records, claim, gap):
         sd, k = seed_sd(records, claim.a[0], claim.a[2]), 2
     if not sd or gap <= 0:
         return None
-    return max(MIN_SEEDS, math.ceil(k * (1.96 * sd / gap) ** 2))
+    seeds_var = k * sd ** 2                           # times 1 / n
+    samples_var = max(0.0, se ** 2 - seeds_var / n_now) if se is not None and n_now else 0.0
+    room = (gap / 1.96) ** 2 - samples_var
+    if room <= 0:
+        return math.inf
+    return max(MIN_SEEDS, (n_now or 0) + 1, math.ceil(seeds_var / room))
 
 
 def call(claim, records):
@@ -106,7 +116,8 @@ def call(claim, records):
         verdict = f'not resolved ({min(n)} seed)'
     else:
         verdict = 'confirmed' if lo > line else 'contradicted' if hi < line else 'not resolved'
-    need = seeds_needed(records, claim, abs(d - line)) if verdict.startswith('not resolved') else None
+    need = (seeds_needed(records, claim, abs(d - line), (hi - lo) / (2 * 1.96), min(n))
+            if verdict.startswith('not resolved') else None)
     return {'diff': d, 'lo': lo, 'hi': hi, 'seeds': n, 'call': verdict, 'need': need}
 
 
@@ -121,13 +132,15 @@ def to_markdown(records):
              f'A - B in points of offline accuracy, 95 % bootstrap interval (episodes and seeds; paired where '
              f'the arms share the test samples or the models). Better: the interval above 0; no harder: above '
              f'-{MARGIN:g}. Arms trained apart are called with >= {MIN_SEEDS} seeds each. Seeds to resolve: per '
-             f'arm, from the full method\'s seed spread, if the difference stays as measured.', '',
+             f'arm, from the full method\'s seed spread and the test samples\' share of the interval, if the '
+             f'difference stays as measured ("more test samples": that share alone reaches the line).', '',
              '| claim | A | B | A - B [95 %] | seeds A / B | call | seeds to resolve |', '|---|---|---|---|---|---|---|']
     for c in paper_claims():
         r = call(c, records)
         if r is None:
             continue
-        need = '' if not r['call'].startswith('not resolved') else str(r['need'] or 'unknown')
+        need = ('' if not r['call'].startswith('not resolved') else 'more test samples' if r['need'] == math.inf
+                else str(r['need'] or 'unknown'))
         lines.append(f'| {c.text} | {arm_title(c.a)} | {arm_title(c.b)} | {r["diff"]:+.1f} [{r["lo"]:+.1f}, '
                      f'{r["hi"]:+.1f}] | {r["seeds"][0]} / {r["seeds"][1]} | {r["call"]} | {need} |')
     return '\n'.join(lines) + '\n'

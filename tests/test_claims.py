@@ -1,4 +1,5 @@
 """claims.py: each claim of the paper's Table I text called on constructed runs of known differences."""
+import math
 import os
 import sys
 
@@ -58,3 +59,20 @@ def test_claims_md_has_a_row_per_claim(tmp_path):
     rows = [l for l in text.splitlines() if l.startswith('| ') and not l.startswith(('| claim', '|---'))]
     assert len(rows) == len(claims.paper_claims()) == 16
     assert rows[0].split(' | ')[3] == '+25.0 [+25.0, +25.0]' and 'not resolved (1 seed)' in rows[0]
+
+
+def test_seeds_needed_counts_the_test_samples_share_that_seeds_do_not_shrink():
+    """With the seeds' variance alone, 2 (1.96 sd / gap)^2 seeds; with a measured standard error whose
+    samples' share leaves room, more; where that share alone reaches the line, none suffice (inf); never
+    fewer than the seeds that already failed to resolve it."""
+    recs = [run(10, FULL, 0, 0.75), run(10, FULL, 1, 0.5), run(10, 'gamma', 0, 0.6), run(10, 'gamma', 1, 0.6)]
+    for r in recs:
+        r['acc']['val_unseen'] = {0: 0.7, 1: 0.6}.get(r['seed']) if r['variant'] == FULL else 0.625
+    c = next(c for c in claims.paper_claims() if c.text.endswith('(against Gamma)') and c.a[0] == 10)
+    sd = np.std([70, 60], ddof=1)                                    # 7.07 points
+    seeds_var = 2 * sd ** 2
+    se = np.sqrt(seeds_var / 2 + 1.0)                               # 1 point^2 of the samples' share, 2 seeds
+    room = (2.5 / 1.96) ** 2 - 1.0
+    assert claims.seeds_needed(recs, c, 2.5, se, 2) == int(np.ceil(seeds_var / room)) > claims.seeds_needed(recs, c, 2.5)
+    assert claims.seeds_needed(recs, c, 2.5, np.sqrt(seeds_var / 2 + 2.0), 2) == math.inf    # 1.96^2 * 2 > 2.5^2
+    assert claims.seeds_needed(recs, c, 50.0, se, 3) == 4                                      # more than 3
