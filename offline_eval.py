@@ -38,7 +38,7 @@ import torch.nn.functional as F
 import model as M
 from checkpoint import load_checkpoint
 from dataset import GraspDataset, write_npz
-from presets import SPLIT_TITLES, SPLITS        # the columns of Table I
+from presets import PRESETS, SPLIT_TITLES, SPLITS        # the columns of Table I
 from table1 import val_train_choice
 from util import (InputError, arg, config_parser, image_wh, positive_int, pyplot, run_main, save_figure,
                   thread_count, use_bf16, write_json)
@@ -59,7 +59,11 @@ def memo(cache, key, fn):
     return cache[key]
 
 
-def load_samples(path, max_n=1000, seed=SUBSET_SEED, cache=None):
+# samples per split: every sample of the quick preset's validation sets (Train: a seeded subset of that size)
+MAX_SAMPLES = PRESETS['quick']['collect']['val_grasps']
+
+
+def load_samples(path, max_n=MAX_SAMPLES, seed=SUBSET_SEED, cache=None):
     """Up to max_n samples of a dataset as a dict of (N, ...) numpy arrays.
 
     A set larger than max_n gives a seeded random subset (sorted indices), so
@@ -527,7 +531,7 @@ def score_split(model, model0, samples, batch_size=64, autocast=True, floors_of=
     return entry, hits, res
 
 
-def evaluate_run(run_dir, data_root=None, overrides=None, max_n=1000, n_fig=4, batch_size=64, figures=True,
+def evaluate_run(run_dir, data_root=None, overrides=None, max_n=MAX_SAMPLES, n_fig=4, batch_size=64, figures=True,
                  untrained=False, with_floors=True, cache=None):
     """Evaluate run_dir on the four splits, write offline_eval.json and the figures; returns the dict.
 
@@ -595,8 +599,8 @@ class EvalConfig:
     val_train: str = split_arg('val_train')
     val_seen: str = split_arg('val_seen')
     val_unseen: str = split_arg('val_unseen')
-    max_samples: int = arg(1000, 'samples per split; Train is a seeded subset of the training set',
-                           bound=positive_int, shown='1000, the quick preset\'s validation sets (the paper: 500)')
+    max_samples: int = arg(MAX_SAMPLES, 'samples per split; Train is a seeded subset of the training set',
+                           bound=positive_int, shown=f'{MAX_SAMPLES}, the quick preset\'s validation sets (the paper: 500)')
     figure_samples: int = arg(4, 'samples per heatmap figure', bound=positive_int)
     no_figures: bool = arg(False, 'numbers only')
     no_floors: bool = arg(False, 'skip the training-free floors (random object, colour match), e.g. for all but '

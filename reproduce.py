@@ -58,8 +58,7 @@ def script(name):
 
 
 def stage_collect(args, root):
-    sizes = preset_part(args.preset, 'collect')
-    n_train, n_val = args.train_grasps or sizes['train_grasps'], args.val_grasps or sizes['val_grasps']
+    n_train, n_val = grasps_of(args)
     for name, (split, n_tex, seed) in DATASETS.items():
         out = os.path.join(root, 'data', name)
         collect.main(['--out', out, '--split', split, '--textures', str(n_tex), '--seed', str(seed),
@@ -192,6 +191,12 @@ def planned_runs(preset, seeds=None, full_seeds=None):
             for s in range(full_seeds if v == table1.FULL_METHOD else seeds)]
 
 
+def grasps_of(args):
+    """(grasps of each training set, of each validation set): --train-grasps / --val-grasps, else the preset's."""
+    sizes = preset_part(args.preset, 'collect')
+    return args.train_grasps or sizes['train_grasps'], args.val_grasps or sizes['val_grasps']
+
+
 def figures_of(args):
     """--figures, else the preset's: seed0, full or none."""
     return args.figures or preset_part(args.preset, 'reproduce')['figures']
@@ -258,7 +263,7 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
     """Evaluate every run of ROOT/<runs_dir>/ and build ROOT/results/<table>.*; the full method's
     runs also score their untrained encoders (a floor of the table)."""
     t = preset_part(args.preset, 'reproduce')
-    n_val = args.val_grasps or preset_part(args.preset, 'collect')['val_grasps']   # every sample of each val set
+    n_val = grasps_of(args)[1]                  # every sample of each validation set
     data = os.path.join(root, 'data')
     results = os.path.join(root, 'results')
     groups, n_done = {}, 0            # offline_eval.py flags -> the runs that take them
@@ -336,7 +341,7 @@ def plan(args, root, runs):
     """What is left to do (cost_model.Work) and its expected seconds per stage: {stage: (what, seconds)}, from
     one measured training step and one collected episode on this host (cost_model.py)."""
     sizes = preset_part(args.preset, 'collect')
-    n_train, n_val = args.train_grasps or sizes['train_grasps'], args.val_grasps or sizes['val_grasps']
+    n_train, n_val = grasps_of(args)
     todo = {name: n_train if split == 'train' else n_val for name, (split, _, _) in DATASETS.items()
             if not os.path.exists(os.path.join(root, 'data', name, 'contact_sheet.png'))}
     steps = train_steps(args)
@@ -439,10 +444,9 @@ def main(argv=None):
 def resolved_config(args, root, runs):
     """ROOT/reproduce_config.json: every flag with the value the stages use (a preset's default filled in),
     and the runs of Table 1."""
-    collect_p, train_p = preset_part(args.preset, 'collect'), preset_part(args.preset, 'train')
-    return {**asdict(args), 'root': root, 'steps': train_steps(args),
-            'train_grasps': args.train_grasps or collect_p['train_grasps'],
-            'val_grasps': args.val_grasps or collect_p['val_grasps'],
+    train_p = preset_part(args.preset, 'train')
+    n_train, n_val = grasps_of(args)
+    return {**asdict(args), 'root': root, 'steps': train_steps(args), 'train_grasps': n_train, 'val_grasps': n_val,
             'batch_size': args.batch_size or train_p['batch_size'],
             'episodes': args.episodes or preset_part(args.preset, 'kitting')['episodes'],
             'figures': figures_of(args),
