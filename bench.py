@@ -4,7 +4,7 @@
     python bench.py collect    ms/sample, share of time in getCameraImage, 2-worker speed-up
     python bench.py train      training samples/s per precision and memory format, time outside the encoders
     python bench.py kitting    Eq. 1 / Eq. 2 / pose step timings
-    python bench.py textures   ms per procedural texture, per class
+    python bench.py textures   ms per procedural texture, per class, and to read one back from the texture store
     python bench.py suite      the test suite's wall time and the CPU-seconds of all its processes, and how
                                much two single-threaded loops gain from the host's two cores
     python bench.py cpu -- CMD the same wall time and CPU-seconds of any command (a pipeline of the tests)
@@ -15,6 +15,7 @@ host and its load: write the CPU model (`lscpu`) beside any number you keep.
 import math
 import os
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -270,7 +271,8 @@ def bench_kitting(argv):
 
 def bench_textures(argv):
     """`python bench.py textures`: median ms to make one procedural texture of each class (target:
-    well under 20 ms at 128 px, so that a collection worker builds its pool in a second or two)."""
+    well under 20 ms at 128 px, so that a collection worker builds its pool in a second or two), and to
+    read one back from textures.TEXTURE_STORE, as every process after the one that made it does."""
     import textures
     ap = ArgParser(prog='bench.py textures', description=bench_textures.__doc__)
     ap.add_argument('--size', type=int_in(8, 2048), default=textures.TEXTURE_SIZE,
@@ -286,7 +288,18 @@ def bench_textures(argv):
             textures.make_texture(cls, i, a.size)
             ts.append(time.perf_counter() - t)
         print(f'  {cls:12s} {1000 * float(np.median(ts)):7.2f} ms')
-
+    with tempfile.TemporaryDirectory() as d:                   # textures.TEXTURE_STORE: one read of a stored texture
+        textures.TEXTURE_STORE = d
+        keys = [(cls, i) for cls in textures.TRAIN_CLASSES + textures.HELDOUT_CLASSES for i in range(a.reps)]
+        for cls, i in keys:
+            textures._procedural(cls, i, a.size)
+        ts = []
+        for cls, i in keys:
+            textures._procedural.cache_clear()
+            t = time.perf_counter()
+            textures._procedural(cls, i, a.size)
+            ts.append(time.perf_counter() - t)
+    print(f'  read from the texture store (another process made it): {1000 * float(np.median(ts)):.2f} ms')
 
 
 SPIN = 'import sys\nx = 0\nfor i in range(int(sys.argv[1])):\n    x += i\n'     # one core's work

@@ -504,9 +504,12 @@ def test_a_run_writes_figures_and_metrics_replays_and_is_the_same_in_two_process
     for proto in ('single', 'multi'):                    # the same scenes for every method
         assert [e['goal'] for e in r['learned_yaw_val_seen'][proto]] == [e['goal'] for e in r['random_val_seen'][proto]]
     # Replay: episode 1 alone equals episode 1 run after episode 0, byte for byte in the record; and in
-    # two worker processes, without the other methods, every record is the one of the first run.
-    _, res1 = run_demo(tmp_path, 'b', ['--episodes', '1', '--first-episode', '1', '--methods', 'learned_yaw'])
-    _, res2 = run_demo(tmp_path, 'c', ['--episodes', '2', '--methods', 'learned_yaw', 'oracle', '--workers', '2'])
+    # two worker processes, without the other methods, every record is the one of the first run; and
+    # without Fig. 2 (its rows are drawn from the records, never the other way round).
+    _, res1 = run_demo(tmp_path, 'b', ['--episodes', '1', '--first-episode', '1', '--methods', 'learned_yaw',
+                                       '--fig-rows', '0'])
+    _, res2 = run_demo(tmp_path, 'c', ['--episodes', '2', '--methods', 'learned_yaw', 'oracle', '--workers', '2',
+                                       '--fig-rows', '0'])
     for proto in ('single', 'multi'):
         assert res1['results']['learned_yaw_val_seen'][proto][0] == r['learned_yaw_val_seen'][proto][1]
         for cond in ('learned_yaw_val_seen', 'oracle_val_seen'):
