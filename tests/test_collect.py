@@ -122,17 +122,21 @@ def test_fingerprint_does_not_depend_on_numpys_simd_level(tmp_path):
     """The same collection with numpy's AVX-512 and AVX2 code paths both switched off (NPY_DISABLE_CPU_FEATURES,
     read when numpy is imported: a fresh process each) has the same fingerprint: the textures, the renders and
     the physics do not depend on the SIMD level numpy picks on this CPU (a proxy for CPUs without AVX-512 or
-    AVX2; docs/data.md)."""
+    AVX2; docs/data.md). Each process has a TMPDIR of its own, so neither reads textures.TEXTURE_STORE's
+    textures made by the other."""
     tiny = ['--split', 'val_unseen', '--grasps', '4', '--image-size', '32', '--wrist-size', '16', '--workers', '1',
             '--quiet']
     fps = []
     for off in ('', 'X86_V4 X86_V3'):
         out = tmp_path / (off.replace(' ', '_') or 'all')
-        env = {**os.environ, 'NPY_DISABLE_CPU_FEATURES': off}
+        tmp = tmp_path / f'tmp_{out.name}'        # an empty texture store each: both make their textures
+        tmp.mkdir()
+        env = {**os.environ, 'NPY_DISABLE_CPU_FEATURES': off, 'TMPDIR': str(tmp)}
         p = subprocess.run([sys.executable, 'collect.py', '--out', str(out)] + tiny, cwd=ROOT, env=env,
                            capture_output=True, text=True, timeout=300)
         assert p.returncode == 0, p.stderr[-2000:]
         fps.append(GraspDataset(str(out)).meta['fingerprint'])
+        assert any((tmp / f'procedural_textures_{os.getuid()}').iterdir())      # it made its textures
     assert fps[0] == fps[1]
 
 
