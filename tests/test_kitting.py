@@ -474,7 +474,7 @@ def tiny_checkpoint(path):
 def run_demo(tmp_path, name, extra):
     out = tmp_path / name
     KD.main(['--run', str(tmp_path / 'ckpt.pt'), '--out', str(out), '--splits', 'val_seen', '--goal-boxes', '2',
-             '--distractors', '2', '--texture-size', '32', '--fig-rows', '2', '--quiet'] + extra)
+             '--distractors', '2', '--texture-size', '32', '--fig-rows', '1', '--quiet'] + extra)
     return out, json.load(open(out / 'kitting.json'))
 
 
