@@ -9,6 +9,7 @@ TABLE   ?= ours
 .venv/stamp: requirements.txt
 	python3 -m venv .venv
 	.venv/bin/pip install --quiet -r requirements.txt
+	sync    # the install's ~1 GB reach the disk here, not under the tests' fsyncs
 	touch .venv/stamp
 
 reproduce: .venv/stamp
