@@ -357,8 +357,8 @@ def run_reaped(cmd):
     wall, cpu = time.time() - t, r.ru_utime + r.ru_stime
     if left:
         print(f'bench.py: {left} process(es) still running 30 s after the command ended were killed')
-    print(f'{" ".join(cmd)}: exit {rc}, {wall / 60:.1f} min wall, {cpu:.0f} CPU-s (user {r.ru_utime:.0f}, '
-          f'sys {r.ru_stime:.0f}) of all its processes')
+    print(f'{" ".join(cmd)}: exit {rc}, {wall / 60:.1f} min wall, {cpu:.1f} CPU-s (user {r.ru_utime:.1f}, '
+          f'sys {r.ru_stime:.1f}) of all its processes')     # tenths: a short command's CPU-s is not 0
     return rc, wall, cpu
 
 

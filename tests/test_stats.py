@@ -117,10 +117,12 @@ def test_grouped_wider_than_ungrouped_for_correlated_data():
 def test_seeds_add_their_spread():
     groups = np.tile(np.arange(50), 2)
     same = np.tile(np.arange(50) % 2, 2).astype(float)
-    apart = same + np.repeat([0.0, 0.2], 50)                 # seed 1 scores 0.2 more on every sample
+    apart = same + np.repeat([0.0, 0.4], 50)                 # seed 1 scores 0.4 more on every sample
     _, lo0, hi0 = stats.bootstrap_ci(same, groups, seeds=np.repeat([0, 1], 50))
     _, lo1, hi1 = stats.bootstrap_ci(apart, groups, seeds=np.repeat([0, 1], 50))
-    assert hi1 - lo1 > hi0 - lo0 + 0.1
+    # a quarter of the replicates draw seed 0 twice, a quarter seed 1 twice: the interval reaches from near
+    # seed 0's lower bound to near seed 1's upper one, ~0.4 wider; half that is clear of the quantiles' rounding
+    assert hi1 - lo1 > hi0 - lo0 + 0.2
 
 
 def test_nested_groups_each_seed_its_own_episodes():
