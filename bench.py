@@ -5,6 +5,8 @@
     python bench.py train      training samples/s per precision and memory format, time outside the encoders
     python bench.py kitting    Eq. 1 / Eq. 2 / pose step timings
     python bench.py textures   ms per procedural texture, per class, and to read one back from the texture store
+    python bench.py fingerprint  a hash of each stage of collection (ufuncs, BLAS, textures, drops, renders,
+                               episodes): where two hosts' data part
     python bench.py suite      the test suite's wall time and the CPU-seconds of all its processes, and how
                                much two single-threaded loops gain from the host's two cores
     python bench.py cpu -- CMD the same wall time and CPU-seconds of any command (a pipeline of the tests)
@@ -23,7 +25,7 @@ import torch
 import torch.nn.functional as F
 
 import presets
-from util import ArgParser, InputError, fast_bf16, int_in, nonneg_int, positive_int, run_main
+from util import ArgParser, InputError, fast_bf16, int_in, nonneg_int, numpy_arithmetic, positive_int, run_main
 
 
 def bench_collect(argv):
@@ -302,6 +304,65 @@ def bench_textures(argv):
     print(f'  read from the texture store (another process made it): {1000 * float(np.median(ts)):.2f} ms')
 
 
+def _digest(*arrays):
+    """The first 16 hex digits of a SHA-256 over arrays, each by dtype, shape and bytes."""
+    import hashlib
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f'{a.dtype.str} {a.shape}\n'.encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
+def bench_fingerprint(argv):
+    """`python bench.py fingerprint`: a hash of each stage that makes collect.py's bytes, on this host, in
+    the order they are made: numpy's transcendental ufuncs (which numpy runs with SIMD code chosen per
+    CPU), the BLAS calls of sim.py (OpenBLAS picks its kernels per CPU), the procedural textures, the
+    poses of dropped boxes after PyBullet settles them, the renders of those scenes, and whole collected
+    episodes. Two hosts whose dataset fingerprints differ print the same lines down to the stage where
+    the bytes part (docs/data.md holds one host's lines)."""
+    import collect
+    import dataset
+    import sim
+    import textures
+    ap = ArgParser(prog='bench.py fingerprint', description=bench_fingerprint.__doc__)
+    ap.add_argument('--image-size', type=int_in(*sim.IMAGE_PX), default=presets.PRESETS['quick']['collect']['image_size'],
+                    help='bin image px of the renders and episodes (default: the quick preset\'s)')
+    ap.add_argument('--episodes', type=positive_int, default=4,
+                    help='drops, renders and episodes hashed, one hash each (default: 4)')
+    a = ap.parse_args(argv)
+    import pybullet
+    print(f'{numpy_arithmetic()}; pybullet API {pybullet.getAPIVersion()}')
+    x = np.linspace(-20.0, 20.0, 100_001)
+    for dt in (np.float64, np.float32):
+        v = x.astype(dt)
+        print(f'{"ufuncs " + np.dtype(dt).name:15s}{_digest(np.sin(v), np.cos(v), np.exp(v / 4), np.log1p(np.abs(v)), np.power(np.abs(v), dt(0.6)), np.arctan2(v, dt(1.5)), np.sqrt(np.abs(v)))}')
+    rng = np.random.default_rng(0)
+    q, M = rng.normal(size=(1000, 4)), rng.normal(size=(4, 4))
+    print(f'BLAS           {_digest(np.array([np.linalg.norm(r) for r in q]), q @ M.T, np.linalg.inv(M), q[:, :3] @ M[:3, :3])}')
+    size = presets.PRESETS['quick']['collect']['texture_size']
+    pool = textures.texture_pool('train', 50) + textures.texture_pool('val_unseen', 100)
+    images = [textures.make_texture(r.cls, r.key, size) for r in pool]      # made here, not read from the store
+    print(f'textures       {_digest(*images)}   ({len(images)} of the train and val_unseen pools at {size} px)')
+    cell = sim.Cell(images[:6], a.image_size, presets.PRESETS['quick']['collect']['wrist_size'])
+    drops, renders, episodes = [], [], []
+    for e in range(a.episodes):
+        seed = collect.episode_seed('train', 0, 0, e)
+        r = np.random.default_rng(seed)
+        cell.reset()
+        cell.drop_objects(sim.random_drop_specs(r, 6), r, 'grasp')
+        drops.append(_digest(*(np.concatenate(cell.pose(o)[:1] + (np.array(cell.pose(o)[1]),)) for o in sorted(cell.objects))))
+        view = cell.render_bin('grasp', r)
+        renders.append(_digest(view.rgb, view.seg, view.depth))
+        samples = collect.collect_episode(cell, seed, 6, 6, dict.fromkeys(dataset.SHARD_STATS, 0))
+        episodes.append(_digest(*(s[k] for s in samples for k in sorted(dataset.SAMPLE_KEYS))))
+    cell.close()
+    print(f'drops          {" ".join(drops)}   (box poses after the drop, {a.episodes} episodes)')
+    print(f'renders        {" ".join(renders)}   (their grasp-bin image, {a.image_size} px)')
+    print(f'episodes       {" ".join(episodes)}   (collect_episode of the same seeds, 6 samples at most)')
+
+
 SPIN = 'import sys\nx = 0\nfor i in range(int(sys.argv[1])):\n    x += i\n'     # one core's work
 
 
@@ -390,7 +451,7 @@ def bench_cpu(argv):
 
 
 COMMANDS = {'collect': bench_collect, 'train': bench_train, 'kitting': bench_kitting, 'textures': bench_textures,
-            'suite': bench_suite, 'cpu': bench_cpu}
+            'fingerprint': bench_fingerprint, 'suite': bench_suite, 'cpu': bench_cpu}
 
 def main():
     """`bench.py COMMAND ...`: the usage above for -h, --help or an unknown command, else the command."""

@@ -34,7 +34,7 @@ import sim
 import textures
 from presets import SPLIT_CODES, SPLITS
 from util import (InputError, Progress, arg, as_pool_worker, atomic_writer, config_parser, hold_lock, int_in,
-                  positive_int, read_json, run_main, write_json)
+                  numpy_arithmetic, positive_int, read_json, run_main, write_json)
 
 PRESETS = {name: p['collect'] for name, p in presets.PRESETS.items()}    # sizes per preset
 PLACE_TRIES = 3          # places of one object before its sample is discarded (hidden place point)
@@ -230,7 +230,7 @@ def open_dataset_folder(cfg, root):
         if not isinstance(have, dict):
             raise InputError(f'{cfg_path}: not a collect.py config (a JSON {type(have).__name__}). Restore the '
                              f'config.json collect.py wrote there, or use another --out.')
-        diff = sorted(k for k in (set(want) | set(have)) - {dataset.FINGERPRINT_KEY} if want.get(k) != have.get(k))
+        diff = sorted(k for k in (set(want) | set(have)) - set(dataset.RECORD_KEYS) if want.get(k) != have.get(k))
         if diff and dataset.shards_of(root, want):    # the shards are of this command's config: the file changed
             raise InputError(f'{cfg_path} was changed after its shards were written: they were collected with this '
                              f'command\'s config, which differs from the file in ' + ', '.join(
@@ -335,8 +335,8 @@ def collect(cfg, root, workers=1, quiet=False):
         secs = time.time() - t0
         if todo or dataset.FINGERPRINT_KEY not in meta:     # the data's hash, once every shard is there
             ds = dataset.GraspDataset(root, max_cached_shards=1)
-            write_json(os.path.join(root, dataset.CONFIG_NAME),
-                       {**meta, dataset.FINGERPRINT_KEY: dataset.fingerprint(ds)})
+            write_json(os.path.join(root, dataset.CONFIG_NAME), {**meta, dataset.FINGERPRINT_KEY: dataset.fingerprint(ds),
+                                                                 dataset.MADE_WITH_KEY: numpy_arithmetic()})
         if not os.path.exists(os.path.join(root, 'contact_sheet.png')):
             contact_sheet(dataset.GraspDataset(root), os.path.join(root, 'contact_sheet.png'))
     return secs
@@ -389,7 +389,8 @@ def main(argv=None):
     st = ds.stats()
     print(f'{args.out}: {len(ds)} samples ({cfg.split}, {len(cfg.texture_pool)} textures) in {secs:.1f} s; '
           f'discarded: {st["rejected_hidden"]} hidden place points, {st["rejected_wrist"]} wrist misses; '
-          f'{st["episodes"]} episodes; fingerprint {ds.meta[dataset.FINGERPRINT_KEY]}')
+          f'{st["episodes"]} episodes; fingerprint {ds.meta[dataset.FINGERPRINT_KEY]} '
+          f'(made with {ds.meta.get(dataset.MADE_WITH_KEY, "?")})')
 
 
 if __name__ == '__main__':

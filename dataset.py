@@ -75,12 +75,14 @@ def write_npz(path, arrays):
 
 
 FINGERPRINT_KEY = 'fingerprint'      # of config.json: the data's hash, written once the shards are all there
+MADE_WITH_KEY = 'made_with'          # beside it: util.numpy_arithmetic() of the host that wrote it
+RECORD_KEYS = (FINGERPRINT_KEY, MADE_WITH_KEY)     # what config.json records of the data, not of the command
 
 
 def config_hash(meta):
-    """SHA-1 of a dataset's config (the content of its config.json but its fingerprint): names the dataset
+    """SHA-1 of a dataset's config (the content of its config.json but RECORD_KEYS): names the dataset
     a shard is of."""
-    meta = {k: v for k, v in meta.items() if k != FINGERPRINT_KEY}
+    meta = {k: v for k, v in meta.items() if k not in RECORD_KEYS}
     return hashlib.sha1(json.dumps(meta, sort_keys=True).encode()).hexdigest()
 
 

@@ -376,6 +376,27 @@ def fast_bf16():
     return any(getattr(cpu, f, lambda: False)() for f in ('_is_amx_tile_supported', '_is_avx512_bf16_supported'))
 
 
+def numpy_arithmetic():
+    """How numpy computes on this host, the part that can change collected bytes between CPUs (docs/data.md):
+    the CPU model, the SIMD levels numpy's dispatch found, and the kernel set OpenBLAS (numpy's BLAS,
+    which sim.py's norms, matrix products and inverses run on) picked for this CPU -> one line."""
+    import glob
+    import numpy as np
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    try:
+        cpu = next((ln.split(':', 1)[1].strip() for ln in open('/proc/cpuinfo') if ln.startswith('model name')), '?')
+    except OSError:
+        cpu = '?'
+    kernel = '?'
+    for lib in glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, 'numpy.libs', '*openblas*')):
+        fn = getattr(ctypes.CDLL(lib), 'scipy_openblas_get_corename64_', None)
+        if fn is not None:
+            fn.restype = ctypes.c_char_p
+            kernel = fn().decode()
+    simd = ' '.join(f for f in __cpu_dispatch__ if __cpu_features__.get(f)) or 'baseline only'
+    return f'{cpu}; numpy {np.__version__}, SIMD {simd}; OpenBLAS kernel {kernel}'
+
+
 def use_bf16(precision):
     """Run the encoders under bf16 autocast for this precision setting? 'bf16', 'fp32', or 'auto':
     bf16 where the hardware has bf16 matrix units (fast_bf16); the losses and scores stay fp32.
