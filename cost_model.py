@@ -22,13 +22,19 @@ import textures
 JOB_START_S, FIGURES_S = 0.5, 8.0
 KIT_SCENE_SAMPLES, KIT_EPISODE_SAMPLES, KIT_EPISODE_FORWARDS = 9.0, 4.0, 22.0
 SHARED_SLOWDOWN = 1.2
+WARMUP_STEPS, TIMED_STEPS = 2, 5        # measure_step_s: steps run untimed first, then timed (their median)
 
 
 def measure_step_s(preset, batch_size, threads, width_div=1):
     """Seconds of one training step of the preset's model and batch on this host, as a job runs it (bf16 where
     fast, `threads` torch threads, the GPU if there is one): the median of 3 timed steps after a warm-up,
     on random images. A batch over 24 on a CPU (the paper preset's, meant for a GPU) is timed at 2 samples and
-    scaled linearly."""
+    scaled linearly.
+
+    Note: the median of 5 steps after 2 warm-ups. On the 2-core AMD EPYC the first steps of a process run
+    slower (0.93, 0.73, 0.76 s, then 0.61-0.70 s for quick_bn2), so 3 steps after one warm-up read ~15 %
+    high; and a plan there that read 1.02 s against 0.59-0.63 s afterwards printed 133 min for a 78 min
+    run (docs/results.md#time): one short timing carries the host's passing load into the whole plan."""
     import torch
     import model as M
     import train
@@ -43,7 +49,7 @@ def measure_step_s(preset, batch_size, threads, width_div=1):
     net = M.to_device(net, dev).train()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     ts = []
-    for i in range(4):
+    for i in range(WARMUP_STEPS + TIMED_STEPS):
         t = time.perf_counter()
         loss, _ = train.step_loss(net, batch, cfg, i, dev)
         opt.zero_grad(set_to_none=True)
@@ -52,7 +58,7 @@ def measure_step_s(preset, batch_size, threads, width_div=1):
         if dev.type == 'cuda':
             torch.cuda.synchronize()
         ts.append(time.perf_counter() - t)
-    return sorted(ts[1:])[1] * (batch_size or cfg.batch_size) / B
+    return float(np.median(ts[WARMUP_STEPS:])) * (batch_size or cfg.batch_size) / B
 
 
 def measure_sample_s(preset):
