@@ -305,13 +305,12 @@ def bench_textures(argv):
 
 
 def _digest(*arrays):
-    """The first 16 hex digits of a SHA-256 over arrays, each by dtype, shape and bytes."""
+    """The first 16 hex digits of a SHA-256 over arrays, each hashed as dataset.fingerprint hashes one."""
     import hashlib
+    import dataset
     h = hashlib.sha256()
     for a in arrays:
-        a = np.ascontiguousarray(a)
-        h.update(f'{a.dtype.str} {a.shape}\n'.encode())
-        h.update(a.tobytes())
+        dataset.hash_array(h, a)
     return h.hexdigest()[:16]
 
 
@@ -327,7 +326,8 @@ def bench_fingerprint(argv):
     import sim
     import textures
     ap = ArgParser(prog='bench.py fingerprint', description=bench_fingerprint.__doc__)
-    ap.add_argument('--image-size', type=int_in(*sim.IMAGE_PX), default=presets.PRESETS['quick']['collect']['image_size'],
+    quick = presets.PRESETS['quick']['collect']
+    ap.add_argument('--image-size', type=int_in(*sim.IMAGE_PX), default=quick['image_size'],
                     help='bin image px of the renders and episodes (default: the quick preset\'s)')
     ap.add_argument('--episodes', type=positive_int, default=4,
                     help='drops, renders and episodes hashed, one hash each (default: 4)')
@@ -337,22 +337,27 @@ def bench_fingerprint(argv):
     x = np.linspace(-20.0, 20.0, 100_001)
     for dt in (np.float64, np.float32):
         v = x.astype(dt)
-        print(f'{"ufuncs " + np.dtype(dt).name:15s}{_digest(np.sin(v), np.cos(v), np.exp(v / 4), np.log1p(np.abs(v)), np.power(np.abs(v), dt(0.6)), np.arctan2(v, dt(1.5)), np.sqrt(np.abs(v)))}')
+        h = _digest(np.sin(v), np.cos(v), np.exp(v / 4), np.log1p(np.abs(v)), np.power(np.abs(v), dt(0.6)),
+                    np.arctan2(v, dt(1.5)), np.sqrt(np.abs(v)))
+        print(f'{"ufuncs " + np.dtype(dt).name:15s}{h}')
     rng = np.random.default_rng(0)
-    q, M = rng.normal(size=(1000, 4)), rng.normal(size=(4, 4))
-    print(f'BLAS           {_digest(np.array([np.linalg.norm(r) for r in q]), q @ M.T, np.linalg.inv(M), q[:, :3] @ M[:3, :3])}')
-    size = presets.PRESETS['quick']['collect']['texture_size']
+    q, M = rng.normal(size=(1000, 4)), rng.normal(size=(4, 4))      # the shapes of sim.py's norms and products
+    h = _digest(np.array([np.linalg.norm(r) for r in q]), q @ M.T, np.linalg.inv(M), q[:, :3] @ M[:3, :3])
+    print(f'BLAS           {h}')
+    size = quick['texture_size']
     pool = textures.texture_pool('train', 50) + textures.texture_pool('val_unseen', 100)
     images = [textures.make_texture(r.cls, r.key, size) for r in pool]      # made here, not read from the store
     print(f'textures       {_digest(*images)}   ({len(images)} of the train and val_unseen pools at {size} px)')
-    cell = sim.Cell(images[:6], a.image_size, presets.PRESETS['quick']['collect']['wrist_size'])
+    cell = sim.Cell(images[:6], a.image_size, quick['wrist_size'])
     drops, renders, episodes = [], [], []
     for e in range(a.episodes):
+        # the episode's drop and first render on their own, then collect_episode from the same seed (which
+        # drops again): the stages it runs in one go, each hashed where the bytes could part
         seed = collect.episode_seed('train', 0, 0, e)
         r = np.random.default_rng(seed)
         cell.reset()
         cell.drop_objects(sim.random_drop_specs(r, 6), r, 'grasp')
-        drops.append(_digest(*(np.concatenate(cell.pose(o)[:1] + (np.array(cell.pose(o)[1]),)) for o in sorted(cell.objects))))
+        drops.append(_digest(*(np.concatenate([pos, orn]) for pos, orn in map(cell.pose, sorted(cell.objects)))))
         view = cell.render_bin('grasp', r)
         renders.append(_digest(view.rgb, view.seg, view.depth))
         samples = collect.collect_episode(cell, seed, 6, 6, dict.fromkeys(dataset.SHARD_STATS, 0))

@@ -335,8 +335,9 @@ def collect(cfg, root, workers=1, quiet=False):
         secs = time.time() - t0
         if todo or dataset.FINGERPRINT_KEY not in meta:     # the data's hash, once every shard is there
             ds = dataset.GraspDataset(root, max_cached_shards=1)
-            write_json(os.path.join(root, dataset.CONFIG_NAME), {**meta, dataset.FINGERPRINT_KEY: dataset.fingerprint(ds),
-                                                                 dataset.MADE_WITH_KEY: numpy_arithmetic()})
+            write_json(os.path.join(root, dataset.CONFIG_NAME),
+                       {**meta, dataset.FINGERPRINT_KEY: dataset.fingerprint(ds),
+                        dataset.MADE_WITH_KEY: numpy_arithmetic()})
         if not os.path.exists(os.path.join(root, 'contact_sheet.png')):
             contact_sheet(dataset.GraspDataset(root), os.path.join(root, 'contact_sheet.png'))
     return secs

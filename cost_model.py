@@ -27,14 +27,12 @@ WARMUP_STEPS, TIMED_STEPS = 2, 5        # measure_step_s: steps run untimed firs
 
 def measure_step_s(preset, batch_size, threads, width_div=1):
     """Seconds of one training step of the preset's model and batch on this host, as a job runs it (bf16 where
-    fast, `threads` torch threads, the GPU if there is one): the median of 3 timed steps after a warm-up,
-    on random images. A batch over 24 on a CPU (the paper preset's, meant for a GPU) is timed at 2 samples and
-    scaled linearly.
+    fast, `threads` torch threads, the GPU if there is one): the median of TIMED_STEPS steps after
+    WARMUP_STEPS untimed ones, on random images. A batch over 24 on a CPU (the paper preset's, meant for a
+    GPU) is timed at 2 samples and scaled linearly.
 
-    Note: the median of 5 steps after 2 warm-ups. On the 2-core AMD EPYC the first steps of a process run
-    slower (0.93, 0.73, 0.76 s, then 0.61-0.70 s for quick_bn2), so 3 steps after one warm-up read ~15 %
-    high; and a plan there that read 1.02 s against 0.59-0.63 s afterwards printed 133 min for a 78 min
-    run (docs/results.md#time): one short timing carries the host's passing load into the whole plan."""
+    Two warm-ups, because a process's first steps are its slowest: on the 2-core AMD EPYC 0.93, 0.73, 0.76 s,
+    then 0.61-0.70 s for quick_bn2, so 3 steps after one read ~15 % high (docs/results.md#time)."""
     import torch
     import model as M
     import train

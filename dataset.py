@@ -94,10 +94,15 @@ def fingerprint(ds):
     for k in range(len(ds.sizes)):
         arrays = ds.shard(k)
         for key in sorted(SAMPLE_KEYS):
-            a = np.ascontiguousarray(arrays[key])
-            h.update(f'{key} {a.dtype.str} {a.shape}\n'.encode())
-            h.update(a.tobytes())
+            hash_array(h, arrays[key], key)
     return h.hexdigest()
+
+
+def hash_array(h, a, name=''):
+    """Feed one array into hashlib object h: its name, dtype and shape on a line, then its bytes (C order)."""
+    a = np.ascontiguousarray(a)
+    h.update(f'{name} {a.dtype.str} {a.shape}\n'.encode())
+    h.update(a.tobytes())
 
 
 def shard_identity(meta, k):

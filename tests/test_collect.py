@@ -144,8 +144,8 @@ def test_fingerprint_does_not_depend_on_numpys_simd_level(tmp_path):
     """The same collection with numpy's AVX-512 and AVX2 code paths both switched off (NPY_DISABLE_CPU_FEATURES,
     read when numpy is imported: a fresh process each) has the same fingerprint: the textures, the renders and
     the physics do not depend on the SIMD level numpy's own loops pick on this CPU. (They do depend on the
-    kernel OpenBLAS picks per CPU, which this does not switch: docs/data.md.) Each process has a TMPDIR of its own, so neither reads textures.TEXTURE_STORE's
-    textures made by the other."""
+    kernel OpenBLAS picks per CPU, which this does not switch: docs/data.md.) Each process has a TMPDIR of
+    its own, so neither reads textures.TEXTURE_STORE's textures made by the other."""
     tiny = ['--split', 'val_unseen', '--grasps', '4', '--image-size', '32', '--wrist-size', '16', '--workers', '1',
             '--quiet']
     fps = []
