@@ -390,9 +390,10 @@ class StepRecord:
     yaw: Optional[float] = None             # the tool's turn, radians
     place_err_m: Optional[float] = None     # centre to goal centre (goal boxes only)
     place_ok: bool = False                  # err <= tol
-    face_ok: bool = False                   # the goal's face up
+    face_ok: bool = False                   # the goal's face up, tilted at most TILT_TOL
     yaw_err_deg: Optional[float] = None     # modulo the footprint's symmetry, on the right face
     pose_ok: bool = False                   # all three
+    kitted: bool = False                    # and resting at its goal height
 
 
 @dataclass
@@ -442,9 +443,14 @@ class EpisodeRecord(SceneId):
     steps: list = field(default_factory=list)
     final_err_m: list = field(default_factory=list)   # None: not in the place bin
     final_pose_ok: list = field(default_factory=list)
+    final_kitted: list = field(default_factory=list)
     objects_ok: int = 0                     # by position
     objects_pose_ok: int = 0
+    objects_kitted: int = 0                 # by pose and height
     objects: int = 0
+    strays: int = 0                         # other boxes in the place bin at the end
+    kit_done: bool = False                  # every goal box kitted, no stray (kitting_scenes.kit_scores)
+    kit_done_strict: bool = False           # the same within STRICT_TOL
 
 
 def run_episode(cell, policy, scene, settings, figure=False):

@@ -25,10 +25,12 @@ import sim
 from table1 import val_train_choice
 from util import read_json
 
-# Note: the colour match's patch pair (wrist px x bin px) where the run has no Val Train choice
-# (no offline_eval.json with floors): 1 x 1, the pair Table 1 chose on Val Train for the quick preset
-# (docs/results.md); kitting.json records which pair was used and where it came from.
-COLOUR_PATCH = '1x1'
+# Note: the colour match where the run has no Val Train choice (no offline_eval.json with floors): the
+# grey-world chromaticity match with 1 x 1 px patches, Table 1's strongest floor for the quick preset,
+# chosen on Val Train (docs/results.md); kitting.json records which floor was used and where it came from.
+COLOUR_PATCH = 'greyworld_chroma:1x1'
+# The floors of offline_eval.json that the colour match can be (a mean colour in some colour space).
+COLOUR_FLOORS = ('colour',) + OE.NORMALISED
 
 
 class RandomPolicy:
@@ -63,29 +65,39 @@ class RandomPolicy:
 
 # ----------------------------------------------------------------------------- colour match
 
-def patch_pair(name):
-    """'PWxPB' -> (wrist patch px, bin patch px)."""
-    pw, pb = (int(v) for v in name.split('x'))
-    return pw, pb
+def colour_floor(name):
+    """'[SPACE:]PWxPB' -> (space, wrist patch px, bin patch px); SPACE 'rgb' (when left out) or one of
+    offline_eval.NORMALISED (the illumination-normalised colour matches of Table 1)."""
+    space, _, pair = name.rpartition(':')
+    pw, pb = (int(v) for v in pair.split('x'))
+    return space or 'rgb', pw, pb
 
 
-def val_train_patch(ckpt_path):
-    """The colour match's patch pair chosen on Val Train for the run of `ckpt_path`: table1.val_train_choice
-    over the val_train colour floors of RUN/offline_eval.json (as table1.colour_patch), or None without them."""
+def val_train_floor(ckpt_path):
+    """The colour match chosen on Val Train for the run of `ckpt_path`, '<space>:<pw>x<pb>': each colour floor
+    of RUN/offline_eval.json (COLOUR_FLOORS) at its Val Train patch pair (table1.val_train_choice), then the
+    floor of the best Val Train accuracy, as table1.strongest_floor chooses. None without them."""
     path = os.path.join(os.path.dirname(os.path.abspath(ckpt_path)), 'offline_eval.json')
     try:
-        return val_train_choice([read_json(path)['splits']['val_train']['floors']['colour']])
+        f = read_json(path)['splits']['val_train']['floors']
+        acc = {k: {c: v['mean'] for c, v in f[k].items()} for k in COLOUR_FLOORS if f.get(k)}
+        patch = {k: val_train_choice([a]) for k, a in acc.items()}
     except (OSError, ValueError, KeyError, TypeError):
         return None
+    if not patch:
+        return None
+    floor = max(patch, key=lambda k: (acc[k][patch[k]], k))
+    return f"{'rgb' if floor == 'colour' else floor}:{patch[floor]}"
 
 
-def colour_embedders(stride, patch):
+def colour_embedders(stride, floor):
     """Table 1's colour match as embedders (embed_bin, embed_goal, embed_wrist) for EmbeddingPolicy.
 
-    c = the mean RGB in [0, 1] of the pb x pb box at each cell's centre px of a bin image
+    c = the mean colour of the pb x pb box at each cell's centre px of a bin image
     (offline_eval.cell_box_mean), or of the pw x pw box at the exact suction px of I_wrist
-    (offline_eval.box_mean; each other wrist cell: its centre px), patch = 'PWxPB'; embedded
-    (D = 5) as
+    (offline_eval.box_mean; each other wrist cell: its centre px), in [0, 1] RGB or normalised by its
+    image as Table 1's floors are (offline_eval.normalise_colour; floor = '[SPACE:]PWxPB'); embedded
+    (D = dim c + 2) as
 
         map side    m(c) = [c, -|c|^2 / 2, 1]      (I_parts, I_kit, and I_goal in Eq. 2)
         query side  q(c) = [c, 1, -|c|^2 / 2]      (I_wrist, and I_goal in Eq. 1)
@@ -95,30 +107,35 @@ def colour_embedders(stride, patch):
     -|c_w - c_goal|^2 / 2 + |c_w - c_kit|^2 / 2 and Eq. 1 max_(i,j) [-|c_parts - c_goal^ij|^2 / 2
     + |c_kit^ij - c_goal^ij|^2 / 2]: the learned method's equations with colours for embeddings.
     """
-    pw, pb = patch_pair(patch)
+    space, pw, pb = colour_floor(floor)
 
-    def cells(rgb, p):                       # (N, H, W, 3) uint8 -> (N, 3, H/s, W/s) cell colours
+    def norm(c, rgb):                        # (N, n, 3) in [0, 1] -> (N, n, C) in the floor's colour space
+        mean = torch.as_tensor(rgb).float().mean((1, 2))[:, None].div(255)           # (N, 1, 3) grey-world
+        return c if space == 'rgb' else OE.normalise_colour(c, space, mean)
+
+    def cells(rgb, p):                       # (N, H, W, 3) uint8 -> (N, C, H/s, W/s) cell colours
         N, H, W, _ = rgb.shape
-        return OE.cell_box_mean(rgb, p, stride).transpose(1, 2).reshape(N, 3, H // stride, W // stride)
+        c = norm(OE.cell_box_mean(rgb, p, stride), rgb)
+        return c.transpose(1, 2).reshape(N, c.shape[-1], H // stride, W // stride)
 
-    def embed(c, side):                      # (N, 3, h, w) -> (N, 5, h, w)
+    def embed(c, side):                      # (N, C, h, w) -> (N, C + 2, h, w)
         half_sq, one = -0.5 * (c * c).sum(1, keepdim=True), torch.ones_like(c[:, :1])
         return torch.cat([c, half_sq, one] if side == 'map' else [c, one, half_sq], 1).contiguous()
 
     def embed_wrist(rgb, wrist_px):
-        c = cells(rgb[None], pw)                                                     # (1, 3, h_w, w_w)
+        c = cells(rgb[None], pw)                                                     # (1, C, h_w, w_w)
         x, y = (int(v) for v in model.px_to_cell(np.asarray(wrist_px), stride))
-        c[0, :, y, x] = OE.box_mean(rgb[None], pw, np.asarray(wrist_px)[None])[0, 0]   # the exact suction px
-        phi_wm = embed(c, 'query')                                                   # (1, 5, h_w, w_w)
+        c[0, :, y, x] = norm(OE.box_mean(rgb[None], pw, np.asarray(wrist_px)[None]), rgb[None])[0, 0]   # suction px
+        phi_wm = embed(c, 'query')                                                   # (1, C + 2, h_w, w_w)
         return phi_wm[0], model.phi_w_at(phi_wm, np.asarray(wrist_px)[None], stride)[0]
 
     return (lambda rgb: embed(cells(rgb, pb), 'map')), (lambda rgb: embed(cells(rgb, pb), 'query')), embed_wrist
 
 
-def colour_policy(stride, patch, pose=None, reading=None):
+def colour_policy(stride, floor, pose=None, reading=None):
     """EmbeddingPolicy on colour_embedders: the map side for the bins, the query side for I_goal in
     Eq. 1 and for the wrist."""
-    embed_bin, embed_goal, embed_wrist = colour_embedders(stride, patch)
+    embed_bin, embed_goal, embed_wrist = colour_embedders(stride, floor)
     return KT.EmbeddingPolicy(embed_bin, embed_wrist, stride, embed_goal=embed_goal, pose=pose, reading=reading)
 
 

@@ -66,6 +66,7 @@ LEARNED = ('learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'le
 STATE_METHODS = ('random', 'oracle')                       # blind to textures: --state-splits
 EPISODES = presets.PRESETS['quick']['kitting']['episodes']   # goal scenes per condition (each run once per protocol)
 COLOUR_PATCHES = tuple(f'{pw}x{pb}' for pw, pb in OE.COLOUR_PATCHES)
+COLOUR_CHOICES = ('auto',) + COLOUR_PATCHES + tuple(f'{sp}:{p}' for sp in ('rgb',) + OE.NORMALISED for p in COLOUR_PATCHES)
 QUICK_SIZES = presets.PRESETS['quick']['collect']            # image sizes without --run (load_runs)
 
 
@@ -117,9 +118,11 @@ class KitConfig(textures.TextureConfig):
     template: str = arg(KT.TEMPLATE, 'pose step template: the mean wrist embedding over the object\'s cells at every '
                                      'point of its footprint, or each object cell\'s own embedding',
                         choices=('mean', 'cells'))
-    colour_patch: str = arg('auto', 'the colour match\'s patch pair, wrist px x bin px (offline_eval.COLOUR_PATCHES); '
-                                    'auto: the first run\'s Val Train choice from RUN/offline_eval.json, else '
-                                    f'{KB.COLOUR_PATCH}', choices=('auto',) + COLOUR_PATCHES)
+    colour_patch: str = arg('auto', 'the colour match: SPACE:PWxPB, a colour space (rgb, or Table 1\'s '
+                                    'illumination-normalised ' + ', '.join(OE.NORMALISED) + ') and the patch pair, '
+                                    'wrist px x bin px (offline_eval.COLOUR_PATCHES); PWxPB alone is rgb; auto: the '
+                                    'first run\'s strongest colour match on Val Train (RUN/offline_eval.json), else '
+                                    f'{KB.COLOUR_PATCH}', choices=COLOUR_CHOICES, metavar='SPACE:PWxPB')
     # the texture pool and image sizes (without --run; a run's checkpoint fixes the image sizes)
     textures: int = arg(50, 'training pool size, used only for --splits train', bound=positive_int)
     image_size: int = arg(None, 'bin image long edge in px without --run, a multiple of 64 in [64, 1024]',
@@ -382,14 +385,18 @@ def run_scenes(job, episodes, first_episode, fig_rows, workers, bar):
 
 # ----------------------------------------------------------------------------- main
 
-def floor_row(name, conditions):
-    """The colour match with the same place rule and readings as the learned condition `name`, on the same
-    split (learned_objects -> colour_objects), or None: the floor a learned row is compared with."""
+def floor_row(name, conditions, floor='colour'):
+    """The floor `floor` ('colour' or 'untrained') with the same place rule and readings as the learned
+    condition `name`, on the same split (learned_objects -> colour_objects), or None: the floor a learned
+    row is compared with."""
     method, sfx, split = next((m, x, sp) for n, m, x, sp in conditions if n == name)
     if not method.startswith('learned_'):
         return None
-    colour = 'colour_' + method.split('_', 1)[1]
-    return next((n for n, m, x, sp in conditions if m == colour and sp == split), None)
+    same = floor + '_' + method.split('_', 1)[1]
+    return next((n for n, m, x, sp in conditions if m == same and sp == split), None)
+
+
+FLOOR_ROWS = ('colour', 'untrained')     # the floors every learned row is paired with
 
 
 def paper_row(name, conditions):
@@ -403,11 +410,12 @@ def paper_row(name, conditions):
 
 
 def colour_patch_of(a, methods):
-    """The colour match's patch pair and where it came from: --colour-patch, or with auto the first run's
-    Val Train choice (RUN/offline_eval.json), else kitting_baselines.COLOUR_PATCH (with a note)."""
+    """The colour match ('SPACE:PWxPB') and where it came from: --colour-patch, or with auto the first run's
+    strongest colour match on Val Train (RUN/offline_eval.json), else kitting_baselines.COLOUR_PATCH (with a
+    note)."""
     if a.colour_patch != 'auto':
-        return a.colour_patch, '--colour-patch'
-    chosen = KB.val_train_patch(checkpoint_path(a.run[0])) if a.run else None
+        return ('' if ':' in a.colour_patch else 'rgb:') + a.colour_patch, '--colour-patch'
+    chosen = KB.val_train_floor(checkpoint_path(a.run[0])) if a.run else None
     if chosen:
         return chosen, 'Val Train (RUN/offline_eval.json)'
     if any(m.startswith('colour') for m in methods):
@@ -441,14 +449,15 @@ def write_report(out, got, rows, conditions, settings, episodes, stride):
                             f'tolerance {100 * settings.tol:.0f} cm, {math.degrees(KS.YAW_TOL):.0f} deg)')
     summaries = {name: r['summary'] for name, r in results.items()}
     paired = KR.paired_against(got, lambda name: paper_row(name, conditions))
-    floor = KR.paired_against(got, lambda name: floor_row(name, conditions))
+    floors = {f: KR.paired_against(got, lambda name, f=f: floor_row(name, conditions, f)) for f in FLOOR_ROWS}
     for name, row in paired.items():
         results[name]['paired'] = row
-    for name, row in floor.items():
-        results[name]['paired_floor'] = row
+    for f, rows_f in floors.items():
+        for name, row in rows_f.items():
+            results[name].setdefault('paired_floors', {})[f] = row
     KR.write_failures(os.path.join(out, 'kitting_failures.png'), summaries)
     table = (KR.markdown_table(summaries, settings.n_goal_boxes, settings.n_distractors, episodes, settings.tol)
-             + KR.budget_table(summaries, paired, floor))
+             + KR.budget_table(summaries, paired, floors))
     atomic_write_bytes(os.path.join(out, 'kitting.md'), table.encode())
     return results, table
 

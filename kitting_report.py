@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 
-from kitting_scenes import YAW_TOL
+from kitting_scenes import HEIGHT_TOL, STRICT_TOL, TILT_TOL, YAW_TOL
 from stats import mcnemar_exact, wilson
 from util import pyplot, save_figure
 
@@ -13,19 +13,21 @@ TOP_FRACTION = 0.10              # Fig. 2: the top 10% of Eq. 1 scores are shown
 # face can be reached by a top grasp, so a wrong face is a grasp on a side face, or a box that turned
 # over after a top grasp (tipped on landing).
 FAILURES = ('wrong object', 'right object, wrong place', 'wrong face: side face grasped',
-            'wrong face: top face grasped', 'wrong yaw', 'success')
-COLOURS = ('#b2182b', '#ef8a62', '#fddbc7', '#c2a5cf', '#67a9cf', '#1a9850')
+            'wrong face: top face grasped', 'wrong yaw', 'not at its height', 'success')
+COLOURS = ('#b2182b', '#ef8a62', '#fddbc7', '#c2a5cf', '#67a9cf', '#f6e8c3', '#1a9850')
 
 
 def failure_mode(step):
-    """The first test a kitting.StepRecord fails, in FAILURES order, or 'success' (pose success)."""
+    """The first test a kitting.StepRecord fails, in FAILURES order, or 'success' (kitted: pose and height)."""
     if not step.pick_ok:
         return 'wrong object'
     if not step.place_ok:
         return 'right object, wrong place'
     if not step.face_ok:
         return 'wrong face: top face grasped' if step.top_grasp else 'wrong face: side face grasped'
-    return 'success' if step.pose_ok else 'wrong yaw'
+    if not step.pose_ok:
+        return 'wrong yaw'
+    return 'success' if step.kitted else 'not at its height'
 
 
 def summarise(single, multi, tol):
@@ -35,6 +37,7 @@ def summarise(single, multi, tol):
     picks = sum(s.pick_ok for s in steps)
     places = sum(s.place_ok for s in steps)
     poses = sum(s.pose_ok for s in steps)
+    kitted = sum(s.kitted for s in steps)
     landed = [s for s in steps if s.pick_ok and s.place_err_m is not None]      # right object, in the bin
     errs = [s.place_err_m for s in landed]
     yaw_errs = [s.yaw_err_deg for s in landed if s.yaw_err_deg is not None]
@@ -44,7 +47,8 @@ def summarise(single, multi, tol):
     ci = lambda k, m: dict(zip(('p', 'lo', 'hi'), wilson(k, m)), k=int(k), n=int(m))
     modes = [failure_mode(r.steps[0]) if r.steps else 'wrong object' for r in single]
     return dict(
-        pick=ci(picks, n), place=ci(places, n), pose=ci(poses, n), place_given_pick=ci(places, picks),
+        pick=ci(picks, n), place=ci(places, n), pose=ci(poses, n), kitted=ci(kitted, n),
+        place_given_pick=ci(places, picks),
         side_grasp=ci(sum(not s.top_grasp for s in steps if s.pick_ok), picks),
         wrong_face=ci(sum(not s.face_ok for s in landed), len(landed)),
         pose_given_face=ci(sum(s.pose_ok for s in landed if s.face_ok), sum(s.face_ok and s.place_ok for s in landed)),
@@ -55,18 +59,24 @@ def summarise(single, multi, tol):
         multi_object_pose=ci(sum(r.objects_pose_ok for r in multi), obj_n),
         multi_kit=ci(sum(r.objects_ok == r.objects for r in multi), len(multi)),
         multi_kit_pose=ci(sum(r.objects_pose_ok == r.objects for r in multi), len(multi)),
+        multi_object_kitted=ci(sum(r.objects_kitted for r in multi), obj_n),
+        multi_kit_done=ci(sum(r.kit_done for r in multi), len(multi)),
+        multi_kit_done_strict=ci(sum(r.kit_done_strict for r in multi), len(multi)),
+        multi_strays_mean=float(np.mean([r.strays for r in multi])) if multi else None,
         multi_steps_mean=float(np.mean([len(r.steps) for r in multi])) if multi else None,
         multi_distractor_picks=int(sum(s.picked >= 0 and s.picked_goal < 0 for r in multi for s in r.steps)),
         multi_empty_picks=int(sum(s.picked < 0 for r in multi for s in r.steps)),
         multi_left=left_budget(multi, tol),
         by_n_pre={int(k): dict(pick=ci(sum(r.steps[0].pick_ok for r in rs), len(rs)),
-                               pose=ci(sum(r.steps[0].pose_ok for r in rs), len(rs)))
+                               kitted=ci(sum(r.steps[0].kitted for r in rs), len(rs)))
                   for k in sorted({r.n_pre for r in single})
                   for rs in [[r for r in single if r.n_pre == k and r.steps]]},
-        tol_m=tol, yaw_tol_deg=math.degrees(YAW_TOL))
+        tol_m=tol, yaw_tol_deg=math.degrees(YAW_TOL), tilt_tol_deg=math.degrees(TILT_TOL), height_tol_m=HEIGHT_TOL,
+        strict_tol_m=STRICT_TOL)
 
 
-LEFT = ('kitted by pose', 'in the kit, wrong face or yaw', 'in the kit, wrong place', 'not in the kit')
+LEFT = ('kitted', 'in the kit at its pose, not at its height', 'in the kit, wrong face or yaw',
+        'in the kit, wrong place', 'not in the kit')
 
 
 def left_budget(multi, tol):
@@ -74,28 +84,29 @@ def left_budget(multi, tol):
     the parts bin (or fell out of both bins)."""
     out = dict.fromkeys(LEFT, 0)
     for r in multi:
-        for err, ok in zip(r.final_err_m, r.final_pose_ok):
-            out[LEFT[0] if ok else LEFT[3] if err is None else LEFT[2] if err > tol else LEFT[1]] += 1
+        for err, pose, kit in zip(r.final_err_m, r.final_pose_ok, r.final_kitted):
+            out[LEFT[0] if kit else LEFT[1] if pose else LEFT[4] if err is None else
+                LEFT[3] if err > tol else LEFT[2]] += 1
     return out
 
 
 def episode_hits(records, multi):
-    """Per episode, in episode order: the single step's pose success, or the multi-step whole kit by pose."""
+    """Per episode, in episode order: the single step's goal box kitted, or the multi-step kit done."""
     recs = sorted(records, key=lambda r: r.episode)
-    return [r.objects_pose_ok == r.objects for r in recs] if multi else [bool(r.steps and r.steps[0].pose_ok) for r in recs]
+    return [bool(r.kit_done) for r in recs] if multi else [bool(r.steps and r.steps[0].kitted) for r in recs]
 
 
 def paired_against(got, base):
     """Each condition of `got` ({name: {'single': records, 'multi': records}}) against the condition
-    base(name) on the same scenes (None: no comparison): the difference in place by pose (single) and
-    whole kit by pose (multi), percentage points, with the exact McNemar p-value. -> {name: {...}}."""
+    base(name) on the same scenes (None: no comparison): the difference in single steps kitted and in
+    multi-step kits done, percentage points, with the exact McNemar p-value. -> {name: {...}}."""
     out = {}
     for name, g in got.items():
         b = base(name)
         if b is None or b == name or b not in got:
             continue
         row = dict(base=b)
-        for key, multi in (('pose', False), ('multi_kit_pose', True)):
+        for key, multi in (('kitted', False), ('kit_done', True)):
             x, y = episode_hits(g['multi' if multi else 'single'], multi), \
                 episode_hits(got[b]['multi' if multi else 'single'], multi)
             row[key] = dict(diff_pp=100.0 * (sum(x) - sum(y)) / max(1, len(x)), p=mcnemar_exact(x, y),
@@ -111,48 +122,53 @@ def markdown_table(summaries, n_goal_boxes, n_distractors, episodes, tol):
     fmt = lambda c: '-' if c['p'] is None else f"{100 * c['p']:.0f} [{100 * c['lo']:.0f}, {100 * c['hi']:.0f}]"
     num = lambda v, f: '-' if v is None else f.format(v)
     lines = [f'Kitting, {n_goal_boxes} goal boxes, {n_distractors} distractors, {episodes} episodes per '
-             f'protocol; % with 95% Wilson intervals. Place (position): object centre within {100 * tol:.0f} cm of its '
-             f'goal centre; place (pose): and the same face up, and yaw within {math.degrees(YAW_TOL):.0f} deg '
-             f'modulo the footprint\'s symmetry. Every goal face is the face its box shows in the parts bin; '
-             f'side grasp: share of the right objects grasped on a side face; wrong face: share of the right '
-             f'objects placed in the bin on another face than in the goal.',
+             f'protocol; % with 95% Wilson intervals. Place (position): the box centre within {100 * tol:.0f} cm of '
+             f'its goal centre in the floor plane; place (pose): and the goal\'s face up, tilted at most '
+             f'{math.degrees(TILT_TOL):.0f} deg, and the yaw within {math.degrees(YAW_TOL):.0f} deg modulo the '
+             f'footprint\'s symmetry; kitted: and resting at its goal height (within {100 * HEIGHT_TOL:.0f} cm). '
+             f'Kit done (multi-step, from an empty kit): every goal box kitted and no other box in the kit; '
+             f'at {100 * STRICT_TOL:.0f} cm: the same with the position within {100 * STRICT_TOL:.0f} cm '
+             f'(ravens\' tolerance). Strays: other boxes left in the kit per scene. Side grasp: share of the right '
+             f'objects grasped on a side face; wrong face: share of the right objects placed on another face.',
              '',
-             '| condition | pick | place (position) | place (pose) | side grasp | wrong face | pose \\| position, face | '
-             'median err (cm) | median yaw err (deg) | multi-step per object (position) | (pose) | '
-             'whole kit (position) | whole kit (pose) | steps |',
+             '| condition | pick | place (position) | place (pose) | kitted | side grasp | wrong face | '
+             'median err (cm) | median yaw err (deg) | multi-step per object kitted | kit done | '
+             f'kit done at {100 * STRICT_TOL:.0f} cm | strays | steps |',
              '|---|---|---|---|---|---|---|---|---|---|---|---|---|---|']
     for name, s in summaries.items():
-        lines.append(f"| {name} | {fmt(s['pick'])} | {fmt(s['place'])} | {fmt(s['pose'])} | {fmt(s['side_grasp'])} | "
-                     f"{fmt(s['wrong_face'])} | {fmt(s['pose_given_face'])} | {num(s['place_err_median_cm'], '{:.1f}')} | "
-                     f"{num(s['yaw_err_median_deg'], '{:.0f}')} | {fmt(s['multi_object'])} | "
-                     f"{fmt(s['multi_object_pose'])} | {fmt(s['multi_kit'])} | {fmt(s['multi_kit_pose'])} | "
-                     f"{num(s['multi_steps_mean'], '{:.1f}')} |")
+        lines.append(f"| {name} | {fmt(s['pick'])} | {fmt(s['place'])} | {fmt(s['pose'])} | {fmt(s['kitted'])} | "
+                     f"{fmt(s['side_grasp'])} | {fmt(s['wrong_face'])} | {num(s['place_err_median_cm'], '{:.1f}')} | "
+                     f"{num(s['yaw_err_median_deg'], '{:.0f}')} | {fmt(s['multi_object_kitted'])} | "
+                     f"{fmt(s['multi_kit_done'])} | {fmt(s['multi_kit_done_strict'])} | "
+                     f"{num(s['multi_strays_mean'], '{:.2f}')} | {num(s['multi_steps_mean'], '{:.1f}')} |")
     return '\n'.join(lines) + '\n'
 
 
-def budget_table(summaries, paired, floor=None):
+def budget_table(summaries, paired, floors=None):
     """kitting.md's second part: each condition's paired test against the paper's row on the same
-    scenes (and a learned row's against the colour match with the same readings, `floor`), the
-    multi-step failure budget, and the single step by n_pre."""
-    floor = floor or {}
+    scenes (and a learned row's against each floor with the same readings, floors = {floor: paired rows}),
+    the multi-step failure budget, and the single step by n_pre."""
+    floors = floors or {}
     n_pre = sorted({k for s in summaries.values() for k in s['by_n_pre']})
     fmt = lambda c: '-' if c['p'] is None else f"{100 * c['p']:.0f}"
     pp = lambda name, key, rows=paired: '-' if name not in rows else \
         f"{rows[name][key]['diff_pp']:+.0f} (p = {rows[name][key]['p']:.2g})"
     lines = ['', 'Paired against the paper\'s Eq. 1 / Eq. 2 row on the same scenes (learned_eq2 for learned '
              'conditions, colour_eq2 / untrained_eq2 for theirs; difference in percentage points, exact McNemar '
-             'p-value), and a learned row against the colour match with the same readings; the multi-step budget (goal boxes at the end, steps that picked a distractor or nothing); '
-             'place by pose of the single step by the number of goal boxes already kitted (n_pre).', '',
-             '| condition | place (pose) vs Eq. 2 | whole kit (pose) vs Eq. 2 | whole kit (pose) vs colour | '
+             'p-value), and a learned row against each floor with the same readings; the multi-step budget (goal '
+             'boxes at the end, steps that picked a distractor or nothing); single steps kitted by the number of '
+             'goal boxes already kitted (n_pre).', '',
+             '| condition | kitted vs Eq. 2 | kit done vs Eq. 2 | '
+             + ''.join(f'kit done vs {f} | ' for f in floors)
              + ' | '.join(LEFT) + ' | distractor picks | empty picks | '
-             + ' | '.join(f'pose, n_pre = {k}' for k in n_pre) + ' |',
-             '|---' * (6 + len(LEFT) + len(n_pre)) + '|']
+             + ' | '.join(f'kitted, n_pre = {k}' for k in n_pre) + ' |',
+             '|---' * (5 + len(floors) + len(LEFT) + len(n_pre)) + '|']
     for name, s in summaries.items():
-        lines.append(f"| {name} | {pp(name, 'pose')} | {pp(name, 'multi_kit_pose')} | "
-                     f"{pp(name, 'multi_kit_pose', floor)} | "
+        lines.append(f"| {name} | {pp(name, 'kitted')} | {pp(name, 'kit_done')} | "
+                     + ''.join(f"{pp(name, 'kit_done', rows)} | " for rows in floors.values())
                      + ' | '.join(str(s['multi_left'][k]) for k in LEFT)
                      + f" | {s['multi_distractor_picks']} | {s['multi_empty_picks']} | "
-                     + ' | '.join(fmt(s['by_n_pre'][k]['pose']) if k in s['by_n_pre'] else '-' for k in n_pre) + ' |')
+                     + ' | '.join(fmt(s['by_n_pre'][k]['kitted']) if k in s['by_n_pre'] else '-' for k in n_pre) + ' |')
     return '\n'.join(lines) + '\n'
 
 
@@ -220,7 +236,7 @@ def write_figure(path, rows, stride, title):
         err = '-' if step.place_err_m is None else f'{100 * step.place_err_m:.1f} cm'
         yerr = '' if step.yaw_err_deg is None else f', {step.yaw_err_deg:.0f} deg'
         axes[r, 0].set_ylabel(f"ep {rec.episode}, {rec.n_pre} in kit\npick {'ok' if step.pick_ok else 'x'}, "
-                              f"pose {'ok' if step.pose_ok else 'x'}\n({err}{yerr}"
+                              f"kitted {'ok' if step.kitted else 'x'}\n({err}{yerr}"
                               f"{'' if step.face_ok or step.place_err_m is None else ', face'})", fontsize=7)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()

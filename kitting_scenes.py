@@ -46,6 +46,16 @@ PLACE_TOL = 0.03                 # metres
 # angle bins of the pose step (36 bins of 10 deg), so a choice one bin off still counts, and at
 # 15 deg the corners of the largest footprint (11 x 11 cm) move at most 2 cm, under PLACE_TOL.
 YAW_TOL = math.radians(15)
+# Note: a goal box is *kitted* (ours) when its pose is right and it rests at its goal height: the goal face
+# up within TILT_TOL of vertical (the face test alone takes the box axis nearest vertical, which a box
+# tilted up to ~55 deg still passes), and its centre within HEIGHT_TOL of the height that face gives it on
+# the kit's floor (a box on another box, or leaning on one, is not kitted). The kit is *done* when every
+# goal box is kitted and no other box is in the place bin. 15 deg and 1 cm are the field's common
+# tolerances (ravens' assembling-kits: 1 cm, 15 deg); STRICT_TOL is that benchmark's position tolerance,
+# reported beside PLACE_TOL.
+TILT_TOL = math.radians(15)
+HEIGHT_TOL = 0.01                # metres
+STRICT_TOL = 0.01                # metres
 # Note: at most 5 goal boxes and 5 distractors. Five random footprints fit the 40 x 30 cm place bin
 # in ~90 % of draws (six in ~40 %), and a drop of ten boxes keeps all of them in the parts bin ~90 %
 # of the time (twelve: ~78 %); SCENE_TRIES redraws cover the rest.
@@ -253,23 +263,31 @@ def pose_check(pos, orn, goal_pos, goal_orn, dims, tol=PLACE_TOL, yaw_tol=YAW_TO
     """Place success of one box at (pos, orn) against its goal pose (docs/kitting.md).
 
     err_m: centre to goal centre in the floor plane; pos_ok: err_m <= tol (the position-only score,
-    comparable with Eq. 2); face_ok: the same face up as the goal's (sim.same_face); yaw_err:
-    |yaw - yaw_goal| of the footprints' long edges modulo the goal footprint's symmetry
-    (sim.yaw_period), None on a wrong face; pose_ok: pos_ok and face_ok and yaw_err <= yaw_tol."""
+    comparable with Eq. 2); tilt_deg: the angle of the box axis nearest vertical from vertical; face_ok:
+    the same face up as the goal's (sim.same_face) and tilt <= TILT_TOL; yaw_err: |yaw - yaw_goal| of the
+    footprints' long edges modulo the goal footprint's symmetry (sim.yaw_period), None on a wrong face;
+    pose_ok: pos_ok and face_ok and yaw_err <= yaw_tol; dz_m: the centre's height above the height its up
+    face gives it on the goal's floor; kitted: pose_ok and |dz_m| <= HEIGHT_TOL; kitted_strict: kitted
+    within STRICT_TOL."""
     err = float(math.hypot(pos[0] - goal_pos[0], pos[1] - goal_pos[1]))
     up, yaw = sim.box_up_yaw(orn, dims)
     up_g, yaw_g = sim.box_up_yaw(goal_orn, dims)
-    face_ok = sim.same_face(dims, up, up_g)
+    tilt = float(np.degrees(np.arccos(min(1.0, abs(sim.rotation_matrix(orn)[2, up])))))
+    face_ok = sim.same_face(dims, up, up_g) and tilt <= math.degrees(TILT_TOL)
     yaw_err = None
     if face_ok:
         P = sim.yaw_period(dims, up_g)
         yaw_err = abs((yaw - yaw_g + P / 2) % P - P / 2)
     pos_ok = err <= tol
-    return dict(err_m=err, pos_ok=pos_ok, face_ok=face_ok, yaw_err=yaw_err,
-                pose_ok=bool(pos_ok and face_ok and yaw_err <= yaw_tol))
+    pose_ok = bool(pos_ok and face_ok and yaw_err <= yaw_tol)
+    dz = float(pos[2] - (goal_pos[2] - dims[up_g] / 2 + dims[up] / 2))      # the goal's floor + this face's half height
+    kitted = pose_ok and abs(dz) <= HEIGHT_TOL
+    return dict(err_m=err, pos_ok=pos_ok, face_ok=bool(face_ok), tilt_deg=tilt, yaw_err=yaw_err, pose_ok=pose_ok,
+                dz_m=dz, kitted=bool(kitted), kitted_strict=bool(kitted and err <= STRICT_TOL))
 
 
-FAILED = dict(err_m=None, pos_ok=False, face_ok=False, yaw_err=None, pose_ok=False)   # a box that left the place bin
+FAILED = dict(err_m=None, pos_ok=False, face_ok=False, tilt_deg=None, yaw_err=None, pose_ok=False, dz_m=None,
+              kitted=False, kitted_strict=False)                      # a box that left the place bin
 
 
 def object_pose_check(cell, oid, goal_obj, tol):
@@ -282,18 +300,25 @@ def object_pose_check(cell, oid, goal_obj, tol):
 
 def step_scores(cell, oid, goal_obj, tol):
     """The place tests of one step that moved the goal box `oid` (StepRecord's place_err_m, place_ok,
-    face_ok, yaw_err_deg, pose_ok), read right after its place: object_pose_check against its goal."""
+    face_ok, yaw_err_deg, pose_ok, kitted), read right after its place: object_pose_check against its goal."""
     c = object_pose_check(cell, oid, goal_obj, tol)
     return dict(place_err_m=c['err_m'], place_ok=c['pos_ok'], face_ok=c['face_ok'], pose_ok=c['pose_ok'],
-                yaw_err_deg=None if c['yaw_err'] is None else float(np.degrees(c['yaw_err'])))
+                kitted=c['kitted'], yaw_err_deg=None if c['yaw_err'] is None else float(np.degrees(c['yaw_err'])))
 
 
 def kit_scores(cell, scene, tol):
-    """The final tests of an episode (EpisodeRecord's final_err_m, final_pose_ok, objects_ok,
-    objects_pose_ok, objects): object_pose_check of every goal box that started in the parts bin."""
+    """The final tests of an episode (EpisodeRecord's final_err_m, final_pose_ok, final_kitted, objects_ok,
+    objects_pose_ok, objects_kitted, objects, strays, kit_done, kit_done_strict): object_pose_check of every
+    goal box that started in the parts bin; the kit is done when every goal box (pre-kitted ones too) is
+    kitted and no other box is in the place bin (strays: the boxes there that are not goal boxes)."""
     oid_of = {g: o for o, g in scene.goal_of.items()}
-    checks = [object_pose_check(cell, oid_of[g], scene.goal[g], tol) for g in range(len(scene.goal))
-              if g not in scene.pre_kitted]
+    every = [object_pose_check(cell, oid_of[g], scene.goal[g], tol) for g in range(len(scene.goal))]
+    checks = [c for g, c in enumerate(every) if g not in scene.pre_kitted]
+    strays = sum(o not in scene.goal_of for o in cell.objects_in('place'))
     return dict(final_err_m=[c['err_m'] for c in checks], final_pose_ok=[bool(c['pose_ok']) for c in checks],
+                final_kitted=[bool(c['kitted']) for c in checks],
                 objects_ok=int(sum(c['pos_ok'] for c in checks)),
-                objects_pose_ok=int(sum(c['pose_ok'] for c in checks)), objects=len(checks))
+                objects_pose_ok=int(sum(c['pose_ok'] for c in checks)),
+                objects_kitted=int(sum(c['kitted'] for c in checks)), objects=len(checks), strays=int(strays),
+                kit_done=bool(strays == 0 and all(c['kitted'] for c in every)),
+                kit_done_strict=bool(strays == 0 and all(c['kitted_strict'] for c in every)))

@@ -215,36 +215,66 @@ def test_pose_check_thresholds_symmetry_and_face():
     assert sim.same_face(near, 1, 2) and not sim.same_face(near, 0, 2) and not sim.same_face(box, 1, 2)
 
 
+def tilted(orn, deg):
+    """`orn` tilted by `deg` about world x."""
+    return tuple(pb.multiplyTransforms([0, 0, 0], pb.getQuaternionFromEuler([np.radians(deg), 0, 0]),
+                                       [0, 0, 0], orn)[1])
+
+
+def test_kitted_needs_the_goal_height_and_at_most_15_deg_of_tilt():
+    box = (0.10, 0.05, 0.03)
+    g_pos, g_orn = (0.3, 0.0, 0.015), flat(2, 0.4)
+    check = lambda pos, orn: KS.pose_check(pos, orn, g_pos, g_orn, box)
+    c = check(g_pos, g_orn)
+    assert c['kitted'] and c['kitted_strict'] and abs(c['dz_m']) < 1e-9 and c['tilt_deg'] < 1e-6
+    c = check((0.3, 0.0, 0.015 + 0.04), g_orn)                     # on top of a 4 cm box: the pose alone passes
+    assert c['pose_ok'] and not c['kitted'] and abs(c['dz_m'] - 0.04) < 1e-9
+    assert check((0.3, 0.0, 0.015 + 0.008), g_orn)['kitted']       # 8 mm: within the 1 cm
+    c = check(g_pos, tilted(g_orn, 30))                            # 30 deg of tilt: the axis nearest vertical
+    assert sim.box_up(tilted(g_orn, 30))[0] == 2 and abs(c['tilt_deg'] - 30) < 1e-4   # is still the goal's,
+    assert not c['face_ok'] and not c['pose_ok'] and not c['kitted']                  # and it fails
+    assert check(g_pos, tilted(g_orn, 10))['kitted']               # 10 deg passes
+    c = check((0.315, 0.0, 0.015), g_orn)                          # 1.5 cm off: kitted, not at ravens' 1 cm
+    assert c['kitted'] and not c['kitted_strict']
+    # a face of another height that shows the same footprint: its own resting height is the goal height
+    near = (0.10, 0.049, 0.05)                                     # axis 1 (4.9 cm) up against the goal's axis 2 (5 cm)
+    c = KS.pose_check((0.3, 0.0, 0.0245), flat(1, 0.4), (0.3, 0.0, 0.025), flat(2, 0.4), near)
+    assert c['kitted'] and abs(c['dz_m']) < 1e-9
+
+
 def test_failure_modes_in_order():
     step = KT.StepRecord(grasp_px=[0, 0], picked=1, picked_goal=0, pick_ok=True, top_grasp=True, place_ok=True,
-                         face_ok=True, pose_ok=True)
+                         face_ok=True, pose_ok=True, kitted=True)
     mode = lambda **kw: KR.failure_mode(KT.StepRecord(**{**asdict(step), **kw}))
     assert mode() == 'success'
+    assert mode(kitted=False) == 'not at its height'
     assert mode(pose_ok=False) == 'wrong yaw'
     assert mode(face_ok=False, pose_ok=False, top_grasp=False) == 'wrong face: side face grasped'
     assert mode(face_ok=False, pose_ok=False) == 'wrong face: top face grasped'
     assert mode(place_ok=False, face_ok=False, pose_ok=False) == 'right object, wrong place'
     assert mode(pick_ok=False) == 'wrong object'
     assert set(KR.FAILURES) == {'wrong object', 'right object, wrong place', 'wrong face: side face grasped',
-                                'wrong face: top face grasped', 'wrong yaw', 'success'}
+                                'wrong face: top face grasped', 'wrong yaw', 'not at its height', 'success'}
 
 
 def records(single_pose, kits, n_pre=None):
-    """EpisodeRecords of one condition: single-step pose successes, and multi-step kits as lists of
-    (final error m or None, pose ok) per goal box."""
+    """EpisodeRecords of one condition: single-step successes (kitted), and multi-step kits as lists of
+    (final error m or None, pose ok, kitted) per goal box, no stray in the kit."""
     rec = lambda e, proto, k: KT.EpisodeRecord(episode=e, protocol=proto, seed=[0, e], texture_seed=[1, e], n_pre=k,
                                            pre_kitted=[], scene_tries=1, goal=[])
     single = []
     for e, ok in enumerate(single_pose):
         r = rec(e, 'single', e % 3 if n_pre is None else n_pre)
         r.steps = [KT.StepRecord(grasp_px=[0, 0], picked=1, picked_goal=0, pick_ok=ok, top_grasp=True, place_ok=ok,
-                                 face_ok=ok, pose_ok=ok)]
+                                 face_ok=ok, pose_ok=ok, kitted=ok)]
         single.append(r)
     multi = []
     for e, boxes in enumerate(kits):
         r = rec(e, 'multi', 0)
-        r.final_err_m, r.final_pose_ok = [b[0] for b in boxes], [b[1] for b in boxes]
-        r.objects, r.objects_pose_ok = len(boxes), sum(b[1] for b in boxes)
+        r.final_err_m, r.final_pose_ok, r.final_kitted = [b[0] for b in boxes], [b[1] for b in boxes], \
+            [b[-1] for b in boxes]
+        r.objects, r.objects_pose_ok, r.objects_kitted = len(boxes), sum(b[1] for b in boxes), sum(b[-1] for b in boxes)
+        r.kit_done = all(b[-1] for b in boxes)
         r.steps = [KT.StepRecord(grasp_px=[0, 0], picked=2, picked_goal=-1)]     # one distractor pick
         multi.append(r)
     return single, multi
@@ -255,8 +285,8 @@ def test_paired_test_against_the_paper_row_and_the_failure_budget_by_hand():
     # p = 2 * (C(7, 0) + C(7, 1)) / 2^7 = 0.125); the multi-step kits tie.
     base = [True, True, False, False, False, False, False, False, True, False]
     new = [True, False, True, True, True, True, True, True, True, False]
-    ok, bad, gone = (0.01, True), (0.05, False), (None, False)
-    kits = [[ok, ok, ok], [ok, bad, gone]]
+    ok, bad, gone, high = (0.01, True, True), (0.05, False, False), (None, False, False), (0.01, True, False)
+    kits = [[ok, ok, ok], [ok, bad, gone], [ok, high, ok]]
     got = {'learned_objects_val_unseen': dict(zip(('single', 'multi'), records(new, kits))),
            'learned_eq2_val_unseen': dict(zip(('single', 'multi'), records(base, kits)))}
     conditions = (('learned_objects_val_unseen', 'learned_objects', None, 'val_unseen'),
@@ -265,20 +295,22 @@ def test_paired_test_against_the_paper_row_and_the_failure_budget_by_hand():
     assert list(paired) == ['learned_objects_val_unseen']
     row = paired['learned_objects_val_unseen']
     assert row['base'] == 'learned_eq2_val_unseen'
-    assert row['pose']['diff_pp'] == pytest.approx(50.0) and row['pose']['p'] == pytest.approx(0.125)
-    assert (row['pose']['better'], row['pose']['worse']) == (6, 1)
-    assert row['multi_kit_pose']['diff_pp'] == 0 and row['multi_kit_pose']['p'] == 1.0
+    assert row['kitted']['diff_pp'] == pytest.approx(50.0) and row['kitted']['p'] == pytest.approx(0.125)
+    assert (row['kitted']['better'], row['kitted']['worse']) == (6, 1)
+    assert row['kit_done']['diff_pp'] == 0 and row['kit_done']['p'] == 1.0
     s = KR.summarise(*records(new, kits), tol=0.03)
-    assert s['multi_left'] == {'kitted by pose': 4, 'in the kit, wrong face or yaw': 0,
-                               'in the kit, wrong place': 1, 'not in the kit': 1}
-    assert s['multi_distractor_picks'] == 2 and s['multi_empty_picks'] == 0
-    assert {k: v['pose']['k'] for k, v in s['by_n_pre'].items()} == {0: 3, 1: 2, 2: 3}   # episodes 0, 3, 6, 9 / 1, 4, 7 / 2, 5, 8
+    assert s['multi_left'] == {'kitted': 6, 'in the kit at its pose, not at its height': 1,
+                               'in the kit, wrong face or yaw': 0, 'in the kit, wrong place': 1, 'not in the kit': 1}
+    assert s['multi_kit_done']['k'] == 1 and s['multi_kit_pose']['k'] == 2    # the box on a box: a pose, no kit
+    assert s['multi_distractor_picks'] == 3 and s['multi_empty_picks'] == 0
+    assert {k: v['kitted']['k'] for k, v in s['by_n_pre'].items()} == {0: 3, 1: 2, 2: 3}   # episodes 0, 3, 6, 9 / 1, 4, 7 / 2, 5, 8
     floors = conditions + (('colour_objects_val_unseen', 'colour_objects', None, 'val_unseen'),
                            ('colour_objects_val_seen', 'colour_objects', None, 'val_seen'))
     assert KD.floor_row('learned_objects_val_unseen', floors) == 'colour_objects_val_unseen'
     assert KD.floor_row('colour_objects_val_unseen', floors) is None and KD.floor_row('learned_eq2_val_unseen', floors) is None
-    table = KR.budget_table({'learned_objects_val_unseen': s}, paired)
-    assert '| learned_objects_val_unseen | +50 (p = 0.12) | +0 (p = 1) | - | 4 | 0 | 1 | 1 | 2 | 0 | 75 | 67 | 100 |' in table
+    assert KD.floor_row('learned_objects_val_unseen', floors, 'untrained') is None
+    table = KR.budget_table({'learned_objects_val_unseen': s}, paired, {'colour': {}})
+    assert '| learned_objects_val_unseen | +50 (p = 0.12) | +0 (p = 1) | - | 6 | 1 | 0 | 1 | 1 | 3 | 0 | 75 | 67 | 100 |' in table
 
 
 def test_wilson_interval_known_values():
@@ -350,12 +382,56 @@ def test_the_oracle_kits_a_scene_by_pose(cell):
     s = KS.KitSettings(n_goal_boxes=3, n_distractors=3)
     scene = KS.build_scene(cell, 'val_seen', TEX, s, 0, 'multi')
     rec, views = KT.run_episode(cell, KB.OraclePolicy(), scene, s)
-    assert rec.objects == 3 and rec.objects_pose_ok == 3 and len(rec.steps) == 3
+    assert rec.objects == 3 and rec.objects_kitted == 3 and len(rec.steps) == 3
+    assert rec.kit_done and rec.kit_done_strict and rec.strays == 0
     for st in rec.steps:            # the top face, the exact yaw, the centre on the goal centre
-        assert st.pick_ok and st.top_grasp and st.pose_ok and st.place_err_m < 0.006 and st.yaw_err_deg < 2
+        assert st.pick_ok and st.top_grasp and st.kitted and st.place_err_m < 0.006 and st.yaw_err_deg < 2
     assert views.after is not None                   # the kit after a step that another step follows
     again, _ = KT.run_episode(cell, KB.OraclePolicy(), scene, s)
     assert asdict(again) == asdict(rec)              # every run starts from the same state
+
+
+def test_kit_done_fails_on_constructed_failures(cell):
+    """The oracle's kit is done; then, each from that kit: a goal box laid on a distractor at its goal place,
+    a distractor left in the kit away from the goal boxes, and a goal box tilted 30 deg at its goal centre
+    each leave the kit not done."""
+    s = KS.KitSettings(n_goal_boxes=3, n_distractors=3)
+    scene = KS.build_scene(cell, 'val_seen', TEX, s, 0, 'multi')
+    rec, _ = KT.run_episode(cell, KB.OraclePolicy(), scene, s)
+    assert rec.kit_done and KS.kit_scores(cell, scene, s.tol)['kit_done']
+    done = {o: cell.pose(o) for o in cell.objects}
+    goal_box = next(o for o, g in scene.goal_of.items() if g == 0)
+    stray = next(o for o in cell.objects if o not in scene.goal_of and cell.in_bin(o, 'grasp'))
+    goal = scene.goal[0]
+
+    def back():
+        for o, (pos, orn) in done.items():
+            cell.set_pose(o, pos, orn)
+
+    stray_orn = sim.level(done[stray][1])
+    stray_h = cell.specs[stray].dims[sim.box_up(stray_orn)[0]]
+    # a goal box on a distractor: the distractor at the goal box's place, the goal box at its pose on top
+    cell.set_pose(stray, (goal.pos[0], goal.pos[1], stray_h / 2), stray_orn)
+    cell.set_pose(goal_box, (goal.pos[0], goal.pos[1], goal.pos[2] + stray_h), goal.orn)
+    got = KS.kit_scores(cell, scene, s.tol)
+    c = KS.object_pose_check(cell, goal_box, goal, s.tol)
+    assert c['pose_ok'] and abs(c['dz_m'] - stray_h) < 1e-6 and not c['kitted'], c
+    assert got['strays'] == 1 and not got['kit_done'] and got['objects_kitted'] == 2
+    back()
+    # a stray box in the kit, the goal boxes kitted: the place bin's corner farthest from the goal boxes
+    cx, cy = sim.BIN_CENTRES['place']
+    corners = [(cx + sx * 0.15, cy + sy * 0.1) for sx in (-1, 1) for sy in (-1, 1)]
+    far = max(corners, key=lambda q: min(math.hypot(q[0] - g.pos[0], q[1] - g.pos[1]) for g in scene.goal))
+    cell.set_pose(stray, (far[0], far[1], stray_h / 2), stray_orn)
+    got = KS.kit_scores(cell, scene, s.tol)
+    assert got['objects_kitted'] == 3 and got['strays'] == 1 and not got['kit_done'] and not got['kit_done_strict']
+    back()
+    # a goal box tilted 30 deg at its goal centre (read at once, before it falls)
+    cell.set_pose(goal_box, goal.pos, tilted(goal.orn, 30))
+    got = KS.kit_scores(cell, scene, s.tol)
+    assert got['objects_kitted'] == 2 and got['strays'] == 0 and not got['kit_done']
+    back()
+    assert KS.kit_scores(cell, scene, s.tol)['kit_done']                 # the kit as the oracle left it
 
 
 def test_kit_scores_count_only_the_goal_boxes_that_started_in_the_parts_bin(cell):
@@ -384,13 +460,14 @@ def test_colour_match_picks_table1s_colour_match_cell(cell):
     I_wrist = cell.render_wrist(held, np.random.default_rng(0))
     samples = dict(grasp_rgb=scene.I_parts.rgb[None], place_rgb=scene.I_goal.rgb[None], wrist_rgb=I_wrist.rgb[None],
                    wrist_px=np.array([cell.wrist_px]))
-    for pw, pb_ in OE.COLOUR_PATCHES:
-        want = OE.colour_match_px(samples, 4, pw, pb_)
-        embed_bin, embed_goal, embed_wrist = KB.colour_embedders(4, f'{pw}x{pb_}')
-        phi_wm, phi_w = embed_wrist(I_wrist.rgb, cell.wrist_px)
-        for img, w in zip((scene.I_parts, scene.I_goal), want):
-            got = M.cell_to_px(M.argmax_cell(phi_w[None], embed_bin(img.rgb[None])), 4)
-            assert torch.equal(got, w), (pw, pb_)
+    for space in ('rgb',) + OE.NORMALISED:                  # Table 1's colour matches, each in its colour space
+        for pw, pb_ in OE.COLOUR_PATCHES:
+            want = OE.colour_match_px(samples, 4, pw, pb_, space=space)
+            embed_bin, embed_goal, embed_wrist = KB.colour_embedders(4, f'{space}:{pw}x{pb_}')
+            phi_wm, phi_w = embed_wrist(I_wrist.rgb, cell.wrist_px)
+            for img, w in zip((scene.I_parts, scene.I_goal), want):
+                got = M.cell_to_px(M.argmax_cell(phi_w[None], embed_bin(img.rgb[None])), 4)
+                assert torch.equal(got, w), (space, pw, pb_)
     # the exact-L2 form: q(c_w) . m(c) = -|c_w - c|^2 / 2, and the query side of I_goal against its map side
     c = OE.cell_box_mean(scene.I_parts.rgb[None], 4, 4)[0]                            # (h*w, 3)
     cw = OE.box_mean(I_wrist.rgb[None], 8, np.array([cell.wrist_px]))[0, 0]
@@ -492,15 +569,16 @@ def test_a_run_writes_figures_and_metrics_replays_and_is_the_same_in_two_process
                       'colour_yaw_val_seen'}
     assert res['config']['colour_patch'] == KB.COLOUR_PATCH and res['config']['colour_patch_source'] == 'default'
     s = r['learned_yaw_val_seen']['summary']
-    assert s['pick']['n'] == 2 and s['multi_kit']['n'] == 2 and s['multi_object']['n'] == 4
+    assert s['pick']['n'] == 2 and s['multi_kit_done']['n'] == 2 and s['multi_object_kitted']['n'] == 4
     assert sum(s['failures'].values()) == 2 and set(s['failures']) == set(KR.FAILURES)
-    assert set(s) >= {'pick', 'place', 'pose', 'multi_kit_pose'} and set(s['pose']) >= {'p', 'lo', 'hi'}
+    assert set(s) >= {'pick', 'place', 'pose', 'kitted', 'multi_kit_done', 'multi_kit_done_strict', 'multi_strays_mean'}
+    assert set(s['kitted']) >= {'p', 'lo', 'hi'}
     assert all(st['yaw'] == 0 for e in r['learned_eq2_val_seen']['single'] for st in e['steps']
                if st['place_px'] is not None)                                  # Eq. 2: no turn
     table = (out / 'kitting.md').read_text()
     assert '| learned_yaw_val_seen |' in table and '15 deg' in table
     o = r['oracle_val_seen']['summary']                  # the upper bound, on 32 x 24 px images
-    assert o['pick']['p'] == 1 and o['pose']['p'] == 1 and o['multi_kit_pose']['p'] == 1
+    assert o['pick']['p'] == 1 and o['kitted']['p'] == 1 and o['multi_kit_done']['p'] == 1
     for proto in ('single', 'multi'):                    # the same scenes for every method
         assert [e['goal'] for e in r['learned_yaw_val_seen'][proto]] == [e['goal'] for e in r['random_val_seen'][proto]]
     # Replay: episode 1 alone equals episode 1 run after episode 0, byte for byte in the record; and in
@@ -516,12 +594,19 @@ def test_a_run_writes_figures_and_metrics_replays_and_is_the_same_in_two_process
             assert res2['results'][cond][proto] == r[cond][proto]
 
 
-def test_val_train_patch_from_the_runs_offline_eval(tmp_path):
-    assert KB.val_train_patch(str(tmp_path / 'ckpt.pt')) is None                    # no offline_eval.json
-    floors = {k: {'grasp': 0.0, 'place': 0.0, 'mean': v} for k, v in (('1x1', 0.70), ('8x4', 0.78), ('16x8', 0.78))}
-    (tmp_path / 'offline_eval.json').write_text(json.dumps({'splits': {'val_train': {'floors': {'colour': floors}},
+def test_val_train_floor_from_the_runs_offline_eval(tmp_path):
+    assert KB.val_train_floor(str(tmp_path / 'ckpt.pt')) is None                    # no offline_eval.json
+    acc = lambda pairs: {k: {'grasp': 0.0, 'place': 0.0, 'mean': v} for k, v in pairs}
+    floors = {'colour': acc((('1x1', 0.70), ('8x4', 0.78), ('16x8', 0.78))),
+              'greyworld_chroma': acc((('1x1', 0.80), ('8x4', 0.75))), 'histogram': acc((('rgb:8x8', 0.9),))}
+    (tmp_path / 'offline_eval.json').write_text(json.dumps({'splits': {'val_train': {'floors': floors},
                                                                        'val_unseen': {'floors': {'colour': {}}}}}))
-    assert KB.val_train_patch(str(tmp_path / 'ckpt.pt')) == '8x4'                   # util.best_key: a tie goes high
+    # the strongest colour match on Val Train, at its own patch pair; the histogram match is no colour match
+    assert KB.val_train_floor(str(tmp_path / 'ckpt.pt')) == 'greyworld_chroma:1x1'
+    del floors['greyworld_chroma']
+    (tmp_path / 'offline_eval.json').write_text(json.dumps({'splits': {'val_train': {'floors': floors}}}))
+    assert KB.val_train_floor(str(tmp_path / 'ckpt.pt')) == 'rgb:8x4'               # util.best_key: a tie goes high
+    assert KB.colour_floor('8x4') == ('rgb', 8, 4) and KB.colour_floor('greyworld:1x1') == ('greyworld', 1, 1)
 
 
 @pytest.mark.parametrize('flag, value, allowed', [
