@@ -10,27 +10,26 @@ Stages, each resumable (a rerun skips what is finished):
 
 With --table both, two more stages train and evaluate the 12 variants with the
 loss exactly as the paper prints it (ROOT/runs_as_written, results/table1_as_written.*).
-Training, evaluation and kitting run as subprocesses (--jobs at a time, their logs in
-ROOT/logs/), forked from jobserver.py, which imports torch and the scripts once; a killed run is continued with train.py --resume. A SIGTERM or
-Ctrl-C ends the running jobs too, each with what it started; rerun the same
-command to resume. One reproduce.py at a time runs in a ROOT (its .lock).
+Every stage is a list of commands of the four scripts (and table1.py, claims.py, textures.py), run as
+subprocesses (--jobs at a time, their logs in ROOT/logs/); --print-commands prints them all, in order,
+one per line, for a cluster's scheduler: the commands of one stage are independent of each other. A
+killed run is continued with train.py --resume. A SIGTERM or Ctrl-C ends the running jobs too, each
+with what it started; rerun the same command to resume. One reproduce.py at a time runs in a ROOT
+(its .lock).
 
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import argparse
 import os
+import shlex
 import shutil
+import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass
 
-import claims
-import collect
-import cost_model
-import jobserver
 import presets
 import table1
-import textures
 from util import (InputError, arg, config_parser, end_jobs as end_groups, hold_lock, positive_int, read_json,
                   run_main, write_json)
 
@@ -57,16 +56,24 @@ def script(name):
     return os.path.join(HERE, name)
 
 
-def stage_collect(args, root):
+def collect_jobs(args, root, todo_only=True):
+    """The collect.py commands of the six datasets and the textures.py command of the texture sheet, as jobs
+    [(name, argv, log)]; todo_only: only those whose output is not finished (a collect.py rerun resumes)."""
     n_train, n_val = grasps_of(args)
+    jobs = []
     for name, (split, n_tex, seed) in DATASETS.items():
         out = os.path.join(root, 'data', name)
-        collect.main(['--out', out, '--split', split, '--textures', str(n_tex), '--seed', str(seed),
-                      '--grasps', str(n_train if split == 'train' else n_val), '--workers', str(args.workers),
-                      '--preset', args.preset])
+        if todo_only and os.path.exists(os.path.join(out, 'contact_sheet.png')):    # its last output
+            continue
+        jobs.append((name, [PY, script('collect.py'), '--out', out, '--split', split, '--textures', str(n_tex),
+                            '--seed', str(seed), '--grasps', str(n_train if split == 'train' else n_val),
+                            '--workers', str(args.workers), '--preset', args.preset],
+                     os.path.join(root, 'logs', 'data', name + '.collect.log')))
     sheet = os.path.join(root, 'results', 'textures.png')
-    if not os.path.exists(sheet):       # the paper's texture figure (Fig. 4 of its source)
-        textures.write_sheet(sheet)
+    if not (todo_only and os.path.exists(sheet)):       # the paper's texture figure (Fig. 4 of its source)
+        jobs.append(('textures', [PY, script('textures.py'), '--sheet', sheet],
+                     os.path.join(root, 'logs', 'data', 'textures.log')))
+    return jobs
 
 
 # ----------------------------------------------------------------------------- subprocess jobs
@@ -105,34 +112,36 @@ def pick_gpu(gpus, busy):
     return min(gpus, key=lambda g: (busy.count(g), gpus.index(g)))
 
 
-def run_jobs(jobs, parallel, label, gpus=(), record=None):
+def run_jobs(jobs, parallel, label, gpus=(), record=None, console=False):
     """Run jobs [(name, argv, log path)] with up to `parallel` at a time; one progress line per job.
 
-    Each job is a forked child of jobserver.shared() (torch and the scripts imported once, not per job).
-    With `gpus`, each job sees one GPU (CUDA_VISIBLE_DEVICES, chosen by pick_gpu); the GPU of every
-    job is printed and, with `record` (a JSON path), stored there as {job: {stage, gpu, seconds, ok}}.
-    Every job runs to its end; a failed one is reported with its log's tail and
-    the stage stops with an error after the others finished. Leaving early (an exception, a SIGTERM
-    or Ctrl-C: util.Stopped) ends the running jobs first, each in its own process group (end_jobs).
+    Each job is a subprocess in a session of its own (util.end_jobs ends its process group), its stdout and
+    stderr in its log, or with `console` on this script's (a collection's progress bar). With `gpus`, each job sees one GPU (CUDA_VISIBLE_DEVICES, chosen by pick_gpu); the GPU
+    of every job is printed and, with `record` (a JSON path), stored there as {job: {stage, gpu, seconds, ok}}.
+    Every job runs to its end; a failed one is reported with its log's tail and the stage stops with an error
+    after the others finished. Leaving early (an exception, a SIGTERM or Ctrl-C: util.Stopped) ends the
+    running jobs first, each with its process group (end_jobs).
     """
     if parallel < 1:
         raise ValueError(f'run_jobs: parallel must be >= 1, got {parallel}')    # else no job ever starts
     gpus = list(gpus)
     todo, running, failed, done, t0 = list(jobs), {}, [], 0, time.time()
-    server = jobserver.shared()
     try:
         while todo or running:
             while todo and len(running) < parallel:
                 name, argv, log = todo.pop(0)
                 os.makedirs(os.path.dirname(log), exist_ok=True)
                 gpu = pick_gpu(gpus, [r[3] for r in running.values()])
-                env = {} if gpu is None else {'CUDA_VISIBLE_DEVICES': gpu}
-                running[name] = (server.start(argv, log, env), log, time.time(), gpu)
-            server.pump(0.2)
-            for name in [n for n, (job, *_) in running.items() if job.returncode is not None]:
-                job, log, ts, gpu = running.pop(name)
+                env = dict(os.environ, **({} if gpu is None else {'CUDA_VISIBLE_DEVICES': gpu}))
+                with open(os.devnull if console else log, 'w') as f:
+                    proc = subprocess.Popen(argv, stdout=None if console else f, stderr=None if console else
+                                            subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+                running[name] = (proc, log, time.time(), gpu)
+            time.sleep(0.2)
+            for name in [n for n, (proc, *_) in running.items() if proc.poll() is not None]:
+                proc, log, ts, gpu = running.pop(name)
                 done += 1
-                ok = job.returncode == 0
+                ok = proc.returncode == 0
                 on = '' if gpu is None else f' on GPU {gpu}'
                 print(f'   [{label} {done}/{len(jobs)}] {name} {"done" if ok else "FAILED"}{on} in '
                       f'{time.time() - ts:.0f} s (stage {(time.time() - t0) / 60:.1f} min)', flush=True)
@@ -143,7 +152,8 @@ def run_jobs(jobs, parallel, label, gpus=(), record=None):
                     write_json(record, rec)
                 if not ok:
                     failed.append(name)
-                    print(''.join(open(log).readlines()[-15:]), file=sys.stderr)
+                    if not console:
+                        print(''.join(open(log).readlines()[-15:]), file=sys.stderr)
     finally:
         end_jobs(running)
     if failed:
@@ -156,7 +166,7 @@ def job_threads(args):
 
 
 def end_jobs(running, grace_s=10):
-    """Stop the jobs still in `running` {name: (Job, ...)} with their process groups (util.end_jobs:
+    """Stop the jobs still in `running` {name: (Popen, ...)} with their process groups (util.end_jobs:
     SIGTERM, then SIGKILL after grace_s). A train.py job keeps its last checkpoint, so a rerun resumes it."""
     end_groups([job for job, *_ in running.values()], grace_s)
 
@@ -213,17 +223,26 @@ def train_steps(args):
 AS_WRITTEN = ('runs_as_written', ['--anchor', 'map', '--reg', 'sum'])
 
 
-def stage_train(args, root, runs, runs_dir='runs', extra=()):
-    """Train every planned run into ROOT/<runs_dir>/ (extra: train.py flags of every run)."""
+def stage_collect(args, root):
+    """Collect the datasets not yet finished, one at a time (each with --workers processes), and the texture sheet."""
+    jobs = collect_jobs(args, root)
+    print(f'   {len(DATASETS) + 1 - len(jobs)} of the six datasets and the texture sheet finished, {len(jobs)} to make',
+          flush=True)
+    if jobs:
+        run_jobs(jobs, 1, 'collect', console=True)
+
+
+def train_jobs(args, root, runs, runs_dir='runs', extra=(), todo_only=True):
+    """The train.py command of every planned run into ROOT/<runs_dir>/ (extra: train.py flags of every run), as
+    jobs; todo_only: only those not trained to the end (with --resume where a checkpoint exists)."""
     steps = train_steps(args)
     threads = job_threads(args)
-    jobs, n_done = [], 0
+    jobs = []
     for T, v, seed in runs:
         name = table1.run_name(T, v, seed)
         out = os.path.join(root, runs_dir, name)
-        step = ckpt_step(out)
+        step = ckpt_step(out) if todo_only else None
         if step is not None and step >= steps:
-            n_done += 1
             continue
         argv = [PY, script('train.py'), '--data', os.path.join(root, 'data', f'train{T}'), '--out', out,
                 '--preset', args.preset, '--steps', str(steps), '--seed', str(seed),
@@ -242,8 +261,14 @@ def stage_train(args, root, runs, runs_dir='runs', extra=()):
         if step is not None:
             argv.append('--resume')
         jobs.append((name, argv, os.path.join(root, 'logs', runs_dir, name + '.train.log')))
-    print(f'   {len(runs)} runs of {steps} steps: {n_done} finished, {len(jobs)} to train, {args.jobs} at a time',
-          flush=True)
+    return jobs
+
+
+def stage_train(args, root, runs, runs_dir='runs', extra=()):
+    """Train every planned run into ROOT/<runs_dir>/ that is not trained to the end."""
+    jobs = train_jobs(args, root, runs, runs_dir, extra)
+    print(f'   {len(runs)} runs of {train_steps(args)} steps: {len(runs) - len(jobs)} finished, {len(jobs)} to train, '
+          f'{args.jobs} at a time', flush=True)
     if jobs:
         run_jobs(jobs, args.jobs, 'train', args.gpus, gpu_record(root))
 
@@ -259,19 +284,19 @@ def eval_current(run_dir):
     return of_checkpoint(os.path.join(run_dir, 'offline_eval.json'), os.path.join(run_dir, 'ckpt.pt'))
 
 
-def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I, reproduced'):
-    """Evaluate every run of ROOT/<runs_dir>/ and build ROOT/results/<table>.*; the full method's
-    runs also score their untrained encoders (a floor of the table)."""
+def eval_jobs(args, root, runs, runs_dir='runs', todo_only=True):
+    """The offline_eval.py commands of the planned runs of ROOT/<runs_dir>/ (todo_only: of those whose evaluation
+    is not of their current checkpoint); the full method's runs also score the floors and their untrained
+    encoders. Each group of runs that takes the same flags is split over up to --jobs processes, each loading
+    its datasets once."""
     t = preset_part(args.preset, 'reproduce')
     n_val = grasps_of(args)[1]                  # every sample of each validation set
     data = os.path.join(root, 'data')
-    results = os.path.join(root, 'results')
-    groups, n_done = {}, 0            # offline_eval.py flags -> the runs that take them
+    groups = {}            # offline_eval.py flags -> the runs that take them
     which = figures_of(args)
     for T, v, seed in runs:
         out = os.path.join(root, runs_dir, table1.run_name(T, v, seed))
-        if eval_current(out):
-            n_done += 1
+        if todo_only and eval_current(out):
             continue
         # figures are diagnostics: seed 0 only (the seeds' plots look alike), and with --figures full
         # only the full method's, to keep it within its time
@@ -281,23 +306,40 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
         flags = ([] if figures else ['--no-figures']) + (['--untrained'] if v == table1.FULL_METHOD else ['--no-floors'])
         groups.setdefault(tuple(flags), []).append(out)
     jobs = []
-    for flags, outs in groups.items():   # each group in up to --jobs processes, each loading its datasets once
+    for flags, outs in groups.items():
         for k in range(min(args.jobs, len(outs))):
             chunk = outs[k::args.jobs]
             name = '+'.join(os.path.basename(o) for o in chunk)
             argv = [PY, script('offline_eval.py'), '--run', *chunk, '--data', data, '--threads', str(job_threads(args)),
                     '--max-samples', str(n_val), '--figure-samples', str(t['fig_samples']), *flags]
             jobs.append((name, argv, os.path.join(root, 'logs', runs_dir, os.path.basename(chunk[0]) + '.eval.log')))
-    print(f'   {len(runs)} runs: {n_done} evaluated, {len(runs) - n_done} to evaluate in {len(jobs)} processes',
-          flush=True)
+    return jobs
+
+
+def table_jobs(root, runs_dir='runs', table='table1', title='Table I, reproduced'):
+    """The table1.py command of ROOT/results/<table>.*, and for ROOT/runs the claims.py command of claims.md."""
+    runs, results, logs = os.path.join(root, runs_dir), os.path.join(root, 'results'), os.path.join(root, 'logs')
+    jobs = [(table, [PY, script('table1.py'), '--runs', runs, '--out', results, '--name', table, '--title', title],
+             os.path.join(logs, table + '.log'))]
+    if runs_dir == 'runs':
+        jobs.append(('claims', [PY, script('claims.py'), '--runs', runs, '--out', results],
+                     os.path.join(logs, 'claims.log')))
+    return jobs
+
+
+def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I, reproduced'):
+    """Evaluate every run of ROOT/<runs_dir>/ and build ROOT/results/<table>.* (and claims.md)."""
+    jobs = eval_jobs(args, root, runs, runs_dir)
+    print(f'   {len(runs)} runs: {len(runs) - sum(j[0].count("+") + 1 for j in jobs)} evaluated, the rest in '
+          f'{len(jobs)} processes', flush=True)
     if jobs:
         run_jobs(jobs, args.jobs, 'eval', args.gpus, gpu_record(root))
-    records = table1.load_evals(os.path.join(root, runs_dir))       # read once, for the table and the claims
-    rows, floors = table1.build(os.path.join(root, runs_dir), results, name=table, title=title, records=records)
-    print(table1.to_markdown(rows, floors, title), flush=True)
+    run_jobs(table_jobs(root, runs_dir, table, title), 1, 'tables')
+    results = os.path.join(root, 'results')
+    print(open(os.path.join(results, table + '.md')).read(), flush=True)
     if runs_dir != 'runs':
         return
-    print(claims.build(os.path.join(root, runs_dir), results, records), flush=True)     # results/claims.md
+    print(open(os.path.join(results, 'claims.md')).read(), flush=True)
     for T in table1.TEXTURES:   # the full method's diagnostics, next to the table
         best = os.path.join(root, 'runs', table1.run_name(T, table1.FULL_METHOD, 0))
         for src, dst in ((f'heatmaps_val_unseen.png', f'heatmaps_tex{T}_val_unseen.png'), ('pca.png', f'pca_tex{T}.png')):
@@ -323,60 +365,23 @@ def kitting_current(args, root):
     return all(of_checkpoint(os.path.join(out, 'kitting.json'), os.path.join(r, 'ckpt.pt')) for r in runs)
 
 
-def stage_kitting(args, root):
+def kitting_jobs(args, root, todo_only=True):
+    """The kitting_demo.py command of the kitting stage (none with todo_only when kitting.json is current)."""
+    if todo_only and kitting_current(args, root):
+        return []
     runs, out = kitting_runs(args, root)
-    if kitting_current(args, root):
-        print(f'   {os.path.join(out, "kitting.json")} is up to date; skipped', flush=True)
-        return
     argv = [PY, script('kitting_demo.py'), '--run', *runs, '--out', out, '--quiet', '--workers', str(args.jobs),
             '--splits', *KIT_SPLITS] + (['--methods', *args.kit_methods] if args.kit_methods else [])
     argv += ['--episodes', str(args.episodes or preset_part(args.preset, 'kitting')['episodes'])]
-    run_jobs([('kitting', argv, os.path.join(root, 'logs', 'kitting.log'))], 1, 'kitting', args.gpus,
-             gpu_record(root))
+    return [('kitting', argv, os.path.join(root, 'logs', 'kitting.log'))]
 
 
-# ----------------------------------------------------------------------------- the plan and its time
-
-def plan(args, root, runs):
-    """What is left to do (cost_model.Work) and its expected seconds per stage: {stage: (what, seconds)}, from
-    one measured training step and one collected episode on this host (cost_model.py)."""
-    sizes = preset_part(args.preset, 'collect')
-    n_train, n_val = grasps_of(args)
-    todo = {name: n_train if split == 'train' else n_val for name, (split, _, _) in DATASETS.items()
-            if not os.path.exists(os.path.join(root, 'data', name, 'contact_sheet.png'))}
-    steps = train_steps(args)
-
-    def left(runs_dir):       # the runs of ROOT/<runs_dir> still to train, and those still to evaluate
-        dirs = [os.path.join(root, runs_dir, table1.run_name(*r)) for r in runs]
-        return (sum((ckpt_step(d) or 0) < steps for d in dirs),
-                sum(not eval_current(d) for d in dirs))
-    import kitting_demo as KD                                   # its default conditions: the state methods
-    n_runs = len(kitting_runs(args, root)[0])                   # on val seen, the rest on KIT_SPLITS, learned per run
-    n_cond = sum(1 if m in KD.STATE_METHODS else len(KIT_SPLITS) * (n_runs if m in KD.LEARNED else 1)
-                 for m in args.kit_methods or KD.DEFAULT_METHODS)
-    n_train_left, n_eval_left = left('runs')
-    work = cost_model.Work(runs=len(runs), datasets=len(todo), grasps=sum(todo.values()), train_runs=n_train_left,
-                           eval_runs=n_eval_left, steps=steps,
-                           batch=args.batch_size or preset_part(args.preset, 'train')['batch_size'],
-                           n_train=n_train, n_val=n_val, kit_conditions=0 if kitting_current(args, root) else n_cond,
-                           episodes=args.episodes or preset_part(args.preset, 'kitting')['episodes'],
-                           as_written=left(AS_WRITTEN[0]) if args.table == 'both' else None,
-                           figures=figures_of(args) != 'none')
-    parallel = min(args.workers, os.cpu_count() or 1)
-    step_s = cost_model.measure_step_s(args.preset, args.batch_size, job_threads(args), args.width_div)
-    sample_s, load_s = cost_model.measure_sample_s(args.preset)
-    return cost_model.stage_seconds(work, step_s, sample_s, load_s, args.jobs, parallel,
-                                    shared=not args.gpus and max(parallel, args.jobs) > 1,
-                                    image_size=sizes['image_size'])
-
-
-def print_plan(args, root, runs):
-    """Print the plan and its expected time before the first stage."""
-    p = plan(args, root, runs)
-    print('plan, measured on this host (one training step, one collected episode):', flush=True)
-    for stage, (what, s) in p.items():
-        print(f'   {stage:10s} ~{s / 60:5.1f} min   {what}', flush=True)
-    print(f'   {"total":10s} ~{sum(s for _, s in p.values()) / 60:5.1f} min', flush=True)
+def stage_kitting(args, root):
+    jobs = kitting_jobs(args, root)
+    if not jobs:
+        print(f'   {os.path.join(kitting_runs(args, root)[1], "kitting.json")} is up to date; skipped', flush=True)
+        return
+    run_jobs(jobs, 1, 'kitting', args.gpus, gpu_record(root))
 
 
 # ----------------------------------------------------------------------------- main
@@ -425,6 +430,9 @@ class ReproduceConfig:
     table: str = arg('ours', 'ours: Table 1 with our loss reading (query anchor, averaged L_reg); both: also '
                              'table1_as_written.*, the 12 variants with the loss as the paper prints it (train.py '
                              '--anchor map --reg sum), into ROOT/runs_as_written', choices=['ours', 'both'])
+    print_commands: bool = arg(False, 'print every command of the reproduction, one per line, in stage order, and '
+                                      'exit: a cluster\'s scheduler (a Slurm job array, GNU parallel) runs them, each '
+                                      'stage\'s commands independent of each other, one stage after the other')
 
 
 def build_parser():
@@ -437,8 +445,34 @@ def main(argv=None):
     args.gpus = check_gpus(args.gpus)
     root = args.root or os.path.join('runs', args.preset)
     runs = planned_runs(args.preset, args.seeds, args.full_seeds)
+    args.jobs = args.jobs or (len(args.gpus) if args.gpus else os.cpu_count() or 1)
+    if args.print_commands:
+        for _, title, jobs_of in stages(args, root, runs):
+            print(f'# {title}')
+            for _, argv, _ in jobs_of(False):
+                print(shlex.join(argv))
+        return
     with hold_lock(root, 'reproduce.py'):         # its stages and jobs collide with a second one's
         run_stages(args, root, runs)
+
+
+def stages(args, root, runs):
+    """[(key, title, jobs(todo_only))] of the reproduction, in order; each stage's jobs are independent."""
+    out = [('collect', f'collect the six datasets of Table 1 into {root}/data', lambda t: collect_jobs(args, root, t)),
+           ('train', f'train the 12 variants of Table 1 into {root}/runs',
+            lambda t: train_jobs(args, root, runs, todo_only=t)),
+           ('eval', 'offline evaluation of every run', lambda t: eval_jobs(args, root, runs, todo_only=t)),
+           ('tables', f'Table 1 and the claims into {root}/results', lambda t: table_jobs(root)),
+           ('kitting', f'kitting demo into {root}/results/kitting', lambda t: kitting_jobs(args, root, t))]
+    if args.table == 'both':
+        d, flags = AS_WRITTEN
+        title = 'Table I with the loss as written (--anchor map --reg sum)'
+        out += [('train_as_written', f'train the 12 variants with the loss as written into {root}/{d}',
+                 lambda t: train_jobs(args, root, runs, d, flags, t)),
+                ('eval_as_written', f'offline evaluation of {root}/{d}', lambda t: eval_jobs(args, root, runs, d, t)),
+                ('tables_as_written', f'Table 1 as written into {root}/results',
+                 lambda t: table_jobs(root, d, 'table1_as_written', title))]
+    return out
 
 
 def resolved_config(args, root, runs):
@@ -458,11 +492,10 @@ def resolved_config(args, root, runs):
 
 
 def run_stages(args, root, runs):
-    """The plan, then every stage, into `root` (whose lock the caller holds)."""
+    """Every stage, into `root` (whose lock the caller holds)."""
     # Note: the runs are independent, so the jobs are one per GPU, else one 1-thread job per core: on 2
     # shared cores a 2-thread step of the tiny model measured 25x slower than a 1-thread one (OpenMP
     # threads waiting on each other).
-    args.jobs = args.jobs or (len(args.gpus) if args.gpus else os.cpu_count() or 1)
     if args.gpus:
         print(f'GPUs {", ".join(args.gpus)}, {args.jobs} job(s) at a time, each on its own GPU while there are '
               f'enough; which GPU ran what: {gpu_record(root)}', flush=True)
@@ -470,7 +503,6 @@ def run_stages(args, root, runs):
         print(f'{args.jobs} job(s) at a time on {os.cpu_count()} CPU cores, {job_threads(args)} torch thread(s) each; '
               f'collection with {args.workers} worker(s)', flush=True)
     write_json(os.path.join(root, 'reproduce_config.json'), resolved_config(args, root, runs))
-    print_plan(args, root, runs)
     times, t_all = {}, time.time()
 
     def stage(key, title, fn):

@@ -20,9 +20,9 @@ run's config.json says.
 import argparse
 import os
 import shutil
+import subprocess
 import sys
 
-import jobserver
 import offline_eval as E
 import train as T
 from checkpoint import read_checkpoint
@@ -145,8 +145,8 @@ def main(argv=None):
                 wait_ok(*procs[0])
                 procs.pop(0)
             print(f'sweep: {"resuming" if state == "resume" else "training"} {run}', flush=True)
-            procs.append((run, jobserver.shared().start([sys.executable, TRAIN_PY, *argv] +
-                                                        (['--resume'] if state == 'resume' else []))))
+            procs.append((run, subprocess.Popen([sys.executable, TRAIN_PY, *argv] + (['--resume'] if state == 'resume'
+                                                                                  else []), start_new_session=True)))
         while procs:                          # each left in `procs` until it ended, for the `finally`
             wait_ok(*procs[0])
             procs.pop(0)

@@ -202,7 +202,7 @@ def end_pool(procs):
 
 
 def end_jobs(procs, grace_s=10):
-    """End the process groups of the jobs `procs` (jobserver.Job or Popen, each a session leader): SIGTERM to
+    """End the process groups of the jobs `procs` (Popen, each a session leader): SIGTERM to
     each group (a script stops through run_main, keeping what is finished), then SIGKILL to what is left of
     them after grace_s."""
     def signal_group(proc, sig):

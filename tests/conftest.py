@@ -127,20 +127,19 @@ def background(request):
 
 
 def run_script(argv, cwd=ROOT, env=None, timeout=600):
-    """`python script.py args` (argv without the interpreter) as subprocess.run(capture_output=True, text=True)
-    would run it, as a forked child of the session's jobserver (torch imported once for the session): a
-    CompletedProcess with its returncode, stdout and stderr. `env`: variables to set in the child."""
-    import jobserver
-    with tempfile.TemporaryDirectory() as d:
-        out, err = os.path.join(d, 'out'), os.path.join(d, 'err')
-        job = jobserver.shared().start([sys.executable, *map(str, argv)], out, env, err=err, cwd=cwd)
-        try:
-            job.wait(timeout)
-        finally:
-            if job.returncode is None:
-                os.killpg(job.pid, signal.SIGKILL)
-                job.wait()
-        return subprocess.CompletedProcess(argv, job.returncode, open(out).read(), open(err).read())
+    """`python script.py args` (argv without the interpreter) in a session of its own, as
+    subprocess.run(capture_output=True, text=True) would run it: a CompletedProcess with its returncode,
+    stdout and stderr; on a time-out its process group is killed. `env`: variables to set in the child."""
+    proc = subprocess.Popen([sys.executable, *map(str, argv)], cwd=cwd, env={**os.environ, **(env or {})},
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    finally:
+        if proc.returncode is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    return subprocess.CompletedProcess(argv, proc.returncode, out, err)
 
 
 def assert_figure(path, min_wh=(64, 64)):

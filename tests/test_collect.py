@@ -13,7 +13,6 @@ import pytest
 from PIL import Image
 
 import collect
-import jobserver
 import dataset
 from conftest import run_script
 from dataset import DatasetError, GraspDataset
@@ -167,7 +166,8 @@ def test_sigkill_then_rerun_equals_uninterrupted(tmp_path):
     ref = tmp_path / 'ref'
     assert run_script(cmd + ['--out', ref]).returncode == 0
     out = tmp_path / 'killed'
-    job = jobserver.shared().start([sys.executable, *cmd, '--out', str(out)], os.devnull, cwd=ROOT)
+    job = subprocess.Popen([sys.executable, *cmd, '--out', str(out)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 120
     while time.time() < deadline and not (out / 'shard_00001.npz').exists():
         time.sleep(0.02)

@@ -1,5 +1,7 @@
 """presets.py is the one home of the per-scale settings and the splits: the scripts read it, and
 their --help texts show what it holds."""
+import shlex
+
 import pytest
 
 import collect
@@ -104,15 +106,15 @@ def test_table_both_trains_and_evaluates_the_runs_again_with_the_loss_as_written
     """reproduce.py --table both: stages 5 and 6 are stages 2 and 3 on ROOT/runs_as_written, every train.py
     job with --anchor map --reg sum, the table named table1_as_written (the smoke pipeline runs 1 to 4)."""
     calls, jobs = [], []
-    for name in ('stage_collect', 'stage_train', 'stage_eval', 'stage_kitting', 'print_plan'):
+    for name in ('stage_collect', 'stage_train', 'stage_eval', 'stage_kitting'):
         monkeypatch.setattr(reproduce, name, lambda *a, name=name: calls.append((name, a[3:])))
     monkeypatch.setattr(reproduce, 'run_jobs', lambda js, *a: jobs.extend(js))
     reproduce.main(['--preset', 'smoke', '--root', str(tmp_path / 'r'), '--table', 'both', '--jobs', '1'])
-    assert [c for c, _ in calls] == ['print_plan', 'stage_collect', 'stage_train', 'stage_eval', 'stage_kitting',
+    assert [c for c, _ in calls] == ['stage_collect', 'stage_train', 'stage_eval', 'stage_kitting',
                                      'stage_train', 'stage_eval']
-    assert calls[2][1] == () and calls[5][1] == reproduce.AS_WRITTEN == ('runs_as_written', ['--anchor', 'map',
+    assert calls[1][1] == () and calls[4][1] == reproduce.AS_WRITTEN == ('runs_as_written', ['--anchor', 'map',
                                                                                                '--reg', 'sum'])
-    assert calls[6][1][:2] == ('runs_as_written', 'table1_as_written')
+    assert calls[5][1][:2] == ('runs_as_written', 'table1_as_written')
     monkeypatch.undo()
     monkeypatch.setattr(reproduce, 'run_jobs', lambda js, *a: jobs.extend(js))
     args = reproduce.ReproduceConfig(**vars(reproduce.build_parser().parse_args(['--preset', 'smoke', '--jobs', '1'])))
@@ -123,18 +125,27 @@ def test_table_both_trains_and_evaluates_the_runs_again_with_the_loss_as_written
         assert argv[-4:] == ['--anchor', 'map', '--reg', 'sum'] and log.endswith(f'runs_as_written/{name}.train.log')
 
 
-def test_the_eval_stage_scores_every_sample_of_each_validation_set(tmp_path, monkeypatch):
+def test_print_commands_lists_every_stage_in_order(tmp_path, capsys):
+    """reproduce.py --print-commands: every command of the reproduction, one per line under its stage's
+    heading, in stage order (collect, train, offline_eval, the tables, kitting_demo), whatever is finished;
+    nothing is run or written."""
+    root = tmp_path / 'r'
+    reproduce.main(['--preset', 'smoke', '--root', str(root), '--print-commands', '--jobs', '2'])
+    lines = capsys.readouterr().out.splitlines()
+    scripts = [shlex.split(line)[1].split('/')[-1] for line in lines if not line.startswith('#')]
+    assert scripts == (['collect.py'] * 6 + ['textures.py'] + ['train.py'] * 14 + ['offline_eval.py'] * 6
+                       + ['table1.py', 'claims.py', 'kitting_demo.py'])
+    assert [line for line in lines if line.startswith('#')][0].startswith('# collect') and not root.exists()
+    train = [shlex.split(line) for line in lines if 'train.py' in line]
+    assert {a[a.index('--out') + 1].split('/')[-1] for a in train} == \
+        {reproduce.table1.run_name(*r) for r in reproduce.planned_runs('smoke')}
+
+
+def test_the_eval_stage_scores_every_sample_of_each_validation_set(tmp_path):
     """reproduce.py's offline_eval.py jobs take --max-samples of the validation sets' size (--val-grasps, else
     the preset's), so a reported column is every sample collected, not offline_eval.py's default."""
-    jobs = []
-    monkeypatch.setattr(reproduce, 'run_jobs', lambda js, *a: jobs.extend(js))
-    monkeypatch.setattr(reproduce.table1, 'build', lambda *a, **k: ([], {}))
-    monkeypatch.setattr(reproduce.table1, 'to_markdown', lambda *a: '')
-    monkeypatch.setattr(reproduce.table1, 'load_evals', lambda *a: [])
-    monkeypatch.setattr(reproduce.claims, 'build', lambda *a: '')
     for flags, want in (([], presets.PRESETS['smoke']['collect']['val_grasps']), (['--val-grasps', '37'], 37)):
-        jobs.clear()
         args = reproduce.ReproduceConfig(**vars(reproduce.build_parser().parse_args(['--preset', 'smoke', '--jobs', '1',
                                                                                      *flags])))
-        reproduce.stage_eval(args, str(tmp_path / 'r'), reproduce.planned_runs('smoke'))
+        jobs = reproduce.eval_jobs(args, str(tmp_path / 'r'), reproduce.planned_runs('smoke'))
         assert jobs and all(argv[argv.index('--max-samples') + 1] == str(want) for _, argv, _ in jobs)
