@@ -1,6 +1,7 @@
 """train.py's checkpoint, written and read: one dict {model, optimizer, step, model_config, config, rng},
 written atomically, read with weights_only (no arbitrary pickle), and a model rebuilt from its saved config.
 A missing, truncated or foreign file raises CheckpointError naming it and what to do."""
+import hashlib
 import io
 import os
 from dataclasses import asdict, fields
@@ -45,6 +46,13 @@ def read_checkpoint(path, keys=('model', 'model_config'), map_location='cpu', mm
     if missing:
         raise CheckpointError(f'{path}: not a train.py checkpoint (no {missing[0]!r}). {REDO_CHECKPOINT}')
     return ckpt
+
+
+def checkpoint_digest(path):
+    """SHA-256 of a checkpoint file's bytes: offline_eval.py records it, table1.py compares it, so an
+    evaluation is never reported for a checkpoint that replaced the one it scored (at the same step)."""
+    with open(path, 'rb') as f:
+        return hashlib.file_digest(f, 'sha256').hexdigest()
 
 
 def load_checkpoint(path, map_location='cpu', keys=('model', 'model_config')):

@@ -34,7 +34,7 @@ import sim
 import textures
 from presets import SPLIT_CODES, SPLITS
 from util import (InputError, Progress, arg, as_pool_worker, atomic_writer, config_parser, hold_lock, int_in,
-                  numpy_arithmetic, positive_int, read_json, run_main, write_json)
+                  positive_int, read_json, run_main, write_json)
 
 PRESETS = {name: p['collect'] for name, p in presets.PRESETS.items()}    # sizes per preset
 PLACE_TRIES = 3          # places of one object before its sample is discarded (hidden place point)
@@ -207,8 +207,14 @@ def resolve_config(args):
     grasps = args.grasps if args.grasps is not None else \
         preset['train_grasps' if args.split == 'train' else 'val_grasps']
     if -(-grasps // args.shard_size) > MAX_SHARDS:          # the shard count, without building their list
+        need = -(-grasps // MAX_SHARDS)                      # the smallest --shard-size that would do
         raise InputError(f'--grasps {grasps} with --shard-size {args.shard_size} makes more than {MAX_SHARDS} '
-                         f'shards; pass a larger --shard-size (up to {MAX_SHARD_SIZE}).')
+                         f'shards. ' + (f'Pass --shard-size {need} or more (up to {MAX_SHARD_SIZE}).'
+                                        if need <= MAX_SHARD_SIZE else
+                                        f'A dataset holds at most {MAX_SHARDS * MAX_SHARD_SIZE} grasps '
+                                        f'({MAX_SHARDS} shards of {MAX_SHARD_SIZE}): pass --grasps '
+                                        f'{MAX_SHARDS * MAX_SHARD_SIZE} or fewer, with --shard-size '
+                                        f'{MAX_SHARD_SIZE}.'))
     return Config(split=args.split, textures=n_textures if train_like else len(pool), grasps=grasps,
                   seed=args.seed, shard_size=args.shard_size,
                   image_size=args.image_size or preset['image_size'],
@@ -232,6 +238,10 @@ def open_dataset_folder(cfg, root):
                              f'config.json collect.py wrote there, or use another --out.')
         diff = sorted(k for k in (set(want) | set(have)) - set(dataset.RECORD_KEYS) if want.get(k) != have.get(k))
         if diff and dataset.shards_of(root, want):    # the shards are of this command's config: the file changed
+            ks = dataset.shard_indices(root)
+            if len(ks) == 1:                          # ... or the one shard is another dataset's
+                raise InputError(dataset.one_shard_doubt(root, ks[0], ', '.join(
+                    f'{k} (the shard\'s {want.get(k)!r}, the file\'s {have.get(k)!r})' for k in diff)))
             raise InputError(f'{cfg_path} was changed after its shards were written: they were collected with this '
                              f'command\'s config, which differs from the file in ' + ', '.join(
                                  f'{k} (the shards\' {want.get(k)!r}, the file\'s {have.get(k)!r})' for k in diff)
@@ -247,14 +257,18 @@ def open_dataset_folder(cfg, root):
     return read_json(cfg_path)
 
 
-def pool_images(cfg):
-    """The texture pool's images, each also in the texture cache; made in the parent, first, so that a
-    bad --texture-dir file or cache folder ends the run with its own message before a worker starts
-    or a config.json is written."""
-    images = [textures.load_texture(textures.TextureRef(*r), cfg.texture_size, cfg.texture_dir)
-              for r in cfg.texture_pool]
-    for img in images:
-        sim.texture_file(img)
+def pool_images(cfg, quiet=False):
+    """The texture pool's images, made in the parent, first, so that a bad --texture-dir file or a temp
+    folder that cannot hold texture files ends the run with its own message before a worker starts or a
+    config.json is written; the workers it forks then write theirs into its folder (sim.texture_file).
+    A progress bar counts them (a pool of thousands takes minutes), unless quiet."""
+    images = []
+    with Progress(len(cfg.texture_pool), desc='textures', unit='textures',
+                  stream=open(os.devnull, 'w') if quiet else None) as bar:
+        for r in cfg.texture_pool:
+            images.append(textures.load_texture(textures.TextureRef(*r), cfg.texture_size, cfg.texture_dir))
+            bar.update()
+    sim.texture_file(images[0])
     return images
 
 
@@ -315,12 +329,15 @@ def run_workers(meta, images, todo, workers, bar, done, n_shards):
 def collect(cfg, root, workers=1, quiet=False):
     """Collect (or finish collecting) the dataset `cfg` into `root`, holding its lock. Returns seconds spent."""
     with hold_lock(root, 'collect.py'):
-        images = pool_images(cfg)
+        images = pool_images(cfg, quiet)
         meta = open_dataset_folder(cfg, root)
         sizes = dataset.shard_sizes(cfg.grasps, cfg.shard_size)
-        for k in range(len(sizes)):                  # finished shards: of this dataset?
-            if os.path.exists(dataset.shard_path(root, k)):
-                dataset.check_identity(dataset.shard_path(root, k), k, meta)
+        finished = [k for k in range(len(sizes)) if os.path.exists(dataset.shard_path(root, k))]
+        blame = dataset.config_changed(root, meta, finished)    # shards that agree with each other only
+        if blame:
+            raise blame
+        for k in finished:                           # of this dataset?
+            dataset.check_identity(dataset.shard_path(root, k), k, meta)
         todo = [(k, n, root) for k, n in enumerate(sizes) if not os.path.exists(dataset.shard_path(root, k))]
         done = sum(sizes) - sum(n for _, n, _ in todo)
         t0 = time.time()
@@ -336,8 +353,7 @@ def collect(cfg, root, workers=1, quiet=False):
         if todo or dataset.FINGERPRINT_KEY not in meta:     # the data's hash, once every shard is there
             ds = dataset.GraspDataset(root, max_cached_shards=1)
             write_json(os.path.join(root, dataset.CONFIG_NAME),
-                       {**meta, dataset.FINGERPRINT_KEY: dataset.fingerprint(ds),
-                        dataset.MADE_WITH_KEY: numpy_arithmetic()})
+                       {**meta, dataset.FINGERPRINT_KEY: dataset.fingerprint(ds)})
         if not os.path.exists(os.path.join(root, 'contact_sheet.png')):
             contact_sheet(dataset.GraspDataset(root), os.path.join(root, 'contact_sheet.png'))
     return secs
@@ -390,8 +406,7 @@ def main(argv=None):
     st = ds.stats()
     print(f'{args.out}: {len(ds)} samples ({cfg.split}, {len(cfg.texture_pool)} textures) in {secs:.1f} s; '
           f'discarded: {st["rejected_hidden"]} hidden place points, {st["rejected_wrist"]} wrist misses; '
-          f'{st["episodes"]} episodes; fingerprint {ds.meta[dataset.FINGERPRINT_KEY]} '
-          f'(made with {ds.meta.get(dataset.MADE_WITH_KEY, "?")})')
+          f'{st["episodes"]} episodes; fingerprint {ds.meta[dataset.FINGERPRINT_KEY]}')
 
 
 if __name__ == '__main__':

@@ -75,8 +75,7 @@ def write_npz(path, arrays):
 
 
 FINGERPRINT_KEY = 'fingerprint'      # of config.json: the data's hash, written once the shards are all there
-MADE_WITH_KEY = 'made_with'          # beside it: util.numpy_arithmetic() of the host that wrote it
-RECORD_KEYS = (FINGERPRINT_KEY, MADE_WITH_KEY)     # what config.json records of the data, not of the command
+RECORD_KEYS = (FINGERPRINT_KEY,)     # what config.json records of the data, not of the command
 
 
 def config_hash(meta):
@@ -155,30 +154,58 @@ def read_identity(path, identity=None):
     return have
 
 
+def shard_indices(root):
+    """The sorted indices k of the shard files ROOT/shard_<k>.npz there are ([] without the folder)."""
+    return sorted(int(f[6:11]) for f in os.listdir(root) if re.fullmatch(r'shard_\d{5}\.npz', f)) \
+        if os.path.isdir(root) else []
+
+
 def shards_of(root, meta):
     """True when `root` holds shards and every one is of the dataset with config `meta`."""
-    ks = sorted(int(f[6:11]) for f in os.listdir(root) if re.fullmatch(r'shard_\d{5}\.npz', f)) \
-        if os.path.isdir(root) else []
+    ks = shard_indices(root)
     try:
         return bool(ks) and all(read_identity(shard_path(root, k)) == shard_identity(meta, k) for k in ks)
     except DatasetError:
         return False
 
 
-def config_changed(root, meta, n_shards):
-    """The DatasetError blaming ROOT/config.json when its n_shards shards agree among themselves on what
+def one_shard_doubt(root, k, differ):
+    """The message when ROOT/config.json and shard k, the folder's only one, disagree (in `differ`, a text):
+    one shard cannot tell an edited file from a shard of another dataset: it names both, deletes nothing."""
+    return (f'{os.path.join(root, CONFIG_NAME)} and {shard_path(root, k)}, its only shard, differ in '
+            f'{differ}. Either the file was changed after the shard was written, or the shard was copied '
+            f'in from another dataset; one shard cannot tell which, so do not delete anything until you '
+            f'know. If the file was changed, restore it (rerun the collect.py command that made the folder: '
+            f'it names the keys that differ); if the shard is another dataset\'s, delete it and rerun that '
+            f'command.')
+
+
+def _shown(key, v):
+    """An identity value in a message: a config hash by its first 8 digits."""
+    return v[:8] if key == 'config' and isinstance(v, str) else v
+
+
+def config_changed(root, meta, ks):
+    """The DatasetError blaming ROOT/config.json when its shards `ks` (indices) agree among themselves on what
     dataset they are of (split, seed, sizes, config hash) and each is the shard of its index, but not with
-    the file: the file was edited (or replaced), not the shards; else None."""
-    ids = [read_identity(shard_path(root, k)) for k in range(n_shards)]
+    the file: two or more such shards say the file was edited (or replaced), not the shards; one alone
+    cannot tell which (one_shard_doubt). Else None."""
+    ids = {k: read_identity(shard_path(root, k)) for k in ks}
     want = shard_identity(meta, 0)
     of = lambda d: {key: v for key, v in d.items() if key != 'shard'}
-    if not ids or any(of(i) != of(ids[0]) or i.get('shard') != k for k, i in enumerate(ids)) or of(ids[0]) == of(want):
+    first = next(iter(ids.values()), None)
+    if first is None or any(of(i) != of(first) or i.get('shard') != k for k, i in ids.items()) \
+            or of(first) == of(want):
         return None
-    diff = [key for key in of(want) if ids[0].get(key) != want[key]]
-    return DatasetError(f'{os.path.join(root, CONFIG_NAME)}: changed after its {n_shards} shard(s) were written (they '
-                        f'agree with each other and differ from it in {", ".join(diff)}). Restore the file: rerun the '
-                        f'collect.py command that made the folder and it names the keys that differ. The shards are '
-                        f'fine; do not delete them.')
+    diff = [key for key in of(want) if first.get(key) != want[key]]
+    if len(ids) == 1:
+        return DatasetError(one_shard_doubt(root, next(iter(ids)), ', '.join(
+            f'{key} (the shard\'s {_shown(key, first.get(key))!r}, the file\'s {_shown(key, want[key])!r})'
+            for key in diff)))
+    return DatasetError(f'{os.path.join(root, CONFIG_NAME)}: changed after its {len(ids)} shard(s) were '
+                        f'written (they agree with each other and differ from it in {", ".join(diff)}). '
+                        f'Restore the file: rerun the collect.py command that made the folder and it names '
+                        f'the keys that differ. The shards are fine; do not delete them.')
 
 
 def check_identity(path, k, meta, identity=None):
@@ -188,11 +215,9 @@ def check_identity(path, k, meta, identity=None):
     want = shard_identity(meta, k)
     diff = [key for key in want if have.get(key) != want[key]]
     if diff:
-        def show(key, v):                          # a config hash by its first 8 digits
-            return v[:8] if key == 'config' and isinstance(v, str) else v
         raise DatasetError(f'{path}: a shard of another dataset (' + ', '.join(
-            f'{key} {show(key, have.get(key))!r} where this dataset has {show(key, want[key])!r}' for key in diff)
-            + '). Delete it and rerun the same collect.py command to regenerate it.')
+            f'{key} {_shown(key, have.get(key))!r} where this dataset has {_shown(key, want[key])!r}'
+            for key in diff) + '). Delete it and rerun the same collect.py command to regenerate it.')
 
 
 def shard_path(root, k):
@@ -233,7 +258,7 @@ class GraspDataset:
             raise DatasetError(f'{root}: incomplete, {len(missing)} of {len(self.sizes)} shards missing '
                                f'(first: {os.path.basename(missing[0])}). Rerun the same collect.py '
                                f'command to finish it.')
-        blame = config_changed(root, self.meta, len(self.sizes))    # reads only each shard's small identity entry
+        blame = config_changed(root, self.meta, range(len(self.sizes)))    # reads each shard's identity only
         if blame:
             raise blame
         for k in range(len(self.sizes)):

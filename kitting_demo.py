@@ -158,6 +158,8 @@ def check_config(ap, a):
         ap.error('argument --methods: ' + ' / '.join(LEARNED) + ' need --run RUN')
     try:
         textures.pool_from_args(a, 'train', a.textures)
+    except InputError:
+        raise                       # it names its own flag: --texture-dir, --train-classes, --heldout-classes
     except ValueError as e:
         ap.error(f'argument --textures: {e}')
     return methods

@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 
 import model as M
-from checkpoint import load_checkpoint
+from checkpoint import checkpoint_digest, load_checkpoint
 from dataset import GraspDataset, write_npz
 from presets import PRESETS, SPLIT_TITLES, SPLITS        # the columns of Table I
 from table1 import val_train_choice
@@ -497,17 +497,19 @@ def per_sample_arrays(split, episode, hits):
 
 
 def load_run(run_dir):
-    """(ckpt path, model on the GPU if there is one, checkpoint) of a run folder; warns if it is unfinished."""
+    """(ckpt path, model on the GPU if there is one, checkpoint, the file's checkpoint_digest) of a run
+    folder; warns if it is unfinished."""
     ckpt_path = os.path.join(run_dir, 'ckpt.pt')
     if not os.path.exists(ckpt_path):
         raise SystemExit(f'offline_eval.py: {run_dir} has no checkpoint (ckpt.pt); train it first with train.py')
+    digest = checkpoint_digest(ckpt_path)    # before the load: one replaced meanwhile fails table1.py's check
     model, ckpt = load_checkpoint(ckpt_path, keys=('model', 'model_config', 'step', 'config'))
     if torch.cuda.is_available():
         model.cuda()
     if ckpt['step'] < ckpt['config']['steps']:
         print(f'offline_eval.py: warning: {run_dir} is unfinished ({ckpt["step"]} of {ckpt["config"]["steps"]} '
               f'steps)', file=sys.stderr)
-    return ckpt_path, model, ckpt
+    return ckpt_path, model, ckpt, digest
 
 
 def score_split(model, model0, samples, batch_size=64, autocast=True, floors_of=None):
@@ -542,14 +544,14 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=MAX_SAMPLES, n_f
     the samples and floors of each dataset (memo).
     """
     t0 = time.time()
-    ckpt_path, model, ckpt = load_run(run_dir)
+    ckpt_path, model, ckpt, digest = load_run(run_dir)
     cfg = ckpt['config']
     autocast = use_bf16(cfg.get('precision', 'fp32'))   # the run's own precision: bf16 where it trained with it
     paths, textures = split_paths(cfg, data_root, overrides or {})
     out = {'run_dir': run_dir, 'checkpoint': ckpt_path,
            'run': {'step': ckpt['step'], 'steps': cfg['steps'], 'negatives': cfg['negatives'],
                    'grasp_place': cfg['grasp_place'], 'textures': textures, 'seed': cfg['seed'],
-                   'preset': cfg['preset']},
+                   'preset': cfg['preset'], 'checkpoint_sha256': digest},
            'data': paths, 'max_samples': max_n, 'splits': {}, 'figures': {}}
     samples, per_sample, model0 = {}, {}, None
     if untrained:   # the same architecture at the run's own initial weights (train.py seeds, then builds)

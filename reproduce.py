@@ -20,7 +20,9 @@ with what it started; rerun the same command to resume. One reproduce.py at a ti
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import argparse
+import importlib
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -28,10 +30,11 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 
+import collect
 import presets
 import table1
-from util import (InputError, arg, config_parser, end_jobs as end_groups, hold_lock, positive_int, read_json,
-                  run_main, write_json)
+from util import (InputError, arg, config_parser, end_jobs as end_groups, hold_lock, int_in, positive_int,
+                  read_json, run_main, write_json)
 
 # Datasets of Table 1: name -> (split, training textures, seed). Seeds differ per dataset.
 DATASETS = {
@@ -226,8 +229,8 @@ AS_WRITTEN = ('runs_as_written', ['--anchor', 'map', '--reg', 'sum'])
 def stage_collect(args, root):
     """Collect the datasets not yet finished, one at a time (each with --workers processes), and the texture sheet."""
     jobs = collect_jobs(args, root)
-    print(f'   {len(DATASETS) + 1 - len(jobs)} of the six datasets and the texture sheet finished, {len(jobs)} to make',
-          flush=True)
+    print(f'   {len(DATASETS) + 1 - len(jobs)} of {len(DATASETS) + 1} (the datasets and the texture sheet) finished, '
+          f'{len(jobs)} to make', flush=True)
     if jobs:
         run_jobs(jobs, 1, 'collect', console=True)
 
@@ -330,8 +333,9 @@ def table_jobs(root, runs_dir='runs', table='table1', title='Table I, reproduced
 def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I, reproduced'):
     """Evaluate every run of ROOT/<runs_dir>/ and build ROOT/results/<table>.* (and claims.md)."""
     jobs = eval_jobs(args, root, runs, runs_dir)
-    print(f'   {len(runs)} runs: {len(runs) - sum(j[0].count("+") + 1 for j in jobs)} evaluated, the rest in '
-          f'{len(jobs)} processes', flush=True)
+    todo = sum(j[0].count('+') + 1 for j in jobs)
+    print(f'   {len(runs)} runs: {len(runs) - todo} evaluated, {todo} to evaluate in {len(jobs)} processes',
+          flush=True)
     if jobs:
         run_jobs(jobs, args.jobs, 'eval', args.gpus, gpu_record(root))
     run_jobs(table_jobs(root, runs_dir, table, title), 1, 'tables')
@@ -392,9 +396,16 @@ def kitting_methods():
     return KD.METHODS, KD.DEFAULT_METHODS
 
 
-def preset_arg(what, part, key):
-    """A ReproduceConfig field whose default is the preset's presets.PRESETS[.][part][key] (None until resolved)."""
-    return arg(None, what, bound=positive_int, shown=lambda: presets.per_preset(part, key))
+def preset_arg(what, part, key, bound=positive_int):
+    """A ReproduceConfig field whose default is the preset's presets.PRESETS[.][part][key] (None until
+    resolved), its value checked by `bound` as it is parsed."""
+    return arg(None, what, bound=bound, shown=lambda: presets.per_preset(part, key))
+
+
+# Seeds are planned as a list of runs: a bound keeps a typo (--seeds 99999999999) from filling the memory.
+MAX_SEEDS = 100
+# The grasps one collect.py dataset holds at its default --shard-size, which the collect commands here keep.
+MAX_GRASPS = collect.MAX_SHARDS * collect.CollectConfig.shard_size
 
 
 @dataclass
@@ -412,10 +423,14 @@ class ReproduceConfig:
                     shown='one per GPU when there are GPUs, else one per CPU core, each with one torch thread')
     gpus: list = arg(None, 'GPU ids to spread the jobs over, none for CPU only', nargs='*', metavar='ID',
                      shown='every visible GPU: CUDA_VISIBLE_DEVICES, else all that torch sees')
-    seeds: int = preset_arg('seeds of every row of Table 1', 'reproduce', 'seeds')
-    full_seeds: int = preset_arg('seeds of the full method\'s rows, at least --seeds', 'reproduce', 'full_seeds')
-    train_grasps: int = preset_arg('grasps of each training set', 'collect', 'train_grasps')
-    val_grasps: int = preset_arg('grasps of each validation set', 'collect', 'val_grasps')
+    seeds: int = preset_arg(f'seeds of every row of Table 1, 1 to {MAX_SEEDS}', 'reproduce', 'seeds',
+                            int_in(1, MAX_SEEDS))
+    full_seeds: int = preset_arg(f'seeds of the full method\'s rows, at least --seeds, at most {MAX_SEEDS}',
+                                 'reproduce', 'full_seeds', int_in(1, MAX_SEEDS))
+    train_grasps: int = preset_arg(f'grasps of each training set, 1 to {MAX_GRASPS}', 'collect',
+                                   'train_grasps', int_in(1, MAX_GRASPS))
+    val_grasps: int = preset_arg(f'grasps of each validation set, 1 to {MAX_GRASPS}', 'collect', 'val_grasps',
+                                 int_in(1, MAX_GRASPS))
     batch_size: int = preset_arg('samples per training step', 'train', 'batch_size')
     episodes: int = preset_arg('kitting goal scenes per condition', 'kitting', 'episodes')
     kit_methods: list = arg(None, 'kitting_demo.py --methods of the kitting stage: a test-only override, like '
@@ -446,6 +461,7 @@ def main(argv=None):
     root = args.root or os.path.join('runs', args.preset)
     runs = planned_runs(args.preset, args.seeds, args.full_seeds)
     args.jobs = args.jobs or (len(args.gpus) if args.gpus else os.cpu_count() or 1)
+    check_commands(args, root, runs)
     if args.print_commands:
         for _, title, jobs_of in stages(args, root, runs):
             print(f'# {title}')
@@ -454,6 +470,40 @@ def main(argv=None):
         return
     with hold_lock(root, 'reproduce.py'):         # its stages and jobs collide with a second one's
         run_stages(args, root, runs)
+
+
+# The scripts whose flags come from reproduce.py's, each with its build_parser(); and the reproduce.py flag
+# behind a flag of theirs where the two names differ.
+PARSED = ('collect.py', 'train.py', 'offline_eval.py', 'kitting_demo.py')
+SOURCE_FLAGS = {('collect.py', '--grasps'): '--train-grasps / --val-grasps',
+                ('train.py', '--seed'): '--seeds / --full-seeds', ('train.py', '--threads'): '--jobs',
+                ('offline_eval.py', '--threads'): '--jobs',
+                ('offline_eval.py', '--max-samples'): '--val-grasps',
+                ('kitting_demo.py', '--workers'): '--jobs', ('kitting_demo.py', '--methods'): '--kit-methods'}
+
+
+def check_commands(args, root, runs):
+    """Parse every command of every stage with its script's own parser before the first stage starts, so
+    that a flag a later stage refuses (--episodes 100001: kitting_demo.py takes at most 100000) ends
+    reproduce.py at once, in one line naming its own flag, not after hours of collection and training."""
+    parsers = {}
+    for key, _, jobs_of in stages(args, root, runs):
+        for _, argv, _ in jobs_of(False):
+            name = os.path.basename(argv[1])
+            if name not in PARSED:
+                continue
+            if name not in parsers:
+                parsers[name] = importlib.import_module(name[:-3]).build_parser()
+            try:
+                parsers[name].parse_args(argv[2:])
+            except SystemExit as e:         # util.ArgParser's line: 'prog: argument --flag: what is wrong'
+                why = str(e.code).split(': ', 1)[-1]
+                flag = re.match(r'argument (--[\w-]+)', why)
+                if not flag:                # not a value out of range: a command this script built wrong
+                    raise
+                ours = SOURCE_FLAGS.get((name, flag[1]), flag[1])
+                raise InputError(f'{ours}: the {key} stage would stop at once, {name} refusing its command '
+                                 f'({why}); nothing was started. Pass {ours} within that range.') from None
 
 
 def stages(args, root, runs):

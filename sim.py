@@ -18,9 +18,11 @@ opens a window and plays a few random grasps.
 
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
+import atexit
+import itertools
 import math
 import os
-import hashlib
+import shutil
 import tempfile
 from dataclasses import dataclass
 
@@ -283,40 +285,32 @@ class Camera:
         return w[..., :3] / w[..., 3:4]
 
 
-# p.loadTexture reads textures from files. Note: one folder per user, shared by every Cell and
-# keyed by the image's bytes, instead of a temp folder per Cell: a killed process leaves no
-# folder behind, and the folder holds at most one PNG per distinct texture (~50 KB each).
-TEXTURE_CACHE = os.path.join(tempfile.gettempdir(), f'cell_textures_{os.getuid()}')
+# p.loadTexture reads textures from files: each World writes its pool's PNGs into one temp folder of this
+# process, made on first use and removed at exit. The workers collect.py forks write into their parent's
+# folder (they end by os._exit, without atexit, and the parent removes it), so names carry the pid too.
+_texture_folder = None
+_texture_count = itertools.count()
 
 
-def _texture_key(img):
-    """The cache key of a texture: SHA-1 of its shape and bytes."""
-    return hashlib.sha1(str(img.shape).encode() + img.tobytes()).hexdigest()
-
-
-def _cached_key(path):
-    """The key of the pixels the PNG at `path` decodes to; None when it is missing or unreadable."""
-    try:
-        with Image.open(path) as im:
-            return _texture_key(np.asarray(im.convert('RGB')))
-    except (OSError, ValueError):
-        return None
+def _remove_texture_folder(folder, pid):
+    if os.getpid() == pid:          # not in a forked child that exits normally: the folder is its parent's
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def texture_file(img):
-    """Path of a PNG holding the (S, S, 3) uint8 texture `img`, for p.loadTexture, in TEXTURE_CACHE under
-    the SHA-1 of the image's shape and bytes. Trusted by content, not by name: a file that is missing,
-    unreadable or of other pixels (a stray or damaged file) is (re)written, atomically."""
-    img = np.ascontiguousarray(img, np.uint8)
-    key = _texture_key(img)
-    path = os.path.join(TEXTURE_CACHE, key + '.png')
-    if _cached_key(path) != key:
-        try:
-            atomic_writer(path, lambda tmp: Image.fromarray(img).save(tmp, format='PNG'))
-        except OSError as e:
-            raise InputError(f'texture cache {TEXTURE_CACHE}: cannot write {os.path.basename(path)} '
-                             f'({(e.strerror or type(e).__name__).lower()}). Make it a writable folder, or set '
-                             f'TMPDIR to one (the cache is TMPDIR/cell_textures_<uid>).') from None
+    """Write the (S, S, 3) uint8 texture `img` as a new PNG in this process's temp folder, for p.loadTexture;
+    -> its path. A temp folder that cannot be written is an InputError naming it."""
+    global _texture_folder
+    try:
+        if _texture_folder is None:
+            _texture_folder = tempfile.mkdtemp(prefix='cell_textures_')
+            atexit.register(_remove_texture_folder, _texture_folder, os.getpid())
+        path = os.path.join(_texture_folder, f'{os.getpid()}_{next(_texture_count)}.png')
+        Image.fromarray(np.ascontiguousarray(img, np.uint8)).save(path, format='PNG')
+    except OSError as e:                # e.filename: the folder or file; none when no temp folder is usable
+        why = (e.strerror or type(e).__name__).lower()
+        raise InputError(f'cannot write a texture file for PyBullet ({e.filename or "temp folder"}: {why}). '
+                         f'Set TMPDIR to a writable folder.') from None
     return path
 
 
@@ -329,8 +323,8 @@ def load_texture_file(path):
     else:
         why = f'loadTexture returned {tid}'
     if tid < 0:
-        raise InputError(f'{path}: PyBullet could not load this texture ({why}). Delete it (it is rewritten '
-                         f'from the texture) and rerun.')
+        raise InputError(f'{path}: PyBullet could not load this texture ({why}). Rerun (each process writes '
+                         f'its own), or set TMPDIR to a folder on another disk.')
     return tid
 
 
@@ -444,6 +438,11 @@ class World:
     def close(self):
         if p.isConnected(self.client):
             p.disconnect(self.client)
+        for f in self._tex_files:           # this world's own files (texture_file)
+            try:
+                os.unlink(f)
+            except FileNotFoundError:
+                pass
 
     # ------------------------------------------------------------------ the episode's objects
     def add_object(self, spec, pos, orn=(0, 0, 0, 1)):

@@ -85,8 +85,9 @@ def wait_ok(run, proc):
                          f'message above, fix it and rerun the same sweep.py command (finished runs are kept).')
 
 
-def plot(curves, floors, patch, path):
-    """learning_curve.png: accuracy against grasps seen, one curve per training-set size and panel per split."""
+def plot(curves, floors, patch, path, n_textures):
+    """learning_curve.png: accuracy against grasps seen, one curve per training-set size and panel per split;
+    n_textures: the training set's texture pool (its config.json), named in the title."""
     plt = pyplot()
     fig, axes = plt.subplots(1, len(PANELS), figsize=(13, 3.8), sharey=True)
     for ax, (p, title) in zip(axes, PANELS):
@@ -99,8 +100,8 @@ def plot(curves, floors, patch, path):
         ax.grid(alpha=0.3)
     axes[0].set_ylabel('offline accuracy, %')
     axes[1].legend(fontsize=7)
-    fig.suptitle('Full + Gamma + G:P, 50 textures, constant learning rate: accuracy against grasps seen',
-                 fontsize=10)
+    fig.suptitle(f'Full + Gamma + G:P, {n_textures} textures, constant learning rate: accuracy against '
+                 f'grasps seen', fontsize=10)
     fig.tight_layout()
     save_figure(fig, path)
 
@@ -124,7 +125,8 @@ def main(argv=None):
     missing = [d for d in DATASETS if not os.path.isdir(os.path.join(a.data, d))]
     if missing:
         raise SystemExit(f'sweep.py: {a.data} lacks {missing}; collect them with collect.py first')
-    n_data = len(GraspDataset(train))
+    train_set = GraspDataset(train)
+    n_data, n_textures = len(train_set), train_set.meta['textures']
     too_big = [n for n in a.sizes if n > n_data]
     if too_big:
         raise InputError(f'--sizes {" ".join(map(str, too_big))}: {train} holds only {n_data} samples. Pass sizes '
@@ -157,7 +159,7 @@ def main(argv=None):
     floors, patch = colour_floors(a.data, stride)
     write_json(os.path.join(a.out, 'learning_curve.json'),
                {'curves': {str(n): c for n, c in curves.items()}, 'colour_match': floors, 'colour_patch': patch})
-    plot(curves, floors, patch, os.path.join(a.out, 'learning_curve.png'))
+    plot(curves, floors, patch, os.path.join(a.out, 'learning_curve.png'), n_textures)
     for n, pts in curves.items():
         best = max(pts, key=lambda t: t[1]['val_train50'])
         print(f'{n:6d} grasps: ' + ', '.join(f'{g}: {100 * v["val_train50"]:.1f}' for g, v in pts)

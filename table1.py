@@ -87,7 +87,7 @@ def load_evals(runs_dir):
     chance {split: mean}, floors {split: {random_object, colour {patch: mean}[, untrained]}}}."""
     if not os.path.isdir(runs_dir):
         raise InputError(f'{runs_dir}: no such folder. Pass the folder of run folders (reproduce.py: ROOT/runs).')
-    recs = []
+    recs, folders = [], {}           # folders: (textures, variant, seed) -> the run folder that has it
     for path in sorted(glob.glob(os.path.join(runs_dir, '*', 'offline_eval.json'))):
         try:
             e = read_json(path)
@@ -108,6 +108,12 @@ def load_evals(runs_dir):
         if isinstance(e.get('per_sample'), str):
             rec['samples'] = read_per_sample(os.path.join(os.path.dirname(path), e['per_sample']))
         check_finished(path, r)
+        key = (rec['textures'], rec['variant'], rec['seed'])
+        if key in folders:          # e.g. a copied run folder: one run would count as two seeds of its row
+            raise InputError(f'{folders[key]} and {os.path.dirname(path)}: both hold an evaluation of the '
+                             f'run of {key[0]} textures, {key[1]}, seed {key[2]}, which would count twice in '
+                             f'its row. Move one of the two folders out of {runs_dir}.')
+        folders[key] = os.path.dirname(path)
         recs.append(rec)
     if not recs:
         raise InputError(f'{runs_dir}: no run folder holds an offline_eval.json. Run offline_eval.py --run '
@@ -117,18 +123,25 @@ def load_evals(runs_dir):
 
 def check_finished(path, run):
     """Refuse an evaluation (at `path`, its 'run' record) of an unfinished run, or of a checkpoint the run
-    has since moved on from: averaged with finished runs it would make a row of mixed steps."""
+    has since moved on from: averaged with finished runs it would make a row of mixed steps. A run folder
+    that holds its ckpt.pt must hold the one that was scored (its SHA-256, recorded by offline_eval.py)."""
     step, steps = run.get('step'), run.get('steps')
     if step is not None and steps is not None and step < steps:
         raise InputError(f'{path}: scored at step {step} of a {steps}-step run. Finish the run (train.py --resume) '
                          f'and rerun offline_eval.py --run {os.path.dirname(path)}.')
     ckpt = os.path.join(os.path.dirname(path), 'ckpt.pt')
-    if step is not None and os.path.exists(ckpt):
-        import checkpoint
-        now = int(checkpoint.read_checkpoint(ckpt, keys=('step',), mmap=True)['step'])   # mmap: reads only 'step'
-        if now != step:
-            raise InputError(f'{path}: scored at step {step}, but {ckpt} is at step {now}. Rerun offline_eval.py '
-                             f'--run {os.path.dirname(path)}.')
+    again = f'Rerun offline_eval.py --run {os.path.dirname(path)}.'
+    if not os.path.exists(ckpt):            # evaluations shared without their checkpoints
+        return
+    import checkpoint                       # here: table1.py stays importable without torch
+    now = int(checkpoint.read_checkpoint(ckpt, keys=('step',), mmap=True)['step'])   # mmap: reads only 'step'
+    if step is not None and now != step:
+        raise InputError(f'{path}: scored at step {step}, but {ckpt} is at step {now}. {again}')
+    if run.get('checkpoint_sha256') is None:
+        raise InputError(f'{path}: does not say which checkpoint it scored (no checkpoint_sha256). {again}')
+    if run['checkpoint_sha256'] != checkpoint.checkpoint_digest(ckpt):
+        raise InputError(f'{path}: scored another checkpoint than {ckpt} (their SHA-256 differ: the file was '
+                         f'replaced after the evaluation). {again}')
 
 
 def read_per_sample(path):

@@ -25,10 +25,6 @@ Choices the paper leaves open are marked `# Note:` here and listed in the README
 """
 import argparse
 import functools
-import hashlib
-import io
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple, Union
@@ -36,7 +32,7 @@ from typing import NamedTuple, Union
 import numpy as np
 
 from presets import SPLITS
-from util import InputError, arg, atomic_write_bytes, config_parser, int_in, run_main, save_figure
+from util import InputError, arg, config_parser, int_in, run_main, save_figure
 
 TRAIN_CLASSES = ('banded', 'blotchy', 'braided', 'dotted', 'paisley')  # Fig. 4, train / val seen
 HELDOUT_CLASSES = ('grid', 'honeycombed', 'marbled', 'woven', 'zigzagged')  # Fig. 4, val unseen
@@ -530,44 +526,11 @@ def load_texture(ref: TextureRef, size: int = TEXTURE_SIZE, texture_dir=None) ->
     return _procedural(ref.cls, ref.key, size).copy()
 
 
-# make_texture takes ~15 ms at 128 px and ~0.1 s at 256 px, and every process that builds a cell makes its
-# pool again (a collection, each kitting worker, each test): so the textures are also kept on disk, one
-# folder per user as sim.TEXTURE_CACHE, under the version of the code that made them (_maker_version).
-TEXTURE_STORE = os.path.join(tempfile.gettempdir(), f'procedural_textures_{os.getuid()}')
-
-
-@functools.lru_cache(maxsize=1)
-def _maker_version():
-    """SHA-1 of this module's source and numpy's version: a stored texture is read only by the code that
-    made it, so an edit of a generator never reads an old image."""
-    return hashlib.sha1(Path(__file__).read_bytes() + np.__version__.encode()).hexdigest()[:16]
-
-
-def _store_path(cls, index, size):
-    return os.path.join(TEXTURE_STORE, f'{_maker_version()}_{cls}_{index}_{size}.npy')
-
-
+# make_texture takes ~15 ms at 128 px and ~0.1 s at 256 px: each is made once per process, as the pools of one
+# process share textures (train10 is inside train50, val_train has its train set's pool).
 @functools.lru_cache(maxsize=256)
 def _procedural(cls, index, size):
-    """make_texture, made once per process and read from TEXTURE_STORE when another process made it: the
-    pools of one reproduce.py share textures (train10 is inside train50, val_train has its train set's
-    pool). A stored file that is unreadable or of another shape is made again; a store that cannot be
-    written costs only the time."""
-    path = _store_path(cls, index, size)
-    try:
-        img = np.load(path, allow_pickle=False)
-        if img.shape == (size, size, 3) and img.dtype == np.uint8:
-            return img
-    except (OSError, ValueError, EOFError):
-        pass
-    img = make_texture(cls, index, size)
-    buf = io.BytesIO()
-    np.save(buf, img, allow_pickle=False)
-    try:
-        atomic_write_bytes(path, buf.getvalue())
-    except (OSError, InputError):
-        pass
-    return img
+    return make_texture(cls, index, size)
 
 
 def _dtd_files(texture_dir, cls, needed, why):
@@ -579,8 +542,9 @@ def _dtd_files(texture_dir, cls, needed, why):
                          f'--texture-dir, or leave it out for the procedural textures.')
     files = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in DTD_EXTENSIONS)
     if len(files) < needed:
-        raise InputError(f'texture class {cls!r} in {folder} has {len(files)} images, '
-                         f'needs at least {needed} ({why})')
+        raise InputError(f'--texture-dir {texture_dir}: texture class {cls!r} in {folder} has {len(files)} '
+                         f'images, needs at least {needed} ({why}). Add images to that folder, or pass a '
+                         f'--texture-dir with more.')
     return files
 
 
@@ -604,9 +568,14 @@ def texture_pool(split, n_textures=50, texture_dir=None, train_classes=TRAIN_CLA
     train_classes, heldout_classes = tuple(train_classes), tuple(heldout_classes)
     if not train_classes or not heldout_classes:
         raise ValueError('need at least one training and one held-out texture class')
+    for flag, named in (('--train-classes', train_classes), ('--heldout-classes', heldout_classes)):
+        twice = next((c for c in named if named.count(c) > 1), None)
+        if twice:       # a pool of "10 textures" would hold fewer distinct ones
+            raise InputError(f'{flag} names {twice!r} twice. Name each class once.')
     if set(train_classes) & set(heldout_classes):
-        raise ValueError(f'classes {sorted(set(train_classes) & set(heldout_classes))} are both '
-                         f'training and held-out classes')
+        both = ', '.join(sorted(set(train_classes) & set(heldout_classes)))
+        raise InputError(f'--train-classes and --heldout-classes both name {both}: a held-out class must be '
+                         f'unseen in training. Name each class in one of the two.')
     n_cls = len(train_classes)
     if isinstance(n_textures, bool) or not isinstance(n_textures, (int, np.integer)) \
             or n_textures <= 0 or n_textures % n_cls:

@@ -45,7 +45,7 @@ def atomic_writer(path, write_fn):
     except OSError as e:
         if e.errno in DISK_FULL:
             raise disk_full(folder, path) from None
-        raise
+        raise OSError(e.errno, e.strerror, path) from None     # the user's path, not the temp file's name
     try:
         write_fn(tmp)
         with open(tmp, 'rb') as f:
@@ -56,6 +56,8 @@ def atomic_writer(path, write_fn):
             os.unlink(tmp)
         if isinstance(e, OSError) and e.errno in DISK_FULL:
             raise disk_full(folder, path) from None
+        if isinstance(e, OSError) and e.filename == tmp:
+            raise OSError(e.errno, e.strerror, path) from None
         raise
 
 
@@ -374,27 +376,6 @@ def fast_bf16():
         return True
     cpu = torch.cpu
     return any(getattr(cpu, f, lambda: False)() for f in ('_is_amx_tile_supported', '_is_avx512_bf16_supported'))
-
-
-def numpy_arithmetic():
-    """How numpy computes on this host, the part that can change collected bytes between CPUs (docs/data.md):
-    the CPU model, the SIMD levels numpy's dispatch found, and the kernel set OpenBLAS (numpy's BLAS,
-    which sim.py's norms, matrix products and inverses run on) picked for this CPU -> one line."""
-    import glob
-    import numpy as np
-    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
-    try:
-        cpu = next((ln.split(':', 1)[1].strip() for ln in open('/proc/cpuinfo') if ln.startswith('model name')), '?')
-    except OSError:
-        cpu = '?'
-    kernel = '?'
-    for lib in glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, 'numpy.libs', '*openblas*')):
-        fn = getattr(ctypes.CDLL(lib), 'scipy_openblas_get_corename64_', None)
-        if fn is not None:
-            fn.restype = ctypes.c_char_p
-            kernel = fn().decode()
-    simd = ' '.join(f for f in __cpu_dispatch__ if __cpu_features__.get(f)) or 'baseline only'
-    return f'{cpu}; numpy {np.__version__}, SIMD {simd}; OpenBLAS kernel {kernel}'
 
 
 def use_bf16(precision):

@@ -161,6 +161,11 @@ def test_bench(w):
     assert line == "bench.py collect: argument --grasps: must be an integer >= 1, got '0'"
 
 
+def test_bench_names_an_unknown_subcommand():
+    line = fails_in_one_line('bench.py', 'nosuch')
+    assert "invalid choice: 'nosuch'" in line and 'collect' in line, line
+
+
 def test_load_checkpoint_refuses_weights_that_do_not_fit_their_config(w, tmp_path):
     ck = torch.load(w / 'run' / 'ckpt.pt', weights_only=True)
     ck['model_config']['D'] = 5

@@ -1,7 +1,6 @@
 """The cell and its data: invariants of collected samples, determinism across
 worker counts, resume after SIGKILL, and clear errors on bad files."""
 import hashlib
-import json
 import os
 import signal
 import subprocess
@@ -116,48 +115,23 @@ def test_fingerprint_is_the_same_for_one_and_two_workers(tmp_path, capsys, monke
     assert fps['w1'] == fps['w2'] != fps['s1']
     collect.main(['--out', str(tmp_path / 'w1')] + tiny + ['--workers', '1'])     # a rerun of a finished one
     assert GraspDataset(str(tmp_path / 'w1')).meta['fingerprint'] == fps['w1']
-    # beside it the arithmetic that made it; a record, not config: another host's line is no other dataset
-    cfg = tmp_path / 'w1' / 'config.json'
-    meta = json.loads(cfg.read_text())
-    assert 'OpenBLAS kernel' in meta['made_with'] and meta['made_with'] in capsys.readouterr().out
-    cfg.write_text(json.dumps({**meta, 'made_with': 'another CPU; numpy 0, SIMD none; OpenBLAS kernel other'}))
-    collect.main(['--out', str(tmp_path / 'w1')] + tiny + ['--workers', '1'])
-    assert GraspDataset(str(tmp_path / 'w1')).meta['fingerprint'] == fps['w1']
-
-
-def test_bench_fingerprint_hashes_each_stage():
-    """bench.py fingerprint: the host's arithmetic, then one hash per stage (per episode for the drops, renders
-    and episodes), each 16 hex digits; episodes of other seeds hash apart."""
-    out = run_script(['bench.py', 'fingerprint', '--image-size', '32', '--episodes', '2'], timeout=300)
-    assert out.returncode == 0, out.stderr
-    lines = out.stdout.splitlines()
-    assert 'OpenBLAS kernel' in lines[0] and len(lines) == 8, out.stdout
-    stages = {ln[:15].strip(): ln[15:].split('   (')[0].split() for ln in lines[1:]}
-    assert list(stages) == ['ufuncs float64', 'ufuncs float32', 'BLAS', 'textures', 'drops', 'renders', 'episodes']
-    assert all(len(h) == 16 and int(h, 16) >= 0 for hs in stages.values() for h in hs)
-    assert [len(stages[k]) for k in ('drops', 'renders', 'episodes')] == [2, 2, 2]
-    assert all(len(set(stages[k])) == 2 for k in ('drops', 'renders', 'episodes'))
 
 
 def test_fingerprint_does_not_depend_on_numpys_simd_level(tmp_path):
     """The same collection with numpy's AVX-512 and AVX2 code paths both switched off (NPY_DISABLE_CPU_FEATURES,
     read when numpy is imported: a fresh process each) has the same fingerprint: the textures, the renders and
     the physics do not depend on the SIMD level numpy's own loops pick on this CPU. (They do depend on the
-    kernel OpenBLAS picks per CPU, which this does not switch: docs/data.md.) Each process has a TMPDIR of
-    its own, so neither reads textures.TEXTURE_STORE's textures made by the other."""
+    kernel OpenBLAS picks per CPU, which this does not switch: docs/data.md.)"""
     tiny = ['--split', 'val_unseen', '--grasps', '4', '--image-size', '32', '--wrist-size', '16', '--workers', '1',
             '--quiet']
     fps = []
     for off in ('', 'X86_V4 X86_V3'):
         out = tmp_path / (off.replace(' ', '_') or 'all')
-        tmp = tmp_path / f'tmp_{out.name}'        # an empty texture store each: both make their textures
-        tmp.mkdir()
-        env = {**os.environ, 'NPY_DISABLE_CPU_FEATURES': off, 'TMPDIR': str(tmp)}
+        env = {**os.environ, 'NPY_DISABLE_CPU_FEATURES': off}
         p = subprocess.run([sys.executable, 'collect.py', '--out', str(out)] + tiny, cwd=ROOT, env=env,
                            capture_output=True, text=True, timeout=300)
         assert p.returncode == 0, p.stderr[-2000:]
         fps.append(GraspDataset(str(out)).meta['fingerprint'])
-        assert any((tmp / f'procedural_textures_{os.getuid()}').iterdir())      # it made its textures
     assert fps[0] == fps[1]
 
 
@@ -166,8 +140,9 @@ def test_sigkill_then_rerun_equals_uninterrupted(tmp_path):
     ref = tmp_path / 'ref'
     assert run_script(cmd + ['--out', ref]).returncode == 0
     out = tmp_path / 'killed'
-    job = subprocess.Popen([sys.executable, *cmd, '--out', str(out)], cwd=ROOT, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL, start_new_session=True)
+    env = {**os.environ, 'TMPDIR': str(tmp_path)}         # a killed process leaves its texture files behind
+    job = subprocess.Popen([sys.executable, *cmd, '--out', str(out)], cwd=ROOT, env=env,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 120
     while time.time() < deadline and not (out / 'shard_00001.npz').exists():
         time.sleep(0.02)

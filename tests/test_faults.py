@@ -1,10 +1,9 @@
 """Faults and hostile input: a dead or unstartable collection worker, a second writer, a torn
-metrics line, a foreign shard, non-finite weights, a stale texture cache, a signal to reproduce.py,
+metrics line, a foreign shard, non-finite weights, a texture PyBullet refuses, a signal to reproduce.py,
 and every bounded flag. A hang counts as a failure: each process that could hang runs under a
 timeout and must end, non-zero and with one line, within 60 s of its fault."""
 import contextlib
 import glob
-import hashlib
 import importlib
 import json
 import os
@@ -103,10 +102,6 @@ def shards(folder):
     return sorted(f for f in os.listdir(folder) if f.startswith('shard_')) if os.path.isdir(folder) else []
 
 
-def digest(folder):
-    return {n: hashlib.sha256(open(os.path.join(folder, n), 'rb').read()).hexdigest() for n in shards(folder)}
-
-
 def children(pid):
     """Process ids of the children of `pid` (every thread's)."""
     out = []
@@ -147,16 +142,18 @@ def test_a_dead_worker_stops_collect_within_60_s_and_keeps_its_shards(tmp_path):
     assert before <= set(shards(out)) and len(shards(out)) < 60           # finished shards stay
 
 
-@pytest.mark.parametrize('fault', ['cache_is_a_file', 'corrupt_texture_file', 'worker_cannot_start'])
+@pytest.mark.parametrize('fault', ['tmp_is_a_file', 'corrupt_texture_file', 'worker_cannot_start'])
 def test_an_unstartable_worker_stops_collect_within_60_s_naming_the_cause(tmp_path, fault):
     """Defect 2: a worker that failed in its initializer used to be respawned forever."""
     cmd = [sys.executable, 'collect.py', '--out', str(tmp_path / 'd'), '--split', 'train', '--grasps', '6',
            '--workers', '2'] + TINY
     env = dict(os.environ)
-    if fault == 'cache_is_a_file':                        # unwritable even for root, unlike a chmod 555 folder
-        env['TMPDIR'] = str(tmp_path)
-        (tmp_path / f'cell_textures_{os.getuid()}').write_text('in the way')
-        want = f'texture cache {tmp_path}/cell_textures_{os.getuid()}: cannot write'
+    if fault == 'tmp_is_a_file':                        # unwritable even for root, unlike a chmod 555 folder
+        (tmp_path / 'a_file').write_text('in the way')   # set in tempfile: TMPDIR would fall back to /tmp
+        code = (f'import runpy, sys, tempfile\ntempfile.tempdir = {str(tmp_path / "a_file")!r}\n'
+                'sys.argv = sys.argv[1:]\nrunpy.run_path("collect.py", run_name="__main__")')
+        cmd = [sys.executable, '-c', code] + cmd[1:]
+        want = f'cannot write a texture file for PyBullet ({tmp_path}/a_file/cell_textures_'
     elif fault == 'corrupt_texture_file':
         rng = np.random.default_rng(0)
         for cls in textures.TRAIN_CLASSES:               # 2 training + the val seen images of a class
@@ -264,24 +261,14 @@ def test_a_shard_of_another_dataset_is_refused_by_name(data, tmp_path, source, s
         collect_tiny(d)                                    # collect no longer calls it complete
 
 
-# ----------------------------------------------------------------------------- 7: texture cache
+# ----------------------------------------------------------------------------- 7: texture files
 
-def test_the_texture_cache_is_trusted_by_content(data, tmp_path, monkeypatch):
-    """Defect 7: damaged or stray PNGs under a texture's name were loaded as they were (untextured boxes)."""
-    monkeypatch.setattr(sim, 'TEXTURE_CACHE', str(tmp_path / 'cache'))
-    clean = collect_tiny(tmp_path / 'clean')
-    files = sorted(glob.glob(str(tmp_path / 'cache' / '*.png')))
-    assert len(files) == 10
-    for i, f in enumerate(files):                          # garbage bytes, or a PNG of other pixels
-        if i % 2:
-            open(f, 'wb').write(b'garbage')
-        else:
-            Image.fromarray(np.zeros((128, 128, 3), np.uint8)).save(f)
-    again = collect_tiny(tmp_path / 'again')
-    assert digest(again) == digest(clean)
+def test_a_texture_pybullet_does_not_load_is_named(monkeypatch):
+    """Defect 7: a texture PyBullet did not load gave untextured boxes; now it is a line naming the file."""
+    path = sim.texture_file(np.zeros((4, 4, 3), np.uint8))
     monkeypatch.setattr(sim.p, 'loadTexture', lambda path: -1)
-    with pytest.raises(util.InputError, match=f'{files[0]}: PyBullet could not load this texture'):
-        sim.load_texture_file(files[0])
+    with pytest.raises(util.InputError, match=f'{path}: PyBullet could not load this texture'):
+        sim.load_texture_file(path)
 
 
 # ----------------------------------------------------------------------------- 8, paths: resume

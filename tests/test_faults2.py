@@ -1,8 +1,12 @@
 """Faults, second round (the 17 of the issue "every process ends with its children, every folder has one
 writer, no silent wrong table"): a signal ends a script with its children and one line; a reproduce.py
 root has one writer; readers check what they were handed; outputs are named uniquely; a full disk, an
-overflowing flag or a broken file ends in one line. Every process that could hang runs under a timeout."""
+overflowing flag or a broken file ends in one line. Every process that could hang runs under a timeout.
+Round three (test_r3_*), found by trying the scripts as a hostile new user: a table of replaced checkpoints
+or copied runs, repeated texture classes, flags a later stage refuses, advice the command cannot take, a
+shard that cannot tell its cause, a temp file named instead of the user's path, a silent texture pool."""
 import contextlib
+import errno
 import importlib
 import json
 import os
@@ -16,6 +20,7 @@ import time
 import pytest
 import torch
 
+import checkpoint
 import collect
 import dataset
 import kitting_demo as KD
@@ -23,6 +28,7 @@ import offline_eval
 import reproduce
 import sweep
 import table1
+import textures
 import train
 import util
 from test_faults import HANG_S, TINY, alive, children, collect_tiny, finish, kill_group, killed_run, one_line, \
@@ -164,26 +170,31 @@ def test_5_offline_eval_checks_the_texture_count_and_takes_the_given_training_se
     assert out['data']['train'] == str(moved) and out['run']['textures'] == 10
 
 
-def fake_eval(folder, step, steps, ckpt_step=None):
-    e = {'run': {'textures': 10, 'negatives': 'both', 'grasp_place': True, 'seed': 0, 'step': step, 'steps': steps},
-         'splits': {s: {'mean': 0.5, 'chance': {'mean': 0.1}} for s in table1.SPLITS}}
-    util.write_json(str(folder / 'offline_eval.json'), e)
+def fake_eval(folder, step, steps, ckpt_step=None, seed=0):
+    """An offline_eval.json of seed `seed` of a 10-texture full-method run at `step` of `steps`; with
+    ckpt_step, a ckpt.pt at that step beside it, the one the evaluation records having scored."""
+    folder.mkdir(parents=True, exist_ok=True)
     if ckpt_step is not None:
         torch.save({'step': ckpt_step}, folder / 'ckpt.pt')
+    digest = None if ckpt_step is None else checkpoint.checkpoint_digest(folder / 'ckpt.pt')
+    e = {'run': {'textures': 10, 'negatives': 'both', 'grasp_place': True, 'seed': seed, 'step': step,
+                 'steps': steps, 'checkpoint_sha256': digest},
+         'splits': {s: {'mean': 0.5, 'chance': {'mean': 0.1}} for s in table1.SPLITS}}
+    util.write_json(str(folder / 'offline_eval.json'), e)
 
 
 def test_6_table1_refuses_an_evaluation_of_an_unfinished_or_moved_on_run(tmp_path):
     """Fault 6: an evaluation at step 100 of a 400-step run was averaged with a finished one, without a word."""
     runs = tmp_path / 'runs'
     fake_eval(runs / 's0', 400, 400, ckpt_step=400)
-    fake_eval(runs / 's1', 100, 400)
+    fake_eval(runs / 's1', 100, 400, seed=1)
     with pytest.raises(util.InputError, match=f'{runs}/s1/offline_eval.json: scored at step 100 of a 400-step run'):
         table1.build(str(runs), str(tmp_path / 'out'))
-    fake_eval(runs / 's1', 400, 400, ckpt_step=800)
+    fake_eval(runs / 's1', 400, 400, ckpt_step=800, seed=1)
     with pytest.raises(util.InputError, match=f'offline_eval.json: scored at step 400, but {runs}/s1/ckpt.pt is at '
                                               f'step 800'):
         table1.build(str(runs), str(tmp_path / 'out'))
-    fake_eval(runs / 's1', 800, 800, ckpt_step=800)
+    fake_eval(runs / 's1', 800, 800, ckpt_step=800, seed=1)
     rows, _ = table1.build(str(runs), str(tmp_path / 'out'))
     assert next(r for r in rows if r['textures'] == 10 and r['variant'] == 'full_gamma_gp')['n'] == 2
 
@@ -395,3 +406,188 @@ def test_17_bench_help_exits_0_and_an_unknown_model_fails_at_once(monkeypatch, c
     assert main_of('bench.py', ['--help'], monkeypatch) == 0 and 'python bench.py train' in capsys.readouterr().out
     line = one_line(main_of('bench.py', ['train', '--models', 'nosuch'], monkeypatch))
     assert line.startswith("bench.py train: argument --models: invalid choice: 'nosuch'")
+
+
+# ----------------------------------------------------------------- round three: a hostile new user
+
+def test_r3_1_table1_refuses_a_replaced_checkpoint_and_a_copied_run(data, tmp_path):
+    """Round 3, fault 1: an evaluation whose ckpt.pt was replaced by another model at the same step was
+    reported; a copied run folder counted as a second seed."""
+    runs = tmp_path / 'runs'
+    run = runs / 'r'
+    shutil.copytree(data['run'], run)
+    cols = {s: data[s] for s in ('train', 'val_train', 'val_seen', 'val_unseen')}
+    offline_eval.evaluate_run(str(run), overrides=cols, figures=False, with_floors=False)
+    assert len(table1.load_evals(str(runs))) == 1             # the checkpoint it scored: taken
+    ckpt = torch.load(run / 'ckpt.pt', weights_only=True)     # another model at the same step
+    name = next(k for k, v in ckpt['model'].items() if v.is_floating_point())
+    ckpt['model'][name] += 1
+    torch.save(ckpt, run / 'ckpt.pt')
+    with pytest.raises(util.InputError, match=f'{run}/offline_eval.json: scored another checkpoint than '
+                                              f'{run}/ckpt.pt .* Rerun offline_eval.py --run {run}\\.$'):
+        table1.load_evals(str(runs))
+    offline_eval.evaluate_run(str(run), overrides=cols, figures=False, with_floors=False)
+    shutil.copytree(run, runs / 'r_copy')
+    with pytest.raises(util.InputError, match=f'{run} and {run}_copy: both hold an evaluation of the run '
+                                              f'of 10 textures, .*, seed 0, which would count twice'):
+        table1.build(str(runs), str(tmp_path / 'out'))
+
+
+def test_r3_2_repeated_texture_classes_are_refused_and_sweep_titles_its_texture_count(data, tmp_path,
+                                                                                      monkeypatch):
+    """Round 3, fault 2: --train-classes banded,banded,... made a pool of "10 textures" with 8 distinct ones;
+    sweep.py's figure said "50 textures" whatever its data held."""
+    base = ['--out', tmp_path / 'd', '--split', 'train', '--textures', '10', '--quiet']
+    for flags, want in ((['--train-classes', 'banded,banded,braided,dotted,paisley'],
+                         "--train-classes names 'banded' twice. Name each class once."),
+                        (['--heldout-classes', 'grid,grid,marbled,woven,zigzagged'],
+                         "--heldout-classes names 'grid' twice. Name each class once."),
+                        (['--train-classes', 'banded,grid,braided,dotted,paisley'],
+                         '--train-classes and --heldout-classes both name grid: a held-out class must be '
+                         'unseen in training. Name each class in one of the two.')):
+        assert one_line(main_of('collect.py', base + flags, monkeypatch)) == f'collect.py: {want}'
+    assert not (tmp_path / 'd').exists()
+    d = tmp_path / 'data'                         # a 10-texture training set under sweep.py's name train50
+    for name, src in (('train50', 'train'), ('val_train50', 'val_train')):
+        shutil.copytree(data[src], d / name)
+    titles = []
+
+    def keep_title(fig, path):
+        titles.append(fig._suptitle.get_text())
+        util.pyplot().close(fig)
+    monkeypatch.setattr(sweep, 'save_figure', keep_title)
+    with within(600):
+        sweep.main(['--data', str(d), '--out', str(tmp_path / 'sweep'), '--sizes', '6', '--jobs', '1',
+                    '--steps', '2', '--val-every', '1', '--train-args',
+                    '--preset smoke --batch-size 2 --K 8 --precision fp32 --ckpt-every 2'])
+    assert len(titles) == 1 and 'Full + Gamma + G:P, 10 textures' in titles[0]
+
+
+def test_r3_3_reproduce_bounds_its_seeds_and_checks_every_stage_before_the_first(tmp_path, monkeypatch):
+    """Round 3, fault 3: --seeds 99999999999 grew memory until an OOM kill; --episodes 100001 ran collection,
+    training and evaluation before the kitting stage refused it."""
+    for flag in ('--seeds', '--full-seeds'):
+        with pytest.raises(SystemExit) as e:              # at parse time: no plan of 10^11 runs is built
+            reproduce.build_parser().parse_args([flag, '99999999999'])
+        assert f"argument {flag}: must be an integer >= 1 and <= 100, got '99999999999'" in str(e.value.code)
+
+    def no_stage(*a):
+        raise AssertionError('a stage started')
+    monkeypatch.setattr(reproduce, 'run_stages', no_stage)
+    root = tmp_path / 'root'
+    base = ['--preset', 'smoke', '--root', root, '--gpus']
+    for extra, flag, want in ((['--episodes', '100001'], '--episodes',
+                               "argument --episodes: must be an integer >= 1 and <= 100000, got '100001'"),
+                              (['--jobs', '65', '--print-commands'], '--jobs',
+                               "argument --workers: must be an integer >= 1 and <= 64, got '65'")):
+        line = one_line(main_of('reproduce.py', base + extra, monkeypatch))
+        assert line == (f'reproduce.py: {flag}: the kitting stage would stop at once, kitting_demo.py '
+                        f'refusing its command ({want}); nothing was started. Pass {flag} within that range.')
+    assert not root.exists()
+
+
+def test_r3_4_too_many_grasps_are_refused_with_advice_the_command_can_take():
+    """Round 3, fault 4: --grasps 1000000000 --shard-size 1000 advised "a larger --shard-size (up to 1000)";
+    through reproduce.py the advice named a flag reproduce.py does not have."""
+    def resolve(*flags):
+        return collect.resolve_config(collect.build_parser().parse_args(['--out', 'x', '--split', 'train',
+                                                                         '--textures', '10', *flags]))
+    with pytest.raises(util.InputError, match=r'^--grasps 1000000 with --shard-size 1 makes more than 100000 '
+                                              r'shards\. Pass --shard-size 10 or more \(up to 1000\)\.$'):
+        resolve('--grasps', '1000000', '--shard-size', '1')
+    assert resolve('--grasps', '1000000', '--shard-size', '10').grasps == 1000000      # the advice works
+    with pytest.raises(util.InputError, match=r'shards\. A dataset holds at most 100000000 grasps \(100000 '
+                                              r'shards of 1000\): pass --grasps 100000000 or fewer, with '
+                                              r'--shard-size 1000\.$'):
+        resolve('--grasps', '1000000000', '--shard-size', '1000')
+    assert resolve('--grasps', '100000000', '--shard-size', '1000').grasps == 100000000
+    for flag in ('--train-grasps', '--val-grasps'):       # reproduce.py: its own flags, at collect.py's limit
+        with pytest.raises(SystemExit, match=f"argument {flag}: must be an integer >= 1 and <= 10000000, got "
+                                             f"'10000001'"):
+            reproduce.build_parser().parse_args([flag, '10000001'])
+    assert reproduce.build_parser().parse_args(['--train-grasps', '10000000']).train_grasps == 10000000
+    assert resolve('--grasps', '10000000').grasps == 10000000       # at collect.py's default --shard-size
+
+
+def test_r3_5_one_shard_cannot_tell_an_edited_config_from_a_foreign_shard(tmp_path):
+    """Round 3, fault 5: with one shard, a foreign shard was blamed on config.json ("the shards are fine; do
+    not delete them"), and after an edit of config.json collect.py called the shard another dataset's and
+    said to delete it. Both causes are named now, and nothing is to be deleted until the user knows."""
+    one, other = collect_tiny(tmp_path / 'one', grasps=3), collect_tiny(tmp_path / 'other', seed=1, grasps=3)
+
+    def doubts(e, shard_seed, file_seed):
+        msg = str(e.value)
+        assert 'its only shard, differ in' in msg
+        assert f"seed (the shard's {shard_seed}, the file's {file_seed})" in msg
+        assert ('Either the file was changed after the shard was written, or the shard was copied in from '
+                'another dataset; one shard cannot tell which, so do not delete anything until you '
+                'know.') in msg
+        assert 'Delete it' not in msg and 'The shards are fine' not in msg
+    foreign = tmp_path / 'foreign'                # the shard of another dataset
+    shutil.copytree(one, foreign)
+    shutil.copyfile(dataset.shard_path(other, 0), dataset.shard_path(str(foreign), 0))
+    edited = tmp_path / 'edited'                  # config.json edited, seed 0 -> 1
+    shutil.copytree(one, edited)
+    cfg = json.loads((edited / 'config.json').read_text())
+    (edited / 'config.json').write_text(json.dumps({**cfg, 'seed': 1}))
+    for d, shard_seed, file_seed in ((foreign, 1, 0), (edited, 0, 1)):
+        with pytest.raises(dataset.DatasetError) as e:
+            dataset.GraspDataset(str(d))
+        doubts(e, shard_seed, file_seed)
+        for seed in (0, 1):                       # collect.py with the file's seed, and with the shard's
+            with pytest.raises(util.InputError) as e:
+                collect_tiny(d, seed=seed, grasps=3)
+            doubts(e, shard_seed, file_seed)
+        assert len(shards(d)) == 1
+
+
+def test_r3_6_kitting_names_texture_dir_when_it_holds_too_few_images(tmp_path, monkeypatch):
+    """Round 3, fault 6: kitting_demo.py --texture-dir DIR with too few images blamed --textures."""
+    from PIL import Image
+    dtd = tmp_path / 'dtd'
+    for cls in textures.TRAIN_CLASSES + textures.HELDOUT_CLASSES:
+        (dtd / 'images' / cls).mkdir(parents=True)
+        for k in range(2):
+            Image.new('RGB', (8, 8), (40 * k, 90, 200)).save(dtd / 'images' / cls / f'{k}.jpg')
+    line = one_line(main_of('kitting_demo.py', ['--out', tmp_path / 'k', '--texture-dir', dtd, '--methods',
+                                                'random', '--episodes', '1'], monkeypatch))
+    assert line == (f"kitting_demo.py: --texture-dir {dtd}: texture class 'banded' in {dtd}/images/banded "
+                    f"has 2 images, needs at least 30 (10 for training + 20 for val seen, disjoint). Add "
+                    f"images to that folder, or pass a --texture-dir with more.")
+    assert not (tmp_path / 'k').exists()
+
+
+def test_r3_7_an_unwritable_output_is_named_by_its_path_not_its_temp_file(tmp_path, monkeypatch):
+    """Round 3, fault 7: a read-only output folder was reported by the name of util.atomic_writer's temp file
+    (.m3.png.e3ce73e0d0bc.png), not by the path the user gave."""
+    def write(path, fn):
+        util.atomic_writer(str(path), fn)
+    monkeypatch.setattr(sys, 'argv', ['x.py'])
+
+    def fails_writing(tmp):
+        raise PermissionError(errno.EACCES, 'Permission denied', tmp)
+    with pytest.raises(SystemExit) as e:                 # a write into the temp file that fails
+        util.run_main(lambda: write(tmp_path / 'm3.png', fails_writing))
+    assert one_line(e.value.code) == (f'x.py: {tmp_path}/m3.png: permission denied. Check the path, or pass '
+                                      f'another one.')
+    assert os.listdir(tmp_path) == []
+    if subprocess.run(['unshare', '-rm', 'true'], capture_output=True).returncode:
+        pytest.skip('no user and mount namespaces here (unshare -rm) for a read-only folder')
+    mnt = tmp_path / 'ro'                                # a read-only folder, read-only even for root
+    mnt.mkdir()
+    proc = start(['unshare', '-rm', 'sh', '-c', f'mount -t tmpfs -o ro none {mnt} || exit 99; "$@"', 'sh',
+                  sys.executable, 'textures.py', '--sheet', str(mnt / 'm3.png'), '--size', '8'])
+    line = one_line(finish(proc))
+    assert proc.returncode == 1
+    assert line == f'textures.py: {mnt}/m3.png: read-only file system. Check the path, or pass another one.'
+
+
+def test_r3_8_collect_shows_progress_while_it_makes_the_texture_pool(tmp_path, capsys):
+    """Round 3, fault 8: --textures 5000 printed nothing for minutes while the pool was made."""
+    cfg = collect.resolve_config(collect.build_parser().parse_args(
+        ['--out', str(tmp_path / 'd'), '--split', 'train', '--textures', '20', '--image-size', '32']))
+    assert len(collect.pool_images(cfg)) == 20
+    err = capsys.readouterr().err
+    assert err.startswith('textures [') and ' 20/20 ' in err.splitlines()[-1]
+    collect.pool_images(cfg, quiet=True)
+    assert capsys.readouterr().err == ''

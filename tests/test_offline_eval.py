@@ -303,8 +303,8 @@ def test_evaluate_run_saves_per_sample_hits_and_episodes(tmp_path, monkeypatch):
     import textures
     import train
     # plain noise for the 210 procedural textures of the four pools and no contact sheets: most of the time.
-    # Patched where load_texture reads it (textures._procedural), so neither the process's cache nor the
-    # texture store on disk ever holds the noise under a real texture's key.
+    # Patched where load_texture reads it (textures._procedural), so the process's cache never holds the
+    # noise under a real texture's key.
     monkeypatch.setattr(textures, '_procedural', lambda cls, key, size: np.random.default_rng(
         [(textures.TRAIN_CLASSES + textures.HELDOUT_CLASSES).index(cls), key]).integers(0, 256, (size, size, 3),
                                                                                        dtype=np.uint8))

@@ -4,6 +4,7 @@ import pybullet as p
 import pytest
 
 import sim
+from conftest import run_script
 
 
 @pytest.fixture(scope='module')
@@ -89,19 +90,24 @@ def test_place_lands_the_point_and_escaped_boxes_are_removed(cell):
     assert cell.remove_escaped() == [stray] and stray not in cell.objects and oid in cell.objects
 
 
-def test_texture_files_are_shared_and_keyed_by_content(tmp_path, monkeypatch):
-    """Cells write their textures once into one folder keyed by content, so a killed
-    process leaves no folder of its own behind."""
+def test_a_cells_texture_files_hold_its_pixels_and_go_with_it():
+    """A Cell writes one PNG per pool texture, with its exact pixels, into this process's temp folder
+    (gone when it exits), and close() removes them: a process that builds many cells does not pile them up."""
     import os
 
     from PIL import Image
-    monkeypatch.setattr(sim, 'TEXTURE_CACHE', str(tmp_path / 'cache'))
     a = np.zeros((8, 8, 3), np.uint8)
     b = a.copy()
     b[0, 0] = 1
-    pa, pb = sim.texture_file(a), sim.texture_file(b)
-    assert pa != pb and sim.texture_file(a.copy()) == pa
-    assert np.array_equal(np.asarray(Image.open(pa)), a) and np.array_equal(np.asarray(Image.open(pb)), b)
-    for _ in range(2):
-        sim.Cell([a, b, a], 32, 16).close()
-    assert sorted(os.listdir(tmp_path / 'cache')) == sorted(os.path.basename(q) for q in (pa, pb))
+    c = sim.Cell([a, b, a], 32, 16)
+    files = c._tex_files
+    assert len(set(files)) == 3 and {os.path.dirname(f) for f in files} == {sim._texture_folder}
+    for f, img in zip(files, (a, b, a)):
+        with Image.open(f) as im:
+            assert np.array_equal(np.asarray(im), img)
+    c.close()
+    assert not any(os.path.exists(f) for f in files) and os.path.isdir(sim._texture_folder)
+    code = 'import numpy as np, sim; print(sim.texture_file(np.zeros((4, 4, 3), np.uint8)))'
+    out = run_script(['-c', code])
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().endswith('.png') and not os.path.exists(os.path.dirname(out.stdout.strip()))

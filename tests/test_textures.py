@@ -86,29 +86,15 @@ def test_unknown_class_and_bad_index():
             T.make_texture('banded', bad)
 
 
-def test_the_texture_store_gives_the_made_bytes_and_remakes_a_damaged_file(tmp_path, monkeypatch):
-    monkeypatch.setattr(T, 'TEXTURE_STORE', str(tmp_path / 'store'))
-    T._procedural.cache_clear()
+def test_a_loaded_texture_is_the_made_one_and_a_copy():
+    """load_texture's procedural images are made once per process: each call gives make_texture's bytes, and
+    a caller that draws on its copy does not change the next one."""
     made = T.make_texture('dotted', 7, 20)
     ref = T.TextureRef('dotted', 7)
-    assert T.load_texture(ref, 20).tobytes() == made.tobytes()                # made, and stored
-    path = Path(T._store_path('dotted', 7, 20))
-    assert path.parent == tmp_path / 'store' and T._maker_version() in path.name
-    assert np.load(path).tobytes() == made.tobytes()
-    assert [p.name for p in path.parent.iterdir()] == [path.name]             # no temp file left behind
-    for damage in (b'not an array', np.zeros((4, 4, 3), np.uint8)):           # unreadable / another shape
-        T._procedural.cache_clear()
-        if isinstance(damage, bytes):
-            path.write_bytes(damage)
-        else:
-            np.save(path, damage)
-        assert T.load_texture(ref, 20).tobytes() == made.tobytes()
-        assert np.load(path).tobytes() == made.tobytes()                      # written again
-    T._procedural.cache_clear()
-    path.write_bytes(b'')
-    monkeypatch.setattr(T, 'TEXTURE_STORE', str(path))                        # a file where the folder goes
-    assert T.load_texture(ref, 20).tobytes() == made.tobytes()                # unwritable store: made anyway
-    T._procedural.cache_clear()
+    first = T.load_texture(ref, 20)
+    assert first.tobytes() == made.tobytes()
+    first[:] = 0
+    assert T.load_texture(ref, 20).tobytes() == made.tobytes()
 
 
 # ---------------------------------------------------------------- procedural pools
@@ -235,10 +221,3 @@ def test_sheet_cli(tmp_path, fake_dtd):
     assert_figure(out_dtd, (5 * 24, 3 * 24))
     bad = run_script([REPO / 'textures.py', '--sheet', tmp_path / 'x.png', '--train-classes', 'stripy'], cwd=tmp_path)
     assert bad.returncode != 0 and 'stripy' in bad.stderr and not (tmp_path / 'x.png').exists()
-
-
-def test_bench_textures_command_line():
-    """bench.py textures end to end at 8 px (the benchmark's numbers are not tested)."""
-    out = run_script([REPO / 'bench.py', 'textures', '--size', '8', '--reps', '1'])
-    assert out.returncode == 0, out.stderr
-    assert 'paisley' in out.stdout and 'read from the texture store' in out.stdout

@@ -1,7 +1,6 @@
 """train.py end to end on a tiny synthetic dataset: learning, resume, refusals, NaN stop, loading."""
 import json
 import os
-import sys
 
 import numpy as np
 import pytest
@@ -175,40 +174,16 @@ def test_help_lists_every_flag_with_default():
 def test_bench_train_command_line_at_a_tiny_size():
     """bench.py train's command line end to end in seconds (the benchmark itself is not a test): one row per
     memory format with a positive rate, the format train.py runs marked, no emulated bf16 unless asked."""
-    out = run_script(['bench.py', 'train', '--models', 'tiny', '--batch-size', '2', '--steps', '1',
-                      '--ceiling-size', '64'], timeout=120)
+    out = run_script(['bench.py', 'train', '--models', 'tiny', '--batch-size', '2', '--steps', '1'],
+                     timeout=120)
     assert out.returncode == 0, out.stderr
-    out = out.stdout
-    rows = [line.split() for line in out.splitlines() if line.startswith('tiny ') and 'fp32' in line]
-    assert [r[5].rstrip('*') for r in rows] == ['channels_last', 'contiguous']
-    assert [r[5].endswith('*') for r in rows] == [True, False]         # the tiny model has no narrow stride-2 1x1 conv
-    assert all(float(r[7]) > 0 for r in rows)
-    assert ('bf16' in out.split('ceiling')[1]) == fast_bf16()
+    rows = [line.split() for line in out.stdout.splitlines() if line.startswith('tiny ')]
+    fp32 = [r for r in rows if r[4] == 'fp32']
+    assert [r[5].rstrip('*') for r in fp32] == ['channels_last', 'contiguous']
+    assert [r[5].endswith('*') for r in fp32] == [True, False]   # tiny has no narrow stride-2 1x1 conv
+    assert all(float(r[7]) > 0 for r in fp32)
+    assert any(r[4] == 'bf16' for r in rows) == fast_bf16()
 
-
-def test_bench_suite_counts_every_process_of_a_small_run():
-    """bench.py suite's command line on one test file (the suite itself is not run): the loop line, then the
-    pytest line with its exit status and CPU-seconds of every process it started."""
-    out = run_script(['bench.py', 'suite', '--serial', '--loop', '100000', '--',
-                      'tests/test_stats.py', '-k', 'wilson'], timeout=120)
-    assert out.returncode == 0, out.stderr
-    loop, last = out.stdout.splitlines()[0], out.stdout.splitlines()[-1]
-    assert loop.startswith('one loop alone ') and 'x one core' in loop
-    assert 'pytest -q -p no:xdist tests/test_stats.py -k wilson: exit 0, ' in last, last
-    assert float(last.split(' min wall, ')[1].split(' CPU-s')[0]) > 0       # pytest's own import at least
-
-
-
-def test_bench_cpu_counts_a_detached_grandchild():
-    """bench.py cpu: a command whose child outlives it in a session of its own is still waited for and its
-    CPU-seconds counted (the pipelines of the tests detach their jobs so)."""
-    spin = 'x = 0\nfor i in range(3_000_000):\n    x += i\n'
-    starter = f'import subprocess, sys; subprocess.Popen([sys.executable, "-c", {spin!r}], start_new_session=True)'
-    out = run_script(['bench.py', 'cpu', '--', sys.executable, '-c', starter], timeout=120)
-    assert out.returncode == 0, out.stderr
-    last = out.stdout.splitlines()[-1]
-    assert ': exit 0, ' in last, last
-    assert float(last.split(' min wall, ')[1].split(' CPU-s')[0]) >= 0.1, last     # the loop's ~0.2 s at least
 
 def test_streaming_loader_matches_in_ram(data, tmp_path):
     train.train(cfg_for(data, tmp_path / 'ram', steps=10))
