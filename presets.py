@@ -63,9 +63,8 @@ MODELS = {
 #            method's seed 0 only, or 'none'), fig_samples (samples per heatmap figure).
 # kitting:   episodes: goal scenes per condition (kitting_demo.py --episodes; its default is quick's).
 #
-# The quick preset is sized to `make reproduce` <= 90 min on the idle 2-core AMD EPYC (AVX2, fp32), and so
-# <= 60 min on the 2-core Intel Xeon (AMX, bf16), by seeded runs on Val Train (docs/training.md);
-# reproduce.py prints the plan and its expected time on any host before it starts.
+# The quick preset is sized to `make reproduce` <= 90 min on an idle 2-core laptop CPU (fp32), by seeded
+# runs on Val Train (docs/training.md).
 PRESETS = {
     'smoke': dict(
         collect=dict(train_grasps=200, val_grasps=60, image_size=64, wrist_size=32, texture_size=128),

@@ -1,29 +1,25 @@
 """The simulated pick-and-place cell of Sec. II / Fig. 1, in PyBullet.
 
-Two bins side by side (grasp bin on -x, place bin on +x), a fixed overhead
-camera above each, and a suction tool with a wrist camera looking along the
-suction axis. Grasp dynamics are not simulated (Sec. IV: "all surfaces of the
-objects are considered graspable"): a grasp attaches the object rigidly to the
-tool at the grasp point. There is no arm model.
+Two bins side by side (grasp bin on -x, place bin on +x), a fixed overhead camera above each, and a suction
+tool with a wrist camera looking along the suction axis. Grasp dynamics are not simulated (Sec. IV: "all
+surfaces of the objects are considered graspable"): a grasp attaches the object rigidly to the tool at the
+grasp point. There is no arm model.
 
-Frames and pixels (see also docs/data.md):
-- world: metres, z up; the bin floors are at z = 0.
-- image pixels: (x, y) = (column, row), row 0 at the top; integer coordinates
-  are pixel centres. Overhead cameras look straight down with image x along
-  world +x and image y along world -y.
-- segmentation: per-episode object id (0, 1, ...), -1 for floor, bins, sky.
+Frames and pixels (docs/data.md): world in metres, z up, bin floors at z = 0; image (x, y) = (column, row),
+row 0 at the top, integer coordinates at pixel centres; overhead images have x along world +x and y along
+world -y; segmentation holds per-episode object ids (0, 1, ...), -1 for floor, bins, sky.
 
-Headless (p.DIRECT, TinyRenderer on the CPU) by default; `python sim.py --gui`
-opens a window and plays a few random grasps.
-
-Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
+Headless (p.DIRECT, TinyRenderer on the CPU) by default; `python sim.py --gui` opens a window and plays a few
+random grasps. Choices the paper leaves open are marked `# Note:` and listed in the README.
 """
 import atexit
+import contextlib
 import itertools
 import math
 import os
 import shutil
 import tempfile
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,27 +28,19 @@ from PIL import Image
 import presets
 from util import ArgParser, InputError, atomic_writer, int_in, nonneg_int, run_main
 
-
-def _import_pybullet():
-    """Import pybullet with fd 2 muted: it prints its build time on stderr at import,
-    which would sit in front of a script's one-line error message."""
-    saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
-    os.dup2(null, 2)
-    try:
-        import pybullet
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        os.close(null)
-    return pybullet
-
-
-p = _import_pybullet()
+# pybullet prints its build time on stderr at import: mute fd 2 so a script's one-line error stays first.
+_saved_fd, _null_fd = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+os.dup2(_null_fd, 2)
+try:
+    import pybullet as p
+finally:
+    os.dup2(_saved_fd, 2)
+    os.close(_saved_fd)
+    os.close(_null_fd)
 
 # ----------------------------------------------------------------------------- constants
 BIN_INNER = (0.40, 0.30)           # metres, inner floor size (x, y); 4:3 like the images
-BIN_WALL_H = 0.08                  # metres
-BIN_WALL_T = 0.01                  # metres
+BIN_WALL_H, BIN_WALL_T = 0.08, 0.01   # metres: wall height, thickness
 BIN_CENTRES = {'grasp': (-0.30, 0.0), 'place': (0.30, 0.0)}   # metres, world (x, y)
 BIN_COLOUR = (0.55, 0.55, 0.58, 1.0)
 
@@ -76,8 +64,7 @@ OBJECTS_PER_DROP = 6               # Sec. IV
 SIM_DT = 1.0 / 120                 # seconds per physics step
 SOLVER_ITERATIONS = 10
 SETTLE_MAX_STEPS = 200             # steps of SIM_DT
-SETTLE_MIN_STEPS = 3
-SETTLE_CHECK_EVERY = 3
+SETTLE_MIN_STEPS, SETTLE_CHECK_EVERY = 3, 3   # steps: at rest no sooner than this, checked this often
 REST_LIN, REST_ANG = 0.02, 0.3     # m/s, rad/s: "at rest" thresholds
 WORLD_REBUILD_EVERY = 50           # episodes between full rebuilds of the PyBullet world
 PLACE_CLEARANCE = 0.004            # metres between the object's bottom and the landing surface
@@ -86,24 +73,20 @@ VISIBLE_DEPTH_TOL = 0.004          # metres of *linear* depth for the occlusion 
 
 @dataclass(frozen=True)
 class ObjectSpec:
-    """A textured box: edge lengths (metres), mass (kg), texture index into the pool."""
-    dims: tuple
-    mass: float
-    texture: int
+    dims: tuple                    # metres, edge lengths along the box axes
+    mass: float                    # kg
+    texture: int                   # index into the pool
 
 
 def random_object_spec(rng, texture):
-    """A box of random edges and mass (OBJ_DIMS_RANGE, OBJ_MASS_RANGE) wearing pool texture `texture`."""
     dims = tuple(float(rng.uniform(lo, hi)) for lo, hi in OBJ_DIMS_RANGE)
     return ObjectSpec(dims, float(rng.uniform(*OBJ_MASS_RANGE)), int(texture))
 
 
 def drop_textures(rng, n_textures, n=OBJECTS_PER_DROP, exclude=()):
-    """Pool texture indices of the n boxes of one drop, none of them in `exclude`.
-
-    Note: the paper does not say how a drop's textures are drawn. We draw them without replacement
-    whenever the pool (less `exclude`) holds at least n: two boxes of one drop never wear one texture,
-    so the box to find is always the only one with its look (README, the paper and ours)."""
+    """Pool texture indices of the n boxes of one drop, none of them in `exclude`."""
+    # Note: the paper does not say how a drop's textures are drawn. Without replacement whenever the pool
+    # holds at least n: the box to find is then the only one with its look.
     pool = [t for t in range(n_textures) if t not in set(exclude)]
     if not pool:
         raise ValueError(f'no texture left to draw: a pool of {n_textures} less {len(set(exclude))} excluded')
@@ -112,18 +95,13 @@ def drop_textures(rng, n_textures, n=OBJECTS_PER_DROP, exclude=()):
 
 
 def random_drop_specs(rng, n_textures, n=OBJECTS_PER_DROP):
-    """The n boxes of one drop: distinct textures (drop_textures), then each box's size and mass."""
     return [random_object_spec(rng, t) for t in drop_textures(rng, n_textures, n)]
 
 
 def random_light(rng):
-    """Light direction, colour and brightness, randomised for every image (Sec. IV).
-
-    Note: the paper gives no ranges; these are ours (README, the paper and ours).
-
-    Returns 9 floats: direction (3, unit, from the scene towards the light),
-    colour (3, RGB in [0.5, 1]), ambient, diffuse, specular coefficients.
-    """
+    """Light randomised for every image (Sec. IV): (9,) direction (3, unit, towards the light), colour (3),
+    ambient, diffuse, specular coefficients."""
+    # Note: the paper gives no ranges; these are ours.
     az = rng.uniform(0, 2 * math.pi)
     el = rng.uniform(math.radians(35), math.radians(90))
     d = [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
@@ -134,22 +112,17 @@ def random_light(rng):
 
 @dataclass
 class View:
-    """One rendered image: rgb (H, W, 3) uint8, seg (H, W) int (object id or -1),
-    depth (H, W) float32 linear depth along the optical axis in metres,
-    light (9,) float32 as from random_light."""
-    rgb: np.ndarray
-    seg: np.ndarray
-    depth: np.ndarray
-    light: np.ndarray
+    rgb: np.ndarray                # (H, W, 3) uint8
+    seg: np.ndarray                # (H, W) object id, -1 elsewhere
+    depth: np.ndarray              # (H, W) float32, metres of linear depth along the optical axis
+    light: np.ndarray              # (9,) float32, random_light
 
 
 @dataclass
 class Held:
-    """An object attached to the tool: id, grasp point in the object frame
-    (metres), and the orientation it is held in (grasped face up)."""
     oid: int
-    local_point: np.ndarray
-    orn: tuple
+    local_point: np.ndarray        # metres, the grasp point in the object frame
+    orn: tuple                     # the orientation it is held in: grasped face up
 
 
 def rotation_matrix(orn):
@@ -171,31 +144,27 @@ def _quat_from_two_vectors(a, b):
 
 
 # ----------------------------------------------------------------------------- box geometry
-# Note: a footprint (the two box edges that are not up) counts as square, so symmetric under a quarter
-# turn, where its edges differ by at most SQUARE_TOL; two faces of one box count as the same face where
-# their footprints match edge for edge within it (then a quarter turn, or the other face, leaves the
-# footprint within ~1 cm of itself, and its look from above is no more telling than the texture).
+# Note: a footprint (the two box edges that are not up) counts as square, so symmetric under a quarter turn,
+# where its edges differ by at most SQUARE_TOL; two faces of one box count as the same face where their
+# footprints match edge for edge within it (its look from above is then no more telling than the texture).
 SQUARE_TOL = 0.10
 
 
 def box_up(orn):
-    """(axis, sign) of a box at orientation `orn`: the box axis (0, 1, 2) closest to world z, and the
-    sign of its end that looks up (the up face's outward normal is sign * that axis)."""
+    """(axis, sign): the box axis (0, 1, 2) closest to world z, and the sign of its end that looks up."""
     R = rotation_matrix(orn)
     up = int(np.argmax(np.abs(R[2])))
     return up, (1 if R[2, up] > 0 else -1)
 
 
 def footprint_edges(dims, up):
-    """(long edge, short edge, long edge's box axis) of the footprint of a box with edges `dims`
-    (metres) and axis `up` vertical."""
+    """(long edge, short edge, long edge's box axis) of a box's footprint with edges `dims`, `up` vertical."""
     a, b = (i for i in range(3) if i != up)
     return (dims[a], dims[b], a) if dims[a] >= dims[b] else (dims[b], dims[a], b)
 
 
 def box_up_yaw(orn, dims):
-    """(up, yaw) of a box: up = box_up's axis; yaw = world angle (radians, counter-clockwise from +x
-    seen from above) of its footprint's long edge, projected on the floor."""
+    """(box_up's axis, world angle of the footprint's long edge: radians, counter-clockwise from +x)."""
     R = rotation_matrix(orn)
     up = box_up(orn)[0]
     a = footprint_edges(dims, up)[2]
@@ -209,15 +178,14 @@ def yaw_period(dims, up):
 
 
 def same_face(dims, up_a, up_b):
-    """Does a box show the same face from above with axis up_a or up_b up: the same axis (its two ends are
-    congruent and wear one texture), or footprints whose edges match within SQUARE_TOL?"""
+    """Does a box show the same face from above with axis up_a or up_b up?"""
     (la, sa, _), (lb, sb, _) = footprint_edges(dims, up_a), footprint_edges(dims, up_b)
-    return up_a == up_b or (abs(la - lb) <= SQUARE_TOL * max(la, lb) and abs(sa - sb) <= SQUARE_TOL * max(sa, sb))
+    return up_a == up_b or (abs(la - lb) <= SQUARE_TOL * max(la, lb)
+                            and abs(sa - sb) <= SQUARE_TOL * max(sa, sb))
 
 
 def level(orn):
-    """`orn` turned by the smallest rotation that puts the box's up axis (box_up) exactly vertical:
-    the same face up, the long edge at nearly the same yaw."""
+    """`orn` turned by the smallest rotation that puts its up axis (box_up) exactly vertical."""
     up, sign = box_up(orn)
     align = _quat_from_two_vectors(sign * rotation_matrix(orn)[:, up], [0, 0, 1])
     return tuple(p.multiplyTransforms([0, 0, 0], align, [0, 0, 0], orn)[1])
@@ -233,34 +201,20 @@ _FOOTPRINT_GRID = np.array([[u, v] for v in (0, 0.5, 1) for u in (0, 0.5, 1)])  
 
 
 class Camera:
-    """A pinhole camera with PyBullet view/projection matrices and exact
-    pixel <-> world conversions (column-major matrices as OpenGL)."""
+    """A pinhole camera: PyBullet's (column-major) matrices and exact pixel <-> world conversions."""
 
     def __init__(self, eye, target, up, fov_y, width, height, near, far, centre_on_pixel=False):
         self.W, self.H, self.near, self.far = width, height, near, far
         self.eye = np.asarray(eye, float)
-        self.focal_px = height / 2 / math.tan(math.radians(fov_y) / 2)   # px per unit of tan(angle), square px
+        self.focal_px = height / 2 / math.tan(math.radians(fov_y) / 2)   # px per unit of tan(angle)
         self.view = p.computeViewMatrix(eye, target, up)
         proj = np.array(p.computeProjectionMatrixFOV(fov_y, width / height, near, far)).reshape(4, 4).T
-        if centre_on_pixel:
-            # Shift the principal point by half a pixel so that the optical axis
-            # passes through the centre of pixel (W // 2, H // 2) for even sizes.
+        if centre_on_pixel:   # half a pixel: the optical axis through the centre of px (W // 2, H // 2)
             proj[0, 2] = -1.0 / width if width % 2 == 0 else 0.0
             proj[1, 2] = 1.0 / height if height % 2 == 0 else 0.0
         self.proj = tuple(proj.T.reshape(-1))
         self.PV = proj @ np.array(self.view).reshape(4, 4).T          # (4, 4) world -> clip
         self.PV_inv = np.linalg.inv(self.PV)
-
-    def render(self, light):
-        _, _, rgba, zbuf, seg = p.getCameraImage(
-            self.W, self.H, self.view, self.proj, renderer=p.ER_TINY_RENDERER, shadow=0,
-            lightDirection=light[0:3].tolist(), lightColor=light[3:6].tolist(),
-            lightAmbientCoeff=float(light[6]), lightDiffuseCoeff=float(light[7]),
-            lightSpecularCoeff=float(light[8]))
-        rgb = np.asarray(rgba, np.uint8).reshape(self.H, self.W, 4)[..., :3].copy()
-        zbuf = np.asarray(zbuf, np.float32).reshape(self.H, self.W)
-        depth = self.far * self.near / (self.far - (self.far - self.near) * zbuf)   # metres, linear
-        return rgb, np.asarray(seg, np.int64).reshape(self.H, self.W), depth.astype(np.float32)
 
     def project(self, pts):
         """World points (..., 3) -> pixel coords (..., 2) float (x, y) and linear depth (...)."""
@@ -285,9 +239,9 @@ class Camera:
         return w[..., :3] / w[..., 3:4]
 
 
-# p.loadTexture reads textures from files: each World writes its pool's PNGs into one temp folder of this
-# process, made on first use and removed at exit. The workers collect.py forks write into their parent's
-# folder (they end by os._exit, without atexit, and the parent removes it), so names carry the pid too.
+# p.loadTexture reads files: each Cell writes its pool's PNGs into one temp folder per process, removed at
+# exit. The workers collect.py forks write into their parent's folder (they end by os._exit, and the parent
+# removes it), so names carry the pid too.
 _texture_folder = None
 _texture_count = itertools.count()
 
@@ -298,8 +252,7 @@ def _remove_texture_folder(folder, pid):
 
 
 def texture_file(img):
-    """Write the (S, S, 3) uint8 texture `img` as a new PNG in this process's temp folder, for p.loadTexture;
-    -> its path. A temp folder that cannot be written is an InputError naming it."""
+    """Write the (S, S, 3) uint8 texture `img` as a new PNG in this process's temp folder; -> its path."""
     global _texture_folder
     try:
         if _texture_folder is None:
@@ -315,7 +268,6 @@ def texture_file(img):
 
 
 def load_texture_file(path):
-    """p.loadTexture of a texture_file PNG; its id, or an InputError naming the file."""
     try:
         tid = p.loadTexture(path)
     except p.error as e:
@@ -329,17 +281,13 @@ def load_texture_file(path):
 
 
 def bin_image_shape(image_size):
-    """(W, H) of a bin image whose long edge is image_size px.
-
-    Note: the paper gives only the long edge (512 px); our bins and images are 4:3."""
+    """(W, H) of a bin image whose long edge is image_size px."""
+    # Note: the paper gives only the long edge (512 px); our bins and images are 4:3.
     return image_size, int(round(image_size * CAM_VIEW[1] / CAM_VIEW[0]))
 
 
-# ----------------------------------------------------------------------------- the cell's parts: cameras, bins, physics
-
 def bin_camera(which, image_size):
-    """The overhead camera of bin `which` ('grasp' or 'place'): straight down from CAM_HEIGHT, seeing
-    CAM_VIEW at the floor, bin_image_shape(image_size) px."""
+    """The overhead camera of bin `which`: straight down from CAM_HEIGHT, seeing CAM_VIEW at the floor."""
     W, H = bin_image_shape(image_size)
     fov_y = math.degrees(2 * math.atan(CAM_VIEW[1] / 2 / CAM_HEIGHT))
     cx, cy = BIN_CENTRES[which]
@@ -347,82 +295,62 @@ def bin_camera(which, image_size):
 
 
 def wrist_camera(wrist_size):
-    """The wrist camera: down the suction axis onto the suction point at WRIST_STAGING, from WRIST_DIST
-    above; wrist_size x wrist_size px, the optical axis through the centre px (x, y)_w."""
+    """WRIST_DIST above the suction point at WRIST_STAGING; the optical axis hits the centre px (x, y)_w."""
     sx, sy, sz = WRIST_STAGING
     return Camera((sx, sy, sz + WRIST_DIST), (sx, sy, sz), (0, 1, 0), WRIST_FOV, wrist_size, wrist_size,
                   WRIST_NEAR, WRIST_FAR, centre_on_pixel=True)
 
 
-def build_bins():
-    """The floor and the two bins (a floor slab and four walls each) as static bodies; their uids."""
-    # The floor has no visual: each bin's slab covers its camera's whole view,
-    # which saves TinyRenderer a full-image pass per image.
-    uids = [p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE), -1, [0, 0, -0.03])]
-    bx, by = BIN_INNER[0] / 2, BIN_INNER[1] / 2
-    t, h = BIN_WALL_T, BIN_WALL_H
-    sx, sy = CAM_VIEW[0] / 2 + 0.03, CAM_VIEW[1] / 2 + 0.03
-    for cx, cy in BIN_CENTRES.values():
-        parts = [((sx, sy, 0.015), (0, 0, -0.015)),                          # floor slab, top at z = 0
-                 ((t / 2, by + t, h / 2), (-bx - t / 2, 0, h / 2)),          # walls
-                 ((t / 2, by + t, h / 2), (bx + t / 2, 0, h / 2)),
-                 ((bx, t / 2, h / 2), (0, -by - t / 2, h / 2)),
-                 ((bx, t / 2, h / 2), (0, by + t / 2, h / 2))]
-        for half, off in parts:
-            c = p.createCollisionShape(p.GEOM_BOX, halfExtents=half)
-            v = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=BIN_COLOUR)
-            uid = p.createMultiBody(0, c, v, [cx + off[0], cy + off[1], off[2]])
-            p.changeDynamics(uid, -1, lateralFriction=OBJ_FRICTION)
-            uids.append(uid)
-    return uids
+def held_position(held, world_point):
+    """Object position that puts the held grasp point at `world_point`."""
+    return np.asarray(world_point, float) - rotation_matrix(held.orn) @ held.local_point
 
 
-def settle_bodies(uids, max_steps=SETTLE_MAX_STEPS):
-    """Step physics until every body of `uids` is at rest (REST_LIN, REST_ANG) or max_steps have run.
-    Returns the steps taken."""
-    for step in range(1, max_steps + 1):
-        p.stepSimulation()
-        if step >= SETTLE_MIN_STEPS and step % SETTLE_CHECK_EVERY == 0:
-            if all(math.hypot(*lin) < REST_LIN and math.hypot(*ang) < REST_ANG
-                   for lin, ang in (p.getBaseVelocity(u) for u in uids)):
-                return step
-    return max_steps
+# ----------------------------------------------------------------------------- the cell
 
+class Cell:
+    """The cell of Fig. 1: bins, an overhead camera per bin (`cams`: I_grasp, I_place), the wrist camera
+    (`wrist_cam`: I_wrist, suction px `wrist_px`), the suction tool, and the episode's objects (object id ->
+    PyBullet uid in `objects`, -> ObjectSpec in `specs`). `textures`: the pool, (S, S, 3) uint8 images."""
 
-# ----------------------------------------------------------------------------- the world and its objects
-
-class World:
-    """The PyBullet world of the cell: the floor, the bins, the pool's textures, and the episode's
-    objects (object id -> PyBullet uid in `objects`, -> ObjectSpec in `specs`), moved by physics.
-
-    `textures` is a list of (S, S, 3) uint8 images (the split's pool); an ObjectSpec's `texture` indexes it.
-    """
-
-    def __init__(self, textures, gui=False):
+    def __init__(self, textures, image_size=128, wrist_size=64, gui=False):
+        self.cams = {name: bin_camera(name, image_size) for name in BIN_CENTRES}
+        self.wrist_cam = wrist_camera(wrist_size)
+        self.wrist_px = (wrist_size // 2, wrist_size // 2)     # the suction point (x, y)_w
         self.client = p.connect(p.GUI if gui else p.DIRECT)
-        self.textures = list(textures)
-        self._tex_files = [texture_file(img) for img in self.textures]
+        self._tex_files = [texture_file(img) for img in textures]
         self.rebuild()
 
     def rebuild(self, texture_ids=None):
-        """A fresh world: floor, the two bins and the pool's textures (at the start of each shard,
-        and of each kitting episode).
-
-        `texture_ids` (for kitting): load only these pool textures
-        (default None: all). A history-free world for one episode then costs a few
-        tens of ms instead of ~7 ms per pool texture; objects may use only these."""
+        """A fresh world: floor, bins, and the pool's textures, or only `texture_ids` (each costs ~7 ms)."""
         p.resetSimulation(physicsClientId=self.client)
         p.setGravity(0, 0, -9.81)
         p.setPhysicsEngineParameter(fixedTimeStep=SIM_DT, numSolverIterations=SOLVER_ITERATIONS)
-        self.static_uids = build_bins()
+        # The floor has no visual: each bin's slab covers its camera's whole view, which saves TinyRenderer
+        # a full-image pass per image.
+        self.static_uids = [p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE), -1, [0, 0, -0.03])]
+        bx, by = BIN_INNER[0] / 2, BIN_INNER[1] / 2
+        t, h = BIN_WALL_T, BIN_WALL_H
+        sx, sy = CAM_VIEW[0] / 2 + 0.03, CAM_VIEW[1] / 2 + 0.03
+        for cx, cy in BIN_CENTRES.values():
+            parts = [((sx, sy, 0.015), (0, 0, -0.015)),                          # floor slab, top at z = 0
+                     ((t / 2, by + t, h / 2), (-bx - t / 2, 0, h / 2)),          # walls
+                     ((t / 2, by + t, h / 2), (bx + t / 2, 0, h / 2)),
+                     ((bx, t / 2, h / 2), (0, -by - t / 2, h / 2)),
+                     ((bx, t / 2, h / 2), (0, by + t / 2, h / 2))]
+            for half, off in parts:
+                c = p.createCollisionShape(p.GEOM_BOX, halfExtents=half)
+                v = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=BIN_COLOUR)
+                uid = p.createMultiBody(0, c, v, [cx + off[0], cy + off[1], off[2]])
+                p.changeDynamics(uid, -1, lateralFriction=OBJ_FRICTION)
+                self.static_uids.append(uid)
         keep = range(len(self._tex_files)) if texture_ids is None else set(texture_ids)
         self._tex_ids = [load_texture_file(f) if i in keep else None for i, f in enumerate(self._tex_files)]
         self.objects, self.specs, self._episodes = {}, {}, 0
 
     def reset(self):
-        """Start an episode: empty bins, object ids restart at 0. The world is
-        rebuilt from scratch every WORLD_REBUILD_EVERY resets, so that whatever
-        PyBullet keeps of removed bodies cannot pile up."""
+        """Start an episode: empty bins, object ids from 0. A rebuild every WORLD_REBUILD_EVERY resets keeps
+        what PyBullet keeps of removed bodies from piling up."""
         for oid in list(self.objects):
             self.remove_object(oid)
         self.specs = {}
@@ -432,17 +360,22 @@ class World:
             self._episodes = 1
 
     def settle(self, max_steps=SETTLE_MAX_STEPS):
-        """Step physics until every object is at rest (or max_steps). Returns steps taken."""
-        return settle_bodies(list(self.objects.values()), max_steps)
+        """Step physics until every object is at rest (REST_LIN, REST_ANG) or max_steps; -> steps taken."""
+        uids = list(self.objects.values())
+        for step in range(1, max_steps + 1):
+            p.stepSimulation()
+            if step >= SETTLE_MIN_STEPS and step % SETTLE_CHECK_EVERY == 0:
+                if all(math.hypot(*lin) < REST_LIN and math.hypot(*ang) < REST_ANG
+                       for lin, ang in (p.getBaseVelocity(u) for u in uids)):
+                    return step
+        return max_steps
 
     def close(self):
         if p.isConnected(self.client):
             p.disconnect(self.client)
-        for f in self._tex_files:           # this world's own files (texture_file)
-            try:
+        for f in self._tex_files:
+            with contextlib.suppress(FileNotFoundError):
                 os.unlink(f)
-            except FileNotFoundError:
-                pass
 
     # ------------------------------------------------------------------ the episode's objects
     def add_object(self, spec, pos, orn=(0, 0, 0, 1)):
@@ -461,16 +394,6 @@ class World:
 
     def remove_object(self, oid):
         p.removeBody(self.objects.pop(oid))
-
-    def object_ids(self, seg):
-        """A PyBullet segmentation (H, W) of uids -> per-episode object ids (H, W) int8, -1 elsewhere."""
-        lut = np.full(max([0] + list(self.objects.values()) + self.static_uids) + 2, -1, np.int64)   # uid -> id
-        for oid, uid in self.objects.items():
-            lut[uid] = oid
-        out = np.full(seg.shape, -1, np.int8)
-        ok = (seg >= 0) & (seg < len(lut))
-        out[ok] = lut[seg[ok]]
-        return out
 
     def pose(self, oid):
         pos, orn = p.getBasePositionAndOrientation(self.objects[oid])
@@ -496,8 +419,7 @@ class World:
         return [oid for oid in self.objects if self.in_bin(oid, which)]
 
     def remove_escaped(self):
-        """Remove objects that are in neither bin (fell out). Leftover bodies
-        make physics grow without bound over many episodes. Returns their ids."""
+        """Remove the objects that fell out of both bins (physics would grow without bound); -> their ids."""
         gone = [oid for oid in self.objects if not (self.in_bin(oid, 'grasp') or self.in_bin(oid, 'place'))]
         for oid in gone:
             self.remove_object(oid)
@@ -515,71 +437,25 @@ class World:
         self.remove_escaped()
         return [i for i in ids if i in self.objects], steps
 
-
-# ----------------------------------------------------------------------------- the suction tool
-
-def suction_hold(oid, pos, orn, dims, world_point, eye):
-    """Suction on box oid (at pos, orn, edges dims) at a surface point: the tool approaches along the
-    face normal, and the box is held with that face up (normal along +z, the tool axis). The face is
-    the one the point lies on among those facing `eye`, a camera's position (this resolves points on
-    an edge). -> Held.
-
-    Note: the paper does not say how the tool approaches; along the face
-    normal, with the grasped face held up, is our choice (README, the paper and ours).
-    """
-    R = rotation_matrix(orn)
-    local = R.T @ (np.asarray(world_point) - pos)
-    half = np.array(dims) / 2
-    to_eye = R.T @ (eye - np.asarray(world_point))                 # object frame
-    faces = np.concatenate([np.eye(3), -np.eye(3)])            # (6, 3) outward normals
-    score = faces @ (local / half) - 10.0 * (faces @ to_eye <= 0)  # on the face, and facing the eye
-    n_local = faces[int(np.argmax(score))]
-    align = _quat_from_two_vectors(R @ n_local, [0, 0, 1])
-    _, held_orn = p.multiplyTransforms([0, 0, 0], align, [0, 0, 0], orn)
-    return Held(oid, local, tuple(held_orn))
-
-
-def held_position(held, world_point):
-    """Object position that puts the held grasp point at `world_point`."""
-    return np.asarray(world_point, float) - rotation_matrix(held.orn) @ held.local_point
-
-
-def footprint_heights(held, dims, xys):
-    """Surface heights (metres) under the footprint of the held box (edges dims) if its grasp point
-    were above each world (x, y) of `xys` (C, 2): a 3x3 grid of downward ray tests per candidate, all
-    in one batch. Returns heights (C, 9) and the height of the box's lowest corner relative to its
-    grasp point."""
-    R = rotation_matrix(held.orn)
-    rel = (_BOX_CORNERS * (np.array(dims) / 2) - held.local_point) @ R.T   # (8, 3) corners from the grasp point
-    lo, hi = rel[:, :2].min(0) * 0.85, rel[:, :2].max(0) * 0.85
-    grid = lo + _FOOTPRINT_GRID * (hi - lo)                 # (9, 2) metres, relative
-    pts = (np.asarray(xys, float)[:, None, :] + grid).reshape(-1, 2)    # (C * 9, 2)
-    top, bottom = 0.6, -0.02
-    hits = p.rayTestBatch(np.c_[pts, np.full(len(pts), top)].tolist(),
-                          np.c_[pts, np.full(len(pts), bottom)].tolist())
-    frac = np.array([h[2] if h[0] >= 0 else 1.0 for h in hits])
-    heights = np.maximum(top - (top - bottom) * frac, 0.0)  # no hit: the floor level
-    return heights.reshape(len(xys), 9), rel[:, 2].min()
-
-
-# ----------------------------------------------------------------------------- the cell
-
-class Cell(World):
-    """The cell of Fig. 1: the World (bins, objects, physics) seen by an overhead camera per bin
-    (`cams`, I_grasp and I_place) and the wrist camera (`wrist_cam`, I_wrist, suction px `wrist_px`),
-    and worked by the suction tool (grasp, render_wrist, place)."""
-
-    def __init__(self, textures, image_size=128, wrist_size=64, gui=False):
-        self.cams = {name: bin_camera(name, image_size) for name in BIN_CENTRES}
-        self.wrist_cam = wrist_camera(wrist_size)
-        self.wrist_px = (wrist_size // 2, wrist_size // 2)     # the suction point (x, y)_w
-        super().__init__(textures, gui)
-
     # ------------------------------------------------------------------ cameras
     def _render(self, cam, rng):
         light = random_light(rng)
-        rgb, seg, depth = cam.render(light)
-        return View(rgb=rgb, seg=self.object_ids(seg), depth=depth, light=light)
+        _, _, rgba, zbuf, seg = p.getCameraImage(
+            cam.W, cam.H, cam.view, cam.proj, renderer=p.ER_TINY_RENDERER, shadow=0,
+            lightDirection=light[0:3].tolist(), lightColor=light[3:6].tolist(),
+            lightAmbientCoeff=float(light[6]), lightDiffuseCoeff=float(light[7]),
+            lightSpecularCoeff=float(light[8]))
+        rgb = np.asarray(rgba, np.uint8).reshape(cam.H, cam.W, 4)[..., :3].copy()
+        zbuf = np.asarray(zbuf, np.float32).reshape(cam.H, cam.W)
+        depth = cam.far * cam.near / (cam.far - (cam.far - cam.near) * zbuf)   # metres, linear
+        seg = np.asarray(seg, np.int64).reshape(cam.H, cam.W)
+        lut = np.full(max([0] + list(self.objects.values()) + self.static_uids) + 2, -1, np.int64)   # uid->id
+        for oid, uid in self.objects.items():
+            lut[uid] = oid
+        ids = np.full(seg.shape, -1, np.int8)
+        ok = (seg >= 0) & (seg < len(lut))
+        ids[ok] = lut[seg[ok]]
+        return View(rgb=rgb, seg=ids, depth=depth.astype(np.float32), light=light)
 
     def render_bin(self, which, rng):
         """Overhead image of a bin: I_grasp or I_place."""
@@ -591,9 +467,7 @@ class Cell(World):
         return self.cams[which].back_project(np.array([x, y], float), view.depth[y, x])
 
     def point_visible(self, which, view, oid, world_point):
-        """Project a world point into a bin view. Returns (pixel (x, y) int, visible):
-        visible iff inside the image, the segmentation there is `oid`, and the
-        linear depth there matches the point's within VISIBLE_DEPTH_TOL."""
+        """(pixel (x, y), visible) of a world point in a bin view: in the image, on `oid`, not occluded."""
         cam = self.cams[which]
         xy, d = cam.project(world_point)
         px = (int(round(xy[0])), int(round(xy[1])))
@@ -604,29 +478,49 @@ class Cell(World):
 
     # ------------------------------------------------------------------ the suction tool
     def grasp(self, oid, world_point, seen_from='grasp'):
-        """Suction on object oid at a surface point seen from bin `seen_from`'s camera (suction_hold)."""
+        """Suction on object oid at a surface point seen from bin `seen_from`'s camera -> Held: the box is
+        held with the point's face up (among the faces towards the camera, for points on an edge)."""
+        # Note: the paper does not say how the tool approaches; along the face normal is our choice.
         pos, orn = self.pose(oid)
-        return suction_hold(oid, pos, orn, self.specs[oid].dims, world_point, self.cams[seen_from].eye)
+        R = rotation_matrix(orn)
+        local = R.T @ (np.asarray(world_point) - pos)
+        half = np.array(self.specs[oid].dims) / 2
+        to_eye = R.T @ (self.cams[seen_from].eye - np.asarray(world_point))    # object frame
+        faces = np.concatenate([np.eye(3), -np.eye(3)])            # (6, 3) outward normals
+        score = faces @ (local / half) - 10.0 * (faces @ to_eye <= 0)  # on the face, and facing the eye
+        n_local = faces[int(np.argmax(score))]
+        align = _quat_from_two_vectors(R @ n_local, [0, 0, 1])
+        _, held_orn = p.multiplyTransforms([0, 0, 0], align, [0, 0, 0], orn)
+        return Held(oid, local, tuple(held_orn))
 
     def render_wrist(self, held, rng):
-        """Move the held object clear of the bins and take I_wrist; the suction
-        point is the centre pixel (x, y)_w."""
+        """Move the held object clear of the bins and take I_wrist; the suction point is px (x, y)_w."""
         self.set_pose(held.oid, held_position(held, WRIST_STAGING), held.orn)
         return self._render(self.wrist_cam, rng)
 
     def footprint(self, held, xys):
-        """footprint_heights of the held object over the world (x, y) of `xys` (C, 2)."""
-        return footprint_heights(held, self.specs[held.oid].dims, xys)
+        """Surface heights (C, 9) (metres, 3x3 rays) under the held box with its grasp point above each world
+        (x, y) of `xys` (C, 2); and the height of its lowest corner relative to the grasp point."""
+        R = rotation_matrix(held.orn)
+        dims = self.specs[held.oid].dims
+        rel = (_BOX_CORNERS * (np.array(dims) / 2) - held.local_point) @ R.T   # (8, 3) from the grasp point
+        lo, hi = rel[:, :2].min(0) * 0.85, rel[:, :2].max(0) * 0.85
+        grid = lo + _FOOTPRINT_GRID * (hi - lo)                 # (9, 2) metres, relative
+        pts = (np.asarray(xys, float)[:, None, :] + grid).reshape(-1, 2)    # (C * 9, 2)
+        top, bottom = 0.6, -0.02
+        hits = p.rayTestBatch(np.c_[pts, np.full(len(pts), top)].tolist(),
+                              np.c_[pts, np.full(len(pts), bottom)].tolist())
+        frac = np.array([h[2] if h[0] >= 0 else 1.0 for h in hits])
+        heights = np.maximum(top - (top - bottom) * frac, 0.0)  # no hit: the floor level
+        return heights.reshape(len(xys), 9), rel[:, 2].min()
 
     def turned(self, held, yaw):
-        """The held object after the tool turns it by `yaw` radians about the suction axis
-        (world +z through the grasp point; counter-clockwise seen from above)."""
+        """The held object turned by `yaw` radians about the suction axis (counter-clockwise from above)."""
         return Held(held.oid, held.local_point, turn(held.orn, yaw))
 
     def place(self, held, xy, yaw=0.0):
-        """Turn the held object by `yaw` about the suction axis (Cell.turned), lower it so its
-        grasp point lands over world (x, y), just clear of the highest surface under it,
-        release, and let it settle."""
+        """Turn the held object by `yaw`, lower it over world (x, y) until just clear of what is below,
+        release, and settle."""
         held = self.turned(held, yaw) if yaw else held
         heights, bottom = self.footprint(held, [xy])
         z = heights.max() + PLACE_CLEARANCE - bottom
@@ -661,7 +555,6 @@ def main():
         views.append(cell.render_wrist(held, rng).rgb)
         cell.place(held, cell.random_place_xy(rng))
         if args.gui:
-            import time
             time.sleep(1.0)
     views.append(cell.render_bin('place', rng).rgb)
     if not args.gui:

@@ -1,27 +1,14 @@
-"""Procedural DTD-style textures for the boxes, and the texture pools of Fig. 4.
+"""Procedural DTD-style textures for the boxes, and the texture pools of Fig. 4 (Sec. IV).
 
-The paper (Devin et al., Sec. IV; Fig. 4, `fig:textures`) textures its
-rectangular prisms with images from the Describable Textures Dataset (DTD,
-Cimpoi et al. 2014): "train" and "val seen" use different textures of the same
-five description classes, "val unseen" uses five held-out classes. DTD cannot
-be downloaded here (offline), so this module replaces it: it draws textures of
-the same ten classes procedurally with numpy. Each class is a generator with
-random colours, scale, orientation and noise, seeded by (class, index), so one
-class yields unlimited distinct textures and the same (class, index, size)
-always gives the same bytes. `--texture-dir DIR` takes a real DTD folder as it
-ships (`DIR/images/<class>/*.jpg`) and uses its images instead.
+The paper textures its boxes with images of the Describable Textures Dataset (DTD): "train" and "val seen"
+use different textures of five classes, "val unseen" five held-out classes. DTD cannot be downloaded here,
+so one numpy generator per class draws textures of the same ten classes, seeded by (class, index): the same
+(class, index, size) always gives the same bytes. `--texture-dir DIR` uses a real DTD folder instead.
 
-    python textures.py --sheet sheet.png                    # Fig. 4, procedural
-    python textures.py --sheet sheet.png --texture-dir dtd/ # Fig. 4, real DTD
+    python textures.py --sheet sheet.png [--texture-dir dtd/]    # Fig. 4
 
-Other scripts take the same texture flags by inheriting `TextureConfig` in their config and
-get their pool with `pool_from_args(cfg, split, n_textures)`; a pool is a list
-of `TextureRef`s and `load_texture(ref, size, texture_dir)` gives the image.
-
-Pixel convention: images are (H, W, 3) uint8, row-major; the generators work on
-normalised coordinates x (column) and y (row) in [0, 1).
-
-Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
+A pool is a list of `TextureRef`s (texture_pool, or pool_from_args with the flags of `TextureConfig`);
+load_texture gives each image, (H, W, 3) uint8. Choices the paper leaves open are marked `# Note:`.
 """
 import argparse
 import functools
@@ -38,33 +25,25 @@ TRAIN_CLASSES = ('banded', 'blotchy', 'braided', 'dotted', 'paisley')  # Fig. 4,
 HELDOUT_CLASSES = ('grid', 'honeycombed', 'marbled', 'woven', 'zigzagged')  # Fig. 4, val unseen
 # Fixed class numbering for seeding: changing it changes every texture.
 CLASS_NUMBER = {c: i for i, c in enumerate(TRAIN_CLASSES + HELDOUT_CLASSES)}
-# Note: "val seen" needs other textures of the training classes; procedural training
-# indices are 0..999 and val seen starts at 1000, so no training pool can reach it.
+# Note: "val seen" needs other textures of the training classes: training indices are 0..999, its 1000..
 MAX_TRAIN_PER_CLASS = 1000
-# Note: the paper does not say how many textures "val seen" / "val unseen" use; 20 per class (100 in a
-# pool), so that one draw of textures moves a floor less than the seeds of a learned row do: with 10 a
-# class, a fresh draw moved the colour match's Val Unseen by 2.6 points (docs/results.md).
+# Note: the paper does not say how many textures "val seen" / "val unseen" use. 20 per class, so that one draw
+# of textures moves a floor less than the seeds of a learned row do (docs/results.md).
 N_VAL_PER_CLASS = 20
-# Note: the paper does not give a texture resolution. 128 px is this module's default; the presets set
-# their own (presets.PRESETS[p]['collect']['texture_size']: quick 128, paper 256).
+# Note: the paper gives no texture resolution; the presets set theirs (quick 128 px, paper 256 px).
 TEXTURE_SIZE = 128
 DTD_EXTENSIONS = ('.jpg', '.jpeg', '.png')
 
 
 class TextureRef(NamedTuple):
-    """One texture: `key` is a procedural index (int) or a DTD file path (str)
-    relative to the texture dir, e.g. 'images/banded/banded_0002.jpg'."""
+    """One texture: `key` is a procedural index (int) or a DTD file path relative to the texture dir (str)."""
     cls: str
     key: Union[int, str]
 
 
-# ----------------------------------------------------------------------------
-# Noise and colour helpers
-# ----------------------------------------------------------------------------
+# ----------------------------------------------------------------------------- noise and colour
 def value_noise(rng, gx, gy, period):
-    """Smooth value noise in [0, 1] at grid coordinates (gx, gy): a (period,
-    period) grid of uniform randoms, interpolated bilinearly with smoothstep
-    weights; wraps around. For arbitrary (rotated, stretched) coordinates."""
+    """Smooth noise in [0, 1] at any grid coordinates (gx, gy): a (period, period) random grid, smoothed."""
     grid = rng.random((period, period))
     x0, y0 = np.floor(gx), np.floor(gy)
     fx, fy = _smooth01(gx - x0), _smooth01(gy - y0)
@@ -76,12 +55,8 @@ def value_noise(rng, gx, gy, period):
 
 
 def fractal_noise(rng, n, cells=4, octaves=4, persistence=0.5, turbulence=False):
-    """(n, n) fractal value noise in [0, 1] over the unit square (tiles it).
-
-    Sum of `octaves` layers: random (c, c) grids upsampled to n x n pixels,
-    the first with c = `cells`, each next one twice as fine and `persistence`
-    times as strong. turbulence=True sums |2 * layer - 1| (creased, for
-    marble). Upsampling is separable (rows, then columns), so it is cheap."""
+    """(n, n) fractal noise in [0, 1], tiling: `octaves` layers of (c, c) random grids upsampled (separably),
+    c = cells, 2 cells, ..., each `persistence` times as strong; turbulence sums |2 layer - 1| (marble)."""
     total, amp, norm = 0.0, 1.0, 0.0
     for o in range(octaves):
         c = int(cells) * 2 ** o
@@ -99,9 +74,8 @@ def fractal_noise(rng, n, cells=4, octaves=4, persistence=0.5, turbulence=False)
 
 
 def rotated_fractal_noise(rng, x, y, cells=4, octaves=3, persistence=0.5):
-    """Like fractal_noise at coordinates (x, y), but each octave is turned by a
-    random angle, which hides value noise's axis-aligned blockiness (for
-    shapes, where it would show; does not tile)."""
+    """fractal_noise at (x, y) with each octave turned by a random angle, which hides value noise's
+    axis-aligned blockiness (for shapes, where it would show; does not tile)."""
     total, amp, norm = 0.0, 1.0, 0.0
     for o in range(octaves):
         c = int(cells) * 2 ** o
@@ -153,33 +127,28 @@ def _hsv(h, s, v):
 LUMA = np.array([0.299, 0.587, 0.114])  # Rec. 601 luma weights of R, G, B
 
 
-def _with_luma(rgb, target):
-    """The colour `rgb` (3,) rescaled, then blended towards white if it clips,
-    so that its luma is exactly `target`."""
-    c = rgb * target / max(LUMA @ rgb, 1e-3)
-    if c.max() > 1:
-        c = c / c.max()
-        c = c + (target - LUMA @ c) / (1 - LUMA @ c + 1e-9) * (1 - c)
-    return np.clip(c, 0, 1)
-
-
 def _palette(rng, n):
-    """n random colours (n, 3) in [0, 1] with random hues and saturations.
-    Colours 0 and 1 differ strongly in luma (either may be the light one),
-    so the pattern always reads; the rest are mid-tones."""
+    """n random colours (n, 3) in [0, 1]. Colours 0 and 1 differ strongly in luma (either may be the light
+    one), so the pattern always reads; the rest are mid-tones."""
     hue = rng.random()
     offsets = rng.uniform(0.06, 0.5, n) * rng.choice([-1, 1], n)
     lumas = [rng.uniform(0.08, 0.32), rng.uniform(0.6, 0.9)] + list(rng.uniform(0.3, 0.75, n))
     sats = rng.uniform(0.25, 0.9, n)
     if rng.random() < 0.5:
         lumas[0], lumas[1] = lumas[1], lumas[0]
-    return np.stack([_with_luma(_hsv((hue + (k > 0) * offsets[k]) % 1, sats[k], 1.0), lumas[k])
-                     for k in range(n)])
+    colours = []
+    for k in range(n):
+        rgb = _hsv((hue + (k > 0) * offsets[k]) % 1, sats[k], 1.0)
+        c = rgb * lumas[k] / max(LUMA @ rgb, 1e-3)      # luma lumas[k], blended towards white if it clips
+        if c.max() > 1:
+            c = c / c.max()
+            c = c + (lumas[k] - LUMA @ c) / (1 - LUMA @ c + 1e-9) * (1 - c)
+        colours.append(np.clip(c, 0, 1))
+    return np.stack(colours)
 
 
 def _cell_table(rng, n=64):
-    """4 random values per lattice cell, repeating every n cells: returns
-    lookup(i, j) -> (4, ...) for integer-valued cell ids i (column), j (row)."""
+    """4 random values per lattice cell, repeating every n cells: lookup(i, j) -> (4, ...) for cell ids."""
     table = rng.random((4, n * n))
 
     def lookup(i, j):
@@ -188,11 +157,9 @@ def _cell_table(rng, n=64):
     return lookup
 
 
-# ----------------------------------------------------------------------------
-# One generator per class: (rng, x, y, px) -> (H, W, 3) float RGB in [0, 1].
-# x (column) and y (row) are normalised pixel-centre coordinates in [0, 1);
-# px is one pixel in those units, used to anti-alias every edge over ~1 px.
-# ----------------------------------------------------------------------------
+# ----------------------------------------------------------------------------- one generator per class
+# (rng, x, y, px) -> (H, W, 3) float RGB in [0, 1]; x (column) and y (row) are pixel centres in [0, 1), and
+# px is one pixel in those units, to anti-alias every edge over ~1 px.
 def _banded(rng, x, y, px):
     """Parallel stripes of varying widths, 2-3 colours, slightly wavy."""
     pal = _palette(rng, 3)
@@ -229,8 +196,7 @@ def _blotchy(rng, x, y, px):
 
 
 def _braided(rng, x, y, px):
-    """Plaits: parallel braids, each a column of slanted, shaded lobes that
-    alternate left/right and tuck under the next one, like three-strand hair."""
+    """Plaits: braids of slanted, shaded lobes that alternate left/right and tuck under the next one."""
     pal = _palette(rng, 4)
     pitch = 1.0 / rng.uniform(1.5, 3.5)  # braid-to-braid distance (normalised units)
     width = pitch * rng.uniform(0.75, 0.95)  # braid width
@@ -250,8 +216,7 @@ def _braided(rng, x, y, px):
     semi_across = 1.05 * row_h * sa
     edge = 1.5 * px / semi_across  # anti-aliasing width in lobe radii
     in_braid = _smoothstep(width / 2, width / 2 - px, np.abs(dx0))
-    # A lobe reaches < 1.4 rows from its centre, so only the lobes of this row
-    # and its two neighbours can cover a pixel; drawn back to front.
+    # A lobe reaches < 1.4 rows from its centre: only this row's and its neighbours' cover a px; back to front
     for k in (-1, 0, 1):
         lobe = row + k
         side = np.where(lobe % 2 == 0, 1.0, -1.0)
@@ -298,8 +263,7 @@ def _dotted(rng, x, y, px):
 
 
 def _paisley(rng, x, y, px):
-    """Scattered paisley motifs: a round head with a curved tapering tail,
-    an outline, an inner ring and a centre dot."""
+    """Paisley motifs: a round head with a curved tapering tail, an outline, an inner ring, a centre dot."""
     pal = _palette(rng, 4)
     cell_random = _cell_table(rng)
     cells = rng.uniform(2.5, 4.5)  # motifs across
@@ -310,8 +274,7 @@ def _paisley(rng, x, y, px):
     u, v = _rotate(x, y, rng.uniform(0, 2 * np.pi))
     a, b = u * cells, v * cells
     i0, j0 = np.floor(a), np.floor(b)
-    # A motif reaches < 0.85 cells from its jittered centre, so the 2 x 2 cells
-    # nearest the pixel hold every motif that can cover it.
+    # A motif reaches < 0.85 cells from its jittered centre: the 2 x 2 cells nearest a px hold all of them.
     di = np.where(a - i0 < 0.5, -1, 1)
     dj = np.where(b - j0 < 0.5, -1, 1)
     ci = i0[None] + np.stack([0 * di, di, 0 * di, di])  # (4, H, W)
@@ -340,8 +303,7 @@ def _paisley(rng, x, y, px):
 
 
 def _grid(rng, x, y, px):
-    """Thin lines crossing at right angles; sometimes graph paper (every
-    k-th line bold) or a rectangular lattice."""
+    """Thin lines crossing at right angles; sometimes graph paper (every k-th bold), or rectangles."""
     pal = _palette(rng, 3)
     n_lines = rng.uniform(4, 12)
     ratio = 1.0 if rng.random() < 0.6 else rng.uniform(0.5, 2.0)
@@ -386,8 +348,7 @@ def _honeycombed(rng, x, y, px):
 
 
 def _marbled(rng, x, y, px):
-    """Marble: the sine of a coordinate, warped by fractal turbulence, gives
-    flowing veins (crisp cores in soft halos, swelling and thinning), plus a
+    """Marble: the sine of a coordinate warped by turbulence gives veins (crisp cores in soft halos), plus a
     fainter crossing family, over a cloudy ground."""
     n = x.shape[0]
     pal = _palette(rng, 3)
@@ -409,9 +370,8 @@ def _marbled(rng, x, y, px):
 
 
 def _woven(rng, x, y, px):
-    """Basket weave: strands in groups of 1-3 passing alternately over and
-    under. The top strand of each cell is shaded like a cylinder and darkens
-    where it dives under; the strand below shows, darker, in the gaps."""
+    """Basket weave: strands in groups of 1-3 passing over and under, shaded like cylinders that darken
+    where they dive; the strand below shows, darker, in the gaps."""
     pal = _palette(rng, 3)
     n_strands = rng.choice([1, 1, 2, 3])
     cells = rng.uniform(3, 8) / np.sqrt(n_strands)  # over/under cells across
@@ -445,8 +405,7 @@ def _woven(rng, x, y, px):
 
 
 def _zigzagged(rng, x, y, px):
-    """Zigzag / chevron lines: stripes displaced by a triangle wave, either
-    thin lines on a ground or full bands cycling 2-3 colours."""
+    """Zigzags: stripes displaced by a triangle wave, thin lines on a ground or bands of 2-3 colours."""
     pal = _palette(rng, 3)
     u, v = _rotate(x, y, rng.uniform(0, np.pi))
     period = 1.0 / rng.uniform(2.5, 7)  # zigzag wavelength, along u
@@ -470,11 +429,9 @@ def _zigzagged(rng, x, y, px):
 
 # Note: these generators stand in for DTD's photographs (not downloadable offline); they
 # keep the class structure of the paper's split, not DTD's photographic variety.
-GENERATORS = {
-    'banded': _banded, 'blotchy': _blotchy, 'braided': _braided, 'dotted': _dotted,
-    'paisley': _paisley, 'grid': _grid, 'honeycombed': _honeycombed, 'marbled': _marbled,
-    'woven': _woven, 'zigzagged': _zigzagged,
-}
+GENERATORS = {'banded': _banded, 'blotchy': _blotchy, 'braided': _braided, 'dotted': _dotted,
+              'paisley': _paisley, 'grid': _grid, 'honeycombed': _honeycombed, 'marbled': _marbled,
+              'woven': _woven, 'zigzagged': _zigzagged}
 
 
 def _check_class(cls):
@@ -483,15 +440,11 @@ def _check_class(cls):
 
 
 def make_texture(cls: str, index: int, size: int = TEXTURE_SIZE) -> np.ndarray:
-    """Procedural texture number `index` of class `cls`, (size, size, 3) uint8.
-
-    Seeded by (class number, index) only, so the same call always gives the
-    same bytes; the pattern's parameters do not depend on `size`."""
+    """Procedural texture number `index` of class `cls`, (size, size, 3) uint8, seeded by (class, index)
+    only: the pattern's parameters do not depend on `size`."""
     _check_class(cls)
     if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or index < 0:
         raise ValueError(f'texture index must be a non-negative int, got {index!r}')
-    if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 1:
-        raise ValueError(f'texture size must be a positive int, got {size!r}')
     rng = np.random.default_rng([CLASS_NUMBER[cls], int(index)])
     coords = (np.arange(size) + 0.5) / size
     x, y = np.meshgrid(coords, coords)  # (size, size) each; x is the column
@@ -501,12 +454,9 @@ def make_texture(cls: str, index: int, size: int = TEXTURE_SIZE) -> np.ndarray:
     return np.round(np.clip(img, 0, 1) * 255).astype(np.uint8)
 
 
-# ----------------------------------------------------------------------------
-# Texture references and pools
-# ----------------------------------------------------------------------------
+# ----------------------------------------------------------------------------- texture references and pools
 def load_texture(ref: TextureRef, size: int = TEXTURE_SIZE, texture_dir=None) -> np.ndarray:
-    """The image of `ref` as (size, size, 3) uint8: procedural for an int key;
-    for a DTD file, centre-cropped to a square and resized (Lanczos)."""
+    """The image of `ref`, (size, size, 3) uint8: procedural, or a DTD file centre-cropped and resized."""
     if isinstance(ref.key, str):
         if texture_dir is None:
             raise ValueError(f'{ref} names a DTD file but no texture_dir was given')
@@ -526,8 +476,7 @@ def load_texture(ref: TextureRef, size: int = TEXTURE_SIZE, texture_dir=None) ->
     return _procedural(ref.cls, ref.key, size).copy()
 
 
-# make_texture takes ~15 ms at 128 px and ~0.1 s at 256 px: each is made once per process, as the pools of one
-# process share textures (train10 is inside train50, val_train has its train set's pool).
+# make_texture takes ~15 ms at 128 px, ~0.1 s at 256 px; the pools of one process share textures.
 @functools.lru_cache(maxsize=256)
 def _procedural(cls, index, size):
     return make_texture(cls, index, size)
@@ -550,24 +499,15 @@ def _dtd_files(texture_dir, cls, needed, why):
 
 def texture_pool(split, n_textures=50, texture_dir=None, train_classes=TRAIN_CLASSES,
                  heldout_classes=HELDOUT_CLASSES, n_val_per_class=N_VAL_PER_CLASS):
-    """The textures of one split (Fig. 4, Table I), class by class, in a fixed order.
-
-    'train' / 'val_train': the training pool of n_textures, n_textures / len(train_classes)
-        per training class (procedural indices 0.., or the first files of each class),
-        so a smaller pool is always inside a larger one;
-    'val_seen': n_val_per_class other textures of each training class (procedural
-        indices MAX_TRAIN_PER_CLASS.., or the last files of each class);
-    'val_unseen': n_val_per_class textures of each held-out class (indices 0.., or
-        the first files)."""
-    # Note: the paper's "val train" is held-out grasps on the training textures,
-    # so its texture pool is the training pool itself.
-    # Note: with a real DTD folder the files are taken in sorted order; DTD's own
-    # labels/train*.txt splits are not used (the paper does not say it used them).
+    """The textures of one split (Fig. 4, Table I), class by class in a fixed order: 'train' / 'val_train',
+    n_textures / len(train_classes) per training class (indices 0.., or the first files), so a smaller pool
+    is inside a larger one; 'val_seen', n_val_per_class others per training class (indices
+    MAX_TRAIN_PER_CLASS.., or the last files); 'val_unseen', n_val_per_class per held-out class."""
+    # Note: the paper's "val train" is held-out grasps on the training textures, so it has their pool.
+    # Note: a real DTD folder's files are taken in sorted order; DTD's own train/val splits are not used.
     if split not in SPLITS:
         raise ValueError(f'unknown split {split!r}; valid splits are: {", ".join(SPLITS)}')
     train_classes, heldout_classes = tuple(train_classes), tuple(heldout_classes)
-    if not train_classes or not heldout_classes:
-        raise ValueError('need at least one training and one held-out texture class')
     for flag, named in (('--train-classes', train_classes), ('--heldout-classes', heldout_classes)):
         twice = next((c for c in named if named.count(c) > 1), None)
         if twice:       # a pool of "10 textures" would hold fewer distinct ones
@@ -577,17 +517,13 @@ def texture_pool(split, n_textures=50, texture_dir=None, train_classes=TRAIN_CLA
         raise InputError(f'--train-classes and --heldout-classes both name {both}: a held-out class must be '
                          f'unseen in training. Name each class in one of the two.')
     n_cls = len(train_classes)
-    if isinstance(n_textures, bool) or not isinstance(n_textures, (int, np.integer)) \
-            or n_textures <= 0 or n_textures % n_cls:
-        raise ValueError(f'n_textures must be a positive multiple of the {n_cls} training '
-                         f'classes, got {n_textures!r}')
+    if n_textures <= 0 or n_textures % n_cls:
+        raise ValueError(f'n_textures must be a positive multiple of the {n_cls} training classes, '
+                         f'got {n_textures!r}')
     per_class = n_textures // n_cls
     if per_class > MAX_TRAIN_PER_CLASS:
         raise ValueError(f'at most {MAX_TRAIN_PER_CLASS} training textures per class '
                          f'(n_textures <= {MAX_TRAIN_PER_CLASS * n_cls}), got {per_class}')
-    if isinstance(n_val_per_class, bool) or not isinstance(n_val_per_class, (int, np.integer)) \
-            or n_val_per_class <= 0:
-        raise ValueError(f'n_val_per_class must be positive, got {n_val_per_class!r}')
     classes = heldout_classes if split == 'val_unseen' else train_classes
     refs = []
     for cls in classes:
@@ -612,9 +548,7 @@ def texture_pool(split, n_textures=50, texture_dir=None, train_classes=TRAIN_CLA
     return refs
 
 
-# ----------------------------------------------------------------------------
-# Command line: shared flags, and the Fig. 4 sheet
-# ----------------------------------------------------------------------------
+# ----------------------------------------------------------------------------- flags, and the Fig. 4 sheet
 def _class_list(text):
     names = tuple(c.strip() for c in text.split(',') if c.strip())
     if not names:
@@ -624,27 +558,23 @@ def _class_list(text):
 
 @dataclass
 class TextureConfig:
-    """The texture flags of collect.py, kitting_demo.py and textures.py: their configs inherit these fields
-    (listed after their own in --help); pool_from_args reads them."""
-    texture_dir: str = arg(None, 'real DTD folder (DIR/images/<class>/*.jpg) to use instead of the procedural '
-                                 'textures', shown='None, procedural')
+    """The texture flags of collect.py, kitting_demo.py and textures.py: their configs inherit these."""
+    texture_dir: str = arg(None, 'real DTD folder (DIR/images/<class>/*.jpg) to use instead of the '
+                                 'procedural textures', shown='None, procedural')
     train_classes: tuple = arg(TRAIN_CLASSES, 'comma-separated classes of the train / val seen textures',
                                bound=_class_list, shown=','.join(TRAIN_CLASSES))
-    heldout_classes: tuple = arg(HELDOUT_CLASSES, 'comma-separated held-out classes of the val unseen textures',
-                                 bound=_class_list, shown=','.join(HELDOUT_CLASSES))
+    heldout_classes: tuple = arg(HELDOUT_CLASSES, 'comma-separated held-out classes of the val unseen '
+                                 'textures', bound=_class_list, shown=','.join(HELDOUT_CLASSES))
 
 
 def pool_from_args(args, split, n_textures):
-    """texture_pool(split, n_textures) with the flags of TextureConfig (a config that inherits it)."""
     return texture_pool(split, n_textures, texture_dir=args.texture_dir,
                         train_classes=args.train_classes, heldout_classes=args.heldout_classes)
 
 
 def write_sheet(path, size=TEXTURE_SIZE, texture_dir=None, train_classes=TRAIN_CLASSES,
                 heldout_classes=HELDOUT_CLASSES):
-    """Fig. 4: rows train / val seen (training classes) and val unseen (held-out
-    classes), one column per class; written atomically as a PNG."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    """Fig. 4: rows train, val seen and val unseen, one column per class; written atomically as a PNG."""
     from matplotlib.figure import Figure
 
     def first_of_each(split):
@@ -657,12 +587,10 @@ def write_sheet(path, size=TEXTURE_SIZE, texture_dir=None, train_classes=TRAIN_C
     n_cols = max(len(train_classes), len(heldout_classes))
     cell = max(size, 96) / 100  # inches at dpi 100
     fig = Figure(figsize=(0.9 + n_cols * cell * 1.1, 3 * cell * 1.3))
-    FigureCanvasAgg(fig)
     axes = fig.subplots(3, n_cols, squeeze=False)
     for r, (label, classes, images) in enumerate(rows):
         for c, ax in enumerate(axes[r]):
-            ax.set_xticks([])
-            ax.set_yticks([])
+            ax.set(xticks=[], yticks=[])
             if c >= len(images):
                 ax.set_axis_off()
                 continue
@@ -683,7 +611,8 @@ class SheetConfig(TextureConfig):
 
 
 def main(argv=None):
-    cfg = SheetConfig(**vars(config_parser(SheetConfig, description=__doc__.split('\n\n')[0]).parse_args(argv)))
+    parser = config_parser(SheetConfig, description=__doc__.split('\n\n')[0])
+    cfg = SheetConfig(**vars(parser.parse_args(argv)))
     write_sheet(cfg.sheet, cfg.size, cfg.texture_dir, cfg.train_classes, cfg.heldout_classes)
     print(f'wrote {cfg.sheet}')
 
