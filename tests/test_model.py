@@ -8,36 +8,49 @@ import torch
 import model as M
 
 
-def test_contrastive_loss_hand_computed():
+def L_con_as_printed(a, p, n, mask):
+    """L_con(a, p, n) of Sec. II-A on gathered negatives n (B, N, D), those with mask (B, N) counting."""
+    neg = torch.einsum('bd,bkd->bk', a, n).masked_fill(~mask, float('-inf'))
+    return -torch.cat([(a * p).sum(-1, keepdim=True), neg], 1).log_softmax(1)[:, 0].mean()
+
+
+def gathered(phi_map, idx):
+    """(B, D, h, w) map at (B, N) flat cells -> (B, N, D) embeddings."""
+    return phi_map.flatten(2).transpose(1, 2)[torch.arange(len(idx))[:, None], idx]
+
+
+def test_L_con_hand_computed():
     a = torch.tensor([[1.0, 0.0]])
     p = torch.tensor([[2.0, 0.0]])                  # a.p = 2
-    n = torch.tensor([[[0.0, 1.0], [-1.0, 0.0]]])   # a.n = 0, -1
+    phi = torch.tensor([[0.0, 1.0], [-1.0, 0.0]]).T.reshape(1, 2, 1, 2)   # cells n = (0, 1), (-1, 0)
+    scores = torch.einsum('bd,bdhw->bhw', a, phi).flatten(1)             # a.n = 0, -1
+    idx, every = torch.tensor([[0, 1]]), torch.tensor([[True, True]])
     want = -math.log(math.exp(2) / (math.exp(2) + math.exp(0) + math.exp(-1)))
-    assert M.contrastive_loss(a, p, n).item() == pytest.approx(want, rel=1e-6)
+    assert M.L_con(a, p, (idx, every), scores).item() == pytest.approx(want, rel=1e-6)
     # a masked negative does not count
-    mask = torch.tensor([[True, False]])
     want = -math.log(math.exp(2) / (math.exp(2) + 1))
-    assert M.contrastive_loss(a, p, n, mask).item() == pytest.approx(want, rel=1e-6)
+    assert M.L_con(a, p, (idx, torch.tensor([[True, False]])), scores).item() == pytest.approx(want, rel=1e-6)
 
 
-def test_contrastive_loss_mean_over_batch_and_large_logits():
+def test_L_con_mean_over_batch_and_large_logits():
     a = torch.tensor([[10.0, 0.0], [10.0, 0.0]])
     p = torch.tensor([[10.0, 0.0], [-10.0, 0.0]])   # logits +100 and -100
-    n = torch.tensor([[[-10.0, 0.0]], [[10.0, 0.0]]])
-    loss = M.contrastive_loss(a, p, n)
-    assert torch.isfinite(loss)
+    n = torch.tensor([[-10.0, 0.0], [10.0, 0.0]]).view(2, 2, 1, 1)   # one negative cell each
+    v = (torch.zeros(2, 1, dtype=torch.long), torch.ones(2, 1, dtype=torch.bool))
+    L = lambda a: M.L_con(a, p, v, torch.einsum('bd,bdhw->bhw', a, n).flatten(1))
+    assert torch.isfinite(L(a))
     # sample 0: ~exp(-200) ~ 0; sample 1: pos -100, neg +100 -> ~200
-    assert loss.item() == pytest.approx(100.0, abs=1e-3)
+    assert L(a).item() == pytest.approx(100.0, abs=1e-3)
     a.requires_grad_(True)
-    M.contrastive_loss(a, p, n).backward()
+    L(a).backward()
     assert torch.isfinite(a.grad).all()
 
 
-def test_magnitude_reg():
+def test_L_reg():
     v = torch.tensor([[0.3, 0.4], [3.0, 4.0], [0.0, 0.0], [1.0, 0.0]])
-    assert M.magnitude_reg(v).tolist() == pytest.approx([0.0, 5.0, 0.0, 0.0])
+    assert M.L_reg(v).tolist() == pytest.approx([0.0, 5.0, 0.0, 0.0])
     v = v.clone().requires_grad_(True)
-    M.magnitude_reg(v).sum().backward()
+    M.L_reg(v).sum().backward()
     assert torch.isfinite(v.grad).all() and v.grad[0].abs().sum() == 0
 
 
@@ -45,8 +58,9 @@ def test_gamma_negatives_inside_never_positive_median():
     g = torch.Generator().manual_seed(0)
     w, h, K = 200, 200, 4000
     pos = torch.tensor([[100, 100], [0, 0], [199, 57]])
-    c = M.gamma_negative_cells(pos, (w, h), K, g)               # (3, K, 2)
-    assert c.shape == (3, K, 2)
+    idx, mask = M.negative_cells(pos, (w, h), 'gamma', K, g)
+    assert idx.shape == mask.shape == (3, K) and mask.all()
+    c = M.flat_to_cell(idx, w)                                   # (3, K, 2)
     assert ((c[..., 0] >= 0) & (c[..., 0] < w) & (c[..., 1] >= 0) & (c[..., 1] < h)).all()
     assert not (c == pos[:, None]).all(-1).any()
     d = (c[0] - pos[0]).float().norm(dim=-1)
@@ -60,7 +74,7 @@ def test_gamma_negatives_inside_never_positive_median():
     assert d.median().item() == pytest.approx(ref, rel=0.04)
     assert 60 < ref < 80                                         # truncation matters: a real check
     # a small map, positive in a corner: still valid
-    c = M.gamma_negative_cells(torch.tensor([[0, 0]]), (4, 3), 50, g)
+    c = M.flat_to_cell(M.negative_cells(torch.tensor([[0, 0]]), (4, 3), 'gamma', 50, g)[0], 4)
     assert not (c == 0).all(-1).any() and (c[..., 0] < 4).all() and (c[..., 1] < 3).all()
 
 
@@ -111,7 +125,7 @@ def _maps(B=2, D=4, h=3, w=4, seed=0):
 def test_total_loss_terms_and_grasp_place_switch():
     phi_g, phi_p, phi_w = _maps()
     gc, pc, wc = torch.tensor([[1, 1], [3, 2]]), torch.tensor([[0, 2], [2, 0]]), torch.tensor([[1, 1], [1, 1]])
-    kw = dict(negatives='full', reg='sum', reg_weight=1.0)
+    kw = dict(negatives='full', reg='sum', reg_weight=1.0, anchor='map')
     L_on, t_on = M.pick_place_loss(phi_g, phi_p, phi_w, gc, pc, wc, grasp_place=True, **kw)
     L_off, t_off = M.pick_place_loss(phi_g, phi_p, phi_w, gc, pc, wc, grasp_place=False, **kw)
     assert set(t_on) == {'con_gw', 'con_pw', 'con_gp', 'con_pg', 'reg'} and set(t_off) == {'con_gw', 'con_pw', 'reg'}
@@ -119,23 +133,25 @@ def test_total_loss_terms_and_grasp_place_switch():
     g, p, w = M.gather_cells(phi_g, gc), M.gather_cells(phi_p, pc), M.gather_cells(phi_w, wc)
     assert torch.allclose(g[1], phi_g[1, :, 2, 3]) and torch.allclose(w[0], phi_w[0, :, 1, 1])
     vg, vp = phi_g.flatten(2).transpose(1, 2), phi_p.flatten(2).transpose(1, 2)   # (B, 12, D)
-    mg = torch.ones(2, 12, dtype=torch.bool); mg[0, 5] = mg[1, 11] = False
-    mp = torch.ones(2, 12, dtype=torch.bool); mp[0, 8] = mp[1, 2] = False
-    reg = (M.magnitude_reg(torch.stack([g, p, w], 1)).sum(1) + (M.magnitude_reg(vg) * mg).sum(1)
-           + (M.magnitude_reg(vp) * mp).sum(1)).mean()
-    want = (M.contrastive_loss(g, w, vg, mg) + M.contrastive_loss(g, p, vg, mg) + M.contrastive_loss(p, w, vp, mp)
-            + M.contrastive_loss(p, g, vp, mp) + reg)
+    mg = torch.ones(2, 12, dtype=torch.bool)
+    mg[0, 5] = mg[1, 11] = False                                                  # the positives' cells
+    mp = torch.ones(2, 12, dtype=torch.bool)
+    mp[0, 8] = mp[1, 2] = False
+    reg = (M.L_reg(torch.stack([g, p, w], 1)).sum(1) + (M.L_reg(vg) * mg).sum(1)
+           + (M.L_reg(vp) * mp).sum(1)).mean()
+    con = L_con_as_printed
+    want = con(g, w, vg, mg) + con(g, p, vg, mg) + con(p, w, vp, mp) + con(p, g, vp, mp) + reg
     assert L_on.item() == pytest.approx(want.item(), rel=1e-5)
-    assert L_off.item() == pytest.approx((want - M.contrastive_loss(g, p, vg, mg)
-                                          - M.contrastive_loss(p, g, vp, mp)).item(), rel=1e-5)
-    # anchor='query' swaps anchor and positive in every term, negatives unchanged
-    _, t_q = M.pick_place_loss(phi_g, phi_p, phi_w, gc, pc, wc, anchor='query', **kw)
-    assert t_q['con_gw'].item() == pytest.approx(M.contrastive_loss(w, g, vg, mg).item(), rel=1e-5)
-    assert t_q['con_pg'].item() == pytest.approx(M.contrastive_loss(g, p, vp, mp).item(), rel=1e-5)
+    assert L_off.item() == pytest.approx((want - con(g, p, vg, mg) - con(p, g, vp, mp)).item(), rel=1e-5)
+    # anchor='query' (the default) swaps anchor and positive in every term, negatives unchanged
+    _, t_q = M.pick_place_loss(phi_g, phi_p, phi_w, gc, pc, wc, **{**kw, 'anchor': 'query'})
+    assert t_q['con_gw'].item() == pytest.approx(con(w, g, vg, mg).item(), rel=1e-5)
+    assert t_q['con_pg'].item() == pytest.approx(con(g, p, vp, mp).item(), rel=1e-5)
     assert t_q['con_gw'].item() != pytest.approx(t_on['con_gw'].item(), rel=1e-3)
 
 
-def test_grasp_place_off_ignores_gp_similarity():
+@pytest.mark.parametrize('anchor', ['map', 'query'])
+def test_grasp_place_off_ignores_gp_similarity(anchor):
     # g = (1, u, 0), p = (1, u cos t, u sin t), w = (1, 0, 0), other cells (0.5, 0, 0): as t varies only
     # g.p = 1 + u^2 cos t changes; g.w, p.w, every g/p.negative logit and every norm stay fixed
     def loss(t, grasp_place):
@@ -147,7 +163,7 @@ def test_grasp_place_off_ignores_gp_similarity():
         phi_w = torch.tensor([1.0, 0.0, 0.0]).view(1, 3, 1, 1)
         z = torch.zeros(1, 2, dtype=torch.long)
         return M.pick_place_loss(phi_g, phi_p, phi_w, z, z, z, negatives='full', grasp_place=grasp_place,
-                                 reg='sum')[0].item()
+                                 reg='sum', anchor=anchor)[0].item()
     assert loss(0.0, False) == pytest.approx(loss(2.5, False), abs=1e-6)
     assert abs(loss(0.0, True) - loss(2.5, True)) > 1.0
 
@@ -161,6 +177,12 @@ def test_reg_mean_and_weight():
     L0, t0 = M.pick_place_loss(phi_g, phi_p, phi_w, c, c, c, negatives='full', reg_weight=0.0)
     L1, _ = M.pick_place_loss(phi_g, phi_p, phi_w, c, c, c, negatives='full', reg_weight=0.5)
     assert (L1 - L0).item() == pytest.approx(0.5 * t0['reg'].item(), rel=1e-5)
+    L_default, _ = M.pick_place_loss(phi_g, phi_p, phi_w, c, c, c, negatives='full')   # our defaults: mean, query
+    L_ours, _ = M.pick_place_loss(phi_g, phi_p, phi_w, c, c, c, negatives='full', reg='mean', anchor='query')
+    assert torch.equal(L_default, L_ours)
+    for bad in (dict(reg='max'), dict(anchor='wrist')):
+        with pytest.raises(ValueError, match='must be'):
+            M.pick_place_loss(phi_g, phi_p, phi_w, c, c, c, negatives='full', **bad)
 
 
 def test_basic_block_uses_its_convs():
@@ -168,7 +190,8 @@ def test_basic_block_uses_its_convs():
     blk = M.BasicBlock(4, 4, 1).eval()
     x = torch.randn(2, 4, 5, 5)
     assert not torch.allclose(blk(x), torch.relu(x))              # the residual branch contributes
-    torch.nn.init.zeros_(blk.bn2.weight); torch.nn.init.zeros_(blk.bn2.bias)
+    torch.nn.init.zeros_(blk.bn2.weight)
+    torch.nn.init.zeros_(blk.bn2.bias)
     assert torch.allclose(blk(x), torch.relu(x))                  # ... through conv2/bn2 only
     down = M.BasicBlock(4, 8, 2)
     assert down(x).shape == (2, 8, 3, 3)
@@ -231,8 +254,8 @@ def test_argmax_and_offline_accuracy_hand_built():
 @pytest.mark.parametrize('grasp_place', [True, False])
 @pytest.mark.parametrize('reg', ['sum', 'mean'])
 def test_pick_place_loss_equals_the_gathered_form(negatives, anchor, grasp_place, reg):
-    """The loss from whole-map logits equals the equation's form: L_con(a, p, v) on gathered negatives
-    v = gather_flat(phi, idx), and L_reg on each gathered vector; values and gradients."""
+    """The loss from whole-map logits equals the equation's form: L_con(a, p, v) on gathered negative
+    embeddings v, and L_reg on each gathered vector; values and gradients."""
     torch.manual_seed(0)
     B, D, h, w = 3, 5, 4, 6
     maps = [(2 * torch.randn(B, D, h, w)).requires_grad_() for _ in range(2)]
@@ -245,14 +268,14 @@ def test_pick_place_loss_equals_the_gathered_form(negatives, anchor, grasp_place
     idx_g, m_g = M.negative_cells(gc, (w, h), negatives, 7, gen)
     idx_p, m_p = M.negative_cells(pc, (w, h), negatives, 7, gen)
     g, p, ww = M.gather_cells(maps[0], gc), M.gather_cells(maps[1], pc), M.gather_cells(wmap, wc)
-    v_g, v_p = M.gather_flat(maps[0], idx_g), M.gather_flat(maps[1], idx_p)
-    con = (lambda a, b, v, m: M.contrastive_loss(a, b, v, m)) if anchor == 'map' else \
-        (lambda a, b, v, m: M.contrastive_loss(b, a, v, m))
+    v_g, v_p = gathered(maps[0], idx_g), gathered(maps[1], idx_p)
+    con = (lambda a, b, v, m: L_con_as_printed(a, b, v, m)) if anchor == 'map' else \
+        (lambda a, b, v, m: L_con_as_printed(b, a, v, m))
     ref = {'con_gw': con(g, ww, v_g, m_g), 'con_pw': con(p, ww, v_p, m_p)}
     if grasp_place:
         ref.update(con_gp=con(g, p, v_g, m_g), con_pg=con(p, g, v_p, m_p))
-    r = (M.magnitude_reg(torch.stack([g, p, ww], 1)).sum(1) + (M.magnitude_reg(v_g) * m_g).sum(1)
-         + (M.magnitude_reg(v_p) * m_p).sum(1))
+    r = (M.L_reg(torch.stack([g, p, ww], 1)).sum(1) + (M.L_reg(v_g) * m_g).sum(1)
+         + (M.L_reg(v_p) * m_p).sum(1))
     if reg == 'mean':
         r = r / (3 + m_g.sum(1) + m_p.sum(1))
     ref['reg'] = r.mean()
@@ -266,17 +289,29 @@ def test_pick_place_loss_equals_the_gathered_form(negatives, anchor, grasp_place
         assert torch.allclose(a, b, atol=1e-5)
 
 
-def test_to_input_normalises_in_channels_last_and_encode_matches():
-    """to_input is (x / 255 - mean) / std per channel, in channels_last memory; encode
-    and PixelEmbedder take uint8 images and give fp32 maps equal to the encoder on to_input's output."""
+class Inputs(torch.nn.Module):
+    """An "encoder" that returns its input: what encode feeds an encoder."""
+
+    def __init__(self, memory_format):
+        super().__init__()
+        self.memory_format, self.w = memory_format, torch.nn.Parameter(torch.zeros(1))
+
+    def forward(self, x):
+        return x
+
+
+def test_encode_normalises_in_the_encoders_memory_format_and_the_embedder_matches():
+    """encode feeds the encoder (x / 255 - mean) / std per channel, (N, 3, H, W), in its memory format;
+    PixelEmbedder takes uint8 images and gives fp32 maps equal to encode's for each image set."""
     g = torch.Generator().manual_seed(0)
     rgb = torch.randint(0, 256, (2, 6, 10, 3), dtype=torch.uint8, generator=g)
-    want = (rgb.permute(0, 3, 1, 2).double() / 255 - torch.tensor(M.IMAGENET_MEAN, dtype=torch.double).view(1, 3, 1, 1)) \
-        / torch.tensor(M.IMAGENET_STD, dtype=torch.double).view(1, 3, 1, 1)
-    x = M.to_input(rgb)
-    assert x.shape == (2, 3, 6, 10) and x.dtype == torch.float32
-    assert x.is_contiguous(memory_format=torch.channels_last)
-    assert torch.allclose(x.double(), want, atol=1e-6)
+    mean, std = (torch.tensor(c, dtype=torch.double).view(1, 3, 1, 1) for c in (M.IMAGENET_MEAN, M.IMAGENET_STD))
+    want = (rgb.permute(0, 3, 1, 2).double() / 255 - mean) / std
+    for fmt in (torch.channels_last, torch.contiguous_format):
+        x = M.encode(Inputs(fmt), rgb.numpy())
+        assert x.shape == (2, 3, 6, 10) and x.dtype == torch.float32
+        assert x.is_contiguous(memory_format=fmt)
+        assert torch.allclose(x.double(), want, atol=1e-6)
     cfg = M.model_config('tiny', image_size=(32, 24), wrist_size=(16, 16))
     torch.manual_seed(0)
     net = M.PixelEmbedder(cfg).eval()
@@ -284,7 +319,56 @@ def test_to_input_normalises_in_channels_last_and_encode_matches():
     wrist = torch.randint(0, 256, (2, 16, 16, 3), dtype=torch.uint8, generator=g)
     with torch.no_grad():
         phi_g, phi_p, phi_wm = net(bins, bins.flip(0).numpy(), wrist)
-        assert torch.allclose(phi_g, net.phi_B(M.to_input(bins)), atol=1e-5)
-        assert torch.allclose(phi_p, net.phi_B(M.to_input(bins.flip(0))), atol=1e-5)
+        assert torch.allclose(phi_g, M.encode(net.phi_B, bins), atol=1e-5)
+        assert torch.allclose(phi_p, M.encode(net.phi_B, bins.flip(0)), atol=1e-5)
         assert torch.allclose(phi_wm, M.encode(net.phi_W, wrist.numpy()), atol=1e-6)
         assert phi_g.dtype == torch.float32 and M.encode(net.phi_W, wrist, autocast=True).dtype == torch.float32
+
+
+# L, its 'reg' term and a random projection of dL/d(maps) of pick_place_loss, computed in float64 with the
+# model.py of before the rewrite to the paper's form (the loss of the runs reported), for every switch.
+BEFORE = {
+    ('full', 'map', True, 'sum'): (39.34300131372105, 50.871802118334465, -1.8399552227948877),
+    ('full', 'map', True, 'mean'): (14.42620027616947, 1.0382000432313159, -0.36040025751324656),
+    ('full', 'map', False, 'sum'): (32.47603159079041, 50.871802118334465, -1.2437527164074387),
+    ('full', 'map', False, 'mean'): (7.559230553238838, 1.0382000432313159, 0.23580224887420353),
+    ('full', 'query', True, 'sum'): (38.913979142064505, 50.871802118334465, -2.761650563119372),
+    ('full', 'query', True, 'mean'): (13.99717810451293, 1.0382000432313159, -1.28209559783773),
+    ('full', 'query', False, 'sum'): (32.186071075226224, 50.871802118334465, -1.8643093349172821),
+    ('full', 'query', False, 'mean'): (7.269270037674647, 1.0382000432313159, -0.3847543696356401),
+    ('gamma', 'map', True, 'sum'): (19.680341800342724, 20.094535586626755, -2.2075120419712526),
+    ('gamma', 'map', True, 'mean'): (10.224089759577192, 1.1820315050956915, -1.0111342585514487),
+    ('gamma', 'map', False, 'sum'): (14.917640458752956, 20.094535586626755, -1.3471116100579463),
+    ('gamma', 'map', False, 'mean'): (5.4613884179874255, 1.1820315050956915, -0.1507338266381429),
+    ('gamma', 'query', True, 'sum'): (19.437587459962582, 20.094535586626755, -3.129671812957463),
+    ('gamma', 'query', True, 'mean'): (9.98133541919705, 1.1820315050956915, -1.93329402953766),
+    ('gamma', 'query', False, 'sum'): (14.645777467943523, 20.094535586626755, -1.4591977764552544),
+    ('gamma', 'query', False, 'mean'): (5.189525427177991, 1.1820315050956915, -0.2628199930354509),
+    ('both', 'map', True, 'sum'): (48.84529665128783, 67.66572932631918, -3.2047337134894724),
+    ('both', 'map', True, 'mean'): (15.549461585956172, 1.0740591956558598, -0.5246189260201729),
+    ('both', 'map', False, 'sum'): (41.42943371496787, 67.66572932631918, -2.530534581121614),
+    ('both', 'map', False, 'mean'): (8.133598649636207, 1.0740591956558598, 0.1495802063476854),
+    ('both', 'query', True, 'sum'): (48.4477166650543, 67.66572932631918, -4.335404518543805),
+    ('both', 'query', True, 'mean'): (15.151881599722639, 1.0740591956558598, -1.655289731074506),
+    ('both', 'query', False, 'sum'): (41.132554932159024, 67.66572932631918, -3.1023868983094625),
+    ('both', 'query', False, 'mean'): (7.836719866827368, 1.0740591956558598, -0.4222721108401617),
+}
+
+
+@pytest.mark.parametrize('switches', sorted(BEFORE))
+def test_pick_place_loss_equals_the_loss_of_the_runs_reported(switches):
+    """Same negatives (the generator's draws in the same order), same reductions: L, L_reg and the
+    gradients equal those of the loss the reported runs trained with, within 1e-6."""
+    negatives, anchor, grasp_place, reg = switches
+    g = torch.Generator().manual_seed(0)
+    B, D, h, w = 3, 5, 4, 6
+    maps = [(0.6 * torch.randn(B, D, *hw, generator=g, dtype=torch.float64)).requires_grad_()
+            for hw in ((h, w), (h, w), (3, 3))]                    # norms about 1: some cells have L_reg > 0
+    R = [torch.randn(m.shape, generator=g, dtype=torch.float64) for m in maps]
+    gc, pc = torch.tensor([[0, 0], [5, 3], [2, 1]]), torch.tensor([[1, 2], [4, 0], [5, 3]])
+    wc = torch.tensor([[1, 1], [0, 2], [2, 0]])
+    L, terms = M.pick_place_loss(*maps, gc, pc, wc, negatives=negatives, K=7, grasp_place=grasp_place, reg=reg,
+                                 reg_weight=0.5, anchor=anchor, generator=torch.Generator().manual_seed(3))
+    grads = torch.autograd.grad(L, maps)
+    got = (L.item(), terms['reg'].item(), sum((a * r).sum() for a, r in zip(grads, R)).item())
+    assert got == pytest.approx(BEFORE[switches], abs=1e-6, rel=0)
