@@ -6,8 +6,8 @@ figures kitting_report.py. A condition is a method on one texture split's scenes
 sees the same scenes, and every split the same layouts. Each scene is run under two protocols:
   single  one step; the kit holds n_pre = episode mod --goal-boxes goal boxes at their goal poses
           (n_pre = 0: empty kit, as in the paper's Fig. 2);
-  multi   the kit starts empty and steps repeat until no goal box is left in the parts bin,
-          the parts bin is empty, or --goal-boxes + 2 steps.
+  multi   the kit starts empty and steps repeat until the policy says the kit is done (the
+          *_stop / *_cover rows and the oracle) or --goal-boxes + 2 steps.
 
     python kitting_demo.py --run runs/quick/runs/tex50_full_gamma_gp_s0 --out results/kitting
     python kitting_demo.py --run RUN --out OUT --episodes 1 --first-episode 7   # replay episode 7
@@ -39,7 +39,7 @@ import offline_eval as OE
 import presets
 import sim
 import textures
-from checkpoint import load_checkpoint
+from train import load_checkpoint
 from util import (InputError, Progress, arg, as_pool_worker, atomic_write_bytes, config_parser, end_pool, fail,
                   float_in, int_in, nonneg_int, positive_int, read_json, run_main, thread_count, unique_names,
                   write_json)
@@ -48,7 +48,8 @@ from util import (InputError, Progress, arg, as_pool_worker, atomic_write_bytes,
 # the pose step over (x, y, theta) (ours); each of the next adds one depth reading (kitting.Reading,
 # ours) to the one before: *_outline the place pose from the goal face's outline at Eq. 2's choice,
 # *_level Eq. 1 on level faces only, *_shape Eq. 2 among the goal faces that fit the held box's size,
-# *_objects Eq. 1 and Eq. 2 read per face. colour: Table 1's colour
+# *_objects Eq. 1 and Eq. 2 read per face, *_stop stops when no parts face matches the goal well
+# (--stop-tau), *_cover places on the goal faces the kit does not cover yet. colour: Table 1's colour
 # match through the same equations; untrained: the encoders at initialisation; oracle: simulator
 # state (every goal reachable); yawcheck: the oracle's grasp and position with the learned pose
 # step's yaw (the yaw alone); yawcheck_objects: the same with learned_objects's yaw (the goal face Eq. 2
@@ -56,13 +57,17 @@ from util import (InputError, Progress, arg, as_pool_worker, atomic_write_bytes,
 READINGS = {'outline': dict(outline=True), 'level': dict(outline=True, level=True),
             'shape': dict(outline=True, level=True, shape=True),
             'objects': dict(outline=True, level=True, shape=True, objects=True)}
-METHODS = ('random', 'colour_eq2', 'colour_yaw', 'colour_objects', 'untrained_eq2', 'untrained_yaw',
-           'untrained_objects', 'learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_shape',
-           'learned_objects', 'oracle', 'yawcheck', 'yawcheck_objects')
-DEFAULT_METHODS = ('random', 'colour_eq2', 'colour_objects', 'untrained_objects', 'learned_eq2', 'learned_yaw',
-                   'learned_outline', 'learned_level', 'learned_shape', 'learned_objects', 'oracle')
+READINGS['stop'] = dict(READINGS['objects'], stop=True)
+READINGS['cover'] = dict(READINGS['stop'], cover=True)
+METHODS = ('random', 'colour_eq2', 'colour_yaw', 'colour_objects', 'colour_stop', 'colour_cover', 'untrained_eq2',
+           'untrained_yaw', 'untrained_objects', 'untrained_stop', 'untrained_cover', 'learned_eq2', 'learned_yaw',
+           'learned_outline', 'learned_level', 'learned_shape', 'learned_objects', 'learned_stop', 'learned_cover',
+           'oracle', 'yawcheck', 'yawcheck_objects')
+DEFAULT_METHODS = ('random', 'colour_eq2', 'colour_objects', 'colour_cover', 'untrained_objects', 'untrained_cover',
+                   'learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_shape', 'learned_objects',
+                   'learned_stop', 'learned_cover', 'oracle')
 LEARNED = ('learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_shape', 'learned_objects',
-           'yawcheck', 'yawcheck_objects')   # need --run
+           'learned_stop', 'learned_cover', 'yawcheck', 'yawcheck_objects')   # need --run
 STATE_METHODS = ('random', 'oracle')                       # blind to textures: --state-splits
 EPISODES = presets.PRESETS['quick']['kitting']['episodes']   # goal scenes per condition (each run once per protocol)
 COLOUR_PATCHES = tuple(f'{pw}x{pb}' for pw, pb in OE.COLOUR_PATCHES)
@@ -118,6 +123,10 @@ class KitConfig(textures.TextureConfig):
     template: str = arg(KT.TEMPLATE, 'pose step template: the mean wrist embedding over the object\'s cells at every '
                                      'point of its footprint, or each object cell\'s own embedding',
                         choices=('mean', 'cells'))
+    stop_tau: float = arg(KT.STOP_TAU, 'the stop rule of *_stop / *_cover: stop when the best parts face\'s Eq. 1 '
+                                       'score is under this share of the score a copy of a goal box gets against '
+                                       'the empty kit (kitting.stop_scale), in [0, 10]', bound=float_in(0, 10),
+                          shown=f'{KT.STOP_TAU}, chosen on --seed 1 --splits train')
     colour_patch: str = arg('auto', 'the colour match: SPACE:PWxPB, a colour space (rgb, or Table 1\'s '
                                     'illumination-normalised ' + ', '.join(OE.NORMALISED) + ') and the patch pair, '
                                     'wrist px x bin px (offline_eval.COLOUR_PATCHES); PWxPB alone is rgb; auto: the '
@@ -255,6 +264,7 @@ class Job:
     template: str
     colour_patch: str
     threads: int
+    stop_tau: float = KT.STOP_TAU
 
 
 def build_cell(job):
@@ -280,7 +290,7 @@ def make_policy(method, cell, job, nets, untrained, suffix):
     rule = method.split('_', 1)[-1]                       # eq2, yaw, or a READINGS key
     pose = pose_step(cell, job) if rule == 'yaw' else None
     reading = KT.Reading(parts_cam=cell.cams['grasp'], goal_cam=cell.cams['place'], wrist_cam=cell.wrist_cam,
-                         **READINGS[rule]) if rule in READINGS else None
+                         tau=job.stop_tau, **READINGS[rule]) if rule in READINGS else None
     if method == 'random':
         return KB.RandomPolicy(cell)
     if method == 'oracle':
@@ -480,7 +490,7 @@ def main(argv=None):
               splits=tuple(sp for sp in KS.KIT_SPLITS if any(c[3] == sp for c in conditions)),
               n_train_textures=a.textures, texture_dir=a.texture_dir, train_classes=tuple(a.train_classes),
               heldout_classes=tuple(a.heldout_classes), n_theta=a.n_theta, template=a.template, colour_patch=patch,
-              threads=a.threads)
+              threads=a.threads, stop_tau=a.stop_tau)
     os.makedirs(a.out, exist_ok=True)
     config = dict(asdict(a), methods=methods, image_size=image_size, wrist_size=wrist_size, texture_size=texture_size,
                   conditions=[c[0] for c in conditions], model_config=asdict(mcfg),

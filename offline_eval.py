@@ -36,10 +36,10 @@ import torch
 import torch.nn.functional as F
 
 import model as M
-from checkpoint import checkpoint_digest, load_checkpoint
 from dataset import GraspDataset, write_npz
 from presets import PRESETS, SPLIT_TITLES, SPLITS        # the columns of Table I
 from table1 import val_train_choice
+from train import checkpoint_digest, load_checkpoint
 from util import (InputError, arg, config_parser, image_wh, positive_int, pyplot, run_main, save_figure,
                   thread_count, use_bf16, write_json)
 

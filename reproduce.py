@@ -188,8 +188,8 @@ def ckpt_step(run_dir):
     path = os.path.join(run_dir, 'ckpt.pt')
     if not os.path.exists(path):
         return None
-    import checkpoint
-    return int(checkpoint.read_checkpoint(path, keys=('step',), mmap=True)['step'])   # mmap: reads only 'step'
+    import train
+    return int(train.read_checkpoint(path, keys=('step',), mmap=True)['step'])   # mmap: reads only 'step'
 
 
 def planned_runs(preset, seeds=None, full_seeds=None):
@@ -259,8 +259,8 @@ def train_jobs(args, root, runs, runs_dir='runs', extra=(), todo_only=True):
         if args.preset == 'paper':
             # Note: 40 000 paper-size samples take 49 GB in RAM, over train.py's default --ram-gb of 8.
             # Each job gets its share of 70 % of the host's memory (one job on a 128 GB host holds the set
-            # in RAM); a set that does not fit streams from disk with the job's share of the cores.
-            argv += ['--ram-gb', f'{0.7 * host_ram_gb() / args.jobs:.1f}', '--workers', str(threads)]
+            # in RAM); a set that does not fit is memory-mapped from a scratch file in its run folder.
+            argv += ['--ram-gb', f'{0.7 * host_ram_gb() / args.jobs:.1f}']
         if step is not None:
             argv.append('--resume')
         jobs.append((name, argv, os.path.join(root, 'logs', runs_dir, name + '.train.log')))

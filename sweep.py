@@ -25,9 +25,8 @@ import sys
 
 import offline_eval as E
 import train as T
-from checkpoint import read_checkpoint
 from dataset import GraspDataset
-from train import read_metrics
+from train import read_checkpoint, read_metrics
 from table1 import val_train_choice
 from util import (ArgParser, InputError, end_jobs, positive_int, pyplot, read_json, run_main, save_figure,
                   write_json)

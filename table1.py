@@ -133,13 +133,13 @@ def check_finished(path, run):
     again = f'Rerun offline_eval.py --run {os.path.dirname(path)}.'
     if not os.path.exists(ckpt):            # evaluations shared without their checkpoints
         return
-    import checkpoint                       # here: table1.py stays importable without torch
-    now = int(checkpoint.read_checkpoint(ckpt, keys=('step',), mmap=True)['step'])   # mmap: reads only 'step'
+    import train                            # here: table1.py stays importable without torch
+    now = int(train.read_checkpoint(ckpt, keys=('step',), mmap=True)['step'])   # mmap: reads only 'step'
     if step is not None and now != step:
         raise InputError(f'{path}: scored at step {step}, but {ckpt} is at step {now}. {again}')
     if run.get('checkpoint_sha256') is None:
         raise InputError(f'{path}: does not say which checkpoint it scored (no checkpoint_sha256). {again}')
-    if run['checkpoint_sha256'] != checkpoint.checkpoint_digest(ckpt):
+    if run['checkpoint_sha256'] != train.checkpoint_digest(ckpt):
         raise InputError(f'{path}: scored another checkpoint than {ckpt} (their SHA-256 differ: the file was '
                          f'replaced after the evaluation). {again}')
 

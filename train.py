@@ -7,14 +7,17 @@ A run folder holds config.json (resolved config), metrics.jsonl (one JSON line
 per log interval and per validation, each on disk before the next step), loss.png,
 and ckpt.pt, a dict {model, optimizer, step, model_config, config, rng} written
 atomically every --ckpt-every steps and at the end, only when every weight is
-finite. Batches and negatives are drawn from generators seeded by (seed, step), so
-a resumed run equals an uninterrupted one. One train.py at a time writes a run
+finite. The training set is loaded once into numpy arrays (in RAM, or memory-mapped
+over --ram-gb); batches and negatives are drawn from generators seeded by (seed, step),
+so a resumed run equals an uninterrupted one. One train.py at a time writes a run
 folder (its .lock).
 
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
 import argparse
 import dataclasses
+import hashlib
+import io
 import json
 import math
 import os
@@ -27,16 +30,15 @@ import torch
 
 import model as M
 import presets
-from checkpoint import read_checkpoint, save_checkpoint
-from util import (DISK_FULL, InputError, Progress, arg, as_pool_worker, atomic_writer, config_parser, disk_full,
-                  float_in, hold_lock, image_wh, int_in, nonneg_int, positive_int, pyplot, run_main, save_figure,
-                  thread_count, unique_names, use_bf16, write_json)
+from util import (DISK_FULL, InputError, Progress, arg, atomic_write_bytes, atomic_writer, config_parser,
+                  disk_full, float_in, hold_lock, image_wh, int_in, nonneg_int, positive_int, pyplot,
+                  run_main, save_figure, thread_count, unique_names, use_bf16, write_json)
 
 TRAIN_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_px', 'place_px', 'wrist_px')
 VAL_KEYS = TRAIN_KEYS + ('grasp_seg', 'place_seg', 'object_id')
 # Flags that may differ between a run and its --resume (they do not change the result). Not --steps:
 # it sets the learning-rate schedule.
-RESUME_FREE = ('resume', 'log_every', 'ckpt_every', 'threads', 'workers', 'quiet', 'data_device', 'ram_gb')
+RESUME_FREE = ('resume', 'log_every', 'ckpt_every', 'threads', 'quiet', 'ram_gb')
 PATH_FIELDS = ('data', 'out', 'val')     # compared as absolute paths on --resume: X/ is X
 
 # Per-preset defaults of the flags marked "from --preset" below: presets.PRESETS[preset]['train'].
@@ -52,11 +54,11 @@ class TrainConfig:
                       choices=lambda: sorted(PRESETS))
     model: str = arg(None, 'architecture: a presets.MODELS name (model.model_config)',
                      choices=lambda: list(presets.MODELS))
-    D: int = arg(None, 'embedding size D; unset: the architecture\'s (presets.MODELS: 64 for quick and paper)',
-                 bound=int_in(1, 4096))
-    width_div: int = arg(1, 'divide the stem\'s and every stage\'s channels by N: a test-only size override (the '
-                            'paper preset end to end at a fraction of its cost); 1: the architecture as named',
-                         bound=positive_int)
+    D: int = arg(None, 'embedding size D; unset: the architecture\'s (presets.MODELS: 64 for quick and '
+                       'paper)', bound=int_in(1, 4096))
+    width_div: int = arg(1, 'divide the stem\'s and every stage\'s channels by N: a test-only size override '
+                            '(the paper preset end to end at a fraction of its cost); 1: the architecture as '
+                            'named', bound=positive_int)
     steps: int = arg(None, 'optimiser steps', bound=positive_int)
     batch_size: int = arg(None, 'samples per step; each is 2 bin images + 1 wrist image', bound=positive_int)
     # Adam's step is about lr in weight units: above 1 every weight leaves its scale in a step (and near
@@ -73,39 +75,37 @@ class TrainConfig:
                          choices=['full', 'gamma', 'both'])
     # Note: the paper does not give K.
     K: int = arg(128, 'number of Gamma negatives per map, at most its cells', bound=positive_int)
-    grasp_place: bool = arg(True, 'Grasp:Place: also contrast g<->p and p<->g (off: only the two wrist terms)')
+    grasp_place: bool = arg(True, 'Grasp:Place: also contrast g<->p and p<->g (off: only the two wrist '
+                                  'terms)')
     # Note: the paper writes L_con(phi_g, phi_w, v_g), anchor = the map's embedding ('map'). We swap anchor
-    # and positive ('query'), better on Val Train: README, the paper and ours; docs/results.md has both tables.
-    anchor: str = arg('query', 'anchor of each L_con: map (as written: g or p, the map\'s own embedding) or query '
-                             '(swapped: w or the other bin\'s embedding, a softmax over the map\'s cells)',
-                      choices=['map', 'query'])
-    # Note: the paper sums L_reg over g, p, w and all negatives (~1800 at the quick scale; 'sum'); we average ('mean').
+    # and positive ('query'), better on Val Train: README, the paper and ours; docs/results.md has both
+    # tables.
+    anchor: str = arg('query', 'anchor of each L_con: map (as written: g or p, the map\'s own embedding) or '
+                               'query (swapped: w or the other bin\'s embedding, a softmax over the map\'s '
+                               'cells)', choices=['map', 'query'])
+    # Note: the paper sums L_reg over g, p, w and all negatives (~1800 at the quick scale; 'sum'); we average
+    # ('mean').
     reg: str = arg('mean', 'L_reg reduction over [g, p, w, negatives]: sum (the paper, literal) or mean',
                    choices=['sum', 'mean'])
     reg_weight: float = arg(1.0, 'weight of the L_reg term', bound=float_in(0))
-    precision: str = arg('auto', 'bf16 autocast (the loss stays fp32), fp32, or auto: bf16 on CUDA and on CPUs '
-                                 'with AMX/AVX512-BF16, else fp32 (bf16 is emulated, ~7x slower, on AVX2 CPUs)',
-                         choices=['auto', 'bf16', 'fp32'])
-    val: list = arg(None, 'validation dataset folders for offline accuracy (Sec. IV-A)', factory=list, nargs='*',
-                     metavar='DIR')
+    precision: str = arg('auto', 'bf16 autocast (the loss stays fp32), fp32, or auto: bf16 on CUDA and on '
+                                 'CPUs with AMX/AVX512-BF16, else fp32 (bf16 is emulated, ~7x slower, on '
+                                 'AVX2 CPUs)', choices=['auto', 'bf16', 'fp32'])
+    val: list = arg(None, 'validation dataset folders for offline accuracy (Sec. IV-A)', factory=list,
+                    nargs='*', metavar='DIR')
     val_every: int = arg(0, 'validate every N steps (0: only at the end)', bound=nonneg_int)
     val_max: int = arg(500, 'samples of each validation set used', bound=positive_int)
     log_every: int = arg(20, 'steps per metrics line', bound=positive_int)
     ckpt_every: int = arg(100, 'steps per checkpoint', bound=positive_int)
-    threads: int = arg(0, f"torch CPU threads, at most the host's {os.cpu_count()} cores (0: torch's default)",
-                       bound=thread_count)
-    workers: int = arg(2, 'DataLoader workers when the dataset does not fit in RAM', bound=nonneg_int)
-    ram_gb: float = arg(8.0, 'load the training set into RAM when it is smaller than this (GB)', bound=float_in(0))
-    data_device: str = arg('auto', 'where an in-RAM training set is kept: host (batches gathered in pinned memory '
-                                   'on CUDA, copied non-blocking), device (the whole set on the GPU as uint8, batches '
-                                   'gathered there), or auto: device on CUDA when the set takes under half the GPU\'s '
-                                   'memory, else host', choices=['auto', 'host', 'device'])
+    threads: int = arg(0, f"torch CPU threads, at most the host's {os.cpu_count()} cores (0: torch's "
+                          "default)", bound=thread_count)
+    ram_gb: float = arg(8.0, 'hold the training set in RAM when it is smaller than this (GB), else in memory-'
+                             'mapped scratch files in --out, paged from disk by the OS', bound=float_in(0))
     resume: bool = arg(False, 'continue the run in --out from its checkpoint')
     quiet: bool = arg(False, 'no progress bar')
 
     def resolve(self):
-        """Fill the preset fields left unset from PRESETS[preset], and check every bounded field (for a
-        config built in code, not parsed: InputError naming the flag)."""
+        """Fill the preset fields left unset; check every bounded field (of a config built in code too)."""
         if self.preset not in PRESETS:
             raise ValueError(f'unknown preset {self.preset!r}')
         for k, v in PRESETS[self.preset].items():
@@ -127,35 +127,52 @@ class TrainConfig:
 
 
 def build_parser():
-    """argparse flags from TrainConfig (util.config_parser): --batch-size for batch_size, help and bound from
-    each field's metadata, the preset fields' defaults listed per preset."""
+    """argparse flags from TrainConfig (util.config_parser), the preset fields' defaults listed per preset."""
     return config_parser(TrainConfig, PRESETS, description=__doc__.split('\n')[0])
 
 
 # ----------------------------------------------------------------------------- data
 
-def load_split(path, keys, limit=None):
-    """The first `limit` samples (None: all) of a dataset folder as a dict of (N, ...) torch tensors, in RAM.
+def load_split(path, keys, limit=None, ram_gb=math.inf, scratch=None):
+    """The first `limit` samples (None: all) of a dataset folder as a dict of (N, ...) numpy arrays.
 
-    Filled shard by shard into preallocated arrays, so the peak memory is the result plus one
-    decompressed shard (the paper preset's 40 000 samples take 49 GB of these keys).
+    Filled shard by shard into preallocated arrays: loading peaks at the result plus one decompressed shard.
+    A set over `ram_gb` (the paper preset's 40 000 samples take 49 GB of TRAIN_KEYS) goes into memory-mapped
+    files `scratch`.KEY instead: the OS keeps in RAM what fits and pages the rest from disk.
     """
     from dataset import GraspDataset
     ds = GraspDataset(path, max_cached_shards=1)
     n = len(ds) if limit is None else min(limit, len(ds))
     first = ds[0]
-    out = {k: np.empty((n,) + first[k].shape, first[k].dtype) for k in keys}
+    shapes = {k: ((n,) + first[k].shape, first[k].dtype) for k in keys}
+    in_ram = n * sum(first[k].nbytes for k in keys) <= ram_gb * 2 ** 30
+    out = {k: np.empty(*s) if in_ram else scratch_array(f'{scratch}.{k}', *s) for k, s in shapes.items()}
     for k, (a, b) in enumerate(zip(ds.starts[:-1], ds.starts[1:])):
         if a >= n:
             break
         shard, b = ds.shard(k), min(b, n)
         for key in keys:
             out[key][a:b] = shard[key][:b - a]
-    return {k: torch.from_numpy(v) for k, v in out.items()}
+    return out
+
+
+def scratch_array(path, shape, dtype):
+    """A writable np.memmap of a new file at `path`, its blocks allocated up front (a full disk is then an
+    InputError here, not a SIGBUS at a later write) and the file unlinked once open: its space lasts as long
+    as the run, and a killed run leaves no file behind."""
+    with open(path, 'wb+') as f:
+        os.unlink(path)
+        try:
+            os.posix_fallocate(f.fileno(), 0, math.prod(shape) * np.dtype(dtype).itemsize)
+        except OSError as e:
+            if e.errno in DISK_FULL:
+                raise disk_full(os.path.dirname(os.path.abspath(path)), path) from None
+            raise
+        return np.memmap(f, dtype, 'r+', shape=shape)
 
 
 def image_sizes(arrays):
-    """(W, H) of bin images and (W_w, H_w) of wrist images of a dict of (N, H, W, 3) arrays."""
+    """(W, H) of bin images and (W_w, H_w) of wrist images of a sample or a dict of (N, H, W, 3) arrays."""
     return image_wh(arrays['grasp_rgb']), image_wh(arrays['wrist_rgb'])
 
 
@@ -177,80 +194,6 @@ class BatchOrder:
         return self._perm[k * self.B:(k + 1) * self.B]
 
 
-class StreamBatches(torch.utils.data.Dataset):
-    """Whole batches read from disk by DataLoader workers, for datasets larger than RAM."""
-
-    def __init__(self, path, order, start, steps):
-        self.path, self.order, self.start, self.steps = path, order, start, steps
-        self.ds = None
-
-    def __len__(self):
-        return self.steps - self.start
-
-    def __getitem__(self, i):
-        from dataset import GraspDataset
-        if self.ds is None:
-            self.ds = GraspDataset(self.path, max_cached_shards=8)
-        items = [self.ds[int(j)] for j in self.order(self.start + i)]
-        return {k: torch.from_numpy(np.stack([s[k] for s in items])) for k in TRAIN_KEYS}
-
-
-def n_train(cfg, ds):
-    """Samples of the training set this run uses: all, or the first --max-samples (open_training_set
-    checked that there are that many)."""
-    return cfg.max_samples or len(ds)
-
-
-def ram_batches(data, order, start, steps, device, on_device):
-    """(step, batch dict) from a dict of (N, ...) tensors held in memory, for steps start..steps-1.
-
-    on_device: the whole set is moved to `device` once and each batch is gathered there (no copy per
-    step); else each batch is gathered on the host, into pinned memory when `device` is CUDA so that
-    step_loss's .to(device, non_blocking=True) is an asynchronous copy. Both give the same batches.
-    """
-    if on_device:
-        data = {k: v.to(device) for k, v in data.items()}
-    pin = device.type == 'cuda' and not on_device
-    for t in range(start, steps):
-        idx = order(t)
-        batch = {k: v[idx.to(v.device)] for k, v in data.items()}
-        yield t, ({k: v.pin_memory() for k, v in batch.items()} if pin else batch)
-
-
-def data_on_device(cfg, nbytes, device):
-    """Keep the in-RAM training set on the GPU? cfg.data_device, 'auto': when it takes < half its memory."""
-    if cfg.data_device == 'device':
-        return True
-    if cfg.data_device == 'host' or device.type != 'cuda':
-        return False
-    return nbytes < 0.5 * torch.cuda.get_device_properties(device).total_memory
-
-
-def batches(cfg, order, start, device=torch.device('cpu')):
-    """(iterator of (step, batch dict) from `start` to cfg.steps, where the data lives: 'device', 'host
-    RAM' or 'streamed ...'). In RAM when the set is under cfg.ram_gb, else read by DataLoader workers.
-
-    The in-RAM load happens here, before the first step, so it is not counted as waiting for data.
-    """
-    from dataset import GraspDataset
-    ds = GraspDataset(cfg.data)
-    s = ds[0]
-    nbytes = n_train(cfg, ds) * sum(s[k].nbytes for k in TRAIN_KEYS)
-    if nbytes <= cfg.ram_gb * 2 ** 30:
-        on_device = data_on_device(cfg, nbytes, device)
-        return (ram_batches(load_split(cfg.data, TRAIN_KEYS, n_train(cfg, ds)), order, start, cfg.steps, device, on_device),
-                f'{nbytes / 2 ** 30:.2f} GB on the {device.type}' if on_device else f'{nbytes / 2 ** 30:.2f} GB in RAM')
-    loader = torch.utils.data.DataLoader(StreamBatches(cfg.data, order, start, cfg.steps), batch_size=None,
-                                         num_workers=cfg.workers, prefetch_factor=4 if cfg.workers else None,
-                                         pin_memory=device.type == 'cuda', worker_init_fn=_init_loader_worker)
-    return enumerate(loader, start), f'{nbytes / 2 ** 30:.1f} GB streamed from disk by {cfg.workers} workers'
-
-
-def _init_loader_worker(worker_id):
-    """A DataLoader worker ends with the run: SIGTERM kills it, Ctrl-C and the folder lock are the parent's."""
-    as_pool_worker()
-
-
 # ----------------------------------------------------------------------------- one step
 
 def lr_at(cfg, step):
@@ -263,7 +206,8 @@ def lr_at(cfg, step):
 def step_loss(model, batch, cfg, step, device):
     """Forward both encoders on a batch and return the total loss of Sec. II-A and its terms."""
     s = model.cfg.out_stride
-    phi_grasp, phi_place, phi_wrist = model(batch['grasp_rgb'], batch['place_rgb'], batch['wrist_rgb'], cfg.bf16)
+    phi_grasp, phi_place, phi_wrist = model(batch['grasp_rgb'], batch['place_rgb'], batch['wrist_rgb'],
+                                            cfg.bf16)
     cells = {k: M.px_to_cell(batch[k + '_px'].long(), s).to(device) for k in ('grasp', 'place', 'wrist')}
     g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + 500_009 + step)   # negatives of this step
     # the loss math in fp32 (the maps are)
@@ -273,13 +217,9 @@ def step_loss(model, batch, cfg, step, device):
                              reg=cfg.reg, reg_weight=cfg.reg_weight, anchor=cfg.anchor, generator=g)
 
 
-def device_name(device):
-    return f'cuda ({torch.cuda.get_device_name(device)})' if device.type == 'cuda' else 'cpu'
-
-
 def random_batch(B, bin_wh, wrist_wh, generator):
     """A batch of B random uint8 images and pixels in the training set's layout (for timing a step:
-    bench.py train, reproduce.py's plan); the wrist pixel is the image centre, as collected."""
+    bench.py train); the wrist pixel is the image centre, as collected."""
     (W, H), (Ww, Hw) = bin_wh, wrist_wh
     img = lambda h, w: torch.randint(0, 256, (B, h, w, 3), dtype=torch.uint8, generator=generator)
     px = lambda: torch.stack([torch.randint(0, W, (B,), generator=generator),
@@ -296,12 +236,69 @@ def make_model(cfg, bin_wh, wrist_wh):
     if cfg.width_div > 1:
         base = M.model_config(cfg.model)
         if any(c % cfg.width_div for c in (base.stem, *base.widths)):
-            raise InputError(f'--width-div {cfg.width_div} does not divide the channels of --model {cfg.model} '
-                             f'(stem {base.stem}, stages {base.widths})')
+            raise InputError(f'--width-div {cfg.width_div} does not divide the channels of --model '
+                             f'{cfg.model} (stem {base.stem}, stages {base.widths})')
         over.update(stem=base.stem // cfg.width_div, widths=tuple(c // cfg.width_div for c in base.widths))
     mcfg = M.model_config(cfg.model, **over)
     M.check_fits(mcfg, bin_wh, wrist_wh, data=cfg.data)
     return M.PixelEmbedder(mcfg)
+
+
+# ----------------------------------------------------------------------------- checkpoint
+
+CKPT_KEYS = ('model', 'optimizer', 'step', 'model_config', 'config', 'rng')
+REDO_CHECKPOINT = ('Pass a checkpoint written by train.py; if this is one from a killed or broken run, '
+                   'delete it (or its run folder) and rerun the train.py command that made it.')
+
+
+class CheckpointError(InputError):
+    """A checkpoint file that is missing, unreadable, or not one of train.py's; the message names it."""
+
+
+def save_checkpoint(path, model, opt, step, cfg):
+    """Write the run's checkpoint, a dict of CKPT_KEYS, to `path` atomically."""
+    ckpt = {'model': model.state_dict(), 'optimizer': opt.state_dict(), 'step': step,
+            'model_config': asdict(model.cfg), 'config': asdict(cfg), 'rng': {'torch': torch.get_rng_state()}}
+    buf = io.BytesIO()      # serialised first: a full disk is then an OSError of the write (util.disk_full)
+    torch.save(ckpt, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def read_checkpoint(path, keys=('model', 'model_config'), mmap=False):
+    """The dict of a train.py checkpoint, read with weights_only (no arbitrary pickle); a missing, truncated
+    or foreign file, or one without `keys`, raises CheckpointError. mmap: map the file instead of reading it
+    (for a look at 'step' of a 521 MB paper checkpoint)."""
+    if not os.path.isfile(path):
+        raise CheckpointError(f'{path}: missing. Pass a train.py run folder (holding ckpt.pt) or its '
+                              f'checkpoint file.')
+    try:
+        ckpt = torch.load(path, map_location='cpu', weights_only=True, mmap=mmap)
+    except Exception as e:      # torch raises several types for a truncated or foreign file
+        raise CheckpointError(f'{path}: not a readable checkpoint ({type(e).__name__}): truncated or not '
+                              f'written by train.py. {REDO_CHECKPOINT}') from None
+    missing = [k for k in keys if not isinstance(ckpt, dict) or k not in ckpt]
+    if missing:
+        raise CheckpointError(f'{path}: not a train.py checkpoint (no {missing[0]!r}). {REDO_CHECKPOINT}')
+    return ckpt
+
+
+def load_checkpoint(path, keys=('model', 'model_config')):
+    """(PixelEmbedder rebuilt from its saved config, in eval mode; the dict) of a checkpoint with `keys`."""
+    ckpt = read_checkpoint(path, keys)
+    try:
+        model = M.PixelEmbedder(M.ModelConfig(**ckpt['model_config']))
+        model.load_state_dict(ckpt['model'])
+    except (AttributeError, TypeError, ValueError, RuntimeError) as e:   # weights that do not fit the config
+        raise CheckpointError(f'{path}: its weights do not match its model config ({type(e).__name__}). '
+                              + REDO_CHECKPOINT) from None
+    return model.eval(), ckpt
+
+
+def checkpoint_digest(path):
+    """SHA-256 of a checkpoint file: offline_eval.py records it and table1.py compares it, so no evaluation is
+    reported for a checkpoint that replaced the one it scored (at the same step)."""
+    with open(path, 'rb') as f:
+        return hashlib.file_digest(f, 'sha256').hexdigest()
 
 
 # ----------------------------------------------------------------------------- run folder
@@ -383,27 +380,15 @@ def plot_losses(rows, path):
     save_figure(fig, path, dpi=100)
 
 
-def validate(model, val_sets, cfg):
-    """Offline accuracy (Sec. IV-A) on each val set -> flat dict {'val/<name>/<grasp|place|mean>': acc}."""
-    out = {}
-    for name, arrays in val_sets.items():
-        acc = M.offline_accuracy(model, arrays, autocast=cfg.bf16)
-        out.update({f'val/{name}/{k}': v for k, v in acc.items()})
-    return out
-
-
 # ----------------------------------------------------------------------------- main
 
 @dataclass
 class Run:
-    """A run set up by open_run, ready for the loop: the model and optimiser (restored on --resume),
-    the first step, the training order, the validation sets, the run folder's files and the step of
-    its last checkpoint (None: none yet)."""
+    """A run set up by open_run, ready for the loop; saved_step: its last checkpoint's (None: none yet)."""
     device: torch.device
     model: M.PixelEmbedder
     opt: torch.optim.Optimizer
     start: int
-    order: BatchOrder
     val_sets: dict
     ckpt_path: str
     metrics_path: str
@@ -421,14 +406,14 @@ def same_setting(key, saved, given):
 
 
 def read_resume(cfg, ckpt_path):
-    """The checkpoint to resume from (None: a new run). Refuses a finished run folder without
+    """(model, checkpoint) to resume from ((None, None): a new run). Refuses a finished run folder without
     --resume and a --resume with other flags than the run's (RESUME_FREE aside)."""
     if not os.path.exists(ckpt_path):
-        return None
+        return None, None
     if not cfg.resume:
         raise SystemExit(f'{cfg.out} already holds a run ({ckpt_path}); pass --resume to continue it, '
                          f'or choose another --out.')
-    ckpt = read_checkpoint(ckpt_path, keys=('model', 'optimizer', 'step', 'model_config', 'config', 'rng'))
+    model, ckpt = load_checkpoint(ckpt_path, CKPT_KEYS)
     diff = {k: (v, getattr(cfg, k)) for k, v in ckpt['config'].items()
             if k not in RESUME_FREE and not same_setting(k, v, getattr(cfg, k, None))}
     if diff:
@@ -436,12 +421,11 @@ def read_resume(cfg, ckpt_path):
                          + ', '.join(f'{k}: saved {a!r} != given {b!r}' for k, (a, b) in diff.items())
                          + ('. A run\'s --steps sets its learning-rate schedule' if 'steps' in diff else '')
                          + '. Pass the run\'s own flags to continue it, or train into another --out.')
-    return ckpt
+    return model, ckpt
 
 
 def open_training_set(cfg):
-    """The training dataset, checked: a train split with at least one batch in the samples used.
-    -> (GraspDataset, bin (W, H), wrist (W_w, H_w))."""
+    """Check the training set (a train split, at least one batch in the samples used) -> its image_sizes."""
     from dataset import GraspDataset
     ds = GraspDataset(cfg.data)
     if ds.meta.get('split', 'train') != 'train':
@@ -456,7 +440,7 @@ def open_training_set(cfg):
     if len(ds) < cfg.batch_size:
         raise InputError(f'{cfg.data}: {len(ds)} samples, fewer than one batch of {cfg.batch_size}. '
                          f'Pass a smaller --batch-size, or collect more grasps.')
-    return (ds, *image_sizes({k: v[None] for k, v in ds[0].items()}))
+    return image_sizes(ds[0])
 
 
 def check_K(cfg, mcfg):
@@ -477,40 +461,36 @@ def open_run(cfg):
         torch.backends.cudnn.benchmark = True      # fixed input sizes: let cuDNN pick the fastest kernels
     ckpt_path, metrics_path = os.path.join(cfg.out, 'ckpt.pt'), os.path.join(cfg.out, 'metrics.jsonl')
     val_names = unique_names(cfg.val)            # the metrics' keys, val/<name>/...: one per folder
-    ckpt = read_resume(cfg, ckpt_path)
+    model, ckpt = read_resume(cfg, ckpt_path)
     if ckpt is not None and ckpt['step'] >= cfg.steps:
         print(f'{cfg.out}: already finished ({ckpt["step"]} steps); nothing to do.', file=sys.stderr)
         return None
-    ds, bin_wh, wrist_wh = open_training_set(cfg)
+    bin_wh, wrist_wh = open_training_set(cfg)
     torch.manual_seed(cfg.seed)
     if ckpt is None:
         model = make_model(cfg, bin_wh, wrist_wh)
     else:   # the checkpoint's own architecture, whatever the preset's is now
-        mcfg = M.ModelConfig(**ckpt['model_config'])
         try:
-            M.check_fits(mcfg, bin_wh, wrist_wh, data=cfg.data)
+            M.check_fits(model.cfg, bin_wh, wrist_wh, data=cfg.data)
         except ValueError as e:   # e.g. the data folder was re-collected at another preset's sizes
-            raise SystemExit(f'--resume: the checkpoint in {cfg.out} ({ckpt["config"]["preset"]} preset) does not '
-                             f'fit the data in {cfg.data}: {e}')
-        model = M.PixelEmbedder(mcfg)
+            raise SystemExit(f'--resume: the checkpoint in {cfg.out} ({ckpt["config"]["preset"]} preset) '
+                             f'does not fit the data in {cfg.data}: {e}')
     check_K(cfg, model.cfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    start = 0
+    start = 0 if ckpt is None else ckpt['step']
     if ckpt is not None:
-        model.load_state_dict(ckpt['model'])
         opt.load_state_dict(ckpt['optimizer'])
         torch.set_rng_state(ckpt['rng']['torch'])
-        start = ckpt['step']
     M.to_device(model, device).train()
-    write_json(os.path.join(cfg.out, 'config.json'), {'config': asdict(cfg), 'model_config': asdict(model.cfg)})
+    write_json(os.path.join(cfg.out, 'config.json'), {'config': asdict(cfg),
+                                                       'model_config': asdict(model.cfg)})
     rows = read_metrics(metrics_path, max_step=start)      # drop lines logged after the last checkpoint
     write_metrics(metrics_path, rows)
     val_sets = {}
     for name, p in zip(val_names, cfg.val):
         val_sets[name] = arrays = load_split(p, VAL_KEYS, cfg.val_max)
         M.check_fits(model.cfg, *image_sizes(arrays), data=p)
-    return Run(device=device, model=model, opt=opt, start=start,
-               order=BatchOrder(n_train(cfg, ds), cfg.batch_size, cfg.seed), val_sets=val_sets, ckpt_path=ckpt_path,
+    return Run(device=device, model=model, opt=opt, start=start, val_sets=val_sets, ckpt_path=ckpt_path,
                metrics_path=metrics_path, saved_step=None if ckpt is None else start)
 
 
@@ -543,13 +523,22 @@ def run_steps(cfg, run):
     bar = None if cfg.quiet else Progress(cfg.steps, desc=os.path.basename(os.path.normpath(cfg.out)),
                                           unit='step', start=run.start)
     t0 = time.time()
-    it, where = batches(cfg, run.order, run.start, device)
-    print(f'{cfg.out}: {cfg.steps - run.start} steps on {device_name(device)}, {"bf16" if cfg.bf16 else "fp32"}, '
-          f'batch {cfg.batch_size}, training set {where}', flush=True)
+    data = load_split(cfg.data, TRAIN_KEYS, cfg.max_samples or None, cfg.ram_gb,
+                      os.path.join(cfg.out, 'train_arrays'))
+    order = BatchOrder(len(data['grasp_rgb']), cfg.batch_size, cfg.seed)
+    gb, where = sum(v.nbytes for v in data.values()) / 2 ** 30, 'in RAM'
+    if isinstance(data['grasp_rgb'], np.memmap):
+        where = f'memory-mapped (over --ram-gb {cfg.ram_gb:g})'
+    on = f'cuda ({torch.cuda.get_device_name(device)})' if device.type == 'cuda' else 'cpu'
+    print(f'{cfg.out}: {cfg.steps - run.start} steps on {on}, {"bf16" if cfg.bf16 else "fp32"}, '
+          f'batch {cfg.batch_size}, training set {gb:.2f} GB {where}', flush=True)
     for step in range(run.start, cfg.steps):
         # ---- the method: one step of the loss of Sec. II-A
         td = time.time()
-        _, batch = next(it)
+        idx = order(step).numpy()
+        batch = {k: torch.from_numpy(v[idx]) for k, v in data.items()}
+        if device.type == 'cuda':      # pinned: step_loss's copy to the GPU is then asynchronous
+            batch = {k: v.pin_memory() for k, v in batch.items()}
         t_data += time.time() - td
         for group in opt.param_groups:
             group['lr'] = lr_at(cfg, step)
@@ -572,18 +561,20 @@ def run_steps(cfg, run):
                     'time_s': time.time() - t0}
             append_metrics(run.metrics_path, last)
             if cfg.quiet:
-                print(f'step {done}/{cfg.steps}: loss {last["loss"]:.4f}, {last["samples_per_s"]:.1f} samples/s, '
-                      f'waiting for data {last["data_frac"]:.1%} of the time', flush=True)
+                print(f'step {done}/{cfg.steps}: loss {last["loss"]:.4f}, {last["samples_per_s"]:.1f} '
+                      f'samples/s, waiting for data {last["data_frac"]:.1%} of the time', flush=True)
             acc = {}
             n_acc, t_data, t_win = 0, 0.0, time.time()
         if run.val_sets and ((cfg.val_every and done % cfg.val_every == 0) or done == cfg.steps):
-            v = validate(model, run.val_sets, cfg)
+            v = {f'val/{name}/{k}': a for name, arrays in run.val_sets.items()       # Sec. IV-A
+                 for k, a in M.offline_accuracy(model, arrays, autocast=cfg.bf16).items()}
             append_metrics(run.metrics_path, {'step': done, **v})
             last.update(v)
         if done % cfg.ckpt_every == 0 or done == cfg.steps:
             bad, n = nonfinite(model, opt)
             if bad:
-                stop(run, f'non-finite weights after step {done} ({len(bad)} of {n} tensors, first: {bad[0]})')
+                stop(run, f'non-finite weights after step {done} ({len(bad)} of {n} tensors, first: '
+                          f'{bad[0]})')
             save_checkpoint(run.ckpt_path, model, opt, done, cfg)
             run.saved_step = done
             plot_losses(read_metrics(run.metrics_path), os.path.join(cfg.out, 'loss.png'))

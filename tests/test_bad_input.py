@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-import checkpoint as C
 import collect
 import dataset
 import reproduce
@@ -133,7 +132,7 @@ def test_reproduce(w):
     line = fails_in_one_line('reproduce.py', '--preset', 'smoke', '--root', w / 'a_file', '--workers', '1')
     assert f'{w / "a_file"}' in line and 'a file is in the way of a folder' in line
     # a garbage checkpoint in a run folder (stage 2 reads every run's step), in process: the same error
-    with pytest.raises(C.CheckpointError, match=f'{w / "garbage" / "ckpt.pt"}: not a readable checkpoint'):
+    with pytest.raises(train.CheckpointError, match=f'{w / "garbage" / "ckpt.pt"}: not a readable checkpoint'):
         reproduce.ckpt_step(str(w / 'garbage'))
     assert reproduce.ckpt_step(str(w / 'run')) == 2 and reproduce.ckpt_step(str(w / 'missing')) is None
 
@@ -170,5 +169,5 @@ def test_load_checkpoint_refuses_weights_that_do_not_fit_their_config(w, tmp_pat
     ck = torch.load(w / 'run' / 'ckpt.pt', weights_only=True)
     ck['model_config']['D'] = 5
     torch.save(ck, tmp_path / 'ckpt.pt')
-    with pytest.raises(C.CheckpointError, match='weights do not match its model config'):
-        C.load_checkpoint(tmp_path / 'ckpt.pt')
+    with pytest.raises(train.CheckpointError, match='weights do not match its model config'):
+        train.load_checkpoint(tmp_path / 'ckpt.pt')

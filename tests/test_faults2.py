@@ -20,7 +20,6 @@ import time
 import pytest
 import torch
 
-import checkpoint
 import collect
 import dataset
 import kitting_demo as KD
@@ -176,7 +175,7 @@ def fake_eval(folder, step, steps, ckpt_step=None, seed=0):
     folder.mkdir(parents=True, exist_ok=True)
     if ckpt_step is not None:
         torch.save({'step': ckpt_step}, folder / 'ckpt.pt')
-    digest = None if ckpt_step is None else checkpoint.checkpoint_digest(folder / 'ckpt.pt')
+    digest = None if ckpt_step is None else train.checkpoint_digest(folder / 'ckpt.pt')
     e = {'run': {'textures': 10, 'negatives': 'both', 'grasp_place': True, 'seed': seed, 'step': step,
                  'steps': steps, 'checkpoint_sha256': digest},
          'splits': {s: {'mean': 0.5, 'chance': {'mean': 0.1}} for s in table1.SPLITS}}

@@ -1,4 +1,4 @@
-"""The memory format of the encoders (model.memory_format) and the oneDNN abort it steers around.
+"""The memory format of the encoders (model.Encoder.memory_format) and the oneDNN abort it steers around.
 
 oneDNN's AVX2 kernel for the weight gradient of a strided 1x1 convolution with fewer than 8 input channels
 in channels_last memory corrupts the heap (docs/benchmarks.md). The shapes that aborted train here in a

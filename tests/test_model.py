@@ -372,3 +372,9 @@ def test_pick_place_loss_equals_the_loss_of_the_runs_reported(switches):
     grads = torch.autograd.grad(L, maps)
     got = (L.item(), terms['reg'].item(), sum((a * r).sum() for a, r in zip(grads, R)).item())
     assert got == pytest.approx(BEFORE[switches], abs=1e-6, rel=0)
+
+
+def test_the_quick_model_has_a_linear_patchify_stem():
+    """quick's stem: one 4x4/4 conv, no norm (presets.MODELS)."""
+    quick = M.model_config('quick')
+    assert quick.stem_stride == 4 and not quick.stem_norm and len(M.Encoder(quick).stem) == 1

@@ -1,12 +1,12 @@
-"""train.py end to end on a tiny synthetic dataset: learning, resume, refusals, NaN stop, loading."""
+"""train.py end to end on a tiny synthetic dataset: learning, resume, refusals, NaN stop, loading, ckpt.pt."""
 import json
 import os
+from dataclasses import asdict
 
 import numpy as np
 import pytest
 import torch
 
-import checkpoint as C
 import dataset
 import model as M
 import train
@@ -83,7 +83,7 @@ def test_training_lowers_loss_and_beats_chance(data, tmp_path):
     losses = [r['loss'] for r in rows if 'loss' in r]
     assert losses[-1] < 0.6 * losses[0]
     val = train.load_split(data[1], train.VAL_KEYS)
-    c = chance({k: v.numpy() for k, v in val.items()}, 4)
+    c = chance(val, 4)
     assert 0.05 < c < 0.2
     assert last['val/val/mean'] > c + 0.3, (last, c)
     assert_figure(tmp_path / 'run' / 'loss.png')
@@ -144,7 +144,7 @@ def test_nan_loss_stops_and_keeps_last_checkpoint(data, tmp_path, monkeypatch):
 
 def test_checkpoint_loads_weights_only_and_checks_fit(data, tmp_path):
     train.train(cfg_for(data, tmp_path / 'r', steps=10))
-    m, ck = C.load_checkpoint(tmp_path / 'r' / 'ckpt.pt')
+    m, ck = train.load_checkpoint(tmp_path / 'r' / 'ckpt.pt')
     assert set(ck) >= {'model', 'optimizer', 'step', 'model_config', 'config', 'rng'}
     assert m.cfg.image_size == (32, 24) and m.cfg.wrist_size == (16, 16)
     M.check_fits(m.cfg, (32, 24), (16, 16))
@@ -185,9 +185,29 @@ def test_bench_train_command_line_at_a_tiny_size():
     assert any(r[4] == 'bf16' for r in rows) == fast_bf16()
 
 
-def test_streaming_loader_matches_in_ram(data, tmp_path):
+def test_load_checkpoint_weights_only(tmp_path):
+    cfg = M.model_config('tiny', D=5)
+    m = M.PixelEmbedder(cfg)
+    torch.save({'model': m.state_dict(), 'model_config': asdict(cfg), 'step': 3}, tmp_path / 'c.pt')
+    m2, ck = train.load_checkpoint(tmp_path / 'c.pt')
+    assert m2.cfg == cfg and ck['step'] == 3 and not m2.training
+    for a, b in zip(m.state_dict().values(), m2.state_dict().values()):
+        assert torch.equal(a, b)
+    # a pickled arbitrary object is refused by weights_only
+    torch.save({'model': m.state_dict(), 'model_config': asdict(cfg), 'evil': M.ModelConfig()}, tmp_path / 'e.pt')
+    with pytest.raises(train.CheckpointError, match=r'e\.pt: not a readable checkpoint \(UnpicklingError\)'):
+        train.load_checkpoint(tmp_path / 'e.pt')
+
+
+def test_memory_mapped_set_equals_in_ram(data, tmp_path, capsys):
+    """A training set over --ram-gb is memory-mapped: the same batches, so the same weights bit for bit, and
+    no scratch file left in the run folder."""
     train.train(cfg_for(data, tmp_path / 'ram', steps=10))
-    train.train(cfg_for(data, tmp_path / 'disk', steps=10, ram_gb=0.0, workers=0))
+    train.train(cfg_for(data, tmp_path / 'disk', steps=10, ram_gb=0.0))
+    out = capsys.readouterr().out
+    assert 'GB in RAM' in out and 'GB memory-mapped (over --ram-gb 0)' in out
+    assert 'samples/s, waiting for data' in out          # one line per log interval in --quiet runs
+    assert sorted(os.listdir(tmp_path / 'disk')) == sorted(os.listdir(tmp_path / 'ram'))
     a, b = _state(tmp_path / 'ram'), _state(tmp_path / 'disk')
     for k in a['model']:
         assert torch.equal(a['model'][k], b['model'][k]), k
@@ -213,34 +233,9 @@ def test_max_samples_trains_on_the_first_n(data, tmp_path, monkeypatch):
     monkeypatch.setattr(train, 'step_loss', spy)
     train.train(cfg_for(data, tmp_path / 'run', steps=8, max_samples=16))   # 2 batches of 8 per epoch
     first16 = train.load_split(data[0], ['grasp_rgb'], 16)['grasp_rgb']
-    rows = {bytes(r.numpy()) for r in first16}
+    rows = {r.tobytes() for r in first16}
     assert all(bytes(im.numpy()) in rows for b in seen for im in b)
     assert {bytes(im.numpy()) for b in seen for im in b} == rows
-
-
-def test_device_resident_sampler_matches_host(data, tmp_path, capsys):
-    """The sampler that keeps the set on the device (the GPU path), run with device='cpu': the same
-    batches as the host path, and a run with it equals one without, bit for bit."""
-    arrays = train.load_split(data[0], train.TRAIN_KEYS)
-    order = train.BatchOrder(len(arrays['grasp_rgb']), 8, seed=3)
-    cpu = torch.device('cpu')
-    host = list(train.ram_batches(arrays, order, 5, 40, cpu, on_device=False))
-    dev = list(train.ram_batches(arrays, order, 5, 40, cpu, on_device=True))
-    assert [t for t, _ in host] == [t for t, _ in dev] == list(range(5, 40))   # past the first epoch (32 steps)
-    for (t, a), (_, b) in zip(host, dev):
-        assert set(a) == set(train.TRAIN_KEYS)
-        for k in a:
-            assert torch.equal(a[k], b[k]), (t, k)
-        assert torch.equal(a['grasp_px'], arrays['grasp_px'][order(t)])
-    train.train(cfg_for(data, tmp_path / 'host', steps=10, data_device='host'))
-    train.train(cfg_for(data, tmp_path / 'dev', steps=10, data_device='device'))
-    out = capsys.readouterr().out
-    assert 'in RAM' in out and 'on the cpu' in out
-    assert 'samples/s, waiting for data' in out          # one line per log interval in --quiet runs
-    a, b = _state(tmp_path / 'host'), _state(tmp_path / 'dev')
-    for k in a['model']:
-        assert torch.equal(a['model'][k], b['model'][k]), k
-    assert not train.data_on_device(train.TrainConfig(data_device='auto'), 1, cpu)   # auto: GPUs only
 
 
 def test_load_split_across_shards_equals_the_stacked_dataset(tmp_path):
@@ -256,7 +251,10 @@ def test_load_split_across_shards_equals_the_stacked_dataset(tmp_path):
         got = train.load_split(root, train.VAL_KEYS, limit)
         assert set(got) == set(train.VAL_KEYS)
         for k in train.VAL_KEYS:
-            assert np.array_equal(got[k].numpy(), ref[k][:limit]), (limit, k)
+            assert np.array_equal(got[k], ref[k][:limit]), (limit, k)
+        mapped = train.load_split(root, train.VAL_KEYS, limit, ram_gb=0, scratch=str(tmp_path / 'scratch'))
+        assert all(isinstance(v, np.memmap) and np.array_equal(v, got[k]) for k, v in mapped.items())
+    assert not [f for f in os.listdir(tmp_path) if f.startswith('scratch')]      # unlinked once mapped
 
 
 def test_width_div_scales_the_channels_and_refuses_what_it_cannot_divide():
