@@ -30,7 +30,7 @@ from presets import SPLIT_TITLES
 from util import ArgParser, atomic_write_bytes, run_main
 
 # Note: the paper calls its claims from single numbers; the margin of "no more difficult" and the seeds a
-# call needs are ours (README, the paper and ours).
+# call needs are ours (docs/choices.md).
 MARGIN = 2.0          # points: "no more difficult" allows a drop of less than this
 MIN_SEEDS = 2         # seeds per independently trained arm before a difference is called
 VAL_SPLITS = ('val_train', 'val_seen', 'val_unseen')
@@ -50,17 +50,22 @@ def paper_claims():
     """The claims, in the paper's words (abridged), each as differences of our Table 1 cells."""
     full = table1.FULL_METHOD
     out = []
-    for T in table1.TEXTURES:        # "best performance ... Gamma and Full ... together with Grasp:Place"
+    # "best performance ... Gamma and Full ... together with Grasp:Place"
+    for T in table1.TEXTURES:
         for v in table1.VARIANTS:
             if v != full:
-                out.append(Claim(f'{T} textures: Gamma + Full + Grasp:Place is best (against {table1.VARIANTS[v].title})',
+                out.append(Claim(f'{T} textures: Gamma + Full + Grasp:Place is best '
+                                 f'(against {table1.VARIANTS[v].title})',
                                  (T, full, 'val_unseen'), (T, v, 'val_unseen')))
-    for s in VAL_SPLITS:             # "training on more textures leads to increased performance on all validation sets"
+    # "training on more textures leads to increased performance on all validation sets"
+    for s in VAL_SPLITS:
         out.append(Claim('50 textures beat 10 on every validation set', (50, full, s), (10, full, s)))
-    for s in ('val_seen', 'val_unseen'):   # "no drop from the train-textures validation to the unseen textures"
+    # "no drop from the train-textures validation to the unseen textures"
+    for s in ('val_seen', 'val_unseen'):
         out.append(Claim('new textures are no harder than held-out grasps (50 textures)', (50, full, s),
                          (50, full, 'val_train'), '>='))
-    out.append(Claim('a drop from Train to Val Train (50 textures)', (50, full, 'train'), (50, full, 'val_train')))
+    out.append(Claim('a drop from Train to Val Train (50 textures)', (50, full, 'train'),
+                     (50, full, 'val_train')))
     return out
 
 
@@ -73,7 +78,8 @@ def arm(records, T, variant, split):
 
 def seed_sd(records, T, split):
     """Spread (points, ddof 1) over seeds of the full method's accuracy on split; None with one seed."""
-    accs = [100 * r['acc'][split] for r in records if r['textures'] == T and r['variant'] == table1.FULL_METHOD]
+    accs = [100 * r['acc'][split] for r in records
+            if r['textures'] == T and r['variant'] == table1.FULL_METHOD]
     return float(np.std(accs, ddof=1)) if len(accs) > 1 else None
 
 
@@ -102,13 +108,15 @@ def seeds_needed(records, claim, gap, se=None, n_now=None):
 
 
 def call(claim, records):
-    """{'diff', 'lo', 'hi' (points), 'seeds' (A, B), 'call', 'need'} of one claim, or None without its runs."""
+    """{'diff', 'lo', 'hi' (points), 'seeds' (A, B), 'call', 'need'} of one claim, or None without its
+    runs."""
     A, B = arm(records, *claim.a), arm(records, *claim.b)
     if A is None or B is None:
         return None
     same_model = claim.a[:2] == claim.b[:2]
     # the same test samples: two variants of one texture count on a column (Val Seen / Unseen for any two)
-    same_samples = claim.a[2] == claim.b[2] and (claim.a[0] == claim.b[0] or claim.a[2] in ('val_seen', 'val_unseen'))
+    same_samples = claim.a[2] == claim.b[2] and (claim.a[0] == claim.b[0]
+                                                 or claim.a[2] in ('val_seen', 'val_unseen'))
     d, lo, hi = (100 * x for x in stats.difference_ci(A, B, same_samples, same_model, rng=table1.BOOT_SEED))
     n = (len(np.unique(A[2])), len(np.unique(B[2])))
     line = 0.0 if claim.kind == '>' else -MARGIN
@@ -129,17 +137,20 @@ def arm_title(a):
 def to_markdown(records):
     """claims.md: one row per claim with its difference, interval, seeds and call."""
     lines = ['# The claims of the paper\'s Table I, called on our runs', '',
-             f'A - B in points of offline accuracy, 95 % bootstrap interval (episodes and seeds; paired where '
-             f'the arms share the test samples or the models). Better: the interval above 0; no harder: above '
-             f'-{MARGIN:g}. Arms trained apart are called with >= {MIN_SEEDS} seeds each. Seeds to resolve: per '
-             f'arm, from the full method\'s seed spread and the test samples\' share of the interval, if the '
-             f'difference stays as measured ("more test samples": that share alone reaches the line).', '',
-             '| claim | A | B | A - B [95 %] | seeds A / B | call | seeds to resolve |', '|---|---|---|---|---|---|---|']
+             f'A - B in points of offline accuracy, 95 % bootstrap interval (episodes and seeds; paired '
+             f'where the arms share the test samples or the models). Better: the interval above 0; no '
+             f'harder: above -{MARGIN:g}. Arms trained apart are called with >= {MIN_SEEDS} seeds each. '
+             f'Seeds to resolve: per arm, from the full method\'s seed spread and the test samples\' '
+             f'share of the interval, if the difference stays as measured ("more test samples": that '
+             f'share alone reaches the line).', '',
+             '| claim | A | B | A - B [95 %] | seeds A / B | call | seeds to resolve |',
+             '|---|---|---|---|---|---|---|']
     for c in paper_claims():
         r = call(c, records)
         if r is None:
             continue
-        need = ('' if not r['call'].startswith('not resolved') else 'more test samples' if r['need'] == math.inf
+        need = ('' if not r['call'].startswith('not resolved')
+                else 'more test samples' if r['need'] == math.inf
                 else str(r['need'] or 'unknown'))
         lines.append(f'| {c.text} | {arm_title(c.a)} | {arm_title(c.b)} | {r["diff"]:+.1f} [{r["lo"]:+.1f}, '
                      f'{r["hi"]:+.1f}] | {r["seeds"][0]} / {r["seeds"][1]} | {r["call"]} | {need} |')
@@ -157,7 +168,8 @@ def build(runs_dir, out_dir, records=None):
 
 def main(argv=None):
     ap = ArgParser(description=__doc__.split('\n')[0])
-    ap.add_argument('--runs', required=True, help='folder of run folders, each with offline_eval.json (required)')
+    ap.add_argument('--runs', required=True,
+                    help='folder of run folders, each with offline_eval.json (required)')
     ap.add_argument('--out', required=True, help='folder to write claims.md into (required)')
     a = ap.parse_args(argv)
     print(build(a.runs, a.out), end='')

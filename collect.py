@@ -15,7 +15,7 @@ the finished shards stay. One collect.py at a time writes a folder (its .lock).
 
     python collect.py --out data/train10 --split train --textures 10 --seed 0 --workers 2
 
-Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
+Choices the paper leaves open are marked `# Note:` here and listed in docs/choices.md.
 """
 import argparse
 import concurrent.futures as cf
@@ -53,19 +53,23 @@ class CollectConfig(textures.TextureConfig):
     dataset's Config of them."""
     out: str = arg(None, 'dataset folder to create or finish', required=True)
     split: str = arg(None, 'which split: its texture pool and its seed space', required=True, choices=SPLITS)
-    textures: int = arg(50, 'training texture pool size N (N/5 per training class); used by train and val_train, '
-                            'ignored by val_seen/val_unseen', bound=positive_int)
+    textures: int = arg(50, 'training texture pool size N (N/5 per training class); used by train and '
+                            'val_train, ignored by val_seen/val_unseen', bound=positive_int)
     grasps: int = arg(None, 'samples to collect', bound=positive_int,
                       shown=lambda: f'the preset\'s; train: {presets.per_preset("collect", "train_grasps")}; '
                                     f'validation splits: {presets.per_preset("collect", "val_grasps")}')
     seed: int = arg(0, f'dataset seed, 0 to {MAX_SEED}', bound=int_in(0, MAX_SEED))
     workers: int = arg(max(1, os.cpu_count() or 1), 'worker processes; the output bytes do not depend on it',
                        bound=positive_int, shown='CPU count')
-    shard_size: int = arg(100, f'samples per shard file, 1 to {MAX_SHARD_SIZE}', bound=int_in(1, MAX_SHARD_SIZE))
-    image_size: int = arg(None, f'bin image long edge in px, 4:3 aspect, {sim.IMAGE_PX[0]} to {sim.IMAGE_PX[1]}',
-                          bound=PX, shown=lambda: f'the preset\'s, {presets.per_preset("collect", "image_size")}')
+    shard_size: int = arg(100, f'samples per shard file, 1 to {MAX_SHARD_SIZE}',
+                          bound=int_in(1, MAX_SHARD_SIZE))
+    image_size: int = arg(None, f'bin image long edge in px, 4:3 aspect, '
+                                f'{sim.IMAGE_PX[0]} to {sim.IMAGE_PX[1]}',
+                          bound=PX,
+                          shown=lambda: f'the preset\'s, {presets.per_preset("collect", "image_size")}')
     wrist_size: int = arg(None, f'wrist image size in px, square, {sim.IMAGE_PX[0]} to {sim.IMAGE_PX[1]}',
-                          bound=PX, shown=lambda: f'the preset\'s, {presets.per_preset("collect", "wrist_size")}')
+                          bound=PX,
+                          shown=lambda: f'the preset\'s, {presets.per_preset("collect", "wrist_size")}')
     preset: str = arg('quick', 'sizes of presets.PRESETS: smoke (tests), quick (laptop) or paper (Sec. IV)',
                       choices=lambda: sorted(PRESETS))
     quiet: bool = arg(False, 'no progress bar')
@@ -146,7 +150,8 @@ def collect_episode(cell, ep_seed, n_textures, max_samples, stats):
                 wrist_px=np.array(cell.wrist_px, np.int16), object_id=np.int8(oid),
                 episode_seed=np.int64(ep_seed), step=np.int16(step),
                 light=np.stack([I_grasp.light, I_wrist.light, I_place.light]),
-                grasp_point=np.asarray(grasp_point, np.float32), place_point=np.asarray(place_point, np.float32),
+                grasp_point=np.asarray(grasp_point, np.float32),
+                place_point=np.asarray(place_point, np.float32),
                 object_dims=np.array(cell.specs[oid].dims, np.float32),
                 object_texture=np.int16(cell.specs[oid].texture), place_tries=np.int8(tries)))
         step += 1
@@ -181,10 +186,12 @@ def _init_worker(meta, images, progress, cause):
     # PyBullet prints to fd 1 without newlines; keep it away from the progress bar.
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
-    as_pool_worker()          # SIGTERM (the parent's, ending the pool) kills it; Ctrl-C and the lock are the parent's
+    # SIGTERM (the parent's, ending the pool) kills it; Ctrl-C and the lock are the parent's
+    as_pool_worker()
     try:
         cfg = Config(**meta)
-        _worker.update(cfg=cfg, meta=meta, progress=progress, cell=sim.Cell(images, cfg.image_size, cfg.wrist_size))
+        _worker.update(cfg=cfg, meta=meta, progress=progress,
+                       cell=sim.Cell(images, cfg.image_size, cfg.wrist_size))
     except BaseException as e:
         cause.value = f'{type(e).__name__}: {e}'.encode()[:len(cause) - 1]
         os._exit(1)
@@ -208,13 +215,14 @@ def resolve_config(args):
         preset['train_grasps' if args.split == 'train' else 'val_grasps']
     if -(-grasps // args.shard_size) > MAX_SHARDS:          # the shard count, without building their list
         need = -(-grasps // MAX_SHARDS)                      # the smallest --shard-size that would do
-        raise InputError(f'--grasps {grasps} with --shard-size {args.shard_size} makes more than {MAX_SHARDS} '
-                         f'shards. ' + (f'Pass --shard-size {need} or more (up to {MAX_SHARD_SIZE}).'
-                                        if need <= MAX_SHARD_SIZE else
-                                        f'A dataset holds at most {MAX_SHARDS * MAX_SHARD_SIZE} grasps '
-                                        f'({MAX_SHARDS} shards of {MAX_SHARD_SIZE}): pass --grasps '
-                                        f'{MAX_SHARDS * MAX_SHARD_SIZE} or fewer, with --shard-size '
-                                        f'{MAX_SHARD_SIZE}.'))
+        raise InputError(f'--grasps {grasps} with --shard-size {args.shard_size} makes more than '
+                         f'{MAX_SHARDS} shards. '
+                         + (f'Pass --shard-size {need} or more (up to {MAX_SHARD_SIZE}).'
+                            if need <= MAX_SHARD_SIZE else
+                            f'A dataset holds at most {MAX_SHARDS * MAX_SHARD_SIZE} grasps '
+                            f'({MAX_SHARDS} shards of {MAX_SHARD_SIZE}): pass --grasps '
+                            f'{MAX_SHARDS * MAX_SHARD_SIZE} or fewer, with --shard-size '
+                            f'{MAX_SHARD_SIZE}.'))
     return Config(split=args.split, textures=n_textures if train_like else len(pool), grasps=grasps,
                   seed=args.seed, shard_size=args.shard_size,
                   image_size=args.image_size or preset['image_size'],
@@ -232,19 +240,23 @@ def open_dataset_folder(cfg, root):
         try:
             have = read_json(cfg_path)
         except ValueError as e:             # not JSON, or not text
-            raise InputError(f'{cfg_path}: unreadable ({e}). Use another --out, or delete the folder.') from None
+            raise InputError(f'{cfg_path}: unreadable ({e}). Use another --out, or delete the '
+                             f'folder.') from None
         if not isinstance(have, dict):
-            raise InputError(f'{cfg_path}: not a collect.py config (a JSON {type(have).__name__}). Restore the '
-                             f'config.json collect.py wrote there, or use another --out.')
-        diff = sorted(k for k in (set(want) | set(have)) - set(dataset.RECORD_KEYS) if want.get(k) != have.get(k))
-        if diff and dataset.shards_of(root, want):    # the shards are of this command's config: the file changed
+            raise InputError(f'{cfg_path}: not a collect.py config (a JSON {type(have).__name__}). '
+                             f'Restore the config.json collect.py wrote there, or use another --out.')
+        diff = sorted(k for k in (set(want) | set(have)) - set(dataset.RECORD_KEYS)
+                      if want.get(k) != have.get(k))
+        # the shards are of this command's config: the file changed
+        if diff and dataset.shards_of(root, want):
             ks = dataset.shard_indices(root)
             if len(ks) == 1:                          # ... or the one shard is another dataset's
                 raise InputError(dataset.one_shard_doubt(root, ks[0], ', '.join(
                     f'{k} (the shard\'s {want.get(k)!r}, the file\'s {have.get(k)!r})' for k in diff)))
-            raise InputError(f'{cfg_path} was changed after its shards were written: they were collected with this '
-                             f'command\'s config, which differs from the file in ' + ', '.join(
-                                 f'{k} (the shards\' {want.get(k)!r}, the file\'s {have.get(k)!r})' for k in diff)
+            raise InputError(f'{cfg_path} was changed after its shards were written: they were collected '
+                             f'with this command\'s config, which differs from the file in ' + ', '.join(
+                                 f'{k} (the shards\' {want.get(k)!r}, the file\'s {have.get(k)!r})'
+                                 for k in diff)
                              + '. Restore those keys in the file and rerun; the shards are fine.')
         if diff:
             raise SystemExit(f'collect.py: {root} already holds a dataset made with another config '
@@ -276,13 +288,15 @@ def worker_failure(procs, cause, futures, progress, n_shards, n_todo):
     """The one-line InputError of a broken pool (its workers `procs` joined) that had n_todo of the n_shards
     shards to collect and handed out `futures`: the shards in flight, the cause, and what to do."""
     # The pool ends the other workers with SIGTERM: the first other exit code is the cause.
-    codes = sorted((proc.exitcode for proc in procs.values() if proc.exitcode), key=lambda c: c == -signal.SIGTERM)
+    codes = sorted((proc.exitcode for proc in procs.values() if proc.exitcode),
+                   key=lambda c: c == -signal.SIGTERM)
     why = cause.value.decode(errors='replace') or next(
         (f'killed by {signal.Signals(-c).name}: out of memory, or a kill' if c < 0 else f'exit status {c}'
          for c in codes), 'its exit status is unknown')
     lost = sorted(k for f, k in futures.items() if progress[k] >= 0 and not (f.done() and not f.exception()))
     done = sum(f.done() and not f.exception() for f in futures)
-    return InputError(f'a collection worker died ({why}); shard(s) in flight: {", ".join(map(str, lost)) or "none"}; '
+    return InputError(f'a collection worker died ({why}); '
+                      f'shard(s) in flight: {", ".join(map(str, lost)) or "none"}; '
                       f'{n_shards - n_todo + done} of {n_shards} shards are finished and kept. '
                       f'Fix the cause and rerun the same command: it resumes.')
 
@@ -299,12 +313,13 @@ def run_workers(meta, images, todo, workers, bar, done, n_shards):
     # Note: the workers (and their exit codes) are only in the private ProcessPoolExecutor._processes.
     procs = ex._processes
     try:
-        # Note: the workers fork inside the first submit. SIGTERM and SIGINT are blocked across the submits, so
-        # a worker never runs this process's handlers (a traceback) before as_pool_worker sets its own: a
+        # Note: the workers fork inside the first submit. SIGTERM and SIGINT are blocked across the submits,
+        # so a worker never runs this process's handlers (a traceback) before as_pool_worker sets its own: a
         # signal sent meanwhile stays pending until then.
         blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
         try:
-            for job in todo:                                 # a worker can die while the shards are handed out
+            # a worker can die while the shards are handed out
+            for job in todo:
                 futures[ex.submit(_run_shard, job)] = job[0]
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
@@ -327,7 +342,8 @@ def run_workers(meta, images, todo, workers, bar, done, n_shards):
 
 
 def collect(cfg, root, workers=1, quiet=False):
-    """Collect (or finish collecting) the dataset `cfg` into `root`, holding its lock. Returns seconds spent."""
+    """Collect (or finish collecting) the dataset `cfg` into `root`, holding its lock. Returns seconds
+    spent."""
     with hold_lock(root, 'collect.py'):
         images = pool_images(cfg, quiet)
         meta = open_dataset_folder(cfg, root)
@@ -366,7 +382,8 @@ def contact_sheet(ds, path, n=4, cell_w=300):
     font = ImageFont.load_default(size=12)
     n = min(n, len(ds))
     rows = [ds[r * (len(ds) // n)] for r in range(n)]
-    img_h = max(round(cell_w * s[k].shape[0] / s[k].shape[1]) for s in rows for k in ('grasp_rgb', 'wrist_rgb'))
+    img_h = max(round(cell_w * s[k].shape[0] / s[k].shape[1])
+                for s in rows for k in ('grasp_rgb', 'wrist_rgb'))
     label_h, pad = 18, 6
     sheet = Image.new('RGB', (3 * (cell_w + pad) + pad, n * (img_h + label_h + pad) + pad), 'white')
     draw = ImageDraw.Draw(sheet)
@@ -391,8 +408,10 @@ def contact_sheet(ds, path, n=4, cell_w=300):
 
 
 def build_parser():
-    """collect.py's flags from CollectConfig, each checked as it is parsed (one line naming the flag, exit 1)."""
-    return config_parser(CollectConfig, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    """collect.py's flags from CollectConfig, each checked as it is parsed (one line naming the
+    flag, exit 1)."""
+    return config_parser(CollectConfig, description=__doc__,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
 
 
 def main(argv=None):

@@ -29,7 +29,8 @@ import numpy as np
 from util import InputError, atomic_writer, read_json
 
 CONFIG_NAME = 'config.json'
-FORMAT_VERSION = 2        # of SAMPLE_KEYS and the shard layout (2: the identity entry); a reader refuses any other
+# of SAMPLE_KEYS and the shard layout (2: the identity entry); a reader refuses any other
+FORMAT_VERSION = 2
 
 # Per-sample arrays of a shard: name -> meaning. Pixels are int (x, y) = (column, row).
 SAMPLE_KEYS = {
@@ -107,8 +108,9 @@ def hash_array(h, a, name=''):
 def shard_identity(meta, k):
     """What shard k of the dataset with config `meta` is: its split, dataset seed, index, image sizes
     and the config hash."""
-    return {'split': meta.get('split'), 'seed': meta.get('seed'), 'shard': k, 'image_size': meta.get('image_size'),
-            'wrist_size': meta.get('wrist_size'), 'config': config_hash(meta)}
+    return {'split': meta.get('split'), 'seed': meta.get('seed'), 'shard': k,
+            'image_size': meta.get('image_size'), 'wrist_size': meta.get('wrist_size'),
+            'config': config_hash(meta)}
 
 
 def write_shard(root, k, arrays, meta):
@@ -251,9 +253,11 @@ class GraspDataset:
         version = self.meta.get('format_version')
         if version != FORMAT_VERSION:
             raise DatasetError(f'{root}: dataset format version {version}, this code reads version '
-                               f'{FORMAT_VERSION}. Collect it again with this code\'s collect.py into a new folder.')
+                               f'{FORMAT_VERSION}. Collect it again with this code\'s collect.py into a '
+                               f'new folder.')
         self.sizes = shard_sizes(self.meta['grasps'], self.meta['shard_size'])
-        missing = [shard_path(root, k) for k in range(len(self.sizes)) if not os.path.isfile(shard_path(root, k))]
+        missing = [shard_path(root, k) for k in range(len(self.sizes))
+                   if not os.path.isfile(shard_path(root, k))]
         if missing:
             raise DatasetError(f'{root}: incomplete, {len(missing)} of {len(self.sizes)} shards missing '
                                f'(first: {os.path.basename(missing[0])}). Rerun the same collect.py '

@@ -9,7 +9,8 @@ Symbols (paper -> code):
   v_{g,1:K}, v_{p,1:K}  negative embeddings                 v_g, v_p: cells of phi_grasp, phi_place
   alpha, beta           Gamma shape and scale (Sec. II-B)   GAMMA_ALPHA, beta = w / GAMMA_BETA_DIV
 Pixels: (x, y) = (column, row); `_px` names are image px, `_cell` names cells of a map of output stride s,
-px_to_cell / cell_to_px the one conversion. `# Note:` marks a choice the paper leaves open (README too).
+px_to_cell / cell_to_px the one conversion. `# Note:` marks a choice the paper leaves open
+(docs/choices.md too).
 """
 import math
 from dataclasses import dataclass
@@ -43,7 +44,7 @@ class ModelConfig:
     blocks: tuple = (1, 1)          # basic blocks per stage
     strides: tuple = (2, 2)         # stride of each stage's first block
     out_stride: int = 8             # s: image px per embedding cell (the paper's 8)
-    D: int = 64                     # Note: embedding size, the paper gives none (README, the paper and ours)
+    D: int = 64                     # Note: embedding size, the paper gives none (docs/choices.md)
 
     def __post_init__(self):  # JSON / checkpoints give lists back
         for f in ('image_size', 'wrist_size', 'widths', 'blocks', 'strides'):
@@ -304,7 +305,7 @@ def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wri
     # Note: anchor='map' is L_con as printed: a term scores its map's own embedding (g or p) against the
     # negatives; then phi_w appears only in positives and a large |phi_w| alone drives the wrist terms to 0.
     # Ours, 'query', scores the term's other view (w, p or g): a softmax over the map's cells for that view,
-    # the "classification over the image" of Sec. II-B and the offline metric (README, the paper and ours).
+    # the "classification over the image" of Sec. II-B and the offline metric (docs/choices.md).
     def scores(phi, own, others):  # each term's anchor . phi^{(x,y)} at every cell: [(B, h*w)], one bmm
         if anchor == 'map':
             return torch.bmm(own[:, None], phi.flatten(2)).unbind(1) * len(others)   # (B, 1, D) @ (B, D, h*w)
@@ -327,7 +328,7 @@ def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wri
     r = (L_reg(torch.stack([g, p, w], 1)).sum(1)                   # (B,)
          + (reg_g.gather(1, idx_g) * mask_g).sum(1) + (reg_p.gather(1, idx_p) * mask_p).sum(1))
     # Note: 'sum' is the paper as written; over ~1800 negatives (quick scale) it pins the maps to norm <= 1
-    # and the contrastive terms stall. Ours, 'mean', averages over the same list (README, the paper and ours).
+    # and the contrastive terms stall. Ours, 'mean', averages over the same list (docs/choices.md).
     terms['reg'] = (r / (3 + mask_g.sum(1) + mask_p.sum(1)) if reg == 'mean' else r).mean()
     return sum(v for k, v in terms.items() if k != 'reg') + reg_weight * terms['reg'], terms
 

@@ -12,7 +12,7 @@ the others). Their --help texts are built from here (per_preset), so a value
 is written once. Settings that do not change with the scale (the loss, the negatives, the
 kitting tolerances) live next to the code that uses them.
 
-Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
+Choices the paper leaves open are marked `# Note:` here and listed in docs/choices.md.
 """
 
 # ----------------------------------------------------------------------------- splits (Sec. IV-A)
@@ -20,7 +20,8 @@ Choices the paper leaves open are marked `# Note:` here and listed in the README
 # its code, the seed space of its episodes (collect.episode_seed, kitting_scenes.texture_seed):
 # codes never change, so seeds of different splits never collide.
 SPLITS = ('train', 'val_train', 'val_seen', 'val_unseen')
-SPLIT_TITLES = {'train': 'Train', 'val_train': 'Val Train', 'val_seen': 'Val Seen', 'val_unseen': 'Val Unseen'}
+SPLIT_TITLES = {'train': 'Train', 'val_train': 'Val Train', 'val_seen': 'Val Seen',
+                'val_unseen': 'Val Unseen'}
 SPLIT_CODES = {s: i + 1 for i, s in enumerate(SPLITS)}
 # The reported test columns: no sizing, sweep or --val default reads them (tests/test_presets.py); settings
 # are chosen on Train and Val Train only.
@@ -50,7 +51,8 @@ MODELS = {
     'quick_bn3': dict(stem_stride=4, widths=(64, 128, 256), blocks=(1, 1, 1), strides=(2, 2, 2)),
     'quick_bn2b': dict(stem_stride=4, blocks=(1, 2)),
     'quick_lin2': dict(stem_stride=4, stem_norm=False),
-    'quick_wide': dict(stem_stride=4, stem_norm=False, widths=(64, 192, 384), blocks=(1, 1, 1), strides=(2, 2, 2)),
+    'quick_wide': dict(stem_stride=4, stem_norm=False, widths=(64, 192, 384), blocks=(1, 1, 1),
+                       strides=(2, 2, 2)),
 }
 
 # ----------------------------------------------------------------------------- presets

@@ -17,7 +17,7 @@ killed run is continued with train.py --resume. A SIGTERM or Ctrl-C ends the run
 with what it started; rerun the same command to resume. One reproduce.py at a time runs in a ROOT
 (its .lock).
 
-Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
+Choices the paper leaves open are marked `# Note:` here and listed in docs/choices.md.
 """
 import argparse
 import importlib
@@ -68,8 +68,9 @@ def collect_jobs(args, root, todo_only=True):
         out = os.path.join(root, 'data', name)
         if todo_only and os.path.exists(os.path.join(out, 'contact_sheet.png')):    # its last output
             continue
-        jobs.append((name, [PY, script('collect.py'), '--out', out, '--split', split, '--textures', str(n_tex),
-                            '--seed', str(seed), '--grasps', str(n_train if split == 'train' else n_val),
+        jobs.append((name, [PY, script('collect.py'), '--out', out, '--split', split,
+                            '--textures', str(n_tex), '--seed', str(seed),
+                            '--grasps', str(n_train if split == 'train' else n_val),
                             '--workers', str(args.workers), '--preset', args.preset],
                      os.path.join(root, 'logs', 'data', name + '.collect.log')))
     sheet = os.path.join(root, 'results', 'textures.png')
@@ -92,8 +93,8 @@ def visible_gpus():
 
 
 def check_gpus(gpus):
-    """The GPU ids of --gpus (None: every visible one), refused unless torch sees a GPU and each id is visible,
-    so that gpus.json never says a GPU ran a job that ran on the CPU."""
+    """The GPU ids of --gpus (None: every visible one), refused unless torch sees a GPU and each id is
+    visible, so that gpus.json never says a GPU ran a job that ran on the CPU."""
     import torch
     have = visible_gpus() if torch.cuda.device_count() else []
     if gpus is None:
@@ -119,8 +120,9 @@ def run_jobs(jobs, parallel, label, gpus=(), record=None, console=False):
     """Run jobs [(name, argv, log path)] with up to `parallel` at a time; one progress line per job.
 
     Each job is a subprocess in a session of its own (util.end_jobs ends its process group), its stdout and
-    stderr in its log, or with `console` on this script's (a collection's progress bar). With `gpus`, each job sees one GPU (CUDA_VISIBLE_DEVICES, chosen by pick_gpu); the GPU
-    of every job is printed and, with `record` (a JSON path), stored there as {job: {stage, gpu, seconds, ok}}.
+    stderr in its log, or with `console` on this script's (a collection's progress bar). With `gpus`, each
+    job sees one GPU (CUDA_VISIBLE_DEVICES, chosen by pick_gpu); the GPU of every job is printed and, with
+    `record` (a JSON path), stored there as {job: {stage, gpu, seconds, ok}}.
     Every job runs to its end; a failed one is reported with its log's tail and the stage stops with an error
     after the others finished. Leaving early (an exception, a SIGTERM or Ctrl-C: util.Stopped) ends the
     running jobs first, each with its process group (end_jobs).
@@ -137,8 +139,9 @@ def run_jobs(jobs, parallel, label, gpus=(), record=None, console=False):
                 gpu = pick_gpu(gpus, [r[3] for r in running.values()])
                 env = dict(os.environ, **({} if gpu is None else {'CUDA_VISIBLE_DEVICES': gpu}))
                 with open(os.devnull if console else log, 'w') as f:
-                    proc = subprocess.Popen(argv, stdout=None if console else f, stderr=None if console else
-                                            subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+                    proc = subprocess.Popen(argv, stdout=None if console else f,
+                                            stderr=None if console else subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL, env=env, start_new_session=True)
                 running[name] = (proc, log, time.time(), gpu)
             time.sleep(0.2)
             for name in [n for n, (proc, *_) in running.items() if proc.poll() is not None]:
@@ -150,8 +153,8 @@ def run_jobs(jobs, parallel, label, gpus=(), record=None, console=False):
                       f'{time.time() - ts:.0f} s (stage {(time.time() - t0) / 60:.1f} min)', flush=True)
                 if record and gpus:
                     rec = read_json(record) if os.path.exists(record) else {}
-                    rec[f'{name}.{label}'] = {'stage': label, 'gpu': gpu, 'seconds': round(time.time() - ts, 1),
-                                              'ok': ok}
+                    rec[f'{name}.{label}'] = {'stage': label, 'gpu': gpu,
+                                              'seconds': round(time.time() - ts, 1), 'ok': ok}
                     write_json(record, rec)
                 if not ok:
                     failed.append(name)
@@ -160,7 +163,8 @@ def run_jobs(jobs, parallel, label, gpus=(), record=None, console=False):
     finally:
         end_jobs(running)
     if failed:
-        raise SystemExit(f'{label}: {len(failed)} job(s) failed: {failed} (logs in {os.path.dirname(jobs[0][2])})')
+        raise SystemExit(f'{label}: {len(failed)} job(s) failed: {failed} '
+                         f'(logs in {os.path.dirname(jobs[0][2])})')
 
 
 def job_threads(args):
@@ -197,15 +201,16 @@ def planned_runs(preset, seeds=None, full_seeds=None):
     t = preset_part(preset, 'reproduce')
     seeds = t['seeds'] if seeds is None else seeds
     if full_seeds is not None and full_seeds < seeds:
-        raise InputError(f'--full-seeds {full_seeds} is fewer than the {seeds} seeds of every row (--seeds). Pass '
-                         f'--full-seeds {seeds} or more, or fewer --seeds.')
+        raise InputError(f'--full-seeds {full_seeds} is fewer than the {seeds} seeds of every row (--seeds). '
+                         f'Pass --full-seeds {seeds} or more, or fewer --seeds.')
     full_seeds = max(seeds, t['full_seeds'] if full_seeds is None else full_seeds)
     return [(T, v, s) for T in table1.TEXTURES for v in table1.VARIANTS
             for s in range(full_seeds if v == table1.FULL_METHOD else seeds)]
 
 
 def grasps_of(args):
-    """(grasps of each training set, of each validation set): --train-grasps / --val-grasps, else the preset's."""
+    """(grasps of each training set, of each validation set): --train-grasps / --val-grasps, else the
+    preset's."""
     sizes = preset_part(args.preset, 'collect')
     return args.train_grasps or sizes['train_grasps'], args.val_grasps or sizes['val_grasps']
 
@@ -227,17 +232,18 @@ AS_WRITTEN = ('runs_as_written', ['--anchor', 'map', '--reg', 'sum'])
 
 
 def stage_collect(args, root):
-    """Collect the datasets not yet finished, one at a time (each with --workers processes), and the texture sheet."""
+    """Collect the datasets not yet finished, one at a time (each with --workers processes), and the texture
+    sheet."""
     jobs = collect_jobs(args, root)
-    print(f'   {len(DATASETS) + 1 - len(jobs)} of {len(DATASETS) + 1} (the datasets and the texture sheet) finished, '
-          f'{len(jobs)} to make', flush=True)
+    print(f'   {len(DATASETS) + 1 - len(jobs)} of {len(DATASETS) + 1} (the datasets and the texture sheet) '
+          f'finished, {len(jobs)} to make', flush=True)
     if jobs:
         run_jobs(jobs, 1, 'collect', console=True)
 
 
 def train_jobs(args, root, runs, runs_dir='runs', extra=(), todo_only=True):
-    """The train.py command of every planned run into ROOT/<runs_dir>/ (extra: train.py flags of every run), as
-    jobs; todo_only: only those not trained to the end (with --resume where a checkpoint exists)."""
+    """The train.py command of every planned run into ROOT/<runs_dir>/ (extra: train.py flags of every run),
+    as jobs; todo_only: only those not trained to the end (with --resume where a checkpoint exists)."""
     steps = train_steps(args)
     threads = job_threads(args)
     jobs = []
@@ -270,8 +276,8 @@ def train_jobs(args, root, runs, runs_dir='runs', extra=(), todo_only=True):
 def stage_train(args, root, runs, runs_dir='runs', extra=()):
     """Train every planned run into ROOT/<runs_dir>/ that is not trained to the end."""
     jobs = train_jobs(args, root, runs, runs_dir, extra)
-    print(f'   {len(runs)} runs of {train_steps(args)} steps: {len(runs) - len(jobs)} finished, {len(jobs)} to train, '
-          f'{args.jobs} at a time', flush=True)
+    print(f'   {len(runs)} runs of {train_steps(args)} steps: {len(runs) - len(jobs)} finished, '
+          f'{len(jobs)} to train, {args.jobs} at a time', flush=True)
     if jobs:
         run_jobs(jobs, args.jobs, 'train', args.gpus, gpu_record(root))
 
@@ -288,10 +294,10 @@ def eval_current(run_dir):
 
 
 def eval_jobs(args, root, runs, runs_dir='runs', todo_only=True):
-    """The offline_eval.py commands of the planned runs of ROOT/<runs_dir>/ (todo_only: of those whose evaluation
-    is not of their current checkpoint); the full method's runs also score the floors and their untrained
-    encoders. Each group of runs that takes the same flags is split over up to --jobs processes, each loading
-    its datasets once."""
+    """The offline_eval.py commands of the planned runs of ROOT/<runs_dir>/ (todo_only: of those whose
+    evaluation is not of their current checkpoint); the full method's runs also score the floors and their
+    untrained encoders. Each group of runs that takes the same flags is split over up to --jobs processes,
+    each loading its datasets once."""
     t = preset_part(args.preset, 'reproduce')
     n_val = grasps_of(args)[1]                  # every sample of each validation set
     data = os.path.join(root, 'data')
@@ -303,26 +309,33 @@ def eval_jobs(args, root, runs, runs_dir='runs', todo_only=True):
             continue
         # figures are diagnostics: seed 0 only (the seeds' plots look alike), and with --figures full
         # only the full method's, to keep it within its time
-        figures = not (seed or which == 'none' or (which == 'full' and v != table1.FULL_METHOD) or runs_dir != 'runs')
+        figures = not (seed or which == 'none' or (which == 'full' and v != table1.FULL_METHOD)
+                       or runs_dir != 'runs')
         # the floors depend only on the data: computed by the full method's runs, which also
         # score their untrained encoders
-        flags = ([] if figures else ['--no-figures']) + (['--untrained'] if v == table1.FULL_METHOD else ['--no-floors'])
+        flags = (([] if figures else ['--no-figures'])
+                 + (['--untrained'] if v == table1.FULL_METHOD else ['--no-floors']))
         groups.setdefault(tuple(flags), []).append(out)
     jobs = []
     for flags, outs in groups.items():
         for k in range(min(args.jobs, len(outs))):
             chunk = outs[k::args.jobs]
             name = '+'.join(os.path.basename(o) for o in chunk)
-            argv = [PY, script('offline_eval.py'), '--run', *chunk, '--data', data, '--threads', str(job_threads(args)),
+            argv = [PY, script('offline_eval.py'), '--run', *chunk, '--data', data,
+                    '--threads', str(job_threads(args)),
                     '--max-samples', str(n_val), '--figure-samples', str(t['fig_samples']), *flags]
-            jobs.append((name, argv, os.path.join(root, 'logs', runs_dir, os.path.basename(chunk[0]) + '.eval.log')))
+            jobs.append((name, argv,
+                         os.path.join(root, 'logs', runs_dir, os.path.basename(chunk[0]) + '.eval.log')))
     return jobs
 
 
 def table_jobs(root, runs_dir='runs', table='table1', title='Table I, reproduced'):
-    """The table1.py command of ROOT/results/<table>.*, and for ROOT/runs the claims.py command of claims.md."""
-    runs, results, logs = os.path.join(root, runs_dir), os.path.join(root, 'results'), os.path.join(root, 'logs')
-    jobs = [(table, [PY, script('table1.py'), '--runs', runs, '--out', results, '--name', table, '--title', title],
+    """The table1.py command of ROOT/results/<table>.*, and for ROOT/runs the claims.py command of
+    claims.md."""
+    runs, results, logs = (os.path.join(root, runs_dir), os.path.join(root, 'results'),
+                           os.path.join(root, 'logs'))
+    jobs = [(table, [PY, script('table1.py'), '--runs', runs, '--out', results, '--name', table,
+                     '--title', title],
              os.path.join(logs, table + '.log'))]
     if runs_dir == 'runs':
         jobs.append(('claims', [PY, script('claims.py'), '--runs', runs, '--out', results],
@@ -346,7 +359,8 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
     print(open(os.path.join(results, 'claims.md')).read(), flush=True)
     for T in table1.TEXTURES:   # the full method's diagnostics, next to the table
         best = os.path.join(root, 'runs', table1.run_name(T, table1.FULL_METHOD, 0))
-        for src, dst in ((f'heatmaps_val_unseen.png', f'heatmaps_tex{T}_val_unseen.png'), ('pca.png', f'pca_tex{T}.png')):
+        for src, dst in ((f'heatmaps_val_unseen.png', f'heatmaps_tex{T}_val_unseen.png'),
+                         ('pca.png', f'pca_tex{T}.png')):
             if os.path.exists(os.path.join(best, src)):
                 shutil.copyfile(os.path.join(best, src), os.path.join(results, dst))
 
@@ -359,7 +373,8 @@ KIT_SPLITS = ('val_unseen',)
 def kitting_runs(args, root):
     """(the runs kitting uses: the 50-texture full method, every seed of its row; the output folder)."""
     return ([os.path.join(root, 'runs', table1.run_name(T, v, s))
-             for T, v, s in planned_runs(args.preset, args.seeds, args.full_seeds) if T == 50 and v == table1.FULL_METHOD],
+             for T, v, s in planned_runs(args.preset, args.seeds, args.full_seeds)
+             if T == 50 and v == table1.FULL_METHOD],
             os.path.join(root, 'results', 'kitting'))
 
 
@@ -374,7 +389,8 @@ def kitting_jobs(args, root, todo_only=True):
     if todo_only and kitting_current(args, root):
         return []
     runs, out = kitting_runs(args, root)
-    argv = [PY, script('kitting_demo.py'), '--run', *runs, '--out', out, '--quiet', '--workers', str(args.jobs),
+    argv = [PY, script('kitting_demo.py'), '--run', *runs, '--out', out, '--quiet',
+            '--workers', str(args.jobs),
             '--splits', *KIT_SPLITS] + (['--methods', *args.kit_methods] if args.kit_methods else [])
     argv += ['--episodes', str(args.episodes or preset_part(args.preset, 'kitting')['episodes'])]
     return [('kitting', argv, os.path.join(root, 'logs', 'kitting.log'))]
@@ -383,7 +399,8 @@ def kitting_jobs(args, root, todo_only=True):
 def stage_kitting(args, root):
     jobs = kitting_jobs(args, root)
     if not jobs:
-        print(f'   {os.path.join(kitting_runs(args, root)[1], "kitting.json")} is up to date; skipped', flush=True)
+        print(f'   {os.path.join(kitting_runs(args, root)[1], "kitting.json")} is up to date; skipped',
+              flush=True)
         return
     run_jobs(jobs, 1, 'kitting', args.gpus, gpu_record(root))
 
@@ -411,16 +428,19 @@ MAX_GRASPS = collect.MAX_SHARDS * collect.CollectConfig.shard_size
 @dataclass
 class ReproduceConfig:
     """reproduce.py's flags; ROOT/reproduce_config.json holds them resolved (resolved_config)."""
-    preset: str = arg('quick', 'quick: the laptop reproduction; paper: the paper\'s scale (GPU); smoke: a tiny '
-                               'end-to-end check', choices=lambda: list(presets.PRESETS))
+    preset: str = arg('quick', 'quick: the laptop reproduction; paper: the paper\'s scale (GPU); smoke: a '
+                               'tiny end-to-end check', choices=lambda: list(presets.PRESETS))
     root: str = arg(None, 'where data/, runs/ and results/ go', shown='runs/<preset>')
-    workers: int = arg(os.cpu_count() or 1, 'collection worker processes', bound=positive_int, shown='CPU count')
+    workers: int = arg(os.cpu_count() or 1, 'collection worker processes', bound=positive_int,
+                       shown='CPU count')
     steps: int = arg(None, 'training steps per run', bound=positive_int,
                      shown=lambda: ', '.join(f'{n} {p["reproduce"]["steps"] or p["train"]["steps"]}'
                                              for n, p in presets.PRESETS.items()))
     jobs: int = arg(None, 'training / evaluation processes at a time; with GPUs each job gets its own '
-                          '(CUDA_VISIBLE_DEVICES), round-robin when there are more jobs than GPUs', bound=positive_int,
-                    shown='one per GPU when there are GPUs, else one per CPU core, each with one torch thread')
+                          '(CUDA_VISIBLE_DEVICES), round-robin when there are more jobs than GPUs',
+                    bound=positive_int,
+                    shown='one per GPU when there are GPUs, else one per CPU core, each with one torch '
+                          'thread')
     gpus: list = arg(None, 'GPU ids to spread the jobs over, none for CPU only', nargs='*', metavar='ID',
                      shown='every visible GPU: CUDA_VISIBLE_DEVICES, else all that torch sees')
     seeds: int = preset_arg(f'seeds of every row of Table 1, 1 to {MAX_SEEDS}', 'reproduce', 'seeds',
@@ -433,26 +453,31 @@ class ReproduceConfig:
                                  int_in(1, MAX_GRASPS))
     batch_size: int = preset_arg('samples per training step', 'train', 'batch_size')
     episodes: int = preset_arg('kitting goal scenes per condition', 'kitting', 'episodes')
-    kit_methods: list = arg(None, 'kitting_demo.py --methods of the kitting stage: a test-only override, like '
-                                  '--width-div', nargs='+', choices=lambda: kitting_methods()[0], metavar='METHOD',
+    kit_methods: list = arg(None, 'kitting_demo.py --methods of the kitting stage: a test-only override, '
+                                  'like --width-div', nargs='+', choices=lambda: kitting_methods()[0],
+                            metavar='METHOD',
                             shown=lambda: 'kitting_demo.py\'s: ' + ' '.join(kitting_methods()[1]))
-    width_div: int = arg(1, 'divide every run\'s channels by N (train.py --width-div): a test-only size override '
-                            'that keeps the architecture\'s depth and strides', bound=positive_int,
+    width_div: int = arg(1, 'divide every run\'s channels by N (train.py --width-div): a test-only size '
+                            'override that keeps the architecture\'s depth and strides', bound=positive_int,
                          shown='1, the preset\'s architecture')
-    figures: str = arg(None, 'offline_eval.py heatmap and PCA figures for seed 0 of every row (seed0), only of the '
-                             'full method (full), or none (the numbers only)', choices=['seed0', 'full', 'none'],
+    figures: str = arg(None, 'offline_eval.py heatmap and PCA figures for seed 0 of every row (seed0), only '
+                             'of the full method (full), or none (the numbers only)',
+                       choices=['seed0', 'full', 'none'],
                        shown=lambda: presets.per_preset('reproduce', 'figures'))
     table: str = arg('ours', 'ours: Table 1 with our loss reading (query anchor, averaged L_reg); both: also '
-                             'table1_as_written.*, the 12 variants with the loss as the paper prints it (train.py '
-                             '--anchor map --reg sum), into ROOT/runs_as_written', choices=['ours', 'both'])
-    print_commands: bool = arg(False, 'print every command of the reproduction, one per line, in stage order, and '
-                                      'exit: a cluster\'s scheduler (a Slurm job array, GNU parallel) runs them, each '
-                                      'stage\'s commands independent of each other, one stage after the other')
+                             'table1_as_written.*, the 12 variants with the loss as the paper prints it '
+                             '(train.py --anchor map --reg sum), into ROOT/runs_as_written',
+                     choices=['ours', 'both'])
+    print_commands: bool = arg(False, 'print every command of the reproduction, one per line, in stage '
+                                      'order, and exit: a cluster\'s scheduler (a Slurm job array, GNU '
+                                      'parallel) runs them, each stage\'s commands independent of each '
+                                      'other, one stage after the other')
 
 
 def build_parser():
     """reproduce.py's flags from ReproduceConfig (util.config_parser)."""
-    return config_parser(ReproduceConfig, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    return config_parser(ReproduceConfig, description=__doc__,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
 
 
 def main(argv=None):
@@ -508,7 +533,8 @@ def check_commands(args, root, runs):
 
 def stages(args, root, runs):
     """[(key, title, jobs(todo_only))] of the reproduction, in order; each stage's jobs are independent."""
-    out = [('collect', f'collect the six datasets of Table 1 into {root}/data', lambda t: collect_jobs(args, root, t)),
+    out = [('collect', f'collect the six datasets of Table 1 into {root}/data',
+            lambda t: collect_jobs(args, root, t)),
            ('train', f'train the 12 variants of Table 1 into {root}/runs',
             lambda t: train_jobs(args, root, runs, todo_only=t)),
            ('eval', 'offline evaluation of every run', lambda t: eval_jobs(args, root, runs, todo_only=t)),
@@ -519,7 +545,8 @@ def stages(args, root, runs):
         title = 'Table I with the loss as written (--anchor map --reg sum)'
         out += [('train_as_written', f'train the 12 variants with the loss as written into {root}/{d}',
                  lambda t: train_jobs(args, root, runs, d, flags, t)),
-                ('eval_as_written', f'offline evaluation of {root}/{d}', lambda t: eval_jobs(args, root, runs, d, t)),
+                ('eval_as_written', f'offline evaluation of {root}/{d}',
+                 lambda t: eval_jobs(args, root, runs, d, t)),
                 ('tables_as_written', f'Table 1 as written into {root}/results',
                  lambda t: table_jobs(root, d, 'table1_as_written', title))]
     return out
@@ -530,8 +557,8 @@ def resolved_config(args, root, runs):
     and the runs of Table 1."""
     train_p = preset_part(args.preset, 'train')
     n_train, n_val = grasps_of(args)
-    return {**asdict(args), 'root': root, 'steps': train_steps(args), 'train_grasps': n_train, 'val_grasps': n_val,
-            'batch_size': args.batch_size or train_p['batch_size'],
+    return {**asdict(args), 'root': root, 'steps': train_steps(args), 'train_grasps': n_train,
+            'val_grasps': n_val, 'batch_size': args.batch_size or train_p['batch_size'],
             'episodes': args.episodes or preset_part(args.preset, 'kitting')['episodes'],
             'figures': figures_of(args),
             'seeds': args.seeds or preset_part(args.preset, 'reproduce')['seeds'],
@@ -547,11 +574,11 @@ def run_stages(args, root, runs):
     # shared cores a 2-thread step of the tiny model measured 25x slower than a 1-thread one (OpenMP
     # threads waiting on each other).
     if args.gpus:
-        print(f'GPUs {", ".join(args.gpus)}, {args.jobs} job(s) at a time, each on its own GPU while there are '
-              f'enough; which GPU ran what: {gpu_record(root)}', flush=True)
+        print(f'GPUs {", ".join(args.gpus)}, {args.jobs} job(s) at a time, each on its own GPU while there '
+              f'are enough; which GPU ran what: {gpu_record(root)}', flush=True)
     else:
-        print(f'{args.jobs} job(s) at a time on {os.cpu_count()} CPU cores, {job_threads(args)} torch thread(s) each; '
-              f'collection with {args.workers} worker(s)', flush=True)
+        print(f'{args.jobs} job(s) at a time on {os.cpu_count()} CPU cores, {job_threads(args)} torch '
+              f'thread(s) each; collection with {args.workers} worker(s)', flush=True)
     write_json(os.path.join(root, 'reproduce_config.json'), resolved_config(args, root, runs))
     times, t_all = {}, time.time()
 
@@ -562,9 +589,12 @@ def run_stages(args, root, runs):
         times[key] = time.time() - t
         print(f'== {key}: {times[key] / 60:.1f} min', flush=True)
 
-    stage('collect', f'1/4 collect the six datasets of Table 1 into {root}/data', lambda: stage_collect(args, root))
-    stage('train', f'2/4 train the 12 variants of Table 1 into {root}/runs', lambda: stage_train(args, root, runs))
-    stage('eval', f'3/4 offline evaluation and Table 1 into {root}/results', lambda: stage_eval(args, root, runs))
+    stage('collect', f'1/4 collect the six datasets of Table 1 into {root}/data',
+          lambda: stage_collect(args, root))
+    stage('train', f'2/4 train the 12 variants of Table 1 into {root}/runs',
+          lambda: stage_train(args, root, runs))
+    stage('eval', f'3/4 offline evaluation and Table 1 into {root}/results',
+          lambda: stage_eval(args, root, runs))
     stage('kitting', f'4/4 kitting demo into {root}/results/kitting', lambda: stage_kitting(args, root))
     if args.table == 'both':
         d, flags = AS_WRITTEN
@@ -578,13 +608,14 @@ def run_stages(args, root, runs):
           + f'; total {total / 60:.1f} min')
     print(f'datasets:  {root}/data/*  (contact sheets: {root}/data/*/contact_sheet.png; '
           f'texture sheet: {root}/results/textures.png)')
-    print(f'runs:      {root}/runs/tex<T>_<variant>_s<seed>/  (config.json, metrics.jsonl, loss.png, ckpt.pt, '
-          f'offline_eval.json, heatmaps_<split>.png, pca.png); logs in {root}/logs/')
+    print(f'runs:      {root}/runs/tex<T>_<variant>_s<seed>/  (config.json, metrics.jsonl, loss.png, '
+          f'ckpt.pt, offline_eval.json, heatmaps_<split>.png, pca.png); logs in {root}/logs/')
     print(f'Table 1:   {root}/results/table1.md, table1.csv, table1.tex, table1.png; '
           f'heatmaps_tex<T>_val_unseen.png, pca_tex<T>.png; the paper\'s claims called: claims.md')
     print(f'kitting:   {root}/results/kitting/  (kitting.json, kitting.md, fig2_*.png, kitting_failures.png)')
     if args.table == 'both':
-        print(f'as written: {root}/results/table1_as_written.md, .csv, .tex, .png (runs in {root}/runs_as_written/)')
+        print(f'as written: {root}/results/table1_as_written.md, .csv, .tex, .png '
+              f'(runs in {root}/runs_as_written/)')
 
 
 if __name__ == '__main__':

@@ -10,7 +10,7 @@ row 0 at the top, integer coordinates at pixel centres; overhead images have x a
 world -y; segmentation holds per-episode object ids (0, 1, ...), -1 for floor, bins, sky.
 
 Headless (p.DIRECT, TinyRenderer on the CPU) by default; `python sim.py --gui` opens a window and plays a few
-random grasps. Choices the paper leaves open are marked `# Note:` and listed in the README.
+random grasps. Choices the paper leaves open are marked `# Note:` and listed in docs/choices.md.
 """
 import atexit
 import contextlib

@@ -127,7 +127,8 @@ def paired_bootstrap(a, b, groups=None, seeds=None, n_boot=N_BOOT, rng=0, level=
     """
     a, b = np.asarray(a, dtype=np.float64).reshape(-1), np.asarray(b, dtype=np.float64).reshape(-1)
     if a.shape != b.shape:
-        raise ValueError(f'paired values of different lengths ({len(a)} and {len(b)}); pair them sample by sample')
+        raise ValueError(f'paired values of different lengths ({len(a)} and {len(b)}); '
+                         f'pair them sample by sample')
     return bootstrap_ci(a - b, groups, seeds, n_boot, rng, level)
 
 
@@ -136,12 +137,13 @@ def difference_ci(a, b, same_samples=False, same_seeds=False, n_boot=N_BOOT, rng
 
     a, b: (values, groups, seeds) of each arm, as bootstrap_ci takes them (each arm's number is the mean
     over its seeds of each seed's mean). same_samples: every seed of both arms was scored on one test set
-    (the same episodes, e.g. two variants on Val Unseen): one draw of episodes serves both, paired; else each arm's
-    episodes are drawn on their own. same_seeds: the arms are the same trained models (seed k of A is
-    seed k of B, e.g. one model on two splits): one draw of seeds serves both; else each arm's own.
+    (the same episodes, e.g. two variants on Val Unseen): one draw of episodes serves both, paired; else
+    each arm's episodes are drawn on their own. same_seeds: the arms are the same trained models (seed k of
+    A is seed k of B, e.g. one model on two splits): one draw of seeds serves both; else each arm's own.
     """
     (Sa, Ca), (Sb, Cb) = _tables(*a), _tables(*b)
-    if same_samples and not (np.array_equal(np.unique(a[1]), np.unique(b[1])) and np.all(Ca > 0) and np.all(Cb > 0)):
+    if same_samples and not (np.array_equal(np.unique(a[1]), np.unique(b[1]))
+                             and np.all(Ca > 0) and np.all(Cb > 0)):
         raise ValueError('same_samples, but the arms were not all scored on the same episodes')
     if same_seeds and Sa.shape[0] != Sb.shape[0]:
         raise ValueError(f'same_seeds, but the arms have {Sa.shape[0]} and {Sb.shape[0]} seeds')
@@ -168,7 +170,8 @@ def mcnemar_exact(a, b):
     1.0 when no pair is discordant."""
     a, b = np.asarray(a, dtype=bool).reshape(-1), np.asarray(b, dtype=bool).reshape(-1)
     if a.shape != b.shape:
-        raise ValueError(f'paired hits of different lengths ({len(a)} and {len(b)}); pair them sample by sample')
+        raise ValueError(f'paired hits of different lengths ({len(a)} and {len(b)}); '
+                         f'pair them sample by sample')
     n01, n10 = int(np.sum(a & ~b)), int(np.sum(~a & b))
     n = n01 + n10
     if n == 0:

@@ -33,8 +33,10 @@ from util import (ArgParser, InputError, end_jobs, positive_int, pyplot, read_js
 
 PANELS = (('train', 'Train (500 of its own training set)'), ('val_train50', 'Val Train'))
 DATASETS = ('train50', 'val_train50')    # of DATA: the training set and the validation set, no reported split
-OWN_FLAGS = ('--data', '--out', '--max-samples', '--steps', '--val', '--val-every', '--resume')   # set per run here
-TRAIN_PY = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'train.py')   # run from any current folder
+# set per run here
+OWN_FLAGS = ('--data', '--out', '--max-samples', '--steps', '--val', '--val-every', '--resume')
+# run from any current folder
+TRAIN_PY = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'train.py')
 
 
 def colour_floors(data, stride):
@@ -45,8 +47,8 @@ def colour_floors(data, stride):
 
 
 def curve(run, n_data):
-    """(its training-set size, [(grasps seen, {panel: acc})]) of a run, from its config.json (of a training set
-    of n_data samples) and its metrics.jsonl validation lines."""
+    """(its training-set size, [(grasps seen, {panel: acc})]) of a run, from its config.json (of a training
+    set of n_data samples) and its metrics.jsonl validation lines."""
     cfg = read_json(os.path.join(run, 'config.json'))['config']
     B = cfg['batch_size']
     return cfg['max_samples'] or n_data, [
@@ -60,7 +62,8 @@ def train_argv(data, run, n, steps, val_every, train_args=''):
     train, val = (os.path.join(data, d) for d in DATASETS)
     return ['--data', train, '--out', run, '--max-samples', str(n),
             '--steps', str(steps), '--schedule', 'constant', '--negatives', 'both', '--grasp-place',
-            '--val', train, val, '--val-every', str(val_every), '--threads', '1', '--quiet', *train_args.split()]
+            '--val', train, val, '--val-every', str(val_every), '--threads', '1', '--quiet',
+            *train_args.split()]
 
 
 def run_state(run, want):
@@ -70,7 +73,8 @@ def run_state(run, want):
     if not os.path.exists(os.path.join(run, 'ckpt.pt')):
         return 'new', []
     have = read_json(os.path.join(run, 'config.json'))['config']
-    diff = [k for k, v in have.items() if k not in T.RESUME_FREE and not T.same_setting(k, v, getattr(want, k, None))]
+    diff = [k for k, v in have.items()
+            if k not in T.RESUME_FREE and not T.same_setting(k, v, getattr(want, k, None))]
     if diff:
         return 'other', diff
     step = int(read_checkpoint(os.path.join(run, 'ckpt.pt'), keys=('step',), mmap=True)['step'])
@@ -81,7 +85,8 @@ def wait_ok(run, proc):
     """Wait for the train.py process of `run`; a failed one ends the sweep (its error is printed above)."""
     if proc.wait() != 0:
         raise SystemExit(f'sweep.py: train.py for {run} failed (exit status {proc.returncode}); see its '
-                         f'message above, fix it and rerun the same sweep.py command (finished runs are kept).')
+                         f'message above, fix it and rerun the same sweep.py command '
+                         f'(finished runs are kept).')
 
 
 def plot(curves, floors, patch, path, n_textures):
@@ -112,14 +117,17 @@ def main(argv=None):
     ap.add_argument('--sizes', type=positive_int, nargs='+', default=[5000, 10000],
                     help='training-set sizes, grasps (default: 5000 10000)')
     ap.add_argument('--steps', type=positive_int, default=2000, help='steps per run (default: 2000)')
-    ap.add_argument('--val-every', type=positive_int, default=250, help='steps between validations (default: 250)')
+    ap.add_argument('--val-every', type=positive_int, default=250,
+                    help='steps between validations (default: 250)')
     ap.add_argument('--jobs', type=positive_int, default=2, help='runs at a time, 1 thread each (default: 2)')
-    ap.add_argument('--train-args', default='', help='more train.py flags for every run, one string (default: none)')
+    ap.add_argument('--train-args', default='',
+                    help='more train.py flags for every run, one string (default: none)')
     a = ap.parse_args(argv)
     clash = [f for f in a.train_args.split() if f.split('=')[0] in OWN_FLAGS]
     if clash:
-        raise InputError(f'--train-args {a.train_args!r}: sweep.py sets {clash[0]} of every run itself (from --data, '
-                         f'--out, --sizes, --steps, --val-every). Pass it to sweep.py, or leave it out.')
+        raise InputError(f'--train-args {a.train_args!r}: sweep.py sets {clash[0]} of every run itself '
+                         f'(from --data, --out, --sizes, --steps, --val-every). '
+                         f'Pass it to sweep.py, or leave it out.')
     train = os.path.join(a.data, 'train50')
     missing = [d for d in DATASETS if not os.path.isdir(os.path.join(a.data, d))]
     if missing:
@@ -128,8 +136,8 @@ def main(argv=None):
     n_data, n_textures = len(train_set), train_set.meta['textures']
     too_big = [n for n in a.sizes if n > n_data]
     if too_big:
-        raise InputError(f'--sizes {" ".join(map(str, too_big))}: {train} holds only {n_data} samples. Pass sizes '
-                         f'up to {n_data}, or collect more grasps into it.')
+        raise InputError(f'--sizes {" ".join(map(str, too_big))}: {train} holds only {n_data} samples. '
+                         f'Pass sizes up to {n_data}, or collect more grasps into it.')
     procs, runs = [], {}
     try:
         for n in a.sizes:
@@ -146,8 +154,9 @@ def main(argv=None):
                 wait_ok(*procs[0])
                 procs.pop(0)
             print(f'sweep: {"resuming" if state == "resume" else "training"} {run}', flush=True)
-            procs.append((run, subprocess.Popen([sys.executable, TRAIN_PY, *argv] + (['--resume'] if state == 'resume'
-                                                                                  else []), start_new_session=True)))
+            procs.append((run, subprocess.Popen([sys.executable, TRAIN_PY, *argv]
+                                                + (['--resume'] if state == 'resume' else []),
+                                                start_new_session=True)))
         while procs:                          # each left in `procs` until it ended, for the `finally`
             wait_ok(*procs[0])
             procs.pop(0)
@@ -157,7 +166,8 @@ def main(argv=None):
     stride = read_json(os.path.join(runs[a.sizes[0]], 'config.json'))['model_config']['out_stride']
     floors, patch = colour_floors(a.data, stride)
     write_json(os.path.join(a.out, 'learning_curve.json'),
-               {'curves': {str(n): c for n, c in curves.items()}, 'colour_match': floors, 'colour_patch': patch})
+               {'curves': {str(n): c for n, c in curves.items()}, 'colour_match': floors,
+                'colour_patch': patch})
     plot(curves, floors, patch, os.path.join(a.out, 'learning_curve.png'), n_textures)
     for n, pts in curves.items():
         best = max(pts, key=lambda t: t[1]['val_train50'])

@@ -6,7 +6,8 @@
 Reads every RUNS/*/offline_eval.json (written by offline_eval.py), groups the
 runs by (training textures, variant), and writes OUT/table1.md, .csv and .tex
 (ours as mean [95 % interval] where the runs saved their per-sample hits, else mean ± std over
-seeds; the paper's number beside it in parentheses) and the bar chart OUT/table1.png. Variants (Sec. II-B, IV-A):
+seeds; the paper's number beside it in parentheses) and the bar chart OUT/table1.png. \
+Variants (Sec. II-B, IV-A):
     Gamma        negatives at Gamma-distributed distances
     Full         every other cell of the map as a negative
     Grasp:Place  the g<->p and p<->g contrastive terms on top of the two wrist terms
@@ -24,7 +25,8 @@ import numpy as np
 import stats
 from dataset import read_npz
 from presets import SPLIT_TITLES, SPLITS          # the columns of Table I
-from util import ArgParser, InputError, atomic_write_bytes, best_key, positive_int, pyplot, read_json, run_main, save_figure
+from util import (ArgParser, InputError, atomic_write_bytes, best_key, positive_int, pyplot, read_json,
+                  run_main, save_figure)
 
 TEXTURES = (10, 50)
 
@@ -63,16 +65,19 @@ FULL_METHOD = 'full_gamma_gp'
 # check marks (the paper lists the 50-texture block's Full + G:P and Full + Gamma rows
 # in the other order than the 10-texture block; we key by columns, not by row position).
 PAPER = {
-    (10, 'gamma'): (23, 22, 20, 21), (10, 'gamma_gp'): (20, 19, 19, 18), (10, 'full'): (51, 29, 31, 31),
-    (10, 'full_gamma'): (82, 31, 32, 34), (10, 'full_gp'): (23, 26, 30, 29), (10, 'full_gamma_gp'): (88, 54, 59, 60),
-    (50, 'gamma'): (23, 24, 25, 24), (50, 'gamma_gp'): (25, 27, 27, 27), (50, 'full'): (70, 60, 59, 59),
-    (50, 'full_gamma'): (26, 34, 31, 32), (50, 'full_gp'): (45, 29, 29, 28), (50, 'full_gamma_gp'): (83, 69, 70, 71),
+    (10, 'gamma'): (23, 22, 20, 21), (10, 'gamma_gp'): (20, 19, 19, 18),
+    (10, 'full'): (51, 29, 31, 31), (10, 'full_gamma'): (82, 31, 32, 34),
+    (10, 'full_gp'): (23, 26, 30, 29), (10, 'full_gamma_gp'): (88, 54, 59, 60),
+    (50, 'gamma'): (23, 24, 25, 24), (50, 'gamma_gp'): (25, 27, 27, 27),
+    (50, 'full'): (70, 60, 59, 59), (50, 'full_gamma'): (26, 34, 31, 32),
+    (50, 'full_gp'): (45, 29, 29, 28), (50, 'full_gamma_gp'): (83, 69, 70, 71),
 }
 
 
 def variant_of(negatives, grasp_place):
     """The variant name of a run from its train.py --negatives and Grasp:Place."""
-    return next(v.name for v in VARIANTS.values() if (v.negatives, v.grasp_place) == (negatives, bool(grasp_place)))
+    return next(v.name for v in VARIANTS.values()
+                if (v.negatives, v.grasp_place) == (negatives, bool(grasp_place)))
 
 
 def run_name(textures, variant, seed):
@@ -86,7 +91,8 @@ def load_evals(runs_dir):
     """Every RUNS/*/offline_eval.json as records {textures, variant, seed, acc {split: mean},
     chance {split: mean}, floors {split: {random_object, colour {patch: mean}[, untrained]}}}."""
     if not os.path.isdir(runs_dir):
-        raise InputError(f'{runs_dir}: no such folder. Pass the folder of run folders (reproduce.py: ROOT/runs).')
+        raise InputError(f'{runs_dir}: no such folder. '
+                         f'Pass the folder of run folders (reproduce.py: ROOT/runs).')
     recs, folders = [], {}           # folders: (textures, variant, seed) -> the run folder that has it
     for path in sorted(glob.glob(os.path.join(runs_dir, '*', 'offline_eval.json'))):
         try:
@@ -127,8 +133,8 @@ def check_finished(path, run):
     that holds its ckpt.pt must hold the one that was scored (its SHA-256, recorded by offline_eval.py)."""
     step, steps = run.get('step'), run.get('steps')
     if step is not None and steps is not None and step < steps:
-        raise InputError(f'{path}: scored at step {step} of a {steps}-step run. Finish the run (train.py --resume) '
-                         f'and rerun offline_eval.py --run {os.path.dirname(path)}.')
+        raise InputError(f'{path}: scored at step {step} of a {steps}-step run. Finish the run '
+                         f'(train.py --resume) and rerun offline_eval.py --run {os.path.dirname(path)}.')
     ckpt = os.path.join(os.path.dirname(path), 'ckpt.pt')
     again = f'Rerun offline_eval.py --run {os.path.dirname(path)}.'
     if not os.path.exists(ckpt):            # evaluations shared without their checkpoints
@@ -159,20 +165,23 @@ def read_per_sample(path):
                 m = rest[:-len('/grasp')]
                 out.setdefault(split, {})[m] = (v.astype(np.float64) + arrays[f'{split}/{m}/place']) / 2
     except (InputError, ValueError, KeyError) as err:
-        raise InputError(f'{path}: not an offline_eval.py per-sample file ({type(err).__name__}: {err}). Rerun '
-                         f'offline_eval.py --run {os.path.dirname(path)}.') from None
+        raise InputError(f'{path}: not an offline_eval.py per-sample file ({type(err).__name__}: {err}). '
+                         f'Rerun offline_eval.py --run {os.path.dirname(path)}.') from None
     return out
 
 
 # The floors with candidates (offline_eval.CANDIDATE_FLOORS), each candidate chosen on Val Train.
-CANDIDATE_FLOORS = {'colour': 'colour match', 'chroma': 'chromaticity match', 'greyworld': 'grey-world colour match',
-                    'greyworld_chroma': 'grey-world chromaticity match', 'histogram': 'colour histogram match'}
+CANDIDATE_FLOORS = {'colour': 'colour match', 'chroma': 'chromaticity match',
+                    'greyworld': 'grey-world colour match',
+                    'greyworld_chroma': 'grey-world chromaticity match',
+                    'histogram': 'colour histogram match'}
 
 
 def val_train_choice(runs):
-    """A candidate floor's candidate (e.g. the colour match's patch sizes '<pw>x<pb>') from each run's Val Train
-    accuracies [{candidate: acc}], acc a fraction or offline_eval's {grasp, place, mean}: the best mean over
-    the runs, a tie to the largest candidate (util.best_key). offline_eval, sweep and kitting choose by it too."""
+    """A candidate floor's candidate (e.g. the colour match's patch sizes '<pw>x<pb>') from each run's Val
+    Train accuracies [{candidate: acc}], acc a fraction or offline_eval's {grasp, place, mean}: the best
+    mean over the runs, a tie to the largest candidate (util.best_key). offline_eval, sweep and kitting
+    choose by it too."""
     mean = lambda acc: acc['mean'] if isinstance(acc, dict) else acc
     return best_key({k: np.mean([mean(r[k]) for r in runs]) for k in runs[0]})
 
@@ -181,7 +190,8 @@ def floor_choice(records, floor='colour'):
     """A candidate floor's candidate (e.g. the colour match's patch sizes): the one with the best mean Val
     Train accuracy over the records that have it (Val Train only: the reported columns never choose it),
     by val_train_choice. None if none."""
-    fl = [r['floors']['val_train'][floor] for r in records if floor in r.get('floors', {}).get('val_train', {})]
+    fl = [r['floors']['val_train'][floor] for r in records
+          if floor in r.get('floors', {}).get('val_train', {})]
     if not fl:
         return None
     return val_train_choice(fl)
@@ -213,8 +223,9 @@ BOOT_SEED = 0      # the bootstrap's generator seed: the same runs give the same
 
 
 def interval(recs, method, split):
-    """(lo, hi) 95 % bootstrap interval of the mean of `method`'s per-sample values over recs (stats.bootstrap_ci:
-    episodes and, with several records, seeds resampled), or None unless every record saved them."""
+    """(lo, hi) 95 % bootstrap interval of the mean of `method`'s per-sample values over recs
+    (stats.bootstrap_ci: episodes and, with several records, seeds resampled), or None unless every record
+    saved them."""
     if not recs or not all(method in r.get('samples', {}).get(split, {}) for r in recs):
         return None
     vals, eps, seeds = per_sample(recs, method, split)
@@ -224,7 +235,8 @@ def interval(recs, method, split):
 def margin_interval(recs, method, split):
     """(lo, hi) 95 % interval of the full method's records minus `method` (a floor of the same samples), by
     the paired bootstrap over episodes and seeds (stats.paired_bootstrap), or None unless every record saved
-    its per-sample hits on the same episodes and one of them the floor's (which depends on the samples alone)."""
+    its per-sample hits on the same episodes and one of them the floor's (which depends on the samples
+    alone)."""
     got = [r.get('samples', {}).get(split, {}) for r in recs]
     floor = next((g for g in got if method in g), None)
     if not recs or floor is None or not all('learned' in g and np.array_equal(g['episode'], floor['episode'])
@@ -264,7 +276,8 @@ def aggregate(records, seeds=None):
         if not rs:
             continue
         rf = [r for r in rs if 'colour' in r.get('floors', {}).get('train', {})]
-        ru = [r for r in rs if r['variant'] == FULL_METHOD and 'untrained' in r.get('floors', {}).get('train', {})]
+        ru = [r for r in rs
+              if r['variant'] == FULL_METHOD and 'untrained' in r.get('floors', {}).get('train', {})]
         per_run = {'random_cell': (rs, 'random_cell', lambda r, s: r['chance'][s]),
                    'random_object': (rf, 'random_object', lambda r, s: r['floors'][s]['random_object']),
                    'colour': (rf, f'colour/{patch}', lambda r, s: r['floors'][s]['colour'][patch]),
@@ -279,7 +292,8 @@ def aggregate(records, seeds=None):
             if runs:
                 st = _stats([{s: value(r, s) for s in SPLITS} for r in runs])
                 seeds_word = 'seed' if len(runs) == 1 else 'seeds'
-                title = {'colour': f'colour match ({patch} px)', 'untrained': f'untrained encoders ({len(runs)} {seeds_word})',
+                title = {'colour': f'colour match ({patch} px)',
+                         'untrained': f'untrained encoders ({len(runs)} {seeds_word})',
                          'strongest': strongest and f'strongest floor: {CANDIDATE_FLOORS[strongest[0]]} '
                                                     f'({strongest[1]} px)'}.get(k, FLOORS[k])
                 # the floors other than the untrained encoders depend on the samples alone: one run's
@@ -349,7 +363,8 @@ def checks(rows, floors=None):
         parts = []
         for v in ('full_gamma', 'full_gp', 'gamma_gp'):     # lacking G:P, Gamma, Full
             o = by[(T, v)]
-            parts.append(f'{VARIANTS[v].title} ' + (f'{100 * (m - o["mean"]["val_unseen"]):+.1f}' if o['n'] else 'not run'))
+            parts.append(f'{VARIANTS[v].title} '
+                         + (f'{100 * (m - o["mean"]["val_unseen"]):+.1f}' if o['n'] else 'not run'))
         gap = 100 * (m - best['mean']['val_seen'])
         out.append(f'- {T} textures: Full + Gamma + G:P on Val Unseen '
                    f'{fmt(m, best["std"]["val_unseen"], _ci(best, "val_unseen"))}; '
@@ -372,8 +387,8 @@ def to_markdown(rows, floors, title='Table I, reproduced'):
     floors of each texture count and the full method's margin over the colour match."""
     head = ['Textures', 'Gamma', 'Full', 'Grasp:Place', 'Seeds'] + [SPLIT_TITLES[s] for s in SPLITS]
     with_ci = any(_ci(r, s) for r in rows for s in SPLITS)
-    ours = ('ours as mean [95 % interval: a bootstrap over episodes and seeds] (mean ± std over seeds for runs '
-            'without per-sample results)' if with_ci else 'ours as mean ± std over seeds')
+    ours = ('ours as mean [95 % interval: a bootstrap over episodes and seeds] (mean ± std over seeds for '
+            'runs without per-sample results)' if with_ci else 'ours as mean ± std over seeds')
     lines = [f'# {title}', '',
              f'Offline accuracy (Sec. IV-A), % (mean of grasp and place): {ours}, '
              "(the paper's Table I number).", '',
@@ -396,9 +411,10 @@ def to_markdown(rows, floors, title='Table I, reproduced'):
               'of nearest mean RGB to the wrist pixel\'s, patch sizes wrist x bin chosen on Val Train); '
               'untrained encoders (the full method\'s architecture at its initial weights, same seeds).']
     if any('strongest' in f for f in floors.values()):
-        lines[-1] += (' The strongest floor: the best on Val Train of the colour match, its illumination-normalised '
-                      'forms (chromaticity, grey-world, both) and the colour-histogram match, each at its patch '
-                      'chosen on Val Train; the margins\' intervals are paired bootstraps over the same episodes.')
+        lines[-1] += (' The strongest floor: the best on Val Train of the colour match, its '
+                      'illumination-normalised forms (chromaticity, grey-world, both) and the '
+                      'colour-histogram match, each at its patch chosen on Val Train; the margins\' '
+                      'intervals are paired bootstraps over the same episodes.')
     ck = checks(rows, floors)
     if ck:
         lines += ['', 'Checks:'] + ck
@@ -425,18 +441,20 @@ def to_csv(rows, floors):
         chance = floors[T]['random_cell']['mean']
         name = f['key'] if f['key'] != 'strongest' else f'strongest={f["method"]}'
         w.writerow([T, name, '', '', '', f['n'] if f['std'] else '']
-                   + [x for s in SPLITS for x in (pct(f['mean'][s]), pct(_std(f, s)), '', pct(chance[s]))] + bounds(f))
+                   + [x for s in SPLITS for x in (pct(f['mean'][s]), pct(_std(f, s)), '', pct(chance[s]))]
+                   + bounds(f))
     return buf.getvalue()
 
 
 def to_tex(rows, floors):
     """A tabular in the layout of the paper's Table I; cells 'ours$\\pm$std (paper)', then the floors.
     Needs amssymb."""
-    lines = ['% Table I reproduced: ours (mean [95 % interval], else mean$\\pm$std over seeds) and the paper\'s '
-             'number in parentheses.',
+    lines = ['% Table I reproduced: ours (mean [95 % interval], else mean$\\pm$std over seeds) and the '
+             'paper\'s number in parentheses.',
              '% Needs \\usepackage{amssymb} for \\checkmark.',
              '\\begin{tabular}{|c|c|c|c|c|c|c|c|}', '\\hline',
-             'Num Train Textures & Gamma & Full Image & Grasp:Place & Train & Val Train & Val Seen & Val Unseen \\\\',
+             'Num Train Textures & Gamma & Full Image & Grasp:Place & Train & Val Train & Val Seen & '
+             'Val Unseen \\\\',
              '\\hline']
     tex = lambda m, sd, ci=None: fmt(m, sd, ci).replace(' ± ', '$\\pm$').replace('—', '--')
     for i, r in enumerate(rows):
@@ -452,7 +470,8 @@ def to_tex(rows, floors):
     return '\n'.join(lines) + '\n'
 
 
-# Line styles of the floors: each clearly apart at lw 1.2 (dots, dash-dot, dashes, solid, long dash + two dots).
+# Line styles of the floors: each clearly apart at lw 1.2 (dots, dash-dot, dashes, solid, long dash + two
+# dots).
 FLOOR_STYLES = {'random_cell': (0, (1, 1.5)), 'random_object': '-.', 'colour': '--', 'strongest': '-',
                 'untrained': (0, (6, 1.5, 1, 1.5, 1, 1.5))}
 
@@ -480,8 +499,8 @@ def plot(rows, floors, path, title='Table I'):
             for k, ls in FLOOR_STYLES.items():
                 if k in floors.get(T, {}):
                     v = floors[T][k]['mean'][s]
-                    ax.hlines(100 * v, xs[0] - width / 2, xs[-1] + width / 2, colors=colours[j], linestyles=ls,
-                              lw=1.2)
+                    ax.hlines(100 * v, xs[0] - width / 2, xs[-1] + width / 2, colors=colours[j],
+                              linestyles=ls, lw=1.2)
         ax.set_xticks(x, [VARIANTS[r['variant']].title for r in rs], rotation=25, ha='right', fontsize=8)
         ax.set_title(f'{T} training textures', fontsize=10)
         ax.set_ylim(0, 100)
@@ -492,7 +511,8 @@ def plot(rows, floors, path, title='Table I'):
                  f'in the colour of their split)', fontsize=10)
     # one legend under the panels, clear of the bars: the splits, the paper's ticks, the floors' styles
     handles, _ = axes[0].get_legend_handles_labels()
-    handles += [Line2D([], [], color='grey', ls=ls, lw=1.2, label=FLOORS[k]) for k, ls in FLOOR_STYLES.items()]
+    handles += [Line2D([], [], color='grey', ls=ls, lw=1.2, label=FLOORS[k])
+                for k, ls in FLOOR_STYLES.items()]
     fig.legend(handles=handles, loc='lower center', ncol=len(handles), fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0.06, 1, 1))
     save_figure(fig, path)
@@ -512,15 +532,19 @@ def build(runs_dir, out_dir, seeds=None, name='table1', title='Table I, reproduc
 
 def main(argv=None):
     ap = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--runs', required=True, help='folder of run folders holding offline_eval.json (required)')
+    ap.add_argument('--runs', required=True,
+                    help='folder of run folders holding offline_eval.json (required)')
     ap.add_argument('--out', required=True, help='where table1.{md,csv,tex,png} go (required)')
-    ap.add_argument('--seeds', type=positive_int, default=None, help='use only seeds 0..N-1 (default: every seed found)')
-    ap.add_argument('--name', default='table1', help='output file stem, e.g. table1_as_written (default: table1)')
-    ap.add_argument('--title', default='Table I, reproduced', help='title line (default: Table I, reproduced)')
+    ap.add_argument('--seeds', type=positive_int, default=None,
+                    help='use only seeds 0..N-1 (default: every seed found)')
+    ap.add_argument('--name', default='table1',
+                    help='output file stem, e.g. table1_as_written (default: table1)')
+    ap.add_argument('--title', default='Table I, reproduced',
+                    help='title line (default: Table I, reproduced)')
     args = ap.parse_args(argv)
     if os.path.basename(args.name) != args.name or args.name in ('', '.', '..'):
-        raise InputError(f'--name {args.name}: a file stem, not a path (the files go into --out). Pass a name '
-                         f'like table1_as_written.')
+        raise InputError(f'--name {args.name}: a file stem, not a path (the files go into --out). '
+                         f'Pass a name like table1_as_written.')
     rows, floors = build(args.runs, args.out, args.seeds, args.name, args.title)
     sys.stdout.write(to_markdown(rows, floors, args.title))
     print(f'-> {args.out}/{args.name}.md, .csv, .tex, .png')

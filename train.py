@@ -12,7 +12,7 @@ over --ram-gb); batches and negatives are drawn from generators seeded by (seed,
 so a resumed run equals an uninterrupted one. One train.py at a time writes a run
 folder (its .lock).
 
-Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
+Choices the paper leaves open are marked `# Note:` here and listed in docs/choices.md.
 """
 import argparse
 import dataclasses
@@ -78,7 +78,7 @@ class TrainConfig:
     grasp_place: bool = arg(True, 'Grasp:Place: also contrast g<->p and p<->g (off: only the two wrist '
                                   'terms)')
     # Note: the paper writes L_con(phi_g, phi_w, v_g), anchor = the map's embedding ('map'). We swap anchor
-    # and positive ('query'), better on Val Train: README, the paper and ours; docs/results.md has both
+    # and positive ('query'), better on Val Train: docs/choices.md; docs/results.md has both
     # tables.
     anchor: str = arg('query', 'anchor of each L_con: map (as written: g or p, the map\'s own embedding) or '
                                'query (swapped: w or the other bin\'s embedding, a softmax over the map\'s '

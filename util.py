@@ -113,8 +113,8 @@ DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 
 def disk_full(folder, path):
     """The InputError of a write into `folder` (of the file `path`) that found its device full."""
-    return InputError(f'{folder}: no space left on its device (writing {os.path.basename(path)}). Free some space '
-                      f'and rerun the same command: what is finished is kept.')
+    return InputError(f'{folder}: no space left on its device (writing {os.path.basename(path)}). '
+                      f'Free some space and rerun the same command: what is finished is kept.')
 
 
 LOCK_NAME = '.lock'
@@ -131,7 +131,8 @@ def hold_lock(folder, what):
     try:
         f = open(path, 'a+')
     except OSError as e:
-        raise InputError(f'{folder}: cannot write into this folder ({(e.strerror or type(e).__name__).lower()}). '
+        raise InputError(f'{folder}: cannot write into this folder '
+                         f'({(e.strerror or type(e).__name__).lower()}). '
                          f'Check its permissions, or pass another folder.') from None
     try:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -265,7 +266,8 @@ class ArgParser(argparse.ArgumentParser):
 
 
 def _bounded(kind, lo=None, hi=None, lo_open=False):
-    """An argparse type: `kind` (int or float) within [lo, hi] (lo excluded when lo_open); floats must be finite."""
+    """An argparse type: `kind` (int or float) within [lo, hi] (lo excluded when lo_open); floats must be
+    finite."""
     what = 'an integer' if kind is int else 'a finite number'
     rng = ' and '.join(x for x in ((f'> {lo}' if lo_open else f'>= {lo}') if lo is not None else '',
                                    f'<= {hi}' if hi is not None else '') if x)
@@ -274,8 +276,10 @@ def _bounded(kind, lo=None, hi=None, lo_open=False):
         try:
             v = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f'must be {what}{" " + rng if rng else ""}, got {text!r}') from None
-        bad = (kind is float and not math.isfinite(v)) or (lo is not None and (v <= lo if lo_open else v < lo)) \
+            raise argparse.ArgumentTypeError(f'must be {what}{" " + rng if rng else ""}, '
+                                             f'got {text!r}') from None
+        bad = (kind is float and not math.isfinite(v)) \
+            or (lo is not None and (v <= lo if lo_open else v < lo)) \
             or (hi is not None and v > hi)
         if bad:
             raise argparse.ArgumentTypeError(f'must be {what}{" " + rng if rng else ""}, got {text!r}')
@@ -302,7 +306,7 @@ positive_float = float_in(0, lo_open=True)
 thread_count = int_in(0, os.cpu_count() or 1)
 
 
-# ----------------------------------------------------------------------------- a config dataclass -> its flags
+# ---------------------------------------------------------------------------- a config dataclass -> its flags
 
 def arg(default=None, help='', *, bound=None, factory=None, required=False, choices=None, nargs=None,
         metavar=None, aliases=(), shown=None):
@@ -375,7 +379,8 @@ def fast_bf16():
     if torch.cuda.is_available():
         return True
     cpu = torch.cpu
-    return any(getattr(cpu, f, lambda: False)() for f in ('_is_amx_tile_supported', '_is_avx512_bf16_supported'))
+    return any(getattr(cpu, f, lambda: False)()
+               for f in ('_is_amx_tile_supported', '_is_avx512_bf16_supported'))
 
 
 def use_bf16(precision):
@@ -425,7 +430,8 @@ class Progress:
     def update(self, n=1, **info):
         self.n += n
         if info:
-            self.info = ' '.join(f'{k}={v:.4g}' if isinstance(v, float) else f'{k}={v}' for k, v in info.items())
+            self.info = ' '.join(f'{k}={v:.4g}' if isinstance(v, float) else f'{k}={v}'
+                                 for k, v in info.items())
         self._draw()
 
     def _draw(self, force=False, end=''):
