@@ -2,33 +2,23 @@
 
     python offline_eval.py --run runs/quick/runs/tex50_full_gamma_gp_s0 --data runs/quick/data
 
-For every sample: the grasp prediction is the cell of Phi_B(I_grasp) with the
-largest dot product with phi_w (Phi_W(I_wrist) at the wrist centre), mapped back
-to image px by model.cell_to_px; it is a success if that px lies on the moved
-object in grasp_seg. The same for Phi_B(I_place) and place_seg. We report grasp
-and place accuracy and their mean (the paper's number) on the four columns of
-Table I:
-    train       500 samples of the run's own training set
-    val_train   other episodes with the training texture pool (val_train<T>)
-    val_seen    unseen textures of the training classes
-    val_unseen  textures of held-out classes
-beside the chance level of each split: the expected accuracy of a uniformly
-random cell, from the masks (the fraction of cells whose centre px is on the
-object).
+The grasp prediction is the cell of Phi_B(I_grasp) with the largest dot product with phi_w (Phi_W(I_wrist)
+at the wrist centre), at its centre px (model.cell_to_px); a success if that px lies on the moved object in
+grasp_seg. The same for Phi_B(I_place) and place_seg. We report grasp and place accuracy and their mean (the
+paper's number) on the four columns of Table I: train (a seeded subset of the run's own training set),
+val_train (other episodes with the training texture pool, val_train<T>), val_seen (unseen textures of the
+training classes), val_unseen (textures of held-out classes); beside floors: the random cell (chance), a
+random object, colour matches and, with --untrained, the untrained encoders.
 
-Writes RUN/offline_eval.json, RUN/offline_eval_samples.npz (each sample's episode
-and every method's per-sample hit, for the intervals of table1.py),
-RUN/heatmaps_<split>.png (bin image, phi_w
-dot-product heatmap, argmax, true object outline) and RUN/pca.png (embedding
-maps projected to RGB by PCA), and prints a summary.
-
-Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
+Writes RUN/offline_eval.json, RUN/offline_eval_samples.npz (each sample's episode and every method's
+per-sample hit, for table1.py's intervals), RUN/heatmaps_<split>.png (bin image, phi_w dot-product heatmap,
+argmax, true object outline) and RUN/pca.png (embedding maps as RGB by PCA), and prints a summary.
 """
-import argparse
 import math
 import os
 import sys
 import time
+from argparse import RawDescriptionHelpFormatter
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +36,7 @@ from util import (InputError, arg, config_parser, image_wh, positive_int, pyplot
 EVAL_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_seg', 'place_seg', 'grasp_px', 'place_px',
              'wrist_px', 'object_id', 'episode_seed')
 SUBSET_SEED = 0    # which samples of the training set form the Train column
+MAX_SAMPLES = PRESETS['quick']['collect']['val_grasps']    # samples per split: the quick preset's val sets
 
 
 # ----------------------------------------------------------------------------- data
@@ -59,17 +50,9 @@ def memo(cache, key, fn):
     return cache[key]
 
 
-# samples per split: every sample of the quick preset's validation sets (Train: a seeded subset of that size)
-MAX_SAMPLES = PRESETS['quick']['collect']['val_grasps']
-
-
 def load_samples(path, max_n=MAX_SAMPLES, seed=SUBSET_SEED, cache=None):
-    """Up to max_n samples of a dataset as a dict of (N, ...) numpy arrays.
-
-    A set larger than max_n gives a seeded random subset (sorted indices), so
-    the Train column is the same 500 samples for every run of that set.
-    cache: see memo; keyed by (path, max_n, seed).
-    """
+    """Up to max_n samples of a dataset as a dict of (N, ...) numpy arrays; a larger set gives a seeded
+    subset (sorted indices), the same for every run of that set. cache: see memo."""
     def load():
         ds = GraspDataset(path, max_cached_shards=2)    # sorted indices visit each shard once
         n = len(ds)
@@ -90,17 +73,17 @@ def split_paths(run_cfg, data_root, overrides):
     textures = GraspDataset(train).meta['textures']
     if train != recorded and os.path.isdir(recorded) and GraspDataset(recorded).meta['textures'] != textures:
         raise InputError(f'{train}: a {textures}-texture training set, but the run trained on '
-                         f'{GraspDataset(recorded).meta["textures"]} textures ({recorded}). Pass the run\'s own '
-                         f'training set as --train.')
+                         f'{GraspDataset(recorded).meta["textures"]} textures ({recorded}). '
+                         f'Pass the run\'s own training set as --train.')
     paths = {'train': train}
     if data_root:
         paths.update(val_train=os.path.join(data_root, f'val_train{textures}'),
-                     val_seen=os.path.join(data_root, 'val_seen'),
-                     val_unseen=os.path.join(data_root, 'val_unseen'))
+                     **{s: os.path.join(data_root, s) for s in ('val_seen', 'val_unseen')})
     paths.update({k: v for k, v in overrides.items() if v})
     missing = [s for s in SPLITS if s not in paths]
     if missing:
-        raise SystemExit(f'offline_eval.py: no dataset for {missing}; pass --data ROOT/data or --{missing[0].replace("_", "-")}')
+        raise SystemExit(f'offline_eval.py: no dataset for {missing}; pass --data ROOT/data or '
+                         f'--{missing[0].replace("_", "-")}')
     for s in SPLITS:      # a column fed another split would score the wrong (or the training) samples
         meta = GraspDataset(paths[s]).meta
         got = meta.get('split', s)
@@ -108,41 +91,31 @@ def split_paths(run_cfg, data_root, overrides):
             raise InputError(f'{paths[s]}: a {got} dataset given for the {SPLIT_TITLES[s]} column; pass one '
                              f'collected with collect.py --split {s}.')
         if s == 'val_train' and meta.get('textures') != textures:   # Val Train is the training pool's
-            raise InputError(f'{paths[s]}: a Val Train set of {meta.get("textures")} textures, but the run trained '
-                             f'on {textures} ({train}). Pass val_train{textures}, collected with collect.py '
-                             f'--split val_train --textures {textures}.')
+            raise InputError(f'{paths[s]}: a Val Train set of {meta.get("textures")} textures, but the run '
+                             f'trained on {textures} ({train}). Pass val_train{textures}, collected with '
+                             f'collect.py --split val_train --textures {textures}.')
     return paths, textures
 
 
 # ----------------------------------------------------------------------------- the metric (Sec. IV-A)
 
-def chance_level(seg, object_id, stride):
-    """Expected accuracy of a uniformly random cell, per sample: (N,) fraction of cells on the object.
-
-    seg (N, H, W) ints, object_id (N,). A cell counts when its centre px,
-    model.cell_to_px (the conversion the metric uses), lies on the object.
-    """
-    N = len(seg)
-    px = cell_centres(seg.shape[1:], stride)                                         # (h*w, 2) image px
-    on = seg[:, px[:, 1], px[:, 0]] == np.asarray(object_id).reshape(N, 1)           # (N, h*w)
-    return on.mean(1)
-
-
 def cell_centres(seg_hw, stride):
-    """Centre px (h*w, 2) of every cell of a map over (H, W) images, row-major (model.flat_to_cell), by
-    model.cell_to_px."""
+    """Centre px (h*w, 2) of every cell of a map over (H, W) images, row-major, by model.cell_to_px."""
     h, w = seg_hw[0] // stride, seg_hw[1] // stride
     return M.cell_to_px(M.flat_to_cell(torch.arange(h * w), w).numpy(), stride)
 
 
-def random_object_level(seg, object_id, stride):
-    """Expected accuracy of a uniformly random object of the image, then a random cell of it, per sample (N,).
+def chance_level(seg, object_id, stride):
+    """Expected accuracy (N,) of a uniformly random cell: the fraction of cells whose centre px is on the
+    object; seg (N, H, W) ints, object_id (N,)."""
+    px = cell_centres(seg.shape[1:], stride)                                         # (h*w, 2) image px
+    on = seg[:, px[:, 1], px[:, 0]] == np.asarray(object_id).reshape(len(seg), 1)    # (N, h*w)
+    return on.mean(1)
 
-    Objects are those that hold at least one cell centre (the metric scores cell
-    centres, model.cell_to_px); the draw hits iff it picks the moved object, so the
-    expectation is 1 / (number of such objects) when the moved object is one of
-    them, else 0. Object sizes do not matter, unlike chance_level.
-    """
+
+def random_object_level(seg, object_id, stride):
+    """Expected accuracy of a uniformly random object of the image (one holding a cell centre), then a random
+    cell of it, per sample (N,): 1 / (number of such objects) if the moved object is one, else 0."""
     px = cell_centres(seg.shape[1:], stride)
     at = seg[:, px[:, 1], px[:, 0]]                                                  # (N, h*w) ids at centres
     out = np.zeros(len(seg))
@@ -152,23 +125,20 @@ def random_object_level(seg, object_id, stride):
     return out
 
 
-# Note: our floor, not the paper's: nearest mean colour. Candidate patch sizes (px), wrist
-# patch x bin patch; table1.py reports the pair that is best on Val Train.
+# Note: our floors, not the paper's. Nearest mean colour, over candidate patch sizes (px), wrist patch x
+# bin patch; table1.py reports the pair that is best on Val Train.
 COLOUR_PATCHES = ((1, 1), (4, 4), (8, 4), (8, 8), (16, 4), (16, 8))
-# Note: illumination-normalised colour, our floors too (the light's colour and brightness are drawn
-# for every image, sim.random_light). 'chroma': the chromaticity (r, g) = (R, G) / (R + G + B) of a
-# patch's mean colour, blind to a brightness scale; 'greyworld': each channel divided by the image's
-# mean of that channel, blind to a per-channel gain (the light's colour) where the two images hold the
-# same mix of colours; 'greyworld_chroma': both. The colour match's candidate patches, chosen the same way.
+# Note: illumination-normalised colour (sim.random_light draws the light's colour and brightness per image).
+# 'chroma': the chromaticity (r, g) = (R, G) / (R + G + B) of a patch's mean colour, blind to a brightness
+# scale; 'greyworld': each channel divided by the image's mean of that channel, blind to a per-channel gain
+# where the two images hold the same mix of colours; 'greyworld_chroma': both. Patches chosen as above.
 NORMALISED = ('chroma', 'greyworld', 'greyworld_chroma')
-# Note: a colour histogram over the patch (Swain and Ballard's colour indexing): 4 x 4 x 4 RGB bins
-# ('rgb') or 8 x 8 chromaticity (r, g) bins ('chroma'), matched by histogram intersection; candidates
-# space x (wrist patch, bin patch), chosen on Val Train as the colour match's.
+# Note: a colour histogram over the patch (Swain and Ballard's colour indexing): 4 x 4 x 4 RGB bins ('rgb')
+# or 8 x 8 chromaticity bins ('chroma'), matched by histogram intersection; space x patches as above.
 HIST_SPACES = ('rgb', 'chroma')
 HIST_PATCHES = ((8, 8), (16, 8), (16, 24), (24, 24))     # bin boxes of 8 and 24 px share one grid at stride 8
 HIST_BINS = 64
-# The floor keys of offline_eval.json with a candidate per key, and the floors table1.py may call the
-# strongest (every one chosen on Val Train).
+# The floors with a candidate per key (each chosen on Val Train), those table1.py may call the strongest.
 CANDIDATE_FLOORS = ('colour',) + NORMALISED + ('histogram',)
 
 
@@ -181,7 +151,7 @@ def box_mean(rgb, p, px):
     px = torch.as_tensor(px).long()
     px = px.expand(len(rgb), *px.shape[-2:]) if px.dim() == 2 else px
     n = torch.arange(len(rgb))[:, None]
-    X, Y = px[..., 0], px[..., 1]                                                     # box = padded [Y, Y+p) x [X, X+p)
+    X, Y = px[..., 0], px[..., 1]                                     # box = padded [Y, Y+p) x [X, X+p)
     at = lambda yy, xx: S[n, :, yy, xx]                                               # (N, n, 3)
     return ((at(Y + p, X + p) - at(Y, X + p) - at(Y + p, X) + at(Y, X)) / (255 * p * p)).float()
 
@@ -193,14 +163,14 @@ def cell_box_mean(rgb, p, stride):
     if p > stride:
         return box_mean(rgb, p, cell_centres((H, W), stride))
     off = stride // 2 - p // 2                                  # box of cell c: px [c*s + off, c*s + off + p)
-    x = torch.as_tensor(rgb).permute(0, 3, 1, 2)[:, :, off:, off:].float().div(255)   # (N, 3, H - off, W - off)
+    x = torch.as_tensor(rgb).permute(0, 3, 1, 2)[:, :, off:, off:].float().div(255)   # (N, 3, H-off, W-off)
     m = F.avg_pool2d(x, p, stride=stride)[:, :, :H // stride, :W // stride]         # (N, 3, h, w)
     return m.flatten(2).transpose(1, 2)                         # (N, h*w, 3), row-major as cell_centres
 
 
 def normalise_colour(c, space, image_mean):
     """Mean colours c (N, n, 3) in [0, 1] in a colour space of NORMALISED (or 'rgb': as they are), with
-    image_mean (N, 1, 3) the mean colour of each image (grey-world) -> (N, n, 3), or (N, n, 2) chromaticity."""
+    image_mean (N, 1, 3) each image's mean colour (grey-world) -> (N, n, 3), or (N, n, 2) chromaticity."""
     if space in ('greyworld', 'greyworld_chroma'):
         c = c / image_mean.clamp_min(1e-6)
     if space in ('chroma', 'greyworld_chroma'):
@@ -208,21 +178,15 @@ def normalise_colour(c, space, image_mean):
     return c
 
 
-def colour_match_px(samples, stride, wrist_patch, bin_patch, _cache=None, space='rgb'):
-    """Training-free floor: the cell whose mean colour is nearest (L2 in RGB) to the wrist's -> px (N, 2) each.
-
-    c_w = mean RGB of the wrist_patch box at (x, y)_w of I_wrist; c_cell = mean RGB
-    of the bin_patch box at each cell's centre px; the prediction is the cell of
-    least ||c_w - c_cell||^2, mapped to px by model.cell_to_px (as the learned metric).
-    space: 'rgb', or one of NORMALISED: both colours normalised first (normalise_colour).
-    _cache: a dict reused across calls on the same samples (box means by key, memo).
-    """
-    cache = {} if _cache is None else _cache
-    cw = memo(cache, ('wrist', wrist_patch), lambda: box_mean(samples['wrist_rgb'], wrist_patch,
-                                                              np.asarray(samples['wrist_px'])[:, None]))  # (N, 1, 3)
-    image_mean = lambda name: memo(cache, ('mean', name), lambda: torch.as_tensor(samples[f'{name}_rgb']).float()
-                                   .mean((1, 2))[:, None].div(255))                  # (N, 1, 3)
-    cw = normalise_colour(cw, space, image_mean('wrist') if space != 'rgb' else None)
+def colour_match_px(samples, stride, wrist_patch, bin_patch, cache=None, space='rgb'):
+    """Training-free floor: the cell whose mean colour (bin_patch box at its centre px) is nearest (L2) to
+    that of the wrist_patch box at (x, y)_w of I_wrist -> (grasp px (N, 2), place px (N, 2)). space: 'rgb'
+    or one of NORMALISED (normalise_colour). cache: a dict reused across calls on the same samples (memo)."""
+    cw = memo(cache, ('wrist', wrist_patch),
+              lambda: box_mean(samples['wrist_rgb'], wrist_patch, np.asarray(samples['wrist_px'])[:, None]))
+    image_mean = lambda name: memo(cache, ('mean', name), lambda: torch.as_tensor(samples[f'{name}_rgb'])
+                                   .float().mean((1, 2))[:, None].div(255))          # (N, 1, 3)
+    cw = normalise_colour(cw, space, image_mean('wrist') if space != 'rgb' else None)   # (N, 1, 3)
     out = []
     for name in ('grasp', 'place'):
         rgb = samples[f'{name}_rgb']
@@ -246,19 +210,17 @@ def colour_bins(rgb, space):
     return np.take(_CHROMA_BIN, R * 766 + total) * 8 + np.take(_CHROMA_BIN, G * 766 + total)
 
 
-# min(8 v // (R + G + B), 7) for v in 0..255 and R + G + B in 0..765 (0 counts as 1): a chromaticity bin
-_CHROMA_BIN = np.minimum(8 * np.arange(256)[:, None] // np.maximum(np.arange(766), 1), 7).astype(np.uint8).ravel()
+# min(8 v // (R + G + B), 7) at [v, R + G + B] for v in 0..255, R + G + B in 0..765 (0 counts as 1)
+_CHROMA_BIN = np.minimum(8 * np.arange(256)[:, None] // np.maximum(np.arange(766), 1), 7).astype(np.uint8)
 
 
 def cell_histograms(bins, patches, stride):
-    """{p: colour histograms (N, h*w, HIST_BINS) float32 of the p x p boxes at every cell's centre px}
-    for each p of `patches` (the boxes of cell_box_mean, clipped at the border the same way: edge px
-    repeated), as fractions of the box's px, from the bin indices (N, H, W) of colour_bins. One grid of
-    blocks of b px, b dividing the stride and every box's size and start, is counted by one bincount; a box
-    is the sum of its blocks (rows, then columns)."""
+    """{p: histograms (N, h*w, HIST_BINS) float32 of cell_box_mean's p x p boxes} for each p of `patches`,
+    as fractions of the box's px, from colour_bins (N, H, W). One bincount counts a grid of b px blocks (b
+    divides the stride and each box's size and start); a box sums its blocks (rows, then columns)."""
     N, H, W = bins.shape
     h, w = H // stride, W // stride
-    starts = {p: stride // 2 - p // 2 for p in patches}             # px of cell 0's box; cell c's: + c * stride
+    starts = {p: stride // 2 - p // 2 for p in patches}     # px of cell 0's box; cell c's: + c * stride
     b = math.gcd(stride, *patches, *starts.values())
     lo, hi = min(starts.values()), max(starts[p] + p for p in patches)
     ys = np.clip(np.arange(lo, (h - 1) * stride + hi), 0, H - 1)                # the grid's px, clipped
@@ -267,41 +229,39 @@ def cell_histograms(bins, patches, stride):
     block = ((np.arange(ny * b) // b)[:, None] * nx + (np.arange(nx * b) // b)[None, :]) * HIST_BINS
     idx = bins[:, ys][:, :, xs] + block.astype(np.int32)                             # (N, ny*b, nx*b)
     idx += (np.arange(N, dtype=np.int32) * (ny * nx * HIST_BINS))[:, None, None]
-    hb = np.bincount(idx.ravel(), minlength=N * ny * nx * HIST_BINS).reshape(N, ny, nx, HIST_BINS)
-    hb = hb.astype(np.float32)
+    hb = np.bincount(idx.ravel(), minlength=N * ny * nx * HIST_BINS).reshape(N, ny, nx, -1).astype(np.float32)
     out = {}
     for p in patches:
         f, k = (starts[p] - lo) // b, p // b         # cell c's box: blocks f + c * sb ... + k - 1, per axis
-        rows = sum(hb[:, f + d:f + d + (h - 1) * sb + 1:sb] for d in range(k))                   # (N, h, nx, bins)
-        box = sum(rows[:, :, f + d:f + d + (w - 1) * sb + 1:sb] for d in range(k))               # (N, h, w, bins)
+        rows = sum(hb[:, f + d:f + d + (h - 1) * sb + 1:sb] for d in range(k))           # (N, h, nx, bins)
+        box = sum(rows[:, :, f + d:f + d + (w - 1) * sb + 1:sb] for d in range(k))       # (N, h, w, bins)
         out[p] = (box / np.float32(p * p)).reshape(N, h * w, HIST_BINS)
     return out
 
 
 def point_histograms(bins, p, px):
-    """Colour histograms (N, HIST_BINS) float32 of the p x p box at px (N, 2) of each image (box_mean's box)."""
+    """Colour histograms (N, HIST_BINS) float32 of the p x p box at px (N, 2) of each image (box_mean's)."""
     N, H, W = bins.shape
     off = np.arange(p) - p // 2
     ys = np.clip(np.asarray(px)[:, 1, None] + off, 0, H - 1)                      # (N, p)
     xs = np.clip(np.asarray(px)[:, 0, None] + off, 0, W - 1)
     g = bins[np.arange(N)[:, None, None], ys[:, :, None], xs[:, None, :]]         # (N, p, p)
     idx = np.arange(N)[:, None, None] * HIST_BINS + g
-    return (np.bincount(idx.ravel(), minlength=N * HIST_BINS).reshape(N, HIST_BINS) / (p * p)).astype(np.float32)
+    return (np.bincount(idx.ravel(), minlength=N * HIST_BINS).reshape(N, -1) / (p * p)).astype(np.float32)
 
 
 def histogram_match_px(samples, stride, patches, space='rgb', chunk=32):
     """Training-free floor: the cell whose colour histogram (bin patch box at its centre px) has the largest
-    intersection sum_k min(h_w[k], h_cell[k]) with that of the wrist patch box at (x, y)_w, for each
-    (wrist patch, bin patch) of `patches` -> {(pw, pb): (grasp px (N, 2), place px (N, 2))}. Histograms of
-    colour_bins in `space`; `chunk` samples at a time."""
+    intersection sum_k min(h_w[k], h_cell[k]) with the wrist patch box's at (x, y)_w, for each (wrist patch,
+    bin patch) of `patches` -> {(pw, pb): (grasp px (N, 2), place px (N, 2))}; `chunk` samples at a time."""
     best = {pq: ([], []) for pq in patches}
+    wrist_patches, bin_patches = {pw for pw, _ in patches}, sorted({pb for _, pb in patches})
     for i in range(0, len(samples['wrist_px']), chunk):
         sl = slice(i, i + chunk)
         wb = colour_bins(samples['wrist_rgb'][sl], space)
-        hw = {pw: point_histograms(wb, pw, samples['wrist_px'][sl])[:, None] for pw in {pw for pw, _ in patches}}
+        hw = {pw: point_histograms(wb, pw, samples['wrist_px'][sl])[:, None] for pw in wrist_patches}
         for j, name in enumerate(('grasp', 'place')):
-            hc = cell_histograms(colour_bins(samples[f'{name}_rgb'][sl], space), sorted({pb for _, pb in patches}),
-                                 stride)
+            hc = cell_histograms(colour_bins(samples[f'{name}_rgb'][sl], space), bin_patches, stride)
             for pw, pb in patches:                   # (n,) argmax: the first of ties
                 best[(pw, pb)][j].append(np.minimum(hc[pb], hw[pw]).sum(-1).argmax(1))
     px = torch.as_tensor(cell_centres(samples['grasp_rgb'].shape[1:3], stride))      # (h*w, 2)
@@ -309,10 +269,9 @@ def histogram_match_px(samples, stride, patches, space='rgb', chunk=32):
 
 
 def floor_hits(samples, stride):
-    """Per-sample hits of every training-free floor of one split, (grasp (N,), place (N,)) each:
-    {'random_object': .., 'colour': {'<pw>x<pb>': ..}, '<space of NORMALISED>': {'<pw>x<pb>': ..},
-    'histogram': {'<space>:<pw>x<pb>': ..}}; the random object's as its expectation (floats), the rest bool.
-    (The random cell is evaluate_split's 'chance'.)"""
+    """Per-sample hits (grasp (N,), place (N,)) of every training-free floor of one split: {'random_object',
+    'colour': {'<pw>x<pb>'}, each space of NORMALISED: {'<pw>x<pb>'}, 'histogram': {'<space>:<pw>x<pb>'}};
+    the random object's as its expectation (floats), the rest bool. (The random cell: evaluate_split.)"""
     obj = torch.as_tensor(samples['object_id'])
     hits = lambda pg, pp: (M.object_hits(pg, torch.as_tensor(samples['grasp_seg']), obj).numpy(),
                            M.object_hits(pp, torch.as_tensor(samples['place_seg']), obj).numpy())
@@ -320,62 +279,53 @@ def floor_hits(samples, stride):
                                   for n in ('grasp', 'place'))}
     cache = {}
     for space in ('rgb',) + NORMALISED:
-        out['colour' if space == 'rgb' else space] = {
-            f'{pw}x{pb}': hits(*colour_match_px(samples, stride, pw, pb, cache, space)) for pw, pb in COLOUR_PATCHES}
-    out['histogram'] = {f'{space}:{pw}x{pb}': hits(*pred) for space in HIST_SPACES
-                        for (pw, pb), pred in histogram_match_px(samples, stride, HIST_PATCHES, space).items()}
+        preds = {f'{pw}x{pb}': colour_match_px(samples, stride, pw, pb, cache, space)
+                 for pw, pb in COLOUR_PATCHES}
+        out['colour' if space == 'rgb' else space] = {c: hits(*pred) for c, pred in preds.items()}
+    out['histogram'] = {f'{space}:{pw}x{pb}': hits(*px) for space in HIST_SPACES
+                        for (pw, pb), px in histogram_match_px(samples, stride, HIST_PATCHES, space).items()}
     return out
 
 
 def floors(samples, stride, hits=None):
-    """Training-free floors of one split, each by the Sec. IV-A metric (mean of grasp and place):
-    {'random_object': acc, 'colour': {'<pw>x<pb>': acc}, ...} with acc = {grasp, place, mean}, from
-    floor_hits (computed unless given)."""
+    """Training-free floors of one split by the Sec. IV-A metric: {'random_object': acc, 'colour':
+    {'<pw>x<pb>': acc}, ...}, acc = {grasp, place, mean}, from floor_hits (computed unless given)."""
     hits = hits or floor_hits(samples, stride)
     return {k: M.hit_rates(*v) if isinstance(v, tuple) else {c: M.hit_rates(*h) for c, h in v.items()}
             for k, v in hits.items()}
 
 
 def evaluate_split(model, samples, batch_size=64, autocast=True):
-    """Sec. IV-A on one split: grasp, place and mean accuracy, per-sample hits, and chance levels.
-
-    The predictions are model.predict_px (argmax of phi_w . Phi_B over the map,
-    cell centre by model.cell_to_px); a hit is model.object_hits.
-    """
+    """Sec. IV-A on one split: grasp, place and mean accuracy, per-sample hits, and chance levels."""
     pred_g, pred_p = M.predict_px(model, samples, batch_size, autocast)              # (N, 2) image px
     obj = torch.as_tensor(samples['object_id'])
     hit_g = M.object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).numpy()
     hit_p = M.object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).numpy()
-    s = model.cfg.out_stride
-    chance = tuple(chance_level(samples[f'{n}_seg'], samples['object_id'], s) for n in ('grasp', 'place'))   # (N,) each
+    chance = tuple(chance_level(samples[f'{n}_seg'], samples['object_id'], model.cfg.out_stride)
+                   for n in ('grasp', 'place'))                                      # (N,) each
     return {'n': int(len(hit_g)), **M.hit_rates(hit_g, hit_p), 'chance': M.hit_rates(*chance),
-            'chance_per_sample': chance,
-            'hits': {'grasp': hit_g, 'place': hit_p}, 'pred_px': {'grasp': pred_g.numpy(), 'place': pred_p.numpy()}}
+            'chance_per_sample': chance, 'hits': {'grasp': hit_g, 'place': hit_p},
+            'pred_px': {'grasp': pred_g.numpy(), 'place': pred_p.numpy()}}
 
 
 @torch.no_grad()
 def embed(model, samples, autocast=True):
-    """Maps of a few samples: phi_grasp, phi_place (n, D, h, w), phi_wrist map (n, D, h', w'), phi_w (n, D)."""
+    """phi_grasp, phi_place (n, D, h, w), the phi_wrist map (n, D, h', w') and phi_w (n, D) of n samples."""
     model.eval()
-    phi_g, phi_p, phi_wm = (t.cpu() for t in model(samples['grasp_rgb'], samples['place_rgb'], samples['wrist_rgb'],
-                                                   autocast))
+    maps = model(samples['grasp_rgb'], samples['place_rgb'], samples['wrist_rgb'], autocast)
+    phi_g, phi_p, phi_wm = (t.cpu() for t in maps)
     phi_w = M.phi_w_at(phi_wm, samples['wrist_px'], model.cfg.out_stride)
     return phi_g, phi_p, phi_wm, phi_w
 
 
 # ----------------------------------------------------------------------------- figures
 
-
-def figure_indices(n, k):
-    """k sample indices spread evenly over n."""
-    return np.unique(np.linspace(0, n - 1, min(k, n)).round().astype(int))
-
-
 def heatmap_figure(model, samples, result, title, path, k=4, autocast=True):
-    """Rows of samples; columns: I_wrist, then for grasp and place: the bin image with the true object's
+    """Rows of k samples; columns: I_wrist, then for grasp and place: the bin image with the true object's
     outline, and the phi_w dot-product heatmap over it with its argmax (green hit, red miss)."""
     plt = pyplot()
-    idx = figure_indices(len(samples['object_id']), k)
+    n = len(samples['object_id'])
+    idx = np.unique(np.linspace(0, n - 1, min(k, n)).round().astype(int))          # spread evenly over n
     sub = {key: v[idx] for key, v in samples.items()}
     phi_g, phi_p, _, phi_w = embed(model, sub, autocast)
     fig, axes = plt.subplots(len(idx), 5, figsize=(13, 2.4 * len(idx)), squeeze=False)
@@ -388,8 +338,6 @@ def heatmap_figure(model, samples, result, title, path, k=4, autocast=True):
             img, seg = sub[f'{name}_rgb'][r], sub[f'{name}_seg'][r]
             H, W = seg.shape
             heat = torch.einsum('d,dhw->hw', phi_w[r], phi[r]).numpy()        # (h, w) phi_w . Phi_B
-            pred = result['pred_px'][name][i]
-            hit = bool(result['hits'][name][i])
             a_img, a_heat = ax[1 + 2 * c], ax[2 + 2 * c]
             a_img.imshow(img)
             a_heat.imshow(img)
@@ -400,13 +348,13 @@ def heatmap_figure(model, samples, result, title, path, k=4, autocast=True):
                 a.contour(np.arange(W), np.arange(H), (seg == sub['object_id'][r]).astype(float), [0.5],
                           colors='cyan', linewidths=1)
             a_img.plot(*sub[f'{name}_px'][r], 'c+', ms=8, mew=1.5)
-            a_heat.plot(*pred, 'x', color='lime' if hit else 'red', ms=10, mew=2.5)
+            a_heat.plot(*result['pred_px'][name][i], 'x', color='lime' if result['hits'][name][i] else 'red',
+                        ms=10, mew=2.5)
             fig.colorbar(im, ax=a_heat, fraction=0.035, pad=0.02)
             if r == 0:
                 a_img.set_title(f'I_{name}, object outline, true px', fontsize=8)
                 a_heat.set_title(f'phi_w . Phi_B(I_{name}), argmax', fontsize=8)
-        for a in ax:
-            a.set_xticks([]), a.set_yticks([])
+        plt.setp(ax, xticks=[], yticks=[])
     fig.suptitle(f'{title}: grasp {100 * result["grasp"]:.1f}%, place {100 * result["place"]:.1f}% '
                  f'(chance {100 * result["chance"]["mean"]:.1f}%)', fontsize=10)
     fig.tight_layout()
@@ -414,11 +362,8 @@ def heatmap_figure(model, samples, result, title, path, k=4, autocast=True):
 
 
 def pca_rgb(maps, basis=None):
-    """Project (n, D, h, w) maps on the top-3 principal components -> (n, h, w, 3) in [0, 1], and the basis.
-
-    basis (mean (D,), components (D, 3), lo (3,), hi (3,)) from an earlier call
-    gives the same colours to another map.
-    """
+    """Project (n, D, h, w) maps on the top-3 principal components -> (n, h, w, 3) in [0, 1], and the basis
+    (mean (D,), components (D, 3), lo (3,), hi (3,)), which given again colours another map the same way."""
     n, D, h, w = maps.shape
     X = maps.permute(0, 2, 3, 1).reshape(-1, D).double()                 # (n*h*w, D)
     if basis is None:
@@ -434,8 +379,8 @@ def pca_rgb(maps, basis=None):
 
 
 def pca_figure(model, split_samples, path, autocast=True):
-    """One row per split: I_grasp, I_wrist, I_place and their embedding maps in one shared PCA-to-RGB basis
-    (fitted on the bin maps of all rows), so the same object should take the same colour in all three."""
+    """One row per split: I_grasp, I_wrist, I_place and their embedding maps in one PCA-to-RGB basis (fitted
+    on the bin maps of all rows), so the same object should take the same colour in all three."""
     plt = pyplot()
     names = list(split_samples)
     subs = {s: {k: v[:1] for k, v in split_samples[s].items()} for s in names}
@@ -450,7 +395,7 @@ def pca_figure(model, split_samples, path, autocast=True):
                 (subs[s]['place_rgb'][0], 'I_place'), (pca_rgb(phi_p, basis)[0][0], 'Phi_B(I_place)')]
         for c, (img, t) in enumerate(cols):
             axes[r, c].imshow(img, interpolation='nearest')
-            axes[r, c].set_xticks([]), axes[r, c].set_yticks([])
+            axes[r, c].set(xticks=[], yticks=[])
             axes[r, c].set_title(t if r == 0 else '', fontsize=8)
         axes[r, 0].set_ylabel(SPLIT_TITLES[s], fontsize=9)
     fig.suptitle('Embedding maps, top-3 principal components as RGB (one basis for all panels)', fontsize=10)
@@ -463,11 +408,11 @@ def pca_figure(model, split_samples, path, autocast=True):
 def summary(out):
     """The readable stdout table of offline_eval.json's contents."""
     r = out['run']
-    lines = [f'{out["run_dir"]}: step {r["step"]}, negatives={r["negatives"]}, grasp_place={r["grasp_place"]}, '
-             f'{r["textures"]} training textures, seed {r["seed"]}',
-             f'  {"split":11s} {"n":>4s} {"grasp":>6s} {"place":>6s} {"mean":>6s}   {"chance":>6s} {"object":>6s} '
-             f'{"colour":>6s} {"untrained":>9s}   (% accuracy; floors: random cell, random object, colour '
-             f'match (patch chosen on Val Train), untrained encoders)']
+    lines = [f'{out["run_dir"]}: step {r["step"]}, negatives={r["negatives"]}, '
+             f'grasp_place={r["grasp_place"]}, {r["textures"]} training textures, seed {r["seed"]}',
+             f'  {"split":11s} {"n":>4s} {"grasp":>6s} {"place":>6s} {"mean":>6s}   {"chance":>6s} '
+             f'{"object":>6s} {"colour":>6s} {"untrained":>9s}   (% accuracy; floors: random cell, random '
+             f'object, colour match (patch chosen on Val Train), untrained encoders)']
     vt = out['splits']['val_train'].get('floors', {}).get('colour')
     best_patch = vt and val_train_choice([vt])   # the colour match's patch: chosen on Val Train
     pct = lambda d, w: f'{100 * d["mean"]:{w}.1f}' if d else f'{"-":>{w}s}'
@@ -475,7 +420,7 @@ def summary(out):
         v = out['splits'][s]
         fl = v.get('floors', {})
         lines.append(f'  {SPLIT_TITLES[s]:11s} {v["n"]:4d} {100 * v["grasp"]:6.1f} {100 * v["place"]:6.1f} '
-                     f'{100 * v["mean"]:6.1f}   {100 * v["chance"]["mean"]:6.1f} {pct(fl.get("random_object"), 6)} '
+                     f'{pct(v, 6)}   {pct(v["chance"], 6)} {pct(fl.get("random_object"), 6)} '
                      f'{pct(fl.get("colour", {}).get(best_patch), 6)} {pct(fl.get("untrained"), 9)}')
     return '\n'.join(lines)
 
@@ -484,10 +429,9 @@ PER_SAMPLE_NAME = 'offline_eval_samples.npz'    # beside offline_eval.json: per-
 
 
 def per_sample_arrays(split, episode, hits):
-    """The arrays of one split in PER_SAMPLE_NAME: '<split>/episode' (N,) int64, the episode seed of each
-    sample (the unit a bootstrap resamples, stats.bootstrap_ci), and '<split>/<method>[/<candidate>]/grasp'
-    and '/place' (N,), a method's per-sample hit (bool) or expected hit (the random cell and object),
-    from hits {method: (grasp, place) or {candidate: (grasp, place)}}. table1.read_per_sample reads it."""
+    """One split's arrays of PER_SAMPLE_NAME (table1.read_per_sample): '<split>/episode' (N,) int64, the
+    episode seeds (the unit stats.bootstrap_ci resamples), and from hits {method: (grasp, place) or
+    {candidate: (grasp, place)}} '<split>/<method>[/<candidate>]/grasp', '/place' (N,): bool or expected."""
     out = {f'{split}/episode': np.asarray(episode, np.int64)}
     for method, v in hits.items():
         for cand, (g, p) in (v.items() if isinstance(v, dict) else [(None, v)]):
@@ -496,64 +440,31 @@ def per_sample_arrays(split, episode, hits):
     return out
 
 
-def load_run(run_dir):
-    """(ckpt path, model on the GPU if there is one, checkpoint, the file's checkpoint_digest) of a run
-    folder; warns if it is unfinished."""
+def evaluate_run(run_dir, data_root=None, overrides=None, max_n=MAX_SAMPLES, n_fig=4, batch_size=64,
+                 figures=True, untrained=False, with_floors=True, cache=None):
+    """Evaluate run_dir on the four splits, write offline_eval.json and the figures; returns the dict.
+    with_floors: also the training-free floors; untrained: also the run's architecture at its initial
+    weights. cache: a dict shared by the runs of one process: each dataset's samples and floors (memo)."""
+    t0 = time.time()
     ckpt_path = os.path.join(run_dir, 'ckpt.pt')
     if not os.path.exists(ckpt_path):
-        raise SystemExit(f'offline_eval.py: {run_dir} has no checkpoint (ckpt.pt); train it first with train.py')
+        raise SystemExit(f'offline_eval.py: {run_dir} has no checkpoint (ckpt.pt); train it first with '
+                         f'train.py')
     digest = checkpoint_digest(ckpt_path)    # before the load: one replaced meanwhile fails table1.py's check
     model, ckpt = load_checkpoint(ckpt_path, keys=('model', 'model_config', 'step', 'config'))
-    if torch.cuda.is_available():
-        model.cuda()
-    if ckpt['step'] < ckpt['config']['steps']:
-        print(f'offline_eval.py: warning: {run_dir} is unfinished ({ckpt["step"]} of {ckpt["config"]["steps"]} '
-              f'steps)', file=sys.stderr)
-    return ckpt_path, model, ckpt, digest
-
-
-def score_split(model, model0, samples, batch_size=64, autocast=True, floors_of=None):
-    """One split of evaluate_run: (its offline_eval.json entry {n, grasp, place, mean, chance[, floors]}, its
-    per-sample hits {method: (grasp, place)} for per_sample_arrays, evaluate_split's result for the figure).
-    floors_of: None, or a function giving the training-free floors' hits (floor_hits, kept per dataset);
-    model0: the untrained encoders, scored as one more floor, or None."""
-    res = evaluate_split(model, samples, batch_size, autocast)
-    entry = {k: res[k] for k in ('n', 'grasp', 'place', 'mean', 'chance')}
-    hits = {'learned': (res['hits']['grasp'], res['hits']['place']), 'random_cell': res['chance_per_sample']}
-    if floors_of:
-        hits.update(floors_of())
-    fl = floors(samples, None, {k: v for k, v in hits.items() if k not in ('learned', 'random_cell')}) \
-        if floors_of else {}
-    if model0 is not None:
-        r0 = evaluate_split(model0, samples, batch_size, autocast)
-        fl['untrained'] = {k: r0[k] for k in ('grasp', 'place', 'mean')}
-        hits['untrained'] = (r0['hits']['grasp'], r0['hits']['place'])
-    if fl:
-        entry['floors'] = fl
-    return entry, hits, res
-
-
-def evaluate_run(run_dir, data_root=None, overrides=None, max_n=MAX_SAMPLES, n_fig=4, batch_size=64, figures=True,
-                 untrained=False, with_floors=True, cache=None):
-    """Evaluate run_dir on the four splits, write offline_eval.json and the figures; returns the dict.
-
-    with_floors: every split also gets its training-free floors (random cell,
-    random object, colour match; they depend only on the samples, so the runs of
-    one dataset share them); untrained=True adds the run's architecture at its
-    initial weights. cache: a dict shared by the runs of one process, which keeps
-    the samples and floors of each dataset (memo).
-    """
-    t0 = time.time()
-    ckpt_path, model, ckpt, digest = load_run(run_dir)
+    model.to('cuda' if torch.cuda.is_available() else 'cpu')
     cfg = ckpt['config']
-    autocast = use_bf16(cfg.get('precision', 'fp32'))   # the run's own precision: bf16 where it trained with it
+    if ckpt['step'] < cfg['steps']:
+        print(f'offline_eval.py: warning: {run_dir} is unfinished ({ckpt["step"]} of {cfg["steps"]} steps)',
+              file=sys.stderr)
+    autocast = use_bf16(cfg.get('precision', 'fp32'))   # the run's own: bf16 where it trained with it
     paths, textures = split_paths(cfg, data_root, overrides or {})
     out = {'run_dir': run_dir, 'checkpoint': ckpt_path,
            'run': {'step': ckpt['step'], 'steps': cfg['steps'], 'negatives': cfg['negatives'],
                    'grasp_place': cfg['grasp_place'], 'textures': textures, 'seed': cfg['seed'],
                    'preset': cfg['preset'], 'checkpoint_sha256': digest},
            'data': paths, 'max_samples': max_n, 'splits': {}, 'figures': {}}
-    samples, per_sample, model0 = {}, {}, None
+    samples, per_sample, model0, stride = {}, {}, None, model.cfg.out_stride
     if untrained:   # the same architecture at the run's own initial weights (train.py seeds, then builds)
         torch.manual_seed(cfg['seed'])
         model0 = M.PixelEmbedder(model.cfg).to(next(model.parameters()).device).eval()
@@ -566,15 +477,25 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=MAX_SAMPLES, n_f
             raise SystemExit(f'offline_eval.py: {ckpt_path} ({cfg["preset"]} preset) cannot be evaluated on '
                              f'{paths[s]} ({SPLIT_TITLES[s]}): {e}. Evaluate it on data collected at its own '
                              f'sizes (collect.py --preset {cfg["preset"]}).')
-        floors_of = (lambda: memo(cache, ('floors', os.path.realpath(paths[s]), max_n, model.cfg.out_stride),
-                                  lambda: floor_hits(samples[s], model.cfg.out_stride))) if with_floors else None
-        out['splits'][s], hits, res = score_split(model, model0, samples[s], batch_size, autocast, floors_of)
+        res = evaluate_split(model, samples[s], batch_size, autocast)
+        entry = {k: res[k] for k in ('n', 'grasp', 'place', 'mean', 'chance')}
+        hits = {'learned': (res['hits']['grasp'], res['hits']['place']),
+                'random_cell': res['chance_per_sample']}
+        if with_floors:
+            fh = memo(cache, ('floors', os.path.realpath(paths[s]), max_n, stride),
+                      lambda: floor_hits(samples[s], stride))
+            hits.update(fh)
+            entry['floors'] = floors(None, None, fh)
+        if model0 is not None:
+            r0 = evaluate_split(model0, samples[s], batch_size, autocast)
+            entry.setdefault('floors', {})['untrained'] = {k: r0[k] for k in ('grasp', 'place', 'mean')}
+            hits['untrained'] = (r0['hits']['grasp'], r0['hits']['place'])
+        out['splits'][s] = entry
         per_sample.update(per_sample_arrays(s, samples[s]['episode_seed'], hits))
         if figures:
-            path = os.path.join(run_dir, f'heatmaps_{s}.png')
+            out['figures'][s] = os.path.join(run_dir, f'heatmaps_{s}.png')
             heatmap_figure(model, samples[s], res, f'{os.path.basename(os.path.normpath(run_dir))}, '
-                           f'{SPLIT_TITLES[s]}', path, n_fig, autocast)
-            out['figures'][s] = path
+                           f'{SPLIT_TITLES[s]}', out['figures'][s], n_fig, autocast)
     if figures:
         out['figures']['pca'] = os.path.join(run_dir, 'pca.png')
         pca_figure(model, samples, out['figures']['pca'], autocast)
@@ -587,14 +508,15 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=MAX_SAMPLES, n_f
 
 def split_arg(split):
     """The EvalConfig field of a split's flag: --train, --val-train, --val-seen or --val-unseen."""
-    return arg(None, f'dataset folder for the {SPLIT_TITLES[split]} column', shown='from the run config and --data')
+    return arg(None, f'dataset folder for the {SPLIT_TITLES[split]} column',
+               shown='from the run config and --data')
 
 
 @dataclass
 class EvalConfig:
     """offline_eval.py's flags."""
-    run: list = arg(None, 'train.py run folder(s) (holding ckpt.pt); several are evaluated in one process, which '
-                          'loads each dataset once', required=True, nargs='+', metavar='RUN')
+    run: list = arg(None, 'train.py run folder(s) (holding ckpt.pt); several are evaluated in one process, '
+                          'which loads each dataset once', required=True, nargs='+', metavar='RUN')
     data: str = arg(None, 'folder holding val_train<T>, val_seen, val_unseen (reproduce.py: ROOT/data)',
                     shown='none')
     train: str = split_arg('train')         # the four columns of Table I (presets.SPLITS)
@@ -602,21 +524,22 @@ class EvalConfig:
     val_seen: str = split_arg('val_seen')
     val_unseen: str = split_arg('val_unseen')
     max_samples: int = arg(MAX_SAMPLES, 'samples per split; Train is a seeded subset of the training set',
-                           bound=positive_int, shown=f'{MAX_SAMPLES}, the quick preset\'s validation sets (the paper: 500)')
+                           bound=positive_int,
+                           shown=f'{MAX_SAMPLES}, the quick preset\'s validation sets (the paper: 500)')
     figure_samples: int = arg(4, 'samples per heatmap figure', bound=positive_int)
     no_figures: bool = arg(False, 'numbers only')
-    no_floors: bool = arg(False, 'skip the training-free floors (random object, colour match), e.g. for all but '
-                                 'one run of a dataset')
+    no_floors: bool = arg(False, 'skip the training-free floors (random object, colour match), e.g. for all '
+                                 'but one run of a dataset')
     untrained: bool = arg(False, 'also score the untrained encoders: the run\'s architecture at its initial '
                                  'weights (same seed)')
     batch_size: int = arg(64, 'samples per forward pass', bound=positive_int)
-    threads: int = arg(0, f"torch CPU threads, at most the host's {os.cpu_count()} cores (0: torch's default)",
-                       bound=thread_count)
+    threads: int = arg(0, f"torch CPU threads, at most the host's {os.cpu_count()} cores (0: torch's "
+                          "default)", bound=thread_count)
 
 
 def build_parser():
     """offline_eval.py's flags from EvalConfig (util.config_parser)."""
-    return config_parser(EvalConfig, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    return config_parser(EvalConfig, description=__doc__, formatter_class=RawDescriptionHelpFormatter)
 
 
 def main(argv=None):
@@ -629,9 +552,8 @@ def main(argv=None):
                            figures=not args.no_figures, untrained=args.untrained,
                            with_floors=not args.no_floors, cache=cache)
         print(summary(out))
-        print(f'  -> {os.path.join(run, "offline_eval.json")}' +
-              (f', heatmaps_<split>.png, pca.png' if not args.no_figures else '') + f' ({out["time_s"]:.1f} s)',
-              flush=True)
+        figs = ', heatmaps_<split>.png, pca.png' if not args.no_figures else ''
+        print(f'  -> {os.path.join(run, "offline_eval.json")}{figs} ({out["time_s"]:.1f} s)', flush=True)
 
 
 if __name__ == '__main__':
