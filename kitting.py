@@ -9,16 +9,18 @@ Given the goal image I_goal, the parts bin I_parts and the kit I_kit, one step i
      theta first; the place pixel goes to the world through I_goal's depth there (Eq. 2's pixel
      sees the goal box's top face);
   4. the box settles; the kit is rendered again. Iterated, this kits several boxes (the
-     'multi' protocol of kitting_scenes).
+     'multi' protocol of kitting_scenes) until the policy says the kit is done (its grasp is None)
+     or the step limit.
 A policy is anything with read_goal / grasp / place (Policy); EmbeddingPolicy is the paper's
 method on any pair of embedders (the learned encoders here, colours in kitting_baselines).
 
-Each on one screen: the policy interface (lines 56–97); Eq. 1 and Eq. 2 (lines 102–126); the pose step
-(place_pose_map, argmax_pose, lines 131–187; its template, scale and place, pose_place, lines 192–242);
-EmbeddingPolicy (lines 296–364; its embedders and readings, lines 247–291); one step (kitting_step,
-lines 369–431) and one episode (run_episode, lines 436–481). Scenes, the success tests and the scoring
-of a step and of an episode (step_scores, kit_scores) are in kitting_scenes.py, the baselines in
-kitting_baselines.py, the table and figures in kitting_report.py, the CLI in kitting_demo.py.
+Each on one screen, in this order: the policy interface; Eq. 1 and Eq. 2 (grasp_map, place_map); the
+pose step (ours: place_pose_map, argmax_pose; its template, scale and place, pose_place); the embedders
+(encoder_embedders); the depth readings (ours: Reading, GoalMaps; stop_scale and grasp_reading on the
+Eq. 1 side, the stop rule included; goal_face on the Eq. 2 side, the cover reading included);
+EmbeddingPolicy; one step (kitting_step) and one episode (run_episode). Scenes, the success tests and
+the scoring of a step and of an episode (step_scores, kit_scores) are in kitting_scenes.py, the
+baselines in kitting_baselines.py, the table and figures in kitting_report.py, the CLI in kitting_demo.py.
 
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
@@ -66,10 +68,11 @@ class Privileged:
 @dataclass
 class Grasp:
     """A grasp choice: the I_parts px (x, y) to grasp at, its Eq. 1 scores (h, w) or None, and what
-    place reads of I_kit (phi_kit (D, h, w) or None)."""
+    place reads of I_kit (phi_kit (D, h, w), and the goal faces it covers (n_faces,) bool; or None)."""
     px: tuple
     S: Optional[torch.Tensor] = None
     phi_kit: Optional[torch.Tensor] = None
+    covered: Optional[np.ndarray] = None
 
 
 @dataclass
@@ -85,12 +88,14 @@ class Place:
 
 class Policy(Protocol):
     """What a kitting method is: read the goal once per episode, then per step a grasp and a place.
-    rng: the policy's own draws; priv (Privileged): read by the oracle only. grasp_at: the Grasp at a
-    px chosen elsewhere (by a wrapper, kitting_baselines.YawCheckPolicy), with what place reads of I_kit."""
+    grasp returns None when the policy says the kit is done (nothing left worth moving): the only stop
+    of an episode before its step limit. rng: the policy's own draws; priv (Privileged): read by the
+    oracle only. grasp_at: the Grasp at a px chosen elsewhere (by a wrapper,
+    kitting_baselines.YawCheckPolicy), with what place reads of I_kit."""
 
     def read_goal(self, I_goal: sim.View) -> object: ...
 
-    def grasp(self, goal, I_parts: sim.View, I_kit: sim.View, rng, priv: Privileged) -> Grasp: ...
+    def grasp(self, goal, I_parts: sim.View, I_kit: sim.View, rng, priv: Privileged) -> Optional[Grasp]: ...
 
     def grasp_at(self, goal, px, I_parts: sim.View, I_kit: sim.View) -> Grasp: ...
 
@@ -100,7 +105,10 @@ class Policy(Protocol):
 # ----------------------------------------------------------------------------- Eq. 1, Eq. 2
 
 def grasp_map(phi_parts, phi_kit, phi_goal, chunk=256):
-    """Eq. 1 score of every grasp cell: S[y, x] = max_(i,j) (phi_parts^{x,y} - phi_kit^{i,j}) . phi_goal^{i,j}.
+    """Eq. 1 score of every grasp cell:
+
+        S[y, x] = max_(i,j) (phi_parts^{x,y} - phi_kit^{i,j}) . phi_goal^{i,j}.
+
 
     phi_parts (D, h, w); phi_kit, phi_goal (D, h', w') -> S (h, w) map cells; the grasp is argmax S.
     = max_c [P^T G - b][xy, c] with b_c = kit_c . goal_c: one matmul per chunk of rows.
@@ -126,7 +134,7 @@ def argmax_px(S, stride):
     return tuple(int(v) for v in M.cell_to_px(M.flat_to_cell(torch.argmax(S), S.shape[1]), stride))
 
 
-# ----------------------------------------------------------------------------- the pose step (ours): its score map
+# ------------------------------------------------------------------------ the pose step (ours): its score map
 
 def place_pose_map(phi_wm, mask_cell, wrist_cell, phi_goal, phi_kit, scale, n_theta=N_THETA):
     """Pose score of every place cell (x, y) and yaw theta: the held object's whole wrist template.
@@ -187,7 +195,7 @@ def argmax_pose(S):
     return i // (h * w), x, y
 
 
-# ----------------------------------------------------------------------------- the pose step: template, scale, place
+# --------------------------------------------------------------- the pose step (ours): template, scale, place
 
 def wrist_object_cells(I_wrist, far, stride, cover=WRIST_COVER):
     """The held object's cells of the wrist map, without segmentation: px nearer than the wrist
@@ -227,7 +235,7 @@ def pose_place(pose, phi_wm, I_wrist, wrist_px, I_goal, phi_goal, phi_kit, px2, 
     mask = wrist_object_cells(I_wrist, pose.wrist_cam.far, stride)
     mask[u_w[1], u_w[0]] = True
     rho = wrist_to_bin_scale(pose, float(I_wrist.depth[wrist_px[1], wrist_px[0]]),
-                             float(I_goal.depth[px2[1], px2[0]]))          # bin px per wrist px = cells per cell
+                             float(I_goal.depth[px2[1], px2[0]]))   # bin px per wrist px = cells per cell
     if pose.template == 'cells':
         S, theta = place_pose_map(phi_wm, mask, u_w, phi_goal, phi_kit, rho, pose.n_theta)
     else:   # 'mean': phi_w-bar . (phi_goal - phi_kit) over the footprint, sampled every f wrist px
@@ -239,10 +247,11 @@ def pose_place(pose, phi_wm, I_wrist, wrist_px, I_goal, phi_goal, phi_kit, px2, 
         S, theta = place_pose_map(torch.ones(1, *foot.shape), foot, u_f, A, torch.zeros_like(A),
                                   rho * f / stride, pose.n_theta)
     k, x, y = argmax_pose(S)                                              # (theta bin, x, y) cells
-    return Place(tuple(int(v) for v in M.cell_to_px(torch.tensor([x, y]), stride)), float(theta[k]), S, stride)
+    px = tuple(int(v) for v in M.cell_to_px(torch.tensor([x, y]), stride))
+    return Place(px, float(theta[k]), S, stride)
 
 
-# ----------------------------------------------------------------------------- the method's embedders and readings
+# ----------------------------------------------------------------------------- the method's embedders
 
 def encoder_embedders(net):
     """The frozen Phi_B / Phi_W of a PixelEmbedder as (embed_bin, embed_wrist) for EmbeddingPolicy
@@ -263,6 +272,14 @@ def encoder_embedders(net):
     return embed_bin, embed_wrist
 
 
+# ----------------------------------------------------------------------------- the depth readings (ours)
+
+# Note: the stop rule's tau (ours): stop when the best parts face's Eq. 1 score is under STOP_TAU times the
+# score a copy of a goal box gets against the empty kit (stop_scale). Chosen on scenes that are not
+# reported (--seed 1, the train split; docs/kitting.md); --stop-tau overrides.
+STOP_TAU = 0.45
+
+
 @dataclass
 class Reading:
     """The depth readings (kitting_geometry, ours) an EmbeddingPolicy adds to Eq. 1 / Eq. 2, and the
@@ -270,7 +287,10 @@ class Reading:
     outline: the place pose from the goal face's outline, at the goal face Eq. 2 chose (instead of
     the pose step); level: Eq. 1's argmax over level-face px only; objects: Eq. 1 and Eq. 2 read per
     face (the mean score over a face's px) instead of per cell, the grasp at the face's centre; shape:
-    Eq. 2 chooses among the goal faces whose size fits the held box's footprint (all, if none does)."""
+    Eq. 2 chooses among the goal faces whose size fits the held box's footprint (all, if none does);
+    stop (with objects): stop when no level face is in view of I_parts, or when the best face's Eq. 1
+    score is under tau * stop_scale; cover (with outline): Eq. 2 chooses among the goal faces that
+    I_kit does not cover yet (all, if it covers every one), and the policy stops when it covers every one."""
     parts_cam: sim.Camera
     goal_cam: sim.Camera
     wrist_cam: sim.Camera
@@ -278,17 +298,93 @@ class Reading:
     level: bool = False
     objects: bool = False
     shape: bool = False
+    stop: bool = False
+    cover: bool = False
+    tau: float = STOP_TAU
+
+    def __post_init__(self):
+        if (self.stop and not self.objects) or (self.cover and not self.outline):
+            raise ValueError('Reading: stop reads the objects\' face scores, cover the outline\'s goal faces')
 
 
 @dataclass
 class GoalMaps:
     """What an EmbeddingPolicy reads of I_goal: the view (its depth scales the pose step), and
     Phi_B(I_goal) as the map side (Eq. 2) and as the query side (Eq. 1), (D, h, w) each; with a
-    Reading, I_goal's level faces (kitting_geometry.faces labels (H, W))."""
+    Reading, I_goal's level faces (kitting_geometry.faces labels (H, W)); with stop, stop_scale."""
     view: sim.View
     phi_map: torch.Tensor
     phi_query: torch.Tensor
     faces: Optional[np.ndarray] = None
+    scale: Optional[float] = None
+
+
+def stop_scale(labels, floor, phi_map, phi_query, stride):
+    """The stop rule's scale, from I_goal alone: over its goal faces (labels (H, W), KG.faces), the mean
+    of the Eq. 1 score that a part identical to the goal gets against the empty kit, (phi_goal -
+    phi_floor) . phi_goal averaged over a face's px; phi_floor is phi_map's mean over I_goal's bare floor
+    px (floor (H, W) bool, KG.floor_px). phi_map, phi_query (D, h, w): I_goal's map and query sides (Eq. 2,
+    Eq. 1). None without a face or a floor px.
+
+    Note: ours. Eq. 1's score is the predicted increase of sim(I_kit, I_goal) (Sec. III); this is the
+    increase a goal box brings to the empty kit, per px of its face, so a share tau of it means the same
+    for every embedder (for the colour match: |c_goal - c_floor|^2 / 2)."""
+    if not floor.any() or labels.max() < 0:
+        return None
+    h, w = phi_map.shape[1:]
+    ys, xs = np.nonzero(floor)
+    cx, cy = (torch.as_tensor(v) for v in M.px_to_cell(np.stack([xs, ys], 1), stride).T)
+    phi_floor = phi_map[:, cy.clamp(max=h - 1), cx.clamp(max=w - 1)].mean(1)              # (D,)
+    S = torch.einsum('dhw,dhw->hw', phi_map - phi_floor[:, None, None], phi_query)         # (h, w)
+    return float(np.mean(KG.face_scores(labels, S, stride)))
+
+
+def grasp_reading(r, goal, I_parts, S, stride):
+    """Eq. 1's scores S (h, w) read through the Reading r on I_parts: the px (x, y) to grasp at, or None
+    when the stop rule says nothing left is worth moving.
+
+    Note: ours. level: the argmax over the cells whose centre px lies on a level face of I_parts;
+    objects: the level face of the largest mean score, at its centre; without a level face in view,
+    Eq. 1's own argmax. stop: no level face in view (an empty parts bin shows nothing above its floor),
+    or the best face's score under r.tau * goal.scale: every box left matches the goal weakly, stays."""
+    if not (r.level or r.objects):
+        return argmax_px(S, stride)
+    level = KG.level_px(r.parts_cam, I_parts, 'grasp')
+    if not level.any():
+        return None if r.stop else argmax_px(S, stride)
+    if r.objects:
+        labels = KG.faces(level)
+        scores = KG.face_scores(labels, S, stride)                           # (n_faces,)
+        k = int(np.argmax(scores))
+        if r.stop and goal.scale is not None and scores[k] < r.tau * goal.scale:
+            return None
+        return KG.face_centre_px(labels, k)
+    h, w = S.shape
+    centres = M.cell_to_px(M.flat_to_cell(torch.arange(h * w), w), stride).numpy()    # (h*w, 2) px (x, y)
+    on = torch.from_numpy(level[np.minimum(centres[:, 1], level.shape[0] - 1),
+                                np.minimum(centres[:, 0], level.shape[1] - 1)]).view(h, w)
+    if not on.any():
+        return argmax_px(S, stride)
+    return argmax_px(torch.where(on, S, torch.tensor(-math.inf)), stride)
+
+
+def goal_face(r, goal, grasp, S2, px2, foot, stride):
+    """The goal face (a label of goal.faces) that Eq. 2's scores S2 (h, w), argmax px2, choose through the
+    Reading r for the held box of wrist footprint foot (KG.wrist_footprint).
+
+    Note: ours. The candidates: the goal faces I_kit does not cover (cover; all, if it covers every one),
+    of them those that fit the held box (shape; all candidates, if none fits). The argmax px's face when
+    it is a candidate, else, and always per face (objects), the candidate of the largest mean score."""
+    ok = np.ones(int(goal.faces.max()) + 1, bool)
+    if r.cover and grasp.covered is not None and not grasp.covered.all():
+        ok = ~grasp.covered
+    if r.shape:
+        fits = ok & KG.fitting_faces(r.goal_cam, goal.view, goal.faces, foot)
+        ok = fits if fits.any() else ok
+    k = KG.face_at(goal.faces, px2)
+    if r.objects or not ok[k]:
+        k = int(np.argmax(np.where(ok, KG.face_scores(goal.faces, S2, stride), -np.inf)))
+    return k
 
 
 # ----------------------------------------------------------------------------- the method: EmbeddingPolicy
@@ -312,33 +408,29 @@ class EmbeddingPolicy:
         q = phi if self.embed_goal is self.embed_bin else self.embed_goal(I_goal.rgb[None])[0]
         r = self.reading
         faces = None if r is None else KG.faces(KG.level_px(r.goal_cam, I_goal, 'place'))
-        return GoalMaps(view=I_goal, phi_map=phi, phi_query=q, faces=faces)
+        scale = None if r is None or not r.stop else \
+            stop_scale(faces, KG.floor_px(r.goal_cam, I_goal, 'place'), phi, q, self.stride)
+        return GoalMaps(view=I_goal, phi_map=phi, phi_query=q, faces=faces, scale=scale)
+
+    def covered(self, goal, I_kit):
+        """The goal faces I_kit covers (KG.covered_faces) with the cover reading, else None."""
+        r = self.reading
+        if r is None or not r.cover:
+            return None
+        return KG.covered_faces(r.goal_cam, goal.view, goal.faces, I_kit)
 
     def grasp_at(self, goal, px, I_parts, I_kit):
-        return Grasp(px, None, self.embed_bin(I_kit.rgb[None])[0])     # phi_kit (D, h, w) for place
+        return Grasp(px, None, self.embed_bin(I_kit.rgb[None])[0], self.covered(goal, I_kit))
 
     def grasp(self, goal, I_parts, I_kit, rng, priv):
+        covered = self.covered(goal, I_kit)
+        if covered is not None and len(covered) and covered.all():
+            return None                     # Note: ours (cover). I_kit covers every goal face: done.
         phi = self.embed_bin(np.stack([I_parts.rgb, I_kit.rgb]))           # (2, D, h, w) phi_parts, phi_kit
         S = grasp_map(phi[0], phi[1], goal.phi_query)                      # (h, w) Eq. 1
         r = self.reading
-        if r is None or not (r.level or r.objects):
-            return Grasp(argmax_px(S, self.stride), S, phi[1])
-        # Note: ours. Eq. 1 read on the level faces of I_parts (kitting_geometry): per cell, the argmax
-        # over the cells whose centre px lies on one (level); per face, the face of the largest mean
-        # score, grasped at its centre (objects). Without a level face in view, Eq. 1's own argmax.
-        level = KG.level_px(r.parts_cam, I_parts, 'grasp')
-        if not level.any():
-            return Grasp(argmax_px(S, self.stride), S, phi[1])
-        if r.objects:
-            labels = KG.faces(level)
-            return Grasp(KG.face_centre_px(labels, int(np.argmax(KG.face_scores(labels, S, self.stride)))), S, phi[1])
-        h, w = S.shape
-        centres = M.cell_to_px(M.flat_to_cell(torch.arange(h * w), w), self.stride).numpy()    # (h*w, 2) px (x, y)
-        on = torch.from_numpy(level[np.minimum(centres[:, 1], level.shape[0] - 1),
-                                    np.minimum(centres[:, 0], level.shape[1] - 1)]).view(h, w)
-        if not on.any():
-            return Grasp(argmax_px(S, self.stride), S, phi[1])
-        return Grasp(argmax_px(torch.where(on, S, torch.tensor(-math.inf)), self.stride), S, phi[1])
+        px = argmax_px(S, self.stride) if r is None else grasp_reading(r, goal, I_parts, S, self.stride)
+        return None if px is None else Grasp(px, S, phi[1], covered)
 
     def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
         phi_wm, phi_w = self.embed_wrist(I_wrist.rgb, wrist_px)            # (D, h_w, w_w), (D,)
@@ -346,16 +438,10 @@ class EmbeddingPolicy:
         px2 = argmax_px(S2, self.stride)
         r = self.reading
         if r is not None and r.outline and (goal.faces >= 0).any():
-            # Note: ours. The goal face Eq. 2 chose (its argmax px's face, or per face the largest mean
-            # score; with shape, among the faces that fit the held box), and the pose that lays the held
-            # box's wrist footprint onto that face's outline.
+            # Note: ours. The goal face Eq. 2 chose through the readings (goal_face), and the pose that
+            # lays the held box's wrist footprint onto that face's outline.
             foot = KG.wrist_footprint(r.wrist_cam, I_wrist, wrist_px)
-            fits = KG.fitting_faces(r.goal_cam, goal.view, goal.faces, foot) if r.shape else None
-            fits = fits if fits is not None and fits.any() else None               # None: every face fits
-            k = KG.face_at(goal.faces, px2)
-            if r.objects or (fits is not None and not fits[k]):
-                scores = KG.face_scores(goal.faces, S2, self.stride)             # (n_faces,)
-                k = int(np.argmax(scores if fits is None else np.where(fits, scores, -np.inf)))
+            k = goal_face(r, goal, grasp, S2, px2, foot, self.stride)
             px, yaw = KG.outline_place(r.goal_cam, goal.view, goal.faces, k, foot)
             return Place(px, yaw, S2, self.stride)
         if self.pose is None:
@@ -409,8 +495,11 @@ class StepViews:
 
 def kitting_step(cell, policy, priv, goal_read, I_goal, I_parts, I_kit, rng, wrist_light):
     """One grasp and place of Sec. III (the act; kitting_scenes.step_scores tests the place);
-    goal_read = policy.read_goal(I_goal). -> (StepRecord without its place tests, StepViews)."""
+    goal_read = policy.read_goal(I_goal). -> (StepRecord without its place tests, StepViews), or
+    (None, None) when the policy says the kit is done."""
     grasp = policy.grasp(goal_read, I_parts, I_kit, rng, priv)
+    if grasp is None:
+        return None, None
     oid = int(I_parts.seg[grasp.px[1], grasp.px[0]])
     in_parts = oid >= 0 and cell.in_bin(oid, 'grasp')
     g = priv.goal_of.get(oid, -1) if in_parts else -1
@@ -441,6 +530,7 @@ class EpisodeRecord(SceneId):
     scene_tries: int
     goal: list                              # [{dims, texture, pos, orn}]
     steps: list = field(default_factory=list)
+    stopped: bool = False                   # the policy said the kit is done (else: the step limit)
     final_err_m: list = field(default_factory=list)   # None: not in the place bin
     final_pose_ok: list = field(default_factory=list)
     final_kitted: list = field(default_factory=list)
@@ -455,33 +545,38 @@ class EpisodeRecord(SceneId):
 
 def run_episode(cell, policy, scene, settings, figure=False):
     """A policy on one goal scene (kitting_scenes.Scene) under the KitSettings `settings` (K goal boxes, the
-    place tolerance): one step ('single'), or steps until no goal box is left in the parts bin, the parts
-    bin is empty, or K + 2 steps ('multi'). Each step is scored as it ends (step_scores), the kit at the end
-    (kit_scores). The kit after a step is rendered when a step follows, or for the figure.
-    -> (EpisodeRecord, first StepViews)."""
+    place tolerance): one step ('single'), or steps until the policy says the kit is done (its grasp is
+    None) or K + 2 steps ('multi'); nothing else ends an episode (the simulator's state is read by the
+    oracle's own stop only). Each step is scored as it ends (step_scores), the kit at the end (kit_scores).
+    The kit after a step is rendered when a step follows, or for the figure.
+    -> (EpisodeRecord, first StepViews or None)."""
     restore(cell, scene)
     priv = Privileged(cell=cell, goal=scene.goal, goal_of=scene.goal_of)
     rng = np.random.default_rng(scene.seed + [POLICY_WORD])            # the random baseline's draws
     goal_read = policy.read_goal(scene.I_goal)
-    todo = lambda: [o for o, g in scene.goal_of.items() if g not in scene.pre_kitted and o in cell.objects_in('grasp')]
-    I_parts, I_kit, steps, first = scene.I_parts, scene.I_kit, [], None
+    I_parts, I_kit, steps, first, stopped = scene.I_parts, scene.I_kit, [], None, False
     n_steps = 1 if scene.protocol == 'single' else settings.n_goal_boxes + 2
     for t in range(n_steps):
         step, views = kitting_step(cell, policy, priv, goal_read, scene.I_goal, I_parts, I_kit, rng,
                                    light_rng(scene.seed, t, 'wrist'))
+        if step is None:                    # the policy says the kit is done
+            stopped = True
+            break
         if step.picked_goal >= 0:           # a goal box, picked and placed
             step = replace(step, **step_scores(cell, step.picked, scene.goal[step.picked_goal], settings.tol))
         steps.append(step)
         if t == 0:
             first = views
-        more = t + 1 < n_steps and bool(todo()) and bool(cell.objects_in('grasp'))
+        more = t + 1 < n_steps
         if more or (figure and t == 0):
             I_kit = views.after = cell.render_bin('place', light_rng(scene.seed, t, 'after'))
         if not more:
             break
         I_parts = cell.render_bin('grasp', light_rng(scene.seed, t + 1, 'parts'))
-    goal = [dict(dims=list(o.spec.dims), texture=o.spec.texture, pos=list(o.pos), orn=list(o.orn)) for o in scene.goal]
+    goal = [dict(dims=list(o.spec.dims), texture=o.spec.texture, pos=list(o.pos), orn=list(o.orn))
+            for o in scene.goal]
     rec = EpisodeRecord(episode=scene.episode, protocol=scene.protocol, seed=scene.seed,
                         texture_seed=scene.texture_seed, n_pre=scene.n_pre, pre_kitted=scene.pre_kitted,
-                        scene_tries=scene.tries, goal=goal, steps=steps, **kit_scores(cell, scene, settings.tol))
+                        scene_tries=scene.tries, goal=goal, steps=steps, stopped=stopped,
+                        **kit_scores(cell, scene, settings.tol))
     return rec, first

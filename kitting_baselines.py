@@ -6,7 +6,8 @@ colour    Table 1's colour match (offline_eval.colour_match_px) through the meth
           equations: mean colours for embeddings, in the form that makes every dot product of
           Eq. 1, Eq. 2 and the pose step rank by L2 colour distance;
 oracle    a check that every goal is reachable, from simulator state: the top face of a goal box,
-          the exact yaw, the centre on the goal centre;
+          the exact yaw, the centre on the goal centre; it stops when no goal box is left in the
+          parts bin (the only policy whose stop reads the simulator);
 yawcheck  the oracle's grasp and centre position with another policy's yaw (its pose step's, or
           its readings'): what the yaw alone gets right.
 
@@ -169,16 +170,19 @@ def top_face_px(cell, I_parts, oid):
 
 def oracle_grasp(priv, I_parts):
     """The top face of the goal box in the parts bin whose top is highest (so no box lies on it),
-    nearest its centre; (0, 0) when no goal box shows its top face."""
+    nearest its centre; (0, 0) when no goal box shows its top face; None (the oracle's stop) when no goal
+    box is left in the parts bin."""
     cell, best = priv.cell, None
-    for oid in sorted(priv.goal_of):
-        if oid in cell.objects and cell.in_bin(oid, 'grasp'):
-            px = top_face_px(cell, I_parts, oid)
-            pos, orn = cell.pose(oid)
-            up = sim.box_up(orn)[0]
-            top = pos[2] + abs(sim.rotation_matrix(orn)[2, up]) * cell.specs[oid].dims[up] / 2
-            if px is not None and (best is None or top > best[0]):
-                best = (top, px)
+    left = [oid for oid in sorted(priv.goal_of) if oid in cell.objects and cell.in_bin(oid, 'grasp')]
+    if not left:
+        return None
+    for oid in left:
+        px = top_face_px(cell, I_parts, oid)
+        pos, orn = cell.pose(oid)
+        up = sim.box_up(orn)[0]
+        top = pos[2] + abs(sim.rotation_matrix(orn)[2, up]) * cell.specs[oid].dims[up] / 2
+        if px is not None and (best is None or top > best[0]):
+            best = (top, px)
     return KT.Grasp((0, 0) if best is None else best[1])
 
 
@@ -201,7 +205,8 @@ def oracle_turn(priv):
 
 
 class OraclePolicy:
-    """Upper bound from privileged state: oracle_grasp, oracle_turn, oracle_place_px for that turn."""
+    """Upper bound from privileged state: oracle_grasp (and its stop), oracle_turn, oracle_place_px for
+    that turn."""
 
     def read_goal(self, I_goal):
         return None
@@ -221,8 +226,8 @@ class YawCheckPolicy:
     """The oracle's grasp and centre position with the yaw of another policy: of its pose step, the theta
     whose pose score S(theta) is largest at its own oracle cell (for each yaw bin the oracle gives the px
     where the grasp point must go for the centre to land on the goal centre); of any other place rule,
-    the yaw it chose. `inner`: any kitting.Policy; its grasp_at carries the oracle's grasp, its Place the
-    stride of its scores."""
+    the yaw it chose; it stops where the oracle does. `inner`: any kitting.Policy; its grasp_at carries the
+    oracle's grasp, its Place the stride of its scores."""
 
     def __init__(self, inner):
         self.inner = inner
@@ -231,7 +236,8 @@ class YawCheckPolicy:
         return self.inner.read_goal(I_goal)
 
     def grasp(self, goal, I_parts, I_kit, rng, priv):
-        return self.inner.grasp_at(goal, oracle_grasp(priv, I_parts).px, I_parts, I_kit)
+        g = oracle_grasp(priv, I_parts)                                     # None: the oracle's stop
+        return None if g is None else self.inner.grasp_at(goal, g.px, I_parts, I_kit)
 
     def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
         choice = self.inner.place(goal, grasp, I_wrist, wrist_px, rng, priv)

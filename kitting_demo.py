@@ -264,7 +264,7 @@ class Job:
     template: str
     colour_patch: str
     threads: int
-    stop_tau: float = KT.STOP_TAU
+    stop_tau: float            # the stop rule's tau (kitting.Reading)
 
 
 def build_cell(job):

@@ -1,5 +1,5 @@
 """What the depth images say about the boxes, for kitting (ours: the paper's method reads only RGB
-embeddings). Three readings, each a switch of kitting.EmbeddingPolicy (kitting.Reading) and a row of
+embeddings). The readings, each a switch of kitting.EmbeddingPolicy (kitting.Reading) and a row of
 the kitting table, so that a reader sees what each adds to Eq. 1 / Eq. 2:
 
   level    faces: the px of a bin image whose surface (back-projected through the image's depth)
@@ -10,7 +10,11 @@ the kitting table, so that a reader sees what each adds to Eq. 1 / Eq. 2:
   shape    the goal faces whose size fits the held box's footprint (fitting_faces);
   outline  the place pose from the goal face's outline: the held box's footprint (the wrist
            depth, sim.WRIST_FAR cuts off the background) turned so that its long edge lies along
-           the goal face's in I_goal (fit_footprint), centre onto centre.
+           the goal face's in I_goal (fit_footprint), centre onto centre;
+  floor    the px of a bin's bare floor (floor_px): what I_goal shows where no goal box lies, the
+           empty kit the stop rule's scale compares the goal faces with (kitting.stop_scale);
+  cover    the goal faces already covered in I_kit (covered_faces): its depth stands at the goal
+           face's height there.
 
 Shapes: (H, W) bin image px; world points in metres; (x, y) = (column, row) for px, world (x, y) for
 points. No simulator state is read: only the cameras' pinhole models and the depth of each view.
@@ -43,6 +47,12 @@ SIZE_TOL = 0.008                   # metres
 STEP_TOL = 0.004                   # metres: neighbouring px further apart in height lie on two faces
 SQUARE_MOMENTS = 1.3               # long_edge_yaw: second moments closer than this ratio (edges within ~14 %)
 YAW_STEPS = 90                     # long_edge_yaw's bounding-rectangle search over [0, pi / 2): 1 deg
+# Note: the cover reading (ours). A goal face is covered in I_kit when at least COVER_SHARE of its px stand
+# within COVER_TOL below its height in I_goal, or higher: COVER_TOL is HEIGHT_TOL, the height the success
+# test lets a kitted box miss by (two faces that are one face, sim.same_face, differ in height by up to
+# 10 % of an edge); half the px, so a box a centimetre or two off its goal still covers it.
+COVER_TOL = 0.01                   # metres
+COVER_SHARE = 0.5
 
 
 def surface(cam, view):
@@ -50,6 +60,12 @@ def surface(cam, view):
     H, W = view.depth.shape
     ys, xs = np.mgrid[0:H, 0:W]
     return cam.back_project(np.stack([xs, ys], -1), view.depth)
+
+
+def inside_bin(P, which):
+    """(H, W) bool: the points P (H, W, 3) over bin `which`'s inner floor."""
+    cx, cy = sim.BIN_CENTRES[which]
+    return (np.abs(P[..., 0] - cx) < sim.BIN_INNER[0] / 2) & (np.abs(P[..., 1] - cy) < sim.BIN_INNER[1] / 2)
 
 
 def level_px(cam, view, which):
@@ -61,8 +77,7 @@ def level_px(cam, view, which):
     n = np.cross(dx, dy)
     n_len = np.linalg.norm(n, axis=-1)
     level = np.abs(n[..., 2]) > math.cos(LEVEL_TILT) * np.maximum(n_len, 1e-12)
-    cx, cy = sim.BIN_CENTRES[which]
-    inside = (np.abs(P[..., 0] - cx) < sim.BIN_INNER[0] / 2) & (np.abs(P[..., 1] - cy) < sim.BIN_INNER[1] / 2)
+    inside = inside_bin(P, which)
     z = P[..., 2]
     step = np.zeros_like(level)                                              # a height step to a 4-neighbour
     step[:, 1:] |= np.abs(z[:, 1:] - z[:, :-1]) > STEP_TOL
@@ -73,6 +88,27 @@ def level_px(cam, view, which):
     r = max(1, round(FACE_INSET * cam.px_per_m(sim.CAM_HEIGHT)))          # inset in px (at the floor: the fewest)
     bad = torch.from_numpy(~ok).float()[None, None]
     return (F.max_pool2d(bad, 2 * r + 1, 1, r)[0, 0] == 0).numpy()          # erode: every px within r passes
+
+
+def floor_px(cam, view, which):
+    """(H, W) bool: the px of bin `which`'s bare floor: inside its inner floor, within FLOOR_CLEAR / 2 of
+    the floor's height (the lowest box face stands 2 cm above it)."""
+    P = surface(cam, view)
+    return inside_bin(P, which) & (P[..., 2] < FLOOR_CLEAR / 2)
+
+
+def covered_faces(cam, I_goal, labels, I_kit):
+    """(n_faces,) bool: the goal faces (labels of level_px(I_goal)) that I_kit already covers: at least
+    COVER_SHARE of a face's px see a surface in I_kit no lower than COVER_TOL under the face's own height
+    in I_goal (the same camera: the place bin's)."""
+    n = int(labels.max()) + 1
+    if n <= 0:
+        return np.zeros(0, bool)
+    ys, xs = np.nonzero(labels >= 0)
+    z_goal, z_kit = surface(cam, I_goal)[ys, xs, 2], surface(cam, I_kit)[ys, xs, 2]
+    up = (z_kit >= z_goal - COVER_TOL).astype(float)
+    lab = labels[ys, xs]
+    return np.bincount(lab, weights=up, minlength=n) / np.bincount(lab, minlength=n) >= COVER_SHARE
 
 
 def faces(mask):

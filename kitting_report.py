@@ -9,12 +9,12 @@ from stats import mcnemar_exact, wilson
 from util import pyplot, save_figure
 
 TOP_FRACTION = 0.10              # Fig. 2: the top 10% of Eq. 1 scores are shown in red
-# The first test a single step fails. With goals built from the parts bin (kitting_scenes) every goal
-# face can be reached by a top grasp, so a wrong face is a grasp on a side face, or a box that turned
-# over after a top grasp (tipped on landing).
-FAILURES = ('wrong object', 'right object, wrong place', 'wrong face: side face grasped',
+# The first test a single step fails ('stopped': the policy said the kit was done before its one step).
+# With goals built from the parts bin (kitting_scenes) every goal face can be reached by a top grasp, so
+# a wrong face is a grasp on a side face, or a box that turned over after a top grasp (tipped on landing).
+FAILURES = ('stopped', 'wrong object', 'right object, wrong place', 'wrong face: side face grasped',
             'wrong face: top face grasped', 'wrong yaw', 'not at its height', 'success')
-COLOURS = ('#b2182b', '#ef8a62', '#fddbc7', '#c2a5cf', '#67a9cf', '#f6e8c3', '#1a9850')
+COLOURS = ('#4d4d4d', '#b2182b', '#ef8a62', '#fddbc7', '#c2a5cf', '#67a9cf', '#f6e8c3', '#1a9850')
 
 
 def failure_mode(step):
@@ -45,7 +45,7 @@ def summarise(single, multi, tol):
     # little optimistic; the whole-kit interval is per episode and exact in that sense.
     obj_n = sum(r.objects for r in multi)
     ci = lambda k, m: dict(zip(('p', 'lo', 'hi'), wilson(k, m)), k=int(k), n=int(m))
-    modes = [failure_mode(r.steps[0]) if r.steps else 'wrong object' for r in single]
+    modes = [failure_mode(r.steps[0]) if r.steps else 'stopped' for r in single]
     return dict(
         pick=ci(picks, n), place=ci(places, n), pose=ci(poses, n), kitted=ci(kitted, n),
         place_given_pick=ci(places, picks),
@@ -64,6 +64,7 @@ def summarise(single, multi, tol):
         multi_kit_done_strict=ci(sum(r.kit_done_strict for r in multi), len(multi)),
         multi_strays_mean=float(np.mean([r.strays for r in multi])) if multi else None,
         multi_steps_mean=float(np.mean([len(r.steps) for r in multi])) if multi else None,
+        multi_stopped=ci(sum(r.stopped for r in multi), len(multi)),
         multi_distractor_picks=int(sum(s.picked >= 0 and s.picked_goal < 0 for r in multi for s in r.steps)),
         multi_empty_picks=int(sum(s.picked < 0 for r in multi for s in r.steps)),
         multi_left=left_budget(multi, tol),
@@ -128,19 +129,22 @@ def markdown_table(summaries, n_goal_boxes, n_distractors, episodes, tol):
              f'footprint\'s symmetry; kitted: and resting at its goal height (within {100 * HEIGHT_TOL:.0f} cm). '
              f'Kit done (multi-step, from an empty kit): every goal box kitted and no other box in the kit; '
              f'at {100 * STRICT_TOL:.0f} cm: the same with the position within {100 * STRICT_TOL:.0f} cm '
-             f'(ravens\' tolerance). Strays: other boxes left in the kit per scene. Side grasp: share of the right '
+             f'(ravens\' tolerance). Strays: other boxes left in the kit per scene; steps: multi-step '
+             f'steps taken per scene (at most {n_goal_boxes + 2}); stopped: share of the multi-step scenes '
+             f'the policy ended itself (the others ran to the step limit). Side grasp: share of the right '
              f'objects grasped on a side face; wrong face: share of the right objects placed on another face.',
              '',
              '| condition | pick | place (position) | place (pose) | kitted | side grasp | wrong face | '
              'median err (cm) | median yaw err (deg) | multi-step per object kitted | kit done | '
-             f'kit done at {100 * STRICT_TOL:.0f} cm | strays | steps |',
-             '|---|---|---|---|---|---|---|---|---|---|---|---|---|---|']
+             f'kit done at {100 * STRICT_TOL:.0f} cm | strays | steps | stopped |',
+             '|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|']
     for name, s in summaries.items():
         lines.append(f"| {name} | {fmt(s['pick'])} | {fmt(s['place'])} | {fmt(s['pose'])} | {fmt(s['kitted'])} | "
                      f"{fmt(s['side_grasp'])} | {fmt(s['wrong_face'])} | {num(s['place_err_median_cm'], '{:.1f}')} | "
                      f"{num(s['yaw_err_median_deg'], '{:.0f}')} | {fmt(s['multi_object_kitted'])} | "
                      f"{fmt(s['multi_kit_done'])} | {fmt(s['multi_kit_done_strict'])} | "
-                     f"{num(s['multi_strays_mean'], '{:.2f}')} | {num(s['multi_steps_mean'], '{:.1f}')} |")
+                     f"{num(s['multi_strays_mean'], '{:.2f}')} | {num(s['multi_steps_mean'], '{:.1f}')} | "
+                     f"{fmt(s['multi_stopped'])} |")
     return '\n'.join(lines) + '\n'
 
 

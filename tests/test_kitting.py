@@ -1,10 +1,11 @@
 """Goal-conditioned kitting (Sec. III): Eq. 1 / Eq. 2 choices on hand-built embeddings, the pose step,
 the success tests, the goal scenes built from the parts drop, the oracle, the colour match, the place
 back-projection, an end-to-end run with replay and workers, and the CLI's flag checks."""
+import colorsys
 import json
 import math
 import os
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import pybullet as pb
@@ -15,6 +16,7 @@ import torch.nn.functional as F
 import kitting as KT
 import kitting_baselines as KB
 import kitting_demo as KD
+import kitting_geometry as KG
 import kitting_report as KR
 import kitting_scenes as KS
 import model as M
@@ -23,7 +25,7 @@ import sim
 import textures
 from conftest import assert_figure, run_script  # noqa: E402
 
-# ----------------------------------------------------------------------------- Eq. 1 / Eq. 2 on known embeddings
+# -------------------------------------------------------------------------- Eq. 1 / Eq. 2 on known embeddings
 
 S = 4                                   # stride: image px per cell
 H, W = 3, 5                             # map size in cells
@@ -253,8 +255,9 @@ def test_failure_modes_in_order():
     assert mode(face_ok=False, pose_ok=False) == 'wrong face: top face grasped'
     assert mode(place_ok=False, face_ok=False, pose_ok=False) == 'right object, wrong place'
     assert mode(pick_ok=False) == 'wrong object'
-    assert set(KR.FAILURES) == {'wrong object', 'right object, wrong place', 'wrong face: side face grasped',
-                                'wrong face: top face grasped', 'wrong yaw', 'not at its height', 'success'}
+    assert set(KR.FAILURES) == {'stopped', 'wrong object', 'right object, wrong place',
+                                'wrong face: side face grasped', 'wrong face: top face grasped', 'wrong yaw',
+                                'not at its height', 'success'}
 
 
 def records(single_pose, kits, n_pre=None):
@@ -383,6 +386,7 @@ def test_the_oracle_kits_a_scene_by_pose(cell):
     scene = KS.build_scene(cell, 'val_seen', TEX, s, 0, 'multi')
     rec, views = KT.run_episode(cell, KB.OraclePolicy(), scene, s)
     assert rec.objects == 3 and rec.objects_kitted == 3 and len(rec.steps) == 3
+    assert rec.stopped                               # by its own stop
     assert rec.kit_done and rec.kit_done_strict and rec.strays == 0
     for st in rec.steps:            # the top face, the exact yaw, the centre on the goal centre
         assert st.pick_ok and st.top_grasp and st.kitted and st.place_err_m < 0.006 and st.yaw_err_deg < 2
@@ -538,6 +542,133 @@ def test_tool_yaw_turns_the_box_as_the_pose_step_reads_it(template):
         cell.close()
 
 
+# ----------------------------------------------------------- who ends an episode: the stop and cover readings
+
+class NeverDone(KB.OraclePolicy):
+    """The oracle without its stop: a grasp at px (0, 0), off every box, once no goal box is left."""
+
+    def grasp(self, goal, I_parts, I_kit, rng, priv):
+        return KB.oracle_grasp(priv, I_parts) or KT.Grasp((0, 0))
+
+
+class DoneAfter(KB.OraclePolicy):
+    """The oracle that says the kit is done after n steps (its goal read counts them)."""
+
+    def __init__(self, n):
+        self.n = n
+
+    def read_goal(self, I_goal):
+        return dict(t=0)
+
+    def grasp(self, goal, I_parts, I_kit, rng, priv):
+        goal['t'] += 1
+        return None if goal['t'] > self.n else super().grasp(goal, I_parts, I_kit, rng, priv)
+
+
+def test_an_episode_ends_by_the_policys_word_or_the_step_limit_only(cell):
+    """No goal box and no box at all left in the parts bin after 3 steps: a policy that never stops still
+    takes the goal boxes + 2 = 5 steps (nothing in the simulator ends it), one that stops after 2 takes 2,
+    and a stop before a single scene's one step is the failure 'stopped'."""
+    s = KS.KitSettings(n_goal_boxes=3, n_distractors=0)
+    scene = KS.build_scene(cell, 'val_seen', TEX, s, 0, 'multi')
+    rec, _ = KT.run_episode(cell, NeverDone(), scene, s)
+    assert len(rec.steps) == 5 and not rec.stopped and not cell.objects_in('grasp')
+    assert rec.kit_done and [st.picked for st in rec.steps[3:]] == [-1, -1]     # grasps that move nothing
+    rec, _ = KT.run_episode(cell, DoneAfter(2), scene, s)
+    assert len(rec.steps) == 2 and rec.stopped and rec.objects_kitted == 2 and not rec.kit_done
+    single = KS.build_scene(cell, 'val_seen', TEX, s, 0, 'single')
+    rec, first = KT.run_episode(cell, DoneAfter(0), single, s, figure=True)
+    assert rec.steps == [] and rec.stopped and first is None
+    assert KR.summarise([rec], [], 0.03)['failures']['stopped'] == 1
+
+
+HUES = 6                             # boxes of one flat colour each
+
+
+@pytest.fixture
+def hue_cell():
+    """A Cell of HUES flat, saturated textures and 128 x 96 px bins: the colour match tells every box apart,
+    so a test sees the stop and cover readings at work, not the colour floor's noise. Closed right after
+    its test (one Cell per process, as `cell`)."""
+    tex = [np.full((16, 16, 3), np.array(colorsys.hsv_to_rgb(k / HUES, 0.9, 0.9)) * 255, np.uint8)
+           for k in range(HUES)]
+    c = sim.Cell(tex, 128, 64)
+    yield c
+    c.close()
+
+
+def reading_policy(cell, rule, tau=KT.STOP_TAU):
+    """The colour match (grey-world chromaticity, 4 x 4 px, stride 4) with kitting_demo's READINGS[rule]."""
+    r = KT.Reading(parts_cam=cell.cams['grasp'], goal_cam=cell.cams['place'], wrist_cam=cell.wrist_cam,
+                   tau=tau, **KD.READINGS[rule])
+    return KB.colour_policy(4, 'greyworld_chroma:4x4', reading=r)
+
+
+def bins_now(cell, t):
+    """I_parts and I_kit of the cell as it stands, in lights of their own."""
+    light = lambda k: np.random.default_rng([t, k])
+    return cell.render_bin('grasp', light(0)), cell.render_bin('place', light(1))
+
+
+def test_the_stop_rule_goes_on_in_a_fresh_scene_and_stops_on_a_done_kit_and_an_empty_parts_bin(hue_cell):
+    cell, s = hue_cell, KS.KitSettings()
+    for episode in range(3):
+        scene = KS.build_scene(cell, 'val_seen', list(range(HUES)), s, episode, 'multi')
+        stop, objects = reading_policy(cell, 'stop'), reading_policy(cell, 'objects')
+        goal = stop.read_goal(scene.I_goal)
+        assert goal.scale > 0
+        fresh = scene.I_parts, scene.I_kit
+        assert stop.grasp(goal, *fresh, None, None) is not None                # step 0: goal boxes to move
+        assert reading_policy(cell, 'stop', tau=10).grasp(goal, *fresh, None, None) is None
+        rec, _ = KT.run_episode(cell, KB.OraclePolicy(), scene, s)
+        assert rec.kit_done
+        I_parts, I_kit = bins_now(cell, episode)             # the kit as the goal shows it, distractors left
+        assert stop.grasp(goal, I_parts, I_kit, None, None) is None, episode
+        assert objects.grasp(objects.read_goal(scene.I_goal), I_parts, I_kit, None, None) is not None
+    for oid in cell.objects_in('grasp'):
+        cell.remove_object(oid)
+    I_parts, I_kit = bins_now(cell, 9)
+    assert not KG.level_px(cell.cams['grasp'], I_parts, 'grasp').any()     # nothing above the floor
+    assert reading_policy(cell, 'stop', tau=0).grasp(goal, I_parts, I_kit, None, None) is None
+    assert objects.grasp(goal, I_parts, I_kit, None, None) is not None     # without the stop: Eq. 1's argmax
+
+
+def test_a_covered_goal_face_is_not_chosen_again(hue_cell):
+    """The oracle kits one goal box: its goal face, and only it, is covered in I_kit; Eq. 2's scores rigged
+    to peak on it choose it without the cover reading, and the best uncovered face with it. Once every
+    goal face is covered the cover reading stops, and a choice falls back to every face."""
+    cell, s = hue_cell, KS.KitSettings()
+    scene = KS.build_scene(cell, 'val_seen', list(range(HUES)), s, 0, 'multi')
+    cover = reading_policy(cell, 'cover')
+    goal, cam = cover.read_goal(scene.I_goal), cell.cams['place']
+    n = int(goal.faces.max()) + 1
+    assert n == 3 and not KG.covered_faces(cam, scene.I_goal, goal.faces, scene.I_kit).any()   # the empty kit
+    priv = KT.Privileged(cell=cell, goal=scene.goal, goal_of=scene.goal_of)
+    step, _ = KT.kitting_step(cell, KB.OraclePolicy(), priv, None, scene.I_goal, scene.I_parts, scene.I_kit,
+                              None, np.random.default_rng(0))
+    pos = np.asarray(scene.goal[step.picked_goal].pos)
+    (x, y), _ = cam.project(pos * [1, 1, 2])                                   # the goal box's top centre
+    k0 = KG.face_at(goal.faces, (int(x), int(y)))
+    I_parts, I_kit = bins_now(cell, 1)
+    covered = cover.grasp(goal, I_parts, I_kit, None, None).covered            # what place reads of I_kit
+    assert covered.tolist() == [k == k0 for k in range(n)]
+    k1 = (k0 + 1) % n
+    S2 = torch.zeros(goal.phi_map.shape[1:])                                   # (h, w) Eq. 2, rigged
+    for k, v in ((k0, 1.0), (k1, 0.5)):
+        ys, xs = np.nonzero(goal.faces == k)
+        S2[ys // 4, xs // 4] = v
+    px2 = KT.argmax_px(S2, 4)
+    plain = replace(cover.reading, cover=False, shape=False)
+    grasp = KT.Grasp(px2, covered=covered)
+    assert KT.goal_face(plain, goal, grasp, S2, px2, None, 4) == k0
+    assert KT.goal_face(replace(cover.reading, shape=False), goal, grasp, S2, px2, None, 4) == k1
+    KT.run_episode(cell, KB.OraclePolicy(), scene, s)
+    I_parts, I_kit = bins_now(cell, 2)
+    assert cover.grasp(goal, I_parts, I_kit, None, None) is None              # every goal face covered: done
+    every = KT.Grasp(px2, covered=np.ones(n, bool))
+    assert KT.goal_face(replace(cover.reading, shape=False), goal, every, S2, px2, None, 4) == k0
+
+
 # ----------------------------------------------------------------------------- end to end
 
 def tiny_checkpoint(path):
@@ -615,7 +746,7 @@ def test_val_train_floor_from_the_runs_offline_eval(tmp_path):
     ('--goal-boxes', '0', 'an integer >= 1 and <= 5'), ('--K', '7', 'an integer >= 1 and <= 5'),
     ('--distractors', '-1', 'an integer >= 0 and <= 5'), ('--M', '40', 'an integer >= 0 and <= 5'),
     ('--tol', '-1', 'a finite number > 0 and <= 0.1'), ('--wrist-size', '20', 'a multiple of 16 in [16, 512]'),
-    ('--workers', '0', 'an integer >= 1 and <= 64')])
+    ('--workers', '0', 'an integer >= 1 and <= 64'), ('--stop-tau', '-1', 'a finite number >= 0 and <= 10')])
 def test_bad_flags_name_the_flag_and_the_range(flag, value, allowed, tmp_path):
     with pytest.raises(SystemExit) as e:
         KD.main(['--out', str(tmp_path / 'kit'), flag, value])

@@ -130,6 +130,8 @@ def test_a_level_reading_grasps_a_top_face_where_eq1_prefers_a_side_face(cell):
     goal = KT.GoalMaps(view=view, phi_map=torch.ones(1, h, w), phi_query=torch.ones(1, h, w))
     plain = KT.EmbeddingPolicy(embed_bin, None, s).grasp(goal, view, view, None, None)
     assert plain.px == (side_cell[0] * s + s // 2, side_cell[1] * s + s // 2)
+    outline = KT.Reading(parts_cam=cam, goal_cam=cell.cams['place'], wrist_cam=cell.wrist_cam)
+    assert KT.EmbeddingPolicy(embed_bin, None, s, reading=outline).grasp(goal, view, view, None, None).px == plain.px
     for objects in (False, True):
         r = KT.Reading(parts_cam=cam, goal_cam=cell.cams['place'], wrist_cam=cell.wrist_cam, level=True,
                        objects=objects)
