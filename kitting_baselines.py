@@ -126,18 +126,21 @@ def colour_embedders(stride, floor):
     def embed_wrist(rgb, wrist_px):
         c = cells(rgb[None], pw)                                                     # (1, C, h_w, w_w)
         x, y = (int(v) for v in model.px_to_cell(np.asarray(wrist_px), stride))
-        c[0, :, y, x] = norm(OE.box_mean(rgb[None], pw, np.asarray(wrist_px)[None]), rgb[None])[0, 0]   # suction px
+        # suction px
+        c[0, :, y, x] = norm(OE.box_mean(rgb[None], pw, np.asarray(wrist_px)[None]), rgb[None])[0, 0]
         phi_wm = embed(c, 'query')                                                   # (1, C + 2, h_w, w_w)
         return phi_wm[0], model.phi_w_at(phi_wm, np.asarray(wrist_px)[None], stride)[0]
 
-    return (lambda rgb: embed(cells(rgb, pb), 'map')), (lambda rgb: embed(cells(rgb, pb), 'query')), embed_wrist
+    return ((lambda rgb: embed(cells(rgb, pb), 'map')), (lambda rgb: embed(cells(rgb, pb), 'query')),
+            embed_wrist)
 
 
 def colour_policy(stride, floor, pose=None, reading=None):
     """EmbeddingPolicy on colour_embedders: the map side for the bins, the query side for I_goal in
     Eq. 1 and for the wrist."""
     embed_bin, embed_goal, embed_wrist = colour_embedders(stride, floor)
-    return KT.EmbeddingPolicy(embed_bin, embed_wrist, stride, embed_goal=embed_goal, pose=pose, reading=reading)
+    return KT.EmbeddingPolicy(embed_bin, embed_wrist, stride, embed_goal=embed_goal, pose=pose,
+                              reading=reading)
 
 
 # ----------------------------------------------------------------------------- oracle
@@ -191,7 +194,8 @@ def oracle_place_px(priv, yaw):
     lands on its goal centre: the grasp point's place at the goal pose, projected (state)."""
     held = priv.cell.turned(priv.held, yaw)
     g = priv.goal[priv.goal_of[held.oid]]
-    xy, _ = priv.cell.cams['place'].project(np.asarray(g.pos) + sim.rotation_matrix(held.orn) @ held.local_point)
+    xy, _ = priv.cell.cams['place'].project(np.asarray(g.pos)
+                                            + sim.rotation_matrix(held.orn) @ held.local_point)
     return int(round(xy[0])), int(round(xy[1]))
 
 

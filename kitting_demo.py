@@ -40,9 +40,9 @@ import presets
 import sim
 import textures
 from train import load_checkpoint
-from util import (InputError, Progress, arg, as_pool_worker, atomic_write_bytes, config_parser, end_pool, fail,
-                  float_in, int_in, nonneg_int, positive_int, read_json, run_main, thread_count, unique_names,
-                  write_json)
+from util import (InputError, Progress, arg, as_pool_worker, atomic_write_bytes, config_parser, end_pool,
+                  fail, float_in, int_in, nonneg_int, positive_int, read_json, run_main, thread_count,
+                  unique_names, write_json)
 
 # Methods (a condition is method_split). *_eq2 places by Eq. 2 (position only, the paper); *_yaw by
 # the pose step over (x, y, theta) (ours); each of the next adds one depth reading (kitting.Reading,
@@ -59,19 +59,21 @@ READINGS = {'outline': dict(outline=True), 'level': dict(outline=True, level=Tru
             'objects': dict(outline=True, level=True, shape=True, objects=True)}
 READINGS['stop'] = dict(READINGS['objects'], stop=True)
 READINGS['cover'] = dict(READINGS['stop'], cover=True)
-METHODS = ('random', 'colour_eq2', 'colour_yaw', 'colour_objects', 'colour_stop', 'colour_cover', 'untrained_eq2',
-           'untrained_yaw', 'untrained_objects', 'untrained_stop', 'untrained_cover', 'learned_eq2', 'learned_yaw',
-           'learned_outline', 'learned_level', 'learned_shape', 'learned_objects', 'learned_stop', 'learned_cover',
-           'oracle', 'yawcheck', 'yawcheck_objects')
-DEFAULT_METHODS = ('random', 'colour_eq2', 'colour_objects', 'colour_cover', 'untrained_objects', 'untrained_cover',
-                   'learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_shape', 'learned_objects',
-                   'learned_stop', 'learned_cover', 'oracle')
-LEARNED = ('learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_shape', 'learned_objects',
-           'learned_stop', 'learned_cover', 'yawcheck', 'yawcheck_objects')   # need --run
+METHODS = ('random', 'colour_eq2', 'colour_yaw', 'colour_objects', 'colour_stop', 'colour_cover',
+           'untrained_eq2', 'untrained_yaw', 'untrained_objects', 'untrained_stop', 'untrained_cover',
+           'learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_shape',
+           'learned_objects', 'learned_stop', 'learned_cover', 'oracle', 'yawcheck', 'yawcheck_objects')
+DEFAULT_METHODS = ('random', 'colour_eq2', 'colour_objects', 'colour_cover', 'untrained_objects',
+                   'untrained_cover', 'learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level',
+                   'learned_shape', 'learned_objects', 'learned_stop', 'learned_cover', 'oracle')
+LEARNED = ('learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_shape',
+           'learned_objects', 'learned_stop', 'learned_cover', 'yawcheck', 'yawcheck_objects')   # need --run
 STATE_METHODS = ('random', 'oracle')                       # blind to textures: --state-splits
-EPISODES = presets.PRESETS['quick']['kitting']['episodes']   # goal scenes per condition (each run once per protocol)
+# goal scenes per condition (each run once per protocol)
+EPISODES = presets.PRESETS['quick']['kitting']['episodes']
 COLOUR_PATCHES = tuple(f'{pw}x{pb}' for pw, pb in OE.COLOUR_PATCHES)
-COLOUR_CHOICES = ('auto',) + COLOUR_PATCHES + tuple(f'{sp}:{p}' for sp in ('rgb',) + OE.NORMALISED for p in COLOUR_PATCHES)
+COLOUR_CHOICES = ('auto',) + COLOUR_PATCHES + tuple(f'{sp}:{p}' for sp in ('rgb',) + OE.NORMALISED
+                                                    for p in COLOUR_PATCHES)
 QUICK_SIZES = presets.PRESETS['quick']['collect']            # image sizes without --run (load_runs)
 
 
@@ -90,10 +92,12 @@ def multiple_of(step, lo, hi):
 
 @dataclass
 class KitConfig(textures.TextureConfig):
-    """kitting_demo.py's flags (and the texture flags of textures.TextureConfig), as written to OUT/config.json."""
-    run: list = arg(None, 'train.py run folder(s) (RUN/ckpt.pt) or checkpoint file(s) to evaluate as "learned"; the '
-                          'first also fixes the image sizes, the untrained architecture and the colour match\'s patch '
-                          'pair', factory=list, nargs='*', metavar='RUN', shown='none, only the baselines')
+    """kitting_demo.py's flags (and the texture flags of textures.TextureConfig), as written to
+    OUT/config.json."""
+    run: list = arg(None, 'train.py run folder(s) (RUN/ckpt.pt) or checkpoint file(s) to evaluate as '
+                          '"learned"; the first also fixes the image sizes, the untrained architecture and '
+                          'the colour match\'s patch pair', factory=list, nargs='*', metavar='RUN',
+                    shown='none, only the baselines')
     out: str = arg(None, 'output folder for kitting.json, kitting.md, fig2_*.png', required=True)
     # the scenes: how many, which, and their scoring (kitting_scenes.KitSettings)
     episodes: int = arg(EPISODES, 'goal scenes per condition, 1..100000; each is run once per protocol',
@@ -102,44 +106,48 @@ class KitConfig(textures.TextureConfig):
                              bound=nonneg_int)
     seed: int = arg(0, 'scene seed, 0..10^9; the reported scenes are seed 0',
                     bound=int_in(0, 10**9))       # torch.manual_seed takes it too
-    goal_boxes: int = arg(3, f'goal boxes per scene, 1..{KS.MAX_GOAL_BOXES}', bound=int_in(1, KS.MAX_GOAL_BOXES),
-                          aliases=('--K',), metavar='N')
+    goal_boxes: int = arg(3, f'goal boxes per scene, 1..{KS.MAX_GOAL_BOXES}',
+                          bound=int_in(1, KS.MAX_GOAL_BOXES), aliases=('--K',), metavar='N')
     distractors: int = arg(3, f'distractors in the parts bin, 0..{KS.MAX_DISTRACTORS}',
                            bound=int_in(0, KS.MAX_DISTRACTORS), aliases=('--M',), metavar='N',
                            shown='3; with 3 goal boxes the 6 boxes of the training drops')
     tol: float = arg(KS.PLACE_TOL, 'place tolerance in metres, object centre to goal centre, in (0, 0.1]',
                      bound=float_in(0, 0.1, lo_open=True))
     # the conditions (methods x splits) and the methods' settings
-    methods: list = arg(None, lambda: 'methods to run, of: ' + ' '.join(METHODS) + '; the learned_* and yawcheck* '
-                              'methods need --run; oracle reads the simulator state: a check that every goal is '
-                              'reachable', nargs='+', choices=METHODS, metavar='METHOD',
+    methods: list = arg(None, lambda: 'methods to run, of: ' + ' '.join(METHODS) + '; the learned_* and '
+                              'yawcheck* methods need --run; oracle reads the simulator state: a check that '
+                              'every goal is reachable', nargs='+', choices=METHODS, metavar='METHOD',
                         shown=' '.join(DEFAULT_METHODS) + ', the learned ones only with --run')
     splits: list = arg(None, 'texture pools of the scenes; every split has the same layouts', nargs='+',
-                       choices=KS.KIT_SPLITS, factory=lambda: ['val_seen', 'val_unseen'], shown='val_seen val_unseen')
-    state_splits: list = arg(None, 'splits on which random and oracle run: they do not look at the textures, and the '
-                                   'layouts are the same on every split', nargs='+', choices=KS.KIT_SPLITS,
-                             factory=lambda: ['val_seen'], shown='val_seen')
+                       choices=KS.KIT_SPLITS, factory=lambda: ['val_seen', 'val_unseen'],
+                       shown='val_seen val_unseen')
+    state_splits: list = arg(None, 'splits on which random and oracle run: they do not look at the textures, '
+                                   'and the layouts are the same on every split', nargs='+',
+                             choices=KS.KIT_SPLITS, factory=lambda: ['val_seen'], shown='val_seen')
     n_theta: int = arg(KT.N_THETA, 'yaw bins of the pose step over 360 deg, 1..360', bound=int_in(1, 360))
-    template: str = arg(KT.TEMPLATE, 'pose step template: the mean wrist embedding over the object\'s cells at every '
-                                     'point of its footprint, or each object cell\'s own embedding',
+    template: str = arg(KT.TEMPLATE, 'pose step template: the mean wrist embedding over the object\'s cells '
+                                     'at every point of its footprint, or each object cell\'s own embedding',
                         choices=('mean', 'cells'))
-    stop_tau: float = arg(KT.STOP_TAU, 'the stop rule of *_stop / *_cover: stop when the best parts face\'s Eq. 1 '
-                                       'score is under this share of the score a copy of a goal box gets against '
-                                       'the empty kit (kitting.stop_scale), in [0, 10]', bound=float_in(0, 10),
-                          shown=f'{KT.STOP_TAU}, chosen on --seed 1 --splits train')
+    stop_tau: float = arg(KT.STOP_TAU, 'the stop rule of *_stop / *_cover: stop when the best parts face\'s '
+                                       'Eq. 1 score is under this share of the score a copy of a goal box '
+                                       'gets against the empty kit (kitting.stop_scale), in [0, 10]',
+                          bound=float_in(0, 10), shown=f'{KT.STOP_TAU}, chosen on --seed 1 --splits train')
     colour_patch: str = arg('auto', 'the colour match: SPACE:PWxPB, a colour space (rgb, or Table 1\'s '
-                                    'illumination-normalised ' + ', '.join(OE.NORMALISED) + ') and the patch pair, '
-                                    'wrist px x bin px (offline_eval.COLOUR_PATCHES); PWxPB alone is rgb; auto: the '
-                                    'first run\'s strongest colour match on Val Train (RUN/offline_eval.json), else '
+                                    'illumination-normalised ' + ', '.join(OE.NORMALISED) + ') and the patch '
+                                    'pair, wrist px x bin px (offline_eval.COLOUR_PATCHES); PWxPB alone is '
+                                    'rgb; auto: the first run\'s strongest colour match on Val Train '
+                                    '(RUN/offline_eval.json), else '
                                     f'{KB.COLOUR_PATCH}', choices=COLOUR_CHOICES, metavar='SPACE:PWxPB')
     # the texture pool and image sizes (without --run; a run's checkpoint fixes the image sizes)
     textures: int = arg(50, 'training pool size, used only for --splits train', bound=positive_int)
     image_size: int = arg(None, 'bin image long edge in px without --run, a multiple of 64 in [64, 1024]',
                           bound=multiple_of(64, 64, 1024),
-                          shown=lambda: f"the checkpoint's, else the quick preset's {QUICK_SIZES['image_size']}")
+                          shown=lambda: f"the checkpoint's, else the quick preset's "
+                                        f"{QUICK_SIZES['image_size']}")
     wrist_size: int = arg(None, 'wrist image px without --run, a multiple of 16 in [16, 512]',
                           bound=multiple_of(16, 16, 512),
-                          shown=lambda: f"the checkpoint's, else the quick preset's {QUICK_SIZES['wrist_size']}")
+                          shown=lambda: f"the checkpoint's, else the quick preset's "
+                                        f"{QUICK_SIZES['wrist_size']}")
     texture_size: int = arg(None, 'texture px, 8..1024', bound=int_in(8, 1024),
                             shown=lambda: f"the run's dataset config, else the quick preset's "
                                           f"{QUICK_SIZES['texture_size']}")
@@ -147,8 +155,8 @@ class KitConfig(textures.TextureConfig):
     fig_rows: int = arg(4, 'Fig. 2 rows per condition, 0..20', bound=int_in(0, 20))
     # Note: one torch thread by default: the embeddings (and so every argmax) do not depend on
     # the core count, and on a shared 2-core CPU one thread ran the encoders ~30x faster than two.
-    threads: int = arg(1, f"torch CPU threads per process, at most the host's {os.cpu_count()} cores, 0: torch's "
-                          f"default", bound=thread_count)
+    threads: int = arg(1, f"torch CPU threads per process, at most the host's {os.cpu_count()} cores, 0: "
+                          f"torch's default", bound=thread_count)
     workers: int = arg(1, 'processes running the scenes, 1..64; the results are the same for any number',
                        bound=int_in(1, 64))
     quiet: bool = arg(False, 'no progress bar')
@@ -181,9 +189,10 @@ def check_pools(ap, a, settings, conditions):
     for sp in {c[3] for c in conditions}:
         n_pool = len(textures.texture_pool(sp, a.textures, a.texture_dir, a.train_classes, a.heldout_classes))
         if n_pool < n_boxes:
-            ap.error(f'argument --goal-boxes/--distractors: the {sp} texture pool holds {n_pool} textures, fewer than '
-                     f'the --goal-boxes {settings.n_goal_boxes} + --distractors {settings.n_distractors} = {n_boxes} '
-                     f'boxes of a scene. Pass a smaller --goal-boxes or --distractors'
+            ap.error(f'argument --goal-boxes/--distractors: the {sp} texture pool holds {n_pool} textures, '
+                     f'fewer than the --goal-boxes {settings.n_goal_boxes} + --distractors '
+                     f'{settings.n_distractors} = {n_boxes} boxes of a scene. Pass a smaller --goal-boxes or '
+                     f'--distractors'
                      + (', or a larger --textures' if sp == 'train' else '') + '.')
 
 
@@ -208,8 +217,8 @@ def run_texture_size(ckpt):
     path = os.path.join(data, 'config.json') if data else None
     meta = read_json(path) if path and os.path.exists(path) else {}
     if not isinstance(meta, dict):
-        raise InputError(f'{path}: not a collect.py config (a JSON {type(meta).__name__}), read for the run\'s texture '
-                         f'size. Restore it, or pass --texture-size.')
+        raise InputError(f'{path}: not a collect.py config (a JSON {type(meta).__name__}), read for the '
+                         f'run\'s texture size. Restore it, or pass --texture-size.')
     return meta.get('texture_size')
 
 
@@ -225,8 +234,10 @@ def load_runs(runs, image_size=None, wrist_size=None, texture_size=None):
         first = first or (net, ckpt)
     if first:
         net, ckpt = first
-        given = {'--image-size': (image_size, net.cfg.image_size[0]), '--wrist-size': (wrist_size, net.cfg.wrist_size[0])}
-        bad = [f'{flag} {g} but the checkpoint is built for {c}' for flag, (g, c) in given.items() if g and g != c]
+        given = {'--image-size': (image_size, net.cfg.image_size[0]),
+                 '--wrist-size': (wrist_size, net.cfg.wrist_size[0])}
+        bad = [f'{flag} {g} but the checkpoint is built for {c}'
+               for flag, (g, c) in given.items() if g and g != c]
         if bad:   # e.g. quick sizes with a paper-preset checkpoint
             raise SystemExit(f'kitting_demo.py: {checkpoint_path(runs[0])} ({ckpt["config"]["preset"]} '
                              f'preset) does not fit: ' + '; '.join(bad) + '. Leave the sizes out to use the '
@@ -272,7 +283,8 @@ def build_cell(job):
     of texture indices. -> (cell, {split: texture ids}, the texture pool)."""
     pool, tex_ids = [], {}
     for sp in job.splits:
-        refs = textures.texture_pool(sp, job.n_train_textures, job.texture_dir, job.train_classes, job.heldout_classes)
+        refs = textures.texture_pool(sp, job.n_train_textures, job.texture_dir, job.train_classes,
+                                     job.heldout_classes)
         tex_ids[sp] = list(range(len(pool), len(pool) + len(refs)))
         pool += refs
     images = [textures.load_texture(r, job.texture_size, job.texture_dir) for r in pool]
@@ -281,7 +293,8 @@ def build_cell(job):
 
 def pose_step(cell, job):
     """The pose step's settings (kitting.PoseStep) on the cell's cameras."""
-    return KT.PoseStep(bin_cam=cell.cams['place'], wrist_cam=cell.wrist_cam, n_theta=job.n_theta, template=job.template)
+    return KT.PoseStep(bin_cam=cell.cams['place'], wrist_cam=cell.wrist_cam, n_theta=job.n_theta,
+                       template=job.template)
 
 
 def make_policy(method, cell, job, nets, untrained, suffix):
@@ -301,11 +314,12 @@ def make_policy(method, cell, job, nets, untrained, suffix):
         return KT.EmbeddingPolicy(*KT.encoder_embedders(untrained), s, pose=pose, reading=reading)
     if method.startswith('yawcheck'):          # the pose step's yaw, or the readings' (yawcheck_objects)
         pose = None if reading else pose_step(cell, job)
-        return KB.YawCheckPolicy(KT.EmbeddingPolicy(*KT.encoder_embedders(nets[suffix]), s, pose=pose, reading=reading))
+        return KB.YawCheckPolicy(KT.EmbeddingPolicy(*KT.encoder_embedders(nets[suffix]), s, pose=pose,
+                                                    reading=reading))
     return KT.EmbeddingPolicy(*KT.encoder_embedders(nets[suffix]), s, pose=pose, reading=reading)
 
 
-# ----------------------------------------------------------------------------- scenes, in one or more processes
+# --------------------------------------------------------------------------- scenes, in one or more processes
 _worker = {}
 
 
@@ -319,13 +333,15 @@ def _init_worker(job, quiet_stdout=True):
     cell, tex_ids, _ = build_cell(job)
     nets = {sfx: load_checkpoint(path)[0] for sfx, path in job.runs}
     torch.manual_seed(job.settings.seed)
-    untrained = model.PixelEmbedder(model.ModelConfig(**job.model_config))      # the first run's architecture, at init
+    # the first run's architecture, at init
+    untrained = model.PixelEmbedder(model.ModelConfig(**job.model_config))
     policies = {name: make_policy(m, cell, job, nets, untrained, sfx) for name, m, sfx, _ in job.conditions}
     _worker.update(job=job, cell=cell, tex_ids=tex_ids, policies=policies)
 
 
 def _init_pool_worker(job):
-    """A worker process of run_scenes: ended by its parent's SIGTERM, with its parent (util.as_pool_worker)."""
+    """A worker process of run_scenes: ended by its parent's SIGTERM, with its parent
+    (util.as_pool_worker)."""
     as_pool_worker()
     _init_worker(job)
 
@@ -386,9 +402,12 @@ def run_scenes(job, episodes, first_episode, fig_rows, workers, bar):
         try:
             collect(ex.map(_run_task, tasks))
         except BrokenProcessPool as e:
-            fail(f'kitting_demo.py: a worker process died ({e}); kitting.json was not written. Rerun, or use --workers 1.')
-        except BaseException:       # a SIGTERM, Ctrl-C (util.Stopped) or an error: end the workers, not wait for them
-            end_pool(ex._processes)     # Note: the workers are only in the private ProcessPoolExecutor._processes
+            fail(f'kitting_demo.py: a worker process died ({e}); kitting.json was not written. Rerun, or use '
+                 f'--workers 1.')
+        # a SIGTERM, Ctrl-C (util.Stopped) or an error: end the workers, not wait for them
+        except BaseException:
+            # Note: the workers are only in the private ProcessPoolExecutor._processes
+            end_pool(ex._processes)
             raise
         finally:
             ex.shutdown(wait=True, cancel_futures=True)
@@ -456,9 +475,9 @@ def write_report(out, got, rows, conditions, settings, episodes, stride):
                              multi=[asdict(r) for r in g['multi']], cpu_seconds=round(g['cpu_seconds'], 1))
         if rows[name]:
             KR.write_figure(os.path.join(out, f'fig2_{name}.png'), rows[name], stride,
-                            f'{name}: one step of Sec. III ({settings.n_goal_boxes} goal boxes, {settings.n_distractors} '
-                            f'distractors, '
-                            f'tolerance {100 * settings.tol:.0f} cm, {math.degrees(KS.YAW_TOL):.0f} deg)')
+                            f'{name}: one step of Sec. III ({settings.n_goal_boxes} goal boxes, '
+                            f'{settings.n_distractors} distractors, tolerance {100 * settings.tol:.0f} cm, '
+                            f'{math.degrees(KS.YAW_TOL):.0f} deg)')
     summaries = {name: r['summary'] for name, r in results.items()}
     paired = KR.paired_against(got, lambda name: paper_row(name, conditions))
     floors = {f: KR.paired_against(got, lambda name, f=f: floor_row(name, conditions, f)) for f in FLOOR_ROWS}
@@ -468,7 +487,8 @@ def write_report(out, got, rows, conditions, settings, episodes, stride):
         for name, row in rows_f.items():
             results[name].setdefault('paired_floors', {})[f] = row
     KR.write_failures(os.path.join(out, 'kitting_failures.png'), summaries)
-    table = (KR.markdown_table(summaries, settings.n_goal_boxes, settings.n_distractors, episodes, settings.tol)
+    table = (KR.markdown_table(summaries, settings.n_goal_boxes, settings.n_distractors, episodes,
+                               settings.tol)
              + KR.budget_table(summaries, paired, floors))
     atomic_write_bytes(os.path.join(out, 'kitting.md'), table.encode())
     return results, table
@@ -480,20 +500,22 @@ def main(argv=None):
     if a.threads:
         torch.set_num_threads(a.threads)
     methods = check_config(ap, a)
-    nets, mcfg, (image_size, wrist_size, texture_size) = load_runs(a.run, a.image_size, a.wrist_size, a.texture_size)
+    nets, mcfg, (image_size, wrist_size, texture_size) = load_runs(a.run, a.image_size, a.wrist_size,
+                                                                   a.texture_size)
     patch, patch_source = colour_patch_of(a, methods)
     conditions = conditions_of(a, methods, nets)
     settings = KS.KitSettings(n_goal_boxes=a.goal_boxes, n_distractors=a.distractors, seed=a.seed, tol=a.tol)
     check_pools(ap, a, settings, conditions)
     job = Job(settings=settings, conditions=conditions, runs=tuple(zip(nets, map(checkpoint_path, a.run))),
-              model_config=asdict(mcfg), image_size=image_size, wrist_size=wrist_size, texture_size=texture_size,
+              model_config=asdict(mcfg), image_size=image_size, wrist_size=wrist_size,
+              texture_size=texture_size,
               splits=tuple(sp for sp in KS.KIT_SPLITS if any(c[3] == sp for c in conditions)),
               n_train_textures=a.textures, texture_dir=a.texture_dir, train_classes=tuple(a.train_classes),
-              heldout_classes=tuple(a.heldout_classes), n_theta=a.n_theta, template=a.template, colour_patch=patch,
-              threads=a.threads, stop_tau=a.stop_tau)
+              heldout_classes=tuple(a.heldout_classes), n_theta=a.n_theta, template=a.template,
+              colour_patch=patch, threads=a.threads, stop_tau=a.stop_tau)
     os.makedirs(a.out, exist_ok=True)
-    config = dict(asdict(a), methods=methods, image_size=image_size, wrist_size=wrist_size, texture_size=texture_size,
-                  conditions=[c[0] for c in conditions], model_config=asdict(mcfg),
+    config = dict(asdict(a), methods=methods, image_size=image_size, wrist_size=wrist_size,
+                  texture_size=texture_size, conditions=[c[0] for c in conditions], model_config=asdict(mcfg),
                   runs={n or 'learned': checkpoint_path(r) for n, r in zip(nets, a.run)},
                   colour_patch=patch, colour_patch_source=patch_source, yaw_tol_deg=math.degrees(KS.YAW_TOL),
                   square_tol=sim.SQUARE_TOL, wrist_cover=KT.WRIST_COVER)
@@ -509,7 +531,8 @@ def main(argv=None):
                dict(config=config, results=results, scene_cpu_seconds=round(scene_cpu, 1),
                     seconds=round(time.time() - t0, 1), main_cpu_seconds=round(time.process_time() - c0, 1)))
     print(table)
-    print(f'wrote {a.out}/kitting.json, kitting.md, fig2_*.png, kitting_failures.png in {time.time() - t0:.0f} s')
+    print(f'wrote {a.out}/kitting.json, kitting.md, fig2_*.png, kitting_failures.png in '
+          f'{time.time() - t0:.0f} s')
     return results
 
 

@@ -85,7 +85,8 @@ def level_px(cam, view, which):
     step[1:] |= np.abs(z[1:] - z[:-1]) > STEP_TOL
     step[:-1] |= np.abs(z[1:] - z[:-1]) > STEP_TOL
     ok = level & inside & (z > FLOOR_CLEAR) & ~step & (n_len > 0)
-    r = max(1, round(FACE_INSET * cam.px_per_m(sim.CAM_HEIGHT)))          # inset in px (at the floor: the fewest)
+    # inset in px (at the floor: the fewest)
+    r = max(1, round(FACE_INSET * cam.px_per_m(sim.CAM_HEIGHT)))
     bad = torch.from_numpy(~ok).float()[None, None]
     return (F.max_pool2d(bad, 2 * r + 1, 1, r)[0, 0] == 0).numpy()          # erode: every px within r passes
 
@@ -122,8 +123,10 @@ def faces(mask):
     lab = torch.where(m, idx, torch.zeros(()).double())                                   # 0 off the mask
     while True:
         new = torch.where(m, F.max_pool2d(lab[None, None], 3, 1, 1)[0, 0], lab)
-        flat = torch.cat([torch.zeros(1).double(), new.reshape(-1)])                      # flat[i] = label of px i
-        for _ in range(4):                                                                # jump: follow the named px
+        # flat[i] = label of px i
+        flat = torch.cat([torch.zeros(1).double(), new.reshape(-1)])
+        # jump: follow the named px
+        for _ in range(4):
             new = torch.where(m, flat[new.long()].view(H, W), new)
             flat = torch.cat([torch.zeros(1).double(), new.reshape(-1)])
         if torch.equal(new, lab):
@@ -193,7 +196,8 @@ def long_edge_yaw(pts):
     if lam[1] > SQUARE_MOMENTS * lam[0]:
         return float(np.arctan2(vec[1, 1], vec[0, 1]) % math.pi)
 
-    def sides(theta):                                                       # (T,) -> extents along theta, theta + pi/2
+    # (T,) -> extents along theta, theta + pi/2
+    def sides(theta):
         c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
         u, v = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]        # (T, N)
         return u.max(1) - u.min(1), v.max(1) - v.min(1)
@@ -207,7 +211,8 @@ def long_edge_yaw(pts):
 
 
 def extents(pts):
-    """(long, short) extents in metres of points (N, 2) along their long edge (long_edge_yaw) and across it."""
+    """(long, short) extents in metres of points (N, 2) along their long edge (long_edge_yaw) and
+    across it."""
     yaw = long_edge_yaw(pts)
     c, s = math.cos(yaw), math.sin(yaw)
     d = pts - pts.mean(0)

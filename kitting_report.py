@@ -18,7 +18,8 @@ COLOURS = ('#4d4d4d', '#b2182b', '#ef8a62', '#fddbc7', '#c2a5cf', '#67a9cf', '#f
 
 
 def failure_mode(step):
-    """The first test a kitting.StepRecord fails, in FAILURES order, or 'success' (kitted: pose and height)."""
+    """The first test a kitting.StepRecord fails, in FAILURES order, or 'success' (kitted: pose and
+    height)."""
     if not step.pick_ok:
         return 'wrong object'
     if not step.place_ok:
@@ -51,7 +52,8 @@ def summarise(single, multi, tol):
         place_given_pick=ci(places, picks),
         side_grasp=ci(sum(not s.top_grasp for s in steps if s.pick_ok), picks),
         wrong_face=ci(sum(not s.face_ok for s in landed), len(landed)),
-        pose_given_face=ci(sum(s.pose_ok for s in landed if s.face_ok), sum(s.face_ok and s.place_ok for s in landed)),
+        pose_given_face=ci(sum(s.pose_ok for s in landed if s.face_ok),
+                           sum(s.face_ok and s.place_ok for s in landed)),
         place_err_median_cm=float(np.median(errs) * 100) if errs else None,
         yaw_err_median_deg=float(np.median(yaw_errs)) if yaw_errs else None,
         failures={f: modes.count(f) for f in FAILURES},
@@ -72,8 +74,8 @@ def summarise(single, multi, tol):
                                kitted=ci(sum(r.steps[0].kitted for r in rs), len(rs)))
                   for k in sorted({r.n_pre for r in single})
                   for rs in [[r for r in single if r.n_pre == k and r.steps]]},
-        tol_m=tol, yaw_tol_deg=math.degrees(YAW_TOL), tilt_tol_deg=math.degrees(TILT_TOL), height_tol_m=HEIGHT_TOL,
-        strict_tol_m=STRICT_TOL)
+        tol_m=tol, yaw_tol_deg=math.degrees(YAW_TOL), tilt_tol_deg=math.degrees(TILT_TOL),
+        height_tol_m=HEIGHT_TOL, strict_tol_m=STRICT_TOL)
 
 
 LEFT = ('kitted', 'in the kit at its pose, not at its height', 'in the kit, wrong face or yaw',
@@ -118,29 +120,32 @@ def paired_against(got, base):
 
 
 def markdown_table(summaries, n_goal_boxes, n_distractors, episodes, tol):
-    """kitting.md: one row per condition of {condition: summarise(...)}; the header gives the scenes' counts of
-    goal boxes and distractors."""
-    fmt = lambda c: '-' if c['p'] is None else f"{100 * c['p']:.0f} [{100 * c['lo']:.0f}, {100 * c['hi']:.0f}]"
+    """kitting.md: one row per condition of {condition: summarise(...)}; the header gives the scenes'
+    counts of goal boxes and distractors."""
+    fmt = lambda c: ('-' if c['p'] is None
+                     else f"{100 * c['p']:.0f} [{100 * c['lo']:.0f}, {100 * c['hi']:.0f}]")
     num = lambda v, f: '-' if v is None else f.format(v)
     lines = [f'Kitting, {n_goal_boxes} goal boxes, {n_distractors} distractors, {episodes} episodes per '
-             f'protocol; % with 95% Wilson intervals. Place (position): the box centre within {100 * tol:.0f} cm of '
-             f'its goal centre in the floor plane; place (pose): and the goal\'s face up, tilted at most '
-             f'{math.degrees(TILT_TOL):.0f} deg, and the yaw within {math.degrees(YAW_TOL):.0f} deg modulo the '
-             f'footprint\'s symmetry; kitted: and resting at its goal height (within {100 * HEIGHT_TOL:.0f} cm). '
-             f'Kit done (multi-step, from an empty kit): every goal box kitted and no other box in the kit; '
-             f'at {100 * STRICT_TOL:.0f} cm: the same with the position within {100 * STRICT_TOL:.0f} cm '
-             f'(ravens\' tolerance). Strays: other boxes left in the kit per scene; steps: multi-step '
-             f'steps taken per scene (at most {n_goal_boxes + 2}); stopped: share of the multi-step scenes '
-             f'the policy ended itself (the others ran to the step limit). Side grasp: share of the right '
-             f'objects grasped on a side face; wrong face: share of the right objects placed on another face.',
+             f'protocol; % with 95% Wilson intervals. Place (position): the box centre within '
+             f'{100 * tol:.0f} cm of its goal centre in the floor plane; place (pose): and the goal\'s face '
+             f'up, tilted at most {math.degrees(TILT_TOL):.0f} deg, and the yaw within '
+             f'{math.degrees(YAW_TOL):.0f} deg modulo the footprint\'s symmetry; kitted: and resting at its '
+             f'goal height (within {100 * HEIGHT_TOL:.0f} cm). Kit done (multi-step, from an empty kit): '
+             f'every goal box kitted and no other box in the kit; at {100 * STRICT_TOL:.0f} cm: the same '
+             f'with the position within {100 * STRICT_TOL:.0f} cm (ravens\' tolerance). Strays: other boxes '
+             f'left in the kit per scene; steps: multi-step steps taken per scene (at most '
+             f'{n_goal_boxes + 2}); stopped: share of the multi-step scenes the policy ended itself (the '
+             f'others ran to the step limit). Side grasp: share of the right objects grasped on a side face; '
+             f'wrong face: share of the right objects placed on another face.',
              '',
              '| condition | pick | place (position) | place (pose) | kitted | side grasp | wrong face | '
              'median err (cm) | median yaw err (deg) | multi-step per object kitted | kit done | '
              f'kit done at {100 * STRICT_TOL:.0f} cm | strays | steps | stopped |',
              '|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|']
     for name, s in summaries.items():
-        lines.append(f"| {name} | {fmt(s['pick'])} | {fmt(s['place'])} | {fmt(s['pose'])} | {fmt(s['kitted'])} | "
-                     f"{fmt(s['side_grasp'])} | {fmt(s['wrong_face'])} | {num(s['place_err_median_cm'], '{:.1f}')} | "
+        lines.append(f"| {name} | {fmt(s['pick'])} | {fmt(s['place'])} | {fmt(s['pose'])} | "
+                     f"{fmt(s['kitted'])} | {fmt(s['side_grasp'])} | {fmt(s['wrong_face'])} | "
+                     f"{num(s['place_err_median_cm'], '{:.1f}')} | "
                      f"{num(s['yaw_err_median_deg'], '{:.0f}')} | {fmt(s['multi_object_kitted'])} | "
                      f"{fmt(s['multi_kit_done'])} | {fmt(s['multi_kit_done_strict'])} | "
                      f"{num(s['multi_strays_mean'], '{:.2f}')} | {num(s['multi_steps_mean'], '{:.1f}')} | "
@@ -158,10 +163,10 @@ def budget_table(summaries, paired, floors=None):
     pp = lambda name, key, rows=paired: '-' if name not in rows else \
         f"{rows[name][key]['diff_pp']:+.0f} (p = {rows[name][key]['p']:.2g})"
     lines = ['', 'Paired against the paper\'s Eq. 1 / Eq. 2 row on the same scenes (learned_eq2 for learned '
-             'conditions, colour_eq2 / untrained_eq2 for theirs; difference in percentage points, exact McNemar '
-             'p-value), and a learned row against each floor with the same readings; the multi-step budget (goal '
-             'boxes at the end, steps that picked a distractor or nothing); single steps kitted by the number of '
-             'goal boxes already kitted (n_pre).', '',
+             'conditions, colour_eq2 / untrained_eq2 for theirs; difference in percentage points, exact '
+             'McNemar p-value), and a learned row against each floor with the same readings; the multi-step '
+             'budget (goal boxes at the end, steps that picked a distractor or nothing); single steps kitted '
+             'by the number of goal boxes already kitted (n_pre).', '',
              '| condition | kitted vs Eq. 2 | kit done vs Eq. 2 | '
              + ''.join(f'kit done vs {f} | ' for f in floors)
              + ' | '.join(LEFT) + ' | distractor picks | empty picks | '
@@ -172,7 +177,8 @@ def budget_table(summaries, paired, floors=None):
                      + ''.join(f"{pp(name, 'kit_done', rows)} | " for rows in floors.values())
                      + ' | '.join(str(s['multi_left'][k]) for k in LEFT)
                      + f" | {s['multi_distractor_picks']} | {s['multi_empty_picks']} | "
-                     + ' | '.join(fmt(s['by_n_pre'][k]['kitted']) if k in s['by_n_pre'] else '-' for k in n_pre) + ' |')
+                     + ' | '.join(fmt(s['by_n_pre'][k]['kitted']) if k in s['by_n_pre'] else '-'
+                                  for k in n_pre) + ' |')
     return '\n'.join(lines) + '\n'
 
 
@@ -219,7 +225,8 @@ def write_figure(path, rows, stride, title):
         yaw = step.yaw or 0.0
         wrist = turned_wrist(v.wrist.rgb, yaw) if v.wrist is not None else np.full((8, 8, 3), 235, np.uint8)
         after = v.after if v.after is not None else v.kit
-        panels = (v.kit.rgb, I_goal.rgb, overlay_scores(v.parts.rgb, v.S_grasp, stride, step.grasp_px), wrist, after.rgb)
+        panels = (v.kit.rgb, I_goal.rgb, overlay_scores(v.parts.rgb, v.S_grasp, stride, step.grasp_px), wrist,
+                  after.rgb)
         for c, img in enumerate(panels):
             ax = axes[r, c]
             ax.imshow(img)
@@ -229,8 +236,8 @@ def write_figure(path, rows, stride, title):
         if v.wrist is None:
             axes[r, 3].text(3.5, 3.5, 'nothing grasped', ha='center', va='center', fontsize=8)
         else:
-            axes[r, 3].set_xlabel(f'yaw {math.degrees(yaw):+.0f} deg' + ('' if step.top_grasp else ', side face'),
-                                  fontsize=7)
+            axes[r, 3].set_xlabel(f'yaw {math.degrees(yaw):+.0f} deg'
+                                  + ('' if step.top_grasp else ', side face'), fontsize=7)
         if step.place_px is not None:
             x, y = step.place_px
             L = after.rgb.shape[1] / 10                       # arrow length, image px
@@ -255,7 +262,8 @@ def write_failures(path, summaries):
     fig, ax = plt.subplots(figsize=(8, 0.45 * len(names) + 1.6))
     left = np.zeros(len(names))
     for f, col in zip(FAILURES, COLOURS):
-        share = np.array([summaries[n]['failures'][f] / max(1, sum(summaries[n]['failures'].values())) for n in names])
+        share = np.array([summaries[n]['failures'][f] / max(1, sum(summaries[n]['failures'].values()))
+                          for n in names])
         ax.barh(range(len(names)), 100 * share, left=100 * left, color=col, label=f)
         left += share
     ax.set_yticks(range(len(names)), names, fontsize=8)

@@ -28,7 +28,8 @@ from presets import SPLIT_CODES
 from util import InputError
 
 KIT_SEED_TAG = 5_0000_0005       # first word of every kitting seed: disjoint from collect.py's int seeds
-KIT_SPLITS = ('train', 'val_seen', 'val_unseen')   # texture pools a scene can draw from (val_train's is train's)
+# texture pools a scene can draw from (val_train's is train's)
+KIT_SPLITS = ('train', 'val_seen', 'val_unseen')
 PROTOCOL_CODES = {'single': 1, 'multi': 2}
 # Child words of an episode's seed: the images' lights, the policies' own draws, the textures.
 LIGHT_WORD, POLICY_WORD, TEXTURE_WORD = 1, 2, 3
@@ -62,7 +63,8 @@ STRICT_TOL = 0.01                # metres
 MAX_GOAL_BOXES, MAX_DISTRACTORS = 5, 5
 GOAL_MARGIN = 0.008              # metres: goal footprints keep this far from the walls and from each other
 GOAL_TRIES = 500                 # position and yaw draws per goal layout
-SCENE_TRIES = 20                 # drops (with new boxes) until every goal box stays in the parts bin and fits the goal
+# drops (with new boxes) until every goal box stays in the parts bin and fits the goal
+SCENE_TRIES = 20
 
 
 @dataclass(frozen=True)
@@ -165,10 +167,12 @@ def goal_layout(rng, specs, orns):
             long, short, _ = sim.footprint_edges(spec.dims, up)
             ex = (long * abs(math.cos(yaw)) + short * abs(math.sin(yaw))) / 2      # half extents along x, y
             ey = (long * abs(math.sin(yaw)) + short * abs(math.cos(yaw))) / 2
-            x, y = cx + rng.uniform(-1, 1) * (bx - ex), cy + rng.uniform(-1, 1) * (by - ey)   # boxes <= 11 cm fit
+            # boxes <= 11 cm fit
+            x, y = cx + rng.uniform(-1, 1) * (bx - ex), cy + rng.uniform(-1, 1) * (by - ey)
             poses.append(((x, y, spec.dims[up] / 2), q))
             rects.append(((x, y), (long / 2, short / 2), yaw))
-        if not any(footprints_meet(rects[i], rects[j], GOAL_MARGIN) for i in range(len(rects)) for j in range(i)):
+        if not any(footprints_meet(rects[i], rects[j], GOAL_MARGIN)
+                   for i in range(len(rects)) for j in range(i)):
             return poses
     return None
 
@@ -212,9 +216,9 @@ def drop_goal_boxes(cell, rng, tex, s, pre, episode, protocol):
         if layout is not None:
             return tries, specs, oid_of, layout
     raise InputError(f'no goal scene for episode {episode} ({protocol}): in {SCENE_TRIES} drops of '
-                     f'{s.n_goal_boxes} goal boxes + {s.n_distractors} distractors a goal box left the parts bin or '
-                     f'the {s.n_goal_boxes} goal footprints did not fit the place bin. Use a smaller --goal-boxes or '
-                     f'--distractors.')
+                     f'{s.n_goal_boxes} goal boxes + {s.n_distractors} distractors a goal box left the parts '
+                     f'bin or the {s.n_goal_boxes} goal footprints did not fit the place bin. Use a smaller '
+                     f'--goal-boxes or --distractors.')
 
 
 def build_scene(cell, split, tex_ids, s, episode, protocol):
@@ -234,7 +238,8 @@ def build_scene(cell, split, tex_ids, s, episode, protocol):
     # episode); n_pre > 0 goal boxes already at their goal poses is our extension (docs/kitting.md).
     n_pre = episode % s.n_goal_boxes if protocol == 'single' else 0
     pre = sorted(int(g) for g in rng.permutation(s.n_goal_boxes)[:n_pre])
-    tries, specs, oid_of, layout = drop_goal_boxes(cell, rng, goal_tex + distractor_tex, s, pre, episode, protocol)
+    tries, specs, oid_of, layout = drop_goal_boxes(cell, rng, goal_tex + distractor_tex, s, pre, episode,
+                                                   protocol)
     goal = [GoalObject(spec=specs[g], pos=tuple(map(float, pos)), orn=tuple(map(float, orn)))
             for g, (pos, orn) in enumerate(layout)]
     # I_goal: the goal boxes at their goal poses, laid exactly level (no physics runs); the place
@@ -244,11 +249,14 @@ def build_scene(cell, split, tex_ids, s, episode, protocol):
     for g, oid in enumerate(copies):
         if g not in pre:
             cell.remove_object(oid)
-    kept = sorted(cell.objects)                                     # the parts bin, then the pre-kitted copies
-    start = [(cell.specs[o], tuple(map(float, cell.pose(o)[0])), tuple(map(float, cell.pose(o)[1]))) for o in kept]
-    goal_ids = {**{oid_of[g]: g for g in range(s.n_goal_boxes) if g not in pre}, **{copies[g]: g for g in pre}}
-    scene = Scene(episode=episode, protocol=protocol, seed=seed, texture_seed=tex_seed, n_pre=n_pre, pre_kitted=pre,
-                  tries=tries, goal=goal, start=start,
+    # the parts bin, then the pre-kitted copies
+    kept = sorted(cell.objects)
+    start = [(cell.specs[o], tuple(map(float, cell.pose(o)[0])), tuple(map(float, cell.pose(o)[1])))
+             for o in kept]
+    goal_ids = {**{oid_of[g]: g for g in range(s.n_goal_boxes) if g not in pre},
+                **{copies[g]: g for g in pre}}
+    scene = Scene(episode=episode, protocol=protocol, seed=seed, texture_seed=tex_seed, n_pre=n_pre,
+                  pre_kitted=pre, tries=tries, goal=goal, start=start,
                   goal_of={k: goal_ids[o] for k, o in enumerate(kept) if o in goal_ids},
                   textures=goal_tex + distractor_tex, I_goal=I_goal, I_kit=None, I_parts=None)
     restore(cell, scene)
@@ -280,10 +288,12 @@ def pose_check(pos, orn, goal_pos, goal_orn, dims, tol=PLACE_TOL, yaw_tol=YAW_TO
         yaw_err = abs((yaw - yaw_g + P / 2) % P - P / 2)
     pos_ok = err <= tol
     pose_ok = bool(pos_ok and face_ok and yaw_err <= yaw_tol)
-    dz = float(pos[2] - (goal_pos[2] - dims[up_g] / 2 + dims[up] / 2))      # the goal's floor + this face's half height
+    # the goal's floor + this face's half height
+    dz = float(pos[2] - (goal_pos[2] - dims[up_g] / 2 + dims[up] / 2))
     kitted = pose_ok and abs(dz) <= HEIGHT_TOL
-    return dict(err_m=err, pos_ok=pos_ok, face_ok=bool(face_ok), tilt_deg=tilt, yaw_err=yaw_err, pose_ok=pose_ok,
-                dz_m=dz, kitted=bool(kitted), kitted_strict=bool(kitted and err <= STRICT_TOL))
+    return dict(err_m=err, pos_ok=pos_ok, face_ok=bool(face_ok), tilt_deg=tilt, yaw_err=yaw_err,
+                pose_ok=pose_ok, dz_m=dz, kitted=bool(kitted),
+                kitted_strict=bool(kitted and err <= STRICT_TOL))
 
 
 FAILED = dict(err_m=None, pos_ok=False, face_ok=False, tilt_deg=None, yaw_err=None, pose_ok=False, dz_m=None,
@@ -303,7 +313,8 @@ def step_scores(cell, oid, goal_obj, tol):
     face_ok, yaw_err_deg, pose_ok, kitted), read right after its place: object_pose_check against its goal."""
     c = object_pose_check(cell, oid, goal_obj, tol)
     return dict(place_err_m=c['err_m'], place_ok=c['pos_ok'], face_ok=c['face_ok'], pose_ok=c['pose_ok'],
-                kitted=c['kitted'], yaw_err_deg=None if c['yaw_err'] is None else float(np.degrees(c['yaw_err'])))
+                kitted=c['kitted'],
+                yaw_err_deg=None if c['yaw_err'] is None else float(np.degrees(c['yaw_err'])))
 
 
 def kit_scores(cell, scene, tol):
