@@ -33,8 +33,8 @@ from dataclasses import asdict, dataclass
 import collect
 import presets
 import table1
-from util import (InputError, arg, config_parser, end_jobs as end_groups, hold_lock, int_in, positive_int,
-                  read_json, run_main, write_json)
+from util import (InputError, arg, config_parser, end_jobs, hold_lock, int_in, positive_int, run_main,
+                  write_json)
 
 # Datasets of Table 1: name -> (split, training textures, seed). Seeds differ per dataset.
 DATASETS = {
@@ -45,8 +45,7 @@ DATASETS = {
 
 
 def preset_part(preset, part):
-    """The one way this script reads a preset: presets.PRESETS[preset][part] ('collect', 'train',
-    'reproduce' (the plan of the runs) or 'kitting'; presets.py explains each entry)."""
+    """presets.PRESETS[preset][part]: 'collect', 'train', 'reproduce' (the plan of the runs) or 'kitting'."""
     return presets.PRESETS[preset][part]
 
 
@@ -83,85 +82,52 @@ def collect_jobs(args, root, todo_only=True):
 # ----------------------------------------------------------------------------- subprocess jobs
 
 def visible_gpus():
-    """GPU ids that jobs can be given: CUDA_VISIBLE_DEVICES's list when it is set, else 0..N-1 for the N
-    GPUs torch sees ([] without CUDA)."""
+    """The GPU ids a job can be given: the first N of CUDA_VISIBLE_DEVICES's list when it is set (the ids a
+    child must be handed), else 0..N-1, for the N GPUs torch sees."""
+    import torch
+    n = torch.cuda.device_count()
     env = os.environ.get('CUDA_VISIBLE_DEVICES')
-    if env is not None:
-        return [g.strip() for g in env.split(',') if g.strip() and g.strip() != '-1']
-    import torch
-    return [str(i) for i in range(torch.cuda.device_count())]
+    return [g.strip() for g in env.split(',')][:n] if env is not None else [str(i) for i in range(n)]
 
 
-def check_gpus(gpus):
-    """The GPU ids of --gpus (None: every visible one), refused unless torch sees a GPU and each id is
-    visible, so that gpus.json never says a GPU ran a job that ran on the CPU."""
-    import torch
-    have = visible_gpus() if torch.cuda.device_count() else []
-    if gpus is None:
-        return have
-    bad = [g for g in gpus if g not in have]
-    if bad:
-        raise InputError(f'--gpus {" ".join(gpus)}: ' + (f'no GPU {", ".join(bad)} among the visible ones '
-                         f'({", ".join(have)})' if have else 'torch sees no GPU on this host') +
-                         '. Pass visible GPU ids, or --gpus with none to run on the CPU.')
-    return gpus
-
-
-def pick_gpu(gpus, busy):
-    """The GPU for the next job: a free one (no running job) first, else the least loaded; ties go to
-    the earliest in `gpus`, so N jobs on N GPUs get one GPU each and more jobs go round-robin.
-    busy: the GPUs of the running jobs (with repeats). None when there is no GPU."""
-    if not gpus:
-        return None
-    return min(gpus, key=lambda g: (busy.count(g), gpus.index(g)))
-
-
-def run_jobs(jobs, parallel, label, gpus=(), record=None, console=False):
+def run_jobs(jobs, parallel, label, gpus=None, console=False):
     """Run jobs [(name, argv, log path)] with up to `parallel` at a time; one progress line per job.
 
-    Each job is a subprocess in a session of its own (util.end_jobs ends its process group), its stdout and
-    stderr in its log, or with `console` on this script's (a collection's progress bar). With `gpus`, each
-    job sees one GPU (CUDA_VISIBLE_DEVICES, chosen by pick_gpu); the GPU of every job is printed and, with
-    `record` (a JSON path), stored there as {job: {stage, gpu, seconds, ok}}.
+    Each job is a subprocess in a session of its own, its stdout and stderr in its log, or with `console` on
+    this script's (a collection's progress bar). With a list `gpus`, job i sees only gpus[i mod N], with []
+    none (CUDA_VISIBLE_DEVICES).
     Every job runs to its end; a failed one is reported with its log's tail and the stage stops with an error
     after the others finished. Leaving early (an exception, a SIGTERM or Ctrl-C: util.Stopped) ends the
-    running jobs first, each with its process group (end_jobs).
+    running jobs first, each with its process group (util.end_jobs); a train.py job keeps its checkpoint.
     """
     if parallel < 1:
         raise ValueError(f'run_jobs: parallel must be >= 1, got {parallel}')    # else no job ever starts
-    gpus = list(gpus)
-    todo, running, failed, done, t0 = list(jobs), {}, [], 0, time.time()
+    todo, running, failed, done, t0 = list(enumerate(jobs)), {}, [], 0, time.time()
     try:
         while todo or running:
             while todo and len(running) < parallel:
-                name, argv, log = todo.pop(0)
+                i, (name, argv, log) = todo.pop(0)
                 os.makedirs(os.path.dirname(log), exist_ok=True)
-                gpu = pick_gpu(gpus, [r[3] for r in running.values()])
-                env = dict(os.environ, **({} if gpu is None else {'CUDA_VISIBLE_DEVICES': gpu}))
+                gpu = gpus[i % len(gpus)] if gpus else ''
+                env = None if gpus is None else dict(os.environ, CUDA_VISIBLE_DEVICES=gpu)
                 with open(os.devnull if console else log, 'w') as f:
                     proc = subprocess.Popen(argv, stdout=None if console else f,
                                             stderr=None if console else subprocess.STDOUT,
                                             stdin=subprocess.DEVNULL, env=env, start_new_session=True)
-                running[name] = (proc, log, time.time(), gpu)
+                running[name] = (proc, log, time.time())
             time.sleep(0.2)
             for name in [n for n, (proc, *_) in running.items() if proc.poll() is not None]:
-                proc, log, ts, gpu = running.pop(name)
+                proc, log, ts = running.pop(name)
                 done += 1
                 ok = proc.returncode == 0
-                on = '' if gpu is None else f' on GPU {gpu}'
-                print(f'   [{label} {done}/{len(jobs)}] {name} {"done" if ok else "FAILED"}{on} in '
+                print(f'   [{label} {done}/{len(jobs)}] {name} {"done" if ok else "FAILED"} in '
                       f'{time.time() - ts:.0f} s (stage {(time.time() - t0) / 60:.1f} min)', flush=True)
-                if record and gpus:
-                    rec = read_json(record) if os.path.exists(record) else {}
-                    rec[f'{name}.{label}'] = {'stage': label, 'gpu': gpu,
-                                              'seconds': round(time.time() - ts, 1), 'ok': ok}
-                    write_json(record, rec)
                 if not ok:
                     failed.append(name)
                     if not console:
                         print(''.join(open(log).readlines()[-15:]), file=sys.stderr)
     finally:
-        end_jobs(running)
+        end_jobs([proc for proc, *_ in running.values()])
     if failed:
         raise SystemExit(f'{label}: {len(failed)} job(s) failed: {failed} '
                          f'(logs in {os.path.dirname(jobs[0][2])})')
@@ -170,21 +136,6 @@ def run_jobs(jobs, parallel, label, gpus=(), record=None, console=False):
 def job_threads(args):
     """torch threads of each training / evaluation job: the cores shared out over --jobs."""
     return max(1, (os.cpu_count() or 1) // args.jobs)
-
-
-def end_jobs(running, grace_s=10):
-    """Stop the jobs still in `running` {name: (Popen, ...)} with their process groups (util.end_jobs:
-    SIGTERM, then SIGKILL after grace_s). A train.py job keeps its last checkpoint, so a rerun resumes it."""
-    end_groups([job for job, *_ in running.values()], grace_s)
-
-
-def host_ram_gb():
-    return os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') / 2 ** 30
-
-
-def gpu_record(root):
-    """Where run_jobs records which GPU ran which job (only when there are GPUs)."""
-    return os.path.join(root, 'runs', 'gpus.json')
 
 
 def ckpt_step(run_dir):
@@ -209,8 +160,7 @@ def planned_runs(preset, seeds=None, full_seeds=None):
 
 
 def grasps_of(args):
-    """(grasps of each training set, of each validation set): --train-grasps / --val-grasps, else the
-    preset's."""
+    """(grasps of each training set, of each validation set): the flags, else the preset's."""
     sizes = preset_part(args.preset, 'collect')
     return args.train_grasps or sizes['train_grasps'], args.val_grasps or sizes['val_grasps']
 
@@ -232,8 +182,7 @@ AS_WRITTEN = ('runs_as_written', ['--anchor', 'map', '--reg', 'sum'])
 
 
 def stage_collect(args, root):
-    """Collect the datasets not yet finished, one at a time (each with --workers processes), and the texture
-    sheet."""
+    """Collect the unfinished datasets and texture sheet, one at a time (each with --workers processes)."""
     jobs = collect_jobs(args, root)
     print(f'   {len(DATASETS) + 1 - len(jobs)} of {len(DATASETS) + 1} (the datasets and the texture sheet) '
           f'finished, {len(jobs)} to make', flush=True)
@@ -266,7 +215,8 @@ def train_jobs(args, root, runs, runs_dir='runs', extra=(), todo_only=True):
             # Note: 40 000 paper-size samples take 49 GB in RAM, over train.py's default --ram-gb of 8.
             # Each job gets its share of 70 % of the host's memory (one job on a 128 GB host holds the set
             # in RAM); a set that does not fit is memory-mapped from a scratch file in its run folder.
-            argv += ['--ram-gb', f'{0.7 * host_ram_gb() / args.jobs:.1f}']
+            ram_gb = os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') / 2 ** 30
+            argv += ['--ram-gb', f'{0.7 * ram_gb / args.jobs:.1f}']
         if step is not None:
             argv.append('--resume')
         jobs.append((name, argv, os.path.join(root, 'logs', runs_dir, name + '.train.log')))
@@ -279,18 +229,12 @@ def stage_train(args, root, runs, runs_dir='runs', extra=()):
     print(f'   {len(runs)} runs of {train_steps(args)} steps: {len(runs) - len(jobs)} finished, '
           f'{len(jobs)} to train, {args.jobs} at a time', flush=True)
     if jobs:
-        run_jobs(jobs, args.jobs, 'train', args.gpus, gpu_record(root))
+        run_jobs(jobs, args.jobs, 'train', args.gpus)
 
 
 def of_checkpoint(path, ckpt):
-    """True when the output `path` was written from the checkpoint `ckpt` as it is now (both exist, path
-    not older)."""
+    """True when the output `path` was written from the checkpoint `ckpt` as it is now (not older)."""
     return os.path.exists(path) and os.path.exists(ckpt) and os.path.getmtime(path) >= os.path.getmtime(ckpt)
-
-
-def eval_current(run_dir):
-    """True when the run's offline_eval.json is of its current checkpoint."""
-    return of_checkpoint(os.path.join(run_dir, 'offline_eval.json'), os.path.join(run_dir, 'ckpt.pt'))
 
 
 def eval_jobs(args, root, runs, runs_dir='runs', todo_only=True):
@@ -305,7 +249,7 @@ def eval_jobs(args, root, runs, runs_dir='runs', todo_only=True):
     which = figures_of(args)
     for T, v, seed in runs:
         out = os.path.join(root, runs_dir, table1.run_name(T, v, seed))
-        if todo_only and eval_current(out):
+        if todo_only and of_checkpoint(os.path.join(out, 'offline_eval.json'), os.path.join(out, 'ckpt.pt')):
             continue
         # figures are diagnostics: seed 0 only (the seeds' plots look alike), and with --figures full
         # only the full method's, to keep it within its time
@@ -330,8 +274,7 @@ def eval_jobs(args, root, runs, runs_dir='runs', todo_only=True):
 
 
 def table_jobs(root, runs_dir='runs', table='table1', title='Table I, reproduced'):
-    """The table1.py command of ROOT/results/<table>.*, and for ROOT/runs the claims.py command of
-    claims.md."""
+    """The table1.py command of ROOT/results/<table>.*, and for ROOT/runs claims.py's of claims.md."""
     runs, results, logs = (os.path.join(root, runs_dir), os.path.join(root, 'results'),
                            os.path.join(root, 'logs'))
     jobs = [(table, [PY, script('table1.py'), '--runs', runs, '--out', results, '--name', table,
@@ -350,7 +293,7 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
     print(f'   {len(runs)} runs: {len(runs) - todo} evaluated, {todo} to evaluate in {len(jobs)} processes',
           flush=True)
     if jobs:
-        run_jobs(jobs, args.jobs, 'eval', args.gpus, gpu_record(root))
+        run_jobs(jobs, args.jobs, 'eval', args.gpus)
     run_jobs(table_jobs(root, runs_dir, table, title), 1, 'tables')
     results = os.path.join(root, 'results')
     print(open(os.path.join(results, table + '.md')).read(), flush=True)
@@ -370,39 +313,30 @@ def stage_eval(args, root, runs, runs_dir='runs', table='table1', title='Table I
 KIT_SPLITS = ('val_unseen',)
 
 
-def kitting_runs(args, root):
-    """(the runs kitting uses: the 50-texture full method, every seed of its row; the output folder)."""
-    return ([os.path.join(root, 'runs', table1.run_name(T, v, s))
-             for T, v, s in planned_runs(args.preset, args.seeds, args.full_seeds)
-             if T == 50 and v == table1.FULL_METHOD],
-            os.path.join(root, 'results', 'kitting'))
-
-
-def kitting_current(args, root):
-    """True when results/kitting/kitting.json is of the current checkpoints of kitting's runs."""
-    runs, out = kitting_runs(args, root)
-    return all(of_checkpoint(os.path.join(out, 'kitting.json'), os.path.join(r, 'ckpt.pt')) for r in runs)
-
-
 def kitting_jobs(args, root, todo_only=True):
-    """The kitting_demo.py command of the kitting stage (none with todo_only when kitting.json is current)."""
-    if todo_only and kitting_current(args, root):
+    """The kitting_demo.py command of the kitting stage, on the 50-texture full method's runs (every seed of
+    its row); none with todo_only when kitting.json is of their current checkpoints."""
+    runs = [os.path.join(root, 'runs', table1.run_name(T, v, s))
+            for T, v, s in planned_runs(args.preset, args.seeds, args.full_seeds)
+            if T == 50 and v == table1.FULL_METHOD]
+    out = os.path.join(root, 'results', 'kitting')
+    if todo_only and all(of_checkpoint(os.path.join(out, 'kitting.json'), os.path.join(r, 'ckpt.pt'))
+                         for r in runs):
         return []
-    runs, out = kitting_runs(args, root)
     argv = [PY, script('kitting_demo.py'), '--run', *runs, '--out', out, '--quiet',
-            '--workers', str(args.jobs),
-            '--splits', *KIT_SPLITS] + (['--methods', *args.kit_methods] if args.kit_methods else [])
-    argv += ['--episodes', str(args.episodes or preset_part(args.preset, 'kitting')['episodes'])]
+            '--workers', str(args.jobs), '--splits', *KIT_SPLITS,
+            *(['--methods', *args.kit_methods] if args.kit_methods else []),
+            '--episodes', str(args.episodes or preset_part(args.preset, 'kitting')['episodes'])]
     return [('kitting', argv, os.path.join(root, 'logs', 'kitting.log'))]
 
 
 def stage_kitting(args, root):
     jobs = kitting_jobs(args, root)
     if not jobs:
-        print(f'   {os.path.join(kitting_runs(args, root)[1], "kitting.json")} is up to date; skipped',
+        print(f'   {os.path.join(root, "results", "kitting", "kitting.json")} is up to date; skipped',
               flush=True)
         return
-    run_jobs(jobs, 1, 'kitting', args.gpus, gpu_record(root))
+    run_jobs(jobs, 1, 'kitting', args.gpus)
 
 
 # ----------------------------------------------------------------------------- main
@@ -436,13 +370,12 @@ class ReproduceConfig:
     steps: int = arg(None, 'training steps per run', bound=positive_int,
                      shown=lambda: ', '.join(f'{n} {p["reproduce"]["steps"] or p["train"]["steps"]}'
                                              for n, p in presets.PRESETS.items()))
-    jobs: int = arg(None, 'training / evaluation processes at a time; with GPUs each job gets its own '
-                          '(CUDA_VISIBLE_DEVICES), round-robin when there are more jobs than GPUs',
-                    bound=positive_int,
+    jobs: int = arg(None, 'training / evaluation processes at a time; with N GPUs job i of a stage sees GPU '
+                          'i mod N (CUDA_VISIBLE_DEVICES)', bound=positive_int,
                     shown='one per GPU when there are GPUs, else one per CPU core, each with one torch '
                           'thread')
-    gpus: list = arg(None, 'GPU ids to spread the jobs over, none for CPU only', nargs='*', metavar='ID',
-                     shown='every visible GPU: CUDA_VISIBLE_DEVICES, else all that torch sees')
+    gpus: list = arg(None, 'GPU ids to hand out to the jobs in turn, none for CPU only', nargs='*',
+                     metavar='ID', shown='every visible GPU: CUDA_VISIBLE_DEVICES, else all that torch sees')
     seeds: int = preset_arg(f'seeds of every row of Table 1, 1 to {MAX_SEEDS}', 'reproduce', 'seeds',
                             int_in(1, MAX_SEEDS))
     full_seeds: int = preset_arg(f'seeds of the full method\'s rows, at least --seeds, at most {MAX_SEEDS}',
@@ -482,7 +415,7 @@ def build_parser():
 
 def main(argv=None):
     args = ReproduceConfig(**vars(build_parser().parse_args(argv)))
-    args.gpus = check_gpus(args.gpus)
+    args.gpus = visible_gpus() if args.gpus is None else args.gpus
     root = args.root or os.path.join('runs', args.preset)
     runs = planned_runs(args.preset, args.seeds, args.full_seeds)
     args.jobs = args.jobs or (len(args.gpus) if args.gpus else os.cpu_count() or 1)
@@ -574,8 +507,8 @@ def run_stages(args, root, runs):
     # shared cores a 2-thread step of the tiny model measured 25x slower than a 1-thread one (OpenMP
     # threads waiting on each other).
     if args.gpus:
-        print(f'GPUs {", ".join(args.gpus)}, {args.jobs} job(s) at a time, each on its own GPU while there '
-              f'are enough; which GPU ran what: {gpu_record(root)}', flush=True)
+        print(f'GPUs {", ".join(args.gpus)}: {args.jobs} job(s) at a time, handed the GPUs in turn',
+              flush=True)
     else:
         print(f'{args.jobs} job(s) at a time on {os.cpu_count()} CPU cores, {job_threads(args)} torch '
               f'thread(s) each; collection with {args.workers} worker(s)', flush=True)

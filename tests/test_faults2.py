@@ -250,20 +250,6 @@ def test_9_sweep_resumes_a_killed_run_retrains_other_settings_and_labels_from_co
     assert list(curves) == ['6'] and [g for g, _ in curves['6']] == [4, 8]      # grasps seen: steps x batch 2
 
 
-def test_10_reproduce_refuses_gpus_it_cannot_see(tmp_path, monkeypatch):
-    """Fault 10: --gpus 7 on a CPU-only host recorded "done on GPU 7" while the jobs ran on the CPU."""
-    monkeypatch.delenv('CUDA_VISIBLE_DEVICES', raising=False)
-    monkeypatch.setattr(torch.cuda, 'device_count', lambda: 0)
-    root = tmp_path / 'root'
-    with within(), pytest.raises(util.InputError, match='--gpus 7: torch sees no GPU on this host'):
-        reproduce.main(['--preset', 'smoke', '--root', str(root), '--gpus', '7'])
-    monkeypatch.setattr(torch.cuda, 'device_count', lambda: 2)
-    with within(), pytest.raises(util.InputError, match=r'--gpus 1 7: no GPU 7 among the visible ones \(0, 1\)'):
-        reproduce.main(['--preset', 'smoke', '--root', str(root), '--gpus', '1', '7'])
-    assert reproduce.check_gpus(['1']) == ['1'] and reproduce.check_gpus(None) == ['0', '1']
-    assert not root.exists()
-
-
 def test_11_conflicting_seeds_and_a_table_name_outside_out_are_refused(tmp_path):
     """Fault 11: --seeds 3 --full-seeds 1 silently ran 3 full seeds; table1.py --name ../../x wrote outside --out."""
     with pytest.raises(util.InputError, match='--full-seeds 1 is fewer than the 3 seeds of every row'):

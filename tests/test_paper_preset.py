@@ -1,12 +1,11 @@
 """The paper preset at a tiny size: reproduce.py --preset paper end to end on the CPU (512 px bins,
 128 px wrist, ResNet-34 at stride 8, lr 1e-4), the refusal of checkpoints of the other preset's
-sizes, and the one-GPU-per-job assignment of reproduce.py --jobs (with fake GPU ids)."""
+sizes, and the round-robin GPU of each job of reproduce.py --jobs (with fake GPU ids)."""
 import csv
 import json
 import os
 import pathlib
 import sys
-import time
 
 import pytest
 
@@ -103,7 +102,6 @@ def test_paper_preset_end_to_end(paper_root):
     for cond in ('learned_objects_val_unseen', 'learned_eq2_val_unseen', 'random_val_seen', 'oracle_val_seen'):
         assert len(k['results'][cond]['single']) == 1 and len(k['results'][cond]['multi']) == 1, cond
     assert 'stage times:' in stdout
-    assert (root / 'runs' / 'gpus.json').exists() == bool(reproduce.visible_gpus())   # recorded only with GPUs
 
 
 @pytest.fixture(scope='module')
@@ -177,54 +175,33 @@ def test_quick_checkpoint_refused_on_paper_data(paper_root, quick_root):
                            '--episodes', '1'])
 
 
-# ----------------------------------------------------------------------------- GPUs, one per job
-
-def test_pick_gpu_one_each_then_round_robin():
-    gpus = ['0', '1', '2']
-    busy = []
-    for _ in range(3):
-        busy.append(reproduce.pick_gpu(gpus, busy))
-    assert busy == ['0', '1', '2']                        # N jobs on N GPUs: one GPU each
-    assert reproduce.pick_gpu(gpus, busy) == '0'          # a 4th job doubles up on the first
-    assert reproduce.pick_gpu(gpus, ['0', '2', '0']) == '1'   # a freed GPU is taken first
-    assert reproduce.pick_gpu(gpus, ['1', '1', '0', '2', '2']) == '0'
-    assert reproduce.pick_gpu([], ['0']) is None
-
+# ----------------------------------------------------------------------------- GPUs, round-robin
 
 def test_visible_gpus_follow_cuda_visible_devices(monkeypatch):
+    """A job must be handed the ids of CUDA_VISIBLE_DEVICES (physical GPUs), not torch's 0..N-1."""
+    import torch
+    monkeypatch.setattr(torch.cuda, 'device_count', lambda: 2)
     monkeypatch.setenv('CUDA_VISIBLE_DEVICES', '3,5')
     assert reproduce.visible_gpus() == ['3', '5']
-    monkeypatch.setenv('CUDA_VISIBLE_DEVICES', '')
-    assert reproduce.visible_gpus() == []
+    monkeypatch.delenv('CUDA_VISIBLE_DEVICES')
+    assert reproduce.visible_gpus() == ['0', '1']
+    monkeypatch.setattr(torch.cuda, 'device_count', lambda: 0)
+    monkeypatch.setenv('CUDA_VISIBLE_DEVICES', '3,5')
+    assert reproduce.visible_gpus() == []           # no GPU torch can use: the jobs run on the CPU
 
 
-def test_run_jobs_gives_each_job_its_own_gpu(tmp_path):
-    """Six jobs, three at a time, on fake GPUs 4, 6, 7: each job sees one GPU, no two running jobs share one,
-    and gpus.json records which GPU ran what."""
-    script = ('import os, sys, time; g = os.environ["CUDA_VISIBLE_DEVICES"]; '
-              'open(os.path.join(sys.argv[1], sys.argv[2] + ".gpu"), "w").write(g); '
-              f'open(os.path.join(sys.argv[1], sys.argv[2] + ".t"), "w").write(repr((time.time(), g))); '
-              'time.sleep(0.5); open(os.path.join(sys.argv[1], sys.argv[2] + ".t"), "a").write(" " + repr(time.time()))')
-    jobs = [(f'job{i}', [sys.executable, '-c', script, str(tmp_path), f'job{i}'], str(tmp_path / 'logs' / f'job{i}.log'))
-            for i in range(6)]
-    record = str(tmp_path / 'runs' / 'gpus.json')
-    os.makedirs(tmp_path / 'runs')
-    reproduce.run_jobs(jobs, 3, 'train', ['4', '6', '7'], record)
-    seen = {f'job{i}': (tmp_path / f'job{i}.gpu').read_text() for i in range(6)}
-    assert [seen[f'job{i}'] for i in range(3)] == ['4', '6', '7']
-    rec = json.load(open(record))
-    assert {k: v['gpu'] for k, v in rec.items()} == {f'{n}.train': g for n, g in seen.items()}
-    assert all(v['ok'] and v['stage'] == 'train' for v in rec.values())
-    # no two jobs on one GPU at the same time
-    spans = []
-    for i in range(6):
-        start, end = (tmp_path / f'job{i}.t').read_text().rsplit(' ', 1)
-        t0, g = eval(start)
-        spans.append((g, t0, float(end)))
-    for a in spans:
-        for b in spans:
-            if a is not b and a[0] == b[0]:
-                assert a[2] <= b[1] or b[2] <= a[1], (a, b)
+def test_run_jobs_hands_the_gpus_out_round_robin(tmp_path, monkeypatch):
+    """Five jobs, two at a time, on fake GPUs 4 and 6: job i sees GPU i mod 2 alone; with --gpus and no id
+    (gpus=[]) a job sees none, and without gpus (the collection) it keeps this process's devices."""
+    show = [sys.executable, '-c', 'import os; print(os.environ.get("CUDA_VISIBLE_DEVICES"))']
+    logs = [tmp_path / f'job{i}.log' for i in range(5)]
+    reproduce.run_jobs([(f'job{i}', show, str(log)) for i, log in enumerate(logs)], 2, 'train', ['4', '6'])
+    assert [log.read_text().strip() for log in logs] == ['4', '6', '4', '6', '4']
+    reproduce.run_jobs([('cpu', show, str(logs[0]))], 1, 'train', [])
+    assert logs[0].read_text().strip() == ''
+    monkeypatch.setenv('CUDA_VISIBLE_DEVICES', '9')
+    reproduce.run_jobs([('inherit', show, str(logs[0]))], 1, 'collect')
+    assert logs[0].read_text().strip() == '9'
 
 
 def test_reproduce_help_lists_the_paper_flags():
