@@ -1,5 +1,5 @@
 """Sec. II of Devin et al., "Self-Supervised Goal-Conditioned Pick and Place": the pixel-wise embeddings,
-their loss L and its negatives, and the offline metric that scores them (Sec. IV-A). Sec. III is kitting.py.
+their loss L and its negatives. Sec. III is kitting.py; the offline metric of Sec. IV-A, offline_eval.py.
 
 Symbols (paper -> code):
   Phi_B, Phi_W          bin and wrist encoders              PixelEmbedder.phi_B / .phi_W
@@ -15,7 +15,6 @@ px_to_cell / cell_to_px the one conversion. `# Note:` marks a choice the paper l
 import math
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -227,6 +226,11 @@ def gather_cells(phi_map, xy_cell):
     return phi_map.flatten(2).gather(2, idx.view(B, 1, 1).expand(B, D, 1))[..., 0]
 
 
+def phi_w_at(phi_wrist, wrist_px, stride):
+    """phi_w: Phi_W(I_wrist) maps (B, D, h_w, w_w) at the cell of the suction px wrist_px (B, 2) -> (B, D)."""
+    return gather_cells(phi_wrist, px_to_cell(torch.as_tensor(wrist_px).long().to(phi_wrist.device), stride))
+
+
 # ----------------------------------------------------------------------------- negatives (Sec. II-B)
 def negative_cells(xy_cell, map_wh, mode, K, generator=None):
     """The negatives v of positives xy_cell (B, 2) in a map of map_wh = (w, h) cells (Sec. II-B): flat cell
@@ -331,53 +335,3 @@ def pick_place_loss(phi_grasp, phi_place, phi_wrist, grasp_cell, place_cell, wri
     # and the contrastive terms stall. Ours, 'mean', averages over the same list (docs/choices.md).
     terms['reg'] = (r / (3 + mask_g.sum(1) + mask_p.sum(1)) if reg == 'mean' else r).mean()
     return sum(v for k, v in terms.items() if k != 'reg') + reg_weight * terms['reg'], terms
-
-
-# ----------------------------------------------------------------------------- the offline metric (Sec. IV-A)
-def phi_w_at(phi_wrist, wrist_px, stride):
-    """phi_w: Phi_W(I_wrist) maps (B, D, h_w, w_w) at the cell of the suction px wrist_px (B, 2) -> (B, D)."""
-    return gather_cells(phi_wrist, px_to_cell(torch.as_tensor(wrist_px).long().to(phi_wrist.device), stride))
-
-
-def argmax_cell(phi_w, phi_map):
-    """Cell (x, y) of phi_map (B, D, h, w) with the largest dot product with phi_w (B, D) -> (B, 2)."""
-    s = torch.einsum('bd,bdhw->bhw', phi_w, phi_map).flatten(1)   # (B, h*w)
-    return flat_to_cell(s.argmax(1), phi_map.shape[3])
-
-
-def object_hits(pred_px, seg, object_id):
-    """Offline success (Sec. IV-A): is image px pred_px (N, 2) on object_id (N,) in seg (N, H, W)?"""
-    return seg[torch.arange(seg.shape[0]), pred_px[:, 1], pred_px[:, 0]] == object_id
-
-
-@torch.no_grad()
-def predict_px(model, samples, batch_size=64, autocast=False):
-    """Predicted grasp and place px (N, 2) each: the argmax_cell of phi_w over each bin map. samples: uint8
-    'grasp_rgb', 'place_rgb', 'wrist_rgb' (N, ., ., 3) and 'wrist_px' (N, 2), as GraspDataset.arrays()."""
-    was_training, s = model.training, model.cfg.out_stride
-    model.eval()
-    out_g, out_p = [], []
-    for i in range(0, len(samples['grasp_rgb']), batch_size):
-        b = {k: samples[k][i:i + batch_size] for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'wrist_px')}
-        phi_g, phi_p, phi_wm = model(b['grasp_rgb'], b['place_rgb'], b['wrist_rgb'], autocast)
-        phi_w = phi_w_at(phi_wm, b['wrist_px'], s)
-        out_g.append(cell_to_px(argmax_cell(phi_w, phi_g), s).cpu())
-        out_p.append(cell_to_px(argmax_cell(phi_w, phi_p), s).cpu())
-    model.train(was_training)
-    return torch.cat(out_g), torch.cat(out_p)
-
-
-def hit_rates(hit_grasp, hit_place):
-    """Offline accuracy from per-sample hits (N,) each, bools or expected hits: {'grasp', 'place', 'mean'},
-    the two hit rates (np.mean, in float32 for float32 hits) and their mean (the paper's number)."""
-    g, p = float(np.mean(hit_grasp)), float(np.mean(hit_place))
-    return {'grasp': g, 'place': p, 'mean': (g + p) / 2}
-
-
-def offline_accuracy(model, samples, batch_size=64, autocast=False):
-    """Offline accuracy of Sec. IV-A: {'grasp', 'place', 'mean'} fractions of hits on the moved object.
-    samples as predict_px's, with 'grasp_seg', 'place_seg' (N, H, W) and 'object_id' (N,)."""
-    pred_g, pred_p = predict_px(model, samples, batch_size, autocast)
-    obj = torch.as_tensor(samples['object_id'])
-    return hit_rates(object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).float().numpy(),   # fp32
-                     object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).float().numpy())

@@ -30,7 +30,7 @@ from dataset import GraspDataset, write_npz
 from presets import PRESETS, SPLIT_TITLES, SPLITS        # the columns of Table I
 from table1 import val_train_choice
 from train import checkpoint_digest, load_checkpoint
-from util import (InputError, arg, config_parser, image_wh, positive_int, pyplot, run_main, save_figure,
+from util import (InputError, arg, config_parser, image_wh, memo, positive_int, pyplot, run_main, save_figure,
                   thread_count, use_bf16, write_json)
 
 EVAL_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_seg', 'place_seg', 'grasp_px', 'place_px',
@@ -41,18 +41,9 @@ MAX_SAMPLES = PRESETS['quick']['collect']['val_grasps']    # samples per split: 
 
 # ----------------------------------------------------------------------------- data
 
-def memo(cache, key, fn):
-    """fn(), kept in `cache` (a dict shared by the runs of one process) under `key`; no cache: just fn()."""
-    if cache is None:
-        return fn()
-    if key not in cache:
-        cache[key] = fn()
-    return cache[key]
-
-
 def load_samples(path, max_n=MAX_SAMPLES, seed=SUBSET_SEED, cache=None):
     """Up to max_n samples of a dataset as a dict of (N, ...) numpy arrays; a larger set gives a seeded
-    subset (sorted indices), the same for every run of that set. cache: see memo."""
+    subset (sorted indices), the same for every run of that set. cache: see util.memo."""
     def load():
         ds = GraspDataset(path, max_cached_shards=2)    # sorted indices visit each shard once
         n = len(ds)
@@ -98,6 +89,50 @@ def split_paths(run_cfg, data_root, overrides):
 
 
 # ----------------------------------------------------------------------------- the metric (Sec. IV-A)
+
+def argmax_cell(phi_w, phi_map):
+    """Cell (x, y) of phi_map (B, D, h, w) with the largest dot product with phi_w (B, D) -> (B, 2)."""
+    s = torch.einsum('bd,bdhw->bhw', phi_w, phi_map).flatten(1)   # (B, h*w)
+    return M.flat_to_cell(s.argmax(1), phi_map.shape[3])
+
+
+def object_hits(pred_px, seg, object_id):
+    """Offline success (Sec. IV-A): is image px pred_px (N, 2) on object_id (N,) in seg (N, H, W)?"""
+    return seg[torch.arange(seg.shape[0]), pred_px[:, 1], pred_px[:, 0]] == object_id
+
+
+@torch.no_grad()
+def predict_px(model, samples, batch_size=64, autocast=False):
+    """Predicted grasp and place px (N, 2) each: the argmax_cell of phi_w over each bin map. samples: uint8
+    'grasp_rgb', 'place_rgb', 'wrist_rgb' (N, ., ., 3) and 'wrist_px' (N, 2), as GraspDataset.arrays()."""
+    was_training, s = model.training, model.cfg.out_stride
+    model.eval()
+    out_g, out_p = [], []
+    for i in range(0, len(samples['grasp_rgb']), batch_size):
+        b = {k: samples[k][i:i + batch_size] for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'wrist_px')}
+        phi_g, phi_p, phi_wm = model(b['grasp_rgb'], b['place_rgb'], b['wrist_rgb'], autocast)
+        phi_w = M.phi_w_at(phi_wm, b['wrist_px'], s)
+        out_g.append(M.cell_to_px(argmax_cell(phi_w, phi_g), s).cpu())
+        out_p.append(M.cell_to_px(argmax_cell(phi_w, phi_p), s).cpu())
+    model.train(was_training)
+    return torch.cat(out_g), torch.cat(out_p)
+
+
+def hit_rates(hit_grasp, hit_place):
+    """Offline accuracy from per-sample hits (N,) each, bools or expected hits: {'grasp', 'place', 'mean'},
+    the two hit rates (np.mean, in float32 for float32 hits) and their mean (the paper's number)."""
+    g, p = float(np.mean(hit_grasp)), float(np.mean(hit_place))
+    return {'grasp': g, 'place': p, 'mean': (g + p) / 2}
+
+
+def offline_accuracy(model, samples, batch_size=64, autocast=False):
+    """Offline accuracy of Sec. IV-A: {'grasp', 'place', 'mean'} fractions of hits on the moved object.
+    samples as predict_px's, with 'grasp_seg', 'place_seg' (N, H, W) and 'object_id' (N,)."""
+    pred_g, pred_p = predict_px(model, samples, batch_size, autocast)
+    obj = torch.as_tensor(samples['object_id'])
+    return hit_rates(object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).float().numpy(),   # fp32
+                     object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).float().numpy())
+
 
 def cell_centres(seg_hw, stride):
     """Centre px (h*w, 2) of every cell of a map over (H, W) images, row-major, by model.cell_to_px."""
@@ -273,8 +308,8 @@ def floor_hits(samples, stride):
     'colour': {'<pw>x<pb>'}, each space of NORMALISED: {'<pw>x<pb>'}, 'histogram': {'<space>:<pw>x<pb>'}};
     the random object's as its expectation (floats), the rest bool. (The random cell: evaluate_split.)"""
     obj = torch.as_tensor(samples['object_id'])
-    hits = lambda pg, pp: (M.object_hits(pg, torch.as_tensor(samples['grasp_seg']), obj).numpy(),
-                           M.object_hits(pp, torch.as_tensor(samples['place_seg']), obj).numpy())
+    hits = lambda pg, pp: (object_hits(pg, torch.as_tensor(samples['grasp_seg']), obj).numpy(),
+                           object_hits(pp, torch.as_tensor(samples['place_seg']), obj).numpy())
     out = {'random_object': tuple(random_object_level(samples[f'{n}_seg'], samples['object_id'], stride)
                                   for n in ('grasp', 'place'))}
     cache = {}
@@ -291,19 +326,19 @@ def floors(samples, stride, hits=None):
     """Training-free floors of one split by the Sec. IV-A metric: {'random_object': acc, 'colour':
     {'<pw>x<pb>': acc}, ...}, acc = {grasp, place, mean}, from floor_hits (computed unless given)."""
     hits = hits or floor_hits(samples, stride)
-    return {k: M.hit_rates(*v) if isinstance(v, tuple) else {c: M.hit_rates(*h) for c, h in v.items()}
+    return {k: hit_rates(*v) if isinstance(v, tuple) else {c: hit_rates(*h) for c, h in v.items()}
             for k, v in hits.items()}
 
 
 def evaluate_split(model, samples, batch_size=64, autocast=True):
     """Sec. IV-A on one split: grasp, place and mean accuracy, per-sample hits, and chance levels."""
-    pred_g, pred_p = M.predict_px(model, samples, batch_size, autocast)              # (N, 2) image px
+    pred_g, pred_p = predict_px(model, samples, batch_size, autocast)              # (N, 2) image px
     obj = torch.as_tensor(samples['object_id'])
-    hit_g = M.object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).numpy()
-    hit_p = M.object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).numpy()
+    hit_g = object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).numpy()
+    hit_p = object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).numpy()
     chance = tuple(chance_level(samples[f'{n}_seg'], samples['object_id'], model.cfg.out_stride)
                    for n in ('grasp', 'place'))                                      # (N,) each
-    return {'n': int(len(hit_g)), **M.hit_rates(hit_g, hit_p), 'chance': M.hit_rates(*chance),
+    return {'n': int(len(hit_g)), **hit_rates(hit_g, hit_p), 'chance': hit_rates(*chance),
             'chance_per_sample': chance, 'hits': {'grasp': hit_g, 'place': hit_p},
             'pred_px': {'grasp': pred_g.numpy(), 'place': pred_p.numpy()}}
 

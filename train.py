@@ -517,6 +517,7 @@ def train(cfg: TrainConfig):
 
 def run_steps(cfg, run):
     """The training loop of an open run, from run.start to cfg.steps; returns the last metrics row."""
+    import offline_eval as OE      # the validation's metric; a local import: offline_eval imports train
     model, opt, device = run.model, run.opt, run.device
     acc = {}                   # sums over the log window of the loss and every term it returns
     n_acc, t_data, t_win, last = 0, 0.0, time.time(), {}
@@ -567,7 +568,7 @@ def run_steps(cfg, run):
             n_acc, t_data, t_win = 0, 0.0, time.time()
         if run.val_sets and ((cfg.val_every and done % cfg.val_every == 0) or done == cfg.steps):
             v = {f'val/{name}/{k}': a for name, arrays in run.val_sets.items()       # Sec. IV-A
-                 for k, a in M.offline_accuracy(model, arrays, autocast=cfg.bf16).items()}
+                 for k, a in OE.offline_accuracy(model, arrays, autocast=cfg.bf16).items()}
             append_metrics(run.metrics_path, {'step': done, **v})
             last.update(v)
         if done % cfg.ckpt_every == 0 or done == cfg.steps:

@@ -1,4 +1,4 @@
-"""Small shared helpers: atomic file writes, JSON, figures, image sizes, a progress bar,
+"""Small shared helpers: atomic file writes, JSON, figures, image sizes, a memo, a progress bar,
 a folder lock, the one-line exit of a script on bad input, bounded flags, a script's flags from its config
 dataclass (arg, config_parser), the bf16 hardware probe (fast_bf16, use_bf16), and the one way a script
 and its children stop on SIGTERM or Ctrl-C.
@@ -101,6 +101,15 @@ def best_key(scores):
 def read_json(path):
     with open(path) as f:
         return json.load(f)
+
+
+def memo(cache, key, fn):
+    """fn(), kept in `cache` (a dict shared by the runs of one process) under `key`; no cache: just fn()."""
+    if cache is None:
+        return fn()
+    if key not in cache:
+        cache[key] = fn()
+    return cache[key]
 
 
 class InputError(ValueError):

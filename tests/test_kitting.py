@@ -470,7 +470,7 @@ def test_colour_match_picks_table1s_colour_match_cell(cell):
             embed_bin, embed_goal, embed_wrist = KB.colour_embedders(4, f'{space}:{pw}x{pb_}')
             phi_wm, phi_w = embed_wrist(I_wrist.rgb, cell.wrist_px)
             for img, w in zip((scene.I_parts, scene.I_goal), want):
-                got = M.cell_to_px(M.argmax_cell(phi_w[None], embed_bin(img.rgb[None])), 4)
+                got = M.cell_to_px(OE.argmax_cell(phi_w[None], embed_bin(img.rgb[None])), 4)
                 assert torch.equal(got, w), (space, pw, pb_)
     # the exact-L2 form: q(c_w) . m(c) = -|c_w - c|^2 / 2, and the query side of I_goal against its map side
     c = OE.cell_box_mean(scene.I_parts.rgb[None], 4, 4)[0]                            # (h*w, 3)

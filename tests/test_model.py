@@ -1,4 +1,4 @@
-"""model.py: losses (Sec. II-A), negatives (Sec. II-B), encoders, offline accuracy."""
+"""model.py: losses (Sec. II-A), negatives (Sec. II-B), encoders, pixels <-> cells."""
 import math
 
 import numpy as np
@@ -107,14 +107,6 @@ def test_flat_index_is_row_major_and_phi_w_at_reads_the_suction_cell():
     phi_wrist = torch.randn(2, 4, h, w)
     wrist_px = np.array([[9, 5], [0, 11]])                                       # stride 4: cells (2, 1), (0, 2)
     assert torch.equal(M.phi_w_at(phi_wrist, wrist_px, 4), torch.stack([phi_wrist[0, :, 1, 2], phi_wrist[1, :, 2, 0]]))
-
-
-def test_hit_rates_mean_of_grasp_and_place_in_the_hits_dtype():
-    assert M.hit_rates([True, False, True, True], np.array([0.0, 0.5, 0.5, 0.0])) == \
-        {'grasp': 0.75, 'place': 0.25, 'mean': 0.5}
-    hits = torch.tensor([True, False, False])                                   # 1/3: fp32 and fp64 differ
-    assert M.hit_rates(hits.float().numpy(), hits.float().numpy())['grasp'] == hits.float().mean().item() != 1 / 3
-    assert M.hit_rates(hits.numpy(), hits.numpy())['grasp'] == 1 / 3
 
 
 def _maps(B=2, D=4, h=3, w=4, seed=0):
@@ -230,23 +222,6 @@ def test_check_fits():
         M.check_fits(cfg, (128, 96), (64, 64))
     with pytest.raises(ValueError, match='divisible'):
         M.check_fits(M.model_config('quick', image_size=(260, 192)), (260, 192), (64, 64))
-
-
-def test_argmax_and_offline_accuracy_hand_built():
-    # map 2x3 cells, stride 4 -> 8x12 px; phi_w matches cell (2, 1) best
-    phi_map = torch.zeros(1, 2, 2, 3)
-    phi_map[0, :, 1, 2] = torch.tensor([1.0, 1.0])
-    phi_map[0, :, 0, 0] = torch.tensor([1.0, -1.0])
-    phi_w = torch.tensor([[1.0, 0.5]])
-    cell = M.argmax_cell(phi_w, phi_map)
-    assert cell.tolist() == [[2, 1]]
-    px = M.cell_to_px(cell, 4)
-    assert px.tolist() == [[10, 6]]
-    seg = -torch.ones(2, 8, 12, dtype=torch.int8)
-    seg[0, 4:8, 8:12] = 3                 # the cell (2, 1) lies on object 3
-    seg[1, 4:6, 8:10] = 3                 # object covers part of the cell but not its centre px (10, 6)
-    hits = M.object_hits(px.expand(2, 2), seg, torch.tensor([3, 3], dtype=torch.int8))
-    assert hits.tolist() == [True, False]
 
 
 @pytest.mark.parametrize('negatives', ['full', 'gamma', 'both'])

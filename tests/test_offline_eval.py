@@ -92,6 +92,31 @@ def test_chance_level_counts_cell_centres_not_pixels():
     assert res['chance']['mean'] == pytest.approx(2 / 9)
 
 
+def test_hit_rates_mean_of_grasp_and_place_in_the_hits_dtype():
+    assert E.hit_rates([True, False, True, True], np.array([0.0, 0.5, 0.5, 0.0])) == \
+        {'grasp': 0.75, 'place': 0.25, 'mean': 0.5}
+    hits = torch.tensor([True, False, False])                                   # 1/3: fp32 and fp64 differ
+    assert E.hit_rates(hits.float().numpy(), hits.float().numpy())['grasp'] == hits.float().mean().item() != 1 / 3
+    assert E.hit_rates(hits.numpy(), hits.numpy())['grasp'] == 1 / 3
+
+
+def test_argmax_and_offline_accuracy_hand_built():
+    # map 2x3 cells, stride 4 -> 8x12 px; phi_w matches cell (2, 1) best
+    phi_map = torch.zeros(1, 2, 2, 3)
+    phi_map[0, :, 1, 2] = torch.tensor([1.0, 1.0])
+    phi_map[0, :, 0, 0] = torch.tensor([1.0, -1.0])
+    phi_w = torch.tensor([[1.0, 0.5]])
+    cell = E.argmax_cell(phi_w, phi_map)
+    assert cell.tolist() == [[2, 1]]
+    px = M.cell_to_px(cell, 4)
+    assert px.tolist() == [[10, 6]]
+    seg = -torch.ones(2, 8, 12, dtype=torch.int8)
+    seg[0, 4:8, 8:12] = 3                 # the cell (2, 1) lies on object 3
+    seg[1, 4:6, 8:10] = 3                 # object covers part of the cell but not its centre px (10, 6)
+    hits = E.object_hits(px.expand(2, 2), seg, torch.tensor([3, 3], dtype=torch.int8))
+    assert hits.tolist() == [True, False]
+
+
 def test_chance_level_is_the_accuracy_of_a_random_cell():
     """Over all cells, the mean hit rate of always predicting that cell equals the chance level."""
     rng = np.random.default_rng(0)
@@ -101,12 +126,12 @@ def test_chance_level_is_the_accuracy_of_a_random_cell():
     for cy in range(2):
         for cx in range(3):
             px = M.cell_to_px(torch.tensor([[cx, cy]] * 5), S)
-            rates.append(M.object_hits(px, torch.as_tensor(seg), torch.as_tensor(obj)).float().numpy())
+            rates.append(E.object_hits(px, torch.as_tensor(seg), torch.as_tensor(obj)).float().numpy())
     assert E.chance_level(seg, obj, S) == pytest.approx(np.mean(rates, 0))
 
 
-def test_evaluate_split_matches_model_offline_accuracy():
-    """Our per-split numbers are model.offline_accuracy's, on a random tiny network."""
+def test_evaluate_split_matches_offline_accuracy():
+    """Our per-split numbers are offline_accuracy's (train.py's validation), on a random tiny network."""
     torch.manual_seed(0)
     cfg = M.model_config('tiny')
     net = M.PixelEmbedder(cfg).eval()
@@ -121,7 +146,7 @@ def test_evaluate_split_matches_model_offline_accuracy():
                'place_seg': rng.integers(-1, 2, (N, H, W)).astype(np.int8),
                'object_id': rng.integers(0, 2, N).astype(np.int8)}
     ours = E.evaluate_split(net, samples, batch_size=4, autocast=False)
-    ref = M.offline_accuracy(net, samples, batch_size=4, autocast=False)
+    ref = E.offline_accuracy(net, samples, batch_size=4, autocast=False)
     assert {k: ours[k] for k in ('grasp', 'place', 'mean')} == pytest.approx(ref)
 
 

@@ -9,6 +9,7 @@ import torch
 
 import dataset
 import model as M
+import offline_eval as OE
 import train
 from util import fast_bf16
 from conftest import assert_figure, run_script  # noqa: E402
@@ -151,7 +152,7 @@ def test_checkpoint_loads_weights_only_and_checks_fit(data, tmp_path):
     with pytest.raises(ValueError, match='does not fit'):
         M.check_fits(m.cfg, (128, 96), (64, 64))
     val = train.load_split(data[1], train.VAL_KEYS)
-    acc = M.offline_accuracy(m, val)
+    acc = OE.offline_accuracy(m, val)
     assert 0 <= acc['grasp'] <= 1 and acc['mean'] == pytest.approx((acc['grasp'] + acc['place']) / 2)
 
 
