@@ -62,7 +62,7 @@ def train_step(net, opt, batch, cfg, dev):
 
 def bench_train(a):
     """`python bench.py train`: training samples/s (train_step) of preset models for each precision and
-    memory format of the encoders; `*` marks the format train.py runs (model.memory_format)."""
+    memory format of the encoders; `*` marks the format train.py runs (model.Encoder.memory_format)."""
     torch.set_num_threads(a.threads)
     dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
     print(f'torch {torch.__version__} on {dev}, {torch.get_num_threads()} threads, fast bf16: {fast_bf16()}')
