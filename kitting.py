@@ -16,9 +16,9 @@ method on any pair of embedders (the learned encoders here, colours in kitting_b
 
 Each on one screen, in this order: the policy interface; Eq. 1 and Eq. 2 (grasp_map, place_map); the
 pose step (ours: place_pose_map, argmax_pose; its template, scale and place, pose_place); the embedders
-(encoder_embedders); the depth readings (ours: Reading, GoalMaps; stop_scale and grasp_reading on the
-Eq. 1 side, the stop rule included; goal_face on the Eq. 2 side, the cover reading included);
-EmbeddingPolicy; one step (kitting_step) and one episode (run_episode). Scenes, the success tests and
+(encoder_embedders); the depth readings (ours: Reading, GoalMaps; grasp_reading on the Eq. 1 side, stop
+and undo included; goal_face on the Eq. 2 side, cover included); EmbeddingPolicy (undo_grasp: the undo
+reading); one step (kitting_step, an undo too) and one episode (run_episode). Scenes, the success tests and
 the scoring of a step and of an episode (step_scores, kit_scores) are in kitting_scenes.py, the
 baselines in kitting_baselines.py, the table and figures in kitting_report.py, the CLI in kitting_demo.py.
 
@@ -68,11 +68,13 @@ class Privileged:
 @dataclass
 class Grasp:
     """A grasp choice: the I_parts px (x, y) to grasp at, its Eq. 1 scores (h, w) or None, and what
-    place reads of I_kit (phi_kit (D, h, w), and the goal faces it covers (n_faces,) bool; or None)."""
+    place reads of I_kit (phi_kit (D, h, w), and the goal faces it covers (n_faces,) bool; or None);
+    undo: an undo (EmbeddingPolicy.undo_grasp): px is in I_kit, undo the I_parts px to put the box at."""
     px: tuple
     S: Optional[torch.Tensor] = None
     phi_kit: Optional[torch.Tensor] = None
     covered: Optional[np.ndarray] = None
+    undo: Optional[tuple] = None
 
 
 @dataclass
@@ -197,14 +199,6 @@ def argmax_pose(S):
 
 # --------------------------------------------------------------- the pose step (ours): template, scale, place
 
-def wrist_object_cells(I_wrist, far, stride, cover=WRIST_COVER):
-    """The held object's cells of the wrist map, without segmentation: px nearer than the wrist
-    camera's far plane `far` (metres) are the object, and a cell counts when at least `cover` of
-    its px do. -> (h/s, w/s) bool."""
-    obj = torch.from_numpy(I_wrist.depth < far * (1 - 1e-3)).float()            # (h, w) image px
-    return F.avg_pool2d(obj[None, None], stride)[0, 0] >= cover                  # (h/s, w/s)
-
-
 @dataclass
 class PoseStep:
     """Settings of the pose step: the place bin camera and the wrist camera (sim.Camera), the yaw
@@ -228,11 +222,11 @@ def pose_place(pose, phi_wm, I_wrist, wrist_px, I_goal, phi_goal, phi_kit, px2, 
     I_goal px of Eq. 2's argmax; stride s = image px per cell of both maps.
 
     Note: the pose step (ours). Template: the held object's wrist cells (depth buffer,
-    wrist_object_cells) and always the suction cell. Scale: the suction point's depth in the
+    KG.wrist_object_cells) and always the suction cell. Scale: the suction point's depth in the
     wrist image, and I_goal's depth where Eq. 2 puts the object (the goal's top face, which
     the grasped face becomes), through the two pinhole models."""
     u_w = tuple(int(v) for v in M.px_to_cell(np.asarray(wrist_px), stride))
-    mask = wrist_object_cells(I_wrist, pose.wrist_cam.far, stride)
+    mask = KG.wrist_object_cells(I_wrist, pose.wrist_cam.far, stride, WRIST_COVER)
     mask[u_w[1], u_w[0]] = True
     rho = wrist_to_bin_scale(pose, float(I_wrist.depth[wrist_px[1], wrist_px[0]]),
                              float(I_goal.depth[px2[1], px2[0]]))   # bin px per wrist px = cells per cell
@@ -240,7 +234,7 @@ def pose_place(pose, phi_wm, I_wrist, wrist_px, I_goal, phi_goal, phi_kit, px2, 
         S, theta = place_pose_map(phi_wm, mask, u_w, phi_goal, phi_kit, rho, pose.n_theta)
     else:   # 'mean': phi_w-bar . (phi_goal - phi_kit) over the footprint, sampled every f wrist px
         f = max(1, stride // FOOTPRINT_SUB)
-        foot = wrist_object_cells(I_wrist, pose.wrist_cam.far, f)                 # (h/f, w/f)
+        foot = KG.wrist_object_cells(I_wrist, pose.wrist_cam.far, f, WRIST_COVER)      # (h/f, w/f)
         u_f = tuple(int(v) for v in M.px_to_cell(np.asarray(wrist_px), f))
         foot[u_f[1], u_f[0]] = True
         A = torch.einsum('d,dhw->hw', phi_wm[:, mask].mean(1), phi_goal - phi_kit)[None]      # (1, h, w)
@@ -275,9 +269,11 @@ def encoder_embedders(net):
 # ----------------------------------------------------------------------------- the depth readings (ours)
 
 # Note: the stop rule's tau (ours): stop when the best parts face's Eq. 1 score is under STOP_TAU times the
-# score a copy of a goal box gets against the empty kit (stop_scale). Chosen on scenes that are not
+# score a copy of a goal box gets against the empty kit (KG.stop_scale). Chosen on scenes that are not
 # reported (--seed 1, the train split; docs/kitting.md); --stop-tau overrides.
 STOP_TAU = 0.45
+# Note: the undo threshold on KG.place_match (ours), chosen on --seed 1 --splits train (docs/kitting.md).
+UNDO_TAU = 0.65
 
 
 @dataclass
@@ -290,7 +286,9 @@ class Reading:
     Eq. 2 chooses among the goal faces whose size fits the held box's footprint (all, if none does);
     stop (with objects): stop when no level face is in view of I_parts, or when the best face's Eq. 1
     score is under tau * stop_scale; cover (with outline): Eq. 2 chooses among the goal faces that
-    I_kit does not cover yet (all, if it covers every one), and the policy stops when it covers every one."""
+    I_kit does not cover yet (all, if it covers every one), and the policy stops when it covers every one;
+    undo (with cover): a placed box whose goal face matches the goal under undo_tau (KG.place_match) goes back
+    into the parts bin next step (undo_grasp), and Eq. 1 passes over the parts face it best matches."""
     parts_cam: sim.Camera
     goal_cam: sim.Camera
     wrist_cam: sim.Camera
@@ -300,53 +298,40 @@ class Reading:
     shape: bool = False
     stop: bool = False
     cover: bool = False
+    undo: bool = False
     tau: float = STOP_TAU
+    undo_tau: float = UNDO_TAU
 
     def __post_init__(self):
-        if (self.stop and not self.objects) or (self.cover and not self.outline):
-            raise ValueError('Reading: stop reads the objects\' face scores, cover the outline\'s goal faces')
+        if (self.stop and not self.objects) or (self.cover and not self.outline) or self.undo > self.cover:
+            raise ValueError('Reading: stop reads the objects\' faces, cover the outline\'s, undo cover\'s')
 
 
 @dataclass
 class GoalMaps:
     """What an EmbeddingPolicy reads of I_goal: the view (its depth scales the pose step), and
     Phi_B(I_goal) as the map side (Eq. 2) and as the query side (Eq. 1), (D, h, w) each; with a
-    Reading, I_goal's level faces (kitting_geometry.faces labels (H, W)); with stop, stop_scale."""
+    Reading, I_goal's level faces (kitting_geometry.faces labels (H, W)); with stop, stop_scale; with
+    undo, what the episode's steps left to read: the last place (I_kit px, goal face, phi_w) and the
+    phi_w (D,) of the boxes put back."""
     view: sim.View
     phi_map: torch.Tensor
     phi_query: torch.Tensor
     faces: Optional[np.ndarray] = None
     scale: Optional[float] = None
+    placed: Optional[tuple] = None
+    undone: list = field(default_factory=list)
 
 
-def stop_scale(labels, floor, phi_map, phi_query, stride):
-    """The stop rule's scale, from I_goal alone: over its goal faces (labels (H, W), KG.faces), the mean
-    of the Eq. 1 score that a part identical to the goal gets against the empty kit, (phi_goal -
-    phi_floor) . phi_goal averaged over a face's px; phi_floor is phi_map's mean over I_goal's bare floor
-    px (floor (H, W) bool, KG.floor_px). phi_map, phi_query (D, h, w): I_goal's map and query sides (Eq. 2,
-    Eq. 1). None without a face or a floor px.
-
-    Note: ours. Eq. 1's score is the predicted increase of sim(I_kit, I_goal) (Sec. III); this is the
-    increase a goal box brings to the empty kit, per px of its face, so a share tau of it means the same
-    for every embedder (for the colour match: |c_goal - c_floor|^2 / 2)."""
-    if not floor.any() or labels.max() < 0:
-        return None
-    h, w = phi_map.shape[1:]
-    ys, xs = np.nonzero(floor)
-    cx, cy = (torch.as_tensor(v) for v in M.px_to_cell(np.stack([xs, ys], 1), stride).T)
-    phi_floor = phi_map[:, cy.clamp(max=h - 1), cx.clamp(max=w - 1)].mean(1)              # (D,)
-    S = torch.einsum('dhw,dhw->hw', phi_map - phi_floor[:, None, None], phi_query)         # (h, w)
-    return float(np.mean(KG.face_scores(labels, S, stride)))
-
-
-def grasp_reading(r, goal, I_parts, S, stride):
+def grasp_reading(r, goal, I_parts, S, stride, phi_parts=None):
     """Eq. 1's scores S (h, w) read through the Reading r on I_parts: the px (x, y) to grasp at, or None
     when the stop rule says nothing left is worth moving.
 
     Note: ours. level: the argmax over the cells whose centre px lies on a level face of I_parts;
     objects: the level face of the largest mean score, at its centre; without a level face in view,
     Eq. 1's own argmax. stop: no level face in view (an empty parts bin shows nothing above its floor),
-    or the best face's score under r.tau * goal.scale: every box left matches the goal weakly, stays."""
+    or the best face's score under r.tau * goal.scale: every box left matches the goal weakly, stays.
+    undo: no face that best matches (mean phi_w . phi_parts (D, h, w)) a box put back (goal.undone)."""
     if not (r.level or r.objects):
         return argmax_px(S, stride)
     level = KG.level_px(r.parts_cam, I_parts, 'grasp')
@@ -355,6 +340,9 @@ def grasp_reading(r, goal, I_parts, S, stride):
     if r.objects:
         labels = KG.faces(level)
         scores = KG.face_scores(labels, S, stride)                           # (n_faces,)
+        for phi_w in goal.undone if r.undo else ():     # the face a box put back matches best
+            match = KG.face_scores(labels, torch.einsum('d,dhw->hw', phi_w, phi_parts), stride)   # (n_faces,)
+            scores[np.argmax(match)] = -math.inf
         k = int(np.argmax(scores))
         if r.stop and goal.scale is not None and scores[k] < r.tau * goal.scale:
             return None
@@ -409,7 +397,7 @@ class EmbeddingPolicy:
         r = self.reading
         faces = None if r is None else KG.faces(KG.level_px(r.goal_cam, I_goal, 'place'))
         scale = None if r is None or not r.stop else \
-            stop_scale(faces, KG.floor_px(r.goal_cam, I_goal, 'place'), phi, q, self.stride)
+            KG.stop_scale(faces, KG.floor_px(r.goal_cam, I_goal, 'place'), phi, q, self.stride)
         return GoalMaps(view=I_goal, phi_map=phi, phi_query=q, faces=faces, scale=scale)
 
     def covered(self, goal, I_kit):
@@ -422,14 +410,34 @@ class EmbeddingPolicy:
     def grasp_at(self, goal, px, I_parts, I_kit):
         return Grasp(px, None, self.embed_bin(I_kit.rgb[None])[0], self.covered(goal, I_kit))
 
+    def undo_grasp(self, goal, I_parts, I_kit):
+        """The undo reading: the Grasp that takes the box of the last place (goal.placed) back to the parts
+        bin when its goal face matches the goal under undo_tau (KG.place_match) in I_kit after, else None.
+        Note: ours. The grasp at the centre of I_kit's level face under the place px, the box put back at
+        the parts bin's free floor (KG.free_floor_px); its phi_w joins goal.undone (Eq. 1 passes it over)."""
+        r, (px, k, phi_w), goal.placed = self.reading, goal.placed, None
+        phi_kit = self.embed_bin(I_kit.rgb[None])[0]                       # (D, h, w)
+        back = KG.free_floor_px(r.parts_cam, I_parts, 'grasp')
+        floor = KG.floor_px(r.goal_cam, goal.view, 'place')
+        match = KG.place_match(goal.faces, k, phi_kit, goal.phi_map, floor, self.stride)
+        if back is None or match >= r.undo_tau:
+            return None
+        labels = KG.faces(KG.level_px(r.goal_cam, I_kit, 'place'))
+        j = KG.face_at(labels, px)
+        goal.undone.append(phi_w)
+        return Grasp(px if j < 0 else KG.face_centre_px(labels, j), None, phi_kit, None, back)
+
     def grasp(self, goal, I_parts, I_kit, rng, priv):
+        if goal.placed is not None and (undo := self.undo_grasp(goal, I_parts, I_kit)) is not None:
+            return undo
         covered = self.covered(goal, I_kit)
         if covered is not None and len(covered) and covered.all():
             return None                     # Note: ours (cover). I_kit covers every goal face: done.
         phi = self.embed_bin(np.stack([I_parts.rgb, I_kit.rgb]))           # (2, D, h, w) phi_parts, phi_kit
         S = grasp_map(phi[0], phi[1], goal.phi_query)                      # (h, w) Eq. 1
         r = self.reading
-        px = argmax_px(S, self.stride) if r is None else grasp_reading(r, goal, I_parts, S, self.stride)
+        px = argmax_px(S, self.stride) if r is None else \
+            grasp_reading(r, goal, I_parts, S, self.stride, phi[0])
         return None if px is None else Grasp(px, S, phi[1], covered)
 
     def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
@@ -443,6 +451,7 @@ class EmbeddingPolicy:
             foot = KG.wrist_footprint(r.wrist_cam, I_wrist, wrist_px)
             k = goal_face(r, goal, grasp, S2, px2, foot, self.stride)
             px, yaw = KG.outline_place(r.goal_cam, goal.view, goal.faces, k, foot)
+            goal.placed = (px, k, phi_w) if r.undo else None
             return Place(px, yaw, S2, self.stride)
         if self.pose is None:
             return Place(px2, 0.0, S2, self.stride)
@@ -456,10 +465,8 @@ def place_point(cell, I_goal, px):
     """The world point (3,) a place px goes to: back-projected through I_goal's depth at px, so a px
     on a goal box sees that box's top face (Eq. 2 compares the goal's embedding there).
 
-    Note: the paper does not say how the place pixel becomes a place. Through the kit's depth (the
-    floor, where the kit is empty) a px on a goal box's top would land r h / (H - h) further out, r
-    the distance from the optical axis, h the box height, H the camera height (~0.4 cm typically,
-    up to 1.7 cm near the bin's corners)."""
+    Note: the paper does not say how the place pixel becomes a place. Through the kit's depth (the floor,
+    where the kit is empty) it would land r h / (H - h) further out (docs/kitting.md, "The method")."""
     return cell.pixel_to_world('place', I_goal, px)
 
 
@@ -480,6 +487,7 @@ class StepRecord:
     yaw_err_deg: Optional[float] = None     # modulo the footprint's symmetry, on the right face
     pose_ok: bool = False                   # all three
     kitted: bool = False                    # and resting at its goal height
+    undo: bool = False                      # the box taken from the kit (grasp_px in I_kit) to the parts bin
 
 
 @dataclass
@@ -494,21 +502,31 @@ class StepViews:
 
 
 def kitting_step(cell, policy, priv, goal_read, I_goal, I_parts, I_kit, rng, wrist_light):
-    """One grasp and place of Sec. III (the act; kitting_scenes.step_scores tests the place);
-    goal_read = policy.read_goal(I_goal). -> (StepRecord without its place tests, StepViews), or
-    (None, None) when the policy says the kit is done."""
+    """One grasp and place of Sec. III (the act; kitting_scenes.step_scores tests the place), or an
+    undo (grasp.undo: px in I_kit, the box put down at grasp.undo in I_parts); goal_read =
+    policy.read_goal(I_goal). -> (StepRecord without its place tests, StepViews), or (None, None) when the
+    policy says the kit is done."""
     grasp = policy.grasp(goal_read, I_parts, I_kit, rng, priv)
     if grasp is None:
         return None, None
-    oid = int(I_parts.seg[grasp.px[1], grasp.px[0]])
-    in_parts = oid >= 0 and cell.in_bin(oid, 'grasp')
-    g = priv.goal_of.get(oid, -1) if in_parts else -1
-    rec = StepRecord(grasp_px=list(grasp.px), picked=oid if in_parts else -1, picked_goal=g, pick_ok=g >= 0)
+    undo = grasp.undo is not None           # Note: ours (undo). From the kit back to the parts bin's floor
+    src, seen = ('place', I_kit) if undo else ('grasp', I_parts)
+    oid = int(seen.seg[grasp.px[1], grasp.px[0]])
+    in_bin = oid >= 0 and cell.in_bin(oid, src)
+    g = priv.goal_of.get(oid, -1) if in_bin else -1
+    rec = StepRecord(grasp_px=list(grasp.px), picked=oid if in_bin else -1, picked_goal=g,
+                     pick_ok=g >= 0 and not undo, undo=undo)
     views = StepViews(kit=I_kit, parts=I_parts, S_grasp=grasp.S)
-    if not in_parts:                        # suction on the floor or a wall: nothing moves
+    if not in_bin:                          # suction on the floor or a wall: nothing moves
         return rec, views
     up = sim.box_up(cell.pose(oid)[1])[0]
-    held = cell.grasp(oid, cell.pixel_to_world('grasp', I_parts, grasp.px))   # depth back-projection
+    held = cell.grasp(oid, cell.pixel_to_world(src, seen, grasp.px), seen_from=src)   # depth back-projection
+    if undo:
+        xy = cell.pixel_to_world('grasp', I_parts, grasp.undo)[:2]
+        cell.place(held, (float(xy[0]), float(xy[1])))
+        cell.remove_escaped()
+        rec.place_px, rec.place_xy = list(grasp.undo), [float(xy[0]), float(xy[1])]
+        return rec, views
     views.wrist = cell.render_wrist(held, wrist_light)
     choice = policy.place(goal_read, grasp, views.wrist, cell.wrist_px, rng, replace(priv, held=held))
     cam = cell.cams['place']
@@ -562,7 +580,7 @@ def run_episode(cell, policy, scene, settings, figure=False):
         if step is None:                    # the policy says the kit is done
             stopped = True
             break
-        if step.picked_goal >= 0:           # a goal box, picked and placed
+        if step.picked_goal >= 0 and not step.undo:         # a goal box, picked and placed
             step = replace(step, **step_scores(cell, step.picked, scene.goal[step.picked_goal], settings.tol))
         steps.append(step)
         if t == 0:

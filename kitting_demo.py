@@ -49,7 +49,8 @@ from util import (InputError, Progress, arg, as_pool_worker, atomic_write_bytes,
 # ours) to the one before: *_outline the place pose from the goal face's outline at Eq. 2's choice,
 # *_level Eq. 1 on level faces only, *_shape Eq. 2 among the goal faces that fit the held box's size,
 # *_objects Eq. 1 and Eq. 2 read per face, *_stop stops when no parts face matches the goal well
-# (--stop-tau), *_cover places on the goal faces the kit does not cover yet. colour: Table 1's colour
+# (--stop-tau), *_cover places on the goal faces the kit does not cover yet, *_undo puts a placed box whose
+# goal face matches the goal weakly (--undo-tau) back into the parts bin next step. colour: Table 1's colour
 # match through the same equations; untrained: the encoders at initialisation; oracle: simulator
 # state (every goal reachable); yawcheck: the oracle's grasp and position with the learned pose
 # step's yaw (the yaw alone); yawcheck_objects: the same with learned_objects's yaw (the goal face Eq. 2
@@ -59,15 +60,19 @@ READINGS = {'outline': dict(outline=True), 'level': dict(outline=True, level=Tru
             'objects': dict(outline=True, level=True, shape=True, objects=True)}
 READINGS['stop'] = dict(READINGS['objects'], stop=True)
 READINGS['cover'] = dict(READINGS['stop'], cover=True)
+READINGS['undo'] = dict(READINGS['cover'], undo=True)
 METHODS = ('random', 'colour_eq2', 'colour_yaw', 'colour_objects', 'colour_stop', 'colour_cover',
-           'untrained_eq2', 'untrained_yaw', 'untrained_objects', 'untrained_stop', 'untrained_cover',
-           'learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_shape',
-           'learned_objects', 'learned_stop', 'learned_cover', 'oracle', 'yawcheck', 'yawcheck_objects')
-DEFAULT_METHODS = ('random', 'colour_eq2', 'colour_objects', 'colour_cover', 'untrained_objects',
-                   'untrained_cover', 'learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level',
-                   'learned_shape', 'learned_objects', 'learned_stop', 'learned_cover', 'oracle')
+           'colour_undo', 'untrained_eq2', 'untrained_yaw', 'untrained_objects', 'untrained_stop',
+           'untrained_cover', 'untrained_undo', 'learned_eq2', 'learned_yaw', 'learned_outline',
+           'learned_level', 'learned_shape', 'learned_objects', 'learned_stop', 'learned_cover',
+           'learned_undo', 'oracle', 'yawcheck', 'yawcheck_objects')
+DEFAULT_METHODS = ('random', 'colour_eq2', 'colour_objects', 'colour_cover', 'colour_undo',
+                   'untrained_objects', 'untrained_cover', 'untrained_undo', 'learned_eq2', 'learned_yaw',
+                   'learned_outline', 'learned_level', 'learned_shape', 'learned_objects', 'learned_stop',
+                   'learned_cover', 'learned_undo', 'oracle')
 LEARNED = ('learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_shape',
-           'learned_objects', 'learned_stop', 'learned_cover', 'yawcheck', 'yawcheck_objects')   # need --run
+           'learned_objects', 'learned_stop', 'learned_cover', 'learned_undo', 'yawcheck',
+           'yawcheck_objects')   # need --run
 STATE_METHODS = ('random', 'oracle')                       # blind to textures: --state-splits
 # goal scenes per condition (each run once per protocol)
 EPISODES = presets.PRESETS['quick']['kitting']['episodes']
@@ -130,8 +135,13 @@ class KitConfig(textures.TextureConfig):
                         choices=('mean', 'cells'))
     stop_tau: float = arg(KT.STOP_TAU, 'the stop rule of *_stop / *_cover: stop when the best parts face\'s '
                                        'Eq. 1 score is under this share of the score a copy of a goal box '
-                                       'gets against the empty kit (kitting.stop_scale), in [0, 10]',
+                                       'gets against the empty kit (kitting_geometry.stop_scale), in [0, 10]',
                           bound=float_in(0, 10), shown=f'{KT.STOP_TAU}, chosen on --seed 1 --splits train')
+    undo_tau: float = arg(KT.UNDO_TAU, 'the undo rule of *_undo: a placed box goes back into the parts bin '
+                                       'when its goal face in the kit after matches the goal\'s under this '
+                                       'cosine (face means less the bare floor\'s, '
+                                       'kitting_geometry.place_match), in [-1, 1]', bound=float_in(-1, 1),
+                          shown=f'{KT.UNDO_TAU}, chosen on --seed 1 --splits train')
     colour_patch: str = arg('auto', 'the colour match: SPACE:PWxPB, a colour space (rgb, or Table 1\'s '
                                     'illumination-normalised ' + ', '.join(OE.NORMALISED) + ') and the patch '
                                     'pair, wrist px x bin px (offline_eval.COLOUR_PATCHES); PWxPB alone is '
@@ -276,6 +286,7 @@ class Job:
     colour_patch: str
     threads: int
     stop_tau: float            # the stop rule's tau (kitting.Reading)
+    undo_tau: float            # the undo rule's threshold (kitting.Reading)
 
 
 def build_cell(job):
@@ -302,8 +313,9 @@ def make_policy(method, cell, job, nets, untrained, suffix):
     s = job.model_config['out_stride']
     rule = method.split('_', 1)[-1]                       # eq2, yaw, or a READINGS key
     pose = pose_step(cell, job) if rule == 'yaw' else None
-    reading = KT.Reading(parts_cam=cell.cams['grasp'], goal_cam=cell.cams['place'], wrist_cam=cell.wrist_cam,
-                         tau=job.stop_tau, **READINGS[rule]) if rule in READINGS else None
+    cams = dict(parts_cam=cell.cams['grasp'], goal_cam=cell.cams['place'], wrist_cam=cell.wrist_cam)
+    reading = KT.Reading(**cams, tau=job.stop_tau, undo_tau=job.undo_tau, **READINGS[rule]) \
+        if rule in READINGS else None
     if method == 'random':
         return KB.RandomPolicy(cell)
     if method == 'oracle':
@@ -512,7 +524,8 @@ def main(argv=None):
               splits=tuple(sp for sp in KS.KIT_SPLITS if any(c[3] == sp for c in conditions)),
               n_train_textures=a.textures, texture_dir=a.texture_dir, train_classes=tuple(a.train_classes),
               heldout_classes=tuple(a.heldout_classes), n_theta=a.n_theta, template=a.template,
-              colour_patch=patch, threads=a.threads, stop_tau=a.stop_tau)
+              colour_patch=patch, threads=a.threads, stop_tau=a.stop_tau,
+              undo_tau=a.undo_tau)
     os.makedirs(a.out, exist_ok=True)
     config = dict(asdict(a), methods=methods, image_size=image_size, wrist_size=wrist_size,
                   texture_size=texture_size, conditions=[c[0] for c in conditions], model_config=asdict(mcfg),

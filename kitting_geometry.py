@@ -12,12 +12,18 @@ the kitting table, so that a reader sees what each adds to Eq. 1 / Eq. 2:
            depth, sim.WRIST_FAR cuts off the background) turned so that its long edge lies along
            the goal face's in I_goal (fit_footprint), centre onto centre;
   floor    the px of a bin's bare floor (floor_px): what I_goal shows where no goal box lies, the
-           empty kit the stop rule's scale compares the goal faces with (kitting.stop_scale);
+           empty kit the stop rule's scale compares the goal faces with (stop_scale);
   cover    the goal faces already covered in I_kit (covered_faces): its depth stands at the goal
-           face's height there.
+           face's height there;
+  object   the held object's cells of the wrist map (wrist_object_cells), from the wrist depth;
+  free     the parts bin's floor px farthest from every box and wall (free_floor_px), where the undo
+           reading puts a box back;
+  match    the embeddings read over the faces: the stop rule's scale (stop_scale, a goal face's own
+           Eq. 1 score against the empty kit) and a goal face's match in I_kit (place_match).
 
-Shapes: (H, W) bin image px; world points in metres; (x, y) = (column, row) for px, world (x, y) for
-points. No simulator state is read: only the cameras' pinhole models and the depth of each view.
+Shapes: (H, W) bin image px, (D, h, w) embedding maps; world points in metres; (x, y) = (column, row)
+for px, world (x, y) for points. No simulator state is read: only the cameras' pinhole models and the
+depth of each view.
 
 Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
 """
@@ -174,6 +180,14 @@ def face_at(labels, px):
     return int(labels[ys[i], xs[i]])
 
 
+def wrist_object_cells(I_wrist, far, stride, cover):
+    """The held object's cells of the wrist map, without segmentation: px nearer than the wrist
+    camera's far plane `far` (metres) are the object, and a cell counts when at least `cover` of
+    its px do. -> (h/s, w/s) bool."""
+    obj = torch.from_numpy(I_wrist.depth < far * (1 - 1e-3)).float()            # (h, w) image px
+    return F.avg_pool2d(obj[None, None], stride)[0, 0] >= cover                  # (h/s, w/s)
+
+
 def wrist_footprint(wrist_cam, I_wrist, wrist_px):
     """The held box's face seen by the wrist camera, as world (x, y) offsets (N, 2) metres from the
     suction point: the px nearer than the far plane (the object, sim.WRIST_FAR), back-projected. The
@@ -256,3 +270,60 @@ def outline_place(goal_cam, I_goal, labels, k, foot):
     xy, _ = goal_cam.project(np.array([suction[0], suction[1], float(np.median(pts[:, 2]))]))
     W, H = goal_cam.W, goal_cam.H
     return (min(max(int(round(xy[0])), 0), W - 1), min(max(int(round(xy[1])), 0), H - 1)), theta
+
+
+def free_floor_px(cam, view, which):
+    """The px (x, y) of bin `which`'s bare floor farthest from anything else (boxes, walls): the floor px
+    (floor_px) eroded one px at a time until the next erosion leaves none, then of those the px nearest
+    their centroid; None without a floor px. Where the undo reading puts a box back (kitting.undo_step)."""
+    free = torch.from_numpy(floor_px(cam, view, which))
+    if not free.any():
+        return None
+    while True:
+        eroded = F.max_pool2d((~free).float()[None, None], 3, 1, 1)[0, 0] == 0             # (H, W) bool
+        if not eroded.any():
+            break
+        free = eroded
+    ys, xs = np.nonzero(free.numpy())
+    i = int(np.argmin((xs - xs.mean()) ** 2 + (ys - ys.mean()) ** 2))
+    return int(xs[i]), int(ys[i])
+
+
+# ----------------------------------------------------------------- the embeddings over the faces
+
+def stop_scale(labels, floor, phi_map, phi_query, stride):
+    """The stop rule's scale, from I_goal alone: over its goal faces (labels (H, W), faces), the mean
+    of the Eq. 1 score that a part identical to the goal gets against the empty kit, (phi_goal -
+    phi_floor) . phi_goal averaged over a face's px; phi_floor is phi_map's mean over I_goal's bare floor
+    px (floor (H, W) bool, floor_px). phi_map, phi_query (D, h, w): I_goal's map and query sides (Eq. 2,
+    Eq. 1). None without a face or a floor px.
+
+    Note: ours. Eq. 1's score is the predicted increase of sim(I_kit, I_goal) (Sec. III); this is the
+    increase a goal box brings to the empty kit, per px of its face, so a share tau of it means the same
+    for every embedder (for the colour match: |c_goal - c_floor|^2 / 2)."""
+    if not floor.any() or labels.max() < 0:
+        return None
+    phi_floor = mean_over(phi_map, floor, stride)                                          # (D,)
+    S = torch.einsum('dhw,dhw->hw', phi_map - phi_floor[:, None, None], phi_query)         # (h, w)
+    return float(np.mean(face_scores(labels, S, stride)))
+
+
+def mean_over(phi, mask, stride):
+    """The mean (D,) of a map phi (D, h, w) read at the cell of every px of mask (H, W) bool."""
+    h, w = phi.shape[1:]
+    ys, xs = np.nonzero(mask)
+    cx, cy = (torch.as_tensor(v) for v in M.px_to_cell(np.stack([xs, ys], 1), stride).T)
+    return phi[:, cy.clamp(max=h - 1), cx.clamp(max=w - 1)].mean(1)
+
+
+def place_match(labels, k, phi_kit, phi_goal, floor, stride):
+    """How well I_kit shows goal face k (of labels (H, W), faces of I_goal): the cosine of the mean
+    embeddings over the face's px of I_kit (phi_kit (D, h, w)) and of I_goal (phi_goal, its map side),
+    each less phi_floor, phi_goal's mean over I_goal's bare floor px (floor (H, W) bool, floor_px).
+
+    Note: ours (undo): sim(I_kit, I_goal) of Sec. III on the face, against the empty kit as in stop_scale,
+    as a cosine so that it reads the same for every embedder and light: stop_scale's dot product let a
+    correct place read anywhere from 0.15 to 1 of the face's own score (docs/kitting.md)."""
+    f = mean_over(phi_goal, floor, stride)                                                  # (D,)
+    a, b = mean_over(phi_kit, labels == k, stride) - f, mean_over(phi_goal, labels == k, stride) - f
+    return float(torch.dot(a, b) / (a.norm() * b.norm()).clamp(min=1e-12))

@@ -67,8 +67,10 @@ def summarise(single, multi, tol):
         multi_strays_mean=float(np.mean([r.strays for r in multi])) if multi else None,
         multi_steps_mean=float(np.mean([len(r.steps) for r in multi])) if multi else None,
         multi_stopped=ci(sum(r.stopped for r in multi), len(multi)),
-        multi_distractor_picks=int(sum(s.picked >= 0 and s.picked_goal < 0 for r in multi for s in r.steps)),
-        multi_empty_picks=int(sum(s.picked < 0 for r in multi for s in r.steps)),
+        multi_distractor_picks=int(sum(s.picked >= 0 and s.picked_goal < 0 and not s.undo
+                                       for r in multi for s in r.steps)),
+        multi_empty_picks=int(sum(s.picked < 0 and not s.undo for r in multi for s in r.steps)),
+        multi_undos=int(sum(s.undo for r in multi for s in r.steps)),
         multi_left=left_budget(multi, tol),
         by_n_pre={int(k): dict(pick=ci(sum(r.steps[0].pick_ok for r in rs), len(rs)),
                                kitted=ci(sum(r.steps[0].kitted for r in rs), len(rs)))
@@ -165,18 +167,18 @@ def budget_table(summaries, paired, floors=None):
     lines = ['', 'Paired against the paper\'s Eq. 1 / Eq. 2 row on the same scenes (learned_eq2 for learned '
              'conditions, colour_eq2 / untrained_eq2 for theirs; difference in percentage points, exact '
              'McNemar p-value), and a learned row against each floor with the same readings; the multi-step '
-             'budget (goal boxes at the end, steps that picked a distractor or nothing); single steps kitted '
-             'by the number of goal boxes already kitted (n_pre).', '',
+             'budget (goal boxes at the end, steps that picked a distractor or nothing, undos); single steps '
+             'kitted by the number of goal boxes already kitted (n_pre).', '',
              '| condition | kitted vs Eq. 2 | kit done vs Eq. 2 | '
              + ''.join(f'kit done vs {f} | ' for f in floors)
-             + ' | '.join(LEFT) + ' | distractor picks | empty picks | '
+             + ' | '.join(LEFT) + ' | distractor picks | empty picks | undos | '
              + ' | '.join(f'kitted, n_pre = {k}' for k in n_pre) + ' |',
-             '|---' * (5 + len(floors) + len(LEFT) + len(n_pre)) + '|']
+             '|---' * (6 + len(floors) + len(LEFT) + len(n_pre)) + '|']
     for name, s in summaries.items():
         lines.append(f"| {name} | {pp(name, 'kitted')} | {pp(name, 'kit_done')} | "
                      + ''.join(f"{pp(name, 'kit_done', rows)} | " for rows in floors.values())
                      + ' | '.join(str(s['multi_left'][k]) for k in LEFT)
-                     + f" | {s['multi_distractor_picks']} | {s['multi_empty_picks']} | "
+                     + f" | {s['multi_distractor_picks']} | {s['multi_empty_picks']} | {s['multi_undos']} | "
                      + ' | '.join(fmt(s['by_n_pre'][k]['kitted']) if k in s['by_n_pre'] else '-'
                                   for k in n_pre) + ' |')
     return '\n'.join(lines) + '\n'

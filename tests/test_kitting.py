@@ -301,11 +301,13 @@ def test_paired_test_against_the_paper_row_and_the_failure_budget_by_hand():
     assert row['kitted']['diff_pp'] == pytest.approx(50.0) and row['kitted']['p'] == pytest.approx(0.125)
     assert (row['kitted']['better'], row['kitted']['worse']) == (6, 1)
     assert row['kit_done']['diff_pp'] == 0 and row['kit_done']['p'] == 1.0
-    s = KR.summarise(*records(new, kits), tol=0.03)
+    single, multi = records(new, kits)
+    multi[0].steps.append(KT.StepRecord(grasp_px=[0, 0], picked=2, picked_goal=-1, undo=True))   # its undo
+    s = KR.summarise(single, multi, tol=0.03)
     assert s['multi_left'] == {'kitted': 6, 'in the kit at its pose, not at its height': 1,
                                'in the kit, wrong face or yaw': 0, 'in the kit, wrong place': 1, 'not in the kit': 1}
     assert s['multi_kit_done']['k'] == 1 and s['multi_kit_pose']['k'] == 2    # the box on a box: a pose, no kit
-    assert s['multi_distractor_picks'] == 3 and s['multi_empty_picks'] == 0
+    assert s['multi_distractor_picks'] == 3 and s['multi_empty_picks'] == 0 and s['multi_undos'] == 1
     assert {k: v['kitted']['k'] for k, v in s['by_n_pre'].items()} == {0: 3, 1: 2, 2: 3}   # episodes 0, 3, 6, 9 / 1, 4, 7 / 2, 5, 8
     floors = conditions + (('colour_objects_val_unseen', 'colour_objects', None, 'val_unseen'),
                            ('colour_objects_val_seen', 'colour_objects', None, 'val_seen'))
@@ -313,7 +315,7 @@ def test_paired_test_against_the_paper_row_and_the_failure_budget_by_hand():
     assert KD.floor_row('colour_objects_val_unseen', floors) is None and KD.floor_row('learned_eq2_val_unseen', floors) is None
     assert KD.floor_row('learned_objects_val_unseen', floors, 'untrained') is None
     table = KR.budget_table({'learned_objects_val_unseen': s}, paired, {'colour': {}})
-    assert '| learned_objects_val_unseen | +50 (p = 0.12) | +0 (p = 1) | - | 6 | 1 | 0 | 1 | 1 | 3 | 0 | 75 | 67 | 100 |' in table
+    assert '| learned_objects_val_unseen | +50 (p = 0.12) | +0 (p = 1) | - | 6 | 1 | 0 | 1 | 1 | 3 | 0 | 1 | 75 | 67 | 100 |' in table
 
 
 def test_wilson_interval_known_values():
@@ -667,6 +669,98 @@ def test_a_covered_goal_face_is_not_chosen_again(hue_cell):
     assert cover.grasp(goal, I_parts, I_kit, None, None) is None              # every goal face covered: done
     every = KT.Grasp(px2, covered=np.ones(n, bool))
     assert KT.goal_face(replace(cover.reading, shape=False), goal, every, S2, px2, None, 4) == k0
+
+
+class GraspAt:
+    """The policy p with its grasp on box oid's top face (kitting_baselines.top_face_px) and its own place."""
+
+    def __init__(self, p, oid):
+        self.p, self.oid = p, oid
+
+    def grasp(self, goal, I_parts, I_kit, rng, priv):
+        return self.p.grasp_at(goal, KB.top_face_px(priv.cell, I_parts, self.oid), I_parts, I_kit)
+
+    def place(self, *args):
+        return self.p.place(*args)
+
+
+def match(cell, goal, policy, I_kit, k):
+    """KG.place_match of goal face k in I_kit."""
+    floor = KG.floor_px(cell.cams['place'], goal.view, 'place')
+    return KG.place_match(goal.faces, k, policy.embed_bin(I_kit.rgb[None])[0], goal.phi_map, floor, 4)
+
+
+def placed_by_undo_policy(cell, scene, oid):
+    """The undo reading's policy grasps box oid of the parts bin and places it by its own Eq. 2 and
+    readings. -> (policy, its goal read, the kit after, the parts bin after)."""
+    undo = reading_policy(cell, 'undo')
+    goal = undo.read_goal(scene.I_goal)
+    priv = KT.Privileged(cell=cell, goal=scene.goal, goal_of=scene.goal_of)
+    step, _ = KT.kitting_step(cell, GraspAt(undo, oid), priv, goal, scene.I_goal, scene.I_parts, scene.I_kit,
+                              None, np.random.default_rng(0))
+    assert step.picked == oid and cell.in_bin(oid, 'place') and goal.placed is not None
+    I_parts, I_kit = bins_now(cell, 1)
+    return undo, goal, I_kit, I_parts
+
+
+def test_an_undo_returns_a_distractor_laid_on_a_goal_face_to_the_parts_bin(hue_cell):
+    """A distractor placed on a goal face matches that face weakly in I_kit after (KG.place_match): the
+    next step takes it from the kit (its px in I_kit) to the parts bin's free floor, a step of its own."""
+    cell, s = hue_cell, KS.KitSettings()
+    scene = KS.build_scene(cell, 'val_seen', list(range(HUES)), s, 2, 'multi')
+    d = next(o for o in cell.objects_in('grasp') if o not in scene.goal_of)
+    undo, goal, I_kit, I_parts = placed_by_undo_policy(cell, scene, d)
+    px, k, _ = goal.placed
+    assert match(cell, goal, undo, I_kit, k) < KT.UNDO_TAU
+    priv = KT.Privileged(cell=cell, goal=scene.goal, goal_of=scene.goal_of)
+    step, _ = KT.kitting_step(cell, undo, priv, goal, scene.I_goal, I_parts, I_kit, None,
+                              np.random.default_rng(1))
+    assert step.undo and step.picked == d and not step.pick_ok
+    assert I_kit.seg[step.grasp_px[1], step.grasp_px[0]] == d                   # its px in I_kit
+    assert KG.floor_px(cell.cams['grasp'], I_parts, 'grasp')[step.place_px[1], step.place_px[0]]
+    assert cell.in_bin(d, 'grasp') and not cell.objects_in('place')
+    assert goal.placed is None and len(goal.undone) == 1
+
+
+def test_an_undone_box_is_not_picked_again(hue_cell):
+    """Eq. 1's scores rigged to peak on the undone distractor's parts face: Eq. 1 (objects) picks it
+    without the undo reading's memory, and the best other face with it."""
+    cell, s = hue_cell, KS.KitSettings()
+    scene = KS.build_scene(cell, 'val_seen', list(range(HUES)), s, 2, 'multi')
+    d = next(o for o in cell.objects_in('grasp') if o not in scene.goal_of)
+    undo, goal, I_kit, I_parts = placed_by_undo_policy(cell, scene, d)
+    priv = KT.Privileged(cell=cell, goal=scene.goal, goal_of=scene.goal_of)
+    KT.kitting_step(cell, undo, priv, goal, scene.I_goal, I_parts, I_kit, None, np.random.default_rng(1))
+    I_parts, I_kit = bins_now(cell, 2)
+    assert cell.in_bin(d, 'grasp') and len(goal.undone) == 1
+    labels = KG.faces(KG.level_px(cell.cams['grasp'], I_parts, 'grasp'))
+    on_d = np.isin(labels, np.unique(labels[(I_parts.seg == d) & (labels >= 0)]))
+    S = torch.zeros(goal.phi_map.shape[1:])                                    # (h, w) Eq. 1, rigged
+    ys, xs = np.nonzero(on_d)
+    S[ys // 4, xs // 4] = 1.0
+    phi_parts = undo.embed_bin(I_parts.rgb[None])[0]
+    r = replace(undo.reading, tau=0)
+    x, y = KT.grasp_reading(r, replace(goal, undone=[]), I_parts, S, 4, phi_parts)
+    assert I_parts.seg[y, x] == d
+    x, y = KT.grasp_reading(r, goal, I_parts, S, 4, phi_parts)
+    assert I_parts.seg[y, x] != d and I_parts.seg[y, x] in scene.goal_of
+    x, y = undo.grasp(goal, I_parts, I_kit, None, None).px
+    assert I_parts.seg[y, x] in scene.goal_of
+
+
+def test_a_good_place_is_not_undone(hue_cell):
+    """A goal box placed by the policy on its own goal face matches it (KG.place_match near 1): the next
+    step is a grasp in the parts bin, no undo."""
+    cell, s = hue_cell, KS.KitSettings()
+    scene = KS.build_scene(cell, 'val_seen', list(range(HUES)), s, 0, 'multi')
+    g = next(o for o in cell.objects_in('grasp') if o in scene.goal_of)
+    undo, goal, I_kit, I_parts = placed_by_undo_policy(cell, scene, g)
+    assert KS.object_pose_check(cell, g, scene.goal[scene.goal_of[g]], s.tol)['kitted']
+    px, k, _ = goal.placed
+    assert match(cell, goal, undo, I_kit, k) > 0.8
+    grasp = undo.grasp(goal, I_parts, I_kit, None, None)
+    assert grasp.undo is None and goal.placed is None and goal.undone == []
+    assert I_parts.seg[grasp.px[1], grasp.px[0]] in scene.goal_of
 
 
 # ----------------------------------------------------------------------------- end to end
