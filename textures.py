@@ -153,6 +153,19 @@ class TextureConfig:
                                  'textures', bound=_class_list, shown=','.join(HELDOUT_CLASSES))
 
 
+def add_texture_args(parser):
+    """The texture flags of collect.py, kitting_demo.py and textures.py (plain argparse)."""
+    parser.add_argument('--texture-dir', help='real DTD folder (DIR/images/<class>/*.jpg) to use instead of '
+                                              'the procedural textures (default: None, procedural)')
+    parser.add_argument('--train-classes', type=_class_list, default=TRAIN_CLASSES,
+                        help='comma-separated classes of the train / val seen textures (default: '
+                             + ','.join(TRAIN_CLASSES) + ')')
+    parser.add_argument('--heldout-classes', type=_class_list, default=HELDOUT_CLASSES,
+                        help='comma-separated held-out classes of the val unseen textures (default: '
+                             + ','.join(HELDOUT_CLASSES) + ')')
+    return parser
+
+
 def pool_from_args(args, split, n_textures):
     return texture_pool(split, n_textures, texture_dir=args.texture_dir,
                         train_classes=args.train_classes, heldout_classes=args.heldout_classes)
