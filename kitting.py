@@ -1,28 +1,10 @@
 """Goal-conditioned pick and place with frozen pixel embeddings (Devin et al., Sec. III).
 
-Given the goal image I_goal, the parts bin I_parts and the kit I_kit, one step is:
-  1. phi_parts, phi_kit, phi_goal = Phi_B(I_parts), Phi_B(I_kit), Phi_B(I_goal) (frozen);
-  2. grasp at (x, y)_g = argmax Eq. 1 (grasp_map); the tool lifts the box by that point;
-  3. phi_w = Phi_W(I_wrist) at the suction pixel; place at (x, y)_p = argmax Eq. 2
-     (place_map), keeping the yaw the box was grasped at (the paper), or by the pose step
-     (ours): the argmax over (x, y, theta) of place_pose_map, the tool turning the box by
-     theta first; the place pixel goes to the world through I_goal's depth there (Eq. 2's pixel
-     sees the goal box's top face);
-  4. the box settles; the kit is rendered again. Iterated, this kits several boxes (the
-     'multi' protocol of kitting_scenes) until the policy says the kit is done (its grasp is None)
-     or the step limit.
-A policy is anything with read_goal / grasp / place (Policy); EmbeddingPolicy is the paper's
-method on any pair of embedders (the learned encoders here, colours in kitting_baselines).
-
-Each on one screen, in this order: the policy interface; Eq. 1 and Eq. 2 (grasp_map, place_map); the
-pose step (ours: place_pose_map, argmax_pose; its template, scale and place, pose_place); the embedders
-(encoder_embedders); the depth readings (ours: Reading, GoalMaps; grasp_reading on the Eq. 1 side, stop
-and undo included; goal_face on the Eq. 2 side, cover included); EmbeddingPolicy (undo_grasp: the undo
-reading); one step (kitting_step, an undo too) and one episode (run_episode). Scenes, the success tests and
-the scoring of a step and of an episode (step_scores, kit_scores) are in kitting_scenes.py, the
-baselines in kitting_baselines.py, the table and figures in kitting_report.py, the CLI in kitting_demo.py.
-
-Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
+One step: phi = Phi_B of I_parts, I_kit, I_goal (frozen); grasp at the argmax of Eq. 1 (grasp_map);
+phi_w = Phi_W(I_wrist) at the suction px; place at the argmax of Eq. 2 (place_map), the box keeping its
+yaw. Iterated, it kits several boxes until the policy says the kit is done (its grasp is None) or the
+step limit. Ours, after them: the pose step (place_pose_map), the depth readings (Reading, with
+kitting_geometry), the place through I_goal's depth (place_point). docs/kitting.md has the details.
 """
 import math
 from dataclasses import dataclass, field, replace
@@ -37,39 +19,22 @@ import model as M
 import sim
 from kitting_scenes import POLICY_WORD, SceneId, kit_scores, light_rng, restore, step_scores
 
-N_THETA = 36                     # yaw bins of the pose step (ravens' Transporter uses 36)
-# Note: the pose step's template carries the mean wrist embedding over the held object's cells at
-# every point of its footprint (the object's shape with its mean embedding), not each cell's own:
-# the encoders were trained on the suction cell of I_wrist only. The footprint is read from the
-# wrist depth at FOOTPRINT_SUB x FOOTPRINT_SUB points per wrist cell (every 2 px at stride 8), not one
-# per cell: at the quick preset's 8 x 8 wrist cells a box is ~3 cells wide. Both chosen by
-# `yawcheck` on scenes that are not reported: --seed 1, the train split (docs/kitting.md).
-TEMPLATE = 'mean'
-FOOTPRINT_SUB = 4
-# Note: a wrist cell belongs to the held object's template when at least half its pixels see the
-# object. The object's pixels come from the wrist depth buffer: the wrist camera's far plane
-# (sim.WRIST_FAR = WRIST_DIST + 15 cm) lies short of the floor and the bins, so anything nearer
-# than it is the held object (the background is empty sky); no simulator segmentation is used.
-WRIST_COVER = 0.5
-
 
 # ----------------------------------------------------------------------------- the policy interface
 
 @dataclass
 class Privileged:
-    """Simulator state, read by the oracle only: the cell, the goal boxes, {object id: goal index}
-    and the held object (None before the grasp)."""
+    """Simulator state, read by the oracle only; held: None before the grasp."""
     cell: sim.Cell
     goal: list
-    goal_of: dict
+    goal_of: dict                           # {object id: goal index}
     held: Optional[sim.Held] = None
 
 
 @dataclass
 class Grasp:
-    """A grasp choice: the I_parts px (x, y) to grasp at, its Eq. 1 scores (h, w) or None, and what
-    place reads of I_kit (phi_kit (D, h, w), and the goal faces it covers (n_faces,) bool; or None);
-    undo: an undo (EmbeddingPolicy.undo_grasp): px is in I_kit, undo the I_parts px to put the box at."""
+    """px: the I_parts px (x, y) to grasp at; S: its Eq. 1 scores (h, w); phi_kit (D, h, w) and covered
+    (n_faces,) bool: what place reads of I_kit; undo: px is in I_kit, undo the I_parts px to put it at."""
     px: tuple
     S: Optional[torch.Tensor] = None
     phi_kit: Optional[torch.Tensor] = None
@@ -79,9 +44,8 @@ class Grasp:
 
 @dataclass
 class Place:
-    """A place choice: the I_goal px (x, y) the grasp point goes over, the yaw (radians,
-    counter-clockwise seen from above) the tool turns the box by first, and its scores over map
-    cells (Eq. 2 (h, w), pose step (n_theta, h, w), or None) with the image px per cell of S."""
+    """px: the I_goal px the grasp point goes over; yaw: the tool's turn first (radians, counter-clockwise
+    from above); S: its scores over map cells ((h, w) or (n_theta, h, w)), stride image px per cell."""
     px: tuple
     yaw: float = 0.0
     S: Optional[torch.Tensor] = None
@@ -89,17 +53,12 @@ class Place:
 
 
 class Policy(Protocol):
-    """What a kitting method is: read the goal once per episode, then per step a grasp and a place.
-    grasp returns None when the policy says the kit is done (nothing left worth moving): the only stop
-    of an episode before its step limit. rng: the policy's own draws; priv (Privileged): read by the
-    oracle only. grasp_at: the Grasp at a px chosen elsewhere (by a wrapper,
-    kitting_baselines.YawCheckPolicy), with what place reads of I_kit."""
+    """A kitting method: read the goal once per episode, then per step a grasp (None: the kit is done)
+    and a place. priv (Privileged) is read by the oracle only."""
 
     def read_goal(self, I_goal: sim.View) -> object: ...
 
     def grasp(self, goal, I_parts: sim.View, I_kit: sim.View, rng, priv: Privileged) -> Optional[Grasp]: ...
-
-    def grasp_at(self, goal, px, I_parts: sim.View, I_kit: sim.View) -> Grasp: ...
 
     def place(self, goal, grasp: Grasp, I_wrist: sim.View, wrist_px, rng, priv: Privileged) -> Place: ...
 
@@ -107,14 +66,10 @@ class Policy(Protocol):
 # ----------------------------------------------------------------------------- Eq. 1, Eq. 2
 
 def grasp_map(phi_parts, phi_kit, phi_goal, chunk=256):
-    """Eq. 1 score of every grasp cell:
+    """Eq. 1: S[y, x] = max_(i,j) (phi_parts^{x,y} - phi_kit^{i,j}) . phi_goal^{i,j}.
 
-        S[y, x] = max_(i,j) (phi_parts^{x,y} - phi_kit^{i,j}) . phi_goal^{i,j}.
-
-
-    phi_parts (D, h, w); phi_kit, phi_goal (D, h', w') -> S (h, w) map cells; the grasp is argmax S.
-    = max_c [P^T G - b][xy, c] with b_c = kit_c . goal_c: one matmul per chunk of rows.
-    """
+    phi_parts (D, h, w); phi_kit, phi_goal (D, h', w') -> S (h, w). One matmul per chunk of rows:
+    S = max_c [P^T G - b][xy, c] with b_c = kit_c . goal_c."""
     D, h, w = phi_parts.shape
     P = phi_parts.reshape(D, h * w).t()                            # (hw, D)
     G = phi_goal.reshape(D, -1)                                    # (D, h'w')
@@ -124,10 +79,7 @@ def grasp_map(phi_parts, phi_kit, phi_goal, chunk=256):
 
 
 def place_map(phi_w, phi_goal, phi_kit):
-    """Eq. 2 score of every place cell: S[y, x] = phi_w . (phi_goal^{x,y} - phi_kit^{x,y}).
-
-    phi_w (D,); phi_goal, phi_kit (D, h, w) -> (h, w) map cells; the place is argmax S.
-    """
+    """Eq. 2: S[y, x] = phi_w . (phi_goal^{x,y} - phi_kit^{x,y}). phi_w (D,); maps (D, h, w) -> (h, w)."""
     return torch.einsum('d,dhw->hw', phi_w, phi_goal - phi_kit)
 
 
@@ -136,32 +88,45 @@ def argmax_px(S, stride):
     return tuple(int(v) for v in M.cell_to_px(M.flat_to_cell(torch.argmax(S), S.shape[1]), stride))
 
 
-# ------------------------------------------------------------------------ the pose step (ours): its score map
+def encoder_embedders(net):
+    """The frozen Phi_B / Phi_W of a PixelEmbedder as (embed_bin, embed_wrist) for EmbeddingPolicy."""
+    net.eval()
+    s = net.cfg.out_stride
+
+    @torch.no_grad()
+    def embed_bin(rgb):
+        return M.encode(net.phi_B, np.ascontiguousarray(rgb)).contiguous()        # (N, D, h, w)
+
+    @torch.no_grad()
+    def embed_wrist(rgb, wrist_px):
+        phi_wm = M.encode(net.phi_W, np.ascontiguousarray(rgb[None]))[0].contiguous()   # (D, h_w, w_w)
+        return phi_wm, M.phi_w_at(phi_wm[None], np.asarray(wrist_px)[None], s)[0]     # and phi_w (D,)
+
+    return embed_bin, embed_wrist
+
+
+# ----------------------------------------------------------------------------- ours: the pose step
+
+N_THETA = 36                     # yaw bins of the pose step (ravens' Transporter uses 36)
+# Note: the pose step's template is the mean wrist embedding over the held object's cells at every point
+# of its footprint (the encoders were trained on the suction cell only), the footprint read at
+# FOOTPRINT_SUB x FOOTPRINT_SUB points per wrist cell; chosen on --seed 1 --splits train (docs/kitting.md).
+FOOTPRINT_SUB = 4
+# Note: a wrist cell is the held object's when at least half its px are nearer than the wrist camera's far
+# plane (sim.WRIST_FAR lies short of the floor and bins: the rest is sky); no simulator segmentation.
+WRIST_COVER = 0.5
+
 
 def place_pose_map(phi_wm, mask_cell, wrist_cell, phi_goal, phi_kit, scale, n_theta=N_THETA):
-    """Pose score of every place cell (x, y) and yaw theta: the held object's whole wrist template.
-
-    Note: our extension beyond the paper, which places by Eq. 2 (position only). With
-    O the wrist cells on the held object, u_w the suction cell and phi_w^u = Phi_W(I_wrist)^u,
+    """Note: ours (the paper places by Eq. 2, position only). With O the object's wrist cells, u_w the
+    suction cell:
 
         S(theta, x, y) = 1/|O| sum_{u in O} phi_w^u . (phi_goal - phi_kit)^{(x, y) + rho R(theta) (u - u_w)},
 
-    the mean Eq. 2 score of the template turned by theta and scaled by rho = `scale` (bin
-    cells per wrist cell), read bilinearly between cells (zero off the map). For
-    O = {u_w} every theta gives Eq. 2 exactly: S(theta) = place_map(phi_w^{u_w}, phi_goal, phi_kit).
-
-    theta is the yaw the tool turns the held object by about the suction axis: world +z,
-    counter-clockwise seen from above. Both the wrist camera and the overhead cameras
-    have image x along world +x and image y along world -y, so in cell offsets (dx, dy)
-    R(theta) = [[cos, sin], [-sin, cos]] (counter-clockwise on screen).
-
-    phi_wm (D, h_w, w_w) wrist map; mask_cell (h_w, w_w) bool: the object's wrist cells;
-    wrist_cell (x, y) = u_w; phi_goal, phi_kit (D, h, w). Returns S (n_theta, h, w) and
-    theta (n_theta,) radians, theta_k = 2 pi k / n_theta (ravens' Transporter uses 36).
-    Vectorised as one batched correlation: every template cell is splatted bilinearly at its
-    turned and scaled offset into one kernel per angle, K (n_theta, D, k, k), and
-    S = conv2d(phi_goal - phi_kit, K) / |O| (zero padding); no Python loop over cells or angles.
-    """
+    bilinear between cells, zero off the map; rho = scale (bin cells per wrist cell); O = {u_w} gives
+    Eq. 2 at every theta. Image y is world -y in every camera, so R(theta) = [[cos, sin], [-sin, cos]].
+    phi_wm (D, h_w, w_w); mask_cell (h_w, w_w) bool; wrist_cell (x, y); phi_goal, phi_kit (D, h, w).
+    -> S (n_theta, h, w), theta (n_theta,) radians. One conv2d with a splatted kernel per angle."""
     D = phi_goal.shape[0]
     dt = phi_goal.dtype
     ys, xs = torch.nonzero(mask_cell, as_tuple=True)                       # (N,) template cells
@@ -197,98 +162,57 @@ def argmax_pose(S):
     return i // (h * w), x, y
 
 
-# --------------------------------------------------------------- the pose step (ours): template, scale, place
-
 @dataclass
 class PoseStep:
-    """Settings of the pose step: the place bin camera and the wrist camera (sim.Camera), the yaw
-    bins, and the template: 'mean' (the mean wrist embedding over the object's cells, at every point
-    of its footprint) or 'cells' (each object cell's own)."""
+    """The pose step's cameras (the place bin's, the wrist's) and yaw bins."""
     bin_cam: sim.Camera
     wrist_cam: sim.Camera
     n_theta: int = N_THETA
-    template: str = TEMPLATE
 
 
 def wrist_to_bin_scale(pose, d_wrist, d_bin):
-    """Bin image px per wrist image px for a face at linear depth d_wrist (metres) from the wrist
-    camera that will lie at depth d_bin from the bin camera (pinholes: f / d px per metre)."""
+    """Bin px per wrist px for a face at depth d_wrist (metres) from the wrist camera and d_bin from the
+    bin camera (pinholes: f / d px per metre)."""
     return pose.bin_cam.px_per_m(d_bin) / pose.wrist_cam.px_per_m(d_wrist)
 
 
 def pose_place(pose, phi_wm, I_wrist, wrist_px, I_goal, phi_goal, phi_kit, px2, stride):
-    """The Place of the pose step (PoseStep `pose`): the argmax over (x, y, theta) of place_pose_map.
-    phi_wm (D, h_w, w_w) = Phi_W(I_wrist), wrist_px its suction px; phi_goal, phi_kit (D, h, w); px2 the
-    I_goal px of Eq. 2's argmax; stride s = image px per cell of both maps.
+    """The Place of the pose step: argmax over (x, y, theta) of place_pose_map with the mean template
+    phi_w-bar . (phi_goal - phi_kit) over the footprint; px2 is Eq. 2's argmax px.
 
-    Note: the pose step (ours). Template: the held object's wrist cells (depth buffer,
-    KG.wrist_object_cells) and always the suction cell. Scale: the suction point's depth in the
-    wrist image, and I_goal's depth where Eq. 2 puts the object (the goal's top face, which
-    the grasped face becomes), through the two pinhole models."""
+    Note: ours. rho from the suction px's wrist depth and I_goal's depth at px2 (the goal's top face,
+    which the grasped face becomes)."""
     u_w = tuple(int(v) for v in M.px_to_cell(np.asarray(wrist_px), stride))
     mask = KG.wrist_object_cells(I_wrist, pose.wrist_cam.far, stride, WRIST_COVER)
     mask[u_w[1], u_w[0]] = True
     rho = wrist_to_bin_scale(pose, float(I_wrist.depth[wrist_px[1], wrist_px[0]]),
                              float(I_goal.depth[px2[1], px2[0]]))   # bin px per wrist px = cells per cell
-    if pose.template == 'cells':
-        S, theta = place_pose_map(phi_wm, mask, u_w, phi_goal, phi_kit, rho, pose.n_theta)
-    else:   # 'mean': phi_w-bar . (phi_goal - phi_kit) over the footprint, sampled every f wrist px
-        f = max(1, stride // FOOTPRINT_SUB)
-        foot = KG.wrist_object_cells(I_wrist, pose.wrist_cam.far, f, WRIST_COVER)      # (h/f, w/f)
-        u_f = tuple(int(v) for v in M.px_to_cell(np.asarray(wrist_px), f))
-        foot[u_f[1], u_f[0]] = True
-        A = torch.einsum('d,dhw->hw', phi_wm[:, mask].mean(1), phi_goal - phi_kit)[None]      # (1, h, w)
-        S, theta = place_pose_map(torch.ones(1, *foot.shape), foot, u_f, A, torch.zeros_like(A),
-                                  rho * f / stride, pose.n_theta)
+    f = max(1, stride // FOOTPRINT_SUB)                                   # footprint every f wrist px
+    foot = KG.wrist_object_cells(I_wrist, pose.wrist_cam.far, f, WRIST_COVER)      # (h/f, w/f)
+    u_f = tuple(int(v) for v in M.px_to_cell(np.asarray(wrist_px), f))
+    foot[u_f[1], u_f[0]] = True
+    A = torch.einsum('d,dhw->hw', phi_wm[:, mask].mean(1), phi_goal - phi_kit)[None]      # (1, h, w)
+    S, theta = place_pose_map(torch.ones(1, *foot.shape), foot, u_f, A, torch.zeros_like(A),
+                              rho * f / stride, pose.n_theta)
     k, x, y = argmax_pose(S)                                              # (theta bin, x, y) cells
     px = tuple(int(v) for v in M.cell_to_px(torch.tensor([x, y]), stride))
     return Place(px, float(theta[k]), S, stride)
 
 
-# ----------------------------------------------------------------------------- the method's embedders
+# ----------------------------------------------------------------------------- ours: the depth readings
 
-def encoder_embedders(net):
-    """The frozen Phi_B / Phi_W of a PixelEmbedder as (embed_bin, embed_wrist) for EmbeddingPolicy
-    (fp32, eval mode, model.encode); phi_w is Phi_W(I_wrist) at the suction px's cell (model.phi_w_at)."""
-    net.eval()
-    s = net.cfg.out_stride
-
-    @torch.no_grad()
-    def embed_bin(rgb):
-        return M.encode(net.phi_B, np.ascontiguousarray(rgb)).contiguous()        # (N, D, h, w)
-
-    @torch.no_grad()
-    def embed_wrist(rgb, wrist_px):
-        phi_wm = M.encode(net.phi_W, np.ascontiguousarray(rgb[None]))[0].contiguous()   # (D, h_w, w_w)
-        phi_w = M.phi_w_at(phi_wm[None], np.asarray(wrist_px)[None], s)[0]             # (D,)
-        return phi_wm, phi_w
-
-    return embed_bin, embed_wrist
-
-
-# ----------------------------------------------------------------------------- the depth readings (ours)
-
-# Note: the stop rule's tau (ours): stop when the best parts face's Eq. 1 score is under STOP_TAU times the
-# score a copy of a goal box gets against the empty kit (KG.stop_scale). Chosen on scenes that are not
-# reported (--seed 1, the train split; docs/kitting.md); --stop-tau overrides.
+# Note: the stop rule's tau: stop when the best parts face's Eq. 1 score is under STOP_TAU times the score
+# a copy of a goal box gets against the empty kit (KG.stop_scale); the undo threshold on KG.place_match.
+# Both chosen on --seed 1 --splits train (docs/kitting.md); --stop-tau, --undo-tau override.
 STOP_TAU = 0.45
-# Note: the undo threshold on KG.place_match (ours), chosen on --seed 1 --splits train (docs/kitting.md).
 UNDO_TAU = 0.65
 
 
 @dataclass
 class Reading:
-    """The depth readings (kitting_geometry, ours) an EmbeddingPolicy adds to Eq. 1 / Eq. 2, and the
-    cameras they read through (sim.Cell.cams['grasp'] / ['place'], sim.Cell.wrist_cam).
-    outline: the place pose from the goal face's outline, at the goal face Eq. 2 chose (instead of
-    the pose step); level: Eq. 1's argmax over level-face px only; objects: Eq. 1 and Eq. 2 read per
-    face (the mean score over a face's px) instead of per cell, the grasp at the face's centre; shape:
-    Eq. 2 chooses among the goal faces whose size fits the held box's footprint (all, if none does);
-    stop (with objects): stop when no level face is in view of I_parts, or when the best face's Eq. 1
-    score is under tau * stop_scale; cover (with outline): Eq. 2 chooses among the goal faces that
-    I_kit does not cover yet (all, if it covers every one), and the policy stops when it covers every one;
-    undo (with cover): a placed box whose goal face matches the goal under undo_tau (KG.place_match) goes back
-    into the parts bin next step (undo_grasp), and Eq. 1 passes over the parts face it best matches."""
+    """The depth readings an EmbeddingPolicy adds to Eq. 1 / Eq. 2 (docs/kitting.md), each on top of the
+    one before: outline (the pose from the outline of the goal face Eq. 2 chose), level (Eq. 1 on level
+    faces), shape (goal faces that fit the held box), objects (Eq. 1 / Eq. 2 per face), stop, cover, undo."""
     parts_cam: sim.Camera
     goal_cam: sim.Camera
     wrist_cam: sim.Camera
@@ -309,11 +233,9 @@ class Reading:
 
 @dataclass
 class GoalMaps:
-    """What an EmbeddingPolicy reads of I_goal: the view (its depth scales the pose step), and
-    Phi_B(I_goal) as the map side (Eq. 2) and as the query side (Eq. 1), (D, h, w) each; with a
-    Reading, I_goal's level faces (kitting_geometry.faces labels (H, W)); with stop, stop_scale; with
-    undo, what the episode's steps left to read: the last place (I_kit px, goal face, phi_w) and the
-    phi_w (D,) of the boxes put back."""
+    """What an EmbeddingPolicy reads of I_goal: Phi_B(I_goal) as map (Eq. 2) and query (Eq. 1) side;
+    with a Reading its level faces (KG.faces labels (H, W)) and the stop scale; with undo, the last place
+    (I_kit px, goal face, phi_w) and the phi_w (D,) of the boxes put back."""
     view: sim.View
     phi_map: torch.Tensor
     phi_query: torch.Tensor
@@ -324,14 +246,11 @@ class GoalMaps:
 
 
 def grasp_reading(r, goal, I_parts, S, stride, phi_parts=None):
-    """Eq. 1's scores S (h, w) read through the Reading r on I_parts: the px (x, y) to grasp at, or None
-    when the stop rule says nothing left is worth moving.
+    """Eq. 1's scores S (h, w) read through the Reading r: the px to grasp at, or None (stop).
 
-    Note: ours. level: the argmax over the cells whose centre px lies on a level face of I_parts;
-    objects: the level face of the largest mean score, at its centre; without a level face in view,
-    Eq. 1's own argmax. stop: no level face in view (an empty parts bin shows nothing above its floor),
-    or the best face's score under r.tau * goal.scale: every box left matches the goal weakly, stays.
-    undo: no face that best matches (mean phi_w . phi_parts (D, h, w)) a box put back (goal.undone)."""
+    Note: ours. level: the argmax over cells centred on a level face; objects: the level face of the
+    largest mean score, at its centre, passing over the face that best matches a box put back (undo);
+    stop: no level face in view, or the best face's score under r.tau * goal.scale."""
     if not (r.level or r.objects):
         return argmax_px(S, stride)
     level = KG.level_px(r.parts_cam, I_parts, 'grasp')
@@ -357,12 +276,11 @@ def grasp_reading(r, goal, I_parts, S, stride, phi_parts=None):
 
 
 def goal_face(r, goal, grasp, S2, px2, foot, stride):
-    """The goal face (a label of goal.faces) that Eq. 2's scores S2 (h, w), argmax px2, choose through the
-    Reading r for the held box of wrist footprint foot (KG.wrist_footprint).
+    """The goal face that Eq. 2's scores S2 (h, w), argmax px2, choose for the held box of footprint foot.
 
-    Note: ours. The candidates: the goal faces I_kit does not cover (cover; all, if it covers every one),
-    of them those that fit the held box (shape; all candidates, if none fits). The argmax px's face when
-    it is a candidate, else, and always per face (objects), the candidate of the largest mean score."""
+    Note: ours. Candidates: the faces I_kit does not cover (cover), of them those that fit the held box
+    (shape; each rule dropped when it leaves none). The argmax px's face when a candidate, else (and
+    always with objects) the candidate of the largest mean score."""
     ok = np.ones(int(goal.faces.max()) + 1, bool)
     if r.cover and grasp.covered is not None and not grasp.covered.all():
         ok = ~grasp.covered
@@ -378,14 +296,11 @@ def goal_face(r, goal, grasp, S2, px2, foot, stride):
 # ----------------------------------------------------------------------------- the method: EmbeddingPolicy
 
 class EmbeddingPolicy:
-    """Eq. 1 and Eq. 2 (or the pose step) on the maps of a bin embedder and a wrist embedder.
+    """Eq. 1 and Eq. 2 (or the pose step, or the readings) on the maps of two embedders.
 
-    embed_bin: (N, H, W, 3) uint8 -> (N, D, H/s, W/s), the maps of I_parts, I_kit and, in Eq. 2,
-    I_goal; embed_goal (default embed_bin): I_goal's map in Eq. 1, where it is the query side of the
-    dot product; embed_wrist: ((H_w, W_w, 3) uint8, suction px (x, y)) -> (phi_wm (D, h_w, w_w), phi_w (D,));
-    stride s = image px per cell. pose: None places by Eq. 2, a PoseStep by place_pose_map;
-    reading: None, or the depth readings (Reading) added to both.
-    """
+    embed_bin: (N, H, W, 3) uint8 -> (N, D, H/s, W/s); embed_goal (default embed_bin): I_goal's query side
+    in Eq. 1; embed_wrist: (rgb, suction px) -> (phi_wm (D, h_w, w_w), phi_w (D,)); pose: a PoseStep or
+    None (Eq. 2); reading: a Reading or None."""
 
     def __init__(self, embed_bin, embed_wrist, stride, embed_goal=None, pose=None, reading=None):
         self.embed_bin, self.embed_wrist, self.stride = embed_bin, embed_wrist, stride
@@ -400,21 +315,10 @@ class EmbeddingPolicy:
             KG.stop_scale(faces, KG.floor_px(r.goal_cam, I_goal, 'place'), phi, q, self.stride)
         return GoalMaps(view=I_goal, phi_map=phi, phi_query=q, faces=faces, scale=scale)
 
-    def covered(self, goal, I_kit):
-        """The goal faces I_kit covers (KG.covered_faces) with the cover reading, else None."""
-        r = self.reading
-        if r is None or not r.cover:
-            return None
-        return KG.covered_faces(r.goal_cam, goal.view, goal.faces, I_kit)
-
-    def grasp_at(self, goal, px, I_parts, I_kit):
-        return Grasp(px, None, self.embed_bin(I_kit.rgb[None])[0], self.covered(goal, I_kit))
-
     def undo_grasp(self, goal, I_parts, I_kit):
-        """The undo reading: the Grasp that takes the box of the last place (goal.placed) back to the parts
-        bin when its goal face matches the goal under undo_tau (KG.place_match) in I_kit after, else None.
-        Note: ours. The grasp at the centre of I_kit's level face under the place px, the box put back at
-        the parts bin's free floor (KG.free_floor_px); its phi_w joins goal.undone (Eq. 1 passes it over)."""
+        """Note: ours (undo). When the goal face of the last place matches the goal under undo_tau in I_kit
+        (KG.place_match): the Grasp at the centre of I_kit's level face under the place px, to be put on
+        the parts bin's free floor (KG.free_floor_px); its phi_w joins goal.undone. Else None."""
         r, (px, k, phi_w), goal.placed = self.reading, goal.placed, None
         phi_kit = self.embed_bin(I_kit.rgb[None])[0]                       # (D, h, w)
         back = KG.free_floor_px(r.parts_cam, I_parts, 'grasp')
@@ -430,12 +334,12 @@ class EmbeddingPolicy:
     def grasp(self, goal, I_parts, I_kit, rng, priv):
         if goal.placed is not None and (undo := self.undo_grasp(goal, I_parts, I_kit)) is not None:
             return undo
-        covered = self.covered(goal, I_kit)
+        r = self.reading
+        covered = KG.covered_faces(r.goal_cam, goal.view, goal.faces, I_kit) if r and r.cover else None
         if covered is not None and len(covered) and covered.all():
             return None                     # Note: ours (cover). I_kit covers every goal face: done.
         phi = self.embed_bin(np.stack([I_parts.rgb, I_kit.rgb]))           # (2, D, h, w) phi_parts, phi_kit
         S = grasp_map(phi[0], phi[1], goal.phi_query)                      # (h, w) Eq. 1
-        r = self.reading
         px = argmax_px(S, self.stride) if r is None else \
             grasp_reading(r, goal, I_parts, S, self.stride, phi[0])
         return None if px is None else Grasp(px, S, phi[1], covered)
@@ -446,8 +350,7 @@ class EmbeddingPolicy:
         px2 = argmax_px(S2, self.stride)
         r = self.reading
         if r is not None and r.outline and (goal.faces >= 0).any():
-            # Note: ours. The goal face Eq. 2 chose through the readings (goal_face), and the pose that
-            # lays the held box's wrist footprint onto that face's outline.
+            # Note: ours. The goal face Eq. 2 chose through the readings, the pose from its outline.
             foot = KG.wrist_footprint(r.wrist_cam, I_wrist, wrist_px)
             k = goal_face(r, goal, grasp, S2, px2, foot, self.stride)
             px, yaw = KG.outline_place(r.goal_cam, goal.view, goal.faces, k, foot)
@@ -459,14 +362,13 @@ class EmbeddingPolicy:
                           self.stride)
 
 
-# ----------------------------------------------------------------------------- one step
+# ----------------------------------------------------------------------------- one step, one episode
 
 def place_point(cell, I_goal, px):
-    """The world point (3,) a place px goes to: back-projected through I_goal's depth at px, so a px
-    on a goal box sees that box's top face (Eq. 2 compares the goal's embedding there).
+    """The world point (3,) a place px goes to.
 
-    Note: the paper does not say how the place pixel becomes a place. Through the kit's depth (the floor,
-    where the kit is empty) it would land r h / (H - h) further out (docs/kitting.md, "The method")."""
+    Note: the paper does not say how. Through I_goal's depth, so a px on a goal box sees its top face;
+    through the kit's depth (the floor) it would land r h / (H - h) further out (docs/kitting.md)."""
     return cell.pixel_to_world('place', I_goal, px)
 
 
@@ -492,8 +394,7 @@ class StepRecord:
 
 @dataclass
 class StepViews:
-    """The images of one step, for Fig. 2: I_kit and I_parts before, Eq. 1's scores, I_wrist and
-    the kit after (None when not rendered)."""
+    """The images of one step, for Fig. 2 (None when not rendered)."""
     kit: sim.View
     parts: sim.View
     S_grasp: Optional[torch.Tensor] = None
@@ -502,10 +403,8 @@ class StepViews:
 
 
 def kitting_step(cell, policy, priv, goal_read, I_goal, I_parts, I_kit, rng, wrist_light):
-    """One grasp and place of Sec. III (the act; kitting_scenes.step_scores tests the place), or an
-    undo (grasp.undo: px in I_kit, the box put down at grasp.undo in I_parts); goal_read =
-    policy.read_goal(I_goal). -> (StepRecord without its place tests, StepViews), or (None, None) when the
-    policy says the kit is done."""
+    """One grasp and place (or an undo). -> (StepRecord without its place tests, StepViews), or
+    (None, None) when the policy says the kit is done."""
     grasp = policy.grasp(goal_read, I_parts, I_kit, rng, priv)
     if grasp is None:
         return None, None
@@ -539,12 +438,10 @@ def kitting_step(cell, policy, priv, goal_read, I_goal, I_parts, I_kit, rng, wri
     return rec, views
 
 
-# ----------------------------------------------------------------------------- one episode
-
 @dataclass
 class EpisodeRecord(SceneId):
-    """One method on one goal scene (kitting.json's episodes): the scene (SceneId, its draws and goal),
-    the steps, and the final tests of the goal boxes that started in the parts bin."""
+    """One method on one goal scene (kitting.json's episodes): its steps and the final tests of the goal
+    boxes that started in the parts bin (kitting_scenes.kit_scores)."""
     scene_tries: int
     goal: list                              # [{dims, texture, pos, orn}]
     steps: list = field(default_factory=list)
@@ -557,16 +454,13 @@ class EpisodeRecord(SceneId):
     objects_kitted: int = 0                 # by pose and height
     objects: int = 0
     strays: int = 0                         # other boxes in the place bin at the end
-    kit_done: bool = False                  # every goal box kitted, no stray (kitting_scenes.kit_scores)
+    kit_done: bool = False                  # every goal box kitted, no stray
     kit_done_strict: bool = False           # the same within STRICT_TOL
 
 
 def run_episode(cell, policy, scene, settings, figure=False):
-    """A policy on one goal scene (kitting_scenes.Scene) under the KitSettings `settings` (K goal boxes, the
-    place tolerance): one step ('single'), or steps until the policy says the kit is done (its grasp is
-    None) or K + 2 steps ('multi'); nothing else ends an episode (the simulator's state is read by the
-    oracle's own stop only). Each step is scored as it ends (step_scores), the kit at the end (kit_scores).
-    The kit after a step is rendered when a step follows, or for the figure.
+    """A policy on one goal scene: one step ('single'), or steps until the policy's grasp is None or
+    K + 2 steps ('multi'). The kit after a step is rendered when a step follows, or for the figure.
     -> (EpisodeRecord, first StepViews or None)."""
     restore(cell, scene)
     priv = Privileged(cell=cell, goal=scene.goal, goal_of=scene.goal_of)

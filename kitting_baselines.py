@@ -1,17 +1,5 @@
-"""Baselines of the kitting evaluation (kitting.Policy): random, colour match, oracle, yawcheck.
-
-random    a random visible box pixel of the parts bin, a random pixel over the place bin's
-          floor, a random yaw;
-colour    Table 1's colour match (offline_eval.colour_match_px) through the method's own
-          equations: mean colours for embeddings, in the form that makes every dot product of
-          Eq. 1, Eq. 2 and the pose step rank by L2 colour distance;
-oracle    a check that every goal is reachable, from simulator state: the top face of a goal box,
-          the exact yaw, the centre on the goal centre; it stops when no goal box is left in the
-          parts bin (the only policy whose stop reads the simulator);
-yawcheck  the oracle's grasp and centre position with another policy's yaw (its pose step's, or
-          its readings'): what the yaw alone gets right.
-
-Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
+"""Baselines of the kitting evaluation (kitting.Policy): random; colour, Table 1's colour match through the
+method's own equations; oracle, from simulator state (a check that every goal is reachable).
 """
 import math
 import os
@@ -35,8 +23,7 @@ COLOUR_FLOORS = ('colour',) + OE.NORMALISED
 
 
 class RandomPolicy:
-    """A uniformly random visible box pixel of the parts bin, a uniformly random pixel over the place
-    bin's inner floor, and a uniformly random yaw."""
+    """A random visible box px of the parts bin, a random px over the place bin's floor, a random yaw."""
 
     def __init__(self, cell):
         cx, cy = sim.BIN_CENTRES['place']
@@ -47,9 +34,6 @@ class RandomPolicy:
 
     def read_goal(self, I_goal):
         return None
-
-    def grasp_at(self, goal, px, I_parts, I_kit):
-        return KT.Grasp(px)
 
     def grasp(self, goal, I_parts, I_kit, rng, priv):
         ys, xs = np.nonzero(I_parts.seg >= 0)
@@ -67,17 +51,15 @@ class RandomPolicy:
 # ----------------------------------------------------------------------------- colour match
 
 def colour_floor(name):
-    """'[SPACE:]PWxPB' -> (space, wrist patch px, bin patch px); SPACE 'rgb' (when left out) or one of
-    offline_eval.NORMALISED (the illumination-normalised colour matches of Table 1)."""
+    """'[SPACE:]PWxPB' -> (space, wrist patch px, bin patch px); SPACE 'rgb' or of offline_eval.NORMALISED."""
     space, _, pair = name.rpartition(':')
     pw, pb = (int(v) for v in pair.split('x'))
     return space or 'rgb', pw, pb
 
 
 def val_train_floor(ckpt_path):
-    """The colour match chosen on Val Train for the run of `ckpt_path`, '<space>:<pw>x<pb>': each colour floor
-    of RUN/offline_eval.json (COLOUR_FLOORS) at its Val Train patch pair (table1.val_train_choice), then the
-    floor of the best Val Train accuracy, as table1.strongest_floor chooses. None without them."""
+    """The colour match chosen on Val Train for the run of `ckpt_path`, '<space>:<pw>x<pb>': of the colour
+    floors of RUN/offline_eval.json, each at its Val Train patch pair, the best, as Table 1 chooses; or None."""
     path = os.path.join(os.path.dirname(os.path.abspath(ckpt_path)), 'offline_eval.json')
     try:
         f = read_json(path)['splits']['val_train']['floors']
@@ -92,22 +74,11 @@ def val_train_floor(ckpt_path):
 
 
 def colour_embedders(stride, floor):
-    """Table 1's colour match as embedders (embed_bin, embed_goal, embed_wrist) for EmbeddingPolicy.
-
-    c = the mean colour of the pb x pb box at each cell's centre px of a bin image
-    (offline_eval.cell_box_mean), or of the pw x pw box at the exact suction px of I_wrist
-    (offline_eval.box_mean; each other wrist cell: its centre px), in [0, 1] RGB or normalised by its
-    image as Table 1's floors are (offline_eval.normalise_colour; floor = '[SPACE:]PWxPB'); embedded
-    (D = dim c + 2) as
-
-        map side    m(c) = [c, -|c|^2 / 2, 1]      (I_parts, I_kit, and I_goal in Eq. 2)
-        query side  q(c) = [c, 1, -|c|^2 / 2]      (I_wrist, and I_goal in Eq. 1)
-        q(a) . m(b) = a.b - |b|^2 / 2 - |a|^2 / 2 = -|a - b|^2 / 2.
-
-    So argmax_cell(phi_w, m(I)) is offline_eval.colour_match_px's cell, Eq. 2 scores
-    -|c_w - c_goal|^2 / 2 + |c_w - c_kit|^2 / 2 and Eq. 1 max_(i,j) [-|c_parts - c_goal^ij|^2 / 2
-    + |c_kit^ij - c_goal^ij|^2 / 2]: the learned method's equations with colours for embeddings.
-    """
+    """Table 1's colour match as (embed_bin, embed_goal, embed_wrist) for EmbeddingPolicy: c the mean colour
+    of the pb x pb box at each cell's centre px (of the pw x pw box at the suction px of I_wrist), in the
+    floor's colour space, embedded as m(c) = [c, -|c|^2 / 2, 1] (map side) and q(c) = [c, 1, -|c|^2 / 2]
+    (query side: I_wrist, I_goal in Eq. 1), so q(a) . m(b) = -|a - b|^2 / 2: Eq. 1, Eq. 2 and the pose
+    step rank by colour distance, and Eq. 2's argmax is offline_eval.colour_match_px's cell."""
     space, pw, pb = colour_floor(floor)
 
     def norm(c, rgb):                        # (N, n, 3) in [0, 1] -> (N, n, C) in the floor's colour space
@@ -126,7 +97,6 @@ def colour_embedders(stride, floor):
     def embed_wrist(rgb, wrist_px):
         c = cells(rgb[None], pw)                                                     # (1, C, h_w, w_w)
         x, y = (int(v) for v in model.px_to_cell(np.asarray(wrist_px), stride))
-        # suction px
         c[0, :, y, x] = norm(OE.box_mean(rgb[None], pw, np.asarray(wrist_px)[None]), rgb[None])[0, 0]
         phi_wm = embed(c, 'query')                                                   # (1, C + 2, h_w, w_w)
         return phi_wm[0], model.phi_w_at(phi_wm, np.asarray(wrist_px)[None], stride)[0]
@@ -136,8 +106,7 @@ def colour_embedders(stride, floor):
 
 
 def colour_policy(stride, floor, pose=None, reading=None):
-    """EmbeddingPolicy on colour_embedders: the map side for the bins, the query side for I_goal in
-    Eq. 1 and for the wrist."""
+    """EmbeddingPolicy on colour_embedders."""
     embed_bin, embed_goal, embed_wrist = colour_embedders(stride, floor)
     return KT.EmbeddingPolicy(embed_bin, embed_wrist, stride, embed_goal=embed_goal, pose=pose,
                               reading=reading)
@@ -150,8 +119,7 @@ TOP_FACE_INSET = 0.004          # ... and this far inside its edges (an edge px 
 
 
 def top_face_px(cell, I_parts, oid):
-    """The I_parts px (x, y) on box oid's top face (its up face, sim.box_up) nearest that face's
-    centre, from the depth back-projection; None when no px of that face is visible."""
+    """The I_parts px (x, y) on box oid's top face nearest its centre (depth back-projection), or None."""
     ys, xs = np.nonzero(I_parts.seg == oid)
     if len(xs) == 0:
         return None
@@ -172,9 +140,8 @@ def top_face_px(cell, I_parts, oid):
 
 
 def oracle_grasp(priv, I_parts):
-    """The top face of the goal box in the parts bin whose top is highest (so no box lies on it),
-    nearest its centre; (0, 0) when no goal box shows its top face; None (the oracle's stop) when no goal
-    box is left in the parts bin."""
+    """The top face of the highest goal box in the parts bin ((0, 0) when none shows it); None (the
+    oracle's stop) when no goal box is left there."""
     cell, best = priv.cell, None
     left = [oid for oid in sorted(priv.goal_of) if oid in cell.objects and cell.in_bin(oid, 'grasp')]
     if not left:
@@ -190,8 +157,7 @@ def oracle_grasp(priv, I_parts):
 
 
 def oracle_place_px(priv, yaw):
-    """I_goal px over which the grasp point must go so that, turned by `yaw`, the held box's centre
-    lands on its goal centre: the grasp point's place at the goal pose, projected (state)."""
+    """The I_goal px the grasp point goes over so that, turned by `yaw`, the box lands on its goal centre."""
     held = priv.cell.turned(priv.held, yaw)
     g = priv.goal[priv.goal_of[held.oid]]
     xy, _ = priv.cell.cams['place'].project(np.asarray(g.pos)
@@ -200,8 +166,7 @@ def oracle_place_px(priv, yaw):
 
 
 def oracle_turn(priv):
-    """The yaw that turns the held box's footprint onto its goal's (0 on another face: the tool
-    cannot change the face)."""
+    """The yaw that turns the held box's footprint onto its goal's (0 on another face)."""
     dims = priv.cell.specs[priv.held.oid].dims
     up, yaw = sim.box_up_yaw(priv.held.orn, dims)
     up_g, yaw_g = sim.box_up_yaw(priv.goal[priv.goal_of[priv.held.oid]].orn, dims)
@@ -209,14 +174,10 @@ def oracle_turn(priv):
 
 
 class OraclePolicy:
-    """Upper bound from privileged state: oracle_grasp (and its stop), oracle_turn, oracle_place_px for
-    that turn."""
+    """Upper bound from privileged state: oracle_grasp (and its stop), oracle_turn, oracle_place_px."""
 
     def read_goal(self, I_goal):
         return None
-
-    def grasp_at(self, goal, px, I_parts, I_kit):
-        return KT.Grasp(px)
 
     def grasp(self, goal, I_parts, I_kit, rng, priv):
         return oracle_grasp(priv, I_parts)
@@ -224,34 +185,3 @@ class OraclePolicy:
     def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
         turn = oracle_turn(priv)
         return KT.Place(oracle_place_px(priv, turn), turn)
-
-
-class YawCheckPolicy:
-    """The oracle's grasp and centre position with the yaw of another policy: of its pose step, the theta
-    whose pose score S(theta) is largest at its own oracle cell (for each yaw bin the oracle gives the px
-    where the grasp point must go for the centre to land on the goal centre); of any other place rule,
-    the yaw it chose; it stops where the oracle does. `inner`: any kitting.Policy; its grasp_at carries the
-    oracle's grasp, its Place the stride of its scores."""
-
-    def __init__(self, inner):
-        self.inner = inner
-
-    def read_goal(self, I_goal):
-        return self.inner.read_goal(I_goal)
-
-    def grasp(self, goal, I_parts, I_kit, rng, priv):
-        g = oracle_grasp(priv, I_parts)                                     # None: the oracle's stop
-        return None if g is None else self.inner.grasp_at(goal, g.px, I_parts, I_kit)
-
-    def place(self, goal, grasp, I_wrist, wrist_px, rng, priv):
-        choice = self.inner.place(goal, grasp, I_wrist, wrist_px, rng, priv)
-        if choice.S is None or choice.S.dim() != 3:                        # not the pose step: its own yaw
-            return KT.Place(oracle_place_px(priv, choice.yaw), choice.yaw)
-        S = choice.S                                                        # (n_theta, h, w)
-        n, h, w = S.shape
-        theta = 2 * math.pi * np.arange(n) / n
-        pxs = [oracle_place_px(priv, t) for t in theta]                   # the oracle's px for each yaw bin
-        cells = [model.px_to_cell(np.asarray(px), choice.stride) for px in pxs]
-        score = [float(S[k, min(max(y, 0), h - 1), min(max(x, 0), w - 1)]) for k, (x, y) in enumerate(cells)]
-        k = int(np.argmax(score))
-        return KT.Place(pxs[k], float(theta[k]))

@@ -1,22 +1,15 @@
 """Goal-conditioned kitting with frozen pixel embeddings (Devin et al., Sec. III, Sec. IV-B, Fig. 2): the CLI.
 
-The method is kitting.py (Eq. 1, Eq. 2, the pose step, one step, one episode); the scenes and
-their success tests kitting_scenes.py; the baselines kitting_baselines.py; the table and the
-figures kitting_report.py. A condition is a method on one texture split's scenes; every method
-sees the same scenes, and every split the same layouts. Each scene is run under two protocols:
-  single  one step; the kit holds n_pre = episode mod --goal-boxes goal boxes at their goal poses
-          (n_pre = 0: empty kit, as in the paper's Fig. 2);
-  multi   the kit starts empty and steps repeat until the policy says the kit is done (the
-          *_stop / *_cover rows and the oracle) or --goal-boxes + 2 steps.
+A condition is a method on one texture split's scenes; every method sees the same scenes, every split the
+same layouts. Each scene runs under two protocols: single (one step; the kit holds n_pre = episode mod
+--goal-boxes goal boxes) and multi (from an empty kit, until the policy says the kit is done or
+--goal-boxes + 2 steps). docs/kitting.md describes the methods, scenes and success tests.
 
     python kitting_demo.py --run runs/quick/runs/tex50_full_gamma_gp_s0 --out results/kitting
     python kitting_demo.py --run RUN --out OUT --episodes 1 --first-episode 7   # replay episode 7
-    python kitting_demo.py --run RUN --out OUT --seed 1 --splits train --methods yawcheck --template cells
-                                                          # choose the template off the reported scenes
 
-Outputs in OUT: config.json, kitting.json (config, per-condition summary with 95% CIs, every
-episode's record and CPU-seconds), kitting.md (the table), fig2_<condition>.png,
-kitting_failures.png.
+Outputs in OUT: config.json, kitting.json (config, per-condition summary with 95% CIs, every episode's
+record), kitting.md (the table), fig2_<condition>.png, kitting_failures.png.
 """
 import argparse
 import math
@@ -40,42 +33,28 @@ import presets
 import sim
 import textures
 from train import load_checkpoint
-from util import (InputError, Progress, arg, as_pool_worker, atomic_write_bytes, config_parser, end_pool,
-                  fail, float_in, int_in, nonneg_int, positive_int, read_json, run_main, thread_count,
-                  unique_names, write_json)
+from util import (ArgParser, InputError, Progress, as_pool_worker, atomic_write_bytes, end_pool, fail,
+                  float_in, int_in, nonneg_int, positive_int, read_json, run_main, thread_count, unique_names,
+                  write_json)
 
-# Methods (a condition is method_split). *_eq2 places by Eq. 2 (position only, the paper); *_yaw by
-# the pose step over (x, y, theta) (ours); each of the next adds one depth reading (kitting.Reading,
-# ours) to the one before: *_outline the place pose from the goal face's outline at Eq. 2's choice,
-# *_level Eq. 1 on level faces only, *_shape Eq. 2 among the goal faces that fit the held box's size,
-# *_objects Eq. 1 and Eq. 2 read per face, *_stop stops when no parts face matches the goal well
-# (--stop-tau), *_cover places on the goal faces the kit does not cover yet, *_undo puts a placed box whose
-# goal face matches the goal weakly (--undo-tau) back into the parts bin next step. colour: Table 1's colour
-# match through the same equations; untrained: the encoders at initialisation; oracle: simulator
-# state (every goal reachable); yawcheck: the oracle's grasp and position with the learned pose
-# step's yaw (the yaw alone); yawcheck_objects: the same with learned_objects's yaw (the goal face Eq. 2
-# chose through the readings, the yaw of its outline).
+# Methods (a condition is method_split). *_eq2: Eq. 1 / Eq. 2 (the paper); *_yaw: the pose step (ours);
+# each next one adds a depth reading (kitting.Reading, ours) to the one before: *_outline, *_level, *_shape,
+# *_objects, *_stop, *_cover, *_undo. colour: Table 1's colour match through the same equations;
+# untrained: the encoders at initialisation; random; oracle: simulator state (every goal reachable).
 READINGS = {'outline': dict(outline=True), 'level': dict(outline=True, level=True),
             'shape': dict(outline=True, level=True, shape=True),
             'objects': dict(outline=True, level=True, shape=True, objects=True)}
 READINGS['stop'] = dict(READINGS['objects'], stop=True)
 READINGS['cover'] = dict(READINGS['stop'], cover=True)
 READINGS['undo'] = dict(READINGS['cover'], undo=True)
-METHODS = ('random', 'colour_eq2', 'colour_yaw', 'colour_objects', 'colour_stop', 'colour_cover',
-           'colour_undo', 'untrained_eq2', 'untrained_yaw', 'untrained_objects', 'untrained_stop',
+METHODS = ('random', 'colour_eq2', 'colour_objects', 'colour_cover', 'colour_undo', 'untrained_objects',
            'untrained_cover', 'untrained_undo', 'learned_eq2', 'learned_yaw', 'learned_outline',
            'learned_level', 'learned_shape', 'learned_objects', 'learned_stop', 'learned_cover',
-           'learned_undo', 'oracle', 'yawcheck', 'yawcheck_objects')
-DEFAULT_METHODS = ('random', 'colour_eq2', 'colour_objects', 'colour_cover', 'colour_undo',
-                   'untrained_objects', 'untrained_cover', 'untrained_undo', 'learned_eq2', 'learned_yaw',
-                   'learned_outline', 'learned_level', 'learned_shape', 'learned_objects', 'learned_stop',
-                   'learned_cover', 'learned_undo', 'oracle')
-LEARNED = ('learned_eq2', 'learned_yaw', 'learned_outline', 'learned_level', 'learned_shape',
-           'learned_objects', 'learned_stop', 'learned_cover', 'learned_undo', 'yawcheck',
-           'yawcheck_objects')   # need --run
+           'learned_undo', 'oracle')
+DEFAULT_METHODS = METHODS
+LEARNED = tuple(m for m in METHODS if m.startswith('learned_'))     # need --run
 STATE_METHODS = ('random', 'oracle')                       # blind to textures: --state-splits
-# goal scenes per condition (each run once per protocol)
-EPISODES = presets.PRESETS['quick']['kitting']['episodes']
+EPISODES = presets.PRESETS['quick']['kitting']['episodes']  # goal scenes per condition
 COLOUR_PATCHES = tuple(f'{pw}x{pb}' for pw, pb in OE.COLOUR_PATCHES)
 COLOUR_CHOICES = ('auto',) + COLOUR_PATCHES + tuple(f'{sp}:{p}' for sp in ('rgb',) + OE.NORMALISED
                                                     for p in COLOUR_PATCHES)
@@ -95,87 +74,81 @@ def multiple_of(step, lo, hi):
     return parse
 
 
-@dataclass
-class KitConfig(textures.TextureConfig):
-    """kitting_demo.py's flags (and the texture flags of textures.TextureConfig), as written to
-    OUT/config.json."""
-    run: list = arg(None, 'train.py run folder(s) (RUN/ckpt.pt) or checkpoint file(s) to evaluate as '
-                          '"learned"; the first also fixes the image sizes, the untrained architecture and '
-                          'the colour match\'s patch pair', factory=list, nargs='*', metavar='RUN',
-                    shown='none, only the baselines')
-    out: str = arg(None, 'output folder for kitting.json, kitting.md, fig2_*.png', required=True)
-    # the scenes: how many, which, and their scoring (kitting_scenes.KitSettings)
-    episodes: int = arg(EPISODES, 'goal scenes per condition, 1..100000; each is run once per protocol',
-                        bound=int_in(1, 100_000), shown=f'{EPISODES}, the quick preset\'s')
-    first_episode: int = arg(0, 'index of the first episode, >= 0; with --episodes 1 it replays one episode',
-                             bound=nonneg_int)
-    seed: int = arg(0, 'scene seed, 0..10^9; the reported scenes are seed 0',
-                    bound=int_in(0, 10**9))       # torch.manual_seed takes it too
-    goal_boxes: int = arg(3, f'goal boxes per scene, 1..{KS.MAX_GOAL_BOXES}',
-                          bound=int_in(1, KS.MAX_GOAL_BOXES), aliases=('--K',), metavar='N')
-    distractors: int = arg(3, f'distractors in the parts bin, 0..{KS.MAX_DISTRACTORS}',
-                           bound=int_in(0, KS.MAX_DISTRACTORS), aliases=('--M',), metavar='N',
-                           shown='3; with 3 goal boxes the 6 boxes of the training drops')
-    tol: float = arg(KS.PLACE_TOL, 'place tolerance in metres, object centre to goal centre, in (0, 0.1]',
-                     bound=float_in(0, 0.1, lo_open=True))
-    # the conditions (methods x splits) and the methods' settings
-    methods: list = arg(None, lambda: 'methods to run, of: ' + ' '.join(METHODS) + '; the learned_* and '
-                              'yawcheck* methods need --run; oracle reads the simulator state: a check that '
-                              'every goal is reachable', nargs='+', choices=METHODS, metavar='METHOD',
-                        shown=' '.join(DEFAULT_METHODS) + ', the learned ones only with --run')
-    splits: list = arg(None, 'texture pools of the scenes; every split has the same layouts', nargs='+',
-                       choices=KS.KIT_SPLITS, factory=lambda: ['val_seen', 'val_unseen'],
-                       shown='val_seen val_unseen')
-    state_splits: list = arg(None, 'splits on which random and oracle run: they do not look at the textures, '
-                                   'and the layouts are the same on every split', nargs='+',
-                             choices=KS.KIT_SPLITS, factory=lambda: ['val_seen'], shown='val_seen')
-    n_theta: int = arg(KT.N_THETA, 'yaw bins of the pose step over 360 deg, 1..360', bound=int_in(1, 360))
-    template: str = arg(KT.TEMPLATE, 'pose step template: the mean wrist embedding over the object\'s cells '
-                                     'at every point of its footprint, or each object cell\'s own embedding',
-                        choices=('mean', 'cells'))
-    stop_tau: float = arg(KT.STOP_TAU, 'the stop rule of *_stop / *_cover: stop when the best parts face\'s '
-                                       'Eq. 1 score is under this share of the score a copy of a goal box '
-                                       'gets against the empty kit (kitting_geometry.stop_scale), in [0, 10]',
-                          bound=float_in(0, 10), shown=f'{KT.STOP_TAU}, chosen on --seed 1 --splits train')
-    undo_tau: float = arg(KT.UNDO_TAU, 'the undo rule of *_undo: a placed box goes back into the parts bin '
-                                       'when its goal face in the kit after matches the goal\'s under this '
-                                       'cosine (face means less the bare floor\'s, '
-                                       'kitting_geometry.place_match), in [-1, 1]', bound=float_in(-1, 1),
-                          shown=f'{KT.UNDO_TAU}, chosen on --seed 1 --splits train')
-    colour_patch: str = arg('auto', 'the colour match: SPACE:PWxPB, a colour space (rgb, or Table 1\'s '
-                                    'illumination-normalised ' + ', '.join(OE.NORMALISED) + ') and the patch '
-                                    'pair, wrist px x bin px (offline_eval.COLOUR_PATCHES); PWxPB alone is '
-                                    'rgb; auto: the first run\'s strongest colour match on Val Train '
-                                    '(RUN/offline_eval.json), else '
-                                    f'{KB.COLOUR_PATCH}', choices=COLOUR_CHOICES, metavar='SPACE:PWxPB')
-    # the texture pool and image sizes (without --run; a run's checkpoint fixes the image sizes)
-    textures: int = arg(50, 'training pool size, used only for --splits train', bound=positive_int)
-    image_size: int = arg(None, 'bin image long edge in px without --run, a multiple of 64 in [64, 1024]',
-                          bound=multiple_of(64, 64, 1024),
-                          shown=lambda: f"the checkpoint's, else the quick preset's "
-                                        f"{QUICK_SIZES['image_size']}")
-    wrist_size: int = arg(None, 'wrist image px without --run, a multiple of 16 in [16, 512]',
-                          bound=multiple_of(16, 16, 512),
-                          shown=lambda: f"the checkpoint's, else the quick preset's "
-                                        f"{QUICK_SIZES['wrist_size']}")
-    texture_size: int = arg(None, 'texture px, 8..1024', bound=int_in(8, 1024),
-                            shown=lambda: f"the run's dataset config, else the quick preset's "
-                                          f"{QUICK_SIZES['texture_size']}")
-    # figures, threads, processes, progress
-    fig_rows: int = arg(4, 'Fig. 2 rows per condition, 0..20', bound=int_in(0, 20))
-    # Note: one torch thread by default: the embeddings (and so every argmax) do not depend on
-    # the core count, and on a shared 2-core CPU one thread ran the encoders ~30x faster than two.
-    threads: int = arg(1, f"torch CPU threads per process, at most the host's {os.cpu_count()} cores, 0: "
-                          f"torch's default", bound=thread_count)
-    workers: int = arg(1, 'processes running the scenes, 1..64; the results are the same for any number',
-                       bound=int_in(1, 64))
-    quiet: bool = arg(False, 'no progress bar')
-
-
 def build_parser():
-    """kitting_demo.py's flags from KitConfig (util.config_parser)."""
-    return config_parser(KitConfig, prog='kitting_demo.py', description=__doc__,
-                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgParser(prog='kitting_demo.py', description=__doc__,
+                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    textures.add_texture_args(p)
+    p.add_argument('--run', nargs='*', default=[], metavar='RUN',
+                   help='train.py run folder(s) (RUN/ckpt.pt) or checkpoint file(s) to evaluate as "learned"; '
+                        'the first also fixes the image sizes, the untrained architecture and the colour '
+                        'match\'s patch pair (default: none, only the baselines)')
+    p.add_argument('--out', required=True, help='output folder for kitting.json, kitting.md, fig2_*.png '
+                                                '(required)')
+    p.add_argument('--episodes', type=int_in(1, 100_000), default=EPISODES,
+                   help=f'goal scenes per condition, 1..100000; each is run once per protocol (default: '
+                        f'{EPISODES}, the quick preset\'s)')
+    p.add_argument('--first-episode', type=nonneg_int, default=0,
+                   help='index of the first episode, >= 0; with --episodes 1 it replays one episode (default: 0)')
+    p.add_argument('--seed', type=int_in(0, 10**9), default=0,
+                   help='scene seed, 0..10^9; the reported scenes are seed 0 (default: 0)')
+    p.add_argument('--goal-boxes', '--K', type=int_in(1, KS.MAX_GOAL_BOXES), default=3, metavar='N',
+                   help=f'goal boxes per scene, 1..{KS.MAX_GOAL_BOXES} (default: 3)')
+    p.add_argument('--distractors', '--M', type=int_in(0, KS.MAX_DISTRACTORS), default=3, metavar='N',
+                   help=f'distractors in the parts bin, 0..{KS.MAX_DISTRACTORS} (default: 3; with 3 goal boxes '
+                        f'the 6 boxes of the training drops)')
+    p.add_argument('--tol', type=float_in(0, 0.1, lo_open=True), default=KS.PLACE_TOL,
+                   help=f'place tolerance in metres, object centre to goal centre, in (0, 0.1] (default: '
+                        f'{KS.PLACE_TOL})')
+    p.add_argument('--methods', nargs='+', choices=METHODS, metavar='METHOD',
+                   help='methods to run, of: ' + ' '.join(METHODS) + '; the learned_* methods need --run; '
+                        'oracle reads the simulator state: a check that every goal is reachable (default: '
+                        'all, the learned ones only with --run)')
+    p.add_argument('--splits', nargs='+', choices=KS.KIT_SPLITS, default=['val_seen', 'val_unseen'],
+                   help='texture pools of the scenes; every split has the same layouts (default: val_seen '
+                        'val_unseen)')
+    p.add_argument('--state-splits', nargs='+', choices=KS.KIT_SPLITS, default=['val_seen'],
+                   help='splits on which random and oracle run: they do not look at the textures, and the '
+                        'layouts are the same on every split (default: val_seen)')
+    p.add_argument('--n-theta', type=int_in(1, 360), default=KT.N_THETA,
+                   help=f'yaw bins of the pose step over 360 deg, 1..360 (default: {KT.N_THETA})')
+    p.add_argument('--stop-tau', type=float_in(0, 10), default=KT.STOP_TAU,
+                   help='the stop rule of *_stop / *_cover: stop when the best parts face\'s Eq. 1 score is '
+                        'under this share of the score a copy of a goal box gets against the empty kit '
+                        f'(kitting_geometry.stop_scale), in [0, 10] (default: {KT.STOP_TAU}, chosen on --seed 1 '
+                        '--splits train)')
+    p.add_argument('--undo-tau', type=float_in(-1, 1), default=KT.UNDO_TAU,
+                   help='the undo rule of *_undo: a placed box goes back into the parts bin when its goal face '
+                        'in the kit after matches the goal\'s under this cosine (face means less the bare '
+                        f'floor\'s, kitting_geometry.place_match), in [-1, 1] (default: {KT.UNDO_TAU}, chosen '
+                        'on --seed 1 --splits train)')
+    p.add_argument('--colour-patch', choices=COLOUR_CHOICES, default='auto', metavar='SPACE:PWxPB',
+                   help='the colour match: SPACE:PWxPB, a colour space (rgb, or Table 1\'s illumination-'
+                        'normalised ' + ', '.join(OE.NORMALISED) + ') and the patch pair, wrist px x bin px '
+                        '(offline_eval.COLOUR_PATCHES); PWxPB alone is rgb; auto: the first run\'s strongest '
+                        f'colour match on Val Train (RUN/offline_eval.json), else {KB.COLOUR_PATCH} '
+                        '(default: auto)')
+    p.add_argument('--textures', type=positive_int, default=50,
+                   help='training pool size, used only for --splits train (default: 50)')
+    for flag, what, step, lo, hi in (('--image-size', 'bin image long edge in px', 64, 64, 1024),
+                                     ('--wrist-size', 'wrist image px', 16, 16, 512)):
+        p.add_argument(flag, type=multiple_of(step, lo, hi),
+                       help=f'{what} without --run, a multiple of {step} in [{lo}, {hi}] (default: the '
+                            f"checkpoint's, else the quick preset's {QUICK_SIZES[flag[2:].replace('-', '_')]})")
+    p.add_argument('--texture-size', type=int_in(8, 1024),
+                   help=f"texture px, 8..1024 (default: the run's dataset config, else the quick preset's "
+                        f"{QUICK_SIZES['texture_size']})")
+    p.add_argument('--fig-rows', type=int_in(0, 20), default=4, help='Fig. 2 rows per condition, 0..20 '
+                                                                     '(default: 4)')
+    # Note: one torch thread by default: the embeddings (and so every argmax) do not depend on the core
+    # count, and on a shared 2-core CPU one thread ran the encoders much faster than two.
+    p.add_argument('--threads', type=thread_count, default=1,
+                   help=f"torch CPU threads per process, at most the host's {os.cpu_count()} cores, 0: torch's "
+                        f"default (default: 1)")
+    p.add_argument('--workers', type=int_in(1, 64), default=1,
+                   help='processes running the scenes, 1..64; the results are the same for any number '
+                        '(default: 1)')
+    p.add_argument('--quiet', action='store_true', help='no progress bar (default: off)')
+    return p
 
 
 def check_config(ap, a):
@@ -189,21 +162,15 @@ def check_config(ap, a):
         raise                       # it names its own flag: --texture-dir, --train-classes, --heldout-classes
     except ValueError as e:
         ap.error(f'argument --textures: {e}')
-    return methods
-
-
-def check_pools(ap, a, settings, conditions):
-    """Each box of a scene wears its own texture (sim.drop_textures): every split's pool must hold the goal
-    boxes and the distractors."""
-    n_boxes = settings.n_goal_boxes + settings.n_distractors
-    for sp in {c[3] for c in conditions}:
-        n_pool = len(textures.texture_pool(sp, a.textures, a.texture_dir, a.train_classes, a.heldout_classes))
+    n_boxes = a.goal_boxes + a.distractors      # each box wears its own texture (sim.drop_textures)
+    for sp in sorted({sp for m in methods for sp in (a.state_splits if m in STATE_METHODS else a.splits)}):
+        n_pool = len(textures.pool_from_args(a, sp, a.textures))
         if n_pool < n_boxes:
             ap.error(f'argument --goal-boxes/--distractors: the {sp} texture pool holds {n_pool} textures, '
-                     f'fewer than the --goal-boxes {settings.n_goal_boxes} + --distractors '
-                     f'{settings.n_distractors} = {n_boxes} boxes of a scene. Pass a smaller --goal-boxes or '
-                     f'--distractors'
+                     f'fewer than the --goal-boxes {a.goal_boxes} + --distractors {a.distractors} = {n_boxes} '
+                     f'boxes of a scene. Pass a smaller --goal-boxes or --distractors'
                      + (', or a larger --textures' if sp == 'train' else '') + '.')
+    return methods
 
 
 # ----------------------------------------------------------------------------- runs, cell, policies
@@ -273,48 +240,31 @@ class Job:
     conditions: tuple          # (condition name, method, --run suffix, split), in report order
     runs: tuple                # (--run suffix, checkpoint path) of every --run
     model_config: dict         # the maps' architecture (the untrained encoders')
-    image_size: int
-    wrist_size: int
-    texture_size: int
+    sizes: tuple               # image, wrist, texture px
     splits: tuple              # texture pools the cell holds, in KIT_SPLITS order
-    n_train_textures: int
-    texture_dir: str
-    train_classes: tuple
-    heldout_classes: tuple
-    n_theta: int
-    template: str
+    args: argparse.Namespace   # the flags
     colour_patch: str
-    threads: int
-    stop_tau: float            # the stop rule's tau (kitting.Reading)
-    undo_tau: float            # the undo rule's threshold (kitting.Reading)
 
 
 def build_cell(job):
     """One Cell that holds the textures of every split of the job; each split draws from its own range
     of texture indices. -> (cell, {split: texture ids}, the texture pool)."""
-    pool, tex_ids = [], {}
+    pool, tex_ids, a = [], {}, job.args
     for sp in job.splits:
-        refs = textures.texture_pool(sp, job.n_train_textures, job.texture_dir, job.train_classes,
-                                     job.heldout_classes)
+        refs = textures.pool_from_args(a, sp, a.textures)
         tex_ids[sp] = list(range(len(pool), len(pool) + len(refs)))
         pool += refs
-    images = [textures.load_texture(r, job.texture_size, job.texture_dir) for r in pool]
-    return sim.Cell(images, job.image_size, job.wrist_size), tex_ids, pool
-
-
-def pose_step(cell, job):
-    """The pose step's settings (kitting.PoseStep) on the cell's cameras."""
-    return KT.PoseStep(bin_cam=cell.cams['place'], wrist_cam=cell.wrist_cam, n_theta=job.n_theta,
-                       template=job.template)
+    images = [textures.load_texture(r, job.sizes[2], a.texture_dir) for r in pool]
+    return sim.Cell(images, job.sizes[0], job.sizes[1]), tex_ids, pool
 
 
 def make_policy(method, cell, job, nets, untrained, suffix):
     """The kitting.Policy of one method (for learned ones: the net of --run `suffix`)."""
     s = job.model_config['out_stride']
     rule = method.split('_', 1)[-1]                       # eq2, yaw, or a READINGS key
-    pose = pose_step(cell, job) if rule == 'yaw' else None
+    pose = KT.PoseStep(cell.cams['place'], cell.wrist_cam, job.args.n_theta) if rule == 'yaw' else None
     cams = dict(parts_cam=cell.cams['grasp'], goal_cam=cell.cams['place'], wrist_cam=cell.wrist_cam)
-    reading = KT.Reading(**cams, tau=job.stop_tau, undo_tau=job.undo_tau, **READINGS[rule]) \
+    reading = KT.Reading(**cams, tau=job.args.stop_tau, undo_tau=job.args.undo_tau, **READINGS[rule]) \
         if rule in READINGS else None
     if method == 'random':
         return KB.RandomPolicy(cell)
@@ -324,10 +274,6 @@ def make_policy(method, cell, job, nets, untrained, suffix):
         return KB.colour_policy(s, job.colour_patch, pose, reading)
     if method.startswith('untrained'):
         return KT.EmbeddingPolicy(*KT.encoder_embedders(untrained), s, pose=pose, reading=reading)
-    if method.startswith('yawcheck'):          # the pose step's yaw, or the readings' (yawcheck_objects)
-        pose = None if reading else pose_step(cell, job)
-        return KB.YawCheckPolicy(KT.EmbeddingPolicy(*KT.encoder_embedders(nets[suffix]), s, pose=pose,
-                                                    reading=reading))
     return KT.EmbeddingPolicy(*KT.encoder_embedders(nets[suffix]), s, pose=pose, reading=reading)
 
 
@@ -340,8 +286,8 @@ def _init_worker(job, quiet_stdout=True):
     if quiet_stdout:       # PyBullet prints to fd 1 without newlines; keep it off the output
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, 1)
-    if job.threads:
-        torch.set_num_threads(job.threads)
+    if job.args.threads:
+        torch.set_num_threads(job.args.threads)
     cell, tex_ids, _ = build_cell(job)
     nets = {sfx: load_checkpoint(path)[0] for sfx, path in job.runs}
     torch.manual_seed(job.settings.seed)
@@ -444,9 +390,9 @@ FLOOR_ROWS = ('colour', 'untrained')     # the floors every learned row is paire
 
 def paper_row(name, conditions):
     """The condition of the paper's method (Eq. 1 / Eq. 2) that `name` is compared with on the same scenes:
-    the *_eq2 condition of the same embedder (and --run), split; None for random, oracle and yawcheck."""
+    the *_eq2 condition of the same embedder (and --run), split; None for random and oracle."""
     method, sfx, split = next((m, x, sp) for n, m, x, sp in conditions if n == name)
-    if method in STATE_METHODS or method.startswith('yawcheck'):
+    if method in STATE_METHODS:
         return None
     eq2 = method.split('_', 1)[0] + '_eq2'
     return next((n for n, m, x, sp in conditions if m == eq2 and x == sfx and sp == split), None)
@@ -508,7 +454,7 @@ def write_report(out, got, rows, conditions, settings, episodes, stride):
 
 def main(argv=None):
     ap = build_parser()
-    a = KitConfig(**vars(ap.parse_args(argv)))
+    a = ap.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
     methods = check_config(ap, a)
@@ -517,17 +463,12 @@ def main(argv=None):
     patch, patch_source = colour_patch_of(a, methods)
     conditions = conditions_of(a, methods, nets)
     settings = KS.KitSettings(n_goal_boxes=a.goal_boxes, n_distractors=a.distractors, seed=a.seed, tol=a.tol)
-    check_pools(ap, a, settings, conditions)
     job = Job(settings=settings, conditions=conditions, runs=tuple(zip(nets, map(checkpoint_path, a.run))),
-              model_config=asdict(mcfg), image_size=image_size, wrist_size=wrist_size,
-              texture_size=texture_size,
-              splits=tuple(sp for sp in KS.KIT_SPLITS if any(c[3] == sp for c in conditions)),
-              n_train_textures=a.textures, texture_dir=a.texture_dir, train_classes=tuple(a.train_classes),
-              heldout_classes=tuple(a.heldout_classes), n_theta=a.n_theta, template=a.template,
-              colour_patch=patch, threads=a.threads, stop_tau=a.stop_tau,
-              undo_tau=a.undo_tau)
+              model_config=asdict(mcfg), sizes=(image_size, wrist_size, texture_size),
+              splits=tuple(sp for sp in KS.KIT_SPLITS if any(c[3] == sp for c in conditions)), args=a,
+              colour_patch=patch)
     os.makedirs(a.out, exist_ok=True)
-    config = dict(asdict(a), methods=methods, image_size=image_size, wrist_size=wrist_size,
+    config = dict(vars(a), methods=methods, image_size=image_size, wrist_size=wrist_size,
                   texture_size=texture_size, conditions=[c[0] for c in conditions], model_config=asdict(mcfg),
                   runs={n or 'learned': checkpoint_path(r) for n, r in zip(nets, a.run)},
                   colour_patch=patch, colour_patch_source=patch_source, yaw_tol_deg=math.degrees(KS.YAW_TOL),
