@@ -59,7 +59,7 @@ def colour_floor(name):
 
 def val_train_floor(ckpt_path):
     """The colour match chosen on Val Train for the run of `ckpt_path`, '<space>:<pw>x<pb>': of the colour
-    floors of RUN/offline_eval.json, each at its Val Train patch pair, the best, as Table 1 chooses; or None."""
+    floors of RUN/offline_eval.json, each at its Val Train patch pair, the best (as Table 1); or None."""
     path = os.path.join(os.path.dirname(os.path.abspath(ckpt_path)), 'offline_eval.json')
     try:
         f = read_json(path)['splits']['val_train']['floors']

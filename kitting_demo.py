@@ -77,77 +77,55 @@ def multiple_of(step, lo, hi):
 def build_parser():
     p = ArgParser(prog='kitting_demo.py', description=__doc__,
                   formatter_class=argparse.RawDescriptionHelpFormatter)
+    add = p.add_argument
     textures.add_texture_args(p)
-    p.add_argument('--run', nargs='*', default=[], metavar='RUN',
-                   help='train.py run folder(s) (RUN/ckpt.pt) or checkpoint file(s) to evaluate as "learned"; '
-                        'the first also fixes the image sizes, the untrained architecture and the colour '
-                        'match\'s patch pair (default: none, only the baselines)')
-    p.add_argument('--out', required=True, help='output folder for kitting.json, kitting.md, fig2_*.png '
-                                                '(required)')
-    p.add_argument('--episodes', type=int_in(1, 100_000), default=EPISODES,
-                   help=f'goal scenes per condition, 1..100000; each is run once per protocol (default: '
-                        f'{EPISODES}, the quick preset\'s)')
-    p.add_argument('--first-episode', type=nonneg_int, default=0,
-                   help='index of the first episode, >= 0; with --episodes 1 it replays one episode (default: 0)')
-    p.add_argument('--seed', type=int_in(0, 10**9), default=0,
-                   help='scene seed, 0..10^9; the reported scenes are seed 0 (default: 0)')
-    p.add_argument('--goal-boxes', '--K', type=int_in(1, KS.MAX_GOAL_BOXES), default=3, metavar='N',
-                   help=f'goal boxes per scene, 1..{KS.MAX_GOAL_BOXES} (default: 3)')
-    p.add_argument('--distractors', '--M', type=int_in(0, KS.MAX_DISTRACTORS), default=3, metavar='N',
-                   help=f'distractors in the parts bin, 0..{KS.MAX_DISTRACTORS} (default: 3; with 3 goal boxes '
-                        f'the 6 boxes of the training drops)')
-    p.add_argument('--tol', type=float_in(0, 0.1, lo_open=True), default=KS.PLACE_TOL,
-                   help=f'place tolerance in metres, object centre to goal centre, in (0, 0.1] (default: '
-                        f'{KS.PLACE_TOL})')
-    p.add_argument('--methods', nargs='+', choices=METHODS, metavar='METHOD',
-                   help='methods to run, of: ' + ' '.join(METHODS) + '; the learned_* methods need --run; '
-                        'oracle reads the simulator state: a check that every goal is reachable (default: '
-                        'all, the learned ones only with --run)')
-    p.add_argument('--splits', nargs='+', choices=KS.KIT_SPLITS, default=['val_seen', 'val_unseen'],
-                   help='texture pools of the scenes; every split has the same layouts (default: val_seen '
-                        'val_unseen)')
-    p.add_argument('--state-splits', nargs='+', choices=KS.KIT_SPLITS, default=['val_seen'],
-                   help='splits on which random and oracle run: they do not look at the textures, and the '
-                        'layouts are the same on every split (default: val_seen)')
-    p.add_argument('--n-theta', type=int_in(1, 360), default=KT.N_THETA,
-                   help=f'yaw bins of the pose step over 360 deg, 1..360 (default: {KT.N_THETA})')
-    p.add_argument('--stop-tau', type=float_in(0, 10), default=KT.STOP_TAU,
-                   help='the stop rule of *_stop / *_cover: stop when the best parts face\'s Eq. 1 score is '
-                        'under this share of the score a copy of a goal box gets against the empty kit '
-                        f'(kitting_geometry.stop_scale), in [0, 10] (default: {KT.STOP_TAU}, chosen on --seed 1 '
-                        '--splits train)')
-    p.add_argument('--undo-tau', type=float_in(-1, 1), default=KT.UNDO_TAU,
-                   help='the undo rule of *_undo: a placed box goes back into the parts bin when its goal face '
-                        'in the kit after matches the goal\'s under this cosine (face means less the bare '
-                        f'floor\'s, kitting_geometry.place_match), in [-1, 1] (default: {KT.UNDO_TAU}, chosen '
-                        'on --seed 1 --splits train)')
-    p.add_argument('--colour-patch', choices=COLOUR_CHOICES, default='auto', metavar='SPACE:PWxPB',
-                   help='the colour match: SPACE:PWxPB, a colour space (rgb, or Table 1\'s illumination-'
-                        'normalised ' + ', '.join(OE.NORMALISED) + ') and the patch pair, wrist px x bin px '
-                        '(offline_eval.COLOUR_PATCHES); PWxPB alone is rgb; auto: the first run\'s strongest '
-                        f'colour match on Val Train (RUN/offline_eval.json), else {KB.COLOUR_PATCH} '
-                        '(default: auto)')
-    p.add_argument('--textures', type=positive_int, default=50,
-                   help='training pool size, used only for --splits train (default: 50)')
-    for flag, what, step, lo, hi in (('--image-size', 'bin image long edge in px', 64, 64, 1024),
-                                     ('--wrist-size', 'wrist image px', 16, 16, 512)):
-        p.add_argument(flag, type=multiple_of(step, lo, hi),
-                       help=f'{what} without --run, a multiple of {step} in [{lo}, {hi}] (default: the '
-                            f"checkpoint's, else the quick preset's {QUICK_SIZES[flag[2:].replace('-', '_')]})")
-    p.add_argument('--texture-size', type=int_in(8, 1024),
-                   help=f"texture px, 8..1024 (default: the run's dataset config, else the quick preset's "
-                        f"{QUICK_SIZES['texture_size']})")
-    p.add_argument('--fig-rows', type=int_in(0, 20), default=4, help='Fig. 2 rows per condition, 0..20 '
-                                                                     '(default: 4)')
-    # Note: one torch thread by default: the embeddings (and so every argmax) do not depend on the core
-    # count, and on a shared 2-core CPU one thread ran the encoders much faster than two.
-    p.add_argument('--threads', type=thread_count, default=1,
-                   help=f"torch CPU threads per process, at most the host's {os.cpu_count()} cores, 0: torch's "
-                        f"default (default: 1)")
-    p.add_argument('--workers', type=int_in(1, 64), default=1,
-                   help='processes running the scenes, 1..64; the results are the same for any number '
-                        '(default: 1)')
-    p.add_argument('--quiet', action='store_true', help='no progress bar (default: off)')
+    add('--run', nargs='*', default=[], metavar='RUN',
+        help='train.py run folder(s) (RUN/ckpt.pt) or checkpoint file(s) to evaluate as "learned"; the first '
+             'fixes the image sizes, the untrained architecture and the colour match (default: none, only '
+             'the baselines)')
+    add('--out', required=True, help='output folder for kitting.json, kitting.md, fig2_*.png (required)')
+    add('--episodes', type=int_in(1, 100_000), default=EPISODES,
+        help=f'goal scenes per condition, each run once per protocol (default: {EPISODES}, quick\'s)')
+    add('--first-episode', type=nonneg_int, default=0,
+        help='index of the first episode; with --episodes 1 it replays one episode (default: 0)')
+    add('--seed', type=int_in(0, 10**9), default=0, help='scene seed; the reported scenes: 0 (default: 0)')
+    add('--goal-boxes', '--K', type=int_in(1, KS.MAX_GOAL_BOXES), default=3, metavar='N',
+        help=f'goal boxes per scene, 1..{KS.MAX_GOAL_BOXES} (default: 3)')
+    add('--distractors', '--M', type=int_in(0, KS.MAX_DISTRACTORS), default=3, metavar='N',
+        help=f'distractors in the parts bin, 0..{KS.MAX_DISTRACTORS} (default: 3)')
+    add('--tol', type=float_in(0, 0.1, lo_open=True), default=KS.PLACE_TOL,
+        help=f'place tolerance in metres, object centre to goal centre (default: {KS.PLACE_TOL})')
+    add('--methods', nargs='+', choices=METHODS, metavar='METHOD',
+        help='methods to run, of: ' + ' '.join(METHODS) + '; learned_* need --run (default: all, the learned '
+             'ones only with --run)')
+    add('--splits', nargs='+', choices=KS.KIT_SPLITS, default=['val_seen', 'val_unseen'],
+        help='texture pools of the scenes, each with the same layouts (default: val_seen val_unseen)')
+    add('--state-splits', nargs='+', choices=KS.KIT_SPLITS, default=['val_seen'],
+        help='splits of random and oracle, which do not look at the textures (default: val_seen)')
+    add('--n-theta', type=int_in(1, 360), default=KT.N_THETA,
+        help=f'yaw bins of the pose step over 360 deg (default: {KT.N_THETA})')
+    add('--stop-tau', type=float_in(0, 10), default=KT.STOP_TAU,
+        help='*_stop, *_cover: stop when the best parts face\'s Eq. 1 score is under this share of a goal '
+             f'box\'s against the empty kit (kitting_geometry.stop_scale) (default: {KT.STOP_TAU})')
+    add('--undo-tau', type=float_in(-1, 1), default=KT.UNDO_TAU,
+        help='*_undo: undo a place whose goal face in the kit matches the goal under this cosine '
+             f'(kitting_geometry.place_match) (default: {KT.UNDO_TAU})')
+    add('--colour-patch', choices=COLOUR_CHOICES, default='auto', metavar='SPACE:PWxPB',
+        help='the colour match: a colour space (rgb, ' + ', '.join(OE.NORMALISED) + ') and the patch pair, '
+             'wrist px x bin px; PWxPB alone is rgb; auto: the first run\'s strongest on Val Train, else '
+             f'{KB.COLOUR_PATCH} (default: auto)')
+    add('--textures', type=positive_int, default=50, help='training pool size, --splits train (default: 50)')
+    for flag, what, step, hi in (('--image-size', 'bin', 64, 1024), ('--wrist-size', 'wrist', 16, 512)):
+        add(flag, type=multiple_of(step, step, hi), help=f'{what} image px without --run, a multiple of '
+            f"{step} (default: the checkpoint's, else {QUICK_SIZES[flag[2:].replace('-', '_')]})")
+    add('--texture-size', type=int_in(8, 1024),
+        help=f"texture px (default: the run's dataset's, else {QUICK_SIZES['texture_size']})")
+    add('--fig-rows', type=int_in(0, 20), default=4, help='Fig. 2 rows per condition (default: 4)')
+    # Note: one torch thread by default: the embeddings (so every argmax) do not depend on the core count.
+    add('--threads', type=thread_count, default=1, help="torch threads per process, 0: torch's (default: 1)")
+    add('--workers', type=int_in(1, 64), default=1,
+        help='processes running the scenes; the same results for any number (default: 1)')
+    add('--quiet', action='store_true', help='no progress bar')
     return p
 
 
@@ -167,8 +145,8 @@ def check_config(ap, a):
         n_pool = len(textures.pool_from_args(a, sp, a.textures))
         if n_pool < n_boxes:
             ap.error(f'argument --goal-boxes/--distractors: the {sp} texture pool holds {n_pool} textures, '
-                     f'fewer than the --goal-boxes {a.goal_boxes} + --distractors {a.distractors} = {n_boxes} '
-                     f'boxes of a scene. Pass a smaller --goal-boxes or --distractors'
+                     f'fewer than the --goal-boxes {a.goal_boxes} + --distractors {a.distractors} = '
+                     f'{n_boxes} boxes of a scene. Pass a smaller --goal-boxes or --distractors'
                      + (', or a larger --textures' if sp == 'train' else '') + '.')
     return methods
 
@@ -180,8 +158,7 @@ def checkpoint_path(run):
 
 
 def run_folder(run):
-    """The run folder of --run RUN (a folder, or a checkpoint file: RUN/ckpt.pt, or any other file, named by
-    its stem), which names its conditions."""
+    """The run folder of --run RUN (a folder, RUN/ckpt.pt, or a file by its stem): it names conditions."""
     run = os.path.normpath(run)
     if os.path.isdir(run):
         return run
@@ -200,9 +177,8 @@ def run_texture_size(ckpt):
 
 
 def load_runs(runs, image_size=None, wrist_size=None, texture_size=None):
-    """The learned nets of --run, {condition suffix: net}, the model config every method's maps follow
-    (the first run's; without --run the quick architecture) and the sizes (image, wrist, texture px):
-    the first checkpoint's, else the flags', else the quick preset's."""
+    """The nets of --run {condition suffix: net}, the model config of every method's maps (the first
+    run's, else quick's) and the sizes (image, wrist, texture px): the checkpoint's, the flags', quick's."""
     nets, first = {}, None
     names = unique_names([run_folder(r) for r in runs])           # one condition, and one fig2_*.png, per run
     for run, name in zip(runs, names):
@@ -247,15 +223,14 @@ class Job:
 
 
 def build_cell(job):
-    """One Cell that holds the textures of every split of the job; each split draws from its own range
-    of texture indices. -> (cell, {split: texture ids}, the texture pool)."""
+    """One Cell with the textures of every split of the job. -> (cell, {split: texture ids})."""
     pool, tex_ids, a = [], {}, job.args
     for sp in job.splits:
         refs = textures.pool_from_args(a, sp, a.textures)
         tex_ids[sp] = list(range(len(pool), len(pool) + len(refs)))
         pool += refs
     images = [textures.load_texture(r, job.sizes[2], a.texture_dir) for r in pool]
-    return sim.Cell(images, job.sizes[0], job.sizes[1]), tex_ids, pool
+    return sim.Cell(images, job.sizes[0], job.sizes[1]), tex_ids
 
 
 def make_policy(method, cell, job, nets, untrained, suffix):
@@ -281,33 +256,26 @@ def make_policy(method, cell, job, nets, untrained, suffix):
 _worker = {}
 
 
-def _init_worker(job, quiet_stdout=True):
-    """Build this process's cell and policies (a worker, or the main process with --workers 1)."""
-    if quiet_stdout:       # PyBullet prints to fd 1 without newlines; keep it off the output
+def _init_worker(job, pool=True):
+    """Build this process's cell and policies (a pool worker, or the main process with --workers 1);
+    a pool worker ends with its parent (util.as_pool_worker)."""
+    if pool:               # PyBullet prints to fd 1 without newlines; keep it off the output
+        as_pool_worker()
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, 1)
     if job.args.threads:
         torch.set_num_threads(job.args.threads)
-    cell, tex_ids, _ = build_cell(job)
+    cell, tex_ids = build_cell(job)
     nets = {sfx: load_checkpoint(path)[0] for sfx, path in job.runs}
     torch.manual_seed(job.settings.seed)
-    # the first run's architecture, at init
     untrained = model.PixelEmbedder(model.ModelConfig(**job.model_config))
     policies = {name: make_policy(m, cell, job, nets, untrained, sfx) for name, m, sfx, _ in job.conditions}
     _worker.update(job=job, cell=cell, tex_ids=tex_ids, policies=policies)
 
 
-def _init_pool_worker(job):
-    """A worker process of run_scenes: ended by its parent's SIGTERM, with its parent
-    (util.as_pool_worker)."""
-    as_pool_worker()
-    _init_worker(job)
-
-
 def _run_task(task):
-    """One scene, (split, episode, figure), under both protocols, for every condition on that split.
-    -> {'scene_cpu_seconds': s, condition: ([single, multi] kitting.EpisodeRecord, Fig. 2 row or None,
-    CPU-s)}."""
+    """One scene (split, episode, figure) under both protocols for every condition on its split.
+    -> {'scene_cpu_seconds': s, condition: ([single, multi] EpisodeRecord, Fig. 2 row or None, CPU-s)}."""
     split, episode, figure = task
     job, cell = _worker['job'], _worker['cell']
     out, scene_cpu = {}, 0.0
@@ -329,9 +297,8 @@ def _run_task(task):
 
 
 def run_scenes(job, episodes, first_episode, fig_rows, workers, bar):
-    """Every condition of the job on `episodes` scenes from `first_episode`, one task per (split, episode),
-    in `workers` processes (the same results for any number: each scene is rebuilt from its seeds in a
-    fresh world). -> ({condition: records and CPU-s}, {condition: Fig. 2 rows}, scene CPU-s)."""
+    """Every condition on `episodes` scenes from `first_episode`, one task per (split, episode), in
+    `workers` processes (the same results for any number: each scene is rebuilt from its seeds)."""
     tasks = [(sp, e, e - first_episode < fig_rows) for sp in job.splits
              for e in range(first_episode, first_episode + episodes)]
     got = {name: dict(single=[], multi=[], cpu_seconds=0.0) for name, *_ in job.conditions}
@@ -349,14 +316,14 @@ def run_scenes(job, episodes, first_episode, fig_rows, workers, bar):
                     rows[name].append(row)
             bar.update(1)
     if workers == 1:
-        _init_worker(job, quiet_stdout=False)
+        _init_worker(job, pool=False)
         try:
             collect(map(_run_task, tasks))
         finally:
             _worker.pop('cell').close()
             _worker.clear()
     else:
-        ex = ProcessPoolExecutor(min(workers, len(tasks)), mp.get_context('spawn'), _init_pool_worker, (job,))
+        ex = ProcessPoolExecutor(min(workers, len(tasks)), mp.get_context('spawn'), _init_worker, (job,))
         try:
             collect(ex.map(_run_task, tasks))
         except BrokenProcessPool as e:
@@ -375,9 +342,8 @@ def run_scenes(job, episodes, first_episode, fig_rows, workers, bar):
 # ----------------------------------------------------------------------------- main
 
 def floor_row(name, conditions, floor='colour'):
-    """The floor `floor` ('colour' or 'untrained') with the same place rule and readings as the learned
-    condition `name`, on the same split (learned_objects -> colour_objects), or None: the floor a learned
-    row is compared with."""
+    """The floor ('colour' or 'untrained') with the same place rule as the learned condition `name`, on
+    its split (learned_objects -> colour_objects), or None."""
     method, sfx, split = next((m, x, sp) for n, m, x, sp in conditions if n == name)
     if not method.startswith('learned_'):
         return None
@@ -389,8 +355,8 @@ FLOOR_ROWS = ('colour', 'untrained')     # the floors every learned row is paire
 
 
 def paper_row(name, conditions):
-    """The condition of the paper's method (Eq. 1 / Eq. 2) that `name` is compared with on the same scenes:
-    the *_eq2 condition of the same embedder (and --run), split; None for random and oracle."""
+    """The *_eq2 condition (the paper's Eq. 1 / Eq. 2) of the same embedder, --run and split as `name`;
+    None for random and oracle."""
     method, sfx, split = next((m, x, sp) for n, m, x, sp in conditions if n == name)
     if method in STATE_METHODS:
         return None
@@ -399,9 +365,8 @@ def paper_row(name, conditions):
 
 
 def colour_patch_of(a, methods):
-    """The colour match ('SPACE:PWxPB') and where it came from: --colour-patch, or with auto the first run's
-    strongest colour match on Val Train (RUN/offline_eval.json), else kitting_baselines.COLOUR_PATCH (with a
-    note)."""
+    """The colour match ('SPACE:PWxPB') and its source: --colour-patch, or the first run's Val Train
+    choice (RUN/offline_eval.json), else kitting_baselines.COLOUR_PATCH (with a note)."""
     if a.colour_patch != 'auto':
         return ('' if ':' in a.colour_patch else 'rgb:') + a.colour_patch, '--colour-patch'
     chosen = KB.val_train_floor(checkpoint_path(a.run[0])) if a.run else None
@@ -414,8 +379,7 @@ def colour_patch_of(a, methods):
 
 
 def conditions_of(a, methods, nets):
-    """(condition name, method, --run suffix or None, split) of every method on its splits, a learned method
-    once per --run, in report order."""
+    """(condition name, method, --run suffix or None, split) of every condition, in report order."""
     splits_of = lambda m: a.state_splits if m in STATE_METHODS else a.splits
     suffixes = list(nets) if nets else [None]
     return tuple((f'{m}{sfx if m in LEARNED else ""}_{sp}', m, sfx if m in LEARNED else None, sp)
@@ -423,9 +387,8 @@ def conditions_of(a, methods, nets):
 
 
 def write_report(out, got, rows, conditions, settings, episodes, stride):
-    """Per condition its summary, records, CPU-s and paired rows (against the paper's method on the same
-    embedder and against the colour floor), Fig. 2 and the failures figure, and kitting.md.
-    -> ({condition: results}, the markdown table)."""
+    """Per condition its summary, records, CPU-s and paired rows, Fig. 2, kitting_failures.png and
+    kitting.md. -> ({condition: results}, the markdown table)."""
     results = {}
     for name, g in got.items():
         summary = KR.summarise(g['single'], g['multi'], settings.tol)

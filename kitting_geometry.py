@@ -1,31 +1,9 @@
-"""What the depth images say about the boxes, for kitting (ours: the paper's method reads only RGB
-embeddings). The readings, each a switch of kitting.EmbeddingPolicy (kitting.Reading) and a row of
-the kitting table, so that a reader sees what each adds to Eq. 1 / Eq. 2:
-
-  level    faces: the px of a bin image whose surface (back-projected through the image's depth)
-           is within LEVEL_TILT of horizontal, above the floor, inside the bin, and at least
-           FACE_INSET inside the face's edges; a suction cup wants such a face, and the goal shows
-           each box by such a face (its up face);
-  faces    the connected level faces (faces): one label per visible box top;
-  shape    the goal faces whose size fits the held box's footprint (fitting_faces);
-  outline  the place pose from the goal face's outline: the held box's footprint (the wrist
-           depth, sim.WRIST_FAR cuts off the background) turned so that its long edge lies along
-           the goal face's in I_goal (fit_footprint), centre onto centre;
-  floor    the px of a bin's bare floor (floor_px): what I_goal shows where no goal box lies, the
-           empty kit the stop rule's scale compares the goal faces with (stop_scale);
-  cover    the goal faces already covered in I_kit (covered_faces): its depth stands at the goal
-           face's height there;
-  object   the held object's cells of the wrist map (wrist_object_cells), from the wrist depth;
-  free     the parts bin's floor px farthest from every box and wall (free_floor_px), where the undo
-           reading puts a box back;
-  match    the embeddings read over the faces: the stop rule's scale (stop_scale, a goal face's own
-           Eq. 1 score against the empty kit) and a goal face's match in I_kit (place_match).
-
-Shapes: (H, W) bin image px, (D, h, w) embedding maps; world points in metres; (x, y) = (column, row)
-for px, world (x, y) for points. No simulator state is read: only the cameras' pinhole models and the
-depth of each view.
-
-Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
+"""What the depth images say about the boxes (ours: the paper's method reads only RGB embeddings): the
+geometry of kitting.Reading. Level faces (level_px, faces), the bare floor (floor_px, free_floor_px), the
+goal faces already covered (covered_faces), the held box's wrist footprint and the place pose from a goal
+face's outline (wrist_footprint, outline_place), the goal faces that fit it (fitting_faces), and the
+embeddings read over faces (face_scores, stop_scale, place_match). No simulator state is read: only the
+cameras' pinhole models and each view's depth. (H, W) image px, (D, h, w) maps, metres, (x, y) = (col, row).
 """
 import math
 
@@ -75,8 +53,7 @@ def inside_bin(P, which):
 
 
 def level_px(cam, view, which):
-    """(H, W) bool: the px on a level face of a box in bin `which` ('grasp' or 'place'), FACE_INSET
-    inside its edges (the module docstring)."""
+    """(H, W) bool: the px on a level face of a box in bin `which`, FACE_INSET inside its edges."""
     P = surface(cam, view)                                                  # (H, W, 3) metres
     dx, dy = np.zeros_like(P), np.zeros_like(P)
     dx[:, 1:-1], dy[1:-1] = P[:, 2:] - P[:, :-2], P[2:] - P[:-2]            # central differences
@@ -91,23 +68,20 @@ def level_px(cam, view, which):
     step[1:] |= np.abs(z[1:] - z[:-1]) > STEP_TOL
     step[:-1] |= np.abs(z[1:] - z[:-1]) > STEP_TOL
     ok = level & inside & (z > FLOOR_CLEAR) & ~step & (n_len > 0)
-    # inset in px (at the floor: the fewest)
     r = max(1, round(FACE_INSET * cam.px_per_m(sim.CAM_HEIGHT)))
     bad = torch.from_numpy(~ok).float()[None, None]
     return (F.max_pool2d(bad, 2 * r + 1, 1, r)[0, 0] == 0).numpy()          # erode: every px within r passes
 
 
 def floor_px(cam, view, which):
-    """(H, W) bool: the px of bin `which`'s bare floor: inside its inner floor, within FLOOR_CLEAR / 2 of
-    the floor's height (the lowest box face stands 2 cm above it)."""
+    """(H, W) bool: the px of bin `which`'s bare floor (within FLOOR_CLEAR / 2 of its height)."""
     P = surface(cam, view)
     return inside_bin(P, which) & (P[..., 2] < FLOOR_CLEAR / 2)
 
 
 def covered_faces(cam, I_goal, labels, I_kit):
-    """(n_faces,) bool: the goal faces (labels of level_px(I_goal)) that I_kit already covers: at least
-    COVER_SHARE of a face's px see a surface in I_kit no lower than COVER_TOL under the face's own height
-    in I_goal (the same camera: the place bin's)."""
+    """(n_faces,) bool: the goal faces (labels of level_px(I_goal)) that I_kit covers: COVER_SHARE
+    of a face's px no lower than COVER_TOL under the face's height in I_goal."""
     n = int(labels.max()) + 1
     if n <= 0:
         return np.zeros(0, bool)
@@ -120,16 +94,13 @@ def covered_faces(cam, I_goal, labels, I_kit):
 
 def faces(mask):
     """Connected components (8-neighbours) of an (H, W) bool mask -> (H, W) int64 labels, -1 off the
-    mask, 0..n-1 in the order of each face's first px (row-major). Every px starts with its own index;
-    each round it takes its neighbours' largest and then the label of the px that label names
-    (pointer jumping), so a face settles on its largest index in a few rounds."""
+    mask, 0..n-1 in the order of each face's first px (row-major); max-pooling with pointer jumping."""
     H, W = mask.shape
     m = torch.from_numpy(mask)
     idx = torch.arange(1, H * W + 1, dtype=torch.float64).view(H, W)
     lab = torch.where(m, idx, torch.zeros(()).double())                                   # 0 off the mask
     while True:
         new = torch.where(m, F.max_pool2d(lab[None, None], 3, 1, 1)[0, 0], lab)
-        # flat[i] = label of px i
         flat = torch.cat([torch.zeros(1).double(), new.reshape(-1)])
         # jump: follow the named px
         for _ in range(4):
@@ -148,8 +119,7 @@ def faces(mask):
 
 
 def face_scores(labels, S, stride):
-    """Mean score of each face: S (h, w) map cells read at the cell of every face px, averaged over
-    the face's px (a face's cells weighted by their share of it). -> (n_faces,) float array."""
+    """(n_faces,) mean of the map S (h, w) over each face's px (read at each px's cell)."""
     n = int(labels.max()) + 1
     if n <= 0:
         return np.zeros(0)
@@ -181,17 +151,15 @@ def face_at(labels, px):
 
 
 def wrist_object_cells(I_wrist, far, stride, cover):
-    """The held object's cells of the wrist map, without segmentation: px nearer than the wrist
-    camera's far plane `far` (metres) are the object, and a cell counts when at least `cover` of
-    its px do. -> (h/s, w/s) bool."""
+    """(h/s, w/s) bool: the wrist cells at least `cover` of whose px are nearer than the far
+    plane `far` (the held object; no segmentation)."""
     obj = torch.from_numpy(I_wrist.depth < far * (1 - 1e-3)).float()            # (h, w) image px
     return F.avg_pool2d(obj[None, None], stride)[0, 0] >= cover                  # (h/s, w/s)
 
 
 def wrist_footprint(wrist_cam, I_wrist, wrist_px):
-    """The held box's face seen by the wrist camera, as world (x, y) offsets (N, 2) metres from the
-    suction point: the px nearer than the far plane (the object, sim.WRIST_FAR), back-projected. The
-    wrist camera looks down the suction axis at the face that will be up once placed."""
+    """The held box's face seen by the wrist camera (the px nearer than its far plane), as world
+    (x, y) offsets (N, 2) from the suction point: the face that will be up once placed."""
     ys, xs = np.nonzero(I_wrist.depth < wrist_cam.far * (1 - 1e-3))
     pts = wrist_cam.back_project(np.stack([xs, ys], 1), I_wrist.depth[ys, xs])             # (N, 3)
     x, y = wrist_px
@@ -200,18 +168,14 @@ def wrist_footprint(wrist_cam, I_wrist, wrist_px):
 
 
 def long_edge_yaw(pts):
-    """World angle (radians, in [0, pi)) of the long edge of a rectangle seen as points (N, 2), metres:
-    the principal axis of their second moments, sub-px accurate for a filled rectangle; where the two
-    moments are within SQUARE_MOMENTS of each other (a near-square face: the axis is ill-defined), the
-    side of the smallest bounding rectangle over YAW_STEPS yaws in [0, pi / 2), then refined to 0.05 deg,
-    whose edge is longer."""
+    """World angle in [0, pi) of the long edge of a rectangle seen as points (N, 2): the principal
+    axis; for a near-square face (moments within SQUARE_MOMENTS) the smallest bounding rectangle's."""
     d = pts - pts.mean(0)
     lam, vec = np.linalg.eigh(d.T @ d / len(d))                            # ascending
     if lam[1] > SQUARE_MOMENTS * lam[0]:
         return float(np.arctan2(vec[1, 1], vec[0, 1]) % math.pi)
 
-    # (T,) -> extents along theta, theta + pi/2
-    def sides(theta):
+    def sides(theta):                                                      # extents along theta, theta + pi/2
         c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
         u, v = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]        # (T, N)
         return u.max(1) - u.min(1), v.max(1) - v.min(1)
@@ -225,8 +189,7 @@ def long_edge_yaw(pts):
 
 
 def extents(pts):
-    """(long, short) extents in metres of points (N, 2) along their long edge (long_edge_yaw) and
-    across it."""
+    """(long, short) extents of points (N, 2) along their long edge and across it."""
     yaw = long_edge_yaw(pts)
     c, s = math.cos(yaw), math.sin(yaw)
     d = pts - pts.mean(0)
@@ -240,8 +203,8 @@ def face_points(goal_cam, I_goal, labels, k):
 
 
 def fitting_faces(goal_cam, I_goal, labels, foot):
-    """(n_faces,) bool: the goal faces whose extents, GOAL_SHRINK added, match the held box's wrist
-    footprint `foot` (wrist_footprint) within SIZE_TOL on both edges."""
+    """(n_faces,) bool: the goal faces whose extents plus GOAL_SHRINK match the footprint `foot`'s
+    within SIZE_TOL on both edges."""
     fl, fs = extents(foot)
     out = np.zeros(int(labels.max()) + 1, bool)
     for k in range(len(out)):
@@ -251,18 +214,15 @@ def fitting_faces(goal_cam, I_goal, labels, foot):
 
 
 def fit_footprint(foot, goal):
-    """The turn that lays a footprint onto a goal face: foot (N, 2) and goal (G, 2) world (x, y) points,
-    metres. theta (radians, counter-clockwise seen from above, as sim.Cell.turned) turns the footprint's
-    long edge onto the goal's (long_edge_yaw; a box's footprint repeats every pi, so theta is taken in
-    (-pi/2, pi/2]). -> (theta, the footprint's centroid (2,), the goal's centroid (2,))."""
+    """The turn theta in (-pi/2, pi/2] (counter-clockwise from above) that lays the long edge of
+    footprint foot (N, 2) onto goal face points goal's (G, 2); -> (theta, both centroids (2,))."""
     theta = (long_edge_yaw(goal) - long_edge_yaw(foot) + math.pi / 2) % math.pi - math.pi / 2
     return float(theta), foot.mean(0), goal.mean(0)
 
 
 def outline_place(goal_cam, I_goal, labels, k, foot):
-    """The place of the held box whose wrist footprint is `foot` (wrist_footprint) on goal face k of
-    I_goal (labels: faces of level_px(goal)): the yaw of fit_footprint, and the I_goal px over which the
-    suction point goes so that the footprint's centroid lands on the face's. -> (px (x, y), yaw)."""
+    """The place of the held box of footprint `foot` on goal face k: fit_footprint's yaw and the
+    I_goal px the suction point goes over so that the centroids meet. -> (px (x, y), yaw)."""
     pts = face_points(goal_cam, I_goal, labels, k)                                       # (G, 3) world
     theta, cf, cg = fit_footprint(foot, pts[:, :2])
     c, s = math.cos(theta), math.sin(theta)
@@ -273,9 +233,8 @@ def outline_place(goal_cam, I_goal, labels, k, foot):
 
 
 def free_floor_px(cam, view, which):
-    """The px (x, y) of bin `which`'s bare floor farthest from anything else (boxes, walls): the floor px
-    (floor_px) eroded one px at a time until the next erosion leaves none, then of those the px nearest
-    their centroid; None without a floor px. Where the undo reading puts a box back (kitting.undo_step)."""
+    """The px (x, y) of bin `which`'s bare floor farthest from boxes and walls (the floor px eroded
+    until one more erosion leaves none, nearest their centroid); None without a floor px."""
     free = torch.from_numpy(floor_px(cam, view, which))
     if not free.any():
         return None
@@ -288,19 +247,12 @@ def free_floor_px(cam, view, which):
     i = int(np.argmin((xs - xs.mean()) ** 2 + (ys - ys.mean()) ** 2))
     return int(xs[i]), int(ys[i])
 
-
-# ----------------------------------------------------------------- the embeddings over the faces
-
 def stop_scale(labels, floor, phi_map, phi_query, stride):
-    """The stop rule's scale, from I_goal alone: over its goal faces (labels (H, W), faces), the mean
-    of the Eq. 1 score that a part identical to the goal gets against the empty kit, (phi_goal -
-    phi_floor) . phi_goal averaged over a face's px; phi_floor is phi_map's mean over I_goal's bare floor
-    px (floor (H, W) bool, floor_px). phi_map, phi_query (D, h, w): I_goal's map and query sides (Eq. 2,
-    Eq. 1). None without a face or a floor px.
+    """The stop rule's scale from I_goal alone: the mean over its goal faces of (phi_goal -
+    phi_floor) . phi_goal, phi_floor the mean map over the bare floor (floor_px); None without both.
 
     Note: ours. Eq. 1's score is the predicted increase of sim(I_kit, I_goal) (Sec. III); this is the
-    increase a goal box brings to the empty kit, per px of its face, so a share tau of it means the same
-    for every embedder (for the colour match: |c_goal - c_floor|^2 / 2)."""
+    increase a goal box brings to the empty kit, so a share tau of it means the same for every embedder."""
     if not floor.any() or labels.max() < 0:
         return None
     phi_floor = mean_over(phi_map, floor, stride)                                          # (D,)
@@ -317,13 +269,11 @@ def mean_over(phi, mask, stride):
 
 
 def place_match(labels, k, phi_kit, phi_goal, floor, stride):
-    """How well I_kit shows goal face k (of labels (H, W), faces of I_goal): the cosine of the mean
-    embeddings over the face's px of I_kit (phi_kit (D, h, w)) and of I_goal (phi_goal, its map side),
-    each less phi_floor, phi_goal's mean over I_goal's bare floor px (floor (H, W) bool, floor_px).
+    """How well I_kit shows goal face k: the cosine of the face means of phi_kit and phi_goal, each
+    less phi_floor (the mean over I_goal's bare floor).
 
-    Note: ours (undo): sim(I_kit, I_goal) of Sec. III on the face, against the empty kit as in stop_scale,
-    as a cosine so that it reads the same for every embedder and light: stop_scale's dot product let a
-    correct place read anywhere from 0.15 to 1 of the face's own score (docs/kitting.md)."""
+    Note: ours (undo): sim(I_kit, I_goal) on the face against the empty kit, as a cosine so it reads the
+    same for every embedder and light (stop_scale's dot product did not; docs/kitting.md)."""
     f = mean_over(phi_goal, floor, stride)                                                  # (D,)
     a, b = mean_over(phi_kit, labels == k, stride) - f, mean_over(phi_goal, labels == k, stride) - f
     return float(torch.dot(a, b) / (a.norm() * b.norm()).clamp(min=1e-12))

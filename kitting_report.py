@@ -1,5 +1,4 @@
-"""The kitting report: success rates with 95 % Wilson intervals, the table, the paper's Fig. 2 and
-the failure figure (kitting_failures.png)."""
+"""The kitting report: success rates with 95 % Wilson intervals, kitting.md, Fig. 2, kitting_failures.png."""
 import math
 
 import numpy as np
@@ -9,17 +8,15 @@ from stats import mcnemar_exact, wilson
 from util import pyplot, save_figure
 
 TOP_FRACTION = 0.10              # Fig. 2: the top 10% of Eq. 1 scores are shown in red
-# The first test a single step fails ('stopped': the policy said the kit was done before its one step).
-# With goals built from the parts bin (kitting_scenes) every goal face can be reached by a top grasp, so
-# a wrong face is a grasp on a side face, or a box that turned over after a top grasp (tipped on landing).
+# The first test a single step fails ('stopped': the policy said the kit was done before its step); every
+# goal face can be reached by a top grasp, so a wrong face is a side grasp or a box that tipped over.
 FAILURES = ('stopped', 'wrong object', 'right object, wrong place', 'wrong face: side face grasped',
             'wrong face: top face grasped', 'wrong yaw', 'not at its height', 'success')
 COLOURS = ('#4d4d4d', '#b2182b', '#ef8a62', '#fddbc7', '#c2a5cf', '#67a9cf', '#f6e8c3', '#1a9850')
 
 
 def failure_mode(step):
-    """The first test a kitting.StepRecord fails, in FAILURES order, or 'success' (kitted: pose and
-    height)."""
+    """The first test a kitting.StepRecord fails, in FAILURES order, or 'success'."""
     if not step.pick_ok:
         return 'wrong object'
     if not step.place_ok:
@@ -42,8 +39,7 @@ def summarise(single, multi, tol):
     landed = [s for s in steps if s.pick_ok and s.place_err_m is not None]      # right object, in the bin
     errs = [s.place_err_m for s in landed]
     yaw_errs = [s.yaw_err_deg for s in landed if s.yaw_err_deg is not None]
-    # Note: objects of one episode are not independent, so the per-object interval is a
-    # little optimistic; the whole-kit interval is per episode and exact in that sense.
+    # Note: objects of one episode are not independent: the per-object interval is a little optimistic.
     obj_n = sum(r.objects for r in multi)
     ci = lambda k, m: dict(zip(('p', 'lo', 'hi'), wilson(k, m)), k=int(k), n=int(m))
     modes = [failure_mode(r.steps[0]) if r.steps else 'stopped' for r in single]
@@ -85,8 +81,7 @@ LEFT = ('kitted', 'in the kit at its pose, not at its height', 'in the kit, wron
 
 
 def left_budget(multi, tol):
-    """Where the goal boxes of the multi-step episodes end: {LEFT: count}; 'not in the kit' is still in
-    the parts bin (or fell out of both bins)."""
+    """Where the goal boxes of the multi-step episodes end: {LEFT: count}."""
     out = dict.fromkeys(LEFT, 0)
     for r in multi:
         for err, pose, kit in zip(r.final_err_m, r.final_pose_ok, r.final_kitted):
@@ -102,9 +97,8 @@ def episode_hits(records, multi):
 
 
 def paired_against(got, base):
-    """Each condition of `got` ({name: {'single': records, 'multi': records}}) against the condition
-    base(name) on the same scenes (None: no comparison): the difference in single steps kitted and in
-    multi-step kits done, percentage points, with the exact McNemar p-value. -> {name: {...}}."""
+    """Each condition of `got` against the condition base(name) (None: none) on the same scenes:
+    the difference in single steps kitted and in kits done, percentage points, exact McNemar p-value."""
     out = {}
     for name, g in got.items():
         b = base(name)
@@ -122,8 +116,7 @@ def paired_against(got, base):
 
 
 def markdown_table(summaries, n_goal_boxes, n_distractors, episodes, tol):
-    """kitting.md: one row per condition of {condition: summarise(...)}; the header gives the scenes'
-    counts of goal boxes and distractors."""
+    """kitting.md's first table: one row per condition of {condition: summarise(...)}."""
     fmt = lambda c: ('-' if c['p'] is None
                      else f"{100 * c['p']:.0f} [{100 * c['lo']:.0f}, {100 * c['hi']:.0f}]")
     num = lambda v, f: '-' if v is None else f.format(v)
@@ -156,9 +149,8 @@ def markdown_table(summaries, n_goal_boxes, n_distractors, episodes, tol):
 
 
 def budget_table(summaries, paired, floors=None):
-    """kitting.md's second part: each condition's paired test against the paper's row on the same
-    scenes (and a learned row's against each floor with the same readings, floors = {floor: paired rows}),
-    the multi-step failure budget, and the single step by n_pre."""
+    """kitting.md's second table: the paired tests against the paper's row and each floor
+    (floors = {floor: paired rows}), the multi-step failure budget, and the single step by n_pre."""
     floors = floors or {}
     n_pre = sorted({k for s in summaries.values() for k in s['by_n_pre']})
     fmt = lambda c: '-' if c['p'] is None else f"{100 * c['p']:.0f}"
@@ -183,9 +175,6 @@ def budget_table(summaries, paired, floors=None):
                                   for k in n_pre) + ' |')
     return '\n'.join(lines) + '\n'
 
-
-# ----------------------------------------------------------------------------- figures
-
 def overlay_scores(rgb, S, stride, px):
     """Fig. 2 grasp panel: the top TOP_FRACTION of Eq. 1 cells tinted red, the argmax a green square."""
     img = rgb.astype(np.float32).copy()
@@ -206,17 +195,15 @@ def overlay_scores(rgb, S, stride, px):
 
 
 def turned_wrist(rgb, yaw):
-    """Fig. 2 wrist panel turned by the tool's yaw: counter-clockwise on screen for yaw > 0, as
-    the object then looks from above (both cameras: image x along world +x, y along -y)."""
+    """Fig. 2 wrist panel turned by the tool's yaw (counter-clockwise on screen, as seen from above)."""
     from PIL import Image
     return np.asarray(Image.fromarray(rgb).rotate(math.degrees(yaw), resample=Image.BILINEAR,
                                                   fillcolor=(255, 255, 255)))    # the sky is white
 
 
 def write_figure(path, rows, stride, title):
-    """The paper's Fig. 2, one row per (kitting.EpisodeRecord, I_goal, kitting.StepViews of its step):
-    place bin before, goal, grasp bin with Eq. 1, wrist cam turned by the chosen yaw, place bin after
-    (the place px, and an arrow along the yaw from the x axis)."""
+    """The paper's Fig. 2, one row per (kitting.EpisodeRecord, I_goal, kitting.StepViews): place bin
+    before, goal, grasp bin with Eq. 1, wrist cam turned by the yaw, place bin after (place px, yaw arrow)."""
     plt = pyplot()
     heads = ('place bin before', 'goal', 'grasp bin: top 10% Eq. 1, argmax', 'wrist cam, turned by the yaw',
              'place bin after')
@@ -257,8 +244,7 @@ def write_figure(path, rows, stride, title):
 
 
 def write_failures(path, summaries):
-    """kitting_failures.png: per condition, the single steps by their first failed test (failure_mode),
-    as one stacked horizontal bar of shares."""
+    """kitting_failures.png: per condition, the single steps by their first failed test, as shares."""
     plt = pyplot()
     names = list(summaries)
     fig, ax = plt.subplots(figsize=(8, 0.45 * len(names) + 1.6))

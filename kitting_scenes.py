@@ -1,22 +1,10 @@
 """Kitting scenes and their scoring (Sec. III, Sec. IV-B): seeds, the parts drop, the goal, the success tests.
 
-A goal scene (one episode under one protocol) is built from the parts bin:
-  1. K goal boxes and M distractors (distinct textures where the split's pool allows) are
-     dropped into the parts bin together, as in a training drop;
-  2. in the 'single' protocol, n_pre = episode mod K of the goal boxes are already kitted:
-     they leave the parts bin (which settles again);
-  3. each goal box is laid in the goal with the face up that it shows in the parts bin (that
-     face made exactly level), at a random yaw and a random position in the place bin where
-     no two footprints come within GOAL_MARGIN: a top grasp (the tool keeps the grasped face
-     up, sim.Cell.grasp) can reach every goal pose;
-  4. I_goal is rendered with the K goal boxes at their goal poses; the kit keeps the
-     n_pre pre-kitted ones.
-Every method starts from the same state (restore: a fresh world, the objects at their
-settled poses) and the same images I_goal, I_kit, I_parts. The layout (sizes, drops, poses,
-lights) depends only on --seed and the episode, so every texture split gets the same one; the
-textures come from the split's pool by a second seed.
-
-Choices the paper leaves open are marked `# Note:` here and listed in the README (the paper and ours).
+A goal scene: K goal boxes and M distractors are dropped into the parts bin together (distinct textures);
+in the 'single' protocol n_pre = episode mod K goal boxes are already kitted (they leave the parts bin);
+each goal box is laid in the goal with the face up it shows in the parts bin, at a random yaw and position
+(so a top grasp can reach every goal pose). Every method starts from the same state and images; the
+layout depends only on --seed and the episode, so every texture split gets the same one.
 """
 import math
 from dataclasses import dataclass
@@ -28,49 +16,34 @@ from presets import SPLIT_CODES
 from util import InputError
 
 KIT_SEED_TAG = 5_0000_0005       # first word of every kitting seed: disjoint from collect.py's int seeds
-# texture pools a scene can draw from (val_train's is train's)
-KIT_SPLITS = ('train', 'val_seen', 'val_unseen')
+KIT_SPLITS = ('train', 'val_seen', 'val_unseen')   # texture pools a scene can draw from
 PROTOCOL_CODES = {'single': 1, 'multi': 2}
-# Child words of an episode's seed: the images' lights, the policies' own draws, the textures.
-LIGHT_WORD, POLICY_WORD, TEXTURE_WORD = 1, 2, 3
+LIGHT_WORD, POLICY_WORD, TEXTURE_WORD = 1, 2, 3     # child words of an episode's seed
 IMAGE_CODES = {'goal': 1, 'kit': 2, 'parts': 3, 'wrist': 4, 'after': 5}   # one light per image and step
-# Note: the paper gives no place tolerance (its kitting results are qualitative).
-# 3 cm between the object's final centre and its goal centre, in the floor plane:
-# under half the mean box edge (7.5 cm; edges are 4-11 cm), so a success covers
-# most of the goal footprint, yet ~2 embedding cells (1.375 cm/cell: the camera's 44 cm over
-# 32 cells at 256 px, stride 8) so that a place one cell off on the right object still
-# counts. A uniformly random place on the 40 x 30 cm floor meets it ~2.4% of the time
-# (pi 3^2 / (40 x 30) cm^2).
+# Note: the paper gives no place tolerance (its kitting results are qualitative). 3 cm, centre to goal
+# centre in the floor plane: under half the mean box edge, yet ~2 embedding cells at the quick preset; a
+# random place on the 40 x 30 cm floor meets it ~2.4 % of the time.
 PLACE_TOL = 0.03                 # metres
-# Note: pose success (ours; the paper scores no pose) also needs the same face up (sim.same_face)
-# and the yaw within 15 deg of the goal's, modulo the footprint's symmetry (sim.yaw_period): 1.5
-# angle bins of the pose step (36 bins of 10 deg), so a choice one bin off still counts, and at
-# 15 deg the corners of the largest footprint (11 x 11 cm) move at most 2 cm, under PLACE_TOL.
+# Note: pose success (ours) also needs the goal's face up (sim.same_face) and the yaw within 15 deg modulo
+# the footprint's symmetry (sim.yaw_period): 1.5 of the pose step's 10-deg bins.
 YAW_TOL = math.radians(15)
-# Note: a goal box is *kitted* (ours) when its pose is right and it rests at its goal height: the goal face
-# up within TILT_TOL of vertical (the face test alone takes the box axis nearest vertical, which a box
-# tilted up to ~55 deg still passes), and its centre within HEIGHT_TOL of the height that face gives it on
-# the kit's floor (a box on another box, or leaning on one, is not kitted). The kit is *done* when every
-# goal box is kitted and no other box is in the place bin. 15 deg and 1 cm are the field's common
-# tolerances (ravens' assembling-kits: 1 cm, 15 deg); STRICT_TOL is that benchmark's position tolerance,
-# reported beside PLACE_TOL.
+# Note: *kitted* (ours): the pose right, the goal face up within TILT_TOL of vertical, and the centre
+# within HEIGHT_TOL of its goal height (not on or leaning on another box); ravens' assembling-kits
+# tolerances (1 cm, 15 deg); STRICT_TOL is that benchmark's position tolerance, reported beside PLACE_TOL.
 TILT_TOL = math.radians(15)
 HEIGHT_TOL = 0.01                # metres
 STRICT_TOL = 0.01                # metres
-# Note: at most 5 goal boxes and 5 distractors. Five random footprints fit the 40 x 30 cm place bin
-# in ~90 % of draws (six in ~40 %), and a drop of ten boxes keeps all of them in the parts bin ~90 %
-# of the time (twelve: ~78 %); SCENE_TRIES redraws cover the rest.
+# Note: at most 5 goal boxes and 5 distractors: five footprints fit the place bin in ~90 % of draws, and a
+# drop of ten boxes keeps all in the parts bin ~90 % of the time; SCENE_TRIES redraws cover the rest.
 MAX_GOAL_BOXES, MAX_DISTRACTORS = 5, 5
 GOAL_MARGIN = 0.008              # metres: goal footprints keep this far from the walls and from each other
 GOAL_TRIES = 500                 # position and yaw draws per goal layout
-# drops (with new boxes) until every goal box stays in the parts bin and fits the goal
-SCENE_TRIES = 20
+SCENE_TRIES = 20                 # drops until every goal box stays in the parts bin and the goal fits
 
 
 @dataclass(frozen=True)
 class KitSettings:
-    """What a scene and its scoring depend on: the goal boxes (K, the 'multi' protocol's budget is K + 2
-    steps), the distractors (M), the scene seed, and the place tolerance (metres)."""
+    """The goal boxes (K; 'multi' runs K + 2 steps), the distractors (M), the seed, the place tolerance."""
     n_goal_boxes: int = 3
     n_distractors: int = 3
     seed: int = 0
@@ -87,8 +60,7 @@ class GoalObject:
 
 @dataclass
 class SceneId:
-    """Which goal scene: the episode, the protocol, the layout and texture seeds, and the n_pre goal
-    boxes kitted before the first step (pre_kitted: their goal indices)."""
+    """Which goal scene: episode, protocol, seeds, and the n_pre goal boxes kitted before (their indices)."""
     episode: int
     protocol: str
     seed: list
@@ -99,12 +71,8 @@ class SceneId:
 
 @dataclass
 class Scene(SceneId):
-    """One goal scene under one protocol, as every method starts it.
-
-    tries: the draws it took (build_scene); start: the cell's objects in object-id order, (spec, pos,
-    orn) each, at rest; goal_of: {object id: goal index} of every goal box in the cell (pre-kitted ones
-    included); textures: the pool indices the world loads; I_goal, I_kit, I_parts: the images of the
-    start (sim.View)."""
+    """One goal scene under one protocol, as every method starts it: start, the objects (spec, pos,
+    orn) in object-id order at rest; goal_of {object id: goal index}; textures, the pool indices loaded."""
     tries: int
     goal: list
     start: list
@@ -116,9 +84,8 @@ class Scene(SceneId):
 
 
 def kit_seed(seed, episode, protocol):
-    """The seed words of one episode's layout (box sizes, drops, poses, lights): SeedSequence
-    entropy, so replayable and disjoint from collect.py's integer episode seeds and across
-    seeds, episodes and protocols. Split-free: every texture split gets the same layout."""
+    """The SeedSequence words of an episode's layout: disjoint from collect.py's integer seeds and
+    across seeds, episodes and protocols; split-free (every split gets the same layout)."""
     return [KIT_SEED_TAG, int(seed), int(episode), PROTOCOL_CODES[protocol]]
 
 
@@ -128,23 +95,21 @@ def texture_seed(split, seed, episode, protocol):
 
 
 def light_rng(seed, step, image):
-    """The generator of the light of one image ('goal', 'kit', 'parts', 'wrist', 'after') at `step`:
-    whichever images a method renders, every method sees the same light in each."""
+    """The light of one image ('goal', 'kit', 'parts', 'wrist', 'after') at `step`, for every method."""
     return np.random.default_rng(list(seed) + [LIGHT_WORD, int(step), IMAGE_CODES[image]])
 
 
 def scene_textures(tex_rng, tex_ids, n_goal_boxes, n_distractors):
-    """n_goal_boxes goal textures and n_distractors distractor textures from the pool `tex_ids`
-    (sim.drop_textures): no two boxes share one where the pool allows, and a distractor never wears a
-    goal's, so "the same object" is well defined."""
+    """Goal and distractor textures from the pool `tex_ids` (sim.drop_textures): no two boxes
+    share one where the pool allows, and a distractor never wears a goal's."""
     goal = sim.drop_textures(tex_rng, len(tex_ids), n_goal_boxes)
     rest = sim.drop_textures(tex_rng, len(tex_ids), n_distractors, exclude=goal) if n_distractors else []
     return [tex_ids[i] for i in goal], [tex_ids[i] for i in rest]
 
 
 def footprints_meet(a, b, margin):
-    """Do two floor rectangles a, b = (centre (x, y), (long, short) half edges, yaw of the long
-    edge) come within `margin` (metres) of each other? The separating-axis test."""
+    """Do floor rectangles a, b = (centre, (long, short) half edges, yaw) come within `margin`
+    of each other? The separating-axis test."""
     d = np.subtract(b[0], a[0])
     for phi in (a[2], a[2] + math.pi / 2, b[2], b[2] + math.pi / 2):
         reach = lambda r: r[1][0] * abs(math.cos(r[2] - phi)) + r[1][1] * abs(math.sin(r[2] - phi))
@@ -154,9 +119,8 @@ def footprints_meet(a, b, margin):
 
 
 def goal_layout(rng, specs, orns):
-    """Goal poses [(pos, orn)] of boxes `specs` whose up faces are those of the level orientations
-    `orns`: each turned by a random yaw, at a random position in the place bin, no two footprints and
-    no wall within GOAL_MARGIN; None when GOAL_TRIES draws find none."""
+    """Goal poses [(pos, orn)] of boxes `specs` with the up faces of `orns`: random yaw and position
+    in the place bin, no two footprints and no wall within GOAL_MARGIN; None after GOAL_TRIES draws."""
     cx, cy = sim.BIN_CENTRES['place']
     bx, by = sim.BIN_INNER[0] / 2 - GOAL_MARGIN, sim.BIN_INNER[1] / 2 - GOAL_MARGIN
     for _ in range(GOAL_TRIES):
@@ -167,7 +131,6 @@ def goal_layout(rng, specs, orns):
             long, short, _ = sim.footprint_edges(spec.dims, up)
             ex = (long * abs(math.cos(yaw)) + short * abs(math.sin(yaw))) / 2      # half extents along x, y
             ey = (long * abs(math.sin(yaw)) + short * abs(math.cos(yaw))) / 2
-            # boxes <= 11 cm fit
             x, y = cx + rng.uniform(-1, 1) * (bx - ex), cy + rng.uniform(-1, 1) * (by - ey)
             poses.append(((x, y, spec.dims[up] / 2), q))
             rects.append(((x, y), (long / 2, short / 2), yaw))
@@ -178,21 +141,19 @@ def goal_layout(rng, specs, orns):
 
 
 def restore(cell, scene):
-    """Put the cell in the scene's start state: a fresh world (PyBullet's results depend on the bodies
-    it created and removed before) holding the start's objects; object ids 0, 1, ... in order.
+    """Put the cell in the scene's start state: a fresh world (PyBullet's results depend on its
+    history) holding the start's objects, ids 0, 1, ... in order.
 
-    Note: the objects come back at their settled poses with zero velocity (the drop left them below
-    sim.REST_LIN / REST_ANG), so every method, and a replay of the episode alone, starts from one state."""
+    Note: at their settled poses with zero velocity, so every method, and a replay, starts from one state."""
     cell.rebuild(scene.textures)
     for spec, pos, orn in scene.start:
         cell.add_object(spec, pos, orn)
 
 
 def drop_goal_boxes(cell, rng, tex, s, pre, episode, protocol):
-    """Steps 1-3 of the module docstring: drop the s.n_goal_boxes goal boxes and the distractors (textures
-    `tex`, goals first) into the parts bin, take the pre-kitted goal boxes `pre` out, and lay out the goal,
-    redrawing the boxes until every goal box stays in the parts bin and the goal footprints fit the place
-    bin. -> (the draws it took, the box specs, {box: object id}, the goal poses [(pos, orn)])."""
+    """Drop the goal boxes and distractors (textures `tex`), take the pre-kitted ones `pre` out and
+    lay out the goal, redrawing until every goal box stays in the parts bin and the goal fits.
+    -> (tries, specs, {box: object id}, the goal poses)."""
     todo = [g for g in range(s.n_goal_boxes) if g not in pre]
     for tries in range(1, SCENE_TRIES + 1):
         specs = [sim.random_object_spec(rng, t) for t in tex]
@@ -222,20 +183,17 @@ def drop_goal_boxes(cell, rng, tex, s, pre, episode, protocol):
 
 
 def build_scene(cell, split, tex_ids, s, episode, protocol):
-    """The goal scene of `episode` under `protocol` ('single' or 'multi') on `split`'s textures
-    `tex_ids` (the module docstring) and the KitSettings `s`; the cell is left in its start state.
+    """The goal scene of `episode` under `protocol` on `split`'s textures; the cell is left in its
+    start state.
 
-    Note: the paper gives no scene layout. Goals built from the parts drop can all be reached by the
-    tool, which keeps the grasped face up: with goal boxes on a fixed face (their largest), a top grasp
-    reached the goal's face only when the box happened to rest on it (~50 %), which bounded every
-    method, the oracle included."""
+    Note: the paper gives no scene layout. Goals built from the parts drop can all be reached by a top grasp;
+    with goal boxes on a fixed face only ~50 % could, which bounded every method, the oracle included."""
     seed = kit_seed(s.seed, episode, protocol)
     rng = np.random.default_rng(seed)                              # every draw but the textures
     tex_seed = texture_seed(split, s.seed, episode, protocol)
     goal_tex, distractor_tex = scene_textures(np.random.default_rng(tex_seed), tex_ids, s.n_goal_boxes,
                                               s.n_distractors)
-    # Note: the paper's kitting starts from an empty place bin (n_pre = 0, every K-th single
-    # episode); n_pre > 0 goal boxes already at their goal poses is our extension (docs/kitting.md).
+    # Note: the paper's kit starts empty (n_pre = 0); n_pre > 0 is our extension (docs/kitting.md).
     n_pre = episode % s.n_goal_boxes if protocol == 'single' else 0
     pre = sorted(int(g) for g in rng.permutation(s.n_goal_boxes)[:n_pre])
     tries, specs, oid_of, layout = drop_goal_boxes(cell, rng, goal_tex + distractor_tex, s, pre, episode,
@@ -249,7 +207,6 @@ def build_scene(cell, split, tex_ids, s, episode, protocol):
     for g, oid in enumerate(copies):
         if g not in pre:
             cell.remove_object(oid)
-    # the parts bin, then the pre-kitted copies
     kept = sorted(cell.objects)
     start = [(cell.specs[o], tuple(map(float, cell.pose(o)[0])), tuple(map(float, cell.pose(o)[1])))
              for o in kept]
@@ -268,15 +225,10 @@ def build_scene(cell, split, tex_ids, s, episode, protocol):
 # ----------------------------------------------------------------------------- success tests
 
 def pose_check(pos, orn, goal_pos, goal_orn, dims, tol=PLACE_TOL, yaw_tol=YAW_TOL):
-    """Place success of one box at (pos, orn) against its goal pose (docs/kitting.md).
-
-    err_m: centre to goal centre in the floor plane; pos_ok: err_m <= tol (the position-only score,
-    comparable with Eq. 2); tilt_deg: the angle of the box axis nearest vertical from vertical; face_ok:
-    the same face up as the goal's (sim.same_face) and tilt <= TILT_TOL; yaw_err: |yaw - yaw_goal| of the
-    footprints' long edges modulo the goal footprint's symmetry (sim.yaw_period), None on a wrong face;
-    pose_ok: pos_ok and face_ok and yaw_err <= yaw_tol; dz_m: the centre's height above the height its up
-    face gives it on the goal's floor; kitted: pose_ok and |dz_m| <= HEIGHT_TOL; kitted_strict: kitted
-    within STRICT_TOL."""
+    """Place success of one box at (pos, orn) against its goal pose (docs/kitting.md, "Success"):
+    err_m, pos_ok (err_m <= tol), tilt_deg, face_ok (the goal's face up, sim.same_face, tilt <= TILT_TOL),
+    yaw_err modulo the footprint's symmetry (None on a wrong face), pose_ok, dz_m (height off its goal
+    height), kitted (pose_ok and |dz_m| <= HEIGHT_TOL), kitted_strict (and err_m <= STRICT_TOL)."""
     err = float(math.hypot(pos[0] - goal_pos[0], pos[1] - goal_pos[1]))
     up, yaw = sim.box_up_yaw(orn, dims)
     up_g, yaw_g = sim.box_up_yaw(goal_orn, dims)
@@ -288,7 +240,6 @@ def pose_check(pos, orn, goal_pos, goal_orn, dims, tol=PLACE_TOL, yaw_tol=YAW_TO
         yaw_err = abs((yaw - yaw_g + P / 2) % P - P / 2)
     pos_ok = err <= tol
     pose_ok = bool(pos_ok and face_ok and yaw_err <= yaw_tol)
-    # the goal's floor + this face's half height
     dz = float(pos[2] - (goal_pos[2] - dims[up_g] / 2 + dims[up] / 2))
     kitted = pose_ok and abs(dz) <= HEIGHT_TOL
     return dict(err_m=err, pos_ok=pos_ok, face_ok=bool(face_ok), tilt_deg=tilt, yaw_err=yaw_err,
@@ -309,8 +260,7 @@ def object_pose_check(cell, oid, goal_obj, tol):
 
 
 def step_scores(cell, oid, goal_obj, tol):
-    """The place tests of one step that moved the goal box `oid` (StepRecord's place_err_m, place_ok,
-    face_ok, yaw_err_deg, pose_ok, kitted), read right after its place: object_pose_check against its goal."""
+    """The place tests of a step that moved the goal box `oid` (StepRecord's fields), after its place."""
     c = object_pose_check(cell, oid, goal_obj, tol)
     return dict(place_err_m=c['err_m'], place_ok=c['pos_ok'], face_ok=c['face_ok'], pose_ok=c['pose_ok'],
                 kitted=c['kitted'],
@@ -318,10 +268,8 @@ def step_scores(cell, oid, goal_obj, tol):
 
 
 def kit_scores(cell, scene, tol):
-    """The final tests of an episode (EpisodeRecord's final_err_m, final_pose_ok, final_kitted, objects_ok,
-    objects_pose_ok, objects_kitted, objects, strays, kit_done, kit_done_strict): object_pose_check of every
-    goal box that started in the parts bin; the kit is done when every goal box (pre-kitted ones too) is
-    kitted and no other box is in the place bin (strays: the boxes there that are not goal boxes)."""
+    """The final tests of an episode (EpisodeRecord's fields) of the goal boxes that started in the
+    parts bin; the kit is done when every goal box is kitted and no other box is in the place bin."""
     oid_of = {g: o for o, g in scene.goal_of.items()}
     every = [object_pose_check(cell, oid_of[g], scene.goal[g], tol) for g in range(len(scene.goal))]
     checks = [c for g, c in enumerate(every) if g not in scene.pre_kitted]

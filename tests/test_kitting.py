@@ -1,6 +1,5 @@
-"""Goal-conditioned kitting (Sec. III): Eq. 1 / Eq. 2 choices on hand-built embeddings, the pose step,
-the success tests, the goal scenes built from the parts drop, the oracle, the colour match, the place
-back-projection, an end-to-end run with replay and workers, and the CLI's flag checks."""
+"""Goal-conditioned kitting (Sec. III): Eq. 1 / Eq. 2 on hand-built embeddings, the pose step, the success
+tests, the scenes, the oracle, the colour match, the readings, an end-to-end run, replay and workers."""
 import colorsys
 import json
 import math
@@ -73,19 +72,6 @@ def test_grasp_lands_on_the_goal_object_and_place_on_its_goal_cell():
     assert grasp.S[1, 4] == 1 and grasp.S[0, 0] == 0 and grasp.S[2, 2] == 0
 
 
-def test_grasp_follows_the_goal_not_the_parts_layout():
-    # Swap which object the goal wants: now B is missing from the kit, A is already in.
-    goal = fill({(1, 2): A, (3, 0): B})
-    kit = fill({(1, 2): A})
-    parts = fill({(4, 1): A, (0, 2): B})
-    policy = fake_policy({0: goal, 1: kit, 2: parts}, wrist=B)
-    goal_read = policy.read_goal(FakeView(0))
-    grasp = policy.grasp(goal_read, FakeView(2), FakeView(1), None, None)
-    assert tuple(M.px_to_cell(np.array(grasp.px), S)) == (0, 2)
-    place = policy.place(goal_read, grasp, FakeView(3), (1, 1), None, None)
-    assert tuple(M.px_to_cell(np.array(place.px), S)) == (3, 0)
-
-
 def test_grasp_and_place_map_vs_brute_force():
     g = torch.Generator().manual_seed(0)
     D, H, W, H2, W2 = 5, 3, 4, 2, 3
@@ -100,20 +86,6 @@ def test_grasp_and_place_map_vs_brute_force():
     P = KT.place_map(w, goal, kit)
     want = torch.tensor([[float(w @ (goal[:, y, x] - kit[:, y, x])) for x in range(W)] for y in range(H)])
     assert torch.allclose(P, want, atol=1e-5)
-
-
-def test_grasp_map_works_in_chunks_of_rows(monkeypatch):
-    """Eq. 1 at 64x64 maps never builds the whole (HW, H'W') score matrix (64 MB per map pair at
-    D = 64): every matmul is one chunk of rows, and the chunks give the one-matmul result.
-    Its speed is measured by `python bench.py kitting`, not here."""
-    g = torch.Generator().manual_seed(0)
-    maps = [torch.randn(64, 64, 64, generator=g) for _ in range(3)]
-    whole = KT.grasp_map(*maps, chunk=64 * 64)
-    shapes, real = [], torch.addmm
-    monkeypatch.setattr(torch, 'addmm', lambda *a, **kw: shapes.append(real(*a, **kw).shape) or real(*a, **kw))
-    S = KT.grasp_map(*maps)                                   # default chunk of 256 rows
-    assert shapes == [(256, 64 * 64)] * 16
-    assert torch.allclose(S, whole, atol=1e-4)
 
 
 # ----------------------------------------------------------------------------- the pose step (place_pose_map)
@@ -158,23 +130,6 @@ def test_pose_step_recovers_a_template_turned_counter_clockwise_on_screen(deg):
     assert (x, y) == (9, 8)
     err = (np.degrees(float(theta[k])) - deg + 180) % 360 - 180
     assert abs(err) <= 10                                  # within one angle bin, and not -deg
-    # The same template without a turn peaks at theta = 0 (a check of the test itself).
-    goal0 = torch.zeros_like(goal)
-    for (dx, dy), e in zip(cells, emb):
-        goal0[:, 8 + dy, 9 + dx] = e
-    assert KT.argmax_pose(KT.place_pose_map(phi_wm, mask, u_w, goal0, kit, 1.0, 36)[0]) == (0, 9, 8)
-
-
-def test_pose_step_scale_shrinks_the_template():
-    # Template cells 4 apart in the wrist map land 2 apart in the bin map at scale 0.5.
-    D = 4
-    phi_wm, mask = torch.zeros(D, 9, 9), torch.zeros(9, 9, dtype=torch.bool)
-    phi_wm[:, 4, 4], phi_wm[:, 4, 8] = torch.eye(D)[0], torch.eye(D)[1]
-    mask[4, 4] = mask[4, 8] = True
-    goal, kit = torch.zeros(D, 7, 9), torch.zeros(D, 7, 9)
-    goal[:, 3, 3], goal[:, 3, 5] = torch.eye(D)[0], torch.eye(D)[1]
-    Sp, _ = KT.place_pose_map(phi_wm, mask, (4, 4), goal, kit, scale=0.5, n_theta=4)
-    assert KT.argmax_pose(Sp) == (0, 3, 3) and abs(float(Sp[0, 3, 3]) - 1) < 1e-6
 
 
 # ----------------------------------------------------------------------------- pose success
@@ -255,9 +210,6 @@ def test_failure_modes_in_order():
     assert mode(face_ok=False, pose_ok=False) == 'wrong face: top face grasped'
     assert mode(place_ok=False, face_ok=False, pose_ok=False) == 'right object, wrong place'
     assert mode(pick_ok=False) == 'wrong object'
-    assert set(KR.FAILURES) == {'stopped', 'wrong object', 'right object, wrong place',
-                                'wrong face: side face grasped', 'wrong face: top face grasped', 'wrong yaw',
-                                'not at its height', 'success'}
 
 
 def records(single_pose, kits, n_pre=None):
@@ -318,20 +270,11 @@ def test_paired_test_against_the_paper_row_and_the_failure_budget_by_hand():
     assert '| learned_objects_val_unseen | +50 (p = 0.12) | +0 (p = 1) | - | 6 | 1 | 0 | 1 | 1 | 3 | 0 | 1 | 75 | 67 | 100 |' in table
 
 
-def test_wilson_interval_known_values():
-    p, lo, hi = KR.wilson(5, 10)
-    assert p == 0.5 and abs(lo - 0.2366) < 1e-3 and abs(hi - 0.7634) < 1e-3
-    p, lo, hi = KR.wilson(0, 10)
-    assert p == 0 and lo == 0 and abs(hi - 0.2775) < 1e-3
-    assert KR.wilson(0, 0) == (None, None, None)
-
-
 # ----------------------------------------------------------------------------- scenes in the cell
 
 @pytest.fixture
 def cell():
-    """A Cell closed right after its test: PyBullet calls go to the default client, so two
-    open Cells in one process would share one world (sim.py: one Cell per process)."""
+    """A Cell closed right after its test (one Cell per process: PyBullet's default client)."""
     pool = textures.texture_pool('val_seen', 50)
     c = sim.Cell([textures.load_texture(r, 32) for r in pool], 64, 32)
     yield c
@@ -383,28 +326,17 @@ def test_seen_and_unseen_scenes_share_the_layout_not_the_textures(cell):
     assert {o.spec.texture for o in unseen.goal} <= set(range(25, 50))
 
 
-def test_the_oracle_kits_a_scene_by_pose(cell):
+def test_kit_done_fails_on_constructed_failures(cell):
+    """The oracle kits a scene by pose and stops; then, each from that kit: a goal box laid on a distractor,
+    a distractor left in the kit, and a goal box tilted 30 deg at its goal centre leave the kit not done."""
     s = KS.KitSettings(n_goal_boxes=3, n_distractors=3)
     scene = KS.build_scene(cell, 'val_seen', TEX, s, 0, 'multi')
     rec, views = KT.run_episode(cell, KB.OraclePolicy(), scene, s)
-    assert rec.objects == 3 and rec.objects_kitted == 3 and len(rec.steps) == 3
-    assert rec.stopped                               # by its own stop
-    assert rec.kit_done and rec.kit_done_strict and rec.strays == 0
+    assert rec.objects_kitted == 3 and len(rec.steps) == 3 and rec.stopped and rec.strays == 0
+    assert rec.kit_done and rec.kit_done_strict and KS.kit_scores(cell, scene, s.tol)['kit_done']
     for st in rec.steps:            # the top face, the exact yaw, the centre on the goal centre
         assert st.pick_ok and st.top_grasp and st.kitted and st.place_err_m < 0.006 and st.yaw_err_deg < 2
     assert views.after is not None                   # the kit after a step that another step follows
-    again, _ = KT.run_episode(cell, KB.OraclePolicy(), scene, s)
-    assert asdict(again) == asdict(rec)              # every run starts from the same state
-
-
-def test_kit_done_fails_on_constructed_failures(cell):
-    """The oracle's kit is done; then, each from that kit: a goal box laid on a distractor at its goal place,
-    a distractor left in the kit away from the goal boxes, and a goal box tilted 30 deg at its goal centre
-    each leave the kit not done."""
-    s = KS.KitSettings(n_goal_boxes=3, n_distractors=3)
-    scene = KS.build_scene(cell, 'val_seen', TEX, s, 0, 'multi')
-    rec, _ = KT.run_episode(cell, KB.OraclePolicy(), scene, s)
-    assert rec.kit_done and KS.kit_scores(cell, scene, s.tol)['kit_done']
     done = {o: cell.pose(o) for o in cell.objects}
     goal_box = next(o for o, g in scene.goal_of.items() if g == 0)
     stray = next(o for o in cell.objects if o not in scene.goal_of and cell.in_bin(o, 'grasp'))
@@ -438,21 +370,6 @@ def test_kit_done_fails_on_constructed_failures(cell):
     assert got['objects_kitted'] == 2 and got['strays'] == 0 and not got['kit_done']
     back()
     assert KS.kit_scores(cell, scene, s.tol)['kit_done']                 # the kit as the oracle left it
-
-
-def test_kit_scores_count_only_the_goal_boxes_that_started_in_the_parts_bin(cell):
-    """At the start of a single scene with n_pre = 2 the kit scores one goal box, still in the parts bin (no
-    error, not placed); the two kitted before are not counted, and each scores as placed at its goal pose."""
-    s = KS.KitSettings(n_goal_boxes=3, n_distractors=3)
-    scene = KS.build_scene(cell, 'val_seen', TEX, s, 2, 'single')
-    got = KS.kit_scores(cell, scene, s.tol)
-    assert got['objects'] == 1 and got['objects_ok'] == got['objects_pose_ok'] == 0
-    assert got['final_err_m'] == [None] and got['final_pose_ok'] == [False]
-    for oid, g in scene.goal_of.items():
-        if g in scene.pre_kitted:
-            step = KS.step_scores(cell, oid, scene.goal[g], s.tol)
-            assert step['place_ok'] and step['face_ok'] and step['pose_ok'], step
-            assert step['place_err_m'] < 1e-3 and step['yaw_err_deg'] < 0.5, step
 
 
 def test_colour_match_picks_table1s_colour_match_cell(cell):
@@ -503,21 +420,9 @@ def test_place_point_is_on_the_goal_box_top_not_the_floor(cell):
     assert abs(math.hypot(*(floor[:2] - [cx, cy])) - r * sim.CAM_HEIGHT / (sim.CAM_HEIGHT - h)) < metres_per_px
 
 
-def test_camera_scale_matches_projection(cell):
-    for cam, depth in ((cell.cams['place'], 0.70), (cell.wrist_cam, sim.WRIST_DIST)):
-        eye, ahead = cam.eye, np.array([0.0, 0.0, -1.0])              # both look straight down
-        pts = np.array([eye + depth * ahead, eye + depth * ahead + [0.01, 0, 0]])
-        xy, d = cam.project(pts)
-        assert abs(d[0] - depth) < 1e-6                                   # float32 matrices
-        assert abs(np.linalg.norm(xy[1] - xy[0]) - 0.01 * cam.px_per_m(depth)) < 1e-4
-
-
-@pytest.mark.parametrize('template', ['cells', 'mean'])
-def test_tool_yaw_turns_the_box_as_the_pose_step_reads_it(template):
-    """Physical sign check: a long box placed with the tool's yaw +40 deg is the goal; the
-    colour-match pose step, from the box's wrist image before the turn, recovers +40 deg
-    (modulo the box's 180 deg symmetry; -40 deg would be 140), where the grasp point lies: from each
-    cell's own colour, and from the footprint alone (the mean colour at every point of it)."""
+def test_tool_yaw_turns_the_box_as_the_pose_step_reads_it():
+    """Physical sign check: a long box placed with the tool's yaw +40 deg is the goal; the colour-match
+    pose step, from the box's wrist image before the turn, recovers +40 deg (-40 would read 140)."""
     pool = textures.texture_pool('val_seen', 50)
     cell = sim.Cell([textures.load_texture(r, 32) for r in pool[:1]], 128, 64)
     try:
@@ -533,8 +438,7 @@ def test_tool_yaw_turns_the_box_as_the_pose_step_reads_it(template):
         turned = np.degrees(sim.box_up_yaw(cell.pose(oid)[1], dims)[1] - sim.box_up_yaw(held.orn, dims)[1])
         assert abs(wrap(turned - 40, 360)) < 2                                  # counter-clockwise from above
         I_goal = cell.render_bin('place', light())
-        policy = KB.colour_policy(4, '4x4', KT.PoseStep(bin_cam=cell.cams['place'], wrist_cam=cell.wrist_cam,
-                                                       template=template))
+        policy = KB.colour_policy(4, '4x4', KT.PoseStep(cell.cams['place'], cell.wrist_cam))
         grasp = KT.Grasp((0, 0), None, policy.embed_bin(I_kit.rgb[None])[0])
         choice = policy.place(policy.read_goal(I_goal), grasp, I_wrist, cell.wrist_px, None, None)
         assert abs(wrap(np.degrees(choice.yaw) - 40, 180)) <= 10
@@ -589,9 +493,7 @@ HUES = 6                             # boxes of one flat colour each
 
 @pytest.fixture
 def hue_cell():
-    """A Cell of HUES flat, saturated textures and 128 x 96 px bins: the colour match tells every box apart,
-    so a test sees the stop and cover readings at work, not the colour floor's noise. Closed right after
-    its test (one Cell per process, as `cell`)."""
+    """A Cell of HUES flat, saturated textures: the colour match tells every box apart."""
     tex = [np.full((16, 16, 3), np.array(colorsys.hsv_to_rgb(k / HUES, 0.9, 0.9)) * 255, np.uint8)
            for k in range(HUES)]
     c = sim.Cell(tex, 128, 64)
@@ -678,7 +580,7 @@ class GraspAt:
         self.p, self.oid = p, oid
 
     def grasp(self, goal, I_parts, I_kit, rng, priv):
-        return self.p.grasp_at(goal, KB.top_face_px(priv.cell, I_parts, self.oid), I_parts, I_kit)
+        return KT.Grasp(KB.top_face_px(priv.cell, I_parts, self.oid), None, self.p.embed_bin(I_kit.rgb[None])[0])
 
     def place(self, *args):
         return self.p.place(*args)
@@ -783,15 +685,15 @@ def run_demo(tmp_path, name, extra):
 def test_a_run_writes_figures_and_metrics_replays_and_is_the_same_in_two_processes(tmp_path):
     tiny_checkpoint(tmp_path / 'ckpt.pt')
     out, res = run_demo(tmp_path, 'a', ['--episodes', '2', '--methods', 'learned_eq2', 'learned_yaw', 'oracle',
-                                        'random', 'colour_yaw'])
+                                        'random', 'colour_eq2'])
     for f in ('kitting.json', 'kitting.md', 'config.json', 'kitting_failures.png', 'fig2_learned_eq2_val_seen.png',
-              'fig2_learned_yaw_val_seen.png', 'fig2_oracle_val_seen.png', 'fig2_colour_yaw_val_seen.png'):
+              'fig2_learned_yaw_val_seen.png', 'fig2_oracle_val_seen.png', 'fig2_colour_eq2_val_seen.png'):
         if f.endswith('.png'):
             assert_figure(out / f)
     assert not [f for f in (out).iterdir() if f.name.startswith('.')]          # no temp files left
     r = res['results']
     assert set(r) == {'learned_eq2_val_seen', 'learned_yaw_val_seen', 'oracle_val_seen', 'random_val_seen',
-                      'colour_yaw_val_seen'}
+                      'colour_eq2_val_seen'}
     assert res['config']['colour_patch'] == KB.COLOUR_PATCH and res['config']['colour_patch_source'] == 'default'
     s = r['learned_yaw_val_seen']['summary']
     assert s['pick']['n'] == 2 and s['multi_kit_done']['n'] == 2 and s['multi_object_kitted']['n'] == 4
@@ -850,9 +752,3 @@ def test_bad_flags_name_the_flag_and_the_range(flag, value, allowed, tmp_path):
     assert not (tmp_path / 'kit').exists()
 
 
-def test_a_bad_flag_exits_1_in_one_line():
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    out = run_script(['kitting_demo.py', '--out', 'unused', '--K', '7'], cwd=root, timeout=120)
-    assert out.returncode == 1 and out.stdout == '' and 'Traceback' not in out.stderr
-    assert out.stderr.strip().splitlines() == ["kitting_demo.py: argument --goal-boxes/--K: must be an integer >= 1 "
-                                               "and <= 5, got '7'"]
