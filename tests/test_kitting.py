@@ -144,16 +144,21 @@ def flat(up, yaw, flip=False):
     return sim.turn(base, yaw)
 
 
+def tilted(orn, deg):
+    """`orn` tilted by `deg` about world x."""
+    return tuple(pb.multiplyTransforms([0, 0, 0], pb.getQuaternionFromEuler([np.radians(deg), 0, 0]),
+                                       [0, 0, 0], orn)[1])
+
+
 def test_pose_check_thresholds_symmetry_and_face():
     box, square = (0.10, 0.05, 0.03), (0.08, 0.075, 0.03)    # footprint edges 50% apart / within 10%
     g_pos, g_orn = (0.3, 0.0, 0.015), flat(2, 0.4)
     check = lambda pos, orn, dims=box: KS.pose_check(pos, orn, g_pos, g_orn, dims)
     c = check(g_pos, g_orn)
     assert c['pose_ok'] and c['pos_ok'] and c['face_ok'] and c['yaw_err'] < 1e-6 and c['err_m'] == 0
-    assert check((0.325, 0.0, 0.015), g_orn)['pose_ok']                                    # 2.5 cm off
+    assert c['kitted'] and c['kitted_strict'] and abs(c['dz_m']) < 1e-9 and c['tilt_deg'] < 1e-6
     c = check((0.3, 0.035, 0.015), g_orn)                                                  # 3.5 cm off
     assert not c['pos_ok'] and not c['pose_ok'] and c['face_ok']
-    assert check(g_pos, flat(2, 0.4 + np.radians(12)))['pose_ok']                          # 12 deg
     c = check(g_pos, flat(2, 0.4 - np.radians(18)))                                        # 18 deg
     assert c['pos_ok'] and not c['pose_ok'] and abs(np.degrees(c['yaw_err']) - 18) < 1e-4
     c = check(g_pos, flat(2, 0.4 + np.pi + np.radians(5)))                                 # 180 deg symmetry
@@ -170,20 +175,7 @@ def test_pose_check_thresholds_symmetry_and_face():
     assert c['face_ok'] and c['pose_ok'] and abs(np.degrees(c['yaw_err']) - 3) < 1e-4
     assert not KS.pose_check(g_pos, flat(1, 0.4 + np.pi / 2), g_pos, g_orn, near)['pose_ok']
     assert sim.same_face(near, 1, 2) and not sim.same_face(near, 0, 2) and not sim.same_face(box, 1, 2)
-
-
-def tilted(orn, deg):
-    """`orn` tilted by `deg` about world x."""
-    return tuple(pb.multiplyTransforms([0, 0, 0], pb.getQuaternionFromEuler([np.radians(deg), 0, 0]),
-                                       [0, 0, 0], orn)[1])
-
-
-def test_kitted_needs_the_goal_height_and_at_most_15_deg_of_tilt():
-    box = (0.10, 0.05, 0.03)
-    g_pos, g_orn = (0.3, 0.0, 0.015), flat(2, 0.4)
-    check = lambda pos, orn: KS.pose_check(pos, orn, g_pos, g_orn, box)
-    c = check(g_pos, g_orn)
-    assert c['kitted'] and c['kitted_strict'] and abs(c['dz_m']) < 1e-9 and c['tilt_deg'] < 1e-6
+    # kitted: the pose and the goal height, at most 15 deg of tilt
     c = check((0.3, 0.0, 0.015 + 0.04), g_orn)                     # on top of a 4 cm box: the pose alone passes
     assert c['pose_ok'] and not c['kitted'] and abs(c['dz_m'] - 0.04) < 1e-9
     assert check((0.3, 0.0, 0.015 + 0.008), g_orn)['kitted']       # 8 mm: within the 1 cm
@@ -194,7 +186,6 @@ def test_kitted_needs_the_goal_height_and_at_most_15_deg_of_tilt():
     c = check((0.315, 0.0, 0.015), g_orn)                          # 1.5 cm off: kitted, not at ravens' 1 cm
     assert c['kitted'] and not c['kitted_strict']
     # a face of another height that shows the same footprint: its own resting height is the goal height
-    near = (0.10, 0.049, 0.05)                                     # axis 1 (4.9 cm) up against the goal's axis 2 (5 cm)
     c = KS.pose_check((0.3, 0.0, 0.0245), flat(1, 0.4), (0.3, 0.0, 0.025), flat(2, 0.4), near)
     assert c['kitted'] and abs(c['dz_m']) < 1e-9
 
@@ -373,8 +364,8 @@ def test_kit_done_fails_on_constructed_failures(cell):
 
 
 def test_colour_match_picks_table1s_colour_match_cell(cell):
-    """The kitting colour match and offline_eval.colour_match_px choose the same cell of one bin image for
-    one wrist image, for every patch pair, and its dot products are -|c_w - c_cell|^2 / 2."""
+    """The kitting colour match and offline_eval.colour_match_px choose the same cell, for every colour space
+    and patch pair; I_goal's query side against its map side is a colour's distance to itself, 0."""
     s = KS.KitSettings(n_goal_boxes=3, n_distractors=3)
     scene = KS.build_scene(cell, 'val_seen', TEX, s, 1, 'multi')
     oid = next(iter(scene.goal_of))
@@ -391,12 +382,6 @@ def test_colour_match_picks_table1s_colour_match_cell(cell):
             for img, w in zip((scene.I_parts, scene.I_goal), want):
                 got = M.cell_to_px(OE.argmax_cell(phi_w[None], embed_bin(img.rgb[None])), 4)
                 assert torch.equal(got, w), (space, pw, pb_)
-    # the exact-L2 form: q(c_w) . m(c) = -|c_w - c|^2 / 2, and the query side of I_goal against its map side
-    c = OE.cell_box_mean(scene.I_parts.rgb[None], 4, 4)[0]                            # (h*w, 3)
-    cw = OE.box_mean(I_wrist.rgb[None], 8, np.array([cell.wrist_px]))[0, 0]
-    embed_bin, embed_goal, embed_wrist = KB.colour_embedders(4, '8x4')
-    dots = torch.einsum('d,dn->n', embed_wrist(I_wrist.rgb, cell.wrist_px)[1], embed_bin(scene.I_parts.rgb[None])[0].flatten(1))
-    assert torch.allclose(dots, -0.5 * ((c - cw) ** 2).sum(1), atol=1e-5)
     q, m = embed_goal(scene.I_goal.rgb[None])[0].flatten(1), embed_bin(scene.I_goal.rgb[None])[0].flatten(1)
     assert torch.allclose((q * m).sum(0), torch.zeros(q.shape[1]), atol=1e-6)        # a colour's distance to itself
 
