@@ -341,27 +341,19 @@ def run_scenes(job, episodes, first_episode, fig_rows, workers, bar):
 
 # ----------------------------------------------------------------------------- main
 
-def floor_row(name, conditions, floor='colour'):
-    """The floor ('colour' or 'untrained') with the same place rule as the learned condition `name`, on
-    its split (learned_objects -> colour_objects), or None."""
-    method, sfx, split = next((m, x, sp) for n, m, x, sp in conditions if n == name)
-    if not method.startswith('learned_'):
-        return None
-    same = floor + '_' + method.split('_', 1)[1]
-    return next((n for n, m, x, sp in conditions if m == same and sp == split), None)
-
-
 FLOOR_ROWS = ('colour', 'untrained')     # the floors every learned row is paired with
 
 
-def paper_row(name, conditions):
-    """The *_eq2 condition (the paper's Eq. 1 / Eq. 2) of the same embedder, --run and split as `name`;
-    None for random and oracle."""
+def paper_row(name, conditions, floor=None):
+    """The condition `name` is paired with on the same scenes: the *_eq2 condition (the paper's Eq. 1 / Eq. 2)
+    of its embedder, --run and split (None for random and oracle); with `floor` ('colour', 'untrained'), that
+    floor's condition with the same rule as the learned `name` (learned_objects -> colour_objects)."""
     method, sfx, split = next((m, x, sp) for n, m, x, sp in conditions if n == name)
-    if method in STATE_METHODS:
+    embedder, rule = method.split('_', 1) if '_' in method else (method, None)
+    if floor is not None and embedder != 'learned' or method in STATE_METHODS:
         return None
-    eq2 = method.split('_', 1)[0] + '_eq2'
-    return next((n for n, m, x, sp in conditions if m == eq2 and x == sfx and sp == split), None)
+    want, sfx = (embedder + '_eq2', sfx) if floor is None else (floor + '_' + rule, None)
+    return next((n for n, m, x, sp in conditions if m == want and x == sfx and sp == split), None)
 
 
 def colour_patch_of(a, methods):
@@ -401,7 +393,7 @@ def write_report(out, got, rows, conditions, settings, episodes, stride):
                             f'{math.degrees(KS.YAW_TOL):.0f} deg)')
     summaries = {name: r['summary'] for name, r in results.items()}
     paired = KR.paired_against(got, lambda name: paper_row(name, conditions))
-    floors = {f: KR.paired_against(got, lambda name, f=f: floor_row(name, conditions, f)) for f in FLOOR_ROWS}
+    floors = {f: KR.paired_against(got, lambda name, f=f: paper_row(name, conditions, f)) for f in FLOOR_ROWS}
     for name, row in paired.items():
         results[name]['paired'] = row
     for f, rows_f in floors.items():

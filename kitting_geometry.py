@@ -132,7 +132,7 @@ def face_scores(labels, S, stride):
 
 
 def face_centre_px(labels, k):
-    """The px of face k nearest its centroid (x, y)."""
+    """The px (x, y) of face k (or of the mask labels, with k True) nearest its centroid."""
     ys, xs = np.nonzero(labels == k)
     i = int(np.argmin((xs - xs.mean()) ** 2 + (ys - ys.mean()) ** 2))
     return int(xs[i]), int(ys[i])
@@ -243,9 +243,7 @@ def free_floor_px(cam, view, which):
         if not eroded.any():
             break
         free = eroded
-    ys, xs = np.nonzero(free.numpy())
-    i = int(np.argmin((xs - xs.mean()) ** 2 + (ys - ys.mean()) ** 2))
-    return int(xs[i]), int(ys[i])
+    return face_centre_px(free.numpy(), True)
 
 def stop_scale(labels, floor, phi_map, phi_query, stride):
     """The stop rule's scale from I_goal alone: the mean over its goal faces of (phi_goal -

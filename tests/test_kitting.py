@@ -254,9 +254,11 @@ def test_paired_test_against_the_paper_row_and_the_failure_budget_by_hand():
     assert {k: v['kitted']['k'] for k, v in s['by_n_pre'].items()} == {0: 3, 1: 2, 2: 3}   # episodes 0, 3, 6, 9 / 1, 4, 7 / 2, 5, 8
     floors = conditions + (('colour_objects_val_unseen', 'colour_objects', None, 'val_unseen'),
                            ('colour_objects_val_seen', 'colour_objects', None, 'val_seen'))
-    assert KD.floor_row('learned_objects_val_unseen', floors) == 'colour_objects_val_unseen'
-    assert KD.floor_row('colour_objects_val_unseen', floors) is None and KD.floor_row('learned_eq2_val_unseen', floors) is None
-    assert KD.floor_row('learned_objects_val_unseen', floors, 'untrained') is None
+    assert KD.paper_row('learned_objects_val_unseen', floors, 'colour') == 'colour_objects_val_unseen'
+    assert KD.paper_row('colour_objects_val_unseen', floors, 'colour') is None
+    assert KD.paper_row('learned_eq2_val_unseen', floors, 'colour') is None
+    assert KD.paper_row('learned_objects_val_unseen', floors, 'untrained') is None
+    assert KD.paper_row('colour_objects_val_unseen', floors) is None        # no colour_eq2 among them
     table = KR.budget_table({'learned_objects_val_unseen': s}, paired, {'colour': {}})
     assert '| learned_objects_val_unseen | +50 (p = 0.12) | +0 (p = 1) | - | 6 | 1 | 0 | 1 | 1 | 3 | 0 | 1 | 75 | 67 | 100 |' in table
 

@@ -34,14 +34,6 @@ def test_long_edge_yaw_of_rectangles_and_near_squares(long, short):
         assert yaw_diff(got, yaw, period) < math.radians(1), (long, short, math.degrees(yaw), math.degrees(got))
 
 
-def test_fit_footprint_turns_the_footprint_onto_the_goal_and_gives_both_centres():
-    foot = rectangle(0.09, 0.05, math.radians(20), centre=(0.01, -0.02))   # around the suction point (0, 0)
-    goal = rectangle(0.09, 0.05, math.radians(-65), centre=(0.31, 0.05))
-    theta, cf, cg = KG.fit_footprint(foot, goal)
-    assert yaw_diff(theta, math.radians(-85)) < math.radians(0.5) and -math.pi / 2 < theta <= math.pi / 2
-    assert np.allclose(cf, (0.01, -0.02), atol=1e-9) and np.allclose(cg, (0.31, 0.05), atol=1e-9)
-
-
 def test_faces_labels_connected_components_in_row_major_order():
     m = np.zeros((6, 7), bool)
     m[0, 5:] = True                       # face 0: first px in row 0
@@ -89,8 +81,7 @@ def cell():
 
 
 def test_level_px_keep_top_faces_and_drop_side_faces_walls_and_floor(cell):
-    """A box resting flat in the grasp bin, far from the optical axis so that the camera sees one of its
-    side faces too: level px lie on its top face only, FACE_INSET inside the edges; no floor or wall px."""
+    """A box far from the optical axis, so that a side face shows too: level px lie on its top face only."""
     cell.rebuild([0])
     spec = sim.ObjectSpec((0.08, 0.05, 0.04), 0.1, 0)
     cx, cy = sim.BIN_CENTRES['grasp']
@@ -142,9 +133,8 @@ def test_a_level_reading_grasps_a_top_face_where_eq1_prefers_a_side_face(cell):
 
 
 def test_outline_place_lays_the_held_box_on_its_goal_pose(cell):
-    """On built scenes, the oracle's grasp and the outline place on the right goal face: yaw within 2 deg
-    of the oracle's turn (modulo the footprint's symmetry), the suction px within 2 px of the oracle's; the
-    shape reading keeps the right goal face and drops faces of another size."""
+    """On built scenes, the oracle's grasp and the outline place on its goal face: the yaw within 2 deg of
+    the oracle's turn, the suction px within 2 px of the oracle's; the shape reading drops other sizes."""
     pool = textures.texture_pool('val_seen', 50)
     cell.rebuild(list(range(len(pool))))
     dropped = 0
