@@ -20,6 +20,48 @@ import sim
 from kitting_scenes import POLICY_WORD, SceneId, kit_scores, light_rng, restore, step_scores
 
 
+# ----------------------------------------------------------------------------- Eq. 1, Eq. 2
+
+def grasp_map(phi_parts, phi_kit, phi_goal, chunk=256):
+    """Eq. 1: S[y, x] = max_(i,j) (phi_parts^{x,y} - phi_kit^{i,j}) . phi_goal^{i,j}.
+
+    phi_parts (D, h, w); phi_kit, phi_goal (D, h', w') -> S (h, w). One matmul per chunk of rows:
+    S = max_c [P^T G - b][xy, c] with b_c = kit_c . goal_c."""
+    D, h, w = phi_parts.shape
+    P = phi_parts.reshape(D, h * w).t()                            # (hw, D)
+    G = phi_goal.reshape(D, -1)                                    # (D, h'w')
+    b = (phi_kit.reshape(D, -1) * G).sum(0)                        # (h'w',)
+    S = torch.cat([torch.addmm(-b, P[i:i + chunk], G).amax(1) for i in range(0, h * w, chunk)])  # (hw,)
+    return S.view(h, w)
+
+
+def place_map(phi_w, phi_goal, phi_kit):
+    """Eq. 2: S[y, x] = phi_w . (phi_goal^{x,y} - phi_kit^{x,y}). phi_w (D,); maps (D, h, w) -> (h, w)."""
+    return torch.einsum('d,dhw->hw', phi_w, phi_goal - phi_kit)
+
+
+def argmax_px(S, stride):
+    """Image px (x, y) at the centre of the argmax cell of a score map S (h, w)."""
+    return tuple(int(v) for v in M.cell_to_px(M.flat_to_cell(torch.argmax(S), S.shape[1]), stride))
+
+
+def encoder_embedders(net):
+    """The frozen Phi_B / Phi_W of a PixelEmbedder as (embed_bin, embed_wrist) for EmbeddingPolicy."""
+    net.eval()
+    s = net.cfg.out_stride
+
+    @torch.no_grad()
+    def embed_bin(rgb):
+        return M.encode(net.phi_B, np.ascontiguousarray(rgb)).contiguous()        # (N, D, h, w)
+
+    @torch.no_grad()
+    def embed_wrist(rgb, wrist_px):
+        phi_wm = M.encode(net.phi_W, np.ascontiguousarray(rgb[None]))[0].contiguous()   # (D, h_w, w_w)
+        return phi_wm, M.phi_w_at(phi_wm[None], np.asarray(wrist_px)[None], s)[0]     # and phi_w (D,)
+
+    return embed_bin, embed_wrist
+
+
 # ----------------------------------------------------------------------------- the policy interface
 
 @dataclass
@@ -61,48 +103,6 @@ class Policy(Protocol):
     def grasp(self, goal, I_parts: sim.View, I_kit: sim.View, rng, priv: Privileged) -> Optional[Grasp]: ...
 
     def place(self, goal, grasp: Grasp, I_wrist: sim.View, wrist_px, rng, priv: Privileged) -> Place: ...
-
-
-# ----------------------------------------------------------------------------- Eq. 1, Eq. 2
-
-def grasp_map(phi_parts, phi_kit, phi_goal, chunk=256):
-    """Eq. 1: S[y, x] = max_(i,j) (phi_parts^{x,y} - phi_kit^{i,j}) . phi_goal^{i,j}.
-
-    phi_parts (D, h, w); phi_kit, phi_goal (D, h', w') -> S (h, w). One matmul per chunk of rows:
-    S = max_c [P^T G - b][xy, c] with b_c = kit_c . goal_c."""
-    D, h, w = phi_parts.shape
-    P = phi_parts.reshape(D, h * w).t()                            # (hw, D)
-    G = phi_goal.reshape(D, -1)                                    # (D, h'w')
-    b = (phi_kit.reshape(D, -1) * G).sum(0)                        # (h'w',)
-    S = torch.cat([torch.addmm(-b, P[i:i + chunk], G).amax(1) for i in range(0, h * w, chunk)])  # (hw,)
-    return S.view(h, w)
-
-
-def place_map(phi_w, phi_goal, phi_kit):
-    """Eq. 2: S[y, x] = phi_w . (phi_goal^{x,y} - phi_kit^{x,y}). phi_w (D,); maps (D, h, w) -> (h, w)."""
-    return torch.einsum('d,dhw->hw', phi_w, phi_goal - phi_kit)
-
-
-def argmax_px(S, stride):
-    """Image px (x, y) at the centre of the argmax cell of a score map S (h, w)."""
-    return tuple(int(v) for v in M.cell_to_px(M.flat_to_cell(torch.argmax(S), S.shape[1]), stride))
-
-
-def encoder_embedders(net):
-    """The frozen Phi_B / Phi_W of a PixelEmbedder as (embed_bin, embed_wrist) for EmbeddingPolicy."""
-    net.eval()
-    s = net.cfg.out_stride
-
-    @torch.no_grad()
-    def embed_bin(rgb):
-        return M.encode(net.phi_B, np.ascontiguousarray(rgb)).contiguous()        # (N, D, h, w)
-
-    @torch.no_grad()
-    def embed_wrist(rgb, wrist_px):
-        phi_wm = M.encode(net.phi_W, np.ascontiguousarray(rgb[None]))[0].contiguous()   # (D, h_w, w_w)
-        return phi_wm, M.phi_w_at(phi_wm[None], np.asarray(wrist_px)[None], s)[0]     # and phi_w (D,)
-
-    return embed_bin, embed_wrist
 
 
 # ----------------------------------------------------------------------------- ours: the pose step

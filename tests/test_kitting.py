@@ -592,9 +592,10 @@ def placed_by_undo_policy(cell, scene, oid):
     return undo, goal, I_kit, I_parts
 
 
-def test_an_undo_returns_a_distractor_laid_on_a_goal_face_to_the_parts_bin(hue_cell):
+def test_an_undo_returns_a_distractor_laid_on_a_goal_face_and_does_not_pick_it_again(hue_cell):
     """A distractor placed on a goal face matches that face weakly in I_kit after (KG.place_match): the
-    next step takes it from the kit (its px in I_kit) to the parts bin's free floor, a step of its own."""
+    next step takes it from the kit to the parts bin's free floor. Then Eq. 1's scores rigged to peak on
+    its parts face pick it without the undo reading's memory, and the best other face with it."""
     cell, s = hue_cell, KS.KitSettings()
     scene = KS.build_scene(cell, 'val_seen', list(range(HUES)), s, 2, 'multi')
     d = next(o for o in cell.objects_in('grasp') if o not in scene.goal_of)
@@ -609,19 +610,7 @@ def test_an_undo_returns_a_distractor_laid_on_a_goal_face_to_the_parts_bin(hue_c
     assert KG.floor_px(cell.cams['grasp'], I_parts, 'grasp')[step.place_px[1], step.place_px[0]]
     assert cell.in_bin(d, 'grasp') and not cell.objects_in('place')
     assert goal.placed is None and len(goal.undone) == 1
-
-
-def test_an_undone_box_is_not_picked_again(hue_cell):
-    """Eq. 1's scores rigged to peak on the undone distractor's parts face: Eq. 1 (objects) picks it
-    without the undo reading's memory, and the best other face with it."""
-    cell, s = hue_cell, KS.KitSettings()
-    scene = KS.build_scene(cell, 'val_seen', list(range(HUES)), s, 2, 'multi')
-    d = next(o for o in cell.objects_in('grasp') if o not in scene.goal_of)
-    undo, goal, I_kit, I_parts = placed_by_undo_policy(cell, scene, d)
-    priv = KT.Privileged(cell=cell, goal=scene.goal, goal_of=scene.goal_of)
-    KT.kitting_step(cell, undo, priv, goal, scene.I_goal, I_parts, I_kit, None, np.random.default_rng(1))
     I_parts, I_kit = bins_now(cell, 2)
-    assert cell.in_bin(d, 'grasp') and len(goal.undone) == 1
     labels = KG.faces(KG.level_px(cell.cams['grasp'], I_parts, 'grasp'))
     on_d = np.isin(labels, np.unique(labels[(I_parts.seg == d) & (labels >= 0)]))
     S = torch.zeros(goal.phi_map.shape[1:])                                    # (h, w) Eq. 1, rigged
