@@ -20,7 +20,7 @@ import sim
 from kitting_scenes import POLICY_WORD, SceneId, kit_scores, light_rng, restore, step_scores
 
 
-# ----------------------------------------------------------------------------- Eq. 1, Eq. 2
+# ----------------------------------------------------------------------------- Eq. 1, Eq. 2 (the paper)
 
 def grasp_map(phi_parts, phi_kit, phi_goal, chunk=256):
     """Eq. 1: S[y, x] = max_(i,j) (phi_parts^{x,y} - phi_kit^{i,j}) . phi_goal^{i,j}.
@@ -210,9 +210,9 @@ UNDO_TAU = 0.65
 
 @dataclass
 class Reading:
-    """The depth readings an EmbeddingPolicy adds to Eq. 1 / Eq. 2 (docs/kitting.md), each on top of the
-    one before: outline (the pose from the outline of the goal face Eq. 2 chose), level (Eq. 1 on level
-    faces), shape (goal faces that fit the held box), objects (Eq. 1 / Eq. 2 per face), stop, cover, undo."""
+    """The depth readings an EmbeddingPolicy adds to Eq. 1 / Eq. 2 (docs/kitting.md): outline (the pose from
+    the outline of the goal face Eq. 2 chose), level (Eq. 1 on level faces), shape (goal faces that fit the
+    held box), objects (Eq. 1 / Eq. 2 per face), stop (needs objects), cover (needs outline), undo (cover)."""
     parts_cam: sim.Camera
     goal_cam: sim.Camera
     wrist_cam: sim.Camera
