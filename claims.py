@@ -2,25 +2,14 @@
 
     python claims.py --runs ROOT/runs --out ROOT/results        -> claims.md (reproduce.py writes it too)
 
-Each claim is a difference between two arms, A - B, in points of offline accuracy, with a 95 % interval from
-stats.difference_ci: episodes resampled (jointly when both arms were scored on the same test samples: a
-paired test) and training seeds resampled (jointly when both arms are the same trained models).
-
-The call, for a claim "A is better than B": confirmed when the interval lies above 0, contradicted when it
-lies below 0, else not resolved. For "A is no worse than B" (no drop from held-out grasps to new textures):
-confirmed when the interval lies above -MARGIN points, contradicted when below it. A difference between
-arms trained on their own seeds is called only with at least MIN_SEEDS seeds in each arm: with one seed
-the seed's share of the variance is unmeasured and the interval too narrow. Where a claim is not resolved,
-`seeds to resolve` is the seeds per arm at which the interval would exclude the line, if the difference
-stayed as measured (seeds_needed): the least n with 1.96^2 (2 sd^2 / n + v) < d^2, sd the full method's
-spread over its seeds on that split, v the test samples' share of the measured interval's variance (what
-the seeds do not explain; more seeds do not shrink it), d the distance of the mean from the line; for one
-model on two splits, sd is the spread of its per-seed differences and the factor 1, not 2. Where v alone
-reaches the line, no number of seeds resolves the claim: "more test samples".
+Each claim is a difference A - B of two arms in points of offline accuracy with a 95 % interval
+(stats.difference_ci), called confirmed or contradicted when the interval lies above or below the line (0, or
+-MARGIN for "no worse"), else not resolved; with the seeds per arm that would resolve it (seeds_needed).
+docs/evaluation.md gives the test and the call.
 """
 import math
 import os
-from dataclasses import dataclass
+from collections import namedtuple
 
 import numpy as np
 
@@ -36,14 +25,8 @@ MIN_SEEDS = 2         # seeds per independently trained arm before a difference 
 VAL_SPLITS = ('val_train', 'val_seen', 'val_unseen')
 
 
-@dataclass
-class Claim:
-    """One claim: arm A (textures, variant, split) minus arm B; kind '>' (A better) or '>=' (A no worse by
-    MARGIN)."""
-    text: str
-    a: tuple
-    b: tuple
-    kind: str = '>'
+# One claim: arm A (textures, variant, split) minus arm B; kind '>' (A better) or '>=' (A no worse by MARGIN).
+Claim = namedtuple('Claim', 'text a b kind', defaults=('>',))
 
 
 def paper_claims():
@@ -76,27 +59,19 @@ def arm(records, T, variant, split):
     return table1.per_sample(recs, 'learned', split) if recs else None
 
 
-def seed_sd(records, T, split):
-    """Spread (points, ddof 1) over seeds of the full method's accuracy on split; None with one seed."""
-    accs = [100 * r['acc'][split] for r in records
-            if r['textures'] == T and r['variant'] == table1.FULL_METHOD]
-    return float(np.std(accs, ddof=1)) if len(accs) > 1 else None
-
-
 def seeds_needed(records, claim, gap, se=None, n_now=None):
-    """Seeds per arm at which a difference `gap` points from the line would be called (None: unknown; inf:
-    no number of seeds, the test samples' share of the interval alone reaches the line): with arms trained
-    apart the seeds' variance of the difference is 2 sd^2 / n, sd the full method's spread over seeds on A's
-    split; with one model on two splits sd^2 / n, sd the spread of its per-seed differences. se (points): the
-    measured difference's standard error with n_now seeds per arm; what of its variance the seeds do not
-    explain is the test samples' share, which more seeds do not shrink. n: the least with
-    1.96^2 (k sd^2 / n + that share) < gap^2; at least MIN_SEEDS, and more than n_now."""
+    """Seeds per arm at which a difference `gap` points from the line would be called: the least n with
+    1.96^2 (k sd^2 / n + v) < gap^2, at least MIN_SEEDS and more than n_now. Arms trained apart: k = 2, sd
+    the full method's spread over seeds on A's split; one model on two splits: k = 1, sd the spread of its
+    per-seed differences. v: what of the variance of se (the measured standard error, points, with n_now
+    seeds) the seeds do not explain, the test samples' share. None: unknown; inf: v alone reaches the line."""
     if claim.a[:2] == claim.b[:2]:
         runs = [r for r in records if (r['textures'], r['variant']) == claim.a[:2]]
-        diffs = [100 * (r['acc'][claim.a[2]] - r['acc'][claim.b[2]]) for r in runs]
-        sd, k = (float(np.std(diffs, ddof=1)) if len(diffs) > 1 else None), 1
+        vals, k = [100 * (r['acc'][claim.a[2]] - r['acc'][claim.b[2]]) for r in runs], 1
     else:
-        sd, k = seed_sd(records, claim.a[0], claim.a[2]), 2
+        vals, k = [100 * r['acc'][claim.a[2]] for r in records
+                   if r['textures'] == claim.a[0] and r['variant'] == table1.FULL_METHOD], 2
+    sd = float(np.std(vals, ddof=1)) if len(vals) > 1 else None
     if not sd or gap <= 0:
         return None
     seeds_var = k * sd ** 2                           # times 1 / n
@@ -166,12 +141,16 @@ def build(runs_dir, out_dir, records=None):
     return text
 
 
+def build_parser():
+    p = ArgParser(description=__doc__.split('\n')[0])
+    p.add_argument('--runs', required=True,
+                   help='folder of run folders, each with offline_eval.json (required)')
+    p.add_argument('--out', required=True, help='folder to write claims.md into (required)')
+    return p
+
+
 def main(argv=None):
-    ap = ArgParser(description=__doc__.split('\n')[0])
-    ap.add_argument('--runs', required=True,
-                    help='folder of run folders, each with offline_eval.json (required)')
-    ap.add_argument('--out', required=True, help='folder to write claims.md into (required)')
-    a = ap.parse_args(argv)
+    a = build_parser().parse_args(argv)
     print(build(a.runs, a.out), end='')
 
 

@@ -3,23 +3,17 @@
     python offline_eval.py --run runs/quick/runs/tex50_full_gamma_gp_s0 --data runs/quick/data
 
 The grasp prediction is the cell of Phi_B(I_grasp) with the largest dot product with phi_w (Phi_W(I_wrist)
-at the wrist centre), at its centre px (model.cell_to_px); a success if that px lies on the moved object in
-grasp_seg. The same for Phi_B(I_place) and place_seg. We report grasp and place accuracy and their mean (the
-paper's number) on the four columns of Table I: train (a seeded subset of the run's own training set),
-val_train (other episodes with the training texture pool, val_train<T>), val_seen (unseen textures of the
-training classes), val_unseen (textures of held-out classes); beside floors: the random cell (chance), a
-random object, colour matches and, with --untrained, the untrained encoders.
-
-Writes RUN/offline_eval.json, RUN/offline_eval_samples.npz (each sample's episode and every method's
-per-sample hit, for table1.py's intervals), RUN/heatmaps_<split>.png (bin image, phi_w dot-product heatmap,
-argmax, true object outline) and RUN/pca.png (embedding maps as RGB by PCA), and prints a summary.
+at the wrist centre), at its centre px; a success if that px lies on the moved object in grasp_seg; the same
+for I_place. We report grasp and place accuracy and their mean (the paper's number) on the four columns of
+Table I, beside training-free floors and, with --untrained, the untrained encoders. Writes
+RUN/offline_eval.json, RUN/offline_eval_samples.npz (per-sample hits and episodes, for table1.py's
+intervals), RUN/heatmaps_<split>.png and RUN/pca.png, and prints a summary.
 """
 import math
 import os
 import sys
 import time
 from argparse import RawDescriptionHelpFormatter
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -30,33 +24,34 @@ from dataset import GraspDataset, write_npz
 from presets import PRESETS, SPLIT_TITLES, SPLITS        # the columns of Table I
 from table1 import val_train_choice
 from train import checkpoint_digest, load_checkpoint
-from util import (InputError, arg, config_parser, image_wh, memo, positive_int, pyplot, run_main, save_figure,
+from util import (ArgParser, InputError, image_wh, memo, positive_int, pyplot, run_main, save_figure,
                   thread_count, use_bf16, write_json)
 
 EVAL_KEYS = ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'grasp_seg', 'place_seg', 'grasp_px', 'place_px',
              'wrist_px', 'object_id', 'episode_seed')
 SUBSET_SEED = 0    # which samples of the training set form the Train column
 MAX_SAMPLES = PRESETS['quick']['collect']['val_grasps']    # samples per split: the quick preset's val sets
+PER_SAMPLE_NAME = 'offline_eval_samples.npz'    # beside offline_eval.json: per-sample hits and episodes
 
 
 # ----------------------------------------------------------------------------- data
 
 def load_samples(path, max_n=MAX_SAMPLES, seed=SUBSET_SEED, cache=None):
-    """Up to max_n samples of a dataset as a dict of (N, ...) numpy arrays; a larger set gives a seeded
-    subset (sorted indices), the same for every run of that set. cache: see util.memo."""
+    """Up to max_n samples of a dataset as {key: (N, ...) array}; a larger set gives a seeded subset (sorted
+    indices), the same for every run of that set. cache: see util.memo."""
     def load():
         ds = GraspDataset(path, max_cached_shards=2)    # sorted indices visit each shard once
-        n = len(ds)
-        if n <= max_n:
+        if len(ds) <= max_n:
             return ds.arrays(EVAL_KEYS)
-        idx = np.sort(np.random.default_rng(seed).choice(n, max_n, replace=False))
+        idx = np.sort(np.random.default_rng(seed).choice(len(ds), max_n, replace=False))
         items = [ds[int(i)] for i in idx]
         return {k: np.stack([s[k] for s in items]) for k in EVAL_KEYS}
     return memo(cache, (os.path.realpath(path), max_n, seed), load)
 
 
 def split_paths(run_cfg, data_root, overrides):
-    """{split: dataset folder} for a run: its own training set and the three validation sets."""
+    """{split: dataset folder} for a run (its own training set and the three validation sets), and the
+    training set's texture count; each checked to be of its column's split."""
     recorded = run_cfg['data']
     if data_root and not os.path.isdir(recorded):   # a run made from another working directory
         recorded = os.path.join(data_root, os.path.basename(os.path.normpath(recorded)))
@@ -101,17 +96,29 @@ def object_hits(pred_px, seg, object_id):
     return seg[torch.arange(seg.shape[0]), pred_px[:, 1], pred_px[:, 0]] == object_id
 
 
+def sample_hits(samples, pred_g, pred_p):
+    """object_hits of grasp and place px (N, 2) on the samples' masks -> two (N,) bool arrays."""
+    obj = torch.as_tensor(samples['object_id'])
+    return tuple(object_hits(px, torch.as_tensor(samples[f'{n}_seg']), obj).numpy()
+                 for n, px in (('grasp', pred_g), ('place', pred_p)))
+
+
+@torch.no_grad()
+def embed(model, samples, autocast=True):
+    """phi_grasp, phi_place (n, D, h, w), the phi_wrist map and phi_w (n, D) of n samples, on the device."""
+    phi_g, phi_p, phi_wm = model(samples['grasp_rgb'], samples['place_rgb'], samples['wrist_rgb'], autocast)
+    return phi_g, phi_p, phi_wm, M.phi_w_at(phi_wm, samples['wrist_px'], model.cfg.out_stride)
+
+
 @torch.no_grad()
 def predict_px(model, samples, batch_size=64, autocast=False):
-    """Predicted grasp and place px (N, 2) each: the argmax_cell of phi_w over each bin map. samples: uint8
-    'grasp_rgb', 'place_rgb', 'wrist_rgb' (N, ., ., 3) and 'wrist_px' (N, 2), as GraspDataset.arrays()."""
+    """Predicted grasp and place px (N, 2) each: the argmax_cell of phi_w over each bin map."""
     was_training, s = model.training, model.cfg.out_stride
     model.eval()
     out_g, out_p = [], []
     for i in range(0, len(samples['grasp_rgb']), batch_size):
         b = {k: samples[k][i:i + batch_size] for k in ('grasp_rgb', 'place_rgb', 'wrist_rgb', 'wrist_px')}
-        phi_g, phi_p, phi_wm = model(b['grasp_rgb'], b['place_rgb'], b['wrist_rgb'], autocast)
-        phi_w = M.phi_w_at(phi_wm, b['wrist_px'], s)
+        phi_g, phi_p, _, phi_w = embed(model, b, autocast)
         out_g.append(M.cell_to_px(argmax_cell(phi_w, phi_g), s).cpu())
         out_p.append(M.cell_to_px(argmax_cell(phi_w, phi_p), s).cpu())
     model.train(was_training)
@@ -119,20 +126,29 @@ def predict_px(model, samples, batch_size=64, autocast=False):
 
 
 def hit_rates(hit_grasp, hit_place):
-    """Offline accuracy from per-sample hits (N,) each, bools or expected hits: {'grasp', 'place', 'mean'},
-    the two hit rates (np.mean, in float32 for float32 hits) and their mean (the paper's number)."""
+    """{'grasp', 'place', 'mean'}: the hit rates (np.mean: fp32 for fp32 hits) and their mean (Table I's)."""
     g, p = float(np.mean(hit_grasp)), float(np.mean(hit_place))
     return {'grasp': g, 'place': p, 'mean': (g + p) / 2}
 
 
 def offline_accuracy(model, samples, batch_size=64, autocast=False):
-    """Offline accuracy of Sec. IV-A: {'grasp', 'place', 'mean'} fractions of hits on the moved object.
-    samples as predict_px's, with 'grasp_seg', 'place_seg' (N, H, W) and 'object_id' (N,)."""
-    pred_g, pred_p = predict_px(model, samples, batch_size, autocast)
-    obj = torch.as_tensor(samples['object_id'])
-    return hit_rates(object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).float().numpy(),   # fp32
-                     object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).float().numpy())
+    """Offline accuracy of Sec. IV-A (train.py's validation): hit_rates of the fp32 hits."""
+    hits = sample_hits(samples, *predict_px(model, samples, batch_size, autocast))
+    return hit_rates(*(h.astype(np.float32) for h in hits))
 
+
+def evaluate_split(model, samples, batch_size=64, autocast=True):
+    """Sec. IV-A on one split: grasp, place and mean accuracy, per-sample hits, and the chance levels."""
+    pred_g, pred_p = predict_px(model, samples, batch_size, autocast)              # (N, 2) image px
+    hit_g, hit_p = sample_hits(samples, pred_g, pred_p)
+    chance = tuple(chance_level(samples[f'{n}_seg'], samples['object_id'], model.cfg.out_stride)
+                   for n in ('grasp', 'place'))                                      # (N,) each
+    return {'n': int(len(hit_g)), **hit_rates(hit_g, hit_p), 'chance': hit_rates(*chance),
+            'chance_per_sample': chance, 'hits': {'grasp': hit_g, 'place': hit_p},
+            'pred_px': {'grasp': pred_g.numpy(), 'place': pred_p.numpy()}}
+
+
+# ----------------------------------------------------------------------------- the floors
 
 def cell_centres(seg_hw, stride):
     """Centre px (h*w, 2) of every cell of a map over (H, W) images, row-major, by model.cell_to_px."""
@@ -140,21 +156,22 @@ def cell_centres(seg_hw, stride):
     return M.cell_to_px(M.flat_to_cell(torch.arange(h * w), w).numpy(), stride)
 
 
+def _ids_at_centres(seg, stride):
+    """The object id (N, h*w) of seg (N, H, W) at every cell's centre px."""
+    px = cell_centres(seg.shape[1:], stride)
+    return seg[:, px[:, 1], px[:, 0]]
+
+
 def chance_level(seg, object_id, stride):
-    """Expected accuracy (N,) of a uniformly random cell: the fraction of cells whose centre px is on the
-    object; seg (N, H, W) ints, object_id (N,)."""
-    px = cell_centres(seg.shape[1:], stride)                                         # (h*w, 2) image px
-    on = seg[:, px[:, 1], px[:, 0]] == np.asarray(object_id).reshape(len(seg), 1)    # (N, h*w)
-    return on.mean(1)
+    """Expected accuracy (N,) of a uniformly random cell: the fraction of cell centres on the object."""
+    return (_ids_at_centres(seg, stride) == np.asarray(object_id).reshape(len(seg), 1)).mean(1)
 
 
 def random_object_level(seg, object_id, stride):
-    """Expected accuracy of a uniformly random object of the image (one holding a cell centre), then a random
-    cell of it, per sample (N,): 1 / (number of such objects) if the moved object is one, else 0."""
-    px = cell_centres(seg.shape[1:], stride)
-    at = seg[:, px[:, 1], px[:, 0]]                                                  # (N, h*w) ids at centres
+    """Expected accuracy (N,) of a uniformly random object of the image (one holding a cell centre), then a
+    random cell of it: 1 / (number of such objects) if the moved object is one, else 0."""
     out = np.zeros(len(seg))
-    for i, (ids, obj) in enumerate(zip(at, np.asarray(object_id).reshape(-1))):
+    for i, (ids, obj) in enumerate(zip(_ids_at_centres(seg, stride), np.asarray(object_id).reshape(-1))):
         present = np.unique(ids[ids >= 0])
         out[i] = (1.0 / len(present)) if obj in present else 0.0
     return out
@@ -204,8 +221,7 @@ def cell_box_mean(rgb, p, stride):
 
 
 def normalise_colour(c, space, image_mean):
-    """Mean colours c (N, n, 3) in [0, 1] in a colour space of NORMALISED (or 'rgb': as they are), with
-    image_mean (N, 1, 3) each image's mean colour (grey-world) -> (N, n, 3), or (N, n, 2) chromaticity."""
+    """Mean colours c (N, n, 3) in a space of NORMALISED (or 'rgb': as they are); image_mean (N, 1, 3)."""
     if space in ('greyworld', 'greyworld_chroma'):
         c = c / image_mean.clamp_min(1e-6)
     if space in ('chroma', 'greyworld_chroma'):
@@ -214,9 +230,8 @@ def normalise_colour(c, space, image_mean):
 
 
 def colour_match_px(samples, stride, wrist_patch, bin_patch, cache=None, space='rgb'):
-    """Training-free floor: the cell whose mean colour (bin_patch box at its centre px) is nearest (L2) to
-    that of the wrist_patch box at (x, y)_w of I_wrist -> (grasp px (N, 2), place px (N, 2)). space: 'rgb'
-    or one of NORMALISED (normalise_colour). cache: a dict reused across calls on the same samples (memo)."""
+    """The colour match: the cell whose mean colour (bin_patch box at its centre px) is nearest (L2) to the
+    wrist_patch box's at (x, y)_w -> (grasp px (N, 2), place px (N, 2)). cache: reused on the same samples."""
     cw = memo(cache, ('wrist', wrist_patch),
               lambda: box_mean(samples['wrist_rgb'], wrist_patch, np.asarray(samples['wrist_px'])[:, None]))
     image_mean = lambda name: memo(cache, ('mean', name), lambda: torch.as_tensor(samples[f'{name}_rgb'])
@@ -228,14 +243,16 @@ def colour_match_px(samples, stride, wrist_patch, bin_patch, cache=None, space='
         px = cell_centres(rgb.shape[1:3], stride)                                     # (h*w, 2)
         cc = memo(cache, (name, bin_patch), lambda: cell_box_mean(rgb, bin_patch, stride))   # (N, h*w, 3)
         cc = normalise_colour(cc, space, image_mean(name) if space != 'rgb' else None)
-        best = ((cc - cw) ** 2).sum(-1).argmin(1)                                     # (N,)
-        out.append(torch.as_tensor(px)[best])
+        out.append(torch.as_tensor(px)[((cc - cw) ** 2).sum(-1).argmin(1)])
     return out
 
 
+# min(8 v // (R + G + B), 7) at [v, R + G + B] for v in 0..255, R + G + B in 0..765 (0 counts as 1)
+_CHROMA_BIN = np.minimum(8 * np.arange(256)[:, None] // np.maximum(np.arange(766), 1), 7).astype(np.uint8)
+
+
 def colour_bins(rgb, space):
-    """The histogram bin (N, H, W) uint8 of every px of rgb (N, H, W, 3) uint8: 4 x 4 x 4 RGB bins ('rgb')
-    or 8 x 8 chromaticity (r, g) bins ('chroma'); HIST_BINS in all."""
+    """The histogram bin (N, H, W) of every px of rgb (N, H, W, 3) uint8 in a space of HIST_SPACES."""
     x = np.asarray(rgb)
     if space == 'rgb':
         q = x >> 6
@@ -243,10 +260,6 @@ def colour_bins(rgb, space):
     R, G, B = (x[..., i].astype(np.int32) for i in range(3))
     total = R + G + B
     return np.take(_CHROMA_BIN, R * 766 + total) * 8 + np.take(_CHROMA_BIN, G * 766 + total)
-
-
-# min(8 v // (R + G + B), 7) at [v, R + G + B] for v in 0..255, R + G + B in 0..765 (0 counts as 1)
-_CHROMA_BIN = np.minimum(8 * np.arange(256)[:, None] // np.maximum(np.arange(766), 1), 7).astype(np.uint8)
 
 
 def cell_histograms(bins, patches, stride):
@@ -286,9 +299,8 @@ def point_histograms(bins, p, px):
 
 
 def histogram_match_px(samples, stride, patches, space='rgb', chunk=32):
-    """Training-free floor: the cell whose colour histogram (bin patch box at its centre px) has the largest
-    intersection sum_k min(h_w[k], h_cell[k]) with the wrist patch box's at (x, y)_w, for each (wrist patch,
-    bin patch) of `patches` -> {(pw, pb): (grasp px (N, 2), place px (N, 2))}; `chunk` samples at a time."""
+    """The histogram match: the cell whose box histogram has the largest intersection with the wrist box's,
+    for each (pw, pb) of `patches` -> {(pw, pb): (grasp px (N, 2), place px (N, 2))}."""
     best = {pq: ([], []) for pq in patches}
     wrist_patches, bin_patches = {pw for pw, _ in patches}, sorted({pb for _, pb in patches})
     for i in range(0, len(samples['wrist_px']), chunk):
@@ -304,65 +316,38 @@ def histogram_match_px(samples, stride, patches, space='rgb', chunk=32):
 
 
 def floor_hits(samples, stride):
-    """Per-sample hits (grasp (N,), place (N,)) of every training-free floor of one split: {'random_object',
-    'colour': {'<pw>x<pb>'}, each space of NORMALISED: {'<pw>x<pb>'}, 'histogram': {'<space>:<pw>x<pb>'}};
-    the random object's as its expectation (floats), the rest bool. (The random cell: evaluate_split.)"""
-    obj = torch.as_tensor(samples['object_id'])
-    hits = lambda pg, pp: (object_hits(pg, torch.as_tensor(samples['grasp_seg']), obj).numpy(),
-                           object_hits(pp, torch.as_tensor(samples['place_seg']), obj).numpy())
+    """Per-sample hits (grasp (N,), place (N,)) of the floors of one split: {'random_object' (expected hits),
+    'colour' and each of NORMALISED: {'<pw>x<pb>': bool hits}, 'histogram': {'<space>:<pw>x<pb>'}}."""
     out = {'random_object': tuple(random_object_level(samples[f'{n}_seg'], samples['object_id'], stride)
                                   for n in ('grasp', 'place'))}
     cache = {}
     for space in ('rgb',) + NORMALISED:
-        preds = {f'{pw}x{pb}': colour_match_px(samples, stride, pw, pb, cache, space)
-                 for pw, pb in COLOUR_PATCHES}
-        out['colour' if space == 'rgb' else space] = {c: hits(*pred) for c, pred in preds.items()}
-    out['histogram'] = {f'{space}:{pw}x{pb}': hits(*px) for space in HIST_SPACES
+        out['colour' if space == 'rgb' else space] = {
+            f'{pw}x{pb}': sample_hits(samples, *colour_match_px(samples, stride, pw, pb, cache, space))
+            for pw, pb in COLOUR_PATCHES}
+    out['histogram'] = {f'{space}:{pw}x{pb}': sample_hits(samples, *px) for space in HIST_SPACES
                         for (pw, pb), px in histogram_match_px(samples, stride, HIST_PATCHES, space).items()}
     return out
 
 
 def floors(samples, stride, hits=None):
-    """Training-free floors of one split by the Sec. IV-A metric: {'random_object': acc, 'colour':
-    {'<pw>x<pb>': acc}, ...}, acc = {grasp, place, mean}, from floor_hits (computed unless given)."""
+    """floor_hits (computed unless given) as hit_rates: {'random_object': acc, 'colour': {'1x1': acc}}."""
     hits = hits or floor_hits(samples, stride)
     return {k: hit_rates(*v) if isinstance(v, tuple) else {c: hit_rates(*h) for c, h in v.items()}
             for k, v in hits.items()}
 
 
-def evaluate_split(model, samples, batch_size=64, autocast=True):
-    """Sec. IV-A on one split: grasp, place and mean accuracy, per-sample hits, and chance levels."""
-    pred_g, pred_p = predict_px(model, samples, batch_size, autocast)              # (N, 2) image px
-    obj = torch.as_tensor(samples['object_id'])
-    hit_g = object_hits(pred_g, torch.as_tensor(samples['grasp_seg']), obj).numpy()
-    hit_p = object_hits(pred_p, torch.as_tensor(samples['place_seg']), obj).numpy()
-    chance = tuple(chance_level(samples[f'{n}_seg'], samples['object_id'], model.cfg.out_stride)
-                   for n in ('grasp', 'place'))                                      # (N,) each
-    return {'n': int(len(hit_g)), **hit_rates(hit_g, hit_p), 'chance': hit_rates(*chance),
-            'chance_per_sample': chance, 'hits': {'grasp': hit_g, 'place': hit_p},
-            'pred_px': {'grasp': pred_g.numpy(), 'place': pred_p.numpy()}}
-
-
-@torch.no_grad()
-def embed(model, samples, autocast=True):
-    """phi_grasp, phi_place (n, D, h, w), the phi_wrist map (n, D, h', w') and phi_w (n, D) of n samples."""
-    model.eval()
-    maps = model(samples['grasp_rgb'], samples['place_rgb'], samples['wrist_rgb'], autocast)
-    phi_g, phi_p, phi_wm = (t.cpu() for t in maps)
-    phi_w = M.phi_w_at(phi_wm, samples['wrist_px'], model.cfg.out_stride)
-    return phi_g, phi_p, phi_wm, phi_w
-
-
 # ----------------------------------------------------------------------------- figures
 
 def heatmap_figure(model, samples, result, title, path, k=4, autocast=True):
-    """Rows of k samples; columns: I_wrist, then for grasp and place: the bin image with the true object's
-    outline, and the phi_w dot-product heatmap over it with its argmax (green hit, red miss)."""
+    """Rows of k samples: I_wrist, then for grasp and place the bin image with the object's outline and the
+    phi_w dot-product heatmap over it with its argmax (green hit, red miss)."""
     plt = pyplot()
     n = len(samples['object_id'])
     idx = np.unique(np.linspace(0, n - 1, min(k, n)).round().astype(int))          # spread evenly over n
     sub = {key: v[idx] for key, v in samples.items()}
-    phi_g, phi_p, _, phi_w = embed(model, sub, autocast)
+    model.eval()
+    phi_g, phi_p, _, phi_w = (t.float().cpu() for t in embed(model, sub, autocast))
     fig, axes = plt.subplots(len(idx), 5, figsize=(13, 2.4 * len(idx)), squeeze=False)
     for r, i in enumerate(idx):
         ax = axes[r]
@@ -372,13 +357,12 @@ def heatmap_figure(model, samples, result, title, path, k=4, autocast=True):
         for c, (name, phi) in enumerate((('grasp', phi_g), ('place', phi_p))):
             img, seg = sub[f'{name}_rgb'][r], sub[f'{name}_seg'][r]
             H, W = seg.shape
-            heat = torch.einsum('d,dhw->hw', phi_w[r], phi[r]).numpy()        # (h, w) phi_w . Phi_B
             a_img, a_heat = ax[1 + 2 * c], ax[2 + 2 * c]
             a_img.imshow(img)
             a_heat.imshow(img)
             # cell c covers px [c*s, c*s + s - 1]: the extent lines the cells up with the image px
-            im = a_heat.imshow(heat, cmap='magma', alpha=0.65, extent=(-0.5, W - 0.5, H - 0.5, -0.5),
-                               interpolation='nearest')
+            im = a_heat.imshow(torch.einsum('d,dhw->hw', phi_w[r], phi[r]).numpy(), cmap='magma', alpha=0.65,
+                               extent=(-0.5, W - 0.5, H - 0.5, -0.5), interpolation='nearest')
             for a in (a_img, a_heat):
                 a.contour(np.arange(W), np.arange(H), (seg == sub['object_id'][r]).astype(float), [0.5],
                           colors='cyan', linewidths=1)
@@ -397,17 +381,15 @@ def heatmap_figure(model, samples, result, title, path, k=4, autocast=True):
 
 
 def pca_rgb(maps, basis=None):
-    """Project (n, D, h, w) maps on the top-3 principal components -> (n, h, w, 3) in [0, 1], and the basis
-    (mean (D,), components (D, 3), lo (3,), hi (3,)), which given again colours another map the same way."""
+    """(n, D, h, w) maps on their top-3 principal components -> (n, h, w, 3) in [0, 1], and the basis, which
+    given again colours another map the same way."""
     n, D, h, w = maps.shape
     X = maps.permute(0, 2, 3, 1).reshape(-1, D).double()                 # (n*h*w, D)
     if basis is None:
         mu = X.mean(0)
-        _, _, V = torch.linalg.svd(X - mu, full_matrices=False)
-        comps = V[:3].T                                                  # (D, 3)
+        comps = torch.linalg.svd(X - mu, full_matrices=False)[2][:3].T   # (D, 3)
         Y = (X - mu) @ comps
-        lo, hi = torch.quantile(Y, 0.01, dim=0), torch.quantile(Y, 0.99, dim=0)
-        basis = (mu, comps, lo, hi)
+        basis = (mu, comps, torch.quantile(Y, 0.01, dim=0), torch.quantile(Y, 0.99, dim=0))
     mu, comps, lo, hi = basis
     Y = ((X - mu) @ comps - lo) / (hi - lo).clamp_min(1e-9)
     return Y.clamp(0, 1).reshape(n, h, w, 3).float().numpy(), basis
@@ -417,17 +399,16 @@ def pca_figure(model, split_samples, path, autocast=True):
     """One row per split: I_grasp, I_wrist, I_place and their embedding maps in one PCA-to-RGB basis (fitted
     on the bin maps of all rows), so the same object should take the same colour in all three."""
     plt = pyplot()
-    names = list(split_samples)
-    subs = {s: {k: v[:1] for k, v in split_samples[s].items()} for s in names}
-    emb = {s: embed(model, subs[s], autocast) for s in names}
-    bins = torch.cat([torch.cat([emb[s][0], emb[s][1]]) for s in names])    # (2 * rows, D, h, w)
-    _, basis = pca_rgb(bins)
-    fig, axes = plt.subplots(len(names), 6, figsize=(13, 2.2 * len(names)), squeeze=False)
-    for r, s in enumerate(names):
+    model.eval()
+    subs = {s: {k: v[:1] for k, v in smp.items()} for s, smp in split_samples.items()}
+    emb = {s: [t.float().cpu() for t in embed(model, sub, autocast)] for s, sub in subs.items()}
+    _, basis = pca_rgb(torch.cat([torch.cat(e[:2]) for e in emb.values()]))     # the bin maps of all rows
+    fig, axes = plt.subplots(len(subs), 6, figsize=(13, 2.2 * len(subs)), squeeze=False)
+    for r, (s, sub) in enumerate(subs.items()):
         phi_g, phi_p, phi_wm, _ = emb[s]
-        cols = [(subs[s]['grasp_rgb'][0], 'I_grasp'), (pca_rgb(phi_g, basis)[0][0], 'Phi_B(I_grasp)'),
-                (subs[s]['wrist_rgb'][0], 'I_wrist'), (pca_rgb(phi_wm, basis)[0][0], 'Phi_W(I_wrist)'),
-                (subs[s]['place_rgb'][0], 'I_place'), (pca_rgb(phi_p, basis)[0][0], 'Phi_B(I_place)')]
+        cols = [(sub['grasp_rgb'][0], 'I_grasp'), (pca_rgb(phi_g, basis)[0][0], 'Phi_B(I_grasp)'),
+                (sub['wrist_rgb'][0], 'I_wrist'), (pca_rgb(phi_wm, basis)[0][0], 'Phi_W(I_wrist)'),
+                (sub['place_rgb'][0], 'I_place'), (pca_rgb(phi_p, basis)[0][0], 'Phi_B(I_place)')]
         for c, (img, t) in enumerate(cols):
             axes[r, c].imshow(img, interpolation='nearest')
             axes[r, c].set(xticks=[], yticks=[])
@@ -460,13 +441,9 @@ def summary(out):
     return '\n'.join(lines)
 
 
-PER_SAMPLE_NAME = 'offline_eval_samples.npz'    # beside offline_eval.json: per-sample hits and episodes
-
-
 def per_sample_arrays(split, episode, hits):
-    """One split's arrays of PER_SAMPLE_NAME (table1.read_per_sample): '<split>/episode' (N,) int64, the
-    episode seeds (the unit stats.bootstrap_ci resamples), and from hits {method: (grasp, place) or
-    {candidate: (grasp, place)}} '<split>/<method>[/<candidate>]/grasp', '/place' (N,): bool or expected."""
+    """One split's arrays of PER_SAMPLE_NAME: '<split>/episode' (N,) int64 and, from hits {method: (grasp,
+    place) or {candidate: (grasp, place)}}, '<split>/<method>[/<candidate>]/grasp' and '/place' (N,)."""
     out = {f'{split}/episode': np.asarray(episode, np.int64)}
     for method, v in hits.items():
         for cand, (g, p) in (v.items() if isinstance(v, dict) else [(None, v)]):
@@ -477,9 +454,9 @@ def per_sample_arrays(split, episode, hits):
 
 def evaluate_run(run_dir, data_root=None, overrides=None, max_n=MAX_SAMPLES, n_fig=4, batch_size=64,
                  figures=True, untrained=False, with_floors=True, cache=None):
-    """Evaluate run_dir on the four splits, write offline_eval.json and the figures; returns the dict.
-    with_floors: also the training-free floors; untrained: also the run's architecture at its initial
-    weights. cache: a dict shared by the runs of one process: each dataset's samples and floors (memo)."""
+    """Evaluate run_dir on the four splits, write offline_eval.json, the per-sample file and the figures;
+    returns the json's dict. with_floors: also the training-free floors; untrained: also the run's
+    architecture at its initial weights. cache: a dict shared by the runs of one process (util.memo)."""
     t0 = time.time()
     ckpt_path = os.path.join(run_dir, 'ckpt.pt')
     if not os.path.exists(ckpt_path):
@@ -498,7 +475,7 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=MAX_SAMPLES, n_f
            'run': {'step': ckpt['step'], 'steps': cfg['steps'], 'negatives': cfg['negatives'],
                    'grasp_place': cfg['grasp_place'], 'textures': textures, 'seed': cfg['seed'],
                    'preset': cfg['preset'], 'checkpoint_sha256': digest},
-           'data': paths, 'max_samples': max_n, 'splits': {}, 'figures': {}}
+           'data': paths, 'max_samples': max_n, 'splits': {}, 'figures': {}, 'per_sample': PER_SAMPLE_NAME}
     samples, per_sample, model0, stride = {}, {}, None, model.cfg.out_stride
     if untrained:   # the same architecture at the run's own initial weights (train.py seeds, then builds)
         torch.manual_seed(cfg['seed'])
@@ -534,51 +511,41 @@ def evaluate_run(run_dir, data_root=None, overrides=None, max_n=MAX_SAMPLES, n_f
     if figures:
         out['figures']['pca'] = os.path.join(run_dir, 'pca.png')
         pca_figure(model, samples, out['figures']['pca'], autocast)
-    out['per_sample'] = PER_SAMPLE_NAME
     write_npz(os.path.join(run_dir, PER_SAMPLE_NAME), per_sample)
     out['time_s'] = time.time() - t0
     write_json(os.path.join(run_dir, 'offline_eval.json'), out)
     return out
 
 
-def split_arg(split):
-    """The EvalConfig field of a split's flag: --train, --val-train, --val-seen or --val-unseen."""
-    return arg(None, f'dataset folder for the {SPLIT_TITLES[split]} column',
-               shown='from the run config and --data')
-
-
-@dataclass
-class EvalConfig:
-    """offline_eval.py's flags."""
-    run: list = arg(None, 'train.py run folder(s) (holding ckpt.pt); several are evaluated in one process, '
-                          'which loads each dataset once', required=True, nargs='+', metavar='RUN')
-    data: str = arg(None, 'folder holding val_train<T>, val_seen, val_unseen (reproduce.py: ROOT/data)',
-                    shown='none')
-    train: str = split_arg('train')         # the four columns of Table I (presets.SPLITS)
-    val_train: str = split_arg('val_train')
-    val_seen: str = split_arg('val_seen')
-    val_unseen: str = split_arg('val_unseen')
-    max_samples: int = arg(MAX_SAMPLES, 'samples per split; Train is a seeded subset of the training set',
-                           bound=positive_int,
-                           shown=f'{MAX_SAMPLES}, the quick preset\'s validation sets (the paper: 500)')
-    figure_samples: int = arg(4, 'samples per heatmap figure', bound=positive_int)
-    no_figures: bool = arg(False, 'numbers only')
-    no_floors: bool = arg(False, 'skip the training-free floors (random object, colour match), e.g. for all '
-                                 'but one run of a dataset')
-    untrained: bool = arg(False, 'also score the untrained encoders: the run\'s architecture at its initial '
-                                 'weights (same seed)')
-    batch_size: int = arg(64, 'samples per forward pass', bound=positive_int)
-    threads: int = arg(0, f"torch CPU threads, at most the host's {os.cpu_count()} cores (0: torch's "
-                          "default)", bound=thread_count)
-
-
 def build_parser():
-    """offline_eval.py's flags from EvalConfig (util.config_parser)."""
-    return config_parser(EvalConfig, description=__doc__, formatter_class=RawDescriptionHelpFormatter)
+    p = ArgParser(description=__doc__, formatter_class=RawDescriptionHelpFormatter)
+    p.add_argument('--run', required=True, nargs='+', metavar='RUN',
+                   help='train.py run folder(s) (holding ckpt.pt); several are evaluated in one process, '
+                        'which loads each dataset once (required)')
+    p.add_argument('--data', help='folder holding val_train<T>, val_seen, val_unseen (reproduce.py: '
+                                  'ROOT/data) (default: none)')
+    for s in SPLITS:          # the four columns of Table I
+        p.add_argument('--' + s.replace('_', '-'), help=f'dataset folder for the {SPLIT_TITLES[s]} column '
+                                                        f'(default: from the run config and --data)')
+    p.add_argument('--max-samples', type=positive_int, default=MAX_SAMPLES,
+                   help=f'samples per split; Train is a seeded subset of the training set (default: '
+                        f'{MAX_SAMPLES}, the quick preset\'s validation sets (the paper: 500))')
+    p.add_argument('--figure-samples', type=positive_int, default=4,
+                   help='samples per heatmap figure (default: 4)')
+    p.add_argument('--no-figures', action='store_true', help='numbers only (default: off)')
+    p.add_argument('--no-floors', action='store_true', help='skip the training-free floors (random object, '
+                   'colour match), e.g. for all but one run of a dataset (default: off)')
+    p.add_argument('--untrained', action='store_true', help='also score the untrained encoders: the run\'s '
+                   'architecture at its initial weights (same seed) (default: off)')
+    p.add_argument('--batch-size', type=positive_int, default=64,
+                   help='samples per forward pass (default: 64)')
+    p.add_argument('--threads', type=thread_count, default=0, help=f"torch CPU threads, at most the host's "
+                   f"{os.cpu_count()} cores (0: torch's default) (default: 0)")
+    return p
 
 
 def main(argv=None):
-    args = EvalConfig(**vars(build_parser().parse_args(argv)))
+    args = build_parser().parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     overrides, cache = {s: getattr(args, s) for s in SPLITS}, {}

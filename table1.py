@@ -3,19 +3,16 @@
 
     python table1.py --runs runs/quick/runs --out runs/quick/results [--seeds N]
 
-Reads every RUNS/*/offline_eval.json (written by offline_eval.py), groups the
-runs by (training textures, variant), and writes OUT/table1.md, .csv and .tex
-(ours as mean [95 % interval] where the runs saved their per-sample hits, else mean ± std over
-seeds; the paper's number beside it in parentheses) and the bar chart OUT/table1.png. \
+Reads every RUNS/*/offline_eval.json (written by offline_eval.py), groups the runs by (training textures,
+variant), and writes OUT/table1.md (ours as mean [95 % interval] where the runs saved their per-sample hits,
+else mean ± std over seeds; the paper's number beside it in parentheses) and the bar chart OUT/table1.png. \
 Variants (Sec. II-B, IV-A):
     Gamma        negatives at Gamma-distributed distances
     Full         every other cell of the map as a negative
     Grasp:Place  the g<->p and p<->g contrastive terms on top of the two wrist terms
 """
 import argparse
-import csv
 import glob
-import io
 import os
 import sys
 from dataclasses import dataclass
@@ -61,9 +58,9 @@ VARIANTS = {v.name: v for v in (
     Variant('full_gp', 'Full + G:P', False, True, True),
     Variant('full_gamma_gp', 'Full + Gamma + G:P', True, True, True))}
 FULL_METHOD = 'full_gamma_gp'
-# Table I of the paper, % accuracy (Train, Val Train, Val Seen, Val Unseen), keyed by the
-# check marks (the paper lists the 50-texture block's Full + G:P and Full + Gamma rows
-# in the other order than the 10-texture block; we key by columns, not by row position).
+# Table I of the paper, % accuracy (Train, Val Train, Val Seen, Val Unseen), keyed by the check marks (the
+# paper lists the 50-texture block's Full + G:P and Full + Gamma rows in the other order than the 10-texture
+# block's; we key by columns, not by row position).
 PAPER = {
     (10, 'gamma'): (23, 22, 20, 21), (10, 'gamma_gp'): (20, 19, 19, 18),
     (10, 'full'): (51, 29, 31, 31), (10, 'full_gamma'): (82, 31, 32, 34),
@@ -72,6 +69,15 @@ PAPER = {
     (50, 'full'): (70, 60, 59, 59), (50, 'full_gamma'): (26, 34, 31, 32),
     (50, 'full_gp'): (45, 29, 29, 28), (50, 'full_gamma_gp'): (83, 69, 70, 71),
 }
+# The floors with candidates (offline_eval.CANDIDATE_FLOORS), each candidate chosen on Val Train.
+CANDIDATE_FLOORS = {'colour': 'colour match', 'chroma': 'chromaticity match',
+                    'greyworld': 'grey-world colour match',
+                    'greyworld_chroma': 'grey-world chromaticity match',
+                    'histogram': 'colour histogram match'}
+FLOORS = {'random_cell': 'random cell', 'random_object': 'random object', 'colour': 'colour match',
+          'strongest': 'strongest floor', 'untrained': 'untrained encoders'}
+MARGINS = {'colour': 'colour match', 'strongest': 'the strongest floor'}
+BOOT_SEED = 0      # the bootstrap's generator seed: the same runs give the same intervals
 
 
 def variant_of(negatives, grasp_place):
@@ -85,11 +91,11 @@ def run_name(textures, variant, seed):
     return f'tex{textures}_{variant}_s{seed}'
 
 
-# ----------------------------------------------------------------------------- aggregation
+# ----------------------------------------------------------------------------- reading the evaluations
 
 def load_evals(runs_dir):
-    """Every RUNS/*/offline_eval.json as records {textures, variant, seed, acc {split: mean},
-    chance {split: mean}, floors {split: {random_object, colour {patch: mean}[, untrained]}}}."""
+    """Every RUNS/*/offline_eval.json as records {textures, variant, seed, acc {split: mean}, chance {split:
+    mean}, floors {split: {random_object, untrained, <candidate floor> {candidate: mean}}}, samples}."""
     if not os.path.isdir(runs_dir):
         raise InputError(f'{runs_dir}: no such folder. '
                          f'Pass the folder of run folders (reproduce.py: ROOT/runs).')
@@ -128,9 +134,8 @@ def load_evals(runs_dir):
 
 
 def check_finished(path, run):
-    """Refuse an evaluation (at `path`, its 'run' record) of an unfinished run, or of a checkpoint the run
-    has since moved on from: averaged with finished runs it would make a row of mixed steps. A run folder
-    that holds its ckpt.pt must hold the one that was scored (its SHA-256, recorded by offline_eval.py)."""
+    """Refuse an evaluation (at `path`, its 'run' record) of an unfinished run, or of another checkpoint than
+    the run folder's ckpt.pt (its SHA-256, recorded by offline_eval.py): a row would mix steps or models."""
     step, steps = run.get('step'), run.get('steps')
     if step is not None and steps is not None and step < steps:
         raise InputError(f'{path}: scored at step {step} of a {steps}-step run. Finish the run '
@@ -152,8 +157,7 @@ def check_finished(path, run):
 
 def read_per_sample(path):
     """offline_eval.py's per-sample file (offline_eval.per_sample_arrays) as {split: {'episode': (N,),
-    method or 'method/candidate': (N,) the mean of its grasp and place hit per sample, the per-sample value
-    of the Table 1 number}}."""
+    method or 'method/candidate': (N,) the mean of its grasp and place hit per sample}}."""
     try:
         arrays = read_npz(path)
         out = {}
@@ -170,31 +174,22 @@ def read_per_sample(path):
     return out
 
 
-# The floors with candidates (offline_eval.CANDIDATE_FLOORS), each candidate chosen on Val Train.
-CANDIDATE_FLOORS = {'colour': 'colour match', 'chroma': 'chromaticity match',
-                    'greyworld': 'grey-world colour match',
-                    'greyworld_chroma': 'grey-world chromaticity match',
-                    'histogram': 'colour histogram match'}
-
+# ----------------------------------------------------------------------------- the floors' choices
 
 def val_train_choice(runs):
     """A candidate floor's candidate (e.g. the colour match's patch sizes '<pw>x<pb>') from each run's Val
-    Train accuracies [{candidate: acc}], acc a fraction or offline_eval's {grasp, place, mean}: the best
-    mean over the runs, a tie to the largest candidate (util.best_key). offline_eval, sweep and kitting
-    choose by it too."""
+    Train accuracies [{candidate: acc}], acc a fraction or offline_eval's {grasp, place, mean}: the best mean
+    over the runs, a tie to the largest (util.best_key). offline_eval, sweep and kitting choose by it too."""
     mean = lambda acc: acc['mean'] if isinstance(acc, dict) else acc
     return best_key({k: np.mean([mean(r[k]) for r in runs]) for k in runs[0]})
 
 
 def floor_choice(records, floor='colour'):
-    """A candidate floor's candidate (e.g. the colour match's patch sizes): the one with the best mean Val
-    Train accuracy over the records that have it (Val Train only: the reported columns never choose it),
-    by val_train_choice. None if none."""
+    """A candidate floor's candidate, by val_train_choice over the records that have it (Val Train only: the
+    reported columns never choose it); None if none."""
     fl = [r['floors']['val_train'][floor] for r in records
           if floor in r.get('floors', {}).get('val_train', {})]
-    if not fl:
-        return None
-    return val_train_choice(fl)
+    return val_train_choice(fl) if fl else None
 
 
 def colour_patch(records):
@@ -204,8 +199,7 @@ def colour_patch(records):
 
 def strongest_floor(records):
     """(floor, candidate) of the strongest candidate floor: each floor at its candidate chosen on Val Train,
-    then the floor of the best mean Val Train accuracy; None unless two or more were measured (with the
-    colour match alone, its own row is the strongest)."""
+    then the floor of the best mean Val Train accuracy; None unless two or more were measured."""
     # Note: the strongest floor is chosen on Val Train, like each floor's patch: chosen on a reported
     # column it would be the best of many on the samples it is scored on, biased upwards.
     chosen = {k: c for k in CANDIDATE_FLOORS if (c := floor_choice(records, k)) is not None}
@@ -217,34 +211,7 @@ def strongest_floor(records):
     return k, chosen[k]
 
 
-FLOORS = {'random_cell': 'random cell', 'random_object': 'random object', 'colour': 'colour match',
-          'strongest': 'strongest floor', 'untrained': 'untrained encoders'}
-BOOT_SEED = 0      # the bootstrap's generator seed: the same runs give the same intervals
-
-
-def interval(recs, method, split):
-    """(lo, hi) 95 % bootstrap interval of the mean of `method`'s per-sample values over recs
-    (stats.bootstrap_ci: episodes and, with several records, seeds resampled), or None unless every record
-    saved them."""
-    if not recs or not all(method in r.get('samples', {}).get(split, {}) for r in recs):
-        return None
-    vals, eps, seeds = per_sample(recs, method, split)
-    return stats.bootstrap_ci(vals, eps, seeds, rng=BOOT_SEED)[1:]
-
-
-def margin_interval(recs, method, split):
-    """(lo, hi) 95 % interval of the full method's records minus `method` (a floor of the same samples), by
-    the paired bootstrap over episodes and seeds (stats.paired_bootstrap), or None unless every record saved
-    its per-sample hits on the same episodes and one of them the floor's (which depends on the samples
-    alone)."""
-    got = [r.get('samples', {}).get(split, {}) for r in recs]
-    floor = next((g for g in got if method in g), None)
-    if not recs or floor is None or not all('learned' in g and np.array_equal(g['episode'], floor['episode'])
-                                            for g in got):
-        return None
-    a, eps, seeds = per_sample(recs, 'learned', split)
-    return stats.paired_bootstrap(a, np.tile(floor[method], len(recs)), eps, seeds, rng=BOOT_SEED)[1:]
-
+# ----------------------------------------------------------------------------- aggregation
 
 def per_sample(recs, method, split):
     """Per-sample values, episodes and seeds of `method` on `split`, concatenated over recs (the arrays
@@ -254,56 +221,25 @@ def per_sample(recs, method, split):
             np.concatenate([np.full(len(g[method]), r['seed']) for r, g in zip(recs, got)]))
 
 
-def aggregate(records, seeds=None):
-    """The 12 rows of Table I: {textures, variant, n, mean, std, paper} (fractions; std None for n < 2), and
-    the floors {textures: {floor: {n, mean, std, title}}} for the floors of FLOORS that were measured: n runs,
-    mean and std {split: value} over them (std None unless the floor differs per run: the untrained
-    encoders, one per seed), and a title for the table (the colour match names its patch).
-    seeds: only seeds < N count (None: all)."""
-    recs = [r for r in records if seeds is None or r['seed'] < seeds]
-    rows = []
-    for T in TEXTURES:
-        for v in VARIANTS:
-            rs = [r for r in recs if r['textures'] == T and r['variant'] == v]
-            rows.append({'textures': T, 'variant': v, 'n': len(rs), **_stats([r['acc'] for r in rs]),
-                         'ci': {s: interval(rs, 'learned', s) for s in SPLITS},
-                         'paper': dict(zip(SPLITS, PAPER[(T, v)]))})
-    floors = {}
-    patch = colour_patch(recs)
-    strongest = strongest_floor(recs)
-    for T in TEXTURES:
-        rs = [r for r in recs if r['textures'] == T]
-        if not rs:
-            continue
-        rf = [r for r in rs if 'colour' in r.get('floors', {}).get('train', {})]
-        ru = [r for r in rs
-              if r['variant'] == FULL_METHOD and 'untrained' in r.get('floors', {}).get('train', {})]
-        per_run = {'random_cell': (rs, 'random_cell', lambda r, s: r['chance'][s]),
-                   'random_object': (rf, 'random_object', lambda r, s: r['floors'][s]['random_object']),
-                   'colour': (rf, f'colour/{patch}', lambda r, s: r['floors'][s]['colour'][patch]),
-                   'untrained': (ru, 'untrained', lambda r, s: r['floors'][s]['untrained'])}
-        if strongest:
-            fk, c = strongest
-            per_run['strongest'] = ([r for r in rf if fk in r['floors']['train']], f'{fk}/{c}',
-                                    lambda r, s: r['floors'][s][fk][c])
-        full = [r for r in rs if r['variant'] == FULL_METHOD]
-        floors[T] = {}
-        for k, (runs, method, value) in per_run.items():
-            if runs:
-                st = _stats([{s: value(r, s) for s in SPLITS} for r in runs])
-                seeds_word = 'seed' if len(runs) == 1 else 'seeds'
-                title = {'colour': f'colour match ({patch} px)',
-                         'untrained': f'untrained encoders ({len(runs)} {seeds_word})',
-                         'strongest': strongest and f'strongest floor: {CANDIDATE_FLOORS[strongest[0]]} '
-                                                    f'({strongest[1]} px)'}.get(k, FLOORS[k])
-                # the floors other than the untrained encoders depend on the samples alone: one run's
-                few = runs if k == 'untrained' else runs[:1]
-                floors[T][k] = {'n': len(runs), 'mean': st['mean'], 'title': title, 'method': method,
-                                'ci': {s: interval(few, method, s) for s in SPLITS},
-                                'std': st['std'] if k == 'untrained' else None}   # the rest: the same samples
-                if k in ('colour', 'strongest'):
-                    floors[T][k]['margin_ci'] = {s: margin_interval(full, method, s) for s in SPLITS}
-    return rows, floors
+def interval(recs, method, split):
+    """(lo, hi) 95 % bootstrap interval of `method`'s mean over recs (episodes and seeds resampled), or None
+    unless every record saved its per-sample values."""
+    if not recs or not all(method in r.get('samples', {}).get(split, {}) for r in recs):
+        return None
+    return stats.bootstrap_ci(*per_sample(recs, method, split), rng=BOOT_SEED)[1:]
+
+
+def margin_interval(recs, method, split):
+    """(lo, hi) 95 % interval of the full method's records minus `method` (a floor of the same samples), a
+    paired bootstrap of the per-sample differences, or None unless every record saved its hits on the same
+    episodes and one of them the floor's (which depends on the samples alone)."""
+    got = [r.get('samples', {}).get(split, {}) for r in recs]
+    floor = next((g for g in got if method in g), None)
+    if not recs or floor is None or not all('learned' in g and np.array_equal(g['episode'], floor['episode'])
+                                            for g in got):
+        return None
+    a, eps, seeds = per_sample(recs, 'learned', split)
+    return stats.bootstrap_ci(a - np.tile(floor[method], len(recs)), eps, seeds, rng=BOOT_SEED)[1:]
 
 
 def _stats(accs):
@@ -313,13 +249,52 @@ def _stats(accs):
             'std': {s: float(vals[s].std(ddof=1)) if len(accs) > 1 else None for s in SPLITS}}
 
 
-def floor_rows(floors):
-    """[(textures, floor dict with its 'key')] in table order (FLOORS)."""
-    return [(T, dict(f[k], key=k)) for T, f in floors.items() for k in FLOORS if k in f]
-
-
-def _std(floor, split):
-    return floor['std'][split] if floor['std'] else None
+def aggregate(records, seeds=None):
+    """The 12 rows of Table I {textures, variant, n, mean, std, ci, paper} (fractions; std None for n < 2),
+    and the floors that were measured, {textures: {floor of FLOORS: {n, mean, std, ci, title, method}}} (std
+    None unless the floor differs per run: the untrained encoders, one per seed; the colour match and the
+    strongest floor also with 'margin_ci', the full method's margin). seeds: only seeds < N (None: all)."""
+    recs = [r for r in records if seeds is None or r['seed'] < seeds]
+    rows = []
+    for T in TEXTURES:
+        for v in VARIANTS:
+            rs = [r for r in recs if r['textures'] == T and r['variant'] == v]
+            rows.append({'textures': T, 'variant': v, 'n': len(rs), **_stats([r['acc'] for r in rs]),
+                         'ci': {s: interval(rs, 'learned', s) for s in SPLITS},
+                         'paper': dict(zip(SPLITS, PAPER[(T, v)]))})
+    floors, patch, strongest = {}, colour_patch(recs), strongest_floor(recs)
+    has = lambda r, k: k in r.get('floors', {}).get('train', {})
+    for T in TEXTURES:
+        rs = [r for r in recs if r['textures'] == T]
+        rf = [r for r in rs if has(r, 'colour')]
+        full = [r for r in rs if r['variant'] == FULL_METHOD]
+        per_run = {'random_cell': (rs, 'random_cell', lambda r, s: r['chance'][s]),   # runs, method, value
+                   'random_object': (rf, 'random_object', lambda r, s: r['floors'][s]['random_object']),
+                   'colour': (rf, f'colour/{patch}', lambda r, s: r['floors'][s]['colour'][patch]),
+                   'untrained': ([r for r in full if has(r, 'untrained')], 'untrained',
+                                 lambda r, s: r['floors'][s]['untrained'])}
+        if strongest:
+            fk, c = strongest
+            per_run['strongest'] = ([r for r in rf if has(r, fk)], f'{fk}/{c}',
+                                    lambda r, s: r['floors'][s][fk][c])
+        titles = {'colour': f'colour match ({patch} px)',
+                  'strongest': strongest and f'strongest floor: {CANDIDATE_FLOORS[strongest[0]]} '
+                                             f'({strongest[1]} px)'}
+        for k, (runs, method, value) in per_run.items():
+            if not runs:
+                continue
+            st = _stats([{s: value(r, s) for s in SPLITS} for r in runs])
+            if k == 'untrained':
+                titles[k] = f'untrained encoders ({len(runs)} seed{"s" if len(runs) > 1 else ""})'
+            # the floors other than the untrained encoders depend on the samples alone: one run's
+            few = runs if k == 'untrained' else runs[:1]
+            f = floors.setdefault(T, {})[k] = {
+                'n': len(runs), 'mean': st['mean'], 'title': titles.get(k, FLOORS[k]), 'method': method,
+                'ci': {s: interval(few, method, s) for s in SPLITS},
+                'std': st['std'] if k == 'untrained' else None}
+            if k in MARGINS:
+                f['margin_ci'] = {s: margin_interval(full, method, s) for s in SPLITS}
+    return rows, floors
 
 
 def margins(rows, floors, floor='colour'):
@@ -328,9 +303,6 @@ def margins(rows, floors, floor='colour'):
     by = {(r['textures'], r['variant']): r for r in rows}
     return {T: {s: by[(T, FULL_METHOD)]['mean'][s] - f[floor]['mean'][s] for s in SPLITS}
             for T, f in floors.items() if floor in f and by[(T, FULL_METHOD)]['n']}
-
-
-MARGINS = {'colour': 'colour match', 'strongest': 'the strongest floor'}
 
 
 def fmt(mean, std, ci=None, sign=''):
@@ -376,11 +348,8 @@ def checks(rows, floors=None):
     return out
 
 
+
 # ----------------------------------------------------------------------------- writers
-
-def _marks(v):
-    return ['✓' if m else '' for m in VARIANTS[v].marks]
-
 
 def to_markdown(rows, floors, title='Table I, reproduced'):
     """A markdown table: one row per (textures, variant), cells 'ours (paper)' in % accuracy, then the
@@ -394,12 +363,14 @@ def to_markdown(rows, floors, title='Table I, reproduced'):
              "(the paper's Table I number).", '',
              '| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for r in rows:
-        cells = [str(r['textures'])] + _marks(r['variant']) + [str(r['n'])]
+        marks = ['✓' if m else '' for m in VARIANTS[r['variant']].marks]
+        cells = [str(r['textures'])] + marks + [str(r['n'])]
         cells += [f'{fmt(r["mean"][s], r["std"][s], _ci(r, s))} ({r["paper"][s]})' for s in SPLITS]
         lines.append('| ' + ' | '.join(cells) + ' |')
-    for T, f in floor_rows(floors):
-        lines.append(f'| {T} | {f["title"]} | | | | ' + ' | '.join(fmt(f['mean'][s], _std(f, s), _ci(f, s))
-                                                                    for s in SPLITS) + ' |')
+    for T, f in ((T, f[k]) for T, f in floors.items() for k in FLOORS if k in f):
+        std = f['std'] or {}
+        lines.append(f'| {T} | {f["title"]} | | | | '
+                     + ' | '.join(fmt(f['mean'][s], std.get(s), _ci(f, s)) for s in SPLITS) + ' |')
     for key, what in MARGINS.items():
         for T, d in margins(rows, floors, key).items():
             ci = floors[T][key].get('margin_ci') or {}
@@ -418,55 +389,6 @@ def to_markdown(rows, floors, title='Table I, reproduced'):
     ck = checks(rows, floors)
     if ck:
         lines += ['', 'Checks:'] + ck
-    return '\n'.join(lines) + '\n'
-
-
-def to_csv(rows, floors):
-    """One line per row, then one per floor (variant = the floor's name, no check marks); accuracies in %,
-    the paper's beside ours, and the random-cell level of each split."""
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator='\n')
-    w.writerow(['textures', 'variant', 'gamma', 'full', 'grasp_place', 'seeds']
-               + [f'{s}_{k}' for s in SPLITS for k in ('mean', 'std', 'paper', 'chance')]
-               + [f'{s}_{k}' for s in SPLITS for k in ('lo', 'hi')])
-    pct = lambda v: '' if v is None else f'{100 * v:.2f}'
-    bounds = lambda d: [pct(x) for s in SPLITS for x in (_ci(d, s) or (None, None))]
-    for r in rows:
-        c = floors.get(r['textures'], {}).get('random_cell', {}).get('mean')
-        line = [r['textures'], r['variant']] + [int(m) for m in VARIANTS[r['variant']].marks] + [r['n']]
-        for s in SPLITS:
-            line += [pct(r['mean'][s]), pct(r['std'][s]), r['paper'][s], '' if c is None else pct(c[s])]
-        w.writerow(line + bounds(r))
-    for T, f in floor_rows(floors):
-        chance = floors[T]['random_cell']['mean']
-        name = f['key'] if f['key'] != 'strongest' else f'strongest={f["method"]}'
-        w.writerow([T, name, '', '', '', f['n'] if f['std'] else '']
-                   + [x for s in SPLITS for x in (pct(f['mean'][s]), pct(_std(f, s)), '', pct(chance[s]))]
-                   + bounds(f))
-    return buf.getvalue()
-
-
-def to_tex(rows, floors):
-    """A tabular in the layout of the paper's Table I; cells 'ours$\\pm$std (paper)', then the floors.
-    Needs amssymb."""
-    lines = ['% Table I reproduced: ours (mean [95 % interval], else mean$\\pm$std over seeds) and the '
-             'paper\'s number in parentheses.',
-             '% Needs \\usepackage{amssymb} for \\checkmark.',
-             '\\begin{tabular}{|c|c|c|c|c|c|c|c|}', '\\hline',
-             'Num Train Textures & Gamma & Full Image & Grasp:Place & Train & Val Train & Val Seen & '
-             'Val Unseen \\\\',
-             '\\hline']
-    tex = lambda m, sd, ci=None: fmt(m, sd, ci).replace(' ± ', '$\\pm$').replace('—', '--')
-    for i, r in enumerate(rows):
-        marks = ['\\checkmark' if m else '' for m in VARIANTS[r['variant']].marks]
-        cells = [tex(r['mean'][s], r['std'][s], _ci(r, s)) + f' ({r["paper"][s]})' for s in SPLITS]
-        lines.append(' & '.join([str(r['textures'])] + marks + cells) + ' \\\\ \\hline')
-        if i + 1 < len(rows) and rows[i + 1]['textures'] != r['textures']:
-            lines.append('\\hline')
-    for T, f in floor_rows(floors):
-        lines.append(f'{T} & \\multicolumn{{3}}{{c|}}{{{f["title"]}}} & '
-                     + ' & '.join(tex(f['mean'][s], _std(f, s), _ci(f, s)) for s in SPLITS) + ' \\\\ \\hline')
-    lines.append('\\end{tabular}')
     return '\n'.join(lines) + '\n'
 
 
@@ -519,35 +441,35 @@ def plot(rows, floors, path, title='Table I'):
 
 
 def build(runs_dir, out_dir, seeds=None, name='table1', title='Table I, reproduced', records=None):
-    """Write NAME.{md,csv,tex,png} into out_dir; returns (rows, floors) of aggregate. records: load_evals of
+    """Write NAME.md and NAME.png into out_dir; returns (rows, floors) of aggregate. records: load_evals of
     runs_dir when the caller has them already."""
     rows, floors = aggregate(load_evals(runs_dir) if records is None else records, seeds)
     os.makedirs(out_dir, exist_ok=True)
-    for ext, text in (('md', to_markdown(rows, floors, title)), ('csv', to_csv(rows, floors)),
-                      ('tex', to_tex(rows, floors))):
-        atomic_write_bytes(os.path.join(out_dir, f'{name}.{ext}'), text.encode())
+    atomic_write_bytes(os.path.join(out_dir, f'{name}.md'), to_markdown(rows, floors, title).encode())
     plot(rows, floors, os.path.join(out_dir, f'{name}.png'), title)
     return rows, floors
 
 
+def build_parser():
+    p = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--runs', required=True, help='folder of run folders holding offline_eval.json (required)')
+    p.add_argument('--out', required=True, help='where table1.md and table1.png go (required)')
+    p.add_argument('--seeds', type=positive_int, default=None,
+                   help='use only seeds 0..N-1 (default: every seed found)')
+    p.add_argument('--name', default='table1',
+                   help='output file stem, e.g. table1_as_written (default: table1)')
+    p.add_argument('--title', default='Table I, reproduced', help='title line (default: Table I, reproduced)')
+    return p
+
+
 def main(argv=None):
-    ap = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--runs', required=True,
-                    help='folder of run folders holding offline_eval.json (required)')
-    ap.add_argument('--out', required=True, help='where table1.{md,csv,tex,png} go (required)')
-    ap.add_argument('--seeds', type=positive_int, default=None,
-                    help='use only seeds 0..N-1 (default: every seed found)')
-    ap.add_argument('--name', default='table1',
-                    help='output file stem, e.g. table1_as_written (default: table1)')
-    ap.add_argument('--title', default='Table I, reproduced',
-                    help='title line (default: Table I, reproduced)')
-    args = ap.parse_args(argv)
+    args = build_parser().parse_args(argv)
     if os.path.basename(args.name) != args.name or args.name in ('', '.', '..'):
         raise InputError(f'--name {args.name}: a file stem, not a path (the files go into --out). '
                          f'Pass a name like table1_as_written.')
     rows, floors = build(args.runs, args.out, args.seeds, args.name, args.title)
     sys.stdout.write(to_markdown(rows, floors, args.title))
-    print(f'-> {args.out}/{args.name}.md, .csv, .tex, .png')
+    print(f'-> {args.out}/{args.name}.md, .png')
 
 
 if __name__ == '__main__':

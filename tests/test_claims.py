@@ -39,17 +39,9 @@ def test_a_difference_is_called_only_with_two_seeds_per_arm():
     assert claim_of(best, flipped)['call'] == 'contradicted'
 
 
-def test_no_harder_allows_a_drop_within_the_margin_and_seeds_needed():
-    recs = [run(50, FULL, s, 0.75) for s in (0, 1)]
-    r = claim_of('new textures are no harder', recs)       # the same accuracy on Val Seen and Val Train
+def test_no_harder_allows_a_drop_within_the_margin():
+    r = claim_of('new textures are no harder', [run(50, FULL, s, 0.75) for s in (0, 1)])   # no drop at all
     assert r['call'] == 'confirmed' and r['diff'] == 0.0
-    # two seeds of the full method 10 points apart on Val Unseen, the variant at the mean: not resolved, and
-    # 2 (1.96 sd / d)^2 seeds per arm would resolve it (sd = 7.07, d = 2.5 points)
-    recs = [run(10, FULL, 0, 0.75), run(10, FULL, 1, 0.5), run(10, 'gamma', 0, 0.6), run(10, 'gamma', 1, 0.6)]
-    for r in recs:
-        r['acc']['val_unseen'] = {0: 0.7, 1: 0.6}.get(r['seed']) if r['variant'] == FULL else 0.625
-    c = next(c for c in claims.paper_claims() if c.text.endswith('(against Gamma)') and c.a[0] == 10)
-    assert claims.seeds_needed(recs, c, 2.5) == int(np.ceil(2 * (1.96 * np.std([70, 60], ddof=1) / 2.5) ** 2))
 
 
 def test_claims_md_has_a_row_per_claim(tmp_path):
@@ -62,17 +54,17 @@ def test_claims_md_has_a_row_per_claim(tmp_path):
 
 
 def test_seeds_needed_counts_the_test_samples_share_that_seeds_do_not_shrink():
-    """With the seeds' variance alone, 2 (1.96 sd / gap)^2 seeds; with a measured standard error whose
-    samples' share leaves room, more; where that share alone reaches the line, none suffice (inf); never
-    fewer than the seeds that already failed to resolve it."""
+    """With the seeds' variance alone, 2 (1.96 sd / gap)^2 seeds (sd = 7.07, gap 2.5 points); with a measured
+    standard error whose samples' share leaves room, more; where that share alone reaches the line, none
+    suffice (inf); never fewer than the seeds that already failed to resolve it."""
     recs = [run(10, FULL, 0, 0.75), run(10, FULL, 1, 0.5), run(10, 'gamma', 0, 0.6), run(10, 'gamma', 1, 0.6)]
     for r in recs:
         r['acc']['val_unseen'] = {0: 0.7, 1: 0.6}.get(r['seed']) if r['variant'] == FULL else 0.625
     c = next(c for c in claims.paper_claims() if c.text.endswith('(against Gamma)') and c.a[0] == 10)
-    sd = np.std([70, 60], ddof=1)                                    # 7.07 points
-    seeds_var = 2 * sd ** 2
+    seeds_var = 2 * np.std([70, 60], ddof=1) ** 2
+    assert claims.seeds_needed(recs, c, 2.5) == int(np.ceil(seeds_var / (2.5 / 1.96) ** 2))
     se = np.sqrt(seeds_var / 2 + 1.0)                               # 1 point^2 of the samples' share, 2 seeds
-    room = (2.5 / 1.96) ** 2 - 1.0
-    assert claims.seeds_needed(recs, c, 2.5, se, 2) == int(np.ceil(seeds_var / room)) > claims.seeds_needed(recs, c, 2.5)
+    assert claims.seeds_needed(recs, c, 2.5, se, 2) == int(np.ceil(seeds_var / ((2.5 / 1.96) ** 2 - 1.0))) > \
+        claims.seeds_needed(recs, c, 2.5)
     assert claims.seeds_needed(recs, c, 2.5, np.sqrt(seeds_var / 2 + 2.0), 2) == math.inf    # 1.96^2 * 2 > 2.5^2
     assert claims.seeds_needed(recs, c, 50.0, se, 3) == 4                                      # more than 3

@@ -1,7 +1,5 @@
-"""table1.py: the table builder on fixed inputs gives the expected markdown, csv and tex."""
-import csv
+"""table1.py: the table builder on fixed inputs gives the expected markdown and figure."""
 import glob
-import io
 import os
 import re
 import sys
@@ -88,52 +86,8 @@ def table():
     return T.aggregate(RECORDS, seeds=2)
 
 
-def test_markdown(table):
+def test_markdown_and_the_seeds_filter(table):
     assert T.to_markdown(*table) == EXPECTED_MD
-
-
-def test_csv(table):
-    text = T.to_csv(*table)
-    lines = text.splitlines()
-    assert len(lines) == 13 + 5       # 12 rows, then the floors: 4 of the 10-texture block, 1 of the 50
-    assert lines[0] == ('textures,variant,gamma,full,grasp_place,seeds,'
-                        'train_mean,train_std,train_paper,train_chance,'
-                        'val_train_mean,val_train_std,val_train_paper,val_train_chance,'
-                        'val_seen_mean,val_seen_std,val_seen_paper,val_seen_chance,'
-                        'val_unseen_mean,val_unseen_std,val_unseen_paper,val_unseen_chance,'
-                        'train_lo,train_hi,val_train_lo,val_train_hi,val_seen_lo,val_seen_hi,val_unseen_lo,val_unseen_hi')
-    no_ci = ',' * 8                   # these records saved no per-sample hits: no intervals
-    assert lines[1] == '10,gamma,1,0,0,0,,,23,5.00,,,22,6.00,,,20,7.00,,,21,8.00' + no_ci
-    assert lines[5] == '10,full_gp,0,1,1,1,30.00,,23,5.00,31.00,,26,6.00,32.00,,30,7.00,33.00,,29,8.00' + no_ci
-    assert lines[6] == ('10,full_gamma_gp,1,1,1,2,85.00,7.07,88,5.00,55.00,7.07,54,6.00,'
-                        '60.00,7.07,59,7.00,55.00,7.07,60,8.00' + no_ci)
-    assert lines[7] == '50,gamma,1,0,0,1,25.00,,23,4.00,24.00,,24,5.00,23.00,,25,6.00,22.00,,24,7.00' + no_ci
-    assert lines[13] == '10,random_cell,,,,,5.00,,,5.00,6.00,,,6.00,7.00,,,7.00,8.00,,,8.00' + no_ci
-    assert lines[15] == '10,colour,,,,,30.00,,,5.00,45.00,,,6.00,30.00,,,7.00,30.00,,,8.00' + no_ci
-    assert lines[16] == '10,untrained,,,,2,15.00,7.07,,5.00,16.00,7.07,,6.00,17.00,7.07,,7.00,18.00,7.07,,8.00' + no_ci
-    rows = list(csv.DictReader(io.StringIO(text)))
-    assert [r['variant'] for r in rows] == list(T.VARIANTS) * 2 + ['random_cell', 'random_object', 'colour',
-                                                                    'untrained', 'random_cell']
-
-
-def test_tex(table):
-    lines = T.to_tex(*table).splitlines()
-    assert lines[2] == '\\begin{tabular}{|c|c|c|c|c|c|c|c|}' and lines[-1] == '\\end{tabular}'
-    head = next(i for i, ln in enumerate(lines) if ln.startswith('Num Train Textures'))
-    assert lines[head + 1] == '\\hline'
-    body = lines[head + 2:]
-    assert body[0] == '10 & \\checkmark &  &  & -- (23) & -- (22) & -- (20) & -- (21) \\\\ \\hline'
-    assert body[5] == ('10 & \\checkmark & \\checkmark & \\checkmark & 85.0$\\pm$7.1 (88) & 55.0$\\pm$7.1 (54) & '
-                       '60.0$\\pm$7.1 (59) & 55.0$\\pm$7.1 (60) \\\\ \\hline')
-    assert body[6] == '\\hline'       # the double rule between the 10- and 50-texture blocks
-    assert body[7] == '50 & \\checkmark &  &  & 25.0 (23) & 24.0 (24) & 23.0 (25) & 22.0 (24) \\\\ \\hline'
-    assert body[13] == '10 & \\multicolumn{3}{c|}{random cell} & 5.0 & 6.0 & 7.0 & 8.0 \\\\ \\hline'
-    assert body[16] == ('10 & \\multicolumn{3}{c|}{untrained encoders (2 seeds)} & 15.0$\\pm$7.1 & 16.0$\\pm$7.1 & '
-                        '17.0$\\pm$7.1 & 18.0$\\pm$7.1 \\\\ \\hline')
-    assert sum(1 for ln in body if re.match(r'(10|50) & ', ln) and 'multicolumn' not in ln) == 12
-
-
-def test_seeds_filter_and_all(table):
     rows, _ = T.aggregate(RECORDS)                         # seeds=None: all three seeds of the full method
     full = next(r for r in rows if r['textures'] == 10 and r['variant'] == 'full_gamma_gp')
     assert full['n'] == 3 and full['mean']['train'] == pytest.approx(1.7 / 3)
@@ -178,11 +132,9 @@ def test_build_writes_files(tmp_path):
     rows, _ = T.build(str(tmp_path / 'runs'), str(tmp_path / 'results'))
     full = next(r for r in rows if r['textures'] == 10 and r['variant'] == 'full_gamma_gp')
     assert full['n'] == 2 and full['mean']['val_unseen'] == pytest.approx(0.55)
-    res = tmp_path / 'results'                          # each file holds the row: mean 55.0 % over 2 seeds
+    res = tmp_path / 'results'
     assert '| 10 | ✓ | ✓ | ✓ | 2 | 85.0 ± 7.1' in (res / 'table1.md').read_text()
-    assert '10 & \\checkmark & \\checkmark & \\checkmark & 85.0$\\pm$7.1' in (res / 'table1.tex').read_text()
-    row = next(r for r in csv.DictReader(open(res / 'table1.csv')) if r['variant'] == 'full_gamma_gp')
-    assert float(row['val_unseen_mean']) == pytest.approx(55.0) and row['seeds'] == '2'
+    assert sorted(os.listdir(res)) == ['table1.md', 'table1.png']
     assert_figure(res / 'table1.png')
 
 
@@ -239,11 +191,6 @@ def test_intervals_over_episodes_and_seeds(tmp_path):
     assert ('| 50 | Full + Gamma + G:P minus the strongest floor | | | | +25.0 [+25.0, +25.0] | +25.0 [+25.0, +25.0] | '
             in md)
     assert '| 50 | Full + Gamma + G:P minus colour match | | | | +50.0 [+50.0, +50.0] |' in md
-    head, *lines = (tmp_path / 'results' / 'table1.csv').read_text().splitlines()
-    row = dict(zip(head.split(','), next(ln for ln in lines if ln.startswith('50,full_gamma_gp')).split(',')))
-    assert (row['val_unseen_lo'], row['val_unseen_hi']) == ('50.00', '50.00')
-    assert any(ln.startswith('50,strongest=chroma/1x1,') for ln in lines)
-    assert '50.0 [50.0, 50.0] (71)' in (tmp_path / 'results' / 'table1.tex').read_text()
     # a torn per-sample file is refused by name, with what to do
     (tmp_path / 'runs' / 's1' / 'offline_eval_samples.npz').write_bytes(b'PK\x03\x04 torn')
     with pytest.raises(T.InputError, match='^[^ ]*offline_eval_samples.npz: not an offline_eval.py per-sample file '
