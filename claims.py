@@ -132,10 +132,9 @@ def to_markdown(records):
     return '\n'.join(lines) + '\n'
 
 
-def build(runs_dir, out_dir, records=None):
-    """Write OUT/claims.md from the runs' offline_eval.json and per-sample files (records: table1.load_evals
-    of runs_dir when the caller has them already); returns its text."""
-    text = to_markdown(table1.load_evals(runs_dir) if records is None else records)
+def build(runs_dir, out_dir):
+    """Write OUT/claims.md from the runs' offline_eval.json and per-sample files; returns its text."""
+    text = to_markdown(table1.load_evals(runs_dir))
     os.makedirs(out_dir, exist_ok=True)
     atomic_write_bytes(os.path.join(out_dir, 'claims.md'), text.encode())
     return text

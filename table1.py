@@ -291,7 +291,7 @@ def aggregate(records, seeds=None):
             f = floors.setdefault(T, {})[k] = {
                 'n': len(runs), 'mean': st['mean'], 'title': titles.get(k, FLOORS[k]), 'method': method,
                 'ci': {s: interval(few, method, s) for s in SPLITS},
-                'std': st['std'] if k == 'untrained' else None}
+                'std': st['std'] if k == 'untrained' else dict.fromkeys(SPLITS)}
             if k in MARGINS:
                 f['margin_ci'] = {s: margin_interval(full, method, s) for s in SPLITS}
     return rows, floors
@@ -315,11 +315,6 @@ def fmt(mean, std, ci=None, sign=''):
     return f'{100 * mean:{sign}.1f}' + (f' ± {100 * std:.1f}' if std is not None else '')
 
 
-def _ci(d, s):
-    """The interval of split s in a row or floor dict d, or None."""
-    return (d.get('ci') or {}).get(s)
-
-
 def checks(rows, floors=None):
     """The paper's claims measured on our rows (Val Unseen): the full method against every variant that
     lacks one of its parts, Val Unseen against Val Seen, and the full method against the colour match
@@ -339,7 +334,7 @@ def checks(rows, floors=None):
                          + (f'{100 * (m - o["mean"]["val_unseen"]):+.1f}' if o['n'] else 'not run'))
         gap = 100 * (m - best['mean']['val_seen'])
         out.append(f'- {T} textures: Full + Gamma + G:P on Val Unseen '
-                   f'{fmt(m, best["std"]["val_unseen"], _ci(best, "val_unseen"))}; '
+                   f'{fmt(m, best["std"]["val_unseen"], best["ci"]["val_unseen"])}; '
                    f'minus each variant lacking one part (points): {", ".join(parts)}; '
                    f'Val Unseen minus Val Seen: {gap:+.1f} points.')
         if T in marg:
@@ -355,7 +350,7 @@ def to_markdown(rows, floors, title='Table I, reproduced'):
     """A markdown table: one row per (textures, variant), cells 'ours (paper)' in % accuracy, then the
     floors of each texture count and the full method's margin over the colour match."""
     head = ['Textures', 'Gamma', 'Full', 'Grasp:Place', 'Seeds'] + [SPLIT_TITLES[s] for s in SPLITS]
-    with_ci = any(_ci(r, s) for r in rows for s in SPLITS)
+    with_ci = any(r['ci'][s] for r in rows for s in SPLITS)
     ours = ('ours as mean [95 % interval: a bootstrap over episodes and seeds] (mean ± std over seeds for '
             'runs without per-sample results)' if with_ci else 'ours as mean ± std over seeds')
     lines = [f'# {title}', '',
@@ -365,15 +360,14 @@ def to_markdown(rows, floors, title='Table I, reproduced'):
     for r in rows:
         marks = ['✓' if m else '' for m in VARIANTS[r['variant']].marks]
         cells = [str(r['textures'])] + marks + [str(r['n'])]
-        cells += [f'{fmt(r["mean"][s], r["std"][s], _ci(r, s))} ({r["paper"][s]})' for s in SPLITS]
+        cells += [f'{fmt(r["mean"][s], r["std"][s], r["ci"][s])} ({r["paper"][s]})' for s in SPLITS]
         lines.append('| ' + ' | '.join(cells) + ' |')
     for T, f in ((T, f[k]) for T, f in floors.items() for k in FLOORS if k in f):
-        std = f['std'] or {}
         lines.append(f'| {T} | {f["title"]} | | | | '
-                     + ' | '.join(fmt(f['mean'][s], std.get(s), _ci(f, s)) for s in SPLITS) + ' |')
+                     + ' | '.join(fmt(f['mean'][s], f['std'][s], f['ci'][s]) for s in SPLITS) + ' |')
     for key, what in MARGINS.items():
         for T, d in margins(rows, floors, key).items():
-            ci = floors[T][key].get('margin_ci') or {}
+            ci = floors[T][key]['margin_ci']
             lines.append(f'| {T} | Full + Gamma + G:P minus {what} | | | | '
                          + ' | '.join(fmt(d[s], None, ci.get(s), '+') for s in SPLITS) + ' |')
     lines += ['', 'Floors, training-free and on the same samples with the same metric: random cell (the '
@@ -413,7 +407,7 @@ def plot(rows, floors, path, title='Table I'):
             xs = x + (j - 1.5) * width
             m = [100 * (r['mean'][s] or 0) for r in rs]
             # the 95 % interval where the runs saved per-sample hits, else the seed spread (none for 1 seed)
-            e = np.array([[100 * abs(r['mean'][s] - b) for b in _ci(r, s)] if _ci(r, s) else
+            e = np.array([[100 * abs(r['mean'][s] - b) for b in r['ci'][s]] if r['ci'][s] else
                           [100 * r['std'][s]] * 2 if r['std'][s] is not None else [np.nan] * 2 for r in rs]).T
             ax.bar(xs, m, width, yerr=e, capsize=2, color=colours[j], label=SPLIT_TITLES[s])
             ax.plot(xs, [r['paper'][s] for r in rs], '_', color='k', ms=9, mew=2,
@@ -428,7 +422,7 @@ def plot(rows, floors, path, title='Table I'):
         ax.set_ylim(0, 100)
         ax.grid(axis='y', alpha=0.3)
     axes[0].set_ylabel('offline accuracy, %')
-    spread = '95 % intervals' if any(_ci(r, s) for r in rows for s in SPLITS) else '± std over seeds'
+    spread = '95 % intervals' if any(r['ci'][s] for r in rows for s in SPLITS) else '± std over seeds'
     fig.suptitle(f'{title}: ours (bars, {spread}), the paper (black ticks), training-free floors (lines, '
                  f'in the colour of their split)', fontsize=10)
     # one legend under the panels, clear of the bars: the splits, the paper's ticks, the floors' styles
@@ -440,10 +434,9 @@ def plot(rows, floors, path, title='Table I'):
     save_figure(fig, path)
 
 
-def build(runs_dir, out_dir, seeds=None, name='table1', title='Table I, reproduced', records=None):
-    """Write NAME.md and NAME.png into out_dir; returns (rows, floors) of aggregate. records: load_evals of
-    runs_dir when the caller has them already."""
-    rows, floors = aggregate(load_evals(runs_dir) if records is None else records, seeds)
+def build(runs_dir, out_dir, seeds=None, name='table1', title='Table I, reproduced'):
+    """Write NAME.md and NAME.png into out_dir; returns (rows, floors) of aggregate."""
+    rows, floors = aggregate(load_evals(runs_dir), seeds)
     os.makedirs(out_dir, exist_ok=True)
     atomic_write_bytes(os.path.join(out_dir, f'{name}.md'), to_markdown(rows, floors, title).encode())
     plot(rows, floors, os.path.join(out_dir, f'{name}.png'), title)

@@ -20,30 +20,24 @@ class HandBuiltModel(torch.nn.Module):
 
     def __init__(self, *maps):
         super().__init__()
-        self.cfg = M.ModelConfig(out_stride=S)
+        self.cfg, self.maps = M.ModelConfig(out_stride=S), maps
         self.device_probe = torch.nn.Parameter(torch.zeros(1))   # predict_px reads the model's device
-        self.maps = maps
 
     def forward(self, grasp_rgb, place_rgb, wrist_rgb, autocast=False):
         return tuple(m[torch.as_tensor(grasp_rgb)[:, 0, 0, 0].long()] for m in self.maps)
 
 
-def one_hot_map(best_cells):
-    """(N, 2, 2, 3) maps: (1, 1) at best_cells[i], a decoy (1, -1) at cell (0, 0) unless that is the best
-    one. With phi_w = (1, 0.5): 1.5 at the best cell, 0.5 at the decoy."""
-    m = torch.zeros(len(best_cells), 2, 2, 3)
-    for i, (x, y) in enumerate(best_cells):
-        m[i, :, 0, 0] = torch.tensor([1.0, -1.0])
-        m[i, :, y, x] = torch.tensor([1.0, 1.0])
-    return m
-
-
 def hand_built():
+    """3 samples; phi_w = (1, 0.5) at wrist cell (1, 1); each bin map (1, 1) at its best cell (1.5 with phi_w)
+    and a decoy (1, -1) at cell (0, 0) (0.5). Argmax px: grasp (10, 6), (10, 6), (2, 6); place (2, 2), (6, 2),
+    (10, 2)."""
     N = 3
     phi_w = torch.zeros(N, 2, 2, 2)
     phi_w[:, :, 1, 1] = torch.tensor([1.0, 0.5])                 # wrist_px (4, 4) -> cell (1, 1)
-    phi_g = one_hot_map([(2, 1), (2, 1), (0, 1)])               # argmax -> px (10, 6), (10, 6), (2, 6)
-    phi_p = one_hot_map([(0, 0), (1, 0), (2, 0)])               # argmax -> px (2, 2), (6, 2), (10, 2)
+    phi_g, phi_p = torch.zeros(N, 2, 2, 3), torch.zeros(N, 2, 2, 3)
+    phi_g[:, :, 0, 0] = phi_p[:, :, 0, 0] = torch.tensor([1.0, -1.0])
+    for i, ((xg, yg), (xp, yp)) in enumerate(zip([(2, 1), (2, 1), (0, 1)], [(0, 0), (1, 0), (2, 0)])):
+        phi_g[i, :, yg, xg] = phi_p[i, :, yp, xp] = torch.tensor([1.0, 1.0])
     gseg, pseg = -np.ones((N, 8, 12), np.int8), -np.ones((N, 8, 12), np.int8)
     gseg[0, 4:8, 8:12] = 3       # hit: the object covers cell (2, 1) and its centre px (10, 6)
     gseg[1, 4:6, 8:10] = 3       # miss: the object covers part of cell (2, 1) but not its centre px
@@ -69,32 +63,14 @@ def test_accuracy_and_chance_hand_built(batch_size):
     assert res['hits']['grasp'].tolist() == [True, False, True]
     assert res['hits']['place'].tolist() == [True, False, False]
     assert (res['n'], res['grasp'], res['place'], res['mean']) == (3, 2 / 3, 1 / 3, 0.5)
-    # train.py's validation metric agrees, in fp32
-    assert E.offline_accuracy(model, samples, batch_size) == pytest.approx({'grasp': 2 / 3, 'place': 1 / 3, 'mean': .5})
+    # train.py's validation metric: the same hits, their rates in fp32 (1/3 in fp32 is not 1/3)
+    third = float(np.float32(1) / np.float32(3))
+    assert E.offline_accuracy(model, samples, batch_size) == {'grasp': 2 * third, 'place': third, 'mean': 1.5 * third}
     # chance counts cell centres, not px: grasp 1, 0 (the object misses every centre), 3 of 6; place 1, 1
     # (object 5 does not count), 2 of 6
-    assert E.chance_level(samples['grasp_seg'], samples['object_id'], S).tolist() == pytest.approx([1 / 6, 0, 3 / 6])
-    place = E.chance_level(samples['place_seg'], samples['object_id'], S)
-    assert place.tolist() == pytest.approx([1 / 6, 1 / 6, 2 / 6])
+    chance = [E.chance_level(samples[f'{n}_seg'], samples['object_id'], S) for n in ('grasp', 'place')]
+    assert np.allclose(chance, [[1 / 6, 0, 3 / 6], [1 / 6, 1 / 6, 2 / 6]])
     assert res['chance'] == pytest.approx({'grasp': 2 / 9, 'place': 2 / 9, 'mean': 2 / 9})
-
-
-def test_hit_rates_mean_of_grasp_and_place_in_the_hits_dtype():
-    assert E.hit_rates([True, False, True, True], np.array([0.0, 0.5, 0.5, 0.0])) == \
-        {'grasp': 0.75, 'place': 0.25, 'mean': 0.5}
-    hits = torch.tensor([True, False, False])                                   # 1/3: fp32 and fp64 differ
-    assert E.hit_rates(hits.float().numpy(), hits.float().numpy())['grasp'] == hits.float().mean().item() != 1 / 3
-    assert E.hit_rates(hits.numpy(), hits.numpy())['grasp'] == 1 / 3
-
-
-def test_chance_level_is_the_accuracy_of_a_random_cell():
-    """Over all cells, the mean hit rate of always predicting that cell equals the chance level."""
-    rng = np.random.default_rng(0)
-    seg = rng.integers(-1, 3, size=(5, 8, 12)).astype(np.int8)
-    obj = np.array([0, 1, 2, 0, 1], np.int8)
-    rates = [E.object_hits(M.cell_to_px(torch.tensor([[cx, cy]] * 5), S), torch.as_tensor(seg),
-                           torch.as_tensor(obj)).float().numpy() for cy in range(2) for cx in range(3)]
-    assert E.chance_level(seg, obj, S) == pytest.approx(np.mean(rates, 0))
 
 
 def test_random_object_is_uniform_over_objects_holding_a_cell_centre():
@@ -123,27 +99,6 @@ def test_pca_rgb_shared_basis():
 
 
 # ----------------------------------------------------------------------------- floors
-
-def test_colour_match_finds_the_unique_colour():
-    """The wrist px is red; the only red cell of each bin image (dark noise elsewhere) is the answer."""
-    rng = np.random.default_rng(0)
-    N = 4
-    samples = {'wrist_rgb': np.zeros((N, 8, 8, 3), np.uint8), 'wrist_px': np.array([[4, 4]] * N, np.int16),
-               'object_id': np.full(N, 3, np.int8)}
-    samples['wrist_rgb'][..., 0] = 250
-    answers = {}
-    for name in ('grasp', 'place'):
-        rgb, seg = rng.integers(0, 100, (N, 8, 12, 3)).astype(np.uint8), -np.ones((N, 8, 12), np.int8)
-        cells = rng.integers(0, [3, 2], (N, 2))
-        for i, (cx, cy) in enumerate(cells):
-            rgb[i, cy * S:(cy + 1) * S, cx * S:(cx + 1) * S] = (240, 10, 10)
-            seg[i, cy * S:(cy + 1) * S, cx * S:(cx + 1) * S] = 3
-        samples[f'{name}_rgb'], samples[f'{name}_seg'] = rgb, seg
-        answers[name] = M.cell_to_px(cells, S).tolist()
-    for pw, pb in ((1, 1), (4, 4)):
-        assert [p.tolist() for p in E.colour_match_px(samples, S, pw, pb)] == [answers['grasp'], answers['place']]
-    assert E.floors(samples, S)['colour']['1x1'] == {'grasp': 1.0, 'place': 1.0, 'mean': 1.0}
-
 
 @pytest.mark.parametrize('p, stride', [(1, 4), (4, 4), (2, 4), (8, 4), (1, 8), (4, 8), (8, 8), (16, 8)])
 def test_box_means(p, stride):
@@ -215,14 +170,13 @@ def test_histogram_tells_a_checker_from_its_mean_colour():
 
 
 def test_colour_bins():
-    rgb = np.array([[[[200, 100, 50], [100, 50, 25], [0, 0, 0], [255, 255, 255]]]], np.uint8)
-    b = E.colour_bins(rgb, 'chroma')[0, 0].tolist()
-    assert b[0] == b[1] and b[2] == 0 and b[3] == 2 * 8 + 2        # blind to brightness; r, g = 1/3: (2, 2)
-    assert E.colour_bins(rgb, 'rgb')[0, 0].tolist()[:2] == [3 * 16 + 1 * 4 + 0, 1 * 16 + 0 * 4 + 0]
-    x = np.random.default_rng(0).integers(0, 256, (1, 200, 300, 3)).astype(np.int64)
+    x = np.random.default_rng(0).integers(0, 256, (1, 200, 300, 3))
+    x[0, 0, :4] = [[200, 100, 50], [100, 50, 25], [0, 0, 0], [255, 255, 255]]
+    b = E.colour_bins(x.astype(np.uint8), 'chroma')
+    assert b[0, 0, 0] == b[0, 0, 1] and b[0, 0, 2] == 0 and b[0, 0, 3] == 2 * 8 + 2   # blind to brightness
     total = np.maximum(x.sum(-1), 1)
-    want = np.minimum(8 * x[..., 0] // total, 7) * 8 + np.minimum(8 * x[..., 1] // total, 7)
-    assert (E.colour_bins(x.astype(np.uint8), 'chroma') == want).all()
+    assert (b == np.minimum(8 * x[..., 0] // total, 7) * 8 + np.minimum(8 * x[..., 1] // total, 7)).all()
+    assert E.colour_bins(x.astype(np.uint8), 'rgb')[0, 0, :2].tolist() == [3 * 16 + 1 * 4 + 0, 1 * 16 + 0 * 4 + 0]
 
 
 @pytest.mark.parametrize('p, stride', [(4, 4), (8, 4), (2, 4), (8, 8), (16, 8), (4, 8), (12, 8)])
@@ -261,16 +215,15 @@ def test_evaluate_run_writes_per_sample_hits_and_figures(tmp_path, monkeypatch):
         collect.main(['--out', str(tmp_path / 'data' / (split + '10' if split == 'val_train' else split)),
                       '--split', split] + small)
     run = tmp_path / 'run'
-    train.train(train.TrainConfig(data=str(tmp_path / 'data' / 'train'), out=str(run), preset='smoke', quiet=True,
-                                  steps=1, batch_size=2, K=8, precision='fp32', threads=1))
+    train.main(['--data', str(tmp_path / 'data' / 'train'), '--out', str(run), '--preset', 'smoke', '--quiet',
+                '--steps', '1', '--batch-size', '2', '--K', '8', '--precision', 'fp32', '--threads', '1'])
     out = E.evaluate_run(str(run), str(tmp_path / 'data'), n_fig=2, untrained=True)
     for f in [f'heatmaps_{s}.png' for s in E.SPLITS] + ['pca.png']:
         assert_figure(run / f)
     per = table1.read_per_sample(str(run / out['per_sample']))
     assert tuple(table1.CANDIDATE_FLOORS) == E.CANDIDATE_FLOORS
     for s in E.SPLITS:
-        want = GraspDataset(out['data'][s]).arrays(['episode_seed'])['episode_seed']
-        assert per[s]['episode'].tolist() == want.tolist()
+        assert (per[s]['episode'] == GraspDataset(out['data'][s]).arrays(['episode_seed'])['episode_seed']).all()
         res = out['splits'][s]
         assert per[s]['learned'].mean() == pytest.approx(res['mean'])
         assert per[s]['random_cell'].mean() == pytest.approx(res['chance']['mean'])

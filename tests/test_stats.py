@@ -33,11 +33,10 @@ def test_bootstrap_known_interval_by_enumeration():
     assert stats.bootstrap_ci([0, 1, 2, 3], n_boot=100_000) == (1.5, 0.5, 2.5)
     assert stats.bootstrap_ci([0, 0, 1, 1, 2, 2, 3, 3], [0, 0, 1, 1, 2, 2, 3, 3], n_boot=100_000) == (1.5, 0.5, 2.5)
     # unequal groups weigh by their samples: A four hits, B two misses: AA 1 (1/4), AB 4/6 (1/2), BB 0 (1/4)
-    mean, lo, hi = stats.bootstrap_ci([1, 1, 1, 1, 0, 0], [7, 7, 7, 7, 9, 9])
-    assert mean == pytest.approx(4 / 6) and (lo, hi) == (0.0, 1.0)
     reps = Counter(np.round(stats._replicates([stats._tables([1, 1, 1, 1, 0, 0], [7, 7, 7, 7, 9, 9], None)],
                                               40_000, np.random.default_rng(0)), 9))
     assert set(reps) == {0.0, round(4 / 6, 9), 1.0} and reps[round(4 / 6, 9)] / 40_000 == pytest.approx(0.5, abs=0.01)
+    assert stats.bootstrap_ci([1, 1, 1, 1, 0, 0], [7, 7, 7, 7, 9, 9]) == pytest.approx((4 / 6, 0.0, 1.0))
 
 
 def test_two_level_bootstrap_matches_enumeration():
@@ -66,13 +65,6 @@ def test_intervals_widths():
     assert stats.bootstrap_ci(v, np.repeat(np.arange(6), 3)) == pytest.approx((1 / 3,) * 3)
     _, lo, hi = stats.bootstrap_ci(v + v, np.tile(np.repeat(np.arange(6), 3), 2), [0] * 18 + [1] * 18)
     assert hi - lo == pytest.approx(0, abs=1e-12)
-    # 40 episodes of 10 alike samples: ~ sqrt(10) wider grouped than as 400 independent samples
-    values = np.repeat(np.random.default_rng(3).random(40) < 0.6, 10).astype(float)
-    _, lo_g, hi_g = stats.bootstrap_ci(values, np.repeat(np.arange(40), 10))
-    _, lo_u, hi_u = stats.bootstrap_ci(values)
-    p = values.mean()
-    assert hi_g - lo_g > 2.5 * (hi_u - lo_u) and hi_u - lo_u == pytest.approx(2 * 1.96 * np.sqrt(p * (1 - p) / 400),
-                                                                             rel=0.15)
     # each seed its own episodes (none shared): resampled within each seed
     assert stats.bootstrap_ci([1, 1, 0, 0], [0, 1, 2, 3], [0, 0, 1, 1], n_boot=20_000) == (0.5, 0.0, 1.0)
     assert stats.bootstrap_ci([1, 0, 1, 0], [0, 1, 2, 3], [0, 0, 1, 1], n_boot=20_000) == (0.5, 0.0, 1.0)

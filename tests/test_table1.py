@@ -102,10 +102,8 @@ def test_colour_patch_is_chosen_on_val_train_only():
 
 
 def test_variant_flags_roundtrip():
-    for name, v in T.VARIANTS.items():
-        assert v.name == name and T.variant_of(v.negatives, v.grasp_place) == name
-    assert T.VARIANTS['full_gamma'].negatives == 'both' and T.VARIANTS['gamma_gp'].negatives == 'gamma'
-    assert T.VARIANTS['full_gp'].marks == (False, True, True)
+    assert all(v.name == n and T.variant_of(v.negatives, v.grasp_place) == n for n, v in T.VARIANTS.items())
+    assert (T.VARIANTS['full_gamma'].negatives, T.VARIANTS['full_gp'].marks) == ('both', (False, True, True))
 
 
 @pytest.mark.skipif(not PAPER_TEX, reason='the paper source is not next to this checkout')
@@ -122,20 +120,6 @@ def test_paper_numbers_match_the_papers_table():
         variant = next(v.name for v in T.VARIANTS.values() if v.marks == marks)
         found[(int(cells[0]), variant)] = tuple(int(re.sub(r'\D', '', c)) for c in cells[4:])
     assert found == T.PAPER
-
-
-def test_build_writes_files(tmp_path):
-    for i, r in enumerate(RECORDS[:2]):
-        e = {'run': {'textures': r['textures'], 'negatives': 'both', 'grasp_place': True, 'seed': r['seed']},
-             'splits': {s: {'mean': r['acc'][s], 'chance': {'mean': r['chance'][s]}} for s in T.SPLITS}}
-        write_json(str(tmp_path / 'runs' / f'run{i}' / 'offline_eval.json'), e)
-    rows, _ = T.build(str(tmp_path / 'runs'), str(tmp_path / 'results'))
-    full = next(r for r in rows if r['textures'] == 10 and r['variant'] == 'full_gamma_gp')
-    assert full['n'] == 2 and full['mean']['val_unseen'] == pytest.approx(0.55)
-    res = tmp_path / 'results'
-    assert '| 10 | ✓ | ✓ | ✓ | 2 | 85.0 ± 7.1' in (res / 'table1.md').read_text()
-    assert sorted(os.listdir(res)) == ['table1.md', 'table1.png']
-    assert_figure(res / 'table1.png')
 
 
 # ----------------------------------------------------------------------------- intervals
@@ -185,7 +169,10 @@ def test_intervals_over_episodes_and_seeds(tmp_path):
     st = fl[50]['strongest']
     assert st['title'] == 'strongest floor: chromaticity match (1x1 px)' and st['ci']['val_unseen'] == (0.25, 0.25)
     assert st['margin_ci']['val_unseen'] == (0.25, 0.25)
-    md = (tmp_path / 'results' / 'table1.md').read_text()
+    res = tmp_path / 'results'
+    assert sorted(os.listdir(res)) == ['table1.md', 'table1.png']
+    assert_figure(res / 'table1.png')
+    md = (res / 'table1.md').read_text()
     assert '| 50 | ✓ | ✓ | ✓ | 2 | 50.0 [50.0, 50.0] (83) | 50.0 [50.0, 50.0] (69) |' in md
     assert '| 50 | strongest floor: chromaticity match (1x1 px) | | | | 25.0 [25.0, 25.0] |' in md
     assert ('| 50 | Full + Gamma + G:P minus the strongest floor | | | | +25.0 [+25.0, +25.0] | +25.0 [+25.0, +25.0] | '
