@@ -30,23 +30,15 @@ TEXTURES = (10, 50)
 
 @dataclass(frozen=True)
 class Variant:
-    """A row of Table I: its negatives (Sec. II-B: Gamma, Full Image, or both) and whether it has the
-    Grasp:Place terms (Sec. IV-A)."""
+    """A row of Table I: its negatives (Sec. II-B: Gamma, Full Image, or both: train.py --negatives) and
+    whether it has the Grasp:Place terms (Sec. IV-A)."""
     name: str
     title: str
     gamma: bool
     full: bool
     grasp_place: bool
-
-    @property
-    def marks(self):
-        """The check marks of Table I's columns Gamma, Full Image, Grasp:Place."""
-        return self.gamma, self.full, self.grasp_place
-
-    @property
-    def negatives(self):
-        """train.py --negatives: both, gamma or full."""
-        return 'both' if self.gamma and self.full else 'gamma' if self.gamma else 'full'
+    marks = property(lambda v: (v.gamma, v.full, v.grasp_place))       # Table I's check-mark columns
+    negatives = property(lambda v: 'both' if v.gamma and v.full else 'gamma' if v.gamma else 'full')
 
 
 # The six variants in the order of Table I's 10-texture block.
