@@ -1,4 +1,4 @@
-"""Random self-supervised pick and place in the cell (Sec. IV, data collection).
+"""Random self-supervised pick and place in the cell (Sec. IV, data collection; docs/data.md).
 
 One episode: drop 6 random textured boxes into the grasp bin; then, until the
 grasp bin is empty, save I_grasp, grasp a uniformly random visible object pixel
@@ -7,24 +7,18 @@ so the grasped point lands on a random point of the place bin, let it settle,
 save I_place and the projection (x, y)_p of the same physical point. Placed
 objects accumulate in the place bin within an episode.
 
-Samples are written in shards; shard k is collected from seeds derived only
-from (split, --seed, k), so the bytes do not depend on --workers, and a killed
-run resumes where it stopped when the same command is run again. A worker that
-dies or cannot start stops the run within seconds, with the shards it was on;
-the finished shards stay. One collect.py at a time writes a folder (its .lock).
+Shard k is collected from seeds derived only from (split, --seed, k), so the bytes do not depend on
+--workers, and the same command run again resumes a killed run.
 
     python collect.py --out data/train10 --split train --textures 10 --seed 0 --workers 2
 
 Choices the paper leaves open are marked `# Note:` here and listed in docs/choices.md.
 """
 import argparse
-import concurrent.futures as cf
-import dataclasses
 import multiprocessing as mp
 import os
 import signal
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -33,7 +27,7 @@ import presets
 import sim
 import textures
 from presets import SPLIT_CODES, SPLITS
-from util import (InputError, Progress, arg, as_pool_worker, atomic_writer, config_parser, hold_lock, int_in,
+from util import (ArgParser, InputError, Progress, as_pool_worker, atomic_writer, hold_lock, int_in,
                   positive_int, read_json, run_main, write_json)
 
 PRESETS = {name: p['collect'] for name, p in presets.PRESETS.items()}    # sizes per preset
@@ -42,54 +36,7 @@ LANDING_CANDIDATES = 8   # random place points tried for a flat landing spot
 FLAT_TOL = 0.012         # metres: max height spread under the footprint for a "flat" landing
 # episode_seed's ranges: dataset seeds, shards, and samples per shard (far fewer than its 10**4 episodes)
 MAX_SEED, MAX_SHARDS, MAX_SHARD_SIZE = 10**6 - 1, 10**5, 1000
-
-
-PX = int_in(*sim.IMAGE_PX)      # --image-size, --wrist-size
-
-
-@dataclass
-class CollectConfig(textures.TextureConfig):
-    """collect.py's flags (and the texture flags of textures.TextureConfig); resolve_config makes the
-    dataset's Config of them."""
-    out: str = arg(None, 'dataset folder to create or finish', required=True)
-    split: str = arg(None, 'which split: its texture pool and its seed space', required=True, choices=SPLITS)
-    textures: int = arg(50, 'training texture pool size N (N/5 per training class); used by train and '
-                            'val_train, ignored by val_seen/val_unseen', bound=positive_int)
-    grasps: int = arg(None, 'samples to collect', bound=positive_int,
-                      shown=lambda: f'the preset\'s; train: {presets.per_preset("collect", "train_grasps")}; '
-                                    f'validation splits: {presets.per_preset("collect", "val_grasps")}')
-    seed: int = arg(0, f'dataset seed, 0 to {MAX_SEED}', bound=int_in(0, MAX_SEED))
-    workers: int = arg(max(1, os.cpu_count() or 1), 'worker processes; the output bytes do not depend on it',
-                       bound=positive_int, shown='CPU count')
-    shard_size: int = arg(100, f'samples per shard file, 1 to {MAX_SHARD_SIZE}',
-                          bound=int_in(1, MAX_SHARD_SIZE))
-    image_size: int = arg(None, f'bin image long edge in px, 4:3 aspect, '
-                                f'{sim.IMAGE_PX[0]} to {sim.IMAGE_PX[1]}',
-                          bound=PX,
-                          shown=lambda: f'the preset\'s, {presets.per_preset("collect", "image_size")}')
-    wrist_size: int = arg(None, f'wrist image size in px, square, {sim.IMAGE_PX[0]} to {sim.IMAGE_PX[1]}',
-                          bound=PX,
-                          shown=lambda: f'the preset\'s, {presets.per_preset("collect", "wrist_size")}')
-    preset: str = arg('quick', 'sizes of presets.PRESETS: smoke (tests), quick (laptop) or paper (Sec. IV)',
-                      choices=lambda: sorted(PRESETS))
-    quiet: bool = arg(False, 'no progress bar')
-
-
-@dataclass
-class Config:
-    """Resolved collection config; stored in DIR/config.json."""
-    split: str
-    textures: int
-    grasps: int
-    seed: int
-    shard_size: int
-    image_size: int
-    wrist_size: int
-    texture_size: int
-    preset: str
-    texture_pool: list
-    texture_dir: str = None
-    format_version: int = dataset.FORMAT_VERSION
+SHARD_SIZE = 100         # --shard-size's default
 
 
 def episode_seed(split, seed, shard, episode):
@@ -177,42 +124,78 @@ def collect_shard(cell, cfg, k, size, progress=None):
 
 
 # ----------------------------------------------------------------------------- workers
-_worker = {}
-
-
-def _init_worker(meta, images, progress, cause):
-    """Set up a worker process: its own Cell of the pool's `images`. A failure is written into the
-    shared `cause` for the parent's message, and the worker exits: the pool sees only a dead worker."""
-    # PyBullet prints to fd 1 without newlines; keep it away from the progress bar.
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 1)
-    # SIGTERM (the parent's, ending the pool) kills it; Ctrl-C and the lock are the parent's
-    as_pool_worker()
+def _work(meta, images, jobs, progress, errors):
+    """A worker process: a Cell of the pool's `images`, then the shards `jobs` [(k, size, root)] of the
+    dataset `meta`. A failure goes to the parent through `errors`, and ends the worker."""
+    os.dup2(os.open(os.devnull, os.O_WRONLY), 1)    # PyBullet prints to fd 1 without newlines: not on the bar
+    as_pool_worker()            # SIGTERM (the parent's, ending the run) kills it; Ctrl-C and the lock are the parent's
     try:
-        cfg = Config(**meta)
-        _worker.update(cfg=cfg, meta=meta, progress=progress,
-                       cell=sim.Cell(images, cfg.image_size, cfg.wrist_size))
+        cfg = argparse.Namespace(**meta)
+        cell = sim.Cell(images, cfg.image_size, cfg.wrist_size)
+        for k, size, root in jobs:
+            progress[k] = 0                                     # started
+            dataset.write_shard(root, k, collect_shard(cell, cfg, k, size, progress), meta)
     except BaseException as e:
-        cause.value = f'{type(e).__name__}: {e}'.encode()[:len(cause) - 1]
+        errors.put(e if isinstance(e, (InputError, OSError)) else f'{type(e).__name__}: {e}')
         os._exit(1)
 
 
-def _run_shard(job):
-    k, size, root = job
-    _worker['progress'][k] = 0                     # started
-    arrays = collect_shard(_worker['cell'], _worker['cfg'], k, size, _worker['progress'])
-    dataset.write_shard(root, k, arrays, _worker['meta'])
-    return k
+def worker_failure(code, errors, progress, todo, n_shards):
+    """The error of a worker that ended with exit status `code`, with what it sent on `errors`: an InputError
+    or OSError as it was; else one line naming the cause, the shards in flight and what to do."""
+    cause = None if errors.empty() else errors.get()
+    if isinstance(cause, BaseException):
+        return cause
+    why = cause or (f'killed by {signal.Signals(-code).name}: out of memory, or a kill' if code < 0
+                    else f'exit status {code}')
+    left = [k for k, _, root in todo if not os.path.exists(dataset.shard_path(root, k))]
+    lost = [str(k) for k in left if progress[k] >= 0]
+    return InputError(f'a collection worker died ({why}); shard(s) in flight: {", ".join(lost) or "none"}; '
+                      f'{n_shards - len(left)} of {n_shards} shards are finished and kept. '
+                      f'Fix the cause and rerun the same command: it resumes.')
 
 
+def run_workers(meta, images, todo, workers, bar, done, n_shards):
+    """Collect the shards `todo` [(k, size, root)] of the dataset `meta` in `workers` forked processes, each
+    with a Cell of the pool's `images`; the bar counts samples. A worker that dies stops the run."""
+    ctx = mp.get_context('fork')
+    progress = ctx.Array('q', [-1] * n_shards, lock=False)   # per shard: samples so far, -1 not started
+    errors, n = ctx.SimpleQueue(), min(workers, len(todo))
+    procs = [ctx.Process(target=_work, args=(meta, images, todo[i::n], progress, errors)) for i in range(n)]
+    try:
+        # SIGTERM and SIGINT are blocked across the forks, so a worker never runs this process's handlers (a
+        # traceback) before as_pool_worker sets its own: a signal sent meanwhile waits until then.
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
+        try:
+            for proc in procs:
+                proc.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+        while True:
+            codes = [proc.exitcode for proc in procs]
+            if any(codes):
+                raise worker_failure(next(c for c in codes if c), errors, progress, todo, n_shards)
+            if None not in codes:
+                return
+            bar.n = done + sum(max(progress[k], 0) for k, _, _ in todo)
+            bar.update(0)
+            time.sleep(0.25)
+    finally:
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()                 # an interrupted run: its shards in flight are redone
+        for proc in procs:
+            if proc.pid:
+                proc.join()
+
+
+# ----------------------------------------------------------------------------- the dataset folder
 def resolve_config(args):
-    """The Config of the parsed flags; refuses those that only fail together (InputError)."""
+    """The dataset's config (its config.json) of the parsed flags, the preset's sizes where a flag is not
+    given; refuses flags that only fail together (InputError)."""
     preset = PRESETS[args.preset]
-    train_like = args.split in ('train', 'val_train')
-    n_textures = args.textures
-    pool = textures.pool_from_args(args, args.split, n_textures)
-    grasps = args.grasps if args.grasps is not None else \
-        preset['train_grasps' if args.split == 'train' else 'val_grasps']
+    pool = textures.pool_from_args(args, args.split, args.textures)
+    grasps = args.grasps or preset['train_grasps' if args.split == 'train' else 'val_grasps']
     if -(-grasps // args.shard_size) > MAX_SHARDS:          # the shard count, without building their list
         need = -(-grasps // MAX_SHARDS)                      # the smallest --shard-size that would do
         raise InputError(f'--grasps {grasps} with --shard-size {args.shard_size} makes more than '
@@ -223,19 +206,19 @@ def resolve_config(args):
                             f'({MAX_SHARDS} shards of {MAX_SHARD_SIZE}): pass --grasps '
                             f'{MAX_SHARDS * MAX_SHARD_SIZE} or fewer, with --shard-size '
                             f'{MAX_SHARD_SIZE}.'))
-    return Config(split=args.split, textures=n_textures if train_like else len(pool), grasps=grasps,
-                  seed=args.seed, shard_size=args.shard_size,
-                  image_size=args.image_size or preset['image_size'],
-                  wrist_size=args.wrist_size or preset['wrist_size'],
-                  texture_size=preset['texture_size'], preset=args.preset,
-                  texture_pool=[list(r) for r in pool], texture_dir=args.texture_dir)
+    return argparse.Namespace(
+        split=args.split, textures=args.textures if args.split in ('train', 'val_train') else len(pool),
+        grasps=grasps, seed=args.seed, shard_size=args.shard_size,
+        image_size=args.image_size or preset['image_size'], wrist_size=args.wrist_size or preset['wrist_size'],
+        texture_size=preset['texture_size'], preset=args.preset, texture_pool=[list(r) for r in pool],
+        texture_dir=args.texture_dir, format_version=dataset.FORMAT_VERSION)
 
 
 def open_dataset_folder(cfg, root):
-    """Check or write root/config.json for `cfg` and drop temp files of a killed run; returns the
-    config as stored (what the shards' identity is of). The caller holds the folder's lock."""
+    """Check or write root/config.json for `cfg`, check its shards against it, and drop temp files of a
+    killed run; returns the config as stored. The caller holds the folder's lock."""
     cfg_path = os.path.join(root, dataset.CONFIG_NAME)
-    want = dataclasses.asdict(cfg)
+    want = vars(cfg)
     if os.path.exists(cfg_path):
         try:
             have = read_json(cfg_path)
@@ -245,19 +228,11 @@ def open_dataset_folder(cfg, root):
         if not isinstance(have, dict):
             raise InputError(f'{cfg_path}: not a collect.py config (a JSON {type(have).__name__}). '
                              f'Restore the config.json collect.py wrote there, or use another --out.')
+        blame = dataset.config_changed(root, have, dataset.shard_indices(root), command=want)
+        if blame:
+            raise blame
         diff = sorted(k for k in (set(want) | set(have)) - set(dataset.RECORD_KEYS)
                       if want.get(k) != have.get(k))
-        # the shards are of this command's config: the file changed
-        if diff and dataset.shards_of(root, want):
-            ks = dataset.shard_indices(root)
-            if len(ks) == 1:                          # ... or the one shard is another dataset's
-                raise InputError(dataset.one_shard_doubt(root, ks[0], ', '.join(
-                    f'{k} (the shard\'s {want.get(k)!r}, the file\'s {have.get(k)!r})' for k in diff)))
-            raise InputError(f'{cfg_path} was changed after its shards were written: they were collected '
-                             f'with this command\'s config, which differs from the file in ' + ', '.join(
-                                 f'{k} (the shards\' {want.get(k)!r}, the file\'s {have.get(k)!r})'
-                                 for k in diff)
-                             + '. Restore those keys in the file and rerun; the shards are fine.')
         if diff:
             raise SystemExit(f'collect.py: {root} already holds a dataset made with another config '
                              f'(differs in: {", ".join(diff)}). Use another --out, or delete the folder.')
@@ -270,10 +245,10 @@ def open_dataset_folder(cfg, root):
 
 
 def pool_images(cfg, quiet=False):
-    """The texture pool's images, made in the parent, first, so that a bad --texture-dir file or a temp
-    folder that cannot hold texture files ends the run with its own message before a worker starts or a
-    config.json is written; the workers it forks then write theirs into its folder (sim.texture_file).
-    A progress bar counts them (a pool of thousands takes minutes), unless quiet."""
+    """The texture pool's images, made in the parent first (with a progress bar, unless quiet: a pool of
+    thousands takes minutes), so that a bad --texture-dir file ends the run before a config.json is
+    written. Its first texture file makes this process's temp folder, before any config.json, where the
+    workers it forks write theirs (sim.texture_file)."""
     images = []
     with Progress(len(cfg.texture_pool), desc='textures', unit='textures',
                   stream=open(os.devnull, 'w') if quiet else None) as bar:
@@ -284,77 +259,19 @@ def pool_images(cfg, quiet=False):
     return images
 
 
-def worker_failure(procs, cause, futures, progress, n_shards, n_todo):
-    """The one-line InputError of a broken pool (its workers `procs` joined) that had n_todo of the n_shards
-    shards to collect and handed out `futures`: the shards in flight, the cause, and what to do."""
-    # The pool ends the other workers with SIGTERM: the first other exit code is the cause.
-    codes = sorted((proc.exitcode for proc in procs.values() if proc.exitcode),
-                   key=lambda c: c == -signal.SIGTERM)
-    why = cause.value.decode(errors='replace') or next(
-        (f'killed by {signal.Signals(-c).name}: out of memory, or a kill' if c < 0 else f'exit status {c}'
-         for c in codes), 'its exit status is unknown')
-    lost = sorted(k for f, k in futures.items() if progress[k] >= 0 and not (f.done() and not f.exception()))
-    done = sum(f.done() and not f.exception() for f in futures)
-    return InputError(f'a collection worker died ({why}); '
-                      f'shard(s) in flight: {", ".join(map(str, lost)) or "none"}; '
-                      f'{n_shards - n_todo + done} of {n_shards} shards are finished and kept. '
-                      f'Fix the cause and rerun the same command: it resumes.')
-
-
-def run_workers(meta, images, todo, workers, bar, done, n_shards):
-    """Collect the shards `todo` [(k, size, root)] of the dataset `meta` in `workers` processes, each with
-    a Cell of the pool's `images`; the bar counts samples."""
-    ctx = mp.get_context('fork')
-    progress = ctx.Array('q', [-1] * n_shards, lock=False)   # per shard: samples so far, -1 not started
-    cause = ctx.Array('c', 400, lock=False)                 # why a worker could not start
-    ex = cf.ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_init_worker,
-                                initargs=(meta, images, progress, cause))
-    futures = {}
-    # Note: the workers (and their exit codes) are only in the private ProcessPoolExecutor._processes.
-    procs = ex._processes
-    try:
-        # Note: the workers fork inside the first submit. SIGTERM and SIGINT are blocked across the submits,
-        # so a worker never runs this process's handlers (a traceback) before as_pool_worker sets its own: a
-        # signal sent meanwhile stays pending until then.
-        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
-        try:
-            # a worker can die while the shards are handed out
-            for job in todo:
-                futures[ex.submit(_run_shard, job)] = job[0]
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
-        pending = set(futures)
-        while pending:
-            finished, pending = cf.wait(pending, timeout=0.25, return_when=cf.FIRST_COMPLETED)
-            for f in finished:
-                f.result()                                   # a worker's exception ends the run here
-            bar.n = done + sum(max(progress[k], 0) for k, _, _ in todo)
-            bar.update(0)
-    except cf.process.BrokenProcessPool:
-        ex.shutdown(wait=True)                               # joins every worker: their exit codes are known
-        raise worker_failure(procs, cause, futures, progress, n_shards, len(todo)) from None
-    except BaseException:
-        for proc in list(procs.values()):
-            proc.terminate()                                 # an interrupted run: its shards are redone
-        raise
-    finally:
-        ex.shutdown(wait=True, cancel_futures=True)
-
-
 def collect(cfg, root, workers=1, quiet=False):
-    """Collect (or finish collecting) the dataset `cfg` into `root`, holding its lock. Returns seconds
-    spent."""
+    """Collect (or finish collecting) the dataset `cfg` (resolve_config) into `root`, holding its lock.
+    Returns seconds spent."""
     with hold_lock(root, 'collect.py'):
         images = pool_images(cfg, quiet)
         meta = open_dataset_folder(cfg, root)
         sizes = dataset.shard_sizes(cfg.grasps, cfg.shard_size)
-        finished = [k for k in range(len(sizes)) if os.path.exists(dataset.shard_path(root, k))]
-        blame = dataset.config_changed(root, meta, finished)    # shards that agree with each other only
-        if blame:
-            raise blame
-        for k in finished:                           # of this dataset?
-            dataset.check_identity(dataset.shard_path(root, k), k, meta)
-        todo = [(k, n, root) for k, n in enumerate(sizes) if not os.path.exists(dataset.shard_path(root, k))]
+        todo = []
+        for k, n in enumerate(sizes):
+            if os.path.exists(dataset.shard_path(root, k)):
+                dataset.check_identity(dataset.shard_path(root, k), k, meta)     # of this dataset?
+            else:
+                todo.append((k, n, root))
         done = sum(sizes) - sum(n for _, n, _ in todo)
         t0 = time.time()
         if todo:
@@ -408,14 +325,39 @@ def contact_sheet(ds, path, n=4, cell_w=300):
 
 
 def build_parser():
-    """collect.py's flags from CollectConfig, each checked as it is parsed (one line naming the
-    flag, exit 1)."""
-    return config_parser(CollectConfig, description=__doc__,
-                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    px = int_in(*sim.IMAGE_PX)
+    p.add_argument('--out', required=True, help='dataset folder to create or finish (required)')
+    p.add_argument('--split', required=True, choices=SPLITS,
+                   help='which split: its texture pool and its seed space (required)')
+    p.add_argument('--textures', type=positive_int, default=50,
+                   help='training texture pool size N (N/5 per training class); used by train and val_train, '
+                        'ignored by val_seen/val_unseen (default: 50)')
+    p.add_argument('--grasps', type=positive_int,
+                   help=f'samples to collect (default: the preset\'s; train: '
+                        f'{presets.per_preset("collect", "train_grasps")}; validation splits: '
+                        f'{presets.per_preset("collect", "val_grasps")})')
+    p.add_argument('--seed', type=int_in(0, MAX_SEED), default=0,
+                   help=f'dataset seed, 0 to {MAX_SEED} (default: 0)')
+    p.add_argument('--workers', type=positive_int, default=max(1, os.cpu_count() or 1),
+                   help='worker processes; the output bytes do not depend on it (default: CPU count)')
+    p.add_argument('--shard-size', type=int_in(1, MAX_SHARD_SIZE), default=SHARD_SIZE,
+                   help=f'samples per shard file, 1 to {MAX_SHARD_SIZE} (default: {SHARD_SIZE})')
+    p.add_argument('--image-size', type=px,
+                   help=f'bin image long edge in px, 4:3 aspect, {sim.IMAGE_PX[0]} to {sim.IMAGE_PX[1]} '
+                        f'(default: the preset\'s, {presets.per_preset("collect", "image_size")})')
+    p.add_argument('--wrist-size', type=px,
+                   help=f'wrist image size in px, square, {sim.IMAGE_PX[0]} to {sim.IMAGE_PX[1]} '
+                        f'(default: the preset\'s, {presets.per_preset("collect", "wrist_size")})')
+    p.add_argument('--preset', default='quick', choices=sorted(PRESETS),
+                   help='sizes of presets.PRESETS: smoke (tests), quick (laptop) or paper (Sec. IV) '
+                        '(default: quick)')
+    p.add_argument('--quiet', action='store_true', help='no progress bar (default: off)')
+    return textures.add_texture_args(p)
 
 
 def main(argv=None):
-    args = CollectConfig(**vars(build_parser().parse_args(argv)))
+    args = build_parser().parse_args(argv)
     try:
         cfg = resolve_config(args)
     except ValueError as e:

@@ -1,19 +1,8 @@
-"""The on-disk grasp dataset: writer (used by collect.py) and reader.
+"""The on-disk grasp dataset (docs/data.md): writer (used by collect.py) and reader.
 
-A dataset folder holds
-    config.json         the collection config and seeds (written first; a rerun
-                        with another config is refused), and once every shard is
-                        there the data's `fingerprint` (fingerprint)
-    shard_00000.npz     `shard_size` samples each (the last one: the remainder),
-    shard_00001.npz     one zip of .npy arrays, DEFLATE-compressed, readable with
-    ...                 np.load(path, allow_pickle=False)
-    contact_sheet.png   a few samples drawn with their pixels (written last)
-    .lock               held by the collect.py writing the folder (util.hold_lock)
-
-Every array in a shard has the sample axis first (N, ...); see SAMPLE_KEYS. A
-shard also carries its identity (shard_identity: split, dataset seed, shard index,
-image sizes, config hash), and the reader refuses a shard of another dataset.
-Zip entries carry a fixed timestamp so the same samples give the same bytes.
+A folder holds config.json (collect.py's config, and once every shard is there the data's `fingerprint`),
+shard_00000.npz, ... (zips of .npy arrays with fixed timestamps, so the same samples give the same bytes; each
+carries its identity, and the reader refuses a shard of another dataset), contact_sheet.png and .lock.
 
     ds = GraspDataset(DIR); len(ds); s = ds[i]; ds.meta; ds.arrays(['grasp_px'])
 """
@@ -32,27 +21,10 @@ CONFIG_NAME = 'config.json'
 # of SAMPLE_KEYS and the shard layout (2: the identity entry); a reader refuses any other
 FORMAT_VERSION = 2
 
-# Per-sample arrays of a shard: name -> meaning. Pixels are int (x, y) = (column, row).
-SAMPLE_KEYS = {
-    'grasp_rgb': 'I_grasp, (H, W, 3) uint8, grasp bin before the grasp',
-    'grasp_seg': '(H, W) int8 object id per pixel, -1 background/bins',
-    'place_rgb': 'I_place, (H, W, 3) uint8, place bin after the place settled',
-    'place_seg': '(H, W) int8',
-    'wrist_rgb': 'I_wrist, (H_w, W_w, 3) uint8, wrist camera with the object held',
-    'wrist_seg': '(H_w, W_w) int8',
-    'grasp_px': '(2,) int16 (x, y)_g in I_grasp',
-    'place_px': '(2,) int16 (x, y)_p in I_place: projection of the grasped point after settling',
-    'wrist_px': '(2,) int16 (x, y)_w, the centre pixel of I_wrist',
-    'object_id': '() int8 the moved object id in all three seg maps',
-    'episode_seed': '() int64 seed that replays the episode this sample came from',
-    'step': '() int16 index of the grasp within its episode',
-    'light': '(3, 9) float32 light of I_grasp, I_wrist, I_place (sim.random_light)',
-    'grasp_point': '(3,) float32 world grasp point, metres',
-    'place_point': '(3,) float32 world position of the same object point after settling, metres',
-    'object_dims': '(3,) float32 box edge lengths, metres',
-    'object_texture': '() int16 index of the object texture in config["texture_pool"]',
-    'place_tries': '() int8 how many places it took to get a visible place point (1 = first)',
-}
+# Per-sample arrays of a shard, the sample axis first (their shapes and meanings: docs/data.md)
+SAMPLE_KEYS = ('grasp_rgb', 'grasp_seg', 'place_rgb', 'place_seg', 'wrist_rgb', 'wrist_seg', 'grasp_px', 'place_px',
+               'wrist_px', 'object_id', 'episode_seed', 'step', 'light', 'grasp_point', 'place_point',
+               'object_dims', 'object_texture', 'place_tries')
 # Per-shard counters (shape (1,)): samples discarded while collecting the shard.
 SHARD_STATS = ('rejected_wrist', 'rejected_hidden', 'escaped_objects', 'episodes')
 IDENTITY_KEY = 'identity'   # (1,) str: the JSON of shard_identity
@@ -87,22 +59,16 @@ def config_hash(meta):
 
 
 def fingerprint(ds):
-    """SHA-256 over every shard's sample arrays (SAMPLE_KEYS), shard by shard in order, each array by its
-    name, dtype, shape and bytes: equal for equal samples, whatever the worker count, zip compression or
-    file timestamps; a GraspDataset's samples -> 64 hex digits."""
+    """SHA-256 over every shard's sample arrays, shard by shard in order, each array by its name, dtype, shape
+    and bytes: equal for equal samples, whatever the worker count, zip compression or file times."""
     h = hashlib.sha256()
     for k in range(len(ds.sizes)):
         arrays = ds.shard(k)
         for key in sorted(SAMPLE_KEYS):
-            hash_array(h, arrays[key], key)
+            a = np.ascontiguousarray(arrays[key])
+            h.update(f'{key} {a.dtype.str} {a.shape}\n'.encode())
+            h.update(a.tobytes())
     return h.hexdigest()
-
-
-def hash_array(h, a, name=''):
-    """Feed one array into hashlib object h: its name, dtype and shape on a line, then its bytes (C order)."""
-    a = np.ascontiguousarray(a)
-    h.update(f'{name} {a.dtype.str} {a.shape}\n'.encode())
-    h.update(a.tobytes())
 
 
 def shard_identity(meta, k):
@@ -127,11 +93,12 @@ def corrupt(path, e):
                         f'and rerun the same collect.py command to regenerate it.')
 
 
-def read_npz(path):
-    """Read every array of an .npz; a truncated or corrupt file raises DatasetError naming it."""
+def read_npz(path, keys=None):
+    """The arrays `keys` (default: all) of an .npz; a missing, truncated or corrupt file raises DatasetError
+    naming it."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+            return {k: z[k] for k in (z.files if keys is None else keys)}
     except FileNotFoundError:
         raise DatasetError(f'{path}: missing. Rerun the collect.py command that made this folder '
                            f'to finish it.') from None
@@ -142,14 +109,10 @@ def read_npz(path):
 def read_identity(path, identity=None):
     """The identity dict of the shard at `path` (from its identity entry, read from the file unless given)."""
     if identity is None:
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                identity = z[IDENTITY_KEY]
-        except BAD_FILE as e:
-            raise corrupt(path, e) from None
+        identity = read_npz(path, [IDENTITY_KEY])[IDENTITY_KEY]
     try:
         have = json.loads(str(identity[0]))
-    except (ValueError, TypeError) as e:
+    except (ValueError, TypeError, IndexError) as e:
         raise corrupt(path, e) from None
     if not isinstance(have, dict):
         raise corrupt(path, TypeError(f'identity {have!r}'))
@@ -162,52 +125,43 @@ def shard_indices(root):
         if os.path.isdir(root) else []
 
 
-def shards_of(root, meta):
-    """True when `root` holds shards and every one is of the dataset with config `meta`."""
-    ks = shard_indices(root)
-    try:
-        return bool(ks) and all(read_identity(shard_path(root, k)) == shard_identity(meta, k) for k in ks)
-    except DatasetError:
-        return False
-
-
-def one_shard_doubt(root, k, differ):
-    """The message when ROOT/config.json and shard k, the folder's only one, disagree (in `differ`, a text):
-    one shard cannot tell an edited file from a shard of another dataset: it names both, deletes nothing."""
-    return (f'{os.path.join(root, CONFIG_NAME)} and {shard_path(root, k)}, its only shard, differ in '
-            f'{differ}. Either the file was changed after the shard was written, or the shard was copied '
-            f'in from another dataset; one shard cannot tell which, so do not delete anything until you '
-            f'know. If the file was changed, restore it (rerun the collect.py command that made the folder: '
-            f'it names the keys that differ); if the shard is another dataset\'s, delete it and rerun that '
-            f'command.')
-
-
 def _shown(key, v):
     """An identity value in a message: a config hash by its first 8 digits."""
     return v[:8] if key == 'config' and isinstance(v, str) else v
 
 
-def config_changed(root, meta, ks):
-    """The DatasetError blaming ROOT/config.json when its shards `ks` (indices) agree among themselves on what
-    dataset they are of (split, seed, sizes, config hash) and each is the shard of its index, but not with
-    the file: two or more such shards say the file was edited (or replaced), not the shards; one alone
-    cannot tell which (one_shard_doubt). Else None."""
+def config_changed(root, meta, ks, command=None):
+    """The DatasetError blaming ROOT/config.json (of config `meta`) where its shards `ks` (indices) agree with
+    each other on the dataset they are of, each is the shard of its index, and they differ from the file;
+    else None. Two or more such shards say the file was edited; one alone cannot tell that from a shard
+    copied in from another dataset, and the message names both causes. `command`: collect.py's config,
+    named where the shards are of it."""
     ids = {k: read_identity(shard_path(root, k)) for k in ks}
-    want = shard_identity(meta, 0)
     of = lambda d: {key: v for key, v in d.items() if key != 'shard'}
-    first = next(iter(ids.values()), None)
+    first, want = next(iter(ids.values()), None), of(shard_identity(meta, 0))
     if first is None or any(of(i) != of(first) or i.get('shard') != k for k, i in ids.items()) \
-            or of(first) == of(want):
+            or of(first) == want:
         return None
-    diff = [key for key in of(want) if first.get(key) != want[key]]
+    cfg_path = os.path.join(root, CONFIG_NAME)
+    diff = [key for key in want if first.get(key) != want[key]]
     if len(ids) == 1:
-        return DatasetError(one_shard_doubt(root, next(iter(ids)), ', '.join(
-            f'{key} (the shard\'s {_shown(key, first.get(key))!r}, the file\'s {_shown(key, want[key])!r})'
-            for key in diff)))
-    return DatasetError(f'{os.path.join(root, CONFIG_NAME)}: changed after its {len(ids)} shard(s) were '
-                        f'written (they agree with each other and differ from it in {", ".join(diff)}). '
-                        f'Restore the file: rerun the collect.py command that made the folder and it names '
-                        f'the keys that differ. The shards are fine; do not delete them.')
+        return DatasetError(
+            f'{cfg_path} and {shard_path(root, next(iter(ids)))}, its only shard, differ in ' + ', '.join(
+                f'{key} (the shard\'s {_shown(key, first.get(key))!r}, the file\'s {_shown(key, want[key])!r})'
+                for key in diff) + '. Either the file was changed after the shard was written, or the shard was '
+            'copied in from another dataset; one shard cannot tell which, so do not delete anything until you '
+            'know. If the file was changed, restore it (rerun the collect.py command that made the folder: it '
+            'names the keys that differ); if the shard is another dataset\'s, delete it and rerun that command.')
+    if command is not None and of(first) == of(shard_identity(command, 0)):
+        keys = sorted(k for k in (set(command) | set(meta)) - set(RECORD_KEYS) if command.get(k) != meta.get(k))
+        return DatasetError(f'{cfg_path} was changed after its shards were written: they were collected with '
+                            f'this command\'s config, which differs from the file in ' + ', '.join(
+                                f'{k} (the shards\' {command.get(k)!r}, the file\'s {meta.get(k)!r})' for k in keys)
+                            + '. Restore those keys in the file and rerun; the shards are fine.')
+    return DatasetError(f'{cfg_path}: changed after its {len(ids)} shard(s) were written (they agree with each '
+                        f'other and differ from it in {", ".join(diff)}). Restore the file: rerun the collect.py '
+                        f'command that made the folder and it names the keys that differ. The shards are fine; '
+                        f'do not delete them.')
 
 
 def check_identity(path, k, meta, identity=None):
@@ -299,21 +253,12 @@ class GraspDataset:
         arrays = self.shard(k)
         return {key: arrays[key][i - self.starts[k]] for key in SAMPLE_KEYS}
 
-    def arrays(self, keys=tuple(SAMPLE_KEYS)):
+    def arrays(self, keys=SAMPLE_KEYS):
         """Stack `keys` over the whole dataset: dict of (N, ...) numpy arrays."""
         parts = [self.shard(k) for k in range(len(self.sizes))]
         return {key: np.concatenate([a[key] for a in parts]) for key in keys}
 
     def stats(self):
-        """Totals of the per-shard collection counters (SHARD_STATS); reads only
-        those small arrays, not the images."""
-        total = dict.fromkeys(SHARD_STATS, 0)
-        for k in range(len(self.sizes)):
-            path = shard_path(self.root, k)
-            try:
-                with np.load(path, allow_pickle=False) as z:
-                    for key in SHARD_STATS:
-                        total[key] += int(z[key].sum())
-            except BAD_FILE as e:
-                raise corrupt(path, e) from None
-        return total
+        """Totals of the per-shard collection counters (SHARD_STATS); reads only those small arrays."""
+        parts = [read_npz(shard_path(self.root, k), SHARD_STATS) for k in range(len(self.sizes))]
+        return {key: sum(int(a[key].sum()) for a in parts) for key in SHARD_STATS}

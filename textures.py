@@ -23,7 +23,7 @@ from presets import SPLITS
 # the generators live in texture_patterns.py; GENERATORS and make_texture are re-exported for callers
 from texture_patterns import (GENERATORS, HELDOUT_CLASSES, TEXTURE_SIZE, TRAIN_CLASSES, _check_class,
                               make_texture)
-from util import InputError, arg, config_parser, int_in, run_main, save_figure
+from util import ArgParser, InputError, arg, int_in, run_main, save_figure
 
 # Note: "val seen" needs other textures of the training classes: training indices are 0..999, its 1000..
 MAX_TRAIN_PER_CLASS = 1000
@@ -202,18 +202,18 @@ def write_sheet(path, size=TEXTURE_SIZE, texture_dir=None, train_classes=TRAIN_C
     save_figure(fig, path, dpi=100)
 
 
-@dataclass
-class SheetConfig(TextureConfig):
-    """textures.py's flags: the Fig. 4 sheet, and the texture flags it inherits."""
-    sheet: str = arg(None, 'write the Fig. 4 texture sheet to this PNG', required=True)
-    size: int = arg(TEXTURE_SIZE, 'texture size in pixels, 8 to 2048', bound=int_in(8, 2048))
+def build_parser():
+    p = ArgParser(description=__doc__.split('\n\n')[0])
+    p.add_argument('--sheet', required=True, help='write the Fig. 4 texture sheet to this PNG (required)')
+    p.add_argument('--size', type=int_in(8, 2048), default=TEXTURE_SIZE,
+                   help=f'texture size in pixels, 8 to 2048 (default: {TEXTURE_SIZE})')
+    return add_texture_args(p)
 
 
 def main(argv=None):
-    parser = config_parser(SheetConfig, description=__doc__.split('\n\n')[0])
-    cfg = SheetConfig(**vars(parser.parse_args(argv)))
-    write_sheet(cfg.sheet, cfg.size, cfg.texture_dir, cfg.train_classes, cfg.heldout_classes)
-    print(f'wrote {cfg.sheet}')
+    args = build_parser().parse_args(argv)
+    write_sheet(args.sheet, args.size, args.texture_dir, args.train_classes, args.heldout_classes)
+    print(f'wrote {args.sheet}')
 
 
 if __name__ == '__main__':
