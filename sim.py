@@ -1,16 +1,10 @@
-"""The simulated pick-and-place cell of Sec. II / Fig. 1, in PyBullet.
+"""The simulated pick-and-place cell of Sec. II / Fig. 1, in PyBullet (frames and pixels: docs/data.md).
 
 Two bins side by side (grasp bin on -x, place bin on +x), a fixed overhead camera above each, and a suction
-tool with a wrist camera looking along the suction axis. Grasp dynamics are not simulated (Sec. IV: "all
-surfaces of the objects are considered graspable"): a grasp attaches the object rigidly to the tool at the
-grasp point. There is no arm model.
-
-Frames and pixels (docs/data.md): world in metres, z up, bin floors at z = 0; image (x, y) = (column, row),
-row 0 at the top, integer coordinates at pixel centres; overhead images have x along world +x and y along
-world -y; segmentation holds per-episode object ids (0, 1, ...), -1 for floor, bins, sky.
-
-Headless (p.DIRECT, TinyRenderer on the CPU) by default; `python sim.py --gui` opens a window and plays a few
-random grasps. Choices the paper leaves open are marked `# Note:` and listed in docs/choices.md.
+tool with a wrist camera looking along the suction axis. A grasp attaches the object rigidly to the tool at
+the grasp point (Sec. IV: "all surfaces of the objects are considered graspable"); there is no arm model.
+Headless by default; `python sim.py --gui` opens a window and plays a few random grasps. Choices the paper
+leaves open are marked `# Note:` and listed in docs/choices.md.
 """
 import atexit
 import contextlib
@@ -239,9 +233,8 @@ class Camera:
         return w[..., :3] / w[..., 3:4]
 
 
-# p.loadTexture reads files: each Cell writes its pool's PNGs into one temp folder per process, removed at
-# exit. The workers collect.py forks write into their parent's folder (they end by os._exit, and the parent
-# removes it), so names carry the pid too.
+# p.loadTexture reads files: one temp folder per process, removed at exit; forked workers (which end by
+# os._exit) write into their parent's, so names carry the pid.
 _texture_folder = None
 _texture_count = itertools.count()
 
@@ -322,12 +315,11 @@ class Cell:
         self.rebuild()
 
     def rebuild(self, texture_ids=None):
-        """A fresh world: floor, bins, and the pool's textures, or only `texture_ids` (each costs ~7 ms)."""
+        """A fresh world: floor, bins, and the pool's textures, or only `texture_ids`."""
         p.resetSimulation(physicsClientId=self.client)
         p.setGravity(0, 0, -9.81)
         p.setPhysicsEngineParameter(fixedTimeStep=SIM_DT, numSolverIterations=SOLVER_ITERATIONS)
-        # The floor has no visual: each bin's slab covers its camera's whole view, which saves TinyRenderer
-        # a full-image pass per image.
+        # no floor visual: each bin's slab fills its camera's view, which saves a render pass
         self.static_uids = [p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE), -1, [0, 0, -0.03])]
         bx, by = BIN_INNER[0] / 2, BIN_INNER[1] / 2
         t, h = BIN_WALL_T, BIN_WALL_H
@@ -349,8 +341,8 @@ class Cell:
         self.objects, self.specs, self._episodes = {}, {}, 0
 
     def reset(self):
-        """Start an episode: empty bins, object ids from 0. A rebuild every WORLD_REBUILD_EVERY resets keeps
-        what PyBullet keeps of removed bodies from piling up."""
+        """Start an episode: empty bins, object ids from 0; a rebuild every WORLD_REBUILD_EVERY resets (what
+        PyBullet keeps of removed bodies piles up)."""
         for oid in list(self.objects):
             self.remove_object(oid)
         self.specs = {}

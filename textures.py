@@ -1,15 +1,11 @@
-"""Procedural DTD-style textures for the boxes, and the texture pools of Fig. 4 (Sec. IV).
+"""Procedural DTD-style textures for the boxes, and the texture pools of Fig. 4 (Sec. IV; docs/data.md).
 
-The paper textures its boxes with images of the Describable Textures Dataset (DTD): "train" and "val seen"
-use different textures of five classes, "val unseen" five held-out classes. DTD cannot be downloaded here,
-so one numpy generator per class (texture_patterns.py) draws textures of the same ten classes, seeded by
-(class, index): the same (class, index, size) always gives the same bytes. `--texture-dir DIR` uses a
-real DTD folder instead.
+The paper textures its boxes with images of the Describable Textures Dataset (DTD), which cannot be downloaded
+here: one numpy generator per class (texture_patterns.py) draws textures of the same ten classes, and
+`--texture-dir DIR` takes a real DTD folder instead. A pool is a list of `TextureRef`s (texture_pool,
+pool_from_args); load_texture gives each image, (H, W, 3) uint8.
 
     python textures.py --sheet sheet.png [--texture-dir dtd/]    # Fig. 4
-
-A pool is a list of `TextureRef`s (texture_pool, or pool_from_args with the flags of `TextureConfig`);
-load_texture gives each image, (H, W, 3) uint8. Choices the paper leaves open are marked `# Note:`.
 """
 import argparse
 import functools
@@ -20,7 +16,6 @@ from typing import NamedTuple, Union
 import numpy as np
 
 from presets import SPLITS
-# the generators live in texture_patterns.py; GENERATORS and make_texture are re-exported for callers
 from texture_patterns import (GENERATORS, HELDOUT_CLASSES, TEXTURE_SIZE, TRAIN_CLASSES, _check_class,
                               make_texture)
 from util import ArgParser, InputError, arg, int_in, run_main, save_figure
@@ -39,7 +34,6 @@ class TextureRef(NamedTuple):
     key: Union[int, str]
 
 
-
 # ----------------------------------------------------------------------------- texture references and pools
 def load_texture(ref: TextureRef, size: int = TEXTURE_SIZE, texture_dir=None) -> np.ndarray:
     """The image of `ref`, (size, size, 3) uint8: procedural, or a DTD file centre-cropped and resized."""
@@ -53,16 +47,15 @@ def load_texture(ref: TextureRef, size: int = TEXTURE_SIZE, texture_dir=None) ->
                 im = im.convert('RGB')
                 w, h = im.size
                 s = min(w, h)
-                left, top = (w - s) // 2, (h - s) // 2
-                im = im.crop((left, top, left + s, top + s)).resize((size, size), Image.Resampling.LANCZOS)
-                return np.asarray(im, dtype=np.uint8).copy()
+                box = ((w - s) // 2, (h - s) // 2, (w - s) // 2 + s, (h - s) // 2 + s)
+                return np.asarray(im.crop(box).resize((size, size), Image.Resampling.LANCZOS), np.uint8).copy()
         except (OSError, ValueError) as e:         # PIL's UnidentifiedImageError is an OSError
             raise InputError(f'{path}: not a readable image ({type(e).__name__}: {e}). Replace it in '
                              f'--texture-dir, or remove it (the pool then takes the next file).') from None
     return _procedural(ref.cls, ref.key, size).copy()
 
 
-# make_texture takes ~15 ms at 128 px, ~0.1 s at 256 px; the pools of one process share textures.
+# the pools of one process share textures
 @functools.lru_cache(maxsize=256)
 def _procedural(cls, index, size):
     return make_texture(cls, index, size)
@@ -110,17 +103,12 @@ def texture_pool(split, n_textures=50, texture_dir=None, train_classes=TRAIN_CLA
     if per_class > MAX_TRAIN_PER_CLASS:
         raise ValueError(f'at most {MAX_TRAIN_PER_CLASS} training textures per class '
                          f'(n_textures <= {MAX_TRAIN_PER_CLASS * n_cls}), got {per_class}')
-    classes = heldout_classes if split == 'val_unseen' else train_classes
     refs = []
-    for cls in classes:
+    for cls in heldout_classes if split == 'val_unseen' else train_classes:
         if texture_dir is None:
             _check_class(cls)
-            if split == 'val_unseen':
-                keys = range(n_val_per_class)
-            elif split == 'val_seen':
-                keys = range(MAX_TRAIN_PER_CLASS, MAX_TRAIN_PER_CLASS + n_val_per_class)
-            else:
-                keys = range(per_class)
+            keys = {'val_unseen': range(n_val_per_class), 'val_seen': range(MAX_TRAIN_PER_CLASS,
+                    MAX_TRAIN_PER_CLASS + n_val_per_class)}.get(split, range(per_class))
         else:
             if split == 'val_unseen':
                 files = _dtd_files(texture_dir, cls, n_val_per_class, f'{n_val_per_class} for val unseen')

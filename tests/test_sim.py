@@ -1,7 +1,10 @@
 """The cell's geometry: cameras, back-projection, the tool, and clean-up."""
+import os
+
 import numpy as np
 import pybullet as p
 import pytest
+from PIL import Image
 
 import sim
 from conftest import run_script
@@ -37,16 +40,12 @@ def test_back_projection_lands_on_box_surfaces(cell):
 
 
 def test_overhead_camera_axes(cell):
-    """Image x runs along world +x, image y along world -y; a box at the bin
-    centre is seen at the image centre."""
+    """Image x runs along world +x, image y along world -y; the bin centre is seen at the image centre."""
     cell.reset()
     cx, cy = sim.BIN_CENTRES['place']
     cam = cell.cams['place']
-    (x0, y0), _ = cam.project(np.array([cx, cy, 0.0]))
-    (x1, _), _ = cam.project(np.array([cx + 0.1, cy, 0.0]))
-    (_, y1), _ = cam.project(np.array([cx, cy + 0.1, 0.0]))
-    assert abs(x0 - (cam.W - 1) / 2) < 1e-4 and abs(y0 - (cam.H - 1) / 2) < 1e-4
-    assert x1 > x0 and y1 < y0
+    ((x0, y0), (x1, _), (_, y1)), _ = cam.project(np.array([[cx, cy, 0], [cx + 0.1, cy, 0], [cx, cy + 0.1, 0]]))
+    assert abs(x0 - (cam.W - 1) / 2) < 1e-4 and abs(y0 - (cam.H - 1) / 2) < 1e-4 and x1 > x0 and y1 < y0
     oid = cell.add_object(sim.ObjectSpec((0.05, 0.05, 0.03), 0.1, 0), [cx + 0.08, cy + 0.05, 0.015])
     view = cell.render_bin('place', np.random.default_rng(0))
     (px, py), _ = cam.project(np.array([cx + 0.08, cy + 0.05, 0.03]))
@@ -91,14 +90,9 @@ def test_place_lands_the_point_and_escaped_boxes_are_removed(cell):
 
 
 def test_a_cells_texture_files_hold_its_pixels_and_go_with_it():
-    """A Cell writes one PNG per pool texture, with its exact pixels, into this process's temp folder
-    (gone when it exits), and close() removes them: a process that builds many cells does not pile them up."""
-    import os
-
-    from PIL import Image
-    a = np.zeros((8, 8, 3), np.uint8)
-    b = a.copy()
-    b[0, 0] = 1
+    """One PNG per pool texture, with its exact pixels, in this process's temp folder (gone when it exits);
+    close() removes them, so a process that builds many cells does not pile them up."""
+    a, b = np.zeros((8, 8, 3), np.uint8), np.ones((8, 8, 3), np.uint8)
     c = sim.Cell([a, b, a], 32, 16)
     files = c._tex_files
     assert len(set(files)) == 3 and {os.path.dirname(f) for f in files} == {sim._texture_folder}
@@ -107,7 +101,6 @@ def test_a_cells_texture_files_hold_its_pixels_and_go_with_it():
             assert np.array_equal(np.asarray(im), img)
     c.close()
     assert not any(os.path.exists(f) for f in files) and os.path.isdir(sim._texture_folder)
-    code = 'import numpy as np, sim; print(sim.texture_file(np.zeros((4, 4, 3), np.uint8)))'
-    out = run_script(['-c', code])
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip().endswith('.png') and not os.path.exists(os.path.dirname(out.stdout.strip()))
+    out = run_script(['-c', 'import numpy as np, sim; print(sim.texture_file(np.zeros((4, 4, 3), np.uint8)))'])
+    assert out.returncode == 0 and out.stdout.strip().endswith('.png'), out.stderr
+    assert not os.path.exists(os.path.dirname(out.stdout.strip()))

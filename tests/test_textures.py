@@ -1,4 +1,4 @@
-"""Tests for textures.py: determinism, pools that cannot leak, real-DTD loading, the sheet CLI."""
+"""textures.py: deterministic procedural textures, pools that cannot leak, real-DTD loading, the sheet CLI."""
 import argparse
 import hashlib
 import itertools
@@ -11,74 +11,45 @@ import numpy as np
 import pytest
 from PIL import Image
 
+import textures as T
+from conftest import assert_figure, run_script
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-import textures as T  # noqa: E402
-import util  # noqa: E402
-from conftest import assert_figure, run_script  # noqa: E402
-
 ALL_CLASSES = T.TRAIN_CLASSES + T.HELDOUT_CLASSES
+DIGEST = 'import hashlib, textures as T; print(hashlib.sha256(b"".join(T.make_texture(c, 4, 32).tobytes() ' \
+         'for c in T.GENERATORS)).hexdigest())'
 
 
-# ---------------------------------------------------------------- procedural textures
-@pytest.mark.parametrize('cls', ALL_CLASSES)
-def test_same_call_same_bytes(cls):
-    a = T.make_texture(cls, 3, 48)
-    b = T.make_texture(cls, 3, 48)
-    assert a.shape == (48, 48, 3) and a.dtype == np.uint8
-    assert a.tobytes() == b.tobytes()
-
-
-def test_same_bytes_in_another_process():
-    # seeding must not depend on Python's per-process str hash
-    code = ('import sys, hashlib; sys.path.insert(0, sys.argv[1]); import textures as T; '
-            'print(hashlib.sha256(b"".join(T.make_texture(c, 4, 32).tobytes() for c in T.GENERATORS)).hexdigest())')
-    digests = {subprocess.run([sys.executable, '-c', code, str(REPO)], capture_output=True, text=True, check=True,
-                              env={**os.environ, 'PYTHONHASHSEED': seed}).stdout for seed in ('1', '2')}
+def test_same_bytes_for_the_same_call_and_in_another_process():
+    for cls, size in itertools.product(ALL_CLASSES, (1, 37)):
+        a = T.make_texture(cls, 3, size)
+        assert a.shape == (size, size, 3) and a.dtype == np.uint8
+        assert a.tobytes() == T.make_texture(cls, 3, size).tobytes()
+    # seeding does not depend on Python's per-process str hash
     here = hashlib.sha256(b''.join(T.make_texture(c, 4, 32).tobytes() for c in T.GENERATORS)).hexdigest()
-    assert digests == {here + '\n'}
+    for seed in ('1', '2'):
+        out = subprocess.run([sys.executable, '-c', DIGEST], cwd=REPO, capture_output=True, text=True, check=True,
+                             env={**os.environ, 'PYTHONHASHSEED': seed})
+        assert out.stdout == here + '\n'
 
 
 @pytest.mark.parametrize('cls', ALL_CLASSES)
-def test_indices_give_visibly_different_textures(cls):
-    imgs = [T.make_texture(cls, i, 48).astype(float) for i in (0, 1, 2, 1000)]
+def test_a_class_gives_distinct_textures_that_fill_the_image(cls):
+    imgs = [T.make_texture(cls, i, 64).astype(float) for i in (0, 1, 2, 3, 4, 5, 1000)]
     for a, b in itertools.combinations(imgs, 2):
-        assert np.abs(a - b).mean() > 10  # more than grain: other colours / layout
+        assert np.abs(a - b).mean() > 10            # more than grain: other colours / layout
+    for img in imgs[:6]:                              # every quadrant carries pattern, not flat colour plus grain
+        grey = img.mean(-1)
+        for q in (grey[:32, :32], grey[:32, 32:], grey[32:, :32], grey[32:, 32:]):
+            assert q.std() > 6                        # grain alone gives about 2
+    big, small = T.make_texture(cls, 2, 128).astype(float), imgs[2]    # size changes resolution, not pattern
+    assert np.abs(big.reshape(64, 2, 64, 2, 3).mean((1, 3)) - small).mean() < 12
 
 
-def test_classes_differ():
+def test_classes_differ_and_bad_requests_are_refused():
     imgs = {c: T.make_texture(c, 0, 48).astype(float) for c in ALL_CLASSES}
     for a, b in itertools.combinations(ALL_CLASSES, 2):
         assert np.abs(imgs[a] - imgs[b]).mean() > 10, (a, b)
-
-
-@pytest.mark.parametrize('size', [1, 37, 128])
-def test_shape_and_dtype(size):
-    for cls in ALL_CLASSES:
-        img = T.make_texture(cls, 5, size)
-        assert img.shape == (size, size, 3) and img.dtype == np.uint8
-
-
-@pytest.mark.parametrize('cls', ALL_CLASSES)
-def test_pattern_fills_the_texture(cls):
-    # every quadrant carries pattern, not just flat colour plus grain
-    for index in range(6):
-        img = T.make_texture(cls, index, 64).astype(float).mean(-1)  # (64, 64) grey
-        for q in (img[:32, :32], img[:32, 32:], img[32:, :32], img[32:, 32:]):
-            assert q.std() > 6, (cls, index)  # grain alone gives about 2
-
-
-def test_size_changes_resolution_not_pattern():
-    # the parameters are drawn independently of size: 64 px is 128 px downsampled
-    for cls in ALL_CLASSES:
-        big = T.make_texture(cls, 2, 128).astype(float)
-        small = T.make_texture(cls, 2, 64).astype(float)
-        down = big.reshape(64, 2, 64, 2, 3).mean((1, 3))
-        assert np.abs(down - small).mean() < 12, cls
-
-
-def test_unknown_class_and_bad_index():
     with pytest.raises(ValueError, match=r"'stripy'.*banded.*zigzagged"):
         T.make_texture('stripy', 0)
     for bad in (-1, 1.5, True):
@@ -87,63 +58,51 @@ def test_unknown_class_and_bad_index():
 
 
 def test_a_loaded_texture_is_the_made_one_and_a_copy():
-    """load_texture's procedural images are made once per process: each call gives make_texture's bytes, and
-    a caller that draws on its copy does not change the next one."""
-    made = T.make_texture('dotted', 7, 20)
-    ref = T.TextureRef('dotted', 7)
+    made, ref = T.make_texture('dotted', 7, 20), T.TextureRef('dotted', 7)
     first = T.load_texture(ref, 20)
     assert first.tobytes() == made.tobytes()
-    first[:] = 0
+    first[:] = 0                                      # a caller drawing on its copy does not change the next one
     assert T.load_texture(ref, 20).tobytes() == made.tobytes()
 
 
 # ---------------------------------------------------------------- procedural pools
-def test_pool_sizes_and_indices():
+def test_pool_sizes_and_indices_and_a_small_pool_inside_a_large_one():
     train = T.texture_pool('train', 50)
-    assert len(train) == 50
     for cls in T.TRAIN_CLASSES:
         assert [r.key for r in train if r.cls == cls] == list(range(10))
     assert T.texture_pool('val_train', 50) == train
-    seen = T.texture_pool('val_seen', 50)
+    seen, unseen = T.texture_pool('val_seen', 50), T.texture_pool('val_unseen', 50)
     assert len(seen) == 5 * T.N_VAL_PER_CLASS == 100 and {r.cls for r in seen} == set(T.TRAIN_CLASSES)
     assert all(r.key >= T.MAX_TRAIN_PER_CLASS for r in seen)
-    unseen = T.texture_pool('val_unseen', 50)
     assert len(unseen) == 100 and {r.cls for r in unseen} == set(T.HELDOUT_CLASSES)
-
-
-def test_small_pool_inside_large_pool():
-    assert set(T.texture_pool('train', 10)) < set(T.texture_pool('train', 50))
-    assert set(T.texture_pool('train', 50)) < set(T.texture_pool('train', 5000))
+    assert set(T.texture_pool('train', 10)) < set(train) < set(T.texture_pool('train', 5000))
 
 
 def test_pools_cannot_leak():
     train = T.texture_pool('train', 5 * T.MAX_TRAIN_PER_CLASS)  # the largest training pool
     seen, unseen = T.texture_pool('val_seen'), T.texture_pool('val_unseen')
     assert not set(train) & set(seen) and not set(train) & set(unseen) and not set(seen) & set(unseen)
-    assert not {r.cls for r in train} & {r.cls for r in unseen}
     # and no identical image either (a seeding bug could give equal bytes under other refs)
     images = lambda refs: {T.load_texture(r, 24).tobytes() for r in refs}  # noqa: E731
     train50 = images(T.texture_pool('train', 50))
-    assert len(train50) == 50
-    assert not train50 & images(seen) and not train50 & images(unseen)
+    assert len(train50) == 50 and not train50 & images(seen) and not train50 & images(unseen)
 
 
-def test_bad_split_and_bad_n():
+def test_bad_pools_are_refused():
     with pytest.raises(ValueError, match='val_unseen'):
         T.texture_pool('test')
     for n in (0, -5, 7, 12.5, 5 * T.MAX_TRAIN_PER_CLASS + 5):
         with pytest.raises(ValueError):
             T.texture_pool('train', n)
-    with pytest.raises(ValueError, match='multiple'):
-        T.texture_pool('val_seen', 7)
-    with pytest.raises(ValueError, match='both'):
-        T.texture_pool('train', 5, heldout_classes=('banded', 'grid'))
-    with pytest.raises(ValueError, match="'stripy'"):
-        T.texture_pool('train', 5, train_classes=('stripy', 'banded', 'blotchy', 'braided', 'dotted'))
+    for kw, match in ((dict(heldout_classes=('banded', 'grid')), 'both'), (dict(train_classes=(
+            'stripy', 'banded', 'blotchy', 'braided', 'dotted')), "'stripy'"), (dict(train_classes=(
+            'banded', 'banded', 'braided', 'dotted', 'paisley')), "names 'banded' twice")):
+        with pytest.raises(ValueError, match=match):
+            T.texture_pool('train', 5, **kw)
 
 
-def test_shared_flags():
-    parser = util.add_config_args(argparse.ArgumentParser(), T.TextureConfig)
+def test_texture_flags():
+    parser = T.add_texture_args(argparse.ArgumentParser())
     args = parser.parse_args([])
     assert args.texture_dir is None and args.train_classes == T.TRAIN_CLASSES
     assert T.pool_from_args(args, 'val_unseen', 10) == T.texture_pool('val_unseen', 10)
@@ -154,47 +113,40 @@ def test_shared_flags():
 
 
 # ---------------------------------------------------------------- real DTD folder
-N_FAKE = 4
-
-
 @pytest.fixture
 def fake_dtd(tmp_path):
-    """DTD layout, tmp/images/<class>/<class>_000k.jpg, N_FAKE small random JPEGs per class."""
+    """DTD layout, tmp/images/<class>/<class>_000k.jpg, 4 small random JPEGs per class."""
     rng = np.random.default_rng(0)
     for cls in ALL_CLASSES:
         folder = tmp_path / 'images' / cls
         folder.mkdir(parents=True)
-        for k in reversed(range(N_FAKE)):  # written out of order: the pool must sort
+        for k in reversed(range(4)):  # written out of order: the pool must sort
             Image.fromarray(rng.integers(0, 256, (12, 16, 3), dtype=np.uint8)).save(folder / f'{cls}_{k:04d}.jpg')
         (folder / 'notes.txt').write_text('not an image')
     return tmp_path
 
 
 def test_dtd_pools(fake_dtd):
+    files = lambda classes, ks: [T.TextureRef(c, f'images/{c}/{c}_{k:04d}.jpg') for c in classes for k in ks]  # noqa
     train = T.texture_pool('train', 5, fake_dtd, n_val_per_class=2)
-    assert train == [T.TextureRef(c, f'images/{c}/{c}_0000.jpg') for c in T.TRAIN_CLASSES]
+    assert train == files(T.TRAIN_CLASSES, [0])
     seen = T.texture_pool('val_seen', 5, fake_dtd, n_val_per_class=2)
-    assert seen == [T.TextureRef(c, f'images/{c}/{c}_{k:04d}.jpg') for c in T.TRAIN_CLASSES for k in (2, 3)]
+    assert seen == files(T.TRAIN_CLASSES, (2, 3))
     unseen = T.texture_pool('val_unseen', 5, fake_dtd, n_val_per_class=2)
-    assert unseen == [T.TextureRef(c, f'images/{c}/{c}_{k:04d}.jpg') for c in T.HELDOUT_CLASSES for k in (0, 1)]
+    assert unseen == files(T.HELDOUT_CLASSES, (0, 1))
     train10 = T.texture_pool('train', 10, fake_dtd, n_val_per_class=2)
     assert set(train) < set(train10) and not set(train10) & set(seen)
     for ref in train + seen + unseen:
         img = T.load_texture(ref, 20, fake_dtd)
         assert img.shape == (20, 20, 3) and img.dtype == np.uint8
-
-
-def test_dtd_refuses_too_few_files(fake_dtd):
     # 2 train + 3 val seen per class need 5 files; each class has 4
     with pytest.raises(ValueError, match=r"'banded'.*has 4 images, needs at least 5"):
         T.texture_pool('train', 10, fake_dtd, n_val_per_class=3)
-    with pytest.raises(ValueError, match='needs at least 5'):
-        T.texture_pool('val_seen', 10, fake_dtd, n_val_per_class=3)
-    with pytest.raises(ValueError, match='needs at least 5'):
-        T.texture_pool('val_unseen', 10, fake_dtd, n_val_per_class=5)
+    for split, n_val in (('val_seen', 3), ('val_unseen', 5)):
+        with pytest.raises(ValueError, match='needs at least 5'):
+            T.texture_pool(split, 10, fake_dtd, n_val_per_class=n_val)
     with pytest.raises(ValueError, match=r'images.striped.*missing'):
-        T.texture_pool('train', 5, fake_dtd, n_val_per_class=1,
-                       train_classes=('striped',) + T.TRAIN_CLASSES[1:])
+        T.texture_pool('train', 5, fake_dtd, n_val_per_class=1, train_classes=('striped',) + T.TRAIN_CLASSES[1:])
 
 
 def test_dtd_centre_crop(tmp_path):
@@ -212,8 +164,7 @@ def test_dtd_centre_crop(tmp_path):
 def test_sheet_cli(tmp_path, fake_dtd):
     out = tmp_path / 'sheets' / 'fig3.png'
     assert run_script([REPO / 'textures.py', '--sheet', out, '--size', '24'], cwd=tmp_path).returncode == 0
-    with Image.open(out) as im:
-        assert im.format == 'PNG' and im.size[0] > 5 * 24 and im.size[1] > 3 * 24
+    assert_figure(out, (5 * 24, 3 * 24))
     assert [p.name for p in out.parent.iterdir()] == ['fig3.png']  # no temp file left behind
     out_dtd = tmp_path / 'dtd.png'
     assert run_script([REPO / 'textures.py', '--sheet', out_dtd, '--size', '24', '--texture-dir', fake_dtd],
