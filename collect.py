@@ -128,7 +128,7 @@ def _work(meta, images, jobs, progress, errors):
     """A worker process: a Cell of the pool's `images`, then the shards `jobs` [(k, size, root)] of the
     dataset `meta`. A failure goes to the parent through `errors`, and ends the worker."""
     os.dup2(os.open(os.devnull, os.O_WRONLY), 1)    # PyBullet prints to fd 1 without newlines: not on the bar
-    as_pool_worker()            # SIGTERM (the parent's, ending the run) kills it; Ctrl-C and the lock are the parent's
+    as_pool_worker()            # SIGTERM (the parent's, ending the run) kills it; Ctrl-C is the parent's
     try:
         cfg = argparse.Namespace(**meta)
         cell = sim.Cell(images, cfg.image_size, cfg.wrist_size)
@@ -209,7 +209,8 @@ def resolve_config(args):
     return argparse.Namespace(
         split=args.split, textures=args.textures if args.split in ('train', 'val_train') else len(pool),
         grasps=grasps, seed=args.seed, shard_size=args.shard_size,
-        image_size=args.image_size or preset['image_size'], wrist_size=args.wrist_size or preset['wrist_size'],
+        image_size=args.image_size or preset['image_size'],
+        wrist_size=args.wrist_size or preset['wrist_size'],
         texture_size=preset['texture_size'], preset=args.preset, texture_pool=[list(r) for r in pool],
         texture_dir=args.texture_dir, format_version=dataset.FORMAT_VERSION)
 

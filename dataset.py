@@ -22,9 +22,9 @@ CONFIG_NAME = 'config.json'
 FORMAT_VERSION = 2
 
 # Per-sample arrays of a shard, the sample axis first (their shapes and meanings: docs/data.md)
-SAMPLE_KEYS = ('grasp_rgb', 'grasp_seg', 'place_rgb', 'place_seg', 'wrist_rgb', 'wrist_seg', 'grasp_px', 'place_px',
-               'wrist_px', 'object_id', 'episode_seed', 'step', 'light', 'grasp_point', 'place_point',
-               'object_dims', 'object_texture', 'place_tries')
+SAMPLE_KEYS = ('grasp_rgb', 'grasp_seg', 'place_rgb', 'place_seg', 'wrist_rgb', 'wrist_seg', 'grasp_px',
+               'place_px', 'wrist_px', 'object_id', 'episode_seed', 'step', 'light', 'grasp_point',
+               'place_point', 'object_dims', 'object_texture', 'place_tries')
 # Per-shard counters (shape (1,)): samples discarded while collecting the shard.
 SHARD_STATS = ('rejected_wrist', 'rejected_hidden', 'escaped_objects', 'episodes')
 IDENTITY_KEY = 'identity'   # (1,) str: the JSON of shard_identity
@@ -145,23 +145,25 @@ def config_changed(root, meta, ks, command=None):
     cfg_path = os.path.join(root, CONFIG_NAME)
     diff = [key for key in want if first.get(key) != want[key]]
     if len(ids) == 1:
+        differ = ', '.join(f'{key} (the shard\'s {_shown(key, first.get(key))!r}, the file\'s '
+                           f'{_shown(key, want[key])!r})' for key in diff)
         return DatasetError(
-            f'{cfg_path} and {shard_path(root, next(iter(ids)))}, its only shard, differ in ' + ', '.join(
-                f'{key} (the shard\'s {_shown(key, first.get(key))!r}, the file\'s {_shown(key, want[key])!r})'
-                for key in diff) + '. Either the file was changed after the shard was written, or the shard was '
-            'copied in from another dataset; one shard cannot tell which, so do not delete anything until you '
-            'know. If the file was changed, restore it (rerun the collect.py command that made the folder: it '
-            'names the keys that differ); if the shard is another dataset\'s, delete it and rerun that command.')
+            f'{cfg_path} and {shard_path(root, next(iter(ids)))}, its only shard, differ in {differ}. '
+            f'Either the file was changed after the shard was written, or the shard was copied in from '
+            f'another dataset; one shard cannot tell which, so do not delete anything until you know. If the '
+            f'file was changed, restore it (rerun the collect.py command that made the folder: it names the '
+            f'keys that differ); if the shard is another dataset\'s, delete it and rerun that command.')
     if command is not None and of(first) == of(shard_identity(command, 0)):
-        keys = sorted(k for k in (set(command) | set(meta)) - set(RECORD_KEYS) if command.get(k) != meta.get(k))
+        keys = sorted(k for k in set(command) | set(meta) if command.get(k) != meta.get(k))
+        differ = ', '.join(f'{k} (the shards\' {command.get(k)!r}, the file\'s {meta.get(k)!r})'
+                           for k in keys if k not in RECORD_KEYS)
         return DatasetError(f'{cfg_path} was changed after its shards were written: they were collected with '
-                            f'this command\'s config, which differs from the file in ' + ', '.join(
-                                f'{k} (the shards\' {command.get(k)!r}, the file\'s {meta.get(k)!r})' for k in keys)
-                            + '. Restore those keys in the file and rerun; the shards are fine.')
-    return DatasetError(f'{cfg_path}: changed after its {len(ids)} shard(s) were written (they agree with each '
-                        f'other and differ from it in {", ".join(diff)}). Restore the file: rerun the collect.py '
-                        f'command that made the folder and it names the keys that differ. The shards are fine; '
-                        f'do not delete them.')
+                            f'this command\'s config, which differs from the file in {differ}. Restore those '
+                            f'keys in the file and rerun; the shards are fine.')
+    return DatasetError(f'{cfg_path}: changed after its {len(ids)} shard(s) were written (they agree with '
+                        f'each other and differ from it in {", ".join(diff)}). Restore the file: rerun the '
+                        f'collect.py command that made the folder and it names the keys that differ. The '
+                        f'shards are fine; do not delete them.')
 
 
 def check_identity(path, k, meta, identity=None):

@@ -47,8 +47,8 @@ def load_texture(ref: TextureRef, size: int = TEXTURE_SIZE, texture_dir=None) ->
                 im = im.convert('RGB')
                 w, h = im.size
                 s = min(w, h)
-                box = ((w - s) // 2, (h - s) // 2, (w - s) // 2 + s, (h - s) // 2 + s)
-                return np.asarray(im.crop(box).resize((size, size), Image.Resampling.LANCZOS), np.uint8).copy()
+                im = im.crop(((w - s) // 2, (h - s) // 2, (w - s) // 2 + s, (h - s) // 2 + s))
+                return np.asarray(im.resize((size, size), Image.Resampling.LANCZOS), np.uint8).copy()
         except (OSError, ValueError) as e:         # PIL's UnidentifiedImageError is an OSError
             raise InputError(f'{path}: not a readable image ({type(e).__name__}: {e}). Replace it in '
                              f'--texture-dir, or remove it (the pool then takes the next file).') from None
