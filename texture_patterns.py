@@ -4,6 +4,8 @@ seeded by (class, index) only, so the same (class, index, size) always gives the
 Note: these stand in for DTD's photographs, which cannot be downloaded offline; they keep the class
 structure of the paper's split, not DTD's photographic variety.
 """
+import colorsys
+
 import numpy as np
 
 from util import InputError
@@ -91,14 +93,6 @@ def _tint(colour, field):
     return colour * field[..., None]
 
 
-def _hsv(h, s, v):
-    """One HSV colour (all in [0, 1]) as an RGB (3,) array."""
-    i = int(h * 6) % 6
-    f = h * 6 - np.floor(h * 6)
-    p, q, t = v * (1 - s), v * (1 - f * s), v * (1 - (1 - f) * s)
-    return np.array([(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)][i])
-
-
 LUMA = np.array([0.299, 0.587, 0.114])  # Rec. 601 luma weights of R, G, B
 
 
@@ -113,7 +107,7 @@ def _palette(rng, n):
         lumas[0], lumas[1] = lumas[1], lumas[0]
     colours = []
     for k in range(n):
-        rgb = _hsv((hue + (k > 0) * offsets[k]) % 1, sats[k], 1.0)
+        rgb = np.array(colorsys.hsv_to_rgb((hue + (k > 0) * offsets[k]) % 1, sats[k], 1.0))
         c = rgb * lumas[k] / max(LUMA @ rgb, 1e-3)      # luma lumas[k], blended towards white if it clips
         if c.max() > 1:
             c = c / c.max()

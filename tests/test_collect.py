@@ -67,7 +67,7 @@ def test_samples_move_objects_between_bins(splits):
     assert np.mean([len(set(np.unique(b['place_seg'])) - {-1}) >= 2 for _, b in pairs]) > 0.8
 
 
-def test_texture_pools_and_episode_seeds_per_split(splits):
+def test_texture_pools_episode_seeds_and_the_format(splits):
     train, seen, unseen = (splits[s].meta['texture_pool'] for s in ('train', 'val_seen', 'val_unseen'))
     assert splits['val_train'].meta['texture_pool'] == train
     assert not {tuple(r) for r in train} & {tuple(r) for r in seen + unseen}
@@ -76,6 +76,12 @@ def test_texture_pools_and_episode_seeds_per_split(splits):
     assert len(set.union(*seeds)) == sum(map(len, seeds))          # never the same seed in two splits
     assert len({collect.episode_seed(s, seed, k, e) for s in collect.SPLITS for seed in (0, 1, 999999)
                 for k in (0, 1, 99999) for e in (0, 1, 9999)}) == 4 * 3 * 3 * 3
+    ds = splits['val_unseen']               # shards read without pickle, and the reader is a torch Dataset
+    with np.load(dataset.shard_path(ds.root, 0), allow_pickle=False) as z:
+        assert set(dataset.SAMPLE_KEYS) <= set(z.files)
+    import torch
+    assert next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))['grasp_rgb'].shape == (4, 48, 64, 3)
+    assert ds.stats()['episodes'] >= 1
 
 
 def test_one_and_two_workers_write_identical_bytes_and_fingerprint(tmp_path, capsys):
@@ -128,16 +134,6 @@ def test_another_config_and_bad_files_are_refused_by_name(tmp_path):
     os.unlink(path)
     with pytest.raises(DatasetError, match='incomplete.*shard_00001.npz'):
         GraspDataset(str(d))
-
-
-def test_format_reads_without_pickle_and_works_with_a_dataloader(splits):
-    ds = splits['val_unseen']
-    with np.load(dataset.shard_path(ds.root, 0), allow_pickle=False) as z:
-        assert set(dataset.SAMPLE_KEYS) <= set(z.files)
-    import torch
-    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))
-    assert batch['grasp_rgb'].shape == (4, 48, 64, 3)
-    assert ds.stats()['episodes'] >= 1
 
 
 def test_texture_dir_collects_with_a_fake_dtd(tmp_path):

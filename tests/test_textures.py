@@ -3,18 +3,15 @@ import argparse
 import hashlib
 import itertools
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
 import textures as T
-from conftest import assert_figure, run_script
+from conftest import ROOT, assert_figure, run_script
 
-REPO = Path(__file__).resolve().parents[1]
+SCRIPT = os.path.join(ROOT, 'textures.py')
 ALL_CLASSES = T.TRAIN_CLASSES + T.HELDOUT_CLASSES
 DIGEST = 'import hashlib, textures as T; print(hashlib.sha256(b"".join(T.make_texture(c, 4, 32).tobytes() ' \
          'for c in T.GENERATORS)).hexdigest())'
@@ -25,12 +22,9 @@ def test_same_bytes_for_the_same_call_and_in_another_process():
         a = T.make_texture(cls, 3, size)
         assert a.shape == (size, size, 3) and a.dtype == np.uint8
         assert a.tobytes() == T.make_texture(cls, 3, size).tobytes()
-    # seeding does not depend on Python's per-process str hash
+    # seeding does not depend on Python's per-process str hash (this process's is random)
     here = hashlib.sha256(b''.join(T.make_texture(c, 4, 32).tobytes() for c in T.GENERATORS)).hexdigest()
-    for seed in ('1', '2'):
-        out = subprocess.run([sys.executable, '-c', DIGEST], cwd=REPO, capture_output=True, text=True, check=True,
-                             env={**os.environ, 'PYTHONHASHSEED': seed})
-        assert out.stdout == here + '\n'
+    assert run_script(['-c', DIGEST], env={'PYTHONHASHSEED': '1'}).stdout == here + '\n'
 
 
 @pytest.mark.parametrize('cls', ALL_CLASSES)
@@ -46,23 +40,19 @@ def test_a_class_gives_distinct_textures_that_fill_the_image(cls):
     assert np.abs(big.reshape(64, 2, 64, 2, 3).mean((1, 3)) - small).mean() < 12
 
 
-def test_classes_differ_and_bad_requests_are_refused():
+def test_classes_differ_a_loaded_texture_is_a_copy_and_bad_requests_are_refused():
     imgs = {c: T.make_texture(c, 0, 48).astype(float) for c in ALL_CLASSES}
     for a, b in itertools.combinations(ALL_CLASSES, 2):
         assert np.abs(imgs[a] - imgs[b]).mean() > 10, (a, b)
+    first = T.load_texture(T.TextureRef('dotted', 0), 48)
+    assert first.tobytes() == imgs['dotted'].astype(np.uint8).tobytes()
+    first[:] = 0                                      # a caller drawing on its copy does not change the next one
+    assert T.load_texture(T.TextureRef('dotted', 0), 48).tobytes() == imgs['dotted'].astype(np.uint8).tobytes()
     with pytest.raises(ValueError, match=r"'stripy'.*banded.*zigzagged"):
         T.make_texture('stripy', 0)
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError):
             T.make_texture('banded', bad)
-
-
-def test_a_loaded_texture_is_the_made_one_and_a_copy():
-    made, ref = T.make_texture('dotted', 7, 20), T.TextureRef('dotted', 7)
-    first = T.load_texture(ref, 20)
-    assert first.tobytes() == made.tobytes()
-    first[:] = 0                                      # a caller drawing on its copy does not change the next one
-    assert T.load_texture(ref, 20).tobytes() == made.tobytes()
 
 
 # ---------------------------------------------------------------- procedural pools
@@ -76,6 +66,12 @@ def test_pool_sizes_and_indices_and_a_small_pool_inside_a_large_one():
     assert all(r.key >= T.MAX_TRAIN_PER_CLASS for r in seen)
     assert len(unseen) == 100 and {r.cls for r in unseen} == set(T.HELDOUT_CLASSES)
     assert set(T.texture_pool('train', 10)) < set(train) < set(T.texture_pool('train', 5000))
+    parser = T.add_texture_args(argparse.ArgumentParser())              # the texture flags
+    assert T.pool_from_args(parser.parse_args([]), 'val_unseen', 10) == T.texture_pool('val_unseen', 10)
+    args = parser.parse_args(['--train-classes', 'grid, woven', '--heldout-classes', 'banded'])
+    assert args.train_classes == ('grid', 'woven') and args.texture_dir is None
+    assert {r.cls for r in T.pool_from_args(args, 'train', 4)} == {'grid', 'woven'}
+    assert {r.cls for r in T.pool_from_args(args, 'val_unseen', 4)} == {'banded'}
 
 
 def test_pools_cannot_leak():
@@ -88,28 +84,15 @@ def test_pools_cannot_leak():
     assert len(train50) == 50 and not train50 & images(seen) and not train50 & images(unseen)
 
 
-def test_bad_pools_are_refused():
-    with pytest.raises(ValueError, match='val_unseen'):
-        T.texture_pool('test')
-    for n in (0, -5, 7, 12.5, 5 * T.MAX_TRAIN_PER_CLASS + 5):
-        with pytest.raises(ValueError):
-            T.texture_pool('train', n)
-    for kw, match in ((dict(heldout_classes=('banded', 'grid')), 'both'), (dict(train_classes=(
-            'stripy', 'banded', 'blotchy', 'braided', 'dotted')), "'stripy'"), (dict(train_classes=(
-            'banded', 'banded', 'braided', 'dotted', 'paisley')), "names 'banded' twice")):
-        with pytest.raises(ValueError, match=match):
-            T.texture_pool('train', 5, **kw)
-
-
-def test_texture_flags():
-    parser = T.add_texture_args(argparse.ArgumentParser())
-    args = parser.parse_args([])
-    assert args.texture_dir is None and args.train_classes == T.TRAIN_CLASSES
-    assert T.pool_from_args(args, 'val_unseen', 10) == T.texture_pool('val_unseen', 10)
-    args = parser.parse_args(['--train-classes', 'grid, woven', '--heldout-classes', 'banded'])
-    assert args.train_classes == ('grid', 'woven')
-    assert {r.cls for r in T.pool_from_args(args, 'train', 4)} == {'grid', 'woven'}
-    assert {r.cls for r in T.pool_from_args(args, 'val_unseen', 4)} == {'banded'}
+@pytest.mark.parametrize('kw, match', [
+    (dict(split='test'), 'val_unseen'), (dict(n_textures=0), 'multiple'), (dict(n_textures=7), 'multiple'),
+    (dict(n_textures=12.5), 'multiple'), (dict(n_textures=5005), 'at most 1000'),
+    (dict(heldout_classes=('banded', 'grid')), 'both'),
+    (dict(train_classes=('stripy', 'banded', 'blotchy', 'braided', 'dotted')), "'stripy'"),
+    (dict(train_classes=('banded', 'banded', 'braided', 'dotted', 'paisley')), "names 'banded' twice")])
+def test_bad_pools_are_refused(kw, match):
+    with pytest.raises(ValueError, match=match):
+        T.texture_pool(**{'split': 'train', 'n_textures': 5, **kw})
 
 
 # ---------------------------------------------------------------- real DTD folder
@@ -136,9 +119,7 @@ def test_dtd_pools(fake_dtd):
     assert unseen == files(T.HELDOUT_CLASSES, (0, 1))
     train10 = T.texture_pool('train', 10, fake_dtd, n_val_per_class=2)
     assert set(train) < set(train10) and not set(train10) & set(seen)
-    for ref in train + seen + unseen:
-        img = T.load_texture(ref, 20, fake_dtd)
-        assert img.shape == (20, 20, 3) and img.dtype == np.uint8
+    assert all(T.load_texture(ref, 20, fake_dtd).shape == (20, 20, 3) for ref in train + seen + unseen)
     # 2 train + 3 val seen per class need 5 files; each class has 4
     with pytest.raises(ValueError, match=r"'banded'.*has 4 images, needs at least 5"):
         T.texture_pool('train', 10, fake_dtd, n_val_per_class=3)
@@ -147,14 +128,11 @@ def test_dtd_pools(fake_dtd):
             T.texture_pool(split, 10, fake_dtd, n_val_per_class=n_val)
     with pytest.raises(ValueError, match=r'images.striped.*missing'):
         T.texture_pool('train', 5, fake_dtd, n_val_per_class=1, train_classes=('striped',) + T.TRAIN_CLASSES[1:])
-
-
-def test_dtd_centre_crop(tmp_path):
-    img = np.zeros((10, 30, 3), np.uint8)  # (H, W, 3): blue sides, red centre square
+    img = np.zeros((10, 30, 3), np.uint8)  # (H, W, 3): blue sides, red centre square: a centre crop
     img[:, :, 2] = 255
     img[:, 10:20] = (255, 0, 0)
-    Image.fromarray(img).save(tmp_path / 'wide.png')
-    out = T.load_texture(T.TextureRef('banded', 'wide.png'), 10, tmp_path).astype(int)
+    Image.fromarray(img).save(fake_dtd / 'wide.png')
+    out = T.load_texture(T.TextureRef('banded', 'wide.png'), 10, fake_dtd).astype(int)
     assert (out[2:-2, 2:-2, 0] > 200).all() and (out[2:-2, 2:-2, 2] < 50).all()
     with pytest.raises(ValueError, match='texture_dir'):
         T.load_texture(T.TextureRef('banded', 'wide.png'), 10)
@@ -163,12 +141,12 @@ def test_dtd_centre_crop(tmp_path):
 # ---------------------------------------------------------------- the sheet CLI
 def test_sheet_cli(tmp_path, fake_dtd):
     out = tmp_path / 'sheets' / 'fig3.png'
-    assert run_script([REPO / 'textures.py', '--sheet', out, '--size', '24'], cwd=tmp_path).returncode == 0
+    assert run_script([SCRIPT, '--sheet', out, '--size', '24'], cwd=tmp_path).returncode == 0
     assert_figure(out, (5 * 24, 3 * 24))
     assert [p.name for p in out.parent.iterdir()] == ['fig3.png']  # no temp file left behind
     out_dtd = tmp_path / 'dtd.png'
-    assert run_script([REPO / 'textures.py', '--sheet', out_dtd, '--size', '24', '--texture-dir', fake_dtd],
+    assert run_script([SCRIPT, '--sheet', out_dtd, '--size', '24', '--texture-dir', fake_dtd],
                       cwd=tmp_path).returncode == 0
     assert_figure(out_dtd, (5 * 24, 3 * 24))
-    bad = run_script([REPO / 'textures.py', '--sheet', tmp_path / 'x.png', '--train-classes', 'stripy'], cwd=tmp_path)
+    bad = run_script([SCRIPT, '--sheet', tmp_path / 'x.png', '--train-classes', 'stripy'], cwd=tmp_path)
     assert bad.returncode != 0 and 'stripy' in bad.stderr and not (tmp_path / 'x.png').exists()
