@@ -295,7 +295,7 @@ def collect(cfg, root, workers=1, quiet=False):
 
 def contact_sheet(ds, path, n=4, cell_w=300):
     """A few samples: I_grasp with (x, y)_g, I_wrist with its centre, I_place with (x, y)_p, each px ringed in
-    red. Drawn with PIL (a collection's last output, ~50 ms; matplotlib took ~1.5 s)."""
+    red (drawn with PIL: fast, as a collection's last output)."""
     from PIL import Image, ImageDraw, ImageFont
     font = ImageFont.load_default(size=12)
     n = min(n, len(ds))

@@ -525,7 +525,7 @@ class Cell:
                 cy + rng.uniform(-BIN_INNER[1] / 2 + margin, BIN_INNER[1] / 2 - margin))
 
 
-def main():
+def main(argv=None):
     ap = ArgParser(description='Watch the cell: drop boxes and move them with random grasps.')
     ap.add_argument('--gui', action='store_true', help='open a PyBullet window (default: headless, p.DIRECT)')
     ap.add_argument('--seed', type=nonneg_int, default=0, help='episode seed (default: 0)')
@@ -534,7 +534,7 @@ def main():
                     help=f'bin image long edge in px, {IMAGE_PX[0]} to {IMAGE_PX[1]} '
                          f'(default: {quick["image_size"]}, the quick preset\'s)')
     ap.add_argument('--out', default='cell.png', help='headless: write the views here (default: cell.png)')
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     import textures
     pool = textures.texture_pool('train', 10)
     cell = Cell([textures.load_texture(r) for r in pool], args.image_size, 128, gui=args.gui)
