@@ -1,14 +1,10 @@
 """Random self-supervised pick and place in the cell (Sec. IV, data collection; docs/data.md).
 
-One episode: drop 6 random textured boxes into the grasp bin; then, until the
-grasp bin is empty, save I_grasp, grasp a uniformly random visible object pixel
-(x, y)_g, save I_wrist (suction point = centre pixel (x, y)_w), place the object
-so the grasped point lands on a random point of the place bin, let it settle,
-save I_place and the projection (x, y)_p of the same physical point. Placed
-objects accumulate in the place bin within an episode.
-
-Shard k is collected from seeds derived only from (split, --seed, k), so the bytes do not depend on
---workers, and the same command run again resumes a killed run.
+An episode drops 6 random textured boxes into the grasp bin and, until it is empty, grasps a uniformly random
+visible object pixel (x, y)_g of I_grasp, shows the object to the wrist camera (I_wrist) and places it so the
+grasped point lands on a random point of the place bin: I_place and the projection (x, y)_p of that point.
+Shard k is collected from seeds of (split, --seed, k) only, so the bytes do not depend on --workers, and the
+same command run again resumes a killed run.
 
     python collect.py --out data/train10 --split train --textures 10 --seed 0 --workers 2
 

@@ -16,6 +16,7 @@ from typing import NamedTuple, Union
 import numpy as np
 
 from presets import SPLITS
+# GENERATORS and make_texture are re-exported for callers
 from texture_patterns import (GENERATORS, HELDOUT_CLASSES, TEXTURE_SIZE, TRAIN_CLASSES, _check_class,
                               make_texture)
 from util import ArgParser, InputError, arg, int_in, run_main, save_figure
