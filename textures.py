@@ -108,8 +108,8 @@ def texture_pool(split, n_textures=50, texture_dir=None, train_classes=TRAIN_CLA
     for cls in heldout_classes if split == 'val_unseen' else train_classes:
         if texture_dir is None:
             _check_class(cls)
-            keys = {'val_unseen': range(n_val_per_class), 'val_seen': range(MAX_TRAIN_PER_CLASS,
-                    MAX_TRAIN_PER_CLASS + n_val_per_class)}.get(split, range(per_class))
+            first = MAX_TRAIN_PER_CLASS if split == 'val_seen' else 0
+            keys = range(first, first + (n_val_per_class if split in ('val_seen', 'val_unseen') else per_class))
         else:
             if split == 'val_unseen':
                 files = _dtd_files(texture_dir, cls, n_val_per_class, f'{n_val_per_class} for val unseen')
