@@ -238,10 +238,6 @@ class GraspDataset:
         path = shard_path(self.root, k)
         arrays = read_npz(path)
         check_identity(path, k, self.meta, arrays.get(IDENTITY_KEY))
-        bad = [key for key in SAMPLE_KEYS if key not in arrays or len(arrays[key]) != self.sizes[k]]
-        if bad:
-            raise DatasetError(f'{path}: wrong contents (array {bad[0]!r} missing or of the wrong '
-                               f'length). Delete it and rerun the same collect.py command.')
         while len(self._cache) >= self.max_cached:
             self._cache.pop(next(iter(self._cache)))
         self._cache[k] = arrays

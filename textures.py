@@ -109,7 +109,8 @@ def texture_pool(split, n_textures=50, texture_dir=None, train_classes=TRAIN_CLA
         if texture_dir is None:
             _check_class(cls)
             first = MAX_TRAIN_PER_CLASS if split == 'val_seen' else 0
-            keys = range(first, first + (n_val_per_class if split in ('val_seen', 'val_unseen') else per_class))
+            n = n_val_per_class if split in ('val_seen', 'val_unseen') else per_class
+            keys = range(first, first + n)
         else:
             if split == 'val_unseen':
                 files = _dtd_files(texture_dir, cls, n_val_per_class, f'{n_val_per_class} for val unseen')
