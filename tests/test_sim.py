@@ -19,7 +19,7 @@ def cell():
     c.close()
 
 
-def test_back_projection_lands_on_box_surfaces(cell):
+def test_back_projection_lands_on_box_surfaces_and_image_axes(cell):
     rng = np.random.default_rng(1)
     cell.reset()
     cell.drop_objects(sim.random_drop_specs(rng, 3), rng)
@@ -37,10 +37,7 @@ def test_back_projection_lands_on_box_surfaces(cell):
     # project() inverts back_project exactly
     xy, d = cell.cams['grasp'].project(pts)
     assert np.allclose(xy, np.stack([xs, ys], 1), atol=1e-6) and np.allclose(d, view.depth[ys, xs], atol=1e-5)
-
-
-def test_overhead_camera_axes(cell):
-    """Image x runs along world +x, image y along world -y; the bin centre is seen at the image centre."""
+    # image x runs along world +x, image y along world -y; the bin centre is seen at the image centre
     cell.reset()
     cx, cy = sim.BIN_CENTRES['place']
     cam = cell.cams['place']
