@@ -1,15 +1,11 @@
-"""Procedural DTD-style textures for the boxes, and the texture pools of Fig. 4 (Sec. IV).
+"""Procedural DTD-style textures for the boxes, and the texture pools of Fig. 4 (Sec. IV; docs/data.md).
 
-The paper textures its boxes with images of the Describable Textures Dataset (DTD): "train" and "val seen"
-use different textures of five classes, "val unseen" five held-out classes. DTD cannot be downloaded here,
-so one numpy generator per class (texture_patterns.py) draws textures of the same ten classes, seeded by
-(class, index): the same (class, index, size) always gives the same bytes. `--texture-dir DIR` uses a
-real DTD folder instead.
+The paper textures its boxes with images of the Describable Textures Dataset (DTD), which cannot be downloaded
+here: one numpy generator per class (texture_patterns.py) draws textures of the same ten classes, and
+`--texture-dir DIR` takes a real DTD folder instead. A pool is a list of `TextureRef`s (texture_pool,
+pool_from_args); load_texture gives each image, (H, W, 3) uint8.
 
     python textures.py --sheet sheet.png [--texture-dir dtd/]    # Fig. 4
-
-A pool is a list of `TextureRef`s (texture_pool, or pool_from_args with the flags of `TextureConfig`);
-load_texture gives each image, (H, W, 3) uint8. Choices the paper leaves open are marked `# Note:`.
 """
 import argparse
 import functools
@@ -20,10 +16,10 @@ from typing import NamedTuple, Union
 import numpy as np
 
 from presets import SPLITS
-# the generators live in texture_patterns.py; GENERATORS and make_texture are re-exported for callers
+# GENERATORS and make_texture are re-exported for callers
 from texture_patterns import (GENERATORS, HELDOUT_CLASSES, TEXTURE_SIZE, TRAIN_CLASSES, _check_class,
                               make_texture)
-from util import InputError, arg, config_parser, int_in, run_main, save_figure
+from util import ArgParser, InputError, arg, int_in, run_main, save_figure
 
 # Note: "val seen" needs other textures of the training classes: training indices are 0..999, its 1000..
 MAX_TRAIN_PER_CLASS = 1000
@@ -39,7 +35,6 @@ class TextureRef(NamedTuple):
     key: Union[int, str]
 
 
-
 # ----------------------------------------------------------------------------- texture references and pools
 def load_texture(ref: TextureRef, size: int = TEXTURE_SIZE, texture_dir=None) -> np.ndarray:
     """The image of `ref`, (size, size, 3) uint8: procedural, or a DTD file centre-cropped and resized."""
@@ -53,16 +48,15 @@ def load_texture(ref: TextureRef, size: int = TEXTURE_SIZE, texture_dir=None) ->
                 im = im.convert('RGB')
                 w, h = im.size
                 s = min(w, h)
-                left, top = (w - s) // 2, (h - s) // 2
-                im = im.crop((left, top, left + s, top + s)).resize((size, size), Image.Resampling.LANCZOS)
-                return np.asarray(im, dtype=np.uint8).copy()
+                im = im.crop(((w - s) // 2, (h - s) // 2, (w - s) // 2 + s, (h - s) // 2 + s))
+                return np.asarray(im.resize((size, size), Image.Resampling.LANCZOS), np.uint8).copy()
         except (OSError, ValueError) as e:         # PIL's UnidentifiedImageError is an OSError
             raise InputError(f'{path}: not a readable image ({type(e).__name__}: {e}). Replace it in '
                              f'--texture-dir, or remove it (the pool then takes the next file).') from None
     return _procedural(ref.cls, ref.key, size).copy()
 
 
-# make_texture takes ~15 ms at 128 px, ~0.1 s at 256 px; the pools of one process share textures.
+# the pools of one process share textures
 @functools.lru_cache(maxsize=256)
 def _procedural(cls, index, size):
     return make_texture(cls, index, size)
@@ -110,17 +104,13 @@ def texture_pool(split, n_textures=50, texture_dir=None, train_classes=TRAIN_CLA
     if per_class > MAX_TRAIN_PER_CLASS:
         raise ValueError(f'at most {MAX_TRAIN_PER_CLASS} training textures per class '
                          f'(n_textures <= {MAX_TRAIN_PER_CLASS * n_cls}), got {per_class}')
-    classes = heldout_classes if split == 'val_unseen' else train_classes
     refs = []
-    for cls in classes:
+    for cls in heldout_classes if split == 'val_unseen' else train_classes:
         if texture_dir is None:
             _check_class(cls)
-            if split == 'val_unseen':
-                keys = range(n_val_per_class)
-            elif split == 'val_seen':
-                keys = range(MAX_TRAIN_PER_CLASS, MAX_TRAIN_PER_CLASS + n_val_per_class)
-            else:
-                keys = range(per_class)
+            first = MAX_TRAIN_PER_CLASS if split == 'val_seen' else 0
+            n = n_val_per_class if split in ('val_seen', 'val_unseen') else per_class
+            keys = range(first, first + n)
         else:
             if split == 'val_unseen':
                 files = _dtd_files(texture_dir, cls, n_val_per_class, f'{n_val_per_class} for val unseen')
@@ -202,18 +192,18 @@ def write_sheet(path, size=TEXTURE_SIZE, texture_dir=None, train_classes=TRAIN_C
     save_figure(fig, path, dpi=100)
 
 
-@dataclass
-class SheetConfig(TextureConfig):
-    """textures.py's flags: the Fig. 4 sheet, and the texture flags it inherits."""
-    sheet: str = arg(None, 'write the Fig. 4 texture sheet to this PNG', required=True)
-    size: int = arg(TEXTURE_SIZE, 'texture size in pixels, 8 to 2048', bound=int_in(8, 2048))
+def build_parser():
+    p = ArgParser(description=__doc__.split('\n\n')[0])
+    p.add_argument('--sheet', required=True, help='write the Fig. 4 texture sheet to this PNG (required)')
+    p.add_argument('--size', type=int_in(8, 2048), default=TEXTURE_SIZE,
+                   help=f'texture size in pixels, 8 to 2048 (default: {TEXTURE_SIZE})')
+    return add_texture_args(p)
 
 
 def main(argv=None):
-    parser = config_parser(SheetConfig, description=__doc__.split('\n\n')[0])
-    cfg = SheetConfig(**vars(parser.parse_args(argv)))
-    write_sheet(cfg.sheet, cfg.size, cfg.texture_dir, cfg.train_classes, cfg.heldout_classes)
-    print(f'wrote {cfg.sheet}')
+    args = build_parser().parse_args(argv)
+    write_sheet(args.sheet, args.size, args.texture_dir, args.train_classes, args.heldout_classes)
+    print(f'wrote {args.sheet}')
 
 
 if __name__ == '__main__':
