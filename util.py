@@ -1,12 +1,7 @@
-"""Small shared helpers: atomic file writes, JSON, figures, image sizes, a memo, a progress bar,
-a folder lock, the one-line exit of a script on bad input, bounded flags, a script's flags from its config
-dataclass (arg, config_parser), the bf16 hardware probe (fast_bf16, use_bf16), and the one way a script
-and its children stop on SIGTERM or Ctrl-C.
-
-Kept dependency-free (no tqdm): the bar writes to stderr so that it never
-mixes with a script's stdout summary or PyBullet's own prints.
-"""
+"""Shared helpers: atomic writes, JSON, figures, the folder lock, how a script and its children stop (SIGTERM,
+Ctrl-C), its one-line exit on bad input, bounded argparse types, the bf16 probe and a progress bar."""
 import argparse
+import contextlib
 import ctypes
 import dataclasses
 import errno
@@ -14,7 +9,7 @@ import fcntl
 import json
 import math
 import os
-import secrets
+import pathlib
 import signal
 import subprocess
 import sys
@@ -22,31 +17,26 @@ import time
 import weakref
 
 
-def _new_temp_file(folder, prefix, suffix):
-    """Create an empty, unused file in `folder` with the mode any newly created file
-    gets (0o666 & ~umask); tempfile.mkstemp would make it owner-only (0o600)."""
-    while True:
-        tmp = os.path.join(folder, f'{prefix}{secrets.token_hex(6)}{suffix}')
-        try:
-            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
-            return tmp
-        except FileExistsError:
-            continue
+class InputError(ValueError):
+    """A file, folder or flag that cannot be used; the message names it and says what to do (run_main)."""
+
+
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+def disk_full(folder, path):
+    """The InputError of a write into `folder` (of the file `path`) that found its device full."""
+    return InputError(f'{folder}: no space left on its device (writing {os.path.basename(path)}). '
+                      f'Free some space and rerun the same command: what is finished is kept.')
 
 
 def atomic_writer(path, write_fn):
-    """Call write_fn(tmp_path) and rename the result onto `path` atomically
-    (a temp file in the same folder, fsynced, then os.replace). The file gets
-    the mode the user's umask gives a newly created file."""
+    """write_fn(tmp) on a temp file beside `path`, fsynced, then renamed onto `path`; errors name `path`."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
+    tmp = os.path.join(folder, f'.{os.path.basename(path)}.{os.urandom(6).hex()}{os.path.splitext(path)[1]}')
     try:
-        tmp = _new_temp_file(folder, '.' + os.path.basename(path) + '.', os.path.splitext(path)[1] or '.tmp')
-    except OSError as e:
-        if e.errno in DISK_FULL:
-            raise disk_full(folder, path) from None
-        raise OSError(e.errno, e.strerror, path) from None     # the user's path, not the temp file's name
-    try:
+        open(tmp, 'x').close()          # the mode of any new file, 0o666 & ~umask (mkstemp's is 0o600)
         write_fn(tmp)
         with open(tmp, 'rb') as f:
             os.fsync(f.fileno())
@@ -62,15 +52,16 @@ def atomic_writer(path, write_fn):
 
 
 def atomic_write_bytes(path, data):
-    """Write `data` to `path` atomically."""
-    def write(tmp):
-        with open(tmp, 'wb') as f:
-            f.write(data)
-    atomic_writer(path, write)
+    atomic_writer(path, lambda tmp: pathlib.Path(tmp).write_bytes(data))
 
 
 def write_json(path, obj):
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + '\n').encode())
+
+
+def read_json(path):
+    with open(path) as f:
+        return json.load(f)
 
 
 def pyplot():
@@ -93,37 +84,27 @@ def image_wh(images):
 
 
 def best_key(scores):
-    """The key of the largest score in {key: score}; a tie goes to the largest key, so every caller
-    that chooses among the same scores (e.g. the colour match's patch on Val Train) picks the same."""
+    """The key of the largest score in {key: score}; a tie goes to the largest key (every caller agrees)."""
     return max(scores, key=lambda k: (scores[k], k))
-
-
-def read_json(path):
-    with open(path) as f:
-        return json.load(f)
 
 
 def memo(cache, key, fn):
     """fn(), kept in `cache` (a dict shared by the runs of one process) under `key`; no cache: just fn()."""
-    if cache is None:
-        return fn()
-    if key not in cache:
+    if cache is not None and key not in cache:
         cache[key] = fn()
-    return cache[key]
+    return fn() if cache is None else cache[key]
 
 
-class InputError(ValueError):
-    """A file, folder or flag given to a script that cannot be used. The message
-    names it and says what to do; run_main prints it as one line."""
-
-
-DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
-
-
-def disk_full(folder, path):
-    """The InputError of a write into `folder` (of the file `path`) that found its device full."""
-    return InputError(f'{folder}: no space left on its device (writing {os.path.basename(path)}). '
-                      f'Free some space and rerun the same command: what is finished is kept.')
+def unique_names(paths):
+    """A name per path: the folder's own, or 'parent-name' where two share it; two still alike: InputError."""
+    parts = [os.path.normpath(os.path.abspath(p)).split(os.sep) for p in paths]
+    names = [q[-1] for q in parts]
+    names = [f'{q[-2]}-{q[-1]}' if names.count(n) > 1 else n for q, n in zip(parts, names)]
+    for i, n in enumerate(names):
+        if names.count(n) > 1:
+            raise InputError(f'{paths[i]} and {paths[names.index(n, i + 1)]} would both be named {n!r} in '
+                             f'the outputs. Pass each folder once, from folders of different names.')
+    return names
 
 
 LOCK_NAME = '.lock'
@@ -131,25 +112,22 @@ _held_locks = weakref.WeakSet()     # the lock files this process opened (forked
 
 
 def hold_lock(folder, what):
-    """Claim `folder` for one writer: an exclusive fcntl.flock on folder/.lock, which then holds
-    'PID WHAT'. Returns the open lock file; the lock lasts while it is open (`with hold_lock(...):`),
-    and dies with the process, so a killed writer leaves no stale lock. A folder that another
-    process holds is refused with an InputError naming that process."""
+    """Claim `folder` for one writer: an exclusive fcntl.flock on folder/.lock (holding 'PID WHAT') while the
+    returned file is open (`with hold_lock(...):`); it dies with the process. A held folder: InputError."""
     os.makedirs(folder, exist_ok=True)
-    path = os.path.join(folder, LOCK_NAME)
     try:
-        f = open(path, 'a+')
+        f = open(os.path.join(folder, LOCK_NAME), 'a+')
     except OSError as e:
-        raise InputError(f'{folder}: cannot write into this folder '
-                         f'({(e.strerror or type(e).__name__).lower()}). '
-                         f'Check its permissions, or pass another folder.') from None
+        why = (e.strerror or type(e).__name__).lower()
+        raise InputError(f'{folder}: cannot write into this folder ({why}). Check its permissions, or pass '
+                         f'another folder.') from None
     try:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         f.seek(0)
-        holder = f.read().split()
+        pid, _, holder = f.read().strip().partition(' ')
         f.close()
-        who = f'{" ".join(holder[1:])} (pid {holder[0]})' if len(holder) >= 2 else 'another process'
+        who = f'{holder} (pid {pid})' if holder else 'another process'      # empty: it is starting
         raise InputError(f'{folder}: in use by {who}, which is writing there. Wait for it to end, '
                          f'or pass another folder.') from None
     f.truncate(0)
@@ -159,51 +137,26 @@ def hold_lock(folder, what):
     return f
 
 
-def drop_inherited_locks():
-    """In a forked child: let go of the parent's folder locks (the child's copies of their files point at
-    /dev/null), so that the locks end with the parent even while the child lives on."""
-    devnull = os.open(os.devnull, os.O_RDONLY)
-    for f in list(_held_locks):
-        if not f.closed:
-            os.dup2(devnull, f.fileno())
-    os.close(devnull)
-
-
-# ----------------------------------------------------------------------------- stopping: SIGTERM, Ctrl-C
-
 class Stopped(BaseException):
-    """Raised in the main thread by SIGTERM or SIGINT (stop_on_signals). A BaseException, as
-    KeyboardInterrupt is: `except Exception` never swallows it, while every `finally` and `with` on
-    the way out still runs (locks released, pools and jobs ended, temp files removed)."""
-
-    def __init__(self, signum):
-        super().__init__(signum)
-        self.signum = signum
-
-
-def stop_on_signals():
-    """Make SIGTERM and SIGINT raise Stopped in the main thread; a second signal while stopping is ignored."""
-    def handler(signum, frame):
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, signal.SIG_IGN)
-        raise Stopped(signum)
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, handler)
+    """SIGTERM or SIGINT (args[0]) in the main thread (run_main): a BaseException, so that `except Exception`
+    never swallows it while every `finally` on the way out runs."""
 
 
 def as_pool_worker():
-    """Set up a worker process of a pool (call first in its initializer): SIGTERM kills it (the parent
-    ends its pool with SIGTERM), Ctrl-C is left to the parent, the parent's folder locks are dropped, and
-    on Linux it dies with its parent, even one killed with SIGKILL."""
+    """Call first in a pool worker's initializer: SIGTERM kills it (end_pool), Ctrl-C is left to the parent,
+    a forked parent's folder locks are let go, and on Linux it dies with its parent, even a SIGKILLed one."""
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM, signal.SIGINT})   # blocked by a parent's fork
-    drop_inherited_locks()
+    with open(os.devnull) as null:
+        for f in list(_held_locks):
+            if not f.closed:
+                os.dup2(null.fileno(), f.fileno())      # the inherited lock file now points at /dev/null
     if sys.platform.startswith('linux'):
         PR_SET_PDEATHSIG = 1
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
         if os.getppid() == 1:               # the parent ended before the line above
-            os._exit(1)
+            os.kill(os.getpid(), signal.SIGKILL)
 
 
 def end_pool(procs):
@@ -214,22 +167,17 @@ def end_pool(procs):
 
 
 def end_jobs(procs, grace_s=10):
-    """End the process groups of the jobs `procs` (Popen, each a session leader): SIGTERM to
-    each group (a script stops through run_main, keeping what is finished), then SIGKILL to what is left of
-    them after grace_s."""
+    """End the process groups of the jobs `procs` (Popen, each a session leader): SIGTERM (a script stops
+    through run_main, keeping what is finished), then SIGKILL to what is left of each after grace_s."""
     def signal_group(proc, sig):
-        try:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(proc.pid, sig)
-        except (ProcessLookupError, PermissionError):
-            pass
     for proc in procs:
         signal_group(proc, signal.SIGTERM)
     deadline = time.time() + grace_s
     for proc in procs:
-        try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
             proc.wait(max(0.0, deadline - time.time()))
-        except subprocess.TimeoutExpired:
-            pass
         signal_group(proc, signal.SIGKILL)     # the job, or children of it that outlived it
         proc.wait()
 
@@ -240,19 +188,21 @@ def fail(msg):
 
 
 def run_main(main):
-    """Run a script's main(). Bad input (an InputError, or an OSError on a named
-    path: a missing folder, a file where a folder should be) ends it with one
-    line naming the input, prefixed with the script's name, and exit status 1.
-    SIGTERM or Ctrl-C ends it with its children and one line, exit status 128 + the
-    signal's number (143, 130), once every `finally` on the way out has run."""
+    """Run a script's main(): bad input (an InputError, an OSError on a named path) ends it with one line and
+    exit status 1; SIGTERM or Ctrl-C, once every `finally` has run, with one line and 128 + the signal."""
+    def stop(signum, frame):
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, signal.SIG_IGN)          # a second signal while stopping is ignored
+        raise Stopped(signum)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, stop)
     prog = os.path.basename(sys.argv[0])
-    stop_on_signals()
     try:
         main()
     except Stopped as e:
-        print(f'{prog}: stopped by {signal.Signals(e.signum).name}; rerun the same command to resume.',
+        print(f'{prog}: stopped by {signal.Signals(e.args[0]).name}; rerun the same command to resume.',
               file=sys.stderr, flush=True)
-        raise SystemExit(128 + e.signum) from None
+        raise SystemExit(128 + e.args[0]) from None
     except InputError as e:
         fail(f'{prog}: {e}')
     except OSError as e:
@@ -267,52 +217,43 @@ def run_main(main):
 
 
 class ArgParser(argparse.ArgumentParser):
-    """argparse with run_main's one-line error: `prog: argument --flag: what is wrong and the allowed
-    range`, exit status 1, no usage block and no traceback."""
+    """argparse with run_main's one-line error (`prog: argument --flag: what is wrong`), exit status 1."""
 
     def error(self, message):
         fail(f'{self.prog}: {message}')
 
 
 def _bounded(kind, lo=None, hi=None, lo_open=False):
-    """An argparse type: `kind` (int or float) within [lo, hi] (lo excluded when lo_open); floats must be
-    finite."""
-    what = 'an integer' if kind is int else 'a finite number'
-    rng = ' and '.join(x for x in ((f'> {lo}' if lo_open else f'>= {lo}') if lo is not None else '',
-                                   f'<= {hi}' if hi is not None else '') if x)
+    """An argparse type: `kind` (int or float) within [lo, hi] (lo excluded when lo_open); floats finite."""
+    bounds = ([f'> {lo}' if lo_open else f'>= {lo}'] if lo is not None else []) \
+        + ([f'<= {hi}'] if hi is not None else [])
+    what = f'{"an integer" if kind is int else "a finite number"} {" and ".join(bounds)}'.rstrip()
 
     def parse(text):
         try:
             v = kind(text)
+            ok = (kind is int or math.isfinite(v)) and (lo is None or (v > lo if lo_open else v >= lo)) \
+                and (hi is None or v <= hi)
         except ValueError:
-            raise argparse.ArgumentTypeError(f'must be {what}{" " + rng if rng else ""}, '
-                                             f'got {text!r}') from None
-        bad = (kind is float and not math.isfinite(v)) \
-            or (lo is not None and (v <= lo if lo_open else v < lo)) \
-            or (hi is not None and v > hi)
-        if bad:
-            raise argparse.ArgumentTypeError(f'must be {what}{" " + rng if rng else ""}, got {text!r}')
+            ok = False
+        if not ok:
+            raise argparse.ArgumentTypeError(f'must be {what}, got {text!r}')
         return v
     parse.__name__ = f'{kind.__name__}_in_range'
     return parse
 
 
 def int_in(lo=None, hi=None):
-    """argparse type: an int in [lo, hi] (None: unbounded on that side)."""
     return _bounded(int, lo, hi)
 
 
 def float_in(lo=None, hi=None, lo_open=False):
-    """argparse type: a finite float in [lo, hi], or (lo, hi] with lo_open."""
     return _bounded(float, lo, hi, lo_open)
 
 
-positive_int = int_in(1)            # argparse types of the common kinds
+positive_int = int_in(1)
 nonneg_int = int_in(0)
-positive_float = float_in(0, lo_open=True)
-# torch CPU threads: 0 (torch's default) up to the host's cores; more only oversubscribe them, and
-# ~10^5 threads crash OpenMP
-thread_count = int_in(0, os.cpu_count() or 1)
+thread_count = int_in(0, os.cpu_count() or 1)     # torch threads: 0 (its default) up to the cores
 
 
 # ---------------------------------------------------------------------------- a config dataclass -> its flags
@@ -385,11 +326,9 @@ def config_parser(config, presets=None, **kwargs):
 def fast_bf16():
     """True on CUDA and on CPUs with AMX or AVX512-BF16 (oneDNN falls back to slow kernels elsewhere)."""
     import torch                    # here, not at the top: util stays importable without torch
-    if torch.cuda.is_available():
-        return True
-    cpu = torch.cpu
-    return any(getattr(cpu, f, lambda: False)()
-               for f in ('_is_amx_tile_supported', '_is_avx512_bf16_supported'))
+    cpuinfo = pathlib.Path('/proc/cpuinfo')     # Linux; elsewhere only CUDA counts
+    flags = cpuinfo.read_text().split() if cpuinfo.exists() else []
+    return torch.cuda.is_available() or 'amx_tile' in flags or 'avx512_bf16' in flags
 
 
 def use_bf16(precision):
@@ -401,39 +340,20 @@ def use_bf16(precision):
     return precision == 'bf16' or (precision == 'auto' and fast_bf16())
 
 
-def unique_names(paths):
-    """A name per path for keys and file names: the folder's own name, or 'parent-name' where two share
-    it; InputError when two paths still share one (the same folder twice)."""
-    parts = [os.path.normpath(os.path.abspath(p)).split(os.sep) for p in paths]
-    names = [q[-1] for q in parts]
-    names = [f'{q[-2]}-{q[-1]}' if names.count(n) > 1 else n for q, n in zip(parts, names)]
-    for i, n in enumerate(names):
-        if names.count(n) > 1:
-            j = names.index(n, i + 1)
-            raise InputError(f'{paths[i]} and {paths[j]} would both be named {n!r} in the outputs. Pass each '
-                             f'folder once, from folders of different names.')
-    return names
+def _hms(s):
+    m, s = divmod(int(max(s, 0)), 60)
+    return f'{m // 60}:{m % 60:02d}:{s:02d}'
 
 
-def _fmt_time(s):
-    s = int(max(s, 0))
-    return f'{s // 3600:d}:{s % 3600 // 60:02d}:{s % 60:02d}' if s >= 3600 else f'{s // 60:02d}:{s % 60:02d}'
-
-
-class Progress:
-    """A one-line progress bar on stderr: count, rate, elapsed and ETA.
-
-    `unit` names what is counted; `update(n, **info)` adds n and shows info
-    (e.g. loss=0.31). On a non-terminal stderr it prints a line every ~10 s.
-    """
+class Progress(contextlib.AbstractContextManager):
+    """A one-line progress bar on stderr, apart from a script's stdout: count, rate, elapsed, ETA and the
+    info of the last update(n, **info) (loss=0.31). On a non-terminal it writes a line every ~10 s."""
 
     def __init__(self, total, desc='', unit='it', start=0, stream=None):
-        self.total, self.desc, self.unit = total, desc, unit
-        self.n = self.start = start
-        self.t0 = self.t_last = time.time()
+        self.total, self.desc, self.unit, self.n, self.start, self.info = total, desc, unit, start, start, ''
         self.stream = stream or sys.stderr
         self.tty = self.stream.isatty()
-        self.info = ''
+        self.t0 = self.t_last = time.time()
         self._draw(force=True)
 
     def update(self, n=1, **info):
@@ -447,23 +367,17 @@ class Progress:
         now = time.time()
         if not force and now - self.t_last < (0.2 if self.tty else 10.0):
             return
-        self.t_last = now
-        el = now - self.t0
+        self.t_last, el = now, now - self.t0
         rate = (self.n - self.start) / el if el > 0 else 0.0
-        eta = (self.total - self.n) / rate if rate > 0 else float('nan')
-        frac = self.n / self.total if self.total else 1.0
-        bar = '#' * int(20 * frac) + '.' * (20 - int(20 * frac))
-        eta_s = _fmt_time(eta) if eta == eta else '--:--'
-        line = (f'{self.desc} [{bar}] {self.n}/{self.total} {rate:.1f} {self.unit}/s '
-                f'elapsed {_fmt_time(el)} eta {eta_s} {self.info}').rstrip()
-        self.stream.write(('\r\x1b[2K' + line + end) if self.tty else (line + '\n'))
+        full = int(20 * self.n / self.total) if self.total else 20
+        eta = _hms((self.total - self.n) / rate) if rate > 0 else '--:--:--'
+        line = (f'{self.desc} [{"#" * full:.<20}] {self.n}/{self.total} {rate:.1f} {self.unit}/s elapsed '
+                f'{_hms(el)} eta {eta} {self.info}')
+        self.stream.write(f'\r\x1b[2K{line.rstrip()}{end}' if self.tty else line.rstrip() + '\n')
         self.stream.flush()
 
     def close(self):
         self._draw(force=True, end='\n' if self.tty else '')
-
-    def __enter__(self):
-        return self
 
     def __exit__(self, *exc):
         self.close()
