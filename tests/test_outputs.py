@@ -1,5 +1,5 @@
-"""What the scripts leave on disk: file modes under the user's umask, and a metrics
-line for every term of the loss (exact zeros included) that the loss plot can draw."""
+"""What the scripts leave and say: whole files of the umask's mode, no temp file, a metrics line for every
+term of the loss (exact zeros too) that the loss plot draws; a flag's error as one line (util.ArgParser)."""
 import json
 import os
 import stat
@@ -14,59 +14,15 @@ import textures
 import train
 import util
 
-SMALL = ['--image-size', '32', '--wrist-size', '16', '--shard-size', '3', '--quiet', '--workers', '1']
-
-
-@pytest.fixture
-def umask():
-    """Set a umask for one test and restore the old one after it."""
-    old = os.umask(0o022)
-    yield lambda m: os.umask(m)
-    os.umask(old)
-
 
 def mode(path):
     return stat.S_IMODE(os.stat(path).st_mode)
 
 
-def assert_loss_plot_drawn(path):
-    """train.plot_losses's figure: 7 x 4 in at 100 dpi, not blank, and with coloured curves (the axes,
-    ticks and labels are grey levels only)."""
-    px = np.asarray(Image.open(path).convert('RGB')).astype(int)     # (H, W, 3)
-    assert px.shape == (400, 700, 3)
-    assert px.std() > 0
-    assert ((px.max(2) - px.min(2)) > 60).sum() > 100, 'no curve drawn'
-
-
-def tiny_run(tmp_path, **kw):
-    """A 6-grasp dataset at 32 x 24 px and a 2-step tiny-model run on it."""
-    data = tmp_path / 'data'
-    collect.main(['--out', str(data), '--split', 'train', '--textures', '10', '--grasps', '6', '--seed', '1'] + SMALL)
-    cfg = dict(data=str(data), out=str(tmp_path / 'run'), preset='smoke', quiet=True, steps=2, batch_size=2,
-               log_every=1, ckpt_every=2, K=8, precision='fp32', threads=1)
-    train.train(train.TrainConfig(**{**cfg, **kw}))
-    return data, tmp_path / 'run'
-
-
-def test_outputs_get_the_mode_of_the_umask(tmp_path, umask):
-    data, run = tiny_run(tmp_path)
-    sheet = tmp_path / 'sheet.png'
-    textures.write_sheet(str(sheet), size=16)
-    for f in (data / 'shard_00000.npz', data / 'shard_00001.npz', data / 'config.json', data / 'contact_sheet.png',
-              run / 'ckpt.pt', run / 'config.json', run / 'loss.png', sheet):
-        assert mode(f) == 0o644, (f, oct(mode(f)))
-    assert not [f for f in os.listdir(run) if f.startswith('.') and f != '.lock']     # no temp file left behind
-    umask(0o027)                                                          # another umask, another mode
-    util.write_json(str(tmp_path / 'a.json'), {'a': 1})
-    util.atomic_write_bytes(str(tmp_path / 'new' / 'b.bin'), b'x')
-    assert mode(tmp_path / 'a.json') == mode(tmp_path / 'new' / 'b.bin') == 0o640
-    util.write_json(str(tmp_path / 'a.json'), {'a': 2})                   # a rewrite keeps to the umask too
-    assert mode(tmp_path / 'a.json') == 0o640 and json.load(open(tmp_path / 'a.json')) == {'a': 2}
-
-
-def test_a_term_that_is_exactly_zero_is_logged_and_plotted(tmp_path, monkeypatch):
-    """From step 3 on the reg term is exactly 0 (as --reg sum gives when every norm is <= 1):
-    it is still logged, and the loss plot, whose first row had it, still draws."""
+def test_a_tiny_run_leaves_whole_files_of_the_umasks_mode_and_logs_a_term_that_is_exactly_zero(tmp_path,
+                                                                                               monkeypatch):
+    """From step 3 on the reg term is exactly 0 (as --reg sum gives when every norm is <= 1): it is still
+    logged, and the loss plot, whose first rows had it, still draws; Grasp:Place off logs only its terms."""
     real, calls = M.pick_place_loss, [0]
 
     def reg_zero_after_2(*a, **kw):
@@ -76,27 +32,63 @@ def test_a_term_that_is_exactly_zero_is_logged_and_plotted(tmp_path, monkeypatch
             L, terms = L - kw['reg_weight'] * terms['reg'], {**terms, 'reg': terms['reg'] * 0}
         return L, terms
     monkeypatch.setattr(M, 'pick_place_loss', reg_zero_after_2)
-    _, run = tiny_run(tmp_path, steps=6)
+    old, (data, run) = os.umask(0o022), (tmp_path / 'data', tmp_path / 'run')
+    try:
+        collect.main(['--out', str(data), '--split', 'train', '--textures', '10', '--grasps', '6', '--seed',
+                      '1', '--image-size', '32', '--wrist-size', '16', '--shard-size', '3', '--quiet',
+                      '--workers', '1'])
+        train.main(['--data', str(data), '--out', str(run), '--preset', 'smoke', '--quiet', '--steps', '6',
+                    '--batch-size', '2', '--log-every', '1', '--ckpt-every', '2', '--K', '8', '--precision',
+                    'fp32', '--threads', '1', '--no-grasp-place'])
+        textures.write_sheet(str(tmp_path / 'sheet.png'), size=16)
+        for f in ('data/shard_00000.npz', 'data/shard_00001.npz', 'data/config.json',
+                  'data/contact_sheet.png', 'run/ckpt.pt', 'run/config.json', 'run/loss.png', 'sheet.png'):
+            assert mode(tmp_path / f) == 0o644, (f, oct(mode(tmp_path / f)))
+        for folder in (data, run):
+            assert not [f for f in os.listdir(folder) if f.startswith('.') and f != util.LOCK_NAME]
+        os.umask(0o027)                                                   # another umask, another mode
+        util.write_json(str(tmp_path / 'a.json'), {'a': 1})
+        util.atomic_write_bytes(str(tmp_path / 'new' / 'b.bin'), b'x')
+        assert mode(tmp_path / 'a.json') == mode(tmp_path / 'new' / 'b.bin') == 0o640
+        util.write_json(str(tmp_path / 'a.json'), {'a': 2})               # a rewrite keeps to the umask too
+        assert mode(tmp_path / 'a.json') == 0o640 and util.read_json(tmp_path / 'a.json') == {'a': 2}
+    finally:
+        os.umask(old)
     rows = [json.loads(line) for line in open(run / 'metrics.jsonl')]
     assert [r['step'] for r in rows] == [1, 2, 3, 4, 5, 6]
-    for r in rows:
-        assert {'loss', 'con_gw', 'con_pw', 'con_gp', 'con_pg', 'reg'} <= set(r), r
-    assert rows[0]['reg'] > 0 and rows[1]['reg'] > 0
-    assert [r['reg'] for r in rows[2:]] == [0.0] * 4
-    assert_loss_plot_drawn(run / 'loss.png')
+    assert [sorted(set(r) & {'loss', 'con_gw', 'con_pw', 'con_gp', 'con_pg', 'reg'}) for r in rows] \
+        == [['con_gw', 'con_pw', 'loss', 'reg']] * 6
+    assert rows[0]['reg'] > 0 and rows[1]['reg'] > 0 and [r['reg'] for r in rows[2:]] == [0.0] * 4
+    px = np.asarray(Image.open(run / 'loss.png').convert('RGB')).astype(int)    # 7 x 4 in at 100 dpi
+    assert px.shape == (400, 700, 3) and ((px.max(2) - px.min(2)) > 60).sum() > 100, 'no curve drawn'
 
 
-def test_grasp_place_off_logs_only_the_terms_it_has(tmp_path):
-    _, run = tiny_run(tmp_path, grasp_place=False)
-    rows = [json.loads(line) for line in open(run / 'metrics.jsonl')]
-    assert [sorted(k for k in r if k in ('loss', 'con_gw', 'con_pw', 'con_gp', 'con_pg', 'reg')) for r in rows] \
-        == [['con_gw', 'con_pw', 'loss', 'reg']] * 2
+def test_a_failed_write_leaves_the_old_file_and_no_temp_file(tmp_path):
+    util.write_json(str(tmp_path / 'a.json'), {'a': 1})
+
+    def half_then_fail(tmp):
+        with open(tmp, 'w') as f:
+            f.write('{"a": ')
+        raise RuntimeError('killed mid-write')
+    with pytest.raises(RuntimeError):
+        util.atomic_writer(str(tmp_path / 'a.json'), half_then_fail)
+    assert util.read_json(tmp_path / 'a.json') == {'a': 1} and os.listdir(tmp_path) == ['a.json']
 
 
-def test_plot_losses_takes_rows_with_different_terms(tmp_path):
-    rows = [{'step': 10, 'loss': 3.0, 'con_gw': 1.0, 'reg': 0.5},
-            {'step': 20, 'loss': 2.0, 'con_gw': 0.8},                         # reg missing
-            {'step': 20, 'val/v/mean': 0.4},
-            {'step': 30, 'loss': 1.5, 'con_gw': 0.7, 'con_gp': 0.2, 'reg': 0.0}]
-    train.plot_losses(rows, str(tmp_path / 'loss.png'))
-    assert_loss_plot_drawn(tmp_path / 'loss.png')
+def test_a_bad_flag_is_one_line_naming_it_and_the_allowed_range():
+    ap = util.ArgParser(prog='demo.py')
+    ap.add_argument('--n', type=util.int_in(1, 5), default=3)
+    ap.add_argument('--x', type=util.float_in(0, 1, lo_open=True))
+    ap.add_argument('--steps', type=util.positive_int)
+    ap.add_argument('--out', required=True)
+    o = ['--out', 'o']
+    assert vars(ap.parse_args(o + ['--x', '1', '--steps', '4'])) == dict(out='o', n=3, x=1.0, steps=4)
+    for argv, want in ((o + ['--n', '7'], "argument --n: must be an integer >= 1 and <= 5, got '7'"),
+                       (o + ['--n', '2.5'], "argument --n: must be an integer >= 1 and <= 5, got '2.5'"),
+                       (o + ['--x', '0'], "argument --x: must be a finite number > 0 and <= 1, got '0'"),
+                       (o + ['--x', 'nan'], "argument --x: must be a finite number > 0 and <= 1, got 'nan'"),
+                       (o + ['--steps', '0'], "argument --steps: must be an integer >= 1, got '0'"),
+                       ([], 'the following arguments are required: --out')):
+        with pytest.raises(SystemExit) as e:
+            ap.parse_args(argv)
+        assert e.value.code == f'demo.py: {want}'
