@@ -60,8 +60,7 @@ def write_json(path, obj):
 
 
 def read_json(path):
-    with open(path) as f:
-        return json.load(f)
+    return json.loads(pathlib.Path(path).read_text())
 
 
 def pyplot():
@@ -153,8 +152,7 @@ def as_pool_worker():
             if not f.closed:
                 os.dup2(null.fileno(), f.fileno())      # the inherited lock file now points at /dev/null
     if sys.platform.startswith('linux'):
-        PR_SET_PDEATHSIG = 1
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)      # 1: PR_SET_PDEATHSIG
         if os.getppid() == 1:               # the parent ended before the line above
             os.kill(os.getpid(), signal.SIGKILL)
 
