@@ -1,4 +1,4 @@
-"""Benchmarks: measure and print. The tests run only the command line, at a tiny size, and test no timing.
+"""Benchmarks: measure and print (docs/benchmarks.md). The tests run only the command line, at a tiny size.
 
     python bench.py collect    ms per collected sample, with 1 and with 2 workers
     python bench.py train      training samples/s of preset models, per precision and memory format
@@ -24,11 +24,22 @@ import train
 from util import ArgParser, fast_bf16, int_in, positive_int, run_main
 
 FORMATS = {'channels_last': torch.channels_last, 'contiguous': torch.contiguous_format}   # train --formats
-KIT_D, KIT_SIZE = 64, 64           # Eq. 1 / Eq. 2: D, and the maps' height = width in cells
+
+
+def median_ms(f, reps, warmups=1):
+    """Median wall ms of `reps` calls of f after `warmups` more, each with its GPU work."""
+    ts = []
+    for _ in range(warmups + reps):
+        t = time.perf_counter()
+        f()
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()        # so the next call starts on an idle GPU too
+        ts.append(time.perf_counter() - t)
+    return 1000 * float(np.median(ts[warmups:]))
 
 
 def bench_collect(a):
-    """`python bench.py collect`: ms per sample of collect.collect end to end, with 1 worker and with 2."""
+    """ms per sample of collect.collect end to end, with 1 worker and with 2."""
     base = ['--split', 'train', '--textures', '10', '--grasps', str(a.grasps), '--shard-size', '50',
             '--image-size', str(a.image_size), '--wrist-size', str(a.wrist_size), '--seed', '7']
     ms = {}
@@ -40,29 +51,9 @@ def bench_collect(a):
           f'2 workers {ms[2]:.1f} ms/sample: speed-up {ms[1] / ms[2]:.2f}x on {os.cpu_count()} cores')
 
 
-def median_ms(f, reps, warmups=1):
-    """Median wall ms of `reps` calls of f after `warmups` more, each with its GPU work."""
-    sync = torch.cuda.synchronize if torch.cuda.is_available() else (lambda: None)
-    ts = []
-    for _ in range(warmups + reps):
-        t = time.perf_counter()
-        f()
-        sync()                  # so the next call starts on an idle GPU too
-        ts.append(time.perf_counter() - t)
-    return 1000 * float(np.median(ts[warmups:]))
-
-
-def train_step(net, opt, batch, cfg, dev):
-    """One training step as train.py takes it: train.step_loss, backward, Adam."""
-    loss, _ = train.step_loss(net, batch, cfg, 0, dev)
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    opt.step()
-
-
 def bench_train(a):
-    """`python bench.py train`: training samples/s (train_step) of preset models for each precision and
-    memory format of the encoders; `*` marks the format train.py runs (model.Encoder.memory_format)."""
+    """Training samples/s (train.step_loss, backward, Adam) of preset models per precision and memory format
+    of the encoders; `*` marks the format train.py runs (model.Encoder.memory_format)."""
     torch.set_num_threads(a.threads)
     dev = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
     print(f'torch {torch.__version__} on {dev}, {torch.get_num_threads()} threads, fast bf16: {fast_bf16()}')
@@ -78,22 +69,27 @@ def bench_train(a):
                 torch.manual_seed(0)
                 net = M.PixelEmbedder(mcfg)
                 label = fmt + ('*' if net.phi_B.memory_format == FORMATS[fmt] else ' ')
-                for enc in (net.phi_B, net.phi_W):
-                    enc.memory_format = FORMATS[fmt]
+                net.phi_B.memory_format = net.phi_W.memory_format = FORMATS[fmt]
                 M.to_device(net, dev).train()
                 opt = torch.optim.Adam(net.parameters(), lr=1e-4)
-                ms = median_ms(lambda: train_step(net, opt, batch, cfg, dev), a.steps, 2)
+
+                def step():
+                    loss, _ = train.step_loss(net, batch, cfg, 0, dev)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    opt.step()
+                ms = median_ms(step, a.steps, 2)
                 print(f'{name:6s} {px:>18s} {prec:>5s} {label:>15s} {B:3d} {1000 * B / ms:9.2f}', flush=True)
 
 
 def bench_kitting(a):
-    """`python bench.py kitting`: median ms of Eq. 1 (kitting.grasp_map) and Eq. 2 (kitting.place_map),
-    and of the pose step (kitting.place_pose_map) at the quick model's map sizes."""
+    """Median ms of Eq. 1 (kitting.grasp_map) and Eq. 2 (kitting.place_map) on 64 x 64 maps, D = 64, and of
+    the pose step (kitting.place_pose_map) at the quick model's map sizes."""
     torch.set_num_threads(a.threads or torch.get_num_threads())
     g = torch.Generator().manual_seed(0)
-    parts, kit, goal = (torch.randn(KIT_D, KIT_SIZE, KIT_SIZE, generator=g) for _ in range(3))   # (D, H, W)
-    phi_w = torch.randn(KIT_D, generator=g)
-    print(f'torch {torch.__version__}, {torch.get_num_threads()} threads; maps {KIT_SIZE}^2, D = {KIT_D}')
+    parts, kit, goal = (torch.randn(64, 64, 64, generator=g) for _ in range(3))   # (D, H, W)
+    phi_w = torch.randn(64, generator=g)
+    print(f'torch {torch.__version__}, {torch.get_num_threads()} threads; maps 64^2, D = 64')
     for name, f in (('Eq. 1 kitting.grasp_map', lambda: KT.grasp_map(parts, kit, goal)),
                     ('Eq. 2 kitting.place_map', lambda: KT.place_map(phi_w, goal, kit))):
         print(f'  {name:34s} {median_ms(f, a.reps):8.2f} ms')
@@ -115,7 +111,6 @@ def bench_kitting(a):
 
 
 def build_parser():
-    """bench.py's subcommands, each with its own flags; a bad one is a one-line error naming it."""
     ap = ArgParser(prog='bench.py', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest='command', metavar='COMMAND', required=True)
     px, threads = int_in(*sim.IMAGE_PX), int_in(1, os.cpu_count())
@@ -141,8 +136,8 @@ def build_parser():
     return ap
 
 
-def main():
-    a = build_parser().parse_args()
+def main(argv=None):
+    a = build_parser().parse_args(argv)
     {'collect': bench_collect, 'train': bench_train, 'kitting': bench_kitting}[a.command](a)
 
 

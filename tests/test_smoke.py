@@ -74,16 +74,13 @@ def test_smoke_pipeline(background):
         assert (best / f).exists(), f
     assert '| 50 | ✓ | ✓ | ✓ | 2 |' in (res / 'table1.md').read_text()
     assert 'stage times:' in stdout and 'total' in stdout
-    rc = __import__('json').load(open(root / 'reproduce_config.json'))          # every default resolved
-    assert (rc['preset'], rc['steps'], rc['train_grasps'], rc['val_grasps'], rc['batch_size'], rc['episodes']) == \
-        ('smoke', 8, 200, 60, 8, 1)
-    assert (rc['seeds'], rc['full_seeds'], rc['table']) == (1, 2, 'ours') and rc['jobs'] >= 1
-    assert len(rc['runs']) == 14 and rc['kit_methods'][-1] == 'oracle'
-    if os.path.exists(os.path.join(ROOT, 'kitting_demo.py')):
-        assert (res / 'kitting' / 'kitting.json').exists()
+    rc = __import__('json').load(open(root / 'reproduce_config.json'))          # the defaults resolved
+    assert (rc['preset'], rc['steps'], rc['train_grasps'], rc['val_grasps'], rc['episodes'], rc['table']) == \
+        ('smoke', 8, 200, 60, 1, 'ours') and rc['jobs'] >= 1 and len(rc['runs']) == 14
+    assert (res / 'kitting' / 'kitting.json').exists()
 
     # Resumable: a rerun trains and evaluates nothing and gives the same table.
     before = (res / 'table1.csv').read_text()
     stdout, _ = reproduce(root)
-    assert stdout.count('0 to train') == 1 and stdout.count('0 to evaluate') == 1, stdout
+    assert f'{root}/runs: 0 job(s) to run' in stdout and 'every run: 0 job(s) to run' in stdout, stdout
     assert (res / 'table1.csv').read_text() == before

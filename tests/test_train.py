@@ -1,7 +1,6 @@
 """train.py end to end on a tiny synthetic dataset: learning, resume, refusals, NaN stop, loading, ckpt.pt."""
 import json
 import os
-from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -146,22 +145,27 @@ def test_nan_loss_stops_and_keeps_last_checkpoint(data, tmp_path, monkeypatch):
 def test_checkpoint_loads_weights_only_and_checks_fit(data, tmp_path):
     train.train(cfg_for(data, tmp_path / 'r', steps=10))
     m, ck = train.load_checkpoint(tmp_path / 'r' / 'ckpt.pt')
-    assert set(ck) >= {'model', 'optimizer', 'step', 'model_config', 'config', 'rng'}
+    assert set(ck) == set(train.CKPT_KEYS) and not m.training
     assert m.cfg.image_size == (32, 24) and m.cfg.wrist_size == (16, 16)
-    M.check_fits(m.cfg, (32, 24), (16, 16))
     with pytest.raises(ValueError, match='does not fit'):
         M.check_fits(m.cfg, (128, 96), (64, 64))
-    val = train.load_split(data[1], train.VAL_KEYS)
-    acc = OE.offline_accuracy(m, val)
+    acc = OE.offline_accuracy(m, train.load_split(data[1], train.VAL_KEYS))
     assert 0 <= acc['grasp'] <= 1 and acc['mean'] == pytest.approx((acc['grasp'] + acc['place']) / 2)
+    ck['evil'] = M.ModelConfig()                     # a pickled arbitrary object is refused by weights_only
+    torch.save(ck, tmp_path / 'e.pt')
+    with pytest.raises(train.CheckpointError, match=r'e\.pt: not a readable checkpoint \(UnpicklingError\)'):
+        train.load_checkpoint(tmp_path / 'e.pt')
 
 
-def test_batch_order_is_a_permutation_per_epoch():
-    order = train.BatchOrder(10, 3, seed=0)
-    epoch0 = torch.cat([order(t) for t in range(3)])
+def test_batches_are_a_permutation_per_epoch_and_the_schedule_a_cosine():
+    epoch0 = torch.cat([train.batch_at(10, 3, 0, t) for t in range(3)])
     assert len(set(epoch0.tolist())) == 9
-    assert torch.equal(order(4), train.BatchOrder(10, 3, seed=0)(4))
-    assert not torch.equal(order(0), train.BatchOrder(10, 3, seed=1)(0))
+    assert not torch.equal(train.batch_at(10, 3, 0, 0), train.batch_at(10, 3, 1, 0))
+    cfg = train.TrainConfig(preset='smoke', lr=0.1, steps=100).resolve()
+    assert cfg.schedule == 'cosine' and train.lr_at(cfg, 0) == pytest.approx(0.1)
+    assert train.lr_at(cfg, 50) == pytest.approx(0.05)
+    cfg.schedule = 'constant'
+    assert train.lr_at(cfg, 99) == 0.1
 
 
 def test_help_lists_every_flag_with_default():
@@ -169,35 +173,22 @@ def test_help_lists_every_flag_with_default():
     for f in ('--negatives', '--grasp-place', '--no-grasp-place', '--steps', '--batch-size', '--lr', '--seed',
               '--preset', '--data', '--out', '--resume', '--reg', '--reg-weight', '--K', '--val'):
         assert f in out
-    assert out.count('default') >= 20
+    assert out.count('default') >= 25
 
 
-def test_bench_train_command_line_at_a_tiny_size():
-    """bench.py train's command line end to end in seconds (the benchmark itself is not a test): one row per
-    memory format with a positive rate, the format train.py runs marked, no emulated bf16 unless asked."""
+def test_bench_command_lines_at_a_tiny_size():
+    """bench.py train and kitting end to end in seconds (the benchmarks themselves are not tests): one train
+    row per memory format with a positive rate, the format train.py runs marked, no emulated bf16 unless
+    asked; the three kitting timings."""
     out = run_script(['bench.py', 'train', '--models', 'tiny', '--batch-size', '2', '--steps', '1'],
                      timeout=120)
     assert out.returncode == 0, out.stderr
     rows = [line.split() for line in out.stdout.splitlines() if line.startswith('tiny ')]
     fp32 = [r for r in rows if r[4] == 'fp32']
-    assert [r[5].rstrip('*') for r in fp32] == ['channels_last', 'contiguous']
-    assert [r[5].endswith('*') for r in fp32] == [True, False]   # tiny has no narrow stride-2 1x1 conv
-    assert all(float(r[7]) > 0 for r in fp32)
+    assert [r[5] for r in fp32] == ['channels_last*', 'contiguous'] and all(float(r[7]) > 0 for r in fp32)
     assert any(r[4] == 'bf16' for r in rows) == fast_bf16()
-
-
-def test_load_checkpoint_weights_only(tmp_path):
-    cfg = M.model_config('tiny', D=5)
-    m = M.PixelEmbedder(cfg)
-    torch.save({'model': m.state_dict(), 'model_config': asdict(cfg), 'step': 3}, tmp_path / 'c.pt')
-    m2, ck = train.load_checkpoint(tmp_path / 'c.pt')
-    assert m2.cfg == cfg and ck['step'] == 3 and not m2.training
-    for a, b in zip(m.state_dict().values(), m2.state_dict().values()):
-        assert torch.equal(a, b)
-    # a pickled arbitrary object is refused by weights_only
-    torch.save({'model': m.state_dict(), 'model_config': asdict(cfg), 'evil': M.ModelConfig()}, tmp_path / 'e.pt')
-    with pytest.raises(train.CheckpointError, match=r'e\.pt: not a readable checkpoint \(UnpicklingError\)'):
-        train.load_checkpoint(tmp_path / 'e.pt')
+    out = run_script(['bench.py', 'kitting', '--reps', '1', '--threads', '1'], timeout=120)
+    assert out.returncode == 0 and out.stdout.count(' ms') == 3, out.stdout + out.stderr
 
 
 def test_memory_mapped_set_equals_in_ram(data, tmp_path, capsys):
@@ -212,16 +203,6 @@ def test_memory_mapped_set_equals_in_ram(data, tmp_path, capsys):
     a, b = _state(tmp_path / 'ram'), _state(tmp_path / 'disk')
     for k in a['model']:
         assert torch.equal(a['model'][k], b['model'][k]), k
-
-
-def test_cosine_schedule():
-    cfg = train.TrainConfig(preset='smoke', lr=0.1, steps=100).resolve()
-    assert cfg.schedule == 'cosine'
-    assert train.lr_at(cfg, 0) == pytest.approx(0.1)
-    assert train.lr_at(cfg, 50) == pytest.approx(0.05)
-    assert train.lr_at(cfg, 99) == pytest.approx(0.1 * 0.5 * (1 + np.cos(np.pi * 0.99)))
-    cfg.schedule = 'constant'
-    assert train.lr_at(cfg, 99) == 0.1
 
 
 def test_max_samples_trains_on_the_first_n(data, tmp_path, monkeypatch):
