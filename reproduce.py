@@ -91,8 +91,7 @@ def build_parser():
 
 
 def visible_gpus():
-    """The GPU ids a job can be given: the first N of CUDA_VISIBLE_DEVICES's list when it is set (the ids a
-    child must be handed), else 0..N-1, for the N GPUs torch sees."""
+    """The ids of the N GPUs torch sees, as a child is handed them: CUDA_VISIBLE_DEVICES's, else 0..N-1."""
     import torch
     n = torch.cuda.device_count()
     env = os.environ.get('CUDA_VISIBLE_DEVICES')
@@ -128,10 +127,8 @@ def resolve(args):
     return args
 
 
-# ----------------------------------------------------------------------------- the commands of each stage
-
 def ckpt_step(run_dir):
-    """Step of a run's checkpoint, or None when it has none."""
+    """Step of a run's checkpoint, or None."""
     path = os.path.join(run_dir, 'ckpt.pt')
     if not os.path.exists(path):
         return None
@@ -145,6 +142,7 @@ def of_checkpoint(path, ckpt):
 
 
 def job(args, script, name, argv, log):
+    """(name, the command of `script` with `argv`, its log path)."""
     return name, [PY, os.path.join(HERE, script), *map(str, argv)], os.path.join(args.root, 'logs', log)
 
 
@@ -185,8 +183,8 @@ def train_jobs(args, todo_only, runs_dir='runs', extra=()):
         if args.width_div > 1:
             argv += ['--width-div', args.width_div]
         if args.preset == 'paper':
-            # Note: 40 000 paper-size samples take 49 GB, over train.py's default --ram-gb of 8. Each job
-            # gets its share of 70 % of the host's memory; a set that does not fit is memory-mapped.
+            # 40 000 paper-size samples take 49 GB, over train.py's default --ram-gb of 8: each job gets its
+            # share of 70 % of the host's memory; a set that does not fit is memory-mapped
             ram_gb = os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') / 2 ** 30
             argv += ['--ram-gb', f'{0.7 * ram_gb / args.jobs:.1f}']
         if step is not None:
@@ -303,8 +301,6 @@ def check_commands(args):
                                      f'range.') from None
 
 
-# ----------------------------------------------------------------------------- running them
-
 def run_jobs(jobs, parallel, label, gpus=None, console=False):
     """Run jobs [(name, argv, log path)], up to `parallel` at a time, each a subprocess in a session of its
     own, its output in its log (or on this script's with `console`); with a list `gpus`, job i sees only
@@ -345,10 +341,9 @@ def run_jobs(jobs, parallel, label, gpus=None, console=False):
 
 
 def show_tables(args, table):
-    """Print a table (and for Table 1 the claims) and copy the full method's diagnostics beside it."""
+    """Print a table and copy the full method's diagnostics beside Table 1."""
     results = os.path.join(args.root, 'results')
-    for name in (table, 'claims') if table == 'table1' else (table,):
-        print(open(os.path.join(results, name + '.md')).read(), flush=True)
+    print(open(os.path.join(results, table + '.md')).read(), flush=True)
     for T in table1.TEXTURES if table == 'table1' else ():
         best = os.path.join(args.root, 'runs', table1.run_name(T, table1.FULL_METHOD, 0))
         for src, dst in (('heatmaps_val_unseen.png', f'heatmaps_tex{T}_val_unseen.png'),
@@ -359,17 +354,12 @@ def show_tables(args, table):
 
 def run_stages(args):
     """Every stage, into args.root (whose lock the caller holds)."""
-    # Note: the runs are independent, so the jobs are one per GPU, else one 1-thread job per core (on 2
-    # shared cores a 2-thread step of the tiny model is many times slower: OpenMP threads wait on each other).
+    # the runs are independent: one job per GPU, else one 1-thread job per core (OpenMP threads of two jobs
+    # on shared cores wait on each other)
     print(f'{args.jobs} job(s) at a time' + (f', handed GPUs {", ".join(args.gpus)} in turn' if args.gpus else
           f' on {os.cpu_count()} CPU cores, {args.threads} torch thread(s) each'), flush=True)
-    write_json(os.path.join(args.root, 'reproduce_config.json'),
-               {**vars(args), 'runs': [table1.run_name(*r) for r in args.runs],
-                'batch_size': args.batch_size or presets.PRESETS[args.preset]['train']['batch_size'],
-                'seeds': args.seeds or presets.PRESETS[args.preset]['reproduce']['seeds'],
-                'full_seeds': max(r[2] for r in args.runs) + 1, 'kit_splits': list(KIT_SPLITS),
-                'kit_methods': args.kit_methods or list(sys.modules['kitting_demo'].DEFAULT_METHODS),
-                'argv': sys.argv})
+    write_json(os.path.join(args.root, 'reproduce_config.json'),      # the flags, resolved
+               {**vars(args), 'runs': [table1.run_name(*r) for r in args.runs], 'argv': sys.argv})
     times, t_all = {}, time.time()
     for key, title, jobs_of, parallel in stages(args):
         t, jobs = time.time(), jobs_of(True)

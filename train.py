@@ -115,8 +115,6 @@ class TrainConfig(argparse.Namespace):
         return use_bf16(self.precision)
 
 
-# ----------------------------------------------------------------------------- data
-
 def load_split(path, keys, limit=None, ram_gb=math.inf, scratch=None):
     """The first `limit` samples (None: all) of a dataset as {key: (N, ...) array}, filled shard by shard;
     over `ram_gb` (the paper preset's 49 GB) memory-mapped files `scratch`.KEY, paged from disk by the OS."""
@@ -156,8 +154,6 @@ def batch_at(n, batch_size, seed, step):
     perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
     return perm[k * batch_size:(k + 1) * batch_size]
 
-
-# ----------------------------------------------------------------------------- one step
 
 def lr_at(cfg, step):
     """Learning rate of step t: cosine from --lr to 0 over --steps, or constant."""
@@ -203,8 +199,6 @@ def make_model(cfg, bin_wh, wrist_wh):
     M.check_fits(mcfg, bin_wh, wrist_wh, data=cfg.data)
     return M.PixelEmbedder(mcfg)
 
-
-# ----------------------------------------------------------------------------- checkpoint
 
 CKPT_KEYS = ('model', 'optimizer', 'step', 'model_config', 'config', 'rng')
 REDO_CHECKPOINT = ('Pass a checkpoint written by train.py; if this is one from a killed or broken run, '
@@ -258,8 +252,6 @@ def checkpoint_digest(path):
     with open(path, 'rb') as f:
         return hashlib.file_digest(f, 'sha256').hexdigest()
 
-
-# ----------------------------------------------------------------------------- run folder
 
 def nonfinite(model, opt):
     """Names of the weights, buffers and optimiser state tensors that hold a NaN or an inf, and the count."""
@@ -319,8 +311,6 @@ def plot_losses(rows, path):
     fig.tight_layout()
     save_figure(fig, path, dpi=100)
 
-
-# ----------------------------------------------------------------------------- main
 
 def same_setting(key, saved, given):
     """Does a saved config value equal the one given to --resume? Paths compare as absolute paths."""

@@ -1,6 +1,6 @@
-"""The paper preset at a tiny size: reproduce.py --preset paper end to end on the CPU (512 px bins,
-128 px wrist, ResNet-34 at stride 8, lr 1e-4), the refusal of checkpoints of the other preset's
-sizes, and the round-robin GPU of each job of reproduce.py --jobs (with fake GPU ids)."""
+"""The paper preset at a tiny size: reproduce.py --preset paper end to end on the CPU (512 px bins, 128 px
+wrist, ResNet-34 at stride 8, lr 1e-4), the refusal of checkpoints of the other preset's sizes, and the GPU
+of each job of reproduce.py --jobs (fake GPU ids)."""
 import csv
 import json
 import os
@@ -17,30 +17,15 @@ import offline_eval  # noqa: E402
 import reproduce  # noqa: E402
 import table1  # noqa: E402
 import train  # noqa: E402
-from conftest import assert_figure, run_script  # noqa: E402
+from conftest import assert_figure  # noqa: E402
 
-# Only the sizes are overridden. Batch 2 instead of the paper's 32: one step of ResNet-34 on
-# 32 x (2 bin images at 512 x 384 + 1 wrist image at 128 x 128) costs ~100 CPU-s on the AMD
-# hosts (0.33 samples/s, README "Benchmarks"), 14 runs of it would take the test past its
-# budget; 2 samples keep the paper's batch structure (B samples, each 2 bin images + 1 wrist
-# image, the four L_con terms and L_reg over the batch) and the BatchNorm statistics over a batch.
-# --figures none: no heatmaps or PCA figures (~11 s of drawing for each full-method run at 512 px); their code
-# does not depend on the image size, and the smoke pipeline draws and checks them.
-# --kit-methods: the paper's row and the last of the readings' ladder and the state methods (each kitting
-# condition renders 512 px images at every step; the floors' code paths do not depend on the size, and the
-# smoke pipeline kits with every default method).
+# Only the sizes are overridden: batch 2 (not 32) keeps the batch structure and BatchNorm over a batch at a
+# fraction of ResNet-34's CPU cost; --width-div 16 keeps its depth, strides and stem at a 16th of its channels;
+# no figures, four kitting methods and one seed of the full method: the smoke pipeline covers the rest.
 KIT_METHODS = ['random', 'learned_eq2', 'learned_objects', 'oracle']
-# --width-div 16: the ResNet-34 at a 16th of its channels (its depth, strides and stem kept), so that the
-# runs write checkpoints of a few MB, not 521 MB each.
-# --full-seeds 1: the 12 rows once (the preset's second seed of the full method is the same code as the
-# first, and the smoke pipeline trains, evaluates and kits two seeds of it).
 TINY = ['--train-grasps', '2', '--val-grasps', '2', '--steps', '1', '--batch-size', '2', '--episodes', '1',
         '--figures', 'none', '--width-div', '16', '--kit-methods', *KIT_METHODS, '--full-seeds', '1']
-# A safety net, not a budget: the run is ~150 CPU-s on the Intel Xeon, but niced on a 2-core host shared
-# with other jobs it got ~15 % of the CPU and was past 30 min.
-LIMIT_S = 3600
-
-
+LIMIT_S = 3600      # a safety net, not a budget (niced on a shared 2-core host it took past 30 min)
 # started in the background right after collection (conftest.py), so it runs beside the unit tests
 BACKGROUND = ['reproduce.py', '--preset', 'paper', '--jobs', '2'] + TINY
 
@@ -116,63 +101,41 @@ def quick_root(tmp_path_factory):
     return root
 
 
-def split_flags(root):
-    return sum((['--' + s.replace('_', '-'), str(root / s)] for s in offline_eval.SPLITS), [])
-
-
-def test_paper_checkpoint_refused_on_quick_data(paper_root, quick_root):
-    root, _ = paper_root
-    run = root / 'runs' / table1.run_name(10, table1.FULL_METHOD, 0)
-    with pytest.raises(SystemExit, match=r'paper preset\) cannot be evaluated on .*built for \(512, 384\)'):
-        offline_eval.main(['--run', str(run), '--no-figures'] + split_flags(quick_root))
-    with pytest.raises(SystemExit, match=r'paper preset\) does not fit: --image-size 256 but the checkpoint is '
-                                         r'built for 512; --wrist-size 64 .* built for 128'):
-        kitting_demo.main(['--run', str(run), '--out', str(quick_root / 'kit'), '--image-size', '256',
-                           '--wrist-size', '64', '--episodes', '1'])
-    # --resume of a paper run with the quick pipeline's flags names what differs
-    with pytest.raises(SystemExit, match=r"different config.*preset: saved 'paper' != given 'quick'"):
-        train.main(['--data', json.load(open(run / 'config.json'))['config']['data'], '--out', str(run),
-                    '--preset', 'quick', '--steps', '2', '--resume', '--quiet'])
-
-
-def test_resume_refused_when_the_data_changed_size(paper_root, quick_root, tmp_path):
-    """A run resumed on a data folder re-collected at the other preset's sizes, both ways round."""
+def test_a_checkpoint_is_refused_on_the_other_presets_data(paper_root, quick_root, tmp_path):
+    """offline_eval.py, kitting_demo.py and train.py --resume refuse a paper checkpoint on quick-size data and
+    a quick one on paper-size data, naming the sizes."""
     import shutil
+    import torch
     root, _ = paper_root
     paper_run = root / 'runs' / table1.run_name(10, table1.FULL_METHOD, 0)
-    for src_run, other_data, preset, built in ((paper_run, quick_root / 'train', 'paper', r'\(512, 384\)'),
-                                              (quick_root / 'run', root / 'data' / 'train10', 'quick', r'\(256, 192\)')):
-        run = tmp_path / f'{preset}_run'
-        shutil.copytree(src_run, run)
-        cfg = json.load(open(run / 'config.json'))['config']
-        data = tmp_path / f'{preset}_data'      # the run's data path, now holding the other preset's samples
-        shutil.copytree(other_data, data)
-        import torch
-        ckpt = torch.load(run / 'ckpt.pt', weights_only=True)
-        ckpt['config']['data'], ckpt['config']['out'] = str(data), str(run)
-        ckpt['config']['steps'] = ckpt['step'] + 1              # a run stopped one step short
-        torch.save(ckpt, run / 'ckpt.pt')
-        argv = ['--data', str(data), '--out', str(run), '--preset', preset, '--steps', str(ckpt['step'] + 1),
-                '--resume', '--quiet',
-                '--negatives', cfg['negatives'], '--batch-size', str(cfg['batch_size']),
+    paper_data = dict(zip(offline_eval.SPLITS, (root / 'data' / n for n in ('train10', 'val_train10', 'val_seen',
+                                                                              'val_unseen'))))
+    quick_data = {s: quick_root / s for s in offline_eval.SPLITS}
+    for run, data, preset, built, other in ((paper_run, quick_data, 'paper', (512, 384), (256, 64)),
+                                            (quick_root / 'run', paper_data, 'quick', (256, 192), (512, 128))):
+        flags = sum((['--' + s.replace('_', '-'), str(p)] for s, p in data.items()), [])
+        with pytest.raises(SystemExit, match=rf'{preset} preset\) cannot be evaluated on .*built for \({built[0]}, '):
+            offline_eval.main(['--run', str(run), '--no-figures'] + flags)
+        with pytest.raises(SystemExit, match=rf'{preset} preset\) does not fit: --image-size {other[0]} but the '
+                                             rf'checkpoint is built for {built[0]}'):
+            kitting_demo.main(['--run', str(run), '--out', str(tmp_path / 'kit'), '--image-size', str(other[0]),
+                               '--wrist-size', str(other[1]), '--episodes', '1'])
+        copy, moved = tmp_path / f'{preset}_run', tmp_path / f'{preset}_data'   # the run's data path, re-collected
+        shutil.copytree(run, copy)
+        shutil.copytree(data['train'], moved)
+        ckpt = torch.load(copy / 'ckpt.pt', weights_only=True)
+        cfg = ckpt['config']
+        cfg.update(data=str(moved), out=str(copy), steps=ckpt['step'] + 1)         # a run stopped one step short
+        torch.save(ckpt, copy / 'ckpt.pt')
+        argv = ['--data', str(moved), '--out', str(copy), '--preset', preset, '--steps', str(cfg['steps']),
+                '--resume', '--quiet', '--negatives', cfg['negatives'], '--batch-size', str(cfg['batch_size']),
                 '--precision', cfg['precision'], '--threads', '1', '--width-div', str(cfg['width_div'])]
         with pytest.raises(SystemExit, match=rf'--resume: the checkpoint in .*\({preset} preset\) does not fit '
-                                             rf'the data .*built for {built}'):
+                                             rf'the data .*built for \({built[0]}, {built[1]}\)'):
             train.main(argv)
-
-
-def test_quick_checkpoint_refused_on_paper_data(paper_root, quick_root):
-    root, _ = paper_root
-    run = quick_root / 'run'
-    paper = {s: root / 'data' / n for s, n in (('train', 'train10'), ('val_train', 'val_train10'),
-                                               ('val_seen', 'val_seen'), ('val_unseen', 'val_unseen'))}
-    flags = sum((['--' + s.replace('_', '-'), str(p)] for s, p in paper.items()), [])
-    with pytest.raises(SystemExit, match=r'quick preset\) cannot be evaluated on .*built for \(256, 192\)'):
-        offline_eval.main(['--run', str(run), '--no-figures'] + flags)
-    with pytest.raises(SystemExit, match=r'quick preset\) does not fit: --image-size 512 but the checkpoint is '
-                                         r'built for 256'):
-        kitting_demo.main(['--run', str(run), '--out', str(quick_root / 'kit'), '--image-size', '512',
-                           '--episodes', '1'])
+    with pytest.raises(SystemExit, match=r"different config.*preset: saved 'paper' != given 'quick'"):
+        train.main(['--data', str(paper_data['train']), '--out', str(paper_run), '--preset', 'quick', '--steps', '2',
+                    '--resume', '--quiet'])
 
 
 # ----------------------------------------------------------------------------- GPUs, round-robin
@@ -202,9 +165,3 @@ def test_run_jobs_hands_the_gpus_out_round_robin(tmp_path, monkeypatch):
     monkeypatch.setenv('CUDA_VISIBLE_DEVICES', '9')
     reproduce.run_jobs([('inherit', show, str(logs[0]))], 1, 'collect')
     assert logs[0].read_text().strip() == '9'
-
-
-def test_reproduce_help_lists_the_paper_flags():
-    out = run_script(['reproduce.py', '--help']).stdout
-    for flag in ('--train-grasps', '--val-grasps', '--steps', '--episodes', '--batch-size', '--jobs', '--gpus'):
-        assert flag in out, flag

@@ -191,33 +191,21 @@ def test_bench_command_lines_at_a_tiny_size():
     assert out.returncode == 0 and out.stdout.count(' ms') == 3, out.stdout + out.stderr
 
 
-def test_memory_mapped_set_equals_in_ram(data, tmp_path, capsys):
-    """A training set over --ram-gb is memory-mapped: the same batches, so the same weights bit for bit, and
-    no scratch file left in the run folder."""
-    train.train(cfg_for(data, tmp_path / 'ram', steps=10))
-    train.train(cfg_for(data, tmp_path / 'disk', steps=10, ram_gb=0.0))
+def test_max_samples_and_a_memory_mapped_set(data, tmp_path, capsys, monkeypatch):
+    """--max-samples N trains on the first N samples. A training set over --ram-gb is memory-mapped: the same
+    batches, so the same weights bit for bit, and no scratch file left in the run folder."""
+    seen, real = [], train.step_loss
+    monkeypatch.setattr(train, 'step_loss', lambda m, b, *a: seen.append(b['grasp_rgb'].clone()) or real(m, b, *a))
+    train.train(cfg_for(data, tmp_path / 'ram', steps=10, max_samples=16))       # 2 batches of 8 an epoch
+    train.train(cfg_for(data, tmp_path / 'disk', steps=10, max_samples=16, ram_gb=0.0))
     out = capsys.readouterr().out
     assert 'GB in RAM' in out and 'GB memory-mapped (over --ram-gb 0)' in out
     assert 'samples/s, waiting for data' in out          # one line per log interval in --quiet runs
     assert sorted(os.listdir(tmp_path / 'disk')) == sorted(os.listdir(tmp_path / 'ram'))
     a, b = _state(tmp_path / 'ram'), _state(tmp_path / 'disk')
-    for k in a['model']:
-        assert torch.equal(a['model'][k], b['model'][k]), k
-
-
-def test_max_samples_trains_on_the_first_n(data, tmp_path, monkeypatch):
-    seen = []
-    real = train.step_loss
-
-    def spy(model, batch, cfg, step, device):
-        seen.append(batch['grasp_rgb'].clone())
-        return real(model, batch, cfg, step, device)
-    monkeypatch.setattr(train, 'step_loss', spy)
-    train.train(cfg_for(data, tmp_path / 'run', steps=8, max_samples=16))   # 2 batches of 8 per epoch
+    assert all(torch.equal(a['model'][k], b['model'][k]) for k in a['model'])
     first16 = train.load_split(data[0], ['grasp_rgb'], 16)['grasp_rgb']
-    rows = {r.tobytes() for r in first16}
-    assert all(bytes(im.numpy()) in rows for b in seen for im in b)
-    assert {bytes(im.numpy()) for b in seen for im in b} == rows
+    assert {bytes(im.numpy()) for b in seen for im in b} == {r.tobytes() for r in first16}
 
 
 def test_load_split_across_shards_equals_the_stacked_dataset(tmp_path):
@@ -240,8 +228,8 @@ def test_load_split_across_shards_equals_the_stacked_dataset(tmp_path):
 
 
 def test_width_div_scales_the_channels_and_refuses_what_it_cannot_divide():
-    cfg = train.TrainConfig(data='d', out='o', preset='smoke', width_div=2).resolve()
+    cfg = train.TrainConfig(preset='smoke', width_div=2).resolve()
     net = train.make_model(cfg, (32, 24), (16, 16))
     assert net.cfg.stem == 4 and net.cfg.widths == (4, 8) and net.cfg.blocks == (1, 1) and net.cfg.D == 8
     with pytest.raises(ValueError, match='--width-div 3 does not divide'):
-        train.make_model(train.TrainConfig(data='d', out='o', preset='smoke', width_div=3).resolve(), (32, 24), (16, 16))
+        train.make_model(train.TrainConfig(preset='smoke', width_div=3).resolve(), (32, 24), (16, 16))
