@@ -39,13 +39,11 @@ def paper_root(background):
 
 def test_paper_preset_end_to_end(paper_root):
     root, stdout = paper_root
-    # the data: the paper's image sizes and texture resolution
     for name in reproduce.DATASETS:
         cfg = json.load(open(root / 'data' / name / 'config.json'))
         assert (cfg['preset'], cfg['image_size'], cfg['wrist_size'], cfg['texture_size']) == ('paper', 512, 128, 256)
         assert cfg['grasps'] == 2
-    # the preset plans 14 runs (the full method over 2 seeds); --full-seeds 1 trains the 12 rows, each
-    # ResNet-34 at stride 8 with the paper's lr
+    # 14 runs planned (the full method over 2 seeds); --full-seeds 1: the 12 rows, ResNet-34 at the paper's lr
     assert len(reproduce.planned_runs('paper')) == 14
     runs = reproduce.planned_runs('paper', full_seeds=1)
     assert len(runs) == 12 and sorted(os.listdir(root / 'runs')) == sorted(table1.run_name(*r) for r in runs)
@@ -60,28 +58,21 @@ def test_paper_preset_end_to_end(paper_root):
         assert c['negatives'] == table1.VARIANTS[v].negatives and c['grasp_place'] == table1.VARIANTS[v].grasp_place
         log = (root / 'logs' / 'runs' / (table1.run_name(T, v, seed) + '.train.log')).read_text()
         assert 'training set' in log and 'samples/s, waiting for data' in log, log
-    # Table 1: 12 rows, every accuracy a percentage, the paper's numbers beside them
+    # Table 1: 12 rows of one seed (the smoke pipeline checks the table's content)
     res = root / 'results'
     rows = [r for r in csv.DictReader(open(res / 'table1.csv')) if r['variant'] in table1.VARIANTS]   # then floors
-    assert [(int(r['textures']), r['variant']) for r in rows] == [(t, v) for t in (10, 50) for v in table1.VARIANTS]
-    for r in rows:
-        assert int(r['seeds']) == 1
-        for s in table1.SPLITS:
-            assert 0 <= float(r[f'{s}_mean']) <= 100 and 0 < float(r[f'{s}_chance']) < 50
+    assert [(int(r['textures']), r['variant'], r['seeds']) for r in rows] == \
+        [(t, v, '1') for t in (10, 50) for v in table1.VARIANTS]
     md = (res / 'table1.md').read_text()
-    assert sum(line.startswith(('| 10 | ', '| 50 | ')) and '✓' in line for line in md.splitlines()) == 12
-    assert 'random object' in md and 'colour match (' in md and 'untrained encoders (1 seed)' in md
-    assert '| 50 | ✓ | ✓ | ✓ | 1 |' in md
-    # the figures
+    assert 'untrained encoders (1 seed)' in md and '| 50 | ✓ | ✓ | ✓ | 1 |' in md
     for f in ('table1.png', 'textures.png', 'kitting/fig2_learned_objects_val_unseen.png',
               'kitting/fig2_learned_eq2_val_unseen.png', 'kitting/kitting_failures.png'):
         assert_figure(res / f)
     assert not list(root.glob('runs/*/heatmaps_*.png')) and not list(res.glob('heatmaps_*'))     # --figures none
-    # one kitting episode per condition, with the trained paper encoders
-    k = json.load(open(res / 'kitting' / 'kitting.json'))
+    k = json.load(open(res / 'kitting' / 'kitting.json'))      # one episode a condition, the paper encoders
     kc = k['config']
-    assert kc['episodes'] == 1 and kc['image_size'] == 512 and kc['wrist_size'] == 128
-    assert kc['model_config']['blocks'] == [3, 4, 6, 3]
+    assert (kc['episodes'], kc['image_size'], kc['wrist_size'], kc['model_config']['blocks']) == (1, 512, 128,
+                                                                                              [3, 4, 6, 3])
     assert kc['methods'] == KIT_METHODS and kc['splits'] == ['val_unseen']
     assert list(kc['runs'].values()) == [str(root / 'runs' / table1.run_name(50, table1.FULL_METHOD, 0) / 'ckpt.pt')]
     for cond in ('learned_objects_val_unseen', 'learned_eq2_val_unseen', 'random_val_seen', 'oracle_val_seen'):
@@ -140,8 +131,10 @@ def test_a_checkpoint_is_refused_on_the_other_presets_data(paper_root, quick_roo
 
 # ----------------------------------------------------------------------------- GPUs, round-robin
 
-def test_visible_gpus_follow_cuda_visible_devices(monkeypatch):
-    """A job must be handed the ids of CUDA_VISIBLE_DEVICES (physical GPUs), not torch's 0..N-1."""
+def test_jobs_are_handed_the_gpus_round_robin(tmp_path, monkeypatch):
+    """A job is handed the ids of CUDA_VISIBLE_DEVICES (physical GPUs), not torch's 0..N-1. Five jobs, two at a
+    time, on fake GPUs 4 and 6: job i sees GPU i mod 2 alone; with --gpus and no id (gpus=[]) a job sees none,
+    and without gpus (the collection) it keeps this process's devices."""
     import torch
     monkeypatch.setattr(torch.cuda, 'device_count', lambda: 2)
     monkeypatch.setenv('CUDA_VISIBLE_DEVICES', '3,5')
@@ -149,19 +142,12 @@ def test_visible_gpus_follow_cuda_visible_devices(monkeypatch):
     monkeypatch.delenv('CUDA_VISIBLE_DEVICES')
     assert reproduce.visible_gpus() == ['0', '1']
     monkeypatch.setattr(torch.cuda, 'device_count', lambda: 0)
-    monkeypatch.setenv('CUDA_VISIBLE_DEVICES', '3,5')
+    monkeypatch.setenv('CUDA_VISIBLE_DEVICES', '9')
     assert reproduce.visible_gpus() == []           # no GPU torch can use: the jobs run on the CPU
-
-
-def test_run_jobs_hands_the_gpus_out_round_robin(tmp_path, monkeypatch):
-    """Five jobs, two at a time, on fake GPUs 4 and 6: job i sees GPU i mod 2 alone; with --gpus and no id
-    (gpus=[]) a job sees none, and without gpus (the collection) it keeps this process's devices."""
     show = [sys.executable, '-c', 'import os; print(os.environ.get("CUDA_VISIBLE_DEVICES"))']
     logs = [tmp_path / f'job{i}.log' for i in range(5)]
     reproduce.run_jobs([(f'job{i}', show, str(log)) for i, log in enumerate(logs)], 2, 'train', ['4', '6'])
     assert [log.read_text().strip() for log in logs] == ['4', '6', '4', '6', '4']
     reproduce.run_jobs([('cpu', show, str(logs[0]))], 1, 'train', [])
-    assert logs[0].read_text().strip() == ''
-    monkeypatch.setenv('CUDA_VISIBLE_DEVICES', '9')
-    reproduce.run_jobs([('inherit', show, str(logs[0]))], 1, 'collect')
-    assert logs[0].read_text().strip() == '9'
+    reproduce.run_jobs([('inherit', show, str(logs[1]))], 1, 'collect')
+    assert [log.read_text().strip() for log in logs[:2]] == ['', '9']

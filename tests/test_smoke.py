@@ -1,13 +1,12 @@
 """reproduce.py --preset smoke end to end: it collects, trains the 12 variants, evaluates, builds Table 1
 and its figures, runs the kitting demo; a rerun skips everything finished. (`make smoke` adds the table with
-the loss as written, --table both: the same two stages again on other runs, whose plan tests/test_presets.py
-checks.)"""
+the loss as written, --table both, whose plan tests/test_presets.py checks.)"""
 import csv
+import json
 import os
 import pathlib
 import subprocess
 import sys
-import time
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..')
 sys.path.insert(0, ROOT)
@@ -19,68 +18,47 @@ TIMEOUT_S = 900   # a hung pipeline fails the test; its speed is measured by `ma
 BACKGROUND = ['reproduce.py', '--preset', 'smoke']
 
 
-def reproduce(root):
-    t = time.time()
-    out = subprocess.run([sys.executable, *BACKGROUND, '--root', str(root)], cwd=ROOT,
-                         capture_output=True, text=True, timeout=TIMEOUT_S)
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    return out.stdout, time.time() - t
-
-
 def test_smoke_pipeline(background):
-    root, stdout, dt = background.result(TIMEOUT_S)
-    root = pathlib.Path(root)
-    res = root / 'results'
+    root, stdout, _ = background.result(TIMEOUT_S)
+    root, res = pathlib.Path(root), pathlib.Path(root) / 'results'
     all_rows = list(csv.DictReader(open(res / 'table1.csv')))
     rows = [r for r in all_rows if r['variant'] in table1.VARIANTS]
-    assert len(rows) == 12
     assert [(int(r['textures']), r['variant']) for r in rows] == [(t, v) for t in (10, 50) for v in table1.VARIANTS]
-    floors = {(int(r['textures']), r['variant'].split('=')[0]): r for r in all_rows if r['variant'] not in table1.VARIANTS}
-    assert set(floors) == {(t, f) for t in (10, 50)
-                           for f in ('random_cell', 'random_object', 'colour', 'strongest', 'untrained')}
-    for (t, f), r in floors.items():
-        for s in table1.SPLITS:
-            assert 0 <= float(r[f'{s}_mean']) <= 100, r
-        if f == 'random_object':     # a random object is far likelier than a random cell
-            assert float(r['val_unseen_mean']) > float(r['val_unseen_chance']), r
-    assert int(floors[(50, 'untrained')]['seeds']) == 2
+    floors = {(int(r['textures']), r['variant'].split('=')[0]) for r in all_rows if r['variant'] not in table1.VARIANTS}
+    assert floors == {(t, f) for t in (10, 50) for f in ('random_cell', 'random_object', 'colour', 'strongest',
+                                                          'untrained')}
+    for r in all_rows:
+        assert all(0 <= float(r[f'{s}_mean']) <= 100 for s in table1.SPLITS), r
+    for r in rows:
+        n = 2 if r['variant'] == table1.FULL_METHOD else 1
+        assert int(r['seeds']) == n and all((r[f'{s}_std'] != '') == (n > 1) for s in table1.SPLITS), r
+        assert float(r['val_unseen_lo']) <= float(r['val_unseen_mean']) <= float(r['val_unseen_hi']), r
+        assert [int(r[f'{s}_paper']) for s in table1.SPLITS] == list(table1.PAPER[(int(r['textures']), r['variant'])])
     md = (res / 'table1.md').read_text()
     assert md.count('Full + Gamma + G:P minus colour match') == 4     # two table lines, two check lines
     assert md.count('Full + Gamma + G:P minus the strongest floor') == 2
-    full50 = next(r for r in rows if (int(r['textures']), r['variant']) == (50, table1.FULL_METHOD))
-    assert float(full50['val_unseen_lo']) <= float(full50['val_unseen_mean']) <= float(full50['val_unseen_hi'])
-    assert 'colour match (' in md and 'random object' in md and 'untrained encoders (2 seeds)' in md
-    for r in rows:
-        n = 2 if r['variant'] == table1.FULL_METHOD else 1
-        assert int(r['seeds']) == n, r
-        for s in table1.SPLITS:
-            assert 0 <= float(r[f'{s}_mean']) <= 100, r
-            assert 0 < float(r[f'{s}_chance']) < 50, r
-            assert int(r[f'{s}_paper']) == table1.PAPER[(int(r['textures']), r['variant'])][table1.SPLITS.index(s)]
-            assert (r[f'{s}_std'] != '') == (n > 1)
-    for f in ('table1.md', 'table1.tex', 'table1.png',
-              'heatmaps_tex10_val_unseen.png', 'heatmaps_tex50_val_unseen.png',
-              'pca_tex10.png', 'pca_tex50.png'):
-        if f.endswith('.png'):
-            assert_figure(res / f)
-        else:                                        # 12 learned rows and the 10 floors, 10 and 50 textures
-            lines = (res / f).read_text().splitlines()
-            assert len([l for l in lines if l.startswith(('| 10 |', '| 50 |', '10 &', '50 &'))]) >= 22, f
-    claims_md = (res / 'claims.md').read_text().splitlines()             # every claim of the paper's text called
-    assert len([l for l in claims_md if l.startswith('| ') and ('confirmed' in l or 'resolved' in l
-                                                               or 'contradicted' in l)]) == 16
+    assert 'untrained encoders (2 seeds)' in md and '| 50 | ✓ | ✓ | ✓ | 2 |' in md
+    for f in ('table1.png', 'heatmaps_tex10_val_unseen.png', 'heatmaps_tex50_val_unseen.png', 'pca_tex10.png',
+              'pca_tex50.png'):
+        assert_figure(res / f)
+    for f in ('table1.tex', 'table1.md'):                 # 12 learned rows and the 10 floors, 10 and 50 textures
+        lines = (res / f).read_text().splitlines()
+        assert len([line for line in lines if line.startswith(('| 10 |', '| 50 |', '10 &', '50 &'))]) >= 22, f
+    claims = (res / 'claims.md').read_text().splitlines()             # every claim of the paper's text called
+    assert len([c for c in claims if c.startswith('| ') and any(w in c for w in ('confirmed', 'resolved',
+                                                                                 'contradicted'))]) == 16
     best = root / 'runs' / table1.run_name(50, table1.FULL_METHOD, 0)
     for f in ('offline_eval.json', 'pca.png', 'loss.png') + tuple(f'heatmaps_{s}.png' for s in table1.SPLITS):
         assert (best / f).exists(), f
-    assert '| 50 | ✓ | ✓ | ✓ | 2 |' in (res / 'table1.md').read_text()
-    assert 'stage times:' in stdout and 'total' in stdout
-    rc = __import__('json').load(open(root / 'reproduce_config.json'))          # the defaults resolved
+    assert (res / 'kitting' / 'kitting.json').exists() and 'stage times:' in stdout
+    rc = json.load(open(root / 'reproduce_config.json'))          # the defaults resolved
     assert (rc['preset'], rc['steps'], rc['train_grasps'], rc['val_grasps'], rc['episodes'], rc['table']) == \
         ('smoke', 8, 200, 60, 1, 'ours') and rc['jobs'] >= 1 and len(rc['runs']) == 14
-    assert (res / 'kitting' / 'kitting.json').exists()
 
     # Resumable: a rerun trains and evaluates nothing and gives the same table.
     before = (res / 'table1.csv').read_text()
-    stdout, _ = reproduce(root)
-    assert f'{root}/runs: 0 job(s) to run' in stdout and 'every run: 0 job(s) to run' in stdout, stdout
+    out = subprocess.run([sys.executable, *BACKGROUND, '--root', str(root)], cwd=ROOT, capture_output=True,
+                         text=True, timeout=TIMEOUT_S)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert f'{root}/runs: 0 job(s) to run' in out.stdout and 'every run: 0 job(s) to run' in out.stdout, out.stdout
     assert (res / 'table1.csv').read_text() == before

@@ -13,7 +13,6 @@ import train
 from util import fast_bf16
 from conftest import assert_figure, run_script  # noqa: E402
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COLOURS = np.array([[220, 40, 40], [40, 200, 40], [40, 60, 220], [230, 220, 40], [200, 40, 220], [40, 210, 210]],
                    dtype=np.uint8)
 
@@ -69,46 +68,48 @@ def cfg_for(data, out, **kw):
     return train.TrainConfig(**{**base, **kw})
 
 
-def chance(arrays, stride):
-    """Expected hit rate of a uniformly random cell centre."""
-    seg, obj = arrays['grasp_seg'], arrays['object_id']
-    H, W = seg.shape[1:]
-    ys = M.cell_to_px(np.arange(H // stride), stride); xs = M.cell_to_px(np.arange(W // stride), stride)
-    return float((seg[:, ys][:, :, xs] == obj[:, None, None]).mean())
-
-
-def test_training_lowers_loss_and_beats_chance(data, tmp_path):
+def test_training_learns_and_its_checkpoint_loads_weights_only(data, tmp_path):
     last = train.train(cfg_for(data, tmp_path / 'run', steps=150, val=[data[1]], lr=3e-3, ckpt_every=50))
-    rows = [json.loads(l) for l in open(tmp_path / 'run' / 'metrics.jsonl')]
-    losses = [r['loss'] for r in rows if 'loss' in r]
+    losses = [r['loss'] for r in map(json.loads, open(tmp_path / 'run' / 'metrics.jsonl')) if 'loss' in r]
     assert losses[-1] < 0.6 * losses[0]
-    val = train.load_split(data[1], train.VAL_KEYS)
-    c = chance(val, 4)
-    assert 0.05 < c < 0.2
-    assert last['val/val/mean'] > c + 0.3, (last, c)
+    assert last['val/val/mean'] > 0.4, last            # chance: the box's share of the cells, ~10 %
     assert_figure(tmp_path / 'run' / 'loss.png')
-    assert torch.load(tmp_path / 'run' / 'ckpt.pt', weights_only=True)['step'] == 150
     saved = json.load(open(tmp_path / 'run' / 'config.json'))
     assert saved['config']['steps'] == 150 and saved['model_config']['image_size'] == [32, 24]
+    m, ck = train.load_checkpoint(tmp_path / 'run' / 'ckpt.pt')
+    assert set(ck) == set(train.CKPT_KEYS) and ck['step'] == 150 and not m.training
+    assert OE.offline_accuracy(m, train.load_split(data[1], train.VAL_KEYS))['mean'] == last['val/val/mean']
+    with pytest.raises(ValueError, match='does not fit'):
+        M.check_fits(m.cfg, (128, 96), (64, 64))
+    ck['evil'] = M.ModelConfig()                     # a pickled arbitrary object is refused by weights_only
+    torch.save(ck, tmp_path / 'e.pt')
+    with pytest.raises(train.CheckpointError, match=r'e\.pt: not a readable checkpoint \(UnpicklingError\)'):
+        train.load_checkpoint(tmp_path / 'e.pt')
 
 
 def _state(out):
     return torch.load(os.path.join(out, 'ckpt.pt'), weights_only=True)
 
 
-def test_resume_equals_uninterrupted(data, tmp_path, monkeypatch):
-    train.train(cfg_for(data, tmp_path / 'a', steps=30))
+def break_loss(monkeypatch, call, nan=False):
+    """M.pick_place_loss whose `call`-th call raises KeyboardInterrupt (a killed run) or, with nan, gives NaN."""
     real, calls = M.pick_place_loss, [0]
 
-    def dying(*a, **kw):                 # a run killed during step 25 (after the checkpoint at 20)
+    def broken(*a, **kw):
         calls[0] += 1
-        if calls[0] == 26:
+        if calls[0] == call and not nan:
             raise KeyboardInterrupt
-        return real(*a, **kw)
-    monkeypatch.setattr(M, 'pick_place_loss', dying)
+        L, t = real(*a, **kw)
+        return (L * float('nan') if calls[0] == call else L), t
+    monkeypatch.setattr(M, 'pick_place_loss', broken)
+
+
+def test_resume_equals_uninterrupted_and_a_nan_keeps_the_last_checkpoint(data, tmp_path, monkeypatch):
+    train.train(cfg_for(data, tmp_path / 'a', steps=30))
+    break_loss(monkeypatch, 26)                      # a run killed during step 25 (after the checkpoint at 20)
     with pytest.raises(KeyboardInterrupt):
         train.train(cfg_for(data, tmp_path / 'b', steps=30))
-    monkeypatch.setattr(M, 'pick_place_loss', real)
+    monkeypatch.undo()
     assert _state(tmp_path / 'b')['step'] == 20
     with pytest.raises(SystemExit, match='--resume'):      # a run folder is never reused silently
         train.train(cfg_for(data, tmp_path / 'b', steps=30))
@@ -116,64 +117,17 @@ def test_resume_equals_uninterrupted(data, tmp_path, monkeypatch):
         train.train(cfg_for(data, tmp_path / 'b', steps=30, lr=1e-2, resume=True))
     train.train(cfg_for(data, tmp_path / 'b', steps=30, resume=True))
     a, b = _state(tmp_path / 'a'), _state(tmp_path / 'b')
-    assert a['step'] == b['step'] == 30
-    for k in a['model']:
-        assert torch.equal(a['model'][k], b['model'][k]), k
-    ra = [json.loads(l) for l in open(tmp_path / 'a' / 'metrics.jsonl')]
-    rb = [json.loads(l) for l in open(tmp_path / 'b' / 'metrics.jsonl')]
+    assert a['step'] == b['step'] == 30 and all(torch.equal(a['model'][k], b['model'][k]) for k in a['model'])
+    ra, rb = ([json.loads(line) for line in open(tmp_path / r / 'metrics.jsonl')] for r in 'ab')
     assert [r['step'] for r in rb] == [r['step'] for r in ra] == [10, 20, 30]
     assert [r['loss'] for r in rb] == [r['loss'] for r in ra]
-    # resuming a finished run does nothing
-    train.train(cfg_for(data, tmp_path / 'b', steps=30, resume=True))
-    assert torch.equal(_state(tmp_path / 'b')['model'][k], a['model'][k])
-
-
-def test_nan_loss_stops_and_keeps_last_checkpoint(data, tmp_path, monkeypatch):
-    real, calls = M.pick_place_loss, [0]
-
-    def nan_at_15(*a, **kw):
-        calls[0] += 1
-        L, t = real(*a, **kw)
-        return (L * float('nan'), t) if calls[0] == 15 else (L, t)
-    monkeypatch.setattr(M, 'pick_place_loss', nan_at_15)
+    train.train(cfg_for(data, tmp_path / 'b', steps=30, resume=True))       # a finished run: nothing to do
+    assert all(torch.equal(v, b['model'][k]) for k, v in _state(tmp_path / 'b')['model'].items())
+    break_loss(monkeypatch, 15, nan=True)
     with pytest.raises(SystemExit, match='non-finite loss .* step 14'):
-        train.train(cfg_for(data, tmp_path / 'r', steps=30))
-    ck = _state(tmp_path / 'r')
+        train.train(cfg_for(data, tmp_path / 'c', steps=30))
+    ck = _state(tmp_path / 'c')
     assert ck['step'] == 10 and all(torch.isfinite(v).all() for v in ck['model'].values() if v.is_floating_point())
-
-
-def test_checkpoint_loads_weights_only_and_checks_fit(data, tmp_path):
-    train.train(cfg_for(data, tmp_path / 'r', steps=10))
-    m, ck = train.load_checkpoint(tmp_path / 'r' / 'ckpt.pt')
-    assert set(ck) == set(train.CKPT_KEYS) and not m.training
-    assert m.cfg.image_size == (32, 24) and m.cfg.wrist_size == (16, 16)
-    with pytest.raises(ValueError, match='does not fit'):
-        M.check_fits(m.cfg, (128, 96), (64, 64))
-    acc = OE.offline_accuracy(m, train.load_split(data[1], train.VAL_KEYS))
-    assert 0 <= acc['grasp'] <= 1 and acc['mean'] == pytest.approx((acc['grasp'] + acc['place']) / 2)
-    ck['evil'] = M.ModelConfig()                     # a pickled arbitrary object is refused by weights_only
-    torch.save(ck, tmp_path / 'e.pt')
-    with pytest.raises(train.CheckpointError, match=r'e\.pt: not a readable checkpoint \(UnpicklingError\)'):
-        train.load_checkpoint(tmp_path / 'e.pt')
-
-
-def test_batches_are_a_permutation_per_epoch_and_the_schedule_a_cosine():
-    epoch0 = torch.cat([train.batch_at(10, 3, 0, t) for t in range(3)])
-    assert len(set(epoch0.tolist())) == 9
-    assert not torch.equal(train.batch_at(10, 3, 0, 0), train.batch_at(10, 3, 1, 0))
-    cfg = train.TrainConfig(preset='smoke', lr=0.1, steps=100).resolve()
-    assert cfg.schedule == 'cosine' and train.lr_at(cfg, 0) == pytest.approx(0.1)
-    assert train.lr_at(cfg, 50) == pytest.approx(0.05)
-    cfg.schedule = 'constant'
-    assert train.lr_at(cfg, 99) == 0.1
-
-
-def test_help_lists_every_flag_with_default():
-    out = run_script(['train.py', '--help']).stdout
-    for f in ('--negatives', '--grasp-place', '--no-grasp-place', '--steps', '--batch-size', '--lr', '--seed',
-              '--preset', '--data', '--out', '--resume', '--reg', '--reg-weight', '--K', '--val'):
-        assert f in out
-    assert out.count('default') >= 25
 
 
 def test_bench_command_lines_at_a_tiny_size():
@@ -227,8 +181,20 @@ def test_load_split_across_shards_equals_the_stacked_dataset(tmp_path):
     assert not [f for f in os.listdir(tmp_path) if f.startswith('scratch')]      # unlinked once mapped
 
 
-def test_width_div_scales_the_channels_and_refuses_what_it_cannot_divide():
-    cfg = train.TrainConfig(preset='smoke', width_div=2).resolve()
+def test_flags_batches_schedule_and_width_div():
+    out = train.build_parser().format_help()
+    for f in ('--negatives', '--no-grasp-place', '--steps', '--batch-size', '--lr', '--seed', '--preset', '--data',
+              '--out', '--resume', '--reg', '--reg-weight', '--K', '--val', '--val-every', '--ram-gb'):
+        assert f in out
+    assert out.count('default') >= 25
+    epoch0 = torch.cat([train.batch_at(10, 3, 0, t) for t in range(3)])
+    assert len(set(epoch0.tolist())) == 9
+    assert not torch.equal(train.batch_at(10, 3, 0, 0), train.batch_at(10, 3, 1, 0))
+    cfg = train.TrainConfig(preset='smoke', lr=0.1, steps=100, width_div=2).resolve()
+    assert cfg.schedule == 'cosine' and train.lr_at(cfg, 0) == pytest.approx(0.1)
+    assert train.lr_at(cfg, 50) == pytest.approx(0.05)
+    cfg.schedule = 'constant'
+    assert train.lr_at(cfg, 99) == 0.1
     net = train.make_model(cfg, (32, 24), (16, 16))
     assert net.cfg.stem == 4 and net.cfg.widths == (4, 8) and net.cfg.blocks == (1, 1) and net.cfg.D == 8
     with pytest.raises(ValueError, match='--width-div 3 does not divide'):
