@@ -57,7 +57,7 @@ def build_parser():
     add('--workers', type=positive_int, default=os.cpu_count() or 1,
         help='collection worker processes (default: CPU count)')
     add('--steps', type=positive_int, help='training steps per run (default: ' + ', '.join(
-        f'{n} {p["reproduce"]["steps"] or p["train"]["steps"]}' for n, p in presets.PRESETS.items()) + ')')
+        f'{n} {q["reproduce"]["steps"] or q["train"]["steps"]}' for n, q in presets.PRESETS.items()) + ')')
     add('--jobs', type=positive_int, help='training / evaluation processes at a time; with N GPUs job i of a '
         'stage sees GPU i mod N (default: one per GPU, else one per CPU core, each with one torch thread)')
     add('--gpus', nargs='*', metavar='ID', help='GPU ids to hand out to the jobs in turn, none for CPU only '
