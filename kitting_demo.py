@@ -193,8 +193,8 @@ def load_runs(runs, image_size=None, wrist_size=None, texture_size=None):
                for flag, (g, c) in given.items() if g and g != c]
         if bad:   # e.g. quick sizes with a paper-preset checkpoint
             raise SystemExit(f'kitting_demo.py: {checkpoint_path(runs[0])} ({ckpt["config"]["preset"]} '
-                             f'preset) does not fit: ' + '; '.join(bad) + '. Leave the sizes out to use the '
-                             f'checkpoint\'s.')
+                             'preset) does not fit: ' + '; '.join(bad) + '. Leave the sizes out to use the '
+                             'checkpoint\'s.')
         image_size, wrist_size = net.cfg.image_size[0], net.cfg.wrist_size[0]
         texture_size = texture_size or run_texture_size(ckpt)
     sizes = (image_size or QUICK_SIZES['image_size'], wrist_size or QUICK_SIZES['wrist_size'],

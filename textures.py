@@ -9,7 +9,6 @@ pool_from_args); load_texture gives each image, (H, W, 3) uint8.
 """
 import argparse
 import functools
-from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple, Union
 
@@ -19,7 +18,7 @@ from presets import SPLITS
 # GENERATORS and make_texture are re-exported for callers
 from texture_patterns import (GENERATORS, HELDOUT_CLASSES, TEXTURE_SIZE, TRAIN_CLASSES, _check_class,
                               make_texture)
-from util import ArgParser, InputError, arg, int_in, run_main, save_figure
+from util import ArgParser, InputError, int_in, run_main, save_figure
 
 # Note: "val seen" needs other textures of the training classes: training indices are 0..999, its 1000..
 MAX_TRAIN_PER_CLASS = 1000
@@ -130,17 +129,6 @@ def _class_list(text):
     if not names:
         raise argparse.ArgumentTypeError('expected a comma-separated list of class names')
     return names
-
-
-@dataclass
-class TextureConfig:
-    """The texture flags of collect.py, kitting_demo.py and textures.py: their configs inherit these."""
-    texture_dir: str = arg(None, 'real DTD folder (DIR/images/<class>/*.jpg) to use instead of the '
-                                 'procedural textures', shown='None, procedural')
-    train_classes: tuple = arg(TRAIN_CLASSES, 'comma-separated classes of the train / val seen textures',
-                               bound=_class_list, shown=','.join(TRAIN_CLASSES))
-    heldout_classes: tuple = arg(HELDOUT_CLASSES, 'comma-separated held-out classes of the val unseen '
-                                 'textures', bound=_class_list, shown=','.join(HELDOUT_CLASSES))
 
 
 def add_texture_args(parser):

@@ -3,7 +3,6 @@ Ctrl-C), its one-line exit on bad input, bounded argparse types, the bf16 probe 
 import argparse
 import contextlib
 import ctypes
-import dataclasses
 import errno
 import fcntl
 import json
@@ -252,73 +251,6 @@ def float_in(lo=None, hi=None, lo_open=False):
 positive_int = int_in(1)
 nonneg_int = int_in(0)
 thread_count = int_in(0, os.cpu_count() or 1)     # torch threads: 0 (its default) up to the cores
-
-
-# ---------------------------------------------------------------------------- a config dataclass -> its flags
-
-def arg(default=None, help='', *, bound=None, factory=None, required=False, choices=None, nargs=None,
-        metavar=None, aliases=(), shown=None):
-    """A field of a script's config dataclass with what its flag needs (config_parser): `help`, its --help
-    text; `bound`, an argparse type of this module (positive_int, int_in(lo, hi), ...) checked as the flag is
-    parsed; `factory`, a default_factory (a list); `required`, `choices`, `nargs`, `metavar` as in argparse;
-    `aliases`, more flag names that work the same (old names); `shown`, the default as --help writes it
-    (else str(default)). help, shown and choices may be functions of no argument, called as the parser is
-    built (a text from presets.PRESETS, which tests change; choices from a module imported late)."""
-    meta = dict(help=help, bound=bound, required=required, choices=choices, nargs=nargs, metavar=metavar,
-                aliases=tuple(aliases), shown=shown)
-    if factory:
-        return dataclasses.field(default_factory=factory, metadata=meta)
-    return dataclasses.field(default=default, metadata=meta)
-
-
-def _now(x):
-    return x() if callable(x) else x
-
-
-def _default_text(f, default, presets):
-    """The '(required)' or '(default: ...)' that ends a flag's --help."""
-    m = f.metadata
-    if m['required']:
-        return ' (required)'
-    if presets and f.name in next(iter(presets.values())):
-        return ' (default: from --preset; ' + ', '.join(f'{p}: {v[f.name]}' for p, v in presets.items()) + ')'
-    if m['shown'] is not None:
-        return f' (default: {_now(m["shown"])})'
-    if f.type is bool:
-        return ' (default: on)' if default else ' (default: off)'
-    if default == []:
-        return ' (default: none)'
-    return '' if default is None else f' (default: {default})'
-
-
-def add_config_args(parser, config, presets=None):
-    """Add a flag per field of the dataclass `config` (fields made with arg) to `parser`: --batch-size for
-    batch_size, plus its aliases. The fields of config's own body come first, then those it inherits (a
-    shared block, e.g. textures.TextureConfig). A bool is --x (store_true), or --x/--no-x when its default
-    is on. presets: {preset: {field: value}}; a field named there defaults to None (its script fills it in
-    from --preset) and its --help lists each preset's value."""
-    own = config.__dict__.get('__annotations__', {})
-    for f in sorted(dataclasses.fields(config), key=lambda f: f.name not in own):
-        m = f.metadata
-        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-        kw = dict(help=_now(m['help']) + _default_text(f, default, presets))
-        if f.type is bool:
-            kw.update(action=argparse.BooleanOptionalAction if default else 'store_true', default=default)
-        else:
-            example = next(iter(presets.values())).get(f.name) if presets else None
-            typ = m['bound'] or type(example if example is not None else default)
-            kw.update(default=None if example is not None else default, required=m['required'],
-                      choices=_now(m['choices']))
-            if typ not in (str, type(None), list, tuple):
-                kw['type'] = typ
-            kw.update({k: m[k] for k in ('nargs', 'metavar') if m[k] is not None})
-        parser.add_argument('--' + f.name.replace('_', '-'), *m['aliases'], **kw)
-    return parser
-
-
-def config_parser(config, presets=None, **kwargs):
-    """An ArgParser(**kwargs) with the flags of the config dataclass `config` (add_config_args)."""
-    return add_config_args(ArgParser(**kwargs), config, presets)
 
 
 def fast_bf16():

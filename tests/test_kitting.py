@@ -3,7 +3,6 @@ tests, the scenes, the oracle, the colour match, the readings, an end-to-end run
 import colorsys
 import json
 import math
-import os
 from dataclasses import asdict, replace
 
 import numpy as np
@@ -22,7 +21,7 @@ import model as M
 import offline_eval as OE
 import sim
 import textures
-from conftest import assert_figure, run_script  # noqa: E402
+from conftest import assert_figure  # noqa: E402
 
 # -------------------------------------------------------------------------- Eq. 1 / Eq. 2 on known embeddings
 

@@ -73,7 +73,6 @@ def test_grasp_holds_face_up_and_wrist_centre_is_the_grasp_point(cell):
 
 
 def test_place_lands_the_point_and_escaped_boxes_are_removed(cell):
-    rng = np.random.default_rng(3)
     cell.reset()
     oid = cell.add_object(sim.ObjectSpec((0.06, 0.06, 0.03), 0.1, 2), [*sim.BIN_CENTRES['grasp'], 0.015])
     held = cell.grasp(oid, cell.to_world(oid, [0.01, 0.0, 0.015]))
