@@ -8,6 +8,7 @@ pipelines before its workers exist and tells them the roots (PIPELINES, an envir
 it, the session starts them right after collection. Whatever is still running when the session ends is
 killed, and the roots are removed.
 """
+import contextlib
 import glob
 import importlib
 import json
@@ -152,3 +153,86 @@ def assert_figure(path, min_wh=(64, 64)):
         colours = im.convert('RGB').getcolors(maxcolors=1 << 24)
     top = max(n for n, _ in colours)
     assert len(colours) > 1 and top < 0.995 * im.size[0] * im.size[1], (path, len(colours), top)
+
+
+# ----------------------------------------------------------------------------- processes under a fault
+
+HANG_S = 60          # a fault must end its process within this many seconds
+TINY = ['--textures', '10', '--image-size', '32', '--wrist-size', '16', '--shard-size', '3', '--quiet']
+
+
+def start(cmd):
+    """Popen `cmd` in the repository, in a session of its own, its stderr piped."""
+    return subprocess.Popen([str(c) for c in cmd], cwd=ROOT, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+
+def kill_group(proc):
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+
+def finish(proc):
+    """The stderr of `proc` once it ended, within HANG_S seconds (a hang fails the test); then what is left
+    of its process group is killed."""
+    try:
+        return proc.communicate(timeout=HANG_S)[1]
+    finally:
+        kill_group(proc)
+
+
+@contextlib.contextmanager
+def within(seconds=HANG_S):
+    """A TimeoutError when the block runs longer than `seconds`: a hang in this process."""
+    def expire(signum, frame):
+        raise TimeoutError(f'still running after {seconds} s: a hang')
+    old = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def one_line(text):
+    """The single non-empty line of `text`, checked to be alone and no traceback."""
+    lines = [line for line in str(text).splitlines() if line.strip()]
+    assert 'Traceback' not in str(text) and len(lines) == 1, text
+    return lines[0]
+
+
+def children(pid):
+    """Process ids of the children of `pid` (every thread's)."""
+    out = []
+    for f in glob.glob(f'/proc/{pid}/task/*/children'):
+        with contextlib.suppress(OSError):          # the thread ended between the listing and the read
+            out += [int(c) for c in open(f).read().split()]
+    return out
+
+
+def descendants(pid):
+    return [d for c in children(pid) for d in [c, *descendants(c)]]
+
+
+def alive(pid):
+    """True while `pid` runs (a zombie counts as ended)."""
+    try:
+        return open(f'/proc/{pid}/stat').read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except FileNotFoundError:
+        return False
+
+
+def wait_for(cond, timeout=600):
+    """Poll `cond` until true (a loaded machine starts processes slowly); False on timeout."""
+    deadline = time.time() + timeout
+    while not cond():
+        if time.time() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def shards(folder):
+    return sorted(f for f in os.listdir(folder) if f.startswith('shard_')) if os.path.isdir(folder) else []

@@ -1,12 +1,14 @@
-"""Faults and hostile input: a dead or unstartable collection worker, a second writer, a torn
-metrics line, a foreign shard, non-finite weights, a texture PyBullet refuses, a signal to reproduce.py,
-and every bounded flag. A hang counts as a failure: each process that could hang runs under a
-timeout and must end, non-zero and with one line, within 60 s of its fault."""
+"""Faults and hostile input. Bad flags and files end in one line naming the input, exit status 1, no
+traceback and nothing written; a signal ends a script with its children; a dead worker, a second writer, a
+full or read-only disk, a torn record, a foreign shard, non-finite weights end in one line and keep what is
+finished; readers check what they were handed. Each process that could hang runs under a timeout."""
 import contextlib
-import glob
+import hashlib
 import importlib
 import json
 import os
+import runpy
+import shlex
 import shutil
 import signal
 import subprocess
@@ -20,119 +22,232 @@ from PIL import Image
 
 import collect
 import dataset
-import model as M
+import kitting_demo as KD
+import offline_eval
+import reproduce
 import sim
+import sweep
+import table1
 import textures
 import train
 import util
+from conftest import ROOT, TINY, alive, children, descendants, finish, kill_group, one_line, shards, start, \
+    wait_for, within
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY = ['--textures', '10', '--image-size', '32', '--wrist-size', '16', '--shard-size', '3', '--quiet']
-HANG_S = 60          # a fault must end its process within this many seconds
+T = ' '.join(TINY)
+TRAIN = '--preset smoke --batch-size 2 --K 8 --precision fp32 --threads 1 --quiet'
+COLS = '--train {w}/train --val-train {w}/val_train --val-seen {w}/val_seen --val-unseen {w}/val_unseen'
+BASE = {'train.py': '--data {w}/train --out {o} ' + TRAIN, 'offline_eval.py': '--run {o} --no-figures ' + COLS,
+        'collect.py': '--out {o} --split train --workers 1 ' + T, 'reproduce.py': '--preset smoke --root {o} --gpus',
+        'kitting_demo.py': '--out {o} --episodes 1 --methods random', 'table1.py': '--runs {o} --out {o}',
+        'sweep.py': '--data {o} --out {o}', 'textures.py': '--sheet {o}/sheet.png', 'sim.py': '--out {o}/cell.png',
+        'bench.py': ''}
+
+
+def argv(script, args, w='', o=''):
+    return shlex.split(f'{BASE[script]} {args}'.format(w=w, o=o))
 
 
 def collect_tiny(out, split='train', seed=0, grasps=6, extra=()):
     """A dataset of `grasps` samples at 32 x 24 px (wrist 16 px), 3 per shard, collected in this process."""
     collect.main(['--out', str(out), '--split', split, '--seed', str(seed), '--grasps', str(grasps),
-                  '--workers', '1'] + TINY + list(extra))
+                  '--workers', '1', *TINY, *extra])
     return str(out)
 
 
+def train_tiny(data, out, *extra):
+    """A 4-step run of the tiny model on `data`, a checkpoint every 2 steps."""
+    train.main(['--data', str(data), '--out', str(out), *TRAIN.split(), '--steps', '4', '--log-every', '1',
+                '--ckpt-every', '2', *map(str, extra)])
+
+
+def main_of(script, args, monkeypatch):
+    """`python SCRIPT ARGS` in this process (its __main__ block: util.run_main), under a timeout -> its exit code."""
+    monkeypatch.setattr(sys, 'argv', [script, *map(str, args)])
+    with pytest.raises(SystemExit) as e, within():
+        if script == 'bench.py':
+            runpy.run_path(os.path.join(ROOT, script), run_name='__main__')
+        else:
+            util.run_main(importlib.import_module(script[:-3]).main)
+    return e.value.code
+
+
+def fails(script, args, monkeypatch):
+    """Exit status 1 with one line that starts with the script's name -> that line."""
+    code = main_of(script, args, monkeypatch)
+    assert isinstance(code, str), f'exit status {code!r}, not 1 with a message'
+    assert one_line(code).startswith(script), code
+    return code
+
+
+def edit_ckpt(run, edit):
+    ckpt = torch.load(run / 'ckpt.pt', weights_only=True)
+    edit(ckpt)
+    torch.save(ckpt, run / 'ckpt.pt')
+
+
 @pytest.fixture(scope='module')
-def data(tmp_path_factory):
-    """Tiny datasets: train (seed 0), val_unseen (seed 5) and train at 64 px (seed 0)."""
+def w(tmp_path_factory):
+    """Tiny inputs, good and bad: 6-sample datasets of every split at 32 px (val_train of 10 and of 50 textures),
+    Val Unseen at 64 px, one of an old format version, a 4-step run, broken checkpoints and files."""
     d = tmp_path_factory.mktemp('faults')
-    return {'train': collect_tiny(d / 'train'), 'val_unseen': collect_tiny(d / 'val_unseen', 'val_unseen', 5),
-            'train64': collect_tiny(d / 'train64', extra=['--image-size', '64'])}
+    for name, seed, extra in (('train', 0, []), ('val_train', 1, []), ('val_train50', 3, ['--textures', '50']),
+                              ('val_seen', 4, []), ('val_unseen', 5, []), ('val_unseen64', 5, ['--image-size', '64'])):
+        collect_tiny(d / name, name.replace('50', '').replace('64', ''), seed, extra=extra)
+    train_tiny(d / 'train', d / 'run')
+    good = (d / 'run' / 'ckpt.pt').read_bytes()
+    for name, content in (('garbage', np.random.default_rng(0).bytes(4000)), ('truncated', good[:len(good) // 2])):
+        (d / name).mkdir()
+        (d / name / 'ckpt.pt').write_bytes(content)
+        (d / name / 'config.json').write_text('{"split": ')          # cut short
+    shutil.copytree(d / 'train', d / 'old_format')
+    cfg = json.loads((d / 'train' / 'config.json').read_text())
+    (d / 'old_format' / 'config.json').write_text(json.dumps({**cfg, 'format_version': 0}))
+    (d / 'foreign').mkdir()
+    torch.save({'weights': torch.zeros(3)}, d / 'foreign' / 'ckpt.pt')
+    for name, edit in (('misfit', lambda c: c['model_config'].update(D=5)),
+                       ('listrun', lambda c: c['config'].update(data=str(d / 'listconf')))):
+        shutil.copytree(d / 'run', d / name)
+        edit_ckpt(d / name, edit)
+    (d / 'listconf').mkdir()
+    (d / 'listconf' / 'config.json').write_text('[1, 2]')
+    (d / 'a_file').write_text('not a folder')
+    (d / 'runs' / 'r0').mkdir(parents=True)
+    (d / 'runs' / 'r0' / 'offline_eval.json').write_text('{"run": ')
+    for name, src in (('train50', 'train'), ('val_train50', 'val_train'), ('val_unseen', 'val_unseen')):
+        shutil.copytree(d / src, d / 'sweepdata' / name)       # sweep.py's names, 10 textures
+    for cls in textures.TRAIN_CLASSES + textures.HELDOUT_CLASSES:
+        (d / 'dtd' / 'images' / cls).mkdir(parents=True)
+        for k in range(2):                                      # too few images
+            Image.new('RGB', (8, 8), (40 * k, 90, 200)).save(d / 'dtd' / 'images' / cls / f'{k}.jpg')
+    return d
 
 
-def tiny_cfg(sets, out, **kw):
-    """A 4-step run of the tiny model on the tiny train set of `sets`, a checkpoint every 2 steps."""
-    base = dict(data=sets['train'], out=str(out), preset='smoke', quiet=True, steps=4, batch_size=2, log_every=1,
-                ckpt_every=2, K=8, precision='fp32', threads=1)
-    return train.TrainConfig(**{**base, **kw})
+CPUS = os.cpu_count()
+BAD = [   # (script, flags after BASE's, the parts of the one line, ' ... ' between them)
+    ('train.py', '--batch-size 0', 'argument --batch-size: must be an integer >= 1'),
+    ('train.py', '--batch-size 4 --max-samples 3', '--max-samples 3 is fewer than one batch of 4'),
+    ('train.py', '--max-samples -1', 'argument --max-samples: must be an integer >= 0'),
+    ('train.py', '--max-samples 999999', '--max-samples 999999: {w}/train holds only 6 samples'),
+    ('train.py', '--log-every 0', 'argument --log-every: must be an integer >= 1'),
+    ('train.py', '--ckpt-every 0', 'argument --ckpt-every: must be an integer >= 1'),
+    ('train.py', '--threads -2', 'argument --threads: must be an integer >= 0'),
+    ('train.py', '--threads 100000', f'argument --threads: must be an integer >= 0 and <= {CPUS}'),
+    ('train.py', '--lr nan', "argument --lr: must be a finite number > 0 and <= 1, got 'nan'"),
+    ('train.py', '--lr inf', "argument --lr: must be a finite number > 0 and <= 1, got 'inf'"),
+    ('train.py', '--lr 1e38', "argument --lr: must be a finite number > 0 and <= 1, got '1e38'"),  # Adam overflowed
+    ('train.py', '--K 0 --negatives gamma', "argument --K: must be an integer >= 1, got '0'"),
+    ('train.py', '--K 1e8', "argument --K: must be an integer >= 1, got '1e8'"),
+    ('train.py', '--K 100000000', '--K 100000000: more Gamma negatives than the 48 cells'),
+    ('train.py', '--D 0', 'argument --D: must be an integer >= 1 and <= 4096'),
+    ('train.py', '--data {w}/missing', '{w}/missing: not a dataset folder (no config.json). Make one with collect.py'),
+    ('train.py', '--data {w}/val_seen', '{w}/val_seen: a val_seen dataset; train on one collected with collect.py '
+                                        '--split train'),
+    ('train.py', '--out {w}/garbage --resume', '{w}/garbage/ckpt.pt: not a readable checkpoint'),
+    ('train.py', '--val {w}/val_unseen64 --out {o}_run', '{w}/val_unseen64: model config does not fit the data: '
+                                                         'bin images are (64, 48)'),   # after the run's config
+    ('train.py', '--data {w}/old_format', '{w}/old_format: dataset format version 0 ... Collect it again'),
+    ('train.py', '--val {w}/val_unseen {w}/val_unseen/', 'would both be named'),
+    ('offline_eval.py', '--max-samples 0', 'argument --max-samples: must be an integer >= 1'),
+    ('offline_eval.py', '--batch-size 0', 'argument --batch-size: must be an integer >= 1'),
+    ('offline_eval.py', '--figure-samples 0', 'argument --figure-samples: must be an integer >= 1'),
+    ('offline_eval.py', '--threads 100000', f'argument --threads: must be an integer >= 0 and <= {CPUS}'),
+    ('offline_eval.py', '--run {w}/missing', '{w}/missing has no checkpoint (ckpt.pt); train it first'),
+    ('offline_eval.py', '--run {w}/garbage', '{w}/garbage/ckpt.pt: not a readable checkpoint (UnpicklingError)'),
+    ('offline_eval.py', '--run {w}/foreign', "{w}/foreign/ckpt.pt: not a train.py checkpoint (no 'model')"),
+    ('offline_eval.py', '--run {w}/misfit', '{w}/misfit/ckpt.pt ... weights do not match its model config'),
+    ('offline_eval.py', '--run {w}/run --val-train {w}/train',
+     '{w}/train: a train dataset given for the Val Train column; pass one collected with collect.py --split val_train'),
+    ('offline_eval.py', '--run {w}/run --val-unseen {w}/val_unseen64', 'cannot be evaluated on {w}/val_unseen64 (Val '
+                                                                       'Unseen) ... bin images are (64, 48)'),
+    ('offline_eval.py', '--run {w}/run --val-train {w}/val_train50',
+     '{w}/val_train50: a Val Train set of 50 textures, but the run trained on 10'),
+    ('collect.py', '--workers 0', 'argument --workers: must be an integer >= 1'),
+    ('collect.py', '--shard-size 0', 'argument --shard-size: must be an integer >= 1 and <= 1000'),
+    ('collect.py', '--seed -1', 'argument --seed: must be an integer >= 0 and <= 999999'),
+    ('collect.py', '--image-size -64', 'argument --image-size: must be an integer >= 8 and <= 4096'),
+    ('collect.py', '--grasps 0', 'argument --grasps: must be an integer >= 1'),
+    ('collect.py', '--train-classes banded,banded,braided,dotted,paisley', "--train-classes names 'banded' twice"),
+    ('collect.py', '--heldout-classes grid,grid,marbled,woven,zigzagged', "--heldout-classes names 'grid' twice"),
+    ('collect.py', '--train-classes banded,grid,braided,dotted,paisley',
+     '--train-classes and --heldout-classes both name grid'),
+    ('collect.py', '--grasps 1000000000 --shard-size 1', '--grasps 1000000000 with --shard-size 1 makes more than '
+                                                         '100000 shards'),   # before their list is built
+    ('collect.py', '--grasps 1000000 --shard-size 1', 'more than 100000 shards. Pass --shard-size 10 or more (up to '
+                                                      '1000)'),
+    ('collect.py', '--grasps 1000000000 --shard-size 1000', 'pass --grasps 100000000 or fewer, with --shard-size 1000'),
+    ('collect.py', '--grasps 1000000 --shard-size 10 --out {w}/a_file', '{w}/a_file: a file is in the way'),  # advice
+    ('collect.py', '--grasps 100000000 --shard-size 1000 --out {w}/a_file', '{w}/a_file: a file is in the way'),
+    ('collect.py', '--grasps 10000000 --shard-size 100 --out {w}/a_file', '{w}/a_file: a file is in the way'),
+    ('collect.py', '--texture-dir {w}/no_dtd', '{w}/no_dtd/images/banded is missing ... --texture-dir'),
+    ('collect.py', '--out {w}/garbage', '{w}/garbage/config.json: unreadable ... Use another --out'),
+    ('collect.py', '--out {w}/listconf', '{w}/listconf/config.json: not a collect.py config (a JSON list)'),
+    ('reproduce.py', '--jobs -1', 'argument --jobs: must be an integer >= 1'),      # it looped forever
+    ('reproduce.py', '--seeds 99999999999', 'argument --seeds: must be an integer >= 1 and <= 100'),
+    ('reproduce.py', '--full-seeds 99999999999', 'argument --full-seeds: must be an integer >= 1 and <= 100'),
+    ('reproduce.py', '--seeds 3 --full-seeds 1', '--full-seeds 1 is fewer than the 3 seeds'),
+    ('reproduce.py', '--train-grasps 10000001', 'argument --train-grasps: must be an integer >= 1 and <= 10000000'),
+    ('reproduce.py', '--val-grasps 10000001', 'argument --val-grasps: must be an integer >= 1 and <= 10000000'),
+    ('reproduce.py', '--train-grasps 10000000 --root {w}/a_file', '{w}/a_file: a file is in the way'),
+    ('reproduce.py', '--episodes 100001', '--episodes: the kitting stage would stop at once ... --episodes: must be '
+                                          'an integer >= 1 and <= 100000 ... nothing was started'),
+    ('reproduce.py', '--jobs 65 --print-commands', '--jobs: the kitting stage would stop at once ... --workers: must '
+                                                   'be an integer >= 1 and <= 64 ... nothing was started'),
+    ('kitting_demo.py', f'--seed {10 ** 23}', 'argument --seed: must be an integer >= 0 and <= 1000000000'),
+    ('kitting_demo.py', '--threads 1000', f'argument --threads: must be an integer >= 0 and <= {CPUS}'),
+    ('kitting_demo.py', '--run {w}/missing', '{w}/missing: missing. Pass a train.py run folder'),
+    ('kitting_demo.py', '--run {w}/truncated', '{w}/truncated/ckpt.pt: not a readable checkpoint'),
+    ('kitting_demo.py', '--run {w}/foreign', "{w}/foreign/ckpt.pt: not a train.py checkpoint (no 'model')"),
+    ('kitting_demo.py', '--run {w}/listrun', '{w}/listconf/config.json: not a collect.py config (a JSON list)'),
+    ('kitting_demo.py', '--texture-dir {w}/dtd', "--texture-dir {w}/dtd: texture class 'banded' in "
+                                                 "{w}/dtd/images/banded has 2 images, needs at least 30"),
+    ('kitting_demo.py', '--splits train --state-splits train --textures 5 --K 5 --M 1',
+     '--goal-boxes/--distractors: the train texture pool holds 5 textures, fewer than ... --textures'),
+    ('table1.py', '--seeds 0', 'argument --seeds: must be an integer >= 1'),
+    ('table1.py', '--runs {w}/missing', '{w}/missing: no such folder'),
+    ('table1.py', '--runs {w}/runs', '{w}/runs/r0/offline_eval.json: not an offline_eval.py result ... Rerun '
+                                     'offline_eval.py --run {w}/runs/r0'),
+    ('table1.py', '--name ../../x', '--name ../../x: a file stem, not a path'),
+    ('table1.py', '--name /tmp/x', '--name /tmp/x: a file stem, not a path'),
+    ('table1.py', '--name ..', '--name ..: a file stem, not a path'),
+    ('sweep.py', '--sizes 0', 'argument --sizes: must be an integer >= 1'),
+    ('sweep.py', '--data {w}/missing', '{w}/missing lacks ... collect them with collect.py first'),
+    ('sweep.py', '--data {w}/sweepdata --sizes 6 999999', '--sizes 999999: {w}/sweepdata/train50 holds only 6 samples'),
+    ('sweep.py', '--data {w}/sweepdata --sizes 6 --steps 4 --train-args "--preset smoke --max-samples 40"',
+     'sweep.py sets --max-samples of every run itself'),
+    ('textures.py', '--size 0', 'argument --size: must be an integer >= 8 and <= 2048'),
+    ('textures.py', '--texture-dir {w}/no_dtd', '{w}/no_dtd/images/banded is missing ... --texture-dir'),
+    ('textures.py', '--sheet {w}/a_file/sheet.png', '{w}/a_file: a file is in the way'),
+    ('sim.py', '--image-size 0', 'argument --image-size: must be an integer >= 8 and <= 4096'),
+    ('sim.py', '--image-size 32 --out {w}/a_file/cell.png', '{w}/a_file: a file is in the way'),
+    ('bench.py', 'collect --grasps 0', "bench.py collect: argument --grasps: must be an integer >= 1, got '0'"),
+    ('bench.py', 'train --models nosuch', "bench.py train: argument --models: invalid choice: 'nosuch'"),
+    ('bench.py', 'nosuch', "invalid choice: 'nosuch'"),
+]
 
 
-def start(cmd, env=None):
-    """Popen `cmd` in the repository, in a process group of its own, its stderr piped."""
-    return subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True, start_new_session=True)
+@pytest.mark.parametrize('script, args, want', BAD, ids=[f'{s[:-3]} {a}'[:70] for s, a, _ in BAD])
+def test_bad_input_ends_in_one_line_naming_it(w, tmp_path, monkeypatch, script, args, want):
+    o = tmp_path / 'o'
+    line = fails(script, argv(script, args, w, o), monkeypatch)
+    assert all(part.format(w=w) in line for part in want.split(' ... ')), line
+    assert not o.exists() or os.listdir(o) == [util.LOCK_NAME]          # nothing written but the lock
 
 
-def kill_group(proc):
-    """SIGKILL whatever is left of the process group of `proc`."""
-    try:
-        os.killpg(proc.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
-    proc.wait()
+def test_bench_help_exits_0(monkeypatch, capsys):
+    assert main_of('bench.py', ['--help'], monkeypatch) == 0 and 'python bench.py train' in capsys.readouterr().out
 
 
-def finish(proc):
-    """The stderr of `proc` once it ended, at most HANG_S seconds from now (a hang raises TimeoutExpired
-    and fails the test); then what is left of its process group is killed."""
-    try:
-        return proc.communicate(timeout=HANG_S)[1]
-    finally:
-        kill_group(proc)
+# ----------------------------------------------------------------------------- workers, signals, disks
 
+COLLECT = [sys.executable, 'collect.py', '--split', 'train', '--workers', '2', *TINY]
 
-@contextlib.contextmanager
-def within(seconds=HANG_S):
-    """Fail with a TimeoutError when the block runs longer than `seconds`: a hang in this process too."""
-    def expire(signum, frame):
-        raise TimeoutError(f'still running after {seconds} s: a hang')
-    old = signal.signal(signal.SIGALRM, expire)
-    signal.alarm(seconds)
-    try:
-        yield
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
-
-
-def one_line(text):
-    """The single non-empty line of `text` (a stderr or a message), checked to be alone and without a
-    traceback."""
-    lines = [line for line in text.splitlines() if line.strip()]
-    assert 'Traceback' not in text and len(lines) == 1, text
-    return lines[0]
-
-
-def shards(folder):
-    return sorted(f for f in os.listdir(folder) if f.startswith('shard_')) if os.path.isdir(folder) else []
-
-
-def children(pid):
-    """Process ids of the children of `pid` (every thread's)."""
-    out = []
-    for f in glob.glob(f'/proc/{pid}/task/*/children'):
-        try:
-            with open(f) as fh:
-                out += [int(c) for c in fh.read().split()]
-        except OSError:             # the thread ended between the listing and the read
-            pass
-    return out
-
-
-def alive(pid):
-    """True while `pid` runs (a zombie counts as ended)."""
-    try:
-        with open(f'/proc/{pid}/stat') as f:
-            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
-    except FileNotFoundError:
-        return False
-
-
-# ----------------------------------------------------------------------------- 1, 2: collection workers
 
 def test_a_dead_worker_stops_collect_within_60_s_and_keeps_its_shards(tmp_path):
-    """Defect 1: a worker killed mid-run (OOM, kill -9) used to leave the parent waiting forever."""
+    """A worker killed mid-run (OOM, kill -9) used to leave the parent waiting forever."""
     out = tmp_path / 'd'
-    proc = start([sys.executable, 'collect.py', '--out', str(out), '--split', 'train', '--grasps', '600', '--workers',
-                  '2', '--textures', '10', '--image-size', '32', '--wrist-size', '16', '--shard-size', '10', '--quiet'])
-    deadline = time.time() + 600                          # a loaded machine starts slowly; the 60 s start at the kill
-    while proc.poll() is None and time.time() < deadline and not (len(children(proc.pid)) >= 2 and shards(out)):
-        time.sleep(0.05)
+    proc = start([*COLLECT, '--out', out, '--grasps', '600', '--shard-size', '10'])
+    assert wait_for(lambda: proc.poll() is not None or (len(children(proc.pid)) >= 2 and shards(out)))
     before = set(shards(out))
     os.kill(children(proc.pid)[0], signal.SIGKILL)
     line = one_line(finish(proc))
@@ -142,283 +257,330 @@ def test_a_dead_worker_stops_collect_within_60_s_and_keeps_its_shards(tmp_path):
     assert before <= set(shards(out)) and len(shards(out)) < 60           # finished shards stay
 
 
+RUNPY = 'import runpy, sys, tempfile, sim\n{}\nsys.argv = sys.argv[1:]\nrunpy.run_path("collect.py", run_name="__main__")'
+
+
 @pytest.mark.parametrize('fault', ['tmp_is_a_file', 'corrupt_texture_file', 'worker_cannot_start'])
 def test_an_unstartable_worker_stops_collect_within_60_s_naming_the_cause(tmp_path, fault):
-    """Defect 2: a worker that failed in its initializer used to be respawned forever."""
-    cmd = [sys.executable, 'collect.py', '--out', str(tmp_path / 'd'), '--split', 'train', '--grasps', '6',
-           '--workers', '2'] + TINY
-    env = dict(os.environ)
+    """A worker that failed in its initializer used to be respawned forever."""
+    cmd = [*COLLECT, '--out', tmp_path / 'd', '--grasps', '6']
     if fault == 'tmp_is_a_file':                        # unwritable even for root, unlike a chmod 555 folder
         (tmp_path / 'a_file').write_text('in the way')   # set in tempfile: TMPDIR would fall back to /tmp
-        code = (f'import runpy, sys, tempfile\ntempfile.tempdir = {str(tmp_path / "a_file")!r}\n'
-                'sys.argv = sys.argv[1:]\nrunpy.run_path("collect.py", run_name="__main__")')
-        cmd = [sys.executable, '-c', code] + cmd[1:]
+        cmd[1:1] = ['-c', RUNPY.format(f'tempfile.tempdir = {str(tmp_path / "a_file")!r}')]
         want = f'cannot write a texture file for PyBullet ({tmp_path}/a_file/cell_textures_'
     elif fault == 'corrupt_texture_file':
         rng = np.random.default_rng(0)
         for cls in textures.TRAIN_CLASSES:               # 2 training + the val seen images of a class
-            folder = tmp_path / 'dtd' / 'images' / cls
-            folder.mkdir(parents=True)
+            (tmp_path / 'dtd' / 'images' / cls).mkdir(parents=True)
             for k in range(2 + textures.N_VAL_PER_CLASS):
-                Image.fromarray(rng.integers(0, 255, (20, 20, 3), dtype=np.uint8)).save(folder / f'{k:02d}.jpg')
+                Image.fromarray(rng.integers(0, 255, (20, 20, 3), dtype=np.uint8)).save(
+                    tmp_path / 'dtd' / 'images' / cls / f'{k:02d}.jpg')
         (tmp_path / 'dtd' / 'images' / 'banded' / '00.jpg').write_bytes(b'not a jpeg')
-        cmd += ['--texture-dir', str(tmp_path / 'dtd')]
+        cmd += ['--texture-dir', tmp_path / 'dtd']
         want = f'{tmp_path}/dtd/images/banded/00.jpg: not a readable image'
     else:                                                 # any other failure of a worker's set-up
-        code = ('import runpy, sys, sim\n'
-                'def no_cell(*a, **k):\n    raise RuntimeError("no OpenGL context")\n'
-                'sim.Cell = no_cell\nsys.argv = sys.argv[1:]\nrunpy.run_path("collect.py", run_name="__main__")')
-        cmd = [sys.executable, '-c', code] + cmd[1:]
+        cmd[1:1] = ['-c', RUNPY.format('def no_cell(*a, **k):\n    raise RuntimeError("no OpenGL context")\n'
+                                       'sim.Cell = no_cell')]
         want = 'a collection worker died (RuntimeError: no OpenGL context); shard(s) in flight'
-    proc = start(cmd, env)
+    proc = start(cmd)
     line = one_line(finish(proc))
     assert proc.returncode == 1 and want in line, line
     if fault != 'worker_cannot_start':                   # found before a config.json could block a corrected rerun
         assert not (tmp_path / 'd' / 'config.json').exists()
 
 
-# ----------------------------------------------------------------------------- 4, SIGTERM: reproduce's jobs
+SIGNALS = [   # (script and flags, what is running when the signal comes, the signal)
+    ('collect.py --grasps 600 --shard-size 10 --workers 2', lambda p, o: len(children(p.pid)) >= 2 and shards(o),
+     signal.SIGTERM),
+    ('collect.py --grasps 600 --shard-size 10 --workers 2', lambda p, o: len(children(p.pid)) >= 2 and shards(o),
+     signal.SIGKILL),          # the workers die with their parent (util.as_pool_worker)
+    ('collect.py --grasps 600', lambda p, o: shards(o), signal.SIGINT),
+    ('train.py --steps 100000 --ckpt-every 1', lambda p, o: (o / 'ckpt.pt').exists(), signal.SIGINT),
+    ('kitting_demo.py --workers 2 --methods random oracle --episodes 50 --image-size 64 --wrist-size 16 '
+     '--texture-size 8 --quiet', lambda p, o: len(descendants(p.pid)) >= 3, signal.SIGTERM),  # + resource tracker
+    ('reproduce.py --jobs 2', lambda p, o: len(children(p.pid)) >= 2, signal.SIGTERM),   # two jobs
+]
 
-def test_reproduce_refuses_a_job_count_below_1_instead_of_looping():
-    """Defect 4: --jobs -1 started no job and looped forever."""
-    proc = start([sys.executable, 'reproduce.py', '--jobs', '-1', '--preset', 'smoke', '--root', os.devnull])
-    line = one_line(finish(proc))
-    assert proc.returncode == 1 and line == "reproduce.py: argument --jobs: must be an integer >= 1, got '-1'"
-    proc = start([sys.executable, '-c', 'import reproduce; reproduce.run_jobs([("a", ["true"], "a.log")], 0, "train")'])
-    assert 'ValueError: run_jobs: parallel must be >= 1, got 0' in finish(proc)      # the scheduler itself
 
-
-def test_sigterm_to_reproduce_ends_its_jobs(tmp_path):
-    """A SIGTERM to reproduce.py used to leave its train.py children running, and (second round, fault 2)
-    what the jobs started themselves: each job's process group is ended."""
-    job = ('import os, subprocess, sys, time; c = subprocess.Popen([sys.executable, "-c", "import time; '
-           'time.sleep(300)"]); open(sys.argv[1], "w").write(f"{os.getpid()} {c.pid}"); time.sleep(300)')
-    jobs = [(f'j{i}', [sys.executable, '-c', job, str(tmp_path / f'pid{i}')], str(tmp_path / f'j{i}.log'))
-            for i in range(2)]
-    code = (f'import sys, reproduce, util; sys.argv = ["reproduce.py"]; '
-            f'util.run_main(lambda: reproduce.run_jobs({jobs!r}, 2, "train"))')
-    proc = start([sys.executable, '-c', code])
-    pid_files = [tmp_path / f'pid{i}' for i in range(2)]
-    deadline = time.time() + 600
-    while proc.poll() is None and time.time() < deadline and not all(f.exists() and f.read_text() for f in pid_files):
-        time.sleep(0.05)
-    pids = [int(p) for f in pid_files for p in f.read_text().split()]     # the jobs and their children
-    proc.send_signal(signal.SIGTERM)
+@pytest.mark.parametrize('cmd, ready, sig', SIGNALS, ids=[f'{c.split()[0]}-{s.name}' for c, _, s in SIGNALS])
+def test_a_signal_ends_a_script_with_its_children_in_one_line(w, tmp_path, cmd, ready, sig):
+    """SIGTERM or Ctrl-C: one line (not a 20-line traceback), exit 128 + the signal, every process it started
+    ended, its folder free for the rerun and nothing writing there any more."""
+    script, o = cmd.split()[0], tmp_path / 'o'
+    proc = start([sys.executable, script, *argv(script, cmd.split(' ', 1)[1], w, o)])
+    assert wait_for(lambda: proc.poll() is not None or ready(proc, o))
+    time.sleep(1)
+    kids = descendants(proc.pid)
+    proc.send_signal(sig)
     try:
-        err = proc.communicate(timeout=HANG_S)[1]
-        left = [pid for pid in pids if alive(pid)]
+        err = proc.communicate(timeout=60)[1]
+        wait_for(lambda: not any(alive(k) for k in kids), timeout=10)     # their own exits, slow on a loaded host
+        left = [k for k in kids if alive(k)]
     finally:
         kill_group(proc)
-        for pid in pids:
+        for k in kids:
             with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
-    line = one_line(err)
-    assert proc.returncode == 143 and line == 'reproduce.py: stopped by SIGTERM; rerun the same command to resume.', line
+                os.kill(k, signal.SIGKILL)
+    if sig != signal.SIGKILL:
+        assert proc.returncode == 128 + sig and 'Traceback' not in err, err
+        assert err.strip().splitlines()[-1] == f'{script}: stopped by {sig.name}; rerun the same command to resume.'
     assert not left
+    with util.hold_lock(str(o), 'test'):         # a rerun is not refused
+        n = sum(len(f) for _, _, f in os.walk(o))
+        time.sleep(1)
+        assert sum(len(f) for _, _, f in os.walk(o)) == n
 
 
-# ----------------------------------------------------------------------------- 5: non-finite weights
+DISK = [   # (script and flags, MNT a tmpfs of these options, the parts of the one line)
+    (f'collect.py --out MNT/d --grasps 30 {T}', 'size=40k', 'MNT/d: no space left on its device (writing '),
+    (f'train.py --out MNT/d --steps 4', 'size=64k', 'MNT/d: no space left on its device (writing '),  # the checkpoint
+    (f'collect.py --out MNT --grasps 3', 'ro', 'MNT: cannot write into this folder (read-only file system)'),
+    (f'textures.py --sheet MNT/m3.png --size 8', 'ro', 'MNT/m3.png: read-only file system'),   # not its temp file
+]
 
-@pytest.mark.parametrize('poison_step, kept', [(4, 2), (1, None)])
-def test_non_finite_weights_are_never_saved(data, tmp_path, monkeypatch, poison_step, kept):
-    """Defect 5: weights gone to NaN (e.g. --lr inf) were saved as a finished run; only the loss was checked."""
+
+@pytest.mark.parametrize('cmd, opts, want', DISK, ids=[f'{c.split()[0]}-{o}' for c, o, _ in DISK])
+def test_a_full_or_read_only_disk_is_one_line_naming_the_users_path(w, tmp_path, cmd, opts, want):
+    """ENOSPC was a 58-line traceback; a read-only folder was named by util.atomic_writer's temp file. Finished
+    shards stay whole; no temp file is left."""
+    if subprocess.run(['unshare', '-rm', 'true'], capture_output=True).returncode:
+        pytest.skip('no user and mount namespaces here (unshare -rm) for a small tmpfs')
+    script, mnt = cmd.split()[0], tmp_path / 'mnt'
+    mnt.mkdir()
+    sh = f'mount -t tmpfs -o {opts} none {mnt} || exit 99; "$@"; rc=$?; cp -r {mnt} {tmp_path}/left; exit $rc'
+    proc = start(['unshare', '-rm', 'sh', '-c', sh, 'sh', sys.executable, script,
+                  *argv(script, cmd.split(' ', 1)[1].replace('MNT', str(mnt)), w, tmp_path / 'o')])
+    line = one_line(finish(proc))
+    assert proc.returncode == 1 and line.startswith(f'{script}: {want.replace("MNT", str(mnt))}'), line
+    if opts != 'ro':
+        assert line.endswith('Free some space and rerun the same command: what is finished is kept.')
+    left = tmp_path / 'left'
+    assert not [f for _, _, fs in os.walk(left) for f in fs if f.startswith('.') and f != util.LOCK_NAME]
+    if script == 'collect.py' and opts != 'ro':
+        assert 0 < len(shards(left / 'd')) < 10
+        for k in range(len(shards(left / 'd'))):
+            assert len(dataset.read_npz(dataset.shard_path(str(left / 'd'), k))['grasp_rgb']) == 3
+
+
+@pytest.mark.parametrize('script', ['train.py', 'collect.py', 'reproduce.py'])
+def test_a_second_writer_is_refused_naming_the_holder(w, tmp_path, monkeypatch, script):
+    """Two train.py, collect.py or reproduce.py on one folder both ran; the second collect deleted the first
+    one's shard in flight."""
+    o = tmp_path / 'o'
+    o.mkdir()
+    (o / '.shard_00000.npz.abc.npz').write_bytes(b'in flight')          # the holder's temp file
+    with util.hold_lock(str(o), 'the first'):
+        line = fails(script, argv(script, '', w, o), monkeypatch)
+    assert f'{o}: in use by the first (pid {os.getpid()})' in line
+    assert sorted(os.listdir(o)) == ['.lock', '.shard_00000.npz.abc.npz']
+
+
+# ----------------------------------------------------------------------------- training, datasets
+
+def adam_fault(monkeypatch, at, fault=None):
+    """The `at`-th Adam step raises `fault` (a kill mid-run), or without one writes a NaN into a weight."""
     real, calls = torch.optim.Adam.step, [0]
 
-    def poisoned(self, *a, **kw):              # the update of step `poison_step` writes a NaN into a weight
-        out = real(self, *a, **kw)
+    def step(self, *a, **kw):
         calls[0] += 1
-        if calls[0] == poison_step:
+        if calls[0] == at and fault:
+            raise fault
+        out = real(self, *a, **kw)
+        if calls[0] == at:
             with torch.no_grad():
                 self.param_groups[0]['params'][0].fill_(float('nan'))
         return out
-    monkeypatch.setattr(torch.optim.Adam, 'step', poisoned)
+    monkeypatch.setattr(torch.optim.Adam, 'step', step)
+
+
+@pytest.mark.parametrize('poison_step, kept', [(4, 2), (1, None)])
+def test_non_finite_weights_are_never_saved(w, tmp_path, monkeypatch, poison_step, kept):
+    """Weights gone to NaN were saved as a finished run; only the loss was checked."""
+    adam_fault(monkeypatch, poison_step)
     with pytest.raises(SystemExit) as e:
-        train.train(tiny_cfg(data, tmp_path / 'r', steps=poison_step))
-    assert f'non-finite weights after step {poison_step}' in str(e.value)
+        train_tiny(w / 'train', tmp_path / 'r', '--steps', poison_step)
     ckpt = tmp_path / 'r' / 'ckpt.pt'
+    assert f'non-finite weights after step {poison_step}' in str(e.value)
     if kept is None:
         assert 'No checkpoint was written' in str(e.value) and not ckpt.exists()
     else:
         assert f'The last good checkpoint ({ckpt}, step {kept}) is kept' in str(e.value)
         saved = torch.load(ckpt, weights_only=True)
-        assert saved['step'] == kept and all(torch.isfinite(v).all() for v in saved['model'].values()
-                                             if v.is_floating_point())
+        assert saved['step'] == kept and all(v.isfinite().all() for v in saved['model'].values() if v.is_floating_point())
 
 
-# ----------------------------------------------------------------------------- 6: foreign shards
+@pytest.mark.parametrize('tail', [b'{"step": 3, "loss": 1.2', b'{"step": 3, "loss": "\xff\xfe'])
+def test_a_killed_run_resumes_past_a_torn_metrics_line_and_keeps_its_steps(w, tmp_path, monkeypatch, capsys, tail):
+    """A run killed while writing metrics.jsonl (here mid-character) could not be resumed; --resume refused X/
+    for a run made with X; --resume --steps N on a finished run trained on and reset its learning rate."""
+    run = tmp_path / 'r'
+    adam_fault(monkeypatch, 3, KeyboardInterrupt)       # killed in step 3, after the checkpoint of step 2
+    with pytest.raises(KeyboardInterrupt):
+        train_tiny(w / 'train', run)
+    monkeypatch.undo()
+    with open(run / 'metrics.jsonl', 'ab') as f:
+        f.write(tail)
+    train_tiny(f'{w}/train/', f'{run}/', '--resume')
+    assert f'{run}/metrics.jsonl: its last line is cut short' in capsys.readouterr().err
+    assert [json.loads(line)['step'] for line in open(run / 'metrics.jsonl')] == [1, 2, 3, 4]
+    before = (run / 'ckpt.pt').read_bytes()
+    with pytest.raises(SystemExit, match="steps: saved 4 != given 8. A run's --steps sets its learning-rate sched"):
+        train_tiny(w / 'train', run, '--resume', '--steps', 8)
+    assert (run / 'ckpt.pt').read_bytes() == before
 
-@pytest.mark.parametrize('source, shows', [('val_unseen', "split 'val_unseen' where this dataset has 'train'"),
-                                           ('train64', 'image_size 64 where this dataset has 32')])
-def test_a_shard_of_another_dataset_is_refused_by_name(data, tmp_path, source, shows):
-    """Defect 6: a shard copied in from another split or image size was read as if it belonged."""
+
+def test_val_sets_of_one_folder_name_are_kept_apart(w, tmp_path, capsys):
+    """train.py --val A/val_unseen B/val_unseen keyed both by the folder name: one result was lost."""
+    for name in 'AB':
+        shutil.copytree(w / 'val_unseen', tmp_path / name / 'val_unseen')
+    train_tiny(w / 'train', tmp_path / 'r', '--val', tmp_path / 'A' / 'val_unseen', tmp_path / 'B' / 'val_unseen')
+    assert {'val/A-val_unseen/mean', 'val/B-val_unseen/mean'} <= set(json.loads(capsys.readouterr().out.splitlines()[-1]))
+
+
+def test_an_edited_config_is_blamed_not_its_shards_and_a_foreign_shard_by_name(w, tmp_path):
+    """One edited key of config.json made every shard "a shard of another dataset ... Delete it"; a shard
+    copied in from another split or image size was read as if it belonged."""
     d = tmp_path / 'train'
-    shutil.copytree(data['train'], d)
-    shutil.copyfile(dataset.shard_path(data[source], 1), dataset.shard_path(str(d), 1))
-    with pytest.raises(dataset.DatasetError, match='shard_00001.npz: a shard of another dataset') as e:
+    shutil.copytree(w / 'train', d)
+    cfg = json.loads((d / 'config.json').read_text())
+    (d / 'config.json').write_text(json.dumps({**cfg, 'seed': 9}))
+    with pytest.raises(dataset.DatasetError) as e:
         dataset.GraspDataset(str(d))
-    assert shows in str(e.value) and 'config' in str(e.value)
-    with pytest.raises(dataset.DatasetError, match='shard_00001.npz: a shard of another dataset'):
-        collect_tiny(d)                                    # collect no longer calls it complete
+    assert f'{d}/config.json: changed after its 2 shard(s) were written' in str(e.value)
+    assert 'The shards are fine; do not delete them.' in str(e.value) and 'Delete it' not in str(e.value)
+    with pytest.raises(util.InputError, match=f"{d}/config.json was changed after its shards were written.*in seed "
+                                              f"\\(the shards' 0, the file's 9\\). Restore those keys"):
+        collect_tiny(d)
+    assert len(shards(d)) == 2
+    (d / 'config.json').write_text(json.dumps(cfg))
+    shutil.copyfile(dataset.shard_path(str(w / 'val_unseen64'), 1), dataset.shard_path(str(d), 1))
+    for read in (dataset.GraspDataset, collect_tiny):
+        with pytest.raises(dataset.DatasetError, match='shard_00001.npz: a shard of another dataset') as e:
+            read(str(d))
+        assert "split 'val_unseen' where this dataset has 'train'" in str(e.value)
+        assert 'image_size 64 where this dataset has 32' in str(e.value)
 
 
-# ----------------------------------------------------------------------------- 7: texture files
+def test_one_shard_cannot_tell_an_edited_config_from_a_foreign_shard(tmp_path):
+    """With one shard, a foreign shard was blamed on config.json, and an edited config.json on the shard (delete
+    it). Both causes are named now, and nothing is to be deleted until the user knows."""
+    one, other = collect_tiny(tmp_path / 'one', grasps=3), collect_tiny(tmp_path / 'other', seed=1, grasps=3)
+    foreign, edited = tmp_path / 'foreign', tmp_path / 'edited'
+    for d in (foreign, edited):
+        shutil.copytree(one, d)
+    shutil.copyfile(dataset.shard_path(other, 0), dataset.shard_path(str(foreign), 0))
+    cfg = json.loads((edited / 'config.json').read_text())
+    (edited / 'config.json').write_text(json.dumps({**cfg, 'seed': 1}))
+    for d, shard_seed, file_seed in ((foreign, 1, 0), (edited, 0, 1)):
+        for read in (dataset.GraspDataset, lambda d: collect_tiny(d, grasps=3), lambda d: collect_tiny(d, seed=1, grasps=3)):
+            with pytest.raises(util.InputError) as e:   # the reader; collect.py with the file's seed and the shard's
+                read(str(d))
+            msg = str(e.value)
+            assert 'its only shard, differ in' in msg and f"seed (the shard's {shard_seed}, the file's {file_seed})" in msg
+            assert 'one shard cannot tell which, so do not delete anything until you know' in msg
+            assert 'Delete it' not in msg and 'The shards are fine' not in msg
+        assert len(shards(d)) == 1
+
 
 def test_a_texture_pybullet_does_not_load_is_named(monkeypatch):
-    """Defect 7: a texture PyBullet did not load gave untextured boxes; now it is a line naming the file."""
+    """A texture PyBullet did not load gave untextured boxes; now it is a line naming the file."""
     path = sim.texture_file(np.zeros((4, 4, 3), np.uint8))
     monkeypatch.setattr(sim.p, 'loadTexture', lambda path: -1)
     with pytest.raises(util.InputError, match=f'{path}: PyBullet could not load this texture'):
         sim.load_texture_file(path)
 
 
-# ----------------------------------------------------------------------------- 8, paths: resume
-
-def killed_run(data, out, at_step=3):
-    """A 4-step run killed during step `at_step` (after its checkpoint at 2)."""
-    real, calls = M.pick_place_loss, [0]
-
-    def dying(*a, **kw):
-        calls[0] += 1
-        if calls[0] == at_step:
-            raise KeyboardInterrupt
-        return real(*a, **kw)
-    M.pick_place_loss = dying
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            train.train(tiny_cfg(data, out))
-    finally:
-        M.pick_place_loss = real
+@pytest.mark.parametrize('quiet', [[], ['--quiet']])
+def test_collect_shows_progress_while_it_makes_the_texture_pool(tmp_path, capsys, quiet):
+    """--textures 5000 printed nothing for minutes while the pool was made."""
+    collect.main(['--out', str(tmp_path / 'd'), '--split', 'train', '--textures', '20', '--image-size', '32',
+                  '--wrist-size', '16', '--grasps', '1', '--workers', '1', *quiet])
+    err = capsys.readouterr().err
+    assert (err == '') if quiet else (err.startswith('textures [') and ' 20/20 ' in err), err
 
 
-def test_resume_refuses_other_steps(data, tmp_path):
-    """Defect 8: --resume --steps N on a finished run trained on and reset its learning rate."""
-    train.train(tiny_cfg(data, tmp_path / 'r'))
-    before = (tmp_path / 'r' / 'ckpt.pt').read_bytes()
-    with pytest.raises(SystemExit, match="steps: saved 4 != given 8. A run's --steps sets its learning-rate schedule"):
-        train.train(tiny_cfg(data, tmp_path / 'r', steps=8, resume=True))
-    assert (tmp_path / 'r' / 'ckpt.pt').read_bytes() == before
+# ----------------------------------------------------------------------------- readers of runs
+
+def fake_eval(folder, step, steps, ckpt_step=None, seed=0):
+    """An offline_eval.json of seed `seed` of a 10-texture full-method run at `step` of `steps`; with
+    ckpt_step, a ckpt.pt at that step beside it, the one the evaluation records having scored."""
+    folder.mkdir(parents=True, exist_ok=True)
+    if ckpt_step is not None:
+        torch.save({'step': ckpt_step}, folder / 'ckpt.pt')
+    digest = ckpt_step and hashlib.sha256((folder / 'ckpt.pt').read_bytes()).hexdigest()
+    util.write_json(str(folder / 'offline_eval.json'), {
+        'run': {'textures': 10, 'negatives': 'both', 'grasp_place': True, 'seed': seed, 'step': step, 'steps': steps,
+                'checkpoint_sha256': digest},
+        'splits': {s: {'mean': 0.5, 'chance': {'mean': 0.1}} for s in ('train', 'val_train', 'val_seen', 'val_unseen')}})
 
 
-def test_resume_compares_paths_not_strings(data, tmp_path):
-    """--resume refused X/ for a run made with X."""
-    killed_run(data, tmp_path / 'r')
-    train.train(tiny_cfg(data, str(tmp_path / 'r') + '/', data=data['train'] + '/', resume=True))
-    assert torch.load(tmp_path / 'r' / 'ckpt.pt', weights_only=True)['step'] == 4
+def test_table1_refuses_an_evaluation_of_an_unfinished_or_moved_on_run(tmp_path, monkeypatch):
+    """An evaluation at step 100 of a 400-step run was averaged with a finished one, without a word."""
+    runs, out = tmp_path / 'runs', ['--runs', tmp_path / 'runs', '--out', tmp_path / 'out']
+    fake_eval(runs / 's0', 400, 400, ckpt_step=400)
+    fake_eval(runs / 's1', 100, 400, seed=1)
+    assert f'{runs}/s1/offline_eval.json: scored at step 100 of a 400-step run' in fails('table1.py', out, monkeypatch)
+    fake_eval(runs / 's1', 400, 400, ckpt_step=800, seed=1)
+    assert f'scored at step 400, but {runs}/s1/ckpt.pt is at step 800' in fails('table1.py', out, monkeypatch)
+    fake_eval(runs / 's1', 800, 800, ckpt_step=800, seed=1)
+    table1.main([str(a) for a in out])
+    assert '| 2 |' in (tmp_path / 'out' / 'table1.md').read_text()
 
 
-# ----------------------------------------------------------------------------- 9: sizes larger than the data
-
-def test_sweep_refuses_sizes_larger_than_its_data(data, tmp_path):
-    """Defect 9: sweep.py --sizes 999999 trained on all the data and labelled the curve 999999."""
-    import sweep
-    for name in ('train50', 'val_train50', 'val_unseen'):
-        shutil.copytree(data['train'], tmp_path / 'data' / name)
-    with pytest.raises(util.InputError, match=f'--sizes 999999: {tmp_path}/data/train50 holds only 6 samples'):
-        sweep.main(['--data', str(tmp_path / 'data'), '--out', str(tmp_path / 'sweep'), '--sizes', '6', '999999'])
-    assert not (tmp_path / 'sweep').exists()
-
-
-# ----------------------------------------------------------------------------- 10: a second writer
-
-def test_a_second_writer_is_refused_naming_the_holder(data, tmp_path):
-    """Defect 10: two train.py (or collect.py) on one folder both ran; the second collect deleted the
-    first one's shard in flight."""
-    run, ds = tmp_path / 'run', tmp_path / 'ds'
-    ds.mkdir()
-    (ds / '.shard_00000.npz.abc.npz').write_bytes(b'in flight')          # the holder's temp file
-    for folder, start in ((run, lambda: train.train(tiny_cfg(data, run))), (ds, lambda: collect_tiny(ds))):
-        with util.hold_lock(str(folder), 'test_faults'):
-            with pytest.raises(util.InputError, match=f'{folder}: in use by test_faults \\(pid {os.getpid()}\\)'):
-                start()
-    assert (ds / '.shard_00000.npz.abc.npz').exists() and not (ds / 'config.json').exists()
-    assert not (run / 'config.json').exists()
-    train.train(tiny_cfg(data, run))                      # the lock goes with its holder
-    assert (run / 'ckpt.pt').exists()
+def test_readers_check_the_checkpoint_and_the_sets_they_were_handed(w, tmp_path, monkeypatch):
+    """offline_eval.py refused a moved training set even with every column given; table1.py reported an
+    evaluation whose ckpt.pt was replaced by another model at the same step, and counted a copied run folder
+    as a second seed."""
+    runs, moved = tmp_path / 'runs', tmp_path / 'moved'
+    run = runs / 'r'
+    shutil.copytree(w / 'run', run)
+    shutil.copytree(w / 'train', moved)
+    edit_ckpt(run, lambda c: c['config'].update(data=str(tmp_path / 'gone')))     # its training set moved away
+    evaluate = lambda: offline_eval.main(argv('offline_eval.py', f'--no-floors --train {moved}', w, run))
+    evaluate()
+    e = json.loads((run / 'offline_eval.json').read_text())
+    assert e['data']['train'] == str(moved) and e['run']['textures'] == 10
+    edit_ckpt(run, lambda c: next(v for v in c['model'].values() if v.is_floating_point()).add_(1))
+    line = fails('table1.py', ['--runs', runs, '--out', tmp_path / 't'], monkeypatch)
+    assert f'{run}/offline_eval.json: scored another checkpoint than {run}/ckpt.pt' in line
+    assert f'Rerun offline_eval.py --run {run}' in line
+    evaluate()
+    shutil.copytree(run, runs / 'r_copy')
+    line = fails('table1.py', ['--runs', runs, '--out', tmp_path / 't'], monkeypatch)
+    assert f'{run} and {run}_copy: both hold an evaluation of the run of 10 textures' in line and 'twice' in line
 
 
-def test_a_read_only_out_is_named_as_a_folder(tmp_path):
-    """A read-only --out was reported by the name of a temp file inside it."""
-    ro = tmp_path / 'ro'
-    ro.mkdir()
-    ro.chmod(0o555)
-    cmd = [sys.executable, 'collect.py', '--out', str(ro), '--split', 'train', '--grasps', '3', '--workers', '1'] + TINY
-    if os.geteuid() == 0:                                 # root ignores the mode unless it drops these capabilities
-        if not shutil.which('setpriv'):
-            pytest.skip('running as root without setpriv: file modes are not enforced')
-        cmd = ['setpriv', '--bounding-set=-dac_override,-dac_read_search,-fowner'] + cmd
-    proc = start(cmd)
-    line = one_line(finish(proc))
-    assert proc.returncode == 1
-    assert line == f'collect.py: {ro}: cannot write into this folder (permission denied). Check its permissions, ' \
-                   f'or pass another folder.'
+def test_kitting_conditions_of_two_runs_have_two_names(w, tmp_path):
+    """--run A/ckpt.pt B/ckpt.pt named both conditions '-ckpt.pt'; one overwrote the other."""
+    for name in ('A', 'B', 'x/r', 'y/r'):
+        shutil.copytree(w / 'run', tmp_path / name)
+    assert list(KD.load_runs([str(tmp_path / 'A' / 'ckpt.pt'), str(tmp_path / 'B' / 'ckpt.pt')])[0]) == ['-A', '-B']
+    assert list(KD.load_runs([str(tmp_path / 'x' / 'r'), str(tmp_path / 'y' / 'r' / 'ckpt.pt')])[0]) == ['-x-r', '-y-r']
+    with pytest.raises(util.InputError, match="would both be named '.*-A'"):
+        KD.load_runs([str(tmp_path / 'A'), str(tmp_path / 'A' / 'ckpt.pt')])
 
 
-# ----------------------------------------------------------------------------- 11: a torn record
-
-def test_a_torn_metrics_line_is_dropped_on_resume(data, tmp_path, capsys):
-    """Defect 11: a run killed while writing metrics.jsonl could not be resumed (JSONDecodeError)."""
-    run = tmp_path / 'r'
-    killed_run(data, run)
-    with open(run / 'metrics.jsonl', 'a') as f:
-        f.write('{"step": 3, "loss": 1.2')                 # cut short
-    train.train(tiny_cfg(data, run, resume=True))
-    assert f'{run}/metrics.jsonl: its last line is cut short' in capsys.readouterr().err
-    rows = [json.loads(line) for line in open(run / 'metrics.jsonl')]
-    assert [r['step'] for r in rows] == [1, 2, 3, 4]
-
-
-# ----------------------------------------------------------------------------- flags
-
-FLAGS = [   # (script, flags, what the one line must say)
-    ('train.py', ['--batch-size', '0'], "argument --batch-size: must be an integer >= 1, got '0'"),
-    ('train.py', ['--batch-size', '-4'], "argument --batch-size: must be an integer >= 1, got '-4'"),
-    ('train.py', ['--batch-size', '4', '--max-samples', '3'], '--max-samples 3 is fewer than one batch of 4'),
-    ('train.py', ['--max-samples', '-1'], "argument --max-samples: must be an integer >= 0, got '-1'"),
-    ('train.py', ['--max-samples', '999999'], '--max-samples 999999: {train} holds only 6 samples'),
-    ('train.py', ['--log-every', '0'], "argument --log-every: must be an integer >= 1, got '0'"),
-    ('train.py', ['--ckpt-every', '0'], "argument --ckpt-every: must be an integer >= 1, got '0'"),
-    ('train.py', ['--threads', '-2'], f"argument --threads: must be an integer >= 0 and <= {os.cpu_count()}, got '-2'"),
-    ('train.py', ['--lr', 'nan'], "argument --lr: must be a finite number > 0 and <= 1, got 'nan'"),
-    ('train.py', ['--lr', 'inf'], "argument --lr: must be a finite number > 0 and <= 1, got 'inf'"),
-    ('train.py', ['--lr', '1e38'], "argument --lr: must be a finite number > 0 and <= 1, got '1e38'"),   # Adam overflowed
-    ('train.py', ['--threads', '100000'], f"argument --threads: must be an integer >= 0 and <= {os.cpu_count()}"),
-    ('kitting_demo.py', ['--seed', str(10**23)], "argument --seed: must be an integer >= 0 and <= 1000000000"),
-    ('kitting_demo.py', ['--threads', '1000'], f"argument --threads: must be an integer >= 0 and <= {os.cpu_count()}"),
-    ('train.py', ['--K', '-5'], "argument --K: must be an integer >= 1, got '-5'"),
-    ('train.py', ['--K', '0', '--negatives', 'gamma'], "argument --K: must be an integer >= 1, got '0'"),
-    ('train.py', ['--K', '1e8'], "argument --K: must be an integer >= 1, got '1e8'"),
-    ('train.py', ['--K', '100000000'], '--K 100000000: more Gamma negatives than the 48 cells'),
-    ('train.py', ['--D', '0'], "argument --D: must be an integer >= 1 and <= 4096, got '0'"),
-    ('offline_eval.py', ['--max-samples', '0'], "argument --max-samples: must be an integer >= 1, got '0'"),
-    ('offline_eval.py', ['--batch-size', '0'], "argument --batch-size: must be an integer >= 1, got '0'"),
-    ('offline_eval.py', ['--figure-samples', '0'], "argument --figure-samples: must be an integer >= 1, got '0'"),
-    ('collect.py', ['--workers', '0'], "argument --workers: must be an integer >= 1, got '0'"),
-    ('collect.py', ['--shard-size', '0'], "argument --shard-size: must be an integer >= 1 and <= 1000, got '0'"),
-    ('collect.py', ['--seed', '-1'], "argument --seed: must be an integer >= 0 and <= 999999, got '-1'"),
-    ('collect.py', ['--image-size', '-64'], "argument --image-size: must be an integer >= 8 and <= 4096, got '-64'"),
-    ('collect.py', ['--grasps', '0'], "argument --grasps: must be an integer >= 1, got '0'"),
-    ('textures.py', ['--size', '0'], "argument --size: must be an integer >= 8 and <= 2048, got '0'"),
-    ('sim.py', ['--image-size', '0'], "argument --image-size: must be an integer >= 8 and <= 4096, got '0'"),
-    ('table1.py', ['--seeds', '0'], "argument --seeds: must be an integer >= 1, got '0'"),
-    ('sweep.py', ['--sizes', '0'], "argument --sizes: must be an integer >= 1, got '0'"),
-]
-
-
-@pytest.mark.parametrize('script, flags, want', FLAGS, ids=[f'{s[:-3]}{" ".join(f)}' for s, f, _ in FLAGS])
-def test_a_bad_flag_ends_in_one_line_naming_it(data, tmp_path, monkeypatch, script, flags, want):
-    """Each flag as `python SCRIPT ... FLAGS` would run it (here in-process, through util.run_main): exit
-    status 1 (SystemExit with a message), one line starting with the script's name, nothing written."""
-    out = tmp_path / 'out'
-    base = {'train.py': ['--data', data['train'], '--out', str(out), '--preset', 'smoke', '--batch-size', '2', '--quiet',
-                         '--threads', '1'],
-            'offline_eval.py': ['--run', str(out)], 'collect.py': ['--out', str(out), '--split', 'train'] + TINY,
-            'textures.py': ['--sheet', str(out / 'sheet.png')], 'sim.py': ['--out', str(out / 'cell.png')],
-            'table1.py': ['--runs', str(out), '--out', str(out)], 'sweep.py': ['--data', str(out), '--out', str(out)],
-            'kitting_demo.py': ['--out', str(out)]}
-    monkeypatch.setattr(sys, 'argv', [script] + base[script] + flags)
-    with pytest.raises(SystemExit) as e, within():
-        util.run_main(importlib.import_module(script[:-3]).main)
-    assert isinstance(e.value.code, str), f'exit status {e.value.code!r}, not 1 with a message'
-    line = one_line(e.value.code)
-    assert line.startswith(f'{script}: ') and want.format(train=data['train']) in line, line
-    assert not out.exists() or os.listdir(out) == [util.LOCK_NAME]          # nothing written but the lock
+def test_sweep_resumes_a_killed_run_retrains_other_settings_and_labels_from_its_data(w, tmp_path, monkeypatch, capsys):
+    """A sweep killed mid-run reran with rc 0 and plotted the partial curve; a rerun with other --steps reused the
+    old runs; the figure said "50 textures" whatever its data held."""
+    out, tiny = tmp_path / 'sweep', '--preset smoke --batch-size 2 --K 8 --precision fp32 --ckpt-every 40'
+    cmd = ['--data', str(w / 'sweepdata'), '--out', str(out), '--sizes', '6', '--jobs', '1', '--train-args', tiny]
+    proc = start([sys.executable, 'sweep.py', *cmd, '--steps', '120', '--val-every', '60'])
+    assert wait_for(lambda: proc.poll() is not None or (out / 'n6' / 'ckpt.pt').exists())
+    proc.send_signal(signal.SIGTERM)
+    err = finish(proc)
+    assert proc.returncode == 143 and err.strip().endswith('sweep.py: stopped by SIGTERM; rerun the same command to '
+                                                           'resume.'), err
+    step = lambda: torch.load(out / 'n6' / 'ckpt.pt', weights_only=True)['step']
+    assert step() < 120
+    with util.hold_lock(str(out / 'n6'), 'test'):        # its train.py ended too
+        pass
+    titles = []
+    monkeypatch.setattr(sweep, 'save_figure', lambda fig, path: titles.append(fig._suptitle.get_text()))
+    with within(600):                                    # the same command again
+        sweep.main(cmd + ['--steps', '120', '--val-every', '60'])
+    assert f'sweep: resuming {out}/n6' in capsys.readouterr().out and step() == 120
+    sweep.main(cmd + ['--steps', '4', '--val-every', '2'])
+    assert step() == 4 and 'Full + Gamma + G:P, 10 textures' in titles[-1]
+    curves = json.loads((out / 'learning_curve.json').read_text())['curves']
+    assert list(curves) == ['6'] and [g for g, _ in curves['6']] == [4, 8]      # grasps seen: steps x batch 2
