@@ -1,13 +1,8 @@
-"""The end-to-end pipelines start in the background as soon as the session starts.
-
-A test module that defines BACKGROUND (a reproduce.py command line without --root) and has a selected
-test using the `background` fixture gets its command started in a temporary root, so that it runs while
-the other tests do (its jobs and the unit tests share the cores); the fixture then waits for it and hands
-over the root and the output. With pytest-xdist (`-n 2`, as `make test` runs), the controller starts the
-pipelines before its workers exist and tells them the roots (PIPELINES, an environment variable); without
-it, the session starts them right after collection. Whatever is still running when the session ends is
-killed, and the roots are removed.
-"""
+"""The end-to-end pipelines start in the background as soon as the session starts: a test module that defines
+BACKGROUND (a reproduce.py command line without --root) and selects a test using the `background` fixture gets
+its command run in a temporary root while the other tests run; the fixture waits for it. With pytest-xdist the
+controller starts the pipelines before its workers exist and hands them the roots (PIPELINES, an environment
+variable); without it, the session starts them after collection. What still runs at the end is killed."""
 import contextlib
 import glob
 import importlib
@@ -22,9 +17,8 @@ import time
 
 import pytest
 
-# One torch (OpenMP) thread per test process and per script it starts: the suite already runs two xdist
-# workers beside the pipelines' jobs on the cores; more threads would only wait on each other. A test that
-# needs more threads asks for them (tests/test_memory_format.py).
+# One torch (OpenMP) thread per test process and per script it starts: two xdist workers and the pipelines'
+# jobs already share the cores. A test that needs more threads asks for them (tests/test_memory_format.py).
 os.environ['OMP_NUM_THREADS'] = '1'
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -33,8 +27,7 @@ PIPELINES = 'PIPELINES'       # the environment variable that hands the controll
 
 
 class Pipeline:
-    """A BACKGROUND command running in `root` (its output in stdout.txt and stderr.txt, its exit status in
-    rc, renamed into place when it ended), started by this process or by the xdist controller."""
+    """A BACKGROUND command running in `root`: its stdout.txt, stderr.txt and, once it ended, its exit status rc."""
 
     def __init__(self, root):
         self.root, self.t0 = root, time.time()
@@ -50,14 +43,11 @@ class Pipeline:
         return cls(root)
 
     def kill(self):
-        try:
-            os.killpg(int(open(os.path.join(self.root, 'pgid')).read()), signal.SIGKILL)   # the pipeline and its jobs
-        except (ProcessLookupError, OSError, ValueError):
-            pass
+        with contextlib.suppress(OSError, ValueError):            # the pipeline and its jobs
+            os.killpg(int(open(os.path.join(self.root, 'pgid')).read()), signal.SIGKILL)
 
     def result(self, timeout):
-        """(the run's root, its stdout, its seconds) once it ended with status 0; a failure or a run longer
-        than `timeout` seconds fails the calling test with the end of its output."""
+        """(its root, stdout, seconds) once it ended with status 0; else the test fails with its output's end."""
         rc_path = os.path.join(self.root, 'rc')
         while not os.path.exists(rc_path) and time.time() - self.t0 < timeout:
             time.sleep(0.5)
@@ -83,8 +73,7 @@ def is_controller(config):
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_sessionstart(session):
-    """The xdist controller (it collects nothing): start the pipeline of every test module under the
-    session's paths that defines BACKGROUND, before the workers start, and hand them the roots."""
+    """The xdist controller: start the BACKGROUND of each test module under the session's paths, for the workers."""
     config = session.config
     if is_worker(config) and PIPELINES in os.environ:
         _given.update({k: Pipeline(v) for k, v in json.loads(os.environ[PIPELINES]).items()})
@@ -128,9 +117,8 @@ def background(request):
 
 
 def run_script(argv, cwd=ROOT, env=None, timeout=600):
-    """`python script.py args` (argv without the interpreter) in a session of its own, as
-    subprocess.run(capture_output=True, text=True) would run it: a CompletedProcess with its returncode,
-    stdout and stderr; on a time-out its process group is killed. `env`: variables to set in the child."""
+    """`python script.py args` in a session of its own, as subprocess.run(capture_output=True, text=True) runs it;
+    on a time-out its process group is killed. `env`: variables to set in the child."""
     proc = subprocess.Popen([sys.executable, *map(str, argv)], cwd=cwd, env={**os.environ, **(env or {})},
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
@@ -138,8 +126,7 @@ def run_script(argv, cwd=ROOT, env=None, timeout=600):
         out, err = proc.communicate(timeout=timeout)
     finally:
         if proc.returncode is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
+            kill_group(proc)
     return subprocess.CompletedProcess(argv, proc.returncode, out, err)
 
 
@@ -155,8 +142,6 @@ def assert_figure(path, min_wh=(64, 64)):
     assert len(colours) > 1 and top < 0.995 * im.size[0] * im.size[1], (path, len(colours), top)
 
 
-# ----------------------------------------------------------------------------- processes under a fault
-
 HANG_S = 60          # a fault must end its process within this many seconds
 TINY = ['--textures', '10', '--image-size', '32', '--wrist-size', '16', '--shard-size', '3', '--quiet']
 
@@ -170,12 +155,11 @@ def start(cmd):
 def kill_group(proc):
     with contextlib.suppress(ProcessLookupError):
         os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    proc.communicate()
 
 
 def finish(proc):
-    """The stderr of `proc` once it ended, within HANG_S seconds (a hang fails the test); then what is left
-    of its process group is killed."""
+    """The stderr of `proc` once it ended within HANG_S seconds (a hang fails the test); then its group is killed."""
     try:
         return proc.communicate(timeout=HANG_S)[1]
     finally:
@@ -197,15 +181,14 @@ def within(seconds=HANG_S):
 
 
 def one_line(text):
-    """The single non-empty line of `text`, checked to be alone and no traceback."""
+    """The single non-empty line of `text`, no traceback."""
     lines = [line for line in str(text).splitlines() if line.strip()]
     assert 'Traceback' not in str(text) and len(lines) == 1, text
     return lines[0]
 
 
 def children(pid):
-    """Process ids of the children of `pid` (every thread's)."""
-    out = []
+    out = []                                        # of every thread
     for f in glob.glob(f'/proc/{pid}/task/*/children'):
         with contextlib.suppress(OSError):          # the thread ended between the listing and the read
             out += [int(c) for c in open(f).read().split()]
@@ -225,13 +208,11 @@ def alive(pid):
 
 
 def wait_for(cond, timeout=600):
-    """Poll `cond` until true (a loaded machine starts processes slowly); False on timeout."""
+    """Poll `cond` until true (a loaded machine starts processes slowly) or for `timeout` s -> cond()."""
     deadline = time.time() + timeout
-    while not cond():
-        if time.time() > deadline:
-            return False
+    while not cond() and time.time() < deadline:
         time.sleep(0.05)
-    return True
+    return cond()
 
 
 def shards(folder):
