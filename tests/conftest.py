@@ -1,8 +1,6 @@
-"""The end-to-end pipelines start in the background as soon as the session starts: a test module that defines
-BACKGROUND (a reproduce.py command line without --root) and selects a test using the `background` fixture gets
-its command run in a temporary root while the other tests run; the fixture waits for it. With pytest-xdist the
-controller starts the pipelines before its workers exist and hands them the roots (PIPELINES, an environment
-variable); without it, the session starts them after collection. What still runs at the end is killed."""
+"""A test module's BACKGROUND (a reproduce.py command line without --root) runs in a temporary root while the
+other tests run, started by the xdist controller (its roots handed to the workers in PIPELINES) or, without xdist,
+after collection; the `background` fixture waits for it. What still runs at the end is killed."""
 import contextlib
 import glob
 import importlib

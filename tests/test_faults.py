@@ -89,27 +89,22 @@ def w(tmp_path_factory):
                               ('val_seen', 4, []), ('val_unseen', 5, []), ('val_unseen64', 5, ['--image-size', '64'])):
         collect_tiny(d / name, name.replace('50', '').replace('64', ''), seed, extra=extra)
     train_tiny(d / 'train', d / 'run')
-    good = (d / 'run' / 'ckpt.pt').read_bytes()
-    for name, content in (('garbage', np.random.default_rng(0).bytes(4000)), ('truncated', good[:len(good) // 2])):
-        (d / name).mkdir()
-        (d / name / 'ckpt.pt').write_bytes(content)
-        (d / name / 'config.json').write_text('{"split": ')          # cut short
-    for name, edit in (('misfit', lambda c: c['model_config'].update(D=5)),
-                       ('listrun', lambda c: c['config'].update(data=str(d / 'listconf')))):
-        shutil.copytree(d / 'run', d / name)
-        edit_ckpt(d / name, edit)
-    shutil.copytree(d / 'train', d / 'old_format')
-    cfg = json.loads((d / 'train' / 'config.json').read_text())
-    (d / 'old_format' / 'config.json').write_text(json.dumps({**cfg, 'format_version': 0}))
+    for dst, src in (('old_format', 'train'), ('misfit', 'run'), ('listrun', 'run'), ('sweepdata/train50', 'train'),
+                     ('sweepdata/val_train50', 'val_train'), ('sweepdata/val_unseen', 'val_unseen')):
+        shutil.copytree(d / src, d / dst)           # sweepdata: sweep.py's folder names, of 10 textures
+    edit_ckpt(d / 'misfit', lambda c: c['model_config'].update(D=5))
+    edit_ckpt(d / 'listrun', lambda c: c['config'].update(data=str(d / 'listconf')))
+    good, cfg = (d / 'run' / 'ckpt.pt').read_bytes(), json.loads((d / 'train' / 'config.json').read_text())
+    for name, content in (('garbage/ckpt.pt', np.random.default_rng(0).bytes(4000)), ('a_file', b'not a folder'),
+                          ('truncated/ckpt.pt', good[:len(good) // 2]), ('listconf/config.json', b'[1, 2]'),
+                          ('garbage/config.json', b'{"split": '), ('truncated/config.json', b'{"split": '),
+                          ('runs/r0/offline_eval.json', b'{"run": '),
+                          ('old_format/config.json', json.dumps({**cfg, 'format_version': 0}).encode())):
+        (d / name).parent.mkdir(parents=True, exist_ok=True)
+        (d / name).write_bytes(content)
     (d / 'foreign').mkdir()
     torch.save({'weights': torch.zeros(3)}, d / 'foreign' / 'ckpt.pt')
-    for name, text in (('listconf/config.json', '[1, 2]'), ('a_file', 'not a folder'), ('runs/r0/offline_eval.json',
-                                                                                         '{"run": ')):
-        (d / name).parent.mkdir(parents=True, exist_ok=True)
-        (d / name).write_text(text)
-    for name, src in (('train50', 'train'), ('val_train50', 'val_train'), ('val_unseen', 'val_unseen')):
-        shutil.copytree(d / src, d / 'sweepdata' / name)       # sweep.py's names, 10 textures
-    for cls in textures.TRAIN_CLASSES + textures.HELDOUT_CLASSES:   # for collect.py, not for kitting_demo.py
+    for cls in textures.TRAIN_CLASSES + textures.HELDOUT_CLASSES:   # enough for collect.py, not kitting_demo.py
         (d / 'dtd' / 'images' / cls).mkdir(parents=True)
         for k in range(2 + textures.N_VAL_PER_CLASS):
             Image.new('RGB', (8, 8), (k, 90, 200)).save(d / 'dtd' / 'images' / cls / f'{k:02d}.jpg')
@@ -209,7 +204,7 @@ reproduce.py |  | {o}: in use by the first (pid {pid})
 
 @pytest.mark.parametrize('script, args, want', [r.split(' | ') for r in BAD.strip().splitlines()])
 def test_bad_input_ends_in_one_line_naming_it(w, tmp_path, monkeypatch, script, args, want):
-    """...and writes nothing; a second writer of a folder is refused and the first one's shard in flight kept."""
+    """One line naming the input, nothing written; a held folder names its holder and keeps its shard in flight."""
     o, tmp, first = tmp_path / 'o', '.shard_00000.npz.abc.npz', 'in use by' in want
     if first:
         o.mkdir()
@@ -284,8 +279,7 @@ ENDS = [   # (python code run before the script, or MNT a tmpfs of these options
 
 @pytest.mark.parametrize('wrap, cmd, want', ENDS, ids=[f'{c.split()[0]}-{x[:12]}' for x, c, _ in ENDS])
 def test_a_fault_ends_a_script_within_60_s_in_one_line_naming_the_users_path(w, tmp_path, wrap, cmd, want):
-    """A worker that failed in its initializer was respawned forever; ENOSPC was a 58-line traceback; a read-only
-    folder was named by a temp file. Whole shards stay, no temp file, no config.json to block a corrected rerun."""
+    """A worker failing to start was respawned forever; ENOSPC was a traceback; a read-only folder a temp file."""
     script, o, left = cmd.split()[0], tmp_path / 'o', tmp_path / 'left'
     args = [sys.executable, script, *argv(script, cmd.split(' ', 1)[1], w, o)]
     if wrap.startswith('MNT'):
@@ -325,27 +319,21 @@ def adam_fault(monkeypatch, at, fault=None):
     monkeypatch.setattr(torch.optim.Adam, 'step', step)
 
 
-@pytest.mark.parametrize('poison_step, kept', [(4, 2), (1, None)])
-def test_non_finite_weights_are_never_saved(w, tmp_path, monkeypatch, poison_step, kept):
+@pytest.mark.parametrize('at, says', [(4, 'The last good checkpoint ({}, step 2) is kept'), (1, 'No checkpoint was')])
+def test_non_finite_weights_are_never_saved(w, tmp_path, monkeypatch, at, says):
     """Weights gone to NaN were saved as a finished run; only the loss was checked."""
-    adam_fault(monkeypatch, poison_step)
-    with pytest.raises(SystemExit) as e:
-        train_tiny(w / 'train', tmp_path / 'r', '--steps', poison_step)
+    adam_fault(monkeypatch, at)
     ckpt = tmp_path / 'r' / 'ckpt.pt'
-    assert f'non-finite weights after step {poison_step}' in str(e.value)
-    if kept is None:
-        assert 'No checkpoint was written' in str(e.value) and not ckpt.exists()
-    else:
-        assert f'The last good checkpoint ({ckpt}, step {kept}) is kept' in str(e.value)
-        saved = torch.load(ckpt, weights_only=True)
-        assert saved['step'] == kept
-        assert all(v.isfinite().all() for v in saved['model'].values() if v.is_floating_point())
+    with pytest.raises(SystemExit, match=f'non-finite weights after step {at}') as e:
+        train_tiny(w / 'train', tmp_path / 'r', '--steps', at)
+    assert says.format(ckpt) in str(e.value) and ckpt.exists() == (at == 4)
+    saved = torch.load(ckpt, weights_only=True) if at == 4 else {'step': 2, 'model': {}}
+    assert saved['step'] == 2 and all(v.isfinite().all() for v in saved['model'].values() if v.is_floating_point())
 
 
 @pytest.mark.parametrize('tail', [b'{"step": 3, "loss": 1.2', b'{"step": 3, "loss": "\xff\xfe'])
 def test_a_killed_run_resumes_past_a_torn_metrics_line_and_keeps_its_steps(w, tmp_path, monkeypatch, capsys, tail):
-    """A run killed mid-metrics line could not resume; --resume refused X/ for X, and reset the lr with --steps N;
-    --val A/val_unseen B/val_unseen kept one result."""
+    """A run killed mid-metrics line could not resume; --resume refused X/ for X, reset the lr with --steps N."""
     run, val = tmp_path / 'r', [tmp_path / n / 'val_unseen' for n in 'AB']     # two val sets of one folder name
     for v in val:
         shutil.copytree(w / 'val_unseen', v)
@@ -382,8 +370,7 @@ CHANGED = [   # (grasps, what changed, {None: dataset.GraspDataset's message, se
 
 @pytest.mark.parametrize('grasps, changed, says', CHANGED)
 def test_a_changed_dataset_is_blamed_on_what_changed_and_nothing_is_deleted(w, tmp_path, grasps, changed, says):
-    """An edited config.json blamed every shard (delete it); a foreign shard was read as if it belonged; with one
-    shard, the two causes cannot be told apart: both are named."""
+    """An edited config.json blamed the shards; a foreign shard was read; one shard cannot tell: both are named."""
     d, k = tmp_path / 'd', grasps // 3 - 1
     collect_tiny(d, grasps=grasps)
     if changed == 'config':
@@ -462,8 +449,7 @@ def test_sweep_resumes_a_killed_run_retrains_other_settings_and_labels_from_its_
     assert wait_for(lambda: proc.poll() is not None or (out / 'n6' / 'ckpt.pt').exists())
     proc.send_signal(signal.SIGTERM)
     err = finish(proc)
-    assert proc.returncode == 143 and err.strip().endswith('sweep.py: stopped by SIGTERM; rerun the same command to '
-                                                           'resume.'), err
+    assert proc.returncode == 143 and err.strip().endswith(STOPPED.format('sweep.py', 'SIGTERM')), err
     step = lambda: torch.load(out / 'n6' / 'ckpt.pt', weights_only=True)['step']
     assert step() < 120
     with util.hold_lock(str(out / 'n6'), 'test'):        # its train.py ended too
