@@ -240,12 +240,12 @@ SIGNALS = [   # (script and flags, what runs when the signal comes, the signal, 
 def test_a_signal_ends_a_script_with_its_children_in_one_line(w, tmp_path, cmd, ready, sig, to_worker, want):
     """One line (a 20-line traceback once) within 60 s; the children ended, shards kept, the folder free and idle."""
     script, o = cmd.split()[0], tmp_path / 'o'
-    proc = start([sys.executable, script, *argv(script, cmd.split(' ', 1)[1], w, o)])
-    assert wait_for(lambda: proc.poll() is not None or ready(proc, o))
-    time.sleep(1)
-    kids, done = descendants(proc.pid), shards(o)
-    os.kill(kids[0] if to_worker else proc.pid, sig)
+    proc, kids = start([sys.executable, script, *argv(script, cmd.split(' ', 1)[1], w, o)]), []
     try:
+        assert wait_for(lambda: proc.poll() is not None or ready(proc, o))
+        time.sleep(1)
+        kids, done = descendants(proc.pid), shards(o)
+        os.kill(kids[0] if to_worker else proc.pid, sig)
         err = proc.communicate(timeout=60)[1]
         wait_for(lambda: not any(alive(k) for k in kids), timeout=10)     # their own exits, slow on a loaded host
         left = [k for k in kids if alive(k)]
@@ -446,10 +446,10 @@ def test_sweep_resumes_a_killed_run_retrains_other_settings_and_labels_from_its_
     out, tiny = tmp_path / 'sweep', '--preset smoke --batch-size 2 --K 8 --precision fp32 --ckpt-every 40'
     cmd = ['--data', str(w / 'sweepdata'), '--out', str(out), '--sizes', '6', '--jobs', '1', '--train-args', tiny]
     proc = start([sys.executable, 'sweep.py', *cmd, '--steps', '120', '--val-every', '60'])
-    assert wait_for(lambda: proc.poll() is not None or (out / 'n6' / 'ckpt.pt').exists())
+    started = wait_for(lambda: proc.poll() is not None or (out / 'n6' / 'ckpt.pt').exists())
     proc.send_signal(signal.SIGTERM)
     err = finish(proc)
-    assert proc.returncode == 143 and err.strip().endswith(STOPPED.format('sweep.py', 'SIGTERM')), err
+    assert started and proc.returncode == 143 and err.strip().endswith(STOPPED.format('sweep.py', 'SIGTERM')), err
     step = lambda: torch.load(out / 'n6' / 'ckpt.pt', weights_only=True)['step']
     assert step() < 120
     with util.hold_lock(str(out / 'n6'), 'test'):        # its train.py ended too
