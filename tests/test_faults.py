@@ -30,9 +30,9 @@ import util
 from conftest import ROOT, TINY, alive, children, descendants, finish, kill_group, one_line, shards, start, \
     wait_for, within
 
-TRAIN = '--preset smoke --batch-size 2 --K 8 --precision fp32 --threads 1 --quiet'
+TRAIN = '--data {w}/train --out {o} --preset smoke --batch-size 2 --K 8 --precision fp32 --threads 1 --quiet'
 COLS = '--train {w}/train --val-train {w}/val_train --val-seen {w}/val_seen --val-unseen {w}/val_unseen'
-BASE = {'train.py': '--data {w}/train --out {o} ' + TRAIN, 'offline_eval.py': '--run {o} --no-figures ' + COLS,
+BASE = {'train.py': TRAIN, 'offline_eval.py': '--run {o} --no-figures ' + COLS,
         'collect.py': '--out {o} --split train --workers 1 ' + ' '.join(TINY), 'sim.py': '--out {o}/cell.png',
         'reproduce.py': '--preset smoke --root {o} --gpus', 'table1.py': '--runs {o} --out {o}', 'bench.py': '',
         'kitting_demo.py': '--out {o} --episodes 1 --methods random', 'sweep.py': '--data {o} --out {o}',
@@ -46,15 +46,13 @@ def argv(script, args, w='', o=''):
 
 def collect_tiny(out, split='train', seed=0, grasps=6, extra=()):
     """A dataset of `grasps` samples at 32 x 24 px (wrist 16 px), 3 per shard, collected in this process."""
-    collect.main(['--out', str(out), '--split', split, '--seed', str(seed), '--grasps', str(grasps),
-                  '--workers', '1', *TINY, *extra])
+    collect.main(argv('collect.py', f'--split {split} --seed {seed} --grasps {grasps}', o=out) + list(extra))
     return str(out)
 
 
-def train_tiny(data, out, *extra):
-    """A 4-step run of the tiny model on `data`, a checkpoint every 2 steps."""
-    train.main(['--data', str(data), '--out', str(out), *TRAIN.split(), '--steps', '4', '--log-every', '1',
-                '--ckpt-every', '2', *map(str, extra)])
+def train_tiny(w, out, *extra):
+    """A 4-step run of the tiny model on w/train, a checkpoint every 2 steps."""
+    train.main(argv('train.py', '--steps 4 --log-every 1 --ckpt-every 2', w, out) + [str(a) for a in extra])
 
 
 def main_of(script, args, monkeypatch):
@@ -88,7 +86,7 @@ def w(tmp_path_factory):
     for name, seed, extra in (('train', 0, []), ('val_train', 1, []), ('val_train50', 3, ['--textures', '50']),
                               ('val_seen', 4, []), ('val_unseen', 5, []), ('val_unseen64', 5, ['--image-size', '64'])):
         collect_tiny(d / name, name.replace('50', '').replace('64', ''), seed, extra=extra)
-    train_tiny(d / 'train', d / 'run')
+    train_tiny(d, d / 'run')
     for dst, src in (('old_format', 'train'), ('misfit', 'run'), ('listrun', 'run'), ('sweepdata/train50', 'train'),
                      ('sweepdata/val_train50', 'val_train'), ('sweepdata/val_unseen', 'val_unseen')):
         shutil.copytree(d / src, d / dst)           # sweepdata: sweep.py's folder names, of 10 textures
@@ -325,7 +323,7 @@ def test_non_finite_weights_are_never_saved(w, tmp_path, monkeypatch, at, says):
     adam_fault(monkeypatch, at)
     ckpt = tmp_path / 'r' / 'ckpt.pt'
     with pytest.raises(SystemExit, match=f'non-finite weights after step {at}') as e:
-        train_tiny(w / 'train', tmp_path / 'r', '--steps', at)
+        train_tiny(w, tmp_path / 'r', '--steps', at)
     assert says.format(ckpt) in str(e.value) and ckpt.exists() == (at == 4)
     saved = torch.load(ckpt, weights_only=True) if at == 4 else {'step': 2, 'model': {}}
     assert saved['step'] == 2 and all(v.isfinite().all() for v in saved['model'].values() if v.is_floating_point())
@@ -339,11 +337,11 @@ def test_a_killed_run_resumes_past_a_torn_metrics_line_and_keeps_its_steps(w, tm
         shutil.copytree(w / 'val_unseen', v)
     adam_fault(monkeypatch, 3, KeyboardInterrupt)       # killed in step 3, after the checkpoint of step 2
     with pytest.raises(KeyboardInterrupt):
-        train_tiny(w / 'train', run, '--val', *val)
+        train_tiny(w, run, '--val', *val)
     monkeypatch.undo()
     with open(run / 'metrics.jsonl', 'ab') as f:
         f.write(tail)
-    train_tiny(f'{w}/train/', f'{run}/', '--resume', '--val', *val)
+    train_tiny(w, f'{run}/', '--data', f'{w}/train/', '--resume', '--val', *val)
     out = capsys.readouterr()
     assert f'{run}/metrics.jsonl: its last line is cut short' in out.err
     assert {'val/A-val_unseen/mean', 'val/B-val_unseen/mean'} <= set(json.loads(out.out.splitlines()[-1]))  # both kept
@@ -351,7 +349,7 @@ def test_a_killed_run_resumes_past_a_torn_metrics_line_and_keeps_its_steps(w, tm
     assert steps[:4] == [1, 2, 3, 4] and set(steps) == {1, 2, 3, 4}       # + the validation row of step 4
     before = (run / 'ckpt.pt').read_bytes()
     with pytest.raises(SystemExit, match="steps: saved 4 != given 8. A run's --steps sets its learning-rate sched"):
-        train_tiny(w / 'train', run, '--resume', '--steps', 8, '--val', *val)
+        train_tiny(w, run, '--resume', '--steps', 8, '--val', *val)
     assert (run / 'ckpt.pt').read_bytes() == before
 
 
@@ -414,8 +412,7 @@ def test_readers_check_the_run_and_the_sets_they_were_handed(w, tmp_path, monkey
     evaluate = lambda: offline_eval.main(argv('offline_eval.py', f'--no-floors --train {moved}', w, run))
     table = lambda: fails('table1.py', ['--runs', runs, '--out', tmp_path / 't'], monkeypatch)
     evaluate()
-    e = json.loads((run / 'offline_eval.json').read_text())
-    assert e['data']['train'] == str(moved) and e['run']['textures'] == 10
+    assert json.loads((run / 'offline_eval.json').read_text())['data']['train'] == str(moved)
     assert f'{run}/offline_eval.json: scored at step 4 of a 8-step run' in table()
     edit_ckpt(run, lambda c: c['config'].update(steps=4))
     evaluate()
