@@ -1,13 +1,7 @@
-"""The end-to-end pipelines start in the background as soon as the session starts.
-
-A test module that defines BACKGROUND (a reproduce.py command line without --root) and has a selected
-test using the `background` fixture gets its command started in a temporary root, so that it runs while
-the other tests do (its jobs and the unit tests share the cores); the fixture then waits for it and hands
-over the root and the output. With pytest-xdist (`-n 2`, as `make test` runs), the controller starts the
-pipelines before its workers exist and tells them the roots (PIPELINES, an environment variable); without
-it, the session starts them right after collection. Whatever is still running when the session ends is
-killed, and the roots are removed.
-"""
+"""A test module's BACKGROUND (a reproduce.py command line without --root) runs in a temporary root while the
+other tests run, started by the xdist controller (its roots handed to the workers in PIPELINES) or, without xdist,
+after collection; the `background` fixture waits for it. What still runs at the end is killed."""
+import contextlib
 import glob
 import importlib
 import json
@@ -21,9 +15,8 @@ import time
 
 import pytest
 
-# One torch (OpenMP) thread per test process and per script it starts: the suite already runs two xdist
-# workers beside the pipelines' jobs on the cores; more threads would only wait on each other. A test that
-# needs more threads asks for them (tests/test_memory_format.py).
+# One torch (OpenMP) thread per test process and per script it starts: two xdist workers and the pipelines'
+# jobs already share the cores. A test that needs more threads asks for them (tests/test_memory_format.py).
 os.environ['OMP_NUM_THREADS'] = '1'
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -32,8 +25,7 @@ PIPELINES = 'PIPELINES'       # the environment variable that hands the controll
 
 
 class Pipeline:
-    """A BACKGROUND command running in `root` (its output in stdout.txt and stderr.txt, its exit status in
-    rc, renamed into place when it ended), started by this process or by the xdist controller."""
+    """A BACKGROUND command running in `root`: its stdout.txt, stderr.txt and, once it ended, its exit status rc."""
 
     def __init__(self, root):
         self.root, self.t0 = root, time.time()
@@ -49,14 +41,11 @@ class Pipeline:
         return cls(root)
 
     def kill(self):
-        try:
-            os.killpg(int(open(os.path.join(self.root, 'pgid')).read()), signal.SIGKILL)   # the pipeline and its jobs
-        except (ProcessLookupError, OSError, ValueError):
-            pass
+        with contextlib.suppress(OSError, ValueError):            # the pipeline and its jobs
+            os.killpg(int(open(os.path.join(self.root, 'pgid')).read()), signal.SIGKILL)
 
     def result(self, timeout):
-        """(the run's root, its stdout, its seconds) once it ended with status 0; a failure or a run longer
-        than `timeout` seconds fails the calling test with the end of its output."""
+        """(its root, stdout, seconds) once it ended with status 0; else the test fails with its output's end."""
         rc_path = os.path.join(self.root, 'rc')
         while not os.path.exists(rc_path) and time.time() - self.t0 < timeout:
             time.sleep(0.5)
@@ -82,8 +71,7 @@ def is_controller(config):
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_sessionstart(session):
-    """The xdist controller (it collects nothing): start the pipeline of every test module under the
-    session's paths that defines BACKGROUND, before the workers start, and hand them the roots."""
+    """The xdist controller: start the BACKGROUND of each test module under the session's paths, for the workers."""
     config = session.config
     if is_worker(config) and PIPELINES in os.environ:
         _given.update({k: Pipeline(v) for k, v in json.loads(os.environ[PIPELINES]).items()})
@@ -127,9 +115,8 @@ def background(request):
 
 
 def run_script(argv, cwd=ROOT, env=None, timeout=600):
-    """`python script.py args` (argv without the interpreter) in a session of its own, as
-    subprocess.run(capture_output=True, text=True) would run it: a CompletedProcess with its returncode,
-    stdout and stderr; on a time-out its process group is killed. `env`: variables to set in the child."""
+    """`python script.py args` in a session of its own, as subprocess.run(capture_output=True, text=True) runs it;
+    on a time-out its process group is killed. `env`: variables to set in the child."""
     proc = subprocess.Popen([sys.executable, *map(str, argv)], cwd=cwd, env={**os.environ, **(env or {})},
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
@@ -137,8 +124,7 @@ def run_script(argv, cwd=ROOT, env=None, timeout=600):
         out, err = proc.communicate(timeout=timeout)
     finally:
         if proc.returncode is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
+            kill_group(proc)
     return subprocess.CompletedProcess(argv, proc.returncode, out, err)
 
 
@@ -152,3 +138,80 @@ def assert_figure(path, min_wh=(64, 64)):
         colours = im.convert('RGB').getcolors(maxcolors=1 << 24)
     top = max(n for n, _ in colours)
     assert len(colours) > 1 and top < 0.995 * im.size[0] * im.size[1], (path, len(colours), top)
+
+
+HANG_S = 60          # a fault must end its process within this many seconds
+TINY = ['--textures', '10', '--image-size', '32', '--wrist-size', '16', '--shard-size', '3', '--quiet']
+
+
+def start(cmd):
+    """Popen `cmd` in the repository, in a session of its own, its stderr piped."""
+    return subprocess.Popen([str(c) for c in cmd], cwd=ROOT, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+
+def kill_group(proc):
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.communicate()
+
+
+def finish(proc):
+    """The stderr of `proc` once it ended within HANG_S seconds (a hang fails the test); then its group is killed."""
+    try:
+        return proc.communicate(timeout=HANG_S)[1]
+    finally:
+        kill_group(proc)
+
+
+@contextlib.contextmanager
+def within(seconds=HANG_S):
+    """A TimeoutError when the block runs longer than `seconds`: a hang in this process."""
+    def expire(signum, frame):
+        raise TimeoutError(f'still running after {seconds} s: a hang')
+    old = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def one_line(text):
+    """The single non-empty line of `text`, no traceback."""
+    lines = [line for line in str(text).splitlines() if line.strip()]
+    assert 'Traceback' not in str(text) and len(lines) == 1, text
+    return lines[0]
+
+
+def children(pid):
+    out = []                                        # of every thread
+    for f in glob.glob(f'/proc/{pid}/task/*/children'):
+        with contextlib.suppress(OSError):          # the thread ended between the listing and the read
+            out += [int(c) for c in open(f).read().split()]
+    return out
+
+
+def descendants(pid):
+    return [d for c in children(pid) for d in [c, *descendants(c)]]
+
+
+def alive(pid):
+    """True while `pid` runs (a zombie counts as ended)."""
+    try:
+        return open(f'/proc/{pid}/stat').read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except FileNotFoundError:
+        return False
+
+
+def wait_for(cond, timeout=600):
+    """Poll `cond` until true (a loaded machine starts processes slowly) or for `timeout` s -> cond()."""
+    deadline = time.time() + timeout
+    while not cond() and time.time() < deadline:
+        time.sleep(0.05)
+    return cond()
+
+
+def shards(folder):
+    return sorted(f for f in os.listdir(folder) if f.startswith('shard_')) if os.path.isdir(folder) else []
