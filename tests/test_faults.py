@@ -22,7 +22,6 @@ import dataset
 import kitting_demo as KD
 import offline_eval
 import sim
-import sweep
 import table1
 import textures
 import train
@@ -35,7 +34,7 @@ COLS = '--train {w}/train --val-train {w}/val_train --val-seen {w}/val_seen --va
 BASE = {'train.py': TRAIN, 'offline_eval.py': '--run {o} --no-figures ' + COLS,
         'collect.py': '--out {o} --split train --workers 1 ' + ' '.join(TINY), 'sim.py': '--out {o}/cell.png',
         'reproduce.py': '--preset smoke --root {o} --gpus', 'table1.py': '--runs {o} --out {o}', 'bench.py': '',
-        'kitting_demo.py': '--out {o} --episodes 1 --methods random', 'sweep.py': '--data {o} --out {o}',
+        'kitting_demo.py': '--out {o} --episodes 1 --methods random',
         'textures.py': '--sheet {o}/s.png'}
 
 
@@ -87,9 +86,8 @@ def w(tmp_path_factory):
                               ('val_seen', 4, []), ('val_unseen', 5, []), ('val_unseen64', 5, ['--image-size', '64'])):
         collect_tiny(d / name, name.replace('50', '').replace('64', ''), seed, extra=extra)
     train_tiny(d, d / 'run')
-    for dst, src in (('old_format', 'train'), ('misfit', 'run'), ('listrun', 'run'), ('sweepdata/train50', 'train'),
-                     ('sweepdata/val_train50', 'val_train'), ('sweepdata/val_unseen', 'val_unseen')):
-        shutil.copytree(d / src, d / dst)           # sweepdata: sweep.py's folder names, of 10 textures
+    for dst, src in (('old_format', 'train'), ('misfit', 'run'), ('listrun', 'run')):
+        shutil.copytree(d / src, d / dst)
     edit_ckpt(d / 'misfit', lambda c: c['model_config'].update(D=5))
     edit_ckpt(d / 'listrun', lambda c: c['config'].update(data=str(d / 'listconf')))
     good, cfg = (d / 'run' / 'ckpt.pt').read_bytes(), json.loads((d / 'train' / 'config.json').read_text())
@@ -182,10 +180,6 @@ table1.py | --runs {w}/missing | {w}/missing: no such folder
 table1.py | --runs {w}/runs | {w}/runs/r0/offline_eval.json: not an offline_eval.py result ... --run {w}/runs/r0
 table1.py | --name ../../x | --name ../../x: a file stem, not a path
 table1.py | --name .. | --name ..: a file stem, not a path
-sweep.py | --sizes 0 | argument --sizes: must be an integer >= 1
-sweep.py | --data {w}/missing | {w}/missing lacks ... collect them with collect.py first
-sweep.py | --data {w}/sweepdata --sizes 6 999999 | --sizes 999999: {w}/sweepdata/train50 holds only 6 samples
-sweep.py | --data {w}/sweepdata --sizes 6 --train-args "--preset smoke --max-samples 40" | sets --max-samples
 textures.py | --size 0 | argument --size: must be an integer >= 8 and <= 2048
 textures.py | --texture-dir {w}/no_dtd | {w}/no_dtd/images/banded is missing ... --texture-dir
 textures.py | --sheet {w}/a_file/sheet.png | {w}/a_file: a file is in the way
@@ -436,27 +430,3 @@ def test_kitting_conditions_of_two_runs_have_two_names(w, tmp_path):
     assert list(KD.load_runs([str(tmp_path / 'x' / 'r'), str(tmp_path / 'y' / 'r' / 'ckpt.pt')])[0]) == ['-x-r', '-y-r']
     with pytest.raises(util.InputError, match="would both be named '.*-A'"):
         KD.load_runs([str(tmp_path / 'A'), str(tmp_path / 'A' / 'ckpt.pt')])
-
-
-def test_sweep_resumes_a_killed_run_retrains_other_settings_and_labels_from_its_data(w, tmp_path, monkeypatch, capsys):
-    """A killed sweep plotted its partial curve; other --steps reused old runs; its title said 50 textures."""
-    out, tiny = tmp_path / 'sweep', '--preset smoke --batch-size 2 --K 8 --precision fp32 --ckpt-every 40'
-    cmd = ['--data', str(w / 'sweepdata'), '--out', str(out), '--sizes', '6', '--jobs', '1', '--train-args', tiny]
-    proc = start([sys.executable, 'sweep.py', *cmd, '--steps', '120', '--val-every', '60'])
-    started = wait_for(lambda: proc.poll() is not None or (out / 'n6' / 'ckpt.pt').exists())
-    proc.send_signal(signal.SIGTERM)
-    err = finish(proc)
-    assert started and proc.returncode == 143 and err.strip().endswith(STOPPED.format('sweep.py', 'SIGTERM')), err
-    step = lambda: torch.load(out / 'n6' / 'ckpt.pt', weights_only=True)['step']
-    assert step() < 120
-    with util.hold_lock(str(out / 'n6'), 'test'):        # its train.py ended too
-        pass
-    titles = []
-    monkeypatch.setattr(sweep, 'save_figure', lambda fig, path: titles.append(fig._suptitle.get_text()))
-    with within(600):                                    # the same command again
-        sweep.main(cmd + ['--steps', '120', '--val-every', '60'])
-    assert f'sweep: resuming {out}/n6' in capsys.readouterr().out and step() == 120
-    sweep.main(cmd + ['--steps', '4', '--val-every', '2'])
-    assert step() == 4 and 'Full + Gamma + G:P, 10 textures' in titles[-1]
-    curves = json.loads((out / 'learning_curve.json').read_text())['curves']
-    assert list(curves) == ['6'] and [g for g, _ in curves['6']] == [4, 8]      # grasps seen: steps x batch 2
