@@ -389,6 +389,7 @@ def train(cfg):
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     ckpt_path, metrics_path = os.path.join(cfg.out, 'ckpt.pt'), os.path.join(cfg.out, 'metrics.jsonl')
+    val_names = unique_names(cfg.val)          # refused before anything is written
     with hold_lock(cfg.out, 'train.py'):
         opened = open_run(cfg, ckpt_path, metrics_path)
         if opened is None:
@@ -400,7 +401,7 @@ def train(cfg):
         torch.backends.cudnn.benchmark = True      # fixed input sizes: let cuDNN pick its fastest kernels
         M.to_device(model, device).train()
         val_sets = {name: load_split(p, VAL_KEYS, cfg.val_max)      # metrics keys val/<name>/...
-                    for name, p in zip(unique_names(cfg.val), cfg.val)}
+                    for name, p in zip(val_names, cfg.val)}
         for p, v in zip(cfg.val, val_sets.values()):
             M.check_fits(model.cfg, image_wh(v['grasp_rgb']), image_wh(v['wrist_rgb']), data=p)
         data = load_split(cfg.data, TRAIN_KEYS, cfg.max_samples or None, cfg.ram_gb,

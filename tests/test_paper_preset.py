@@ -1,7 +1,6 @@
 """The paper preset at a tiny size: reproduce.py --preset paper end to end on the CPU (512 px bins, 128 px
 wrist, ResNet-34 at stride 8, lr 1e-4), the refusal of checkpoints of the other preset's sizes, and the GPU
 of each job of reproduce.py --jobs (fake GPU ids)."""
-import csv
 import json
 import os
 import pathlib
@@ -60,9 +59,9 @@ def test_paper_preset_end_to_end(paper_root):
         assert 'training set' in log and 'samples/s, waiting for data' in log, log
     # Table 1: 12 rows of one seed (the smoke pipeline checks the table's content)
     res = root / 'results'
-    rows = [r for r in csv.DictReader(open(res / 'table1.csv')) if r['variant'] in table1.VARIANTS]   # then floors
-    assert [(int(r['textures']), r['variant'], r['seeds']) for r in rows] == \
-        [(t, v, '1') for t in (10, 50) for v in table1.VARIANTS]
+    rows, _ = table1.aggregate(table1.load_evals(root / 'runs'))
+    assert [(r['textures'], r['variant'], r['n']) for r in rows] == \
+        [(t, v, 1) for t in (10, 50) for v in table1.VARIANTS]
     md = (res / 'table1.md').read_text()
     assert 'untrained encoders (1 seed)' in md and '| 50 | ✓ | ✓ | ✓ | 1 |' in md
     for f in ('table1.png', 'textures.png', 'kitting/fig2_learned_objects_val_unseen.png',
