@@ -1,5 +1,6 @@
 """Kitting (Sec. III): Eq. 1 / Eq. 2, the pose step, the success tests, scenes, readings, runs and replay."""
 import colorsys
+import itertools
 import json
 import math
 from dataclasses import asdict, replace
@@ -23,8 +24,6 @@ import sim
 import textures
 from conftest import assert_figure  # noqa: E402
 
-# -------------------------------------------------------------------------- Eq. 1 / Eq. 2 on known embeddings
-
 S = 4                                   # stride: image px per cell
 H, W = 3, 5                             # map size in cells
 FLOOR, A, B, C = torch.eye(4)           # orthogonal embeddings: the floor, goal objects A, B, distractor C
@@ -38,7 +37,7 @@ def fill(cells):
     return m
 
 
-def test_eq1_and_eq2_on_known_embeddings_and_against_brute_force():
+def test_eq1_eq2_and_the_one_cell_pose_step_on_known_embeddings_and_against_brute_force():
     # Goal: A at (1, 2), B at (3, 0); the kit holds B; the parts bin A at (4, 1), the distractor C at (0, 0)
     maps = [fill({(1, 2): A, (3, 0): B}), fill({(3, 0): B}), fill({(4, 1): A, (0, 0): C})]
     view = lambda tag: SimpleNamespace(rgb=np.full((H * S, W * S, 3), tag, np.uint8))   # the tag picks a map
@@ -63,21 +62,15 @@ def test_eq1_and_eq2_on_known_embeddings_and_against_brute_force():
     goal, kit = torch.randn(D, H, W, generator=g), torch.randn(D, H, W, generator=g)
     want = [[float(w @ (goal[:, y, x] - kit[:, y, x])) for x in range(W)] for y in range(H)]
     assert torch.allclose(KT.place_map(w, goal, kit), torch.tensor(want), atol=1e-5)
-
-
-# ----------------------------------------------------------------------------- the pose step (place_pose_map)
-
-def test_pose_step_with_a_one_cell_template_is_eq2_at_every_yaw():
-    g = torch.Generator().manual_seed(1)
-    phi_wm, goal, kit = (torch.randn(8, *hw, generator=g) for hw in ((5, 5), (6, 7), (6, 7)))
+    phi_wm = torch.randn(D, 5, 5, generator=g)                    # a one-cell template: Eq. 2 at every yaw
     mask = torch.zeros(5, 5, dtype=torch.bool)
     mask[2, 3] = True
     Sp, theta = KT.place_pose_map(phi_wm, mask, (3, 2), goal, kit, scale=0.8, n_theta=36)
     S2 = KT.place_map(phi_wm[:, 2, 3], goal, kit)
-    assert Sp.shape == (36, 6, 7) and theta.shape == (36,)
-    assert torch.allclose(Sp, S2.expand(36, 6, 7), atol=1e-5)
+    assert Sp.shape == (36, H, W) and theta.shape == (36,)
+    assert torch.allclose(Sp, S2.expand(36, H, W), atol=1e-5)
     _, x, y = KT.argmax_pose(Sp)
-    assert y * 7 + x == int(torch.argmax(S2))
+    assert y * W + x == int(torch.argmax(S2))
 
 
 @pytest.mark.parametrize('deg', [40, 130, 250])
@@ -99,8 +92,6 @@ def test_pose_step_recovers_a_template_turned_counter_clockwise_on_screen(deg):
     assert (x, y) == (9, 8)
     assert abs((np.degrees(float(theta[k])) - deg + 180) % 360 - 180) <= 10     # one angle bin, not -deg
 
-
-# ----------------------------------------------------------------------------- pose success
 
 def flat(up, yaw, flip=False):
     """A box with axis `up` vertical (upside down with flip) turned by `yaw` radians."""
@@ -154,27 +145,25 @@ def test_one_face_for_footprints_a_millimetre_apart_at_its_own_resting_height():
     assert sim.box_up(tilted(G_ORN, 30))[0] == 2                # 30 deg of tilt: the goal's axis is still up
 
 
-# ----------------------------------------------------------------------------- the report
-
 STEP = dict(grasp_px=[0, 0], picked=1, picked_goal=0, pick_ok=True, top_grasp=True, place_ok=True,
             face_ok=True, pose_ok=True, kitted=True)
 
 
 def records(single_ok, kits):
     """One condition's records: single scenes kitted or not; kits as (err m, pose ok, kitted) per goal box."""
-    rec = lambda e, proto: KT.EpisodeRecord(episode=e, protocol=proto, seed=[0, e], texture_seed=[1, e],
-                                            n_pre=e % 3 if proto == 'single' else 0, pre_kitted=[],
-                                            scene_tries=1, goal=[])
-    single = [rec(e, 'single') for e in range(len(single_ok))]
-    for r, ok in zip(single, single_ok):
-        oks = dict.fromkeys(('pick_ok', 'place_ok', 'face_ok', 'pose_ok', 'kitted'), ok)
-        r.steps = [KT.StepRecord(**{**STEP, **oks})]
-    multi = [rec(e, 'multi') for e in range(len(kits))]
-    for r, boxes in zip(multi, kits):
-        r.final_err_m, r.final_pose_ok, r.final_kitted = (list(col) for col in zip(*boxes))
-        r.objects, r.objects_pose_ok, r.objects_kitted = len(boxes), sum(r.final_pose_ok), sum(r.final_kitted)
-        r.kit_done = all(r.final_kitted)
-        r.steps = [KT.StepRecord(grasp_px=[0, 0], picked=2, picked_goal=-1)]     # one distractor pick
+    def rec(e, proto, n_pre, **kw):
+        return KT.EpisodeRecord(episode=e, protocol=proto, seed=[0, e], texture_seed=[1, e], n_pre=n_pre,
+                                pre_kitted=[], scene_tries=1, goal=[], **kw)
+    oks = lambda ok: dict.fromkeys(('pick_ok', 'place_ok', 'face_ok', 'pose_ok', 'kitted'), ok)
+    single = [rec(e, 'single', e % 3, steps=[KT.StepRecord(**{**STEP, **oks(ok)})])
+              for e, ok in enumerate(single_ok)]
+    multi = []
+    for e, boxes in enumerate(kits):
+        err, pose, kitted = (list(col) for col in zip(*boxes))
+        picks = [KT.StepRecord(grasp_px=[0, 0], picked=2, picked_goal=-1)]       # one distractor pick
+        multi.append(rec(e, 'multi', 0, final_err_m=err, final_pose_ok=pose, final_kitted=kitted,
+                         objects=len(boxes), objects_pose_ok=sum(pose), objects_kitted=sum(kitted),
+                         kit_done=all(kitted), steps=picks))
     return single, multi
 
 
@@ -223,8 +212,6 @@ def test_failure_modes_paired_test_against_the_paper_row_and_the_failure_budget_
     assert ('| learned_objects_val_unseen | +50 (p = 0.12) | +0 (p = 1) | - | 6 | 1 | 0 | 1 | 1 | 3 | 0 | 1 '
             '| 75 | 67 | 100 |') in table
 
-
-# ----------------------------------------------------------------------------- scenes in the cell
 
 @pytest.fixture
 def cell(request):
@@ -292,7 +279,7 @@ def test_kit_done_fails_on_constructed_failures(cell):
     stray_h = cell.specs[stray].dims[sim.box_up(stray_orn)[0]]
     cx, cy = sim.BIN_CENTRES['place']
     corners = [(cx + sx * 0.15, cy + sy * 0.1) for sx in (-1, 1) for sy in (-1, 1)]
-    far = max(corners, key=lambda q: min(math.hypot(q[0] - g.pos[0], q[1] - g.pos[1]) for g in scene.goal))
+    far = max(corners, key=lambda q: min(math.dist(q, g.pos[:2]) for g in scene.goal))
     failures = [   # (poses set, objects kitted, strays); the tilted box is read at once, before it falls
         ({stray: ((*goal.pos[:2], stray_h / 2), stray_orn),                    # the goal box on a distractor
           goal_box: ((*goal.pos[:2], goal.pos[2] + stray_h), goal.orn)}, 2, 1),
@@ -372,34 +359,26 @@ def test_tool_yaw_turns_the_box_as_the_pose_step_reads_it(cell):
     assert np.abs(np.array(choice.px) - grasp_px).max() <= 6                # within ~1.5 cells
 
 
-# ----------------------------------------------------------- who ends an episode: the stop and cover readings
-
-class StopAfter(KB.OraclePolicy):
-    """The oracle stopping after n steps (None: never; then a grasp at px (0, 0), off every box)."""
-
-    def __init__(self, n=None):
-        self.n = n
-
-    def read_goal(self, I_goal):
-        return dict(t=0)
-
-    def grasp(self, goal, I_parts, I_kit, rng, priv):
-        goal['t'] += 1
-        if self.n is not None and goal['t'] > self.n:
+def stop_after(n=None):
+    """The oracle that stops after n steps (None: never; then it grasps at px (0, 0), off every box)."""
+    def grasp(goal, I_parts, I_kit, rng, priv):
+        if n is not None and next(goal) > n:
             return None
         return KB.oracle_grasp(priv, I_parts) or KT.Grasp((0, 0))
+    place = KB.OraclePolicy().place
+    return SimpleNamespace(read_goal=lambda I_goal: itertools.count(1), grasp=grasp, place=place)
 
 
 def test_an_episode_ends_by_the_policys_word_or_the_step_limit_only(cell):
     s = KS.KitSettings(n_goal_boxes=3, n_distractors=0)
     scene = KS.build_scene(cell, 'val_seen', TEX, s, 0, 'multi')
-    rec, _ = KT.run_episode(cell, StopAfter(), scene, s)                       # goal boxes + 2 steps
+    rec, _ = KT.run_episode(cell, stop_after(), scene, s)                       # goal boxes + 2 steps
     assert len(rec.steps) == 5 and not rec.stopped and not cell.objects_in('grasp')
     assert rec.kit_done and [st.picked for st in rec.steps[3:]] == [-1, -1]     # grasps that move nothing
-    rec, _ = KT.run_episode(cell, StopAfter(2), scene, s)
+    rec, _ = KT.run_episode(cell, stop_after(2), scene, s)
     assert len(rec.steps) == 2 and rec.stopped and rec.objects_kitted == 2 and not rec.kit_done
     single = KS.build_scene(cell, 'val_seen', TEX, s, 0, 'single')
-    rec, first = KT.run_episode(cell, StopAfter(0), single, s, figure=True)
+    rec, first = KT.run_episode(cell, stop_after(0), single, s, figure=True)
     assert rec.steps == [] and rec.stopped and first is None
     assert KR.summarise([rec], [], 0.03)['failures']['stopped'] == 1          # a single scene's failure
 
@@ -508,10 +487,16 @@ def placed_by_undo_policy(cell, episode, goal_box):
     return scene, oid, undo, goal, priv, I_parts, I_kit, match
 
 
-def test_an_undo_returns_a_distractor_laid_on_a_goal_face_and_does_not_pick_it_again(hue_cell):
+def test_the_undo_rule_keeps_a_good_place_and_returns_a_distractor_not_to_pick_it_again(hue_cell):
     cell = hue_cell
+    scene, g, undo, goal, _, I_parts, I_kit, match = placed_by_undo_policy(cell, 0, goal_box=True)
+    assert KS.object_pose_check(cell, g, scene.goal[scene.goal_of[g]], KS.KitSettings().tol)['kitted']
+    assert match > 0.8                                                 # a goal box matches its own face
+    grasp = undo.grasp(goal, I_parts, I_kit, None, None)
+    assert grasp.undo is None and goal.placed is None and goal.undone == []
+    assert I_parts.seg[grasp.px[1], grasp.px[0]] in scene.goal_of      # no undo: a grasp in the parts bin
     scene, d, undo, goal, priv, I_parts, I_kit, match = placed_by_undo_policy(cell, 2, goal_box=False)
-    assert match < KT.UNDO_TAU                                                  # it matches its face weakly
+    assert match < KT.UNDO_TAU                                         # a distractor matches it weakly
     step, _ = KT.kitting_step(cell, undo, priv, goal, scene.I_goal, I_parts, I_kit, None,
                               np.random.default_rng(1))
     assert step.undo and step.picked == d and not step.pick_ok
@@ -534,31 +519,17 @@ def test_an_undo_returns_a_distractor_laid_on_a_goal_face_and_does_not_pick_it_a
     assert I_parts.seg[y, x] in scene.goal_of
 
 
-def test_a_good_place_is_not_undone(hue_cell):
-    scene, g, undo, goal, _, I_parts, I_kit, match = placed_by_undo_policy(hue_cell, 0, goal_box=True)
-    assert KS.object_pose_check(hue_cell, g, scene.goal[scene.goal_of[g]], KS.KitSettings().tol)['kitted']
-    assert match > 0.8                                                          # it matches its own face
-    grasp = undo.grasp(goal, I_parts, I_kit, None, None)
-    assert grasp.undo is None and goal.placed is None and goal.undone == []
-    assert I_parts.seg[grasp.px[1], grasp.px[0]] in scene.goal_of
-
-
-# ----------------------------------------------------------------------------- end to end
-
-def run_demo(tmp_path, name, extra):
-    out = tmp_path / name
-    KD.main(['--run', str(tmp_path / 'ckpt.pt'), '--out', str(out), '--splits', 'val_seen', '--quiet',
-             '--goal-boxes', '2', '--distractors', '2', '--texture-size', '32', '--fig-rows', '1'] + extra)
-    return out, json.load(open(out / 'kitting.json'))
-
-
 def test_a_run_writes_figures_and_metrics_replays_and_is_the_same_in_two_processes(tmp_path):
     torch.manual_seed(0)
     cfg = M.model_config('tiny')           # 32 x 24 bins, 16 x 16 wrist, stride 4, D = 8
     ckpt = {'model': M.PixelEmbedder(cfg).state_dict(), 'model_config': asdict(cfg), 'config': {}, 'step': 0}
     torch.save(ckpt, tmp_path / 'ckpt.pt')
+    def run(name, *extra):
+        KD.main(['--run', str(tmp_path / 'ckpt.pt'), '--out', str(tmp_path / name), '--splits', 'val_seen',
+                 '--goal-boxes', '2', '--distractors', '2', '--texture-size', '32', '--quiet', *extra])
+        return json.load(open(tmp_path / name / 'kitting.json'))
     methods = ['learned_eq2', 'learned_yaw', 'oracle', 'random', 'colour_eq2']
-    out, res = run_demo(tmp_path, 'a', ['--episodes', '2', '--methods', *methods])
+    out, res = tmp_path / 'a', run('a', '--episodes', '2', '--fig-rows', '1', '--methods', *methods)
     assert (out / 'config.json').is_file()
     for name in ['kitting_failures'] + [f'fig2_{m}_val_seen' for m in methods if m != 'random']:
         assert_figure(out / f'{name}.png')
@@ -580,10 +551,9 @@ def test_a_run_writes_figures_and_metrics_replays_and_is_the_same_in_two_process
     assert o['pick']['p'] == 1 and o['kitted']['p'] == 1 and o['multi_kit_done']['p'] == 1
     # Replay: episode 1 alone is episode 1 after episode 0; two worker processes, other methods and no Fig. 2
     # (its rows are drawn from the records, never the other way round) give every record of the first run.
-    _, res1 = run_demo(tmp_path, 'b', ['--episodes', '1', '--first-episode', '1', '--methods', 'learned_yaw',
-                                       '--fig-rows', '0'])
-    _, res2 = run_demo(tmp_path, 'c', ['--episodes', '2', '--methods', 'learned_yaw', 'oracle',
-                                       '--workers', '2', '--fig-rows', '0'])
+    res1 = run('b', '--episodes', '1', '--first-episode', '1', '--fig-rows', '0', '--methods', 'learned_yaw')
+    res2 = run('c', '--episodes', '2', '--workers', '2', '--fig-rows', '0', '--methods', 'learned_yaw',
+               'oracle')
     for proto in ('single', 'multi'):                    # the same scenes for every method
         goals = lambda cond: [e['goal'] for e in r[cond][proto]]
         assert goals('learned_yaw_val_seen') == goals('random_val_seen')
@@ -613,14 +583,12 @@ def test_val_train_floor_from_the_runs_offline_eval(tmp_path):
     ('--first-episode', '-3', 'an integer >= 0'), ('--episodes', '0', 'an integer >= 1 and <= 100000'),
     ('--image-size', '50', 'a multiple of 64 in [64, 1024]'),
     ('--wrist-size', '20', 'a multiple of 16 in [16, 512]'),
-    ('--goal-boxes', '0', 'an integer >= 1 and <= 5'), ('--K', '7', 'an integer >= 1 and <= 5'),
-    ('--distractors', '-1', 'an integer >= 0 and <= 5'), ('--M', '40', 'an integer >= 0 and <= 5'),
+    ('--goal-boxes', '0', 'an integer >= 1 and <= 5'), ('--M', '40', 'an integer >= 0 and <= 5'),
     ('--tol', '-1', 'a finite number > 0 and <= 0.1'),
     ('--stop-tau', '-1', 'a finite number >= 0 and <= 10')])
 def test_bad_flags_name_the_flag_and_the_range(flag, value, allowed, tmp_path):
     with pytest.raises(SystemExit) as e:
         KD.main(['--out', str(tmp_path / 'kit'), flag, value])
-    K, M_ = '--goal-boxes/--K', '--distractors/--M'                 # --K, --M: the old names, still accepted
-    name = {'--goal-boxes': K, '--K': K, '--distractors': M_, '--M': M_}.get(flag, flag)
+    name = {'--goal-boxes': '--goal-boxes/--K', '--M': '--distractors/--M'}.get(flag, flag)   # old names
     assert e.value.code == f"kitting_demo.py: argument {name}: must be {allowed}, got '{value}'"
     assert not (tmp_path / 'kit').exists()

@@ -13,13 +13,6 @@ import sim
 import textures
 
 
-def rectangle(long, short, yaw, n=40):
-    """Filled grid of points (n * n, 2) over a long x short rectangle turned by yaw."""
-    u, v = np.meshgrid(np.linspace(-long / 2, long / 2, n), np.linspace(-short / 2, short / 2, n))
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.stack([c * u.ravel() - s * v.ravel(), s * u.ravel() + c * v.ravel()], 1)
-
-
 def yaw_diff(a, b, period=math.pi):
     return abs((a - b + period / 2) % period - period / 2)
 
@@ -27,26 +20,25 @@ def yaw_diff(a, b, period=math.pi):
 @pytest.mark.parametrize('long, short', [(0.11, 0.04), (0.06, 0.05), (0.05, 0.05), (0.052, 0.048)])
 def test_long_edge_yaw_of_rectangles_and_near_squares(long, short):
     period = math.pi / 2 if long - short <= sim.SQUARE_TOL * long else math.pi   # the success test's symmetry
+    u, v = np.meshgrid(np.linspace(-long / 2, long / 2, 40), np.linspace(-short / 2, short / 2, 40))
+    u, v = u.ravel(), v.ravel()
     for yaw in np.radians([0, 17, 44, 91, 133, 179]):
-        got = KG.long_edge_yaw(rectangle(long, short, yaw))
+        c, s = math.cos(yaw), math.sin(yaw)                        # a filled rectangle turned by yaw
+        got = KG.long_edge_yaw(np.stack([c * u - s * v, s * u + c * v], 1))
         assert 0 <= got < math.pi
         assert yaw_diff(got, yaw, period) < math.radians(1), (long, short, math.degrees(yaw))
 
 
 def flood_fill(m):
     """Reference labels: an 8-neighbour flood fill from seeds in row-major order."""
-    ref, n = np.full(m.shape, -1), 0
+    ref = np.full(m.shape, -1)
     for seed in zip(*np.nonzero(m)):
-        if ref[seed] >= 0:
-            continue
-        stack, ref[seed] = [seed], n
+        stack, n = [seed] if ref[seed] < 0 else [], ref.max() + 1
         while stack:
             y, x = stack.pop()
-            for v, u in [(y + dy, x + dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]:
-                if 0 <= v < m.shape[0] and 0 <= u < m.shape[1] and m[v, u] and ref[v, u] < 0:
-                    ref[v, u] = n
-                    stack.append((v, u))
-        n += 1
+            if 0 <= y < m.shape[0] and 0 <= x < m.shape[1] and m[y, x] and ref[y, x] < 0:
+                ref[y, x] = n
+                stack += [(y + dy, x + dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
     return ref
 
 
@@ -72,28 +64,18 @@ def cell():
     c.close()
 
 
-@pytest.fixture
-def side_box(cell):
-    """A box off the optical axis, a side face in view -> (its id, I_parts, px heights, its top centre)."""
-    cell.rebuild([0])
-    top = np.array(sim.BIN_CENTRES['grasp'][:2]) + [0.13, 0.09]
-    spec = sim.ObjectSpec((0.08, 0.05, 0.04), 0.1, 0)
-    oid = cell.add_object(spec, (*top, 0.02), sim.turn((0, 0, 0, 1), 0.4))
+def test_level_px_and_a_level_reading_take_a_top_face_where_eq1_prefers_a_side_face(cell):
+    cell.rebuild([0])                           # a box off the optical axis: a side face shows too
+    top = np.array([*sim.BIN_CENTRES['grasp'][:2], 0.0]) + [0.13, 0.09, 0.04]
+    oid = cell.add_object(sim.ObjectSpec((0.08, 0.05, 0.04), 0.1, 0), top - [0, 0, 0.02],
+                          sim.turn((0, 0, 0, 1), 0.4))
     view = cell.render_bin('grasp', np.random.default_rng(0))
-    return oid, view, KG.surface(cell.cams['grasp'], view)[..., 2], np.array([*top, 0.04])
-
-
-def test_level_px_keep_top_faces_and_drop_side_faces_walls_and_floor(cell, side_box):
-    oid, view, z, _ = side_box
-    level = KG.level_px(cell.cams['grasp'], view, 'grasp')
-    top, side = (view.seg == oid) & (np.abs(z - 0.04) < 0.002), (view.seg == oid) & (z < 0.035)
-    assert side.sum() > 30 and top.sum() > 300                     # the camera sees both
-    assert (level <= top).all() and level.sum() > 0.6 * top.sum()    # the top face only, less its inset
-
-
-def test_a_level_reading_grasps_a_top_face_where_eq1_prefers_a_side_face(cell, side_box):
-    oid, view, z, top = side_box
     cam, s = cell.cams['grasp'], 8
+    z = KG.surface(cam, view)[..., 2]
+    level = KG.level_px(cam, view, 'grasp')
+    on_top, side = (view.seg == oid) & (np.abs(z - 0.04) < 0.002), (view.seg == oid) & (z < 0.035)
+    assert side.sum() > 30 and on_top.sum() > 300                        # the camera sees both
+    assert (level <= on_top).all() and level.sum() > 0.6 * on_top.sum()  # the top face only, less its inset
     ys, xs = np.nonzero((view.seg == oid) & (z < 0.03))
     side_cell = (xs[0] // s, ys[0] // s)
     h, w = view.depth.shape[0] // s, view.depth.shape[1] // s
@@ -120,7 +102,7 @@ def test_a_level_reading_grasps_a_top_face_where_eq1_prefers_a_side_face(cell, s
 
 def test_outline_place_lays_the_held_box_on_its_goal_pose(cell):
     """Oracle grasp, outline place: yaw and px within 2 deg / 2 px of the oracle's; the shape reading fits."""
-    pool = list(range(len(textures.texture_pool('val_seen', 50))))
+    pool = list(range(50))
     cell.rebuild(pool)
     cam, dropped = cell.cams['place'], 0
     for episode in range(4):
