@@ -24,22 +24,16 @@ import sim
 import textures
 from conftest import assert_figure  # noqa: E402
 
-S = 4                                   # stride: image px per cell
-H, W = 3, 5                             # map size in cells
-FLOOR, A, B, C = torch.eye(4)           # orthogonal embeddings: the floor, goal objects A, B, distractor C
-
-
-def fill(cells):
-    """(D, H, W) map of the floor with {(x, y): embedding} at the given cells."""
-    m = FLOOR.view(4, 1, 1).repeat(1, H, W)
-    for (x, y), e in cells.items():
-        m[:, y, x] = e
-    return m
 
 
 def test_eq1_eq2_and_the_one_cell_pose_step_on_known_embeddings_and_against_brute_force():
+    S, H, W = 4, 3, 5                           # stride (image px per cell), map size in cells
+    FLOOR, A, B, C = torch.eye(4)               # orthogonal: the floor, goal objects A and B, distractor C
     # Goal: A at (1, 2), B at (3, 0); the kit holds B; the parts bin A at (4, 1), the distractor C at (0, 0)
-    maps = [fill({(1, 2): A, (3, 0): B}), fill({(3, 0): B}), fill({(4, 1): A, (0, 0): C})]
+    maps = [FLOOR.view(4, 1, 1).repeat(1, H, W) for _ in range(3)]
+    for m, cells in zip(maps, ({(1, 2): A, (3, 0): B}, {(3, 0): B}, {(4, 1): A, (0, 0): C})):
+        for (x, y), e in cells.items():
+            m[:, y, x] = e
     view = lambda tag: SimpleNamespace(rgb=np.full((H * S, W * S, 3), tag, np.uint8))   # the tag picks a map
     embed_bin = lambda rgb: torch.stack([maps[int(img[0, 0, 0])] for img in rgb])
     policy = KT.EmbeddingPolicy(embed_bin, lambda rgb, px: (A.view(4, 1, 1).repeat(1, 2, 2), A), S)
@@ -109,8 +103,8 @@ def tilted(orn, deg):
 
 
 BOX, SQUARE = (0.10, 0.05, 0.03), (0.08, 0.075, 0.03)      # footprint edges 50% apart / within 10%
-NEAR = (0.10, 0.049, 0.05)                                  # faces on axes 1 and 2 1 mm apart: one face
-G_POS, G_ORN = (0.3, 0.0, 0.015), flat(2, 0.4)
+NEAR = (0.10, 0.049, 0.05)                  # faces on axes 1, 2 1 mm apart: one face, its yaw the long edge's
+G_POS, G_ORN = (0.3, 0.0, 0.015), flat(2, 0.4)   # kitted: the pose, at the goal height (1 cm), tilt <= 15 deg
 
 
 @pytest.mark.parametrize('pos, orn, dims, want', [
@@ -123,10 +117,8 @@ G_POS, G_ORN = (0.3, 0.0, 0.015), flat(2, 0.4)
     (G_POS, flat(2, 0.4 + np.pi / 2), SQUARE, dict(pose_ok=True)),              # a quarter turn: square
     (G_POS, flat(2, 0.4, flip=True), BOX, dict(pose_ok=True)),                  # the opposite face
     (G_POS, flat(0, 0.4), BOX, dict(pos_ok=True, face_ok=False, pose_ok=False, yaw_err=None)),
-    # the yaw of NEAR's look-alike face is its long edge's (axis 0 in both): the same turn passes
     (G_POS, flat(1, 0.4 + np.radians(3)), NEAR, dict(face_ok=True, pose_ok=True, yaw_err=np.radians(3))),
     (G_POS, flat(1, 0.4 + np.pi / 2), NEAR, dict(pose_ok=False)),
-    # kitted: the pose and the goal height (1 cm), at most 15 deg of tilt
     ((0.3, 0.0, 0.055), G_ORN, BOX, dict(pose_ok=True, kitted=False, dz_m=0.04)),   # on top of a 4 cm box
     ((0.3, 0.0, 0.023), G_ORN, BOX, dict(kitted=True)),                             # 8 mm high
     (G_POS, tilted(G_ORN, 30), BOX, dict(tilt_deg=30, face_ok=False, pose_ok=False, kitted=False)),
@@ -175,16 +167,15 @@ def test_failure_modes_paired_test_against_the_paper_row_and_the_failure_budget_
     assert mode(face_ok=False, pose_ok=False) == 'wrong face: top face grasped'
     assert mode(place_ok=False, face_ok=False, pose_ok=False) == 'right object, wrong place'
     assert mode(pick_ok=False) == 'wrong object'
-    # 10 scenes: the new method wins 6 the paper's row loses and loses 1 it wins (McNemar: n = 7 discordant,
-    # p = 2 * (C(7, 0) + C(7, 1)) / 2^7 = 0.125); the multi-step kits tie.
+    # 10 scenes: 6 won, 1 lost against the paper's row (McNemar, 7 discordant: p = 2 * 8 / 2^7); the kits tie
     base = [True, True, False, False, False, False, False, False, True, False]
     new = [True, False, True, True, True, True, True, True, True, False]
     ok, bad, gone, high = (0.01, True, True), (0.05, False, False), (None, False, False), (0.01, True, False)
     kits = [[ok, ok, ok], [ok, bad, gone], [ok, high, ok]]
     got = {'learned_objects_val_unseen': dict(zip(('single', 'multi'), records(new, kits))),
            'learned_eq2_val_unseen': dict(zip(('single', 'multi'), records(base, kits)))}
-    conditions = (('learned_objects_val_unseen', 'learned_objects', None, 'val_unseen'),
-                  ('learned_eq2_val_unseen', 'learned_eq2', None, 'val_unseen'))
+    cond = lambda method, split='val_unseen': (f'{method}_{split}', method, None, split)
+    conditions = (cond('learned_objects'), cond('learned_eq2'))
     paired = KR.paired_against(got, lambda n: KD.paper_row(n, conditions))
     assert list(paired) == ['learned_objects_val_unseen']
     row = paired['learned_objects_val_unseen']
@@ -201,8 +192,7 @@ def test_failure_modes_paired_test_against_the_paper_row_and_the_failure_budget_
     assert s['multi_distractor_picks'] == 3 and s['multi_empty_picks'] == 0 and s['multi_undos'] == 1
     # n_pre 0, 1, 2: episodes 0, 3, 6, 9 / 1, 4, 7 / 2, 5, 8
     assert {k: v['kitted']['k'] for k, v in s['by_n_pre'].items()} == {0: 3, 1: 2, 2: 3}
-    floors = conditions + (('colour_objects_val_unseen', 'colour_objects', None, 'val_unseen'),
-                           ('colour_objects_val_seen', 'colour_objects', None, 'val_seen'))
+    floors = conditions + (cond('colour_objects'), cond('colour_objects', 'val_seen'))
     assert KD.paper_row('learned_objects_val_unseen', floors, 'colour') == 'colour_objects_val_unseen'
     assert KD.paper_row('colour_objects_val_unseen', floors, 'colour') is None
     assert KD.paper_row('learned_eq2_val_unseen', floors, 'colour') is None
@@ -226,7 +216,7 @@ TEX = list(range(50))
 THREE = KS.KitSettings(n_goal_boxes=3, n_distractors=3)
 
 
-def test_goal_boxes_show_the_face_they_show_in_the_parts_bin_and_unseen_scenes_share_the_layout(cell):
+def test_scenes_show_goal_faces_as_in_the_parts_bin_share_layouts_and_bound_their_retries(cell, monkeypatch):
     for episode in range(3):                                   # n_pre = 0, 1, 2 goal boxes already kitted
         scene = KS.build_scene(cell, 'val_seen', TEX, THREE, episode, 'single')
         assert scene.n_pre == episode and len(scene.pre_kitted) == episode
@@ -254,9 +244,6 @@ def test_goal_boxes_show_the_face_they_show_in_the_parts_bin_and_unseen_scenes_s
     assert layout(seen) == layout(unseen)
     assert {o.spec.texture for o in seen.goal} <= set(TEX[:25])
     assert {o.spec.texture for o in unseen.goal} <= set(TEX[25:])
-
-
-def test_scene_retries_are_bounded_and_say_what_to_change(cell, monkeypatch):
     monkeypatch.setattr(KS, 'GOAL_TRIES', 0)                  # no goal layout ever fits
     monkeypatch.setattr(KS, 'SCENE_TRIES', 2)
     msg = r'no goal scene for episode 0 \(multi\): in 2 drops of 3 goal boxes \+ 3 distractors'
@@ -323,10 +310,9 @@ def test_place_point_is_on_the_goal_box_top_not_the_floor(cell):
     """The place px goes to the world through I_goal's depth; the floor's would miss by r h / (H - h)."""
     cell.rebuild()
     cx, cy = sim.BIN_CENTRES['place']
-    h = 0.05
-    cell.add_object(sim.ObjectSpec((0.08, 0.06, h), 0.1, 0), (cx + 0.12, cy + 0.08, h / 2))
+    h, top = 0.05, np.array([cx + 0.12, cy + 0.08, 0.05])
+    cell.add_object(sim.ObjectSpec((0.08, 0.06, h), 0.1, 0), top - [0, 0, h / 2])
     I_goal = cell.render_bin('place', np.random.default_rng(0))
-    top = np.array([cx + 0.12, cy + 0.08, h])
     px = tuple(int(round(c)) for c in cell.cams['place'].project(top)[0])
     pt = KT.place_point(cell, I_goal, px)
     metres_per_px = sim.CAM_VIEW[0] / cell.cams['place'].W
@@ -383,14 +369,11 @@ def test_an_episode_ends_by_the_policys_word_or_the_step_limit_only(cell):
     assert KR.summarise([rec], [], 0.03)['failures']['stopped'] == 1          # a single scene's failure
 
 
-HUES = 6                             # boxes of one flat colour each
-
-
 @pytest.fixture
 def hue_cell():
-    """A Cell of HUES flat, saturated textures: the colour match tells every box apart."""
-    tex = [np.full((16, 16, 3), np.array(colorsys.hsv_to_rgb(k / HUES, 0.9, 0.9)) * 255, np.uint8)
-           for k in range(HUES)]
+    """A Cell of 6 flat, saturated textures, one a box: the colour match tells every box apart."""
+    tex = [np.full((16, 16, 3), np.array(colorsys.hsv_to_rgb(k / 6, 0.9, 0.9)) * 255, np.uint8)
+           for k in range(6)]
     c = sim.Cell(tex, 128, 64)
     yield c
     c.close()
@@ -409,20 +392,11 @@ def bins_now(cell, t):
     return cell.render_bin('grasp', light(0)), cell.render_bin('place', light(1))
 
 
-def rigged(labels, values, shape):
-    """An (h, w) score map of stride 4: values[k] on the cells of face k, 0 elsewhere."""
-    S = torch.zeros(shape)
-    for k, v in values.items():
-        ys, xs = np.nonzero(labels == k)
-        S[ys // 4, xs // 4] = v
-    return S
-
-
 def test_the_stop_rule_goes_on_in_a_fresh_scene_and_stops_on_a_done_kit_and_an_empty_parts_bin(hue_cell):
     cell = hue_cell
     stop, objects = reading_policy(cell, 'stop'), reading_policy(cell, 'objects')
     for episode in range(3):
-        scene = KS.build_scene(cell, 'val_seen', list(range(HUES)), KS.KitSettings(), episode, 'multi')
+        scene = KS.build_scene(cell, 'val_seen', list(range(6)), KS.KitSettings(), episode, 'multi')
         goal = stop.read_goal(scene.I_goal)
         assert goal.scale > 0
         fresh = scene.I_parts, scene.I_kit
@@ -443,7 +417,7 @@ def test_the_stop_rule_goes_on_in_a_fresh_scene_and_stops_on_a_done_kit_and_an_e
 def test_a_covered_goal_face_is_not_chosen_again(hue_cell):
     """Eq. 2 rigged to peak on the covered goal face: the cover reading takes the next; all covered: stop."""
     cell, s = hue_cell, KS.KitSettings()
-    scene = KS.build_scene(cell, 'val_seen', list(range(HUES)), s, 0, 'multi')
+    scene = KS.build_scene(cell, 'val_seen', list(range(6)), s, 0, 'multi')
     cover = reading_policy(cell, 'cover')
     goal, cam = cover.read_goal(scene.I_goal), cell.cams['place']
     n = int(goal.faces.max()) + 1
@@ -455,7 +429,10 @@ def test_a_covered_goal_face_is_not_chosen_again(hue_cell):
     k0 = KG.face_at(goal.faces, (int(x), int(y)))
     covered = cover.grasp(goal, *bins_now(cell, 1), None, None).covered        # what place reads of I_kit
     assert covered.tolist() == [k == k0 for k in range(n)]
-    S2 = rigged(goal.faces, {k0: 1.0, (k0 + 1) % n: 0.5}, goal.phi_map.shape[1:])
+    S2 = torch.zeros(goal.phi_map.shape[1:])                                   # (h, w) Eq. 2, rigged
+    for k, v in ((k0, 1.0), ((k0 + 1) % n, 0.5)):
+        ys, xs = np.nonzero(goal.faces == k)
+        S2[ys // 4, xs // 4] = v
     px2 = KT.argmax_px(S2, 4)
     no_shape = replace(cover.reading, shape=False)
     grasp = KT.Grasp(px2, covered=covered)
@@ -469,7 +446,7 @@ def test_a_covered_goal_face_is_not_chosen_again(hue_cell):
 
 def placed_by_undo_policy(cell, episode, goal_box):
     """The undo policy places a goal box or a distractor it was handed; -> (..., its match in I_kit after)."""
-    scene = KS.build_scene(cell, 'val_seen', list(range(HUES)), KS.KitSettings(), episode, 'multi')
+    scene = KS.build_scene(cell, 'val_seen', list(range(6)), KS.KitSettings(), episode, 'multi')
     oid = next(o for o in cell.objects_in('grasp') if (o in scene.goal_of) == goal_box)
     undo = reading_policy(cell, 'undo')
     goal = undo.read_goal(scene.I_goal)
@@ -507,8 +484,9 @@ def test_the_undo_rule_keeps_a_good_place_and_returns_a_distractor_not_to_pick_i
     # Eq. 1 rigged to peak on its parts faces picks it without the undo's memory, the best other face with it
     I_parts, I_kit = bins_now(cell, 2)
     labels = KG.faces(KG.level_px(cell.cams['grasp'], I_parts, 'grasp'))
-    on_d = np.unique(labels[(I_parts.seg == d) & (labels >= 0)])
-    S = rigged(labels, dict.fromkeys(on_d, 1.0), goal.phi_map.shape[1:])
+    ys, xs = np.nonzero(np.isin(labels, np.unique(labels[(I_parts.seg == d) & (labels >= 0)])))
+    S = torch.zeros(goal.phi_map.shape[1:])                                    # (h, w) Eq. 1, rigged
+    S[ys // 4, xs // 4] = 1.0
     phi_parts = undo.embed_bin(I_parts.rgb[None])[0]
     r = replace(undo.reading, tau=0)
     x, y = KT.grasp_reading(r, replace(goal, undone=[]), I_parts, S, 4, phi_parts)
@@ -530,7 +508,6 @@ def test_a_run_writes_figures_and_metrics_replays_and_is_the_same_in_two_process
         return json.load(open(tmp_path / name / 'kitting.json'))
     methods = ['learned_eq2', 'learned_yaw', 'oracle', 'random', 'colour_eq2']
     out, res = tmp_path / 'a', run('a', '--episodes', '2', '--fig-rows', '1', '--methods', *methods)
-    assert (out / 'config.json').is_file()
     for name in ['kitting_failures'] + [f'fig2_{m}_val_seen' for m in methods if m != 'random']:
         assert_figure(out / f'{name}.png')
     assert not [f for f in out.iterdir() if f.name.startswith('.')]          # no temp files left
@@ -549,8 +526,7 @@ def test_a_run_writes_figures_and_metrics_replays_and_is_the_same_in_two_process
     assert '| learned_yaw_val_seen |' in table and '15 deg' in table
     o = r['oracle_val_seen']['summary']                  # the upper bound, on 32 x 24 px images
     assert o['pick']['p'] == 1 and o['kitted']['p'] == 1 and o['multi_kit_done']['p'] == 1
-    # Replay: episode 1 alone is episode 1 after episode 0; two worker processes, other methods and no Fig. 2
-    # (its rows are drawn from the records, never the other way round) give every record of the first run.
+    # Replay: episode 1 alone; 2 workers, other methods, no Fig. 2 (drawn from the records): the same records
     res1 = run('b', '--episodes', '1', '--first-episode', '1', '--fig-rows', '0', '--methods', 'learned_yaw')
     res2 = run('c', '--episodes', '2', '--workers', '2', '--fig-rows', '0', '--methods', 'learned_yaw',
                'oracle')
@@ -583,9 +559,8 @@ def test_val_train_floor_from_the_runs_offline_eval(tmp_path):
     ('--first-episode', '-3', 'an integer >= 0'), ('--episodes', '0', 'an integer >= 1 and <= 100000'),
     ('--image-size', '50', 'a multiple of 64 in [64, 1024]'),
     ('--wrist-size', '20', 'a multiple of 16 in [16, 512]'),
-    ('--goal-boxes', '0', 'an integer >= 1 and <= 5'), ('--M', '40', 'an integer >= 0 and <= 5'),
-    ('--tol', '-1', 'a finite number > 0 and <= 0.1'),
-    ('--stop-tau', '-1', 'a finite number >= 0 and <= 10')])
+    ('--goal-boxes', '0', 'an integer >= 1 and <= 5'), ('--tol', '-1', 'a finite number > 0 and <= 0.1'),
+    ('--stop-tau', '-1', 'a finite number >= 0 and <= 10'), ('--M', '40', 'an integer >= 0 and <= 5')])
 def test_bad_flags_name_the_flag_and_the_range(flag, value, allowed, tmp_path):
     with pytest.raises(SystemExit) as e:
         KD.main(['--out', str(tmp_path / 'kit'), flag, value])

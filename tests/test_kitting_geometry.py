@@ -45,8 +45,7 @@ def flood_fill(m):
 def test_faces_match_a_flood_fill_and_are_scored_and_found_by_px():
     rows = ['.....##', '.......', '##.....', '##.....', '..#....', '......#']   # faces 0, 1 (+ a diagonal), 2
     m = np.array([list(r) for r in rows]) == '#'
-    rng = np.random.default_rng(0)
-    for mask in [m] + [rng.random((20, 30)) < 0.45 for _ in range(5)]:
+    for mask in [m] + [np.random.default_rng(k).random((20, 30)) < 0.45 for k in range(5)]:
         assert (KG.faces(mask) == flood_fill(mask)).all()
     lab = KG.faces(m)
     assert lab.max() == 2 and lab[4, 2] == 1
@@ -58,8 +57,7 @@ def test_faces_match_a_flood_fill_and_are_scored_and_found_by_px():
 
 @pytest.fixture(scope='module')
 def cell():
-    pool = textures.texture_pool('val_seen', 50)
-    c = sim.Cell([textures.load_texture(r, 64) for r in pool], 256, 64)
+    c = sim.Cell([textures.load_texture(r, 64) for r in textures.texture_pool('val_seen', 50)], 256, 64)
     yield c
     c.close()
 
@@ -96,8 +94,7 @@ def test_level_px_and_a_level_reading_take_a_top_face_where_eq1_prefers_a_side_f
     for objects in (False, True):
         x, y = grasp_px(level=True, objects=objects)
         assert view.seg[y, x] == oid and abs(z[y, x] - 0.04) < 0.002, objects
-    centre, _ = cam.project(top)
-    assert np.hypot(x - centre[0], y - centre[1]) < 4            # as objects: the face's centre, within 4 px
+    assert np.hypot(*(np.array([x, y]) - cam.project(top)[0])) < 4   # as objects: the face's centre, 4 px
 
 
 def test_outline_place_lays_the_held_box_on_its_goal_pose(cell):
