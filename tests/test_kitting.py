@@ -25,7 +25,6 @@ import textures
 from conftest import assert_figure  # noqa: E402
 
 
-
 def test_eq1_eq2_and_the_one_cell_pose_step_on_known_embeddings_and_against_brute_force():
     S, H, W = 4, 3, 5                           # stride (image px per cell), map size in cells
     FLOOR, A, B, C = torch.eye(4)               # orthogonal: the floor, goal objects A and B, distractor C
