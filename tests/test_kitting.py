@@ -558,11 +558,11 @@ def test_val_train_floor_from_the_runs_offline_eval(tmp_path):
     ('--first-episode', '-3', 'an integer >= 0'), ('--episodes', '0', 'an integer >= 1 and <= 100000'),
     ('--image-size', '50', 'a multiple of 64 in [64, 1024]'),
     ('--wrist-size', '20', 'a multiple of 16 in [16, 512]'),
-    ('--goal-boxes', '0', 'an integer >= 1 and <= 5'), ('--tol', '-1', 'a finite number > 0 and <= 0.1'),
+    ('--K', '0', 'an integer >= 1 and <= 5'), ('--tol', '-1', 'a finite number > 0 and <= 0.1'),
     ('--stop-tau', '-1', 'a finite number >= 0 and <= 10'), ('--M', '40', 'an integer >= 0 and <= 5')])
 def test_bad_flags_name_the_flag_and_the_range(flag, value, allowed, tmp_path):
     with pytest.raises(SystemExit) as e:
         KD.main(['--out', str(tmp_path / 'kit'), flag, value])
-    name = {'--goal-boxes': '--goal-boxes/--K', '--M': '--distractors/--M'}.get(flag, flag)   # old names
+    name = {'--K': '--goal-boxes/--K', '--M': '--distractors/--M'}.get(flag, flag)    # the old names
     assert e.value.code == f"kitting_demo.py: argument {name}: must be {allowed}, got '{value}'"
     assert not (tmp_path / 'kit').exists()
