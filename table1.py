@@ -171,7 +171,7 @@ def read_per_sample(path):
 def val_train_choice(runs):
     """A candidate floor's candidate (e.g. the colour match's patch sizes '<pw>x<pb>') from each run's Val
     Train accuracies [{candidate: acc}], acc a fraction or offline_eval's {grasp, place, mean}: the best mean
-    over the runs, a tie to the largest (util.best_key). offline_eval, sweep and kitting choose by it too."""
+    over the runs, a tie to the largest (util.best_key). offline_eval and kitting choose by it too."""
     mean = lambda acc: acc['mean'] if isinstance(acc, dict) else acc
     return best_key({k: np.mean([mean(r[k]) for r in runs]) for k in runs[0]})
 
