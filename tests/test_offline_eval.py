@@ -1,22 +1,18 @@
 """offline_eval.py: the Sec. IV-A metric, its chance level and floors on hand-built embeddings and masks."""
-import os
-import sys
-
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), '..'))
-import model as M  # noqa: E402
-import offline_eval as E  # noqa: E402
-from conftest import assert_figure  # noqa: E402
-from dataset import GraspDataset  # noqa: E402
+import model as M
+import offline_eval as E
+from conftest import TINY, assert_figure
+from dataset import GraspDataset
 
 S = 4   # output stride: 3 x 2 cells <-> 12 x 8 px bins; 2 x 2 cells <-> 8 x 8 px wrist
 
 
 class HandBuiltModel(torch.nn.Module):
-    """A PixelEmbedder's stand-in: fixed maps per sample, the sample index written into px (0, 0) of I_grasp."""
+    """A PixelEmbedder's stand-in: fixed maps per sample, the sample's index in px (0, 0) of I_grasp."""
 
     def __init__(self, *maps):
         super().__init__()
@@ -28,9 +24,7 @@ class HandBuiltModel(torch.nn.Module):
 
 
 def hand_built():
-    """3 samples; phi_w = (1, 0.5) at wrist cell (1, 1); each bin map (1, 1) at its best cell (1.5 with phi_w)
-    and a decoy (1, -1) at cell (0, 0) (0.5). Argmax px: grasp (10, 6), (10, 6), (2, 6); place (2, 2), (6, 2),
-    (10, 2)."""
+    """3 samples: phi_w (1, 0.5) at wrist cell (1, 1), bin maps (1, 1) at the best cell, (1, -1) at (0, 0)."""
     N = 3
     phi_w = torch.zeros(N, 2, 2, 2)
     phi_w[:, :, 1, 1] = torch.tensor([1.0, 0.5])                 # wrist_px (4, 4) -> cell (1, 1)
@@ -65,17 +59,16 @@ def test_accuracy_and_chance_hand_built(batch_size):
     assert (res['n'], res['grasp'], res['place'], res['mean']) == (3, 2 / 3, 1 / 3, 0.5)
     # train.py's validation metric: the same hits, their rates in fp32 (1/3 in fp32 is not 1/3)
     third = float(np.float32(1) / np.float32(3))
-    assert E.offline_accuracy(model, samples, batch_size) == {'grasp': 2 * third, 'place': third, 'mean': 1.5 * third}
-    # chance counts cell centres, not px: grasp 1, 0 (the object misses every centre), 3 of 6; place 1, 1
-    # (object 5 does not count), 2 of 6
+    want = {'grasp': 2 * third, 'place': third, 'mean': 1.5 * third}
+    assert E.offline_accuracy(model, samples, batch_size) == want
+    # chance counts cell centres, not px: grasp 1, 0 (no centre on it), 3 of 6; place 1, 1 (not 5), 2 of 6
     chance = [E.chance_level(samples[f'{n}_seg'], samples['object_id'], S) for n in ('grasp', 'place')]
     assert np.allclose(chance, [[1 / 6, 0, 3 / 6], [1 / 6, 1 / 6, 2 / 6]])
     assert res['chance'] == pytest.approx({'grasp': 2 / 9, 'place': 2 / 9, 'mean': 2 / 9})
 
 
 def test_random_object_is_uniform_over_objects_holding_a_cell_centre():
-    """Objects of 1 and 4 cells: 1/2 for either, whatever its size (a random cell: 1/6 and 4/6); an object
-    that holds no cell centre counts for neither the draw nor a hit; one object alone is certain."""
+    """Objects of 1 and 4 cells: 1/2 each; one holding no cell centre counts for nothing; one alone is 1."""
     seg = -np.ones((4, 8, 12), np.int8)
     seg[:3, 0:4, 0:4] = 1                                  # object 1: cell (0, 0)
     seg[:3, 4:8, 0:12] = 4                                 # object 4: cells (0..2, 1)
@@ -100,22 +93,31 @@ def test_pca_rgb_shared_basis():
 
 # ----------------------------------------------------------------------------- floors
 
-@pytest.mark.parametrize('p, stride', [(1, 4), (4, 4), (2, 4), (8, 4), (1, 8), (4, 8), (8, 8), (16, 8)])
-def test_box_means(p, stride):
-    """box_mean is the mean of the box, clipped at the border by repeating the edge; cell_box_mean equals it
-    at the cell centres."""
-    rgb = np.random.default_rng(p + stride).integers(0, 256, (3, 24, 32, 3)).astype(np.uint8)
+@pytest.mark.parametrize('p, stride', [(1, 4), (2, 4), (4, 4), (8, 4), (1, 8), (4, 8), (8, 8), (12, 8),
+                                       (16, 8)])
+def test_box_means_and_histograms(p, stride):
+    """box_mean is the box's mean, the edge repeated at the border; cell_box_mean, cell_histograms (two box
+    sizes on one grid) and point_histograms equal it (over one-hot colour bins for the histograms)."""
+    rgb = np.random.default_rng(p * stride).integers(0, 256, (3, 24, 32, 3)).astype(np.uint8)
     pad = np.pad(rgb, ((0, 0), (p // 2, p), (p // 2, p), (0, 0)), mode='edge')
     got = E.box_mean(rgb, p, np.array([[5, 4], [0, 0]])).numpy()
     for k, (x, y) in enumerate(((5, 4), (0, 0))):       # box px [x - p // 2, x - p // 2 + p) in each axis
         assert got[:, k] == pytest.approx(pad[:, y:y + p, x:x + p].reshape(3, -1, 3).mean(1) / 255, abs=1e-6)
-    want = E.box_mean(rgb, p, E.cell_centres((24, 32), stride)).numpy()
+    centres = E.cell_centres((24, 32), stride)
+    want = E.box_mean(rgb, p, centres).numpy()
     assert E.cell_box_mean(rgb, p, stride).numpy() == pytest.approx(want, abs=1e-6)
+    bins = E.colour_bins(rgb, 'rgb')
+    one_hot = np.eye(E.HIST_BINS, dtype=np.uint8)[bins]                         # (3, 24, 32, bins)
+    both = E.cell_histograms(bins, [p, 2 * p], stride)
+    for q in (p, 2 * p):
+        assert both[q] == pytest.approx(255 * E.box_mean(one_hot, q, centres).numpy(), abs=1e-5)
+    px = np.array([[0, 0], [31, 23], [13, 7]])
+    want = 255 * E.box_mean(one_hot, p, px[:, None]).numpy()[:, 0]
+    assert E.point_histograms(bins, p, px) == pytest.approx(want, abs=1e-5)
 
 
 def bin_sample(cells, wrist, wrist_px):
-    """One sample: a 12 x 8 px bin image of 3 x 2 uniform cells (6 colours or (4, 4, 3) patches, row-major),
-    object id k on cell k, for grasp and place alike; `wrist` the wrist image."""
+    """One sample: a 12 x 8 px bin of 3 x 2 uniform cells (row-major), object k on cell k; `wrist`."""
     rgb, seg = np.zeros((1, 8, 12, 3), np.uint8), np.zeros((1, 8, 12), np.int8)
     for k, c in enumerate(cells):
         y, x = divmod(k, 3)
@@ -130,17 +132,17 @@ def cell(x, y):
 
 
 def test_normalised_colours_are_blind_to_the_light():
-    """Chromaticity: the object (cell 5) is the wrist's colour at half the brightness, a decoy (cell 0) a
-    different hue close in RGB; RGB takes the decoy, chromaticity the object, also in a dimmed bin image.
-    Grey-world: six colours in both images (the wrist's the bin's rolled by a cell), the wrist under a red
-    light, the bin under a blue one; the wrist's T equals the bin's B in RGB; grey-world finds T."""
-    s = bin_sample([(200, 110, 40)] + [(128, 128, 128)] * 4 + [(100, 50, 25)], np.full((8, 8, 3), (200, 100, 50)),
-                   (4, 4))
+    """Chromaticity finds the object at half brightness, RGB a decoy; grey-world undoes a coloured light."""
+    wrist = np.full((8, 8, 3), (200, 100, 50))
+    s = bin_sample([(200, 110, 40)] + [(128, 128, 128)] * 4 + [(100, 50, 25)], wrist, (4, 4))
     px = lambda smp, space: E.colour_match_px(smp, S, 1, 1, space=space)[0].tolist()
     assert px(s, 'rgb') == cell(0, 0) and px(s, 'chroma') == cell(2, 1)
     assert px(dict(s, grasp_rgb=s['grasp_rgb'] // 2, place_rgb=s['place_rgb'] // 2), 'chroma') == cell(2, 1)
-    cells = np.array([(240, 60, 30), (60, 60, 120), (100, 200, 100), (200, 200, 200), (20, 20, 20), (120, 60, 60)])
-    s = bin_sample((cells * (0.5, 0.5, 1.0)).astype(np.uint8), np.zeros((8, 12, 3)), (6, 6))   # T on cell (2, 1)
+    # six colours in both images (the wrist's the bin's rolled by a cell), the wrist under a red light,
+    # the bin under a blue one: the wrist's T equals the bin's B in RGB
+    cells = np.array([(240, 60, 30), (60, 60, 120), (100, 200, 100), (200, 200, 200), (20, 20, 20),
+                      (120, 60, 60)])
+    s = bin_sample((cells * (0.5, 0.5, 1.0)).astype(np.uint8), np.zeros((8, 12, 3)), (6, 6))   # T on (2, 1)
     wrist = np.roll(s['grasp_rgb'][0].astype(float) / (0.5, 0.5, 1.0), -S, axis=1) * (1.0, 0.5, 0.5)
     s['wrist_rgb'] = wrist.round().astype(np.uint8)[None]          # T now on wrist cell (1, 1): px (6, 6)
     assert s['wrist_rgb'][0, 6, 6].tolist() == [120, 30, 30] == s['grasp_rgb'][0, 0, 0].tolist()
@@ -149,13 +151,13 @@ def test_normalised_colours_are_blind_to_the_light():
 
 
 def test_histogram_tells_a_checker_from_its_mean_colour():
-    """The object (cell 4) is a red/blue checker, cell 0 uniform in its mean colour: the mean-colour match
-    takes cell 0, the histograms the checker. Every floor's hits, and floors() their means."""
+    """A red/blue checker (cell 4) against its mean colour (cell 0); every floor's hits and their means."""
     checker = np.zeros((4, 4, 3), np.uint8)
     checker[...] = (250, 10, 10)
     checker[(np.indices((4, 4)).sum(0) % 2) == 1] = (10, 10, 250)
-    s = bin_sample([(130, 10, 130), (128, 128, 128), (90, 200, 60), (128, 128, 128), checker, (128, 128, 128)],
-                   np.tile(checker, (2, 2, 1)), (4, 4))
+    grey = (128, 128, 128)
+    s = bin_sample([(130, 10, 130), grey, (90, 200, 60), grey, checker, grey], np.tile(checker, (2, 2, 1)),
+                   (4, 4))
     assert E.colour_match_px(s, S, 4, 4)[0].tolist() == cell(0, 0)
     for space in E.HIST_SPACES:
         assert E.histogram_match_px(s, S, [(4, 4), (2, 4)], space)[(4, 4)][0].tolist() == cell(1, 1)
@@ -163,7 +165,8 @@ def test_histogram_tells_a_checker_from_its_mean_colour():
     hits = E.floor_hits(s, S)
     assert set(hits) == {'random_object', *E.CANDIDATE_FLOORS}
     assert set(hits['histogram']) == {f'{sp}:{pw}x{pb}' for sp in E.HIST_SPACES for pw, pb in E.HIST_PATCHES}
-    assert all(len(g) == len(p) == 1 for v in hits.values() for g, p in (v.values() if isinstance(v, dict) else [v]))
+    assert all(len(g) == len(p) == 1 for v in hits.values()
+               for g, p in (v.values() if isinstance(v, dict) else [v]))
     fl = E.floors(s, S, hits)
     assert fl['colour']['4x4'] == {'grasp': 0.0, 'place': 0.0, 'mean': 0.0}
     assert fl['random_object']['mean'] == pytest.approx(1 / 6)
@@ -176,54 +179,36 @@ def test_colour_bins():
     assert b[0, 0, 0] == b[0, 0, 1] and b[0, 0, 2] == 0 and b[0, 0, 3] == 2 * 8 + 2   # blind to brightness
     total = np.maximum(x.sum(-1), 1)
     assert (b == np.minimum(8 * x[..., 0] // total, 7) * 8 + np.minimum(8 * x[..., 1] // total, 7)).all()
-    assert E.colour_bins(x.astype(np.uint8), 'rgb')[0, 0, :2].tolist() == [3 * 16 + 1 * 4 + 0, 1 * 16 + 0 * 4 + 0]
-
-
-@pytest.mark.parametrize('p, stride', [(4, 4), (8, 4), (2, 4), (8, 8), (16, 8), (4, 8), (12, 8)])
-def test_histograms_are_box_means_of_one_hot_bins(p, stride):
-    """cell_histograms (one block grid for two box sizes) and point_histograms equal box_mean over the
-    one-hot colour bins, border boxes included."""
-    bins = E.colour_bins(np.random.default_rng(p * stride).integers(0, 256, (3, 24, 32, 3)).astype(np.uint8), 'rgb')
-    one_hot = np.eye(E.HIST_BINS, dtype=np.uint8)[bins]                         # (3, 24, 32, bins)
-    both = E.cell_histograms(bins, [p, 2 * p], stride)
-    for q in (p, 2 * p):
-        assert both[q] == pytest.approx(255 * E.box_mean(one_hot, q, E.cell_centres((24, 32), stride)).numpy(),
-                                        abs=1e-5)
-    px = np.array([[0, 0], [31, 23], [13, 7]])
-    assert E.point_histograms(bins, p, px) == pytest.approx(255 * E.box_mean(one_hot, p, px[:, None]).numpy()[:, 0],
-                                                            abs=1e-5)
+    assert E.colour_bins(x.astype(np.uint8), 'rgb')[0, 0, :2].tolist() == [3 * 16 + 1 * 4, 1 * 16]
 
 
 # ----------------------------------------------------------------------------- a run, end to end
 
 def test_evaluate_run_writes_per_sample_hits_and_figures(tmp_path, monkeypatch):
-    """offline_eval_samples.npz holds, per split, each sample's episode and every method's per-sample hit,
-    whose means are offline_eval.json's numbers; the heatmaps and the PCA figure are drawn."""
+    """offline_eval_samples.npz: each sample's episode and each method's hit, their means the json's."""
     import collect
     import table1
     import textures
     import train
-    # plain noise for the procedural textures and no contact sheets; patched where load_texture reads it
-    # (textures._procedural), so the process's cache never holds the noise under a real texture's key
+    # plain noise for the procedural textures, patched where load_texture reads it (so no cache keeps it)
+    classes = textures.TRAIN_CLASSES + textures.HELDOUT_CLASSES
     monkeypatch.setattr(textures, '_procedural', lambda cls, key, size: np.random.default_rng(
-        [(textures.TRAIN_CLASSES + textures.HELDOUT_CLASSES).index(cls), key]).integers(0, 256, (size, size, 3),
-                                                                                       dtype=np.uint8))
+        [classes.index(cls), key]).integers(0, 256, (size, size, 3), dtype=np.uint8))
     monkeypatch.setattr(collect, 'contact_sheet', lambda ds, path: None)
-    small = ['--textures', '10', '--grasps', '6', '--image-size', '32', '--wrist-size', '16', '--shard-size', '3',
-             '--quiet', '--workers', '1']
+    data, run = tmp_path / 'data', tmp_path / 'run'
     for split in E.SPLITS:
-        collect.main(['--out', str(tmp_path / 'data' / (split + '10' if split == 'val_train' else split)),
-                      '--split', split] + small)
-    run = tmp_path / 'run'
-    train.main(['--data', str(tmp_path / 'data' / 'train'), '--out', str(run), '--preset', 'smoke', '--quiet',
-                '--steps', '1', '--batch-size', '2', '--K', '8', '--precision', 'fp32', '--threads', '1'])
-    out = E.evaluate_run(str(run), str(tmp_path / 'data'), n_fig=2, untrained=True)
+        out = data / (split + '10' if split == 'val_train' else split)
+        collect.main(['--out', str(out), '--split', split, '--grasps', '6', '--workers', '1', *TINY])
+    train.main(['--data', str(data / 'train'), '--out', str(run), '--preset', 'smoke', '--quiet', '--steps',
+                '1', '--batch-size', '2', '--K', '8', '--precision', 'fp32', '--threads', '1'])
+    out = E.evaluate_run(str(run), str(data), n_fig=2, untrained=True)
     for f in [f'heatmaps_{s}.png' for s in E.SPLITS] + ['pca.png']:
         assert_figure(run / f)
     per = table1.read_per_sample(str(run / out['per_sample']))
     assert tuple(table1.CANDIDATE_FLOORS) == E.CANDIDATE_FLOORS
     for s in E.SPLITS:
-        assert (per[s]['episode'] == GraspDataset(out['data'][s]).arrays(['episode_seed'])['episode_seed']).all()
+        episodes = GraspDataset(out['data'][s]).arrays(['episode_seed'])['episode_seed']
+        assert (per[s]['episode'] == episodes).all()
         res = out['splits'][s]
         assert per[s]['learned'].mean() == pytest.approx(res['mean'])
         assert per[s]['random_cell'].mean() == pytest.approx(res['chance']['mean'])

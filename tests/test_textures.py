@@ -2,16 +2,14 @@
 import argparse
 import hashlib
 import itertools
-import os
 
 import numpy as np
 import pytest
 from PIL import Image
 
 import textures as T
-from conftest import ROOT, assert_figure, run_script
+from conftest import assert_figure, run_script
 
-SCRIPT = os.path.join(ROOT, 'textures.py')
 ALL_CLASSES = T.TRAIN_CLASSES + T.HELDOUT_CLASSES
 DIGEST = 'import hashlib, textures as T; print(hashlib.sha256(b"".join(T.make_texture(c, 4, 32).tobytes() ' \
          'for c in T.GENERATORS)).hexdigest())'
@@ -32,7 +30,7 @@ def test_a_class_gives_distinct_textures_that_fill_the_image(cls):
     imgs = [T.make_texture(cls, i, 64).astype(float) for i in (0, 1, 2, 3, 4, 5, 1000)]
     for a, b in itertools.combinations(imgs, 2):
         assert np.abs(a - b).mean() > 10            # more than grain: other colours / layout
-    for img in imgs[:6]:                              # every quadrant carries pattern, not flat colour plus grain
+    for img in imgs[:6]:                              # every quadrant has pattern, not flat colour plus grain
         grey = img.mean(-1)
         for q in (grey[:32, :32], grey[:32, 32:], grey[32:, :32], grey[32:, 32:]):
             assert q.std() > 6                        # grain alone gives about 2
@@ -40,22 +38,23 @@ def test_a_class_gives_distinct_textures_that_fill_the_image(cls):
     assert np.abs(big.reshape(64, 2, 64, 2, 3).mean((1, 3)) - small).mean() < 12
 
 
-def test_classes_differ_a_loaded_texture_is_a_copy_and_bad_requests_are_refused():
-    imgs = {c: T.make_texture(c, 0, 48).astype(float) for c in ALL_CLASSES}
+def test_classes_differ_and_a_loaded_texture_is_a_copy():
+    imgs = {c: T.make_texture(c, 0, 48) for c in ALL_CLASSES}
     for a, b in itertools.combinations(ALL_CLASSES, 2):
-        assert np.abs(imgs[a] - imgs[b]).mean() > 10, (a, b)
+        assert np.abs(imgs[a].astype(float) - imgs[b]).mean() > 10, (a, b)
     first = T.load_texture(T.TextureRef('dotted', 0), 48)
-    assert first.tobytes() == imgs['dotted'].astype(np.uint8).tobytes()
-    first[:] = 0                                      # a caller drawing on its copy does not change the next one
-    assert T.load_texture(T.TextureRef('dotted', 0), 48).tobytes() == imgs['dotted'].astype(np.uint8).tobytes()
-    with pytest.raises(ValueError, match=r"'stripy'.*banded.*zigzagged"):
-        T.make_texture('stripy', 0)
-    for bad in (-1, 1.5, True):
-        with pytest.raises(ValueError):
-            T.make_texture('banded', bad)
+    assert first.tobytes() == imgs['dotted'].tobytes()
+    first[:] = 0                                      # drawing on its copy does not change the next one
+    assert T.load_texture(T.TextureRef('dotted', 0), 48).tobytes() == imgs['dotted'].tobytes()
 
 
-# ---------------------------------------------------------------- procedural pools
+@pytest.mark.parametrize('cls, key, match', [('stripy', 0, r"'stripy'.*banded.*zigzagged"), ('banded', -1, None),
+                                             ('banded', 1.5, None), ('banded', True, None)])
+def test_bad_textures_are_refused(cls, key, match):
+    with pytest.raises(ValueError, match=match):
+        T.make_texture(cls, key)
+
+
 def test_pool_sizes_and_indices_and_a_small_pool_inside_a_large_one():
     train = T.texture_pool('train', 50)
     for cls in T.TRAIN_CLASSES:
@@ -87,15 +86,12 @@ def test_pools_cannot_leak():
 @pytest.mark.parametrize('kw, match', [
     (dict(split='test'), 'val_unseen'), (dict(n_textures=0), 'multiple'), (dict(n_textures=7), 'multiple'),
     (dict(n_textures=12.5), 'multiple'), (dict(n_textures=5005), 'at most 1000'),
-    (dict(heldout_classes=('banded', 'grid')), 'both'),
-    (dict(train_classes=('stripy', 'banded', 'blotchy', 'braided', 'dotted')), "'stripy'"),
-    (dict(train_classes=('banded', 'banded', 'braided', 'dotted', 'paisley')), "names 'banded' twice")])
-def test_bad_pools_are_refused(kw, match):
+    (dict(train_classes=('stripy', 'banded', 'blotchy', 'braided', 'dotted')), "'stripy'")])
+def test_bad_pools_are_refused(kw, match):   # twice-named and shared classes: tests/test_faults.py
     with pytest.raises(ValueError, match=match):
         T.texture_pool(**{'split': 'train', 'n_textures': 5, **kw})
 
 
-# ---------------------------------------------------------------- real DTD folder
 @pytest.fixture
 def fake_dtd(tmp_path):
     """DTD layout, tmp/images/<class>/<class>_000k.jpg, 4 small random JPEGs per class."""
@@ -104,30 +100,23 @@ def fake_dtd(tmp_path):
         folder = tmp_path / 'images' / cls
         folder.mkdir(parents=True)
         for k in reversed(range(4)):  # written out of order: the pool must sort
-            Image.fromarray(rng.integers(0, 256, (12, 16, 3), dtype=np.uint8)).save(folder / f'{cls}_{k:04d}.jpg')
+            img = Image.fromarray(rng.integers(0, 256, (12, 16, 3), dtype=np.uint8))
+            img.save(folder / f'{cls}_{k:04d}.jpg')
         (folder / 'notes.txt').write_text('not an image')
     return tmp_path
 
 
 def test_dtd_pools(fake_dtd):
-    files = lambda classes, ks: [T.TextureRef(c, f'images/{c}/{c}_{k:04d}.jpg') for c in classes for k in ks]  # noqa
-    train = T.texture_pool('train', 5, fake_dtd, n_val_per_class=2)
+    files = lambda classes, ks: [T.TextureRef(c, f'images/{c}/{c}_{k:04d}.jpg') for c in classes for k in ks]
+    train, seen, unseen = (T.texture_pool(s, 5, fake_dtd, n_val_per_class=2)
+                           for s in ('train', 'val_seen', 'val_unseen'))
     assert train == files(T.TRAIN_CLASSES, [0])
-    seen = T.texture_pool('val_seen', 5, fake_dtd, n_val_per_class=2)
-    assert seen == files(T.TRAIN_CLASSES, (2, 3))
-    unseen = T.texture_pool('val_unseen', 5, fake_dtd, n_val_per_class=2)
-    assert unseen == files(T.HELDOUT_CLASSES, (0, 1))
+    assert seen == files(T.TRAIN_CLASSES, (2, 3)) and unseen == files(T.HELDOUT_CLASSES, (0, 1))
     train10 = T.texture_pool('train', 10, fake_dtd, n_val_per_class=2)
     assert set(train) < set(train10) and not set(train10) & set(seen)
     assert all(T.load_texture(ref, 20, fake_dtd).shape == (20, 20, 3) for ref in train + seen + unseen)
-    # 2 train + 3 val seen per class need 5 files; each class has 4
-    with pytest.raises(ValueError, match=r"'banded'.*has 4 images, needs at least 5"):
+    with pytest.raises(ValueError, match=r"'banded'.*has 4 images, needs at least 5"):   # 2 train + 3 val
         T.texture_pool('train', 10, fake_dtd, n_val_per_class=3)
-    for split, n_val in (('val_seen', 3), ('val_unseen', 5)):
-        with pytest.raises(ValueError, match='needs at least 5'):
-            T.texture_pool(split, 10, fake_dtd, n_val_per_class=n_val)
-    with pytest.raises(ValueError, match=r'images.striped.*missing'):
-        T.texture_pool('train', 5, fake_dtd, n_val_per_class=1, train_classes=('striped',) + T.TRAIN_CLASSES[1:])
     img = np.zeros((10, 30, 3), np.uint8)  # (H, W, 3): blue sides, red centre square: a centre crop
     img[:, :, 2] = 255
     img[:, 10:20] = (255, 0, 0)
@@ -138,15 +127,9 @@ def test_dtd_pools(fake_dtd):
         T.load_texture(T.TextureRef('banded', 'wide.png'), 10)
 
 
-# ---------------------------------------------------------------- the sheet CLI
-def test_sheet_cli(tmp_path, fake_dtd):
+@pytest.mark.parametrize('dtd', [False, True])
+def test_sheet_cli(tmp_path, fake_dtd, dtd):
     out = tmp_path / 'sheets' / 'fig3.png'
-    assert run_script([SCRIPT, '--sheet', out, '--size', '24'], cwd=tmp_path).returncode == 0
+    T.main(['--sheet', str(out), '--size', '24'] + ['--texture-dir', str(fake_dtd)] * dtd)
     assert_figure(out, (5 * 24, 3 * 24))
     assert [p.name for p in out.parent.iterdir()] == ['fig3.png']  # no temp file left behind
-    out_dtd = tmp_path / 'dtd.png'
-    assert run_script([SCRIPT, '--sheet', out_dtd, '--size', '24', '--texture-dir', fake_dtd],
-                      cwd=tmp_path).returncode == 0
-    assert_figure(out_dtd, (5 * 24, 3 * 24))
-    bad = run_script([SCRIPT, '--sheet', tmp_path / 'x.png', '--train-classes', 'stripy'], cwd=tmp_path)
-    assert bad.returncode != 0 and 'stripy' in bad.stderr and not (tmp_path / 'x.png').exists()

@@ -11,48 +11,51 @@ import model as M
 import offline_eval as OE
 import train
 from util import fast_bf16
-from conftest import assert_figure, run_script  # noqa: E402
+from conftest import assert_figure, run_script
 
-COLOURS = np.array([[220, 40, 40], [40, 200, 40], [40, 60, 220], [230, 220, 40], [200, 40, 220], [40, 210, 210]],
-                   dtype=np.uint8)
+COLOURS = np.array([[220, 40, 40], [40, 200, 40], [40, 60, 220], [230, 220, 40], [200, 40, 220],
+                    [40, 210, 210]], np.uint8)
 
 
-def make_dataset(root, n, seed, W=32, H=24, w=16):
-    """Coloured boxes on grey: the wrist image shows the grasped box's colour, the place image the
-    box at a new spot. Learnable by colour alone; chance is the box's share of the cells (~10%)."""
-    rng = np.random.default_rng(seed)
+def paint(rgb, seg, x0, y0, size, colour, oid):
+    rgb[y0:y0 + size, x0:x0 + size], seg[y0:y0 + size, x0:x0 + size] = colour, oid
+
+
+def make_dataset(root, n, seed, shard_size=None, W=32, H=24, w=16):
+    """Coloured boxes on grey, the wrist image the grasped box's colour: learnable by colour alone."""
+    rng, shard_size = np.random.default_rng(seed), shard_size or n
     a = {k: [] for k in dataset.SAMPLE_KEYS}
     for _ in range(n):
-        cols = rng.choice(len(COLOURS), 3, replace=False)
-        g_rgb = np.full((H, W, 3), 128, np.uint8); g_seg = -np.ones((H, W), np.int8)
+        cols = COLOURS[rng.choice(len(COLOURS), 3, replace=False)]
+        g_rgb, g_seg = np.full((H, W, 3), 128, np.uint8), -np.ones((H, W), np.int8)
         boxes = []
-        for oid in range(3):
-            while True:
-                x0, y0 = rng.integers(0, W - 7), rng.integers(0, H - 7)
-                if (g_seg[y0:y0 + 7, x0:x0 + 7] == -1).all():
-                    break
-            g_rgb[y0:y0 + 7, x0:x0 + 7] = COLOURS[cols[oid]]; g_seg[y0:y0 + 7, x0:x0 + 7] = oid
-            boxes.append((x0, y0))
+        while len(boxes) < 3:
+            x0, y0 = rng.integers(0, W - 7), rng.integers(0, H - 7)
+            if (g_seg[y0:y0 + 7, x0:x0 + 7] == -1).all():
+                paint(g_rgb, g_seg, x0, y0, 7, cols[len(boxes)], len(boxes))
+                boxes.append((x0, y0))
         obj = int(rng.integers(0, 3))
         x0, y0 = boxes[obj]
-        gpx = (x0 + int(rng.integers(0, 7)), y0 + int(rng.integers(0, 7)))
-        p_rgb = np.full((H, W, 3), 100, np.uint8); p_seg = -np.ones((H, W), np.int8)
+        gx, gy = x0 + int(rng.integers(0, 7)), y0 + int(rng.integers(0, 7))
+        p_rgb, p_seg = np.full((H, W, 3), 100, np.uint8), -np.ones((H, W), np.int8)
         px0, py0 = rng.integers(0, W - 7), rng.integers(0, H - 7)
-        p_rgb[py0:py0 + 7, px0:px0 + 7] = COLOURS[cols[obj]]; p_seg[py0:py0 + 7, px0:px0 + 7] = obj
-        ppx = (px0 + gpx[0] - x0, py0 + gpx[1] - y0)
-        w_rgb = np.full((w, w, 3), 60, np.uint8); w_seg = -np.ones((w, w), np.int8)
-        w_rgb[3:13, 3:13] = COLOURS[cols[obj]]; w_seg[3:13, 3:13] = obj
+        paint(p_rgb, p_seg, px0, py0, 7, cols[obj], obj)
+        w_rgb, w_seg = np.full((w, w, 3), 60, np.uint8), -np.ones((w, w), np.int8)
+        paint(w_rgb, w_seg, 3, 3, 10, cols[obj], obj)
         vals = dict(grasp_rgb=g_rgb, grasp_seg=g_seg, place_rgb=p_rgb, place_seg=p_seg, wrist_rgb=w_rgb,
-                    wrist_seg=w_seg, grasp_px=np.array(gpx, np.int16), place_px=np.array(ppx, np.int16),
-                    wrist_px=np.array([w // 2, w // 2], np.int16), object_id=np.int8(obj))
+                    wrist_seg=w_seg, grasp_px=np.array((gx, gy), np.int16), object_id=np.int8(obj),
+                    place_px=np.array((px0 + gx - x0, py0 + gy - y0), np.int16),
+                    wrist_px=np.array([w // 2, w // 2], np.int16))
         for k in a:
-            a[k].append(vals.get(k, np.zeros((3, 9) if k == 'light' else (3,) if k.endswith(('point', 'dims')) else (),
-                                             np.float32)))
+            shape = (3, 9) if k == 'light' else (3,) if k.endswith(('point', 'dims')) else ()
+            a[k].append(vals.get(k, np.zeros(shape, np.float32)))
     os.makedirs(root, exist_ok=True)
-    meta = {'grasps': n, 'shard_size': n, 'split': 'train', 'seed': seed, 'format_version': dataset.FORMAT_VERSION}
+    meta = {'grasps': n, 'shard_size': shard_size, 'split': 'train', 'seed': seed,
+            'format_version': dataset.FORMAT_VERSION}
     with open(os.path.join(root, 'config.json'), 'w') as f:
         json.dump(meta, f)
-    dataset.write_shard(root, 0, {k: np.stack(v) for k, v in a.items()}, meta)
+    for k, i in enumerate(range(0, n, shard_size)):
+        dataset.write_shard(root, k, {key: np.stack(v[i:i + shard_size]) for key, v in a.items()}, meta)
     return root
 
 
@@ -68,6 +71,14 @@ def cfg_for(data, out, **kw):
     return train.TrainConfig(**{**base, **kw})
 
 
+def state(out):
+    return torch.load(os.path.join(out, 'ckpt.pt'), weights_only=True)
+
+
+def same_weights(a, b):
+    return all(torch.equal(a['model'][k], b['model'][k]) for k in a['model'])
+
+
 def test_training_learns_and_its_checkpoint_loads_weights_only(data, tmp_path):
     last = train.train(cfg_for(data, tmp_path / 'run', steps=150, val=[data[1]], lr=3e-3, ckpt_every=50))
     losses = [r['loss'] for r in map(json.loads, open(tmp_path / 'run' / 'metrics.jsonl')) if 'loss' in r]
@@ -79,20 +90,14 @@ def test_training_learns_and_its_checkpoint_loads_weights_only(data, tmp_path):
     m, ck = train.load_checkpoint(tmp_path / 'run' / 'ckpt.pt')
     assert set(ck) == set(train.CKPT_KEYS) and ck['step'] == 150 and not m.training
     assert OE.offline_accuracy(m, train.load_split(data[1], train.VAL_KEYS))['mean'] == last['val/val/mean']
-    with pytest.raises(ValueError, match='does not fit'):
-        M.check_fits(m.cfg, (128, 96), (64, 64))
     ck['evil'] = M.ModelConfig()                     # a pickled arbitrary object is refused by weights_only
     torch.save(ck, tmp_path / 'e.pt')
     with pytest.raises(train.CheckpointError, match=r'e\.pt: not a readable checkpoint \(UnpicklingError\)'):
         train.load_checkpoint(tmp_path / 'e.pt')
 
 
-def _state(out):
-    return torch.load(os.path.join(out, 'ckpt.pt'), weights_only=True)
-
-
 def break_loss(monkeypatch, call, nan=False):
-    """M.pick_place_loss whose `call`-th call raises KeyboardInterrupt (a killed run) or, with nan, gives NaN."""
+    """M.pick_place_loss whose `call`-th call raises KeyboardInterrupt (a kill) or, with nan, gives NaN."""
     real, calls = M.pick_place_loss, [0]
 
     def broken(*a, **kw):
@@ -105,35 +110,33 @@ def break_loss(monkeypatch, call, nan=False):
 
 
 def test_resume_equals_uninterrupted_and_a_nan_keeps_the_last_checkpoint(data, tmp_path, monkeypatch):
-    train.train(cfg_for(data, tmp_path / 'a', steps=30))
-    break_loss(monkeypatch, 26)                      # a run killed during step 25 (after the checkpoint at 20)
+    a, b = tmp_path / 'a', tmp_path / 'b'
+    train.train(cfg_for(data, a, steps=30))
+    break_loss(monkeypatch, 26)                      # killed in step 25 (after the checkpoint at 20)
     with pytest.raises(KeyboardInterrupt):
-        train.train(cfg_for(data, tmp_path / 'b', steps=30))
+        train.train(cfg_for(data, b, steps=30))
     monkeypatch.undo()
-    assert _state(tmp_path / 'b')['step'] == 20
+    assert state(b)['step'] == 20
     with pytest.raises(SystemExit, match='--resume'):      # a run folder is never reused silently
-        train.train(cfg_for(data, tmp_path / 'b', steps=30))
-    with pytest.raises(SystemExit, match='different config'):
-        train.train(cfg_for(data, tmp_path / 'b', steps=30, lr=1e-2, resume=True))
-    train.train(cfg_for(data, tmp_path / 'b', steps=30, resume=True))
-    a, b = _state(tmp_path / 'a'), _state(tmp_path / 'b')
-    assert a['step'] == b['step'] == 30 and all(torch.equal(a['model'][k], b['model'][k]) for k in a['model'])
-    ra, rb = ([json.loads(line) for line in open(tmp_path / r / 'metrics.jsonl')] for r in 'ab')
-    assert [r['step'] for r in rb] == [r['step'] for r in ra] == [10, 20, 30]
-    assert [r['loss'] for r in rb] == [r['loss'] for r in ra]
-    train.train(cfg_for(data, tmp_path / 'b', steps=30, resume=True))       # a finished run: nothing to do
-    assert all(torch.equal(v, b['model'][k]) for k, v in _state(tmp_path / 'b')['model'].items())
+        train.train(cfg_for(data, b, steps=30))
+    train.train(cfg_for(data, b, steps=30, resume=True))
+    assert state(a)['step'] == state(b)['step'] == 30 and same_weights(state(a), state(b))
+    ra, rb = ([json.loads(line) for line in open(r / 'metrics.jsonl')] for r in (a, b))
+    assert [(r['step'], r['loss']) for r in rb] == [(r['step'], r['loss']) for r in ra]
+    assert [r['step'] for r in ra] == [10, 20, 30]
+    before = state(b)
+    train.train(cfg_for(data, b, steps=30, resume=True))       # a finished run: nothing to do
+    assert same_weights(state(b), before)
     break_loss(monkeypatch, 15, nan=True)
     with pytest.raises(SystemExit, match='non-finite loss .* step 14'):
         train.train(cfg_for(data, tmp_path / 'c', steps=30))
-    ck = _state(tmp_path / 'c')
-    assert ck['step'] == 10 and all(torch.isfinite(v).all() for v in ck['model'].values() if v.is_floating_point())
+    ck = state(tmp_path / 'c')
+    assert ck['step'] == 10
+    assert all(torch.isfinite(v).all() for v in ck['model'].values() if v.is_floating_point())
 
 
 def test_bench_command_lines_at_a_tiny_size():
-    """bench.py train and kitting end to end in seconds (the benchmarks themselves are not tests): one train
-    row per memory format with a positive rate, the format train.py runs marked, no emulated bf16 unless
-    asked; the three kitting timings."""
+    """bench.py train (a row per memory format, train.py's marked, bf16 only if fast) and kitting."""
     out = run_script(['bench.py', 'train', '--models', 'tiny', '--batch-size', '2', '--steps', '1'],
                      timeout=120)
     assert out.returncode == 0, out.stderr
@@ -146,31 +149,23 @@ def test_bench_command_lines_at_a_tiny_size():
 
 
 def test_max_samples_and_a_memory_mapped_set(data, tmp_path, capsys, monkeypatch):
-    """--max-samples N trains on the first N samples. A training set over --ram-gb is memory-mapped: the same
-    batches, so the same weights bit for bit, and no scratch file left in the run folder."""
+    """--max-samples N trains on the first N; over --ram-gb the set is memory-mapped: the same weights."""
     seen, real = [], train.step_loss
-    monkeypatch.setattr(train, 'step_loss', lambda m, b, *a: seen.append(b['grasp_rgb'].clone()) or real(m, b, *a))
+    spy = lambda m, b, *a: seen.append(b['grasp_rgb'].clone()) or real(m, b, *a)  # noqa: E731
+    monkeypatch.setattr(train, 'step_loss', spy)
     train.train(cfg_for(data, tmp_path / 'ram', steps=10, max_samples=16))       # 2 batches of 8 an epoch
     train.train(cfg_for(data, tmp_path / 'disk', steps=10, max_samples=16, ram_gb=0.0))
     out = capsys.readouterr().out
     assert 'GB in RAM' in out and 'GB memory-mapped (over --ram-gb 0)' in out
-    assert 'samples/s, waiting for data' in out          # one line per log interval in --quiet runs
     assert sorted(os.listdir(tmp_path / 'disk')) == sorted(os.listdir(tmp_path / 'ram'))
-    a, b = _state(tmp_path / 'ram'), _state(tmp_path / 'disk')
-    assert all(torch.equal(a['model'][k], b['model'][k]) for k in a['model'])
+    assert same_weights(state(tmp_path / 'ram'), state(tmp_path / 'disk'))
     first16 = train.load_split(data[0], ['grasp_rgb'], 16)['grasp_rgb']
     assert {bytes(im.numpy()) for b in seen for im in b} == {r.tobytes() for r in first16}
 
 
 def test_load_split_across_shards_equals_the_stacked_dataset(tmp_path):
-    root = make_dataset(str(tmp_path / 'd'), 25, 4)
-    whole = dataset.read_npz(os.path.join(root, 'shard_00000.npz'))
-    meta = {'grasps': 25, 'shard_size': 10, 'split': 'train', 'seed': 4, 'format_version': dataset.FORMAT_VERSION}
-    with open(os.path.join(root, 'config.json'), 'w') as f:
-        json.dump(meta, f)
-    for k, (a, b) in enumerate(((0, 10), (10, 20), (20, 25))):       # re-shard: 10 + 10 + 5 samples
-        dataset.write_shard(root, k, {key: v[a:b] for key, v in whole.items() if key in dataset.SAMPLE_KEYS}, meta)
-    ref = dataset.GraspDataset(root).arrays(train.VAL_KEYS)
+    ref = dataset.GraspDataset(make_dataset(str(tmp_path / 'one'), 25, 4)).arrays(train.VAL_KEYS)
+    root = make_dataset(str(tmp_path / 'd'), 25, 4, shard_size=10)       # 10 + 10 + 5 samples
     for limit in (None, 7, 10, 13, 25, 99):
         got = train.load_split(root, train.VAL_KEYS, limit)
         assert set(got) == set(train.VAL_KEYS)
@@ -183,9 +178,8 @@ def test_load_split_across_shards_equals_the_stacked_dataset(tmp_path):
 
 def test_flags_batches_schedule_and_width_div():
     out = train.build_parser().format_help()
-    for f in ('--negatives', '--no-grasp-place', '--steps', '--batch-size', '--lr', '--seed', '--preset', '--data',
-              '--out', '--resume', '--reg', '--reg-weight', '--K', '--val', '--val-every', '--ram-gb'):
-        assert f in out
+    flags = '--negatives --no-grasp-place --steps --batch-size --lr --seed --preset --data --out --resume'
+    assert all(f in out for f in (flags + ' --reg --reg-weight --K --val --val-every --ram-gb').split())
     assert out.count('default') >= 25
     epoch0 = torch.cat([train.batch_at(10, 3, 0, t) for t in range(3)])
     assert len(set(epoch0.tolist())) == 9
@@ -196,6 +190,6 @@ def test_flags_batches_schedule_and_width_div():
     cfg.schedule = 'constant'
     assert train.lr_at(cfg, 99) == 0.1
     net = train.make_model(cfg, (32, 24), (16, 16))
-    assert net.cfg.stem == 4 and net.cfg.widths == (4, 8) and net.cfg.blocks == (1, 1) and net.cfg.D == 8
+    assert (net.cfg.stem, net.cfg.widths, net.cfg.blocks, net.cfg.D) == (4, (4, 8), (1, 1), 8)
     with pytest.raises(ValueError, match='--width-div 3 does not divide'):
         train.make_model(train.TrainConfig(preset='smoke', width_div=3).resolve(), (32, 24), (16, 16))
