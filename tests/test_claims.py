@@ -1,21 +1,17 @@
 """claims.py: each claim of the paper's Table I text called on constructed runs of known differences."""
 import math
-import os
-import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), '..'))
-import claims  # noqa: E402
-import table1  # noqa: E402
+import claims
+import table1
 
 FULL = table1.FULL_METHOD
 EPISODES = np.repeat(np.arange(30), 4)          # 30 episodes of 4 samples
 
 
 def run(T, variant, seed, hit_rate):
-    """A record of a run whose per-sample values on every split are 1 for the first `hit_rate` of the samples
-    of each episode (the same samples on every split), so its accuracy is hit_rate exactly."""
+    """A run's record: on every split the first `hit_rate` of each episode's samples hit, the rest miss."""
     k = round(4 * hit_rate)
     vals = np.tile(np.r_[np.ones(k), np.zeros(4 - k)], 30)
     return {'textures': T, 'variant': variant, 'seed': seed, 'acc': {s: hit_rate for s in table1.SPLITS},
@@ -27,7 +23,7 @@ def claim_of(text_start, records):
     return claims.call(c, records)
 
 
-def test_a_difference_is_called_only_with_two_seeds_per_arm():
+def test_a_difference_is_called_only_with_two_seeds_per_arm_and_no_harder_within_its_margin():
     best = '10 textures: Gamma + Full + Grasp:Place is best (against Gamma)'
     recs = [run(10, FULL, 0, 1.0), run(10, FULL, 1, 0.75), run(10, 'gamma', 0, 0.25)]
     r = claim_of(best, recs)
@@ -35,11 +31,8 @@ def test_a_difference_is_called_only_with_two_seeds_per_arm():
     assert r['diff'] == 87.5 - 25.0 and r['lo'] > 0
     recs.append(run(10, 'gamma', 1, 0.25))
     assert claim_of(best, recs)['call'] == 'confirmed'
-    flipped = [run(10, FULL, 0, 0.25), run(10, FULL, 1, 0.25), run(10, 'gamma', 0, 1.0), run(10, 'gamma', 1, 1.0)]
+    flipped = [run(10, v, s, 0.25 if v == FULL else 1.0) for v in (FULL, 'gamma') for s in (0, 1)]
     assert claim_of(best, flipped)['call'] == 'contradicted'
-
-
-def test_no_harder_allows_a_drop_within_the_margin():
     r = claim_of('new textures are no harder', [run(50, FULL, s, 0.75) for s in (0, 1)])   # no drop at all
     assert r['call'] == 'confirmed' and r['diff'] == 0.0
 
@@ -54,9 +47,7 @@ def test_claims_md_has_a_row_per_claim(tmp_path):
 
 
 def test_seeds_needed_counts_the_test_samples_share_that_seeds_do_not_shrink():
-    """With the seeds' variance alone, 2 (1.96 sd / gap)^2 seeds (sd = 7.07, gap 2.5 points); with a measured
-    standard error whose samples' share leaves room, more; where that share alone reaches the line, none
-    suffice (inf); never fewer than the seeds that already failed to resolve it."""
+    """2 (1.96 sd / gap)^2 from the seeds alone; more with the samples' share; inf where it fills the gap."""
     recs = [run(10, FULL, 0, 0.75), run(10, FULL, 1, 0.5), run(10, 'gamma', 0, 0.6), run(10, 'gamma', 1, 0.6)]
     for r in recs:
         r['acc']['val_unseen'] = {0: 0.7, 1: 0.6}.get(r['seed']) if r['variant'] == FULL else 0.625
@@ -64,7 +55,7 @@ def test_seeds_needed_counts_the_test_samples_share_that_seeds_do_not_shrink():
     seeds_var = 2 * np.std([70, 60], ddof=1) ** 2
     assert claims.seeds_needed(recs, c, 2.5) == int(np.ceil(seeds_var / (2.5 / 1.96) ** 2))
     se = np.sqrt(seeds_var / 2 + 1.0)                               # 1 point^2 of the samples' share, 2 seeds
-    assert claims.seeds_needed(recs, c, 2.5, se, 2) == int(np.ceil(seeds_var / ((2.5 / 1.96) ** 2 - 1.0))) > \
-        claims.seeds_needed(recs, c, 2.5)
-    assert claims.seeds_needed(recs, c, 2.5, np.sqrt(seeds_var / 2 + 2.0), 2) == math.inf    # 1.96^2 * 2 > 2.5^2
-    assert claims.seeds_needed(recs, c, 50.0, se, 3) == 4                                      # more than 3
+    more = claims.seeds_needed(recs, c, 2.5, se, 2)
+    assert more == int(np.ceil(seeds_var / ((2.5 / 1.96) ** 2 - 1.0))) > claims.seeds_needed(recs, c, 2.5)
+    assert claims.seeds_needed(recs, c, 2.5, np.sqrt(seeds_var / 2 + 2.0), 2) == math.inf   # 1.96^2 2 > 2.5^2
+    assert claims.seeds_needed(recs, c, 50.0, se, 3) == 4        # never fewer than the seeds that failed

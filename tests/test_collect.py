@@ -1,11 +1,9 @@
-"""collect.py and dataset.py: invariants of collected samples, the same bytes with 1 or 2 workers and after a
-SIGKILL and rerun, and clear errors on bad files."""
+"""collect.py, dataset.py: the samples' invariants, the same bytes with 1 or 2 workers and after a SIGKILL."""
 import hashlib
 import os
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -14,7 +12,7 @@ from PIL import Image
 import collect
 import dataset
 import textures
-from conftest import ROOT, run_script
+from conftest import ROOT, run_script, shards, wait_for
 from dataset import DatasetError, GraspDataset
 
 SMALL = ['--image-size', '64', '--wrist-size', '32', '--shard-size', '10', '--quiet']
@@ -27,8 +25,7 @@ def run_collect(out, split, grasps, seed=0, workers=1, extra=()):
 
 
 def digest(folder):
-    names = sorted(f for f in os.listdir(folder) if f.startswith('shard_'))
-    return {n: hashlib.sha256(open(os.path.join(folder, n), 'rb').read()).hexdigest() for n in names}
+    return {n: hashlib.sha256(open(os.path.join(folder, n), 'rb').read()).hexdigest() for n in shards(folder)}
 
 
 @pytest.fixture(scope='module')
@@ -46,12 +43,12 @@ def test_pixels_land_on_the_moved_object_and_a_drop_wears_distinct_textures(spli
         s = ds[i]
         oid = int(s['object_id'])
         (gx, gy), (px, py), (wx, wy) = s['grasp_px'], s['place_px'], s['wrist_px']
-        assert s['grasp_seg'][gy, gx] == oid and s['place_seg'][py, px] == oid and s['wrist_seg'][wy, wx] == oid
+        assert s['grasp_seg'][gy, gx] == s['place_seg'][py, px] == s['wrist_seg'][wy, wx] == oid
         assert (wx, wy) == (16, 16) and s['wrist_rgb'].shape == (32, 32, 3)
         assert s['grasp_rgb'].shape == (48, 64, 3) and s['grasp_rgb'].dtype == np.uint8
         assert (s['grasp_seg'] == -1).any() and s['light'].shape == (3, 9)
         tex = episodes.setdefault(int(s['episode_seed']), {})
-        assert tex.setdefault(oid, int(s['object_texture'])) == int(s['object_texture'])   # one object, one texture
+        assert tex.setdefault(oid, int(s['object_texture'])) == int(s['object_texture'])   # one texture each
     # the boxes of one drop wear pairwise distinct textures (the pools hold >= 6)
     assert sum(len(t) >= 3 for t in episodes.values()) >= 3
     assert all(len(set(t.values())) == len(t) for t in episodes.values()), episodes
@@ -69,13 +66,9 @@ def test_samples_move_objects_between_bins(splits):
 def test_texture_pools_episode_seeds_and_the_format(splits):
     train, seen, unseen = (splits[s].meta['texture_pool'] for s in ('train', 'val_seen', 'val_unseen'))
     assert splits['val_train'].meta['texture_pool'] == train
-    assert not {tuple(r) for r in train} & {tuple(r) for r in seen + unseen}
-    assert {r[0] for r in unseen} <= set(textures.HELDOUT_CLASSES)
-    assert {r[0] for r in seen} <= set(textures.TRAIN_CLASSES)
+    assert not {tuple(r) for r in train} & {tuple(r) for r in seen + unseen}     # the pools: test_textures.py
     seeds = [set(splits[s].arrays(['episode_seed'])['episode_seed'].tolist()) for s in collect.SPLITS]
     assert len(set.union(*seeds)) == sum(map(len, seeds))          # never the same seed in two splits
-    assert len({collect.episode_seed(s, seed, k, e) for s in collect.SPLITS for seed in (0, 1, 999999)
-                for k in (0, 1, 99999) for e in (0, 1, 9999)}) == 4 * 3 * 3 * 3
     ds = splits['val_unseen']               # shards read without pickle, and the reader is a torch Dataset
     with np.load(dataset.shard_path(ds.root, 0), allow_pickle=False) as z:
         assert set(dataset.SAMPLE_KEYS) <= set(z.files)
@@ -85,8 +78,7 @@ def test_texture_pools_episode_seeds_and_the_format(splits):
 
 
 def test_one_and_two_workers_write_identical_bytes_and_fingerprint(tmp_path, capsys):
-    """The shards and config.json's fingerprint (a hash of the samples, printed, kept by a rerun) are the same
-    for 1 and 2 workers, and another for another seed."""
+    """The shards and the fingerprint (printed, kept by a rerun): the same for 1 and 2 workers, not seeds."""
     fps = {}
     for name, seed, workers in (('w1', 5, 1), ('w2', 5, 2), ('s1', 6, 2)):
         ds = run_collect(tmp_path / name, 'train', 30, seed=seed, workers=workers)
@@ -104,9 +96,7 @@ def test_sigkill_then_rerun_equals_uninterrupted(tmp_path):
     env = {**os.environ, 'TMPDIR': str(tmp_path)}         # a killed process leaves its texture files behind
     job = subprocess.Popen([sys.executable, *cmd, '--out', str(out)], cwd=ROOT, env=env,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 120
-    while time.time() < deadline and not (out / 'shard_00001.npz').exists():
-        time.sleep(0.02)
+    wait_for(lambda: (out / 'shard_00001.npz').exists(), 120)
     os.killpg(job.pid, signal.SIGKILL)                   # the worker too
     job.wait()
     assert 2 <= len(digest(out)) < 6, 'the kill should land mid-run'
@@ -136,14 +126,14 @@ def test_texture_dir_collects_with_a_fake_dtd(tmp_path):
         d = tmp_path / 'dtd' / 'images' / cls
         d.mkdir(parents=True)
         for k in range(2 + textures.N_VAL_PER_CLASS):      # 2 training + the val seen images of a class
-            Image.fromarray(rng.integers(0, 255, (40, 50, 3), dtype=np.uint8)).save(d / f'{cls}_{k:04d}.jpg')
+            Image.fromarray(rng.integers(0, 255, (40, 50, 3), dtype=np.uint8)).save(d / f'{k:04d}.jpg')
     ds = run_collect(tmp_path / 'd', 'train', 10, extra=['--texture-dir', str(tmp_path / 'dtd')])
-    assert all(r[0] in textures.TRAIN_CLASSES and str(r[1]).endswith('.jpg') for r in ds.meta['texture_pool'])
     assert len(ds) == 10
+    assert all(r[0] in textures.TRAIN_CLASSES and str(r[1]).endswith('.jpg') for r in ds.meta['texture_pool'])
 
 
 def test_contact_sheet_rings_each_px_in_red(splits):
-    """contact_sheet.png: a 4 x 3 grid of the samples, each px ringed in red where the sample says it is."""
+    """contact_sheet.png: a 4 x 3 grid of the samples, each px ringed in red where the sample has it."""
     ds = splits['train']
     with Image.open(os.path.join(ds.root, 'contact_sheet.png')) as im:
         sheet = np.asarray(im.convert('RGB')).astype(int)

@@ -1,5 +1,4 @@
-"""presets.py is the one home of the per-scale settings and the splits: the scripts read it, and their --help
-texts show what it holds; reproduce.py's plan of the stages."""
+"""presets.py, the one home of the per-scale settings and splits, shown by --help; reproduce.py's plan."""
 import shlex
 
 import pytest
@@ -36,13 +35,12 @@ def test_help_texts_are_built_from_the_presets(monkeypatch, capsys):
         reproduce.main(['--help'])
     out = ' '.join(capsys.readouterr().out.split())
     assert 'quick 1234' in out and 'paper 77' in out and 'smoke 9' in out
-    for flag in ('--train-grasps', '--val-grasps', '--steps', '--episodes', '--batch-size', '--jobs', '--gpus'):
-        assert flag in out, flag
+    flags = '--train-grasps --val-grasps --steps --episodes --batch-size --jobs --gpus'
+    assert all(f in out for f in flags.split())
 
 
 def test_no_reported_split_in_any_sizing_default():
-    """Val Seen and Val Unseen are the reported test columns: no default of presets.py or of train.py's
-    flags names one, so nothing is sized on them."""
+    """Val Seen and Val Unseen, the reported columns: no default of presets.py or train.py names one."""
     assert set(presets.REPORTED_SPLITS) == set(presets.SPLITS) - {'train', 'val_train'}
     defaults = [presets.PRESETS, presets.MODELS, vars(train.TrainConfig())]
     assert not [r for r in presets.REPORTED_SPLITS if r in repr(defaults)]
@@ -61,9 +59,7 @@ def commands(tmp_path, capsys, *flags):
 
 
 def test_print_commands_lists_every_stage_in_order(tmp_path, capsys):
-    """Every command of the reproduction, one per line under its stage's heading, in stage order, whatever
-    is finished; nothing is run or written. --table both: the train and eval stages again on
-    ROOT/runs_as_written with the loss as written; the eval jobs score every validation sample."""
+    """One command a line under its stage's heading, nothing run; --table both: the loss as written again."""
     stages = commands(tmp_path, capsys, '--jobs', '2', '--table', 'both', '--val-grasps', '37')
     scripts = [[a[1].split('/')[-1] for a in s] for s in stages.values()]
     assert scripts == [['collect.py'] * 6 + ['textures.py'], ['train.py'] * 14, ['offline_eval.py'] * 6,

@@ -34,14 +34,14 @@ def test_back_projection_lands_on_box_surfaces_and_image_axes(cell):
         half = np.array(cell.specs[int(view.seg[y, x])].dims) / 2
         dist.append(np.min(np.abs(local - half)) if np.all(local <= half + 0.005) else 1.0)
     assert np.median(dist) < 0.001 and np.percentile(dist, 95) < 0.005      # metres
-    # project() inverts back_project exactly
-    xy, d = cell.cams['grasp'].project(pts)
+    xy, d = cell.cams['grasp'].project(pts)                                  # inverts back_project exactly
     assert np.allclose(xy, np.stack([xs, ys], 1), atol=1e-6) and np.allclose(d, view.depth[ys, xs], atol=1e-5)
     # image x runs along world +x, image y along world -y; the bin centre is seen at the image centre
     cell.reset()
     cx, cy = sim.BIN_CENTRES['place']
     cam = cell.cams['place']
-    ((x0, y0), (x1, _), (_, y1)), _ = cam.project(np.array([[cx, cy, 0], [cx + 0.1, cy, 0], [cx, cy + 0.1, 0]]))
+    ((x0, y0), (x1, _), (_, y1)), _ = cam.project(np.array([[cx, cy, 0], [cx + 0.1, cy, 0],
+                                                            [cx, cy + 0.1, 0]]))
     assert abs(x0 - (cam.W - 1) / 2) < 1e-4 and abs(y0 - (cam.H - 1) / 2) < 1e-4 and x1 > x0 and y1 < y0
     oid = cell.add_object(sim.ObjectSpec((0.05, 0.05, 0.03), 0.1, 0), [cx + 0.08, cy + 0.05, 0.015])
     view = cell.render_bin('place', np.random.default_rng(0))
@@ -53,8 +53,7 @@ def test_back_projection_lands_on_box_surfaces_and_image_axes(cell):
 def test_grasp_holds_face_up_and_wrist_centre_is_the_grasp_point(cell):
     rng = np.random.default_rng(2)
     cell.reset()
-    # a box lying on its side: its +x face looks up
-    q = p.getQuaternionFromEuler([0, -np.pi / 2, 0])
+    q = p.getQuaternionFromEuler([0, -np.pi / 2, 0])             # a box on its side: its +x face looks up
     cx, cy = sim.BIN_CENTRES['grasp']
     oid = cell.add_object(sim.ObjectSpec((0.04, 0.08, 0.06), 0.1, 1), [cx, cy, 0.021], q)
     cell.settle()
@@ -80,14 +79,13 @@ def test_place_lands_the_point_and_escaped_boxes_are_removed(cell):
     cell.place(held, target)
     got = cell.to_world(oid, held.local_point)
     assert np.allclose(got[:2], target, atol=0.005) and abs(got[2] - 0.03) < 0.005
-    stray = cell.add_object(sim.ObjectSpec((0.05, 0.05, 0.05), 0.1, 0), [0.0, 0.5, 0.3])   # between and beside the bins
+    stray = cell.add_object(sim.ObjectSpec((0.05, 0.05, 0.05), 0.1, 0), [0.0, 0.5, 0.3])   # beside the bins
     cell.settle()
     assert cell.remove_escaped() == [stray] and stray not in cell.objects and oid in cell.objects
 
 
 def test_a_cells_texture_files_hold_its_pixels_and_go_with_it():
-    """One PNG per pool texture, with its exact pixels, in this process's temp folder (gone when it exits);
-    close() removes them, so a process that builds many cells does not pile them up."""
+    """One PNG of its exact pixels per texture, in the process's temp folder; close() and exit remove it."""
     a, b = np.zeros((8, 8, 3), np.uint8), np.ones((8, 8, 3), np.uint8)
     c = sim.Cell([a, b, a], 32, 16)
     files = c._tex_files
@@ -97,6 +95,7 @@ def test_a_cells_texture_files_hold_its_pixels_and_go_with_it():
             assert np.array_equal(np.asarray(im), img)
     c.close()
     assert not any(os.path.exists(f) for f in files) and os.path.isdir(sim._texture_folder)
-    out = run_script(['-c', 'import numpy as np, sim; print(sim.texture_file(np.zeros((4, 4, 3), np.uint8)))'])
+    code = 'import numpy as np, sim; print(sim.texture_file(np.zeros((4, 4, 3), np.uint8)))'
+    out = run_script(['-c', code])
     assert out.returncode == 0 and out.stdout.strip().endswith('.png'), out.stderr
     assert not os.path.exists(os.path.dirname(out.stdout.strip()))

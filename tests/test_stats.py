@@ -1,15 +1,17 @@
 """stats.py: the intervals and the paired test against hand computations on small tables."""
 import itertools
-import os
-import sys
 from collections import Counter
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), '..'))
-import kitting_report as KR  # noqa: E402
-import stats  # noqa: E402
+import kitting_report as KR
+import stats
+
+
+def shares(values, groups, seeds, n, seed):          # {replicate: its share of n}, one arm
+    reps = stats._replicates([stats._tables(values, groups, seeds)], n, np.random.default_rng(seed))
+    return {v: k / n for v, k in Counter(np.round(reps, 9)).items()}
 
 
 def test_wilson_and_mcnemar_by_hand():
@@ -20,7 +22,8 @@ def test_wilson_and_mcnemar_by_hand():
     a = np.array([1, 0, 0, 0, 0, 0, 0, 1, 1, 0], bool)
     b = np.array([0, 1, 1, 1, 1, 1, 1, 1, 1, 0], bool)
     assert stats.mcnemar_exact(a, b) == stats.mcnemar_exact(b, a) == pytest.approx(0.125, abs=1e-15)
-    assert stats.mcnemar_exact([1, 1, 1, 0, 0, 0], [0, 0, 0, 1, 1, 1]) == stats.mcnemar_exact([1, 0], [1, 0]) == 1.0
+    assert stats.mcnemar_exact([1, 1, 1, 0, 0, 0], [0, 0, 0, 1, 1, 1]) == 1.0
+    assert stats.mcnemar_exact([1, 0], [1, 0]) == 1.0
     assert stats.mcnemar_exact([0] * 1000, [1] * 1000) == 2 / 2 ** 1000          # exact, not 0 or nan
     with pytest.raises(ValueError):
         stats.mcnemar_exact([1, 0], [1])
@@ -31,17 +34,16 @@ def test_bootstrap_known_interval_by_enumeration():
     # (5.9 %), so the 2.5 % quantile is sum 2 (mean 0.5) and by symmetry the 97.5 % one sum 10 (mean 2.5);
     # the same with groups of two equal samples: groups are what is resampled
     assert stats.bootstrap_ci([0, 1, 2, 3], n_boot=100_000) == (1.5, 0.5, 2.5)
-    assert stats.bootstrap_ci([0, 0, 1, 1, 2, 2, 3, 3], [0, 0, 1, 1, 2, 2, 3, 3], n_boot=100_000) == (1.5, 0.5, 2.5)
+    pairs = [0, 0, 1, 1, 2, 2, 3, 3]
+    assert stats.bootstrap_ci(pairs, pairs, n_boot=100_000) == (1.5, 0.5, 2.5)
     # unequal groups weigh by their samples: A four hits, B two misses: AA 1 (1/4), AB 4/6 (1/2), BB 0 (1/4)
-    reps = Counter(np.round(stats._replicates([stats._tables([1, 1, 1, 1, 0, 0], [7, 7, 7, 7, 9, 9], None)],
-                                              40_000, np.random.default_rng(0)), 9))
-    assert set(reps) == {0.0, round(4 / 6, 9), 1.0} and reps[round(4 / 6, 9)] / 40_000 == pytest.approx(0.5, abs=0.01)
+    got = shares([1, 1, 1, 1, 0, 0], [7, 7, 7, 7, 9, 9], None, 40_000, 0)
+    assert set(got) == {0.0, round(4 / 6, 9), 1.0} and got[round(4 / 6, 9)] == pytest.approx(0.5, abs=0.01)
     assert stats.bootstrap_ci([1, 1, 1, 1, 0, 0], [7, 7, 7, 7, 9, 9]) == pytest.approx((4 / 6, 0.0, 1.0))
 
 
 def test_two_level_bootstrap_matches_enumeration():
-    """Seeds and episodes (shared by the seeds of a draw) resampled: the replicates' distribution is the
-    exact one, enumerated over every draw of both."""
+    """Seeds and episodes (shared by a draw's seeds) resampled: the replicates' enumerated distribution."""
     table = [[[0.0], [1.0, 1.0], [0.0, 1.0]],           # seed 0: three episodes of 1, 2, 2 samples
              [[1.0], [1.0, 1.0], [1.0, 0.0]]]           # seed 1: the same episodes
     values, groups, seeds = (list(t) for t in zip(*[(v, g, 10 + s) for s, row in enumerate(table)
@@ -51,15 +53,14 @@ def test_two_level_bootstrap_matches_enumeration():
         m = [sum(sum(table[s][g]) for g in gs) / sum(len(table[s][g]) for g in gs) for s in range(2)]
         for ss in itertools.product(range(2), repeat=2):
             exact[round(sum(m[s] for s in ss) / 2, 9)] += 1 / (3 ** 3 * 2 ** 2)
-    n = 200_000
-    reps = Counter(np.round(stats._replicates([stats._tables(values, groups, seeds)], n, np.random.default_rng(1)), 9))
-    assert set(reps) <= set(exact)
+    got = shares(values, groups, seeds, 200_000, 1)
+    assert set(got) <= set(exact)
     for v, p in exact.items():
-        assert reps[v] / n == pytest.approx(p, abs=0.005), v
-    assert stats.bootstrap_ci(values, groups, seeds)[0] == pytest.approx((3 / 5 + 4 / 5) / 2)   # mean of seeds
+        assert got.get(v, 0) == pytest.approx(p, abs=0.005), v
+    assert stats.bootstrap_ci(values, groups, seeds)[0] == pytest.approx((3 / 5 + 4 / 5) / 2)   # seeds' mean
 
 
-def test_intervals_widths():
+def test_interval_widths_seeding_and_bad_input():
     # identical episodes, with one or two identical seeds: no width
     v = [1, 0, 0] * 6
     assert stats.bootstrap_ci(v, np.repeat(np.arange(6), 3)) == pytest.approx((1 / 3,) * 3)
@@ -68,9 +69,7 @@ def test_intervals_widths():
     # each seed its own episodes (none shared): resampled within each seed
     assert stats.bootstrap_ci([1, 1, 0, 0], [0, 1, 2, 3], [0, 0, 1, 1], n_boot=20_000) == (0.5, 0.0, 1.0)
     assert stats.bootstrap_ci([1, 0, 1, 0], [0, 1, 2, 3], [0, 0, 1, 1], n_boot=20_000) == (0.5, 0.0, 1.0)
-
-
-def test_bootstrap_is_seeded_and_checks_its_input():
+    # seeded, and its input checked
     v, g = np.random.default_rng(0).random(20), np.arange(20) // 4
     assert stats.bootstrap_ci(v, g, rng=5, n_boot=200) == stats.bootstrap_ci(v, g, rng=5, n_boot=200)
     assert stats.bootstrap_ci(v, g, rng=5, n_boot=200) != stats.bootstrap_ci(v, g, rng=6, n_boot=200)
@@ -83,7 +82,7 @@ def test_difference_ci_by_hand_and_its_pairings():
     x = np.random.default_rng(0).random(40)              # 40 episodes of one sample, very unlike each other
     ep = np.arange(40)
     # paired samples: A = B + 0.1 on every sample, so every replicate of the difference is exactly 0.1
-    assert stats.difference_ci((x + 0.1, ep, None), (x, ep, None), same_samples=True) == pytest.approx((0.1,) * 3)
+    assert stats.difference_ci((x + 0.1, ep, None), (x, ep, None), True) == pytest.approx((0.1,) * 3)
     # the same arms drawn apart: the episodes' spread enters
     d, lo, hi = stats.difference_ci((x + 0.1, ep, None), (x, ep, None))
     assert d == pytest.approx(0.1) and lo < 0.05 and hi > 0.15
@@ -92,7 +91,8 @@ def test_difference_ci_by_hand_and_its_pairings():
         (0.5, 0.0, 1.0)
     # same models: a seed effect common to both arms cancels; seeds drawn apart it does not
     seeds, effect = np.repeat([0, 1, 2], 40), np.repeat([0.0, 0.3, 0.6], 40)
-    A, B = (np.tile(x, 3) + effect + 0.1, np.tile(ep, 3), seeds), (np.tile(x, 3) + effect, np.tile(ep, 3), seeds)
+    B = (np.tile(x, 3) + effect, np.tile(ep, 3), seeds)
+    A = (B[0] + 0.1, *B[1:])
     assert stats.difference_ci(A, B, True, True)[1:] == pytest.approx((0.1, 0.1))
     _, lo, hi = stats.difference_ci(A, B, True, False)
     assert lo < -0.2 and hi > 0.4

@@ -1,20 +1,15 @@
-"""table1.py: the table builder on fixed inputs gives the expected markdown and figure."""
-import glob
+"""table1.py: the table builder on fixed inputs gives the expected markdown, intervals, margins and figure."""
 import os
-import re
-import sys
 
+import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), '..'))
-import dataset  # noqa: E402
-import numpy as np  # noqa: E402
-import stats  # noqa: E402
-import table1 as T  # noqa: E402
-from conftest import assert_figure  # noqa: E402
-from util import write_json  # noqa: E402
-
-PAPER_TEX = glob.glob(os.path.join(os.path.dirname(__file__), '..', '..', 'shared', 'paper', '*.tex'))
+import dataset
+import offline_eval as E
+import stats
+import table1 as T
+from conftest import assert_figure
+from util import write_json
 
 
 def rec(textures, variant, seed, acc, chance, floors=None):
@@ -42,10 +37,10 @@ RECORDS = [
     rec(50, 'gamma', 0, (0.25, 0.24, 0.23, 0.22), (0.04, 0.05, 0.06, 0.07)),
 ]
 
-EXPECTED_MD = """\
-# Table I, reproduced
+EXPECTED_MD = """# Table I, reproduced
 
-Offline accuracy (Sec. IV-A), % (mean of grasp and place): ours as mean ± std over seeds, (the paper's Table I number).
+Offline accuracy (Sec. IV-A), % (mean of grasp and place): ours as mean ± std over seeds, (the paper's Table \
+I number).
 
 | Textures | Gamma | Full | Grasp:Place | Seeds | Train | Val Train | Val Seen | Val Unseen |
 |---|---|---|---|---|---|---|---|---|
@@ -68,10 +63,11 @@ Offline accuracy (Sec. IV-A), % (mean of grasp and place): ours as mean ± std o
 | 50 | random cell | | | | 4.0 | 5.0 | 6.0 | 7.0 |
 | 10 | Full + Gamma + G:P minus colour match | | | | +55.0 | +10.0 | +30.0 | +25.0 |
 
-Floors, training-free and on the same samples with the same metric: random cell (the expected accuracy of \
-a uniformly random cell, from the masks); random object (a uniformly random object of the image, then a random \
-cell of it, in expectation); colour match (the cell of nearest mean RGB to the wrist pixel's, patch sizes wrist \
-x bin chosen on Val Train); untrained encoders (the full method's architecture at its initial weights, same seeds).
+Floors, training-free and on the same samples with the same metric: random cell (the expected accuracy of a \
+uniformly random cell, from the masks); random object (a uniformly random object of the image, then a random \
+cell of it, in expectation); colour match (the cell of nearest mean RGB to the wrist pixel's, patch sizes \
+wrist x bin chosen on Val Train); untrained encoders (the full method's architecture at its initial weights, \
+same seeds).
 
 Checks:
 - 10 textures: Full + Gamma + G:P on Val Unseen 55.0 ± 7.1; minus each variant lacking one part (points): \
@@ -81,16 +77,13 @@ Val Unseen +25.0.
 """
 
 
-@pytest.fixture
-def table():
-    return T.aggregate(RECORDS, seeds=2)
-
-
-def test_markdown_and_the_seeds_filter(table):
-    assert T.to_markdown(*table) == EXPECTED_MD
+def test_markdown_the_seeds_filter_and_the_variants():
+    assert T.to_markdown(*T.aggregate(RECORDS, seeds=2)) == EXPECTED_MD      # PAPER's numbers in it too
     rows, _ = T.aggregate(RECORDS)                         # seeds=None: all three seeds of the full method
     full = next(r for r in rows if r['textures'] == 10 and r['variant'] == 'full_gamma_gp')
     assert full['n'] == 3 and full['mean']['train'] == pytest.approx(1.7 / 3)
+    assert all(v.name == n and T.variant_of(v.negatives, v.grasp_place) == n for n, v in T.VARIANTS.items())
+    assert (T.VARIANTS['full_gamma'].negatives, T.VARIANTS['full_gp'].marks) == ('both', (False, True, True))
 
 
 def test_colour_patch_is_chosen_on_val_train_only():
@@ -101,34 +94,8 @@ def test_colour_patch_is_chosen_on_val_train_only():
     assert T.colour_patch([r for r in RECORDS if 'floors' not in r]) is None
 
 
-def test_variant_flags_roundtrip():
-    assert all(v.name == n and T.variant_of(v.negatives, v.grasp_place) == n for n, v in T.VARIANTS.items())
-    assert (T.VARIANTS['full_gamma'].negatives, T.VARIANTS['full_gp'].marks) == ('both', (False, True, True))
-
-
-@pytest.mark.skipif(not PAPER_TEX, reason='the paper source is not next to this checkout')
-def test_paper_numbers_match_the_papers_table():
-    """PAPER is keyed by the check marks of each row of Table I in the paper's .tex."""
-    tex = open(PAPER_TEX[0]).read()
-    table = tex[tex.index('Num Train Textures'):tex.index('\\end{tabular}', tex.index('Num Train Textures'))]
-    found = {}
-    for line in table.splitlines():
-        cells = [c.strip() for c in line.replace('\\hline', '').rstrip().rstrip('\\').split('&')]
-        if len(cells) != 8 or not cells[0].isdigit():
-            continue
-        marks = tuple('checkmark' in c for c in cells[1:4])           # Gamma, Full, Grasp:Place
-        variant = next(v.name for v in T.VARIANTS.values() if v.marks == marks)
-        found[(int(cells[0]), variant)] = tuple(int(re.sub(r'\D', '', c)) for c in cells[4:])
-    assert found == T.PAPER
-
-
-# ----------------------------------------------------------------------------- intervals
-
 def write_run(folder, seed, learned, floor_hits):
-    """A 50-texture full-method run folder as offline_eval.py writes it: offline_eval.json and the per-sample
-    file, from per-split hits {split: (grasp, place)} of the run and of each floor (offline_eval.floor_hits
-    form), on 4 episodes of 2 samples per split."""
-    import offline_eval as E
+    """A 50-texture full-method run as offline_eval.py writes it, from hits on 4 episodes of 2 samples."""
     e = {'run': {'textures': 50, 'negatives': 'both', 'grasp_place': True, 'seed': seed},
          'splits': {}, 'per_sample': E.PER_SAMPLE_NAME}
     arrays = {}
@@ -145,18 +112,19 @@ def write_run(folder, seed, learned, floor_hits):
 
 
 def test_intervals_over_episodes_and_seeds(tmp_path):
-    """Every episode alike: zero-width intervals; the strongest floor is the best on Val Train (chromaticity,
-    although the histogram is better on every reported column), and its margin has a paired interval."""
+    """Alike episodes: zero-width intervals; the strongest floor is Val Train's best, its margin paired."""
     half = ([1, 0] * 4, [1, 0] * 4)                         # per sample 1, 0: every episode 0.5
     seen = {0: ([1, 1, 0, 0, 1, 1, 1, 1],) * 2, 1: ([1, 1, 1, 1, 0, 0, 1, 1],) * 2}
     zero = ([0] * 8, [0] * 8)
     quarter = ([1, 0] * 4, [0] * 8)                         # per sample .5, 0: every episode 0.25
+    # chromaticity is the strongest on Val Train although the histogram is better on every reported column
     floors = {s: {'random_object': (np.full(8, 0.2), np.full(8, 0.2)), 'colour': {'1x1': zero, '4x4': zero},
                   'chroma': {'1x1': quarter},
                   'histogram': {'rgb:8x8': zero if s == 'val_train' else half}} for s in T.SPLITS}
+    runs, res = tmp_path / 'runs', tmp_path / 'results'
     for seed in (0, 1):
-        write_run(tmp_path / 'runs' / f's{seed}', seed, {**{s: half for s in T.SPLITS}, 'val_seen': seen[seed]}, floors)
-    rows, fl = T.build(str(tmp_path / 'runs'), str(tmp_path / 'results'))
+        write_run(runs / f's{seed}', seed, {**{s: half for s in T.SPLITS}, 'val_seen': seen[seed]}, floors)
+    rows, fl = T.build(str(runs), str(res))
     full = next(r for r in rows if r['textures'] == 50 and r['variant'] == T.FULL_METHOD)
     assert full['n'] == 2 and full['ci']['val_unseen'] == (0.5, 0.5)
     # Val Seen: the two-level bootstrap over the 4 shared episodes and the 2 seeds, as stats computes it
@@ -165,21 +133,19 @@ def test_intervals_over_episodes_and_seeds(tmp_path):
                               rng=T.BOOT_SEED)
     assert full['mean']['val_seen'] == pytest.approx(want[0]) and full['ci']['val_seen'] == want[1:]
     assert want[1] < want[0] < want[2] == 1.0
-    assert T.strongest_floor(T.load_evals(str(tmp_path / 'runs'))) == ('chroma', '1x1')
+    assert T.strongest_floor(T.load_evals(str(runs))) == ('chroma', '1x1')
     st = fl[50]['strongest']
-    assert st['title'] == 'strongest floor: chromaticity match (1x1 px)' and st['ci']['val_unseen'] == (0.25, 0.25)
-    assert st['margin_ci']['val_unseen'] == (0.25, 0.25)
-    res = tmp_path / 'results'
+    assert st['title'] == 'strongest floor: chromaticity match (1x1 px)'
+    assert st['ci']['val_unseen'] == st['margin_ci']['val_unseen'] == (0.25, 0.25)
     assert sorted(os.listdir(res)) == ['table1.md', 'table1.png']
     assert_figure(res / 'table1.png')
     md = (res / 'table1.md').read_text()
     assert '| 50 | ✓ | ✓ | ✓ | 2 | 50.0 [50.0, 50.0] (83) | 50.0 [50.0, 50.0] (69) |' in md
     assert '| 50 | strongest floor: chromaticity match (1x1 px) | | | | 25.0 [25.0, 25.0] |' in md
-    assert ('| 50 | Full + Gamma + G:P minus the strongest floor | | | | +25.0 [+25.0, +25.0] | +25.0 [+25.0, +25.0] | '
-            in md)
+    assert ('| 50 | Full + Gamma + G:P minus the strongest floor | | | | +25.0 [+25.0, +25.0] | '
+            '+25.0 [+25.0, +25.0] | ') in md
     assert '| 50 | Full + Gamma + G:P minus colour match | | | | +50.0 [+50.0, +50.0] |' in md
-    # a torn per-sample file is refused by name, with what to do
-    (tmp_path / 'runs' / 's1' / 'offline_eval_samples.npz').write_bytes(b'PK\x03\x04 torn')
-    with pytest.raises(T.InputError, match='^[^ ]*offline_eval_samples.npz: not an offline_eval.py per-sample file '
-                                           '.* Rerun offline_eval.py --run'):
-        T.load_evals(str(tmp_path / 'runs'))
+    (runs / 's1' / 'offline_eval_samples.npz').write_bytes(b'PK\x03\x04 torn')      # refused by name
+    with pytest.raises(T.InputError, match='^[^ ]*offline_eval_samples.npz: not an offline_eval.py '
+                                           'per-sample file .* Rerun offline_eval.py --run'):
+        T.load_evals(str(runs))

@@ -48,10 +48,9 @@ def test_classes_differ_and_a_loaded_texture_is_a_copy():
     assert T.load_texture(T.TextureRef('dotted', 0), 48).tobytes() == imgs['dotted'].tobytes()
 
 
-@pytest.mark.parametrize('cls, key, match', [('stripy', 0, r"'stripy'.*banded.*zigzagged"), ('banded', -1, None),
-                                             ('banded', 1.5, None), ('banded', True, None)])
-def test_bad_textures_are_refused(cls, key, match):
-    with pytest.raises(ValueError, match=match):
+@pytest.mark.parametrize('cls, key', [('stripy', 0), ('banded', -1), ('banded', 1.5), ('banded', True)])
+def test_bad_textures_are_refused(cls, key):
+    with pytest.raises(ValueError, match=r"'stripy'.*banded.*zigzagged" if cls == 'stripy' else None):
         T.make_texture(cls, key)
 
 
