@@ -12,7 +12,7 @@ from PIL import Image
 import collect
 import dataset
 import textures
-from conftest import ROOT, run_script, shards, wait_for
+from conftest import ROOT, shards, wait_for
 from dataset import DatasetError, GraspDataset
 
 SMALL = ['--image-size', '64', '--wrist-size', '32', '--shard-size', '10', '--quiet']
@@ -77,32 +77,28 @@ def test_texture_pools_episode_seeds_and_the_format(splits):
     assert ds.stats()['episodes'] >= 1
 
 
-def test_one_and_two_workers_write_identical_bytes_and_fingerprint(tmp_path, capsys):
-    """The shards and the fingerprint (printed, kept by a rerun): the same for 1 and 2 workers, not seeds."""
-    fps = {}
-    for name, seed, workers in (('w1', 5, 1), ('w2', 5, 2), ('s1', 6, 2)):
-        ds = run_collect(tmp_path / name, 'train', 30, seed=seed, workers=workers)
-        fps[name] = ds.meta['fingerprint']
-        assert f'fingerprint {fps[name]}' in capsys.readouterr().out
-        assert len(ds.sizes) == 3 and dataset.fingerprint(ds) == fps[name] and len(fps[name]) == 64
-    assert digest(tmp_path / 'w1') == digest(tmp_path / 'w2') and fps['w1'] == fps['w2'] != fps['s1']
-    assert run_collect(tmp_path / 'w1', 'train', 30, seed=5).meta['fingerprint'] == fps['w1']   # a rerun
-
-
-def test_sigkill_then_rerun_equals_uninterrupted(tmp_path):
-    cmd = ['collect.py', '--split', 'val_seen', '--grasps', '60', '--seed', '9', '--workers', '1'] + SMALL
-    ref, out = tmp_path / 'ref', tmp_path / 'killed'
-    assert run_script(cmd + ['--out', ref]).returncode == 0
+def test_the_same_bytes_with_1_or_2_workers_and_after_a_sigkill_and_rerun(tmp_path, capsys):
+    """The shards and the fingerprint (printed, kept by a rerun): one per seed, whatever workers or kills."""
+    killed = tmp_path / 'killed'
+    cmd = ['collect.py', '--out', killed, '--split', 'train', '--textures', '10', '--grasps', '60', '--seed',
+           '5', '--workers', '1'] + SMALL
     env = {**os.environ, 'TMPDIR': str(tmp_path)}         # a killed process leaves its texture files behind
-    job = subprocess.Popen([sys.executable, *cmd, '--out', str(out)], cwd=ROOT, env=env,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    wait_for(lambda: (out / 'shard_00001.npz').exists(), 120)
+    job = subprocess.Popen([sys.executable, *map(str, cmd)], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL, start_new_session=True)
+    wait_for(lambda: (killed / 'shard_00001.npz').exists(), 120)
     os.killpg(job.pid, signal.SIGKILL)                   # the worker too
     job.wait()
-    assert 2 <= len(digest(out)) < 6, 'the kill should land mid-run'
-    assert run_script(cmd + ['--out', out]).returncode == 0
-    assert digest(out) == digest(ref) and len(GraspDataset(str(out))) == 60
-    assert not [f for f in os.listdir(out) if f.startswith('.') and f != '.lock'], 'temp files left behind'
+    assert 2 <= len(shards(killed)) < 6, 'the kill should land mid-run'
+    fps = {}
+    for name, seed, workers in (('w1', 5, 1), ('w2', 5, 2), ('killed', 5, 1), ('s6', 6, 2)):
+        ds = run_collect(tmp_path / name, 'train', 60, seed=seed, workers=workers)
+        fps[name] = ds.meta['fingerprint']
+        assert f'fingerprint {fps[name]}' in capsys.readouterr().out
+        assert len(ds.sizes) == 6 and dataset.fingerprint(ds) == fps[name] and len(fps[name]) == 64
+    assert digest(tmp_path / 'w1') == digest(tmp_path / 'w2') == digest(killed)
+    assert fps['w1'] == fps['w2'] == fps['killed'] != fps['s6']
+    assert run_collect(tmp_path / 'w1', 'train', 60, seed=5).meta['fingerprint'] == fps['w1']   # a rerun
+    assert not [f for f in os.listdir(killed) if f.startswith('.') and f != '.lock'], 'temp files left behind'
 
 
 def test_another_config_and_bad_files_are_refused_by_name(tmp_path):

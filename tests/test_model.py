@@ -86,9 +86,7 @@ BEFORE = {
 @pytest.mark.parametrize('grasp_place', [True, False])
 @pytest.mark.parametrize('reg', ['sum', 'mean'])
 def test_pick_place_loss_is_the_loss_as_printed_and_of_the_runs_reported(negatives, anchor, grasp_place, reg):
-    """L from whole-map logits equals the four L_con(., ., .) of Sec. II-A on gathered embeddings (a and p
-    swapped for anchor='query') plus reg_weight times the L_reg sum (over 3 + N for 'mean'), values and
-    gradients; and, with the same negatives, the reported runs' loss (BEFORE) within 1e-6."""
+    """L is Sec. II-A's four L_con plus reg_weight times the L_reg sum, values and gradients; and BEFORE's."""
     g = seeded(0)
     B, D, h, w = 3, 5, 4, 6
     maps = [(0.6 * torch.randn(B, D, *hw, generator=g, dtype=torch.float64)).requires_grad_()
@@ -148,8 +146,7 @@ def test_paper_and_quick_architectures_and_check_fits():
 
 
 def test_encode_normalises_in_the_memory_format_and_the_embedder_gives_its_maps_to_both_encoders():
-    """encode feeds the encoder (x / 255 - mean) / std, (N, 3, H, W) in its memory format; PixelEmbedder's
-    fp32 maps equal encode's for each image set, and the loss's gradients reach both (separate) encoders."""
+    """encode feeds (x / 255 - mean) / std in the encoder's memory format; the loss reaches both encoders."""
     g = seeded(0)
     rgb = torch.randint(0, 256, (2, 6, 10, 3), dtype=torch.uint8, generator=g)
     mean, std = (torch.tensor(c).double()[:, None, None] for c in (M.IMAGENET_MEAN, M.IMAGENET_STD))

@@ -91,8 +91,6 @@ def test_pca_rgb_shared_basis():
     assert np.ptp(E.pca_rgb(line + 1e-4 * torch.randn(1, 8, 4, 5))[0][..., 0]) > 0.9
 
 
-# ----------------------------------------------------------------------------- floors
-
 @pytest.mark.parametrize('p, stride', [(1, 4), (2, 4), (4, 4), (8, 4), (1, 8), (4, 8), (8, 8), (12, 8),
                                        (16, 8)])
 def test_box_means_and_histograms(p, stride):
@@ -150,7 +148,7 @@ def test_normalised_colours_are_blind_to_the_light():
     assert px(s, 'greyworld') == px(s, 'greyworld_chroma') == cell(2, 1)
 
 
-def test_histogram_tells_a_checker_from_its_mean_colour():
+def test_histogram_tells_a_checker_from_its_mean_colour_and_the_colour_bins():
     """A red/blue checker (cell 4) against its mean colour (cell 0); every floor's hits and their means."""
     checker = np.zeros((4, 4, 3), np.uint8)
     checker[...] = (250, 10, 10)
@@ -170,9 +168,6 @@ def test_histogram_tells_a_checker_from_its_mean_colour():
     fl = E.floors(s, S, hits)
     assert fl['colour']['4x4'] == {'grasp': 0.0, 'place': 0.0, 'mean': 0.0}
     assert fl['random_object']['mean'] == pytest.approx(1 / 6)
-
-
-def test_colour_bins():
     x = np.random.default_rng(0).integers(0, 256, (1, 200, 300, 3))
     x[0, 0, :4] = [[200, 100, 50], [100, 50, 25], [0, 0, 0], [255, 255, 255]]
     b = E.colour_bins(x.astype(np.uint8), 'chroma')
@@ -181,8 +176,6 @@ def test_colour_bins():
     assert (b == np.minimum(8 * x[..., 0] // total, 7) * 8 + np.minimum(8 * x[..., 1] // total, 7)).all()
     assert E.colour_bins(x.astype(np.uint8), 'rgb')[0, 0, :2].tolist() == [3 * 16 + 1 * 4, 1 * 16]
 
-
-# ----------------------------------------------------------------------------- a run, end to end
 
 def test_evaluate_run_writes_per_sample_hits_and_figures(tmp_path, monkeypatch):
     """offline_eval_samples.npz: each sample's episode and each method's hit, their means the json's."""

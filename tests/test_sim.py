@@ -50,7 +50,7 @@ def test_back_projection_lands_on_box_surfaces_and_image_axes(cell):
     assert (view.seg == -1).mean() > 0.8
 
 
-def test_grasp_holds_face_up_and_wrist_centre_is_the_grasp_point(cell):
+def test_grasp_holds_face_up_the_wrist_centre_is_the_point_and_place_lands_it(cell):
     rng = np.random.default_rng(2)
     cell.reset()
     q = p.getQuaternionFromEuler([0, -np.pi / 2, 0])             # a box on its side: its +x face looks up
@@ -60,25 +60,17 @@ def test_grasp_holds_face_up_and_wrist_centre_is_the_grasp_point(cell):
     view = cell.render_bin('grasp', rng)
     ys, xs = np.nonzero(view.seg == oid)
     k = len(xs) // 3
-    point = cell.pixel_to_world('grasp', view, (xs[k], ys[k]))
-    held = cell.grasp(oid, point)
-    R = sim.rotation_matrix(held.orn)
-    assert np.allclose(R @ [1, 0, 0], [0, 0, 1], atol=1e-6)        # the grasped (+x) face is held up
+    held = cell.grasp(oid, cell.pixel_to_world('grasp', view, (xs[k], ys[k])))
+    assert np.allclose(sim.rotation_matrix(held.orn) @ [1, 0, 0], [0, 0, 1], atol=1e-6)   # +x face up
     wrist = cell.render_wrist(held, rng)
     assert np.allclose(cell.to_world(oid, held.local_point), sim.WRIST_STAGING, atol=1e-9)
     (wx, wy), _ = cell.wrist_cam.project(np.array(sim.WRIST_STAGING))
     assert np.allclose([wx, wy], cell.wrist_px, atol=1e-4)           # the optical axis hits pixel (w/2, h/2)
     assert wrist.seg[cell.wrist_px[1], cell.wrist_px[0]] == oid
-
-
-def test_place_lands_the_point_and_escaped_boxes_are_removed(cell):
-    cell.reset()
-    oid = cell.add_object(sim.ObjectSpec((0.06, 0.06, 0.03), 0.1, 2), [*sim.BIN_CENTRES['grasp'], 0.015])
-    held = cell.grasp(oid, cell.to_world(oid, [0.01, 0.0, 0.015]))
     target = (sim.BIN_CENTRES['place'][0] + 0.05, 0.04)
     cell.place(held, target)
     got = cell.to_world(oid, held.local_point)
-    assert np.allclose(got[:2], target, atol=0.005) and abs(got[2] - 0.03) < 0.005
+    assert np.allclose(got[:2], target, atol=0.005) and abs(got[2] - 0.04) < 0.005     # on its 4 cm top
     stray = cell.add_object(sim.ObjectSpec((0.05, 0.05, 0.05), 0.1, 0), [0.0, 0.5, 0.3])   # beside the bins
     cell.settle()
     assert cell.remove_escaped() == [stray] and stray not in cell.objects and oid in cell.objects
