@@ -26,9 +26,10 @@ def test_same_bytes_for_the_same_call_and_in_another_process():
 
 
 @pytest.mark.parametrize('cls', ALL_CLASSES)
-def test_a_class_gives_distinct_textures_that_fill_the_image(cls):
+def test_a_class_gives_distinct_textures_unlike_other_classes_that_fill_the_image(cls):
     imgs = [T.make_texture(cls, i, 64).astype(float) for i in (0, 1, 2, 3, 4, 5, 1000)]
-    for a, b in itertools.combinations(imgs, 2):
+    others = [T.make_texture(c, 0, 64) for c in ALL_CLASSES if c != cls]
+    for a, b in itertools.chain(itertools.combinations(imgs, 2), ((imgs[0], o) for o in others)):
         assert np.abs(a - b).mean() > 10            # more than grain: other colours / layout
     for img in imgs[:6]:                              # every quadrant has pattern, not flat colour plus grain
         grey = img.mean(-1)
@@ -36,16 +37,10 @@ def test_a_class_gives_distinct_textures_that_fill_the_image(cls):
             assert q.std() > 6                        # grain alone gives about 2
     big, small = T.make_texture(cls, 2, 128).astype(float), imgs[2]    # size changes resolution, not pattern
     assert np.abs(big.reshape(64, 2, 64, 2, 3).mean((1, 3)) - small).mean() < 12
-
-
-def test_classes_differ_and_a_loaded_texture_is_a_copy():
-    imgs = {c: T.make_texture(c, 0, 48) for c in ALL_CLASSES}
-    for a, b in itertools.combinations(ALL_CLASSES, 2):
-        assert np.abs(imgs[a].astype(float) - imgs[b]).mean() > 10, (a, b)
-    first = T.load_texture(T.TextureRef('dotted', 0), 48)
-    assert first.tobytes() == imgs['dotted'].tobytes()
+    first = T.load_texture(T.TextureRef(cls, 0), 64)
+    assert first.tobytes() == imgs[0].astype(np.uint8).tobytes()
     first[:] = 0                                      # drawing on its copy does not change the next one
-    assert T.load_texture(T.TextureRef('dotted', 0), 48).tobytes() == imgs['dotted'].tobytes()
+    assert T.load_texture(T.TextureRef(cls, 0), 64).tobytes() == imgs[0].astype(np.uint8).tobytes()
 
 
 @pytest.mark.parametrize('cls, key', [('stripy', 0), ('banded', -1), ('banded', 1.5), ('banded', True)])
@@ -54,7 +49,7 @@ def test_bad_textures_are_refused(cls, key):
         T.make_texture(cls, key)
 
 
-def test_pool_sizes_and_indices_and_a_small_pool_inside_a_large_one():
+def test_pool_sizes_indices_flags_and_no_leak():
     train = T.texture_pool('train', 50)
     for cls in T.TRAIN_CLASSES:
         assert [r.key for r in train if r.cls == cls] == list(range(10))
@@ -70,15 +65,11 @@ def test_pool_sizes_and_indices_and_a_small_pool_inside_a_large_one():
     assert args.train_classes == ('grid', 'woven') and args.texture_dir is None
     assert {r.cls for r in T.pool_from_args(args, 'train', 4)} == {'grid', 'woven'}
     assert {r.cls for r in T.pool_from_args(args, 'val_unseen', 4)} == {'banded'}
-
-
-def test_pools_cannot_leak():
-    train = T.texture_pool('train', 5 * T.MAX_TRAIN_PER_CLASS)  # the largest training pool
-    seen, unseen = T.texture_pool('val_seen'), T.texture_pool('val_unseen')
-    assert not set(train) & set(seen) and not set(train) & set(unseen) and not set(seen) & set(unseen)
+    largest = T.texture_pool('train', 5 * T.MAX_TRAIN_PER_CLASS)
+    assert not set(largest) & set(seen) and not set(largest) & set(unseen) and not set(seen) & set(unseen)
     # and no identical image either (a seeding bug could give equal bytes under other refs)
     images = lambda refs: {T.load_texture(r, 24).tobytes() for r in refs}  # noqa: E731
-    train50 = images(T.texture_pool('train', 50))
+    train50 = images(train)
     assert len(train50) == 50 and not train50 & images(seen) and not train50 & images(unseen)
 
 

@@ -17,52 +17,39 @@ COLOURS = np.array([[220, 40, 40], [40, 200, 40], [40, 60, 220], [230, 220, 40],
                     [40, 210, 210]], np.uint8)
 
 
-def paint(rgb, seg, x0, y0, size, colour, oid):
-    rgb[y0:y0 + size, x0:x0 + size], seg[y0:y0 + size, x0:x0 + size] = colour, oid
-
-
-def make_dataset(root, n, seed, shard_size=None, W=32, H=24, w=16):
-    """Coloured boxes on grey, the wrist image the grasped box's colour: learnable by colour alone."""
-    rng, shard_size = np.random.default_rng(seed), shard_size or n
-    a = {k: [] for k in dataset.SAMPLE_KEYS}
-    for _ in range(n):
-        cols = COLOURS[rng.choice(len(COLOURS), 3, replace=False)]
-        g_rgb, g_seg = np.full((H, W, 3), 128, np.uint8), -np.ones((H, W), np.int8)
-        boxes = []
-        while len(boxes) < 3:
-            x0, y0 = rng.integers(0, W - 7), rng.integers(0, H - 7)
-            if (g_seg[y0:y0 + 7, x0:x0 + 7] == -1).all():
-                paint(g_rgb, g_seg, x0, y0, 7, cols[len(boxes)], len(boxes))
-                boxes.append((x0, y0))
-        obj = int(rng.integers(0, 3))
-        x0, y0 = boxes[obj]
-        gx, gy = x0 + int(rng.integers(0, 7)), y0 + int(rng.integers(0, 7))
-        p_rgb, p_seg = np.full((H, W, 3), 100, np.uint8), -np.ones((H, W), np.int8)
-        px0, py0 = rng.integers(0, W - 7), rng.integers(0, H - 7)
-        paint(p_rgb, p_seg, px0, py0, 7, cols[obj], obj)
-        w_rgb, w_seg = np.full((w, w, 3), 60, np.uint8), -np.ones((w, w), np.int8)
-        paint(w_rgb, w_seg, 3, 3, 10, cols[obj], obj)
-        vals = dict(grasp_rgb=g_rgb, grasp_seg=g_seg, place_rgb=p_rgb, place_seg=p_seg, wrist_rgb=w_rgb,
-                    wrist_seg=w_seg, grasp_px=np.array((gx, gy), np.int16), object_id=np.int8(obj),
-                    place_px=np.array((px0 + gx - x0, py0 + gy - y0), np.int16),
-                    wrist_px=np.array([w // 2, w // 2], np.int16))
-        for k in a:
-            shape = (3, 9) if k == 'light' else (3,) if k.endswith(('point', 'dims')) else ()
-            a[k].append(vals.get(k, np.zeros(shape, np.float32)))
+def make_dataset(root, n, seed, shard_size):
+    """Boxes of 3 of 6 colours in 8 px slots, the wrist image the moved box's colour: learnable by colour."""
+    rng = np.random.default_rng(seed)
+    a = {k: np.zeros((n, 3, 9) if k == 'light' else (n, 3) if k.endswith(('point', 'dims')) else (n,),
+                     np.float32) for k in dataset.SAMPLE_KEYS}
+    for view, (h, w), grey in (('grasp', (24, 32), 128), ('place', (24, 32), 100), ('wrist', (16, 16), 60)):
+        a[f'{view}_rgb'] = np.full((n, h, w, 3), grey, np.uint8)
+        a[f'{view}_seg'] = -np.ones((n, h, w), np.int8)
+        a[f'{view}_px'] = np.full((n, 2), 8, np.int16)
+    a['object_id'] = rng.integers(0, 3, n).astype(np.int8)
+    for i, obj in enumerate(a['object_id']):
+        colours, slots = COLOURS[rng.choice(6, 3, replace=False)], rng.choice(12, 4, replace=False)
+        x, y = 8 * (slots % 4), 8 * (slots // 4)               # slots 0-2: the boxes, 3: the place
+        boxes = [('grasp', x[k], y[k], 7, k) for k in range(3)]
+        for view, x0, y0, size, k in boxes + [('place', x[3], y[3], 7, obj), ('wrist', 3, 3, 10, obj)]:
+            a[f'{view}_rgb'][i, y0:y0 + size, x0:x0 + size] = colours[k]
+            a[f'{view}_seg'][i, y0:y0 + size, x0:x0 + size] = k
+        d = rng.integers(0, 7, 2)
+        a['grasp_px'][i], a['place_px'][i] = (x[obj], y[obj]) + d, (x[3], y[3]) + d
     os.makedirs(root, exist_ok=True)
     meta = {'grasps': n, 'shard_size': shard_size, 'split': 'train', 'seed': seed,
             'format_version': dataset.FORMAT_VERSION}
     with open(os.path.join(root, 'config.json'), 'w') as f:
         json.dump(meta, f)
     for k, i in enumerate(range(0, n, shard_size)):
-        dataset.write_shard(root, k, {key: np.stack(v[i:i + shard_size]) for key, v in a.items()}, meta)
+        dataset.write_shard(root, k, {key: v[i:i + shard_size] for key, v in a.items()}, meta)
     return root
 
 
 @pytest.fixture(scope='module')
 def data(tmp_path_factory):
     d = tmp_path_factory.mktemp('data')
-    return make_dataset(str(d / 'train'), 256, 0), make_dataset(str(d / 'val'), 128, 1)
+    return make_dataset(str(d / 'train'), 256, 0, 100), make_dataset(str(d / 'val'), 128, 1, 128)
 
 
 def cfg_for(data, out, **kw):
@@ -148,7 +135,7 @@ def test_bench_command_lines_at_a_tiny_size():
     assert out.returncode == 0 and out.stdout.count(' ms') == 3, out.stdout + out.stderr
 
 
-def test_max_samples_and_a_memory_mapped_set(data, tmp_path, capsys, monkeypatch):
+def test_max_samples_load_split_and_a_memory_mapped_set(data, tmp_path, capsys, monkeypatch):
     """--max-samples N trains on the first N; over --ram-gb the set is memory-mapped: the same weights."""
     seen, real = [], train.step_loss
     spy = lambda m, b, *a: seen.append(b['grasp_rgb'].clone()) or real(m, b, *a)  # noqa: E731
@@ -161,17 +148,11 @@ def test_max_samples_and_a_memory_mapped_set(data, tmp_path, capsys, monkeypatch
     assert same_weights(state(tmp_path / 'ram'), state(tmp_path / 'disk'))
     first16 = train.load_split(data[0], ['grasp_rgb'], 16)['grasp_rgb']
     assert {bytes(im.numpy()) for b in seen for im in b} == {r.tobytes() for r in first16}
-
-
-def test_load_split_across_shards_equals_the_stacked_dataset(tmp_path):
-    ref = dataset.GraspDataset(make_dataset(str(tmp_path / 'one'), 25, 4)).arrays(train.VAL_KEYS)
-    root = make_dataset(str(tmp_path / 'd'), 25, 4, shard_size=10)       # 10 + 10 + 5 samples
-    for limit in (None, 7, 10, 13, 25, 99):
-        got = train.load_split(root, train.VAL_KEYS, limit)
-        assert set(got) == set(train.VAL_KEYS)
-        for k in train.VAL_KEYS:
-            assert np.array_equal(got[k], ref[k][:limit]), (limit, k)
-        mapped = train.load_split(root, train.VAL_KEYS, limit, ram_gb=0, scratch=str(tmp_path / 'scratch'))
+    ref = dataset.GraspDataset(data[0]).arrays(train.VAL_KEYS)            # across its shards of 100, 100, 56
+    for limit in (None, 7, 100, 130, 999):
+        got = train.load_split(data[0], train.VAL_KEYS, limit)
+        assert set(got) == set(train.VAL_KEYS) and all(np.array_equal(got[k], ref[k][:limit]) for k in got)
+        mapped = train.load_split(data[0], train.VAL_KEYS, limit, ram_gb=0, scratch=str(tmp_path / 'scratch'))
         assert all(isinstance(v, np.memmap) and np.array_equal(v, got[k]) for k, v in mapped.items())
     assert not [f for f in os.listdir(tmp_path) if f.startswith('scratch')]      # unlinked once mapped
 
