@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 import collect
@@ -54,16 +55,13 @@ def test_pixels_land_on_the_moved_object_and_a_drop_wears_distinct_textures(spli
     assert all(len(set(t.values())) == len(t) for t in episodes.values()), episodes
 
 
-def test_samples_move_objects_between_bins(splits):
-    """The moved object is gone from the next I_grasp of its episode; placed objects accumulate."""
+def test_samples_move_objects_between_bins_with_a_pool_and_seeds_of_their_own(splits):
+    """The moved object leaves the next I_grasp, placed ones accumulate; the pools, seeds and format."""
     ds = splits['train']
     pairs = [(ds[i], ds[i + 1]) for i in range(len(ds) - 1)
              if ds[i]['episode_seed'] == ds[i + 1]['episode_seed'] and ds[i + 1]['step'] == ds[i]['step'] + 1]
     assert len(pairs) >= 5 and not any((b['grasp_seg'] == a['object_id']).any() for a, b in pairs)
     assert np.mean([len(set(np.unique(b['place_seg'])) - {-1}) >= 2 for _, b in pairs]) > 0.8
-
-
-def test_texture_pools_episode_seeds_and_the_format(splits):
     train, seen, unseen = (splits[s].meta['texture_pool'] for s in ('train', 'val_seen', 'val_unseen'))
     assert splits['val_train'].meta['texture_pool'] == train
     assert not {tuple(r) for r in train} & {tuple(r) for r in seen + unseen}     # the pools: test_textures.py
@@ -72,7 +70,6 @@ def test_texture_pools_episode_seeds_and_the_format(splits):
     ds = splits['val_unseen']               # shards read without pickle, and the reader is a torch Dataset
     with np.load(dataset.shard_path(ds.root, 0), allow_pickle=False) as z:
         assert set(dataset.SAMPLE_KEYS) <= set(z.files)
-    import torch
     assert next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))['grasp_rgb'].shape == (4, 48, 64, 3)
     assert ds.stats()['episodes'] >= 1
 

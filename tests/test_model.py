@@ -1,4 +1,5 @@
 """model.py: the loss L as printed (Sec. II-A), its negatives (Sec. II-B), the encoders, pixels <-> cells."""
+import itertools
 import math
 
 import numpy as np
@@ -32,10 +33,9 @@ def test_L_con_and_L_reg_computed_by_hand():
 
 
 def test_negatives_inside_never_the_positive_gamma_with_the_intended_median():
-    g = seeded(0)
     w, h, K = 200, 200, 4000
     pos = torch.tensor([[100, 100], [0, 0], [199, 57]])
-    idx, mask = M.negative_cells(pos, (w, h), 'gamma', K, g)
+    idx, mask = M.negative_cells(pos, (w, h), 'gamma', K, seeded(0))
     assert idx.shape == mask.shape == (3, K) and mask.all()
     c = M.flat_to_cell(idx, w)                                   # (3, K, 2)
     assert ((c[..., 0] >= 0) & (c[..., 0] < w) & (c[..., 1] >= 0) & (c[..., 1] < h)).all()
@@ -81,10 +81,8 @@ BEFORE = {
 }
 
 
-@pytest.mark.parametrize('negatives', ['full', 'gamma', 'both'])
-@pytest.mark.parametrize('anchor', ['map', 'query'])
-@pytest.mark.parametrize('grasp_place', [True, False])
-@pytest.mark.parametrize('reg', ['sum', 'mean'])
+@pytest.mark.parametrize('negatives, anchor, grasp_place, reg', list(itertools.product(
+    ['full', 'gamma', 'both'], ['map', 'query'], [True, False], ['sum', 'mean'])))
 def test_pick_place_loss_is_the_loss_as_printed_and_of_the_runs_reported(negatives, anchor, grasp_place, reg):
     """L is Sec. II-A's four L_con plus reg_weight times the L_reg sum, values and gradients; and BEFORE's."""
     g = seeded(0)
@@ -97,16 +95,16 @@ def test_pick_place_loss_is_the_loss_as_printed_and_of_the_runs_reported(negativ
     L, terms = M.pick_place_loss(*maps, gc, pc, wc, negatives=negatives, K=7, grasp_place=grasp_place,
                                  reg=reg, reg_weight=0.5, anchor=anchor, generator=seeded(3))
     grads = torch.autograd.grad(L, maps)
-    if (negatives, anchor, grasp_place, reg) == ('both', 'query', True, 'mean'):      # one default each: ours
+    switches = (negatives, anchor, grasp_place, reg)
+    if switches == ('both', 'query', True, 'mean'):                                 # one default each: ours
         L_ours, _ = M.pick_place_loss(*maps, gc, pc, wc, K=7, reg_weight=0.5, generator=seeded(3))
         assert torch.equal(L, L_ours)
         for bad in (dict(reg='max'), dict(anchor='wrist'), dict(negatives='some')):
             with pytest.raises(ValueError, match='must be'):
                 M.pick_place_loss(*maps, gc, pc, wc, **bad)
-    if (negatives, anchor, grasp_place, reg) in BEFORE:
+    if switches in BEFORE:
         dL = sum((a * r).sum() for a, r in zip(grads, R)).item()
-        assert (L.item(), terms['reg'].item(), dL) == pytest.approx(
-            BEFORE[negatives, anchor, grasp_place, reg], abs=1e-6, rel=0)
+        assert (L.item(), terms['reg'].item(), dL) == pytest.approx(BEFORE[switches], abs=1e-6, rel=0)
     gen = seeded(3)                                                # the same negatives, in the same order
     (idx_g, m_g), (idx_p, m_p) = (M.negative_cells(c, (w, h), negatives, 7, gen) for c in (gc, pc))
     g, p, ww = (M.gather_cells(m, c) for m, c in zip(maps, (gc, pc, wc)))

@@ -11,7 +11,7 @@ import reproduce
 import train
 
 
-def test_split_codes_are_pinned_and_every_preset_has_every_part():
+def test_split_codes_are_pinned_every_preset_has_every_part_and_none_sizes_on_a_test_split():
     # every episode and texture seed is built from these codes: changing one changes every dataset
     assert presets.SPLIT_CODES == {'train': 1, 'val_train': 2, 'val_seen': 3, 'val_unseen': 4}
     assert collect.episode_seed('val_seen', 7, 2, 5) == ((3 * 10**6 + 7) * 10**5 + 2) * 10**4 + 5
@@ -23,6 +23,10 @@ def test_split_codes_are_pinned_and_every_preset_has_every_part():
     cfg = train.TrainConfig(data='d', out='o', preset='paper').resolve()
     assert (cfg.model, cfg.steps, cfg.batch_size, cfg.lr) == ('paper', 20000, 32, 1e-4)
     assert presets.per_preset('collect', 'image_size') == 'smoke 64, quick 256, paper 512'
+    # Val Seen and Val Unseen, the reported columns: no default of presets.py or train.py names one
+    assert set(presets.REPORTED_SPLITS) == set(presets.SPLITS) - {'train', 'val_train'}
+    defaults = [presets.PRESETS, presets.MODELS, vars(train.TrainConfig())]
+    assert not [r for r in presets.REPORTED_SPLITS if r in repr(defaults)]
 
 
 def test_help_texts_are_built_from_the_presets(monkeypatch, capsys):
@@ -37,13 +41,6 @@ def test_help_texts_are_built_from_the_presets(monkeypatch, capsys):
     assert 'quick 1234' in out and 'paper 77' in out and 'smoke 9' in out
     flags = '--train-grasps --val-grasps --steps --episodes --batch-size --jobs --gpus'
     assert all(f in out for f in flags.split())
-
-
-def test_no_reported_split_in_any_sizing_default():
-    """Val Seen and Val Unseen, the reported columns: no default of presets.py or train.py names one."""
-    assert set(presets.REPORTED_SPLITS) == set(presets.SPLITS) - {'train', 'val_train'}
-    defaults = [presets.PRESETS, presets.MODELS, vars(train.TrainConfig())]
-    assert not [r for r in presets.REPORTED_SPLITS if r in repr(defaults)]
 
 
 def commands(tmp_path, capsys, *flags):

@@ -9,11 +9,6 @@ import kitting_report as KR
 import stats
 
 
-def shares(values, groups, seeds, n, seed):          # {replicate: its share of n}, one arm
-    reps = stats._replicates([stats._tables(values, groups, seeds)], n, np.random.default_rng(seed))
-    return {v: k / n for v, k in Counter(np.round(reps, 9)).items()}
-
-
 def test_wilson_and_mcnemar_by_hand():
     p, lo, hi = stats.wilson(5, 10)
     assert p == 0.5 and abs(lo - 0.2366) < 1e-3 and abs(hi - 0.7634) < 1e-3
@@ -36,14 +31,12 @@ def test_bootstrap_known_interval_by_enumeration():
     assert stats.bootstrap_ci([0, 1, 2, 3], n_boot=100_000) == (1.5, 0.5, 2.5)
     pairs = [0, 0, 1, 1, 2, 2, 3, 3]
     assert stats.bootstrap_ci(pairs, pairs, n_boot=100_000) == (1.5, 0.5, 2.5)
-    # unequal groups weigh by their samples: A four hits, B two misses: AA 1 (1/4), AB 4/6 (1/2), BB 0 (1/4)
-    got = shares([1, 1, 1, 1, 0, 0], [7, 7, 7, 7, 9, 9], None, 40_000, 0)
-    assert set(got) == {0.0, round(4 / 6, 9), 1.0} and got[round(4 / 6, 9)] == pytest.approx(0.5, abs=0.01)
+    # unequal groups weigh by their samples (their replicates: the two-level test below)
     assert stats.bootstrap_ci([1, 1, 1, 1, 0, 0], [7, 7, 7, 7, 9, 9]) == pytest.approx((4 / 6, 0.0, 1.0))
 
 
 def test_two_level_bootstrap_matches_enumeration():
-    """Seeds and episodes (shared by a draw's seeds) resampled: the replicates' enumerated distribution."""
+    """Seeds and episodes (of 1 or 2 samples, shared by a draw's seeds) resampled: the enumerated shares."""
     table = [[[0.0], [1.0, 1.0], [0.0, 1.0]],           # seed 0: three episodes of 1, 2, 2 samples
              [[1.0], [1.0, 1.0], [1.0, 0.0]]]           # seed 1: the same episodes
     values, groups, seeds = (list(t) for t in zip(*[(v, g, 10 + s) for s, row in enumerate(table)
@@ -53,10 +46,12 @@ def test_two_level_bootstrap_matches_enumeration():
         m = [sum(sum(table[s][g]) for g in gs) / sum(len(table[s][g]) for g in gs) for s in range(2)]
         for ss in itertools.product(range(2), repeat=2):
             exact[round(sum(m[s] for s in ss) / 2, 9)] += 1 / (3 ** 3 * 2 ** 2)
-    got = shares(values, groups, seeds, 200_000, 1)
+    n = 200_000
+    reps = stats._replicates([stats._tables(values, groups, seeds)], n, np.random.default_rng(1))
+    got = Counter(np.round(reps, 9))
     assert set(got) <= set(exact)
     for v, p in exact.items():
-        assert got.get(v, 0) == pytest.approx(p, abs=0.005), v
+        assert got[v] / n == pytest.approx(p, abs=0.005), v
     assert stats.bootstrap_ci(values, groups, seeds)[0] == pytest.approx((3 / 5 + 4 / 5) / 2)   # seeds' mean
 
 

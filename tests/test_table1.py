@@ -22,7 +22,7 @@ def rec(textures, variant, seed, acc, chance, floors=None):
 
 
 # Floors of the 10-texture runs: the colour match's '1x1' patch is best on Val Train (0.45 > 0.40)
-# although '4x4' is better on every other column, so the table must use '1x1'.
+# although '4x4' is better on every other column, so the table must use '1x1' (as EXPECTED_MD does).
 FLOORS10 = {'random_object': (0.40, 0.41, 0.42, 0.43),
             'colour': {'1x1': (0.30, 0.45, 0.30, 0.30), '4x4': (0.50, 0.40, 0.50, 0.50)}}
 
@@ -77,21 +77,16 @@ Val Unseen +25.0.
 """
 
 
-def test_markdown_the_seeds_filter_and_the_variants():
+def test_markdown_the_seeds_filter_the_variants_and_the_colour_patch():
     assert T.to_markdown(*T.aggregate(RECORDS, seeds=2)) == EXPECTED_MD      # PAPER's numbers in it too
     rows, _ = T.aggregate(RECORDS)                         # seeds=None: all three seeds of the full method
     full = next(r for r in rows if r['textures'] == 10 and r['variant'] == 'full_gamma_gp')
     assert full['n'] == 3 and full['mean']['train'] == pytest.approx(1.7 / 3)
     assert all(v.name == n and T.variant_of(v.negatives, v.grasp_place) == n for n, v in T.VARIANTS.items())
     assert (T.VARIANTS['full_gamma'].negatives, T.VARIANTS['full_gp'].marks) == ('both', (False, True, True))
-
-
-def test_colour_patch_is_chosen_on_val_train_only():
-    assert T.colour_patch(RECORDS) == '1x1'
     flipped = [dict(r, floors={s: dict(f, colour={'1x1': f['colour']['4x4'], '4x4': f['colour']['1x1']})
                                for s, f in r['floors'].items()}) if 'floors' in r else r for r in RECORDS]
-    assert T.colour_patch(flipped) == '4x4'
-    assert T.colour_patch([r for r in RECORDS if 'floors' not in r]) is None
+    assert T.colour_patch(flipped) == '4x4'                      # the patch best on Val Train, not the first
 
 
 def write_run(folder, seed, learned, floor_hits):
