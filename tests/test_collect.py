@@ -74,7 +74,7 @@ def test_samples_move_objects_between_bins_with_a_pool_and_seeds_of_their_own(sp
     assert ds.stats()['episodes'] >= 1
 
 
-def test_the_same_bytes_with_1_or_2_workers_and_after_a_sigkill_and_rerun(tmp_path, capsys):
+def test_the_same_bytes_with_1_or_2_workers_or_after_a_sigkill_and_a_changed_set_refused(tmp_path, capsys):
     """The shards and the fingerprint (printed, kept by a rerun): one per seed, whatever workers or kills."""
     killed = tmp_path / 'killed'
     cmd = ['collect.py', '--out', killed, '--split', 'train', '--textures', '10', '--grasps', '60', '--seed',
@@ -96,21 +96,16 @@ def test_the_same_bytes_with_1_or_2_workers_and_after_a_sigkill_and_rerun(tmp_pa
     assert fps['w1'] == fps['w2'] == fps['killed'] != fps['s6']
     assert run_collect(tmp_path / 'w1', 'train', 60, seed=5).meta['fingerprint'] == fps['w1']   # a rerun
     assert not [f for f in os.listdir(killed) if f.startswith('.') and f != '.lock'], 'temp files left behind'
-
-
-def test_another_config_and_bad_files_are_refused_by_name(tmp_path):
-    d = tmp_path / 'd'
-    run_collect(d, 'train', 20, seed=1)
     with pytest.raises(SystemExit, match='another config.*seed'):
-        run_collect(d, 'train', 20, seed=2)
-    path = dataset.shard_path(str(d), 1)
+        run_collect(killed, 'train', 60, seed=6)
+    path = dataset.shard_path(str(killed), 1)
     data = open(path, 'rb').read()
     open(path, 'wb').write(data[:len(data) // 2])
     with pytest.raises(DatasetError, match='shard_00001.npz: truncated or corrupt'):
-        GraspDataset(str(d))              # found on opening: each shard's identity is read
+        GraspDataset(str(killed))              # found on opening: each shard's identity is read
     os.unlink(path)
     with pytest.raises(DatasetError, match='incomplete.*shard_00001.npz'):
-        GraspDataset(str(d))
+        GraspDataset(str(killed))
 
 
 def test_texture_dir_collects_with_a_fake_dtd(tmp_path):

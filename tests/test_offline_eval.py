@@ -49,7 +49,7 @@ def hand_built():
 
 
 @pytest.mark.parametrize('batch_size', [1, 64])
-def test_accuracy_and_chance_hand_built(batch_size):
+def test_accuracy_chance_and_random_object_hand_built(batch_size):
     model, samples = hand_built()
     res = E.evaluate_split(model, samples, batch_size=batch_size, autocast=False)
     assert res['pred_px']['grasp'].tolist() == [[10, 6], [10, 6], [2, 6]]
@@ -65,10 +65,7 @@ def test_accuracy_and_chance_hand_built(batch_size):
     chance = [E.chance_level(samples[f'{n}_seg'], samples['object_id'], S) for n in ('grasp', 'place')]
     assert np.allclose(chance, [[1 / 6, 0, 3 / 6], [1 / 6, 1 / 6, 2 / 6]])
     assert res['chance'] == pytest.approx({'grasp': 2 / 9, 'place': 2 / 9, 'mean': 2 / 9})
-
-
-def test_random_object_is_uniform_over_objects_holding_a_cell_centre():
-    """Objects of 1 and 4 cells: 1/2 each; one holding no cell centre counts for nothing; one alone is 1."""
+    # a random object: objects of 1 and 4 cells 1/2 each; one holding no cell centre counts for nothing
     seg = -np.ones((4, 8, 12), np.int8)
     seg[:3, 0:4, 0:4] = 1                                  # object 1: cell (0, 0)
     seg[:3, 4:8, 0:12] = 4                                 # object 4: cells (0..2, 1)
