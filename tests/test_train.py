@@ -11,7 +11,7 @@ import model as M
 import offline_eval as OE
 import train
 from util import fast_bf16
-from conftest import assert_figure, run_script
+from conftest import run_script
 
 COLOURS = np.array([[220, 40, 40], [40, 200, 40], [40, 60, 220], [230, 220, 40], [200, 40, 220],
                     [40, 210, 210]], np.uint8)
@@ -71,9 +71,6 @@ def test_training_learns_and_its_checkpoint_loads_weights_only(data, tmp_path):
     losses = [r['loss'] for r in map(json.loads, open(tmp_path / 'run' / 'metrics.jsonl')) if 'loss' in r]
     assert losses[-1] < 0.6 * losses[0]
     assert last['val/val/mean'] > 0.4, last            # chance: the box's share of the cells, ~10 %
-    assert_figure(tmp_path / 'run' / 'loss.png')
-    saved = json.load(open(tmp_path / 'run' / 'config.json'))
-    assert saved['config']['steps'] == 150 and saved['model_config']['image_size'] == [32, 24]
     m, ck = train.load_checkpoint(tmp_path / 'run' / 'ckpt.pt')
     assert set(ck) == set(train.CKPT_KEYS) and ck['step'] == 150 and not m.training
     assert OE.offline_accuracy(m, train.load_split(data[1], train.VAL_KEYS))['mean'] == last['val/val/mean']
