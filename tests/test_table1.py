@@ -87,6 +87,7 @@ def test_markdown_the_seeds_filter_the_variants_and_the_colour_patch():
     flipped = [dict(r, floors={s: dict(f, colour={'1x1': f['colour']['4x4'], '4x4': f['colour']['1x1']})
                                for s, f in r['floors'].items()}) if 'floors' in r else r for r in RECORDS]
     assert T.colour_patch(flipped) == '4x4'                      # the patch best on Val Train, not the first
+    assert T.colour_patch([r for r in RECORDS if 'floors' not in r]) is None
 
 
 def write_run(folder, seed, learned, floor_hits):
