@@ -91,8 +91,7 @@ def test_pca_rgb_shared_basis():
 @pytest.mark.parametrize('p, stride', [(1, 4), (2, 4), (4, 4), (8, 4), (1, 8), (4, 8), (8, 8), (12, 8),
                                        (16, 8)])
 def test_box_means_and_histograms(p, stride):
-    """box_mean is the box's mean, the edge repeated at the border; cell_box_mean, cell_histograms (two box
-    sizes on one grid) and point_histograms equal it (over one-hot colour bins for the histograms)."""
+    """box_mean (the edge repeated at the border) and cell_box_mean, cell_ and point_histograms by it."""
     rgb = np.random.default_rng(p * stride).integers(0, 256, (3, 24, 32, 3)).astype(np.uint8)
     pad = np.pad(rgb, ((0, 0), (p // 2, p), (p // 2, p), (0, 0)), mode='edge')
     got = E.box_mean(rgb, p, np.array([[5, 4], [0, 0]])).numpy()
