@@ -1,4 +1,5 @@
 """model.py: the loss L as printed (Sec. II-A), its negatives (Sec. II-B), the encoders, pixels <-> cells."""
+import itertools
 import math
 
 import numpy as np
@@ -32,10 +33,9 @@ def test_L_con_and_L_reg_computed_by_hand():
 
 
 def test_negatives_inside_never_the_positive_gamma_with_the_intended_median():
-    g = seeded(0)
     w, h, K = 200, 200, 4000
     pos = torch.tensor([[100, 100], [0, 0], [199, 57]])
-    idx, mask = M.negative_cells(pos, (w, h), 'gamma', K, g)
+    idx, mask = M.negative_cells(pos, (w, h), 'gamma', K, seeded(0))
     assert idx.shape == mask.shape == (3, K) and mask.all()
     c = M.flat_to_cell(idx, w)                                   # (3, K, 2)
     assert ((c[..., 0] >= 0) & (c[..., 0] < w) & (c[..., 1] >= 0) & (c[..., 1] < h)).all()
@@ -81,14 +81,10 @@ BEFORE = {
 }
 
 
-@pytest.mark.parametrize('negatives', ['full', 'gamma', 'both'])
-@pytest.mark.parametrize('anchor', ['map', 'query'])
-@pytest.mark.parametrize('grasp_place', [True, False])
-@pytest.mark.parametrize('reg', ['sum', 'mean'])
+@pytest.mark.parametrize('negatives, anchor, grasp_place, reg', list(itertools.product(
+    ['full', 'gamma', 'both'], ['map', 'query'], [True, False], ['sum', 'mean'])))
 def test_pick_place_loss_is_the_loss_as_printed_and_of_the_runs_reported(negatives, anchor, grasp_place, reg):
-    """L from whole-map logits equals the four L_con(., ., .) of Sec. II-A on gathered embeddings (a and p
-    swapped for anchor='query') plus reg_weight times the L_reg sum (over 3 + N for 'mean'), values and
-    gradients; and, with the same negatives, the reported runs' loss (BEFORE) within 1e-6."""
+    """L is Sec. II-A's four L_con plus reg_weight times the L_reg sum, values and gradients; and BEFORE's."""
     g = seeded(0)
     B, D, h, w = 3, 5, 4, 6
     maps = [(0.6 * torch.randn(B, D, *hw, generator=g, dtype=torch.float64)).requires_grad_()
@@ -99,16 +95,16 @@ def test_pick_place_loss_is_the_loss_as_printed_and_of_the_runs_reported(negativ
     L, terms = M.pick_place_loss(*maps, gc, pc, wc, negatives=negatives, K=7, grasp_place=grasp_place,
                                  reg=reg, reg_weight=0.5, anchor=anchor, generator=seeded(3))
     grads = torch.autograd.grad(L, maps)
-    if (negatives, anchor, grasp_place, reg) == ('both', 'query', True, 'mean'):      # one default each: ours
+    switches = (negatives, anchor, grasp_place, reg)
+    if switches == ('both', 'query', True, 'mean'):                                 # one default each: ours
         L_ours, _ = M.pick_place_loss(*maps, gc, pc, wc, K=7, reg_weight=0.5, generator=seeded(3))
         assert torch.equal(L, L_ours)
         for bad in (dict(reg='max'), dict(anchor='wrist'), dict(negatives='some')):
             with pytest.raises(ValueError, match='must be'):
                 M.pick_place_loss(*maps, gc, pc, wc, **bad)
-    if (negatives, anchor, grasp_place, reg) in BEFORE:
+    if switches in BEFORE:
         dL = sum((a * r).sum() for a, r in zip(grads, R)).item()
-        assert (L.item(), terms['reg'].item(), dL) == pytest.approx(
-            BEFORE[negatives, anchor, grasp_place, reg], abs=1e-6, rel=0)
+        assert (L.item(), terms['reg'].item(), dL) == pytest.approx(BEFORE[switches], abs=1e-6, rel=0)
     gen = seeded(3)                                                # the same negatives, in the same order
     (idx_g, m_g), (idx_p, m_p) = (M.negative_cells(c, (w, h), negatives, 7, gen) for c in (gc, pc))
     g, p, ww = (M.gather_cells(m, c) for m, c in zip(maps, (gc, pc, wc)))
@@ -148,8 +144,7 @@ def test_paper_and_quick_architectures_and_check_fits():
 
 
 def test_encode_normalises_in_the_memory_format_and_the_embedder_gives_its_maps_to_both_encoders():
-    """encode feeds the encoder (x / 255 - mean) / std, (N, 3, H, W) in its memory format; PixelEmbedder's
-    fp32 maps equal encode's for each image set, and the loss's gradients reach both (separate) encoders."""
+    """encode feeds (x / 255 - mean) / std in the encoder's memory format; the loss reaches both encoders."""
     g = seeded(0)
     rgb = torch.randint(0, 256, (2, 6, 10, 3), dtype=torch.uint8, generator=g)
     mean, std = (torch.tensor(c).double()[:, None, None] for c in (M.IMAGENET_MEAN, M.IMAGENET_STD))
