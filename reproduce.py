@@ -39,7 +39,7 @@ AS_WRITTEN = ('runs_as_written', ['--anchor', 'map', '--reg', 'sum'])
 KIT_SPLITS = ('val_unseen',)
 MAX_SEEDS = 100        # the seeds are planned as a list of runs: --seeds 99999999999 must not fill the memory
 # The grasps one dataset holds at collect.py's default --shard-size, which the collect commands keep.
-MAX_GRASPS = collect.MAX_SHARDS * collect.build_parser().get_default('shard_size')
+MAX_GRASPS = collect.MAX_SHARDS * collect.SHARD_SIZE
 PY = sys.executable
 HERE = os.path.dirname(os.path.abspath(__file__))     # the jobs run from any current folder
 
