@@ -121,7 +121,7 @@ def build_parser():
     add('--texture-size', type=int_in(8, 1024),
         help=f"texture px (default: the run's dataset's, else {QUICK_SIZES['texture_size']})")
     add('--fig-rows', type=int_in(0, 20), default=4, help='Fig. 2 rows per condition (default: 4)')
-    # Note: one torch thread by default: the embeddings (so every argmax) do not depend on the core count.
+    # one torch thread by default: the embeddings (so every argmax) do not depend on the core count.
     add('--threads', type=thread_count, default=1, help="torch threads per process, 0: torch's (default: 1)")
     add('--workers', type=int_in(1, 64), default=1,
         help='processes running the scenes; the same results for any number (default: 1)')
@@ -331,7 +331,7 @@ def run_scenes(job, episodes, first_episode, fig_rows, workers, bar):
                  f'--workers 1.')
         # a SIGTERM, Ctrl-C (util.Stopped) or an error: end the workers, not wait for them
         except BaseException:
-            # Note: the workers are only in the private ProcessPoolExecutor._processes
+            # the workers are only in the private ProcessPoolExecutor._processes
             end_pool(ex._processes)
             raise
         finally:
