@@ -33,7 +33,7 @@ import presets
 import sim
 import textures
 from train import load_checkpoint
-from util import (ArgParser, InputError, Progress, as_pool_worker, atomic_write_bytes, end_pool, fail,
+from util import (ArgParser, InputError, Progress, as_pool_worker, atomic_write_bytes, fail,
                   float_in, int_in, nonneg_int, positive_int, read_json, run_main, thread_count, unique_names,
                   write_json)
 
@@ -331,8 +331,8 @@ def run_scenes(job, episodes, first_episode, fig_rows, workers, bar):
                  f'--workers 1.')
         # a SIGTERM, Ctrl-C (util.Stopped) or an error: end the workers, not wait for them
         except BaseException:
-            # the workers are only in the private ProcessPoolExecutor._processes
-            end_pool(ex._processes)
+            for proc in mp.active_children():       # the pool's workers (this process starts no others)
+                proc.terminate()
             raise
         finally:
             ex.shutdown(wait=True, cancel_futures=True)

@@ -141,7 +141,7 @@ class Stopped(BaseException):
 
 
 def as_pool_worker():
-    """Call first in a pool worker's initializer: SIGTERM kills it (end_pool), Ctrl-C is left to the parent,
+    """Call first in a pool worker's initializer: SIGTERM kills it, Ctrl-C is left to the parent,
     a forked parent's folder locks are let go, and on Linux it dies with its parent, even a SIGKILLed one."""
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -154,13 +154,6 @@ def as_pool_worker():
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)      # 1: PR_SET_PDEATHSIG
         if os.getppid() == 1:               # the parent ended before the line above
             os.kill(os.getpid(), signal.SIGKILL)
-
-
-def end_pool(procs):
-    """SIGTERM the live processes of a pool, {pid: multiprocessing.Process} (ProcessPoolExecutor's)."""
-    for proc in list(procs.values()):
-        if proc.is_alive():
-            proc.terminate()
 
 
 def end_jobs(procs, grace_s=10):
