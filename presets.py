@@ -55,8 +55,9 @@ PRESETS = {
         # set (the paper: 500), so a 95 % interval of one row is ~±2 points.
         collect=dict(train_grasps=10000, val_grasps=1000, image_size=256, wrist_size=64, texture_size=128),
         # Note: the paper gives no steps, batch or learning rate. The laptop budget buys 550 steps of
-        # quick_bn2, which beat 400 of `quick` (their equal cost) on Val Train (docs/training.md).
-        train=dict(model='quick_bn2', steps=550, batch_size=24, lr=3e-3),
+        # quick_bn2 on whole images, which beat 400 of `quick` (their equal cost) on Val Train; or, ours, 948
+        # steps on 192 x 144 windows (--crop) for the same FLOPs, which beat both (docs/training.md).
+        train=dict(model='quick_bn2', steps=948, batch_size=24, lr=3e-3, crop=[192, 144]),
         reproduce=dict(steps=None, seeds=1, full_seeds=3, figures='full', fig_samples=4),
         kitting=dict(episodes=100)),
     'paper': dict(

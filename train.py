@@ -57,6 +57,13 @@ def build_parser():
     # Note: the paper gives no schedule; a cosine decay to 0 over --steps is our choice.
     add('--schedule', default='cosine', choices=['cosine', 'constant'],
         help='learning-rate schedule: cosine (decay to 0 over --steps) or constant (default: cosine)')
+    # Note: ours; the paper trains on whole images. The encoders are fully convolutional and are evaluated
+    # on whole images either way; a window buys more samples per FLOP (docs/training.md).
+    add('--crop', type=positive_int, nargs=2, metavar=('W', 'H'),
+        help='train on a W x H px window of each bin image that holds its positive px, at a random place '
+             'on the cell grid (multiples of the output stride; the image\'s own size: whole images); "full" '
+             'negatives are then every other cell of the window (default: from --preset; quick: 192 144, '
+             'paper and smoke: whole images)')
     add('--max-samples', type=nonneg_int, default=0,
         help='train on the first N samples of --data only (0: all) (default: 0)')
     add('--seed', type=int_in(0, 10**9), default=0, help='seed of weights, batches, negatives (default: 0)')
@@ -160,9 +167,27 @@ def lr_at(cfg, step):
     return cfg.lr if cfg.schedule == 'constant' else cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
 
 
+def crop_batch(batch, crop_wh, stride, generator):
+    """--crop: each bin image (B, H, W, 3) cut to a crop_wh = (W_c, H_c) window at a cell-grid offset drawn
+    uniformly among those whose window holds the image's positive px, which moves with it."""
+    out, size = dict(batch), torch.tensor(crop_wh)
+    for name in ('grasp', 'place'):
+        rgb, px = batch[f'{name}_rgb'], batch[f'{name}_px'].long()
+        lo = (px // stride - size // stride + 1).clamp_min(0)                   # (B, 2) offsets, in cells
+        hi = torch.minimum(px // stride, (torch.tensor(image_wh(rgb)) - size) // stride)
+        off = (lo + (torch.rand(len(px), 2, generator=generator) * (hi - lo + 1)).long()) * stride   # px
+        out[f'{name}_rgb'] = torch.stack([im[y:y + crop_wh[1], x:x + crop_wh[0]]
+                                          for im, (x, y) in zip(rgb, off.tolist())])
+        out[f'{name}_px'] = px - off
+    return out
+
+
 def step_loss(model, batch, cfg, step, device):
     """Forward both encoders on a batch and return the total loss of Sec. II-A and its terms."""
     s = model.cfg.out_stride
+    if cfg.crop:
+        g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + 700_001 + step)    # the windows of this step
+        batch = crop_batch(batch, cfg.crop, s, g)
     phi_grasp, phi_place, phi_wrist = model(batch['grasp_rgb'], batch['place_rgb'], batch['wrist_rgb'],
                                             cfg.bf16)
     cells = {k: M.px_to_cell(batch[k + '_px'].long(), s).to(device) for k in ('grasp', 'place', 'wrist')}
@@ -329,14 +354,14 @@ def open_run(cfg, ckpt_path, metrics_path):
     model, ckpt = None, None
     if os.path.exists(ckpt_path):
         if not cfg.resume:
-            raise SystemExit(f'{cfg.out} already holds a run ({ckpt_path}); pass --resume to continue it, '
+            raise InputError(f'{cfg.out} already holds a run ({ckpt_path}); pass --resume to continue it, '
                              f'or choose another --out.')
         model, ckpt = load_checkpoint(ckpt_path, CKPT_KEYS)
         diff = {k: (v, getattr(cfg, k, None)) for k, v in ckpt['config'].items()
                 if k not in RESUME_FREE and not same_setting(k, v, getattr(cfg, k, None))}
         if diff:
             steps = ". A run's --steps sets its learning-rate schedule" if 'steps' in diff else ''
-            raise SystemExit(f'--resume with a different config than the run in {cfg.out}: '
+            raise InputError(f'--resume with a different config than the run in {cfg.out}: '
                              + ', '.join(f'{k}: saved {a!r} != given {b!r}' for k, (a, b) in diff.items())
                              + f"{steps}. Pass the run's own flags to continue it, or train into another "
                              f'--out.')
@@ -364,12 +389,19 @@ def open_run(cfg, ckpt_path, metrics_path):
         try:
             M.check_fits(model.cfg, *sizes, data=cfg.data)
         except ValueError as e:   # e.g. the data folder was re-collected at another preset's sizes
-            raise SystemExit(f'--resume: the checkpoint in {cfg.out} ({ckpt["config"]["preset"]} preset) '
+            raise InputError(f'--resume: the checkpoint in {cfg.out} ({ckpt["config"]["preset"]} preset) '
                              f'does not fit the data in {cfg.data}: {e}')
-    w, h = (n // model.cfg.out_stride for n in model.cfg.image_size)
+    s = model.cfg.out_stride
+    if cfg.crop and (any(c % s for c in cfg.crop) or any(c > n for c, n in zip(cfg.crop, sizes[0]))):
+        raise InputError(f'--crop {cfg.crop[0]} {cfg.crop[1]}: pass multiples of the model\'s output stride '
+                         f'{s} within the {sizes[0][0]} x {sizes[0][1]} px bin images.')
+    w, h = (n // s for n in (cfg.crop or model.cfg.image_size))
     if cfg.negatives in ('gamma', 'both') and cfg.K > w * h:
         raise InputError(f'--K {cfg.K}: more Gamma negatives than the {w * h} cells of the model\'s {w}x{h} '
                          f'embedding map. Pass --K {w * h} or fewer.')
+    for p in cfg.val:       # before config.json: a refused run leaves its folder as it was
+        first = GraspDataset(p)[0]
+        M.check_fits(model.cfg, image_wh(first['grasp_rgb']), image_wh(first['wrist_rgb']), data=p)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     if ckpt is not None:
         opt.load_state_dict(ckpt['optimizer'])
@@ -402,8 +434,6 @@ def train(cfg):
         M.to_device(model, device).train()
         val_sets = {name: load_split(p, VAL_KEYS, cfg.val_max)      # metrics keys val/<name>/...
                     for name, p in zip(val_names, cfg.val)}
-        for p, v in zip(cfg.val, val_sets.values()):
-            M.check_fits(model.cfg, image_wh(v['grasp_rgb']), image_wh(v['wrist_rgb']), data=p)
         data = load_split(cfg.data, TRAIN_KEYS, cfg.max_samples or None, cfg.ram_gb,
                           os.path.join(cfg.out, 'train_arrays'))
         where = 'in RAM' if not isinstance(data['grasp_rgb'], np.memmap) else \

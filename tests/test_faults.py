@@ -128,7 +128,8 @@ train.py | --D 0 | argument --D: must be an integer >= 1 and <= 4096
 train.py | --data {w}/missing | {w}/missing: not a dataset folder (no config.json). Make one with collect.py
 train.py | --data {w}/val_seen | {w}/val_seen: a val_seen dataset; train on one ... --split train
 train.py | --out {w}/garbage --resume | {w}/garbage/ckpt.pt: not a readable checkpoint
-train.py | --val {w}/val_unseen64 --out {o}_run | {w}/val_unseen64: model config does not fit the data
+train.py | --val {w}/val_unseen64 | {w}/val_unseen64: model config does not fit the data
+train.py | --crop 30 32 | --crop 30 32: pass multiples of the model's output stride 4
 train.py | --data {w}/old_format | {w}/old_format: dataset format version 0 ... Collect it again
 train.py | --val {w}/val_unseen {w}/val_unseen/ | would both be named
 offline_eval.py | --max-samples 0 | argument --max-samples: must be an integer >= 1
@@ -342,7 +343,7 @@ def test_a_killed_run_resumes_past_a_torn_metrics_line_and_keeps_its_steps(w, tm
     steps = [json.loads(line)['step'] for line in open(run / 'metrics.jsonl')]
     assert steps[:4] == [1, 2, 3, 4] and set(steps) == {1, 2, 3, 4}       # + the validation row of step 4
     before = (run / 'ckpt.pt').read_bytes()
-    with pytest.raises(SystemExit, match="steps: saved 4 != given 8. A run's --steps sets its learning-rate sched"):
+    with pytest.raises(util.InputError, match="steps: saved 4 != given 8. A run's --steps sets its learning-rate sched"):
         train_tiny(w, run, '--resume', '--steps', 8, '--val', *val)
     assert (run / 'ckpt.pt').read_bytes() == before
 

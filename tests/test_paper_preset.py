@@ -120,10 +120,10 @@ def test_a_checkpoint_is_refused_on_the_other_presets_data(paper_root, quick_roo
         argv = ['--data', str(moved), '--out', str(copy), '--preset', preset, '--steps', str(cfg['steps']),
                 '--resume', '--quiet', '--negatives', cfg['negatives'], '--batch-size', str(cfg['batch_size']),
                 '--precision', cfg['precision'], '--threads', '1', '--width-div', str(cfg['width_div'])]
-        with pytest.raises(SystemExit, match=rf'--resume: the checkpoint in .*\({preset} preset\) does not fit '
+        with pytest.raises(train.InputError, match=rf'--resume: the checkpoint in .*\({preset} preset\) does not fit '
                                              rf'the data .*built for \({built[0]}, {built[1]}\)'):
             train.main(argv)
-    with pytest.raises(SystemExit, match=r"different config.*preset: saved 'paper' != given 'quick'"):
+    with pytest.raises(train.InputError, match=r"different config.*preset: saved 'paper' != given 'quick'"):
         train.main(['--data', str(paper_data['train']), '--out', str(paper_run), '--preset', 'quick', '--steps', '2',
                     '--resume', '--quiet'])
 

@@ -10,7 +10,7 @@ import dataset
 import model as M
 import offline_eval as OE
 import train
-from util import fast_bf16
+from util import InputError, fast_bf16
 from conftest import run_script
 
 COLOURS = np.array([[220, 40, 40], [40, 200, 40], [40, 60, 220], [230, 220, 40], [200, 40, 220],
@@ -80,6 +80,18 @@ def test_training_learns_and_its_checkpoint_loads_weights_only(data, tmp_path):
         train.load_checkpoint(tmp_path / 'e.pt')
 
 
+def test_crop_windows_hold_the_positive_on_the_cell_grid():
+    g = torch.Generator().manual_seed(0)
+    rgb = torch.randint(0, 256, (64, 48, 64, 3), dtype=torch.uint8, generator=g)
+    px = torch.stack([torch.randint(0, 64, (64,), generator=g), torch.randint(0, 48, (64,), generator=g)], 1)
+    out = train.crop_batch({'grasp_rgb': rgb, 'place_rgb': rgb, 'grasp_px': px, 'place_px': px}, (24, 16), 8, g)
+    moved, win = px - out['grasp_px'], out['grasp_rgb']
+    assert win.shape == (64, 16, 24, 3) and (moved % 8 == 0).all() and (moved >= 0).all()
+    assert ((out['grasp_px'] >= 0) & (out['grasp_px'] < torch.tensor([24, 16]))).all()
+    assert all(torch.equal(w, rgb[i, y:y + 16, x:x + 24]) for i, (w, (x, y)) in enumerate(zip(win, moved.tolist())))
+    assert len({tuple(m) for m in moved.tolist()}) > 10            # the window moves around its positive
+
+
 def break_loss(monkeypatch, call, nan=False):
     """M.pick_place_loss whose `call`-th call raises KeyboardInterrupt (a kill) or, with nan, gives NaN."""
     real, calls = M.pick_place_loss, [0]
@@ -94,22 +106,22 @@ def break_loss(monkeypatch, call, nan=False):
 
 
 def test_resume_equals_uninterrupted_and_a_nan_keeps_the_last_checkpoint(data, tmp_path, monkeypatch):
-    a, b = tmp_path / 'a', tmp_path / 'b'
-    train.train(cfg_for(data, a, steps=30))
+    a, b, crop = tmp_path / 'a', tmp_path / 'b', [16, 16]        # the windows too are the same on resume
+    train.train(cfg_for(data, a, steps=30, crop=crop))
     break_loss(monkeypatch, 26)                      # killed in step 25 (after the checkpoint at 20)
     with pytest.raises(KeyboardInterrupt):
-        train.train(cfg_for(data, b, steps=30))
+        train.train(cfg_for(data, b, steps=30, crop=crop))
     monkeypatch.undo()
     assert state(b)['step'] == 20
-    with pytest.raises(SystemExit, match='--resume'):      # a run folder is never reused silently
-        train.train(cfg_for(data, b, steps=30))
-    train.train(cfg_for(data, b, steps=30, resume=True))
+    with pytest.raises(InputError, match='--resume'):      # a run folder is never reused silently
+        train.train(cfg_for(data, b, steps=30, crop=crop))
+    train.train(cfg_for(data, b, steps=30, resume=True, crop=crop))
     assert state(a)['step'] == state(b)['step'] == 30 and same_weights(state(a), state(b))
     ra, rb = ([json.loads(line) for line in open(r / 'metrics.jsonl')] for r in (a, b))
     assert [(r['step'], r['loss']) for r in rb] == [(r['step'], r['loss']) for r in ra]
     assert [r['step'] for r in ra] == [10, 20, 30]
     before = state(b)
-    train.train(cfg_for(data, b, steps=30, resume=True))       # a finished run: nothing to do
+    train.train(cfg_for(data, b, steps=30, resume=True, crop=crop))       # a finished run: nothing to do
     assert same_weights(state(b), before)
     break_loss(monkeypatch, 15, nan=True)
     with pytest.raises(SystemExit, match='non-finite loss .* step 14'):
