@@ -65,6 +65,7 @@ def bench_train(a):
         batch = train.random_batch(B, mcfg.image_size, mcfg.wrist_size, torch.Generator().manual_seed(0))
         for prec in a.precisions:
             cfg = train.TrainConfig(preset='quick', model=name, precision=prec).resolve()
+            cfg.crop = None                 # whole images; a window's step costs its share of them
             for fmt in a.formats:
                 torch.manual_seed(0)
                 net = M.PixelEmbedder(mcfg)

@@ -77,11 +77,12 @@ def _dtd_files(texture_dir, cls, needed, why):
 
 
 def texture_pool(split, n_textures=50, texture_dir=None, train_classes=TRAIN_CLASSES,
-                 heldout_classes=HELDOUT_CLASSES, n_val_per_class=N_VAL_PER_CLASS):
+                 heldout_classes=HELDOUT_CLASSES, n_val_per_class=N_VAL_PER_CLASS, draw=0):
     """The textures of one split (Fig. 4, Table I), class by class in a fixed order: 'train' / 'val_train',
     n_textures / len(train_classes) per training class (indices 0.., or the first files), so a smaller pool
     is inside a larger one; 'val_seen', n_val_per_class others per training class (indices
-    MAX_TRAIN_PER_CLASS.., or the last files); 'val_unseen', n_val_per_class per held-out class."""
+    MAX_TRAIN_PER_CLASS.., or the last files); 'val_unseen', n_val_per_class per held-out class. draw k > 0:
+    the k-th next n_val_per_class procedural textures of a class, for another val_seen / val_unseen set."""
     # Note: the paper's "val train" is held-out grasps on the training textures, so it has their pool.
     # Note: a real DTD folder's files are taken in sorted order; DTD's own train/val splits are not used.
     if split not in SPLITS:
@@ -103,12 +104,15 @@ def texture_pool(split, n_textures=50, texture_dir=None, train_classes=TRAIN_CLA
     if per_class > MAX_TRAIN_PER_CLASS:
         raise ValueError(f'at most {MAX_TRAIN_PER_CLASS} training textures per class '
                          f'(n_textures <= {MAX_TRAIN_PER_CLASS * n_cls}), got {per_class}')
+    if draw and (texture_dir is not None or split not in ('val_seen', 'val_unseen')):
+        raise InputError(f'--texture-draw {draw}: another draw exists only of the procedural val_seen and '
+                         f'val_unseen textures. Pass --texture-draw 0 here.')
     refs = []
     for cls in heldout_classes if split == 'val_unseen' else train_classes:
         if texture_dir is None:
             _check_class(cls)
-            first = MAX_TRAIN_PER_CLASS if split == 'val_seen' else 0
             n = n_val_per_class if split in ('val_seen', 'val_unseen') else per_class
+            first = (MAX_TRAIN_PER_CLASS if split == 'val_seen' else 0) + draw * n
             keys = range(first, first + n)
         else:
             if split == 'val_unseen':
@@ -141,12 +145,15 @@ def add_texture_args(parser):
     parser.add_argument('--heldout-classes', type=_class_list, default=HELDOUT_CLASSES,
                         help='comma-separated held-out classes of the val unseen textures (default: '
                              + ','.join(HELDOUT_CLASSES) + ')')
+    parser.add_argument('--texture-draw', type=int_in(0, 1000), default=0, metavar='K',
+                        help='val_seen / val_unseen: the K-th next textures of each class, which no reported '
+                             'pool uses, for a second test set (default: 0, the reported ones)')
     return parser
 
 
 def pool_from_args(args, split, n_textures):
-    return texture_pool(split, n_textures, texture_dir=args.texture_dir,
-                        train_classes=args.train_classes, heldout_classes=args.heldout_classes)
+    return texture_pool(split, n_textures, texture_dir=args.texture_dir, train_classes=args.train_classes,
+                        heldout_classes=args.heldout_classes, draw=args.texture_draw)
 
 
 def write_sheet(path, size=TEXTURE_SIZE, texture_dir=None, train_classes=TRAIN_CLASSES,

@@ -67,6 +67,9 @@ def test_pool_sizes_indices_flags_and_no_leak():
     assert {r.cls for r in T.pool_from_args(args, 'val_unseen', 4)} == {'banded'}
     largest = T.texture_pool('train', 5 * T.MAX_TRAIN_PER_CLASS)
     assert not set(largest) & set(seen) and not set(largest) & set(unseen) and not set(seen) & set(unseen)
+    draw = T.pool_from_args(parser.parse_args(['--texture-draw', '1']), 'val_seen', 50)   # a second test set
+    assert len(draw) == 100 and not set(draw) & set(seen) and not set(draw) & set(largest)
+    assert T.texture_pool('val_unseen', draw=2)[0].key == 2 * T.N_VAL_PER_CLASS
     # and no identical image either (a seeding bug could give equal bytes under other refs)
     images = lambda refs: {T.load_texture(r, 24).tobytes() for r in refs}  # noqa: E731
     train50 = images(train)
@@ -76,7 +79,8 @@ def test_pool_sizes_indices_flags_and_no_leak():
 @pytest.mark.parametrize('kw, match', [
     (dict(split='test'), 'val_unseen'), (dict(n_textures=0), 'multiple'), (dict(n_textures=7), 'multiple'),
     (dict(n_textures=12.5), 'multiple'), (dict(n_textures=5005), 'at most 1000'),
-    (dict(train_classes=('stripy', 'banded', 'blotchy', 'braided', 'dotted')), "'stripy'")])
+    (dict(train_classes=('stripy', 'banded', 'blotchy', 'braided', 'dotted')), "'stripy'"),
+    (dict(draw=1), 'another draw exists only of the procedural val_seen')])
 def test_bad_pools_are_refused(kw, match):   # twice-named and shared classes: tests/test_faults.py
     with pytest.raises(ValueError, match=match):
         T.texture_pool(**{'split': 'train', 'n_textures': 5, **kw})
