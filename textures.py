@@ -153,7 +153,8 @@ def add_texture_args(parser):
 
 def pool_from_args(args, split, n_textures):
     return texture_pool(split, n_textures, texture_dir=args.texture_dir, train_classes=args.train_classes,
-                        heldout_classes=args.heldout_classes, draw=args.texture_draw)
+                        heldout_classes=args.heldout_classes,
+                        draw=args.texture_draw if split in ('val_seen', 'val_unseen') else 0)
 
 
 def write_sheet(path, size=TEXTURE_SIZE, texture_dir=None, train_classes=TRAIN_CLASSES,

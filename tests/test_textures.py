@@ -69,6 +69,7 @@ def test_pool_sizes_indices_flags_and_no_leak():
     assert not set(largest) & set(seen) and not set(largest) & set(unseen) and not set(seen) & set(unseen)
     draw = T.pool_from_args(parser.parse_args(['--texture-draw', '1']), 'val_seen', 50)   # a second test set
     assert len(draw) == 100 and not set(draw) & set(seen) and not set(draw) & set(largest)
+    assert T.pool_from_args(parser.parse_args(['--texture-draw', '1']), 'train', 50) == train   # kitting's check
     assert T.texture_pool('val_unseen', draw=2)[0].key == 2 * T.N_VAL_PER_CLASS
     # and no identical image either (a seeding bug could give equal bytes under other refs)
     images = lambda refs: {T.load_texture(r, 24).tobytes() for r in refs}  # noqa: E731
